@@ -1,0 +1,16 @@
+cmake_minimum_required(VERSION 3.15...3.31)
+project(${SKBUILD_PROJECT_NAME} VERSION ${SKBUILD_PROJECT_VERSION} LANGUAGES CXX)
+
+set(CMAKE_CXX_STANDARD 17)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+
+set(PYBIND11_FINDPYTHON ON)
+find_package(pybind11 CONFIG REQUIRED)
+
+file(GLOB AOPE_CORE_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/aope_sim_node/src/*.cpp)
+python_add_library(_core MODULE ${AOPE_CORE_SOURCES} WITH_SOABI)
+target_link_libraries(_core PRIVATE pybind11::headers)
+target_compile_definitions(_core PRIVATE AOPE_VERSION_INFO=${PROJECT_VERSION})
+target_compile_options(_core PRIVATE -O2 -Wall -Wextra)
+
+install(TARGETS _core DESTINATION aope_sim_node)

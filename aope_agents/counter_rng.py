@@ -1,0 +1,84 @@
+"""Counter-based random draws keyed by (episode seed, agent, k, stream): no generator state at all.
+
+A draw depends only on its key, so results do not depend on processes, workers, batching, restarts or the
+order of execution. The compiled core implements the same function for its built-in fast path; both are
+checked against each other in tests. Mixing: four rounds of the splitmix64 finaliser (Steele et al. 2014).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["choose_valid", "choose_valid_batch", "counter_hash", "counter_hash_batch", "uniform01"]
+
+_M64 = (1 << 64) - 1
+_GOLDEN = 0x9E3779B97F4A7C15
+_MUL1 = 0xBF58476D1CE4E5B9
+_MUL2 = 0x94D049BB133111EB
+
+
+def _mix(z: int) -> int:
+    z = (z + _GOLDEN) & _M64
+    z = ((z ^ (z >> 30)) * _MUL1) & _M64
+    z = ((z ^ (z >> 27)) * _MUL2) & _M64
+    return z ^ (z >> 31)
+
+
+def counter_hash(seed: int, agent: int, k: int, stream: int = 0) -> int:
+    """64-bit hash of the key: mix(mix(mix(mix(seed) ^ agent) ^ k) ^ stream)."""
+    h = _mix(seed & _M64)
+    h = _mix(h ^ (agent & _M64))
+    h = _mix(h ^ (k & _M64))
+    return _mix(h ^ (stream & _M64))
+
+
+def uniform01(h: int) -> float:
+    """The top 53 bits of a hash as a double in [0, 1)."""
+    return (h >> 11) * (1.0 / (1 << 53))
+
+
+def choose_valid(mask: np.ndarray, seed: int, agent: int, k: int, stream: int = 0) -> tuple[int, int]:
+    """Uniform choice among the valid actions: (action, number of valid actions).
+
+    The index among the valid actions is floor(u · n) computed exactly in integers: ((h >> 11) · n) >> 53.
+    """
+    valid = np.flatnonzero(mask)
+    n = int(valid.size)
+    if n == 0:
+        raise ValueError(f"no valid action for agent {agent} at k={k}: the mask is all zeros")
+    h = counter_hash(seed, agent, k, stream)
+    return int(valid[((h >> 11) * n) >> 53]), n
+
+
+def _mix_batch(z: np.ndarray) -> np.ndarray:
+    z = z + np.uint64(_GOLDEN)
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(_MUL1)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(_MUL2)
+    return z ^ (z >> np.uint64(31))
+
+
+def counter_hash_batch(seeds: np.ndarray, agent: int | np.ndarray, ks: np.ndarray, stream: int = 0) -> np.ndarray:
+    """counter_hash for arrays of keys (uint64 arithmetic wraps, as in the scalar version)."""
+    with np.errstate(over="ignore"):
+        h = _mix_batch(np.asarray(seeds).astype(np.uint64))
+        h = _mix_batch(h ^ np.asarray(agent).astype(np.uint64))
+        h = _mix_batch(h ^ np.asarray(ks).astype(np.uint64))
+        return _mix_batch(h ^ np.uint64(stream))
+
+
+def choose_valid_batch(
+    masks: np.ndarray, seeds: np.ndarray, agent: int | np.ndarray, ks: np.ndarray, stream: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
+    """choose_valid row by row: (actions int64 [N], number of valid actions int64 [N])."""
+    masks = np.asarray(masks)
+    n_valid = (masks != 0).sum(axis=1).astype(np.uint64)
+    if np.any(n_valid == 0):
+        row = int(np.flatnonzero(n_valid == 0)[0])
+        raise ValueError(f"no valid action in batch row {row} (k={int(np.asarray(ks)[row])}): the mask is all zeros")
+    h = counter_hash_batch(seeds, agent, ks, stream)
+    with np.errstate(over="ignore"):
+        index = ((h >> np.uint64(11)) * n_valid) >> np.uint64(53)
+    # position of the index-th valid entry in each row
+    cumulative = np.cumsum(masks != 0, axis=1)
+    actions = (cumulative <= index[:, None].astype(np.int64)).sum(axis=1)
+    return actions.astype(np.int64), n_valid.astype(np.int64)
