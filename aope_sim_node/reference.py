@@ -9,7 +9,7 @@ it one decision at a time. Noise comes from CPython's `random.Random`, which *is
 from __future__ import annotations
 
 import random
-from collections.abc import Generator
+from collections.abc import Callable, Generator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -131,6 +131,8 @@ class ReferenceSim:
         self._recording = False
         self._events: list[tuple[int, str, int, str, str]] = []
         self._status: dict[tuple[str, int], tuple[str, str]] = {}
+        self.tick_observer: Callable[[ReferenceSim], None] | None = None
+        """Called at the end of every tick (and in the terminal tick); for invariant checks and renderers."""
 
     # ------------------------------------------------------------------ Backend API
     def reset(self, seed: int) -> None:
@@ -269,12 +271,12 @@ class ReferenceSim:
                         self._allocate((yield), slot)
             if n_finished == N_SLOTS:
                 self._t_end = self.t
-                self._record_status()
+                self._end_of_tick()
                 return
             yield from self._pr2_phase()
             yield from self._pr1_phase()
             yield from self._pc_phase()
-            self._record_status()
+            self._end_of_tick()
             self.t += 1
 
     def _allocate(self, ship: int, slot: int) -> None:
@@ -765,7 +767,9 @@ class ReferenceSim:
         item_type = self._carousel[(PICK_POSITIONS[self._pr2.pos] - self._phase) % N_CAROUSEL]
         return item_type >= 0 and item_type in box.unsorted
 
-    def _record_status(self) -> None:
+    def _end_of_tick(self) -> None:
+        if self.tick_observer is not None:
+            self.tick_observer(self)
         if not self._recording:
             return
         for process, index, status, reason in self._unit_statuses():
