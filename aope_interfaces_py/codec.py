@@ -1,0 +1,851 @@
+"""The one AOPE wire format: our messages as labelled std_msgs/msg/Float64MultiArray (wire version 1).
+
+No new message types can be generated here (no rosidl generator), so every AOPE message is a
+`std_msgs/msg/Float64MultiArray` whose layout describes it; only `/clock` is a rosgraph_msgs/msg/Clock.
+The nodes, the recorder, the headless collector and the dataset reader all use this module.
+
+Layout rules (a recording explains itself with nothing but these rules):
+
+- `layout.data_offset` is 0. Each `layout.dim[i]` is one field: `label` = field name, `size` = number of
+  float64 values, `stride` = offset of the field's first value in `data`. Fields are contiguous and in order,
+  so every stride equals the sum of the sizes before it and the sizes add up to `len(data)`.
+- `dim[0]` is `("wire_version", 1, 0)` and `data[0]` is WIRE_VERSION. A decoder checks it before anything else.
+- `dim[1]` is the zero-size text field `msg=<kind>` naming the message (one of MESSAGE_KINDS).
+- Text fields are zero-size dims labelled `key=value` (the value is everything after the first `=`, may not be
+  empty or contain a newline). Maps are flattened to `name.key` (numbers, size 1) or `name.key=value` (text).
+- Integers are stored as exact float64 values (|v| ≤ 2**53). Every value must be finite: NaN or ±inf anywhere
+  is an error (NonFiniteError).
+- Masks are 0/1; rule features are sent row-major (n_actions × RULE_FEATURE_DIMS[agent]), only when the
+  answering policy announced `needs_rule_features`. The request always carries the observation (a recording
+  needs it for training); the actor input is rebuilt as observation ++ mask ++ [frame / FRAME_SCALE].
+
+Every episode message carries the episode uid: `run` (the run id chosen by the launcher), `episode` (the
+episode's ordinal in the run, so a seed repeated on demand stays distinct) and `seed`; decision messages also
+carry k, agent, conveyor (PC: 0..2, else NO_CONVEYOR) and frame. Fields per kind, in wire order:
+
+  decision_request  run episode seed k agent conveyor frame attempt observation mask [rule_features]
+  action            run episode seed k agent action log_prob policy=
+  decision_applied  run episode seed k agent conveyor frame action log_prob global_state policy=
+  episode_start     run episode seed t_ofs n_ship n_type n_items n_orders orders= orders_sha256=
+                    sim_version= backend= policies.FR= policies.PC= policies.PR1= policies.PR2=
+  episode_end       run episode seed t_end makespan_s decisions.{FR,PC,PR1,PR2}
+                    rejected.{malformed,unknown,stale,out_of_range,masked,nan} duplicates resent
+                    published.<topic> (one per topic the simulator published on, this episode included)
+  policy_info       agent change k_from obs_dim n_actions rule_feature_dim needs_actor_input needs_rule_features
+                    n_ship n_type n_items policy= orders= orders_sha256=
+  run_episodes      request_id seeds
+  ready             pid role= node=
+
+`attempt` counts re-sends of one request (0 = first send); `change` counts an agent's policy announcements
+(0 = the first), `k_from` is the first k the announced policy answers. `ready` is a latched announcement of
+an auxiliary node (the recorder) that the simulator can be asked to wait for.
+"""
+
+from __future__ import annotations
+
+import array
+import functools
+import warnings
+from dataclasses import dataclass, field, fields
+from enum import Enum
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+
+from aope_interfaces_py.agents import AGENT_NAMES, FRAME_SCALE, NO_CONVEYOR, OBS_DIMS, RULE_FEATURE_DIMS, AgentId
+
+__all__ = [
+    "MESSAGE_KINDS",
+    "REJECT_REASONS",
+    "WIRE_VERSION",
+    "ActionMsg",
+    "CodecError",
+    "DecisionAppliedMsg",
+    "DecisionRequestMsg",
+    "EpisodeEndMsg",
+    "EpisodeStartMsg",
+    "NonFiniteError",
+    "PolicyInfoMsg",
+    "ReadyMsg",
+    "RunEpisodesMsg",
+    "WireMessage",
+    "decode",
+    "decode_any",
+    "decode_serialized",
+    "encode",
+    "kind_of",
+    "layout_of",
+    "message_types",
+    "values_of",
+]
+
+WIRE_VERSION = 1
+"""Bumped on any change of fields or their meaning; decoders refuse every other version."""
+
+REJECT_REASONS: tuple[str, ...] = ("malformed", "unknown", "stale", "out_of_range", "masked", "nan")
+"""Why the simulator refused an answer (counted per episode in episode_end.rejected)."""
+
+_MAX_EXACT_INT = 2**53
+_VERSION_LABEL = "wire_version"
+_KIND_KEY = "msg"
+
+
+class CodecError(ValueError):
+    """A message that is not a valid AOPE wire-format message; the text names the message kind and field."""
+
+
+class NonFiniteError(CodecError):
+    """A NaN or infinite value where only finite values are allowed."""
+
+
+class _Type(Enum):
+    INT = "int"
+    FLOAT = "float"
+    ARRAY = "array"
+    TEXT = "text"
+    INT_MAP = "int map"
+    TEXT_MAP = "text map"
+
+
+@dataclass(frozen=True)
+class _Field:
+    name: str
+    type: _Type
+    optional: bool = False
+    keys: tuple[str, ...] | None = None
+    """Fixed keys of a map in wire order; None for a map with any keys (published.<topic>)."""
+
+
+def _fail(kind: str, message: str) -> CodecError:
+    return CodecError(f"{kind} message: {message}")
+
+
+def _int_field(value: Any, kind: str, name: str, low: int | None = None, high: int | None = None) -> int:
+    """Validate an integer field (a Python/numpy integer or an integral float) and return it as int."""
+    if type(value) is float and value.is_integer():  # the decode path: exact integers as float64
+        value = int(value)
+    elif type(value) is not int:
+        value = _integer_from(value, kind, name)
+    if value > _MAX_EXACT_INT or value < -_MAX_EXACT_INT:
+        raise _fail(kind, f"field '{name}' = {value} is beyond the exact float64 range ±2**53")
+    if (low is not None and value < low) or (high is not None and value > high):
+        bounds = f"{'-inf' if low is None else low}..{'inf' if high is None else high}"
+        raise _fail(kind, f"field '{name}' = {value} is outside {bounds}")
+    return value
+
+
+def _integer_from(value: Any, kind: str, name: str) -> int:
+    if isinstance(value, (bool, np.bool_)):
+        raise _fail(kind, f"field '{name}' must be an integer, got {value!r}")
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        if not np.isfinite(value):
+            raise NonFiniteError(f"{kind} message: field '{name}' must be finite, got {value!r}")
+        if value == int(value):
+            return int(value)
+    raise _fail(kind, f"field '{name}' must be an integer, got {value!r}")
+
+
+def _float_field(value: Any, kind: str, name: str) -> float:
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise _fail(kind, f"field '{name}' must be a number, got {value!r}") from None
+    if not np.isfinite(number):
+        raise NonFiniteError(f"{kind} message: field '{name}' must be finite, got {number!r}")
+    return number
+
+
+def _array_field(value: Any, kind: str, name: str, size: int | None = None) -> np.ndarray:
+    array_value = np.asarray(value, dtype=np.float64)
+    if array_value.ndim != 1:
+        raise _fail(kind, f"field '{name}' must be a 1-d array, got shape {array_value.shape}")
+    if size is not None and array_value.size != size:
+        raise _fail(kind, f"field '{name}' must have {size} values, got {array_value.size}")
+    if not np.isfinite(array_value).all():
+        index = int(np.flatnonzero(~np.isfinite(array_value))[0])
+        raise NonFiniteError(f"{kind} message: field '{name}'[{index}] must be finite, got {array_value[index]!r}")
+    return array_value
+
+
+def _mask_field(value: Any, kind: str, n_actions: int | None = None) -> np.ndarray:
+    mask = np.asarray(value)
+    if mask.ndim != 1 or mask.size == 0:
+        raise _fail(kind, f"field 'mask' must be a non-empty 1-d array, got shape {mask.shape}")
+    if n_actions is not None and mask.size != n_actions:
+        raise _fail(kind, f"field 'mask' must have {n_actions} entries, got {mask.size}")
+    if mask.dtype.kind == "f" and not np.isfinite(mask).all():
+        raise NonFiniteError(f"{kind} message: field 'mask' must be finite 0/1 values")
+    if not ((mask == 0) | (mask == 1)).all():
+        bad = mask[(mask != 0) & (mask != 1)][0].item()
+        raise _fail(kind, f"field 'mask' must hold only 0 and 1, got {bad!r}")
+    return mask.astype(np.int8)
+
+
+def _flag_field(value: Any, kind: str, name: str) -> bool:
+    """A yes/no field: True/False, or 0/1 as sent on the wire."""
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    return bool(_int_field(value, kind, name, 0, 1))
+
+
+def _text_field(value: Any, kind: str, name: str) -> str:
+    if not isinstance(value, str) or not value or "\n" in value:
+        raise _fail(kind, f"text field '{name}' must be a non-empty single-line string, got {value!r}")
+    return value
+
+
+def _agent_field(value: Any, kind: str) -> AgentId:
+    return AgentId(_int_field(value, kind, "agent", 0, len(AgentId) - 1))
+
+
+def _conveyor_field(value: Any, kind: str, agent: AgentId) -> int:
+    if agent == AgentId.PC:
+        return _int_field(value, kind, "conveyor", 0, 2)
+    return _int_field(value, kind, "conveyor", NO_CONVEYOR, NO_CONVEYOR)
+
+
+def _count_map(value: Any, kind: str, name: str, keys: tuple[str, ...] | None) -> dict[str, int]:
+    if not isinstance(value, dict):
+        raise _fail(kind, f"field '{name}' must be a dict of counts, got {value!r}")
+    if keys is not None and tuple(value) != keys:
+        raise _fail(kind, f"field '{name}' must have the keys {list(keys)} in this order, got {list(value)}")
+    for key in value:
+        if not isinstance(key, str) or not key or "=" in key or "\n" in key:
+            raise _fail(kind, f"field '{name}' has an invalid key {key!r}")
+    return {key: _int_field(count, kind, f"{name}.{key}", 0) for key, count in value.items()}
+
+
+class _Message:
+    """Base of the wire messages: WIRE_FIELDS gives the wire order, KIND the `msg=` label."""
+
+    KIND: ClassVar[str]
+    WIRE_FIELDS: ClassVar[tuple[_Field, ...]]
+
+    def _set(self, name: str, value: Any) -> None:
+        object.__setattr__(self, name, value)
+
+
+_EPISODE_UID = (_Field("run", _Type.INT), _Field("episode", _Type.INT), _Field("seed", _Type.INT))
+
+
+def _check_uid(message: _Message) -> None:
+    kind = message.KIND
+    message._set("run", _int_field(message.run, kind, "run", 0))  # type: ignore[attr-defined]
+    message._set("episode", _int_field(message.episode, kind, "episode", 0))  # type: ignore[attr-defined]
+    message._set("seed", _int_field(message.seed, kind, "seed"))  # type: ignore[attr-defined]
+
+
+@dataclass(frozen=True)
+class DecisionRequestMsg(_Message):
+    """The simulator asks one agent for the action of decision k (topic per agent: request)."""
+
+    KIND: ClassVar[str] = "decision_request"
+    WIRE_FIELDS: ClassVar[tuple[_Field, ...]] = (
+        *_EPISODE_UID,
+        _Field("k", _Type.INT),
+        _Field("agent", _Type.INT),
+        _Field("conveyor", _Type.INT),
+        _Field("frame", _Type.INT),
+        _Field("attempt", _Type.INT),
+        _Field("observation", _Type.ARRAY),
+        _Field("mask", _Type.ARRAY),
+        _Field("rule_features", _Type.ARRAY, optional=True),
+    )
+
+    run: int
+    episode: int
+    seed: int
+    k: int
+    agent: AgentId
+    conveyor: int
+    frame: int
+    attempt: int
+    observation: np.ndarray = field(repr=False)
+    mask: np.ndarray = field(repr=False)
+    """int8 0/1, one entry per action."""
+    rule_features: np.ndarray | None = field(default=None, repr=False)
+    """float64 [n_actions, RULE_FEATURE_DIMS[agent]] or None when the policy does not need them."""
+
+    def __post_init__(self) -> None:
+        kind = self.KIND
+        _check_uid(self)
+        agent = _agent_field(self.agent, kind)
+        self._set("agent", agent)
+        self._set("k", _int_field(self.k, kind, "k", 0))
+        self._set("conveyor", _conveyor_field(self.conveyor, kind, agent))
+        self._set("frame", _int_field(self.frame, kind, "frame", 0))
+        self._set("attempt", _int_field(self.attempt, kind, "attempt", 0))
+        self._set("observation", _array_field(self.observation, kind, "observation", OBS_DIMS[agent]))
+        mask = _mask_field(self.mask, kind)
+        self._set("mask", mask)
+        if self.rule_features is not None:
+            columns = RULE_FEATURE_DIMS[agent]
+            features = np.asarray(self.rule_features, dtype=np.float64)
+            if features.size != mask.size * columns:
+                raise _fail(kind, f"field 'rule_features' must have {mask.size}×{columns} values, got {features.size}")
+            flat = _array_field(features.reshape(-1), kind, "rule_features")
+            self._set("rule_features", flat.reshape(mask.size, columns))
+
+    def actor_input(self) -> np.ndarray:
+        """observation ++ mask ++ [frame / FRAME_SCALE], exactly as the simulator builds it (§14)."""
+        return np.concatenate([self.observation, self.mask.astype(np.float64), [self.frame / FRAME_SCALE]])
+
+
+@dataclass(frozen=True)
+class ActionMsg(_Message):
+    """An agent's answer to decision k (topic per agent: action)."""
+
+    KIND: ClassVar[str] = "action"
+    WIRE_FIELDS: ClassVar[tuple[_Field, ...]] = (
+        *_EPISODE_UID,
+        _Field("k", _Type.INT),
+        _Field("agent", _Type.INT),
+        _Field("action", _Type.INT),
+        _Field("log_prob", _Type.FLOAT),
+        _Field("policy", _Type.TEXT),
+    )
+
+    run: int
+    episode: int
+    seed: int
+    k: int
+    agent: AgentId
+    action: int
+    log_prob: float
+    policy: str
+
+    def __post_init__(self) -> None:
+        kind = self.KIND
+        _check_uid(self)
+        self._set("agent", _agent_field(self.agent, kind))
+        self._set("k", _int_field(self.k, kind, "k", 0))
+        self._set("action", _int_field(self.action, kind, "action", 0))
+        self._set("log_prob", _float_field(self.log_prob, kind, "log_prob"))
+        self._set("policy", _text_field(self.policy, kind, "policy"))
+
+
+@dataclass(frozen=True)
+class DecisionAppliedMsg(_Message):
+    """What counted: the action the simulator applied to decision k, with the critic state before it."""
+
+    KIND: ClassVar[str] = "decision_applied"
+    WIRE_FIELDS: ClassVar[tuple[_Field, ...]] = (
+        *_EPISODE_UID,
+        _Field("k", _Type.INT),
+        _Field("agent", _Type.INT),
+        _Field("conveyor", _Type.INT),
+        _Field("frame", _Type.INT),
+        _Field("action", _Type.INT),
+        _Field("log_prob", _Type.FLOAT),
+        _Field("global_state", _Type.ARRAY),
+        _Field("policy", _Type.TEXT),
+    )
+
+    run: int
+    episode: int
+    seed: int
+    k: int
+    agent: AgentId
+    conveyor: int
+    frame: int
+    action: int
+    log_prob: float
+    global_state: np.ndarray = field(repr=False)
+    policy: str
+
+    def __post_init__(self) -> None:
+        kind = self.KIND
+        _check_uid(self)
+        agent = _agent_field(self.agent, kind)
+        self._set("agent", agent)
+        self._set("k", _int_field(self.k, kind, "k", 0))
+        self._set("conveyor", _conveyor_field(self.conveyor, kind, agent))
+        self._set("frame", _int_field(self.frame, kind, "frame", 0))
+        self._set("action", _int_field(self.action, kind, "action", 0))
+        self._set("log_prob", _float_field(self.log_prob, kind, "log_prob"))
+        self._set("global_state", _array_field(self.global_state, kind, "global_state"))
+        self._set("policy", _text_field(self.policy, kind, "policy"))
+
+
+def _agent_text_map(value: Any, kind: str, name: str) -> dict[str, str]:
+    if not isinstance(value, dict) or tuple(value) != AGENT_NAMES:
+        raise _fail(kind, f"field '{name}' must map {list(AGENT_NAMES)} in this order, got {value!r}")
+    return {key: _text_field(text, kind, f"{name}.{key}") for key, text in value.items()}
+
+
+@dataclass(frozen=True)
+class EpisodeStartMsg(_Message):
+    """An episode begins: what it runs on (orders id and t_ofs), its seed, the policies and the simulator."""
+
+    KIND: ClassVar[str] = "episode_start"
+    WIRE_FIELDS: ClassVar[tuple[_Field, ...]] = (
+        *_EPISODE_UID,
+        _Field("t_ofs", _Type.FLOAT),
+        _Field("n_ship", _Type.INT),
+        _Field("n_type", _Type.INT),
+        _Field("n_items", _Type.INT),
+        _Field("n_orders", _Type.INT),
+        _Field("orders", _Type.TEXT),
+        _Field("orders_sha256", _Type.TEXT),
+        _Field("sim_version", _Type.TEXT),
+        _Field("backend", _Type.TEXT),
+        _Field("policies", _Type.TEXT_MAP, keys=AGENT_NAMES),
+    )
+
+    run: int
+    episode: int
+    seed: int
+    t_ofs: float
+    """Reward offset of the order set in ksec (AOPE_SPEC.md §15)."""
+    n_ship: int
+    n_type: int
+    n_items: int
+    n_orders: int
+    orders: str
+    orders_sha256: str
+    sim_version: str
+    backend: str
+    policies: dict[str, str]
+    """Policy id per agent name, as announced when the episode started."""
+
+    def __post_init__(self) -> None:
+        kind = self.KIND
+        _check_uid(self)
+        self._set("t_ofs", _float_field(self.t_ofs, kind, "t_ofs"))
+        for name in ("n_ship", "n_type", "n_items", "n_orders"):
+            self._set(name, _int_field(getattr(self, name), kind, name, 1))
+        for name in ("orders", "orders_sha256", "sim_version", "backend"):
+            self._set(name, _text_field(getattr(self, name), kind, name))
+        self._set("policies", _agent_text_map(self.policies, kind, "policies"))
+
+
+@dataclass(frozen=True)
+class EpisodeEndMsg(_Message):
+    """An episode ended: its makespan and what the simulator counted on the way."""
+
+    KIND: ClassVar[str] = "episode_end"
+    WIRE_FIELDS: ClassVar[tuple[_Field, ...]] = (
+        *_EPISODE_UID,
+        _Field("t_end", _Type.INT),
+        _Field("makespan_s", _Type.FLOAT),
+        _Field("decisions", _Type.INT_MAP, keys=AGENT_NAMES),
+        _Field("rejected", _Type.INT_MAP, keys=REJECT_REASONS),
+        _Field("duplicates", _Type.INT),
+        _Field("resent", _Type.INT),
+        _Field("published", _Type.INT_MAP),
+    )
+
+    run: int
+    episode: int
+    seed: int
+    t_end: int
+    makespan_s: float
+    decisions: dict[str, int]
+    """Applied decisions per agent name (the four reset decisions of FR included)."""
+    rejected: dict[str, int]
+    """Refused answers per reason (REJECT_REASONS)."""
+    duplicates: int
+    """Valid answers for a decision that had already been applied (e.g. to a re-sent request)."""
+    resent: int
+    """Requests sent again after a timeout."""
+    published: dict[str, int]
+    """Messages the simulator published per topic in this episode, this episode_end included."""
+
+    def __post_init__(self) -> None:
+        kind = self.KIND
+        _check_uid(self)
+        self._set("t_end", _int_field(self.t_end, kind, "t_end", 0))
+        self._set("makespan_s", _float_field(self.makespan_s, kind, "makespan_s"))
+        self._set("decisions", _count_map(self.decisions, kind, "decisions", AGENT_NAMES))
+        self._set("rejected", _count_map(self.rejected, kind, "rejected", REJECT_REASONS))
+        self._set("duplicates", _int_field(self.duplicates, kind, "duplicates", 0))
+        self._set("resent", _int_field(self.resent, kind, "resent", 0))
+        self._set("published", _count_map(self.published, kind, "published", None))
+
+
+@dataclass(frozen=True)
+class PolicyInfoMsg(_Message):
+    """An agent announces the policy that answers its requests (latched; re-announced on every change)."""
+
+    KIND: ClassVar[str] = "policy_info"
+    WIRE_FIELDS: ClassVar[tuple[_Field, ...]] = (
+        _Field("agent", _Type.INT),
+        _Field("change", _Type.INT),
+        _Field("k_from", _Type.INT),
+        _Field("obs_dim", _Type.INT),
+        _Field("n_actions", _Type.INT),
+        _Field("rule_feature_dim", _Type.INT),
+        _Field("needs_actor_input", _Type.INT),
+        _Field("needs_rule_features", _Type.INT),
+        _Field("n_ship", _Type.INT),
+        _Field("n_type", _Type.INT),
+        _Field("n_items", _Type.INT),
+        _Field("policy", _Type.TEXT),
+        _Field("orders", _Type.TEXT),
+        _Field("orders_sha256", _Type.TEXT),
+    )
+
+    agent: AgentId
+    change: int
+    k_from: int
+    obs_dim: int
+    n_actions: int
+    rule_feature_dim: int
+    needs_actor_input: bool
+    needs_rule_features: bool
+    n_ship: int
+    n_type: int
+    n_items: int
+    policy: str
+    orders: str
+    orders_sha256: str
+
+    def __post_init__(self) -> None:
+        kind = self.KIND
+        agent = _agent_field(self.agent, kind)
+        self._set("agent", agent)
+        self._set("change", _int_field(self.change, kind, "change", 0))
+        self._set("k_from", _int_field(self.k_from, kind, "k_from", 0))
+        self._set("obs_dim", _int_field(self.obs_dim, kind, "obs_dim", OBS_DIMS[agent], OBS_DIMS[agent]))
+        self._set("n_actions", _int_field(self.n_actions, kind, "n_actions", 1))
+        columns = RULE_FEATURE_DIMS[agent]
+        self._set("rule_feature_dim", _int_field(self.rule_feature_dim, kind, "rule_feature_dim", columns, columns))
+        for name in ("needs_actor_input", "needs_rule_features"):
+            self._set(name, _flag_field(getattr(self, name), kind, name))
+        for name in ("n_ship", "n_type", "n_items"):
+            self._set(name, _int_field(getattr(self, name), kind, name, 1))
+        for name in ("policy", "orders", "orders_sha256"):
+            self._set(name, _text_field(getattr(self, name), kind, name))
+
+
+@dataclass(frozen=True)
+class RunEpisodesMsg(_Message):
+    """Ask a serving simulator node to run one episode per seed, in this order."""
+
+    KIND: ClassVar[str] = "run_episodes"
+    WIRE_FIELDS: ClassVar[tuple[_Field, ...]] = (_Field("request_id", _Type.INT), _Field("seeds", _Type.ARRAY))
+
+    request_id: int
+    seeds: tuple[int, ...]
+
+    def __post_init__(self) -> None:
+        kind = self.KIND
+        self._set("request_id", _int_field(self.request_id, kind, "request_id", 0))
+        seeds = np.asarray(self.seeds).reshape(-1).tolist()
+        self._set("seeds", tuple(_int_field(seed, kind, "seeds[]") for seed in seeds))
+        if not self.seeds:
+            raise _fail(kind, "field 'seeds' must list at least one seed")
+
+
+@dataclass(frozen=True)
+class ReadyMsg(_Message):
+    """An auxiliary node (e.g. the recorder) announces that it is subscribed and ready (latched)."""
+
+    KIND: ClassVar[str] = "ready"
+    WIRE_FIELDS: ClassVar[tuple[_Field, ...]] = (
+        _Field("pid", _Type.INT),
+        _Field("role", _Type.TEXT),
+        _Field("node", _Type.TEXT),
+    )
+
+    pid: int
+    role: str
+    node: str
+
+    def __post_init__(self) -> None:
+        kind = self.KIND
+        self._set("pid", _int_field(self.pid, kind, "pid", 0))
+        self._set("role", _text_field(self.role, kind, "role"))
+        self._set("node", _text_field(self.node, kind, "node"))
+
+
+WireMessage = (
+    DecisionRequestMsg
+    | ActionMsg
+    | DecisionAppliedMsg
+    | EpisodeStartMsg
+    | EpisodeEndMsg
+    | PolicyInfoMsg
+    | RunEpisodesMsg
+    | ReadyMsg
+)
+_CLASSES: dict[str, type[_Message]] = {
+    cls.KIND: cls
+    for cls in (
+        DecisionRequestMsg,
+        ActionMsg,
+        DecisionAppliedMsg,
+        EpisodeStartMsg,
+        EpisodeEndMsg,
+        PolicyInfoMsg,
+        RunEpisodesMsg,
+        ReadyMsg,
+    )
+}
+MESSAGE_KINDS: tuple[str, ...] = tuple(_CLASSES)
+"""The `msg=` labels of wire version 1."""
+
+M = TypeVar("M", bound=_Message)
+
+
+def _flat_fields(message: _Message) -> list[tuple[str, Any]]:
+    """(label, value) per wire dim: numbers and arrays carry values, text dims carry None."""
+    items: list[tuple[str, Any]] = [(_VERSION_LABEL, WIRE_VERSION), (f"{_KIND_KEY}={message.KIND}", None)]
+    for spec in message.WIRE_FIELDS:
+        value = getattr(message, spec.name)
+        if spec.type in (_Type.INT, _Type.FLOAT):
+            items.append((spec.name, value))
+        elif spec.type is _Type.ARRAY:
+            if value is not None:
+                items.append((spec.name, np.asarray(value, dtype=np.float64).reshape(-1)))
+        elif spec.type is _Type.TEXT:
+            items.append((f"{spec.name}={value}", None))
+        elif spec.type is _Type.INT_MAP:
+            items.extend((f"{spec.name}.{key}", count) for key, count in value.items())
+        else:
+            items.extend((f"{spec.name}.{key}={text}", None) for key, text in value.items())
+    return items
+
+
+def _wire_parts(message: _Message) -> tuple[tuple[tuple[str, int, int], ...], np.ndarray]:
+    dims = []
+    parts = []
+    offset = 0
+    for label, value in _flat_fields(message):
+        if value is None:
+            dims.append((label, 0, offset))
+            continue
+        part = value if isinstance(value, np.ndarray) else np.array([value], dtype=np.float64)
+        dims.append((label, part.size, offset))
+        parts.append(part)
+        offset += part.size
+    return tuple(dims), np.concatenate(parts).astype(np.float64, copy=False)
+
+
+def layout_of(message: _Message) -> tuple[tuple[str, int, int], ...]:
+    """The (label, size, stride) of every dim, as encode() writes them (for writers that serialise directly)."""
+    return _wire_parts(message)[0]
+
+
+def values_of(message: _Message) -> np.ndarray:
+    """The float64 data vector encode() writes."""
+    return _wire_parts(message)[1]
+
+
+@functools.cache
+def message_types() -> tuple[type, type, type]:
+    """(Float64MultiArray, MultiArrayLayout, MultiArrayDimension) with their C type support loaded.
+
+    Loading the type support imports `lark`, which imports the deprecated `sre_parse` and `sre_constants`, so warns
+    (an error in our tests); it happens once per process, here, with that one warning silenced.
+    """
+    from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayout
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r"module 'sre_\w+' is deprecated", category=DeprecationWarning)
+        Float64MultiArray.__class__.__import_type_support__()  # type: ignore[attr-defined]
+    return Float64MultiArray, MultiArrayLayout, MultiArrayDimension
+
+
+_layout_cache: dict[tuple[tuple[str, int, int], ...], Any] = {}
+
+
+def _ros_layout(dims: tuple[tuple[str, int, int], ...]) -> Any:
+    """A MultiArrayLayout per distinct dim list, built once: messages share it (nobody mutates a layout)."""
+    layout = _layout_cache.get(dims)
+    if layout is None:
+        _, MultiArrayLayout, MultiArrayDimension = message_types()
+        layout = MultiArrayLayout(
+            dim=[MultiArrayDimension(label=label, size=size, stride=stride) for label, size, stride in dims],
+            data_offset=0,
+        )
+        if len(_layout_cache) > 4096:  # bound the cache against ever-changing labels (e.g. many policy ids)
+            _layout_cache.clear()
+        _layout_cache[dims] = layout
+    return layout
+
+
+def encode(message: _Message) -> Any:
+    """The std_msgs/msg/Float64MultiArray of a wire message."""
+    Float64MultiArray = message_types()[0]
+    dims, values = _wire_parts(message)
+    ros_message = Float64MultiArray()
+    ros_message.layout = _ros_layout(dims)
+    data = array.array("d")
+    data.frombytes(values.tobytes())
+    ros_message.data = data
+    return ros_message
+
+
+def kind_of(ros_message: Any) -> str:
+    """The `msg=` kind of a Float64MultiArray after checking the wire version (CodecError otherwise)."""
+    dims = ros_message.layout.dim
+    data = ros_message.data
+    if len(dims) < 2 or len(data) < 1:
+        raise CodecError(f"not an AOPE message: {len(dims)} layout dims and {len(data)} values")
+    first = dims[0]
+    if first.label != _VERSION_LABEL or first.size != 1 or first.stride != 0:
+        raise CodecError(
+            f"not an AOPE message: dim[0] must be ('{_VERSION_LABEL}', 1, 0), got ({first.label!r}, {first.size}, "
+            f"{first.stride})"
+        )
+    version = float(data[0])
+    if version != WIRE_VERSION:
+        raise CodecError(f"wire-format version {version:g} is not supported: this build reads version {WIRE_VERSION}")
+    label = dims[1].label
+    key, sep, kind = label.partition("=")
+    if key != _KIND_KEY or not sep or dims[1].size != 0:
+        raise CodecError(f"not an AOPE message: dim[1] must be the text field '{_KIND_KEY}=<kind>', got {label!r}")
+    if kind not in _CLASSES:
+        raise CodecError(f"unknown message kind {kind!r}: expected one of {', '.join(MESSAGE_KINDS)}")
+    return kind
+
+
+def decode(ros_message: Any, expected: type[M]) -> M:
+    """Decode and validate a Float64MultiArray as the wire message `expected` (CodecError otherwise)."""
+    kind = kind_of(ros_message)
+    if kind != expected.KIND:
+        raise CodecError(f"expected a {expected.KIND} message, got {kind}")
+    return _decode_kind(ros_message, expected)  # type: ignore[return-value]
+
+
+def decode_any(ros_message: Any) -> WireMessage:
+    """Decode a Float64MultiArray as whichever wire message its `msg=` label names."""
+    return _decode_kind(ros_message, _CLASSES[kind_of(ros_message)])  # type: ignore[return-value]
+
+
+def decode_serialized(data: bytes, expected: type[M] | None = None) -> Any:
+    """Decode CDR bytes of a Float64MultiArray (a raw subscription or a recording)."""
+    from rclpy.serialization import deserialize_message
+
+    try:
+        ros_message = deserialize_message(data, message_types()[0])
+    except Exception as error:  # rclpy raises a bare exception type for bad CDR
+        raise CodecError(f"not a serialized Float64MultiArray ({len(data)} bytes): {error}") from None
+    return decode_any(ros_message) if expected is None else decode(ros_message, expected)
+
+
+@dataclass(frozen=True)
+class _Slot:
+    """Where one dataclass field sits in the data vector (or its text), for a known layout."""
+
+    name: str
+    type: _Type
+    stride: int = 0
+    size: int = 0
+    text: str | None = None
+    map_entries: tuple[tuple[str, Any], ...] = ()
+    """(key, stride) for count maps, (key, text) for text maps."""
+
+
+_plan_cache: dict[tuple[type[_Message], tuple[tuple[str, int, int], ...]], tuple[_Slot, ...]] = {}
+
+
+def _decode_kind(ros_message: Any, cls: type[_Message]) -> _Message:
+    kind = cls.KIND
+    if ros_message.layout.data_offset != 0:
+        raise _fail(kind, f"layout.data_offset must be 0, got {ros_message.layout.data_offset}")
+    entries = tuple((d.label, d.size, d.stride) for d in ros_message.layout.dim)
+    plan = _plan_cache.get((cls, entries))
+    if plan is None:
+        plan = _plan(cls, entries)
+        if len(_plan_cache) > 4096:
+            _plan_cache.clear()
+        _plan_cache[(cls, entries)] = plan
+    data = np.frombuffer(ros_message.data, dtype=np.float64) if len(ros_message.data) else np.zeros(0)
+    if data.size != sum(size for _, size, _ in entries):
+        raise _fail(kind, f"the dims describe {sum(size for _, size, _ in entries)} values but data holds {data.size}")
+    if not np.isfinite(data).all():
+        index = int(np.flatnonzero(~np.isfinite(data))[0])
+        owner = next(label for label, size, stride in entries if stride <= index < stride + size)
+        bad = float(data[index])
+        raise NonFiniteError(f"{kind} message: field '{owner}' holds {bad!r}: only finite values are allowed")
+    values: dict[str, Any] = {}
+    scalars = data.tolist()
+    for slot in plan:
+        if slot.type is _Type.ARRAY:
+            values[slot.name] = None if slot.text is not None else data[slot.stride : slot.stride + slot.size]
+        elif slot.type is _Type.TEXT:
+            values[slot.name] = slot.text
+        elif slot.type is _Type.INT_MAP:
+            values[slot.name] = {key: scalars[stride] for key, stride in slot.map_entries}
+        elif slot.type is _Type.TEXT_MAP:
+            values[slot.name] = dict(slot.map_entries)
+        else:
+            values[slot.name] = scalars[slot.stride]
+    return cls(**values)
+
+
+def _plan(cls: type[_Message], entries: tuple[tuple[str, int, int], ...]) -> tuple[_Slot, ...]:
+    """Check a layout against the fields of `cls` once and say where each field's values are."""
+    kind = cls.KIND
+    offset = 0
+    for label, size, stride in entries:
+        if stride != offset:
+            raise _fail(kind, f"dim {label!r} has stride {stride}, expected offset {offset}")
+        offset += size
+    position = 2  # after wire_version and msg=
+
+    def take(prefix: str, exact: bool) -> tuple[str, int, int] | None:
+        nonlocal position
+        if position < len(entries):
+            entry = entries[position]
+            if entry[0] == prefix if exact else entry[0].startswith(prefix):
+                position += 1
+                return entry
+        return None
+
+    def found() -> str:
+        return repr(entries[position][0]) if position < len(entries) else "the end of the layout"
+
+    slots = []
+    for spec in cls.WIRE_FIELDS:
+        if spec.type in (_Type.INT, _Type.FLOAT, _Type.ARRAY):
+            entry = take(spec.name, exact=True)
+            if entry is None:
+                if not spec.optional:
+                    raise _fail(kind, f"expected field '{spec.name}', found {found()}")
+                slots.append(_Slot(spec.name, spec.type, text="absent"))
+                continue
+            if spec.type is not _Type.ARRAY and entry[1] != 1:
+                raise _fail(kind, f"field '{spec.name}' must have size 1, got {entry[1]}")
+            slots.append(_Slot(spec.name, spec.type, stride=entry[2], size=entry[1]))
+        elif spec.type is _Type.TEXT:
+            entry = take(f"{spec.name}=", exact=False)
+            if entry is None or entry[1] != 0:
+                raise _fail(kind, f"expected the text field '{spec.name}=…' of size 0, found {found()}")
+            slots.append(_Slot(spec.name, spec.type, text=entry[0][len(spec.name) + 1 :]))
+        else:
+            map_entries = []
+            while (entry := take(f"{spec.name}.", exact=False)) is not None:
+                key_text = entry[0][len(spec.name) + 1 :]
+                if spec.type is _Type.INT_MAP:
+                    if entry[1] != 1:
+                        raise _fail(kind, f"map entry {entry[0]!r} must have size 1, got {entry[1]}")
+                    map_entries.append((key_text, entry[2]))
+                else:
+                    key, sep, text = key_text.partition("=")
+                    if not sep or entry[1] != 0:
+                        raise _fail(kind, f"map entry {entry[0]!r} must be a size-0 text field 'key=value'")
+                    map_entries.append((key, text))
+            keys = tuple(key for key, _ in map_entries)
+            if spec.keys is not None and keys != spec.keys:
+                raise _fail(kind, f"field '{spec.name}' must have the keys {list(spec.keys)}, got {list(keys)}")
+            slots.append(_Slot(spec.name, spec.type, map_entries=tuple(map_entries)))
+    if position != len(entries):
+        raise _fail(kind, f"unexpected field {entries[position][0]!r} after the last field")
+    return tuple(slots)
+
+
+def _check_classes() -> None:
+    """Every dataclass field is on the wire and vice versa (import-time guard against drifting definitions)."""
+    for cls in _CLASSES.values():
+        names = tuple(f.name for f in fields(cls))  # type: ignore[arg-type]
+        wire = tuple(spec.name for spec in cls.WIRE_FIELDS)
+        if names != wire:
+            raise RuntimeError(f"{cls.__name__}: dataclass fields {names} differ from wire fields {wire}")
+
+
+_check_classes()

@@ -1,0 +1,40 @@
+"""The named QoS profiles of every AOPE topic (STACK.md: best effort drops the first sample, so all reliable).
+
+`PROFILES[TopicSpec.qos]` gives the profile of a topic listed by aope_interfaces_py.topics.Topics.all().
+The deep keep-last histories let a slower subscriber (the recorder) catch up without losing samples.
+"""
+
+from __future__ import annotations
+
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+__all__ = ["CLOCK_QOS", "COMMAND_QOS", "DECISION_QOS", "EPISODE_QOS", "LATCHED_QOS", "PROFILES", "STREAM_DEPTH"]
+
+STREAM_DEPTH = 1000
+"""Keep-last depth of the streaming topics: more than a slow subscriber can fall behind during one episode."""
+
+
+def _reliable(durability: DurabilityPolicy, depth: int) -> QoSProfile:
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.RELIABLE, durability=durability
+    )
+
+
+DECISION_QOS = _reliable(DurabilityPolicy.VOLATILE, STREAM_DEPTH)
+"""Requests and actions."""
+EPISODE_QOS = _reliable(DurabilityPolicy.VOLATILE, STREAM_DEPTH)
+"""Decision-applied, episode start and episode end."""
+LATCHED_QOS = _reliable(DurabilityPolicy.TRANSIENT_LOCAL, 1)
+"""Announcements (policy info, recorder ready): a late joiner gets the last one."""
+COMMAND_QOS = _reliable(DurabilityPolicy.VOLATILE, 100)
+"""Episode requests to a serving simulator (the sender waits for a match before publishing)."""
+CLOCK_QOS = _reliable(DurabilityPolicy.VOLATILE, STREAM_DEPTH)
+"""/clock; rclpy's own best-effort /clock subscription matches a reliable publisher."""
+
+PROFILES: dict[str, QoSProfile] = {
+    "decision": DECISION_QOS,
+    "episode": EPISODE_QOS,
+    "latched": LATCHED_QOS,
+    "command": COMMAND_QOS,
+    "clock": CLOCK_QOS,
+}

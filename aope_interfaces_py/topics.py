@@ -1,0 +1,153 @@
+"""Every AOPE topic and node name (no code elsewhere writes one as a string literal; no ROS import).
+
+One namespace per process under `/aope`: the agents publish and subscribe under `/aope/fr`, `/aope/pc`,
+`/aope/pr1`, `/aope/pr2`, the simulator under `/aope/sim`, the recorder under `/aope/recorder`. An optional
+instance namespace (e.g. `/cell2`) goes in front of all of them, `/clock` included, so that several
+deployments can share one ROS domain.
+
+    names = Topics("")            # or Topics("/cell2")
+    names.request(AgentId.PC)     # '/aope/pc/request'
+    names.clock                   # '/clock'
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+from aope_interfaces_py.agents import AGENT_NAMES, AgentId
+
+__all__ = [
+    "AOPE_NAMESPACE",
+    "CLOCK_TYPE",
+    "FLOAT64_MULTI_ARRAY_TYPE",
+    "RECORDER_NODE",
+    "SIM_NODE",
+    "TopicSpec",
+    "Topics",
+    "agent_node_name",
+    "normalize_instance",
+]
+
+AOPE_NAMESPACE = "aope"
+SIM_NODE = "sim"
+"""Node name of the simulator (fully qualified: <instance>/aope/sim)."""
+RECORDER_NODE = "recorder"
+
+FLOAT64_MULTI_ARRAY_TYPE = "std_msgs/msg/Float64MultiArray"
+"""The type of every AOPE message (aope_interfaces_py.codec gives the layouts)."""
+CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
+
+# leaf names
+_REQUEST = "request"
+_ACTION = "action"
+_POLICY_INFO = "policy_info"
+_APPLIED = "applied"
+_EPISODE_START = "episode_start"
+_EPISODE_END = "episode_end"
+_RUN_EPISODES = "run_episodes"
+_READY = "ready"
+_CLOCK = "clock"
+
+_INSTANCE_PATTERN = re.compile(r"^(/[A-Za-z][A-Za-z0-9_]*)*$")
+
+
+def normalize_instance(instance: str) -> str:
+    """'' or '/name[/name…]' (a leading slash is added, a trailing one removed); ValueError names a bad value."""
+    text = instance.strip()
+    if text and not text.startswith("/"):
+        text = "/" + text
+    text = text.rstrip("/")
+    if not _INSTANCE_PATTERN.match(text):
+        raise ValueError(
+            f"instance namespace {instance!r} is not valid: expected '' or '/name' with names of letters, digits "
+            "and '_' starting with a letter"
+        )
+    return text
+
+
+def agent_node_name(agent: AgentId) -> str:
+    """'fr', 'pc', 'pr1', 'pr2': the agent node's name and the last part of its topic namespace."""
+    return AGENT_NAMES[agent].lower()
+
+
+@dataclass(frozen=True)
+class TopicSpec:
+    """A topic as the recorder and tools see it: full name, ROS type, QoS profile name (aope_interfaces_py.qos)."""
+
+    name: str
+    type_name: str
+    qos: str
+
+
+@dataclass(frozen=True)
+class Topics:
+    """All topic names of one deployment."""
+
+    instance: str = ""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "instance", normalize_instance(self.instance))
+
+    @property
+    def node_namespace(self) -> str:
+        """Namespace of every AOPE node: <instance>/aope."""
+        return f"{self.instance}/{AOPE_NAMESPACE}"
+
+    def _agent_topic(self, agent: AgentId, leaf: str) -> str:
+        return f"{self.node_namespace}/{agent_node_name(agent)}/{leaf}"
+
+    def _sim_topic(self, leaf: str) -> str:
+        return f"{self.node_namespace}/{SIM_NODE}/{leaf}"
+
+    def request(self, agent: AgentId) -> str:
+        """Decision requests for one agent (simulator → agent)."""
+        return self._agent_topic(agent, _REQUEST)
+
+    def action(self, agent: AgentId) -> str:
+        """The agent's answers (agent → simulator)."""
+        return self._agent_topic(agent, _ACTION)
+
+    def policy_info(self, agent: AgentId) -> str:
+        """The agent's latched policy announcement."""
+        return self._agent_topic(agent, _POLICY_INFO)
+
+    @property
+    def applied(self) -> str:
+        return self._sim_topic(_APPLIED)
+
+    @property
+    def episode_start(self) -> str:
+        return self._sim_topic(_EPISODE_START)
+
+    @property
+    def episode_end(self) -> str:
+        return self._sim_topic(_EPISODE_END)
+
+    @property
+    def run_episodes(self) -> str:
+        """Episode requests (a list of seeds) to a serving simulator node."""
+        return self._sim_topic(_RUN_EPISODES)
+
+    @property
+    def recorder_ready(self) -> str:
+        return f"{self.node_namespace}/{RECORDER_NODE}/{_READY}"
+
+    @property
+    def clock(self) -> str:
+        return f"{self.instance}/{_CLOCK}"
+
+    def all(self) -> tuple[TopicSpec, ...]:
+        """Every topic of the deployment with its type and QoS profile name, agents in AgentId order."""
+        specs = []
+        for agent in AgentId:
+            specs.append(TopicSpec(self.request(agent), FLOAT64_MULTI_ARRAY_TYPE, "decision"))
+            specs.append(TopicSpec(self.action(agent), FLOAT64_MULTI_ARRAY_TYPE, "decision"))
+            specs.append(TopicSpec(self.policy_info(agent), FLOAT64_MULTI_ARRAY_TYPE, "latched"))
+        specs.append(TopicSpec(self.applied, FLOAT64_MULTI_ARRAY_TYPE, "episode"))
+        specs.append(TopicSpec(self.episode_start, FLOAT64_MULTI_ARRAY_TYPE, "episode"))
+        specs.append(TopicSpec(self.episode_end, FLOAT64_MULTI_ARRAY_TYPE, "episode"))
+        specs.append(TopicSpec(self.run_episodes, FLOAT64_MULTI_ARRAY_TYPE, "command"))
+        specs.append(TopicSpec(self.recorder_ready, FLOAT64_MULTI_ARRAY_TYPE, "latched"))
+        specs.append(TopicSpec(self.clock, CLOCK_TYPE, "clock"))
+        return tuple(specs)
