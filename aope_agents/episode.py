@@ -6,17 +6,20 @@ from the simulator only when that policy reads them, which is what keeps the Pyt
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
-from aope_agents.policy import PolicyRequest
+import numpy as np
+
+from aope_agents.policy import PolicyBatch, PolicyRequest
 from aope_agents.registry import JointPolicy
+from aope_interfaces_py.agents import AGENT_NAMES, RULE_FEATURE_DIMS, AgentId
 from aope_sim_node.api import DecisionRequest, EpisodeEnd
 
 if TYPE_CHECKING:
-    from aope_sim_node.core import Simulator
+    from aope_sim_node.core import Simulator, VecSimulator
 
-__all__ = ["DecisionHook", "policy_request", "run_episode"]
+__all__ = ["DecisionHook", "policy_request", "run_episode", "run_vec_episodes"]
 
 DecisionHook = Callable[[DecisionRequest, int, float], None]
 """Called with (request, action, log_prob) after the policy answered and before the action is applied, so the
@@ -49,3 +52,32 @@ def run_episode(sim: Simulator, policy: JointPolicy, seed: int, on_decision: Dec
             on_decision(request, action, log_prob)
         request = sim.step(action)
     return request
+
+
+def run_vec_episodes(vec: VecSimulator, policy: JointPolicy, seeds: Sequence[int] | np.ndarray) -> list[EpisodeEnd]:
+    """Run vec.n episodes in lockstep: each step answers the pending requests of one agent with one act_batch call
+    per agent (the way a learned policy answers 64 episodes with one forward pass)."""
+    vec.reset(seeds)
+    actions = np.zeros(vec.n, np.int64)
+    while not vec.all_done:
+        pending = [AgentId(a) for a in np.unique(vec.agent[~vec.done])]
+        # the simulator fills these for all episodes at once, so ask only when some answering policy reads them
+        actor_inputs = vec.actor_inputs() if any(policy[a].needs_actor_input for a in pending) else None
+        rule_features = vec.rule_features() if any(policy[a].needs_rule_features for a in pending) else None
+        for agent in pending:
+            rows = np.flatnonzero(vec.agent == agent)
+            agent_policy = policy[agent]
+            n_actions = vec.dims.n_actions[agent]
+            batch = PolicyBatch(
+                agent=agent,
+                seeds=vec.seeds[rows],
+                ks=vec.k[rows],
+                masks=vec.masks[rows, :n_actions],
+                actor_inputs=None if actor_inputs is None else actor_inputs[rows, : vec.dims.actor_input[agent]],
+                rule_features=(None if rule_features is None
+                               else rule_features[rows, :n_actions, : RULE_FEATURE_DIMS[agent]]),
+            )
+            actions[rows], _ = agent_policy.act_batch(batch)
+        vec.step(actions)
+    return [EpisodeEnd(int(vec.seeds[i]), int(vec.t_end[i]), dict(zip(AGENT_NAMES, map(int, vec.decisions[i]))))
+            for i in range(vec.n)]

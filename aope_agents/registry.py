@@ -43,6 +43,9 @@ AgentPolicyFactory = Callable[[AgentId], Policy]
 PolicyKindBuilder = Callable[[str | None], AgentPolicyFactory]
 """Parses the argument after 'KIND:' (None when there is no colon) once, and returns the per-agent factory."""
 
+_BUILTIN_TYPES = (FirstValidPolicy, LastValidPolicy, RandomPolicy, RulePolicy)
+"""Policies the compiled core also implements (aope_sim_node/src/policies.hpp)."""
+
 _ROLE_NAMES = {name.lower(): AgentId[name] for name in AGENT_NAMES}
 _DEFAULT_ROLE = "default"
 _RULE_COMBINATION = re.compile(r"F\d+-P\d+-R\d+-S\d+")
@@ -142,11 +145,12 @@ class JointPolicy:
         return ",".join(f"{name.lower()}={policy_id}" for name, policy_id in zip(AGENT_NAMES, ids))
 
     @property
-    def all_rules(self) -> tuple[int, int, int, int] | None:
-        """The four rule indices when every agent runs a §17 rule (the compiled core's fast path), else None."""
-        if not all(isinstance(policy, RulePolicy) for policy in self.policies):
+    def builtin_ids(self) -> tuple[str, str, str, str] | None:
+        """The four policy ids when the compiled core can run every agent's policy itself (first-valid,
+        last-valid, random:N and the §17 rules, with the same results), else None."""
+        if not all(isinstance(policy, _BUILTIN_TYPES) for policy in self.policies):
             return None
-        return tuple(policy.index for policy in self.policies)  # type: ignore[attr-defined,return-value]
+        return tuple(policy.policy_id for policy in self.policies)  # type: ignore[return-value]
 
 
 def _per_agent_texts(spec: str) -> dict[AgentId, str]:

@@ -241,9 +241,11 @@ def test_registry_resolves(spec: str, name: str, ids: list[str]) -> None:
     assert [resolve_agent(spec, agent).policy_id for agent in AgentId] == ids
 
 
-def test_registry_rule_fast_path_key() -> None:
-    assert resolve("F3-P7-R4-S2").all_rules == (3, 7, 4, 2)
-    assert resolve("fr=F3,pc=random,pr1=R4,pr2=S2").all_rules is None
+def test_registry_builtin_ids(tmp_path: Path) -> None:
+    assert resolve("F3-P7-R4-S2").builtin_ids == ("F3", "P7", "R4", "S2")
+    assert resolve("fr=F3,pc=random,pr1=last-valid,pr2=S2").builtin_ids == ("F3", "random:0", "last-valid", "S2")
+    write_small_trace(tmp_path / "t.jsonl.gz")
+    assert resolve(f"fr=F3,pc=replay:{tmp_path / 't.jsonl.gz'},default=random").builtin_ids is None
 
 
 @pytest.mark.parametrize(("spec", "message"), [

@@ -1,0 +1,165 @@
+"""What the headless commands (evaluate, rule_sweep, trace, bench_sim) share: the order options, episode runs in
+a process pool with a progress bar, and the provenance written into every result file.
+
+Seeds: `--seed S --episodes N` always means the episode seeds S, S+1, …, S+N−1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import subprocess
+from collections.abc import Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from aope_agents.episode import run_episode
+from aope_agents.registry import resolve
+from aope_sim_node.api import EpisodeEnd
+from aope_sim_node.core import Simulator
+from aope_sim_node.orders import OrderSet, load_orders
+
+__all__ = [
+    "EpisodeRunner",
+    "add_orders_arguments",
+    "add_parallel_arguments",
+    "code_revision",
+    "command_line",
+    "episode_json",
+    "orders_from_args",
+    "run_in_pool",
+    "seed_range",
+    "write_json_atomic",
+]
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def add_orders_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--orders", default="LM",
+                        help="LM | HM | PATH.csv | generated:low-mix:SEED | generated:high-mix:SEED (default LM)")
+    parser.add_argument("--locations", default=None,
+                        help="storage-location file (one integer 0..5 per type) for --orders PATH.csv")
+    parser.add_argument("--t-ofs", type=float, default=None,
+                        help="t_ofs in ksec of the terminal reward for user data (LM/HM have their own)")
+
+
+def orders_from_args(args: argparse.Namespace) -> OrderSet:
+    return load_orders(args.orders, locations=args.locations, t_ofs=args.t_ofs)
+
+
+def add_parallel_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1),
+                        help="worker processes (default: 2, or fewer cores); 1 runs in this process")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def seed_range(first: int, count: int) -> list[int]:
+    if count < 1:
+        raise ValueError(f"--episodes must be >= 1, got {count}")
+    if first < 0:
+        raise ValueError(f"--seed must be >= 0, got {first}")
+    return list(range(first, first + count))
+
+
+def code_revision() -> str:
+    """`git rev-parse HEAD` of the repository, with '+dirty' when tracked files differ from it."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True,
+                              check=True).stdout.strip()
+        changes = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO_ROOT,
+                                 capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+dirty" if changes else "")
+
+
+def command_line(module: str, argv: Sequence[str]) -> str:
+    return shlex.join(["python", "-m", module, *argv])
+
+
+def write_json_atomic(path: str | Path, data: Any) -> None:
+    """Write through a side file and rename, so a reader (or a resumed run) never sees half a file."""
+    path = Path(path)
+    partial = path.with_name(path.name + ".partial")
+    partial.write_text(json.dumps(data, indent=1) + "\n", encoding="utf-8")
+    os.replace(partial, path)
+
+
+def episode_json(end: EpisodeEnd) -> dict[str, Any]:
+    return {"seed": end.seed, "makespan_s": end.makespan_s, "t_end": end.t_end, "decisions": dict(end.decisions)}
+
+
+class EpisodeRunner:
+    """One simulator reused for many episodes of one order set (one per worker process)."""
+
+    def __init__(self, orders: OrderSet) -> None:
+        self.sim = Simulator(orders)
+
+    def run(self, policy_spec: str, seeds: Sequence[int]) -> list[EpisodeEnd]:
+        policy = resolve(policy_spec)
+        return [run_episode(self.sim, policy, seed) for seed in seeds]
+
+
+_WORKER_RUNNER: EpisodeRunner | None = None
+"""The runner of this worker process, made once by the pool's initializer."""
+
+
+def _init_worker(orders: OrderSet) -> None:
+    global _WORKER_RUNNER
+    _WORKER_RUNNER = EpisodeRunner(orders)
+
+
+def _run_task(policy_spec: str, seeds: Sequence[int]) -> list[EpisodeEnd]:
+    if _WORKER_RUNNER is None:
+        raise RuntimeError("worker used before its initializer ran")
+    return _WORKER_RUNNER.run(policy_spec, seeds)
+
+
+@dataclass(frozen=True)
+class Task:
+    """Episodes of one policy: the unit of work handed to a worker."""
+
+    policy_spec: str
+    seeds: tuple[int, ...]
+
+
+def run_in_pool(orders: OrderSet, tasks: Sequence[Task], jobs: int, description: str,
+                progress: bool = True) -> Iterator[tuple[int, list[EpisodeEnd]]]:
+    """Run the tasks over `jobs` processes; yields (task index, episode ends) as tasks complete, in any order.
+
+    The results do not depend on jobs or order: every episode is determined by orders, seed and policy alone.
+    """
+    if jobs < 1:
+        raise ValueError(f"--jobs must be >= 1, got {jobs}")
+    if not tasks:
+        return
+    bar = tqdm(total=sum(len(task.seeds) for task in tasks), desc=description, unit="ep", disable=not progress,
+               mininterval=0.5, smoothing=0.05)
+    with bar:
+        if jobs == 1:
+            runner = EpisodeRunner(orders)
+            for index, task in enumerate(tasks):
+                ends = runner.run(task.policy_spec, task.seeds)
+                bar.update(len(ends))
+                yield index, ends
+            return
+        # spawn, not fork: workers start clean whatever threads the parent runs (rclpy, torch)
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn"), initializer=_init_worker,
+                                 initargs=(orders,)) as pool:
+            futures = {pool.submit(_run_task, task.policy_spec, task.seeds): index for index, task in enumerate(tasks)}
+            try:
+                for future in as_completed(futures):
+                    ends = future.result()
+                    bar.update(len(ends))
+                    yield futures[future], ends
+            finally:
+                for future in futures:
+                    future.cancel()
