@@ -1,9 +1,473 @@
-// Placeholder binding: replaced by the compiled AOPE core.
+// Python bindings of the compiled AOPE core: Sim (the Backend protocol of aope_sim_node/api.py), VecSim
+// (N episodes in lockstep, filling numpy arrays in place) and the built-in policy fast path.
+#include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
+#include <pybind11/stl.h>
+
+#include <cstring>
+#include <sstream>
+#include <stdexcept>
+
+#include "counter_rng.hpp"
+#include "policies.hpp"
+#include "py_random.hpp"
+#include "sim.hpp"
+
 #define STRINGIFY(x) #x
 #define MACRO_STRINGIFY(x) STRINGIFY(x)
+
 namespace py = pybind11;
+using aope::Sim;
+
+namespace {
+
+using Int64Array = py::array_t<int64_t, py::array::c_style | py::array::forcecast>;
+using Int8Array = py::array_t<int8_t, py::array::c_style | py::array::forcecast>;
+
+// The pending request exists only between reset() and the episode's end.
+void require_pending(const Sim& sim, const char* what) {
+    if (!sim.is_reset()) throw std::runtime_error(std::string("Sim.") + what + "() called before reset()");
+    if (sim.done()) throw std::runtime_error(std::string("Sim.") + what + "() called after the episode's end");
+}
+
+template <typename Fill>
+py::array_t<double> vector_payload(size_t size, Fill fill) {
+    py::array_t<double> out(size);
+    fill(out.mutable_data());
+    return out;
+}
+
+py::dict robot_dict(const aope::Robot& robot) {
+    py::dict d;
+    py::list flags;
+    for (int i = 0; i < robot.flags.size; ++i) flags.append(aope::kFlagNames[robot.flags.items[i]]);
+    d["started"] = robot.started;
+    d["pos"] = robot.pos;
+    d["dir"] = robot.dir;
+    d["flags"] = flags;
+    d["w_move"] = robot.w_move;
+    d["w_rot"] = robot.w_rot;
+    d["w_pick"] = robot.w_pick;
+    d["w_place"] = robot.w_place;
+    return d;
+}
+
+py::dict snapshot(const Sim& sim) {
+    py::dict d;
+    d["t"] = sim.tick();
+    d["phase"] = sim.phase();
+    py::list conveyors;
+    for (const aope::Conveyor& c : sim.conveyors()) {
+        py::list items;
+        for (int i = 0; i < c.size(); ++i) items.append(py::make_tuple(c.xs[i], c.types[i]).cast<py::list>());
+        py::dict cd;
+        cd["items"] = items;
+        cd["loading_type"] = c.loading_type;
+        cd["put_countdown"] = c.put_countdown;
+        cd["lock_x"] = c.lock_x;
+        cd["n_loading"] = c.loading_type == aope::kNone ? 0 : sim.batch_remaining(c.loading_type);
+        conveyors.append(cd);
+    }
+    d["conveyors"] = conveyors;
+    d["carousel"] = py::cast(std::vector<int>(sim.carousel().begin(), sim.carousel().end()));
+    py::list boxes;
+    for (int b = 0; b < sim.n_boxes(); ++b) {
+        const aope::Box& box = sim.boxes()[b];
+        py::list unsorted;
+        for (const auto& [type, count] : box.unsorted) unsorted.append(py::make_tuple(type, count).cast<py::list>());
+        py::dict bd;
+        bd["ship"] = box.ship;
+        bd["unsorted"] = unsorted;
+        bd["completed"] = box.completed;
+        bd["swap_timer"] = box.swap_timer;
+        boxes.append(bd);
+    }
+    d["boxes"] = boxes;
+    py::dict pr1 = robot_dict(sim.pr1());
+    pr1["scheduled"] = sim.pr1().scheduled;
+    py::list held;
+    if (sim.pr1().held != aope::kNone) held.append(sim.pr1().held);
+    pr1["held"] = held;
+    d["pr1"] = pr1;
+    py::dict pr2 = robot_dict(sim.pr2());
+    pr2["target"] = sim.pr2().target;
+    pr2["held"] = sim.pr2().held;
+    d["pr2"] = pr2;
+    d["n_backlog"] = sim.n_backlog();
+    d["n_loading"] = sim.n_loading();
+    d["n_conv"] = sim.n_conv();
+    d["n_rot"] = sim.n_rot();
+    d["n_sorted"] = sim.n_sorted();
+    d["n_alloc"] = sim.n_alloc();
+    return d;
+}
+
+py::list events_to_python(const std::vector<aope::Event>& events) {
+    py::list out;
+    for (const aope::Event& e : events)
+        out.append(py::make_tuple(e.tick, aope::kProcessNames[e.process], int(e.index), aope::kStatusNames[e.status],
+                                  aope::kReasonNames[e.reason]));
+    return out;
+}
+
+aope::Orders make_orders(const std::vector<std::vector<int>>& ship_types,
+                         const std::vector<std::vector<int>>& ship_counts, const std::vector<int>& type_locations) {
+    return aope::Orders(ship_types, ship_counts, type_locations);
+}
+
+// N episodes in lockstep; every request field lives in a numpy array owned here and filled in place.
+class VecSim {
+public:
+    VecSim(const aope::Orders& orders, int64_t n_envs) : orders_(orders) {
+        if (n_envs < 1) throw std::invalid_argument("VecSim: n_envs must be >= 1, got " + std::to_string(n_envs));
+        for (int64_t i = 0; i < n_envs; ++i) envs_.emplace_back(orders_);
+        a_max_ = 0;
+        d_max_ = 0;
+        for (int a = 0; a < 4; ++a) {
+            a_max_ = std::max(a_max_, orders_.n_actions(a));
+            d_max_ = std::max(d_max_, orders_.actor_dim(a));
+        }
+        const py::ssize_t n = n_envs;
+        seeds_ = py::array_t<int64_t>(n);
+        agent_ = py::array_t<int64_t>(n);
+        k_ = py::array_t<int64_t>(n);
+        frame_ = py::array_t<int64_t>(n);
+        conveyor_ = py::array_t<int64_t>(n);
+        done_ = py::array_t<bool>(n);
+        t_end_ = py::array_t<int64_t>(n);
+        decisions_ = py::array_t<int64_t>({n, py::ssize_t(4)});
+        masks_ = py::array_t<int8_t>({n, py::ssize_t(a_max_)});
+        actor_inputs_ = py::array_t<double>({n, py::ssize_t(d_max_)});
+        global_states_ = py::array_t<double>({n, py::ssize_t(orders_.global_dim())});
+        rule_features_ = py::array_t<double>({n, py::ssize_t(a_max_), py::ssize_t(4)});
+        for (py::array* array : std::initializer_list<py::array*>{&seeds_, &agent_, &k_, &frame_, &conveyor_, &done_,
+                                                                  &t_end_, &decisions_, &masks_, &actor_inputs_,
+                                                                  &global_states_, &rule_features_})
+            std::memset(array->mutable_data(), 0, array->nbytes());
+        // raw pointers, so that publish() touches no Python object while the GIL is released
+        out_ = {seeds_.mutable_data(), agent_.mutable_data(),  k_.mutable_data(),     frame_.mutable_data(),
+                conveyor_.mutable_data(), t_end_.mutable_data(), decisions_.mutable_data(), done_.mutable_data(),
+                masks_.mutable_data()};
+        std::fill(out_.agent, out_.agent + n, -1);
+        std::fill(out_.t_end, out_.t_end + n, -1);
+        std::fill(out_.done, out_.done + n, true);
+    }
+
+    int64_t size() const { return int64_t(envs_.size()); }
+
+    void reset(const Int64Array& seeds) {
+        check_length(seeds, "seeds");
+        const int64_t* s = seeds.data();
+        {
+            py::gil_scoped_release release;
+            for (size_t i = 0; i < envs_.size(); ++i) {
+                envs_[i].reset(s[i]);
+                out_.seeds[i] = s[i];
+                publish(i);
+            }
+        }
+    }
+
+    void step(const Int64Array& actions) {
+        check_length(actions, "actions");
+        if (all_done())
+            throw std::runtime_error("VecSim.step(): every episode has ended (or none was reset): call reset(seeds)");
+        const int64_t* a = actions.data();
+        for (size_t i = 0; i < envs_.size(); ++i) {
+            const Sim& sim = envs_[i];
+            if (sim.done()) continue;
+            std::string why = sim.invalid_reason(a[i]);
+            if (!why.empty()) {
+                std::ostringstream msg;
+                msg << "episode " << i << " (seed " << sim.seed() << "): invalid action " << a[i] << " for "
+                    << aope::kProcessNames[sim.agent()] << " at k=" << sim.k() << ", tick " << sim.tick()
+                    << " (frame " << sim.frame() << "): " << why << "; no episode was stepped";
+                throw std::invalid_argument(msg.str());
+            }
+        }
+        py::gil_scoped_release release;
+        for (size_t i = 0; i < envs_.size(); ++i) {
+            if (envs_[i].done()) continue;
+            envs_[i].step(int(a[i]));
+            publish(i);
+        }
+    }
+
+    py::array_t<double> fill_actor_inputs() {
+        double* out = actor_inputs_.mutable_data();
+        for (size_t i = 0; i < envs_.size(); ++i, out += d_max_) {
+            std::fill(out, out + d_max_, 0.0);
+            if (live(i)) envs_[i].actor_input(out);
+        }
+        return actor_inputs_;
+    }
+
+    py::array_t<double> fill_global_states() {
+        const int g = orders_.global_dim();
+        double* out = global_states_.mutable_data();
+        for (size_t i = 0; i < envs_.size(); ++i, out += g) {
+            std::fill(out, out + g, 0.0);
+            if (live(i)) envs_[i].global_state(out);
+        }
+        return global_states_;
+    }
+
+    py::array_t<double> fill_rule_features() {
+        const int row = a_max_ * 4;
+        double* out = rule_features_.mutable_data();
+        for (size_t i = 0; i < envs_.size(); ++i, out += row) {
+            std::fill(out, out + row, 0.0);
+            if (live(i)) envs_[i].rule_features(out, 4);
+        }
+        return rule_features_;
+    }
+
+    const aope::Orders& orders() const { return orders_; }
+    int a_max() const { return a_max_; }
+    int d_max() const { return d_max_; }
+    bool all_done() const {
+        for (const Sim& sim : envs_)
+            if (!sim.is_reset() || !sim.done()) return false;
+        return true;
+    }
+    const Sim& env(int64_t i) const {
+        if (i < 0 || i >= size()) throw std::out_of_range("VecSim.snapshot: episode index " + std::to_string(i) +
+                                                          " outside 0.." + std::to_string(size() - 1));
+        return envs_[size_t(i)];
+    }
+
+    py::array_t<int64_t> seeds_, agent_, k_, frame_, conveyor_, t_end_, decisions_;
+    py::array_t<bool> done_;
+    py::array_t<int8_t> masks_;
+    py::array_t<double> actor_inputs_, global_states_, rule_features_;
+
+private:
+    bool live(size_t i) const { return envs_[i].is_reset() && !envs_[i].done(); }
+
+    void check_length(const Int64Array& array, const char* name) const {
+        if (array.ndim() != 1 || array.shape(0) != size()) {
+            std::ostringstream msg;
+            msg << "VecSim: " << name << " must be a 1-d int64 array of length " << size() << ", got shape (";
+            for (py::ssize_t d = 0; d < array.ndim(); ++d) msg << (d ? ", " : "") << array.shape(d);
+            msg << ")";
+            throw std::invalid_argument(msg.str());
+        }
+    }
+
+    // Copies the request fields of episode i into the arrays (called without the GIL: raw buffers only).
+    void publish(size_t i) {
+        const Sim& sim = envs_[i];
+        const bool done = sim.done();
+        out_.agent[i] = done ? -1 : sim.agent();
+        out_.k[i] = done ? -1 : sim.k();
+        out_.frame[i] = done ? -1 : sim.frame();
+        out_.conveyor[i] = done ? aope::kNone : sim.conveyor();
+        out_.done[i] = done;
+        out_.t_end[i] = sim.t_end();
+        for (int a = 0; a < 4; ++a) out_.decisions[i * 4 + a] = sim.decision_counts()[a];
+        int8_t* mask = out_.masks + i * a_max_;
+        std::fill(mask, mask + a_max_, 0);
+        if (!done) std::copy(sim.mask().begin(), sim.mask().end(), mask);
+    }
+
+    struct Buffers {
+        int64_t *seeds, *agent, *k, *frame, *conveyor, *t_end, *decisions;
+        bool* done;
+        int8_t* masks;
+    };
+
+    const aope::Orders orders_;
+    std::vector<Sim> envs_;
+    int a_max_, d_max_;
+    Buffers out_{};
+};
+
+}  // namespace
+
 PYBIND11_MODULE(_core, m) {
-    m.doc() = "AOPE compiled core (placeholder)";
+    m.doc() = R"doc(AOPE compiled core: the tick-exact simulator of AOPE_SPEC.md (§1–§14, §17, §20) in C++.
+
+Sim implements the Backend protocol of aope_sim_node/api.py; VecSim steps N episodes in lockstep and fills
+numpy arrays in place; run_episodes plays built-in policies entirely in C++.
+
+GIL policy: Sim's methods hold the GIL (each call is short). VecSim.reset/step and run_episodes release it
+while they simulate; run_episodes can also spread episodes over n_threads C++ threads.
+Errors: invalid actions and bad arguments raise ValueError, call-order errors and the t_max cap RuntimeError.)doc";
     m.attr("__version__") = MACRO_STRINGIFY(AOPE_VERSION_INFO);
+    m.attr("TICK_CAP") = aope::kTickCap;
+
+    py::class_<Sim>(m, "Sim", "One episode at a time in the agent-iteration shape (the Backend protocol).")
+        .def(py::init([](const std::vector<std::vector<int>>& ship_types,
+                         const std::vector<std::vector<int>>& ship_counts, const std::vector<int>& type_locations) {
+                 return std::make_unique<Sim>(make_orders(ship_types, ship_counts, type_locations));
+             }),
+             py::arg("ship_types"), py::arg("ship_counts"), py::arg("type_locations"),
+             "Order lines per shipment (type indices, piece counts) and the storage location 0..5 of each type.")
+        .def("reset", &Sim::reset, py::arg("seed"), "Re-seed the noise and run to the first decision (FR, frame 0).")
+        .def_property_readonly("done", &Sim::done)
+        .def_property_readonly("k", &Sim::k, "Index of the pending decision in the joint sequence.")
+        .def_property_readonly("agent", &Sim::agent)
+        .def_property_readonly("conveyor", &Sim::conveyor, "Deciding conveyor for PC, -1 otherwise.")
+        .def_property_readonly("frame", &Sim::frame, "Decision tick (0..3 for the reset decisions).")
+        .def_property_readonly("tick", &Sim::tick, "Physical tick t (0 during the reset decisions; T_end at the end).")
+        .def_property_readonly("t_end", &Sim::t_end, "T_end in ticks once done, else -1.")
+        .def_property_readonly("seed", &Sim::seed)
+        .def_property_readonly("decision_counts",
+                               [](const Sim& s) {
+                                   auto c = s.decision_counts();
+                                   return py::make_tuple(c[0], c[1], c[2], c[3]);
+                               })
+        .def_property_readonly("n_ship", [](const Sim& s) { return s.orders().n_ship; })
+        .def_property_readonly("n_type", [](const Sim& s) { return s.orders().n_type; })
+        .def("n_actions", [](const Sim& s, int agent) { return s.orders().n_actions(agent); }, py::arg("agent"))
+        .def("actor_dim", [](const Sim& s, int agent) { return s.orders().actor_dim(agent); }, py::arg("agent"))
+        .def_property_readonly("global_dim", [](const Sim& s) { return s.orders().global_dim(); })
+        .def(
+            "mask",
+            [](const Sim& s) {
+                require_pending(s, "mask");
+                py::array_t<int8_t> out(s.mask().size());
+                std::copy(s.mask().begin(), s.mask().end(), out.mutable_data());
+                return out;
+            },
+            "int8 0/1 mask of the pending request (a fresh copy).")
+        .def(
+            "observation",
+            [](const Sim& s) {
+                require_pending(s, "observation");
+                return vector_payload(aope::kObsDims[s.agent()], [&](double* o) { s.observation(o); });
+            },
+            "Observation of the pending request (§14.1–14.4).")
+        .def(
+            "actor_input",
+            [](const Sim& s) {
+                require_pending(s, "actor_input");
+                return vector_payload(s.orders().actor_dim(s.agent()), [&](double* o) { s.actor_input(o); });
+            },
+            "observation ++ mask ++ [frame / 5e4].")
+        .def(
+            "global_state",
+            [](const Sim& s) {
+                require_pending(s, "global_state");
+                return vector_payload(s.orders().global_dim(), [&](double* o) { s.global_state(o); });
+            },
+            "Critic global state of §14.5 at the pending decision.")
+        .def(
+            "rule_features",
+            [](const Sim& s) {
+                require_pending(s, "rule_features");
+                const int cols = aope::kRuleFeatureDims[s.agent()];
+                py::array_t<double> out({py::ssize_t(s.n_actions()), py::ssize_t(cols)});
+                std::fill(out.mutable_data(), out.mutable_data() + out.size(), 0.0);
+                s.rule_features(out.mutable_data(), cols);
+                return out;
+            },
+            "§17 true-state features, one row per action, rows of invalid actions 0 (layout in api.py).")
+        .def("step", &Sim::step, py::arg("action"),
+             "Apply the action to the pending request; True at the episode's end. ValueError for an invalid "
+             "action (state unchanged), RuntimeError before reset / after the end / at the t_max cap.")
+        .def("snapshot", &snapshot, "The whole state as a dict (see _core.pyi).")
+        .def("set_event_recording", &Sim::set_event_recording, py::arg("on"),
+             "Record status-change events at every tick end (the last status of each unit is kept until reset).")
+        .def(
+            "drain_events", [](Sim& s) { return events_to_python(s.drain_events()); },
+            "The recorded (tick, process, index, status, reason) tuples since the last drain (reset clears them).");
+
+    py::class_<VecSim>(m, "VecSim", "N episodes in lockstep; request fields are numpy arrays filled in place.")
+        .def(py::init([](const std::vector<std::vector<int>>& ship_types,
+                         const std::vector<std::vector<int>>& ship_counts, const std::vector<int>& type_locations,
+                         int64_t n_envs) {
+                 return std::make_unique<VecSim>(make_orders(ship_types, ship_counts, type_locations), n_envs);
+             }),
+             py::arg("ship_types"), py::arg("ship_counts"), py::arg("type_locations"), py::arg("n_envs"))
+        .def("__len__", &VecSim::size)
+        .def_property_readonly("n_envs", &VecSim::size)
+        .def_property_readonly("a_max", &VecSim::a_max)
+        .def_property_readonly("d_max", &VecSim::d_max)
+        .def_property_readonly("global_dim", [](const VecSim& v) { return v.orders().global_dim(); })
+        .def("n_actions", [](const VecSim& v, int agent) { return v.orders().n_actions(agent); }, py::arg("agent"))
+        .def("actor_dim", [](const VecSim& v, int agent) { return v.orders().actor_dim(agent); }, py::arg("agent"))
+        .def_property_readonly("all_done", &VecSim::all_done)
+        .def("reset", &VecSim::reset, py::arg("seeds"), "Reset episode i with seeds[i] (int64 [N]).")
+        .def("step", &VecSim::step, py::arg("actions"),
+             "Apply actions[i] to every episode not done (entries of done episodes are ignored). All actions are "
+             "checked first: ValueError naming the episode, nothing stepped.")
+        .def("fill_actor_inputs", &VecSim::fill_actor_inputs, "Fill and return actor_inputs [N, d_max].")
+        .def("fill_global_states", &VecSim::fill_global_states, "Fill and return global_states [N, global_dim].")
+        .def("fill_rule_features", &VecSim::fill_rule_features, "Fill and return rule_features [N, a_max, 4].")
+        .def("snapshot", [](const VecSim& v, int64_t i) { return snapshot(v.env(i)); }, py::arg("index"))
+        .def_readonly("seeds", &VecSim::seeds_)
+        .def_readonly("agent", &VecSim::agent_)
+        .def_readonly("k", &VecSim::k_)
+        .def_readonly("frame", &VecSim::frame_)
+        .def_readonly("conveyor", &VecSim::conveyor_)
+        .def_readonly("done", &VecSim::done_)
+        .def_readonly("t_end", &VecSim::t_end_)
+        .def_readonly("decisions", &VecSim::decisions_)
+        .def_readonly("masks", &VecSim::masks_)
+        .def_readonly("actor_inputs", &VecSim::actor_inputs_)
+        .def_readonly("global_states", &VecSim::global_states_)
+        .def_readonly("rule_features", &VecSim::rule_features_);
+
+    m.def(
+        "run_episodes",
+        [](const std::vector<std::vector<int>>& ship_types, const std::vector<std::vector<int>>& ship_counts,
+           const std::vector<int>& type_locations, const Int64Array& seeds, const py::object& policy,
+           int n_threads) {
+            aope::Orders orders = make_orders(ship_types, ship_counts, type_locations);
+            aope::PolicySet policies;
+            if (py::isinstance<py::str>(policy)) {
+                policies = aope::parse_policy_set(policy.cast<std::string>());
+            } else {
+                auto specs = policy.cast<std::vector<std::string>>();
+                if (specs.size() != 4)
+                    throw std::invalid_argument("run_episodes: policy list must name 4 agents (FR, PC, PR1, PR2), got " +
+                                                std::to_string(specs.size()));
+                for (int a = 0; a < 4; ++a) policies[a] = aope::parse_agent_policy(specs[a], a);
+            }
+            const int64_t n = seeds.size();
+            std::vector<aope::EpisodeResult> results(n);
+            {
+                py::gil_scoped_release release;
+                aope::run_episodes(orders, seeds.data(), n, policies, n_threads, results.data());
+            }
+            py::array_t<int64_t> t_end(n);
+            py::array_t<int64_t> decisions({py::ssize_t(n), py::ssize_t(4)});
+            for (int64_t i = 0; i < n; ++i) {
+                t_end.mutable_data()[i] = results[i].t_end;
+                for (int a = 0; a < 4; ++a) decisions.mutable_data()[i * 4 + a] = results[i].decisions[a];
+            }
+            return py::make_tuple(t_end, decisions);
+        },
+        py::arg("ship_types"), py::arg("ship_counts"), py::arg("type_locations"), py::arg("seeds"),
+        py::arg("policy"), py::arg("n_threads") = 1,
+        "Play one episode per seed with a built-in policy; returns (t_end int64 [N], decisions int64 [N, 4]).");
+
+    m.def(
+        "counter_hash",
+        [](int64_t seed, int64_t agent, int64_t k, int64_t stream) { return aope::counter_hash(seed, agent, k, stream); },
+        py::arg("seed"), py::arg("agent"), py::arg("k"), py::arg("stream") = 0,
+        "aope_agents.counter_rng.counter_hash, as the built-in random policy computes it.");
+    m.def(
+        "counter_choose",
+        [](const Int8Array& mask, int64_t seed, int64_t agent, int64_t k, int64_t stream) {
+            std::vector<int> valid;
+            for (py::ssize_t a = 0; a < mask.size(); ++a)
+                if (mask.data()[a]) valid.push_back(int(a));
+            if (valid.empty()) throw std::invalid_argument("counter_choose: the mask is all zeros");
+            return valid[size_t(aope::counter_index(aope::counter_hash(seed, agent, k, stream), valid.size()))];
+        },
+        py::arg("mask"), py::arg("seed"), py::arg("agent"), py::arg("k"), py::arg("stream") = 0,
+        "The action the built-in random:stream policy takes for this mask and key.");
+    m.def(
+        "noise_normals",
+        [](int64_t seed, int64_t n) {
+            aope::PyRandom rng;
+            rng.seed(seed);
+            py::array_t<double> out(n);
+            for (int64_t i = 0; i < n; ++i) out.mutable_data()[i] = rng.normalvariate(0.0, 0.2);
+            return out;
+        },
+        py::arg("seed"), py::arg("n"),
+        "The first n noise draws normalvariate(0, 0.2) after random.seed(seed), as the simulator makes them.");
 }
