@@ -18,10 +18,12 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from tqdm import tqdm
 
 from aope_agents.episode import run_episode
 from aope_agents.registry import resolve
+from aope_interfaces_py.agents import AGENT_NAMES
 from aope_sim_node.api import EpisodeEnd
 from aope_sim_node.core import Simulator
 from aope_sim_node.orders import OrderSet, load_orders
@@ -34,6 +36,7 @@ __all__ = [
     "command_line",
     "episode_json",
     "orders_from_args",
+    "run_builtin_episodes",
     "run_in_pool",
     "seed_range",
     "write_json_atomic",
@@ -97,14 +100,33 @@ def episode_json(end: EpisodeEnd) -> dict[str, Any]:
     return {"seed": end.seed, "makespan_s": end.makespan_s, "t_end": end.t_end, "decisions": dict(end.decisions)}
 
 
-class EpisodeRunner:
-    """One simulator reused for many episodes of one order set (one per worker process)."""
+def run_builtin_episodes(orders: OrderSet, policy_ids: Sequence[str], seeds: Sequence[int]) -> list[EpisodeEnd]:
+    """The compiled core's fast path: whole episodes of built-in policies (JointPolicy.builtin_ids) in C++, with
+    the results of the Python-called path (tests/test_headless_cli.py checks that), on this thread."""
+    from aope_sim_node import _core  # only with the cpp backend; the python fallback must not need the build
 
-    def __init__(self, orders: OrderSet) -> None:
+    t_end, decisions = _core.run_episodes(*orders.backend_args(), np.asarray(seeds, dtype=np.int64),
+                                          list(policy_ids), 1)
+    return [EpisodeEnd(int(seed), int(t), dict(zip(AGENT_NAMES, map(int, counts))))
+            for seed, t, counts in zip(seeds, t_end, decisions)]
+
+
+class EpisodeRunner:
+    """One simulator reused for many episodes of one order set (one per worker process).
+
+    Built-in policies run inside the compiled core when the simulator uses it (`fast_path=False` forces the
+    Python-called path, e.g. to compare the two).
+    """
+
+    def __init__(self, orders: OrderSet, fast_path: bool = True) -> None:
+        self.orders = orders
         self.sim = Simulator(orders)
+        self.fast_path = fast_path and self.sim.backend == "cpp"
 
     def run(self, policy_spec: str, seeds: Sequence[int]) -> list[EpisodeEnd]:
         policy = resolve(policy_spec)
+        if self.fast_path and policy.builtin_ids is not None:
+            return run_builtin_episodes(self.orders, policy.builtin_ids, seeds)
         return [run_episode(self.sim, policy, seed) for seed in seeds]
 
 

@@ -1,0 +1,116 @@
+"""Benchmark the simulator on one core: ms per episode and decisions per second, median of repeated runs.
+
+    python -m aope_trainer.bench_sim --json bench.json
+
+Paths measured for each order set:
+  python-called  Simulator + a policy called from Python at every decision (the path a learned policy takes),
+                 for `random` and a rule combination
+  vectorised     VecSimulator with 64 episodes in lockstep, one batched random act per agent and step
+                 ("policy": "random-batched")
+  built-in       whole episodes inside the compiled core (first-valid, random:N and rules need no Python)
+The process pins itself to one CPU so that the figures are per core.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from aope_agents.episode import run_episode, run_vec_episodes
+from aope_agents.registry import resolve
+from aope_sim_node.api import EpisodeEnd
+from aope_sim_node.core import Simulator, VecSimulator
+from aope_sim_node.orders import OrderSet, load_orders
+from aope_trainer.headless import code_revision, command_line, run_builtin_episodes, write_json_atomic
+
+__all__ = ["main", "measure"]
+
+_VEC_EPISODES = 64
+
+
+def measure(run: Callable[[int], Sequence[EpisodeEnd]], repeats: int, first_seed: int = 1) -> dict[str, float]:
+    """Median ms per episode and decisions per second over `repeats` runs (after one warm-up run).
+
+    `run(first_seed)` plays a fixed number of episodes; each repeat uses fresh seeds.
+    """
+    run(first_seed)
+    ms_per_episode, decisions_per_s = [], []
+    for repeat in range(repeats):
+        start = time.perf_counter()
+        ends = run(first_seed + 1000 * (repeat + 1))
+        elapsed = time.perf_counter() - start
+        ms_per_episode.append(1000 * elapsed / len(ends))
+        decisions_per_s.append(sum(end.n_decisions for end in ends) / elapsed)
+    return {"ms_per_episode": statistics.median(ms_per_episode), "decisions_per_s": statistics.median(decisions_per_s)}
+
+
+def _python_called(orders: OrderSet, spec: str, episodes: int) -> Callable[[int], list[EpisodeEnd]]:
+    sim = Simulator(orders)
+    policy = resolve(spec)
+    return lambda first: [run_episode(sim, policy, seed) for seed in range(first, first + episodes)]
+
+
+def _vectorised(orders: OrderSet) -> Callable[[int], list[EpisodeEnd]]:
+    vec = VecSimulator(orders, _VEC_EPISODES)
+    policy = resolve("random")
+    return lambda first: run_vec_episodes(vec, policy, range(first, first + _VEC_EPISODES))
+
+
+def _built_in(orders: OrderSet, spec: str, episodes: int) -> Callable[[int], list[EpisodeEnd]]:
+    policy_ids = resolve(spec).builtin_ids
+    if policy_ids is None:
+        raise ValueError(f"policy {spec!r} has no built-in fast path")
+    return lambda first: run_builtin_episodes(orders, policy_ids, range(first, first + episodes))
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="bench_sim", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--orders", default="LM,HM", help="comma-separated order specs (default LM,HM)")
+    parser.add_argument("--rules", default="F3-P7-R4-S2", help="the rule combination to time (default F3-P7-R4-S2)")
+    parser.add_argument("--episodes", type=int, default=10, help="episodes per timed run, one-by-one paths (10)")
+    parser.add_argument("--repeats", type=int, default=5, help="timed runs; the median is reported (5)")
+    parser.add_argument("--json", default=None, help="write the rows to this JSON file")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    args = _parser().parse_args(argv)
+    if args.episodes < 1 or args.repeats < 1:
+        print(f"bench_sim: --episodes and --repeats must be >= 1, got {args.episodes}, {args.repeats}",
+              file=sys.stderr)
+        return 2
+    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+    rows: list[dict[str, Any]] = []
+    for spec in args.orders.split(","):
+        orders = load_orders(spec.strip())
+        backend = Simulator(orders).backend
+        cases: list[tuple[str, str, Callable[[int], Sequence[EpisodeEnd]]]] = [
+            ("random:0", "python-called", _python_called(orders, "random", args.episodes)),
+            (args.rules, "python-called", _python_called(orders, args.rules, args.episodes)),
+            ("random-batched", "vectorised", _vectorised(orders)),
+        ]
+        if backend == "cpp":
+            cases += [(policy, "built-in", _built_in(orders, policy, _VEC_EPISODES))
+                      for policy in ("random:0", "first-valid", args.rules)]
+        for policy, path, run in cases:
+            row = {"orders": orders.name, "policy": policy, "path": path, "backend": backend,
+                   **measure(run, args.repeats)}
+            print(f"{row['orders']:<4} {policy:<16} {path:<14} {row['ms_per_episode']:9.3f} ms/episode"
+                  f" {row['decisions_per_s']:12.0f} decisions/s", flush=True)
+            rows.append(row)
+    if args.json:
+        for row in rows:
+            row["command"] = command_line("aope_trainer.bench_sim", argv)
+            row["code_revision"] = code_revision()
+        write_json_atomic(args.json, rows)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
