@@ -176,12 +176,11 @@ public:
         for (size_t i = 0; i < envs_.size(); ++i) {
             const Sim& sim = envs_[i];
             if (sim.done()) continue;
-            std::string why = sim.invalid_reason(a[i]);
-            if (!why.empty()) {
+            if (!sim.is_valid(a[i])) {
                 std::ostringstream msg;
                 msg << "episode " << i << " (seed " << sim.seed() << "): invalid action " << a[i] << " for "
                     << aope::kProcessNames[sim.agent()] << " at k=" << sim.k() << ", tick " << sim.tick()
-                    << " (frame " << sim.frame() << "): " << why << "; no episode was stepped";
+                    << " (frame " << sim.frame() << "): " << sim.invalid_reason(a[i]) << "; no episode was stepped";
                 throw std::invalid_argument(msg.str());
             }
         }
@@ -366,6 +365,8 @@ Errors: invalid actions and bad arguments raise ValueError, call-order errors an
         .def("step", &Sim::step, py::arg("action"),
              "Apply the action to the pending request; True at the episode's end. ValueError for an invalid "
              "action (state unchanged), RuntimeError before reset / after the end / at the t_max cap.")
+        .def_property("skip_idle_ticks", &Sim::skip_idle_ticks, &Sim::set_skip_idle_ticks,
+                      "Skip idle stretches in closed form (default True; never while events are recorded).")
         .def("snapshot", &snapshot, "The whole state as a dict (see _core.pyi).")
         .def("set_event_recording", &Sim::set_event_recording, py::arg("on"),
              "Record status-change events at every tick end (the last status of each unit is kept until reset).")

@@ -1,6 +1,7 @@
 #include "sim.hpp"
 
 #include <algorithm>
+#include <climits>
 #include <cstdlib>
 #include <sstream>
 #include <stdexcept>
@@ -28,6 +29,13 @@ constexpr double kFrameScale = 5e4;
 double norm_x(int x) { return (x + 21700.0) / 21700.0 * 20.0 - 10.0; }
 
 int storage_distance(int location) { return 3600 * (location + 1); }
+
+// Items queued nose to tail from the pick point (82, 76, 70, ...): they cannot move.
+int packed_prefix(const Conveyor& c) {
+    int i = 0;
+    while (i < c.size() && c.xs[i] == kXEnd - kItemSpacing * i) ++i;
+    return i;
+}
 
 }  // namespace
 
@@ -129,12 +137,6 @@ void FlagList::replace(Flag from, Flag to) {
     bits = (bits & ~(1u << from)) | (1u << to);
 }
 
-bool Box::needs(int type) const {
-    for (const auto& line : unsorted)
-        if (line.first == type) return true;
-    return false;
-}
-
 // ---------------------------------------------------------------------------------------------------- episode
 
 Sim::Sim(const Orders& orders) : orders_(orders) {}
@@ -159,7 +161,14 @@ void Sim::reset(int64_t seed) {
     n_alloc_ = 0;
     unalloc_lines_ = orders_.n_orders;
     unalloc_items_ = orders_.n_items;
-    boxes_ = {};
+    for (Box& box : boxes_) {
+        box.ship = kNone;
+        box.unsorted.clear();
+        box.remaining.assign(orders_.n_type, 0);
+        box.total = 0;
+        box.completed = false;
+        box.swap_timer = 0;
+    }
     n_boxes_ = 0;
 
     backlog_.assign(orders_.n_type, 0);
@@ -208,21 +217,20 @@ std::string Sim::invalid_reason(int64_t action) const {
     return msg.str();
 }
 
-bool Sim::step(int action) {
+bool Sim::step(int64_t action) {
     if (!is_reset_) throw std::runtime_error("Sim.step() called before reset()");
     if (done_) {
         std::ostringstream msg;
         msg << "Sim.step() called after the episode's end (t_end " << t_ << ")";
         throw std::runtime_error(msg.str());
     }
-    std::string why = invalid_reason(action);
-    if (!why.empty()) {
+    if (!is_valid(action)) {
         std::ostringstream msg;
         msg << "invalid action " << action << " for " << kProcessNames[pending_agent_] << " at k=" << k_ << ", tick "
-            << t_ << " (frame " << frame_ << "): " << why;
+            << t_ << " (frame " << frame_ << "): " << invalid_reason(action);
         throw std::invalid_argument(msg.str());
     }
-    apply(action);
+    apply(int(action));
     return done_;
 }
 
@@ -303,6 +311,7 @@ void Sim::allocate(int ship, int slot) {
     Box& box = boxes_[slot];
     box.ship = ship;
     box.unsorted = orders_.need[ship];
+    for (const auto& [type, count] : box.unsorted) box.remaining[type] = count;
     box.total = orders_.ship_items[ship];
     box.completed = false;
     box.swap_timer = 0;
@@ -318,6 +327,13 @@ void Sim::advance() {
                     msg << "episode (seed " << seed_ << ") did not end within t_max = " << kTickCap
                         << " updates (tick " << t_ << ", " << n_sorted_ << "/" << orders_.n_items << " items sorted)";
                     throw std::runtime_error(msg.str());
+                }
+                if (skip_idle_ticks_ && !recording_) {
+                    int quiet = quiet_ticks();
+                    if (quiet > 0) {
+                        skip_ticks(quiet);
+                        continue;
+                    }
                 }
                 phi_ = (t_ % (kCarousel * kDwellTicks)) / kDwellTicks;
                 fr_slot_ = fr_finished_ = 0;
@@ -480,6 +496,7 @@ bool Sim::pr2_phase() {
             if (--it->second == 0) box.unsorted.erase(it);
             break;
         }
+        --box.remaining[r.held];
         --box.total;
         r.held = kNone;
         if (box.unsorted.empty()) {
@@ -560,9 +577,7 @@ void Sim::pc_move() {
     if (!conv_ever_) return;
     for (Conveyor& c : conveyors_) {
         const int n = c.size();
-        int i = 0;
-        // a queue packed at the pick point (82, 76, 70, ...) cannot move
-        while (i < n && c.xs[i] == kXEnd - kItemSpacing * i) ++i;
+        int i = packed_prefix(c);
         int prev1 = i >= 1 ? c.xs[i - 1] : INT32_MIN, prev2 = i >= 2 ? c.xs[i - 2] : INT32_MIN;
         const int lock = c.lock_x;
         for (; i < n; ++i) {
@@ -880,6 +895,170 @@ void Sim::rule_features(double* out, int row_stride) const {
             }
             break;
     }
+}
+
+// ---------------------------------------------------------------------------------------------------- skipping
+//
+// A tick is quiet when every phase would only count a timer down or move conveyor items by +12 px, with no
+// decision, no noise draw and no other change of state. quiet_ticks() bounds the run of quiet ticks starting at
+// t (0 when this tick must run normally); skip_ticks(n) applies n of them at once. Each bound below names the
+// first tick that is not quiet for that unit.
+
+namespace {
+
+constexpr int kForever = INT_MAX;
+
+// Timers count down without reaching 0 (reaching 0 adds a flag or lets an action run in the same tick).
+int timer_quiet_ticks(const Robot& r) {
+    if (r.w_move > 0 || r.w_rot > 0) {
+        int bound = kForever;
+        if (r.w_move > 0) bound = std::min(bound, r.w_move - 1);
+        if (r.w_rot > 0) bound = std::min(bound, r.w_rot - 1);
+        return bound;
+    }
+    if (r.w_pick > 0) return r.w_pick - 1;
+    if (r.w_place > 0) return r.w_place - 1;
+    return kForever;
+}
+
+void count_timers_down(Robot& r, int n) {
+    if (r.w_move > 0 || r.w_rot > 0) {
+        if (r.w_move > 0) r.w_move -= n;
+        if (r.w_rot > 0) r.w_rot -= n;
+    } else if (r.w_pick > 0) {
+        r.w_pick -= n;
+    } else if (r.w_place > 0) {
+        r.w_place -= n;
+    }
+}
+
+}  // namespace
+
+// Ticks from t until the first tick whose carousel phase satisfies `condition` (the carousel only turns).
+template <typename Condition>
+int Sim::ticks_until_phase(Condition condition) const {
+    const int turn = kCarousel * kDwellTicks;
+    if (condition((t_ % turn) / kDwellTicks)) return 0;
+    const int next_step = t_ + kDwellTicks - t_ % kDwellTicks;
+    for (int m = 0; m < kCarousel; ++m) {
+        const int tick = next_step + kDwellTicks * m;
+        if (condition((tick % turn) / kDwellTicks)) return tick - t_;
+    }
+    return kForever;
+}
+
+int Sim::robot_quiet_ticks(const Robot& r, bool is_pr1) const {
+    if (is_pr1 && !r.started) return r.start_countdown - 1;
+    if (!is_pr1 && !r.started) return r.start_countdown > 0 || carousel_count_ > 0 ? 0 : kForever;
+    const int timers = timer_quiet_ticks(r);
+    const auto slot_of = [](int position, int phase) { return ((position - phase) % kCarousel + kCarousel) % kCarousel; };
+    if (is_pr1) {
+        if (r.flags.has(kFree) && !r.scheduled) return n_conv_ > 0 ? 0 : timers;
+        if (r.flags.has(kCanPick)) {
+            const Conveyor& c = conveyors_[r.pos];
+            // the head's arrival at 82 is bounded by the conveyor's free run (conveyor_quiet_ticks)
+            return (c.size() > 0 && c.xs[0] == kXEnd) || !r.scheduled ? 0 : timers;
+        }
+        if (r.flags.has(kPicking) && r.w_pick == 0) return 0;
+        if (r.flags.has(kCanPlace)) {
+            int wait = ticks_until_phase(
+                [&](int phase) { return carousel_[slot_of(kPR1PlacePosition, phase)] == kNone; });
+            return std::min(timers, wait);
+        }
+        if (r.flags.has(kPlacing) && r.w_place == 0) return 0;
+        return timers;
+    }
+    if (r.flags.has(kFree)) {
+        if (!rot_ever_ || rot_total_ == 0) return timers;
+        for (int b = 0; b < kSlots; ++b)
+            if (pr2_candidate(b)) return 0;
+        return timers;
+    }
+    if (r.flags.has(kCanPick)) {
+        const Box& box = boxes_[r.pos];
+        if (box.unsorted.empty()) return 0;
+        int wait = ticks_until_phase([&](int phase) {
+            int y = carousel_[slot_of(kPR2PickPosition[r.pos], phase)];
+            return y != kNone && box.needs(y);
+        });
+        return std::min(timers, wait);
+    }
+    if (r.flags.has(kPicking) && r.w_pick == 0) return 0;
+    if (r.flags.has(kCanPlace)) return 0;
+    if (r.flags.has(kPlacing) && r.w_place == 0) return 0;
+    return timers;
+}
+
+int Sim::conveyor_quiet_ticks(const Conveyor& c, bool pc_has_candidates) const {
+    const int n = c.size();
+    // an item upstream of the lock could be stopped by it: never happens (§7.2), but then go tick by tick
+    if (n > 0 && c.xs.back() < c.lock_x && c.lock_x != kUnlocked) return 0;
+    const int packed = packed_prefix(c);
+    int bound = kForever;
+    if (packed < n) {
+        // every unpacked item moves +12 while the first one has >= 18 px to its stop (the packed tail, or 82)
+        const int stop = packed > 0 ? c.xs[packed - 1] : kXEnd + kItemSpacing;
+        const int gap = stop - c.xs[packed];
+        bound = gap >= 18 ? (gap - 18) / kConveyorSpeed + 1 : 0;
+    }
+    if (c.put_countdown > 0) return std::min(bound, c.put_countdown - 1);
+    if (c.loading_type != kNone) {
+        // a put is tried every tick, after the move: quiet while the tail stays at or upstream of the entry
+        if (n == 0) return 0;
+        const int entry = orders_.entry_x[c.loading_type], tail = c.xs.back();
+        if (packed == n) return tail > entry ? 0 : bound;
+        if (tail + kConveyorSpeed > entry) return 0;
+        return std::min(bound, (entry - tail) / kConveyorSpeed);
+    }
+    return pc_has_candidates ? 0 : bound;
+}
+
+int Sim::quiet_ticks() const {
+    int bound = kTickCap - (t_ - kFrameAtStart);  // the cap check runs at the tick after a skip
+    int finished = 0;
+    for (const Box& box : boxes_) {
+        if (box.swap_timer > 0) {
+            bound = std::min(bound, box.swap_timer);
+        } else if (box.completed) {
+            if (n_alloc_ < orders_.n_ship) return 0;
+            ++finished;
+        }
+    }
+    if (finished == kSlots) return 0;
+    bound = std::min(bound, robot_quiet_ticks(pr2_, false));
+    if (bound == 0) return 0;
+    bound = std::min(bound, robot_quiet_ticks(pr1_, true));
+    if (bound == 0) return 0;
+    bool pc_has_candidates = false;
+    for (int y = 0; y < orders_.n_type && !pc_has_candidates && backlog_total_ > 0; ++y) {
+        if (backlog_[y] == 0) continue;
+        bool loading = false;
+        for (const Conveyor& c : conveyors_) loading |= c.loading_type == y;
+        pc_has_candidates = !loading;
+    }
+    for (const Conveyor& c : conveyors_) {
+        bound = std::min(bound, conveyor_quiet_ticks(c, pc_has_candidates));
+        if (bound == 0) return 0;
+    }
+    return bound;
+}
+
+void Sim::skip_ticks(int n) {
+    for (Box& box : boxes_)
+        if (box.swap_timer > 0) box.swap_timer -= n;
+    if (pr2_.started) {
+        count_timers_down(pr2_, n);
+        if (pr2_.flags.has(kFree)) pr2_.target = kNone;
+    }
+    if (pr1_.started)
+        count_timers_down(pr1_, n);
+    else
+        pr1_.start_countdown -= n;
+    for (Conveyor& c : conveyors_) {
+        if (c.put_countdown > 0) c.put_countdown -= n;
+        for (int i = packed_prefix(c); i < c.size(); ++i) c.xs[i] += kConveyorSpeed * n;
+    }
+    t_ += n;
 }
 
 // ---------------------------------------------------------------------------------------------------- events

@@ -69,10 +69,11 @@ struct Robot {
 struct Box {
     int ship = kNone;
     std::vector<std::pair<int, int>> unsorted;  // (type, remaining) in need order, zero entries removed
+    std::vector<int> remaining;                 // per type, for O(1) lookups
     int total = 0;
     bool completed = false;
     int swap_timer = 0;
-    bool needs(int type) const;
+    bool needs(int type) const { return remaining[type] > 0; }
 };
 
 struct Conveyor {
@@ -106,8 +107,11 @@ public:
 
     void reset(int64_t seed);
     // Applies the pending decision (validated) and runs to the next one; true when the episode has ended.
-    bool step(int action);
-    // The reason `action` is not legal for the pending request, or empty when it is.
+    bool step(int64_t action);
+    bool is_valid(int64_t action) const {
+        return action >= 0 && action < n_actions() && masks_[pending_agent_][size_t(action)];
+    }
+    // Why `action` is not legal for the pending request (call when !is_valid(action)).
     std::string invalid_reason(int64_t action) const;
 
     bool is_reset() const { return is_reset_; }
@@ -147,6 +151,10 @@ public:
     int n_alloc() const { return n_alloc_; }
     int batch_remaining(int type) const;
 
+    // Idle stretches are skipped in closed form unless events are recorded; off = tick by tick (for checks).
+    void set_skip_idle_ticks(bool on) { skip_idle_ticks_ = on; }
+    bool skip_idle_ticks() const { return skip_idle_ticks_; }
+
     void set_event_recording(bool on);
     bool event_recording() const { return recording_; }
     std::vector<Event> drain_events();
@@ -166,6 +174,12 @@ private:
     void pc_load();
     bool pc_select();
     void end_tick_events();
+    int quiet_ticks() const;
+    int robot_quiet_ticks(const Robot& robot, bool is_pr1) const;
+    int conveyor_quiet_ticks(const Conveyor& c, bool pc_has_candidates) const;
+    template <typename Condition>
+    int ticks_until_phase(Condition condition) const;
+    void skip_ticks(int n);
 
     void allocate(int ship, int slot);
     void tick_timers(Robot& robot, bool pr1);
@@ -222,6 +236,7 @@ private:
     int n_sorted_ = 0;
     Robot pr1_, pr2_;
 
+    bool skip_idle_ticks_ = true;
     bool recording_ = false;
     std::vector<Event> events_;
     std::array<std::pair<uint8_t, uint8_t>, 9> last_status_{};
