@@ -1,0 +1,717 @@
+"""rosbag2-conformant MCAP bag directories, written fast for our fixed message layouts (no ROS import).
+
+What rosbag2's MCAP storage writes, and therefore what this writer writes (../shared/STACK.md):
+  * header profile `ros2`; one `ros2msg` schema per type whose data is the .msg text with its dependencies
+    appended after a line of 80 '=' (read from <prefix>/share/<pkg>/msg/<Type>.msg); `cdr` messages;
+  * channel metadata `offered_qos_profiles` (YAML, rosbag2 format 9) and `topic_type_hash` (RIHS01, from
+    <prefix>/share/<pkg>/msg/<Type>.json);
+  * a Metadata record `rosbag2` holding `serialized_metadata` (the file's rosbag2 metadata as YAML);
+  * zstd-compressed chunks, each followed by its message indexes; a summary with schemas, channels, statistics,
+    chunk, attachment and metadata indexes and summary offsets; and `metadata.yaml` (version 9) in the directory,
+    which may list several .mcap files (one per collector worker).
+
+Speed: training writes a bag of ~40k decisions per iteration, so messages are taken as blocks — an [n, size]
+uint8 array of equal-size CDR payloads per channel — and the records of a chunk are built with numpy. Inside a
+chunk, messages are grouped by channel (MCAP does not require log-time order within a chunk; readers order
+through the message indexes); chunks are compressed on a small thread pool while the next one is built.
+
+Time: this module never reads a clock. Callers pass log_time/publish_time in ns, computed from sim ticks by
+aope_interfaces_py.agents.tick_to_ns.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import re
+import struct
+import sys
+import zlib
+from collections import deque
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from io import BufferedWriter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+import zstandard
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import (
+    Attachment,
+    AttachmentIndex,
+    Channel,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
+from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
+
+__all__ = [
+    "BAG_METADATA_FILE",
+    "MCAP_MAGIC",
+    "MESSAGE_HEADER_BYTES",
+    "ROSBAG2_VERSION",
+    "ROS_DISTRO",
+    "BagError",
+    "BagFileInfo",
+    "BagFileWriter",
+    "OfferedQos",
+    "TopicSpec",
+    "bag_metadata",
+    "message_definition",
+    "type_hash",
+    "write_bag_metadata",
+]
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+ROSBAG2_VERSION = 9
+ROS_DISTRO = "jazzy"
+BAG_METADATA_FILE = "metadata.yaml"
+ROSBAG2_METADATA_RECORD = "rosbag2"
+LIBRARY = "aope-bag/1"
+MESSAGE_HEADER_BYTES = 31
+"""opcode u8, record length u64, channel id u16, sequence u32, log_time u64, publish_time u64."""
+
+_MESSAGE_HEADER = np.dtype(
+    [("opcode", "u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"), ("log", "<u8"), ("pub", "<u8")]
+)
+_MESSAGE_HEADER_STRUCT = struct.Struct("<BQHIQQ")
+_DEFINITION_SEPARATOR = "=" * 80
+_PRIMITIVES = frozenset(
+    "bool byte char float32 float64 int8 uint8 int16 uint16 int32 uint32 int64 uint64 string wstring".split()
+)
+_INFINITE_DURATION = {"sec": 9223372036, "nsec": 854775807}
+"""How rosbag2 writes an infinite (unset) QoS duration."""
+
+
+class BagError(Exception):
+    """Base of every bag writing or reading error; the message names the file."""
+
+
+# --- message definitions and type hashes, from the installed interface packages --------------------------------
+
+
+def _share_dirs() -> list[Path]:
+    prefixes = [Path(sys.prefix)] + [Path(p) for p in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p]
+    return [prefix / "share" for prefix in prefixes]
+
+
+def _interface_file(type_name: str, suffix: str) -> Path:
+    package, kind, name = _split_type(type_name)
+    for share in _share_dirs():
+        candidate = share / package / kind / f"{name}{suffix}"
+        if candidate.is_file():
+            return candidate
+    searched = ", ".join(str(s) for s in _share_dirs())
+    raise BagError(f"interface {type_name}: no {package}/{kind}/{name}{suffix} under {searched}")
+
+
+def _split_type(type_name: str) -> tuple[str, str, str]:
+    parts = type_name.split("/")
+    if len(parts) == 2:
+        return parts[0], "msg", parts[1]
+    if len(parts) == 3:
+        return parts[0], parts[1], parts[2]
+    raise BagError(f"interface type {type_name!r}: expected 'pkg/msg/Type' or 'pkg/Type'")
+
+
+def _field_dependencies(text: str, package: str) -> set[str]:
+    """The non-primitive field types of a .msg text, as 'pkg/Type' (rosbag2's dependency naming)."""
+    dependencies = set()
+    for line in text.splitlines():
+        tokens = line.split("#", 1)[0].split()
+        if not tokens:
+            continue
+        base = re.sub(r"\[.*\]$", "", tokens[0]).split("<=")[0]
+        if base in _PRIMITIVES:
+            continue
+        dependencies.add(base if "/" in base else f"{package}/{base}")
+    return dependencies
+
+
+@functools.lru_cache(maxsize=None)
+def message_definition(type_name: str) -> str:
+    """The ros2msg schema text rosbag2 stores: the type's .msg text, then each dependency (depth first, sorted,
+    once) after a line of 80 '=' and 'MSG: pkg/Type'."""
+    seen: set[str] = set()
+
+    def full_text(name: str) -> str:
+        text = _interface_file(name, ".msg").read_text()
+        result = text
+        for dependency in sorted(_field_dependencies(text, _split_type(name)[0])):
+            if dependency not in seen:
+                seen.add(dependency)
+                result += f"\n{_DEFINITION_SEPARATOR}\nMSG: {dependency}\n" + full_text(dependency)
+        return result
+
+    return full_text(type_name)
+
+
+@functools.lru_cache(maxsize=None)
+def type_hash(type_name: str) -> str:
+    """The type's RIHS01 hash: the first entry of type_hashes in <pkg>/msg/<Type>.json."""
+    path = _interface_file(type_name, ".json")
+    try:
+        return str(json.loads(path.read_text())["type_hashes"][0]["hash_string"])
+    except (ValueError, KeyError, IndexError) as error:
+        raise BagError(f"{path}: no type_hashes[0].hash_string ({error})") from None
+
+
+# --- topics and QoS --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class OfferedQos:
+    """A publisher's QoS as rosbag2 records it (durations are always written as infinite)."""
+
+    reliability: str = "reliable"
+    """'reliable' | 'best_effort'"""
+    durability: str = "volatile"
+    """'volatile' | 'transient_local'"""
+    history: str = "keep_last"
+    """'keep_last' | 'keep_all'"""
+    depth: int = 10
+
+    def __post_init__(self) -> None:
+        for name, allowed in (
+            ("reliability", ("reliable", "best_effort")),
+            ("durability", ("volatile", "transient_local")),
+            ("history", ("keep_last", "keep_all")),
+        ):
+            if getattr(self, name) not in allowed:
+                raise BagError(f"OfferedQos.{name}: expected one of {allowed}, got {getattr(self, name)!r}")
+        if self.depth < 0:
+            raise BagError(f"OfferedQos.depth: expected >= 0, got {self.depth}")
+
+    @classmethod
+    def from_profile(cls, profile: Any) -> OfferedQos:
+        """From an rclpy QoSProfile (read by attribute, so this module needs no rclpy import)."""
+        return cls(
+            reliability=profile.reliability.name.lower(),
+            durability=profile.durability.name.lower(),
+            history=profile.history.name.lower(),
+            depth=int(profile.depth),
+        )
+
+    @functools.lru_cache(maxsize=None)  # noqa: B019 - frozen, hashable and few
+    def yaml(self) -> str:
+        """The channel metadata value: a YAML list holding this profile."""
+        return _dump_yaml([self.as_rosbag2()])
+
+    def as_rosbag2(self) -> dict[str, object]:
+        return {
+            "history": self.history,
+            "depth": self.depth,
+            "reliability": self.reliability,
+            "durability": self.durability,
+            "deadline": dict(_INFINITE_DURATION),
+            "lifespan": dict(_INFINITE_DURATION),
+            "liveliness": "automatic",
+            "liveliness_lease_duration": dict(_INFINITE_DURATION),
+            "avoid_ros_namespace_conventions": False,
+        }
+
+
+@dataclass(frozen=True)
+class TopicSpec:
+    """One recorded topic: name, ROS type ('pkg/msg/Type') and the QoS its publisher offers."""
+
+    name: str
+    type: str
+    qos: OfferedQos = OfferedQos()
+
+
+@dataclass
+class BagFileInfo:
+    """What metadata.yaml says about one written .mcap file (picklable: collector workers return it)."""
+
+    path: str
+    """File name relative to the bag directory."""
+    topics: list[TopicSpec]
+    message_counts: dict[str, int]
+    start_ns: int = 0
+    end_ns: int = 0
+
+    @property
+    def message_count(self) -> int:
+        return sum(self.message_counts.values())
+
+
+def _topic_entry(topic: TopicSpec, count: int) -> dict[str, object]:
+    return {
+        "topic_metadata": {
+            "name": topic.name,
+            "type": topic.type,
+            "serialization_format": MessageEncoding.CDR,
+            "offered_qos_profiles": [topic.qos.as_rosbag2()],
+            "type_description_hash": type_hash(topic.type),
+        },
+        "message_count": count,
+    }
+
+
+def bag_metadata(files: Sequence[BagFileInfo], custom_data: Mapping[str, str] | None = None) -> dict[str, object]:
+    """The rosbag2 `rosbag2_bagfile_information` mapping (format 9) for a bag made of these files."""
+    topics: dict[str, TopicSpec] = {}
+    counts: dict[str, int] = {}
+    for info in files:
+        for topic in info.topics:
+            known = topics.setdefault(topic.name, topic)
+            if known.type != topic.type:
+                raise BagError(f"{info.path}: topic {topic.name} has type {topic.type}, other files {known.type}")
+            counts[topic.name] = counts.get(topic.name, 0) + info.message_counts.get(topic.name, 0)
+    nonempty = [info for info in files if info.message_count]
+    start = min((info.start_ns for info in nonempty), default=0)
+    end = max((info.end_ns for info in nonempty), default=0)
+    return {
+        "version": ROSBAG2_VERSION,
+        "storage_identifier": "mcap",
+        "duration": {"nanoseconds": end - start},
+        "starting_time": {"nanoseconds_since_epoch": start},
+        "message_count": sum(counts.values()),
+        "topics_with_message_count": [_topic_entry(topic, counts[name]) for name, topic in topics.items()],
+        "compression_format": "",
+        "compression_mode": "",
+        "relative_file_paths": [info.path for info in files],
+        "files": [
+            {
+                "path": info.path,
+                "starting_time": {"nanoseconds_since_epoch": info.start_ns},
+                "duration": {"nanoseconds": info.end_ns - info.start_ns},
+                "message_count": info.message_count,
+            }
+            for info in files
+        ],
+        "custom_data": dict(custom_data or {}),
+        "ros_distro": ROS_DISTRO,
+    }
+
+
+_YAML_DUMPER = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
+
+
+def _dump_yaml(value: object) -> str:
+    return yaml.dump(value, Dumper=_YAML_DUMPER, sort_keys=False, default_flow_style=False)
+
+
+def write_bag_metadata(
+    directory: str | os.PathLike[str], files: Sequence[BagFileInfo], custom_data: Mapping[str, str] | None = None
+) -> Path:
+    """Write <directory>/metadata.yaml (atomically: a reader never sees half a file)."""
+    path = Path(directory) / BAG_METADATA_FILE
+    temporary = path.with_suffix(".yaml.tmp")
+    temporary.write_text(_dump_yaml({"rosbag2_bagfile_information": bag_metadata(files, custom_data)}))
+    temporary.replace(path)
+    return path
+
+
+# --- the .mcap file writer ---------------------------------------------------------------------------------------
+
+
+@dataclass
+class _ChannelPart:
+    """One channel's messages inside the chunk being built."""
+
+    pieces: list[Any] = field(default_factory=list)
+    """bytes-like record runs, in order"""
+    log_times: list[np.ndarray] = field(default_factory=list)
+    offsets: list[np.ndarray] = field(default_factory=list)
+    """record offsets relative to this part's first byte"""
+    n_bytes: int = 0
+    single_log_times: list[int] = field(default_factory=list)
+    single_offsets: list[int] = field(default_factory=list)
+    single_records: bytearray = field(default_factory=bytearray)
+
+    def seal_singles(self) -> None:
+        if self.single_log_times:
+            self.pieces.append(bytes(self.single_records))
+            self.log_times.append(np.asarray(self.single_log_times, dtype=np.uint64))
+            self.offsets.append(np.asarray(self.single_offsets, dtype=np.uint64))
+            self.n_bytes += len(self.single_records)
+            self.single_log_times, self.single_offsets, self.single_records = [], [], bytearray()
+
+    @property
+    def total_bytes(self) -> int:
+        return self.n_bytes + len(self.single_records)
+
+
+def _compress(level: int, pieces: list[Any], size: int) -> bytes:
+    """One zstd frame of the pieces (no join copy). The frame carries an XXH64 content checksum, which the
+    decompressor verifies; the chunk's CRC-32 field is left 0 ("not computed"), which saves a pass over the data."""
+    compressor = zstandard.ZstdCompressor(level=level, write_checksum=True, write_content_size=True).compressobj(size)
+    return b"".join([*(compressor.compress(piece) for piece in pieces), compressor.flush()])
+
+
+class BagFileWriter:
+    """Writes one rosbag2-conformant .mcap file.
+
+    Lifecycle (explicit, as in mcap's Writer): start() → add_topic() → write()/write_block() → finish(). Used as a
+    context manager it starts on entry and always finishes on exit, so even a failed run leaves a readable file.
+    finish() is idempotent and returns the file's BagFileInfo for metadata.yaml.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        *,
+        zstd_level: int = 1,
+        chunk_bytes: int = 4 << 20,
+        compression_threads: int = 2,
+        library: str = LIBRARY,
+    ) -> None:
+        self.path = Path(path)
+        self.zstd_level = zstd_level
+        self.chunk_bytes = chunk_bytes
+        self.compression_threads = max(1, compression_threads)
+        self.library = library
+        self._file: BufferedWriter | None = None
+        self._offset = 0
+        self._finished = False
+        self._schemas: dict[str, Schema] = {}
+        self._channels: dict[int, Channel] = {}
+        self._topics: dict[int, TopicSpec] = {}
+        self._sequence: dict[int, int] = {}
+        self._counts: dict[int, int] = {}
+        self._start_ns: int | None = None
+        self._end_ns = 0
+        self._chunk: dict[int, _ChannelPart] = {}
+        self._chunk_bytes_now = 0
+        self._chunk_start_ns = 0
+        self._chunk_end_ns = 0
+        self._pending: deque[tuple[Future[bytes], int, int, int, dict[int, _ChannelPart]]] = deque()
+        self._pool: ThreadPoolExecutor | None = None
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._attachment_indexes: list[AttachmentIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
+        self._metadata_count = 0
+
+    # lifecycle
+
+    def start(self) -> BagFileWriter:
+        if self._file is not None:
+            raise BagError(f"{self.path}: start() called twice")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.path, "wb", buffering=1 << 20)  # noqa: SIM115 - closed in finish()
+        self._pool = ThreadPoolExecutor(self.compression_threads, thread_name_prefix="mcap-zstd")
+        self._emit(MCAP_MAGIC)
+        self._emit_record(Header(profile=Profile.ROS2, library=self.library))
+        return self
+
+    def __enter__(self) -> BagFileWriter:
+        return self.start()
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.finish()
+
+    def add_topic(self, topic: TopicSpec) -> int:
+        """Register the topic's schema (once per type) and channel; returns the channel id."""
+        self._require_open()
+        for channel_id, known in self._topics.items():
+            if known.name == topic.name:
+                if known != topic:
+                    raise BagError(f"{self.path}: topic {topic.name} registered as {known}, now as {topic}")
+                return channel_id
+        self._flush_chunk()
+        schema = self._schemas.get(topic.type)
+        if schema is None:
+            schema = Schema(
+                id=len(self._schemas) + 1,
+                name=topic.type,
+                encoding=SchemaEncoding.ROS2,
+                data=message_definition(topic.type).encode(),
+            )
+            self._schemas[topic.type] = schema
+            self._emit_record(schema)
+        channel_id = len(self._channels) + 1
+        channel = Channel(
+            id=channel_id,
+            topic=topic.name,
+            message_encoding=MessageEncoding.CDR,
+            schema_id=schema.id,
+            metadata={
+                "offered_qos_profiles": topic.qos.yaml(),
+                "topic_type_hash": type_hash(topic.type),
+            },
+        )
+        self._channels[channel_id] = channel
+        self._topics[channel_id] = topic
+        self._sequence[channel_id] = 0
+        self._counts[channel_id] = 0
+        self._emit_record(channel)
+        return channel_id
+
+    def write(self, channel_id: int, log_time_ns: int, publish_time_ns: int, data: bytes) -> None:
+        """Add one message (the recorder's path)."""
+        self._require_channel(channel_id)
+        part = self._chunk.setdefault(channel_id, _ChannelPart())
+        part.single_offsets.append(part.total_bytes)
+        part.single_log_times.append(log_time_ns)
+        part.single_records += _MESSAGE_HEADER_STRUCT.pack(
+            Opcode.MESSAGE, 22 + len(data), channel_id, self._sequence[channel_id], log_time_ns, publish_time_ns
+        )
+        part.single_records += data
+        self._sequence[channel_id] += 1
+        self._counted(channel_id, 1, log_time_ns, log_time_ns, MESSAGE_HEADER_BYTES + len(data))
+
+    def write_block(
+        self, channel_id: int, log_times_ns: np.ndarray, publish_times_ns: np.ndarray, payloads: np.ndarray
+    ) -> None:
+        """Add n messages of one channel at once: payloads is an [n, size] uint8 array of CDR messages."""
+        payloads = np.asarray(payloads)
+        if payloads.ndim != 2 or payloads.dtype != np.uint8:
+            raise BagError(f"{self.path}: write_block payloads must be [n, size] uint8, got {payloads.dtype} "
+                           f"{payloads.shape}")
+
+        def copy(begin: int, end: int, out: np.ndarray) -> None:
+            out[:] = payloads[begin:end]
+
+        self.write_records(channel_id, log_times_ns, publish_times_ns, payloads.shape[1], copy, n=len(payloads))
+
+    def write_records(
+        self,
+        channel_id: int,
+        log_times_ns: np.ndarray,
+        publish_times_ns: np.ndarray,
+        payload_bytes: int,
+        fill: Callable[[int, int, np.ndarray], None],
+        n: int | None = None,
+    ) -> None:
+        """Add n messages of one channel whose CDR payloads of `payload_bytes` each are built in place:
+        fill(begin, end, out) writes rows begin:end into `out`, an [end − begin, payload_bytes] uint8 view of
+        the message records (one copy, straight into the chunk). Large blocks are split at chunk size."""
+        self._require_channel(channel_id)
+        n = len(log_times_ns) if n is None else n
+        if len(log_times_ns) != n or len(publish_times_ns) != n:
+            raise BagError(f"{self.path}: {n} messages need {n} log and publish times, got {len(log_times_ns)} and "
+                           f"{len(publish_times_ns)}")
+        record_bytes = MESSAGE_HEADER_BYTES + payload_bytes
+        per_chunk = max(1, self.chunk_bytes // record_bytes)
+        log_times = np.asarray(log_times_ns, dtype=np.uint64)
+        publish_times = np.asarray(publish_times_ns, dtype=np.uint64)
+        for begin in range(0, n, per_chunk):
+            end = min(n, begin + per_chunk)
+            records = np.empty((end - begin, record_bytes), dtype=np.uint8)
+            header = records[:, :MESSAGE_HEADER_BYTES].view(_MESSAGE_HEADER)[:, 0]
+            sequence = self._sequence[channel_id]
+            header["opcode"] = Opcode.MESSAGE
+            header["length"] = 22 + payload_bytes
+            header["channel"] = channel_id
+            header["sequence"] = np.arange(sequence, sequence + end - begin, dtype=np.uint32)
+            header["log"] = log_times[begin:end]
+            header["pub"] = publish_times[begin:end]
+            fill(begin, end, records[:, MESSAGE_HEADER_BYTES:])
+            part = self._chunk.setdefault(channel_id, _ChannelPart())
+            part.seal_singles()
+            part.log_times.append(log_times[begin:end])
+            part.offsets.append(np.arange(end - begin, dtype=np.uint64) * np.uint64(record_bytes)
+                                + np.uint64(part.n_bytes))
+            part.pieces.append(records)
+            part.n_bytes += records.nbytes
+            self._sequence[channel_id] = sequence + end - begin
+            self._counted(channel_id, end - begin, int(log_times[begin:end].min()), int(log_times[begin:end].max()),
+                          records.nbytes)
+
+    def attach(self, name: str, media_type: str, data: bytes, log_time_ns: int = 0) -> None:
+        """An MCAP attachment (e.g. the order data a renderer needs to re-simulate)."""
+        self._require_open()
+        self._flush_chunk()
+        self._drain_chunks()
+        offset = self._offset
+        length = self._emit_record(
+            Attachment(create_time=log_time_ns, log_time=log_time_ns, name=name, media_type=media_type, data=data)
+        )
+        self._attachment_indexes.append(
+            AttachmentIndex(offset=offset, length=length, log_time=log_time_ns, create_time=log_time_ns,
+                            data_size=len(data), name=name, media_type=media_type)
+        )
+
+    def add_metadata(self, name: str, values: Mapping[str, str]) -> None:
+        """An MCAP Metadata record (string → string)."""
+        self._require_open()
+        bad = {k: v for k, v in values.items() if not isinstance(k, str) or not isinstance(v, str)}
+        if bad:
+            raise BagError(f"{self.path}: metadata {name!r} needs str → str, got {bad!r}")
+        self._flush_chunk()
+        self._drain_chunks()
+        offset = self._offset
+        length = self._emit_record(Metadata(name=name, metadata=dict(values)))
+        self._metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
+        self._metadata_count += 1
+
+    def info(self) -> BagFileInfo:
+        return BagFileInfo(
+            path=self.path.name,
+            topics=list(self._topics.values()),
+            message_counts={self._topics[c].name: n for c, n in self._counts.items()},
+            start_ns=self._start_ns or 0,
+            end_ns=self._end_ns,
+        )
+
+    def finish(self) -> BagFileInfo:
+        """Flush the last chunk, write the rosbag2 metadata record, the summary and the footer; close the file."""
+        if self._finished or self._file is None:
+            return self.info()
+        try:
+            self._flush_chunk()
+            self._drain_chunks()
+            serialized = _dump_yaml(bag_metadata([self.info()]))
+            self.add_metadata(ROSBAG2_METADATA_RECORD, {"serialized_metadata": serialized, "ros_distro": ROS_DISTRO})
+            self._emit_record(DataEnd(data_section_crc=0))
+            self._write_summary()
+        finally:
+            self._finished = True
+            if self._pool is not None:
+                self._pool.shutdown(wait=True, cancel_futures=True)
+            self._file.close()
+        return self.info()
+
+    # internals
+
+    def _require_open(self) -> None:
+        if self._file is None or self._finished:
+            raise BagError(f"{self.path}: writer is {'finished' if self._finished else 'not started'}")
+
+    def _require_channel(self, channel_id: int) -> None:
+        self._require_open()
+        if channel_id not in self._channels:
+            raise BagError(f"{self.path}: unknown channel id {channel_id} (known: {sorted(self._channels)})")
+
+    def _counted(self, channel_id: int, n: int, first_ns: int, last_ns: int, n_bytes: int) -> None:
+        self._counts[channel_id] += n
+        self._start_ns = first_ns if self._start_ns is None else min(self._start_ns, first_ns)
+        self._end_ns = max(self._end_ns, last_ns)
+        if not self._chunk_bytes_now:
+            self._chunk_start_ns, self._chunk_end_ns = first_ns, last_ns
+        self._chunk_start_ns = min(self._chunk_start_ns, first_ns)
+        self._chunk_end_ns = max(self._chunk_end_ns, last_ns)
+        self._chunk_bytes_now += n_bytes
+        if self._chunk_bytes_now >= self.chunk_bytes:
+            self._flush_chunk()
+
+    def _open_file(self) -> BufferedWriter:
+        if self._file is None:
+            raise BagError(f"{self.path}: writer is not started")
+        return self._file
+
+    def _open_pool(self) -> ThreadPoolExecutor:
+        if self._pool is None:
+            raise BagError(f"{self.path}: writer is not started")
+        return self._pool
+
+    def _emit(self, data: bytes | memoryview) -> None:
+        self._open_file().write(data)
+        self._offset += len(data)
+
+    def _emit_record(self, record: Any) -> int:
+        builder = RecordBuilder()
+        record.write(builder)
+        data = builder.end()
+        self._emit(data)
+        return len(data)
+
+    def _flush_chunk(self) -> None:
+        """Hand the chunk being built to the compression pool; keep at most `threads` chunks in flight."""
+        if not self._chunk:
+            return
+        parts, self._chunk = self._chunk, {}
+        self._chunk_bytes_now = 0
+        for part in parts.values():
+            part.seal_singles()
+        pieces = [piece for part in parts.values() for piece in part.pieces]
+        size = sum(part.n_bytes for part in parts.values())
+        future = self._open_pool().submit(_compress, self.zstd_level, pieces, size)
+        self._pending.append((future, self._chunk_start_ns, self._chunk_end_ns, size, parts))
+        while len(self._pending) > self.compression_threads:
+            self._write_chunk(*self._pending.popleft())
+
+    def _drain_chunks(self) -> None:
+        while self._pending:
+            self._write_chunk(*self._pending.popleft())
+
+    def _write_chunk(self, future: Future[bytes], start: int, end: int, size: int,
+                     parts: dict[int, _ChannelPart]) -> None:
+        compressed = future.result()
+        crc = 0
+        chunk_offset = self._offset
+        compression = b"zstd"
+        body_length = 8 + 8 + 8 + 4 + 4 + len(compression) + 8 + len(compressed)
+        self._emit(struct.pack("<BQQQQI", Opcode.CHUNK, body_length, start, end, size, crc)
+                   + struct.pack("<I", len(compression)) + compression + struct.pack("<Q", len(compressed)))
+        self._emit(compressed)
+        chunk_length = self._offset - chunk_offset
+        index_offsets: dict[int, int] = {}
+        index_start = self._offset
+        base = 0
+        for channel_id, part in parts.items():
+            entries = np.empty((sum(len(t) for t in part.log_times), 2), dtype="<u8")
+            entries[:, 0] = np.concatenate(part.log_times)
+            entries[:, 1] = np.concatenate(part.offsets) + np.uint64(base)
+            base += part.n_bytes
+            index_offsets[channel_id] = self._offset
+            self._emit(struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 2 + 4 + entries.nbytes, channel_id, entries.nbytes))
+            self._emit(entries.tobytes())
+        self._chunk_indexes.append(
+            ChunkIndex(
+                message_start_time=start,
+                message_end_time=end,
+                chunk_start_offset=chunk_offset,
+                chunk_length=chunk_length,
+                message_index_offsets=index_offsets,
+                message_index_length=self._offset - index_start,
+                compression=compression.decode(),
+                compressed_size=len(compressed),
+                uncompressed_size=size,
+            )
+        )
+
+    def _write_summary(self) -> None:
+        summary_start = self._offset
+        builder = RecordBuilder()
+        offsets: list[SummaryOffset] = []
+
+        def group(opcode: Opcode, records: Sequence[Any]) -> None:
+            if not records:
+                return
+            begin = builder.count
+            for record in records:
+                record.write(builder)
+            offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + begin,
+                                         group_length=builder.count - begin))
+
+        group(Opcode.SCHEMA, list(self._schemas.values()))
+        group(Opcode.CHANNEL, list(self._channels.values()))
+        group(Opcode.STATISTICS, [Statistics(
+            message_count=sum(self._counts.values()),
+            schema_count=len(self._schemas),
+            channel_count=len(self._channels),
+            attachment_count=len(self._attachment_indexes),
+            metadata_count=self._metadata_count,
+            chunk_count=len(self._chunk_indexes),
+            message_start_time=self._start_ns or 0,
+            message_end_time=self._end_ns,
+            channel_message_counts=dict(self._counts),
+        )])
+        group(Opcode.CHUNK_INDEX, self._chunk_indexes)
+        group(Opcode.ATTACHMENT_INDEX, self._attachment_indexes)
+        group(Opcode.METADATA_INDEX, self._metadata_indexes)
+        summary_offset_start = summary_start + builder.count
+        for offset in offsets:
+            offset.write(builder)
+        summary = builder.end()
+        crc = zlib.crc32(summary)
+        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, summary_offset_start), crc)
+        self._emit(summary)
+        self._emit_record(Footer(summary_start=summary_start, summary_offset_start=summary_offset_start,
+                                 summary_crc=crc))
+        self._emit(MCAP_MAGIC)

@@ -1,0 +1,358 @@
+"""A bag's AOPE messages grouped into episodes by episode uid (no ROS import).
+
+Messages are grouped by their uid (run, episode, seed), never by their position in the file, so the interleaved
+episodes of lockstep collection and several worker files read correctly. Decision messages come out as column
+arrays sorted by k; the few per-episode messages (start, end, policy info) as codec message objects.
+
+An episode is complete when its bag holds its start and end, exactly one applied decision for every k of
+0..N−1 with N = the end message's decision count (per agent too), and a request for each of them. Anything
+else lists its `problems`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from aope_interfaces_py import codec
+from aope_interfaces_py.agents import AGENT_NAMES, FRAME_SCALE, OBS_DIMS, AgentId
+from aope_interfaces_py.topics import CLOCK_TYPE, FLOAT64_MULTI_ARRAY_TYPE
+from aope_sim_node.bag import BagError
+from aope_sim_node.bag_reader import McapFile, read_bag
+from aope_sim_node.wire_blocks import DecodedGroup, decode_block
+
+__all__ = [
+    "RECORDER_METADATA",
+    "AppliedColumns",
+    "BagEpisodes",
+    "EpisodeRecord",
+    "RequestColumns",
+    "read_episodes",
+]
+
+RECORDER_METADATA = "aope.recorder"
+"""MCAP Metadata record in which the recorder reports its no-loss check (lost_messages, per-topic counts)."""
+
+Uid = tuple[int, int, int]
+"""(run, episode, seed)"""
+
+
+@dataclass(frozen=True)
+class AppliedColumns:
+    """The decisions that counted, sorted by k (decision_applied messages)."""
+
+    k: np.ndarray
+    agent: np.ndarray
+    conveyor: np.ndarray
+    frame: np.ndarray
+    action: np.ndarray
+    log_prob: np.ndarray
+    global_state: np.ndarray
+    """float64 [n, G]"""
+    policy: np.ndarray
+    """object [n]: policy id per decision"""
+
+    def take(self, rows: np.ndarray) -> AppliedColumns:
+        return AppliedColumns(*(getattr(self, name)[rows] for name in self.__dataclass_fields__))
+
+
+@dataclass(frozen=True)
+class RequestColumns:
+    """One agent's decision requests, first send per k, sorted by k."""
+
+    k: np.ndarray
+    conveyor: np.ndarray
+    frame: np.ndarray
+    observation: np.ndarray
+    """float64 [n, OBS_DIMS[agent]]"""
+    mask: np.ndarray
+    """int8 [n, n_actions]"""
+
+    def take(self, rows: np.ndarray) -> RequestColumns:
+        return RequestColumns(*(getattr(self, name)[rows] for name in self.__dataclass_fields__))
+
+    def actor_input(self) -> np.ndarray:
+        """observation ++ mask ++ [frame / FRAME_SCALE] (§14), as the simulator builds it."""
+        return np.concatenate(
+            [self.observation, self.mask.astype(np.float64), (self.frame / FRAME_SCALE)[:, None]], axis=1
+        )
+
+
+@dataclass
+class EpisodeRecord:
+    """Everything a bag holds about one episode."""
+
+    uid: Uid
+    start: codec.EpisodeStartMsg | None = None
+    end: codec.EpisodeEndMsg | None = None
+    applied: AppliedColumns | None = None
+    requests: dict[AgentId, RequestColumns] = field(default_factory=dict)
+    actions: int = 0
+    """answers recorded (accepted or not)"""
+    topic_counts: dict[str, int] = field(default_factory=dict)
+    """messages of this episode per topic (the topics that carry the uid)"""
+    problems: list[str] = field(default_factory=list)
+
+    @property
+    def seed(self) -> int:
+        return self.uid[2]
+
+    @property
+    def complete(self) -> bool:
+        return not self.problems
+
+    @property
+    def decisions(self) -> dict[str, int]:
+        counts = np.bincount(self.applied.agent, minlength=4) if self.applied is not None else np.zeros(4, int)
+        return {name: int(n) for name, n in zip(AGENT_NAMES, counts)}
+
+    def policies(self) -> dict[str, list[str]]:
+        """The policy ids whose answers were applied, per agent, in order of first use."""
+        result: dict[str, list[str]] = {name: [] for name in AGENT_NAMES}
+        if self.applied is not None:
+            for agent, policy in zip(self.applied.agent.tolist(), self.applied.policy.tolist()):
+                if policy not in result[AGENT_NAMES[agent]]:
+                    result[AGENT_NAMES[agent]].append(policy)
+        return result
+
+
+@dataclass
+class BagEpisodes:
+    """A bag read into episodes."""
+
+    path: Path
+    files: list[McapFile]
+    episodes: list[EpisodeRecord]
+    """in (run, episode, seed) order"""
+    policy_infos: list[codec.PolicyInfoMsg]
+    topic_counts: dict[str, int]
+    damage: list[str]
+    """salvage only: what stopped the scan of each damaged file"""
+
+    def recorder_reports(self) -> list[dict[str, str]]:
+        return [f.metadata[RECORDER_METADATA] for f in self.files if RECORDER_METADATA in f.metadata]
+
+    def lost_messages(self) -> int:
+        """Messages the simulator published but the bag lacks: the recorder's own report when it wrote one, else
+        the difference between the episode end messages' published counts and the messages of those episodes."""
+        reports = self.recorder_reports()
+        if reports:
+            return sum(int(report["lost_messages"]) for report in reports)
+        lost = 0
+        for episode in self.episodes:
+            if episode.end is None:
+                continue
+            for topic, published in episode.end.published.items():
+                if topic in episode.topic_counts or topic.endswith("/episode_end"):
+                    lost += max(0, published - episode.topic_counts.get(topic, 0))
+        return lost
+
+
+EpisodeOf = Callable[[Uid], EpisodeRecord]
+"""The record of a uid, created on first use."""
+
+
+@dataclass
+class _Parts:
+    """Decoded groups of one kind, with the topic they came from."""
+
+    groups: list[tuple[str, DecodedGroup]] = field(default_factory=list)
+
+    def column(self, name: str, dtype: type = np.int64) -> np.ndarray:
+        if not self.groups:
+            return np.zeros(0, dtype)
+        return np.concatenate([g.values[:, g.layout.columns(name)].reshape(-1) for _, g in self.groups]).astype(dtype)
+
+    def wide(self, name: str) -> np.ndarray:
+        widths = {g.layout.columns(name).stop - g.layout.columns(name).start for _, g in self.groups}
+        if len(widths) > 1:
+            raise BagError(f"field {name!r} has several widths {sorted(widths)} in one bag (several order sets?): "
+                           "read such bags one order set at a time")
+        return np.concatenate([g.values[:, g.layout.columns(name)] for _, g in self.groups])
+
+    def texts(self, key: str) -> np.ndarray:
+        return np.concatenate([np.full(len(g.rows), g.layout.text(key), dtype=object) for _, g in self.groups])
+
+    def topics(self) -> np.ndarray:
+        return np.concatenate([np.full(len(g.rows), topic, dtype=object) for topic, g in self.groups])
+
+    def messages(self) -> Iterable[codec.WireMessage]:
+        for _, group in self.groups:
+            for row in range(len(group.rows)):
+                yield codec.decode_any(group.layout.ros_message(group.values[row]))
+
+
+def _decode_files(files: list[McapFile]) -> tuple[dict[str, _Parts], dict[str, int]]:
+    parts: dict[str, _Parts] = {kind: _Parts() for kind in codec.MESSAGE_KINDS}
+    counts: dict[str, int] = {}
+    for file in files:
+        for channel_id, channel in file.channels.items():
+            blocks = file.blocks.get(channel_id, [])
+            counts[channel.topic] = counts.get(channel.topic, 0) + sum(len(b.log_times) for b in blocks)
+            message_type = file.topic_type(channel_id)
+            if message_type == CLOCK_TYPE:
+                continue
+            if message_type != FLOAT64_MULTI_ARRAY_TYPE:
+                raise BagError(f"{file.path}: topic {channel.topic} has type {message_type!r}: not an AOPE bag")
+            for block in blocks:
+                try:
+                    groups = decode_block(block.payloads)
+                except codec.CodecError as error:
+                    raise codec.CodecError(f"{file.path}: topic {channel.topic}: {error}") from None
+                for group in groups:
+                    parts[group.first.KIND].groups.append((channel.topic, group))
+    return parts, counts
+
+
+def _uids(parts: _Parts) -> np.ndarray:
+    return np.stack([parts.column("run"), parts.column("episode"), parts.column("seed")], axis=1)
+
+
+def _first_per_key(keys: np.ndarray) -> np.ndarray:
+    """Row indices sorted by key rows (lexicographic), keeping the first row of each distinct key."""
+    order = np.lexsort(keys.T[::-1])
+    sorted_keys = keys[order]
+    first = np.ones(len(order), bool)
+    first[1:] = np.any(sorted_keys[1:] != sorted_keys[:-1], axis=1)
+    return order[first]
+
+
+def _slices(uids: np.ndarray) -> dict[Uid, slice]:
+    """Row ranges per uid of rows sorted by uid."""
+    if len(uids) == 0:
+        return {}
+    change = np.flatnonzero(np.any(uids[1:] != uids[:-1], axis=1)) + 1
+    starts = np.concatenate([[0], change])
+    ends = np.concatenate([change, [len(uids)]])
+    return {tuple(int(v) for v in uids[s]): slice(int(s), int(e)) for s, e in zip(starts, ends)}  # type: ignore[misc]
+
+
+def read_episodes(path: str | Path, *, salvage: bool = False, threads: int = 2) -> BagEpisodes:
+    """Read a bag directory (or one .mcap file) into episodes."""
+    files = read_bag(path, salvage=salvage, threads=threads)
+    parts, topic_counts = _decode_files(files)
+    episodes: dict[Uid, EpisodeRecord] = {}
+
+    def episode(uid: Uid) -> EpisodeRecord:
+        return episodes.setdefault(uid, EpisodeRecord(uid))
+
+    for kind in ("episode_start", "episode_end"):
+        for topic, message in zip(parts[kind].topics() if parts[kind].groups else [], parts[kind].messages()):
+            record = episode((message.run, message.episode, message.seed))
+            if getattr(record, kind[len("episode_"):]) is not None:
+                record.problems.append(f"{kind} recorded twice")
+            setattr(record, kind[len("episode_"):], message)
+            record.topic_counts[topic] = record.topic_counts.get(topic, 0) + 1
+
+    _count_topics(parts["action"], episode)
+    _count_topics(parts["decision_request"], episode)
+    _count_topics(parts["decision_applied"], episode)
+    for uid, count in _rows_per_uid(parts["action"]).items():
+        episode(uid).actions = count
+    _attach_applied(parts["decision_applied"], episode)
+    _attach_requests(parts["decision_request"], episode)
+    for record in episodes.values():
+        _check(record)
+    policy_infos = list(parts["policy_info"].messages())  # type: ignore[arg-type]
+    return BagEpisodes(
+        path=Path(path),
+        files=files,
+        episodes=[episodes[uid] for uid in sorted(episodes)],
+        policy_infos=policy_infos,
+        topic_counts=topic_counts,
+        damage=[f.damage for f in files if f.damage],
+    )
+
+
+def _rows_per_uid(parts: _Parts) -> dict[Uid, int]:
+    if not parts.groups:
+        return {}
+    uids, counts = np.unique(_uids(parts), axis=0, return_counts=True)
+    return {tuple(int(v) for v in uid): int(n) for uid, n in zip(uids, counts)}  # type: ignore[misc]
+
+
+def _count_topics(parts: _Parts, episode: EpisodeOf) -> None:
+    if not parts.groups:
+        return
+    topic_names, topic_index = np.unique(parts.topics().astype(str), return_inverse=True)
+    keys, counts = np.unique(np.concatenate([_uids(parts), topic_index[:, None]], axis=1), axis=0,
+                             return_counts=True)
+    for (run, number, seed, topic), count in zip(keys.tolist(), counts.tolist()):
+        record = episode((run, number, seed))
+        name = str(topic_names[topic])
+        record.topic_counts[name] = record.topic_counts.get(name, 0) + count
+
+
+def _attach_applied(parts: _Parts, episode: EpisodeOf) -> None:
+    if not parts.groups:
+        return
+    uids = _uids(parts)
+    k = parts.column("k")
+    columns = AppliedColumns(
+        k=k,
+        agent=parts.column("agent"),
+        conveyor=parts.column("conveyor"),
+        frame=parts.column("frame"),
+        action=parts.column("action"),
+        log_prob=parts.column("log_prob", np.float64),
+        global_state=parts.wide("global_state"),
+        policy=parts.texts("policy"),
+    )
+    keys = np.concatenate([uids, k[:, None]], axis=1)
+    order = np.lexsort(keys.T[::-1])
+    sorted_keys = keys[order]
+    duplicated = np.zeros(len(order), bool)
+    duplicated[1:] = np.all(sorted_keys[1:] == sorted_keys[:-1], axis=1)
+    for uid, rows in _slices(sorted_keys[:, :3]).items():
+        record = episode(uid)
+        if duplicated[rows].any():
+            record.problems.append(f"{int(duplicated[rows].sum())} decisions applied twice")
+        record.applied = columns.take(order[rows][~duplicated[rows]])
+
+
+def _attach_requests(parts: _Parts, episode: EpisodeOf) -> None:
+    groups_by_agent: dict[int, _Parts] = {}
+    for topic, group in parts.groups:
+        groups_by_agent.setdefault(int(group.first.agent), _Parts()).groups.append((topic, group))
+    for agent, agent_parts in groups_by_agent.items():
+        uids = _uids(agent_parts)
+        k = agent_parts.column("k")
+        observation = agent_parts.wide("observation")
+        if observation.shape[1] != OBS_DIMS[agent]:
+            raise BagError(f"{AGENT_NAMES[agent]} requests carry {observation.shape[1]} observation values, "
+                           f"expected {OBS_DIMS[agent]}")
+        columns = RequestColumns(
+            k=k,
+            conveyor=agent_parts.column("conveyor"),
+            frame=agent_parts.column("frame"),
+            observation=observation,
+            mask=agent_parts.wide("mask").astype(np.int8),
+        )
+        first = _first_per_key(np.concatenate([uids, k[:, None]], axis=1))
+        for uid, rows in _slices(uids[first]).items():
+            episode(uid).requests[AgentId(agent)] = columns.take(first[rows])
+
+
+def _check(record: EpisodeRecord) -> None:
+    problems = record.problems
+    if record.start is None:
+        problems.append("no episode_start")
+    if record.end is None:
+        problems.append("no episode_end (the episode did not finish in this bag)")
+        return
+    applied = record.applied
+    n_expected = sum(record.end.decisions.values())
+    if applied is None or len(applied.k) != n_expected or not np.array_equal(applied.k, np.arange(n_expected)):
+        n = 0 if applied is None else len(applied.k)
+        problems.append(f"{n} applied decisions recorded, the episode end counts {n_expected} (k = 0..{n_expected - 1})")
+        return
+    if record.decisions != record.end.decisions:
+        problems.append(f"applied decisions per agent {record.decisions} differ from the end's {record.end.decisions}")
+    for agent in AgentId:
+        rows = applied.agent == agent
+        requests = record.requests.get(agent)
+        if rows.any() and (requests is None or not np.array_equal(requests.k, applied.k[rows])):
+            problems.append(f"{agent.name}: requests missing for some applied decisions")

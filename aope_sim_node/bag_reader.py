@@ -1,0 +1,326 @@
+"""Fast reading of MCAP bag directories into numpy blocks (no ROS import).
+
+`read_bag(path)` returns one McapFile per .mcap file (metadata.yaml's relative_file_paths, else every *.mcap
+of the directory, or the one file given). Messages come as `MessageBlock`s: an [n, size] uint8 view of
+equal-size CDR payloads of one topic that lie back to back in a chunk, plus their log times. Our writer puts a
+chunk's messages channel by channel, so a whole episode batch is a handful of blocks; any other MCAP file reads
+correctly too, just in smaller blocks.
+
+Damage: a file whose footer, summary or a chunk is damaged (truncated by a crash, bytes flipped) raises
+BagCorruptError naming the file and the damage. With salvage=True the file is instead scanned record by record
+from the start and everything before the first damaged record is returned (McapFile.damage says what stopped
+the scan); a caller keeps only the episodes that are complete in it.
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from io import BytesIO
+from pathlib import Path
+
+import numpy as np
+import yaml
+import zstandard
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.records import Attachment, Channel, ChunkIndex, Footer, Header, Metadata, Schema, Statistics
+
+from aope_sim_node.bag import BAG_METADATA_FILE, MCAP_MAGIC, MESSAGE_HEADER_BYTES, BagError
+
+__all__ = ["BagCorruptError", "McapFile", "MessageBlock", "bag_files", "read_bag", "read_mcap"]
+
+_RECORD_PREFIX = struct.Struct("<BQ")
+_FOOTER_BYTES = 9 + 20 + len(MCAP_MAGIC)
+
+
+class BagCorruptError(BagError):
+    """A truncated or damaged .mcap file; the message names the file, the offset and the problem."""
+
+
+@dataclass(frozen=True)
+class MessageBlock:
+    """n messages of one topic with equal-size payloads (views into a decompressed chunk)."""
+
+    log_times: np.ndarray
+    """uint64 [n] ns"""
+    payloads: np.ndarray
+    """uint8 [n, size] CDR payloads"""
+
+
+@dataclass
+class McapFile:
+    """Everything read from one .mcap file."""
+
+    path: Path
+    profile: str
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    attachments: dict[str, bytes] = field(default_factory=dict)
+    blocks: dict[int, list[MessageBlock]] = field(default_factory=dict)
+    """per channel id, in file order"""
+    statistics: Statistics | None = None
+    damage: str | None = None
+    """salvage only: what stopped the scan (None when the file was read whole)."""
+
+    def topic_type(self, channel_id: int) -> str:
+        schema = self.schemas.get(self.channels[channel_id].schema_id)
+        return schema.name if schema is not None else ""
+
+    def channel_ids(self, topic: str) -> list[int]:
+        return [c.id for c in self.channels.values() if c.topic == topic]
+
+    def topic_blocks(self, topic: str) -> list[MessageBlock]:
+        return [block for channel_id in self.channel_ids(topic) for block in self.blocks.get(channel_id, [])]
+
+    def message_counts(self) -> dict[str, int]:
+        counts: dict[str, int] = {}
+        for channel_id, channel in self.channels.items():
+            n = sum(len(block.log_times) for block in self.blocks.get(channel_id, []))
+            counts[channel.topic] = counts.get(channel.topic, 0) + n
+        return counts
+
+    def messages(self, topic: str) -> Iterator[tuple[int, bytes]]:
+        """(log_time ns, CDR bytes) one by one, in file order (for generic decoding)."""
+        for block in self.topic_blocks(topic):
+            for log_time, payload in zip(block.log_times.tolist(), block.payloads):
+                yield log_time, payload.tobytes()
+
+
+def bag_files(path: str | Path) -> list[Path]:
+    """The .mcap files of a bag: metadata.yaml's relative_file_paths, else *.mcap sorted, or the file itself."""
+    path = Path(path)
+    if path.is_file():
+        return [path]
+    if not path.is_dir():
+        raise BagError(f"{path}: no such bag directory or .mcap file")
+    metadata_path = path / BAG_METADATA_FILE
+    if metadata_path.is_file():
+        try:
+            info = yaml.safe_load(metadata_path.read_text())["rosbag2_bagfile_information"]
+            files = [path / name for name in info["relative_file_paths"]]
+        except (yaml.YAMLError, KeyError, TypeError) as error:
+            raise BagCorruptError(f"{metadata_path}: not a rosbag2 metadata file ({error})") from None
+        missing = [str(f) for f in files if not f.is_file()]
+        if missing:
+            raise BagCorruptError(f"{metadata_path}: lists files that do not exist: {', '.join(missing)}")
+        return files
+    files = sorted(path.glob("*.mcap"))
+    if not files:
+        raise BagError(f"{path}: no metadata.yaml and no .mcap file")
+    return files
+
+
+def read_bag(path: str | Path, *, salvage: bool = False, threads: int = 2) -> list[McapFile]:
+    """Read every file of a bag (see bag_files)."""
+    return [read_mcap(file, salvage=salvage, threads=threads) for file in bag_files(path)]
+
+
+def read_mcap(path: str | Path, *, salvage: bool = False, threads: int = 2) -> McapFile:
+    """Read one .mcap file through its summary and indexes (or, with salvage=True, record by record)."""
+    path = Path(path)
+    try:
+        data = memoryview(path.read_bytes())
+    except OSError as error:
+        raise BagError(f"{path}: cannot read: {error}") from None
+    if bytes(data[: len(MCAP_MAGIC)]) != MCAP_MAGIC:
+        raise BagCorruptError(f"{path}: not an MCAP file (bad magic {bytes(data[:8])!r})")
+    if salvage:
+        return _scan(path, data)
+    try:
+        return _read_indexed(path, data, threads)
+    except BagCorruptError as error:
+        raise BagCorruptError(f"{error}; read it with salvage=True to keep the complete episodes before the damage") from None
+
+
+# --- indexed reading --------------------------------------------------------------------------------------------
+
+
+def _record(path: Path, data: memoryview, offset: int, expected: Opcode | None = None) -> tuple[int, memoryview]:
+    """(opcode, body) of the record at offset, checking that it lies inside the file."""
+    if offset + 9 > len(data):
+        raise BagCorruptError(f"{path}: truncated at byte {offset}: no room for a record header")
+    opcode, length = _RECORD_PREFIX.unpack_from(data, offset)
+    if offset + 9 + length > len(data):
+        raise BagCorruptError(
+            f"{path}: truncated at byte {offset}: {Opcode(opcode).name if opcode in Opcode._value2member_map_ else opcode}"
+            f" record of {length} bytes runs past the end of the file ({len(data)} bytes)"
+        )
+    if expected is not None and opcode != expected:
+        raise BagCorruptError(f"{path}: byte {offset}: expected a {expected.name} record, found opcode {opcode:#x}")
+    return opcode, data[offset + 9 : offset + 9 + length]
+
+
+def _parse(record_type: type, body: memoryview):  # type: ignore[no-untyped-def]
+    return record_type.read(ReadDataStream(BytesIO(body)))
+
+
+def _read_indexed(path: Path, data: memoryview, threads: int) -> McapFile:
+    size = len(data)
+    if size < len(MCAP_MAGIC) * 2 + _FOOTER_BYTES or bytes(data[-len(MCAP_MAGIC) :]) != MCAP_MAGIC:
+        raise BagCorruptError(f"{path}: truncated: no MCAP footer at the end of the file ({size} bytes)")
+    footer: Footer = _parse(Footer, _record(path, data, size - _FOOTER_BYTES, Opcode.FOOTER)[1])
+    if footer.summary_start == 0 or footer.summary_start >= size:
+        raise BagCorruptError(f"{path}: footer has no usable summary (summary_start {footer.summary_start})")
+    if footer.summary_crc:
+        crc = zlib.crc32(data[footer.summary_start : size - _FOOTER_BYTES + 9 + 8 + 8])
+        if crc != footer.summary_crc:
+            raise BagCorruptError(f"{path}: summary CRC mismatch ({crc:#x} != {footer.summary_crc:#x})")
+    _, header_body = _record(path, data, len(MCAP_MAGIC), Opcode.HEADER)
+    result = McapFile(path=path, profile=_parse(Header, header_body).profile)
+    chunk_indexes: list[ChunkIndex] = []
+    metadata_offsets: list[int] = []
+    attachment_offsets: list[int] = []
+    offset = footer.summary_start
+    end = footer.summary_offset_start or (size - _FOOTER_BYTES)
+    while offset < end:
+        opcode, body = _record(path, data, offset)
+        offset += 9 + len(body)
+        if opcode == Opcode.SCHEMA:
+            schema = _parse(Schema, body)
+            result.schemas[schema.id] = schema
+        elif opcode == Opcode.CHANNEL:
+            channel = _parse(Channel, body)
+            result.channels[channel.id] = channel
+        elif opcode == Opcode.STATISTICS:
+            result.statistics = _parse(Statistics, body)
+        elif opcode == Opcode.CHUNK_INDEX:
+            chunk_indexes.append(_parse(ChunkIndex, body))
+        elif opcode == Opcode.METADATA_INDEX:
+            metadata_offsets.append(struct.unpack_from("<Q", body)[0])
+        elif opcode == Opcode.ATTACHMENT_INDEX:
+            attachment_offsets.append(struct.unpack_from("<Q", body)[0])
+    for record_offset in metadata_offsets:
+        metadata: Metadata = _parse(Metadata, _record(path, data, record_offset, Opcode.METADATA)[1])
+        result.metadata[metadata.name] = metadata.metadata
+    for record_offset in attachment_offsets:
+        attachment: Attachment = _parse(Attachment, _record(path, data, record_offset, Opcode.ATTACHMENT)[1])
+        result.attachments[attachment.name] = attachment.data
+
+    def load(index: ChunkIndex) -> list[tuple[int, MessageBlock]]:
+        records = _decompress_chunk(path, data, index.chunk_start_offset)
+        blocks: list[tuple[int, MessageBlock]] = []
+        for channel_id, index_offset in index.message_index_offsets.items():
+            _, body = _record(path, data, index_offset, Opcode.MESSAGE_INDEX)
+            entries = np.frombuffer(body, dtype="<u8", offset=6, count=(len(body) - 6) // 8).reshape(-1, 2)
+            blocks.extend((channel_id, block) for block in _blocks(path, records, entries[:, 0], entries[:, 1]))
+        return blocks
+
+    with ThreadPoolExecutor(max(1, threads)) as pool:
+        for chunk_blocks in pool.map(load, chunk_indexes):
+            for channel_id, block in chunk_blocks:
+                result.blocks.setdefault(channel_id, []).append(block)
+    return result
+
+
+def _decompress_chunk(path: Path, data: memoryview, offset: int) -> np.ndarray:
+    _, body = _record(path, data, offset, Opcode.CHUNK)
+    start, end, uncompressed_size, crc, compression_length = struct.unpack_from("<QQQII", body)
+    compression = bytes(body[32 : 32 + compression_length]).decode()
+    (records_length,) = struct.unpack_from("<Q", body, 32 + compression_length)
+    payload_start = 32 + compression_length + 8
+    compressed = body[payload_start : payload_start + records_length]
+    try:
+        if compression == "zstd":
+            records = zstandard.ZstdDecompressor().decompress(compressed, max_output_size=uncompressed_size)
+        elif compression == "":
+            records = bytes(compressed)
+        else:
+            raise BagCorruptError(f"{path}: chunk at byte {offset}: unsupported compression {compression!r}")
+    except zstandard.ZstdError as error:
+        raise BagCorruptError(f"{path}: chunk at byte {offset}: cannot decompress ({error})") from None
+    if len(records) != uncompressed_size:
+        raise BagCorruptError(f"{path}: chunk at byte {offset}: {len(records)} bytes, expected {uncompressed_size}")
+    if crc and zlib.crc32(records) != crc:
+        raise BagCorruptError(f"{path}: chunk at byte {offset}: CRC mismatch")
+    return np.frombuffer(records, dtype=np.uint8)
+
+
+def _blocks(path: Path, records: np.ndarray, log_times: np.ndarray, offsets: np.ndarray) -> list[MessageBlock]:
+    """Split one channel's messages of a chunk into runs of back-to-back records of equal size."""
+    if len(offsets) == 0:
+        return []
+    order = np.argsort(offsets, kind="stable")
+    offsets = offsets[order].astype(np.int64)
+    log_times = log_times[order]
+    if offsets[-1] + MESSAGE_HEADER_BYTES > len(records):
+        raise BagCorruptError(f"{path}: message index points past the end of its chunk")
+    length_bytes = records[offsets[:, None] + np.arange(1, 9)]
+    lengths = length_bytes.view("<u8").reshape(-1).astype(np.int64)
+    record_sizes = lengths + 9
+    if np.any(records[offsets] != Opcode.MESSAGE) or np.any(offsets + record_sizes > len(records)):
+        raise BagCorruptError(f"{path}: message index does not point at message records inside its chunk")
+    breaks = np.flatnonzero((np.diff(offsets) != record_sizes[:-1]) | (np.diff(record_sizes) != 0)) + 1
+    blocks = []
+    for begin, end in zip(np.concatenate([[0], breaks]).tolist(), np.concatenate([breaks, [len(offsets)]]).tolist()):
+        record_size = int(record_sizes[begin])
+        first = int(offsets[begin])
+        rows = records[first : first + (end - begin) * record_size].reshape(end - begin, record_size)
+        blocks.append(MessageBlock(log_times=log_times[begin:end], payloads=rows[:, MESSAGE_HEADER_BYTES:]))
+    return blocks
+
+
+# --- salvage: record-by-record scan ------------------------------------------------------------------------------
+
+
+def _scan(path: Path, data: memoryview) -> McapFile:
+    result = McapFile(path=path, profile="")
+    offset = len(MCAP_MAGIC)
+    try:
+        while True:
+            opcode, body = _record(path, data, offset)
+            if opcode == Opcode.HEADER:
+                result.profile = _parse(Header, body).profile
+            elif opcode == Opcode.SCHEMA:
+                schema = _parse(Schema, body)
+                result.schemas[schema.id] = schema
+            elif opcode == Opcode.CHANNEL:
+                channel = _parse(Channel, body)
+                result.channels[channel.id] = channel
+            elif opcode == Opcode.CHUNK:
+                _scan_chunk(path, result, _decompress_chunk(path, data, offset))
+            elif opcode == Opcode.METADATA:
+                metadata = _parse(Metadata, body)
+                result.metadata[metadata.name] = metadata.metadata
+            elif opcode == Opcode.ATTACHMENT:
+                attachment = _parse(Attachment, body)
+                result.attachments[attachment.name] = attachment.data
+            elif opcode in (Opcode.DATA_END, Opcode.FOOTER):
+                return result
+            offset += 9 + len(body)
+    except BagCorruptError as error:
+        result.damage = str(error)
+        return result
+    except Exception as error:  # any undecodable record is damage: stop there, keep what came before
+        result.damage = f"{path}: byte {offset}: undecodable record ({error})"
+        return result
+
+
+def _scan_chunk(path: Path, result: McapFile, records: np.ndarray) -> None:
+    """Locate the messages of a decompressed chunk without its message indexes."""
+    raw = records.tobytes()
+    per_channel: dict[int, tuple[list[int], list[int]]] = {}
+    offset = 0
+    while offset < len(raw):
+        opcode, length = _RECORD_PREFIX.unpack_from(raw, offset)
+        if offset + 9 + length > len(raw):
+            raise BagCorruptError(f"{path}: record inside a chunk runs past the chunk's end")
+        if opcode == Opcode.MESSAGE:
+            channel_id, _, log_time = struct.unpack_from("<HIQ", raw, offset + 9)
+            times, offsets = per_channel.setdefault(channel_id, ([], []))
+            times.append(log_time)
+            offsets.append(offset)
+        elif opcode == Opcode.SCHEMA:
+            schema = _parse(Schema, memoryview(raw)[offset + 9 : offset + 9 + length])
+            result.schemas[schema.id] = schema
+        elif opcode == Opcode.CHANNEL:
+            channel = _parse(Channel, memoryview(raw)[offset + 9 : offset + 9 + length])
+            result.channels[channel.id] = channel
+        offset += 9 + length
+    for channel_id, (times, offsets) in per_channel.items():
+        blocks = _blocks(path, records, np.asarray(times, dtype=np.uint64), np.asarray(offsets, dtype=np.uint64))
+        result.blocks.setdefault(channel_id, []).extend(blocks)

@@ -1,0 +1,235 @@
+"""Blocks of AOPE wire messages as numpy arrays: CDR encoding and decoding of fixed layouts (no ROS import).
+
+Every AOPE message is a std_msgs/msg/Float64MultiArray (aope_interfaces_py.codec). Messages of one kind, agent and
+policy share a layout — the same dims — and differ only in their float64 data. Their CDR bytes are therefore a
+constant prefix (encapsulation header, layout, data length, padding) followed by the data, so n messages are
+encoded as one [n, size] uint8 array and decoded by slicing the data columns out of it. The layout always comes
+from the codec (`codec.layout_of` of a real message), and decoding checks one message per layout with the
+codec's own validation, so these blocks never drift from the wire format.
+
+CDR (little endian, XCDR1 as rmw_fastrtps writes it): 4-byte encapsulation header, then uint32 dim count; per dim
+a uint32 string length (with the NUL), the label, NUL, padding to 4, uint32 size, uint32 stride; uint32
+data_offset; uint32 data length; padding to 8; the float64 values. Alignment counts from after the encapsulation
+header. Fast CDR leaves padding bytes uninitialised, so decoding ignores them.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+
+from aope_interfaces_py import codec
+
+__all__ = [
+    "ArrayLayout",
+    "DecodedGroup",
+    "WireBlockError",
+    "decode_block",
+    "encode_block",
+    "encode_into",
+    "layout_for",
+]
+
+CDR_LE_HEADER = b"\x00\x01\x00\x00"
+_U32 = struct.Struct("<I")
+
+
+class WireBlockError(codec.CodecError):
+    """CDR bytes that are not a Float64MultiArray; the message names the byte offset and the problem."""
+
+
+@dataclass(frozen=True)
+class ArrayLayout:
+    """One Float64MultiArray layout and the CDR bytes in front of its data."""
+
+    dims: tuple[tuple[str, int, int], ...]
+    """(label, size, stride) per dim"""
+    data_offset: int
+    n_values: int
+    prefix: bytes
+    """CDR bytes before the first float64 (padding written as 0)"""
+    significant: np.ndarray
+    """indices of the prefix bytes that are not padding"""
+
+    @property
+    def message_bytes(self) -> int:
+        return len(self.prefix) + 8 * self.n_values
+
+    def columns(self, label: str) -> slice:
+        """The data columns of the numeric field `label`."""
+        for name, size, stride in self.dims:
+            if name == label and size > 0:
+                return slice(stride, stride + size)
+        raise codec.CodecError(f"layout has no numeric field {label!r}: fields are {[d[0] for d in self.dims]}")
+
+    def text(self, key: str) -> str:
+        """The value of the zero-size text field 'key=value'."""
+        for name, size, _ in self.dims:
+            field_key, equals, value = name.partition("=")
+            if equals and field_key == key and size == 0:
+                return value
+        raise codec.CodecError(f"layout has no text field {key!r}=: fields are {[d[0] for d in self.dims]}")
+
+    def ros_message(self, values: np.ndarray) -> Any:
+        """A duck-typed Float64MultiArray (attributes only) for the codec's decoder, without rclpy."""
+        dims = [SimpleNamespace(label=label, size=size, stride=stride) for label, size, stride in self.dims]
+        return SimpleNamespace(layout=SimpleNamespace(dim=dims, data_offset=self.data_offset),
+                               data=np.ascontiguousarray(values, dtype=np.float64))
+
+
+def _build_layout(dims: tuple[tuple[str, int, int], ...], data_offset: int, n_values: int) -> ArrayLayout:
+    out = bytearray(CDR_LE_HEADER)
+    significant = list(range(4))
+
+    def put(data: bytes) -> None:
+        significant.extend(range(len(out), len(out) + len(data)))
+        out.extend(data)
+
+    def align(n: int) -> None:
+        out.extend(b"\x00" * (-(len(out) - 4) % n))
+
+    put(_U32.pack(len(dims)))
+    for label, size, stride in dims:
+        encoded = label.encode()
+        put(_U32.pack(len(encoded) + 1) + encoded + b"\x00")
+        align(4)
+        put(struct.pack("<II", size, stride))
+    put(_U32.pack(data_offset))
+    put(_U32.pack(n_values))
+    if n_values:
+        align(8)
+    return ArrayLayout(dims, data_offset, n_values, bytes(out), np.asarray(significant, dtype=np.int64))
+
+
+_layouts: dict[tuple[tuple[str, int, int], ...], ArrayLayout] = {}
+
+
+def layout_for(message: Any) -> ArrayLayout:
+    """The layout of a codec wire message (e.g. a prototype of each (kind, agent, policy) combination)."""
+    dims = codec.layout_of(message)
+    layout = _layouts.get(dims)
+    if layout is None:
+        layout = _build_layout(dims, 0, sum(size for _, size, _ in dims))
+        _layouts[dims] = layout
+    return layout
+
+
+def _numeric_fields(layout: ArrayLayout, columns: dict[str, Any]) -> list[str]:
+    numeric = [name for name, size, _ in layout.dims if size > 0 and name != "wire_version"]
+    unknown = set(columns) - set(numeric)
+    missing = [name for name in numeric if name not in columns]
+    if unknown or missing:
+        raise codec.CodecError(f"layout fields are {numeric}; missing {missing}, unknown {sorted(unknown)}")
+    return numeric
+
+
+def encode_into(layout: ArrayLayout, out: np.ndarray, columns: dict[str, Any], begin: int = 0) -> None:
+    """Write the CDR bytes of messages begin … begin+len(out)−1 into `out` ([m, message_bytes] uint8, e.g. a
+    view of the bag writer's records): every numeric field of the layout comes from `columns`, a scalar or an
+    array with one row per message (rows taken from `begin`). Raises CodecError for a missing or unknown field or a
+    non-finite value."""
+    m = len(out)
+    if out.shape[1:] != (layout.message_bytes,):
+        raise codec.CodecError(f"encode_into: layout needs rows of {layout.message_bytes} bytes, got {out.shape}")
+    prefix = len(layout.prefix)
+    out[:, :prefix] = np.frombuffer(layout.prefix, dtype=np.uint8)
+    values = out[:, prefix:].view("<f8")
+    values[:, layout.columns("wire_version")] = codec.WIRE_VERSION
+    for name in _numeric_fields(layout, columns):
+        source = columns[name]
+        part = layout.columns(name)
+        if np.ndim(source) == 0:
+            values[:, part] = source
+        else:
+            values[:, part] = np.asarray(source)[begin : begin + m].reshape(m, -1)
+    if not np.isfinite(values).all():
+        row, column = np.argwhere(~np.isfinite(values))[0]
+        label = next(name for name, size, stride in layout.dims if stride <= column < stride + size)
+        raise codec.NonFiniteError(f"message {begin + row}, field {label!r}: {values[row, column]!r} is not finite")
+
+
+def encode_block(layout: ArrayLayout, columns: dict[str, Any], n: int) -> np.ndarray:
+    """CDR bytes of n messages of one layout as an [n, message_bytes] uint8 array (see encode_into)."""
+    out = np.empty((n, layout.message_bytes), dtype=np.uint8)
+    encode_into(layout, out, columns)
+    return out
+
+
+def _parse_layout(payload: np.ndarray) -> ArrayLayout:
+    raw = payload.tobytes()
+    position = 4
+
+    def u32() -> int:
+        nonlocal position
+        position += -(position - 4) % 4
+        if position + 4 > len(raw):
+            raise WireBlockError(f"Float64MultiArray CDR of {len(raw)} bytes ends inside the layout (byte {position})")
+        (value,) = _U32.unpack_from(raw, position)
+        position += 4
+        return value
+
+    if raw[:2] != CDR_LE_HEADER[:2]:
+        raise WireBlockError(f"not little-endian CDR: encapsulation header {raw[:4].hex()}")
+    dims = []
+    for _ in range(u32()):
+        length = u32()
+        if length == 0 or position + length > len(raw):
+            raise WireBlockError(f"Float64MultiArray CDR: bad label length {length} at byte {position - 4}")
+        try:
+            label = raw[position : position + length - 1].decode()
+        except UnicodeDecodeError:
+            raise WireBlockError(f"Float64MultiArray CDR: label at byte {position} is not UTF-8") from None
+        position += length
+        size, stride = u32(), u32()
+        dims.append((label, size, stride))
+    data_offset = u32()
+    n_values = u32()
+    layout = _build_layout(tuple(dims), data_offset, n_values)
+    if layout.message_bytes != len(raw):
+        raise WireBlockError(f"Float64MultiArray CDR of {len(raw)} bytes; its layout and {n_values} values need "
+                             f"{layout.message_bytes}")
+    return layout
+
+
+@dataclass(frozen=True)
+class DecodedGroup:
+    """Messages of one block that share a layout."""
+
+    layout: ArrayLayout
+    rows: np.ndarray
+    """indices into the block"""
+    values: np.ndarray
+    """float64 [len(rows), n_values]"""
+    first: Any
+    """the first message decoded and validated by aope_interfaces_py.codec"""
+
+
+def decode_block(payloads: np.ndarray) -> list[DecodedGroup]:
+    """Split equal-size CDR payloads [n, size] by layout and decode each group's data with numpy.
+
+    Raises codec.CodecError (another wire version, malformed layout, non-finite values) for the first bad group.
+    """
+    groups = []
+    remaining = np.arange(len(payloads))
+    while remaining.size:
+        layout = _parse_layout(payloads[remaining[0]])
+        prefix = np.frombuffer(layout.prefix, dtype=np.uint8)[layout.significant]
+        same = np.all(payloads[remaining][:, layout.significant] == prefix, axis=1)
+        rows = remaining[same]
+        remaining = remaining[~same]
+        values = np.ascontiguousarray(payloads[rows, len(layout.prefix) :]).view("<f8")
+        if not np.isfinite(values).all():
+            row, column = np.argwhere(~np.isfinite(values))[0]
+            label = next(name for name, size, stride in layout.dims if stride <= column < stride + size)
+            raise codec.NonFiniteError(f"field {label!r} holds {values[row, column]!r}: only finite values are allowed")
+        first = codec.decode_any(layout.ros_message(values[0]))
+        if not np.all(values[:, 0] == codec.WIRE_VERSION):
+            bad = values[values[:, 0] != codec.WIRE_VERSION, 0][0]
+            raise codec.CodecError(f"wire-format version {bad:g} is not supported: this build reads version "
+                                   f"{codec.WIRE_VERSION}")
+        groups.append(DecodedGroup(layout, rows, values, first))
+    return groups

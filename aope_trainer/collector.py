@@ -1,0 +1,454 @@
+"""Headless collection: episodes run with VecSimulator and written as the same wire messages the ROS deployment
+publishes (requests, actions, applied decisions, episode start and end, policy info), to a bag directory with one
+.mcap file per worker and a metadata.yaml listing them all.
+
+    with Collector(CollectorConfig(orders="LM", workers=2)) as collector:
+        result = collector.collect(resolve("random:0"), seeds=range(1, 65), out="runs/it0001")
+
+Policies (or learned weights inside a policy object) are handed over in memory with each collect() call; the
+worker processes, each holding its simulators, live as long as the Collector. Episode seeds follow
+`--seed S --episodes N` → S … S+N−1, and each episode's uid is (config.run, its index in `seeds`, seed).
+
+Stamps: log_time = publish_time = tick_to_ns(the message's sim tick) — the decision frame for decision messages,
+0 for the episode start and the policy info, t_end for the episode end. No clock is read.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import sys
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from aope_agents.policy import PolicyBatch
+from aope_agents.registry import JointPolicy, resolve
+from aope_interfaces_py import codec
+from aope_interfaces_py.agents import AGENT_NAMES, OBS_DIMS, RULE_FEATURE_DIMS, AgentId, tick_to_ns
+from aope_interfaces_py.topics import Topics
+from aope_sim_node.bag import BagError, BagFileInfo, BagFileWriter, OfferedQos, TopicSpec, write_bag_metadata
+from aope_sim_node.core import VecSimulator
+from aope_sim_node.orders import OrderSet, load_orders
+from aope_sim_node.wire_blocks import encode_block, encode_into, layout_for
+
+__all__ = [
+    "BAG_METADATA_NAME",
+    "CollectResult",
+    "Collector",
+    "CollectorConfig",
+    "EpisodeBagWriter",
+    "EpisodeBatch",
+    "bag_topics",
+    "main",
+    "simulate_batch",
+    "simulator_version",
+]
+
+BAG_METADATA_NAME = "aope"
+"""MCAP Metadata record with what re-simulating the bag's episodes needs besides the messages."""
+ORDERS_ATTACHMENT = "orders.csv"
+LOCATIONS_ATTACHMENT = "locations.csv"
+
+
+def simulator_version() -> str:
+    """The installed aope package version (pyproject.toml), as episode_start.sim_version."""
+    try:
+        return version("aope")
+    except PackageNotFoundError:
+        return "0+unknown"
+
+
+def bag_topics(topics: Topics) -> list[TopicSpec]:
+    """Every AOPE topic with its type and offered QoS, from aope_interfaces_py."""
+    from aope_interfaces_py.qos import PROFILES  # rclpy.qos: only its enums, no ROS process
+
+    return [TopicSpec(spec.name, spec.type_name, OfferedQos.from_profile(PROFILES[spec.qos])) for spec in topics.all()]
+
+
+@dataclass(frozen=True)
+class CollectorConfig:
+    """How headless collection runs and writes."""
+
+    orders: str = "LM"
+    """LM | HM | PATH.csv | generated:low-mix:SEED | generated:high-mix:SEED"""
+    locations: str | None = None
+    """storage-location file for a PATH.csv order set"""
+    t_ofs: float | None = None
+    """t_ofs in ksec for user data (LM/HM bring their own)"""
+    instance: str = ""
+    """instance namespace of the topic names, as in the ROS deployment"""
+    run: int = 0
+    """run id of the episode uids"""
+    workers: int = 1
+    """worker processes (1 = collect in this process)"""
+    lockstep: int = 16
+    """episodes each worker steps together in one VecSimulator"""
+    zstd_level: int = 1
+    chunk_bytes: int = 4 << 20
+    backend: str | None = None
+    """simulator backend (None: $AOPE_SIM_BACKEND, else the compiled core)"""
+
+    def __post_init__(self) -> None:
+        if self.workers < 1:
+            raise ValueError(f"CollectorConfig.workers must be >= 1, got {self.workers}")
+        if self.lockstep < 1:
+            raise ValueError(f"CollectorConfig.lockstep must be >= 1, got {self.lockstep}")
+        if self.run < 0:
+            raise ValueError(f"CollectorConfig.run must be >= 0, got {self.run}")
+
+    def load_orders(self) -> OrderSet:
+        return load_orders(self.orders, locations=self.locations, t_ofs=self.t_ofs)
+
+
+@dataclass
+class _Steps:
+    """One agent's decisions of a batch, appended step by step."""
+
+    columns: dict[str, list[np.ndarray]] = field(default_factory=dict)
+
+    def add(self, **values: np.ndarray) -> None:
+        for name, value in values.items():
+            self.columns.setdefault(name, []).append(value)
+
+    def stacked(self) -> dict[str, np.ndarray]:
+        return {name: np.concatenate(parts) for name, parts in self.columns.items()}
+
+
+class EpisodeBagWriter:
+    """Writes AOPE wire messages of whole episode batches into one BagFileWriter, as numpy blocks."""
+
+    def __init__(self, writer: BagFileWriter, orders: OrderSet, topics: Topics, run: int, backend: str) -> None:
+        self.writer = writer
+        self.orders = orders
+        self.topics = topics
+        self.run = run
+        self.backend = backend
+        self.channels = {spec.name: writer.add_topic(spec) for spec in bag_topics(topics)}
+
+    def write_message(self, topic: str, tick: int, message: Any) -> None:
+        layout = layout_for(message)
+        values = codec.values_of(message)
+        columns = {name: values[stride : stride + size] for name, size, stride in layout.dims
+                   if size > 0 and name != "wire_version"}
+        payload = encode_block(layout, columns, 1)
+        stamp = np.array([tick_to_ns(tick)], dtype=np.uint64)
+        self.writer.write_block(self.channels[topic], stamp, stamp, payload)
+
+    def write_policy_infos(self, policy: JointPolicy, k_from: int = 0) -> None:
+        n_actions = (self.orders.n_ship, self.orders.n_type, 3, 4)
+        for agent in AgentId:
+            agent_policy = policy[agent]
+            self.write_message(self.topics.policy_info(agent), 0, codec.PolicyInfoMsg(
+                agent=agent, change=0, k_from=k_from, obs_dim=OBS_DIMS[agent], n_actions=n_actions[agent],
+                rule_feature_dim=RULE_FEATURE_DIMS[agent], needs_actor_input=agent_policy.needs_actor_input,
+                needs_rule_features=agent_policy.needs_rule_features, n_ship=self.orders.n_ship,
+                n_type=self.orders.n_type, n_items=self.orders.n_items, policy=agent_policy.policy_id,
+                orders=self.orders.name, orders_sha256=self.orders.sha256,
+            ))
+
+    def write_episode_start(self, episode: int, seed: int, policy: JointPolicy) -> None:
+        self.write_message(self.topics.episode_start, 0, codec.EpisodeStartMsg(
+            run=self.run, episode=episode, seed=seed, t_ofs=self.orders.t_ofs, n_ship=self.orders.n_ship,
+            n_type=self.orders.n_type, n_items=self.orders.n_items, n_orders=self.orders.n_orders,
+            orders=self.orders.name, orders_sha256=self.orders.sha256, sim_version=simulator_version(),
+            backend=self.backend, policies={name: policy[agent].policy_id for name, agent in zip(AGENT_NAMES, AgentId)},
+        ))
+
+    def write_episode_end(self, episode: int, seed: int, t_end: int, decisions: dict[str, int]) -> None:
+        published = {self.topics.request(agent): decisions[agent.name] for agent in AgentId}
+        published[self.topics.applied] = sum(decisions.values())
+        published[self.topics.episode_start] = 1
+        published[self.topics.episode_end] = 1
+        self.write_message(self.topics.episode_end, t_end, codec.EpisodeEndMsg(
+            run=self.run, episode=episode, seed=seed, t_end=t_end, makespan_s=t_end / 10, decisions=decisions,
+            rejected=dict.fromkeys(codec.REJECT_REASONS, 0), duplicates=0, resent=0, published=published,
+        ))
+
+    def write_batch(self, batch: EpisodeBatch) -> None:
+        """Every message of the batch's episodes: starts, then decisions agent by agent, then ends."""
+        for summary in batch.summaries:
+            self.write_episode_start(summary["episode"], summary["seed"], batch.policy)
+        for agent, columns in batch.decisions.items():
+            self.write_decisions(agent, batch.policy[agent].policy_id, columns)
+        for summary in batch.summaries:
+            self.write_episode_end(summary["episode"], summary["seed"], summary["t_end"], summary["decisions"])
+
+    def write_decisions(self, agent: AgentId, policy_id: str, steps: dict[str, np.ndarray]) -> None:
+        """Requests, actions and applied decisions of one agent: columns episode, seed, k, conveyor, frame,
+        observation, mask, [rule_features], action, log_prob, global_state (rows in any order)."""
+        n = len(steps["k"])
+        if n == 0:
+            return
+        stamps = (steps["frame"].astype(np.uint64) * np.uint64(tick_to_ns(1)))
+        uid = {"run": self.run, "episode": steps["episode"], "seed": steps["seed"], "k": steps["k"], "agent": int(agent)}
+        first = {name: value[0] for name, value in steps.items()}
+        request = codec.DecisionRequestMsg(
+            run=self.run, episode=first["episode"], seed=first["seed"], k=first["k"], agent=agent,
+            conveyor=first["conveyor"], frame=first["frame"], attempt=0, observation=first["observation"],
+            mask=first["mask"], rule_features=first.get("rule_features"),
+        )
+        request_columns = {**uid, "conveyor": steps["conveyor"], "frame": steps["frame"], "attempt": 0,
+                           "observation": steps["observation"], "mask": steps["mask"]}
+        if "rule_features" in steps:
+            request_columns["rule_features"] = steps["rule_features"]
+        action = codec.ActionMsg(run=self.run, episode=first["episode"], seed=first["seed"], k=first["k"],
+                                 agent=agent, action=first["action"], log_prob=first["log_prob"], policy=policy_id)
+        applied = codec.DecisionAppliedMsg(
+            run=self.run, episode=first["episode"], seed=first["seed"], k=first["k"], agent=agent,
+            conveyor=first["conveyor"], frame=first["frame"], action=first["action"], log_prob=first["log_prob"],
+            global_state=first["global_state"], policy=policy_id,
+        )
+        answer = {"action": steps["action"], "log_prob": steps["log_prob"]}
+        for topic, prototype, columns in (
+            (self.topics.request(agent), request, request_columns),
+            (self.topics.action(agent), action, {**uid, **answer}),
+            (self.topics.applied, applied, {**uid, "conveyor": steps["conveyor"], "frame": steps["frame"], **answer,
+                                            "global_state": steps["global_state"]}),
+        ):
+            layout = layout_for(prototype)
+
+            def fill(begin: int, end: int, out: np.ndarray, layout: Any = layout, columns: Any = columns) -> None:
+                encode_into(layout, out, columns, begin)
+
+            self.writer.write_records(self.channels[topic], stamps, stamps, layout.message_bytes, fill, n=n)
+
+
+@dataclass(frozen=True)
+class EpisodeBatch:
+    """Episodes simulated together, held in memory until written."""
+
+    policy: JointPolicy
+    summaries: list[dict[str, Any]]
+    """per episode: episode, seed, t_end, makespan_s, decisions"""
+    decisions: dict[AgentId, dict[str, np.ndarray]]
+    """per agent, the columns of EpisodeBagWriter.write_decisions"""
+
+    @property
+    def n_decisions(self) -> int:
+        return sum(len(columns["k"]) for columns in self.decisions.values())
+
+
+def simulate_batch(vec: VecSimulator, policy: JointPolicy, seeds: Sequence[int], first_episode: int) -> EpisodeBatch:
+    """Run len(seeds) <= vec.n episodes in lockstep, keeping every decision's wire-message content."""
+    n = len(seeds)
+    padded = np.full(vec.n, seeds[0], dtype=np.int64)
+    padded[:n] = seeds
+    vec.reset(padded)
+    # rows beyond n are padding episodes whose decisions are not kept
+    active = np.arange(vec.n) < n
+    steps = {agent: _Steps() for agent in AgentId}
+    actions = np.zeros(vec.n, np.int64)
+    needs_features = {agent: policy[agent].needs_rule_features for agent in AgentId}
+    while not vec.all_done:
+        pending = [AgentId(a) for a in np.unique(vec.agent[~vec.done])]
+        actor_inputs = vec.actor_inputs()
+        global_states = vec.global_states()
+        rule_features = vec.rule_features() if any(needs_features[a] for a in pending) else None
+        for agent in pending:
+            rows = np.flatnonzero(vec.agent == agent)
+            n_actions = vec.dims.n_actions[agent]
+            masks = vec.masks[rows, :n_actions].copy()
+            features = None
+            if needs_features[agent] and rule_features is not None:
+                features = rule_features[rows, :n_actions, : RULE_FEATURE_DIMS[agent]].copy()
+            batch = PolicyBatch(
+                agent=agent, seeds=vec.seeds[rows], ks=vec.k[rows], masks=masks,
+                actor_inputs=(actor_inputs[rows, : vec.dims.actor_input[agent]]
+                              if policy[agent].needs_actor_input else None),
+                rule_features=features,
+            )
+            chosen, log_probs = policy[agent].act_batch(batch)
+            actions[rows] = chosen
+            keep = active[rows]
+            if keep.any():
+                record = {
+                    "episode": rows[keep] + first_episode, "seed": vec.seeds[rows][keep], "k": vec.k[rows][keep],
+                    "conveyor": vec.conveyor[rows][keep], "frame": vec.frame[rows][keep],
+                    "observation": actor_inputs[rows[keep], : OBS_DIMS[agent]],
+                    "mask": masks[keep], "action": np.asarray(chosen)[keep],
+                    "log_prob": np.asarray(log_probs, dtype=np.float64)[keep],
+                    "global_state": global_states[rows[keep]].copy(),
+                }
+                if features is not None:
+                    record["rule_features"] = features[keep]
+                steps[agent].add(**record)
+        vec.step(actions)
+    summaries = [
+        {"episode": first_episode + i, "seed": int(seed), "t_end": int(vec.t_end[i]),
+         "makespan_s": int(vec.t_end[i]) / 10, "decisions": dict(zip(AGENT_NAMES, map(int, vec.decisions[i])))}
+        for i, seed in enumerate(seeds)
+    ]
+    return EpisodeBatch(policy, summaries, {agent: steps[agent].stacked() for agent in AgentId if steps[agent].columns})
+
+
+@dataclass(frozen=True)
+class _Task:
+    path: Path
+    policy: JointPolicy
+    seeds: tuple[int, ...]
+    first_episode: int
+
+
+class _Worker:
+    """The simulators of one process, reused for every task it gets."""
+
+    def __init__(self, config: CollectorConfig) -> None:
+        self.config = config
+        self.orders = config.load_orders()
+        self.vec = VecSimulator(self.orders, config.lockstep, backend=config.backend)
+
+    def run(self, task: _Task) -> tuple[BagFileInfo, list[dict[str, Any]]]:
+        config = self.config
+        summaries: list[dict[str, Any]] = []
+        with BagFileWriter(task.path, zstd_level=config.zstd_level, chunk_bytes=config.chunk_bytes) as writer:
+            out = EpisodeBagWriter(writer, self.orders, Topics(config.instance), config.run, self.vec.backend)
+            write_replay_data(writer, self.orders, config, task.policy, task.seeds)
+            out.write_policy_infos(task.policy)
+            for begin in range(0, len(task.seeds), config.lockstep):
+                chunk = task.seeds[begin : begin + config.lockstep]
+                batch = simulate_batch(self.vec, task.policy, chunk, task.first_episode + begin)
+                out.write_batch(batch)
+                summaries += batch.summaries
+        return writer.info(), summaries
+
+
+def write_replay_data(writer: BagFileWriter, orders: OrderSet, config: CollectorConfig, policy: JointPolicy,
+                      seeds: Sequence[int]) -> None:
+    """What re-simulating needs besides the applied actions: the order data and the run's settings."""
+    writer.attach(ORDERS_ATTACHMENT, "text/csv", orders.csv_text().encode())
+    writer.attach(LOCATIONS_ATTACHMENT, "text/csv", orders.locations_text().encode())
+    writer.add_metadata(BAG_METADATA_NAME, {
+        "wire_version": str(codec.WIRE_VERSION),
+        "sim_version": simulator_version(),
+        "orders": orders.name,
+        "orders_sha256": orders.sha256,
+        "t_ofs": repr(orders.t_ofs),
+        "run": str(config.run),
+        "seeds": ",".join(str(seed) for seed in seeds),
+        "policies": ",".join(f"{name}={policy[agent].policy_id}" for name, agent in zip(AGENT_NAMES, AgentId)),
+        "collector": repr(asdict(config)),
+    })
+
+
+_WORKER: _Worker | None = None
+
+
+def _init_worker(config: CollectorConfig) -> None:
+    global _WORKER
+    _WORKER = _Worker(config)
+
+
+def _run_task(task: _Task) -> tuple[BagFileInfo, list[dict[str, Any]]]:
+    if _WORKER is None:
+        raise RuntimeError("collector worker used before its initializer ran")
+    return _WORKER.run(task)
+
+
+@dataclass(frozen=True)
+class CollectResult:
+    directory: Path
+    files: list[BagFileInfo]
+    episodes: list[dict[str, Any]]
+    """one summary per seed, in the order of the seeds: episode, seed, t_end, makespan_s, decisions"""
+
+
+class Collector:
+    """Reusable headless collection (see the module docstring). Close it, or use it as a context manager."""
+
+    def __init__(self, config: CollectorConfig) -> None:
+        self.config = config
+        self._pool: ProcessPoolExecutor | None = None
+        self._local: _Worker | None = None
+        if config.workers > 1:
+            self._pool = ProcessPoolExecutor(config.workers, mp_context=multiprocessing.get_context("spawn"),
+                                             initializer=_init_worker, initargs=(config,))
+        else:
+            self._local = _Worker(config)
+
+    def __enter__(self) -> Collector:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def collect(self, policy: JointPolicy, seeds: Sequence[int], out: str | Path) -> CollectResult:
+        """Run one episode per seed and write them to the bag directory `out` (which must not hold a bag yet)."""
+        seeds = [int(seed) for seed in seeds]
+        if not seeds:
+            raise ValueError("collect() needs at least one seed")
+        directory = Path(out)
+        if directory.exists() and any(directory.iterdir()):
+            raise BagError(f"{directory}: output directory is not empty (a bag is written into a new directory)")
+        directory.mkdir(parents=True, exist_ok=True)
+        n_files = min(self.config.workers, len(seeds))
+        share = -(-len(seeds) // n_files)
+        tasks = [
+            _Task(directory / f"{directory.name}_{i}.mcap", policy, tuple(seeds[i * share : (i + 1) * share]), i * share)
+            for i in range(n_files)
+            if seeds[i * share : (i + 1) * share]
+        ]
+        if self._pool is not None:
+            results = list(self._pool.map(_run_task, tasks))
+        elif self._local is not None:
+            results = [self._local.run(task) for task in tasks]
+        else:
+            raise BagError("collector is closed")
+        infos = [info for info, _ in results]
+        episodes = [summary for _, summaries in results for summary in summaries]
+        orders = self._local.orders if self._local is not None else self.config.load_orders()
+        write_bag_metadata(directory, infos, {
+            "aope.wire_version": str(codec.WIRE_VERSION),
+            "aope.orders": orders.name,
+            "aope.orders_sha256": orders.sha256,
+            "aope.run": str(self.config.run),
+            "aope.seeds": ",".join(map(str, seeds)),
+        })
+        return CollectResult(directory, infos, episodes)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="collect.sh", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--orders", default="LM", help="LM | HM | PATH.csv | generated:low-mix:SEED | ...")
+    parser.add_argument("--locations", default=None, help="storage locations for --orders PATH.csv")
+    parser.add_argument("--t-ofs", type=float, default=None, help="t_ofs in ksec for user order data")
+    parser.add_argument("--policy", default="random:0", help="policy spec of aope_agents.registry (default random:0)")
+    parser.add_argument("--episodes", type=int, default=1, help="number of episodes N")
+    parser.add_argument("--seed", type=int, default=1, help="first seed S: the seeds are S … S+N−1")
+    parser.add_argument("--out", required=True, help="bag directory to create")
+    parser.add_argument("--workers", type=int, default=1, help="worker processes, one .mcap file each")
+    parser.add_argument("--lockstep", type=int, default=16, help="episodes stepped together per worker")
+    parser.add_argument("--run", type=int, default=0, help="run id of the episode uids")
+    parser.add_argument("--instance", default="", help="instance namespace of the topic names")
+    args = parser.parse_args(argv)
+    if args.episodes < 1 or args.seed < 0:
+        parser.error(f"--episodes must be >= 1 and --seed >= 0, got {args.episodes} and {args.seed}")
+    config = CollectorConfig(orders=args.orders, locations=args.locations, t_ofs=args.t_ofs, instance=args.instance,
+                             run=args.run, workers=args.workers, lockstep=args.lockstep)
+    try:
+        policy = resolve(args.policy)
+        with Collector(config) as collector:
+            result = collector.collect(policy, range(args.seed, args.seed + args.episodes), args.out)
+    except (BagError, ValueError) as error:
+        print(f"collect: {error}", file=sys.stderr)
+        return 2
+    for summary in result.episodes:
+        print(f"episode {summary['episode']} seed {summary['seed']}: makespan {summary['makespan_s']:.1f} s, "
+              f"{sum(summary['decisions'].values())} decisions")
+    print(f"wrote {result.directory} ({len(result.files)} file(s), "
+          f"{sum(info.message_count for info in result.files)} messages)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
