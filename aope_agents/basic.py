@@ -1,7 +1,7 @@
 """Policies that look only at the mask: `random:N`, `first-valid`, `last-valid`.
 
-They serve every agent (the agent comes with the request) and keep no state, so one object answers
-all four agents, in any process, in any order.
+They serve every agent (the agent comes with the request) and their answers depend on the request alone, so
+one object answers all four agents, in any process, in any order.
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 
-from aope_agents.counter_rng import choose_valid, choose_valid_batch
+from aope_agents.counter_rng import agent_key, choose_valid_batch, choose_valid_keyed
 from aope_agents.errors import NoValidActionError
 from aope_agents.policy import PolicyBatch, PolicyRequest
 
@@ -37,13 +37,19 @@ class RandomPolicy:
         if stream < 0:
             raise ValueError(f"random policy stream must be >= 0, got {stream}")
         self.stream = stream
+        # (seed, agent, agent_key): a memo of the last key, which an episode's decisions of one agent share
+        self._last_key = (-1, -1, 0)
 
     @property
     def policy_id(self) -> str:
         return f"random:{self.stream}"
 
     def act(self, request: PolicyRequest) -> tuple[int, float]:
-        action, n_valid = choose_valid(request.mask, request.seed, int(request.agent), request.k, self.stream)
+        seed, agent, key = self._last_key
+        if seed != request.seed or agent != request.agent:
+            seed, agent, key = request.seed, int(request.agent), agent_key(request.seed, int(request.agent))
+            self._last_key = (seed, agent, key)
+        action, n_valid = choose_valid_keyed(request.mask, key, request.k, self.stream)
         return action, -math.log(n_valid)
 
     def act_batch(self, batch: PolicyBatch) -> tuple[np.ndarray, np.ndarray]:

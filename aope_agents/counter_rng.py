@@ -9,7 +9,16 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["choose_valid", "choose_valid_batch", "counter_hash", "counter_hash_batch", "uniform01"]
+__all__ = [
+    "agent_key",
+    "choose_valid",
+    "choose_valid_batch",
+    "choose_valid_keyed",
+    "counter_hash",
+    "counter_hash_batch",
+    "counter_hash_keyed",
+    "uniform01",
+]
 
 _M64 = (1 << 64) - 1
 _GOLDEN = 0x9E3779B97F4A7C15
@@ -24,12 +33,20 @@ def _mix(z: int) -> int:
     return z ^ (z >> 31)
 
 
+def agent_key(seed: int, agent: int) -> int:
+    """The first two rounds of counter_hash, mix(mix(seed) ^ agent): the same for every draw of one agent in one
+    episode, so a sampler answering decision after decision may compute it once."""
+    return _mix(_mix(seed & _M64) ^ (agent & _M64))
+
+
+def counter_hash_keyed(key: int, k: int, stream: int = 0) -> int:
+    """counter_hash from agent_key(seed, agent): mix(mix(key ^ k) ^ stream)."""
+    return _mix(_mix(key ^ (k & _M64)) ^ (stream & _M64))
+
+
 def counter_hash(seed: int, agent: int, k: int, stream: int = 0) -> int:
     """64-bit hash of the key: mix(mix(mix(mix(seed) ^ agent) ^ k) ^ stream)."""
-    h = _mix(seed & _M64)
-    h = _mix(h ^ (agent & _M64))
-    h = _mix(h ^ (k & _M64))
-    return _mix(h ^ (stream & _M64))
+    return counter_hash_keyed(agent_key(seed, agent), k, stream)
 
 
 def uniform01(h: int) -> float:
@@ -37,17 +54,22 @@ def uniform01(h: int) -> float:
     return (h >> 11) * (1.0 / (1 << 53))
 
 
+def choose_valid_keyed(mask: np.ndarray, key: int, k: int, stream: int = 0) -> tuple[int, int]:
+    """choose_valid with the agent_key(seed, agent) computed by the caller."""
+    valid = np.asarray(mask).nonzero()[0]
+    n = int(valid.size)
+    if n == 0:
+        raise ValueError(f"no valid action at k={k}: the mask is all zeros")
+    h = counter_hash_keyed(key, k, stream)
+    return int(valid[((h >> 11) * n) >> 53]), n
+
+
 def choose_valid(mask: np.ndarray, seed: int, agent: int, k: int, stream: int = 0) -> tuple[int, int]:
     """Uniform choice among the valid actions: (action, number of valid actions).
 
     The index among the valid actions is floor(u · n) computed exactly in integers: ((h >> 11) · n) >> 53.
     """
-    valid = np.flatnonzero(mask)
-    n = int(valid.size)
-    if n == 0:
-        raise ValueError(f"no valid action for agent {agent} at k={k}: the mask is all zeros")
-    h = counter_hash(seed, agent, k, stream)
-    return int(valid[((h >> 11) * n) >> 53]), n
+    return choose_valid_keyed(mask, agent_key(seed, agent), k, stream)
 
 
 def _mix_batch(z: np.ndarray) -> np.ndarray:

@@ -79,5 +79,5 @@ def run_vec_episodes(vec: VecSimulator, policy: JointPolicy, seeds: Sequence[int
             )
             actions[rows], _ = agent_policy.act_batch(batch)
         vec.step(actions)
-    return [EpisodeEnd(int(vec.seeds[i]), int(vec.t_end[i]), dict(zip(AGENT_NAMES, map(int, vec.decisions[i]))))
-            for i in range(vec.n)]
+    return [EpisodeEnd(int(vec.seeds[i]), int(vec.t_end[i]),
+                       dict(zip(AGENT_NAMES, map(int, vec.decisions[i]), strict=True))) for i in range(vec.n)]

@@ -105,8 +105,9 @@ def register_policy_kind(kind: str, builder: PolicyKindBuilder) -> None:
 def _rule_factory(agent_of_rule: AgentId, index: int, text: str) -> AgentPolicyFactory:
     def make(agent: AgentId) -> Policy:
         if agent != agent_of_rule:
+            letter = RULE_LETTERS[agent]
             raise PolicySpecError(f"rule {text!r} is a rule of {AGENT_NAMES[agent_of_rule]}, not of"
-                                  f" {AGENT_NAMES[agent]} (its rules are {RULE_LETTERS[agent]}0..{RULE_LETTERS[agent]}7)")
+                                  f" {AGENT_NAMES[agent]} (its rules are {letter}0..{letter}7)")
         return RulePolicy(agent, index)
 
     return make
@@ -142,7 +143,7 @@ class JointPolicy:
             return "-".join(ids)
         if len(set(ids)) == 1:
             return ids[0]
-        return ",".join(f"{name.lower()}={policy_id}" for name, policy_id in zip(AGENT_NAMES, ids))
+        return ",".join(f"{name.lower()}={policy_id}" for name, policy_id in zip(AGENT_NAMES, ids, strict=True))
 
     @property
     def builtin_ids(self) -> tuple[str, str, str, str] | None:
@@ -182,7 +183,7 @@ def _joint_texts(spec: str) -> dict[AgentId, str]:
     if "=" in spec:
         return _per_agent_texts(spec)
     if _RULE_COMBINATION.fullmatch(spec):
-        return dict(zip(AgentId, spec.split("-")))
+        return dict(zip(AgentId, spec.split("-"), strict=True))
     return dict.fromkeys(AgentId, spec)
 
 

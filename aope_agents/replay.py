@@ -50,5 +50,6 @@ class ReplayPolicy:
 
     def act_batch(self, batch: PolicyBatch) -> tuple[np.ndarray, np.ndarray]:
         """A batch carries no frames, so only agent and mask are checked row by row."""
-        actions = [self._action(int(k), batch.agent, None, np.asarray(mask)) for k, mask in zip(batch.ks, batch.masks)]
+        actions = [self._action(int(k), batch.agent, None, np.asarray(mask))
+                   for k, mask in zip(batch.ks, batch.masks, strict=True)]
         return np.array(actions, dtype=np.int64), np.zeros(len(actions))

@@ -23,7 +23,7 @@ from aope_agents.errors import NoValidActionError, PolicySpecError
 from aope_agents.policy import PolicyBatch, PolicyRequest
 from aope_interfaces_py.agents import AGENT_NAMES, RULE_FEATURE_DIMS, AgentId
 
-__all__ = ["RULE_LETTERS", "RULES_PER_AGENT", "RulePolicy", "parse_rule", "rule_keys"]
+__all__ = ["RULES_PER_AGENT", "RULE_LETTERS", "RulePolicy", "parse_rule", "rule_keys"]
 
 RULE_LETTERS: tuple[str, ...] = ("F", "P", "R", "S")
 """Rule-name letter per agent, in AgentId order."""

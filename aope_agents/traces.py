@@ -54,7 +54,8 @@ def _field(path: Path, line_no: int, record: dict[str, Any], name: str) -> Any:
 def _decision(path: Path, line_no: int, record: dict[str, Any], expected_k: int) -> TraceDecision:
     k = _field(path, line_no, record, "k")
     if k != expected_k:
-        raise TraceFormatError(f"{path} line {line_no}: decision k must be {expected_k} (decisions in order), got {k!r}")
+        raise TraceFormatError(f"{path} line {line_no}: decision k must be {expected_k} (decisions in order),"
+                               f" got {k!r}")
     agent_name = _field(path, line_no, record, "agent")
     if agent_name not in AGENT_NAMES:
         raise TraceFormatError(f"{path} line {line_no}: agent must be one of {', '.join(AGENT_NAMES)},"

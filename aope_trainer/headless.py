@@ -107,8 +107,8 @@ def run_builtin_episodes(orders: OrderSet, policy_ids: Sequence[str], seeds: Seq
 
     t_end, decisions = _core.run_episodes(*orders.backend_args(), np.asarray(seeds, dtype=np.int64),
                                           list(policy_ids), 1)
-    return [EpisodeEnd(int(seed), int(t), dict(zip(AGENT_NAMES, map(int, counts))))
-            for seed, t, counts in zip(seeds, t_end, decisions)]
+    return [EpisodeEnd(int(seed), int(t), dict(zip(AGENT_NAMES, map(int, counts), strict=True)))
+            for seed, t, counts in zip(seeds, t_end, decisions, strict=True)]
 
 
 class EpisodeRunner:

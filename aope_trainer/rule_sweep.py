@@ -51,7 +51,7 @@ class SweepError(ValueError):
 
 def combinations(rule_sets: Sequence[Sequence[int]]) -> list[str]:
     """Names 'F<i>-P<j>-R<k>-S<l>' of the product of the per-agent rule indices, FR varying slowest."""
-    return ["-".join(f"{RULE_LETTERS[agent]}{index}" for agent, index in zip(AgentId, combo))
+    return ["-".join(f"{RULE_LETTERS[agent]}{index}" for agent, index in zip(AgentId, combo, strict=True))
             for combo in itertools.product(*rule_sets)]
 
 
@@ -80,7 +80,7 @@ def _settings(orders: OrderSet, screen_seeds: list[int], final_seeds: list[int],
         "final_seeds": {"first": final_seeds[0], "count": len(final_seeds)},
         "top_n": top_n,
         "rules": {name: [f"{RULE_LETTERS[agent]}{i}" for i in rule_sets[agent]]
-                  for agent, name in zip(AgentId, AGENT_NAMES)},
+                  for agent, name in zip(AgentId, AGENT_NAMES, strict=True)},
     }
 
 
@@ -151,7 +151,7 @@ def sweep(orders: OrderSet, screen_seeds: list[int], final_seeds: list[int], top
     ranked = sorted(top, key=lambda name: (state.final[name]["mean_s"], order[name]))
     best = ranked[0]
     state.summary = {
-        "best": {"name": best, "rules": dict(zip(AGENT_NAMES, best.split("-"))), **state.final[best]},
+        "best": {"name": best, "rules": dict(zip(AGENT_NAMES, best.split("-"), strict=True)), **state.final[best]},
         "best_mean_s": state.final[best]["mean_s"],
         "best_std_s": state.final[best]["std_s"],
         "top": [{"name": name, **state.final[name]} for name in ranked],

@@ -33,15 +33,17 @@ def run_script(name: str, *args: str | Path, expect_ok: bool = True) -> subproce
 def assert_json_close(ours: Any, theirs: Any, where: str) -> None:
     """Equal as JSON, floats to TOLERANCE."""
     if isinstance(theirs, dict):
-        assert isinstance(ours, dict) and ours.keys() == theirs.keys(), f"{where}: keys {ours} vs {theirs}"
+        assert isinstance(ours, dict), where
+        assert ours.keys() == theirs.keys(), f"{where}: keys {list(ours)} vs {list(theirs)}"
         for key in theirs:
             assert_json_close(ours[key], theirs[key], f"{where}.{key}")
     elif isinstance(theirs, list):
-        assert isinstance(ours, list) and len(ours) == len(theirs), f"{where}: lengths differ"
+        assert isinstance(ours, list), where
+        assert len(ours) == len(theirs), f"{where}: lengths {len(ours)} vs {len(theirs)}"
         if theirs and all(isinstance(v, (int, float)) for v in theirs):
             np.testing.assert_allclose(ours, theirs, rtol=0, atol=TOLERANCE, err_msg=where)
         else:
-            for i, (a, b) in enumerate(zip(ours, theirs)):
+            for i, (a, b) in enumerate(zip(ours, theirs, strict=True)):
                 assert_json_close(a, b, f"{where}[{i}]")
     elif isinstance(theirs, float) or isinstance(ours, float):
         assert abs(ours - theirs) <= TOLERANCE, f"{where}: {ours} vs {theirs}"
@@ -69,7 +71,7 @@ def test_trace_reproduces_the_shared_vectors(tmp_path: Path, vector: str) -> Non
     if spec.startswith("replay:"):
         assert ours[0].pop("policy") == spec
         theirs[0].pop("policy")
-    for line, (a, b) in enumerate(zip(ours, theirs), start=1):
+    for line, (a, b) in enumerate(zip(ours, theirs, strict=True), start=1):
         assert_json_close(a, b, f"{vector} line {line}")
 
 
@@ -95,7 +97,8 @@ def test_evaluate_writes_results_equal_to_an_in_process_run(tmp_path: Path) -> N
     assert data["command"].startswith("python -m aope_trainer.evaluate --orders HM")
     assert [e["seed"] for e in data["episodes"]] == [3, 4, 5, 6, 7, 8]
     makespans = np.array([e["makespan_s"] for e in data["episodes"]])
-    assert data["mean_s"] == pytest.approx(makespans.mean()) and data["std_s"] == pytest.approx(makespans.std())
+    assert data["mean_s"] == pytest.approx(makespans.mean())
+    assert data["std_s"] == pytest.approx(makespans.std())
     assert all(e["makespan_s"] == e["t_end"] / 10 for e in data["episodes"])
     assert all(e["decisions"]["PR1"] == e["decisions"]["PR2"] == 200 for e in data["episodes"])
     # two worker processes and the fast path change nothing: the Python-called path in this process agrees
@@ -139,11 +142,13 @@ def test_rule_sweep_ranks_resumes_and_refuses_other_options(tmp_path: Path) -> N
     data = json.loads(out.read_text())
     assert sorted(data["screening"]) == ["F1-P7-R4-S1", "F1-P7-R4-S2", "F3-P7-R4-S1", "F3-P7-R4-S2"]
     top = data["top"]
-    assert len(top) == 2 and top[0]["mean_s"] <= top[1]["mean_s"]
+    assert len(top) == 2
+    assert top[0]["mean_s"] <= top[1]["mean_s"]
     screened = sorted(data["screening"].values())
     assert sorted(entry["screen_mean_s"] for entry in top) == screened[:2]
-    assert data["best"]["name"] == top[0]["name"] and data["best_mean_s"] == top[0]["mean_s"]
-    assert data["best"]["rules"] == dict(zip(["FR", "PC", "PR1", "PR2"], top[0]["name"].split("-")))
+    assert data["best"]["name"] == top[0]["name"]
+    assert data["best_mean_s"] == top[0]["mean_s"]
+    assert data["best"]["rules"] == dict(zip(["FR", "PC", "PR1", "PR2"], top[0]["name"].split("-"), strict=True))
     assert f"best {data['best']['name']}" in result.stdout
     # the best's figures are those of evaluating it on the final seeds
     ends = EpisodeRunner(load_orders("LM")).run(data["best"]["name"], [10001, 10002, 10003])
@@ -156,7 +161,8 @@ def test_rule_sweep_ranks_resumes_and_refuses_other_options(tmp_path: Path) -> N
     out.write_text(json.dumps(partial))
     run_script("rule_sweep", *sweep_args(out))
     resumed = json.loads(out.read_text())
-    assert resumed["top"] == data["top"] and resumed["screening"] == data["screening"]
+    assert resumed["top"] == data["top"]
+    assert resumed["screening"] == data["screening"]
 
     refused = run_script("rule_sweep", *sweep_args(out, "--screen-seed", "5"), expect_ok=False)
     assert refused.returncode == 2

@@ -150,8 +150,19 @@ def test_random_depends_only_on_its_key() -> None:
     assert (other_agent != actions).mean() > 0.3
 
 
+def test_random_memo_of_the_agent_key_changes_nothing() -> None:
+    policy = RandomPolicy(1)
+    mask = np.array([1, 0, 1, 1, 1, 0, 1], dtype=np.int8)
+    keys = [(seed, agent, k) for k in range(40) for seed in (1, 2) for agent in (AgentId.PC, AgentId.PR2, AgentId.PC)]
+    for seed, agent, k in keys:
+        action, log_prob = policy.act(PolicyRequest(seed=seed, k=k, agent=agent, conveyor=-1, frame=0, mask=mask))
+        assert action == choose_valid(mask, seed, int(agent), k, 1)[0]
+        assert log_prob == -math.log(5)
+
+
 def test_random_is_the_same_in_another_process() -> None:
-    code = ("import numpy as np; from aope_agents.basic import RandomPolicy; from aope_agents.policy import PolicyBatch;"
+    code = ("import numpy as np; from aope_agents.basic import RandomPolicy;"
+            "from aope_agents.policy import PolicyBatch;"
             "from aope_interfaces_py.agents import AgentId;"
             "print(RandomPolicy(7).act_batch(PolicyBatch(AgentId.FR, np.arange(50), np.arange(50) * 3,"
             " np.ones((50, 42), np.int8)))[0].tolist())")
