@@ -148,8 +148,7 @@ public:
         out_ = {seeds_.mutable_data(), agent_.mutable_data(),  k_.mutable_data(),     frame_.mutable_data(),
                 conveyor_.mutable_data(), t_end_.mutable_data(), decisions_.mutable_data(), done_.mutable_data(),
                 masks_.mutable_data()};
-        std::fill(out_.agent, out_.agent + n, -1);
-        std::fill(out_.t_end, out_.t_end + n, -1);
+        for (int64_t* field : {out_.agent, out_.k, out_.frame, out_.conveyor, out_.t_end}) std::fill(field, field + n, -1);
         std::fill(out_.done, out_.done + n, true);
     }
 
@@ -226,7 +225,7 @@ public:
     int d_max() const { return d_max_; }
     bool all_done() const {
         for (const Sim& sim : envs_)
-            if (!sim.is_reset() || !sim.done()) return false;
+            if (sim.is_reset() && !sim.done()) return false;
         return true;
     }
     const Sim& env(int64_t i) const {
