@@ -934,15 +934,16 @@ void count_timers_down(Robot& r, int n) {
 
 }  // namespace
 
-// Ticks from t until the first tick whose carousel phase satisfies `condition` (the carousel only turns).
+// Ticks from t until the first tick at which the slot at carousel `position` satisfies `condition` (the carousel
+// only turns meanwhile: one slot further every 20 ticks).
 template <typename Condition>
-int Sim::ticks_until_phase(Condition condition) const {
-    const int turn = kCarousel * kDwellTicks;
-    if (condition((t_ % turn) / kDwellTicks)) return 0;
-    const int next_step = t_ + kDwellTicks - t_ % kDwellTicks;
+int Sim::ticks_until_slot(int position, Condition condition) const {
+    int slot = ((position - (t_ % (kCarousel * kDwellTicks)) / kDwellTicks) % kCarousel + kCarousel) % kCarousel;
+    if (condition(carousel_[slot])) return 0;
+    const int first_step = kDwellTicks - t_ % kDwellTicks;
     for (int m = 0; m < kCarousel; ++m) {
-        const int tick = next_step + kDwellTicks * m;
-        if (condition((tick % turn) / kDwellTicks)) return tick - t_;
+        slot = slot == 0 ? kCarousel - 1 : slot - 1;
+        if (condition(carousel_[slot])) return first_step + kDwellTicks * m;
     }
     return kForever;
 }
@@ -951,7 +952,6 @@ int Sim::robot_quiet_ticks(const Robot& r, bool is_pr1) const {
     if (is_pr1 && !r.started) return r.start_countdown - 1;
     if (!is_pr1 && !r.started) return r.start_countdown > 0 || carousel_count_ > 0 ? 0 : kForever;
     const int timers = timer_quiet_ticks(r);
-    const auto slot_of = [](int position, int phase) { return ((position - phase) % kCarousel + kCarousel) % kCarousel; };
     if (is_pr1) {
         if (r.flags.has(kFree) && !r.scheduled) return n_conv_ > 0 ? 0 : timers;
         if (r.flags.has(kCanPick)) {
@@ -961,8 +961,7 @@ int Sim::robot_quiet_ticks(const Robot& r, bool is_pr1) const {
         }
         if (r.flags.has(kPicking) && r.w_pick == 0) return 0;
         if (r.flags.has(kCanPlace)) {
-            int wait = ticks_until_phase(
-                [&](int phase) { return carousel_[slot_of(kPR1PlacePosition, phase)] == kNone; });
+            int wait = ticks_until_slot(kPR1PlacePosition, [](int y) { return y == kNone; });
             return std::min(timers, wait);
         }
         if (r.flags.has(kPlacing) && r.w_place == 0) return 0;
@@ -977,10 +976,7 @@ int Sim::robot_quiet_ticks(const Robot& r, bool is_pr1) const {
     if (r.flags.has(kCanPick)) {
         const Box& box = boxes_[r.pos];
         if (box.unsorted.empty()) return 0;
-        int wait = ticks_until_phase([&](int phase) {
-            int y = carousel_[slot_of(kPR2PickPosition[r.pos], phase)];
-            return y != kNone && box.needs(y);
-        });
+        int wait = ticks_until_slot(kPR2PickPosition[r.pos], [&](int y) { return y != kNone && box.needs(y); });
         return std::min(timers, wait);
     }
     if (r.flags.has(kPicking) && r.w_pick == 0) return 0;

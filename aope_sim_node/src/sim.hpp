@@ -178,7 +178,7 @@ private:
     int robot_quiet_ticks(const Robot& robot, bool is_pr1) const;
     int conveyor_quiet_ticks(const Conveyor& c, bool pc_has_candidates) const;
     template <typename Condition>
-    int ticks_until_phase(Condition condition) const;
+    int ticks_until_slot(int position, Condition condition) const;
     void skip_ticks(int n);
 
     void allocate(int ship, int slot);
