@@ -101,7 +101,9 @@ def check_invariants(sim: ReferenceSim) -> None:
     snap = sim.snapshot()
     wanted = sum(n for box in snap["boxes"] if not box["completed"] for _, n in box["unsorted"])
     pr1_held = len(snap["pr1"]["held"])
-    in_pipeline = snap["n_backlog"] + snap["n_loading"] + snap["n_conv"] + pr1_held + snap["n_rot"]
+    # during its pick PR1 already holds the type while the item still stands on the conveyor (§8.2 B.2)
+    pr1_in_hand = 0 if "picking" in snap["pr1"]["flags"] else pr1_held
+    in_pipeline = snap["n_backlog"] + snap["n_loading"] + snap["n_conv"] + pr1_in_hand + snap["n_rot"]
     in_pipeline += snap["pr2"]["held"] >= 0
     assert in_pipeline == wanted, f"tick {snap['t']}: item conservation"
     for conveyor in snap["conveyors"]:
