@@ -152,17 +152,95 @@ class Simulator:
         return self._sim.drain_events()
 
 
+class _ReferenceVec:
+    """The compiled VecSim's surface over N pure-Python backends (AOPE_SIM_BACKEND=python)."""
+
+    def __init__(self, orders: OrderSet, n: int) -> None:
+        dims = Dimensions(orders)
+        self._sims = [ReferenceSim(*orders.backend_args()) for _ in range(n)]
+        self.seeds = np.zeros(n, np.int64)
+        self.agent = np.full(n, -1, np.int64)
+        self.k = np.full(n, -1, np.int64)
+        self.frame = np.full(n, -1, np.int64)
+        self.conveyor = np.full(n, -1, np.int64)
+        self.done = np.ones(n, bool)
+        self.masks = np.zeros((n, dims.max_actions), np.int8)
+        self.t_end = np.full(n, -1, np.int64)
+        self.decisions = np.zeros((n, 4), np.int64)
+        self.actor_inputs = np.zeros((n, dims.max_actor_input))
+        self.global_states = np.zeros((n, dims.global_state))
+        self.rule_features = np.zeros((n, dims.max_actions, 4))
+
+    @property
+    def all_done(self) -> bool:
+        return bool(self.done.all())
+
+    def reset(self, seeds: np.ndarray) -> None:
+        self.seeds[:] = seeds
+        self.t_end[:] = -1
+        for i, sim in enumerate(self._sims):
+            sim.reset(int(seeds[i]))
+            self._publish(i)
+
+    def step(self, actions: np.ndarray) -> None:
+        if self.all_done:
+            raise RuntimeError("every episode has ended: call reset(seeds)")
+        running = np.flatnonzero(~self.done)
+        for i in running:  # check every action first, so that a bad one leaves all episodes unchanged
+            mask = self._sims[i].mask()
+            if not (0 <= actions[i] < mask.size and mask[actions[i]]):
+                raise ValueError(
+                    f"episode {i} (seed {self.seeds[i]}): invalid action {int(actions[i])} for"
+                    f" {AGENT_NAMES[self.agent[i]]} at k={self.k[i]}, valid: {np.flatnonzero(mask).tolist()}"
+                )
+        for i in running:
+            self._sims[i].step(int(actions[i]))
+            self._publish(i)
+
+    def _publish(self, i: int) -> None:
+        sim = self._sims[i]
+        self.masks[i] = 0
+        self.done[i] = sim.done
+        if sim.done:
+            self.agent[i] = self.k[i] = self.frame[i] = self.conveyor[i] = -1
+            self.t_end[i] = sim.t_end
+        else:
+            self.agent[i], self.k[i], self.frame[i], self.conveyor[i] = sim.agent, sim.k, sim.frame, sim.conveyor
+            mask = sim.mask()
+            self.masks[i, : mask.size] = mask
+        self.decisions[i] = sim.decision_counts
+
+    def _fill(self, out: np.ndarray, build: str) -> np.ndarray:
+        out[:] = 0
+        for i in np.flatnonzero(~self.done):
+            values = getattr(self._sims[i], build)()
+            out[i][tuple(slice(0, n) for n in values.shape)] = values
+        return out
+
+    def fill_actor_inputs(self) -> np.ndarray:
+        return self._fill(self.actor_inputs, "actor_input")
+
+    def fill_global_states(self) -> np.ndarray:
+        return self._fill(self.global_states, "global_state")
+
+    def fill_rule_features(self) -> np.ndarray:
+        return self._fill(self.rule_features, "rule_features")
+
+    def snapshot(self, index: int) -> dict:
+        return self._sims[index].snapshot()
+
+
 class VecSimulator:
     """N episodes in lockstep. Every step applies one action to each running episode; the pending requests of
-    all episodes are handed out together in arrays that are allocated once and filled in place:
+    all episodes are handed out together in arrays that live as long as the VecSimulator and are filled in place:
 
-      agent, k, frame, conveyor   int64 [N]       (of the pending request; -1 once an episode is done)
-      done                        bool  [N]
-      masks                       int8  [N, max_actions]  (zero-padded beyond the agent's action count)
-      t_end                       int64 [N]       (-1 until done)
-      decisions                   int64 [N, 4]
+      seeds, agent, k, frame, conveyor   int64 [N]   (of the pending request; -1 once an episode is done)
+      done                               bool  [N]
+      masks                              int8  [N, max_actions]  (zero-padded beyond the agent's action count)
+      t_end                              int64 [N]   (-1 until done)
+      decisions                          int64 [N, 4]
     and on demand actor_inputs() [N, max_actor_input], global_states() [N, G], rule_features() [N, max_actions, 4],
-    zero-padded, rows of finished episodes zero.
+    zero-padded, rows of finished episodes zero. The compiled backend releases the GIL while it steps.
     """
 
     def __init__(self, orders: OrderSet, n: int, backend: str | None = None) -> None:
@@ -172,77 +250,46 @@ class VecSimulator:
         self.n = n
         self.backend = backend_name(backend)
         self.dims = Dimensions(orders)
-        self._sims = [make_backend(orders, self.backend) for _ in range(n)]
-        self.seeds = np.zeros(n, np.int64)
-        self.agent = np.full(n, -1, np.int64)
-        self.k = np.full(n, -1, np.int64)
-        self.frame = np.full(n, -1, np.int64)
-        self.conveyor = np.full(n, -1, np.int64)
-        self.done = np.ones(n, bool)
-        self.masks = np.zeros((n, self.dims.max_actions), np.int8)
-        self.t_end = np.full(n, -1, np.int64)
-        self.decisions = np.zeros((n, 4), np.int64)
-        self._actor_inputs = np.zeros((n, self.dims.max_actor_input))
-        self._global_states = np.zeros((n, self.dims.global_state))
-        self._rule_features = np.zeros((n, self.dims.max_actions, 4))
+        if self.backend == "cpp":
+            from aope_sim_node import _core
+
+            self._impl = _core.VecSim(*orders.backend_args(), n)
+        else:
+            self._impl = _ReferenceVec(orders, n)
+        impl = self._impl
+        self.seeds, self.agent, self.k, self.frame, self.conveyor = impl.seeds, impl.agent, impl.k, impl.frame, impl.conveyor
+        self.done, self.masks, self.t_end, self.decisions = impl.done, impl.masks, impl.t_end, impl.decisions
 
     def reset(self, seeds: Sequence[int] | np.ndarray) -> None:
         seeds = np.asarray(seeds, dtype=np.int64)
         if seeds.shape != (self.n,):
             raise ValueError(f"reset needs {self.n} seeds, got shape {seeds.shape}")
-        self.seeds[:] = seeds
-        self.t_end[:] = -1
-        for i, sim in enumerate(self._sims):
-            sim.reset(int(seeds[i]))
-            self._refresh(i)
-
-    def _refresh(self, i: int) -> None:
-        sim = self._sims[i]
-        self.masks[i] = 0
-        if sim.done:
-            self.done[i] = True
-            self.agent[i] = self.k[i] = self.frame[i] = self.conveyor[i] = -1
-            self.t_end[i] = sim.t_end
-        else:
-            self.done[i] = False
-            self.agent[i], self.k[i], self.frame[i], self.conveyor[i] = sim.agent, sim.k, sim.frame, sim.conveyor
-            mask = sim.mask()
-            self.masks[i, : mask.size] = mask
-        self.decisions[i] = sim.decision_counts
+        self._impl.reset(seeds)
 
     def step(self, actions: Sequence[int] | np.ndarray) -> None:
         """Apply actions[i] to every running episode i (entries of finished episodes are ignored)."""
-        actions = np.asarray(actions)
+        actions = np.asarray(actions, dtype=np.int64)
         if actions.shape != (self.n,):
             raise ValueError(f"step needs {self.n} actions, got shape {actions.shape}")
-        if self.done.all():
+        if self.all_done:
             raise StepOrderError("every episode has ended: call reset(seeds)")
-        for i in np.flatnonzero(~self.done):
-            try:
-                self._sims[i].step(int(actions[i]))
-            except ValueError as error:
-                raise InvalidActionError(f"episode {i} (seed {self.seeds[i]}): {error}") from None
-            self._refresh(i)
+        try:
+            self._impl.step(actions)
+        except ValueError as error:
+            raise InvalidActionError(str(error)) from None
 
     @property
     def all_done(self) -> bool:
-        return bool(self.done.all())
-
-    def _fill(self, out: np.ndarray, build: str) -> np.ndarray:
-        out[:] = 0
-        for i in np.flatnonzero(~self.done):
-            values = getattr(self._sims[i], build)()
-            if values.ndim == 1:
-                out[i, : values.size] = values
-            else:
-                out[i, : values.shape[0], : values.shape[1]] = values
-        return out
+        return bool(self._impl.all_done)
 
     def actor_inputs(self) -> np.ndarray:
-        return self._fill(self._actor_inputs, "actor_input")
+        return self._impl.fill_actor_inputs()
 
     def global_states(self) -> np.ndarray:
-        return self._fill(self._global_states, "global_state")
+        return self._impl.fill_global_states()
 
     def rule_features(self) -> np.ndarray:
-        return self._fill(self._rule_features, "rule_features")
+        return self._impl.fill_rule_features()
+
+    def snapshot(self, index: int) -> dict:
+        return self._impl.snapshot(index)
