@@ -188,7 +188,7 @@ class VecSim:
     def rule_features(self) -> npt.NDArray[np.float64]: ...
 
 def run_episodes(ship_types: list[list[int]], ship_counts: list[list[int]], type_locations: list[int],
-                 seeds: npt.ArrayLike, policy: str | list[str], n_threads: int = 1,
+                 seeds: npt.ArrayLike, policy: str | list[str], n_threads: int = 1, skip_idle_ticks: bool = True,
                  ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
     """Play one episode per seed entirely in C++; returns (t_end int64 [N], decisions int64 [N, 4]).
 
@@ -196,7 +196,8 @@ def run_episodes(ship_types: list[list[int]], ship_counts: list[list[int]], type
     for all agents. A per-agent spec is "first-valid" | "last-valid" | "random" (= "random:0") | "random:N"
     (aope_agents.counter_rng keyed by (seed, agent, k, N), bit for bit) | the agent's §17 rule "F0".."F7",
     "P0".."P7", "R0".."R7" (head-item reading: count = head run, distance = 82 − x_head), "S0".."S7"; ties go to
-    the lowest action index. Episode i goes to thread i mod n_threads; results do not depend on n_threads."""
+    the lowest action index. Episode i goes to thread i mod n_threads; results do not depend on n_threads.
+    skip_idle_ticks=False ticks one by one (same results; for checks and benchmarks)."""
 
 def counter_hash(seed: int, agent: int, k: int, stream: int = 0) -> int:
     """aope_agents.counter_rng.counter_hash as the built-in random policy computes it."""

@@ -83,6 +83,16 @@ def test_skipping_equals_tick_by_tick(spec: str) -> None:
         assert skipping.snapshot() == ticking.snapshot()
 
 
+@pytest.mark.parametrize("policy", ["random:3", "first-valid", "last-valid", "F3-P7-R4-S2", "F7-P0-R1-S6"])
+def test_skipping_keeps_every_end_tick(policy: str) -> None:
+    """Many whole episodes of the fast path: the same T_end and decision counts with and without skipping."""
+    for spec in ("LM", "HM", "generated:high-mix:8"):
+        args, seeds = load_orders(spec).backend_args(), np.arange(200, 216)
+        skipping = _core.run_episodes(*args, seeds, policy)
+        ticking = _core.run_episodes(*args, seeds, policy, skip_idle_ticks=False)
+        assert skipping[0].tolist() == ticking[0].tolist() and skipping[1].tolist() == ticking[1].tolist(), spec
+
+
 @pytest.mark.parametrize("trace", TRACE_FILES, ids=[p.name.split(".")[0] for p in TRACE_FILES])
 def test_public_trace_tick_by_tick(trace: Path) -> None:
     """The traces with skipping off (test_simulator.py replays them with the default, skipping on)."""

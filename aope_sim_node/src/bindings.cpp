@@ -413,7 +413,7 @@ Errors: invalid actions and bad arguments raise ValueError, call-order errors an
         "run_episodes",
         [](const std::vector<std::vector<int>>& ship_types, const std::vector<std::vector<int>>& ship_counts,
            const std::vector<int>& type_locations, const Int64Array& seeds, const py::object& policy,
-           int n_threads) {
+           int n_threads, bool skip_idle_ticks) {
             aope::Orders orders = make_orders(ship_types, ship_counts, type_locations);
             aope::PolicySet policies;
             if (py::isinstance<py::str>(policy)) {
@@ -429,7 +429,7 @@ Errors: invalid actions and bad arguments raise ValueError, call-order errors an
             std::vector<aope::EpisodeResult> results(n);
             {
                 py::gil_scoped_release release;
-                aope::run_episodes(orders, seeds.data(), n, policies, n_threads, results.data());
+                aope::run_episodes(orders, seeds.data(), n, policies, n_threads, skip_idle_ticks, results.data());
             }
             py::array_t<int64_t> t_end(n);
             py::array_t<int64_t> decisions({py::ssize_t(n), py::ssize_t(4)});
@@ -440,7 +440,7 @@ Errors: invalid actions and bad arguments raise ValueError, call-order errors an
             return py::make_tuple(t_end, decisions);
         },
         py::arg("ship_types"), py::arg("ship_counts"), py::arg("type_locations"), py::arg("seeds"),
-        py::arg("policy"), py::arg("n_threads") = 1,
+        py::arg("policy"), py::arg("n_threads") = 1, py::arg("skip_idle_ticks") = true,
         "Play one episode per seed with a built-in policy; returns (t_end int64 [N], decisions int64 [N, 4]).");
 
     m.def(

@@ -130,7 +130,7 @@ int choose_action(const AgentPolicy& policy, const Sim& sim, std::vector<double>
 }
 
 void run_episodes(const Orders& orders, const int64_t* seeds, int64_t n, const PolicySet& policies, int n_threads,
-                  EpisodeResult* out) {
+                  bool skip_idle_ticks, EpisodeResult* out) {
     if (n_threads < 1) throw std::invalid_argument("run_episodes: n_threads must be >= 1, got " +
                                                    std::to_string(n_threads));
     const int workers = int(std::min<int64_t>(n_threads, std::max<int64_t>(n, 1)));
@@ -138,6 +138,7 @@ void run_episodes(const Orders& orders, const int64_t* seeds, int64_t n, const P
     auto work = [&](int w) {
         try {
             Sim sim(orders);
+            sim.set_skip_idle_ticks(skip_idle_ticks);
             std::vector<double> scratch;
             for (int64_t i = w; i < n; i += workers) {
                 sim.reset(seeds[i]);

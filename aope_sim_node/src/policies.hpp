@@ -35,6 +35,6 @@ struct EpisodeResult {
 
 // Plays one episode per seed with `n_threads` worker threads (each with its own Sim).
 void run_episodes(const Orders& orders, const int64_t* seeds, int64_t n, const PolicySet& policies, int n_threads,
-                  EpisodeResult* out);
+                  bool skip_idle_ticks, EpisodeResult* out);
 
 }  // namespace aope
