@@ -14,12 +14,15 @@ import pytest
 
 from aope_agents.basic import FirstValidPolicy, LastValidPolicy, RandomPolicy
 from aope_agents.counter_rng import choose_valid
+from aope_agents.episode import run_episode, run_vec_episodes
 from aope_agents.errors import NoValidActionError, PolicySpecError, ReplayMismatchError, TraceFormatError
 from aope_agents.policy import Policy, PolicyBatch, PolicyRequest
 from aope_agents.registry import resolve, resolve_agent
 from aope_agents.rules import RulePolicy
 from aope_agents.traces import TraceWriter, read_trace
 from aope_interfaces_py.agents import RULE_FEATURE_DIMS, AgentId
+from aope_sim_node.core import Simulator, VecSimulator
+from aope_sim_node.orders import load_orders
 
 SHARED_VECTORS = Path(__file__).resolve().parents[1].parent / "shared" / "vectors"
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -290,3 +293,28 @@ def test_resolve_agent_checks_the_role() -> None:
     assert resolve_agent("F3-P7-R4-S2", AgentId.PR1).policy_id == "R4"
     with pytest.raises(PolicySpecError, match="for PC: rule 'F3' is a rule of FR"):
         resolve_agent("F3", AgentId.PC)
+
+
+@pytest.mark.parametrize("spec", ["random:2", "last-valid", "F1-P6-R5-S2", "fr=F4,pc=last-valid,pr1=random,pr2=S3"])
+def test_batched_driver_equals_single_episodes(spec: str) -> None:
+    """One act_batch per agent and step over 5 episodes in lockstep gives each episode's single-run result
+    (masks and feature tables are zero-padded in the vectorised form: the driver must cut them to size)."""
+    orders = load_orders("HM")
+    policy = resolve(spec)
+    seeds = [4, 5, 6, 7, 10001]
+    batched = run_vec_episodes(VecSimulator(orders, len(seeds)), policy, seeds)
+    sim = Simulator(orders)
+    assert batched == [run_episode(sim, policy, seed) for seed in seeds]
+
+
+@pytest.mark.parametrize(("dataset", "spec", "seed", "t_end"), [
+    ("LM", "F3-P2-R5-S7", 100, 46891),
+    ("LM", "F6-P2-R3-S2", 103, 43526),
+    ("LM", "F0-P4-R0-S4", 105, 47067),
+    ("HM", "F7-P2-R5-S1", 101, 52853),
+    ("HM", "F6-P5-R6-S3", 104, 47131),
+    ("HM", "F5-P0-R4-S2", 105, 38909),
+])
+def test_rules_reproduce_the_spec_rule_vectors(dataset: str, spec: str, seed: int, t_end: int) -> None:
+    """AOPE_SPEC.md §19.2: rule runs of the §17 reading (PR1 head item) checked against the original simulator."""
+    assert run_episode(Simulator(load_orders(dataset)), resolve(spec), seed).t_end == t_end
