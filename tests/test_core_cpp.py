@@ -199,7 +199,8 @@ def test_vecsim_equals_single_episodes(lm: OrderSet) -> None:
                 assert vec.done[i] and vec.agent[i] == vec.k[i] == -1 and vec.t_end[i] == sim.t_end
                 assert not vec.masks[i].any() and not inputs[i].any() and not states[i].any()
                 continue
-            assert (vec.agent[i], vec.k[i], vec.frame[i], vec.conveyor[i]) == (sim.agent, sim.k, sim.frame, sim.conveyor)
+            request = (sim.agent, sim.k, sim.frame, sim.conveyor)
+            assert (vec.agent[i], vec.k[i], vec.frame[i], vec.conveyor[i]) == request
             mask = sim.mask()
             assert vec.masks[i, : mask.size].tolist() == mask.tolist() and not vec.masks[i, mask.size :].any()
             x = sim.actor_input()

@@ -148,7 +148,8 @@ public:
         out_ = {seeds_.mutable_data(), agent_.mutable_data(),  k_.mutable_data(),     frame_.mutable_data(),
                 conveyor_.mutable_data(), t_end_.mutable_data(), decisions_.mutable_data(), done_.mutable_data(),
                 masks_.mutable_data()};
-        for (int64_t* field : {out_.agent, out_.k, out_.frame, out_.conveyor, out_.t_end}) std::fill(field, field + n, -1);
+        for (int64_t* field : {out_.agent, out_.k, out_.frame, out_.conveyor, out_.t_end})
+            std::fill(field, field + n, -1);
         std::fill(out_.done, out_.done + n, true);
     }
 
@@ -421,8 +422,8 @@ Errors: invalid actions and bad arguments raise ValueError, call-order errors an
             } else {
                 auto specs = policy.cast<std::vector<std::string>>();
                 if (specs.size() != 4)
-                    throw std::invalid_argument("run_episodes: policy list must name 4 agents (FR, PC, PR1, PR2), got " +
-                                                std::to_string(specs.size()));
+                    throw std::invalid_argument("run_episodes: the policy list must name 4 agents (FR, PC, PR1, PR2),"
+                                                " got " + std::to_string(specs.size()));
                 for (int a = 0; a < 4; ++a) policies[a] = aope::parse_agent_policy(specs[a], a);
             }
             const int64_t n = seeds.size();
@@ -445,7 +446,9 @@ Errors: invalid actions and bad arguments raise ValueError, call-order errors an
 
     m.def(
         "counter_hash",
-        [](int64_t seed, int64_t agent, int64_t k, int64_t stream) { return aope::counter_hash(seed, agent, k, stream); },
+        [](int64_t seed, int64_t agent, int64_t k, int64_t stream) {
+            return aope::counter_hash(seed, agent, k, stream);
+        },
         py::arg("seed"), py::arg("agent"), py::arg("k"), py::arg("stream") = 0,
         "aope_agents.counter_rng.counter_hash, as the built-in random policy computes it.");
     m.def(

@@ -1,6 +1,7 @@
 #include "policies.hpp"
 
 #include <algorithm>
+#include <cctype>
 #include <exception>
 #include <sstream>
 #include <stdexcept>
@@ -18,13 +19,14 @@ constexpr int kRuleCount = 8;
 std::invalid_argument bad_spec(const std::string& spec, int agent, const std::string& why) {
     std::ostringstream msg;
     msg << "policy spec '" << spec << "' for " << kProcessNames[agent] << ": " << why
-        << " (expected first-valid, last-valid, random, random:N or " << kRuleLetter[agent] << "0.." << kRuleLetter[agent]
-        << "7)";
+        << " (expected first-valid, last-valid, random, random:N or " << kRuleLetter[agent] << "0.."
+        << kRuleLetter[agent] << "7)";
     return std::invalid_argument(msg.str());
 }
 
 int parse_small_int(const std::string& text, const std::string& spec, int agent) {
-    if (text.empty() || text.size() > 9 || !std::all_of(text.begin(), text.end(), ::isdigit))
+    const auto is_digit = [](char c) { return std::isdigit(static_cast<unsigned char>(c)) != 0; };
+    if (text.empty() || text.size() > 9 || !std::all_of(text.begin(), text.end(), is_digit))
         throw bad_spec(spec, agent, "'" + text + "' is not a non-negative integer");
     return std::stoi(text);
 }
