@@ -439,7 +439,10 @@ bool Sim::pr2_candidates_to_mask() {
     if (rot_total_ == 0) return false;
     std::array<int8_t, kSlots> cands{};
     bool any = false;
-    for (int b = 0; b < kSlots; ++b) any |= bool(cands[b] = pr2_candidate(b));
+    for (int b = 0; b < kSlots; ++b) {
+        cands[b] = pr2_candidate(b);
+        any |= cands[b] != 0;
+    }
     if (any) std::copy(cands.begin(), cands.end(), masks_[kPR2].begin());
     return any;
 }

@@ -156,7 +156,6 @@ public:
     bool skip_idle_ticks() const { return skip_idle_ticks_; }
 
     void set_event_recording(bool on);
-    bool event_recording() const { return recording_; }
     std::vector<Event> drain_events();
 
 private:
