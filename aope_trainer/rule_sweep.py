@@ -112,8 +112,9 @@ class _Sweep:
     def save(self, force: bool = False) -> None:
         if self.path is None or (not force and time.monotonic() - self._saved_at < _SAVE_INTERVAL_S):
             return
-        write_json_atomic(self.path, {**self.header, **self.summary, "screening": self.screening,
-                                      "final": self.final})
+        # sorted by name, so that the file does not depend on the order in which workers finished
+        write_json_atomic(self.path, {**self.header, **self.summary, "screening": dict(sorted(self.screening.items())),
+                                      "final": dict(sorted(self.final.items()))})
         self._saved_at = time.monotonic()
 
 
