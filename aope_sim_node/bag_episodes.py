@@ -15,26 +15,39 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import re
+import tempfile
+
 import numpy as np
 
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import AGENT_NAMES, FRAME_SCALE, OBS_DIMS, AgentId
 from aope_interfaces_py.topics import CLOCK_TYPE, FLOAT64_MULTI_ARRAY_TYPE
-from aope_sim_node.bag import BagError
+from aope_sim_node.bag import BagError, BagFileWriter
 from aope_sim_node.bag_reader import McapFile, read_bag
+from aope_sim_node.orders import OrderSet, load_orders
 from aope_sim_node.wire_blocks import DecodedGroup, decode_block
 
 __all__ = [
+    "LOCATIONS_ATTACHMENT",
+    "ORDERS_ATTACHMENT",
     "RECORDER_METADATA",
+    "REPLAY_METADATA",
     "AppliedColumns",
     "BagEpisodes",
     "EpisodeRecord",
     "RequestColumns",
+    "orders_from_bag",
     "read_episodes",
+    "write_replay_data",
 ]
 
 RECORDER_METADATA = "aope.recorder"
 """MCAP Metadata record in which the recorder reports its no-loss check (lost_messages, per-topic counts)."""
+REPLAY_METADATA = "aope"
+"""MCAP Metadata record with what re-simulating the bag's episodes needs besides its messages."""
+ORDERS_ATTACHMENT = "orders.csv"
+LOCATIONS_ATTACHMENT = "locations.csv"
 
 Uid = tuple[int, int, int]
 """(run, episode, seed)"""
@@ -135,19 +148,26 @@ class BagEpisodes:
     def recorder_reports(self) -> list[dict[str, str]]:
         return [f.metadata[RECORDER_METADATA] for f in self.files if RECORDER_METADATA in f.metadata]
 
+    def clock_topics(self) -> set[str]:
+        return {c.topic for f in self.files for i, c in f.channels.items() if f.topic_type(i) == CLOCK_TYPE}
+
     def lost_messages(self) -> int:
-        """Messages the simulator published but the bag lacks: the recorder's own report when it wrote one, else
-        the difference between the episode end messages' published counts and the messages of those episodes."""
-        reports = self.recorder_reports()
-        if reports:
-            return sum(int(report["lost_messages"]) for report in reports)
+        """Messages the simulator published but the bag lacks. Per episode and topic for the topics that carry
+        the episode uid (from each episode end's published counts); over the whole bag for /clock, whose
+        messages carry no uid. (A recorder also writes its own live check: recorder_reports().)"""
         lost = 0
+        clock_topics = self.clock_topics()
+        clocks_published: dict[str, int] = {}
         for episode in self.episodes:
             if episode.end is None:
                 continue
             for topic, published in episode.end.published.items():
-                if topic in episode.topic_counts or topic.endswith("/episode_end"):
+                if topic in clock_topics or topic.endswith("/clock"):
+                    clocks_published[topic] = clocks_published.get(topic, 0) + published
+                else:
                     lost += max(0, published - episode.topic_counts.get(topic, 0))
+        for topic, published in clocks_published.items():
+            lost += max(0, published - self.topic_counts.get(topic, 0))
         return lost
 
 
@@ -356,3 +376,40 @@ def _check(record: EpisodeRecord) -> None:
         requests = record.requests.get(agent)
         if rows.any() and (requests is None or not np.array_equal(requests.k, applied.k[rows])):
             problems.append(f"{agent.name}: requests missing for some applied decisions")
+
+
+# --- replay data: what a renderer needs to re-simulate the recorded episodes -------------------------------------
+
+
+def write_replay_data(writer: BagFileWriter, orders: OrderSet | None, values: dict[str, str]) -> None:
+    """Attach the order data (CSV in the authors' format, storage locations) and write the REPLAY_METADATA record
+    (wire_version, orders id, t_ofs and the caller's values: run, seeds, policies, sim_version, ...). The applied
+    actions and the seeds are in the messages themselves."""
+    metadata = {"wire_version": str(codec.WIRE_VERSION)}
+    if orders is not None:
+        writer.attach(ORDERS_ATTACHMENT, "text/csv", orders.csv_text().encode())
+        writer.attach(LOCATIONS_ATTACHMENT, "text/csv", orders.locations_text().encode())
+        metadata.update({"orders": orders.name, "orders_sha256": orders.sha256, "t_ofs": repr(orders.t_ofs),
+                         "n_ship": str(orders.n_ship), "n_type": str(orders.n_type), "n_items": str(orders.n_items)})
+    metadata.update(values)
+    writer.add_metadata(REPLAY_METADATA, metadata)
+
+
+def orders_from_bag(file: McapFile) -> OrderSet:
+    """The order set a bag file was recorded with, rebuilt from its attachments and checked against its sha256."""
+    metadata = file.metadata.get(REPLAY_METADATA)
+    if metadata is None or ORDERS_ATTACHMENT not in file.attachments or LOCATIONS_ATTACHMENT not in file.attachments:
+        raise BagError(f"{file.path}: no order data attached (record {REPLAY_METADATA!r} and "
+                       f"{ORDERS_ATTACHMENT}/{LOCATIONS_ATTACHMENT})")
+    name = re.sub(r"[^A-Za-z0-9_.-]", "_", metadata.get("orders", "orders"))
+    with tempfile.TemporaryDirectory() as directory:
+        orders_path = Path(directory) / f"{name}.csv"
+        locations_path = Path(directory) / "locations.csv"
+        orders_path.write_bytes(file.attachments[ORDERS_ATTACHMENT])
+        locations_path.write_bytes(file.attachments[LOCATIONS_ATTACHMENT])
+        orders = load_orders(str(orders_path), locations=locations_path, t_ofs=float(metadata["t_ofs"]))
+    if orders.sha256 != metadata.get("orders_sha256"):
+        raise BagError(f"{file.path}: attached order data has sha256 {orders.sha256}, the bag says "
+                       f"{metadata.get('orders_sha256')}")
+    return OrderSet(metadata.get("orders", orders.name), orders.ship_ids, orders.type_ids, orders.need,
+                    orders.locations, orders.t_ofs)

@@ -23,18 +23,31 @@ from typing import Any
 import numpy as np
 
 from aope_interfaces_py import codec
+from aope_interfaces_py.agents import TICKS_PER_S, AgentId, tick_to_ns
 
 __all__ = [
+    "CLOCK_PERIOD_TICKS",
+    "CLOCK_MESSAGE_BYTES",
     "ArrayLayout",
     "DecodedGroup",
     "WireBlockError",
+    "clock_ticks",
+    "decision_ticks",
     "decode_block",
+    "encode_clocks",
     "encode_block",
     "encode_into",
     "layout_for",
+    "parse_layout",
+    "stamps_ns",
 ]
 
 CDR_LE_HEADER = b"\x00\x01\x00\x00"
+CLOCK_PERIOD_TICKS = 10 * TICKS_PER_S
+"""The simulator node publishes /clock at every decision and at least every 10 s of sim time."""
+CLOCK_MESSAGE_BYTES = 12
+"""rosgraph_msgs/msg/Clock in CDR: encapsulation header, int32 sec, uint32 nanosec."""
+N_RESET_DECISIONS = 4
 _U32 = struct.Struct("<I")
 
 
@@ -159,8 +172,9 @@ def encode_block(layout: ArrayLayout, columns: dict[str, Any], n: int) -> np.nda
     return out
 
 
-def _parse_layout(payload: np.ndarray) -> ArrayLayout:
-    raw = payload.tobytes()
+def parse_layout(payload: np.ndarray | bytes) -> ArrayLayout:
+    """The layout of one Float64MultiArray's CDR bytes (WireBlockError when they are not one)."""
+    raw = payload.tobytes() if isinstance(payload, np.ndarray) else bytes(payload)
     position = 4
 
     def u32() -> int:
@@ -216,7 +230,7 @@ def decode_block(payloads: np.ndarray) -> list[DecodedGroup]:
     groups = []
     remaining = np.arange(len(payloads))
     while remaining.size:
-        layout = _parse_layout(payloads[remaining[0]])
+        layout = parse_layout(payloads[remaining[0]])
         prefix = np.frombuffer(layout.prefix, dtype=np.uint8)[layout.significant]
         same = np.all(payloads[remaining][:, layout.significant] == prefix, axis=1)
         rows = remaining[same]
@@ -233,3 +247,46 @@ def decode_block(payloads: np.ndarray) -> list[DecodedGroup]:
                                    f"{codec.WIRE_VERSION}")
         groups.append(DecodedGroup(layout, rows, values, first))
     return groups
+
+
+# --- sim time: the stamp rule and the /clock schedule --------------------------------------------------------------
+
+
+def decision_ticks(agents: np.ndarray, ks: np.ndarray, frames: np.ndarray) -> np.ndarray:
+    """The physical sim tick at which each decision is asked and answered: its frame, except the four reset
+    decisions of FR (k 0..3, frames 0..3) which happen while the physical time is still 0 (§1)."""
+    ticks = np.asarray(frames, dtype=np.int64).copy()
+    ticks[(np.asarray(agents) == AgentId.FR) & (np.asarray(ks) < N_RESET_DECISIONS)] = 0
+    return ticks
+
+
+def stamps_ns(ticks: np.ndarray) -> np.ndarray:
+    """The one stamp rule of our bags: log_time = publish_time = tick_to_ns(the sim tick at publication), i.e. the
+    /clock time the simulator had published when it sent the message (episode-relative sim time)."""
+    return np.asarray(ticks, dtype=np.uint64) * np.uint64(tick_to_ns(1))
+
+
+def clock_ticks(targets: np.ndarray) -> np.ndarray:
+    """The /clock values the simulator node publishes during one episode, given the physical ticks of its decisions
+    in k order followed by t_end: each target once (even when the time did not move), and in between one clock per
+    CLOCK_PERIOD_TICKS after the previous one while the target is more than that ahead."""
+    targets = np.asarray(targets, dtype=np.int64)
+    if targets.size == 0:
+        return targets
+    gaps = np.diff(targets)
+    counts = np.maximum(1, -(-gaps // CLOCK_PERIOD_TICKS))
+    starts = np.repeat(targets[:-1], counts)
+    within = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    values = starts + CLOCK_PERIOD_TICKS * (within + 1)
+    values[np.cumsum(counts) - 1] = targets[1:]
+    return np.concatenate([targets[:1], values])
+
+
+def encode_clocks(ticks: np.ndarray) -> np.ndarray:
+    """CDR bytes of rosgraph_msgs/msg/Clock messages, one per tick: [n, 12] uint8."""
+    seconds, nanoseconds = np.divmod(stamps_ns(ticks), np.uint64(1_000_000_000))
+    out = np.empty((len(seconds), CLOCK_MESSAGE_BYTES), dtype=np.uint8)
+    out[:, :4] = np.frombuffer(CDR_LE_HEADER, dtype=np.uint8)
+    out[:, 4:8] = seconds.astype("<i4")[:, None].view(np.uint8)
+    out[:, 8:12] = nanoseconds.astype("<u4")[:, None].view(np.uint8)
+    return out

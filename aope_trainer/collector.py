@@ -9,8 +9,10 @@ Policies (or learned weights inside a policy object) are handed over in memory w
 worker processes, each holding its simulators, live as long as the Collector. Episode seeds follow
 `--seed S --episodes N` → S … S+N−1, and each episode's uid is (config.run, its index in `seeds`, seed).
 
-Stamps: log_time = publish_time = tick_to_ns(the message's sim tick) — the decision frame for decision messages,
-0 for the episode start and the policy info, t_end for the episode end. No clock is read.
+Stamps follow aope_sim_node.wire_blocks.stamps_ns: the physical sim tick of each message (its decision's tick, 0 for
+the episode start and the policy info, t_end for the episode end, the clock's own value). No clock is read. The
+/clock messages are those the simulator node publishes (wire_blocks.clock_ticks), so that a headless bag holds
+the messages of a ROS one.
 """
 
 from __future__ import annotations
@@ -30,15 +32,23 @@ import numpy as np
 from aope_agents.policy import PolicyBatch
 from aope_agents.registry import JointPolicy, resolve
 from aope_interfaces_py import codec
-from aope_interfaces_py.agents import AGENT_NAMES, OBS_DIMS, RULE_FEATURE_DIMS, AgentId, tick_to_ns
+from aope_interfaces_py.agents import AGENT_NAMES, OBS_DIMS, RULE_FEATURE_DIMS, AgentId
 from aope_interfaces_py.topics import Topics
 from aope_sim_node.bag import BagError, BagFileInfo, BagFileWriter, OfferedQos, TopicSpec, write_bag_metadata
+from aope_sim_node.bag_episodes import write_replay_data
 from aope_sim_node.core import VecSimulator
 from aope_sim_node.orders import OrderSet, load_orders
-from aope_sim_node.wire_blocks import encode_block, encode_into, layout_for
+from aope_sim_node.wire_blocks import (
+    clock_ticks,
+    decision_ticks,
+    encode_block,
+    encode_clocks,
+    encode_into,
+    layout_for,
+    stamps_ns,
+)
 
 __all__ = [
-    "BAG_METADATA_NAME",
     "CollectResult",
     "Collector",
     "CollectorConfig",
@@ -50,10 +60,6 @@ __all__ = [
     "simulator_version",
 ]
 
-BAG_METADATA_NAME = "aope"
-"""MCAP Metadata record with what re-simulating the bag's episodes needs besides the messages."""
-ORDERS_ATTACHMENT = "orders.csv"
-LOCATIONS_ATTACHMENT = "locations.csv"
 
 
 def simulator_version() -> str:
@@ -137,7 +143,7 @@ class EpisodeBagWriter:
         columns = {name: values[stride : stride + size] for name, size, stride in layout.dims
                    if size > 0 and name != "wire_version"}
         payload = encode_block(layout, columns, 1)
-        stamp = np.array([tick_to_ns(tick)], dtype=np.uint64)
+        stamp = stamps_ns(np.array([tick]))
         self.writer.write_block(self.channels[topic], stamp, stamp, payload)
 
     def write_policy_infos(self, policy: JointPolicy, k_from: int = 0) -> None:
@@ -160,24 +166,43 @@ class EpisodeBagWriter:
             backend=self.backend, policies={name: policy[agent].policy_id for name, agent in zip(AGENT_NAMES, AgentId)},
         ))
 
-    def write_episode_end(self, episode: int, seed: int, t_end: int, decisions: dict[str, int]) -> None:
+    def write_episode_end(self, episode: int, seed: int, t_end: int, decisions: dict[str, int], n_clocks: int) -> None:
+        # the simulator node's published counts, in its key order
         published = {self.topics.request(agent): decisions[agent.name] for agent in AgentId}
         published[self.topics.applied] = sum(decisions.values())
         published[self.topics.episode_start] = 1
         published[self.topics.episode_end] = 1
+        published[self.topics.clock] = n_clocks
         self.write_message(self.topics.episode_end, t_end, codec.EpisodeEndMsg(
             run=self.run, episode=episode, seed=seed, t_end=t_end, makespan_s=t_end / 10, decisions=decisions,
             rejected=dict.fromkeys(codec.REJECT_REASONS, 0), duplicates=0, resent=0, published=published,
         ))
 
     def write_batch(self, batch: EpisodeBatch) -> None:
-        """Every message of the batch's episodes: starts, then decisions agent by agent, then ends."""
+        """Every message of the batch's episodes: starts, decisions agent by agent, the /clock messages, ends."""
         for summary in batch.summaries:
             self.write_episode_start(summary["episode"], summary["seed"], batch.policy)
         for agent, columns in batch.decisions.items():
             self.write_decisions(agent, batch.policy[agent].policy_id, columns)
+        clocks = self._clock_ticks(batch)
+        all_clocks = np.concatenate(list(clocks.values()))
+        stamps = stamps_ns(all_clocks)
+        self.writer.write_block(self.channels[self.topics.clock], stamps, stamps, encode_clocks(all_clocks))
         for summary in batch.summaries:
-            self.write_episode_end(summary["episode"], summary["seed"], summary["t_end"], summary["decisions"])
+            self.write_episode_end(summary["episode"], summary["seed"], summary["t_end"], summary["decisions"],
+                                   len(clocks[summary["episode"]]))
+
+    @staticmethod
+    def _clock_ticks(batch: EpisodeBatch) -> dict[int, np.ndarray]:
+        """The /clock values the simulator node would publish in each episode of the batch."""
+        episodes = np.concatenate([columns["episode"] for columns in batch.decisions.values()])
+        ks = np.concatenate([columns["k"] for columns in batch.decisions.values()])
+        ticks = np.concatenate([decision_ticks(np.full(len(columns["k"]), agent), columns["k"], columns["frame"])
+                                for agent, columns in batch.decisions.items()])
+        order = np.lexsort((ks, episodes))
+        episodes, ticks = episodes[order], ticks[order]
+        return {summary["episode"]: clock_ticks(np.append(ticks[episodes == summary["episode"]], summary["t_end"]))
+                for summary in batch.summaries}
 
     def write_decisions(self, agent: AgentId, policy_id: str, steps: dict[str, np.ndarray]) -> None:
         """Requests, actions and applied decisions of one agent: columns episode, seed, k, conveyor, frame,
@@ -185,7 +210,7 @@ class EpisodeBagWriter:
         n = len(steps["k"])
         if n == 0:
             return
-        stamps = (steps["frame"].astype(np.uint64) * np.uint64(tick_to_ns(1)))
+        stamps = stamps_ns(decision_ticks(np.full(n, agent), steps["k"], steps["frame"]))
         uid = {"run": self.run, "episode": steps["episode"], "seed": steps["seed"], "k": steps["k"], "agent": int(agent)}
         first = {name: value[0] for name, value in steps.items()}
         request = codec.DecisionRequestMsg(
@@ -308,7 +333,14 @@ class _Worker:
         summaries: list[dict[str, Any]] = []
         with BagFileWriter(task.path, zstd_level=config.zstd_level, chunk_bytes=config.chunk_bytes) as writer:
             out = EpisodeBagWriter(writer, self.orders, Topics(config.instance), config.run, self.vec.backend)
-            write_replay_data(writer, self.orders, config, task.policy, task.seeds)
+            write_replay_data(writer, self.orders, {
+                "sim_version": simulator_version(),
+                "run": str(config.run),
+                "seeds": ",".join(str(seed) for seed in task.seeds),
+                "policies": ",".join(f"{name}={task.policy[agent].policy_id}"
+                                     for name, agent in zip(AGENT_NAMES, AgentId)),
+                "collector": repr(asdict(config)),
+            })
             out.write_policy_infos(task.policy)
             for begin in range(0, len(task.seeds), config.lockstep):
                 chunk = task.seeds[begin : begin + config.lockstep]
@@ -316,24 +348,6 @@ class _Worker:
                 out.write_batch(batch)
                 summaries += batch.summaries
         return writer.info(), summaries
-
-
-def write_replay_data(writer: BagFileWriter, orders: OrderSet, config: CollectorConfig, policy: JointPolicy,
-                      seeds: Sequence[int]) -> None:
-    """What re-simulating needs besides the applied actions: the order data and the run's settings."""
-    writer.attach(ORDERS_ATTACHMENT, "text/csv", orders.csv_text().encode())
-    writer.attach(LOCATIONS_ATTACHMENT, "text/csv", orders.locations_text().encode())
-    writer.add_metadata(BAG_METADATA_NAME, {
-        "wire_version": str(codec.WIRE_VERSION),
-        "sim_version": simulator_version(),
-        "orders": orders.name,
-        "orders_sha256": orders.sha256,
-        "t_ofs": repr(orders.t_ofs),
-        "run": str(config.run),
-        "seeds": ",".join(str(seed) for seed in seeds),
-        "policies": ",".join(f"{name}={policy[agent].policy_id}" for name, agent in zip(AGENT_NAMES, AgentId)),
-        "collector": repr(asdict(config)),
-    })
 
 
 _WORKER: _Worker | None = None
