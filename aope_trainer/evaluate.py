@@ -3,7 +3,7 @@
     python -m aope_trainer.evaluate --orders LM --policy F3-P7-R4-S2 --episodes 192 --seed 1 --json out.json
 
 Seeds S..S+N−1; episodes run over --jobs processes. The JSON holds orders, orders_id, policy, mean_s, std_s
-(numpy std, ddof 0), min_s, max_s, seeds, command, code_revision and every episode's seed, makespan_s, t_end and
+(numpy std, ddof 0), min_s, max_s, t_ofs, seeds, command, code_revision and every episode's seed, makespan_s, t_end and
 decision counts.
 """
 
@@ -93,6 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         result: dict[str, Any] = {
             "orders": orders.name,
             "orders_id": orders.id(),
+            "t_ofs": orders.t_ofs,
             "policy": policy_name,
             **summary,
             "seeds": {"first": seeds[0], "count": len(seeds)},

@@ -107,6 +107,20 @@ def test_evaluate_writes_results_equal_to_an_in_process_run(tmp_path: Path) -> N
     assert [e["decisions"] for e in data["episodes"]] == [end.decisions for end in here]
 
 
+def test_evaluate_on_user_order_files(tmp_path: Path) -> None:
+    generated = load_orders("generated:low-mix:11")
+    (tmp_path / "orders.csv").write_text(generated.csv_text())
+    (tmp_path / "places.csv").write_text(generated.locations_text())
+    out = tmp_path / "eval.json"
+    run_script("evaluate", "--orders", tmp_path / "orders.csv", "--locations", tmp_path / "places.csv", "--t-ofs",
+               "5.5", "--policy", "first-valid", "--episodes", "2", "--seed", "1", "--json", out, "--jobs", "1")
+    data = json.loads(out.read_text())
+    assert data["orders_id"]["sha256"] == generated.sha256
+    assert data["t_ofs"] == 5.5
+    here = EpisodeRunner(generated, fast_path=False).run("first-valid", [1, 2])
+    assert [e["t_end"] for e in data["episodes"]] == [end.t_end for end in here]
+
+
 @pytest.mark.parametrize(("args", "message"), [
     (["--policy", "F3-P7-R9-S2"], "rule 'R9'"),
     (["--policy", "random", "--orders", "XX"], "XX"),
