@@ -257,7 +257,7 @@ def test_bad_order_data_is_refused(ship_types: list, ship_counts: list, location
 
 def test_call_order_and_bad_specs(lm: OrderSet) -> None:
     sim = make_sim(lm)
-    for call in (lambda: sim.step(0), sim.mask, sim.observation, sim.global_state, sim.rule_features):
+    for call in (lambda: sim.step(0), sim.mask, sim.observation, sim.global_state, sim.rule_features, sim.snapshot):
         with pytest.raises(RuntimeError, match="before reset"):
             call()
     sim.reset(1)

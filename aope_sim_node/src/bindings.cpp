@@ -53,6 +53,7 @@ py::dict robot_dict(const aope::Robot& robot) {
 }
 
 py::dict snapshot(const Sim& sim) {
+    if (!sim.is_reset()) throw std::runtime_error("Sim.snapshot() called before reset()");
     py::dict d;
     d["t"] = sim.tick();
     d["phase"] = sim.phase();
