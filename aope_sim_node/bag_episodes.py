@@ -231,23 +231,28 @@ def _uids(parts: _Parts) -> np.ndarray:
     return np.stack([parts.column("run"), parts.column("episode"), parts.column("seed")], axis=1)
 
 
-def _first_per_key(keys: np.ndarray) -> np.ndarray:
-    """Row indices sorted by key rows (lexicographic), keeping the first row of each distinct key."""
+def _group(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rows grouped by their integer key rows: (order sorting the rows by key, start of each group in that order,
+    the group's key). lexsort on the columns is much faster than np.unique(axis=0)."""
     order = np.lexsort(keys.T[::-1])
     sorted_keys = keys[order]
-    first = np.ones(len(order), bool)
-    first[1:] = np.any(sorted_keys[1:] != sorted_keys[:-1], axis=1)
-    return order[first]
+    if len(order) == 0:
+        return order, np.zeros(0, np.int64), sorted_keys
+    starts = np.concatenate([[0], np.flatnonzero(np.any(sorted_keys[1:] != sorted_keys[:-1], axis=1)) + 1])
+    return order, starts, sorted_keys[starts]
+
+
+def _first_per_key(keys: np.ndarray) -> np.ndarray:
+    """Row indices sorted by key rows (lexicographic), keeping the first row of each distinct key."""
+    order, starts, _ = _group(keys)
+    return order[starts]
 
 
 def _slices(uids: np.ndarray) -> dict[Uid, slice]:
     """Row ranges per uid of rows sorted by uid."""
-    if len(uids) == 0:
-        return {}
-    change = np.flatnonzero(np.any(uids[1:] != uids[:-1], axis=1)) + 1
-    starts = np.concatenate([[0], change])
-    ends = np.concatenate([change, [len(uids)]])
-    return {tuple(int(v) for v in uids[s]): slice(int(s), int(e)) for s, e in zip(starts, ends)}  # type: ignore[misc]
+    _, starts, unique = _group(uids)
+    ends = np.append(starts[1:], len(uids))
+    return {(int(a), int(b), int(c)): slice(int(s), int(e)) for (a, b, c), s, e in zip(unique.tolist(), starts, ends)}
 
 
 def read_episodes(path: str | Path, *, salvage: bool = False, threads: int = 2) -> BagEpisodes:
@@ -290,20 +295,23 @@ def read_episodes(path: str | Path, *, salvage: bool = False, threads: int = 2) 
 def _rows_per_uid(parts: _Parts) -> dict[Uid, int]:
     if not parts.groups:
         return {}
-    uids, counts = np.unique(_uids(parts), axis=0, return_counts=True)
-    return {tuple(int(v) for v in uid): int(n) for uid, n in zip(uids, counts)}  # type: ignore[misc]
+    uids = _uids(parts)
+    _, starts, unique = _group(uids)
+    counts = np.diff(np.append(starts, len(uids)))
+    return {(int(a), int(b), int(c)): int(n) for (a, b, c), n in zip(unique.tolist(), counts.tolist())}
 
 
 def _count_topics(parts: _Parts, episode: EpisodeOf) -> None:
     if not parts.groups:
         return
-    topic_names, topic_index = np.unique(parts.topics().astype(str), return_inverse=True)
-    keys, counts = np.unique(np.concatenate([_uids(parts), topic_index[:, None]], axis=1), axis=0,
-                             return_counts=True)
-    for (run, number, seed, topic), count in zip(keys.tolist(), counts.tolist()):
+    names = sorted({topic for topic, _ in parts.groups})
+    codes = np.concatenate([np.full(len(g.rows), names.index(topic)) for topic, g in parts.groups])
+    keys = np.concatenate([_uids(parts), codes[:, None]], axis=1)
+    _, starts, unique = _group(keys)
+    counts = np.diff(np.append(starts, len(keys)))
+    for (run, number, seed, code), count in zip(unique.tolist(), counts.tolist()):
         record = episode((run, number, seed))
-        name = str(topic_names[topic])
-        record.topic_counts[name] = record.topic_counts.get(name, 0) + count
+        record.topic_counts[names[code]] = record.topic_counts.get(names[code], 0) + count
 
 
 def _attach_applied(parts: _Parts, episode: EpisodeOf) -> None:

@@ -34,6 +34,7 @@ from aope_sim_node.bag import BAG_METADATA_FILE, MCAP_MAGIC, MESSAGE_HEADER_BYTE
 __all__ = ["BagCorruptError", "McapFile", "MessageBlock", "bag_files", "read_bag", "read_mcap"]
 
 _RECORD_PREFIX = struct.Struct("<BQ")
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 _FOOTER_BYTES = 9 + 20 + len(MCAP_MAGIC)
 
 
@@ -101,7 +102,7 @@ def bag_files(path: str | Path) -> list[Path]:
     metadata_path = path / BAG_METADATA_FILE
     if metadata_path.is_file():
         try:
-            info = yaml.safe_load(metadata_path.read_text())["rosbag2_bagfile_information"]
+            info = yaml.load(metadata_path.read_text(), Loader=_YAML_LOADER)["rosbag2_bagfile_information"]
             files = [path / name for name in info["relative_file_paths"]]
         except (yaml.YAMLError, KeyError, TypeError) as error:
             raise BagCorruptError(f"{metadata_path}: not a rosbag2 metadata file ({error})") from None
