@@ -39,6 +39,7 @@ class RandomPolicy:
         self.stream = stream
         # (seed, agent, agent_key): a memo of the last key, which an episode's decisions of one agent share
         self._last_key = (-1, -1, 0)
+        self._neg_log_table = np.zeros(0)
 
     @property
     def policy_id(self) -> str:
@@ -54,9 +55,14 @@ class RandomPolicy:
 
     def act_batch(self, batch: PolicyBatch) -> tuple[np.ndarray, np.ndarray]:
         actions, n_valid = choose_valid_batch(batch.masks, batch.seeds, int(batch.agent), batch.ks, self.stream)
-        # math.log, not np.log: the log-probabilities must equal act()'s bit for bit
-        log_probs = np.fromiter((-math.log(n) for n in n_valid.tolist()), dtype=np.float64, count=n_valid.size)
-        return actions, log_probs
+        return actions, self._neg_log(n_valid)
+
+    def _neg_log(self, n_valid: np.ndarray) -> np.ndarray:
+        """−log(n) looked up in a table of math.log values (np.log may differ in the last bit from act()'s)."""
+        largest = int(n_valid.max(initial=0))
+        if largest > self._neg_log_table.size:
+            self._neg_log_table = np.array([-math.log(n) for n in range(1, largest + 1)])
+        return self._neg_log_table[n_valid - 1]
 
 
 class _IndexPolicy:
