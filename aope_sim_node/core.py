@@ -35,6 +35,7 @@ from aope_sim_node.reference import CRITIC_BASE, ReferenceSim
 __all__ = ["BACKENDS", "Dimensions", "Simulator", "VecSimulator", "backend_name", "make_backend"]
 
 BACKENDS = ("cpp", "python")
+_AGENT_IDS = tuple(AgentId)  # indexing a tuple is several times cheaper than calling the enum (hot path)
 
 
 def backend_name(requested: str | None = None) -> str:
@@ -117,7 +118,7 @@ class Simulator:
             counts = sim.decision_counts
             return EpisodeEnd(self._seed, sim.t_end, {name: int(n) for name, n in zip(AGENT_NAMES, counts)})
         self._pending = DecisionRequest(
-            self._seed, sim.k, AgentId(sim.agent), sim.conveyor, sim.frame, sim.mask()
+            self._seed, sim.k, _AGENT_IDS[sim.agent], sim.conveyor, sim.frame, sim.mask()
         )
         return self._pending
 
