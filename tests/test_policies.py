@@ -94,8 +94,10 @@ def random_batch(agent: AgentId, n_rows: int, n_actions: int, rng: np.random.Gen
 
 
 def rows(batch: PolicyBatch) -> list[PolicyRequest]:
+    features = batch.rule_features
     return [PolicyRequest(seed=int(batch.seeds[i]), k=int(batch.ks[i]), agent=batch.agent, conveyor=-1, frame=0,
-                          mask=batch.masks[i], rule_features=batch.rule_features[i]) for i in range(len(batch.ks))]
+                          mask=batch.masks[i], rule_features=None if features is None else features[i])
+            for i in range(len(batch.ks))]
 
 
 @pytest.mark.parametrize("agent", list(AgentId))
@@ -253,6 +255,7 @@ def test_registry_resolves(spec: str, name: str, ids: list[str]) -> None:
     assert [joint[agent].policy_id for agent in AgentId] == ids
     assert all(isinstance(joint[agent], Policy) for agent in AgentId)
     assert [resolve_agent(spec, agent).policy_id for agent in AgentId] == ids
+    assert resolve(joint.name).name == name  # a joint policy's name is a spec of itself
 
 
 def test_registry_builtin_ids(tmp_path: Path) -> None:
