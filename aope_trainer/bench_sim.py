@@ -13,12 +13,12 @@ The process pins itself to one CPU so that the figures are per core.
 
 from __future__ import annotations
 
-import argparse
 import os
 import statistics
 import sys
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
 from typing import Any
 
 from aope_agents.episode import run_episode, run_vec_episodes
@@ -26,9 +26,10 @@ from aope_agents.registry import resolve
 from aope_sim_node.api import EpisodeEnd
 from aope_sim_node.core import Simulator, VecSimulator
 from aope_sim_node.orders import OrderSet, load_orders
+from aope_trainer.cli import option, parse_config
 from aope_trainer.headless import code_revision, command_line, run_builtin_episodes, write_json_atomic
 
-__all__ = ["main", "measure"]
+__all__ = ["BenchConfig", "main", "measure"]
 
 _VEC_EPISODES = 64
 
@@ -68,47 +69,51 @@ def _built_in(orders: OrderSet, spec: str, episodes: int) -> Callable[[int], lis
     return lambda first: run_builtin_episodes(orders, policy_ids, range(first, first + episodes))
 
 
-def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="bench_sim", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--orders", default="LM,HM", help="comma-separated order specs (default LM,HM)")
-    parser.add_argument("--rules", default="F3-P7-R4-S2", help="the rule combination to time (default F3-P7-R4-S2)")
-    parser.add_argument("--episodes", type=int, default=10, help="episodes per timed run, one-by-one paths (10)")
-    parser.add_argument("--repeats", type=int, default=5, help="timed runs; the median is reported (5)")
-    parser.add_argument("--json", default=None, help="write the rows to this JSON file")
-    return parser
+@dataclass(frozen=True, kw_only=True)
+class BenchConfig:
+    orders: str = option("LM,HM", help="comma-separated order specs")
+    rules: str = option("F3-P7-R4-S2", help="the rule combination to time")
+    episodes: int = option(10, help="episodes per timed run of the one-by-one paths")
+    repeats: int = option(5, help="timed runs; the median is reported")
+    json: str | None = option(None, help="write the rows to this JSON file")
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1 or self.repeats < 1:
+            raise ValueError(f"--episodes and --repeats must be >= 1, got {self.episodes}, {self.repeats}")
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    args = _parser().parse_args(argv)
-    if args.episodes < 1 or args.repeats < 1:
-        print(f"bench_sim: --episodes and --repeats must be >= 1, got {args.episodes}, {args.repeats}",
-              file=sys.stderr)
+    try:
+        config = parse_config(BenchConfig, argv, "bench_sim", __doc__.split("\n\n")[0])
+    except ValueError as error:
+        print(f"bench_sim: {error}", file=sys.stderr)
         return 2
     os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     rows: list[dict[str, Any]] = []
-    for spec in args.orders.split(","):
+    for spec in config.orders.split(","):
         orders = load_orders(spec.strip())
         backend = Simulator(orders).backend
         cases: list[tuple[str, str, Callable[[int], Sequence[EpisodeEnd]]]] = [
-            ("random:0", "python-called", _python_called(orders, "random", args.episodes)),
-            (args.rules, "python-called", _python_called(orders, args.rules, args.episodes)),
+            ("random:0", "python-called", _python_called(orders, "random", config.episodes)),
+            (config.rules, "python-called", _python_called(orders, config.rules, config.episodes)),
             ("random-batched", "vectorised", _vectorised(orders)),
         ]
         if backend == "cpp":
             cases += [(policy, "built-in", _built_in(orders, policy, _VEC_EPISODES))
-                      for policy in ("random:0", "first-valid", args.rules)]
+                      for policy in ("random:0", "first-valid", config.rules)]
         for policy, path, run in cases:
             row = {"orders": orders.name, "policy": policy, "path": path, "backend": backend,
-                   **measure(run, args.repeats)}
+                   **measure(run, config.repeats)}
             print(f"{row['orders']:<4} {policy:<16} {path:<14} {row['ms_per_episode']:9.3f} ms/episode"
                   f" {row['decisions_per_s']:12.0f} decisions/s", flush=True)
             rows.append(row)
-    if args.json:
+    if config.json:
         for row in rows:
+            row["config"] = asdict(config)
             row["command"] = command_line("aope_trainer.bench_sim", argv)
             row["code_revision"] = code_revision()
-        write_json_atomic(args.json, rows)
+        write_json_atomic(config.json, rows)
     return 0
 
 

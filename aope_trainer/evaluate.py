@@ -2,16 +2,16 @@
 
     python -m aope_trainer.evaluate --orders LM --policy F3-P7-R4-S2 --episodes 192 --seed 1 --json out.json
 
-Seeds S..S+N−1; episodes run over --jobs processes. The JSON holds orders, orders_id, policy, mean_s, std_s
-(numpy std, ddof 0), min_s, max_s, t_ofs, seeds, command, code_revision and every episode's seed, makespan_s, t_end and
-decision counts.
+Seeds S..S+N−1; episodes run over --jobs processes. The JSON holds orders, orders_id, t_ofs, policy, mean_s,
+std_s (numpy std, ddof 0), min_s, max_s, seeds, config, command, code_revision and every episode's seed,
+makespan_s, t_end and decision counts.
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
 from collections.abc import Sequence
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -20,20 +20,20 @@ from aope_agents.errors import PolicyError
 from aope_agents.registry import resolve
 from aope_sim_node.api import EpisodeEnd, SimError
 from aope_sim_node.orders import OrderDataError, OrderSet
+from aope_trainer.cli import option, parse_config
 from aope_trainer.headless import (
+    OrdersConfig,
+    ParallelConfig,
     Task,
-    add_orders_arguments,
-    add_parallel_arguments,
     code_revision,
     command_line,
     episode_json,
-    orders_from_args,
     run_in_pool,
     seed_range,
     write_json_atomic,
 )
 
-__all__ = ["evaluate", "main", "makespan_summary"]
+__all__ = ["EvaluateConfig", "evaluate", "format_table", "main", "makespan_summary"]
 
 _TASKS_PER_JOB = 8
 """Work units per worker: small enough to balance the load, large enough to keep the overhead low."""
@@ -64,32 +64,37 @@ def format_table(rows: Sequence[tuple[str, int, dict[str, float]]]) -> str:
     return "\n".join(lines)
 
 
-def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="evaluate", description=__doc__.split("\n\n")[0])
-    add_orders_arguments(parser)
-    parser.add_argument("--policy", required=True, help="policy spec (see aope_agents.registry), e.g. F3-P7-R4-S2")
-    parser.add_argument("--seed", type=int, default=1, help="first episode seed S (default 1)")
-    parser.add_argument("--episodes", type=int, default=192, help="number of episodes N: seeds S..S+N-1 (192)")
-    parser.add_argument("--json", default=None, help="write the results to this JSON file")
-    add_parallel_arguments(parser)
-    return parser
+@dataclass(frozen=True, kw_only=True)
+class EvaluateConfig(ParallelConfig, OrdersConfig):
+    policy: str = option(help="policy spec (aope_agents.registry), e.g. F3-P7-R4-S2")
+    seed: int = option(1, help="first episode seed S")
+    episodes: int = option(192, help="number of episodes N: seeds S..S+N-1")
+    json: str | None = option(None, help="write the results to this JSON file")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        seed_range(self.seed, self.episodes)
+
+    @property
+    def seeds(self) -> list[int]:
+        return seed_range(self.seed, self.episodes)
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    args = _parser().parse_args(argv)
     try:
-        orders = orders_from_args(args)
-        policy_name = resolve(args.policy).name
-        seeds = seed_range(args.seed, args.episodes)
-        ends = evaluate(orders, args.policy, seeds, args.jobs, progress=not args.no_progress)
+        config = parse_config(EvaluateConfig, argv, "evaluate", __doc__.split("\n\n")[0])
+        orders = config.load_orders()
+        policy_name = resolve(config.policy).name
+        seeds = config.seeds
+        ends = evaluate(orders, config.policy, seeds, config.jobs, progress=not config.no_progress)
     except (OrderDataError, PolicyError, SimError, ValueError) as error:
         print(f"evaluate: {error}", file=sys.stderr)
         return 2
     summary = makespan_summary(ends)
     print(f"orders {orders.name} (sha256 {orders.sha256[:12]}), seeds {seeds[0]}..{seeds[-1]}")
     print(format_table([(policy_name, len(ends), summary)]))
-    if args.json:
+    if config.json:
         result: dict[str, Any] = {
             "orders": orders.name,
             "orders_id": orders.id(),
@@ -97,11 +102,12 @@ def main(argv: list[str] | None = None) -> int:
             "policy": policy_name,
             **summary,
             "seeds": {"first": seeds[0], "count": len(seeds)},
+            "config": asdict(config),
             "command": command_line("aope_trainer.evaluate", argv),
             "code_revision": code_revision(),
             "episodes": [episode_json(end) for end in ends],
         }
-        write_json_atomic(args.json, result)
+        write_json_atomic(config.json, result)
     return 0
 
 

@@ -6,7 +6,6 @@ Seeds: `--seed S --episodes N` always means the episode seeds S, S+1, …, S+N�
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import shlex
@@ -27,15 +26,16 @@ from aope_interfaces_py.agents import AGENT_NAMES
 from aope_sim_node.api import EpisodeEnd
 from aope_sim_node.core import Simulator
 from aope_sim_node.orders import OrderSet, load_orders
+from aope_trainer.cli import option
 
 __all__ = [
     "EpisodeRunner",
-    "add_orders_arguments",
-    "add_parallel_arguments",
+    "OrdersConfig",
+    "ParallelConfig",
+    "Task",
     "code_revision",
     "command_line",
     "episode_json",
-    "orders_from_args",
     "run_builtin_episodes",
     "run_in_pool",
     "seed_range",
@@ -45,30 +45,36 @@ __all__ = [
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
-def add_orders_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--orders", default="LM",
-                        help="LM | HM | PATH.csv | generated:low-mix:SEED | generated:high-mix:SEED (default LM)")
-    parser.add_argument("--locations", default=None,
-                        help="storage-location file (one integer 0..5 per type) for --orders PATH.csv")
-    parser.add_argument("--t-ofs", type=float, default=None,
-                        help="t_ofs in ksec of the terminal reward for user data (LM/HM have their own)")
+@dataclass(frozen=True, kw_only=True)
+class OrdersConfig:
+    """Which order set the episodes run on."""
+
+    orders: str = option("LM", help="LM | HM | PATH.csv | generated:low-mix:SEED | generated:high-mix:SEED")
+    locations: str | None = option(None, help="storage-location file (one integer 0..5 per type) for PATH.csv")
+    t_ofs: float | None = option(None, help="t_ofs in ksec of the terminal reward for user data (LM/HM: their own)")
+
+    def load_orders(self) -> OrderSet:
+        return load_orders(self.orders, locations=self.locations, t_ofs=self.t_ofs)
 
 
-def orders_from_args(args: argparse.Namespace) -> OrderSet:
-    return load_orders(args.orders, locations=args.locations, t_ofs=args.t_ofs)
+@dataclass(frozen=True, kw_only=True)
+class ParallelConfig:
+    """How the episodes are spread over processes."""
+
+    jobs: int = option(min(2, os.cpu_count() or 1), help="worker processes; 1 runs in this process")
+    no_progress: bool = option(False, help="no progress bar")
+
+    def __post_init__(self) -> None:
+        if self.jobs < 1:
+            raise ValueError(f"--jobs must be >= 1, got {self.jobs}")
 
 
-def add_parallel_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1),
-                        help="worker processes (default: 2, or fewer cores); 1 runs in this process")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-
-
-def seed_range(first: int, count: int) -> list[int]:
+def seed_range(first: int, count: int, option_prefix: str = "") -> list[int]:
+    """Seeds first .. first+count−1, with an error naming the option (e.g. --screen-episodes) when empty."""
     if count < 1:
-        raise ValueError(f"--episodes must be >= 1, got {count}")
+        raise ValueError(f"--{option_prefix}episodes must be >= 1, got {count}")
     if first < 0:
-        raise ValueError(f"--seed must be >= 0, got {first}")
+        raise ValueError(f"--{option_prefix}seed must be >= 0, got {first}")
     return list(range(first, first + count))
 
 

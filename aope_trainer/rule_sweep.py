@@ -10,12 +10,12 @@ goes and a run with the same file resumes where the last one stopped (it refuses
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import json
 import sys
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -24,20 +24,20 @@ from aope_agents.rules import RULE_LETTERS, RULES_PER_AGENT, parse_rule
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 from aope_sim_node.api import EpisodeEnd, SimError
 from aope_sim_node.orders import OrderDataError, OrderSet
+from aope_trainer.cli import option, parse_config
 from aope_trainer.evaluate import format_table, makespan_summary
 from aope_trainer.headless import (
+    OrdersConfig,
+    ParallelConfig,
     Task,
-    add_orders_arguments,
-    add_parallel_arguments,
     code_revision,
     command_line,
-    orders_from_args,
     run_in_pool,
     seed_range,
     write_json_atomic,
 )
 
-__all__ = ["SweepError", "combinations", "main", "sweep"]
+__all__ = ["SweepConfig", "SweepError", "combinations", "main", "parse_rule_sets", "sweep"]
 
 RESULT_KIND = "rule_sweep"
 RESULT_FORMAT = 1
@@ -67,9 +67,40 @@ def parse_rule_sets(text: str | None) -> list[list[int]]:
     return [sorted(indices) or list(range(RULES_PER_AGENT)) for indices in rule_sets]
 
 
-def _settings(orders: OrderSet, screen_seeds: list[int], final_seeds: list[int], top_n: int,
-              rule_sets: list[list[int]]) -> dict[str, Any]:
+@dataclass(frozen=True, kw_only=True)
+class SweepConfig(ParallelConfig, OrdersConfig):
+    json: str | None = option(None, help="results file: written as the sweep goes, resumed if present")
+    screen_seed: int = option(1, help="first screening seed")
+    screen_episodes: int = option(8, help="screening episodes per combination")
+    final_seed: int = option(10001, help="first re-evaluation seed")
+    final_episodes: int = option(192, help="re-evaluation episodes per combination")
+    top: int = option(40, help="combinations re-evaluated")
+    rules: str | None = option(None, help="restrict the rules, e.g. F1,F3,P7,R4,S2 (agents not named keep all 8)")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.top < 1:
+            raise ValueError(f"--top must be >= 1, got {self.top}")
+        seed_range(self.screen_seed, self.screen_episodes, "screen-")
+        seed_range(self.final_seed, self.final_episodes, "final-")
+        parse_rule_sets(self.rules)
+
+    @property
+    def screen_seeds(self) -> list[int]:
+        return seed_range(self.screen_seed, self.screen_episodes, "screen-")
+
+    @property
+    def final_seeds(self) -> list[int]:
+        return seed_range(self.final_seed, self.final_episodes, "final-")
+
+    @property
+    def rule_sets(self) -> list[list[int]]:
+        return parse_rule_sets(self.rules)
+
+
+def _settings(orders: OrderSet, config: SweepConfig) -> dict[str, Any]:
     """The fields a resumed run must share with the file it resumes."""
+    screen_seeds, final_seeds, rule_sets = config.screen_seeds, config.final_seeds, config.rule_sets
     return {
         "kind": RESULT_KIND,
         "format": RESULT_FORMAT,
@@ -79,7 +110,7 @@ def _settings(orders: OrderSet, screen_seeds: list[int], final_seeds: list[int],
         "pr1_reading": PR1_READING,
         "screen_seeds": {"first": screen_seeds[0], "count": len(screen_seeds)},
         "final_seeds": {"first": final_seeds[0], "count": len(final_seeds)},
-        "top_n": top_n,
+        "top_n": config.top,
         "rules": {name: [f"{RULE_LETTERS[agent]}{i}" for i in rule_sets[agent]]
                   for agent, name in zip(AgentId, AGENT_NAMES, strict=True)},
     }
@@ -126,29 +157,32 @@ def _run_stage(orders: OrderSet, names: list[str], seeds: list[int], jobs: int, 
         on_done(names[index], ends)
 
 
-def sweep(orders: OrderSet, screen_seeds: list[int], final_seeds: list[int], top_n: int, rule_sets: list[list[int]],
-          jobs: int, results_path: Path | None, command: str, progress: bool = True) -> dict[str, Any]:
-    settings = _settings(orders, screen_seeds, final_seeds, top_n, rule_sets)
+def sweep(orders: OrderSet, config: SweepConfig, command: str) -> dict[str, Any]:
+    """Run (or resume) the sweep; returns what the results file holds at the end."""
+    settings = _settings(orders, config)
+    results_path = Path(config.json) if config.json else None
     previous = _load_previous(results_path, settings) if results_path is not None else {"screening": {}, "final": {}}
-    state = _Sweep(results_path, {**settings, "command": command, "code_revision": code_revision()}, previous)
-    names = combinations(rule_sets)
+    state = _Sweep(results_path, {**settings, "config": asdict(config), "command": command,
+                                  "code_revision": code_revision()}, previous)
+    names = combinations(config.rule_sets)
+    jobs, progress = config.jobs, not config.no_progress
     order = {name: index for index, name in enumerate(names)}
 
     def screened(name: str, ends: list[EpisodeEnd]) -> None:
         state.screening[name] = makespan_summary(ends)["mean_s"]
         state.save()
 
-    _run_stage(orders, [n for n in names if n not in state.screening], screen_seeds, jobs, progress,
+    _run_stage(orders, [n for n in names if n not in state.screening], config.screen_seeds, jobs, progress,
                f"screen {len(names)} combinations", screened)
     state.save(force=True)
 
-    top = sorted(names, key=lambda name: (state.screening[name], order[name]))[:top_n]
+    top = sorted(names, key=lambda name: (state.screening[name], order[name]))[: config.top]
 
     def evaluated(name: str, ends: list[EpisodeEnd]) -> None:
         state.final[name] = {**makespan_summary(ends), "screen_mean_s": state.screening[name]}
         state.save()
 
-    _run_stage(orders, [n for n in top if n not in state.final], final_seeds, jobs, progress,
+    _run_stage(orders, [n for n in top if n not in state.final], config.final_seeds, jobs, progress,
                f"re-evaluate top {len(top)}", evaluated)
     ranked = sorted(top, key=lambda name: (state.final[name]["mean_s"], order[name]))
     best = ranked[0]
@@ -162,32 +196,12 @@ def sweep(orders: OrderSet, screen_seeds: list[int], final_seeds: list[int], top
     return {**state.header, **state.summary}
 
 
-def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="rule_sweep", description=__doc__.split("\n\n")[0])
-    add_orders_arguments(parser)
-    parser.add_argument("--json", default=None, help="results file: written as the sweep goes, resumed if present")
-    parser.add_argument("--screen-seed", type=int, default=1, help="first screening seed (default 1)")
-    parser.add_argument("--screen-episodes", type=int, default=8, help="screening episodes per combination (8)")
-    parser.add_argument("--final-seed", type=int, default=10001, help="first re-evaluation seed (default 10001)")
-    parser.add_argument("--final-episodes", type=int, default=192, help="re-evaluation episodes (default 192)")
-    parser.add_argument("--top", type=int, default=40, help="combinations re-evaluated (default 40)")
-    parser.add_argument("--rules", default=None,
-                        help="restrict the rules, e.g. F1,F3,P7,R4,S2 (agents not named keep all 8)")
-    add_parallel_arguments(parser)
-    return parser
-
-
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    args = _parser().parse_args(argv)
     try:
-        if args.top < 1:
-            raise ValueError(f"--top must be >= 1, got {args.top}")
-        orders = orders_from_args(args)
-        result = sweep(orders, seed_range(args.screen_seed, args.screen_episodes),
-                       seed_range(args.final_seed, args.final_episodes), args.top, parse_rule_sets(args.rules),
-                       args.jobs, Path(args.json) if args.json else None,
-                       command_line("aope_trainer.rule_sweep", argv), progress=not args.no_progress)
+        config = parse_config(SweepConfig, argv, "rule_sweep", __doc__.split("\n\n")[0])
+        orders = config.load_orders()
+        result = sweep(orders, config, command_line("aope_trainer.rule_sweep", argv))
     except (OrderDataError, PolicyError, SimError, ValueError) as error:
         print(f"rule_sweep: {error}", file=sys.stderr)
         return 2

@@ -7,8 +7,8 @@ The file format (reader and writer) lives in aope_agents.traces; `replay:FILE` p
 
 from __future__ import annotations
 
-import argparse
 import sys
+from dataclasses import dataclass
 
 from aope_agents.episode import run_episode
 from aope_agents.errors import PolicyError
@@ -17,38 +17,37 @@ from aope_agents.traces import TraceWriter
 from aope_sim_node.api import DecisionRequest, SimError
 from aope_sim_node.core import Simulator
 from aope_sim_node.orders import OrderDataError
-from aope_trainer.headless import add_orders_arguments, orders_from_args
+from aope_trainer.cli import option, parse_config
+from aope_trainer.headless import OrdersConfig
 
-__all__ = ["main"]
+__all__ = ["TraceConfig", "main"]
 
 
-def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="trace", description=__doc__.split("\n\n")[0])
-    add_orders_arguments(parser)
-    parser.add_argument("--seed", type=int, default=1, help="episode seed (default 1)")
-    parser.add_argument("--policy", required=True, help="policy spec (see aope_agents.registry)")
-    parser.add_argument("--out", required=True, help="output trace, .jsonl.gz")
-    return parser
+@dataclass(frozen=True, kw_only=True)
+class TraceConfig(OrdersConfig):
+    seed: int = option(1, help="episode seed")
+    policy: str = option(help="policy spec (aope_agents.registry)")
+    out: str = option(help="output trace, .jsonl.gz")
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
     try:
-        orders = orders_from_args(args)
-        policy = resolve(args.policy)
+        config = parse_config(TraceConfig, argv, "trace", __doc__.split("\n\n")[0])
+        orders = config.load_orders()
+        policy = resolve(config.policy)
         sim = Simulator(orders)
-        with TraceWriter(args.out, dataset=orders.name, seed=args.seed, policy=policy.name) as writer:
+        with TraceWriter(config.out, dataset=orders.name, seed=config.seed, policy=policy.name) as writer:
 
             def record(request: DecisionRequest, action: int, log_prob: float) -> None:
                 writer.decision(request.agent, request.frame, action, request.mask, sim.actor_input(),
                                 sim.global_state())
 
-            end = run_episode(sim, policy, args.seed, on_decision=record)
+            end = run_episode(sim, policy, config.seed, on_decision=record)
             writer.end(end.t_end, end.makespan_s, end.decisions)
     except (OrderDataError, PolicyError, SimError, ValueError, OSError) as error:
         print(f"trace: {error}", file=sys.stderr)
         return 2
-    print(f"{args.out}: {orders.name} seed {args.seed} {policy.name}: {end.n_decisions} decisions,"
+    print(f"{config.out}: {orders.name} seed {config.seed} {policy.name}: {end.n_decisions} decisions,"
           f" t_end {end.t_end} ({end.makespan_s:.1f} s)")
     return 0
 

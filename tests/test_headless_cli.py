@@ -7,6 +7,7 @@ import gzip
 import json
 import re
 import subprocess
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +15,7 @@ import numpy as np
 import pytest
 
 from aope_sim_node.orders import load_orders
+from aope_trainer.cli import option, parse_config
 from aope_trainer.headless import EpisodeRunner
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -190,3 +192,28 @@ def test_bench_sim_writes_one_row_per_path(tmp_path: Path) -> None:
     paths = {(row["policy"], row["path"]) for row in rows}
     assert {("random:0", "python-called"), ("F3-P7-R4-S2", "python-called"), ("random-batched", "vectorised")} <= paths
     assert all(row["orders"] == "LM" and row["ms_per_episode"] > 0 and row["decisions_per_s"] > 0 for row in rows)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ExampleConfig:
+    name: str = option(help="required")
+    count_ticks: int = option(3, help="an int")
+    scale: float | None = option(None, help="optional float")
+    quiet: bool = option(False, help="a flag")
+
+
+def test_config_command_line_comes_from_the_dataclass() -> None:
+    config = parse_config(ExampleConfig, ["--name", "x", "--count-ticks", "7", "--scale", "0.5", "--quiet"], "t", "")
+    assert config == ExampleConfig(name="x", count_ticks=7, scale=0.5, quiet=True)
+    assert parse_config(ExampleConfig, ["--name", "y"], "t", "") == ExampleConfig(name="y")
+    with pytest.raises(SystemExit):
+        parse_config(ExampleConfig, ["--count-ticks", "7"], "t", "")
+
+
+def test_config_command_line_refuses_unsupported_field_types() -> None:
+    @dataclass(frozen=True)
+    class Unsupported:
+        values: list[int] = field(default_factory=list)
+
+    with pytest.raises(TypeError, match=r"Unsupported.values: command-line fields must be"):
+        parse_config(Unsupported, [], "t", "")

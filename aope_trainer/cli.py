@@ -1,0 +1,57 @@
+"""Command lines generated from a frozen config dataclass, so help text, types and defaults cannot drift apart.
+
+Each field becomes one option: `screen_episodes` → `--screen-episodes`; its type gives the argument type (int,
+float, str, optionally `| None`; a bool is a flag that defaults to False); `option(help=...)` gives the help text;
+a field without a default is a required option. The dataclass's __post_init__ validates the values, and the
+program reports its ValueError like any other bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import types
+import typing
+from collections.abc import Sequence
+from typing import Any, TypeVar
+
+__all__ = ["option", "parse_config"]
+
+C = TypeVar("C")
+
+_SCALARS = (int, float, str)
+
+
+def option(default: Any = dataclasses.MISSING, *, help: str) -> Any:
+    """A config field with its command-line help (no default: a required option)."""
+    return dataclasses.field(default=default, metadata={"help": help})
+
+
+def _scalar_type(annotation: Any, where: str) -> tuple[type, bool]:
+    """(scalar type, whether None is allowed) of a field annotation."""
+    if isinstance(annotation, types.UnionType) or typing.get_origin(annotation) is typing.Union:
+        members = [member for member in typing.get_args(annotation) if member is not type(None)]
+        if len(members) == 1 and members[0] in _SCALARS:
+            return members[0], True
+    elif annotation in (*_SCALARS, bool):
+        return annotation, False
+    raise TypeError(f"{where}: command-line fields must be bool, int, float or str (optionally | None),"
+                    f" got {annotation!r}")
+
+
+def parse_config(cls: type[C], argv: Sequence[str] | None, prog: str, description: str) -> C:
+    """Build the parser for the dataclass `cls`, parse argv and return the config (argparse exits on bad syntax)."""
+    parser = argparse.ArgumentParser(prog=prog, description=description)
+    hints = typing.get_type_hints(cls)
+    for spec in dataclasses.fields(cls):  # type: ignore[arg-type]
+        flag = "--" + spec.name.replace("_", "-")
+        kind, optional = _scalar_type(hints[spec.name], f"{cls.__name__}.{spec.name}")
+        help_text = spec.metadata.get("help", "")
+        if kind is bool:
+            parser.add_argument(flag, dest=spec.name, action="store_true", help=help_text)
+        elif spec.default is dataclasses.MISSING:
+            parser.add_argument(flag, dest=spec.name, type=kind, required=True, help=help_text)
+        else:
+            shown = "" if optional and spec.default is None else f" (default {spec.default})"
+            parser.add_argument(flag, dest=spec.name, type=kind, default=spec.default, help=help_text + shown)
+    return cls(**vars(parser.parse_args(argv)))
