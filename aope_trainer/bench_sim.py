@@ -8,12 +8,12 @@ Paths measured for each order set:
   vectorised     VecSimulator with 64 episodes in lockstep, one batched random act per agent and step
                  ("policy": "random-batched")
   built-in       whole episodes inside the compiled core (first-valid, random:N and rules need no Python)
-The process pins itself to one CPU so that the figures are per core.
+Everything runs on one thread of this process (no worker processes, the core's n_threads = 1), so the figures
+are per core; on a shared machine take the median of more --repeats.
 """
 
 from __future__ import annotations
 
-import os
 import statistics
 import sys
 import time
@@ -89,7 +89,6 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as error:
         print(f"bench_sim: {error}", file=sys.stderr)
         return 2
-    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     rows: list[dict[str, Any]] = []
     for spec in config.orders.split(","):
         orders = load_orders(spec.strip())
