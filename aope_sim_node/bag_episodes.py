@@ -55,7 +55,7 @@ Uid = tuple[int, int, int]
 
 @dataclass(frozen=True)
 class AppliedColumns:
-    """The decisions that counted, sorted by k (decision_applied messages)."""
+    """The decisions that counted (decision_applied messages), sorted by (episode uid, k)."""
 
     k: np.ndarray
     agent: np.ndarray
@@ -68,30 +68,32 @@ class AppliedColumns:
     policy: np.ndarray
     """object [n]: policy id per decision"""
 
-    def take(self, rows: np.ndarray) -> AppliedColumns:
+    def rows(self, rows: slice | np.ndarray) -> AppliedColumns:
+        """A slice (views) or a selection (copies) of the rows."""
         return AppliedColumns(*(getattr(self, name)[rows] for name in self.__dataclass_fields__))
 
 
 @dataclass(frozen=True)
 class RequestColumns:
-    """One agent's decision requests, first send per k, sorted by k."""
+    """One agent's decision requests, the first send of each k, sorted by (episode uid, k)."""
 
     k: np.ndarray
     conveyor: np.ndarray
     frame: np.ndarray
-    observation: np.ndarray
-    """float64 [n, OBS_DIMS[agent]]"""
+    actor_input: np.ndarray
+    """float64 [n, obs + n_actions + 1]: observation ++ mask ++ [frame / FRAME_SCALE] (§14), as the simulator
+    builds it"""
     mask: np.ndarray
     """int8 [n, n_actions]"""
+    obs_dim: int
 
-    def take(self, rows: np.ndarray) -> RequestColumns:
-        return RequestColumns(*(getattr(self, name)[rows] for name in self.__dataclass_fields__))
+    @property
+    def observation(self) -> np.ndarray:
+        return self.actor_input[:, : self.obs_dim]
 
-    def actor_input(self) -> np.ndarray:
-        """observation ++ mask ++ [frame / FRAME_SCALE] (§14), as the simulator builds it."""
-        return np.concatenate(
-            [self.observation, self.mask.astype(np.float64), (self.frame / FRAME_SCALE)[:, None]], axis=1
-        )
+    def rows(self, rows: slice | np.ndarray) -> RequestColumns:
+        return RequestColumns(self.k[rows], self.conveyor[rows], self.frame[rows], self.actor_input[rows],
+                              self.mask[rows], self.obs_dim)
 
 
 @dataclass
@@ -102,7 +104,11 @@ class EpisodeRecord:
     start: codec.EpisodeStartMsg | None = None
     end: codec.EpisodeEndMsg | None = None
     applied: AppliedColumns | None = None
+    """this episode's rows of BagEpisodes.applied (views)"""
+    applied_rows: slice = field(default_factory=lambda: slice(0, 0))
     requests: dict[AgentId, RequestColumns] = field(default_factory=dict)
+    """this episode's rows of BagEpisodes.requests (views)"""
+    request_rows: dict[AgentId, slice] = field(default_factory=dict)
     actions: int = 0
     """answers recorded (accepted or not)"""
     topic_counts: dict[str, int] = field(default_factory=dict)
@@ -143,6 +149,10 @@ class BagEpisodes:
     policy_infos: list[codec.PolicyInfoMsg]
     topic_counts: dict[str, int]
     damage: list[str]
+    applied: AppliedColumns | None
+    """every applied decision of the bag (once per uid and k), sorted by (uid, k)"""
+    requests: dict[AgentId, RequestColumns]
+    """per agent, every request of the bag (first send per uid and k), sorted by (uid, k)"""
     """salvage only: what stopped the scan of each damaged file"""
 
     def recorder_reports(self) -> list[dict[str, str]]:
@@ -186,12 +196,29 @@ class _Parts:
             return np.zeros(0, dtype)
         return np.concatenate([g.values[:, g.layout.columns(name)].reshape(-1) for _, g in self.groups]).astype(dtype)
 
-    def wide(self, name: str) -> np.ndarray:
+    def width(self, name: str) -> int:
         widths = {g.layout.columns(name).stop - g.layout.columns(name).start for _, g in self.groups}
         if len(widths) > 1:
             raise BagError(f"field {name!r} has several widths {sorted(widths)} in one bag (several order sets?): "
                            "read such bags one order set at a time")
-        return np.concatenate([g.values[:, g.layout.columns(name)] for _, g in self.groups])
+        return widths.pop()
+
+    def gather(self, name: str, picks: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """out[i] = row picks[i] (an index into the groups' concatenation) of the field `name`: one copy, straight
+        from the groups' views."""
+        inverse = np.full(sum(len(g.rows) for _, g in self.groups), -1, np.int64)
+        inverse[picks] = np.arange(len(picks))
+        offset = 0
+        for _, group in self.groups:
+            positions = inverse[offset : offset + len(group.rows)]
+            offset += len(group.rows)
+            source = group.values[:, group.layout.columns(name)]
+            keep = positions >= 0
+            if keep.all():
+                out[positions] = source
+            elif keep.any():
+                out[positions[keep]] = source[keep]
+        return out
 
     def texts(self, key: str) -> np.ndarray:
         return np.concatenate([np.full(len(g.rows), g.layout.text(key), dtype=object) for _, g in self.groups])
@@ -277,8 +304,8 @@ def read_episodes(path: str | Path, *, salvage: bool = False, threads: int = 2) 
     _count_topics(parts["decision_applied"], episode)
     for uid, count in _rows_per_uid(parts["action"]).items():
         episode(uid).actions = count
-    _attach_applied(parts["decision_applied"], episode)
-    _attach_requests(parts["decision_request"], episode)
+    applied = _attach_applied(parts["decision_applied"], episode)
+    requests = _attach_requests(parts["decision_request"], episode)
     for record in episodes.values():
         _check(record)
     policy_infos = list(parts["policy_info"].messages())  # type: ignore[arg-type]
@@ -289,6 +316,8 @@ def read_episodes(path: str | Path, *, salvage: bool = False, threads: int = 2) 
         policy_infos=policy_infos,
         topic_counts=topic_counts,
         damage=[f.damage for f in files if f.damage],
+        applied=applied,
+        requests=requests,
     )
 
 
@@ -314,54 +343,64 @@ def _count_topics(parts: _Parts, episode: EpisodeOf) -> None:
         record.topic_counts[names[code]] = record.topic_counts.get(names[code], 0) + count
 
 
-def _attach_applied(parts: _Parts, episode: EpisodeOf) -> None:
+def _attach_applied(parts: _Parts, episode: EpisodeOf) -> AppliedColumns | None:
+    """Pool the applied decisions (once per uid and k) sorted by (uid, k); give each episode its slice."""
     if not parts.groups:
-        return
+        return None
     uids = _uids(parts)
     k = parts.column("k")
-    columns = AppliedColumns(
-        k=k,
-        agent=parts.column("agent"),
-        conveyor=parts.column("conveyor"),
-        frame=parts.column("frame"),
-        action=parts.column("action"),
-        log_prob=parts.column("log_prob", np.float64),
-        global_state=parts.wide("global_state"),
-        policy=parts.texts("policy"),
+    order, starts, _ = _group(np.concatenate([uids, k[:, None]], axis=1))
+    picks = order[starts]
+    repeats = np.diff(np.append(starts, len(order))) - 1
+    pooled = AppliedColumns(
+        k=k[picks],
+        agent=parts.column("agent")[picks],
+        conveyor=parts.column("conveyor")[picks],
+        frame=parts.column("frame")[picks],
+        action=parts.column("action")[picks],
+        log_prob=parts.column("log_prob", np.float64)[picks],
+        global_state=parts.gather("global_state", picks, np.empty((len(picks), parts.width("global_state")))),
+        policy=parts.texts("policy")[picks],
     )
-    keys = np.concatenate([uids, k[:, None]], axis=1)
-    order = np.lexsort(keys.T[::-1])
-    sorted_keys = keys[order]
-    duplicated = np.zeros(len(order), bool)
-    duplicated[1:] = np.all(sorted_keys[1:] == sorted_keys[:-1], axis=1)
-    for uid, rows in _slices(sorted_keys[:, :3]).items():
+    for uid, rows in _slices(uids[picks]).items():
         record = episode(uid)
-        if duplicated[rows].any():
-            record.problems.append(f"{int(duplicated[rows].sum())} decisions applied twice")
-        record.applied = columns.take(order[rows][~duplicated[rows]])
+        duplicates = int(repeats[rows].sum())
+        if duplicates:
+            record.problems.append(f"{duplicates} decisions applied twice")
+        record.applied = pooled.rows(rows)
+        record.applied_rows = rows
+    return pooled
 
 
-def _attach_requests(parts: _Parts, episode: EpisodeOf) -> None:
+def _attach_requests(parts: _Parts, episode: EpisodeOf) -> dict[AgentId, RequestColumns]:
+    """Pool each agent's requests (the first send per uid and k) sorted by (uid, k); give each episode its slice.
+    The actor input is assembled in place: observation and mask are copied once, straight into it."""
     groups_by_agent: dict[int, _Parts] = {}
     for topic, group in parts.groups:
         groups_by_agent.setdefault(int(group.first.agent), _Parts()).groups.append((topic, group))
-    for agent, agent_parts in groups_by_agent.items():
+    pooled: dict[AgentId, RequestColumns] = {}
+    for agent_index, agent_parts in groups_by_agent.items():
+        agent = AgentId(agent_index)
+        obs_dim, n_actions = agent_parts.width("observation"), agent_parts.width("mask")
+        if obs_dim != OBS_DIMS[agent]:
+            raise BagError(f"{agent.name} requests carry {obs_dim} observation values, expected {OBS_DIMS[agent]}")
         uids = _uids(agent_parts)
         k = agent_parts.column("k")
-        observation = agent_parts.wide("observation")
-        if observation.shape[1] != OBS_DIMS[agent]:
-            raise BagError(f"{AGENT_NAMES[agent]} requests carry {observation.shape[1]} observation values, "
-                           f"expected {OBS_DIMS[agent]}")
-        columns = RequestColumns(
-            k=k,
-            conveyor=agent_parts.column("conveyor"),
-            frame=agent_parts.column("frame"),
-            observation=observation,
-            mask=agent_parts.wide("mask").astype(np.int8),
-        )
-        first = _first_per_key(np.concatenate([uids, k[:, None]], axis=1))
-        for uid, rows in _slices(uids[first]).items():
-            episode(uid).requests[AgentId(agent)] = columns.take(first[rows])
+        picks = _first_per_key(np.concatenate([uids, k[:, None]], axis=1))
+        frame = agent_parts.column("frame")[picks]
+        actor_input = np.empty((len(picks), obs_dim + n_actions + 1))
+        agent_parts.gather("observation", picks, actor_input[:, :obs_dim])
+        agent_parts.gather("mask", picks, actor_input[:, obs_dim : obs_dim + n_actions])
+        actor_input[:, -1] = frame / FRAME_SCALE
+        pooled[agent] = RequestColumns(k=k[picks], conveyor=agent_parts.column("conveyor")[picks], frame=frame,
+                                       actor_input=actor_input,
+                                       mask=actor_input[:, obs_dim : obs_dim + n_actions].astype(np.int8),
+                                       obs_dim=obs_dim)
+        for uid, rows in _slices(uids[picks]).items():
+            record = episode(uid)
+            record.requests[agent] = pooled[agent].rows(rows)
+            record.request_rows[agent] = rows
+    return pooled
 
 
 def _check(record: EpisodeRecord) -> None:

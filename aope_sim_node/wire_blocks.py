@@ -69,6 +69,14 @@ class ArrayLayout:
     """indices of the prefix bytes that are not padding"""
 
     @property
+    def prefix_words(self) -> tuple[np.ndarray, np.ndarray]:
+        """(prefix, mask) as little-endian uint32 words, the mask 0 on padding bytes: the prefix is a multiple of 4
+        bytes long, so n prefixes compare as n × len/4 masked words."""
+        mask = np.zeros(len(self.prefix), np.uint8)
+        mask[self.significant] = 0xFF
+        return np.frombuffer(self.prefix, "<u4") & mask.view("<u4"), mask.view("<u4")
+
+    @property
     def message_bytes(self) -> int:
         return len(self.prefix) + 8 * self.n_values
 
@@ -217,35 +225,39 @@ class DecodedGroup:
     rows: np.ndarray
     """indices into the block"""
     values: np.ndarray
-    """float64 [len(rows), n_values]"""
+    """float64 [len(rows), n_values] (often a view of the block: copy what you keep)"""
     first: Any
     """the first message decoded and validated by aope_interfaces_py.codec"""
 
 
 def decode_block(payloads: np.ndarray) -> list[DecodedGroup]:
-    """Split equal-size CDR payloads [n, size] by layout and decode each group's data with numpy.
+    """Split equal-size CDR payloads [n, size] by layout; each group's values are a (strided, possibly unaligned)
+    float64 view of the payloads when the whole block shares one layout, which is the usual case — no copy.
 
-    Raises codec.CodecError (another wire version, malformed layout, non-finite values) for the first bad group.
+    The first message of each group is decoded and validated by the codec; the wire version is checked for every
+    message. Finiteness is the writers' duty (the codec refuses NaN when encoding), so it is not re-checked here.
+    Raises codec.CodecError for another wire version or a malformed layout.
     """
     groups = []
     remaining = np.arange(len(payloads))
-    while remaining.size:
-        layout = parse_layout(payloads[remaining[0]])
-        prefix = np.frombuffer(layout.prefix, dtype=np.uint8)[layout.significant]
-        same = np.all(payloads[remaining][:, layout.significant] == prefix, axis=1)
-        rows = remaining[same]
-        remaining = remaining[~same]
-        values = np.ascontiguousarray(payloads[rows, len(layout.prefix) :]).view("<f8")
-        if not np.isfinite(values).all():
-            row, column = np.argwhere(~np.isfinite(values))[0]
-            label = next(name for name, size, stride in layout.dims if stride <= column < stride + size)
-            raise codec.NonFiniteError(f"field {label!r} holds {values[row, column]!r}: only finite values are allowed")
+    candidates = payloads
+    while len(candidates):
+        layout = parse_layout(candidates[0])
+        prefix, mask = layout.prefix_words
+        same = np.all((candidates[:, : len(layout.prefix)].view("<u4") & mask) == prefix, axis=1)
+        if same.all():
+            rows, members = remaining, candidates
+        else:
+            rows, members = remaining[same], candidates[same]
+        values = members[:, len(layout.prefix) :].view("<f8")
         first = codec.decode_any(layout.ros_message(values[0]))
         if not np.all(values[:, 0] == codec.WIRE_VERSION):
             bad = values[values[:, 0] != codec.WIRE_VERSION, 0][0]
             raise codec.CodecError(f"wire-format version {bad:g} is not supported: this build reads version "
                                    f"{codec.WIRE_VERSION}")
         groups.append(DecodedGroup(layout, rows, values, first))
+        remaining = remaining[~same]
+        candidates = candidates[~same]
     return groups
 
 

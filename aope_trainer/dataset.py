@@ -27,7 +27,7 @@ import numpy as np
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import AgentId
 from aope_sim_node.bag_episodes import REPLAY_METADATA, BagEpisodes, EpisodeRecord, read_episodes
-from aope_trainer.rewards import global_rewards, illr_rewards, terminal_reward
+from aope_trainer.rewards import illr_rewards, terminal_reward
 
 __all__ = [
     "AgentTransitions",
@@ -80,8 +80,10 @@ class AgentTransitions:
 
 @dataclass(frozen=True)
 class JointTransitions:
-    """All decisions of one episode in the §16.4 order (by k): the CDSC sequence."""
+    """All decisions in the §16.4 order (by k within each episode): the CDSC sequence."""
 
+    episode: np.ndarray
+    """int64 [N]: index of the decision's episode in Dataset.episodes"""
     k: np.ndarray
     agent: np.ndarray
     conveyor: np.ndarray
@@ -91,12 +93,19 @@ class JointTransitions:
     policy: np.ndarray
     global_state: np.ndarray
     agent_index: np.ndarray
-    """int64 [N]: the row of each decision in its agent's AgentTransitions of this episode"""
+    """int64 [N]: the row of each decision in its agent's transitions of the same episode"""
     reward: np.ndarray
-    """float64 [N]: CDSC, 0 everywhere and R_g at the last decision"""
+    """float64 [N]: CDSC, 0 everywhere and R_g at each episode's last decision"""
 
     def __len__(self) -> int:
         return len(self.k)
+
+
+def _slice_rows(columns: object, rows: slice) -> object:
+    """The same dataclass with every array field sliced (views)."""
+    values = {f.name: getattr(columns, f.name) for f in fields(columns)}  # type: ignore[arg-type]
+    return type(columns)(**{name: value[rows] if isinstance(value, np.ndarray) else value  # type: ignore[call-arg]
+                            for name, value in values.items()})
 
 
 @dataclass(frozen=True)
@@ -126,10 +135,13 @@ class Episode:
 
 @dataclass(frozen=True)
 class Dataset:
-    """The complete episodes of a bag, and what was skipped."""
+    """The complete episodes of a bag, pooled per agent and as one joint sequence; per-episode views in
+    `episodes`; what was skipped."""
 
     path: Path
     episodes: list[Episode]
+    joint: JointTransitions | None
+    agents: dict[AgentId, AgentTransitions]
     skipped: list[tuple[tuple[int, int, int], list[str]]]
     """(uid, problems) of each incomplete episode"""
     damage: list[str]
@@ -137,32 +149,32 @@ class Dataset:
 
     @property
     def n_transitions(self) -> int:
-        return sum(len(episode.joint) for episode in self.episodes)
+        return 0 if self.joint is None else len(self.joint)
 
     def agent(self, agent: AgentId) -> AgentTransitions:
         """The agent's transitions of every episode, pooled in episode order."""
-        parts = [episode.agents[agent] for episode in self.episodes if agent in episode.agents]
-        if not parts:
+        if agent not in self.agents:
             raise ValueError(f"{self.path}: no transitions of {AgentId(agent).name}")
-        columns = {f.name: np.concatenate([getattr(part, f.name) for part in parts])
-                   for f in fields(AgentTransitions) if f.name != "agent"}
-        return AgentTransitions(agent=AgentId(agent), **columns)
+        return self.agents[AgentId(agent)]
 
 
 def read_dataset(path: str | Path, *, salvage: bool = False, threads: int = 2) -> Dataset:
     """Read a bag (directory or .mcap file) into training transitions (see the module docstring)."""
     bag = read_episodes(path, salvage=salvage, threads=threads)
     _check_wire_version(bag)
-    episodes: list[Episode] = []
+    complete: list[EpisodeRecord] = []
     skipped = []
     for record in bag.episodes:
-        if not record.complete:
-            skipped.append((record.uid, list(record.problems)))
-            warnings.warn(f"{bag.path}: episode run {record.uid[0]} #{record.uid[1]} seed {record.uid[2]} skipped: "
-                          f"{'; '.join(record.problems)}", IncompleteEpisodeWarning, stacklevel=2)
+        if record.complete:
+            complete.append(record)
             continue
-        episodes.append(_episode(record, len(episodes)))
-    return Dataset(Path(path), episodes, skipped, bag.damage)
+        skipped.append((record.uid, list(record.problems)))
+        warnings.warn(f"{bag.path}: episode run {record.uid[0]} #{record.uid[1]} seed {record.uid[2]} skipped: "
+                      f"{'; '.join(record.problems)}", IncompleteEpisodeWarning, stacklevel=2)
+    if not complete or bag.applied is None:
+        return Dataset(Path(path), [], None, {}, skipped, bag.damage)
+    joint, agents, counts = _pooled(bag, complete)
+    return Dataset(Path(path), _episodes(complete, joint, agents, counts), joint, agents, skipped, bag.damage)
 
 
 def _check_wire_version(bag: BagEpisodes) -> None:
@@ -173,44 +185,78 @@ def _check_wire_version(bag: BagEpisodes) -> None:
                                    f"version {codec.WIRE_VERSION}")
 
 
-def _episode(record: EpisodeRecord, index: int) -> Episode:
-    start, end, applied = record.start, record.end, record.applied
-    if start is None or end is None or applied is None:  # complete episodes have all three
-        raise ValueError(f"episode {record.uid} is not complete: {record.problems}")
-    r_g = terminal_reward(end.t_end, start.t_ofs)
-    n = len(applied.k)
-    agent_index = np.zeros(n, np.int64)
+def _rows_of(slices: list[slice], total: int) -> slice | np.ndarray:
+    """All rows of the slices: a plain slice when they cover everything (no copy), else an index array."""
+    if sum(s.stop - s.start for s in slices) == total and all(a.stop == b.start for a, b in zip(slices, slices[1:])):
+        return slice(0, total)
+    return np.concatenate([np.arange(s.start, s.stop) for s in slices])
+
+
+def _pooled(bag: BagEpisodes, complete: list[EpisodeRecord]
+            ) -> tuple[JointTransitions, dict[AgentId, AgentTransitions], np.ndarray]:
+    """Pooled joint and per-agent arrays of the complete episodes (sorted by uid, then k) and the decisions per
+    episode and agent ([n_episodes, 4])."""
+    assert_applied = bag.applied
+    if assert_applied is None:
+        raise ValueError("no applied decisions")
+    applied = assert_applied.rows(_rows_of([r.applied_rows for r in complete], len(assert_applied.k)))
+    counts = np.array([[int(np.count_nonzero(r.applied.agent == a)) for a in AgentId] for r in complete  # type: ignore[union-attr]
+                       ]).reshape(len(complete), len(AgentId))
+    sizes = counts.sum(axis=1)
+    episode = np.repeat(np.arange(len(complete)), sizes)
+    t_end = np.array([r.end.t_end for r in complete])  # type: ignore[union-attr]
+    r_g = np.array([terminal_reward(r.end.t_end, r.start.t_ofs) for r in complete])  # type: ignore[union-attr]
+    joint_reward = np.zeros(len(episode))
+    joint_reward[np.cumsum(sizes) - 1] = r_g
+    agent_index = np.zeros(len(episode), np.int64)
     agents: dict[AgentId, AgentTransitions] = {}
     for agent in AgentId:
         rows = np.flatnonzero(applied.agent == agent)
         if rows.size == 0:
             continue
-        agent_index[rows] = np.arange(rows.size)
-        requests = record.requests[agent]
-        frames = applied.frame[rows]
-        ilgr = global_rewards(rows.size, r_g)
+        # rank of each decision among its agent's decisions in the same episode
+        starts = np.repeat(np.cumsum(counts[:, agent]) - counts[:, agent], counts[:, agent])
+        agent_index[rows] = np.arange(rows.size) - starts
+        requests = bag.requests[agent]
+        request_rows = _rows_of([r.request_rows[agent] for r in complete if agent in r.request_rows], len(requests.k))
+        requests = requests.rows(request_rows)
+        mine = applied.rows(rows)
+        ilgr = np.zeros(rows.size)
+        ilgr[np.cumsum(counts[:, agent])[counts[:, agent] > 0] - 1] = r_g[counts[:, agent] > 0]
+        bounds = np.cumsum(counts[:, agent]) - counts[:, agent]
+        illr = np.concatenate([illr_rewards(agent, mine.frame[b : b + n], t) for b, n, t in
+                               zip(bounds, counts[:, agent], t_end)])
         agents[agent] = AgentTransitions(
-            agent=agent,
-            episode=np.full(rows.size, index, np.int64),
-            k=applied.k[rows],
-            conveyor=applied.conveyor[rows],
-            frame=frames,
-            actor_input=requests.actor_input(),
-            mask=requests.mask,
-            action=applied.action[rows],
-            log_prob=applied.log_prob[rows],
-            policy=applied.policy[rows],
-            global_state=applied.global_state[rows],
-            t_end=np.full(rows.size, end.t_end, np.int64),
-            reward_illr=illr_rewards(agent, frames, end.t_end),
-            reward_ilgr=ilgr,
-            reward_cdic=ilgr.copy(),
+            agent=agent, episode=episode[rows], k=mine.k, conveyor=mine.conveyor, frame=mine.frame,
+            actor_input=requests.actor_input, mask=requests.mask, action=mine.action, log_prob=mine.log_prob,
+            policy=mine.policy, global_state=mine.global_state, t_end=t_end[episode[rows]],
+            reward_illr=illr, reward_ilgr=ilgr, reward_cdic=ilgr.copy(),
         )
     joint = JointTransitions(
-        k=applied.k, agent=applied.agent, conveyor=applied.conveyor, frame=applied.frame, action=applied.action,
-        log_prob=applied.log_prob, policy=applied.policy, global_state=applied.global_state,
-        agent_index=agent_index, reward=global_rewards(n, r_g),
+        episode=episode, k=applied.k, agent=applied.agent, conveyor=applied.conveyor, frame=applied.frame,
+        action=applied.action, log_prob=applied.log_prob, policy=applied.policy, global_state=applied.global_state,
+        agent_index=agent_index, reward=joint_reward,
     )
-    return Episode(uid=record.uid, t_end=end.t_end, t_ofs=start.t_ofs, orders=start.orders,
-                   orders_sha256=start.orders_sha256, terminal_reward=r_g, duplicate_answers=end.duplicates,
-                   agents=agents, joint=joint)
+    return joint, agents, counts
+
+
+def _episodes(complete: list[EpisodeRecord], joint: JointTransitions, agents: dict[AgentId, AgentTransitions],
+              counts: np.ndarray) -> list[Episode]:
+    """Per-episode views into the pooled arrays."""
+    joint_bounds = np.concatenate([[0], np.cumsum(counts.sum(axis=1))])
+    agent_bounds = {agent: np.concatenate([[0], np.cumsum(counts[:, agent])]) for agent in agents}
+    episodes = []
+    for index, record in enumerate(complete):
+        start, end = record.start, record.end
+        if start is None or end is None:
+            raise ValueError(f"episode {record.uid} is not complete: {record.problems}")
+        episodes.append(Episode(
+            uid=record.uid, t_end=end.t_end, t_ofs=start.t_ofs, orders=start.orders,
+            orders_sha256=start.orders_sha256, terminal_reward=terminal_reward(end.t_end, start.t_ofs),
+            duplicate_answers=end.duplicates,
+            agents={agent: _slice_rows(transitions, slice(int(agent_bounds[agent][index]),  # type: ignore[misc]
+                                                          int(agent_bounds[agent][index + 1])))
+                    for agent, transitions in agents.items() if counts[index, agent]},
+            joint=_slice_rows(joint, slice(int(joint_bounds[index]), int(joint_bounds[index + 1]))),  # type: ignore[arg-type]
+        ))
+    return episodes

@@ -44,7 +44,7 @@ def test_bag_reproduces_the_reference_trace(tmp_path: Path, trace_name: str) -> 
         rows = [d for d in decisions if d["agent"] == agent.name]
         requests = record.requests[agent]
         np.testing.assert_array_equal(requests.mask, [d["mask"] for d in rows])
-        np.testing.assert_allclose(requests.actor_input(), [d["actor_input"] for d in rows], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(requests.actor_input, [d["actor_input"] for d in rows], rtol=0, atol=1e-9)
 
 
 def test_collect_equals_the_episode_driver_for_any_workers_and_lockstep(tmp_path: Path, lm: OrderSet) -> None:
