@@ -17,7 +17,7 @@ the messages of a ROS one.
 
 from __future__ import annotations
 
-import argparse
+import functools
 import multiprocessing
 import sys
 from collections.abc import Sequence
@@ -47,9 +47,11 @@ from aope_sim_node.wire_blocks import (
     layout_for,
     stamps_ns,
 )
+from aope_trainer.cli import option, parse_config
 
 __all__ = [
     "CollectResult",
+    "CollectCommand",
     "Collector",
     "CollectorConfig",
     "EpisodeBagWriter",
@@ -62,6 +64,7 @@ __all__ = [
 
 
 
+@functools.lru_cache(maxsize=1)
 def simulator_version() -> str:
     """The installed aope package version (pyproject.toml), as episode_start.sim_version."""
     try:
@@ -431,28 +434,37 @@ class Collector:
         return CollectResult(directory, infos, episodes)
 
 
+@dataclass(frozen=True)
+class CollectCommand:
+    """collect.sh: episodes S … S+N−1 of one policy, written headless to a new bag directory."""
+
+    out: str = option(help="bag directory to create")
+    orders: str = option("LM", help="LM | HM | PATH.csv | generated:low-mix:SEED | generated:high-mix:SEED")
+    locations: str | None = option(None, help="storage-location file for --orders PATH.csv")
+    t_ofs: float | None = option(None, help="t_ofs in ksec for user order data (LM/HM bring their own)")
+    policy: str = option("random:0", help="policy spec of aope_agents.registry")
+    episodes: int = option(1, help="number of episodes N")
+    seed: int = option(1, help="first seed S")
+    workers: int = option(1, help="worker processes, one .mcap file each")
+    lockstep: int = option(16, help="episodes stepped together per worker")
+    run: int = option(0, help="run id of the episode uids")
+    instance: str = option("", help="instance namespace of the topic names")
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1 or self.seed < 0:
+            raise ValueError(f"--episodes must be >= 1 and --seed >= 0, got {self.episodes} and {self.seed}")
+
+    def collector_config(self) -> CollectorConfig:
+        return CollectorConfig(orders=self.orders, locations=self.locations, t_ofs=self.t_ofs, instance=self.instance,
+                               run=self.run, workers=self.workers, lockstep=self.lockstep)
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="collect.sh", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--orders", default="LM", help="LM | HM | PATH.csv | generated:low-mix:SEED | ...")
-    parser.add_argument("--locations", default=None, help="storage locations for --orders PATH.csv")
-    parser.add_argument("--t-ofs", type=float, default=None, help="t_ofs in ksec for user order data")
-    parser.add_argument("--policy", default="random:0", help="policy spec of aope_agents.registry (default random:0)")
-    parser.add_argument("--episodes", type=int, default=1, help="number of episodes N")
-    parser.add_argument("--seed", type=int, default=1, help="first seed S: the seeds are S … S+N−1")
-    parser.add_argument("--out", required=True, help="bag directory to create")
-    parser.add_argument("--workers", type=int, default=1, help="worker processes, one .mcap file each")
-    parser.add_argument("--lockstep", type=int, default=16, help="episodes stepped together per worker")
-    parser.add_argument("--run", type=int, default=0, help="run id of the episode uids")
-    parser.add_argument("--instance", default="", help="instance namespace of the topic names")
-    args = parser.parse_args(argv)
-    if args.episodes < 1 or args.seed < 0:
-        parser.error(f"--episodes must be >= 1 and --seed >= 0, got {args.episodes} and {args.seed}")
-    config = CollectorConfig(orders=args.orders, locations=args.locations, t_ofs=args.t_ofs, instance=args.instance,
-                             run=args.run, workers=args.workers, lockstep=args.lockstep)
     try:
-        policy = resolve(args.policy)
-        with Collector(config) as collector:
-            result = collector.collect(policy, range(args.seed, args.seed + args.episodes), args.out)
+        command = parse_config(CollectCommand, argv, "collect.sh", "Headless episodes written to a new bag directory.")
+        policy = resolve(command.policy)
+        with Collector(command.collector_config()) as collector:
+            result = collector.collect(policy, range(command.seed, command.seed + command.episodes), command.out)
     except (BagError, ValueError) as error:
         print(f"collect: {error}", file=sys.stderr)
         return 2
