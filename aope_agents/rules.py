@@ -23,7 +23,15 @@ from aope_agents.errors import NoValidActionError, PolicySpecError
 from aope_agents.policy import PolicyBatch, PolicyRequest
 from aope_interfaces_py.agents import AGENT_NAMES, RULE_FEATURE_DIMS, AgentId
 
-__all__ = ["RULES_PER_AGENT", "RULE_LETTERS", "RulePolicy", "parse_rule", "rule_keys"]
+__all__ = [
+    "RULES_PER_AGENT",
+    "RULE_LETTERS",
+    "LinearForm",
+    "RulePolicy",
+    "choose_lexicographic",
+    "parse_rule",
+    "rule_keys",
+]
 
 RULE_LETTERS: tuple[str, ...] = ("F", "P", "R", "S")
 """Rule-name letter per agent, in AgentId order."""
@@ -32,21 +40,24 @@ RULES_PER_AGENT = 8
 
 _RULE_NAME = re.compile(r"([FPRS])(\d+)")
 
-# FR: the key to minimise for each rule (columns items, types, shared, new); the secondary key is the action index
-_FR_KEYS: tuple[tuple[float, ...], ...] = (
-    (-1, 0, 0, 0),
-    (1, 0, 0, 0),
-    (0, -1, 0, 0),
-    (0, 1, 0, 0),
-    (0, 0, -1, 0),
-    (0, 0, 0, -1),
-    (0, 0, -1, 1),
-    (0, 0, 1, -1),
+LinearForm = tuple[tuple[int, float], ...]
+"""A key as (column, weight) pairs: the key value of an action is Σ weight · features[column]."""
+
+# FR: one key per rule (columns items, types, shared, new); ties go to the lowest action index
+_FR_KEYS: tuple[LinearForm, ...] = (
+    ((0, -1.0),),  # F0 most items
+    ((0, 1.0),),  # F1 fewest items
+    ((1, -1.0),),  # F2 most types
+    ((1, 1.0),),  # F3 fewest types
+    ((2, -1.0),),  # F4 most shared types
+    ((3, -1.0),),  # F5 most new types
+    ((2, -1.0), (3, 1.0)),  # F6 highest shared − new
+    ((2, 1.0), (3, -1.0)),  # F7 highest new − shared
 )
 
-# PC / PR1 / PR2: (primary, secondary) as (column, sign to minimise); column 0 = count, 1 = distance
-_MOST, _FEWEST, _CLOSEST, _FARTHEST = (0, -1.0), (0, 1.0), (1, 1.0), (1, -1.0)
-_COUNT_DISTANCE_KEYS: tuple[tuple[tuple[int, float], tuple[int, float]], ...] = (
+# PC / PR1 / PR2: (primary, secondary); column 0 = count, 1 = distance
+_MOST, _FEWEST, _CLOSEST, _FARTHEST = ((0, -1.0),), ((0, 1.0),), ((1, 1.0),), ((1, -1.0),)
+_COUNT_DISTANCE_KEYS: tuple[tuple[LinearForm, LinearForm], ...] = (
     (_MOST, _CLOSEST),
     (_MOST, _FARTHEST),
     (_FEWEST, _CLOSEST),
@@ -58,18 +69,11 @@ _COUNT_DISTANCE_KEYS: tuple[tuple[tuple[int, float], tuple[int, float]], ...] = 
 )
 
 
-def rule_keys(agent: AgentId, index: int) -> tuple[np.ndarray, ...]:
-    """The weight vectors (one per key, most important first) whose products with a feature row are minimised."""
+def rule_keys(agent: AgentId, index: int) -> tuple[LinearForm, ...]:
+    """The keys of a rule, most important first; each is minimised over the valid actions."""
     if not 0 <= index < RULES_PER_AGENT:
         raise PolicySpecError(f"rule index must be 0..{RULES_PER_AGENT - 1}, got {index}")
-    if agent == AgentId.FR:
-        return (np.array(_FR_KEYS[index], dtype=np.float64),)
-    keys = []
-    for column, sign in _COUNT_DISTANCE_KEYS[index]:
-        weights = np.zeros(RULE_FEATURE_DIMS[agent])
-        weights[column] = sign
-        keys.append(weights)
-    return tuple(keys)
+    return (_FR_KEYS[index],) if agent == AgentId.FR else _COUNT_DISTANCE_KEYS[index]
 
 
 def parse_rule(name: str) -> tuple[AgentId, int] | None:
@@ -83,16 +87,26 @@ def parse_rule(name: str) -> tuple[AgentId, int] | None:
     return AgentId(RULE_LETTERS.index(match.group(1))), index
 
 
-def choose_lexicographic(masks: np.ndarray, features: np.ndarray, keys: tuple[np.ndarray, ...]) -> np.ndarray:
-    """Per row: among the valid actions the one minimising keys[0]·f, then keys[1]·f, …, then the action index.
+def _key_values(features: np.ndarray, form: LinearForm) -> np.ndarray:
+    column, weight = form[0]
+    values = features[..., column] * weight
+    for column, weight in form[1:]:
+        values = values + features[..., column] * weight
+    return values
+
+
+def choose_lexicographic(masks: np.ndarray, features: np.ndarray, keys: tuple[LinearForm, ...]) -> np.ndarray:
+    """Per row: among the valid actions the one minimising keys[0], then keys[1], …, then the action index;
+    −1 for a row without valid actions.
 
     masks [N, A], features [N, A, C]; the feature values are integers, so equality of key values is exact.
     """
     candidates = np.asarray(masks) != 0
+    has_valid = candidates.any(axis=1)
     for key in keys:
-        values = np.where(candidates, features @ key, np.inf)
+        values = np.where(candidates, _key_values(features, key), np.inf)
         candidates &= values == values.min(axis=1, keepdims=True)
-    return candidates.argmax(axis=1).astype(np.int64)
+    return np.where(has_valid, candidates.argmax(axis=1), -1)
 
 
 class RulePolicy:
@@ -110,28 +124,26 @@ class RulePolicy:
     def policy_id(self) -> str:
         return f"{RULE_LETTERS[self.agent]}{self.index}"
 
-    def _check(self, agent: AgentId, masks: np.ndarray, features: np.ndarray | None, ks: np.ndarray) -> np.ndarray:
+    def _choose(self, agent: AgentId, masks: np.ndarray, features: np.ndarray | None, ks: np.ndarray) -> np.ndarray:
         if agent != self.agent:
             raise ValueError(f"rule {self.policy_id} is for {AGENT_NAMES[self.agent]}, asked for {AGENT_NAMES[agent]}"
                              f" at k={int(ks[0])}")
-        expected = (*np.shape(masks), RULE_FEATURE_DIMS[agent])
+        expected = (*masks.shape, RULE_FEATURE_DIMS[agent])
         if features is None or features.shape != expected:
             got = None if features is None else features.shape
             raise ValueError(f"rule {self.policy_id} at k={int(ks[0])}: rule_features must have shape {expected},"
                              f" got {got}")
-        empty = ~(np.asarray(masks) != 0).any(axis=1)
-        if empty.any():
-            row = int(np.flatnonzero(empty)[0])
+        actions = choose_lexicographic(masks, features, self._keys)
+        if actions.min(initial=0) < 0:
+            row = int(np.flatnonzero(actions < 0)[0])
             raise NoValidActionError(f"rule {self.policy_id}: no valid action at k={int(ks[row])}")
-        return features
+        return actions
 
     def act(self, request: PolicyRequest) -> tuple[int, float]:
-        ks = np.array([request.k])
-        masks = request.mask[None, :]
         features = None if request.rule_features is None else request.rule_features[None, :, :]
-        features = self._check(request.agent, masks, features, ks)
-        return int(choose_lexicographic(masks, features, self._keys)[0]), 0.0
+        action = self._choose(request.agent, np.asarray(request.mask)[None, :], features, np.array([request.k]))
+        return int(action[0]), 0.0
 
     def act_batch(self, batch: PolicyBatch) -> tuple[np.ndarray, np.ndarray]:
-        features = self._check(batch.agent, batch.masks, batch.rule_features, batch.ks)
-        return choose_lexicographic(batch.masks, features, self._keys), np.zeros(len(batch.ks))
+        actions = self._choose(batch.agent, np.asarray(batch.masks), batch.rule_features, batch.ks)
+        return actions.astype(np.int64), np.zeros(len(batch.ks))
