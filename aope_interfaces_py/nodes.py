@@ -1,0 +1,113 @@
+"""What every AOPE node shares: parameters generated from its config dataclass, loopback discovery, spinning.
+
+Each config field becomes one declared parameter: its default gives the type, `field(metadata=...)` gives the
+description ("help"), an optional integer/float range ("min"/"max") and whether it may change at run time
+("dynamic", read-only otherwise). The node reads all of them once into the dataclass, whose __post_init__
+validates them (ConfigError names the parameter and the bad value).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Any, TypeVar
+
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
+from rclpy.experimental import EventsExecutor
+from rclpy.node import Node
+from rclpy.task import Future
+
+__all__ = [
+    "ConfigError",
+    "config_field",
+    "declare_config",
+    "default_discovery_to_localhost",
+    "parameter_value",
+    "spin_until_done",
+]
+
+_SPIN_SLICE_S = 0.25
+"""Longest single spin call: the EventsExecutor busy-waits when spun without a timeout (measured: one full core)
+and only notices SIGINT/SIGTERM between calls."""
+
+C = TypeVar("C")
+
+_PARAMETER_TYPES = {
+    bool: ParameterType.PARAMETER_BOOL,
+    int: ParameterType.PARAMETER_INTEGER,
+    float: ParameterType.PARAMETER_DOUBLE,
+    str: ParameterType.PARAMETER_STRING,
+}
+
+
+class ConfigError(ValueError):
+    """A configuration value that is out of range or malformed; the message names the parameter."""
+
+
+def config_field(default: Any, help: str, minimum: float | None = None, maximum: float | None = None,
+                 dynamic: bool = False) -> Any:
+    """A dataclass field that is also a ROS parameter (see the module docstring)."""
+    return dataclasses.field(default=default, metadata={"help": help, "min": minimum, "max": maximum,
+                                                        "dynamic": dynamic})
+
+
+def _descriptor(spec: dataclasses.Field[Any], kind: type) -> ParameterDescriptor:
+    meta = spec.metadata
+    descriptor = ParameterDescriptor(
+        name=spec.name,
+        type=_PARAMETER_TYPES[kind],
+        description=meta.get("help", ""),
+        read_only=not meta.get("dynamic", False),
+    )
+    low, high = meta.get("min"), meta.get("max")
+    if kind is int and (low is not None or high is not None):
+        descriptor.integer_range = [IntegerRange(from_value=int(low if low is not None else -(2**62)),
+                                                 to_value=int(high if high is not None else 2**62), step=1)]
+    elif kind is float and (low is not None or high is not None):
+        descriptor.floating_point_range = [FloatingPointRange(from_value=float(low if low is not None else -1e300),
+                                                              to_value=float(high if high is not None else 1e300),
+                                                              step=0.0)]
+    return descriptor
+
+
+def declare_config(node: Node, cls: type[C]) -> C:
+    """Declare one parameter per field of the config dataclass `cls` and return the config they give."""
+    values: dict[str, Any] = {}
+    for spec in dataclasses.fields(cls):  # type: ignore[arg-type]
+        kind = type(spec.default)
+        if kind not in _PARAMETER_TYPES:
+            raise TypeError(f"{cls.__name__}.{spec.name}: parameter defaults must be bool, int, float or str")
+        try:
+            parameter = node.declare_parameter(spec.name, spec.default, _descriptor(spec, kind))
+        except Exception as error:  # rclpy raises several unrelated types for a bad override
+            raise ConfigError(f"parameter '{spec.name}': {error}") from None
+        values[spec.name] = parameter_value(spec.name, parameter.value, kind)
+    return cls(**values)
+
+
+def parameter_value(name: str, value: Any, kind: type) -> Any:
+    """A parameter's value as the field type (ROS hands an integer where a float was declared as 1)."""
+    if kind is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if not isinstance(value, kind):
+        raise ConfigError(f"parameter '{name}' must be of type {kind.__name__}, got {value!r}")
+    return value
+
+
+def default_discovery_to_localhost() -> None:
+    """Loopback-only discovery unless the user chose otherwise on purpose (STACK.md)."""
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
+
+def spin_until_done(node: Node, done: Future | None = None) -> None:
+    """Spin `node` on an EventsExecutor (the one that meets our latency figures, STACK.md) until `done` completes
+    or the context shuts down; SIGINT raises KeyboardInterrupt, SIGTERM ExternalShutdownException."""
+    executor = EventsExecutor()
+    executor.add_node(node)
+    until = done if done is not None else Future()
+    try:
+        while not until.done():
+            executor.spin_until_future_complete(until, timeout_sec=_SPIN_SLICE_S)
+    finally:
+        executor.remove_node(node)
+        executor.shutdown()
