@@ -59,7 +59,7 @@ from aope_interfaces_py.codec import (
     encode,
     message_types,
 )
-from aope_interfaces_py.nodes import (
+from aope_interfaces_py.params import (
     ConfigError,
     config_field,
     declare_config,
