@@ -1,0 +1,240 @@
+"""bench_mcap.sh: the recording figures of issue 4.
+
+    bench_mcap.sh [--json out.json] [--overhead-episodes 20] [--loss-episodes 100]
+
+  record_overhead_pct        ROS episode wall time with the recorder vs without (same seeds, policy and orders),
+                             from the simulator node's per-episode wall_s (first request to episode end)
+  write_transitions_per_s    headless bag writing: 64 LM episodes held in memory (~40k decisions) → one .mcap file
+  read_transitions_per_s     reading that bag (from the file, in a fresh process) into training transitions
+  lost_messages_100_episodes messages the simulator published but the recording lacks, over 100 recorded episodes
+
+Each run of the ROS deployment (simulator node, four agent nodes, optionally the recorder) takes its own
+ROS_DOMAIN_ID (claimed with a lock file), a temporary ROS_LOG_DIR and loopback discovery, and stops every process
+it started (SIGINT, then SIGTERM after a grace period).
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from aope_agents.registry import resolve
+from aope_interfaces_py.agents import AGENT_NAMES
+from aope_interfaces_py.topics import Topics
+from aope_sim_node.bag import BagFileWriter, write_bag_metadata
+from aope_sim_node.bag_episodes import read_episodes
+from aope_sim_node.core import VecSimulator
+from aope_trainer.cli import option, parse_config
+from aope_trainer.collector import EpisodeBagWriter, simulate_batch
+
+__all__ = ["BenchConfig", "RosRun", "claim_domain_id", "main", "run_ros_episodes"]
+
+_GRACE_S = 5.0
+_DOMAIN_LOCK_DIR = Path(tempfile.gettempdir()) / "aope-ros-domains"
+
+
+@contextmanager
+def claim_domain_id() -> Iterator[int]:
+    """A ROS_DOMAIN_ID in 1..100 that no other holder of the same lock files uses, for the block's duration."""
+    _DOMAIN_LOCK_DIR.mkdir(exist_ok=True)
+    for domain_id in range(1, 101):
+        handle: IO[str] = open(_DOMAIN_LOCK_DIR / f"{domain_id}.lock", "w")  # noqa: SIM115 - held while in use
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.close()
+            continue
+        try:
+            yield domain_id
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+            handle.close()
+        return
+    raise RuntimeError(f"no free ROS domain id in 1..100 (locks in {_DOMAIN_LOCK_DIR})")
+
+
+def _stop_all(processes: dict[str, subprocess.Popen[bytes]]) -> dict[str, int]:
+    """SIGINT to all, then SIGTERM to those still running after a grace period; SIGKILL only to a process that
+    ignores both (its exit code, -9, then says so). Returns the exit codes."""
+    for sent in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+        running = [process for process in processes.values() if process.poll() is None]
+        for process in running:
+            process.send_signal(sent)
+        deadline = time.monotonic() + _GRACE_S
+        for process in running:
+            try:
+                process.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+    return {name: process.wait() for name, process in processes.items()}
+
+
+@dataclass(frozen=True)
+class RosRun:
+    """What one deployment run gave."""
+
+    sim_exit: int
+    recorder_exit: int | None
+    agent_exits: list[int]
+    episodes: list[dict[str, Any]]
+    """the simulator node's results lines (seed, makespan_s, wall_s, ...)"""
+    log_dir: Path
+
+
+def run_ros_episodes(orders: str, policy: str, seed: int, episodes: int, work_dir: Path,
+                     record: Path | None = None, timeout_s: float = 600.0) -> RosRun:
+    """Run the simulator node and the four agent nodes (and the recorder into `record`) for `episodes` episodes."""
+    log_dir = work_dir / "logs"
+    log_dir.mkdir(parents=True, exist_ok=True)
+    results = work_dir / "results.jsonl"
+    python = sys.executable
+    with claim_domain_id() as domain_id:
+        environment = {**os.environ, "ROS_DOMAIN_ID": str(domain_id), "ROS_LOG_DIR": str(log_dir / "ros"),
+                       "ROS_AUTOMATIC_DISCOVERY_RANGE": os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")}
+        processes: dict[str, subprocess.Popen[bytes]] = {}
+
+        def start(name: str, module: str, parameters: list[str]) -> None:
+            with open(log_dir / f"{name}.log", "wb") as log:
+                arguments = [token for parameter in parameters for token in ("-p", parameter)]
+                processes[name] = subprocess.Popen([python, "-m", module, "--ros-args", *arguments],
+                                                   stdout=log, stderr=subprocess.STDOUT, env=environment)
+
+        try:
+            if record is not None:
+                start("recorder", "aope_sim_node.recorder", [f"output:={record}", f"orders:={orders}"])
+            for name in AGENT_NAMES:
+                start(name.lower(), "aope_agents.node", [f"role:={name}", f"orders:={orders}", f"policy:={policy}"])
+            start("sim", "aope_sim_node.node", [f"orders:={orders}", f"seed:={seed}", f"episodes:={episodes}",
+                                                 f"results_path:={results}",
+                                                 f"wait_for_recorder:={'true' if record else 'false'}"])
+            try:
+                processes["sim"].wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                pass  # stopped below, like the others
+        finally:
+            exits = _stop_all(processes)
+    lines = results.read_text().splitlines() if results.exists() else []
+    return RosRun(sim_exit=exits.get("sim", -1), recorder_exit=exits.get("recorder"),
+                  agent_exits=[exits[name.lower()] for name in AGENT_NAMES if name.lower() in exits],
+                  episodes=[json.loads(line) for line in lines], log_dir=log_dir)
+
+
+def _write_bag(directory: Path, batch: Any, orders: Any) -> float:
+    start = time.perf_counter()
+    with BagFileWriter(directory / f"{directory.name}_0.mcap") as writer:
+        out = EpisodeBagWriter(writer, orders, Topics(""), 0, "cpp")
+        out.write_policy_infos(batch.policy)
+        out.write_batch(batch)
+    write_bag_metadata(directory, [writer.info()])
+    return time.perf_counter() - start
+
+
+_READ_SCRIPT = """
+import sys, time
+start = time.perf_counter()
+from aope_trainer.dataset import read_dataset
+imported = time.perf_counter()
+data = read_dataset(sys.argv[1])
+print(data.n_transitions, time.perf_counter() - imported)
+"""
+
+
+def _read_in_fresh_process(directory: Path) -> tuple[int, float]:
+    """(transitions, seconds) of read_dataset in a new interpreter: nothing of the bag is in memory yet."""
+    output = subprocess.run([sys.executable, "-c", _READ_SCRIPT, str(directory)], capture_output=True, text=True,
+                            check=True).stdout.split()
+    return int(output[0]), float(output[1])
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """bench_mcap.sh: recording overhead, headless write/read throughput and losses over many recorded episodes."""
+
+    json: str | None = option(None, help="write the figures to this JSON file")
+    orders: str = option("LM", help="order set")
+    policy: str = option("F3-P7-R4-S2", help="policy of the ROS runs (a rule combination)")
+    seed: int = option(1, help="first seed")
+    overhead_episodes: int = option(20, help="ROS episodes with and without the recorder")
+    loss_episodes: int = option(100, help="recorded ROS episodes checked for losses")
+    throughput_episodes: int = option(64, help="episodes of the headless bag")
+    repeats: int = option(3, help="headless write/read repetitions (the best is reported)")
+
+    def __post_init__(self) -> None:
+        for name in ("overhead_episodes", "loss_episodes", "throughput_episodes", "repeats"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+
+
+def _headless_figures(config: BenchConfig, work: Path) -> dict[str, float]:
+    from aope_sim_node.orders import load_orders
+
+    orders = load_orders(config.orders)
+    seeds = list(range(config.seed, config.seed + config.throughput_episodes))
+    batch = simulate_batch(VecSimulator(orders, len(seeds)), resolve("random:0"), seeds, 0)
+    writes, reads = [], []
+    for repeat in range(config.repeats):
+        directory = work / f"headless{repeat}"
+        directory.mkdir()
+        writes.append(_write_bag(directory, batch, orders))
+        n, seconds = _read_in_fresh_process(directory)
+        if n != batch.n_decisions:
+            raise RuntimeError(f"{directory}: read {n} transitions, wrote {batch.n_decisions}")
+        reads.append(seconds)
+    size = sum(p.stat().st_size for p in (work / "headless0").glob("*.mcap"))
+    return {"transitions": batch.n_decisions, "bag_mb": size / 1e6,
+            "write_transitions_per_s": batch.n_decisions / min(writes),
+            "read_transitions_per_s": batch.n_decisions / min(reads)}
+
+
+def _mean_wall(run: RosRun, what: str) -> float:
+    if run.sim_exit != 0 or not run.episodes:
+        raise RuntimeError(f"{what}: simulator exit {run.sim_exit}, {len(run.episodes)} episodes (logs {run.log_dir})")
+    return float(np.mean([episode["wall_s"] for episode in run.episodes]))
+
+
+def main(argv: list[str] | None = None) -> int:
+    config = parse_config(BenchConfig, argv, "bench_mcap.sh", "Recording overhead, bag throughput, losses.")
+    with tempfile.TemporaryDirectory(prefix="aope-bench-mcap-") as temporary:
+        work = Path(temporary)
+        figures: dict[str, Any] = _headless_figures(config, work)
+        print(f"headless: {figures['transitions']} transitions, {figures['bag_mb']:.1f} MB, write "
+              f"{figures['write_transitions_per_s']:.0f}/s, read {figures['read_transitions_per_s']:.0f}/s", flush=True)
+        plain = run_ros_episodes(config.orders, config.policy, config.seed, config.overhead_episodes, work / "plain")
+        recorded = run_ros_episodes(config.orders, config.policy, config.seed, config.overhead_episodes,
+                                    work / "recorded", record=work / "recorded_bag")
+        without, with_recorder = _mean_wall(plain, "without recorder"), _mean_wall(recorded, "with recorder")
+        figures["ros_s_per_episode_without_recorder"] = without
+        figures["ros_s_per_episode_with_recorder"] = with_recorder
+        figures["record_overhead_pct"] = 100.0 * (with_recorder / without - 1.0)
+        print(f"ROS: {without:.3f} s/episode without the recorder, {with_recorder:.3f} s with: "
+              f"{figures['record_overhead_pct']:+.1f} %", flush=True)
+        loss_run = run_ros_episodes(config.orders, config.policy, config.seed, config.loss_episodes, work / "loss",
+                                    record=work / "loss_bag")
+        bag = read_episodes(work / "loss_bag")
+        complete = sum(record.complete for record in bag.episodes)
+        figures["lost_messages_100_episodes"] = bag.lost_messages()
+        figures["loss_episodes_recorded_complete"] = complete
+        figures["recorder_exit"] = loss_run.recorder_exit
+        print(f"losses: {figures['lost_messages_100_episodes']} messages over {config.loss_episodes} recorded "
+              f"episodes ({complete} complete), recorder exit {loss_run.recorder_exit}", flush=True)
+    figures["config"] = asdict(config)
+    if config.json:
+        Path(config.json).write_text(json.dumps(figures, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
