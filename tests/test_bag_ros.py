@@ -1,0 +1,121 @@
+"""Recording a real ROS deployment: the recorder's bag is complete (no loss, checked against the simulator's
+counts), readable by rosbags and mcap_ros2 alike, and holds the messages of a headless collection with the same
+seeds and policies, apart from stamps. record.sh finishes its file cleanly on SIGTERM."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import Stores, get_typestore
+
+from aope_agents.registry import resolve
+from aope_interfaces_py.topics import Topics
+from aope_sim_node.bag_episodes import read_episodes
+from aope_sim_node.bag_reader import read_bag, read_mcap
+from aope_sim_node.wire_blocks import decode_block
+from aope_trainer.bench_mcap import claim_domain_id, run_ros_episodes
+from aope_trainer.collector import Collector, CollectorConfig
+from aope_trainer.dataset import read_dataset
+
+pytestmark = pytest.mark.ros
+
+POLICY = "fr=F3,pc=random:2,pr1=R4,pr2=S2"
+SEEDS = [4, 5]
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def bags(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    work = tmp_path_factory.mktemp("ros")
+    run = run_ros_episodes("LM", POLICY, SEEDS[0], len(SEEDS), work, record=work / "ros_bag", timeout_s=120)
+    assert run.sim_exit == 0 and run.recorder_exit == 0 and run.agent_exits == [0, 0, 0, 0], run.log_dir
+    with Collector(CollectorConfig(orders="LM", lockstep=2)) as collector:
+        collector.collect(resolve(POLICY), SEEDS, work / "headless_bag")
+    return work / "ros_bag", work / "headless_bag"
+
+
+def _contents(path: Path, skip: set[str]) -> dict[str, Counter]:
+    """Per topic, the multiset of message contents (layout and values; the clock's value), stamps left out."""
+    contents: dict[str, Counter] = {}
+    for file in read_bag(path):
+        for channel_id, channel in file.channels.items():
+            if channel.topic in skip:
+                continue
+            counter = contents.setdefault(channel.topic, Counter())
+            for block in file.blocks.get(channel_id, []):
+                if file.topic_type(channel_id) == "rosgraph_msgs/msg/Clock":
+                    counter.update(bytes(row[4:]) for row in block.payloads)
+                    continue
+                for group in decode_block(block.payloads):
+                    counter.update((group.layout.dims, tuple(row)) for row in group.values.tolist())
+    return contents
+
+
+def test_recording_is_complete_and_equals_the_headless_bag(bags: tuple[Path, Path]) -> None:
+    ros, headless = bags
+    recorded = read_episodes(ros)
+    assert [r.seed for r in recorded.episodes] == SEEDS
+    assert all(r.complete for r in recorded.episodes), [r.problems for r in recorded.episodes]
+    assert recorded.lost_messages() == 0
+    assert recorded.recorder_reports() == [{"lost_messages": "0", "episodes_checked": str(len(SEEDS))}]
+    ends = [r.end for r in recorded.episodes]
+    if any(end.resent or end.duplicates for end in ends):
+        pytest.fail(f"requests were re-sent during the test run (machine overloaded?): {ends}")
+    topics = Topics("")
+    assert _contents(ros, {topics.recorder_ready}) == _contents(headless, {topics.recorder_ready})
+    # and the training view of both is the same
+    from_ros, from_headless = read_dataset(ros), read_dataset(headless)
+    for a, b in zip(from_ros.episodes, from_headless.episodes):
+        assert a.uid == b.uid and a.t_end == b.t_end
+        np.testing.assert_array_equal(a.joint.action, b.joint.action)
+        np.testing.assert_array_equal(a.joint.global_state, b.joint.global_state)
+
+
+def test_independent_readers_agree_on_the_ros_bag(bags: tuple[Path, Path]) -> None:
+    ros, _ = bags
+    ours = {topic: n for topic, n in read_episodes(ros).topic_counts.items() if n}
+    with AnyReader([ros], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        by_rosbags = Counter(connection.topic for connection, _, raw in reader.messages()
+                             if reader.deserialize(raw, connection.msgtype) is not None)
+    [mcap_path] = sorted(ros.glob("*.mcap"))
+    with mcap_path.open("rb") as stream:
+        by_mcap_ros2 = Counter(channel.topic for _, channel, _, decoded in
+                               make_reader(stream, decoder_factories=[DecoderFactory()]).iter_decoded_messages()
+                               if decoded is not None)
+    assert dict(by_rosbags) == ours == dict(by_mcap_ros2)
+    # stamps follow sim time: the clock messages' own values, never the wall clock
+    file = read_mcap(mcap_path)
+    [clock] = file.channel_ids("/clock")
+    stamps = np.concatenate([block.log_times for block in file.blocks[clock]])
+    assert stamps.max() <= max(r.end.t_end for r in read_episodes(ros).episodes) * 100_000_000
+
+
+def test_record_sh_finishes_the_file_on_sigterm(tmp_path: Path) -> None:
+    out = tmp_path / "idle_bag"
+    with claim_domain_id() as domain_id:
+        environment = {**os.environ, "ROS_DOMAIN_ID": str(domain_id), "ROS_LOG_DIR": str(tmp_path / "log")}
+        process = subprocess.Popen([str(ROOT / "scripts" / "record.sh"), str(out)], env=environment,
+                                   stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        try:
+            deadline = time.monotonic() + 30
+            while not (out / f"{out.name}_0.mcap").exists() and process.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.2)
+            process.send_signal(signal.SIGTERM)
+            output = process.communicate(timeout=30)[0].decode()
+        finally:
+            if process.poll() is None:
+                process.kill()
+    assert process.returncode == 0, output
+    [file] = read_bag(out)
+    assert file.damage is None and len(file.channels) == len(Topics("").all())
+    assert "0 lost" in output
