@@ -8,8 +8,9 @@ Paths measured for each order set:
   vectorised     VecSimulator with 64 episodes in lockstep, one batched random act per agent and step
                  ("policy": "random-batched")
   built-in       whole episodes inside the compiled core (first-valid, random:N and rules need no Python)
-Everything runs on one thread of this process (no worker processes, the core's n_threads = 1), so the figures
-are per core; on a shared machine take the median of more --repeats.
+Everything runs on one thread of this process (no worker processes, the core's n_threads = 1) and the clock is
+this process's CPU time, so the figures are per core and hold up on a shared machine (waiting for a CPU that
+another process holds is not counted).
 """
 
 from __future__ import annotations
@@ -35,16 +36,16 @@ _VEC_EPISODES = 64
 
 
 def measure(run: Callable[[int], Sequence[EpisodeEnd]], repeats: int, first_seed: int = 1) -> dict[str, float]:
-    """Median ms per episode and decisions per second over `repeats` runs (after one warm-up run).
+    """Median CPU ms per episode and decisions per CPU second over `repeats` runs (after one warm-up run).
 
     `run(first_seed)` plays a fixed number of episodes; each repeat uses fresh seeds.
     """
     run(first_seed)
     ms_per_episode, decisions_per_s = [], []
     for repeat in range(repeats):
-        start = time.perf_counter()
+        start = time.process_time()
         ends = run(first_seed + 1000 * (repeat + 1))
-        elapsed = time.perf_counter() - start
+        elapsed = time.process_time() - start
         ms_per_episode.append(1000 * elapsed / len(ends))
         decisions_per_s.append(sum(end.n_decisions for end in ends) / elapsed)
     return {"ms_per_episode": statistics.median(ms_per_episode), "decisions_per_s": statistics.median(decisions_per_s)}
