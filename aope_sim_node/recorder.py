@@ -48,7 +48,7 @@ from aope_interfaces_py.topics import AOPE_NAMESPACE, CLOCK_TYPE, RECORDER_NODE,
 from aope_sim_node.bag import BagError, BagFileWriter, OfferedQos, TopicSpec, write_bag_metadata
 from aope_sim_node.bag_episodes import RECORDER_METADATA, write_replay_data
 from aope_sim_node.orders import OrderDataError, OrderSet, load_orders
-from aope_sim_node.wire_blocks import decision_ticks, parse_layout
+from aope_sim_node.wire_blocks import LayoutCache, decision_tick
 
 __all__ = ["EXIT_CONFIG", "EXIT_LOST", "LossCheck", "RecorderConfig", "RecorderNode", "main"]
 
@@ -56,6 +56,10 @@ EXIT_LOST = 1
 EXIT_CONFIG = 2
 _READY_CHECK_PERIOD_S = 0.05
 _CLOCK_STAMP = struct.Struct("<iI")
+_ONE_VALUE = struct.Struct("<d")
+_THREE_VALUES = struct.Struct("<ddd")
+_EPISODE_KINDS = frozenset(("decision_request", "action", "decision_applied", "episode_start", "episode_end"))
+"""The message kinds that carry an episode uid."""
 Uid = tuple[int, int, int]
 
 
@@ -141,6 +145,8 @@ class RecorderNode(Node):
         self.last_message_s = time.monotonic()
         self._clock_ns = 0
         self._request_ticks: dict[tuple[Uid, int], int] = {}
+        """Sim tick of each pending request, to stamp its answer."""
+        self._layouts = LayoutCache()
         self._starts: list[codec.EpisodeStartMsg] = []
         self._channels: dict[str, int] = {}
         self._topic_subscriptions: dict[str, Any] = {}
@@ -192,32 +198,33 @@ class RecorderNode(Node):
             self._clock_ns = seconds * 1_000_000_000 + nanoseconds
             return None, self._clock_ns // tick_to_ns(1)
         try:
-            layout = parse_layout(data)
-            values = np.frombuffer(data, dtype="<f8", offset=len(layout.prefix))
+            layout = self._layouts.layout(data)
             kind = layout.text("msg")
-            if kind not in ("decision_request", "action", "decision_applied", "episode_start", "episode_end"):
+            if kind not in _EPISODE_KINDS:
                 return None, None
-            field = {name: int(values[layout.columns(name)][0]) for name in ("run", "episode", "seed")}
-            uid: Uid = (field["run"], field["episode"], field["seed"])
+            run, episode, seed = _THREE_VALUES.unpack_from(data, layout.value_offset("run"))
+            uid: Uid = (int(run), int(episode), int(seed))
             if kind == "episode_start":
+                values = np.frombuffer(data, dtype="<f8", offset=len(layout.prefix))
                 self._starts.append(codec.decode(layout.ros_message(values), codec.EpisodeStartMsg))
                 return uid, 0
             if kind == "episode_end":
+                values = np.frombuffer(data, dtype="<f8", offset=len(layout.prefix))
                 end = codec.decode(layout.ros_message(values), codec.EpisodeEndMsg)
                 self.loss.episode_end(uid, end.published)
                 return uid, end.t_end
-            k = int(values[layout.columns("k")][0])
+            (k,) = _ONE_VALUE.unpack_from(data, layout.value_offset("k"))
             if kind == "action":
-                return uid, self._request_ticks.get((uid, k))
-            agent = int(values[layout.columns("agent")][0])
-            frame = int(values[layout.columns("frame")][0])
-        except (codec.CodecError, ValueError):
+                return uid, self._request_ticks.get((uid, int(k)))
+            (agent,) = _ONE_VALUE.unpack_from(data, layout.value_offset("agent"))
+            (frame,) = _ONE_VALUE.unpack_from(data, layout.value_offset("frame"))
+        except (codec.CodecError, ValueError, struct.error):
             return None, None
-        tick = int(decision_ticks(np.array([agent]), np.array([k]), np.array([frame]))[0])
+        tick = decision_tick(int(agent), int(k), int(frame))
         if kind == "decision_request":
-            self._request_ticks[(uid, k)] = tick
+            self._request_ticks[(uid, int(k))] = tick
         else:
-            self._request_ticks.pop((uid, k), None)
+            self._request_ticks.pop((uid, int(k)), None)
         return uid, tick
 
     def finish(self) -> dict[str, str]:

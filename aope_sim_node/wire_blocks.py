@@ -30,8 +30,10 @@ __all__ = [
     "CLOCK_MESSAGE_BYTES",
     "ArrayLayout",
     "DecodedGroup",
+    "LayoutCache",
     "WireBlockError",
     "clock_ticks",
+    "decision_tick",
     "decision_ticks",
     "decode_block",
     "encode_clocks",
@@ -86,6 +88,10 @@ class ArrayLayout:
             if name == label and size > 0:
                 return slice(stride, stride + size)
         raise codec.CodecError(f"layout has no numeric field {label!r}: fields are {[d[0] for d in self.dims]}")
+
+    def value_offset(self, label: str) -> int:
+        """Byte offset in the CDR message of the first float64 of the numeric field `label`."""
+        return len(self.prefix) + 8 * self.columns(label).start
 
     def text(self, key: str) -> str:
         """The value of the zero-size text field 'key=value'."""
@@ -217,6 +223,35 @@ def parse_layout(payload: np.ndarray | bytes) -> ArrayLayout:
     return layout
 
 
+class LayoutCache:
+    """Recognises the layout of single messages fast (the recorder's path): per message length, the layouts seen so
+    far, each checked by comparing its prefix bytes under a padding mask as one integer — a few µs instead of the
+    tens of µs of a parse."""
+
+    _MAX_LAYOUTS = 4096
+
+    def __init__(self) -> None:
+        self._known: dict[int, list[tuple[int, int, int, ArrayLayout]]] = {}
+        self._count = 0
+
+    def layout(self, data: bytes) -> ArrayLayout:
+        for size, mask, expected, layout in self._known.get(len(data), ()):
+            if int.from_bytes(data[:size], "little") & mask == expected:
+                return layout
+        layout = parse_layout(data)
+        size = len(layout.prefix)
+        mask_bytes = np.zeros(size, np.uint8)
+        mask_bytes[layout.significant] = 0xFF
+        mask = int.from_bytes(mask_bytes.tobytes(), "little")
+        if self._count >= self._MAX_LAYOUTS:  # ever-changing labels (e.g. many policy ids): start over
+            self._known.clear()
+            self._count = 0
+        self._known.setdefault(len(data), []).append(
+            (size, mask, int.from_bytes(layout.prefix, "little") & mask, layout))
+        self._count += 1
+        return layout
+
+
 @dataclass(frozen=True)
 class DecodedGroup:
     """Messages of one block that share a layout."""
@@ -262,6 +297,11 @@ def decode_block(payloads: np.ndarray) -> list[DecodedGroup]:
 
 
 # --- sim time: the stamp rule and the /clock schedule --------------------------------------------------------------
+
+
+def decision_tick(agent: int, k: int, frame: int) -> int:
+    """decision_ticks for one decision."""
+    return 0 if agent == AgentId.FR and k < N_RESET_DECISIONS else frame
 
 
 def decision_ticks(agents: np.ndarray, ks: np.ndarray, frames: np.ndarray) -> np.ndarray:

@@ -2,8 +2,8 @@
 
     bench_mcap.sh [--json out.json] [--overhead-episodes 20] [--loss-episodes 100]
 
-  record_overhead_pct        ROS episode wall time with the recorder vs without (same seeds, policy and orders),
-                             from the simulator node's per-episode wall_s (first request to episode end)
+  record_overhead_pct        ROS episode wall time with the recorder vs without (same seeds, policy and orders;
+                             runs alternate), from the simulator node's per-episode wall_s (first request to end)
   write_transitions_per_s    headless bag writing: 64 LM episodes held in memory (~40k decisions) → one .mcap file
   read_transitions_per_s     reading that bag (from the file, in a fresh process) into training transitions
   lost_messages_100_episodes messages the simulator published but the recording lacks, over 100 recorded episodes
@@ -167,13 +167,14 @@ class BenchConfig:
     orders: str = option("LM", help="order set")
     policy: str = option("F3-P7-R4-S2", help="policy of the ROS runs (a rule combination)")
     seed: int = option(1, help="first seed")
-    overhead_episodes: int = option(20, help="ROS episodes with and without the recorder")
+    overhead_episodes: int = option(10, help="ROS episodes per overhead run")
+    overhead_rounds: int = option(3, help="overhead runs without and with the recorder, alternating")
     loss_episodes: int = option(100, help="recorded ROS episodes checked for losses")
     throughput_episodes: int = option(64, help="episodes of the headless bag")
     repeats: int = option(3, help="headless write/read repetitions (the best is reported)")
 
     def __post_init__(self) -> None:
-        for name in ("overhead_episodes", "loss_episodes", "throughput_episodes", "repeats"):
+        for name in ("overhead_episodes", "overhead_rounds", "loss_episodes", "throughput_episodes", "repeats"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
 
@@ -212,10 +213,15 @@ def main(argv: list[str] | None = None) -> int:
         figures: dict[str, Any] = _headless_figures(config, work)
         print(f"headless: {figures['transitions']} transitions, {figures['bag_mb']:.1f} MB, write "
               f"{figures['write_transitions_per_s']:.0f}/s, read {figures['read_transitions_per_s']:.0f}/s", flush=True)
-        plain = run_ros_episodes(config.orders, config.policy, config.seed, config.overhead_episodes, work / "plain")
-        recorded = run_ros_episodes(config.orders, config.policy, config.seed, config.overhead_episodes,
-                                    work / "recorded", record=work / "recorded_bag")
-        without, with_recorder = _mean_wall(plain, "without recorder"), _mean_wall(recorded, "with recorder")
+        # alternate the two settings, so that a change of the machine's load hits both alike
+        walls: dict[bool, list[float]] = {False: [], True: []}
+        for round_index in range(config.overhead_rounds):
+            for recording in (False, True):
+                name = f"{'recorded' if recording else 'plain'}{round_index}"
+                run = run_ros_episodes(config.orders, config.policy, config.seed, config.overhead_episodes,
+                                       work / name, record=work / f"{name}_bag" if recording else None)
+                walls[recording].append(_mean_wall(run, name))
+        without, with_recorder = float(np.mean(walls[False])), float(np.mean(walls[True]))
         figures["ros_s_per_episode_without_recorder"] = without
         figures["ros_s_per_episode_with_recorder"] = with_recorder
         figures["record_overhead_pct"] = 100.0 * (with_recorder / without - 1.0)
