@@ -327,7 +327,9 @@ class SimNode(Node):
         self._advance(self.sim.reset(seed))
 
     def _advance(self, step: DecisionRequest | EpisodeEnd) -> None:
-        """Move sim time to the next decision (or the end): /clock on the way, paced if real_time_factor > 0."""
+        """Move sim time to the next decision (or the end): /clock on the way, paced if real_time_factor > 0.
+
+        The decision's own /clock goes out right after its request, to keep it off the round trip."""
         episode = self._episode
         if episode is None:
             return
@@ -341,13 +343,14 @@ class SimNode(Node):
                 if wait_s > 0.0005:
                     self._pace_timer = self.create_timer(wait_s, lambda: self._on_pace(step), clock=self._steady)
                     return
-            self._publish_clock(episode, next_clock)
             if next_clock == target:
                 break
+            self._publish_clock(episode, next_clock)
         if isinstance(step, DecisionRequest):
-            self._pending = None
             self._ask(step)
+            self._publish_clock(episode, target)
         else:
+            self._publish_clock(episode, target)
             self._end_episode(episode, step)
 
     def _on_pace(self, step: DecisionRequest | EpisodeEnd) -> None:
@@ -539,7 +542,7 @@ class SimNode(Node):
         result = {
             "seed": end.seed, "makespan_s": end.makespan_s, "t_end": end.t_end, "decisions": dict(end.decisions),
             "run": self.config.run_id, "episode": episode.index, "wall_s": wall_s,
-            "startup_s": (self._first_request_s or episode.started_s) - self._started_s,
+            "first_request_monotonic_s": self._first_request_s,
             "rejected": episode.rejected, "duplicates": episode.duplicates, "resent": episode.resent,
             "round_trip_ms": _percentiles(episode.round_trips_ms),
             "round_trip_samples_ms": [round(v, 4) for v in episode.round_trips_ms],

@@ -1,0 +1,207 @@
+"""Small stand-ins for the ros2 CLI (not installable here): list topics, echo decoded messages, get/set parameters.
+
+    scripts/aope_ctl.sh topics                         topics with types and publisher/subscriber counts
+    scripts/aope_ctl.sh echo /aope/sim/episode_end -n 1   N messages, decoded with aope_interfaces_py.codec
+    scripts/aope_ctl.sh param list /aope/pc
+    scripts/aope_ctl.sh param get /aope/pc policy
+    scripts/aope_ctl.sh param set /aope/pc policy random:3
+
+Values given to `param set` are parsed like `-p name:=value` (YAML: 3 is an integer, 0.5 a float, true a bool).
+Exit codes: 0 done, 1 nothing received / refused / not found in time, 2 bad arguments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+from typing import Any
+
+import numpy as np
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.experimental import EventsExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter, get_parameter_value, parameter_value_to_python
+from rclpy.parameter_client import AsyncParameterClient
+from rclpy.qos import QoSProfile
+from rclpy.task import Future
+from rosgraph_msgs.msg import Clock as ClockMsg
+
+from aope_interfaces_py.codec import CodecError, decode_any, message_types
+from aope_interfaces_py.params import default_discovery_to_localhost
+from aope_interfaces_py.qos import EPISODE_QOS, PROFILES
+from aope_interfaces_py.topics import CLOCK_TYPE, Topics
+
+__all__ = ["main"]
+
+_SPIN_SLICE_S = 0.1
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="aope_ctl.sh", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--instance", default="", help="instance namespace of the deployment (default none)")
+    commands = parser.add_subparsers(dest="command", required=True)
+    topics = commands.add_parser("topics", help="list the topics in the ROS graph")
+    topics.add_argument("--wait-s", type=float, default=5.0,
+                        help="longest discovery time: listing starts once the graph is 1 s unchanged (default 5)")
+    echo = commands.add_parser("echo", help="print N decoded messages of a topic")
+    echo.add_argument("topic")
+    echo.add_argument("-n", "--count", type=int, default=1, help="messages to print (default 1)")
+    echo.add_argument("--timeout-s", type=float, default=30.0, help="give up after this long (default 30)")
+    echo.add_argument("--full", action="store_true", help="print arrays in full (default: first values)")
+    param = commands.add_parser("param", help="list, get or set a node's parameters")
+    param.add_argument("action", choices=("list", "get", "set"))
+    param.add_argument("node", help="fully qualified node name, e.g. /aope/pc")
+    param.add_argument("name", nargs="?")
+    param.add_argument("value", nargs="?")
+    param.add_argument("--timeout-s", type=float, default=10.0, help="wait this long for the node (default 10)")
+    return parser
+
+
+def _spin_until(executor: EventsExecutor, done: Future, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not done.done() and time.monotonic() < deadline:
+        executor.spin_until_future_complete(done, timeout_sec=min(_SPIN_SLICE_S, deadline - time.monotonic()))
+    return done.done()
+
+
+def _jsonable(value: Any, full: bool) -> Any:
+    if isinstance(value, np.ndarray):
+        values = value.tolist()
+        return values if full or value.size <= 8 else [*values[:8], f"... ({value.size} values)"]
+    if isinstance(value, dict):
+        return {key: _jsonable(item, full) for key, item in value.items()}
+    if isinstance(value, (tuple, list)):
+        return [_jsonable(item, full) for item in value]
+    if hasattr(value, "item"):
+        return value.item()
+    return value
+
+
+def _list_topics(node: Node, executor: EventsExecutor, wait_s: float) -> int:
+    # discovery has no end signal when listing everything: wait until the graph stops changing
+    deadline = time.monotonic() + wait_s
+    seen: list[tuple[str, list[str]]] = []
+    stable_since = time.monotonic()
+    while time.monotonic() < deadline and time.monotonic() - stable_since < 1.0:
+        _spin_until(executor, Future(), _SPIN_SLICE_S)
+        now_seen = sorted(node.get_topic_names_and_types())
+        if now_seen != seen:
+            seen, stable_since = now_seen, time.monotonic()
+    for name, types in seen:
+        print(f"{name}  [{', '.join(types)}]  publishers {node.count_publishers(name)}, subscribers "
+              f"{node.count_subscribers(name)}")
+    return 0
+
+
+def _echo(node: Node, executor: EventsExecutor, topic: str, count: int, timeout_s: float, full: bool,
+          topics: Topics) -> int:
+    spec = next((t for t in topics.all() if t.name == topic), None)
+    qos: QoSProfile = PROFILES[spec.qos] if spec is not None else EPISODE_QOS
+    is_clock = spec is not None and spec.type_name == CLOCK_TYPE
+    done: Future = Future()
+    received = 0
+
+    def on_message(message: Any) -> None:
+        nonlocal received
+        if is_clock:
+            text = json.dumps({"clock_ns": message.clock.sec * 1_000_000_000 + message.clock.nanosec})
+        else:
+            try:
+                decoded = decode_any(message)
+                fields = {f.name: _jsonable(getattr(decoded, f.name), full) for f in dataclasses.fields(decoded)}
+                text = json.dumps({"msg": decoded.KIND, **fields})
+            except CodecError as error:
+                text = json.dumps({"error": str(error)})
+        print(text, flush=True)
+        received += 1
+        if received >= count:
+            done.set_result(True)
+
+    node.create_subscription(ClockMsg if is_clock else message_types()[0], topic, on_message, qos)
+    if not _spin_until(executor, done, timeout_s):
+        print(f"aope_ctl: {received} of {count} messages on {topic} within {timeout_s} s", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _param(node: Node, executor: EventsExecutor, args: argparse.Namespace) -> int:
+    client = AsyncParameterClient(node, args.node)
+    deadline = time.monotonic() + args.timeout_s
+    while not client.services_are_ready() and time.monotonic() < deadline:
+        _spin_until(executor, Future(), _SPIN_SLICE_S)  # discovery of the node's services
+    if not client.services_are_ready():
+        print(f"aope_ctl: node {args.node} has no parameter services within {args.timeout_s} s", file=sys.stderr)
+        return 1
+    if args.action == "list":
+        future = client.list_parameters()
+        if not _spin_until(executor, future, args.timeout_s):
+            return 1
+        for name in sorted(future.result().result.names):
+            print(name)
+        return 0
+    if not args.name:
+        print("aope_ctl: param get/set needs a parameter name", file=sys.stderr)
+        return 2
+    if args.action == "get":
+        future = client.get_parameters([args.name])
+        if not _spin_until(executor, future, args.timeout_s):
+            return 1
+        values = future.result().values
+        if not values or values[0].type == 0:
+            print(f"aope_ctl: node {args.node} has no parameter {args.name!r}", file=sys.stderr)
+            return 1
+        print(json.dumps(parameter_value_to_python(values[0])))
+        return 0
+    if args.value is None:
+        print("aope_ctl: param set needs a value", file=sys.stderr)
+        return 2
+    value = parameter_value_to_python(get_parameter_value(args.value))
+    current = client.get_parameters([args.name])
+    if _spin_until(executor, current, args.timeout_s) and current.result().values:
+        if isinstance(parameter_value_to_python(current.result().values[0]), float) and type(value) is int:
+            value = float(value)  # '0' for a double parameter means 0.0
+    future = client.set_parameters([Parameter(args.name, value=value)])
+    if not _spin_until(executor, future, args.timeout_s):
+        return 1
+    result = future.result().results[0]
+    if not result.successful:
+        print(f"aope_ctl: {args.node} refused {args.name}={args.value}: {result.reason}", file=sys.stderr)
+        return 1
+    print(f"{args.node}: {args.name} = {json.dumps(value)}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        topics = Topics(args.instance)
+    except ValueError as error:
+        print(f"aope_ctl: {error}", file=sys.stderr)
+        return 2
+    default_discovery_to_localhost()
+    rclpy.init(args=["aope_ctl"])
+    node: Node | None = None
+    try:
+        node = Node(f"aope_ctl_{os.getpid()}", enable_rosout=False, start_parameter_services=False)
+        executor = EventsExecutor()
+        executor.add_node(node)
+        if args.command == "topics":
+            return _list_topics(node, executor, args.wait_s)
+        if args.command == "echo":
+            return _echo(node, executor, args.topic, args.count, args.timeout_s, args.full, topics)
+        return _param(node, executor, args)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        return 0
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
