@@ -72,11 +72,19 @@ def choose_valid(mask: np.ndarray, seed: int, agent: int, k: int, stream: int = 
     return choose_valid_keyed(mask, agent_key(seed, agent), k, stream)
 
 
+_GOLDEN_U64, _MUL1_U64, _MUL2_U64 = np.uint64(_GOLDEN), np.uint64(_MUL1), np.uint64(_MUL2)
+_SHIFT27, _SHIFT30, _SHIFT31 = np.uint64(27), np.uint64(30), np.uint64(31)
+
+
 def _mix_batch(z: np.ndarray) -> np.ndarray:
-    z = z + np.uint64(_GOLDEN)
-    z = (z ^ (z >> np.uint64(30))) * np.uint64(_MUL1)
-    z = (z ^ (z >> np.uint64(27))) * np.uint64(_MUL2)
-    return z ^ (z >> np.uint64(31))
+    """_mix on a fresh uint64 array, in place (no temporaries: this is the hot loop of batched sampling)."""
+    z += _GOLDEN_U64
+    z ^= z >> _SHIFT30
+    z *= _MUL1_U64
+    z ^= z >> _SHIFT27
+    z *= _MUL2_U64
+    z ^= z >> _SHIFT31
+    return z
 
 
 def counter_hash_batch(seeds: np.ndarray, agent: int | np.ndarray, ks: np.ndarray, stream: int = 0) -> np.ndarray:
@@ -92,8 +100,8 @@ def choose_valid_batch(
     masks: np.ndarray, seeds: np.ndarray, agent: int | np.ndarray, ks: np.ndarray, stream: int = 0
 ) -> tuple[np.ndarray, np.ndarray]:
     """choose_valid row by row: (actions int64 [N], number of valid actions int64 [N])."""
-    masks = np.asarray(masks)
-    n_valid = (masks != 0).sum(axis=1).astype(np.uint64)
+    valid = np.asarray(masks) != 0
+    n_valid = valid.sum(axis=1).astype(np.uint64)
     if np.any(n_valid == 0):
         row = int(np.flatnonzero(n_valid == 0)[0])
         raise ValueError(f"no valid action in batch row {row} (k={int(np.asarray(ks)[row])}): the mask is all zeros")
@@ -101,6 +109,6 @@ def choose_valid_batch(
     with np.errstate(over="ignore"):
         index = ((h >> np.uint64(11)) * n_valid) >> np.uint64(53)
     # position of the index-th valid entry in each row
-    cumulative = np.cumsum(masks != 0, axis=1)
+    cumulative = np.cumsum(valid, axis=1)
     actions = (cumulative <= index[:, None].astype(np.int64)).sum(axis=1)
     return actions.astype(np.int64), n_valid.astype(np.int64)
