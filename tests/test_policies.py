@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from aope_agents.basic import FirstValidPolicy, LastValidPolicy, RandomPolicy
-from aope_agents.counter_rng import choose_valid
+from aope_agents.counter_rng import choose_valid, counter_hash, counter_hash_batch
 from aope_agents.episode import run_episode, run_vec_episodes
 from aope_agents.errors import NoValidActionError, PolicySpecError, ReplayMismatchError, TraceFormatError
 from aope_agents.policy import Policy, PolicyBatch, PolicyRequest
@@ -153,6 +153,15 @@ def test_random_depends_only_on_its_key() -> None:
     assert (other_stream != actions).mean() > 0.3
     other_agent, _ = RandomPolicy(2).act_batch(PolicyBatch(AgentId.PC, batch.seeds, batch.ks, batch.masks))
     assert (other_agent != actions).mean() > 0.3
+
+
+def test_batched_hash_equals_the_scalar_hash() -> None:
+    seeds = np.array([0, 1, 2**31, 2**32 - 1, 10001, 77], dtype=np.int64)
+    ks = np.array([0, 5, 700, 2**40, 3, 1], dtype=np.int64)
+    for agent in AgentId:
+        for stream in (0, 1, 902):
+            scalar = [counter_hash(int(seed), int(agent), int(k), stream) for seed, k in zip(seeds, ks, strict=True)]
+            assert counter_hash_batch(seeds, int(agent), ks, stream).tolist() == scalar
 
 
 def test_random_memo_of_the_agent_key_changes_nothing() -> None:
