@@ -104,14 +104,15 @@ class _Process:
 class Deployment:
     """The supervised processes of one run."""
 
-    def __init__(self, config: LaunchConfig, run_dir: Path, run_id: int, policy_label: str) -> None:
+    def __init__(self, config: LaunchConfig, run_dir: Path, run_id: int, policy_label: str,
+                 env: dict[str, str] | None = None) -> None:
         self.config = config
         self.run_dir = run_dir
         self.run_id = run_id
         self.policy_label = policy_label
         self.results_path = run_dir / "results.jsonl"
         self.processes: list[_Process] = []
-        self.env = dict(os.environ)
+        self.env = dict(os.environ if env is None else env)
         self.env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
         self.env.setdefault("ROS_LOG_DIR", str(run_dir / "ros"))
         self.namespace = f"{normalize_instance(config.instance)}/{AOPE_NAMESPACE}"

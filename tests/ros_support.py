@@ -1,0 +1,118 @@
+"""What the ROS tests share: an isolated domain, the deployment's processes, headless reference traces, trace
+comparison and the Fast DDS shared-memory files a process owns."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+
+from aope_agents.traces import Trace, read_trace
+from aope_trainer.bench_mcap import claim_domain_id
+from aope_trainer.trace import main as write_headless_trace
+
+ROOT = Path(__file__).resolve().parents[1]
+VECTORS = ROOT.parent / "shared" / "vectors"
+_SHM = "/dev/shm/"
+
+
+@contextmanager
+def ros_environment(tmp_path: Path) -> Iterator[dict[str, str]]:
+    """Environment of a test's processes: its own ROS_DOMAIN_ID (lock-file claim), log dir, loopback only."""
+    with claim_domain_id() as domain_id:
+        yield {**os.environ, "ROS_DOMAIN_ID": str(domain_id), "ROS_LOG_DIR": str(tmp_path / "ros_log"),
+               "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+               "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
+
+
+def module_command(module: str, *args: str) -> list[str]:
+    return [sys.executable, "-m", module, *args]
+
+
+def children(pid: int) -> list[int]:
+    try:
+        return [int(p) for p in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    except OSError:
+        return []
+
+
+def owned_shm_files(pid: int) -> set[str]:
+    """The /dev/shm files a process holds a lock on: Fast DDS locks its own segments' '_el' files (and port
+    files), while it only maps the segments of the participants it talks to."""
+    try:
+        lines = [line.split() for line in Path("/proc/locks").read_text().splitlines() if "->" not in line]
+        inodes = {int(fields[5].split(":")[2]) for fields in lines if fields[4] == str(pid)}
+    except OSError:
+        return set()
+    owned = set()
+    for name in os.listdir(_SHM):
+        try:
+            if os.stat(_SHM + name).st_ino in inodes:
+                owned.add(_SHM + name)
+        except OSError:
+            continue
+    return owned
+
+
+def own_segments(pid: int) -> set[str]:
+    """A process's own participant segments: the lock files it holds and the segments they guard."""
+    locks = {path for path in owned_shm_files(pid) if re.fullmatch(r"/dev/shm/fastrtps_[0-9a-f]+_el", path)}
+    return locks | {path[: -len("_el")] for path in locks}
+
+
+def watch_shm(pids: list[int], seen: set[str]) -> None:
+    """Add the participant segments of these processes to `seen` (polled while they run)."""
+    for pid in pids:
+        seen |= own_segments(pid)
+
+
+def leftover(files: set[str]) -> set[str]:
+    return {path for path in files if os.path.exists(path)}
+
+
+def headless_trace(tmp_path: Path, orders: str, seed: int, policy: str) -> Trace:
+    out = tmp_path / f"headless_{orders}_{seed}_{re.sub(r'[^A-Za-z0-9.-]', '_', policy)}.jsonl.gz"
+    if write_headless_trace(["--orders", orders, "--seed", str(seed), "--policy", policy, "--out", str(out)]) != 0:
+        raise RuntimeError(f"headless trace of {orders} seed {seed} {policy} failed")
+    return read_trace(out)
+
+
+def assert_same_trace(ros: Trace, reference: Trace, tolerance: float = 1e-9) -> None:
+    """Every decision equal (agent, frame, action, mask exactly; actor input and global state to 1e-9)."""
+    assert ros.end == reference.end, (ros.path, ros.end, reference.end)
+    assert len(ros.decisions) == len(reference.decisions)
+    for a, b in zip(ros.decisions, reference.decisions):
+        assert (a.k, a.agent, a.frame, a.action) == (b.k, b.agent, b.frame, b.action), f"{ros.path} decision {a.k}"
+        assert np.array_equal(a.mask, b.mask), f"{ros.path} decision {a.k}: mask"
+        np.testing.assert_allclose(a.actor_input, b.actor_input, rtol=0, atol=tolerance)
+        np.testing.assert_allclose(a.global_state, b.global_state, rtol=0, atol=tolerance)
+
+
+def wait_for(predicate: object, timeout_s: float, what: str, poll_s: float = 0.05) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():  # type: ignore[operator]
+            return
+        time.sleep(poll_s)
+    raise TimeoutError(f"{what} not within {timeout_s} s")
+
+
+def stop(process: subprocess.Popen[bytes], grace_s: float = 5.0) -> int:
+    """SIGINT, then SIGTERM, then SIGKILL, each after the grace period."""
+    for sent in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+        if process.poll() is not None:
+            break
+        process.send_signal(sent)
+        try:
+            process.wait(grace_s)
+        except subprocess.TimeoutExpired:
+            continue
+    return process.wait()

@@ -1,0 +1,80 @@
+"""scripts/launch.sh end to end: five real processes on an isolated domain reproduce the headless decision traces
+(first-valid against the original's trace, random and a rule combination against our headless run), write the
+summary of evaluate.sh --json, and leave no Fast DDS file of theirs in /dev/shm after the clean stop."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+from ros_support import (
+    ROOT,
+    VECTORS,
+    assert_same_trace,
+    children,
+    headless_trace,
+    leftover,
+    module_command,
+    ros_environment,
+    watch_shm,
+)
+
+from aope_agents.traces import read_trace
+from aope_sim_node.node import trace_file_name
+from aope_sim_node.orders import load_orders
+from aope_trainer.headless import EpisodeRunner, episode_json
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+
+def _launch(command: list[str], env: dict[str, str], timeout_s: float = 120.0) -> tuple[int, str, set[str]]:
+    """Run the launcher; returns (exit code, output, the shared-memory segments its nodes owned)."""
+    process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=ROOT)
+    segments: set[str] = set()
+    deadline = time.monotonic() + timeout_s
+    try:
+        while process.poll() is None and time.monotonic() < deadline:
+            watch_shm(children(process.pid), segments)
+            time.sleep(0.05)
+    finally:
+        if process.poll() is None:
+            process.terminate()  # the launcher stops its nodes on SIGTERM
+    output = process.communicate(timeout=60)[0].decode()
+    return process.returncode, output, segments
+
+
+def test_launch_sh_first_valid_reproduces_the_original(tmp_path: Path) -> None:
+    summary, traces = tmp_path / "summary.json", tmp_path / "traces"
+    with ros_environment(tmp_path) as env:
+        code, output, segments = _launch(
+            [str(ROOT / "scripts" / "launch.sh"), "--orders", "LM", "--seed", "1", "--policy", "first-valid",
+             "--summary", str(summary), "--trace", str(traces), "--run-dir", str(tmp_path / "run")], env)
+    assert code == 0, output
+    result_lines = [line for line in output.splitlines() if line.startswith("episode ")]
+    assert len(result_lines) == 1 and "makespan 5118.9 s" in result_lines[0], output
+    assert_same_trace(read_trace(traces / trace_file_name("LM", 1, "first-valid")),
+                      read_trace(VECTORS / "LM_seed1_first-valid.jsonl.gz"))
+    data = json.loads(summary.read_text())
+    headless = EpisodeRunner(load_orders("LM")).run("first-valid", [1])
+    assert data["episodes"] == [episode_json(end) for end in headless]
+    assert data["policy"] == "first-valid" and data["orders_id"]["name"] == "LM"
+    assert data["ros"]["round_trip"]["decisions"] == 613 and data["ros"]["startup_s"] > 0
+    assert {p.name for p in (tmp_path / "run").iterdir()} >= {"sim.log", "fr.log", "pc.log", "pr1.log", "pr2.log"}
+    assert segments, "no Fast DDS segment seen: the shared-memory check would prove nothing"
+    assert not leftover(segments), f"Fast DDS files left after a clean stop: {sorted(leftover(segments))}"
+
+
+@pytest.mark.parametrize(("orders", "policy", "episodes"), [("LM", "random:3", 2), ("HM", "F3-P7-R4-S2", 1)])
+def test_ros_traces_equal_headless(tmp_path: Path, orders: str, policy: str, episodes: int) -> None:
+    traces = tmp_path / "traces"
+    with ros_environment(tmp_path) as env:
+        code, output, _ = _launch(
+            module_command("aope_sim_node.launch", "--orders", orders, "--seed", "7", "--episodes", str(episodes),
+                           "--policy", policy, "--trace", str(traces), "--run-dir", str(tmp_path / "run")), env)
+    assert code == 0, output
+    for seed in range(7, 7 + episodes):
+        assert_same_trace(read_trace(traces / trace_file_name(orders, seed, policy)),
+                          headless_trace(tmp_path, orders, seed, policy))
