@@ -1,0 +1,209 @@
+"""The simulator node under bad answers, lost answers, a killed agent and a missing agent (real processes, an
+isolated domain). In every case the decisions that count are exactly the headless ones."""
+
+from __future__ import annotations
+
+import array
+import json
+import os
+import signal
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import rclpy
+from rclpy.context import Context
+from rclpy.experimental import EventsExecutor
+from rclpy.node import Node
+from ros_support import VECTORS, assert_same_trace, leftover, own_segments, ros_environment, wait_for
+from std_msgs.msg import MultiArrayDimension, MultiArrayLayout
+
+from aope_agents.traces import read_trace
+from aope_interfaces_py.agents import AGENT_NAMES, OBS_DIMS, RULE_FEATURE_DIMS, AgentId
+from aope_interfaces_py.codec import (
+    ActionMsg,
+    DecisionRequestMsg,
+    PolicyInfoMsg,
+    decode,
+    encode,
+    layout_of,
+    message_types,
+)
+from aope_interfaces_py.qos import DECISION_QOS, LATCHED_QOS
+from aope_interfaces_py.topics import Topics
+from aope_sim_node.launch import Deployment, LaunchConfig
+from aope_sim_node.node import EXIT_AGENTS_MISSING, trace_file_name
+from aope_sim_node.orders import load_orders
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+TOPICS = Topics("")
+REFERENCE = VECTORS / "LM_seed1_first-valid.jsonl.gz"
+
+
+def _deployment(tmp_path: Path, env: dict[str, str]) -> Deployment:
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    return Deployment(LaunchConfig(grace_s=5.0), run_dir, run_id=5, policy_label="first-valid", env=env)
+
+
+def _start_agents(deployment: Deployment, agents: list[AgentId]) -> None:
+    for agent in agents:
+        deployment.start(AGENT_NAMES[agent].lower(), "aope_agents.node",
+                         {"role": AGENT_NAMES[agent], "orders": "LM", "policy": "first-valid"})
+
+
+def _start_sim(deployment: Deployment, tmp_path: Path, **parameters: Any) -> None:
+    deployment.start("sim", "aope_sim_node.node", {
+        "orders": "LM", "seed": 1, "episodes": 1, "run_id": deployment.run_id, "trace_dir": str(tmp_path),
+        "results_path": str(deployment.results_path), "policy_label": "first-valid", **parameters})
+
+
+def _result(deployment: Deployment) -> dict[str, Any]:
+    [line] = deployment.results_path.read_text().splitlines()
+    return json.loads(line)
+
+
+class _HandMadePc:
+    """The PC agent played by the test: first-valid, plus the bad answers of the first decision whose mask
+    excludes an action; that decision's first request goes unanswered, so the simulator has to send it again."""
+
+    def __init__(self, context: Context) -> None:
+        float_array = message_types()[0]  # first: it loads the ROS type support with its warning silenced
+        self.node = Node("pc", namespace="/aope", context=context, enable_rosout=False)
+        self.actions = self.node.create_publisher(float_array, TOPICS.action(AgentId.PC), DECISION_QOS)
+        info = self.node.create_publisher(float_array, TOPICS.policy_info(AgentId.PC), LATCHED_QOS)
+        orders = load_orders("LM")
+        info.publish(encode(PolicyInfoMsg(
+            agent=AgentId.PC, change=0, k_from=0, obs_dim=OBS_DIMS[AgentId.PC], n_actions=orders.n_type,
+            rule_feature_dim=RULE_FEATURE_DIMS[AgentId.PC], needs_actor_input=False, needs_rule_features=False,
+            n_ship=orders.n_ship, n_type=orders.n_type, n_items=orders.n_items, policy="first-valid",
+            orders=orders.name, orders_sha256=orders.sha256)))
+        self.node.create_subscription(float_array, TOPICS.request(AgentId.PC), self._on_request, DECISION_QOS)
+        self.n_type = orders.n_type
+        self.target_k: int | None = None
+        self.attempts_seen: list[int] = []
+
+    def _answer(self, request: DecisionRequestMsg, **changes: Any) -> Any:
+        fields = {"run": request.run, "episode": request.episode, "seed": request.seed, "k": request.k,
+                  "agent": AgentId.PC, "action": int(np.flatnonzero(request.mask)[0]), "log_prob": 0.0,
+                  "policy": "first-valid"} | changes
+        return encode(ActionMsg(**fields))
+
+    def _on_request(self, message: Any) -> None:
+        request = decode(message, DecisionRequestMsg)
+        if self.target_k is None and not request.mask.all():
+            self.target_k = request.k
+            self._send_bad_answers(request)
+            return  # no answer: the request must come again
+        if request.k == self.target_k:
+            self.attempts_seen.append(request.attempt)
+        good = self._answer(request)
+        self.actions.publish(good)
+        if request.k == self.target_k:
+            self.actions.publish(good)  # a duplicate: it arrives after the decision was applied
+
+    def _send_bad_answers(self, request: DecisionRequestMsg) -> None:
+        garbage = message_types()[0]()
+        garbage.layout = MultiArrayLayout(dim=[MultiArrayDimension(label="wire_version", size=1, stride=0)])
+        garbage.data = array.array("d", [1.0])
+        with_nan = self._answer(request)
+        strides = {label: stride for label, _, stride in layout_of(decode(with_nan, ActionMsg))}
+        with_nan.data[strides["log_prob"]] = np.nan
+        for bad in (
+            garbage,
+            with_nan,
+            self._answer(request, k=request.k + 3),
+            self._answer(request, run=request.run + 1),
+            self._answer(request, action=self.n_type),
+            self._answer(request, action=int(np.flatnonzero(request.mask == 0)[0])),
+        ):
+            self.actions.publish(bad)
+
+
+def test_bad_answers_are_rejected_counted_and_resent(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    with ros_environment(tmp_path) as env:
+        for name in ("ROS_DOMAIN_ID", "ROS_LOG_DIR", "ROS_AUTOMATIC_DISCOVERY_RANGE"):
+            monkeypatch.setenv(name, env[name])
+        deployment = _deployment(tmp_path, env)
+        context = Context()
+        rclpy.init(context=context)
+        try:
+            pc = _HandMadePc(context)
+            executor = EventsExecutor(context=context)
+            executor.add_node(pc.node)
+            _start_agents(deployment, [AgentId.FR, AgentId.PR1, AgentId.PR2])
+            _start_sim(deployment, tmp_path, answer_timeout_s=0.3)
+            sim = deployment.process("sim").popen
+            deadline = time.monotonic() + 90
+            while sim.poll() is None and time.monotonic() < deadline:
+                executor.spin_once(timeout_sec=0.05)
+            executor.shutdown()
+            pc.node.destroy_node()
+        finally:
+            rclpy.try_shutdown(context=context)
+            deployment.stop(order=["sim"])
+    sim_log = (deployment.run_dir / "sim.log").read_text()
+    assert sim.returncode == 0, sim_log
+    result = _result(deployment)
+    assert result["rejected"] == {"malformed": 1, "unknown": 1, "stale": 1, "out_of_range": 1, "masked": 1,
+                                  "nan": 1}, sim_log
+    assert result["duplicates"] >= 1 and result["resent"] >= 1 and pc.attempts_seen[0] >= 1
+    for problem in ("(malformed): not an AOPE message", "(nan): action message: field 'log_prob' holds nan",
+                    "(unknown): answer for", "(stale): answer for run 6", "(out_of_range): answer for",
+                    "is outside 0..15", "(masked): answer for", "duplicate answer ignored", "sending it again"):
+        assert problem in sim_log, problem
+    # none of it changed what counted
+    assert result["makespan_s"] == 5118.9
+    assert_same_trace(read_trace(tmp_path / trace_file_name("LM", 1, "first-valid")), read_trace(REFERENCE))
+
+
+def test_agent_killed_and_restarted_mid_episode(tmp_path: Path) -> None:
+    with ros_environment(tmp_path) as env:
+        deployment = _deployment(tmp_path, env)
+        try:
+            _start_agents(deployment, list(AgentId))
+            # paced (≈ 3.4 s of wall time for the episode), so that the kill lands in the middle
+            _start_sim(deployment, tmp_path, answer_timeout_s=0.3, real_time_factor=1500.0)
+            sim_log = deployment.run_dir / "sim.log"
+            wait_for(lambda: "first request" in sim_log.read_text(), 60, "the first request")
+            time.sleep(1.0)
+            victim = deployment.process("pr2")
+            segments = own_segments(victim.popen.pid)
+            victim.popen.send_signal(signal.SIGKILL)
+            victim.popen.wait()
+            victim.name = "pr2 (killed)"
+            # a SIGKILLed process cannot remove its shared-memory files: remove exactly the ones it owned
+            for path in segments:
+                Path(path).unlink(missing_ok=True)
+            _start_agents(deployment, [AgentId.PR2])
+            deployment.process("sim").popen.wait(90)
+        finally:
+            deployment.stop(order=["sim"])
+    log = sim_log.read_text()
+    assert deployment.process("sim").popen.returncode == 0, log
+    assert "/aope/pr2/request: no answer for decision" in log and "sending it again" in log, log
+    result = _result(deployment)
+    assert result["makespan_s"] == 5118.9 and sum(result["rejected"].values()) == 0 and result["resent"] >= 1
+    assert_same_trace(read_trace(tmp_path / trace_file_name("LM", 1, "first-valid")), read_trace(REFERENCE))
+    assert segments and not leftover(segments)
+
+
+def test_missing_agent_fails_with_a_clear_message(tmp_path: Path) -> None:
+    with ros_environment(tmp_path) as env:
+        deployment = _deployment(tmp_path, env)
+        try:
+            _start_agents(deployment, [AgentId.FR, AgentId.PC, AgentId.PR1])
+            started = time.monotonic()
+            _start_sim(deployment, tmp_path, announce_timeout_s=3.0)
+            code = deployment.process("sim").popen.wait(60)
+            waited = time.monotonic() - started
+        finally:
+            deployment.stop(order=["sim"])
+    log = (deployment.run_dir / "sim.log").read_text()
+    assert code == EXIT_AGENTS_MISSING, log
+    assert "no policy announcement from PR2 within 3.0 s" in log and "/aope/pr2/policy_info" in log
+    assert waited < 30
+    assert not os.path.exists(tmp_path / trace_file_name("LM", 1, "first-valid"))
