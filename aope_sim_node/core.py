@@ -32,7 +32,7 @@ from aope_sim_node.api import Backend, DecisionRequest, EpisodeEnd, InvalidActio
 from aope_sim_node.orders import OrderSet
 from aope_sim_node.reference import CRITIC_BASE, ReferenceSim
 
-__all__ = ["BACKENDS", "Dimensions", "Simulator", "VecSimulator", "backend_name", "make_backend"]
+__all__ = ["BACKENDS", "Dimensions", "Simulator", "VecSimulator", "backend_name", "make_backend", "run_builtin_episodes"]
 
 BACKENDS = ("cpp", "python")
 _AGENT_IDS = tuple(AgentId)  # indexing a tuple is several times cheaper than calling the enum (hot path)
@@ -65,6 +65,22 @@ def make_backend(orders: OrderSet, name: str | None = None) -> Backend:
 
         return _core.Sim(*orders.backend_args())
     return ReferenceSim(*orders.backend_args())
+
+
+def run_builtin_episodes(
+    orders: OrderSet, policy_ids: Sequence[str], seeds: Sequence[int], n_threads: int = 1
+) -> list[EpisodeEnd]:
+    """Whole episodes of built-in policies (first-valid, last-valid, random:N, the §17 rules; one id per agent in
+    FR, PC, PR1, PR2 order) inside the compiled core, with the same results as calling them from Python."""
+    from aope_sim_node import _core
+
+    t_end, decisions = _core.run_episodes(
+        *orders.backend_args(), np.asarray(seeds, dtype=np.int64), list(policy_ids), n_threads
+    )
+    return [
+        EpisodeEnd(int(seed), int(t), dict(zip(AGENT_NAMES, map(int, counts), strict=True)))
+        for seed, t, counts in zip(seeds, t_end, decisions, strict=True)
+    ]
 
 
 class Dimensions:

@@ -25,10 +25,10 @@ from typing import Any
 from aope_agents.episode import run_episode, run_vec_episodes
 from aope_agents.registry import resolve
 from aope_sim_node.api import EpisodeEnd
-from aope_sim_node.core import Simulator, VecSimulator
+from aope_sim_node.core import Simulator, VecSimulator, run_builtin_episodes
 from aope_sim_node.orders import OrderSet, load_orders
 from aope_trainer.cli import option, parse_config
-from aope_trainer.headless import code_revision, command_line, run_builtin_episodes, write_json_atomic
+from aope_trainer.headless import code_revision, command_line, write_json_atomic
 
 __all__ = ["BenchConfig", "main", "measure"]
 

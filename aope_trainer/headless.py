@@ -17,14 +17,12 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from tqdm import tqdm
 
 from aope_agents.episode import run_episode
 from aope_agents.registry import resolve
-from aope_interfaces_py.agents import AGENT_NAMES
 from aope_sim_node.api import EpisodeEnd
-from aope_sim_node.core import Simulator
+from aope_sim_node.core import Simulator, run_builtin_episodes
 from aope_sim_node.orders import OrderSet, load_orders
 from aope_trainer.cli import option
 
@@ -36,7 +34,6 @@ __all__ = [
     "code_revision",
     "command_line",
     "episode_json",
-    "run_builtin_episodes",
     "run_in_pool",
     "seed_range",
     "write_json_atomic",
@@ -104,17 +101,6 @@ def write_json_atomic(path: str | Path, data: Any) -> None:
 
 def episode_json(end: EpisodeEnd) -> dict[str, Any]:
     return {"seed": end.seed, "makespan_s": end.makespan_s, "t_end": end.t_end, "decisions": dict(end.decisions)}
-
-
-def run_builtin_episodes(orders: OrderSet, policy_ids: Sequence[str], seeds: Sequence[int]) -> list[EpisodeEnd]:
-    """The compiled core's fast path: whole episodes of built-in policies (JointPolicy.builtin_ids) in C++, with
-    the results of the Python-called path (tests/test_headless_cli.py checks that), on this thread."""
-    from aope_sim_node import _core  # only with the cpp backend; the python fallback must not need the build
-
-    t_end, decisions = _core.run_episodes(*orders.backend_args(), np.asarray(seeds, dtype=np.int64),
-                                          list(policy_ids), 1)
-    return [EpisodeEnd(int(seed), int(t), dict(zip(AGENT_NAMES, map(int, counts), strict=True)))
-            for seed, t, counts in zip(seeds, t_end, decisions, strict=True)]
 
 
 class EpisodeRunner:
