@@ -72,6 +72,11 @@ class RecorderConfig:
     locations: str = config_field("", "storage-location file, for orders:=PATH.csv")
     zstd_level: int = config_field(1, "zstd level of the chunks", minimum=-7, maximum=19)
     chunk_bytes: int = config_field(1 << 20, "uncompressed bytes per chunk", minimum=4096)
+    poll_period_s: float = config_field(0.02, "sleep between bursts of taking the waiting messages (the reader "
+                                        "queues hold 1000 per topic)", minimum=0.0, maximum=0.5)
+    niceness: int = config_field(10, "added to the process's nice value: the recorder yields the CPU to the nodes "
+                                 "whose round trips it records (its reader queues absorb the delay)", minimum=0,
+                                 maximum=19)
     drain_s: float = config_field(0.3, "after SIGINT/SIGTERM, stop once no message came for this long", minimum=0.0)
     drain_max_s: float = config_field(5.0, "after SIGINT/SIGTERM, stop after this long in any case", minimum=0.0)
 
@@ -143,6 +148,7 @@ class RecorderNode(Node):
         self.directory = directory
         self.loss = LossCheck(self.topics.clock)
         self.last_message_s = time.monotonic()
+        self.received = 0
         self._clock_ns = 0
         self._request_ticks: dict[tuple[Uid, int], int] = {}
         """Sim tick of each pending request, to stamp its answer."""
@@ -185,6 +191,7 @@ class RecorderNode(Node):
 
     def _on_message(self, topic: str, data: bytes) -> None:
         self.last_message_s = time.monotonic()
+        self.received += 1
         uid, tick = self._inspect(topic, data)
         stamp = tick_to_ns(tick) if tick is not None else self._clock_ns
         self.writer.write(self._channels[topic], stamp, stamp, data)
@@ -272,9 +279,16 @@ class _StopRequest:
 
 
 def _spin_until_drained(executor: Any, node: RecorderNode, stop: _StopRequest) -> None:
+    """Take messages in bursts: sleep poll_period_s while the (deep) reader queues fill, then take everything that
+    is waiting. Fewer wake-ups keep the recorder out of the way of the lockstep round trips it records."""
     config = node.config
     while True:
-        executor.spin_once(timeout_sec=0.05)
+        time.sleep(config.poll_period_s)
+        while True:
+            received = node.received
+            executor.spin_once(timeout_sec=0)
+            if node.received == received:
+                break
         if stop.requested_s is None:
             continue
         now = time.monotonic()
@@ -297,6 +311,7 @@ def main(argv: list[str] | None = None) -> int:
     code = 0
     try:
         node = RecorderNode()
+        os.nice(node.config.niceness)
         executor = EventsExecutor()
         executor.add_node(node)
         _spin_until_drained(executor, node, stop)
