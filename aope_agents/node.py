@@ -39,8 +39,8 @@ from aope_interfaces_py.codec import (
     CodecError,
     DecisionRequestMsg,
     PolicyInfoMsg,
-    decode,
-    encode,
+    decode_serialized,
+    encode_serialized,
     message_types,
 )
 from aope_interfaces_py.params import (
@@ -131,9 +131,11 @@ class AgentNode(Node):
         float_array = message_types()[0]
         self._action_pub = self.create_publisher(float_array, self.topics.action(self.agent), DECISION_QOS)
         self._info_pub = self.create_publisher(float_array, self.topics.policy_info(self.agent), LATCHED_QOS)
-        self.create_subscription(float_array, self.topics.request(self.agent), self._on_request, DECISION_QOS)
+        # raw: the callback gets the CDR bytes, decoded directly by the codec (no Python message objects)
+        self.create_subscription(float_array, self.topics.request(self.agent), self._on_request, DECISION_QOS,
+                                 raw=True)
         self.add_on_set_parameters_callback(self._on_set_parameters)
-        self._answers: OrderedDict[tuple[int, int, int, int], Any] = OrderedDict()
+        self._answers: OrderedDict[tuple[int, int, int, int], bytes] = OrderedDict()
         self._next_k = 0
         self.latencies_ms: list[float] = []
         """Time from receiving a request to publishing its answer, per answered (not re-sent) decision."""
@@ -148,18 +150,18 @@ class AgentNode(Node):
 
     def _announce(self, active: _Active) -> None:
         policy = active.policy
-        self._info_pub.publish(encode(PolicyInfoMsg(
+        self._info_pub.publish(encode_serialized(PolicyInfoMsg(
             agent=self.agent, change=active.change, k_from=active.k_from, obs_dim=OBS_DIMS[self.agent],
             n_actions=self.n_actions, rule_feature_dim=RULE_FEATURE_DIMS[self.agent],
             needs_actor_input=policy.needs_actor_input, needs_rule_features=policy.needs_rule_features,
             n_ship=self.orders.n_ship, n_type=self.orders.n_type, n_items=self.orders.n_items,
             policy=policy.policy_id, orders=self.orders.name, orders_sha256=self.orders.sha256)))
 
-    def _on_request(self, message: Any) -> None:
+    def _on_request(self, message: bytes) -> None:
         received = time.perf_counter()
         topic = self.topics.request(self.agent)
         try:
-            request = decode(message, DecisionRequestMsg)
+            request = decode_serialized(message, DecisionRequestMsg)
         except CodecError as error:
             self._refuse(f"{topic}: request ignored: {error}")
             return
@@ -188,7 +190,7 @@ class AgentNode(Node):
             self._refuse(f"{topic}: policy {policy.policy_id!r} chose action {action} for k {request.k}, which the "
                          f"mask {np.flatnonzero(request.mask).tolist()} does not allow: no answer sent")
             return
-        answer = encode(ActionMsg(run=request.run, episode=request.episode, seed=request.seed, k=request.k,
+        answer = encode_serialized(ActionMsg(run=request.run, episode=request.episode, seed=request.seed, k=request.k,
                                   agent=self.agent, action=action, log_prob=log_prob, policy=policy.policy_id))
         self._action_pub.publish(answer)
         self.latencies_ms.append((time.perf_counter() - received) * 1e3)

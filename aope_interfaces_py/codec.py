@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import array
 import functools
+import struct
 import warnings
 from dataclasses import dataclass, field, fields
 from enum import Enum
@@ -73,6 +74,7 @@ __all__ = [
     "decode_any",
     "decode_serialized",
     "encode",
+    "encode_serialized",
     "kind_of",
     "layout_of",
     "message_types",
@@ -679,52 +681,128 @@ def encode(message: _Message) -> Any:
     return ros_message
 
 
-def kind_of(ros_message: Any) -> str:
-    """The `msg=` kind of a Float64MultiArray after checking the wire version (CodecError otherwise)."""
-    dims = ros_message.layout.dim
-    data = ros_message.data
-    if len(dims) < 2 or len(data) < 1:
-        raise CodecError(f"not an AOPE message: {len(dims)} layout dims and {len(data)} values")
-    first = dims[0]
-    if first.label != _VERSION_LABEL or first.size != 1 or first.stride != 0:
-        raise CodecError(
-            f"not an AOPE message: dim[0] must be ('{_VERSION_LABEL}', 1, 0), got ({first.label!r}, {first.size}, "
-            f"{first.stride})"
-        )
+@dataclass(frozen=True)
+class _Array:
+    """A Float64MultiArray taken apart: (label, size, stride) per dim, data_offset and the values."""
+
+    entries: tuple[tuple[str, int, int], ...]
+    data_offset: int
+    data: np.ndarray
+
+    @staticmethod
+    def of(ros_message: Any) -> _Array:
+        values = ros_message.data
+        data = np.frombuffer(values, dtype=np.float64) if len(values) else np.zeros(0)
+        return _Array(tuple((d.label, d.size, d.stride) for d in ros_message.layout.dim),
+                      ros_message.layout.data_offset, data)
+
+
+def _kind(array_message: _Array) -> str:
+    entries, data = array_message.entries, array_message.data
+    if len(entries) < 2 or data.size < 1:
+        raise CodecError(f"not an AOPE message: {len(entries)} layout dims and {data.size} values")
+    if entries[0] != (_VERSION_LABEL, 1, 0):
+        raise CodecError(f"not an AOPE message: dim[0] must be ('{_VERSION_LABEL}', 1, 0), got {entries[0]}")
     version = float(data[0])
     if version != WIRE_VERSION:
         raise CodecError(f"wire-format version {version:g} is not supported: this build reads version {WIRE_VERSION}")
-    label = dims[1].label
+    label, size, _ = entries[1]
     key, sep, kind = label.partition("=")
-    if key != _KIND_KEY or not sep or dims[1].size != 0:
+    if key != _KIND_KEY or not sep or size != 0:
         raise CodecError(f"not an AOPE message: dim[1] must be the text field '{_KIND_KEY}=<kind>', got {label!r}")
     if kind not in _CLASSES:
         raise CodecError(f"unknown message kind {kind!r}: expected one of {', '.join(MESSAGE_KINDS)}")
     return kind
 
 
+def _decode_array(array_message: _Array, expected: type[M] | None) -> Any:
+    kind = _kind(array_message)
+    if expected is not None and kind != expected.KIND:
+        raise CodecError(f"expected a {expected.KIND} message, got {kind}")
+    return _decode_kind(array_message, _CLASSES[kind])
+
+
+def kind_of(ros_message: Any) -> str:
+    """The `msg=` kind of a Float64MultiArray after checking the wire version (CodecError otherwise)."""
+    return _kind(_Array.of(ros_message))
+
+
 def decode(ros_message: Any, expected: type[M]) -> M:
     """Decode and validate a Float64MultiArray as the wire message `expected` (CodecError otherwise)."""
-    kind = kind_of(ros_message)
-    if kind != expected.KIND:
-        raise CodecError(f"expected a {expected.KIND} message, got {kind}")
-    return _decode_kind(ros_message, expected)  # type: ignore[return-value]
+    return _decode_array(_Array.of(ros_message), expected)  # type: ignore[no-any-return]
 
 
 def decode_any(ros_message: Any) -> WireMessage:
     """Decode a Float64MultiArray as whichever wire message its `msg=` label names."""
-    return _decode_kind(ros_message, _CLASSES[kind_of(ros_message)])  # type: ignore[return-value]
+    return _decode_array(_Array.of(ros_message), None)  # type: ignore[no-any-return]
+
+
+# CDR of a Float64MultiArray (little endian, as rmw_fastrtps writes it): 4-byte encapsulation header; uint32 dim
+# count; per dim a uint32 string length (with the NUL), the label, NUL, padding to 4, uint32 size, uint32 stride;
+# uint32 data_offset; uint32 value count; padding to 8; the float64 values. Alignment counts from after the
+# header. Writing and reading these bytes directly saves rclpy's conversion to and from Python message objects,
+# which costs more than the rest of a decision's handling (raw subscriptions and publish(bytes) take them).
+_CDR_HEADER = b"\x00\x01\x00\x00"
+_U32 = struct.Struct("<I")
+_U32_PAIR = struct.Struct("<II")
+_cdr_prefix_cache: dict[tuple[tuple[str, int, int], ...], bytes] = {}
+
+
+def _cdr_prefix(dims: tuple[tuple[str, int, int], ...], n_values: int) -> bytes:
+    prefix = _cdr_prefix_cache.get(dims)
+    if prefix is None:
+        out = bytearray(_CDR_HEADER)
+        out += _U32.pack(len(dims))
+        for label, size, stride in dims:
+            text = label.encode()
+            out += _U32.pack(len(text) + 1) + text + b"\x00"
+            out += bytes(-(len(out) - 4) % 4)
+            out += _U32_PAIR.pack(size, stride)
+        out += _U32_PAIR.pack(0, n_values)
+        out += bytes(-(len(out) - 4) % 8)
+        prefix = bytes(out)
+        if len(_cdr_prefix_cache) > 4096:
+            _cdr_prefix_cache.clear()
+        _cdr_prefix_cache[dims] = prefix
+    return prefix
+
+
+def encode_serialized(message: _Message) -> bytes:
+    """The CDR bytes of encode(message), written directly (publish them with Publisher.publish(bytes))."""
+    dims, values = _wire_parts(message)
+    return _cdr_prefix(dims, values.size) + values.tobytes()
+
+
+def _parse_cdr(payload: bytes) -> _Array:
+    try:
+        if payload[:4] != _CDR_HEADER:
+            raise ValueError(f"encapsulation header {payload[:4].hex()} is not CDR little endian")
+        (n_dims,) = _U32.unpack_from(payload, 4)
+        position = 8
+        entries = []
+        for _ in range(n_dims):
+            (length,) = _U32.unpack_from(payload, position)
+            position += 4
+            label = payload[position : position + length - 1].decode()
+            position += length
+            position += -(position - 4) % 4
+            size, stride = _U32_PAIR.unpack_from(payload, position)
+            position += 8
+            entries.append((label, size, stride))
+        data_offset, n_values = _U32_PAIR.unpack_from(payload, position)
+        position += 8
+        position += -(position - 4) % 8
+        if len(payload) < position + 8 * n_values:
+            raise ValueError(f"{n_values} values announced, {len(payload) - position} bytes left")
+        data = np.frombuffer(payload, dtype="<f8", count=n_values, offset=position) if n_values else np.zeros(0)
+    except (struct.error, UnicodeDecodeError, ValueError) as error:
+        raise CodecError(f"not a serialized Float64MultiArray ({len(payload)} bytes): {error}") from None
+    return _Array(tuple(entries), data_offset, data)
 
 
 def decode_serialized(data: bytes, expected: type[M] | None = None) -> Any:
-    """Decode CDR bytes of a Float64MultiArray (a raw subscription or a recording)."""
-    from rclpy.serialization import deserialize_message
-
-    try:
-        ros_message = deserialize_message(data, message_types()[0])
-    except Exception as error:  # rclpy raises a bare exception type for bad CDR
-        raise CodecError(f"not a serialized Float64MultiArray ({len(data)} bytes): {error}") from None
-    return decode_any(ros_message) if expected is None else decode(ros_message, expected)
+    """Decode the CDR bytes of a Float64MultiArray (a raw subscription or a recording), as `expected` if given."""
+    return _decode_array(_parse_cdr(bytes(data)), expected)
 
 
 @dataclass(frozen=True)
@@ -743,20 +821,20 @@ class _Slot:
 _plan_cache: dict[tuple[type[_Message], tuple[tuple[str, int, int], ...]], tuple[_Slot, ...]] = {}
 
 
-def _decode_kind(ros_message: Any, cls: type[_Message]) -> _Message:
+def _decode_kind(array_message: _Array, cls: type[_Message]) -> _Message:
     kind = cls.KIND
-    if ros_message.layout.data_offset != 0:
-        raise _fail(kind, f"layout.data_offset must be 0, got {ros_message.layout.data_offset}")
-    entries = tuple((d.label, d.size, d.stride) for d in ros_message.layout.dim)
+    if array_message.data_offset != 0:
+        raise _fail(kind, f"layout.data_offset must be 0, got {array_message.data_offset}")
+    entries, data = array_message.entries, array_message.data
     plan = _plan_cache.get((cls, entries))
     if plan is None:
         plan = _plan(cls, entries)
         if len(_plan_cache) > 4096:
             _plan_cache.clear()
         _plan_cache[(cls, entries)] = plan
-    data = np.frombuffer(ros_message.data, dtype=np.float64) if len(ros_message.data) else np.zeros(0)
-    if data.size != sum(size for _, size, _ in entries):
-        raise _fail(kind, f"the dims describe {sum(size for _, size, _ in entries)} values but data holds {data.size}")
+    described = sum(size for _, size, _ in entries)
+    if data.size != described:
+        raise _fail(kind, f"the dims describe {described} values but data holds {data.size}")
     if not np.isfinite(data).all():
         index = int(np.flatnonzero(~np.isfinite(data))[0])
         owner = next(label for label, size, stride in entries if stride <= index < stride + size)

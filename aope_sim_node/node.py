@@ -55,8 +55,8 @@ from aope_interfaces_py.codec import (
     PolicyInfoMsg,
     ReadyMsg,
     RunEpisodesMsg,
-    decode,
-    encode,
+    decode_serialized,
+    encode_serialized,
     message_types,
 )
 from aope_interfaces_py.params import (
@@ -195,11 +195,16 @@ class SimNode(Node):
         float_array = message_types()[0]
         for agent in AgentId:
             self.create_subscription(float_array, self.topics.action(agent),
-                                     lambda msg, agent=agent: self._on_action(agent, msg), DECISION_QOS)
+                                     lambda msg, agent=agent: self._on_action(agent, msg), DECISION_QOS,
+                                     raw=True)
             self.create_subscription(float_array, self.topics.policy_info(agent),
-                                     lambda msg, agent=agent: self._on_policy_info(agent, msg), LATCHED_QOS)
-        self.create_subscription(float_array, self.topics.run_episodes, self._on_run_episodes, COMMAND_QOS)
-        self.create_subscription(float_array, self.topics.recorder_ready, self._on_recorder_ready, LATCHED_QOS)
+                                     lambda msg, agent=agent: self._on_policy_info(agent, msg), LATCHED_QOS,
+                                     raw=True)
+        # raw: the callbacks get the CDR bytes, decoded directly by the codec (no Python message objects)
+        self.create_subscription(float_array, self.topics.run_episodes, self._on_run_episodes, COMMAND_QOS,
+                                 raw=True)
+        self.create_subscription(float_array, self.topics.recorder_ready, self._on_recorder_ready, LATCHED_QOS,
+                                 raw=True)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -226,10 +231,10 @@ class SimNode(Node):
 
     # ---- start-up: announcements -------------------------------------------------------------------------
 
-    def _on_policy_info(self, agent: AgentId, message: Any) -> None:
+    def _on_policy_info(self, agent: AgentId, message: bytes) -> None:
         topic = self.topics.policy_info(agent)
         try:
-            info = decode(message, PolicyInfoMsg)
+            info = decode_serialized(message, PolicyInfoMsg)
             problem = self._announcement_problem(agent, info)
         except CodecError as error:
             problem = str(error)
@@ -259,9 +264,9 @@ class SimNode(Node):
             return f"n_actions {info.n_actions}, expected {self.n_actions[agent]}"
         return ""
 
-    def _on_recorder_ready(self, message: Any) -> None:
+    def _on_recorder_ready(self, message: bytes) -> None:
         try:
-            ready = decode(message, ReadyMsg)
+            ready = decode_serialized(message, ReadyMsg)
         except CodecError as error:
             self.get_logger().error(f"{self.topics.recorder_ready}: {error}")
             return
@@ -276,9 +281,9 @@ class SimNode(Node):
     def _ready(self) -> bool:
         return len(self._policies) == len(AgentId) and self._recorder_ready
 
-    def _on_run_episodes(self, message: Any) -> None:
+    def _on_run_episodes(self, message: bytes) -> None:
         try:
-            request = decode(message, RunEpisodesMsg)
+            request = decode_serialized(message, RunEpisodesMsg)
         except CodecError as error:
             self.get_logger().error(f"{self.topics.run_episodes}: request refused: {error}")
             return
@@ -403,20 +408,20 @@ class SimNode(Node):
             rule_features=self.sim.rule_features() if pending.rule_features else None)
         return self._publish(self._request_pubs[request.agent], self.topics.request(request.agent), message)
 
-    def _publish(self, publisher: Any, topic: str, message: Any) -> Any:
-        ros_message = encode(message)
-        publisher.publish(ros_message)
+    def _publish(self, publisher: Any, topic: str, message: Any) -> bytes:
+        payload = encode_serialized(message)
+        publisher.publish(payload)
         if self._episode is not None:
             self._episode.published[topic] += 1
-        return ros_message
+        return payload
 
     # ---- answers -------------------------------------------------------------------------------------------
 
-    def _on_action(self, agent: AgentId, message: Any) -> None:
+    def _on_action(self, agent: AgentId, message: bytes) -> None:
         received_s = time.monotonic()
         topic = self.topics.action(agent)
         try:
-            answer = decode(message, ActionMsg)
+            answer = decode_serialized(message, ActionMsg)
         except NonFiniteError as error:
             self._reject(topic, "nan", str(error))
             return
@@ -448,11 +453,11 @@ class SimNode(Node):
             self._advance(step)
 
     def _publish_applied(self, episode: _Episode, pending: _Pending, applied: DecisionAppliedMsg) -> None:
-        ros_message = self._publish(self._applied_pub, self.topics.applied, applied)
+        payload = self._publish(self._applied_pub, self.topics.applied, applied)
         if episode.trace is not None:
             # the trace is written from the very messages sent: what a recording of them would give
-            request = decode(pending.sent, DecisionRequestMsg)
-            done = decode(ros_message, DecisionAppliedMsg)
+            request = decode_serialized(pending.sent, DecisionRequestMsg)
+            done = decode_serialized(payload, DecisionAppliedMsg)
             episode.trace.decision(done.agent, done.frame, done.action, request.mask, request.actor_input(),
                                    done.global_state)
 
@@ -535,7 +540,7 @@ class SimNode(Node):
             run=self.config.run_id, episode=episode.index, seed=episode.seed, t_end=end.t_end,
             makespan_s=end.makespan_s, decisions=dict(end.decisions), rejected=episode.rejected,
             duplicates=episode.duplicates, resent=episode.resent, published=episode.published)
-        self._end_pub.publish(encode(message))
+        self._end_pub.publish(encode_serialized(message))
         if episode.trace is not None:
             episode.trace.end(end.t_end, end.makespan_s, end.decisions)
             episode.trace.close()

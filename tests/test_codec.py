@@ -7,7 +7,7 @@ import array
 
 import numpy as np
 import pytest
-from rclpy.serialization import serialize_message
+from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayout
 
 from aope_interfaces_py.agents import AgentId
@@ -29,6 +29,7 @@ from aope_interfaces_py.codec import (
     decode_any,
     decode_serialized,
     encode,
+    encode_serialized,
     layout_of,
     values_of,
 )
@@ -155,6 +156,15 @@ def test_every_kind_round_trips_as_message_and_as_cdr_bytes() -> None:
         assert _equal(decode(ros_message, type(sample)), sample), sample.KIND
         assert _equal(decode_any(ros_message), sample), sample.KIND
         assert _equal(decode_serialized(serialize_message(ros_message)), sample), sample.KIND
+
+
+def test_direct_cdr_bytes_are_what_rclpy_reads_and_writes() -> None:
+    for sample in _samples():
+        payload = encode_serialized(sample)
+        assert _equal(decode_serialized(payload, type(sample)), sample), sample.KIND
+        # rclpy reads our bytes as the same message, and writes the same bytes (its padding may differ: ignore it)
+        through_rclpy = serialize_message(deserialize_message(payload, Float64MultiArray))
+        assert len(through_rclpy) == len(payload) and _equal(decode_serialized(through_rclpy), sample), sample.KIND
 
 
 def test_layout_is_contiguous_and_labelled() -> None:
@@ -319,3 +329,8 @@ def test_construction_validates_too() -> None:
 def test_bad_cdr_bytes() -> None:
     with pytest.raises(CodecError, match=r"not a serialized Float64MultiArray \(3 bytes\)"):
         decode_serialized(b"\x00\x01\x02")
+    payload = encode_serialized(_request())
+    with pytest.raises(CodecError, match=r"85 values announced, 679 bytes left"):
+        decode_serialized(payload[:-1])
+    with pytest.raises(CodecError, match=r"encapsulation header 00000000 is not CDR little endian"):
+        decode_serialized(b"\x00\x00\x00\x00" + payload[4:])
