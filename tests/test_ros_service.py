@@ -1,0 +1,129 @@
+"""A serving simulator node runs the episodes asked for on run_episodes; aope_ctl.sh lists, echoes and sets a
+parameter, and an agent's policy changed at run time answers the next episode (real processes, own domain)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+import rclpy
+from rclpy.context import Context
+from rclpy.experimental import EventsExecutor
+from rclpy.node import Node
+from ros_support import ROOT, ros_environment
+
+from aope_agents.episode import run_episode
+from aope_agents.registry import resolve
+from aope_interfaces_py.agents import AGENT_NAMES, AgentId
+from aope_interfaces_py.codec import (
+    EpisodeEndMsg,
+    PolicyInfoMsg,
+    RunEpisodesMsg,
+    decode_serialized,
+    encode_serialized,
+    message_types,
+)
+from aope_interfaces_py.qos import COMMAND_QOS, EPISODE_QOS, LATCHED_QOS
+from aope_interfaces_py.topics import Topics
+from aope_sim_node.core import Simulator
+from aope_sim_node.launch import Deployment, LaunchConfig
+from aope_sim_node.orders import load_orders
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+TOPICS = Topics("")
+
+
+class _Client:
+    """What a trainer collecting over ROS does: ask for seeds, wait for their episode ends."""
+
+    def __init__(self, context: Context) -> None:
+        float_array = message_types()[0]  # first: it loads the ROS type support with its warning silenced
+        self.node = Node("test_client", context=context, enable_rosout=False)
+        self.requests = self.node.create_publisher(float_array, TOPICS.run_episodes, COMMAND_QOS)
+        self.ends: list[EpisodeEndMsg] = []
+        self.pc_info: list[PolicyInfoMsg] = []
+        self.node.create_subscription(float_array, TOPICS.episode_end,
+                                      lambda m: self.ends.append(decode_serialized(m, EpisodeEndMsg)), EPISODE_QOS,
+                                      raw=True)
+        self.node.create_subscription(float_array, TOPICS.policy_info(AgentId.PC),
+                                      lambda m: self.pc_info.append(decode_serialized(m, PolicyInfoMsg)),
+                                      LATCHED_QOS, raw=True)
+        self.executor = EventsExecutor(context=context)
+        self.executor.add_node(self.node)
+
+    def spin_until(self, done: Any, timeout_s: float, what: str) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not done() and time.monotonic() < deadline:
+            self.executor.spin_once(timeout_sec=0.05)
+        if not done():
+            raise TimeoutError(f"{what} not within {timeout_s} s")
+
+    def run(self, request_id: int, seeds: tuple[int, ...]) -> list[EpisodeEndMsg]:
+        before = len(self.ends)
+        # the client is no recorder: a matched subscription is the readiness it needs
+        self.spin_until(lambda: self.requests.get_subscription_count() > 0, 30, "the simulator's subscription")
+        self.requests.publish(encode_serialized(RunEpisodesMsg(request_id=request_id, seeds=seeds)))
+        self.spin_until(lambda: len(self.ends) >= before + len(seeds), 60, f"episodes {seeds}")
+        return self.ends[before:]
+
+
+def _ctl(env: dict[str, str], *args: str) -> str:
+    done = subprocess.run([str(ROOT / "scripts" / "aope_ctl.sh"), *args], env=env, capture_output=True, text=True,
+                          timeout=60)
+    assert done.returncode == 0, done.stderr
+    return done.stdout
+
+
+def _headless_makespan(policy: str, seed: int) -> float:
+    return run_episode(Simulator(load_orders("LM")), resolve(policy), seed).makespan_s
+
+
+def test_serving_node_runs_requested_seeds_and_follows_a_live_policy_change(tmp_path: Path,
+                                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    with ros_environment(tmp_path) as env:
+        for name in ("ROS_DOMAIN_ID", "ROS_LOG_DIR", "ROS_AUTOMATIC_DISCOVERY_RANGE"):
+            monkeypatch.setenv(name, env[name])
+        deployment = Deployment(LaunchConfig(grace_s=5.0), run_dir, run_id=9, policy_label="first-valid", env=env)
+        context = Context()
+        rclpy.init(context=context)
+        try:
+            for agent in AgentId:
+                deployment.start(AGENT_NAMES[agent].lower(), "aope_agents.node",
+                                 {"role": AGENT_NAMES[agent], "orders": "LM", "policy": "first-valid"})
+            deployment.start("sim", "aope_sim_node.node", {"orders": "LM", "episodes": 0, "serve": True,
+                                                           "run_id": 9, "results_path": str(deployment.results_path)})
+            client = _Client(context)
+            first = client.run(1, (1, 2))
+            assert [(end.seed, end.episode) for end in first] == [(1, 0), (2, 1)]
+            assert first[0].makespan_s == 5118.9 == _headless_makespan("first-valid", 1)
+
+            listing = _ctl(env, "topics")
+            assert "/aope/sim/applied  [std_msgs/msg/Float64MultiArray]" in listing
+            assert json.loads(_ctl(env, "param", "get", "/aope/pc", "policy")) == "first-valid"
+            assert "/aope/pc: policy = \"random:3\"" in _ctl(env, "param", "set", "/aope/pc", "policy", "random:3")
+            client.spin_until(lambda: client.pc_info and client.pc_info[-1].change == 1, 30, "the re-announcement")
+            assert client.pc_info[-1].policy == "random:3"
+            echoed = json.loads(_ctl(env, "echo", "/aope/pc/policy_info", "-n", "1").splitlines()[0])
+            assert echoed["msg"] == "policy_info" and echoed["policy"] == "random:3"
+
+            [again] = client.run(2, (1,))
+            assert again.episode == 2
+            mixed = "fr=first-valid,pc=random:3,pr1=first-valid,pr2=first-valid"
+            assert again.makespan_s == _headless_makespan(mixed, 1) != 5118.9
+            client.node.destroy_node()
+        finally:
+            rclpy.try_shutdown(context=context)
+            forced = deployment.stop(order=["sim"])
+    assert not forced
+    assert deployment.process("sim").popen.returncode == 0
+    results = [json.loads(line) for line in deployment.results_path.read_text().splitlines()]
+    assert [r["seed"] for r in results] == [1, 2, 1]
+    pc_log = (run_dir / "pc.log").read_text()
+    assert "policy 'random:3' answers from k" in pc_log
