@@ -53,7 +53,15 @@ from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 
-from aope_interfaces_py.agents import AGENT_NAMES, FRAME_SCALE, NO_CONVEYOR, OBS_DIMS, RULE_FEATURE_DIMS, AgentId
+from aope_interfaces_py.agents import (
+    AGENT_NAMES,
+    FRAME_SCALE,
+    NO_CONVEYOR,
+    OBS_DIMS,
+    RULE_FEATURE_DIMS,
+    AgentId,
+    tick_to_ns,
+)
 
 __all__ = [
     "MESSAGE_KINDS",
@@ -74,6 +82,7 @@ __all__ = [
     "decode_any",
     "decode_serialized",
     "encode",
+    "encode_clock",
     "encode_serialized",
     "kind_of",
     "layout_of",
@@ -612,18 +621,20 @@ def _flat_fields(message: _Message) -> list[tuple[str, Any]]:
 
 
 def _wire_parts(message: _Message) -> tuple[tuple[tuple[str, int, int], ...], np.ndarray]:
+    flat = _flat_fields(message)
     dims = []
-    parts = []
     offset = 0
-    for label, value in _flat_fields(message):
-        if value is None:
-            dims.append((label, 0, offset))
-            continue
-        part = value if isinstance(value, np.ndarray) else np.array([value], dtype=np.float64)
-        dims.append((label, part.size, offset))
-        parts.append(part)
-        offset += part.size
-    return tuple(dims), np.concatenate(parts).astype(np.float64, copy=False)
+    for label, value in flat:
+        size = 0 if value is None else (value.size if isinstance(value, np.ndarray) else 1)
+        dims.append((label, size, offset))
+        offset += size
+    data = np.empty(offset)
+    for (_, value), (_, size, stride) in zip(flat, dims):
+        if size == 1 and not isinstance(value, np.ndarray):
+            data[stride] = value
+        elif size:
+            data[stride : stride + size] = value
+    return tuple(dims), data
 
 
 def layout_of(message: _Message) -> tuple[tuple[str, int, int], ...]:
@@ -771,6 +782,15 @@ def encode_serialized(message: _Message) -> bytes:
     """The CDR bytes of encode(message), written directly (publish them with Publisher.publish(bytes))."""
     dims, values = _wire_parts(message)
     return _cdr_prefix(dims, values.size) + values.tobytes()
+
+
+_CLOCK = struct.Struct("<4siI")
+
+
+def encode_clock(tick: int) -> bytes:
+    """CDR bytes of the rosgraph_msgs/msg/Clock at a sim tick (stamp = tick_to_ns(tick)): header, sec, nanosec."""
+    seconds, nanoseconds = divmod(tick_to_ns(tick), 1_000_000_000)
+    return _CLOCK.pack(_CDR_HEADER, seconds, nanoseconds)
 
 
 def _parse_cdr(payload: bytes) -> _Array:

@@ -42,7 +42,7 @@ from rcl_interfaces.msg import SetParametersResult
 from rosgraph_msgs.msg import Clock as ClockMsg
 
 from aope_agents.traces import TraceWriter
-from aope_interfaces_py.agents import AGENT_NAMES, TICKS_PER_S, AgentId, tick_to_ns, tick_to_s
+from aope_interfaces_py.agents import AGENT_NAMES, TICKS_PER_S, AgentId, tick_to_s
 from aope_interfaces_py.codec import (
     REJECT_REASONS,
     ActionMsg,
@@ -56,6 +56,7 @@ from aope_interfaces_py.codec import (
     ReadyMsg,
     RunEpisodesMsg,
     decode_serialized,
+    encode_clock,
     encode_serialized,
     message_types,
 )
@@ -155,6 +156,8 @@ class _Episode:
     index: int
     seed: int
     started_s: float
+    cpu_started_s: float
+    """This process's CPU time at the start (the result reports the simulator node's CPU per episode)."""
     published: dict[str, int]
     rejected: dict[str, int]
     duplicates: int = 0
@@ -314,7 +317,8 @@ class SimNode(Node):
         topics = self.topics
         zero_counts = {topic: 0 for topic in (*(topics.request(a) for a in AgentId), topics.applied,
                                               topics.episode_start, topics.episode_end, topics.clock)}
-        episode = _Episode(index=self._episode_count, seed=seed, started_s=now, published=zero_counts,
+        episode = _Episode(index=self._episode_count, seed=seed, started_s=now, cpu_started_s=time.process_time(),
+                           published=zero_counts,
                            rejected=dict.fromkeys(REJECT_REASONS, 0))
         self._episode_count += 1
         self._episode = episode
@@ -371,10 +375,7 @@ class SimNode(Node):
         return tick_to_s(tick) / self._real_time_factor if self._real_time_factor > 0 else 0.0
 
     def _publish_clock(self, episode: _Episode, tick: int) -> None:
-        message = ClockMsg()
-        nanoseconds = tick_to_ns(tick)
-        message.clock.sec, message.clock.nanosec = divmod(nanoseconds, 1_000_000_000)
-        self._clock_pub.publish(message)
+        self._clock_pub.publish(encode_clock(tick))
         episode.published[self.topics.clock] += 1
         episode.clock_tick = tick
 
@@ -547,6 +548,7 @@ class SimNode(Node):
         result = {
             "seed": end.seed, "makespan_s": end.makespan_s, "t_end": end.t_end, "decisions": dict(end.decisions),
             "run": self.config.run_id, "episode": episode.index, "wall_s": wall_s,
+            "sim_node_cpu_s": time.process_time() - episode.cpu_started_s,
             "first_request_monotonic_s": self._first_request_s,
             "rejected": episode.rejected, "duplicates": episode.duplicates, "resent": episode.resent,
             "round_trip_ms": _percentiles(episode.round_trips_ms),

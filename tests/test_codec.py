@@ -8,6 +8,7 @@ import array
 import numpy as np
 import pytest
 from rclpy.serialization import deserialize_message, serialize_message
+from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayout
 
 from aope_interfaces_py.agents import AgentId
@@ -29,6 +30,7 @@ from aope_interfaces_py.codec import (
     decode_any,
     decode_serialized,
     encode,
+    encode_clock,
     encode_serialized,
     layout_of,
     values_of,
@@ -334,3 +336,9 @@ def test_bad_cdr_bytes() -> None:
         decode_serialized(payload[:-1])
     with pytest.raises(CodecError, match=r"encapsulation header 00000000 is not CDR little endian"):
         decode_serialized(b"\x00\x00\x00\x00" + payload[4:])
+
+
+def test_clock_bytes_are_rclpy_clock_messages() -> None:
+    clock = deserialize_message(encode_clock(51189), Clock)
+    assert (clock.clock.sec, clock.clock.nanosec) == (5118, 900_000_000)
+    assert serialize_message(clock) == encode_clock(51189)
