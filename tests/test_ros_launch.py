@@ -5,6 +5,8 @@ summary of evaluate.sh --json, and leave no Fast DDS file of theirs in /dev/shm 
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import time
 from pathlib import Path
@@ -78,3 +80,61 @@ def test_ros_traces_equal_headless(tmp_path: Path, orders: str, policy: str, epi
     for seed in range(7, 7 + episodes):
         assert_same_trace(read_trace(traces / trace_file_name(orders, seed, policy)),
                           headless_trace(tmp_path, orders, seed, policy))
+
+
+def _start_paced_launch(tmp_path: Path, env: dict[str, str]) -> subprocess.Popen[bytes]:
+    """A launcher whose episode takes about 50 s of wall time (real-time factor 100), so it is stopped midway."""
+    return subprocess.Popen(
+        module_command("aope_sim_node.launch", "--policy", "first-valid", "--real-time-factor", "100",
+                       "--run-dir", str(tmp_path / "run"), "--grace-s", "5"),
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=ROOT)
+
+
+def _wait_for_first_request(launcher: subprocess.Popen[bytes], run_dir: Path, segments: set[str]) -> list[int]:
+    deadline = time.monotonic() + 60
+    sim_log = run_dir / "sim.log"
+    while time.monotonic() < deadline and launcher.poll() is None:
+        nodes = children(launcher.pid)
+        watch_shm(nodes, segments)
+        if sim_log.exists() and "first request" in sim_log.read_text():
+            return nodes
+        time.sleep(0.05)
+    raise TimeoutError(f"no first request: {sim_log.read_text() if sim_log.exists() else 'no sim log'}")
+
+
+def _gone(pids: list[int]) -> bool:
+    return not any(Path(f"/proc/{pid}").exists() for pid in pids)
+
+
+def test_ctrl_c_stops_every_node_cleanly(tmp_path: Path) -> None:
+    segments: set[str] = set()
+    with ros_environment(tmp_path) as env:
+        launcher = _start_paced_launch(tmp_path, env)
+        try:
+            nodes = _wait_for_first_request(launcher, tmp_path / "run", segments)
+            assert len(nodes) == 5
+            launcher.send_signal(signal.SIGINT)
+            output = launcher.communicate(timeout=60)[0].decode()
+        finally:
+            if launcher.poll() is None:
+                launcher.kill()
+    assert launcher.returncode == 130, output
+    assert "SIGINT received: stopping the nodes" in output and "had to force" not in output
+    assert _gone(nodes) and segments and not leftover(segments)
+
+
+def test_a_failing_node_stops_the_deployment(tmp_path: Path) -> None:
+    segments: set[str] = set()
+    with ros_environment(tmp_path) as env:
+        launcher = _start_paced_launch(tmp_path, env)
+        try:
+            nodes = _wait_for_first_request(launcher, tmp_path / "run", segments)
+            pr2 = next(pid for pid in nodes if "role:=PR2" in Path(f"/proc/{pid}/cmdline").read_text())
+            os.kill(pr2, signal.SIGTERM)  # the agent ends cleanly, but before the episode does
+            output = launcher.communicate(timeout=60)[0].decode()
+        finally:
+            if launcher.poll() is None:
+                launcher.kill()
+    assert launcher.returncode == 1, output
+    assert "node pr2 exited with code 0 before the end" in output
+    assert _gone(nodes) and not leftover(segments)
