@@ -39,6 +39,13 @@ carry k, agent, conveyor (PC: 0..2, else NO_CONVEYOR) and frame. Fields per kind
 `attempt` counts re-sends of one request (0 = first send); `change` counts an agent's policy announcements
 (0 = the first), `k_from` is the first k the announced policy answers. `ready` is a latched announcement of
 an auxiliary node (the recorder) that the simulator can be asked to wait for.
+
+API: the message dataclasses validate on construction (CodecError). `encode(msg)` / `decode(ros_msg, Kind)` /
+`decode_any(ros_msg)` work on Python Float64MultiArray objects; `encode_serialized(msg)` /
+`decode_serialized(cdr, Kind | None)` on CDR bytes directly — what the nodes use (raw subscriptions and
+`publish(bytes)`), since rclpy's conversion of message objects costs more than the rest of a decision.
+`encode_clock(tick)` gives the CDR bytes of /clock. `layout_of(msg)` and `values_of(msg)` give the dims and the
+data vector for writers that serialise many messages at once.
 """
 
 from __future__ import annotations
