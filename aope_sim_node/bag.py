@@ -6,17 +6,19 @@ What rosbag2's MCAP storage writes, and therefore what this writer writes (../sh
   * channel metadata `offered_qos_profiles` (YAML, rosbag2 format 9) and `topic_type_hash` (RIHS01, from
     <prefix>/share/<pkg>/msg/<Type>.json);
   * a Metadata record `rosbag2` holding `serialized_metadata` (the file's rosbag2 metadata as YAML);
-  * zstd-compressed chunks, each followed by its message indexes; a summary with schemas, channels, statistics,
-    chunk, attachment and metadata indexes and summary offsets; and `metadata.yaml` (version 9) in the directory,
-    which may list several .mcap files (one per collector worker).
+  * zstd-compressed chunks (each zstd frame with its XXH64 content checksum, which the decompressor verifies; the
+    chunk's CRC-32 field is 0, "not computed", to spare a pass over the data), each followed by its message
+    indexes; a summary (with its CRC) of schemas, channels, statistics, chunk, attachment and metadata indexes and
+    summary offsets; and `metadata.yaml` (version 9) in the directory, which may list several .mcap files (one per
+    collector worker).
 
 Speed: training writes a bag of ~40k decisions per iteration, so messages are taken as blocks — an [n, size]
 uint8 array of equal-size CDR payloads per channel — and the records of a chunk are built with numpy. Inside a
 chunk, messages are grouped by channel (MCAP does not require log-time order within a chunk; readers order
 through the message indexes); chunks are compressed on a small thread pool while the next one is built.
 
-Time: this module never reads a clock. Callers pass log_time/publish_time in ns, computed from sim ticks by
-aope_interfaces_py.agents.tick_to_ns.
+Time: this module never reads a clock. Callers pass log_time/publish_time in ns, computed from sim ticks by the
+one rule of aope_sim_node.wire_blocks.stamps_ns (aope_interfaces_py.agents.tick_to_ns of the sim tick).
 """
 
 from __future__ import annotations

@@ -308,7 +308,7 @@ def read_episodes(path: str | Path, *, salvage: bool = False, threads: int = 2) 
     requests = _attach_requests(parts["decision_request"], episode)
     for record in episodes.values():
         _check(record)
-    policy_infos = list(parts["policy_info"].messages())  # type: ignore[arg-type]
+    policy_infos = [message for message in parts["policy_info"].messages() if isinstance(message, codec.PolicyInfoMsg)]
     return BagEpisodes(
         path=Path(path),
         files=files,

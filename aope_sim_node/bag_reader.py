@@ -21,6 +21,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from io import BytesIO
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import yaml
@@ -156,7 +157,8 @@ def _record(path: Path, data: memoryview, offset: int, expected: Opcode | None =
     return opcode, data[offset + 9 : offset + 9 + length]
 
 
-def _parse(record_type: type, body: memoryview):  # type: ignore[no-untyped-def]
+def _parse(record_type: Any, body: memoryview) -> Any:
+    """An mcap.records record from its body bytes."""
     return record_type.read(ReadDataStream(BytesIO(body)))
 
 

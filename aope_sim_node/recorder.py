@@ -74,9 +74,6 @@ class RecorderConfig:
     chunk_bytes: int = config_field(1 << 20, "uncompressed bytes per chunk", minimum=4096)
     poll_period_s: float = config_field(0.02, "sleep between bursts of taking the waiting messages (the reader "
                                         "queues hold 1000 per topic)", minimum=0.0, maximum=0.5)
-    niceness: int = config_field(10, "added to the process's nice value: the recorder yields the CPU to the nodes "
-                                 "whose round trips it records (its reader queues absorb the delay)", minimum=0,
-                                 maximum=19)
     drain_s: float = config_field(0.3, "after SIGINT/SIGTERM, stop once no message came for this long", minimum=0.0)
     drain_max_s: float = config_field(5.0, "after SIGINT/SIGTERM, stop after this long in any case", minimum=0.0)
 
@@ -311,7 +308,6 @@ def main(argv: list[str] | None = None) -> int:
     code = 0
     try:
         node = RecorderNode()
-        os.nice(node.config.niceness)
         executor = EventsExecutor()
         executor.add_node(node)
         _spin_until_drained(executor, node, stop)

@@ -19,8 +19,9 @@ before the damage instead. A bag of another wire-format version raises codec.Cod
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -101,11 +102,10 @@ class JointTransitions:
         return len(self.k)
 
 
-def _slice_rows(columns: object, rows: slice) -> object:
-    """The same dataclass with every array field sliced (views)."""
-    values = {f.name: getattr(columns, f.name) for f in fields(columns)}  # type: ignore[arg-type]
-    return type(columns)(**{name: value[rows] if isinstance(value, np.ndarray) else value  # type: ignore[call-arg]
-                            for name, value in values.items()})
+def _slice_rows(columns: Any, rows: slice) -> Any:
+    """The same transitions dataclass with every array field sliced (views)."""
+    arrays = {f.name: getattr(columns, f.name) for f in fields(columns)}
+    return replace(columns, **{name: value[rows] for name, value in arrays.items() if isinstance(value, np.ndarray)})
 
 
 @dataclass(frozen=True)
@@ -185,6 +185,13 @@ def _check_wire_version(bag: BagEpisodes) -> None:
                                    f"version {codec.WIRE_VERSION}")
 
 
+def _ended(record: EpisodeRecord) -> tuple[codec.EpisodeEndMsg, codec.EpisodeStartMsg]:
+    """The end and start messages of a complete episode."""
+    if record.end is None or record.start is None:
+        raise ValueError(f"episode {record.uid} is not complete: {record.problems}")
+    return record.end, record.start
+
+
 def _rows_of(slices: list[slice], total: int) -> slice | np.ndarray:
     """All rows of the slices: a plain slice when they cover everything (no copy), else an index array."""
     if sum(s.stop - s.start for s in slices) == total and all(a.stop == b.start for a, b in zip(slices, slices[1:])):
@@ -196,16 +203,16 @@ def _pooled(bag: BagEpisodes, complete: list[EpisodeRecord]
             ) -> tuple[JointTransitions, dict[AgentId, AgentTransitions], np.ndarray]:
     """Pooled joint and per-agent arrays of the complete episodes (sorted by uid, then k) and the decisions per
     episode and agent ([n_episodes, 4])."""
-    assert_applied = bag.applied
-    if assert_applied is None:
-        raise ValueError("no applied decisions")
-    applied = assert_applied.rows(_rows_of([r.applied_rows for r in complete], len(assert_applied.k)))
-    counts = np.array([[int(np.count_nonzero(r.applied.agent == a)) for a in AgentId] for r in complete  # type: ignore[union-attr]
-                       ]).reshape(len(complete), len(AgentId))
+    pooled = bag.applied
+    if pooled is None:
+        raise ValueError(f"{bag.path}: no applied decisions")
+    applied = pooled.rows(_rows_of([r.applied_rows for r in complete], len(pooled.k)))
+    ends = [_ended(r) for r in complete]
+    counts = np.array([[end.decisions[agent.name] for agent in AgentId] for end, _ in ends]).reshape(-1, len(AgentId))
     sizes = counts.sum(axis=1)
     episode = np.repeat(np.arange(len(complete)), sizes)
-    t_end = np.array([r.end.t_end for r in complete])  # type: ignore[union-attr]
-    r_g = np.array([terminal_reward(r.end.t_end, r.start.t_ofs) for r in complete])  # type: ignore[union-attr]
+    t_end = np.array([end.t_end for end, _ in ends])
+    r_g = np.array([terminal_reward(end.t_end, start.t_ofs) for end, start in ends])
     joint_reward = np.zeros(len(episode))
     joint_reward[np.cumsum(sizes) - 1] = r_g
     agent_index = np.zeros(len(episode), np.int64)
@@ -247,16 +254,14 @@ def _episodes(complete: list[EpisodeRecord], joint: JointTransitions, agents: di
     agent_bounds = {agent: np.concatenate([[0], np.cumsum(counts[:, agent])]) for agent in agents}
     episodes = []
     for index, record in enumerate(complete):
-        start, end = record.start, record.end
-        if start is None or end is None:
-            raise ValueError(f"episode {record.uid} is not complete: {record.problems}")
+        end, start = _ended(record)
         episodes.append(Episode(
             uid=record.uid, t_end=end.t_end, t_ofs=start.t_ofs, orders=start.orders,
             orders_sha256=start.orders_sha256, terminal_reward=terminal_reward(end.t_end, start.t_ofs),
             duplicate_answers=end.duplicates,
-            agents={agent: _slice_rows(transitions, slice(int(agent_bounds[agent][index]),  # type: ignore[misc]
+            agents={agent: _slice_rows(transitions, slice(int(agent_bounds[agent][index]),
                                                           int(agent_bounds[agent][index + 1])))
                     for agent, transitions in agents.items() if counts[index, agent]},
-            joint=_slice_rows(joint, slice(int(joint_bounds[index]), int(joint_bounds[index + 1]))),  # type: ignore[arg-type]
+            joint=_slice_rows(joint, slice(int(joint_bounds[index]), int(joint_bounds[index + 1]))),
         ))
     return episodes
