@@ -100,6 +100,30 @@ def test_independent_readers_agree_on_the_ros_bag(bags: tuple[Path, Path]) -> No
     assert stamps.max() <= max(r.end.t_end for r in read_episodes(ros).episodes) * 100_000_000
 
 
+def test_launch_record_gives_the_headless_episodes(tmp_path: Path) -> None:
+    """The issue's check: launch.sh --episodes 3 --record DIR, then the reader, against headless collection."""
+    out = tmp_path / "x"
+    with claim_domain_id() as domain_id:
+        environment = {**os.environ, "ROS_DOMAIN_ID": str(domain_id), "ROS_LOG_DIR": str(tmp_path / "log")}
+        finished = subprocess.run([str(ROOT / "scripts" / "launch.sh"), "--episodes", "3", "--record", str(out),
+                                   "--run-dir", str(tmp_path / "run")], env=environment, capture_output=True,
+                                  text=True, timeout=180)
+    assert finished.returncode == 0, finished.stdout + finished.stderr
+    recorded = read_dataset(out)
+    assert [episode.seed for episode in recorded.episodes] == [1, 2, 3] and not recorded.skipped
+    policies = read_episodes(out).episodes[0].start.policies
+    with Collector(CollectorConfig(orders="LM", run=recorded.episodes[0].uid[0])) as collector:
+        collector.collect(resolve(",".join(f"{k.lower()}={v}" for k, v in policies.items())), [1, 2, 3],
+                          tmp_path / "headless")
+    headless = read_dataset(tmp_path / "headless")
+    for a, b in zip(recorded.episodes, headless.episodes, strict=True):
+        assert a.uid == b.uid and a.t_end == b.t_end
+        np.testing.assert_array_equal(a.joint.action, b.joint.action)
+        np.testing.assert_array_equal(a.joint.frame, b.joint.frame)
+        for agent, transitions in a.agents.items():
+            np.testing.assert_array_equal(transitions.actor_input, b.agents[agent].actor_input)
+
+
 def test_record_sh_finishes_the_file_on_sigterm(tmp_path: Path) -> None:
     out = tmp_path / "idle_bag"
     with claim_domain_id() as domain_id:
