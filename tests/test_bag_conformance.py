@@ -114,24 +114,30 @@ def schema_name(summary: object, schema_id: int) -> str:
     return summary.schemas[schema_id].name  # type: ignore[attr-defined]
 
 
-def test_rosbags_and_mcap_ros2_read_the_same_messages(bag: Path) -> None:
-    ours = _decoded_ours(bag)
+def independent_readings(bag: Path) -> tuple[dict, dict, dict, dict[str, int]]:
+    """(ours decoded by rclpy, rosbags, mcap_ros2, rosbags' counts): per topic the sorted (log_time, content)."""
+    ours = {topic: items for topic, items in _decoded_ours(bag).items() if items}
     with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
         by_rosbags: dict[str, list[tuple[int, tuple]]] = {}
         for connection, timestamp, raw in reader.messages():
             message = reader.deserialize(raw, connection.msgtype)
             by_rosbags.setdefault(connection.topic, []).append((timestamp, _content(message)))
-        rosbags_counts = {c.topic: c.msgcount for c in reader.connections}
+        rosbags_counts = {c.topic: c.msgcount for c in reader.connections if c.msgcount}
     by_mcap_ros2: dict[str, list[tuple[int, tuple]]] = {}
     for mcap_path in sorted(bag.glob("*.mcap")):
         with mcap_path.open("rb") as stream:
             for _, channel, message, decoded in make_reader(stream, decoder_factories=[DecoderFactory()]
                                                             ).iter_decoded_messages():
                 by_mcap_ros2.setdefault(channel.topic, []).append((message.log_time, _content(decoded)))
-    nonempty = {topic: items for topic, items in ours.items() if items}
-    assert {t: sorted(v) for t, v in by_rosbags.items()} == nonempty
-    assert {t: sorted(v) for t, v in by_mcap_ros2.items()} == nonempty
-    assert {t: n for t, n in rosbags_counts.items() if n} == {t: len(v) for t, v in nonempty.items()}
+    return (ours, {t: sorted(v) for t, v in by_rosbags.items()}, {t: sorted(v) for t, v in by_mcap_ros2.items()},
+            rosbags_counts)
+
+
+def test_rosbags_and_mcap_ros2_read_the_same_messages(bag: Path) -> None:
+    ours, by_rosbags, by_mcap_ros2, rosbags_counts = independent_readings(bag)
+    assert by_rosbags == ours
+    assert by_mcap_ros2 == ours
+    assert rosbags_counts == {topic: len(items) for topic, items in ours.items()}
 
 
 def test_single_messages_and_blocks_mix_in_one_file(tmp_path: Path) -> None:

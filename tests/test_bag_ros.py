@@ -13,10 +13,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from mcap.reader import make_reader
-from mcap_ros2.decoder import DecoderFactory
-from rosbags.highlevel import AnyReader
-from rosbags.typesys import Stores, get_typestore
 
 from aope_agents.registry import resolve
 from aope_interfaces_py.topics import Topics
@@ -26,6 +22,7 @@ from aope_sim_node.wire_blocks import decode_block
 from aope_trainer.bench_mcap import claim_domain_id, run_ros_episodes
 from aope_trainer.collector import Collector, CollectorConfig
 from aope_trainer.dataset import read_dataset
+from tests.test_bag_conformance import independent_readings
 
 pytestmark = pytest.mark.ros
 
@@ -83,20 +80,12 @@ def test_recording_is_complete_and_equals_the_headless_bag(bags: tuple[Path, Pat
 
 def test_independent_readers_agree_on_the_ros_bag(bags: tuple[Path, Path]) -> None:
     ros, _ = bags
-    ours = {topic: n for topic, n in read_episodes(ros).topic_counts.items() if n}
-    with AnyReader([ros], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
-        by_rosbags = Counter(connection.topic for connection, _, raw in reader.messages()
-                             if reader.deserialize(raw, connection.msgtype) is not None)
-    [mcap_path] = sorted(ros.glob("*.mcap"))
-    with mcap_path.open("rb") as stream:
-        by_mcap_ros2 = Counter(channel.topic for _, channel, _, decoded in
-                               make_reader(stream, decoder_factories=[DecoderFactory()]).iter_decoded_messages()
-                               if decoded is not None)
-    assert dict(by_rosbags) == ours == dict(by_mcap_ros2)
-    # stamps follow sim time: the clock messages' own values, never the wall clock
-    file = read_mcap(mcap_path)
-    [clock] = file.channel_ids("/clock")
-    stamps = np.concatenate([block.log_times for block in file.blocks[clock]])
+    ours, by_rosbags, by_mcap_ros2, rosbags_counts = independent_readings(ros)
+    assert by_rosbags == ours and by_mcap_ros2 == ours
+    assert rosbags_counts == {topic: n for topic, n in read_episodes(ros).topic_counts.items() if n}
+    # stamps follow sim time (at most the last episode end), never the wall clock
+    file = read_mcap(next(ros.glob("*.mcap")))
+    stamps = np.concatenate([block.log_times for blocks in file.blocks.values() for block in blocks])
     assert stamps.max() <= max(r.end.t_end for r in read_episodes(ros).episodes) * 100_000_000
 
 
