@@ -174,8 +174,7 @@ class AgentNode(Node):
         if cached is not None:
             self._action_pub.publish(cached)
             return
-        active = self.holder.active  # one read: this decision uses exactly this policy
-        policy = active.policy
+        policy = self.holder.active.policy  # one read: this decision uses exactly this policy
         if policy.needs_rule_features and request.rule_features is None:
             # the simulator has not seen this policy's announcement yet; its re-send will carry them
             self._refuse(f"{topic}: request k {request.k} carries no rule features, which {policy.policy_id!r} "
@@ -185,13 +184,18 @@ class AgentNode(Node):
             seed=request.seed, k=request.k, agent=self.agent, conveyor=request.conveyor, frame=request.frame,
             mask=request.mask, actor_input=request.actor_input() if policy.needs_actor_input else None,
             rule_features=request.rule_features)
-        action, log_prob = policy.act(policy_request)
+        try:
+            action, log_prob = policy.act(policy_request)
+        except PolicyError as error:
+            self._refuse(f"{topic}: policy {policy.policy_id!r} failed on k {request.k}: {error}: no answer sent")
+            return
         if not (0 <= action < request.mask.size and request.mask[action]):
             self._refuse(f"{topic}: policy {policy.policy_id!r} chose action {action} for k {request.k}, which the "
                          f"mask {np.flatnonzero(request.mask).tolist()} does not allow: no answer sent")
             return
-        answer = encode_serialized(ActionMsg(run=request.run, episode=request.episode, seed=request.seed, k=request.k,
-                                  agent=self.agent, action=action, log_prob=log_prob, policy=policy.policy_id))
+        answer = encode_serialized(ActionMsg(run=request.run, episode=request.episode, seed=request.seed,
+                                             k=request.k, agent=self.agent, action=action, log_prob=log_prob,
+                                             policy=policy.policy_id))
         self._action_pub.publish(answer)
         self.latencies_ms.append((time.perf_counter() - received) * 1e3)
         self._answers[key] = answer

@@ -294,6 +294,11 @@ class SimNode(Node):
             self.get_logger().warn(f"{self.topics.run_episodes}: request {request.request_id} ignored: serve is "
                                    "false")
             return
+        bad = [seed for seed in request.seeds if not 0 <= seed < 2**32]
+        if bad:
+            self.get_logger().error(f"{self.topics.run_episodes}: request {request.request_id} refused: seeds must "
+                                    f"be in 0..2^32-1, got {bad}")
+            return
         self.get_logger().info(f"{self.topics.run_episodes}: request {request.request_id}: seeds {request.seeds}")
         self._seeds.extend(request.seeds)
         self._maybe_start()
