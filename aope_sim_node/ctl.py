@@ -83,15 +83,19 @@ def _jsonable(value: Any, full: bool) -> Any:
 
 
 def _list_topics(node: Node, executor: EventsExecutor, wait_s: float) -> int:
-    # discovery has no end signal when listing everything: wait until the graph stops changing
+    # discovery has no end signal when listing everything: wait until another node's topics appeared and the
+    # graph then stayed unchanged for a second (or until wait_s)
+    own = {name for name, _ in node.get_topic_names_and_types()}
     deadline = time.monotonic() + wait_s
     seen: list[tuple[str, list[str]]] = []
     stable_since = time.monotonic()
-    while time.monotonic() < deadline and time.monotonic() - stable_since < 1.0:
+    while time.monotonic() < deadline:
         _spin_until(executor, Future(), _SPIN_SLICE_S)
         now_seen = sorted(node.get_topic_names_and_types())
         if now_seen != seen:
             seen, stable_since = now_seen, time.monotonic()
+        elif any(name not in own for name, _ in seen) and time.monotonic() - stable_since >= 1.0:
+            break
     for name, types in seen:
         print(f"{name}  [{', '.join(types)}]  publishers {node.count_publishers(name)}, subscribers "
               f"{node.count_subscribers(name)}")
