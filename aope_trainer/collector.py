@@ -263,13 +263,10 @@ class EpisodeBatch:
 
 
 def simulate_batch(vec: VecSimulator, policy: JointPolicy, seeds: Sequence[int], first_episode: int) -> EpisodeBatch:
-    """Run len(seeds) <= vec.n episodes in lockstep, keeping every decision's wire-message content."""
-    n = len(seeds)
-    padded = np.full(vec.n, seeds[0], dtype=np.int64)
-    padded[:n] = seeds
-    vec.reset(padded)
-    # rows beyond n are padding episodes whose decisions are not kept
-    active = np.arange(vec.n) < n
+    """Run vec.n episodes (one per seed) in lockstep, keeping every decision's wire-message content."""
+    if len(seeds) != vec.n:
+        raise ValueError(f"simulate_batch: {len(seeds)} seeds for a VecSimulator of {vec.n} episodes")
+    vec.reset(np.asarray(seeds, dtype=np.int64))
     steps = {agent: _Steps() for agent in AgentId}
     actions = np.zeros(vec.n, np.int64)
     needs_features = {agent: policy[agent].needs_rule_features for agent in AgentId}
@@ -293,19 +290,16 @@ def simulate_batch(vec: VecSimulator, policy: JointPolicy, seeds: Sequence[int],
             )
             chosen, log_probs = policy[agent].act_batch(batch)
             actions[rows] = chosen
-            keep = active[rows]
-            if keep.any():
-                record = {
-                    "episode": rows[keep] + first_episode, "seed": vec.seeds[rows][keep], "k": vec.k[rows][keep],
-                    "conveyor": vec.conveyor[rows][keep], "frame": vec.frame[rows][keep],
-                    "observation": actor_inputs[rows[keep], : OBS_DIMS[agent]],
-                    "mask": masks[keep], "action": np.asarray(chosen)[keep],
-                    "log_prob": np.asarray(log_probs, dtype=np.float64)[keep],
-                    "global_state": global_states[rows[keep]].copy(),
-                }
-                if features is not None:
-                    record["rule_features"] = features[keep]
-                steps[agent].add(**record)
+            record = {
+                "episode": rows + first_episode, "seed": vec.seeds[rows], "k": vec.k[rows],
+                "conveyor": vec.conveyor[rows], "frame": vec.frame[rows],
+                "observation": actor_inputs[rows, : OBS_DIMS[agent]], "mask": masks,
+                "action": np.asarray(chosen, dtype=np.int64), "log_prob": np.asarray(log_probs, dtype=np.float64),
+                "global_state": global_states[rows],
+            }
+            if features is not None:
+                record["rule_features"] = features
+            steps[agent].add(**record)
         vec.step(actions)
     summaries = [
         {"episode": first_episode + i, "seed": int(seed), "t_end": int(vec.t_end[i]),
@@ -329,13 +323,20 @@ class _Worker:
     def __init__(self, config: CollectorConfig) -> None:
         self.config = config
         self.orders = config.load_orders()
-        self.vec = VecSimulator(self.orders, config.lockstep, backend=config.backend)
+        self._vecs: dict[int, VecSimulator] = {}
+
+    def vec(self, n: int) -> VecSimulator:
+        """A VecSimulator of exactly n episodes (the last batch of a task may be smaller), made once."""
+        if n not in self._vecs:
+            self._vecs[n] = VecSimulator(self.orders, n, backend=self.config.backend)
+        return self._vecs[n]
 
     def run(self, task: _Task) -> tuple[BagFileInfo, list[dict[str, Any]]]:
         config = self.config
         summaries: list[dict[str, Any]] = []
         with BagFileWriter(task.path, zstd_level=config.zstd_level, chunk_bytes=config.chunk_bytes) as writer:
-            out = EpisodeBagWriter(writer, self.orders, Topics(config.instance), config.run, self.vec.backend)
+            out = EpisodeBagWriter(writer, self.orders, Topics(config.instance), config.run,
+                                   self.vec(min(config.lockstep, len(task.seeds))).backend)
             write_replay_data(writer, self.orders, {
                 "sim_version": simulator_version(),
                 "run": str(config.run),
@@ -347,7 +348,7 @@ class _Worker:
             out.write_policy_infos(task.policy)
             for begin in range(0, len(task.seeds), config.lockstep):
                 chunk = task.seeds[begin : begin + config.lockstep]
-                batch = simulate_batch(self.vec, task.policy, chunk, task.first_episode + begin)
+                batch = simulate_batch(self.vec(len(chunk)), task.policy, chunk, task.first_episode + begin)
                 out.write_batch(batch)
                 summaries += batch.summaries
         return writer.info(), summaries
