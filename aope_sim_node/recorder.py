@@ -4,8 +4,9 @@
 
 It subscribes (raw CDR, the publishers' QoS) to every topic of aope_interfaces_py.topics.Topics.all(), announces
 itself on the latched `recorder/ready` topic once every simulator and agent publisher is matched (the simulator
-waits for that with wait_for_recorder:=true), and writes each message as it arrives through
-aope_sim_node.bag.BagFileWriter. Stamps follow the bags' one rule (aope_sim_node.wire_blocks.stamps_ns): the sim
+waits for that with wait_for_recorder:=true), and writes the messages through aope_sim_node.bag.BagFileWriter,
+taking them in bursts every poll_period_s (the reader queues are 1000 deep per topic; fewer wake-ups disturb the
+recorded round trips less). Stamps follow the bags' one rule (aope_sim_node.wire_blocks.stamps_ns): the sim
 tick at which the simulator sent the message — the decision's tick for requests, answers and applied decisions,
 0 for an episode start, t_end for its end, the value of a /clock message, and the last /clock for the rest.
 
