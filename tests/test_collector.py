@@ -3,6 +3,7 @@ number of workers and any lockstep width, one file per worker."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -103,3 +104,23 @@ def test_cli_writes_a_bag_and_refuses_a_used_directory(tmp_path: Path, capsys: p
     assert "not empty" in capsys.readouterr().err
     with pytest.raises(BagError, match="not empty"), Collector(CollectorConfig()) as collector:
         collector.collect(resolve("first-valid"), [1], out)
+
+
+def test_inspect_bag_reports_topics_episodes_and_losses(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from aope_sim_node.inspect_bag import main as inspect_main
+
+    with Collector(CollectorConfig(orders="LM", lockstep=2)) as collector:
+        collector.collect(resolve("fr=F3,pc=random:1,pr1=R4,pr2=first-valid"), [7, 8], tmp_path / "bag")
+    report_path = tmp_path / "report.json"
+    assert inspect_main([str(tmp_path / "bag"), "--json", str(report_path)]) == 0
+    assert "seed 7" in capsys.readouterr().out
+    report = json.loads(report_path.read_text())
+    assert report["lost_messages"] == 0
+    assert report["topics"]["/aope/sim/episode_end"] == 2 and report["topics"]["/clock"] > 0
+    assert [e["seed"] for e in report["episodes"]] == [7, 8]
+    first = report["episodes"][0]
+    assert first["complete"] and first["duplicate_answers"] == 0 and first["makespan_s"] > 0
+    assert first["policies"] == {"FR": ["F3"], "PC": ["random:1"], "PR1": ["R4"], "PR2": ["first-valid"]}
+    assert sum(first["decisions"].values()) == report["topics"]["/aope/sim/applied"] - sum(
+        report["episodes"][1]["decisions"].values())
+    assert inspect_main([str(tmp_path / "missing")]) == 2
