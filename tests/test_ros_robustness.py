@@ -32,7 +32,7 @@ from aope_interfaces_py.codec import (
     message_types,
 )
 from aope_interfaces_py.qos import DECISION_QOS, LATCHED_QOS
-from aope_interfaces_py.topics import Topics
+from aope_interfaces_py.topics import Topics, agent_node_name
 from aope_sim_node.launch import Deployment, LaunchConfig
 from aope_sim_node.node import EXIT_AGENTS_MISSING, trace_file_name
 from aope_sim_node.orders import load_orders
@@ -72,7 +72,8 @@ class _HandMadePc:
 
     def __init__(self, context: Context) -> None:
         float_array = message_types()[0]  # first: it loads the ROS type support with its warning silenced
-        self.node = Node("pc", namespace="/aope", context=context, enable_rosout=False)
+        self.node = Node(agent_node_name(AgentId.PC), namespace=TOPICS.node_namespace, context=context,
+                         enable_rosout=False)
         self.actions = self.node.create_publisher(float_array, TOPICS.action(AgentId.PC), DECISION_QOS)
         info = self.node.create_publisher(float_array, TOPICS.policy_info(AgentId.PC), LATCHED_QOS)
         orders = load_orders("LM")
@@ -184,7 +185,7 @@ def test_agent_killed_and_restarted_mid_episode(tmp_path: Path) -> None:
             deployment.stop(order=["sim"])
     log = sim_log.read_text()
     assert deployment.process("sim").popen.returncode == 0, log
-    assert "/aope/pr2/request: no answer for decision" in log and "sending it again" in log, log
+    assert f"{TOPICS.request(AgentId.PR2)}: no answer for decision" in log and "sending it again" in log, log
     result = _result(deployment)
     assert result["makespan_s"] == 5118.9 and sum(result["rejected"].values()) == 0 and result["resent"] >= 1
     assert_same_trace(read_trace(tmp_path / trace_file_name("LM", 1, "first-valid")), read_trace(REFERENCE))
@@ -204,6 +205,6 @@ def test_missing_agent_fails_with_a_clear_message(tmp_path: Path) -> None:
             deployment.stop(order=["sim"])
     log = (deployment.run_dir / "sim.log").read_text()
     assert code == EXIT_AGENTS_MISSING, log
-    assert "no policy announcement from PR2 within 3.0 s" in log and "/aope/pr2/policy_info" in log
+    assert "no policy announcement from PR2 within 3.0 s" in log and TOPICS.policy_info(AgentId.PR2) in log
     assert waited < 30
     assert not os.path.exists(tmp_path / trace_file_name("LM", 1, "first-valid"))

@@ -28,7 +28,7 @@ from aope_interfaces_py.codec import (
     message_types,
 )
 from aope_interfaces_py.qos import COMMAND_QOS, EPISODE_QOS, LATCHED_QOS
-from aope_interfaces_py.topics import Topics
+from aope_interfaces_py.topics import FLOAT64_MULTI_ARRAY_TYPE, Topics, agent_node_name
 from aope_sim_node.core import Simulator
 from aope_sim_node.launch import Deployment, LaunchConfig
 from aope_sim_node.orders import load_orders
@@ -105,12 +105,13 @@ def test_serving_node_runs_requested_seeds_and_follows_a_live_policy_change(tmp_
             assert first[0].makespan_s == 5118.9 == _headless_makespan("first-valid", 1)
 
             listing = _ctl(env, "topics")
-            assert "/aope/sim/applied  [std_msgs/msg/Float64MultiArray]" in listing
-            assert json.loads(_ctl(env, "param", "get", "/aope/pc", "policy")) == "first-valid"
-            assert "/aope/pc: policy = \"random:3\"" in _ctl(env, "param", "set", "/aope/pc", "policy", "random:3")
+            assert f"{TOPICS.applied}  [{FLOAT64_MULTI_ARRAY_TYPE}]" in listing
+            pc_node = f"{TOPICS.node_namespace}/{agent_node_name(AgentId.PC)}"
+            assert json.loads(_ctl(env, "param", "get", pc_node, "policy")) == "first-valid"
+            assert f'{pc_node}: policy = "random:3"' in _ctl(env, "param", "set", pc_node, "policy", "random:3")
             client.spin_until(lambda: client.pc_info and client.pc_info[-1].change == 1, 30, "the re-announcement")
             assert client.pc_info[-1].policy == "random:3"
-            echoed = json.loads(_ctl(env, "echo", "/aope/pc/policy_info", "-n", "1").splitlines()[0])
+            echoed = json.loads(_ctl(env, "echo", TOPICS.policy_info(AgentId.PC), "-n", "1").splitlines()[0])
             assert echoed["msg"] == "policy_info" and echoed["policy"] == "random:3"
 
             [again] = client.run(2, (1,))
