@@ -2,9 +2,10 @@
 
     python -m aope_agents.node --ros-args -p role:=PC -p orders:=LM -p policy:=F3-P7-R4-S2
 
-`policy` is any spec of aope_agents.registry (a joint spec gives this role's part). The node announces its
-policy on the latched policy_info topic, which is how the simulator knows it is there and what it needs (rule
-features are sent only to a policy that reads them). Each decision k is answered once; a request sent again
+`policy` is any spec of aope_agents.registry (a joint spec gives this role's part); by default the rule sweep's
+best combination for the orders (aope_trainer/results/rule_sweep_<orders>.json), else F3-P7-R4-S2. The node
+announces its policy on the latched policy_info topic, which is how the simulator knows it is there and what it
+needs (rule features are sent only to a policy that reads them). Each decision k is answered once; a request sent again
 gets the same answer again (from a cache, without asking the policy twice).
 
 Live policy changes: setting the `policy` parameter resolves the new spec on a worker thread, off the decision
@@ -15,11 +16,13 @@ old policy keeps answering. Exit codes: 0 after SIGINT/SIGTERM, 2 bad configurat
 
 from __future__ import annotations
 
+import json
 import sys
 import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -54,10 +57,12 @@ from aope_interfaces_py.qos import DECISION_QOS, LATCHED_QOS
 from aope_interfaces_py.topics import AOPE_NAMESPACE, Topics, agent_node_name
 from aope_sim_node.orders import OrderDataError, OrderSet, load_orders
 
-__all__ = ["DEFAULT_POLICY", "EXIT_CONFIG", "AgentConfig", "AgentNode", "PolicyHolder", "main"]
+__all__ = ["DEFAULT_POLICY", "EXIT_CONFIG", "AgentConfig", "AgentNode", "PolicyHolder", "default_policy", "main"]
 
 DEFAULT_POLICY = "F3-P7-R4-S2"
-"""The best rule combination found so far (used until the rule sweep reports a better one)."""
+"""The best rule combination on LM: the default for order sets the rule sweep has not measured."""
+SWEEP_RESULTS = Path(__file__).resolve().parents[1] / "aope_trainer" / "results"
+"""rule_sweep_<orders>.json files written by scripts/rule_sweep.sh (their "best" combination)."""
 
 EXIT_CONFIG = 2
 _ANSWER_CACHE_SIZE = 64
@@ -71,8 +76,8 @@ class AgentConfig:
     role: str = config_field("", "the agent this node plays: FR | PC | PR1 | PR2")
     orders: str = config_field("LM", "order set: LM | HM | PATH.csv | generated:low-mix:SEED | generated:high-mix:SEED")
     locations: str = config_field("", "storage-location file, for orders:=PATH.csv")
-    policy: str = config_field(DEFAULT_POLICY, "policy spec (aope_agents.registry); may be changed at run time",
-                               dynamic=True)
+    policy: str = config_field("", "policy spec (aope_agents.registry; '' = the best rule combination for the "
+                                   "orders); may be changed at run time", dynamic=True)
 
     def __post_init__(self) -> None:
         try:
@@ -124,7 +129,7 @@ class AgentNode(Node):
         self.topics = Topics(namespace[: -len(AOPE_NAMESPACE) - 1])
         self.orders = self.config.load_orders()
         self.n_actions = (self.orders.n_ship, self.orders.n_type, 3, 4)[self.agent]
-        self.holder = PolicyHolder(self._resolve(self.config.policy))
+        self.holder = PolicyHolder(self._resolve(self.config.policy or default_policy(self.orders)))
         self.get_logger().info(f"config {self.config}; orders {self.orders.id()}; policy "
                                f"{self.holder.active.policy.policy_id!r}")
 
@@ -246,6 +251,19 @@ def _node_name(args: list[str]) -> str:
             except ValueError:
                 break
     return "agent"
+
+
+def default_policy(orders: OrderSet) -> str:
+    """The rule sweep's best combination for these orders (its results file names the order set's sha256),
+    else DEFAULT_POLICY."""
+    path = SWEEP_RESULTS / f"rule_sweep_{orders.name}.json"
+    try:
+        results = json.loads(path.read_text())
+        if results["orders_id"]["sha256"] == orders.sha256:
+            return str(results["best"]["name"])
+    except (OSError, ValueError, KeyError, TypeError):
+        pass  # no sweep for these orders (or an unreadable one): the documented default
+    return DEFAULT_POLICY
 
 
 def main(argv: list[str] | None = None) -> int:

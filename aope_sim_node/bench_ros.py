@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from aope_agents.episode import run_episode
-from aope_agents.node import DEFAULT_POLICY
+from aope_agents.node import default_policy
 from aope_agents.registry import resolve
 from aope_sim_node.core import Simulator
 from aope_sim_node.launch import LaunchConfig, run
@@ -43,7 +43,8 @@ class BenchRosConfig:
     """Options of scripts/bench_ros.sh."""
 
     json: str | None = option(None, help="write the figures to this JSON file")
-    policy: str = option(DEFAULT_POLICY, help="policy spec of the agents (a rule combination by default)")
+    policy: str | None = option(None, help="policy spec of the agents (default: the best rule combination of each "
+                                           "order set, as scripts/launch.sh)")
     episodes: int = option(10, help="episodes per order set over ROS (seeds 1..N)")
     headless_episodes: int = option(20, help="episodes of the headless LM reference")
 
@@ -67,7 +68,8 @@ def _ros_run(config: BenchRosConfig, orders: str, work: Path) -> tuple[list[dict
 
 def _headless_s_per_episode(config: BenchRosConfig) -> float:
     """The policy called from Python at each decision, as the agent nodes do (no built-in fast path)."""
-    sim, policy = Simulator(load_orders("LM")), resolve(config.policy)
+    orders = load_orders("LM")
+    sim, policy = Simulator(orders), resolve(config.policy or default_policy(orders))
     run_episode(sim, policy, 1)  # warm-up: first allocations
     times = []
     for seed in range(1, config.headless_episodes + 1):
@@ -94,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     figures["startup_s"] = round(float(np.median([startup for _, startup in results.values()])), 3)
     figures["headless_LM_s_per_episode"] = round(_headless_s_per_episode(config), 5)
     figures["decisions"] = int(samples.size)
-    figures["policy"] = config.policy
+    figures["policy"] = {orders: config.policy or default_policy(load_orders(orders)) for orders in results}
     print(json.dumps(figures, indent=1))
     if config.json:
         write_json_atomic(config.json, figures)

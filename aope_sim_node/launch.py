@@ -32,7 +32,7 @@ from typing import IO, Any
 import numpy as np
 
 from aope_agents.errors import PolicyError
-from aope_agents.node import DEFAULT_POLICY
+from aope_agents.node import DEFAULT_POLICY, default_policy
 from aope_agents.registry import resolve
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 from aope_interfaces_py.topics import AOPE_NAMESPACE, RECORDER_NODE, SIM_NODE, agent_node_name, normalize_instance
@@ -57,8 +57,9 @@ class LaunchConfig:
     t_ofs: float | None = option(None, help="t_ofs in ksec for user order data")
     seed: int = option(1, help="first episode seed: the episodes use seed, seed+1, ...")
     episodes: int = option(1, help="number of episodes")
-    policy: str = option(DEFAULT_POLICY, help="policy spec of aope_agents.registry, joint or per agent "
-                                              "(fr=...,pc=...,pr1=...,pr2=...)")
+    policy: str | None = option(None, help="policy spec of aope_agents.registry, joint or per agent "
+                                           "(fr=...,pc=...,pr1=...,pr2=...); default: the rule sweep's best "
+                                           "combination for the orders, else " + DEFAULT_POLICY)
     real_time_factor: float = option(0.0, help="sim seconds per wall second; 0 = lockstep as fast as possible")
     summary: str | None = option(None, help="write the run's results as JSON to this file")
     trace: str | None = option(None, help="write each episode's decision trace (vectors format) into this directory")
@@ -104,9 +105,10 @@ class _Process:
 class Deployment:
     """The supervised processes of one run."""
 
-    def __init__(self, config: LaunchConfig, run_dir: Path, run_id: int, policy_label: str,
+    def __init__(self, config: LaunchConfig, run_dir: Path, run_id: int, policy: str, policy_label: str,
                  env: dict[str, str] | None = None) -> None:
         self.config = config
+        self.policy = policy
         self.run_dir = run_dir
         self.run_id = run_id
         self.policy_label = policy_label
@@ -142,7 +144,7 @@ class Deployment:
             self.start(RECORDER_NODE, RECORDER_MODULE, {"output": config.record, **orders})
         for agent in AgentId:
             self.start(agent_node_name(agent), "aope_agents.node",
-                       {"role": AGENT_NAMES[agent], **orders, "policy": config.policy})
+                       {"role": AGENT_NAMES[agent], **orders, "policy": self.policy})
         self.start(SIM_NODE, "aope_sim_node.node", {
             **orders, "t_ofs": config.t_ofs, "backend": config.backend or None, "seed": config.seed,
             "episodes": config.episodes, "run_id": self.run_id, "real_time_factor": config.real_time_factor,
@@ -262,7 +264,8 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
     launched_s = time.monotonic()
     try:
         orders = load_orders(config.orders, locations=config.locations, t_ofs=config.t_ofs)
-        policy_label = resolve(config.policy).name
+        policy = config.policy or default_policy(orders)
+        policy_label = resolve(policy).name
     except (OrderDataError, PolicyError) as error:
         print(f"launch: {error}", file=sys.stderr)
         return 2
@@ -272,7 +275,7 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
     for directory in (config.trace, config.record and Path(config.record).parent):
         if directory:
             Path(directory).mkdir(parents=True, exist_ok=True)
-    deployment = Deployment(config, run_dir, run_id, policy_label)
+    deployment = Deployment(config, run_dir, run_id, policy, policy_label)
     reader = _ResultReader(deployment.results_path)
     previous = {s: signal.signal(s, _raise_stop) for s in (signal.SIGINT, signal.SIGTERM)}
     code = 0

@@ -46,7 +46,8 @@ REFERENCE = VECTORS / "LM_seed1_first-valid.jsonl.gz"
 def _deployment(tmp_path: Path, env: dict[str, str]) -> Deployment:
     run_dir = tmp_path / "run"
     run_dir.mkdir()
-    return Deployment(LaunchConfig(grace_s=5.0), run_dir, run_id=5, policy_label="first-valid", env=env)
+    return Deployment(LaunchConfig(grace_s=5.0), run_dir, run_id=5, policy="first-valid",
+                      policy_label="first-valid", env=env)
 
 
 def _start_agents(deployment: Deployment, agents: list[AgentId]) -> None:

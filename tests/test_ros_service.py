@@ -90,7 +90,8 @@ def test_serving_node_runs_requested_seeds_and_follows_a_live_policy_change(tmp_
     with ros_environment(tmp_path) as env:
         for name in ("ROS_DOMAIN_ID", "ROS_LOG_DIR", "ROS_AUTOMATIC_DISCOVERY_RANGE"):
             monkeypatch.setenv(name, env[name])
-        deployment = Deployment(LaunchConfig(grace_s=5.0), run_dir, run_id=9, policy_label="first-valid", env=env)
+        deployment = Deployment(LaunchConfig(grace_s=5.0), run_dir, run_id=9, policy="first-valid",
+                                policy_label="first-valid", env=env)
         context = Context()
         rclpy.init(context=context)
         try:
