@@ -391,7 +391,12 @@ class BagFileWriter:
         self._chunk_bytes_now = 0
         self._chunk_start_ns = 0
         self._chunk_end_ns = 0
-        self._pending: deque[tuple[Future[bytes], int, int, int, dict[int, _ChannelPart]]] = deque()
+        self._pending: deque[tuple[Future[bytes], int, int, int, dict[int, _ChannelPart], np.ndarray | None]] = deque()
+        self._arena: np.ndarray | None = None
+        """The chunk's record memory: blocks are built in it, and it is reused once its chunk is written (fresh
+        memory would cost a page fault per 4 KiB, about a quarter of the writing time)."""
+        self._arena_used = 0
+        self._spare_arenas: list[np.ndarray] = []
         self._pool: ThreadPoolExecutor | None = None
         self._chunk_indexes: list[ChunkIndex] = []
         self._attachment_indexes: list[AttachmentIndex] = []
@@ -503,7 +508,7 @@ class BagFileWriter:
         publish_times = np.asarray(publish_times_ns, dtype=np.uint64)
         for begin in range(0, n, per_chunk):
             end = min(n, begin + per_chunk)
-            records = np.empty((end - begin, record_bytes), dtype=np.uint8)
+            records = self._records_memory((end - begin) * record_bytes).reshape(end - begin, record_bytes)
             header = records[:, :MESSAGE_HEADER_BYTES].view(_MESSAGE_HEADER)[:, 0]
             sequence = self._sequence[channel_id]
             header["opcode"] = Opcode.MESSAGE
@@ -622,18 +627,32 @@ class BagFileWriter:
         self._emit(data)
         return len(data)
 
+    def _records_memory(self, n_bytes: int) -> np.ndarray:
+        """n_bytes of the current chunk's arena (a new chunk when it is full)."""
+        if n_bytes > self.chunk_bytes:
+            return np.empty(n_bytes, dtype=np.uint8)
+        if self._arena is not None and self._arena_used + n_bytes > len(self._arena):
+            self._flush_chunk()
+        if self._arena is None:
+            self._arena = self._spare_arenas.pop() if self._spare_arenas else np.empty(self.chunk_bytes, np.uint8)
+            self._arena_used = 0
+        memory = self._arena[self._arena_used : self._arena_used + n_bytes]
+        self._arena_used += n_bytes
+        return memory
+
     def _flush_chunk(self) -> None:
         """Hand the chunk being built to the compression pool; keep at most `threads` chunks in flight."""
         if not self._chunk:
             return
         parts, self._chunk = self._chunk, {}
+        arena, self._arena = self._arena, None
         self._chunk_bytes_now = 0
         for part in parts.values():
             part.seal_singles()
         pieces = [piece for part in parts.values() for piece in part.pieces]
         size = sum(part.n_bytes for part in parts.values())
         future = self._open_pool().submit(_compress, self.zstd_level, pieces, size)
-        self._pending.append((future, self._chunk_start_ns, self._chunk_end_ns, size, parts))
+        self._pending.append((future, self._chunk_start_ns, self._chunk_end_ns, size, parts, arena))
         while len(self._pending) > self.compression_threads:
             self._write_chunk(*self._pending.popleft())
 
@@ -642,8 +661,10 @@ class BagFileWriter:
             self._write_chunk(*self._pending.popleft())
 
     def _write_chunk(self, future: Future[bytes], start: int, end: int, size: int,
-                     parts: dict[int, _ChannelPart]) -> None:
+                     parts: dict[int, _ChannelPart], arena: np.ndarray | None) -> None:
         compressed = future.result()
+        if arena is not None:
+            self._spare_arenas.append(arena)
         crc = 0
         chunk_offset = self._offset
         compression = b"zstd"
