@@ -34,7 +34,7 @@ from aope_interfaces_py.codec import (
 from aope_interfaces_py.qos import DECISION_QOS, LATCHED_QOS
 from aope_interfaces_py.topics import Topics, agent_node_name
 from aope_sim_node.launch import Deployment, LaunchConfig
-from aope_sim_node.node import EXIT_AGENTS_MISSING, trace_file_name
+from aope_sim_node.node import EXIT_AGENT_LOST, EXIT_AGENTS_MISSING, trace_file_name
 from aope_sim_node.orders import load_orders
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
@@ -209,3 +209,21 @@ def test_missing_agent_fails_with_a_clear_message(tmp_path: Path) -> None:
     assert "no policy announcement from PR2 within 3.0 s" in log and TOPICS.policy_info(AgentId.PR2) in log
     assert waited < 30
     assert not os.path.exists(tmp_path / trace_file_name("LM", 1, "first-valid"))
+
+
+def test_an_agent_that_stays_away_ends_the_episode_with_a_clear_message(tmp_path: Path) -> None:
+    with ros_environment(tmp_path) as env:
+        deployment = _deployment(tmp_path, env)
+        try:
+            _start_agents(deployment, list(AgentId))
+            _start_sim(deployment, tmp_path, answer_timeout_s=0.3, agent_lost_timeout_s=2.0, real_time_factor=1500.0)
+            sim_log = deployment.run_dir / "sim.log"
+            wait_for(lambda: "first request" in sim_log.read_text(), 60, "the first request")
+            deployment.process("pr1").popen.send_signal(signal.SIGINT)  # it stops for good, cleanly
+            code = deployment.process("sim").popen.wait(60)
+        finally:
+            deployment.stop(order=["sim"])
+    log = sim_log.read_text()
+    assert code == EXIT_AGENT_LOST, log
+    assert "no valid answer from PR1 for decision" in log and "within 2.0 s" in log and "giving up" in log
+    assert not deployment.results_path.exists()
