@@ -83,18 +83,19 @@ def _jsonable(value: Any, full: bool) -> Any:
 
 
 def _list_topics(node: Node, executor: EventsExecutor, wait_s: float) -> int:
-    # discovery has no end signal when listing everything: wait until another node's topics appeared and the
-    # graph then stayed unchanged for a second (or until wait_s)
+    # discovery has no end signal when listing everything: participants show up one by one over about 1.5 s,
+    # so list once another node's topics appeared, 2 s have passed and the graph stayed unchanged for 1 s
     own = {name for name, _ in node.get_topic_names_and_types()}
-    deadline = time.monotonic() + wait_s
+    started = time.monotonic()
     seen: list[tuple[str, list[str]]] = []
-    stable_since = time.monotonic()
-    while time.monotonic() < deadline:
+    stable_since = started
+    while time.monotonic() < started + wait_s:
         _spin_until(executor, Future(), _SPIN_SLICE_S)
         now_seen = sorted(node.get_topic_names_and_types())
+        now = time.monotonic()
         if now_seen != seen:
-            seen, stable_since = now_seen, time.monotonic()
-        elif any(name not in own for name, _ in seen) and time.monotonic() - stable_since >= 1.0:
+            seen, stable_since = now_seen, now
+        elif any(name not in own for name, _ in seen) and now - started >= 2.0 and now - stable_since >= 1.0:
             break
     for name, types in seen:
         print(f"{name}  [{', '.join(types)}]  publishers {node.count_publishers(name)}, subscribers "
