@@ -73,7 +73,7 @@ class RecorderConfig:
     locations: str = config_field("", "storage-location file, for orders:=PATH.csv")
     zstd_level: int = config_field(1, "zstd level of the chunks", minimum=-7, maximum=19)
     chunk_bytes: int = config_field(1 << 20, "uncompressed bytes per chunk", minimum=4096)
-    poll_period_s: float = config_field(0.02, "sleep between bursts of taking the waiting messages (the reader "
+    poll_period_s: float = config_field(0.1, "sleep between bursts of taking the waiting messages (the reader "
                                         "queues hold 1000 per topic)", minimum=0.0, maximum=0.5)
     drain_s: float = config_field(0.3, "after SIGINT/SIGTERM, stop once no message came for this long", minimum=0.0)
     drain_max_s: float = config_field(5.0, "after SIGINT/SIGTERM, stop after this long in any case", minimum=0.0)
