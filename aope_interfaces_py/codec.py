@@ -800,7 +800,8 @@ def encode_clock(tick: int) -> bytes:
     return _CLOCK.pack(_CDR_HEADER, seconds, nanoseconds)
 
 
-def _parse_cdr(payload: bytes) -> _Array:
+def _parse_cdr_fully(payload: bytes) -> tuple[_Array, int]:
+    """The message and the length of its prefix (the bytes before the first value)."""
     try:
         if payload[:4] != _CDR_HEADER:
             raise ValueError(f"encapsulation header {payload[:4].hex()} is not CDR little endian")
@@ -824,7 +825,28 @@ def _parse_cdr(payload: bytes) -> _Array:
         data = np.frombuffer(payload, dtype="<f8", count=n_values, offset=position) if n_values else np.zeros(0)
     except (struct.error, UnicodeDecodeError, ValueError) as error:
         raise CodecError(f"not a serialized Float64MultiArray ({len(payload)} bytes): {error}") from None
-    return _Array(tuple(entries), data_offset, data)
+    return _Array(tuple(entries), data_offset, data), position
+
+
+_known_prefixes: dict[int, dict[bytes, tuple[tuple[tuple[str, int, int], ...], int, int]]] = {}
+"""prefix length → prefix bytes → (entries, data_offset, n_values): a message whose bytes start with a known
+prefix has that layout, so only its values are left to read (the topics of one node carry a few layouts)."""
+_MAX_KNOWN_PREFIXES = 256
+
+
+def _parse_cdr(payload: bytes) -> _Array:
+    for length, table in _known_prefixes.items():
+        known = table.get(payload[:length])
+        if known is not None and len(payload) == length + 8 * known[2]:
+            entries, data_offset, n_values = known
+            data = np.frombuffer(payload, dtype="<f8", count=n_values, offset=length) if n_values else np.zeros(0)
+            return _Array(entries, data_offset, data)
+    array_message, length = _parse_cdr_fully(payload)
+    if sum(len(table) for table in _known_prefixes.values()) >= _MAX_KNOWN_PREFIXES:
+        _known_prefixes.clear()
+    _known_prefixes.setdefault(length, {})[payload[:length]] = (
+        array_message.entries, array_message.data_offset, array_message.data.size)
+    return array_message
 
 
 def decode_serialized(data: bytes, expected: type[M] | None = None) -> Any:
