@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import os
 import re
-import signal
-import subprocess
 import sys
 import time
 from collections.abc import Iterator
@@ -103,16 +101,3 @@ def wait_for(predicate: object, timeout_s: float, what: str, poll_s: float = 0.0
             return
         time.sleep(poll_s)
     raise TimeoutError(f"{what} not within {timeout_s} s")
-
-
-def stop(process: subprocess.Popen[bytes], grace_s: float = 5.0) -> int:
-    """SIGINT, then SIGTERM, then SIGKILL, each after the grace period."""
-    for sent in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
-        if process.poll() is not None:
-            break
-        process.send_signal(sent)
-        try:
-            process.wait(grace_s)
-        except subprocess.TimeoutExpired:
-            continue
-    return process.wait()
