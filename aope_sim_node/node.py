@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 import rclpy
 from rclpy.clock import Clock, ClockType
+from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -82,6 +83,7 @@ EXIT_AGENT_LOST = 4
 CLOCK_PERIOD_TICKS = 10 * TICKS_PER_S
 """/clock goes out at every decision and at least every 10 s of sim time."""
 _WATCHDOG_PERIOD_S = 0.05
+_DELIVERY_TIMEOUT_S = 5.0
 
 
 @dataclass(frozen=True)
@@ -231,6 +233,14 @@ class SimNode(Node):
 
     def _publisher(self, topic: str, qos: Any) -> Any:
         return self.create_publisher(message_types()[0], topic, qos)
+
+    def wait_for_delivery(self, timeout_s: float) -> bool:
+        """Before exiting: wait until every subscriber (e.g. the recorder) acknowledged what was published, so
+        that the last episode_end is not lost with the process. False if some were still unacknowledged."""
+        deadline = time.monotonic() + timeout_s
+        publishers = [*self._request_pubs, self._applied_pub, self._start_pub, self._end_pub, self._clock_pub]
+        return all(p.wait_for_all_acked(Duration(seconds=max(0.0, deadline - time.monotonic())))
+                   for p in publishers)
 
     # ---- start-up: announcements -------------------------------------------------------------------------
 
@@ -597,7 +607,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         node = SimNode()
         spin_until_done(node, node.finished)
-        return int(node.finished.result()) if node.finished.done() else 0
+        if not node.wait_for_delivery(_DELIVERY_TIMEOUT_S):
+            node.get_logger().warn(f"some messages were not acknowledged by every subscriber within "
+                                   f"{_DELIVERY_TIMEOUT_S} s of the end")
+        return int(node.finished.result())
     except (ConfigError, OrderDataError, ValueError) as error:
         print(f"aope_sim_node: {error}", file=sys.stderr)
         return EXIT_CONFIG
