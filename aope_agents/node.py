@@ -198,7 +198,7 @@ class AgentNode(Node):
             self._refuse(f"{topic}: policy {policy.policy_id!r} chose action {action} for k {request.k}, which the "
                          f"mask {np.flatnonzero(request.mask).tolist()} does not allow: no answer sent")
             return
-        answer = encode_serialized(ActionMsg(run=request.run, episode=request.episode, seed=request.seed,
+        answer = encode_serialized(ActionMsg.trusted(run=request.run, episode=request.episode, seed=request.seed,
                                              k=request.k, agent=self.agent, action=action, log_prob=log_prob,
                                              policy=policy.policy_id))
         self._action_pub.publish(answer)

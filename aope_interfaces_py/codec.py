@@ -244,6 +244,15 @@ class _Message:
     def _set(self, name: str, value: Any) -> None:
         object.__setattr__(self, name, value)
 
+    @classmethod
+    def trusted(cls: type[M], **values: Any) -> M:
+        """Build without validation, for values that come straight from the simulator or a policy on the
+        decision path (agent as AgentId, masks int8, arrays float64); decoding always validates."""
+        message = object.__new__(cls)
+        for name, value in values.items():
+            object.__setattr__(message, name, value)
+        return message
+
 
 _EPISODE_UID = (_Field("run", _Type.INT), _Field("episode", _Type.INT), _Field("seed", _Type.INT))
 

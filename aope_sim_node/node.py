@@ -417,7 +417,7 @@ class SimNode(Node):
             pending.last_sent_s = time.monotonic()
             episode.resent += 1
             pending.rule_features = self._policies[request.agent].needs_rule_features
-        message = DecisionRequestMsg(
+        message = DecisionRequestMsg.trusted(  # the core's own arrays; the agents' decoding validates them
             run=self.config.run_id, episode=episode.index, seed=episode.seed, k=request.k, agent=request.agent,
             conveyor=request.conveyor, frame=request.frame, attempt=pending.attempt,
             observation=self.sim.observation(), mask=request.mask,
@@ -456,7 +456,7 @@ class SimNode(Node):
         self._pending = None
         step = self.sim.step(answer.action)
         episode.applied += 1
-        applied = DecisionAppliedMsg(
+        applied = DecisionAppliedMsg.trusted(  # values from the core and the validated answer
             run=self.config.run_id, episode=episode.index, seed=episode.seed, k=request.k, agent=request.agent,
             conveyor=request.conveyor, frame=request.frame, action=answer.action, log_prob=answer.log_prob,
             global_state=global_state, policy=answer.policy)

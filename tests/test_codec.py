@@ -4,6 +4,7 @@ anything malformed with a CodecError that names the problem."""
 from __future__ import annotations
 
 import array
+import dataclasses
 
 import numpy as np
 import pytest
@@ -167,6 +168,13 @@ def test_direct_cdr_bytes_are_what_rclpy_reads_and_writes() -> None:
         # rclpy reads our bytes as the same message, and writes the same bytes (its padding may differ: ignore it)
         through_rclpy = serialize_message(deserialize_message(payload, Float64MultiArray))
         assert len(through_rclpy) == len(payload) and _equal(decode_serialized(through_rclpy), sample), sample.KIND
+
+
+def test_trusted_construction_encodes_like_the_validated_one() -> None:
+    for sample in _samples():
+        values = {spec.name: getattr(sample, spec.name) for spec in dataclasses.fields(sample)}
+        trusted = type(sample).trusted(**values)
+        assert encode_serialized(trusted) == encode_serialized(sample) and _equal(trusted, sample), sample.KIND
 
 
 def test_layout_is_contiguous_and_labelled() -> None:
