@@ -44,6 +44,8 @@ from aope_trainer.headless import code_revision, command_line, episode_json, wri
 __all__ = ["LaunchConfig", "Deployment", "main"]
 
 RECORDER_MODULE = "aope_sim_node.recorder"
+RUNS_DIR = Path(__file__).resolve().parents[1] / "runs" / "ros"
+"""Default parent of the run directories (runs/ is not tracked by git)."""
 _POLL_S = 0.05
 _PR_SET_PDEATHSIG = 1
 
@@ -64,7 +66,8 @@ class LaunchConfig:
     summary: str | None = option(None, help="write the run's results as JSON to this file")
     trace: str | None = option(None, help="write each episode's decision trace (vectors format) into this directory")
     record: str | None = option(None, help="record every topic into this bag directory (aope_sim_node.recorder)")
-    run_dir: str | None = option(None, help="directory for the node logs (default runs/ros/<date>-<run id>)")
+    run_dir: str | None = option(None, help="directory for the node logs (default <repository>/runs/ros/<date>-"
+                                            "<run id>)")
     instance: str = option("", help="instance namespace in front of /aope (several deployments in one domain)")
     run_id: int | None = option(None, help="run id carried by every episode message (default: random)")
     backend: str = option("", help="simulator backend cpp | python (default: $AOPE_SIM_BACKEND, else cpp)")
@@ -270,7 +273,7 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
         print(f"launch: {error}", file=sys.stderr)
         return 2
     run_id = config.run_id if config.run_id is not None else secrets.randbelow(2**53)
-    run_dir = Path(config.run_dir or Path("runs") / "ros" / f"{time.strftime('%Y%m%d-%H%M%S')}-{run_id:x}")
+    run_dir = Path(config.run_dir or RUNS_DIR / f"{time.strftime('%Y%m%d-%H%M%S')}-{run_id:x}")
     run_dir.mkdir(parents=True, exist_ok=True)
     for directory in (config.trace, config.record and Path(config.record).parent):
         if directory:
