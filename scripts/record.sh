@@ -3,7 +3,10 @@
 # Stops on SIGINT/SIGTERM (Ctrl-C), closing the bag properly; exit 1 when messages were lost.
 source "$(dirname "${BASH_SOURCE[0]}")/_common.sh"
 usage() { echo "usage: record.sh DIR [--orders SPEC] [--locations FILE] [--instance /ns]" >&2; exit 2; }
-[ $# -ge 1 ] || usage
+case ${1:-} in
+  -h|--help) echo "usage: record.sh DIR [--orders SPEC] [--locations FILE] [--instance /ns]"; exit 0 ;;
+  ""|-*) usage ;;
+esac
 out=$1; shift
 params=(-p "output:=$out")
 remaps=()
