@@ -187,18 +187,17 @@ def _array_field(value: Any, kind: str, name: str, size: int | None = None) -> n
     return array_value
 
 
-def _mask_field(value: Any, kind: str, n_actions: int | None = None) -> np.ndarray:
+def _mask_field(value: Any, kind: str) -> np.ndarray:
     mask = np.asarray(value)
     if mask.ndim != 1 or mask.size == 0:
         raise _fail(kind, f"field 'mask' must be a non-empty 1-d array, got shape {mask.shape}")
-    if n_actions is not None and mask.size != n_actions:
-        raise _fail(kind, f"field 'mask' must have {n_actions} entries, got {mask.size}")
-    if mask.dtype.kind == "f" and not np.isfinite(mask).all():
-        raise NonFiniteError(f"{kind} message: field 'mask' must be finite 0/1 values")
-    if not ((mask == 0) | (mask == 1)).all():
+    # every non-zero entry is a 1 (two counts: the cheapest exact test of 0/1 values, NaN included)
+    if np.count_nonzero(mask) != np.count_nonzero(mask == 1):
+        if mask.dtype.kind == "f" and not np.isfinite(mask).all():
+            raise NonFiniteError(f"{kind} message: field 'mask' must be finite 0/1 values")
         bad = mask[(mask != 0) & (mask != 1)][0].item()
         raise _fail(kind, f"field 'mask' must hold only 0 and 1, got {bad!r}")
-    return mask.astype(np.int8)
+    return mask if mask.dtype == np.int8 else mask.astype(np.int8)
 
 
 def _flag_field(value: Any, kind: str, name: str) -> bool:
