@@ -31,7 +31,7 @@ from aope_agents.registry import resolve
 from aope_sim_node.core import Simulator
 from aope_sim_node.launch import LaunchConfig, run
 from aope_sim_node.orders import load_orders
-from aope_trainer.bench_mcap import claim_domain_id
+from aope_interfaces_py.domain import claim_domain_id
 from aope_trainer.cli import option, parse_config
 from aope_trainer.headless import write_json_atomic
 

@@ -8,17 +8,14 @@
   read_transitions_per_s     reading that bag (from the file, in a fresh process) into training transitions
   lost_messages_100_episodes messages the simulator published but the recording lacks, over 100 recorded episodes
 
-Each run of the ROS deployment (simulator node, four agent nodes, optionally the recorder) takes its own
-ROS_DOMAIN_ID (claimed with a lock file), a temporary ROS_LOG_DIR and loopback discovery, and stops every process
-it started (SIGINT, then SIGTERM after a grace period).
+Each run of the ROS deployment is scripts/launch.sh's (aope_sim_node.launch: simulator node, four agent nodes,
+optionally the recorder) on a ROS_DOMAIN_ID of its own (claimed with a lock file), with loopback discovery.
 """
 
 from __future__ import annotations
 
-import fcntl
 import json
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -27,109 +24,63 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
 
 from aope_agents.registry import resolve
-from aope_interfaces_py.agents import AGENT_NAMES
+from aope_interfaces_py.domain import claim_domain_id
 from aope_interfaces_py.topics import Topics
 from aope_sim_node.bag import BagFileWriter, write_bag_metadata
 from aope_sim_node.bag_episodes import read_episodes
 from aope_sim_node.core import VecSimulator
+from aope_sim_node.launch import LaunchConfig
+from aope_sim_node.launch import run as launch
 from aope_trainer.cli import option, parse_config
 from aope_trainer.collector import EpisodeBagWriter, simulate_batch
 
-__all__ = ["BenchConfig", "RosRun", "claim_domain_id", "main", "run_ros_episodes"]
+__all__ = ["BenchConfig", "RosRun", "main", "run_ros_episodes"]
 
-_GRACE_S = 5.0
-_DOMAIN_LOCK_DIR = Path(tempfile.gettempdir()) / "aope-ros-domains"
-
-
-@contextmanager
-def claim_domain_id() -> Iterator[int]:
-    """A ROS_DOMAIN_ID in 1..100 that no other holder of the same lock files uses, for the block's duration."""
-    _DOMAIN_LOCK_DIR.mkdir(exist_ok=True)
-    for domain_id in range(1, 101):
-        handle: IO[str] = open(_DOMAIN_LOCK_DIR / f"{domain_id}.lock", "w")  # noqa: SIM115 - held while in use
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            handle.close()
-            continue
-        try:
-            yield domain_id
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
-            handle.close()
-        return
-    raise RuntimeError(f"no free ROS domain id in 1..100 (locks in {_DOMAIN_LOCK_DIR})")
-
-
-def _stop_all(processes: dict[str, subprocess.Popen[bytes]]) -> dict[str, int]:
-    """SIGINT to all, then SIGTERM to those still running after a grace period; SIGKILL only to a process that
-    ignores both (its exit code, -9, then says so). Returns the exit codes."""
-    for sent in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
-        running = [process for process in processes.values() if process.poll() is None]
-        for process in running:
-            process.send_signal(sent)
-        deadline = time.monotonic() + _GRACE_S
-        for process in running:
-            try:
-                process.wait(max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                pass
-    return {name: process.wait() for name, process in processes.items()}
 
 
 @dataclass(frozen=True)
 class RosRun:
     """What one deployment run gave."""
 
-    sim_exit: int
-    recorder_exit: int | None
-    agent_exits: list[int]
+    exit_code: int
+    """scripts/launch.sh's exit code: 0 when every node (the recorder included) ended cleanly"""
     episodes: list[dict[str, Any]]
     """the simulator node's results lines (seed, makespan_s, wall_s, ...)"""
     log_dir: Path
 
 
 def run_ros_episodes(orders: str, policy: str, seed: int, episodes: int, work_dir: Path,
-                     record: Path | None = None, timeout_s: float = 600.0) -> RosRun:
-    """Run the simulator node and the four agent nodes (and the recorder into `record`) for `episodes` episodes."""
-    log_dir = work_dir / "logs"
-    log_dir.mkdir(parents=True, exist_ok=True)
-    results = work_dir / "results.jsonl"
-    python = sys.executable
-    with claim_domain_id() as domain_id:
-        environment = {**os.environ, "ROS_DOMAIN_ID": str(domain_id), "ROS_LOG_DIR": str(log_dir / "ros"),
-                       "ROS_AUTOMATIC_DISCOVERY_RANGE": os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")}
-        processes: dict[str, subprocess.Popen[bytes]] = {}
-
-        def start(name: str, module: str, parameters: list[str]) -> None:
-            with open(log_dir / f"{name}.log", "wb") as log:
-                arguments = [token for parameter in parameters for token in ("-p", parameter)]
-                processes[name] = subprocess.Popen([python, "-m", module, "--ros-args", *arguments],
-                                                   stdout=log, stderr=subprocess.STDOUT, env=environment)
-
-        try:
-            if record is not None:
-                start("recorder", "aope_sim_node.recorder", [f"output:={record}", f"orders:={orders}"])
-            for name in AGENT_NAMES:
-                start(name.lower(), "aope_agents.node", [f"role:={name}", f"orders:={orders}", f"policy:={policy}"])
-            start("sim", "aope_sim_node.node", [f"orders:={orders}", f"seed:={seed}", f"episodes:={episodes}",
-                                                 f"results_path:={results}",
-                                                 f"wait_for_recorder:={'true' if record else 'false'}"])
-            try:
-                processes["sim"].wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                pass  # stopped below, like the others
-        finally:
-            exits = _stop_all(processes)
+                     record: Path | None = None, run_id: int = 0) -> RosRun:
+    """Run the deployment of scripts/launch.sh (and the recorder into `record`) for `episodes` episodes, on a
+    ROS_DOMAIN_ID of its own; run_id 0 is also the headless collector's default, so the episode uids compare."""
+    run_dir = work_dir / "logs"
+    config = LaunchConfig(orders=orders, policy=policy, seed=seed, episodes=episodes, run_dir=str(run_dir),
+                          record=None if record is None else str(record), run_id=run_id, quiet=True)
+    with claim_domain_id() as domain_id, _environment(ROS_DOMAIN_ID=str(domain_id)):
+        code = launch(config, [])
+    results = run_dir / "results.jsonl"
     lines = results.read_text().splitlines() if results.exists() else []
-    return RosRun(sim_exit=exits.get("sim", -1), recorder_exit=exits.get("recorder"),
-                  agent_exits=[exits[name.lower()] for name in AGENT_NAMES if name.lower() in exits],
-                  episodes=[json.loads(line) for line in lines], log_dir=log_dir)
+    return RosRun(exit_code=code, episodes=[json.loads(line) for line in lines], log_dir=run_dir)
+
+
+@contextmanager
+def _environment(**values: str) -> Iterator[None]:
+    """Set environment variables for the block (the launcher's processes inherit them)."""
+    previous = {name: os.environ.get(name) for name in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for name, value in previous.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
 
 
 def _write_bag(directory: Path, batch: Any, orders: Any) -> float:
@@ -201,8 +152,8 @@ def _headless_figures(config: BenchConfig, work: Path) -> dict[str, float]:
 
 
 def _mean_wall(run: RosRun, what: str) -> float:
-    if run.sim_exit != 0 or not run.episodes:
-        raise RuntimeError(f"{what}: simulator exit {run.sim_exit}, {len(run.episodes)} episodes (logs {run.log_dir})")
+    if run.exit_code != 0 or not run.episodes:
+        raise RuntimeError(f"{what}: launch exit {run.exit_code}, {len(run.episodes)} episodes (logs {run.log_dir})")
     return float(np.mean([episode["wall_s"] for episode in run.episodes]))
 
 
@@ -233,9 +184,9 @@ def main(argv: list[str] | None = None) -> int:
         complete = sum(record.complete for record in bag.episodes)
         figures["lost_messages_100_episodes"] = bag.lost_messages()
         figures["loss_episodes_recorded_complete"] = complete
-        figures["recorder_exit"] = loss_run.recorder_exit
+        figures["launch_exit"] = loss_run.exit_code
         print(f"losses: {figures['lost_messages_100_episodes']} messages over {config.loss_episodes} recorded "
-              f"episodes ({complete} complete), recorder exit {loss_run.recorder_exit}", flush=True)
+              f"episodes ({complete} complete), launch exit {loss_run.exit_code}", flush=True)
     figures["config"] = asdict(config)
     if config.json:
         Path(config.json).write_text(json.dumps(figures, indent=1) + "\n")

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from aope_agents.traces import Trace, read_trace
-from aope_trainer.bench_mcap import claim_domain_id
+from aope_interfaces_py.domain import claim_domain_id
 from aope_trainer.trace import main as write_headless_trace
 
 ROOT = Path(__file__).resolve().parents[1]

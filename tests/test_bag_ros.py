@@ -19,7 +19,8 @@ from aope_interfaces_py.topics import Topics
 from aope_sim_node.bag_episodes import read_episodes
 from aope_sim_node.bag_reader import read_bag, read_mcap
 from aope_sim_node.wire_blocks import decode_block
-from aope_trainer.bench_mcap import claim_domain_id, run_ros_episodes
+from aope_interfaces_py.domain import claim_domain_id
+from aope_trainer.bench_mcap import run_ros_episodes
 from aope_trainer.collector import Collector, CollectorConfig
 from aope_trainer.dataset import read_dataset
 from tests.test_bag_conformance import independent_readings
@@ -34,8 +35,8 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def bags(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     work = tmp_path_factory.mktemp("ros")
-    run = run_ros_episodes("LM", POLICY, SEEDS[0], len(SEEDS), work, record=work / "ros_bag", timeout_s=120)
-    assert run.sim_exit == 0 and run.recorder_exit == 0 and run.agent_exits == [0, 0, 0, 0], run.log_dir
+    run = run_ros_episodes("LM", POLICY, SEEDS[0], len(SEEDS), work, record=work / "ros_bag")
+    assert run.exit_code == 0 and len(run.episodes) == len(SEEDS), run.log_dir
     with Collector(CollectorConfig(orders="LM", lockstep=2)) as collector:
         collector.collect(resolve(POLICY), SEEDS, work / "headless_bag")
     return work / "ros_bag", work / "headless_bag"
