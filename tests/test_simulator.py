@@ -256,3 +256,15 @@ def test_same_seed_same_episode(hm: OrderSet, backend: str) -> None:
         a, b = one.step(action), two.step(action)
     assert a == b and a.n_decisions == sum(a.decisions.values())
     assert [AGENT_NAMES[i] for i in range(4)] == list(a.decisions)
+
+
+def test_safety_cap_raises(lm: OrderSet, monkeypatch: pytest.MonkeyPatch) -> None:
+    """§1 / Q26: an episode that has not ended by t_max is an error, not a silently truncated episode."""
+    import aope_sim_node.reference as reference
+
+    monkeypatch.setattr(reference, "T_MAX", 500)
+    sim = ReferenceSim(*lm.backend_args())
+    sim.reset(1)
+    with pytest.raises(RuntimeError, match="safety cap of 500 ticks"):
+        while not sim.done:
+            sim.step(int(np.flatnonzero(sim.mask())[0]))
