@@ -16,6 +16,7 @@ PR1 uses the head-item reading of §17.2: count = head-type run length R(c), dis
 from __future__ import annotations
 
 import re
+from typing import Any
 
 import numpy as np
 
@@ -109,6 +110,36 @@ def choose_lexicographic(masks: np.ndarray, features: np.ndarray, keys: tuple[Li
     return np.where(has_valid, candidates.argmax(axis=1), -1)
 
 
+_KeyPlan = tuple[tuple[int, float, LinearForm], ...]
+"""Per key: its first (column, weight) and the other terms, for _choose_one."""
+
+
+def _choose_one(mask: list[Any], columns: dict[int, list[float]], keys: _KeyPlan) -> int | None:
+    """choose_lexicographic for one decision on Python lists (columns: the feature columns the keys read): the same
+    float64 operations in the same order, so the same choice; None when there is no valid action or a key value is
+    NaN (choose_lexicographic decides those)."""
+    candidates = [action for action, valid in enumerate(mask) if valid != 0]
+    if not candidates:
+        return None
+    for column, weight, rest in keys:
+        first = columns[column]
+        if rest:
+            values = []
+            for action in candidates:
+                value = first[action] * weight
+                for other, other_weight in rest:
+                    value = value + columns[other][action] * other_weight
+                values.append(value)
+        else:
+            values = [first[action] * weight for action in candidates]
+        total = sum(values)
+        if total != total:  # a NaN (or +inf and -inf): numpy's min propagates it, so leave it to numpy
+            return None
+        best = min(values)
+        candidates = [action for action, value in zip(candidates, values) if value == best]
+    return candidates[0]
+
+
 class RulePolicy:
     """One §17 rule for one agent, e.g. RulePolicy(AgentId.PC, 7) is 'P7'."""
 
@@ -119,6 +150,9 @@ class RulePolicy:
         self.agent = AgentId(agent)
         self.index = index
         self._keys = rule_keys(self.agent, index)
+        self._key_plan: _KeyPlan = tuple((key[0][0], key[0][1], key[1:]) for key in self._keys)
+        self._columns = sorted({column for key in self._keys for column, _ in key})
+        self._shape = RULE_FEATURE_DIMS[self.agent]
 
     @property
     def policy_id(self) -> str:
@@ -140,6 +174,14 @@ class RulePolicy:
         return actions
 
     def act(self, request: PolicyRequest) -> tuple[int, float]:
+        mask, features = request.mask, request.rule_features
+        if (request.agent == self.agent and type(mask) is np.ndarray and type(features) is np.ndarray
+                and features.dtype == np.float64 and mask.ndim == 1 and features.shape == (mask.size, self._shape)):
+            # one decision of 3..42 actions: plain Python is several times faster than the array routine
+            columns = {column: features[:, column].tolist() for column in self._columns}
+            action = _choose_one(mask.tolist(), columns, self._key_plan)
+            if action is not None:
+                return action, 0.0
         features = None if request.rule_features is None else request.rule_features[None, :, :]
         action = self._choose(request.agent, np.asarray(request.mask)[None, :], features, np.array([request.k]))
         return int(action[0]), 0.0

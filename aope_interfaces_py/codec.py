@@ -54,6 +54,7 @@ import array
 import functools
 import struct
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from enum import Enum
 from typing import Any, ClassVar, TypeVar
@@ -795,8 +796,86 @@ def _cdr_prefix(dims: tuple[tuple[str, int, int], ...], n_values: int) -> bytes:
 
 def encode_serialized(message: _Message) -> bytes:
     """The CDR bytes of encode(message), written directly (publish them with Publisher.publish(bytes))."""
+    encoder = _FAST_ENCODERS.get(type(message))
+    if encoder is not None:
+        payload = encoder(message)
+        if payload is not None:
+            return payload
     dims, values = _wire_parts(message)
     return _cdr_prefix(dims, values.size) + values.tobytes()
+
+
+# Fast encoders for the decision path's kinds: the same bytes as the general path above, written as the layout's
+# CDR prefix (cached by what decides the layout: array sizes and text fields) + the numbers packed in wire order +
+# the arrays' float64 bytes. They return None for anything unusual (the general path then writes it or fails).
+_fast_prefixes: dict[tuple[Any, ...], bytes] = {}
+_REQUEST_HEAD = struct.Struct("<9d")
+"""wire_version run episode seed k agent conveyor frame attempt"""
+_ACTION_VALUES = struct.Struct("<8d")
+"""wire_version run episode seed k agent action log_prob"""
+_APPLIED_HEAD = struct.Struct("<10d")
+"""wire_version run episode seed k agent conveyor frame action log_prob"""
+_PACK_ERRORS = (struct.error, TypeError, OverflowError)
+
+
+def _prefix_for(message: _Message, key: tuple[Any, ...]) -> bytes:
+    prefix = _fast_prefixes.get(key)
+    if prefix is None:
+        dims, values = _wire_parts(message)
+        prefix = _cdr_prefix(dims, values.size)
+        if len(_fast_prefixes) > 4096:
+            _fast_prefixes.clear()
+        _fast_prefixes[key] = prefix
+    return prefix
+
+
+def _encode_request(message: DecisionRequestMsg) -> bytes | None:
+    observation, mask, features = message.observation, message.mask, message.rule_features
+    if type(observation) is not np.ndarray or type(mask) is not np.ndarray or not (
+            features is None or type(features) is np.ndarray):
+        return None
+    try:
+        head = _REQUEST_HEAD.pack(WIRE_VERSION, message.run, message.episode, message.seed, message.k, message.agent,
+                                  message.conveyor, message.frame, message.attempt)
+    except _PACK_ERRORS:
+        return None
+    key = (DecisionRequestMsg, observation.size, mask.size, None if features is None else features.size)
+    parts = [_prefix_for(message, key), head, np.asarray(observation, dtype=np.float64).tobytes(),
+             np.asarray(mask, dtype=np.float64).tobytes()]
+    if features is not None:
+        parts.append(np.asarray(features, dtype=np.float64).tobytes())
+    return b"".join(parts)
+
+
+def _encode_action(message: ActionMsg) -> bytes | None:
+    if type(message.policy) is not str:
+        return None
+    try:
+        values = _ACTION_VALUES.pack(WIRE_VERSION, message.run, message.episode, message.seed, message.k,
+                                     message.agent, message.action, message.log_prob)
+    except _PACK_ERRORS:
+        return None
+    return _prefix_for(message, (ActionMsg, message.policy)) + values
+
+
+def _encode_applied(message: DecisionAppliedMsg) -> bytes | None:
+    global_state = message.global_state
+    if type(message.policy) is not str or type(global_state) is not np.ndarray:
+        return None
+    try:
+        head = _APPLIED_HEAD.pack(WIRE_VERSION, message.run, message.episode, message.seed, message.k, message.agent,
+                                  message.conveyor, message.frame, message.action, message.log_prob)
+    except _PACK_ERRORS:
+        return None
+    key = (DecisionAppliedMsg, global_state.size, message.policy)
+    return b"".join((_prefix_for(message, key), head, np.asarray(global_state, dtype=np.float64).tobytes()))
+
+
+_FAST_ENCODERS: dict[type[_Message], Callable[[Any], bytes | None]] = {
+    DecisionRequestMsg: _encode_request,
+    ActionMsg: _encode_action,
+    DecisionAppliedMsg: _encode_applied,
+}
 
 
 _CLOCK = struct.Struct("<4siI")
@@ -836,30 +915,81 @@ def _parse_cdr_fully(payload: bytes) -> tuple[_Array, int]:
     return _Array(tuple(entries), data_offset, data), position
 
 
-_known_prefixes: dict[int, dict[bytes, tuple[tuple[tuple[str, int, int], ...], int, int]]] = {}
-"""prefix length → prefix bytes → (entries, data_offset, n_values): a message whose bytes start with a known
-prefix has that layout, so only its values are left to read (the topics of one node carry a few layouts)."""
+class _Known:
+    """A layout seen before, by its CDR prefix: its dims, and per expected kind the fast builder (or None)."""
+
+    __slots__ = ("entries", "data_offset", "n_values", "builders")
+
+    def __init__(self, entries: tuple[tuple[str, int, int], ...], data_offset: int, n_values: int) -> None:
+        self.entries = entries
+        self.data_offset = data_offset
+        self.n_values = n_values
+        self.builders: dict[type[_Message] | None, Callable[[np.ndarray], Any] | None] = {}
+
+    def builder(self, expected: type[_Message] | None) -> Callable[[np.ndarray], Any] | None:
+        """The fast builder when this layout is a valid one of `expected` (any kind for None), else None."""
+        if expected in self.builders:
+            return self.builders[expected]
+        build = None
+        entries = self.entries
+        if len(entries) >= 2 and entries[0] == (_VERSION_LABEL, 1, 0) and self.data_offset == 0:
+            key, sep, kind = entries[1][0].partition("=")
+            cls = _CLASSES.get(kind) if key == _KIND_KEY and sep and entries[1][1] == 0 else None
+            if cls is not None and expected in (None, cls):
+                try:
+                    plan = _plan_of(cls, entries)
+                except CodecError:
+                    plan = None
+                if plan is not None and plan.n_values == self.n_values:
+                    build = plan.build
+        self.builders[expected] = build
+        return build
+
+
+_known_prefixes: dict[int, dict[bytes, _Known]] = {}
+"""prefix length → prefix bytes → its layout: a message whose bytes start with a known prefix has that layout, so
+only its values are left to read (the topics of one node carry a few layouts)."""
 _MAX_KNOWN_PREFIXES = 256
 
 
-def _parse_cdr(payload: bytes) -> _Array:
+def _known_layout(payload: bytes) -> tuple[_Known, np.ndarray] | None:
+    """The layout and values of a message whose bytes start with a known prefix (None if none matches)."""
     for length, table in _known_prefixes.items():
         known = table.get(payload[:length])
-        if known is not None and len(payload) == length + 8 * known[2]:
-            entries, data_offset, n_values = known
+        if known is not None and len(payload) == length + 8 * known.n_values:
+            n_values = known.n_values
             data = np.frombuffer(payload, dtype="<f8", count=n_values, offset=length) if n_values else np.zeros(0)
-            return _Array(entries, data_offset, data)
+            return known, data
+    return None
+
+
+def _parse_cdr(payload: bytes) -> _Array:
+    found = _known_layout(payload)
+    if found is not None:
+        known, data = found
+        return _Array(known.entries, known.data_offset, data)
     array_message, length = _parse_cdr_fully(payload)
     if sum(len(table) for table in _known_prefixes.values()) >= _MAX_KNOWN_PREFIXES:
         _known_prefixes.clear()
-    _known_prefixes.setdefault(length, {})[payload[:length]] = (
+    _known_prefixes.setdefault(length, {})[payload[:length]] = _Known(
         array_message.entries, array_message.data_offset, array_message.data.size)
     return array_message
 
 
 def decode_serialized(data: bytes, expected: type[M] | None = None) -> Any:
     """Decode the CDR bytes of a Float64MultiArray (a raw subscription or a recording), as `expected` if given."""
-    return _decode_array(_parse_cdr(bytes(data)), expected)
+    payload = bytes(data)
+    found = _known_layout(payload)
+    if found is not None:
+        # a known layout: when it is a valid one of the expected kind, left to check are the version, finiteness
+        # and the values (the fast builder); anything else goes the full way, which names the problem
+        known, values = found
+        build = known.builder(expected)
+        if build is not None and values[0] == WIRE_VERSION and np.isfinite(values).all():
+            message = build(values)
+            if message is not None:
+                return message
+    return _decode_array(_parse_cdr(payload), expected)
 
 
 @dataclass(frozen=True)
@@ -875,7 +1005,32 @@ class _Slot:
     """(key, stride) for count maps, (key, text) for text maps."""
 
 
-_plan_cache: dict[tuple[type[_Message], tuple[tuple[str, int, int], ...]], tuple[_Slot, ...]] = {}
+@dataclass(frozen=True)
+class _Plan:
+    """A layout checked once against the fields of a kind: where each field is, and a fast builder if any."""
+
+    slots: tuple[_Slot, ...]
+    n_values: int
+    """Values the dims describe."""
+    build: Callable[[np.ndarray], Any] | None
+    """For the decision path's kinds: builds the message from finite values of the right count after checking
+    what the layout leaves open (integers, ranges, the agent, 0/1 masks) with a few comparisons; returns None when
+    anything is off, and the validating construction then raises its exact error."""
+
+
+_plan_cache: dict[tuple[type[_Message], tuple[tuple[str, int, int], ...]], _Plan] = {}
+
+
+def _plan_of(cls: type[_Message], entries: tuple[tuple[str, int, int], ...]) -> _Plan:
+    plan = _plan_cache.get((cls, entries))
+    if plan is None:
+        slots = _plan(cls, entries)
+        builder = _FAST_BUILDERS.get(cls)
+        plan = _Plan(slots, sum(size for _, size, _ in entries), None if builder is None else builder(slots))
+        if len(_plan_cache) > 4096:
+            _plan_cache.clear()
+        _plan_cache[(cls, entries)] = plan
+    return plan
 
 
 def _decode_kind(array_message: _Array, cls: type[_Message]) -> _Message:
@@ -883,13 +1038,8 @@ def _decode_kind(array_message: _Array, cls: type[_Message]) -> _Message:
     if array_message.data_offset != 0:
         raise _fail(kind, f"layout.data_offset must be 0, got {array_message.data_offset}")
     entries, data = array_message.entries, array_message.data
-    plan = _plan_cache.get((cls, entries))
-    if plan is None:
-        plan = _plan(cls, entries)
-        if len(_plan_cache) > 4096:
-            _plan_cache.clear()
-        _plan_cache[(cls, entries)] = plan
-    described = sum(size for _, size, _ in entries)
+    plan = _plan_of(cls, entries)
+    described = plan.n_values
     if data.size != described:
         raise _fail(kind, f"the dims describe {described} values but data holds {data.size}")
     if not np.isfinite(data).all():
@@ -897,9 +1047,13 @@ def _decode_kind(array_message: _Array, cls: type[_Message]) -> _Message:
         owner = next(label for label, size, stride in entries if stride <= index < stride + size)
         bad = float(data[index])
         raise NonFiniteError(f"{kind} message: field '{owner}' holds {bad!r}: only finite values are allowed")
+    if plan.build is not None:
+        message = plan.build(data)
+        if message is not None:
+            return message  # type: ignore[no-any-return]
     values: dict[str, Any] = {}
     scalars = data.tolist()
-    for slot in plan:
+    for slot in plan.slots:
         if slot.type is _Type.ARRAY:
             values[slot.name] = None if slot.text is not None else data[slot.stride : slot.stride + slot.size]
         elif slot.type is _Type.TEXT:
@@ -911,6 +1065,91 @@ def _decode_kind(array_message: _Array, cls: type[_Message]) -> _Message:
         else:
             values[slot.name] = scalars[slot.stride]
     return cls(**values)
+
+
+# Fast builders. Every check of the validating construction that depends on the values is repeated here as a plain
+# comparison on Python floats (the values are already known to be finite): integral (is_integer), inside the field's
+# bounds and ±2**53, the agent fixed by the layout (each agent has its own observation length), the conveyor for
+# that agent, a 0/1 mask. What the layout fixes (sizes, the text of text fields) is checked once per layout.
+_MAX_EXACT_FLOAT = float(_MAX_EXACT_INT)
+_BINARY = frozenset((0.0, 1.0))
+_AGENT_VALUES = tuple(float(agent) for agent in AgentId)
+_AGENTS = tuple(AgentId)
+
+
+def _strides(slots: tuple[_Slot, ...], names: tuple[str, ...]) -> list[int]:
+    by_name = {slot.name: slot for slot in slots}
+    return [by_name[name].stride for name in names]
+
+
+def _request_builder(slots: tuple[_Slot, ...]) -> Callable[[np.ndarray], DecisionRequestMsg | None] | None:
+    names = ("run", "episode", "seed", "k", "agent", "conveyor", "frame", "attempt")
+    if _strides(slots, names) != list(range(1, 1 + len(names))):
+        return None
+    observation, mask, features = slots[len(names) :]
+    agents = [agent for agent in AgentId if OBS_DIMS[agent] == observation.size]
+    if len(agents) != 1 or mask.size == 0:
+        return None  # the validating construction names the problem
+    agent = agents[0]
+    agent_value = float(agent)
+    n_actions, columns = mask.size, RULE_FEATURE_DIMS[agent]
+    with_features = features.text is None
+    if with_features and features.size != n_actions * columns:
+        return None
+    conveyors = (0.0, 1.0, 2.0) if agent == AgentId.PC else (float(NO_CONVEYOR),)
+    obs_from, obs_to = observation.stride, observation.stride + observation.size
+    mask_from, mask_to = mask.stride, mask.stride + mask.size
+    features_from, features_to = features.stride, features.stride + features.size
+    top = _MAX_EXACT_FLOAT
+
+    def build(data: np.ndarray) -> DecisionRequestMsg | None:
+        run, episode, seed, k, agent_v, conveyor, frame, attempt = data[1:9].tolist()
+        if not (0.0 <= run <= top and 0.0 <= episode <= top and -top <= seed <= top and 0.0 <= k <= top
+                and 0.0 <= frame <= top and 0.0 <= attempt <= top and agent_v == agent_value
+                and conveyor in conveyors and run.is_integer() and episode.is_integer() and seed.is_integer()
+                and k.is_integer() and frame.is_integer() and attempt.is_integer()):
+            return None
+        mask_values = data[mask_from:mask_to]
+        if not _BINARY.issuperset(mask_values.tolist()):
+            return None
+        message = object.__new__(DecisionRequestMsg)
+        message.__dict__.update(
+            run=int(run), episode=int(episode), seed=int(seed), k=int(k), agent=agent, conveyor=int(conveyor),
+            frame=int(frame), attempt=int(attempt), observation=data[obs_from:obs_to],
+            mask=mask_values.astype(np.int8),
+            rule_features=data[features_from:features_to].reshape(n_actions, columns) if with_features else None)
+        return message
+
+    return build
+
+
+def _action_builder(slots: tuple[_Slot, ...]) -> Callable[[np.ndarray], ActionMsg | None] | None:
+    names = ("run", "episode", "seed", "k", "agent", "action", "log_prob")
+    if _strides(slots, names) != list(range(1, 1 + len(names))):
+        return None
+    policy = slots[-1].text
+    if not isinstance(policy, str) or not policy or "\n" in policy:
+        return None
+    top = _MAX_EXACT_FLOAT
+
+    def build(data: np.ndarray) -> ActionMsg | None:
+        run, episode, seed, k, agent, action, log_prob = data[1:8].tolist()
+        if not (0.0 <= run <= top and 0.0 <= episode <= top and -top <= seed <= top and 0.0 <= k <= top
+                and 0.0 <= action <= top and agent in _AGENT_VALUES and run.is_integer() and episode.is_integer()
+                and seed.is_integer() and k.is_integer() and action.is_integer()):
+            return None
+        message = object.__new__(ActionMsg)
+        message.__dict__.update(run=int(run), episode=int(episode), seed=int(seed), k=int(k),
+                                agent=_AGENTS[int(agent)], action=int(action), log_prob=log_prob, policy=policy)
+        return message
+
+    return build
+
+
+_FAST_BUILDERS: dict[type[_Message], Callable[[tuple[_Slot, ...]], Callable[[np.ndarray], Any] | None]] = {
+    DecisionRequestMsg: _request_builder,
+    ActionMsg: _action_builder,
+}
 
 
 def _plan(cls: type[_Message], entries: tuple[tuple[str, int, int], ...]) -> tuple[_Slot, ...]:
