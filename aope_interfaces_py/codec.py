@@ -249,8 +249,7 @@ class _Message:
         """Build without validation, for values that come straight from the simulator or a policy on the
         decision path (agent as AgentId, masks int8, arrays float64); decoding always validates."""
         message = object.__new__(cls)
-        for name, value in values.items():
-            object.__setattr__(message, name, value)
+        message.__dict__.update(values)  # what object.__setattr__ per field does, in one call
         return message
 
 
