@@ -105,8 +105,12 @@ def test_serving_node_runs_requested_seeds_and_follows_a_live_policy_change(tmp_
             assert [(end.seed, end.episode) for end in first] == [(1, 0), (2, 1)]
             assert first[0].makespan_s == 5118.9 == _headless_makespan("first-valid", 1)
 
-            listing = _ctl(env, "topics")
-            assert f"{TOPICS.applied}  [{FLOAT64_MULTI_ARRAY_TYPE}]" in listing
+            # a listing is a snapshot of discovery, which trickles in under load: ask again, at most 3 times
+            applied = f"{TOPICS.applied}  [{FLOAT64_MULTI_ARRAY_TYPE}]"
+            listings = []
+            while len(listings) < 3 and (not listings or applied not in listings[-1]):
+                listings.append(_ctl(env, "topics"))
+            assert applied in listings[-1], listings
             pc_node = f"{TOPICS.node_namespace}/{agent_node_name(AgentId.PC)}"
             assert json.loads(_ctl(env, "param", "get", pc_node, "policy")) == "first-valid"
             assert f'{pc_node}: policy = "random:3"' in _ctl(env, "param", "set", pc_node, "policy", "random:3")
