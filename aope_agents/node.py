@@ -29,7 +29,6 @@ import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.utilities import remove_ros_args
 from rcl_interfaces.msg import SetParametersResult
 
 from aope_agents.errors import PolicyError
@@ -49,7 +48,7 @@ from aope_interfaces_py.params import (
     ConfigError,
     config_field,
     declare_config,
-    default_discovery_to_localhost,
+    init_ros,
     spin_until_done,
 )
 from aope_interfaces_py.qos import DECISION_QOS, LATCHED_QOS
@@ -267,14 +266,9 @@ def default_policy(orders: OrderSet) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the agent node until SIGINT/SIGTERM."""
-    default_discovery_to_localhost()
-    args = ["aope_agent_node", *(sys.argv[1:] if argv is None else argv)]
-    extra = remove_ros_args(args)[1:]
-    if extra:
-        print(f"aope_agent_node: unexpected arguments {extra}: parameters go after --ros-args as -p name:=value",
-              file=sys.stderr)
+    args = init_ros("aope_agent_node", argv)
+    if args is None:
         return EXIT_CONFIG
-    rclpy.init(args=args)
     node: AgentNode | None = None
     try:
         node = AgentNode(_node_name(args))

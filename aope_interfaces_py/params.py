@@ -10,18 +10,23 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import sys
 from typing import Any, TypeVar
+
+import rclpy
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from rclpy.task import Future
+from rclpy.utilities import remove_ros_args
 
 __all__ = [
     "ConfigError",
     "config_field",
     "declare_config",
     "default_discovery_to_localhost",
+    "init_ros",
     "parameter_value",
     "spin_until_done",
 ]
@@ -97,6 +102,22 @@ def parameter_value(name: str, value: Any, kind: type) -> Any:
 def default_discovery_to_localhost() -> None:
     """Loopback-only discovery unless the user chose otherwise on purpose (STACK.md)."""
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
+
+def init_ros(program: str, argv: list[str] | None, **init_options: Any) -> list[str] | None:
+    """The start of every node's main(): loopback discovery by default, then rclpy.init with the command line.
+
+    Returns the arguments (program name first), or None after a message on stderr when the command line holds
+    anything but ROS arguments (parameters go after --ros-args)."""
+    default_discovery_to_localhost()
+    args = [program, *(sys.argv[1:] if argv is None else argv)]
+    extra = remove_ros_args(args)[1:]
+    if extra:
+        print(f"{program}: unexpected arguments {extra}: parameters go after --ros-args as -p name:=value",
+              file=sys.stderr)
+        return None
+    rclpy.init(args=args, **init_options)
+    return args
 
 
 def spin_until_done(node: Node, done: Future | None = None) -> None:

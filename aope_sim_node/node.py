@@ -38,7 +38,6 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.task import Future
-from rclpy.utilities import remove_ros_args
 from rcl_interfaces.msg import SetParametersResult
 from rosgraph_msgs.msg import Clock as ClockMsg
 
@@ -65,7 +64,7 @@ from aope_interfaces_py.params import (
     ConfigError,
     config_field,
     declare_config,
-    default_discovery_to_localhost,
+    init_ros,
     spin_until_done,
 )
 from aope_interfaces_py.qos import CLOCK_QOS, COMMAND_QOS, DECISION_QOS, EPISODE_QOS, LATCHED_QOS
@@ -595,14 +594,8 @@ def _policies_label(policies: dict[str, str]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the node until its episodes are done (or SIGINT/SIGTERM); returns the exit code."""
-    default_discovery_to_localhost()
-    args = ["aope_sim_node", *(sys.argv[1:] if argv is None else argv)]
-    extra = remove_ros_args(args)[1:]
-    if extra:
-        print(f"aope_sim_node: unexpected arguments {extra}: parameters go after --ros-args as -p name:=value",
-              file=sys.stderr)
+    if init_ros("aope_sim_node", argv) is None:
         return EXIT_CONFIG
-    rclpy.init(args=args)
     node: SimNode | None = None
     try:
         node = SimNode()

@@ -38,12 +38,11 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
-from rclpy.utilities import remove_ros_args
 from rosgraph_msgs.msg import Clock as ClockMsg
 
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import AgentId, tick_to_ns
-from aope_interfaces_py.params import ConfigError, config_field, declare_config, default_discovery_to_localhost
+from aope_interfaces_py.params import ConfigError, config_field, declare_config, init_ros
 from aope_interfaces_py.qos import LATCHED_QOS, PROFILES
 from aope_interfaces_py.topics import AOPE_NAMESPACE, CLOCK_TYPE, RECORDER_NODE, Topics
 from aope_sim_node.bag import BagError, BagFileWriter, OfferedQos, TopicSpec, write_bag_metadata
@@ -296,14 +295,8 @@ def _spin_until_drained(executor: Any, node: RecorderNode, stop: _StopRequest) -
 
 def main(argv: list[str] | None = None) -> int:
     """Record until SIGINT/SIGTERM; returns the exit code."""
-    default_discovery_to_localhost()
-    args = ["aope_recorder", *(sys.argv[1:] if argv is None else argv)]
-    extra = remove_ros_args(args)[1:]
-    if extra:
-        print(f"aope_recorder: unexpected arguments {extra}: parameters go after --ros-args as -p name:=value",
-              file=sys.stderr)
+    if init_ros("aope_recorder", argv, signal_handler_options=SignalHandlerOptions.NO) is None:
         return EXIT_CONFIG
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     stop = _StopRequest()
     node: RecorderNode | None = None
     code = 0
