@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -76,9 +77,12 @@ def main(argv: list[str] | None = None) -> int:
     except (BagError, codec.CodecError) as error:
         print(f"inspect_bag: {error}", file=sys.stderr)
         return 2
-    _print(report)
-    if args.json:
+    if args.json:  # before printing: a reader that closes the pipe early (| head) must not cost the file
         Path(args.json).write_text(json.dumps(report, indent=1) + "\n")
+    try:
+        _print(report)
+    except BrokenPipeError:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error when Python flushes
     return 0
 
 
