@@ -162,6 +162,22 @@ def _parse(record_type: Any, body: memoryview) -> Any:
     return record_type.read(ReadDataStream(BytesIO(body)))
 
 
+_KEPT_RECORDS = {Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel, Opcode.METADATA: Metadata, Opcode.ATTACHMENT: Attachment}
+"""The records both readers file into the result as they find them."""
+
+
+def _keep(result: McapFile, record: Schema | Channel | Metadata | Attachment) -> None:
+    """File a schema, channel, metadata or attachment record into the file's result (indexed and salvage reads)."""
+    if isinstance(record, Schema):
+        result.schemas[record.id] = record
+    elif isinstance(record, Channel):
+        result.channels[record.id] = record
+    elif isinstance(record, Metadata):
+        result.metadata[record.name] = record.metadata
+    else:
+        result.attachments[record.name] = record.data
+
+
 def _read_indexed(path: Path, data: memoryview, threads: int) -> McapFile:
     size = len(data)
     if size < len(MCAP_MAGIC) * 2 + _FOOTER_BYTES or bytes(data[-len(MCAP_MAGIC) :]) != MCAP_MAGIC:
@@ -183,12 +199,8 @@ def _read_indexed(path: Path, data: memoryview, threads: int) -> McapFile:
     while offset < end:
         opcode, body = _record(path, data, offset)
         offset += 9 + len(body)
-        if opcode == Opcode.SCHEMA:
-            schema = _parse(Schema, body)
-            result.schemas[schema.id] = schema
-        elif opcode == Opcode.CHANNEL:
-            channel = _parse(Channel, body)
-            result.channels[channel.id] = channel
+        if opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+            _keep(result, _parse(_KEPT_RECORDS[opcode], body))
         elif opcode == Opcode.STATISTICS:
             result.statistics = _parse(Statistics, body)
         elif opcode == Opcode.CHUNK_INDEX:
@@ -197,12 +209,9 @@ def _read_indexed(path: Path, data: memoryview, threads: int) -> McapFile:
             metadata_offsets.append(struct.unpack_from("<Q", body)[0])
         elif opcode == Opcode.ATTACHMENT_INDEX:
             attachment_offsets.append(struct.unpack_from("<Q", body)[0])
-    for record_offset in metadata_offsets:
-        metadata: Metadata = _parse(Metadata, _record(path, data, record_offset, Opcode.METADATA)[1])
-        result.metadata[metadata.name] = metadata.metadata
-    for record_offset in attachment_offsets:
-        attachment: Attachment = _parse(Attachment, _record(path, data, record_offset, Opcode.ATTACHMENT)[1])
-        result.attachments[attachment.name] = attachment.data
+    for opcode, record_offsets in ((Opcode.METADATA, metadata_offsets), (Opcode.ATTACHMENT, attachment_offsets)):
+        for record_offset in record_offsets:
+            _keep(result, _parse(_KEPT_RECORDS[opcode], _record(path, data, record_offset, opcode)[1]))
 
     def load(index: ChunkIndex) -> list[tuple[int, MessageBlock]]:
         records = _decompress_chunk(path, data, index.chunk_start_offset)
@@ -278,20 +287,10 @@ def _scan(path: Path, data: memoryview) -> McapFile:
             opcode, body = _record(path, data, offset)
             if opcode == Opcode.HEADER:
                 result.profile = _parse(Header, body).profile
-            elif opcode == Opcode.SCHEMA:
-                schema = _parse(Schema, body)
-                result.schemas[schema.id] = schema
-            elif opcode == Opcode.CHANNEL:
-                channel = _parse(Channel, body)
-                result.channels[channel.id] = channel
+            elif opcode in _KEPT_RECORDS:
+                _keep(result, _parse(_KEPT_RECORDS[opcode], body))
             elif opcode == Opcode.CHUNK:
                 _scan_chunk(path, result, _decompress_chunk(path, data, offset))
-            elif opcode == Opcode.METADATA:
-                metadata = _parse(Metadata, body)
-                result.metadata[metadata.name] = metadata.metadata
-            elif opcode == Opcode.ATTACHMENT:
-                attachment = _parse(Attachment, body)
-                result.attachments[attachment.name] = attachment.data
             elif opcode in (Opcode.DATA_END, Opcode.FOOTER):
                 return result
             offset += 9 + len(body)
