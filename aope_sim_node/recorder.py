@@ -22,8 +22,8 @@ finishes the file in a `finally`, so messages still in flight when the deploymen
 from __future__ import annotations
 
 import os
+import resource
 import signal
-import struct
 import sys
 import time
 from dataclasses import dataclass
@@ -34,8 +34,7 @@ from typing import Any
 import numpy as np
 import rclpy
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException
-from rclpy.experimental import EventsExecutor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock as ClockMsg
@@ -48,16 +47,13 @@ from aope_interfaces_py.topics import AOPE_NAMESPACE, CLOCK_TYPE, RECORDER_NODE,
 from aope_sim_node.bag import BagError, BagFileWriter, OfferedQos, TopicSpec, write_bag_metadata
 from aope_sim_node.bag_episodes import RECORDER_METADATA, write_replay_data
 from aope_sim_node.orders import OrderDataError, OrderSet, load_orders
-from aope_sim_node.wire_blocks import LayoutCache, decision_tick
+from aope_sim_node.wire_blocks import CLOCK_MESSAGE_BYTES, decode_block, decision_ticks
 
 __all__ = ["EXIT_CONFIG", "EXIT_LOST", "LossCheck", "RecorderConfig", "RecorderNode", "main"]
 
 EXIT_LOST = 1
 EXIT_CONFIG = 2
 _READY_CHECK_PERIOD_S = 0.05
-_CLOCK_STAMP = struct.Struct("<iI")
-_ONE_VALUE = struct.Struct("<d")
-_THREE_VALUES = struct.Struct("<ddd")
 _EPISODE_KINDS = frozenset(("decision_request", "action", "decision_applied", "episode_start", "episode_end"))
 """The message kinds that carry an episode uid."""
 Uid = tuple[int, int, int]
@@ -96,10 +92,16 @@ class LossCheck:
         self.totals: dict[str, int] = {}
         self.published: dict[Uid, dict[str, int]] = {}
 
-    def count(self, uid: Uid | None, topic: str) -> None:
-        self.totals[topic] = self.totals.get(topic, 0) + 1
-        if uid is not None:
-            self.recorded[(uid, topic)] = self.recorded.get((uid, topic), 0) + 1
+    def count(self, uids: np.ndarray, topic: str) -> None:
+        """Count recorded messages: uids [n, 3] (run, episode, seed), rows of −1 for messages without one."""
+        self.totals[topic] = self.totals.get(topic, 0) + len(uids)
+        keyed = uids[uids[:, 0] >= 0]
+        if len(keyed) == 0:
+            return
+        distinct, counts = np.unique(keyed, axis=0, return_counts=True)
+        for (run, episode, seed), count in zip(distinct.tolist(), counts.tolist()):
+            key = ((run, episode, seed), topic)
+            self.recorded[key] = self.recorded.get(key, 0) + count
 
     def episode_end(self, uid: Uid, published: dict[str, int]) -> None:
         self.published[uid] = published
@@ -149,7 +151,6 @@ class RecorderNode(Node):
         self._clock_ns = 0
         self._request_ticks: dict[tuple[Uid, int], int] = {}
         """Sim tick of each pending request, to stamp its answer."""
-        self._layouts = LayoutCache()
         self._starts: list[codec.EpisodeStartMsg] = []
         self._channels: dict[str, int] = {}
         self._topic_subscriptions: dict[str, Any] = {}
@@ -178,6 +179,14 @@ class RecorderNode(Node):
         self._ready_timer = self.create_timer(_READY_CHECK_PERIOD_S, self._check_ready,
                                               clock=Clock(clock_type=ClockType.STEADY_TIME))
 
+    def take_waiting(self) -> None:
+        """Record every message waiting in the reader queues, topic by topic in Topics.all() order (requests
+        before the answers that are stamped with their tick)."""
+        for subscription in self._topic_subscriptions.values():
+            with subscription.handle:
+                while (taken := subscription.handle.take_message(subscription.msg_type, True)) is not None:
+                    subscription.callback(taken[0])
+
     def _check_ready(self) -> None:
         if any(self._topic_subscriptions[topic].get_publisher_count() == 0 for topic in self._awaited):
             return
@@ -186,50 +195,93 @@ class RecorderNode(Node):
                                                             node=self.get_fully_qualified_name())))
         self.get_logger().info("every simulator and agent publisher is matched: ready")
 
-    def _on_message(self, topic: str, data: bytes) -> None:
-        self.last_message_s = time.monotonic()
-        self.received += 1
-        uid, tick = self._inspect(topic, data)
-        stamp = tick_to_ns(tick) if tick is not None else self._clock_ns
-        self.writer.write(self._channels[topic], stamp, stamp, data)
-        self.loss.count(uid, topic)
+    def take_waiting(self) -> None:
+        """Record every message waiting in the reader queues, topic by topic in Topics.all() order (an agent's
+        requests before its answers, which are stamped with their request's tick)."""
+        for topic, subscription in self._topic_subscriptions.items():
+            messages = []
+            with subscription.handle:
+                while (taken := subscription.handle.take_message(subscription.msg_type, True)) is not None:
+                    messages.append(taken[0])
+            if messages:
+                self._record(topic, messages)
 
-    def _inspect(self, topic: str, data: bytes) -> tuple[Uid | None, int | None]:
-        """(episode uid, sim tick) of a message; (None, None) for what carries neither, malformed ones included
-        (they are recorded as they were sent)."""
-        if topic == self.topics.clock:
-            seconds, nanoseconds = _CLOCK_STAMP.unpack_from(data, 4)
-            self._clock_ns = seconds * 1_000_000_000 + nanoseconds
-            return None, self._clock_ns // tick_to_ns(1)
+    def _on_message(self, topic: str, data: bytes) -> None:
+        """The executor's path, for a message that arrives between two bursts."""
+        self._record(topic, [data])
+
+    def _record(self, topic: str, messages: list[bytes]) -> None:
+        """Stamp, count and write one topic's messages: those of one size as one numpy block."""
+        self.last_message_s = time.monotonic()
+        self.received += len(messages)
+        by_size: dict[int, list[bytes]] = {}
+        for data in messages:
+            by_size.setdefault(len(data), []).append(data)
+        for same_size in by_size.values():
+            payloads = np.frombuffer(b"".join(same_size), dtype=np.uint8).reshape(len(same_size), -1)
+            uids = np.full((len(payloads), 3), -1, dtype=np.int64)
+            ticks = np.full(len(payloads), -1, dtype=np.int64)
+            if topic == self.topics.clock:
+                self._clock_ticks(payloads, ticks)
+            else:
+                self._decision_ticks(payloads, uids, ticks)
+            stamps = np.where(ticks >= 0, ticks * tick_to_ns(1), self._clock_ns).astype(np.uint64)
+            self.writer.write_block(self._channels[topic], stamps, stamps, payloads)
+            self.loss.count(uids, topic)
+
+    def _clock_ticks(self, payloads: np.ndarray, ticks: np.ndarray) -> None:
+        if payloads.shape[1] != CLOCK_MESSAGE_BYTES:
+            return  # not a rosgraph_msgs/Clock: recorded as it came, stamped with the last clock
+        seconds = payloads[:, 4:8].copy().view("<i4")[:, 0].astype(np.int64)
+        nanoseconds = payloads[:, 8:12].copy().view("<u4")[:, 0].astype(np.int64)
+        clock_ns = seconds * 1_000_000_000 + nanoseconds
+        ticks[:] = clock_ns // tick_to_ns(1)
+        self._clock_ns = int(clock_ns[-1])
+
+    def _decision_ticks(self, payloads: np.ndarray, uids: np.ndarray, ticks: np.ndarray) -> None:
+        """Fill the episode uid and sim tick of AOPE messages; what carries neither, malformed messages included,
+        keeps −1 (recorded as sent, stamped with the last clock)."""
         try:
-            layout = self._layouts.layout(data)
-            kind = layout.text("msg")
+            groups = decode_block(payloads)
+        except codec.CodecError:
+            if len(payloads) > 1:  # one bad message must not cost the others their stamps
+                for row in range(len(payloads)):
+                    self._decision_ticks(payloads[row : row + 1], uids[row : row + 1], ticks[row : row + 1])
+            return
+        for group in groups:
+            kind = group.layout.text("msg")
             if kind not in _EPISODE_KINDS:
-                return None, None
-            run, episode, seed = _THREE_VALUES.unpack_from(data, layout.value_offset("run"))
-            uid: Uid = (int(run), int(episode), int(seed))
-            if kind == "episode_start":
-                values = np.frombuffer(data, dtype="<f8", offset=len(layout.prefix))
-                self._starts.append(codec.decode(layout.ros_message(values), codec.EpisodeStartMsg))
-                return uid, 0
-            if kind == "episode_end":
-                values = np.frombuffer(data, dtype="<f8", offset=len(layout.prefix))
-                end = codec.decode(layout.ros_message(values), codec.EpisodeEndMsg)
-                self.loss.episode_end(uid, end.published)
-                return uid, end.t_end
-            (k,) = _ONE_VALUE.unpack_from(data, layout.value_offset("k"))
+                continue
+            values, rows, layout = group.values, group.rows, group.layout
+            uid = values[:, layout.columns("run").start : layout.columns("seed").stop].astype(np.int64)
+            uids[rows] = uid
+            if kind in ("episode_start", "episode_end"):
+                for row, message_values in zip(rows, values):
+                    ticks[row] = self._episode_message(layout.ros_message(message_values), kind)
+                continue
+            ks = values[:, layout.columns("k")][:, 0].astype(np.int64)
+            keys = [((int(u[0]), int(u[1]), int(u[2])), int(k)) for u, k in zip(uid, ks)]
             if kind == "action":
-                return uid, self._request_ticks.get((uid, int(k)))
-            (agent,) = _ONE_VALUE.unpack_from(data, layout.value_offset("agent"))
-            (frame,) = _ONE_VALUE.unpack_from(data, layout.value_offset("frame"))
-        except (codec.CodecError, ValueError, struct.error):
-            return None, None
-        tick = decision_tick(int(agent), int(k), int(frame))
-        if kind == "decision_request":
-            self._request_ticks[(uid, int(k))] = tick
-        else:
-            self._request_ticks.pop((uid, int(k)), None)
-        return uid, tick
+                ticks[rows] = [self._request_ticks.get(key, -1) for key in keys]
+                continue
+            agents = values[:, layout.columns("agent")][:, 0]
+            frames = values[:, layout.columns("frame")][:, 0]
+            decision = decision_ticks(agents, ks, frames)
+            ticks[rows] = decision
+            if kind == "decision_request":
+                self._request_ticks.update(zip(keys, decision.tolist()))
+            else:  # applied: its answers are in
+                for key in keys:
+                    self._request_ticks.pop(key, None)
+
+    def _episode_message(self, message: Any, kind: str) -> int:
+        """Keep what an episode start or end tells; its tick (0, t_end)."""
+        if kind == "episode_start":
+            self._starts.append(codec.decode(message, codec.EpisodeStartMsg))
+            return 0
+        end = codec.decode(message, codec.EpisodeEndMsg)
+        self.loss.episode_end((end.run, end.episode, end.seed), end.published)
+        return end.t_end
 
     def finish(self) -> dict[str, str]:
         """Check for losses, write the report and the replay data, finish the file and write metadata.yaml."""
@@ -243,8 +295,9 @@ class RecorderNode(Node):
         lost = int(report["lost_messages"])
         log = self.get_logger().error if lost else self.get_logger().info
         details = ", ".join(f"{key[5:]} {value}" for key, value in report.items() if key.startswith("lost."))
+        usage = resource.getrusage(resource.RUSAGE_SELF)
         log(f"recorded {info.message_count} messages of {report['episodes_checked']} finished episodes to "
-            f"{self.directory}: {lost} lost" + (f" (published/recorded: {details})" if details else ""))
+            f"{self.directory} (cpu {usage.ru_utime + usage.ru_stime:.2f} s): {lost} lost" + (f" (published/recorded: {details})" if details else ""))
         return report
 
     def _write_replay_data(self) -> None:
@@ -277,15 +330,14 @@ class _StopRequest:
 
 def _spin_until_drained(executor: Any, node: RecorderNode, stop: _StopRequest) -> None:
     """Take messages in bursts: sleep poll_period_s while the (deep) reader queues fill, then take everything that
-    is waiting. Fewer wake-ups keep the recorder out of the way of the lockstep round trips it records."""
+    is waiting straight from the subscriptions. Fewer wake-ups, and no executor between DDS and the bag, keep the
+    recorder out of the way of the lockstep round trips it records; the executor only serves the ready timer and
+    the parameter services."""
     config = node.config
     while True:
         time.sleep(config.poll_period_s)
-        while True:
-            received = node.received
-            executor.spin_once(timeout_sec=0)
-            if node.received == received:
-                break
+        node.take_waiting()
+        executor.spin_once(timeout_sec=0)
         if stop.requested_s is None:
             continue
         now = time.monotonic()
@@ -302,7 +354,7 @@ def main(argv: list[str] | None = None) -> int:
     code = 0
     try:
         node = RecorderNode()
-        executor = EventsExecutor()
+        executor = SingleThreadedExecutor()
         executor.add_node(node)
         _spin_until_drained(executor, node, stop)
     except (ConfigError, OrderDataError, BagError, ValueError) as error:
