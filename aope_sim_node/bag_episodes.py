@@ -24,7 +24,7 @@ from aope_interfaces_py import codec
 from aope_interfaces_py.agents import AGENT_NAMES, FRAME_SCALE, OBS_DIMS, AgentId
 from aope_interfaces_py.topics import CLOCK_TYPE, FLOAT64_MULTI_ARRAY_TYPE
 from aope_sim_node.bag import BagError, BagFileWriter
-from aope_sim_node.bag_reader import McapFile, read_bag
+from aope_sim_node.bag_reader import ChunkBlocks, McapFile, bag_files, stream_mcap
 from aope_sim_node.orders import OrderSet, load_orders
 from aope_sim_node.wire_blocks import DecodedGroup, decode_block
 
@@ -184,131 +184,202 @@ class BagEpisodes:
 EpisodeOf = Callable[[Uid], EpisodeRecord]
 """The record of a uid, created on first use."""
 
+_UID_FIELDS = ("run", "episode", "seed")
+_COPIED_FIELDS: dict[str, tuple[str, ...]] = {
+    "decision_applied": (*_UID_FIELDS, "k", "agent", "conveyor", "frame", "action", "log_prob", "global_state"),
+    "decision_request": (*_UID_FIELDS, "k", "agent", "conveyor", "frame", "observation", "mask"),
+    "action": _UID_FIELDS,
+}
+"""The fields the reader keeps of each decision kind, copied out of the chunks as columns."""
+_VECTOR_FIELDS = {"global_state", "observation", "mask"}
+"""Copied as float64 [n, width]; the other fields as int64 [n], except log_prob: float64 [n]."""
+_DECODED_KINDS = {"episode_start", "episode_end", "policy_info"}
+"""The few per-episode kinds, decoded message by message."""
+
 
 @dataclass
-class _Parts:
-    """Decoded groups of one kind, with the topic they came from."""
+class _Piece:
+    """The messages of one layout in one block of a chunk, decoded on a reader thread: the columns of
+    _COPIED_FIELDS (copies: the chunk is dropped afterwards), or the decoded messages of _DECODED_KINDS."""
 
-    groups: list[tuple[str, DecodedGroup]] = field(default_factory=list)
+    topic: str
+    kind: str
+    """"" for /clock"""
+    n: int
+    columns: dict[str, np.ndarray] = field(default_factory=dict)
+    policy: str = ""
+    messages: list[codec.WireMessage] = field(default_factory=list)
 
-    def column(self, name: str, dtype: type = np.int64) -> np.ndarray:
-        if not self.groups:
-            return np.zeros(0, dtype)
-        return np.concatenate([g.values[:, g.layout.columns(name)].reshape(-1) for _, g in self.groups]).astype(dtype)
+
+def _decode_chunk(file: McapFile, blocks: ChunkBlocks) -> list[_Piece]:
+    """Decode one chunk's messages into pieces. This runs on the reader's worker threads: the numpy copies release
+    the GIL, so decoding one chunk overlaps the decompression of the next."""
+    pieces = []
+    for channel_id, block in blocks:
+        topic = file.channels[channel_id].topic
+        message_type = file.topic_type(channel_id)
+        if message_type == CLOCK_TYPE:
+            pieces.append(_Piece(topic, "", len(block.log_times)))
+            continue
+        if message_type != FLOAT64_MULTI_ARRAY_TYPE:
+            raise BagError(f"{file.path}: topic {topic} has type {message_type!r}: not an AOPE bag")
+        try:
+            groups = decode_block(block.payloads)
+        except codec.CodecError as error:
+            raise codec.CodecError(f"{file.path}: topic {topic}: {error}") from None
+        pieces.extend(_piece(topic, group) for group in groups)
+    return pieces
+
+
+def _piece(topic: str, group: DecodedGroup) -> _Piece:
+    kind = group.first.KIND
+    piece = _Piece(topic, kind, len(group.rows))
+    if kind in _DECODED_KINDS:
+        piece.messages = [codec.decode_any(group.layout.ros_message(values)) for values in group.values]
+    for name in _COPIED_FIELDS.get(kind, ()):
+        source = group.values[:, group.layout.columns(name)]
+        if name in _VECTOR_FIELDS:
+            piece.columns[name] = np.array(source, dtype=np.float64, order="C")
+        else:
+            piece.columns[name] = source[:, 0].astype(np.float64 if name == "log_prob" else np.int64)
+    if kind == "decision_applied":
+        piece.policy = group.layout.text("policy")
+    return piece
+
+
+class _Pool:
+    """The pieces of one kind (of one agent, for requests), in file order, as one table."""
+
+    def __init__(self, pieces: list[_Piece]) -> None:
+        self.pieces = pieces
+        self.n = sum(piece.n for piece in pieces)
+
+    def column(self, name: str) -> np.ndarray:
+        if not self.pieces:
+            return np.zeros(0, np.int64)
+        return np.concatenate([piece.columns[name] for piece in self.pieces])
+
+    def uids(self) -> list[np.ndarray]:
+        return [self.column(name) for name in _UID_FIELDS]
 
     def width(self, name: str) -> int:
-        widths = {g.layout.columns(name).stop - g.layout.columns(name).start for _, g in self.groups}
+        widths = {piece.columns[name].shape[1] for piece in self.pieces}
         if len(widths) > 1:
             raise BagError(f"field {name!r} has several widths {sorted(widths)} in one bag (several order sets?): "
                            "read such bags one order set at a time")
         return widths.pop()
 
-    def gather(self, name: str, picks: np.ndarray, out: np.ndarray) -> np.ndarray:
-        """out[i] = row picks[i] (an index into the groups' concatenation) of the field `name`: one copy, straight
-        from the groups' views."""
-        inverse = np.full(sum(len(g.rows) for _, g in self.groups), -1, np.int64)
-        inverse[picks] = np.arange(len(picks))
-        offset = 0
-        for _, group in self.groups:
-            positions = inverse[offset : offset + len(group.rows)]
-            offset += len(group.rows)
-            source = group.values[:, group.layout.columns(name)]
-            keep = positions >= 0
+    def scatter(self, name: str, positions: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """out[positions[i]] = row i of the field `name`, skipping the rows whose position is -1: one copy."""
+        begin = 0
+        for piece in self.pieces:
+            where = positions[begin : begin + piece.n]
+            begin += piece.n
+            keep = where >= 0
             if keep.all():
-                out[positions] = source
+                out[where] = piece.columns[name]
             elif keep.any():
-                out[positions[keep]] = source[keep]
+                out[where[keep]] = piece.columns[name][keep]
         return out
 
-    def texts(self, key: str) -> np.ndarray:
-        return np.concatenate([np.full(len(g.rows), g.layout.text(key), dtype=object) for _, g in self.groups])
 
-    def topics(self) -> np.ndarray:
-        return np.concatenate([np.full(len(g.rows), topic, dtype=object) for topic, g in self.groups])
-
-    def messages(self) -> Iterable[codec.WireMessage]:
-        for _, group in self.groups:
-            for row in range(len(group.rows)):
-                yield codec.decode_any(group.layout.ros_message(group.values[row]))
-
-
-def _decode_files(files: list[McapFile]) -> tuple[dict[str, _Parts], dict[str, int]]:
-    parts: dict[str, _Parts] = {kind: _Parts() for kind in codec.MESSAGE_KINDS}
-    counts: dict[str, int] = {}
-    for file in files:
-        for channel_id, channel in file.channels.items():
-            blocks = file.blocks.get(channel_id, [])
-            counts[channel.topic] = counts.get(channel.topic, 0) + sum(len(b.log_times) for b in blocks)
-            message_type = file.topic_type(channel_id)
-            if message_type == CLOCK_TYPE:
-                continue
-            if message_type != FLOAT64_MULTI_ARRAY_TYPE:
-                raise BagError(f"{file.path}: topic {channel.topic} has type {message_type!r}: not an AOPE bag")
-            for block in blocks:
-                try:
-                    groups = decode_block(block.payloads)
-                except codec.CodecError as error:
-                    raise codec.CodecError(f"{file.path}: topic {channel.topic}: {error}") from None
-                for group in groups:
-                    parts[group.first.KIND].groups.append((channel.topic, group))
-    return parts, counts
+def _sorted_runs(keys: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """(order sorting the rows by the integer key columns, most significant first; the start of each run of equal
+    keys in that order). The sort is stable, so equal keys stay in file order. The columns are folded into one
+    int64 key for a single argsort when their ranges allow, else sorted with lexsort."""
+    n = len(keys[0])
+    if n == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    combined = np.zeros(n, np.int64)
+    span = 1
+    for column in reversed(keys):
+        low, high = int(column.min()), int(column.max())
+        if span * (high - low + 1) >= 1 << 62:
+            order = np.lexsort(keys[::-1])
+            return order, _run_starts([column[order] for column in keys])
+        combined += (column - low) * span
+        span *= high - low + 1
+    order = np.argsort(combined, kind="stable")
+    return order, _run_starts([combined[order]])
 
 
-def _uids(parts: _Parts) -> np.ndarray:
-    return np.stack([parts.column("run"), parts.column("episode"), parts.column("seed")], axis=1)
+def _run_starts(sorted_keys: list[np.ndarray]) -> np.ndarray:
+    """The start of each run of equal keys in sorted key columns."""
+    changed = np.zeros(max(0, len(sorted_keys[0]) - 1), bool)
+    for column in sorted_keys:
+        changed |= column[1:] != column[:-1]
+    return np.concatenate([[0], np.flatnonzero(changed) + 1]) if len(sorted_keys[0]) else np.zeros(0, np.int64)
 
 
-def _group(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Rows grouped by their integer key rows: (order sorting the rows by key, start of each group in that order,
-    the group's key). lexsort on the columns is much faster than np.unique(axis=0)."""
-    order = np.lexsort(keys.T[::-1])
-    sorted_keys = keys[order]
-    if len(order) == 0:
-        return order, np.zeros(0, np.int64), sorted_keys
-    starts = np.concatenate([[0], np.flatnonzero(np.any(sorted_keys[1:] != sorted_keys[:-1], axis=1)) + 1])
-    return order, starts, sorted_keys[starts]
+def _key_counts(keys: list[np.ndarray]) -> Iterable[tuple[tuple[int, ...], int]]:
+    """(key, rows with that key) for each distinct key, in key order."""
+    order, starts = _sorted_runs(keys)
+    firsts = np.stack([column[order[starts]] for column in keys], axis=1).tolist()
+    return zip(map(tuple, firsts), np.diff(np.append(starts, len(order))).tolist())
 
 
-def _first_per_key(keys: np.ndarray) -> np.ndarray:
-    """Row indices sorted by key rows (lexicographic), keeping the first row of each distinct key."""
-    order, starts, _ = _group(keys)
-    return order[starts]
+def _first_of_each_key(keys: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """(the row that comes first in file order for each distinct key, in key order; how many rows repeat it)."""
+    order, starts = _sorted_runs(keys)
+    return order[starts], np.diff(np.append(starts, len(order))) - 1
 
 
-def _slices(uids: np.ndarray) -> dict[Uid, slice]:
-    """Row ranges per uid of rows sorted by uid."""
-    _, starts, unique = _group(uids)
-    ends = np.append(starts[1:], len(uids))
-    return {(int(a), int(b), int(c)): slice(int(s), int(e)) for (a, b, c), s, e in zip(unique.tolist(), starts, ends)}
+def _positions(picks: np.ndarray, n: int) -> np.ndarray:
+    """positions[picks[i]] = i, -1 for the rows not picked."""
+    positions = np.full(n, -1, np.int64)
+    positions[picks] = np.arange(len(picks))
+    return positions
+
+
+def _uid_slices(uids: list[np.ndarray]) -> list[tuple[Uid, slice]]:
+    """(uid, its rows) of rows sorted by uid."""
+    starts = _run_starts(uids)
+    ends = np.append(starts[1:], len(uids[0]))
+    firsts = np.stack([column[starts] for column in uids], axis=1).tolist()
+    return [((run, number, seed), slice(begin, end))
+            for (run, number, seed), begin, end in zip(firsts, starts.tolist(), ends.tolist())]
 
 
 def read_episodes(path: str | Path, *, salvage: bool = False, threads: int = 2) -> BagEpisodes:
-    """Read a bag directory (or one .mcap file) into episodes."""
-    files = read_bag(path, salvage=salvage, threads=threads)
-    parts, topic_counts = _decode_files(files)
+    """Read a bag directory (or one .mcap file) into episodes. Each chunk is decoded as soon as it is decompressed
+    (stream_mcap), so the McapFiles of BagEpisodes.files hold no message blocks (read_bag gives those)."""
+    files = []
+    pieces: list[_Piece] = []
+    for file_path in bag_files(path):
+        file, chunks = stream_mcap(file_path, _decode_chunk, salvage=salvage, threads=threads)
+        files.append(file)
+        pieces.extend(piece for chunk in chunks for piece in chunk)
+    topic_counts = {channel.topic: 0 for file in files for channel in file.channels.values()}
+    by_kind: dict[str, list[_Piece]] = {}
+    for piece in pieces:
+        topic_counts[piece.topic] = topic_counts.get(piece.topic, 0) + piece.n
+        by_kind.setdefault(piece.kind, []).append(piece)
+    del pieces  # the pools below hold the pieces only until their columns are pooled
     episodes: dict[Uid, EpisodeRecord] = {}
 
     def episode(uid: Uid) -> EpisodeRecord:
         return episodes.setdefault(uid, EpisodeRecord(uid))
 
     for kind in ("episode_start", "episode_end"):
-        for topic, message in zip(parts[kind].topics() if parts[kind].groups else [], parts[kind].messages()):
-            record = episode((message.run, message.episode, message.seed))
-            if getattr(record, kind[len("episode_"):]) is not None:
-                record.problems.append(f"{kind} recorded twice")
-            setattr(record, kind[len("episode_"):], message)
-            record.topic_counts[topic] = record.topic_counts.get(topic, 0) + 1
+        for piece in by_kind.get(kind, []):
+            for message in piece.messages:
+                record = episode((message.run, message.episode, message.seed))
+                if getattr(record, kind[len("episode_"):]) is not None:
+                    record.problems.append(f"{kind} recorded twice")
+                setattr(record, kind[len("episode_"):], message)
+                record.topic_counts[piece.topic] = record.topic_counts.get(piece.topic, 0) + 1
 
-    _count_topics(parts["action"], episode)
-    _count_topics(parts["decision_request"], episode)
-    _count_topics(parts["decision_applied"], episode)
-    for uid, count in _rows_per_uid(parts["action"]).items():
-        episode(uid).actions = count
-    applied = _attach_applied(parts["decision_applied"], episode)
-    requests = _attach_requests(parts["decision_request"], episode)
+    for kind in ("action", "decision_request", "decision_applied"):
+        _count_topics(by_kind.get(kind, []), episode)
+    if by_kind.get("action"):
+        for uid, count in _key_counts(_Pool(by_kind["action"]).uids()):
+            episode(uid).actions = count  # type: ignore[arg-type]
+    applied = _attach_applied(_Pool(by_kind.pop("decision_applied", [])), episode)
+    requests = _attach_requests(by_kind.pop("decision_request", []), episode)
     for record in episodes.values():
         _check(record)
-    policy_infos = [message for message in parts["policy_info"].messages() if isinstance(message, codec.PolicyInfoMsg)]
+    policy_infos = [message for piece in by_kind.get("policy_info", []) for message in piece.messages
+                    if isinstance(message, codec.PolicyInfoMsg)]
     return BagEpisodes(
         path=Path(path),
         files=files,
@@ -321,82 +392,76 @@ def read_episodes(path: str | Path, *, salvage: bool = False, threads: int = 2) 
     )
 
 
-def _rows_per_uid(parts: _Parts) -> dict[Uid, int]:
-    if not parts.groups:
-        return {}
-    uids = _uids(parts)
-    _, starts, unique = _group(uids)
-    counts = np.diff(np.append(starts, len(uids)))
-    return {(int(a), int(b), int(c)): int(n) for (a, b, c), n in zip(unique.tolist(), counts.tolist())}
-
-
-def _count_topics(parts: _Parts, episode: EpisodeOf) -> None:
-    if not parts.groups:
+def _count_topics(pieces: list[_Piece], episode: EpisodeOf) -> None:
+    if not pieces:
         return
-    names = sorted({topic for topic, _ in parts.groups})
-    codes = np.concatenate([np.full(len(g.rows), names.index(topic)) for topic, g in parts.groups])
-    keys = np.concatenate([_uids(parts), codes[:, None]], axis=1)
-    _, starts, unique = _group(keys)
-    counts = np.diff(np.append(starts, len(keys)))
-    for (run, number, seed, code), count in zip(unique.tolist(), counts.tolist()):
+    names = sorted({piece.topic for piece in pieces})
+    codes = np.concatenate([np.full(piece.n, names.index(piece.topic)) for piece in pieces])
+    for (run, number, seed, code), count in _key_counts([*_Pool(pieces).uids(), codes]):
         record = episode((run, number, seed))
         record.topic_counts[names[code]] = record.topic_counts.get(names[code], 0) + count
 
 
-def _attach_applied(parts: _Parts, episode: EpisodeOf) -> AppliedColumns | None:
-    """Pool the applied decisions (once per uid and k) sorted by (uid, k); give each episode its slice."""
-    if not parts.groups:
+def _attach_applied(pool: _Pool, episode: EpisodeOf) -> AppliedColumns | None:
+    """Pool the applied decisions (the first of each uid and k) sorted by (uid, k); give each episode its slice."""
+    if not pool.n:
         return None
-    uids = _uids(parts)
-    k = parts.column("k")
-    order, starts, _ = _group(np.concatenate([uids, k[:, None]], axis=1))
-    picks = order[starts]
-    repeats = np.diff(np.append(starts, len(order))) - 1
+    uids = pool.uids()
+    k = pool.column("k")
+    picks, repeats = _first_of_each_key([*uids, k])
+    positions = _positions(picks, pool.n)
+    policies = np.concatenate([np.full(piece.n, piece.policy, dtype=object) for piece in pool.pieces])
     pooled = AppliedColumns(
         k=k[picks],
-        agent=parts.column("agent")[picks],
-        conveyor=parts.column("conveyor")[picks],
-        frame=parts.column("frame")[picks],
-        action=parts.column("action")[picks],
-        log_prob=parts.column("log_prob", np.float64)[picks],
-        global_state=parts.gather("global_state", picks, np.empty((len(picks), parts.width("global_state")))),
-        policy=parts.texts("policy")[picks],
+        agent=pool.column("agent")[picks],
+        conveyor=pool.column("conveyor")[picks],
+        frame=pool.column("frame")[picks],
+        action=pool.column("action")[picks],
+        log_prob=pool.column("log_prob")[picks],
+        global_state=pool.scatter("global_state", positions, np.empty((len(picks), pool.width("global_state")))),
+        policy=policies[picks],
     )
-    for uid, rows in _slices(uids[picks]).items():
+    duplicates = np.concatenate([[0], np.cumsum(repeats)])
+    for uid, rows in _uid_slices([column[picks] for column in uids]):
         record = episode(uid)
-        duplicates = int(repeats[rows].sum())
-        if duplicates:
-            record.problems.append(f"{duplicates} decisions applied twice")
+        repeated = int(duplicates[rows.stop] - duplicates[rows.start])
+        if repeated:
+            record.problems.append(f"{repeated} decisions applied twice")
         record.applied = pooled.rows(rows)
         record.applied_rows = rows
     return pooled
 
 
-def _attach_requests(parts: _Parts, episode: EpisodeOf) -> dict[AgentId, RequestColumns]:
+def _attach_requests(pieces: list[_Piece], episode: EpisodeOf) -> dict[AgentId, RequestColumns]:
     """Pool each agent's requests (the first send per uid and k) sorted by (uid, k); give each episode its slice.
     The actor input is assembled in place: observation and mask are copied once, straight into it."""
-    groups_by_agent: dict[int, _Parts] = {}
-    for topic, group in parts.groups:
-        groups_by_agent.setdefault(int(group.first.agent), _Parts()).groups.append((topic, group))
+    pieces_by_agent: dict[int, list[_Piece]] = {}
+    for piece in pieces:
+        agents = piece.columns["agent"]
+        if np.any(agents != agents[0]):
+            raise BagError(f"topic {piece.topic}: requests of several agents share one layout")
+        pieces_by_agent.setdefault(int(agents[0]), []).append(piece)
     pooled: dict[AgentId, RequestColumns] = {}
-    for agent_index, agent_parts in groups_by_agent.items():
+    for agent_index, agent_pieces in sorted(pieces_by_agent.items()):
         agent = AgentId(agent_index)
-        obs_dim, n_actions = agent_parts.width("observation"), agent_parts.width("mask")
+        pool = _Pool(agent_pieces)
+        obs_dim, n_actions = pool.width("observation"), pool.width("mask")
         if obs_dim != OBS_DIMS[agent]:
             raise BagError(f"{agent.name} requests carry {obs_dim} observation values, expected {OBS_DIMS[agent]}")
-        uids = _uids(agent_parts)
-        k = agent_parts.column("k")
-        picks = _first_per_key(np.concatenate([uids, k[:, None]], axis=1))
-        frame = agent_parts.column("frame")[picks]
+        uids = pool.uids()
+        k = pool.column("k")
+        picks, _ = _first_of_each_key([*uids, k])
+        positions = _positions(picks, pool.n)
+        frame = pool.column("frame")[picks]
         actor_input = np.empty((len(picks), obs_dim + n_actions + 1))
-        agent_parts.gather("observation", picks, actor_input[:, :obs_dim])
-        agent_parts.gather("mask", picks, actor_input[:, obs_dim : obs_dim + n_actions])
+        pool.scatter("observation", positions, actor_input[:, :obs_dim])
+        pool.scatter("mask", positions, actor_input[:, obs_dim : obs_dim + n_actions])
         actor_input[:, -1] = frame / FRAME_SCALE
-        pooled[agent] = RequestColumns(k=k[picks], conveyor=agent_parts.column("conveyor")[picks], frame=frame,
+        pooled[agent] = RequestColumns(k=k[picks], conveyor=pool.column("conveyor")[picks], frame=frame,
                                        actor_input=actor_input,
                                        mask=actor_input[:, obs_dim : obs_dim + n_actions].astype(np.int8),
                                        obs_dim=obs_dim)
-        for uid, rows in _slices(uids[picks]).items():
+        for uid, rows in _uid_slices([column[picks] for column in uids]):
             record = episode(uid)
             record.requests[agent] = pooled[agent].rows(rows)
             record.request_rows[agent] = rows

@@ -6,6 +6,10 @@ equal-size CDR payloads of one topic that lie back to back in a chunk, plus thei
 chunk's messages channel by channel, so a whole episode batch is a handful of blocks; any other MCAP file reads
 correctly too, just in smaller blocks.
 
+`stream_mcap(path, consume)` reads a file chunk by chunk instead: each chunk is decompressed and handed to
+`consume` on a worker thread and dropped when it returns, so decoding overlaps decompression and the decompressed
+file is never held whole (read_episodes uses it).
+
 Damage: a file whose footer, summary or a chunk is damaged (truncated by a crash, bytes flipped) raises
 BagCorruptError naming the file and the damage. With salvage=True the file is instead scanned record by record
 from the start and everything before the first damaged record is returned (McapFile.damage says what stopped
@@ -16,12 +20,12 @@ from __future__ import annotations
 
 import struct
 import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from io import BytesIO
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import yaml
@@ -32,7 +36,8 @@ from mcap.records import Attachment, Channel, ChunkIndex, Footer, Header, Metada
 
 from aope_sim_node.bag import BAG_METADATA_FILE, MCAP_MAGIC, MESSAGE_HEADER_BYTES, BagError
 
-__all__ = ["BagCorruptError", "McapFile", "MessageBlock", "bag_files", "read_bag", "read_mcap"]
+__all__ = ["BagCorruptError", "ChunkBlocks", "McapFile", "MessageBlock", "bag_files", "read_bag", "read_mcap",
+           "stream_mcap"]
 
 _RECORD_PREFIX = struct.Struct("<BQ")
 _YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
@@ -93,6 +98,11 @@ class McapFile:
                 yield log_time, payload.tobytes()
 
 
+ChunkBlocks = list[tuple[int, MessageBlock]]
+"""One chunk's messages: (channel id, block) in file order."""
+ChunkResult = TypeVar("ChunkResult")
+
+
 def bag_files(path: str | Path) -> list[Path]:
     """The .mcap files of a bag: metadata.yaml's relative_file_paths, else *.mcap sorted, or the file itself."""
     path = Path(path)
@@ -123,7 +133,22 @@ def read_bag(path: str | Path, *, salvage: bool = False, threads: int = 2) -> li
 
 
 def read_mcap(path: str | Path, *, salvage: bool = False, threads: int = 2) -> McapFile:
-    """Read one .mcap file through its summary and indexes (or, with salvage=True, record by record)."""
+    """Read one .mcap file through its summary and indexes (or, with salvage=True, record by record), keeping
+    every decompressed chunk: McapFile.blocks are views into them."""
+    result, chunks = stream_mcap(path, lambda _file, blocks: blocks, salvage=salvage, threads=threads)
+    for blocks in chunks:
+        for channel_id, block in blocks:
+            result.blocks.setdefault(channel_id, []).append(block)
+    return result
+
+
+def stream_mcap(path: str | Path, consume: Callable[[McapFile, ChunkBlocks], ChunkResult], *, salvage: bool = False,
+                threads: int = 2) -> tuple[McapFile, list[ChunkResult]]:
+    """Read one .mcap file chunk by chunk: consume(file, blocks) runs once per chunk, on `threads` worker threads
+    (with salvage=True on the calling thread, up to the damage); the blocks are views into the decompressed chunk,
+    which is dropped when consume returns, so consume copies what it keeps. Returns the file (schemas, channels,
+    metadata and attachments, no blocks) and consume's results in file order. Errors raised by consume pass through
+    unchanged, also when salvaging."""
     path = Path(path)
     try:
         data = memoryview(path.read_bytes())
@@ -132,9 +157,9 @@ def read_mcap(path: str | Path, *, salvage: bool = False, threads: int = 2) -> M
     if bytes(data[: len(MCAP_MAGIC)]) != MCAP_MAGIC:
         raise BagCorruptError(f"{path}: not an MCAP file (bad magic {bytes(data[:8])!r})")
     if salvage:
-        return _scan(path, data)
+        return _scan(path, data, consume)
     try:
-        return _read_indexed(path, data, threads)
+        return _read_indexed(path, data, threads, consume)
     except BagCorruptError as error:
         raise BagCorruptError(f"{error}; read it with salvage=True to keep the complete episodes before the damage") from None
 
@@ -178,7 +203,8 @@ def _keep(result: McapFile, record: Schema | Channel | Metadata | Attachment) ->
         result.attachments[record.name] = record.data
 
 
-def _read_indexed(path: Path, data: memoryview, threads: int) -> McapFile:
+def _read_indexed(path: Path, data: memoryview, threads: int,
+                  consume: Callable[[McapFile, ChunkBlocks], ChunkResult]) -> tuple[McapFile, list[ChunkResult]]:
     size = len(data)
     if size < len(MCAP_MAGIC) * 2 + _FOOTER_BYTES or bytes(data[-len(MCAP_MAGIC) :]) != MCAP_MAGIC:
         raise BagCorruptError(f"{path}: truncated: no MCAP footer at the end of the file ({size} bytes)")
@@ -213,20 +239,17 @@ def _read_indexed(path: Path, data: memoryview, threads: int) -> McapFile:
         for record_offset in record_offsets:
             _keep(result, _parse(_KEPT_RECORDS[opcode], _record(path, data, record_offset, opcode)[1]))
 
-    def load(index: ChunkIndex) -> list[tuple[int, MessageBlock]]:
+    def load(index: ChunkIndex) -> ChunkResult:
         records = _decompress_chunk(path, data, index.chunk_start_offset)
-        blocks: list[tuple[int, MessageBlock]] = []
+        blocks: ChunkBlocks = []
         for channel_id, index_offset in index.message_index_offsets.items():
             _, body = _record(path, data, index_offset, Opcode.MESSAGE_INDEX)
             entries = np.frombuffer(body, dtype="<u8", offset=6, count=(len(body) - 6) // 8).reshape(-1, 2)
             blocks.extend((channel_id, block) for block in _blocks(path, records, entries[:, 0], entries[:, 1]))
-        return blocks
+        return consume(result, blocks)
 
     with ThreadPoolExecutor(max(1, threads)) as pool:
-        for chunk_blocks in pool.map(load, chunk_indexes):
-            for channel_id, block in chunk_blocks:
-                result.blocks.setdefault(channel_id, []).append(block)
-    return result
+        return result, list(pool.map(load, chunk_indexes))
 
 
 def _decompress_chunk(path: Path, data: memoryview, offset: int) -> np.ndarray:
@@ -279,31 +302,37 @@ def _blocks(path: Path, records: np.ndarray, log_times: np.ndarray, offsets: np.
 # --- salvage: record-by-record scan ------------------------------------------------------------------------------
 
 
-def _scan(path: Path, data: memoryview) -> McapFile:
+def _scan(path: Path, data: memoryview, consume: Callable[[McapFile, ChunkBlocks], ChunkResult]
+          ) -> tuple[McapFile, list[ChunkResult]]:
     result = McapFile(path=path, profile="")
+    results: list[ChunkResult] = []
     offset = len(MCAP_MAGIC)
-    try:
-        while True:
+    while True:
+        blocks = None
+        try:
             opcode, body = _record(path, data, offset)
             if opcode == Opcode.HEADER:
                 result.profile = _parse(Header, body).profile
             elif opcode in _KEPT_RECORDS:
                 _keep(result, _parse(_KEPT_RECORDS[opcode], body))
             elif opcode == Opcode.CHUNK:
-                _scan_chunk(path, result, _decompress_chunk(path, data, offset))
+                blocks = _scan_chunk(path, result, _decompress_chunk(path, data, offset))
             elif opcode in (Opcode.DATA_END, Opcode.FOOTER):
-                return result
-            offset += 9 + len(body)
-    except BagCorruptError as error:
-        result.damage = str(error)
-        return result
-    except Exception as error:  # any undecodable record is damage: stop there, keep what came before
-        result.damage = f"{path}: byte {offset}: undecodable record ({error})"
-        return result
+                return result, results
+        except BagCorruptError as error:
+            result.damage = str(error)
+            return result, results
+        except Exception as error:  # any undecodable record is damage: stop there, keep what came before
+            result.damage = f"{path}: byte {offset}: undecodable record ({error})"
+            return result, results
+        if blocks is not None:
+            results.append(consume(result, blocks))
+        offset += 9 + len(body)
 
 
-def _scan_chunk(path: Path, result: McapFile, records: np.ndarray) -> None:
-    """Locate the messages of a decompressed chunk without its message indexes."""
+def _scan_chunk(path: Path, result: McapFile, records: np.ndarray) -> ChunkBlocks:
+    """Locate the messages of a decompressed chunk without its message indexes (filing the schemas and channels
+    found in it)."""
     raw = records.tobytes()
     per_channel: dict[int, tuple[list[int], list[int]]] = {}
     offset = 0
@@ -323,6 +352,5 @@ def _scan_chunk(path: Path, result: McapFile, records: np.ndarray) -> None:
             channel = _parse(Channel, memoryview(raw)[offset + 9 : offset + 9 + length])
             result.channels[channel.id] = channel
         offset += 9 + length
-    for channel_id, (times, offsets) in per_channel.items():
-        blocks = _blocks(path, records, np.asarray(times, dtype=np.uint64), np.asarray(offsets, dtype=np.uint64))
-        result.blocks.setdefault(channel_id, []).extend(blocks)
+    return [(channel_id, block) for channel_id, (times, offsets) in per_channel.items()
+            for block in _blocks(path, records, np.asarray(times, dtype=np.uint64), np.asarray(offsets, dtype=np.uint64))]
