@@ -135,6 +135,11 @@ class _Field:
     """Fixed keys of a map in wire order; None for a map with any keys (published.<topic>)."""
 
 
+def _fixed_keys(keys: tuple[str, ...]) -> dict[str, tuple[str, ...]]:
+    """Field metadata of a map whose keys are fixed, in wire order (a map without it takes any keys)."""
+    return {"keys": keys}
+
+
 def _fail(kind: str, message: str) -> CodecError:
     return CodecError(f"{kind} message: {message}")
 
@@ -236,7 +241,8 @@ def _count_map(value: Any, kind: str, name: str, keys: tuple[str, ...] | None) -
 
 
 class _Message:
-    """Base of the wire messages: WIRE_FIELDS gives the wire order, KIND the `msg=` label."""
+    """Base of the wire messages: KIND is the `msg=` label; WIRE_FIELDS (derived from the dataclass fields, see
+    _wire_fields) gives the wire order and types."""
 
     KIND: ClassVar[str]
     WIRE_FIELDS: ClassVar[tuple[_Field, ...]]
@@ -253,40 +259,47 @@ class _Message:
         return message
 
 
-_EPISODE_UID = (_Field("run", _Type.INT), _Field("episode", _Type.INT), _Field("seed", _Type.INT))
-
-
-def _check_uid(message: _Message) -> None:
-    kind = message.KIND
-    message._set("run", _int_field(message.run, kind, "run", 0))  # type: ignore[attr-defined]
-    message._set("episode", _int_field(message.episode, kind, "episode", 0))  # type: ignore[attr-defined]
-    message._set("seed", _int_field(message.seed, kind, "seed"))  # type: ignore[attr-defined]
-
-
 @dataclass(frozen=True)
-class DecisionRequestMsg(_Message):
-    """The simulator asks one agent for the action of decision k (topic per agent: request)."""
-
-    KIND: ClassVar[str] = "decision_request"
-    WIRE_FIELDS: ClassVar[tuple[_Field, ...]] = (
-        *_EPISODE_UID,
-        _Field("k", _Type.INT),
-        _Field("agent", _Type.INT),
-        _Field("conveyor", _Type.INT),
-        _Field("frame", _Type.INT),
-        _Field("attempt", _Type.INT),
-        _Field("observation", _Type.ARRAY),
-        _Field("mask", _Type.ARRAY),
-        _Field("rule_features", _Type.ARRAY, optional=True),
-    )
+class _EpisodeMessage(_Message):
+    """The episode uid that every episode message carries first."""
 
     run: int
     episode: int
     seed: int
+
+    def _check_uid(self) -> None:
+        kind = self.KIND
+        self._set("run", _int_field(self.run, kind, "run", 0))
+        self._set("episode", _int_field(self.episode, kind, "episode", 0))
+        self._set("seed", _int_field(self.seed, kind, "seed"))
+
+
+@dataclass(frozen=True)
+class _DecisionMessage(_EpisodeMessage):
+    """The decision a request or an applied decision is about: k, who decides (PC: which conveyor) and when."""
+
     k: int
     agent: AgentId
     conveyor: int
     frame: int
+
+    def _check_decision(self) -> AgentId:
+        kind = self.KIND
+        self._check_uid()
+        agent = _agent_field(self.agent, kind)
+        self._set("agent", agent)
+        self._set("k", _int_field(self.k, kind, "k", 0))
+        self._set("conveyor", _conveyor_field(self.conveyor, kind, agent))
+        self._set("frame", _int_field(self.frame, kind, "frame", 0))
+        return agent
+
+
+@dataclass(frozen=True)
+class DecisionRequestMsg(_DecisionMessage):
+    """The simulator asks one agent for the action of decision k (topic per agent: request)."""
+
+    KIND: ClassVar[str] = "decision_request"
+
     attempt: int
     observation: np.ndarray = field(repr=False)
     mask: np.ndarray = field(repr=False)
@@ -296,12 +309,7 @@ class DecisionRequestMsg(_Message):
 
     def __post_init__(self) -> None:
         kind = self.KIND
-        _check_uid(self)
-        agent = _agent_field(self.agent, kind)
-        self._set("agent", agent)
-        self._set("k", _int_field(self.k, kind, "k", 0))
-        self._set("conveyor", _conveyor_field(self.conveyor, kind, agent))
-        self._set("frame", _int_field(self.frame, kind, "frame", 0))
+        agent = self._check_decision()
         self._set("attempt", _int_field(self.attempt, kind, "attempt", 0))
         self._set("observation", _array_field(self.observation, kind, "observation", OBS_DIMS[agent]))
         mask = _mask_field(self.mask, kind)
@@ -320,22 +328,11 @@ class DecisionRequestMsg(_Message):
 
 
 @dataclass(frozen=True)
-class ActionMsg(_Message):
+class ActionMsg(_EpisodeMessage):
     """An agent's answer to decision k (topic per agent: action)."""
 
     KIND: ClassVar[str] = "action"
-    WIRE_FIELDS: ClassVar[tuple[_Field, ...]] = (
-        *_EPISODE_UID,
-        _Field("k", _Type.INT),
-        _Field("agent", _Type.INT),
-        _Field("action", _Type.INT),
-        _Field("log_prob", _Type.FLOAT),
-        _Field("policy", _Type.TEXT),
-    )
 
-    run: int
-    episode: int
-    seed: int
     k: int
     agent: AgentId
     action: int
@@ -344,7 +341,7 @@ class ActionMsg(_Message):
 
     def __post_init__(self) -> None:
         kind = self.KIND
-        _check_uid(self)
+        self._check_uid()
         self._set("agent", _agent_field(self.agent, kind))
         self._set("k", _int_field(self.k, kind, "k", 0))
         self._set("action", _int_field(self.action, kind, "action", 0))
@@ -353,29 +350,11 @@ class ActionMsg(_Message):
 
 
 @dataclass(frozen=True)
-class DecisionAppliedMsg(_Message):
+class DecisionAppliedMsg(_DecisionMessage):
     """What counted: the action the simulator applied to decision k, with the critic state before it."""
 
     KIND: ClassVar[str] = "decision_applied"
-    WIRE_FIELDS: ClassVar[tuple[_Field, ...]] = (
-        *_EPISODE_UID,
-        _Field("k", _Type.INT),
-        _Field("agent", _Type.INT),
-        _Field("conveyor", _Type.INT),
-        _Field("frame", _Type.INT),
-        _Field("action", _Type.INT),
-        _Field("log_prob", _Type.FLOAT),
-        _Field("global_state", _Type.ARRAY),
-        _Field("policy", _Type.TEXT),
-    )
 
-    run: int
-    episode: int
-    seed: int
-    k: int
-    agent: AgentId
-    conveyor: int
-    frame: int
     action: int
     log_prob: float
     global_state: np.ndarray = field(repr=False)
@@ -383,12 +362,7 @@ class DecisionAppliedMsg(_Message):
 
     def __post_init__(self) -> None:
         kind = self.KIND
-        _check_uid(self)
-        agent = _agent_field(self.agent, kind)
-        self._set("agent", agent)
-        self._set("k", _int_field(self.k, kind, "k", 0))
-        self._set("conveyor", _conveyor_field(self.conveyor, kind, agent))
-        self._set("frame", _int_field(self.frame, kind, "frame", 0))
+        agent = self._check_decision()
         self._set("action", _int_field(self.action, kind, "action", 0))
         self._set("log_prob", _float_field(self.log_prob, kind, "log_prob"))
         self._set("global_state", _array_field(self.global_state, kind, "global_state"))
@@ -402,27 +376,11 @@ def _agent_text_map(value: Any, kind: str, name: str) -> dict[str, str]:
 
 
 @dataclass(frozen=True)
-class EpisodeStartMsg(_Message):
+class EpisodeStartMsg(_EpisodeMessage):
     """An episode begins: what it runs on (orders id and t_ofs), its seed, the policies and the simulator."""
 
     KIND: ClassVar[str] = "episode_start"
-    WIRE_FIELDS: ClassVar[tuple[_Field, ...]] = (
-        *_EPISODE_UID,
-        _Field("t_ofs", _Type.FLOAT),
-        _Field("n_ship", _Type.INT),
-        _Field("n_type", _Type.INT),
-        _Field("n_items", _Type.INT),
-        _Field("n_orders", _Type.INT),
-        _Field("orders", _Type.TEXT),
-        _Field("orders_sha256", _Type.TEXT),
-        _Field("sim_version", _Type.TEXT),
-        _Field("backend", _Type.TEXT),
-        _Field("policies", _Type.TEXT_MAP, keys=AGENT_NAMES),
-    )
 
-    run: int
-    episode: int
-    seed: int
     t_ofs: float
     """Reward offset of the order set in ksec (AOPE_SPEC.md §15)."""
     n_ship: int
@@ -433,12 +391,12 @@ class EpisodeStartMsg(_Message):
     orders_sha256: str
     sim_version: str
     backend: str
-    policies: dict[str, str]
+    policies: dict[str, str] = field(metadata=_fixed_keys(AGENT_NAMES))
     """Policy id per agent name, as announced when the episode started."""
 
     def __post_init__(self) -> None:
         kind = self.KIND
-        _check_uid(self)
+        self._check_uid()
         self._set("t_ofs", _float_field(self.t_ofs, kind, "t_ofs"))
         for name in ("n_ship", "n_type", "n_items", "n_orders"):
             self._set(name, _int_field(getattr(self, name), kind, name, 1))
@@ -448,29 +406,16 @@ class EpisodeStartMsg(_Message):
 
 
 @dataclass(frozen=True)
-class EpisodeEndMsg(_Message):
+class EpisodeEndMsg(_EpisodeMessage):
     """An episode ended: its makespan and what the simulator counted on the way."""
 
     KIND: ClassVar[str] = "episode_end"
-    WIRE_FIELDS: ClassVar[tuple[_Field, ...]] = (
-        *_EPISODE_UID,
-        _Field("t_end", _Type.INT),
-        _Field("makespan_s", _Type.FLOAT),
-        _Field("decisions", _Type.INT_MAP, keys=AGENT_NAMES),
-        _Field("rejected", _Type.INT_MAP, keys=REJECT_REASONS),
-        _Field("duplicates", _Type.INT),
-        _Field("resent", _Type.INT),
-        _Field("published", _Type.INT_MAP),
-    )
 
-    run: int
-    episode: int
-    seed: int
     t_end: int
     makespan_s: float
-    decisions: dict[str, int]
+    decisions: dict[str, int] = field(metadata=_fixed_keys(AGENT_NAMES))
     """Applied decisions per agent name (the four reset decisions of FR included)."""
-    rejected: dict[str, int]
+    rejected: dict[str, int] = field(metadata=_fixed_keys(REJECT_REASONS))
     """Refused answers per reason (REJECT_REASONS)."""
     duplicates: int
     """Valid answers for a decision that had already been applied (e.g. to a re-sent request)."""
@@ -481,7 +426,7 @@ class EpisodeEndMsg(_Message):
 
     def __post_init__(self) -> None:
         kind = self.KIND
-        _check_uid(self)
+        self._check_uid()
         self._set("t_end", _int_field(self.t_end, kind, "t_end", 0))
         self._set("makespan_s", _float_field(self.makespan_s, kind, "makespan_s"))
         self._set("decisions", _count_map(self.decisions, kind, "decisions", AGENT_NAMES))
@@ -496,22 +441,6 @@ class PolicyInfoMsg(_Message):
     """An agent announces the policy that answers its requests (latched; re-announced on every change)."""
 
     KIND: ClassVar[str] = "policy_info"
-    WIRE_FIELDS: ClassVar[tuple[_Field, ...]] = (
-        _Field("agent", _Type.INT),
-        _Field("change", _Type.INT),
-        _Field("k_from", _Type.INT),
-        _Field("obs_dim", _Type.INT),
-        _Field("n_actions", _Type.INT),
-        _Field("rule_feature_dim", _Type.INT),
-        _Field("needs_actor_input", _Type.INT),
-        _Field("needs_rule_features", _Type.INT),
-        _Field("n_ship", _Type.INT),
-        _Field("n_type", _Type.INT),
-        _Field("n_items", _Type.INT),
-        _Field("policy", _Type.TEXT),
-        _Field("orders", _Type.TEXT),
-        _Field("orders_sha256", _Type.TEXT),
-    )
 
     agent: AgentId
     change: int
@@ -551,7 +480,6 @@ class RunEpisodesMsg(_Message):
     """Ask a serving simulator node to run one episode per seed, in this order."""
 
     KIND: ClassVar[str] = "run_episodes"
-    WIRE_FIELDS: ClassVar[tuple[_Field, ...]] = (_Field("request_id", _Type.INT), _Field("seeds", _Type.ARRAY))
 
     request_id: int
     seeds: tuple[int, ...]
@@ -570,11 +498,6 @@ class ReadyMsg(_Message):
     """An auxiliary node (e.g. the recorder) announces that it is subscribed and ready (latched)."""
 
     KIND: ClassVar[str] = "ready"
-    WIRE_FIELDS: ClassVar[tuple[_Field, ...]] = (
-        _Field("pid", _Type.INT),
-        _Field("role", _Type.TEXT),
-        _Field("node", _Type.TEXT),
-    )
 
     pid: int
     role: str
@@ -1212,13 +1135,33 @@ def _plan(cls: type[_Message], entries: tuple[tuple[str, int, int], ...]) -> tup
     return tuple(slots)
 
 
-def _check_classes() -> None:
-    """Every dataclass field is on the wire and vice versa (import-time guard against drifting definitions)."""
-    for cls in _CLASSES.values():
-        names = tuple(f.name for f in fields(cls))  # type: ignore[arg-type]
-        wire = tuple(spec.name for spec in cls.WIRE_FIELDS)
-        if names != wire:
-            raise RuntimeError(f"{cls.__name__}: dataclass fields {names} differ from wire fields {wire}")
+_WIRE_TYPES: dict[str, tuple[_Type, bool]] = {
+    "int": (_Type.INT, False),
+    "AgentId": (_Type.INT, False),
+    "bool": (_Type.INT, False),
+    "float": (_Type.FLOAT, False),
+    "str": (_Type.TEXT, False),
+    "np.ndarray": (_Type.ARRAY, False),
+    "np.ndarray | None": (_Type.ARRAY, True),
+    "tuple[int, ...]": (_Type.ARRAY, False),
+    "dict[str, int]": (_Type.INT_MAP, False),
+    "dict[str, str]": (_Type.TEXT_MAP, False),
+}
+"""Wire type (and whether the field may be absent) of each annotation a message field may have."""
 
 
-_check_classes()
+def _wire_fields(cls: type[_Message]) -> tuple[_Field, ...]:
+    """The dataclass fields are the wire fields, in wire order: the type follows from the annotation, a map's
+    fixed keys from the field metadata (_fixed_keys)."""
+    specs = []
+    for spec in fields(cls):  # type: ignore[arg-type]
+        annotation = spec.type if isinstance(spec.type, str) else getattr(spec.type, "__name__", str(spec.type))
+        if annotation not in _WIRE_TYPES:
+            raise TypeError(f"{cls.__name__}.{spec.name}: annotation {annotation!r} has no wire type")
+        wire_type, optional = _WIRE_TYPES[annotation]
+        specs.append(_Field(spec.name, wire_type, optional, spec.metadata.get("keys")))
+    return tuple(specs)
+
+
+for _cls in _CLASSES.values():
+    _cls.WIRE_FIELDS = _wire_fields(_cls)
