@@ -11,7 +11,8 @@ carousel) are skipped in closed form; every decision, payload, snapshot and the 
 ticking one tick at a time (tests/test_core_cpp.py checks that). While events are recorded it ticks one by one.
 
 GIL policy: Sim's methods hold the GIL (each call is short). VecSim.reset/step and run_episodes release it while
-they simulate; run_episodes can also spread its episodes over n_threads C++ threads.
+they simulate; run_episodes can also spread its episodes over n_threads C++ threads. fill_float64_payloads releases it while it
+copies (the bag writer's compression threads build their chunks with it in parallel).
 
 Errors: an invalid action or a bad argument raises ValueError (the message names the agent, k, tick and the valid
 actions; the state is unchanged); calls out of order (before reset, after the end) and hitting the t_max cap of
@@ -207,3 +208,15 @@ def counter_choose(mask: npt.ArrayLike, seed: int, agent: int, k: int, stream: i
 
 def noise_normals(seed: int, n: int) -> npt.NDArray[np.float64]:
     """The first n noise draws normalvariate(0, 0.2) after random.seed(seed), as the simulator makes them."""
+
+def fill_float64_payloads(out: npt.NDArray[np.uint8], payload_template: bytes,
+                          fields: list[tuple[int, npt.NDArray[np.float64]]], rows: npt.ArrayLike,
+                          ) -> tuple[int, int] | None:
+    """Write m CDR payloads of float64-array messages (aope_sim_node.wire_blocks.BlockEncoder's fast path).
+
+    out: [m, len(payload_template)] uint8 with contiguous rows (any row stride, e.g. the payload columns of a bag
+    writer's records); each payload gets the template's bytes, and for each field (payload_offset, float64
+    [n, width]) the width doubles of row rows[i] at payload_offset. The GIL is released while it copies, and every
+    copied double is checked: returns None, or (message index i, payload byte offset) of the first NaN or ±inf
+    (the payloads before it are complete). ValueError for a bad shape, a field outside the payload, overlapping
+    fields or a row outside a field."""

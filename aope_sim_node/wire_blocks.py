@@ -24,11 +24,13 @@ import numpy as np
 
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import TICKS_PER_S, AgentId, tick_to_ns
+from aope_sim_node import _core
 
 __all__ = [
     "CLOCK_PERIOD_TICKS",
     "CLOCK_MESSAGE_BYTES",
     "ArrayLayout",
+    "BlockEncoder",
     "DecodedGroup",
     "LayoutCache",
     "WireBlockError",
@@ -175,8 +177,48 @@ def encode_into(layout: ArrayLayout, out: np.ndarray, columns: dict[str, Any], b
             values[:, part] = np.asarray(source)[begin : begin + m].reshape(m, -1)
     if not np.isfinite(values).all():
         row, column = np.argwhere(~np.isfinite(values))[0]
-        label = next(name for name, size, stride in layout.dims if stride <= column < stride + size)
-        raise codec.NonFiniteError(f"message {begin + row}, field {label!r}: {values[row, column]!r} is not finite")
+        raise _non_finite(layout, begin + row, column, values[row, column])
+
+
+def _non_finite(layout: ArrayLayout, message: int, column: int, value: float) -> codec.NonFiniteError:
+    label = next(name for name, size, stride in layout.dims if stride <= column < stride + size)
+    return codec.NonFiniteError(f"message {message}, field {label!r}: {float(value)!r} is not finite")
+
+
+class BlockEncoder:
+    """Encodes messages of one layout whose numeric fields come from columns (as for encode_into), in any row order
+    and on any thread: the C++ core copies each message's values from the column arrays into the output rows with
+    the GIL released, checking that they are finite as it copies. Bytes equal encode_into's.
+
+    The column arrays are converted to float64 once, here; the encoder keeps them, so they must not change while
+    it is in use."""
+
+    def __init__(self, layout: ArrayLayout, columns: dict[str, Any]) -> None:
+        self.layout = layout
+        arrays = {name: source for name, source in columns.items() if np.ndim(source) > 0}
+        template = np.empty((1, layout.message_bytes), np.uint8)
+        # prefix, wire version and the constant fields; checks the field names and the constants' finiteness
+        encode_into(layout, template, {name: 0.0 if name in arrays else source for name, source in columns.items()})
+        self._template = template.tobytes()
+        self._fields: list[tuple[int, np.ndarray]] = []
+        for name, source in arrays.items():
+            values = np.ascontiguousarray(source, dtype=np.float64)
+            values = values.reshape(len(values), -1)
+            part = layout.columns(name)
+            if values.shape[1] != part.stop - part.start:
+                raise codec.CodecError(f"field {name!r}: the layout has {part.stop - part.start} values per message, "
+                                       f"the column {values.shape[1]}")
+            self._fields.append((layout.value_offset(name), values))
+
+    def fill(self, rows: np.ndarray, out: np.ndarray) -> None:
+        """Write the CDR bytes of the messages of column rows `rows` into out ([len(rows), message_bytes] uint8,
+        e.g. a view of the bag writer's records). NonFiniteError names the column row and the field."""
+        rows = np.asarray(rows, dtype=np.int64)
+        found = _core.fill_float64_payloads(out, self._template, self._fields, rows)
+        if found is not None:
+            message, offset = found
+            value = out[message, offset : offset + 8].view("<f8")[0]
+            raise _non_finite(self.layout, int(rows[message]), (offset - len(self.layout.prefix)) // 8, value)
 
 
 def encode_block(layout: ArrayLayout, columns: dict[str, Any], n: int) -> np.ndarray:

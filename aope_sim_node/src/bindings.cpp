@@ -4,13 +4,17 @@
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>
 
+#include <algorithm>
 #include <cstring>
 #include <sstream>
 #include <stdexcept>
+#include <string>
+#include <utility>
 
 #include "counter_rng.hpp"
 #include "policies.hpp"
 #include "py_random.hpp"
+#include "records.hpp"
 #include "sim.hpp"
 
 #define STRINGIFY(x) #x
@@ -282,6 +286,59 @@ private:
     Buffers out_{};
 };
 
+// fill_float64_payloads: checks the arguments (with the GIL), then builds the payloads without it.
+py::object fill_float64_payloads(py::array out, const py::bytes& payload_template, const py::list& fields,
+                                 const Int64Array& rows) {
+    if (out.dtype().kind() != 'u' || out.itemsize() != 1 || out.ndim() != 2 || out.strides(1) != 1)
+        throw std::invalid_argument("fill_float64_payloads: out must be a [m, payload_bytes] uint8 array with "
+                                    "contiguous rows");
+    if (!out.writeable()) throw std::invalid_argument("fill_float64_payloads: out is read-only");
+    const std::string template_bytes = payload_template;
+    const size_t payload_bytes = template_bytes.size();
+    const int64_t m = rows.size();
+    if (size_t(out.shape(1)) != payload_bytes || out.shape(0) != m)
+        throw std::invalid_argument("fill_float64_payloads: out is [" + std::to_string(out.shape(0)) + ", " +
+                                    std::to_string(out.shape(1)) + "], the rows and template need [" +
+                                    std::to_string(m) + ", " + std::to_string(payload_bytes) + "]");
+    const auto [lowest, highest] = std::minmax_element(rows.data(), rows.data() + m);
+    using Float64Rows = py::array_t<double, py::array::c_style | py::array::forcecast>;
+    std::vector<Float64Rows> keep_alive;
+    std::vector<aope::Float64Field> parsed;
+    std::vector<std::pair<size_t, size_t>> spans;
+    for (const py::handle& item : fields) {
+        auto [offset, values_object] = item.cast<std::pair<int64_t, py::object>>();
+        Float64Rows values = Float64Rows::ensure(values_object);
+        if (!values || values.ndim() != 2)
+            throw std::invalid_argument("fill_float64_payloads: each field is (payload_offset, float64 [n, width])");
+        const size_t width = values.shape(1);
+        if (offset < 0 || size_t(offset) + 8 * width > payload_bytes)
+            throw std::invalid_argument("fill_float64_payloads: a field of " + std::to_string(width) +
+                                        " doubles at byte " + std::to_string(offset) + " leaves the " +
+                                        std::to_string(payload_bytes) + "-byte payload");
+        if (m > 0 && (*lowest < 0 || *highest >= values.shape(0)))
+            throw std::invalid_argument("fill_float64_payloads: rows " + std::to_string(*lowest) + ".." +
+                                        std::to_string(*highest) + " outside a field of " +
+                                        std::to_string(values.shape(0)) + " rows");
+        parsed.push_back({size_t(offset), width, values.data()});
+        spans.emplace_back(size_t(offset), size_t(offset) + 8 * width);
+        keep_alive.push_back(std::move(values));
+    }
+    std::sort(spans.begin(), spans.end());
+    for (size_t f = 1; f < spans.size(); ++f)
+        if (spans[f].first < spans[f - 1].second)
+            throw std::invalid_argument("fill_float64_payloads: fields overlap at byte " +
+                                        std::to_string(spans[f].first));
+    aope::NonFiniteValue found;
+    {
+        py::gil_scoped_release release;
+        found = aope::fill_float64_payloads(static_cast<uint8_t*>(out.mutable_data()), out.strides(0),
+                                            reinterpret_cast<const uint8_t*>(template_bytes.data()), payload_bytes,
+                                            parsed, rows.data(), m);
+    }
+    if (found.message < 0) return py::none();
+    return py::make_tuple(found.message, found.payload_offset);
+}
+
 }  // namespace
 
 PYBIND11_MODULE(_core, m) {
@@ -291,7 +348,8 @@ Sim implements the Backend protocol of aope_sim_node/api.py; VecSim steps N epis
 numpy arrays in place; run_episodes plays built-in policies entirely in C++.
 
 GIL policy: Sim's methods hold the GIL (each call is short). VecSim.reset/step and run_episodes release it
-while they simulate; run_episodes can also spread episodes over n_threads C++ threads.
+while they simulate; run_episodes can also spread episodes over n_threads C++ threads. fill_float64_payloads
+releases it while it copies.
 Errors: invalid actions and bad arguments raise ValueError, call-order errors and the t_max cap RuntimeError.)doc";
     m.attr("__version__") = MACRO_STRINGIFY(AOPE_VERSION_INFO);
     m.attr("TICK_CAP") = aope::kTickCap;
@@ -445,6 +503,11 @@ Errors: invalid actions and bad arguments raise ValueError, call-order errors an
         py::arg("policy"), py::arg("n_threads") = 1, py::arg("skip_idle_ticks") = true,
         "Play one episode per seed with a built-in policy; returns (t_end int64 [N], decisions int64 [N, 4]).");
 
+    m.def("fill_float64_payloads", &fill_float64_payloads, py::arg("out"), py::arg("payload_template"),
+          py::arg("fields"), py::arg("rows"),
+          "Write m CDR payloads of float64-array messages into out [m, payload_bytes] (GIL released): the template "
+          "bytes, and per field (payload_offset, float64 [n, width]) the values of row rows[i]. Returns None, or "
+          "(message, payload_offset) of the first non-finite value (payloads before it are written).");
     m.def(
         "counter_hash",
         [](int64_t seed, int64_t agent, int64_t k, int64_t stream) {
