@@ -12,10 +12,11 @@ What rosbag2's MCAP storage writes, and therefore what this writer writes (../sh
     summary offsets; and `metadata.yaml` (version 9) in the directory, which may list several .mcap files (one per
     collector worker).
 
-Speed: training writes a bag of ~40k decisions per iteration, so messages are taken as blocks — an [n, size]
-uint8 array of equal-size CDR payloads per channel — and the records of a chunk are built with numpy. Inside a
-chunk, messages are grouped by channel (MCAP does not require log-time order within a chunk; readers order
-through the message indexes); chunks are compressed on a small thread pool while the next one is built.
+Speed: training writes a bag of ~40k decisions per iteration, so messages are taken as blocks of equal-size CDR
+payloads per channel. Inside a chunk, messages are grouped by channel (MCAP does not require log-time order within
+a chunk; readers order through the message indexes). Each chunk is built and compressed on a small thread pool:
+write_records only reserves the chunk's memory, and the pool thread that compresses the chunk fills its records
+first (cache-warm, and in parallel with the caller, which goes on to the next chunk).
 
 Time: this module never reads a clock. Callers pass log_time/publish_time in ns, computed from sim ticks by the
 one rule of aope_sim_node.wire_blocks.stamps_ns (aope_interfaces_py.agents.tick_to_ns of the sim tick).
@@ -347,6 +348,43 @@ class _ChannelPart:
     def total_bytes(self) -> int:
         return self.n_bytes + len(self.single_records)
 
+    @property
+    def n_messages(self) -> int:
+        return sum(len(times) for times in self.log_times) + len(self.single_log_times)
+
+
+@dataclass
+class _PendingChunk:
+    """A chunk handed to the compression pool, which builds its deferred records and compresses it."""
+
+    future: Future[bytes]
+    start_ns: int
+    end_ns: int
+    size: int
+    parts: dict[int, _ChannelPart]
+    arena: np.ndarray | None
+
+
+def _fill_records(records: np.ndarray, channel_id: int, first_sequence: int, log_times: np.ndarray,
+                  publish_times: np.ndarray, fill: Callable[[int, int, np.ndarray], None], begin: int) -> None:
+    """Write the Message records of rows begin … begin+len(records)−1 into `records` ([m, record bytes] uint8):
+    their headers here, their payloads by `fill`."""
+    m = len(records)
+    header = records[:, :MESSAGE_HEADER_BYTES].view(_MESSAGE_HEADER)[:, 0]
+    header["opcode"] = Opcode.MESSAGE
+    header["length"] = records.shape[1] - 9
+    header["channel"] = channel_id
+    header["sequence"] = np.arange(first_sequence, first_sequence + m, dtype=np.uint32)
+    header["log"] = log_times
+    header["pub"] = publish_times
+    fill(begin, begin + m, records[:, MESSAGE_HEADER_BYTES:])
+
+
+def _build_and_compress(level: int, builds: list[Callable[[], None]], pieces: list[Any], size: int) -> bytes:
+    for build in builds:
+        build()
+    return _compress(level, pieces, size)
+
 
 def _compress(level: int, pieces: list[Any], size: int) -> bytes:
     """One zstd frame of the pieces (no join copy). The frame carries an XXH64 content checksum, which the
@@ -388,10 +426,14 @@ class BagFileWriter:
         self._start_ns: int | None = None
         self._end_ns = 0
         self._chunk: dict[int, _ChannelPart] = {}
+        self._chunk_builds: list[Callable[[], None]] = []
+        """the chunk's deferred record fills, run by the pool thread that compresses it"""
         self._chunk_bytes_now = 0
         self._chunk_start_ns = 0
         self._chunk_end_ns = 0
-        self._pending: deque[tuple[Future[bytes], int, int, int, dict[int, _ChannelPart], np.ndarray | None]] = deque()
+        self._pending: deque[_PendingChunk] = deque()
+        self._failed_build: BaseException | None = None
+        """the first error a deferred fill raised (its chunk is left out); raised by the next call"""
         self._arena: np.ndarray | None = None
         """The chunk's record memory: blocks are built in it, and it is reused once its chunk is written (fresh
         memory would cost a page fault per 4 KiB, about a quarter of the writing time)."""
@@ -456,6 +498,7 @@ class BagFileWriter:
         self._sequence[channel_id] = 0
         self._counts[channel_id] = 0
         self._emit_record(channel)
+        self._raise_failed_build()
         return channel_id
 
     def write(self, channel_id: int, log_time_ns: int, publish_time_ns: int, data: bytes) -> None:
@@ -469,7 +512,8 @@ class BagFileWriter:
         )
         part.single_records += data
         self._sequence[channel_id] += 1
-        self._counted(channel_id, 1, log_time_ns, log_time_ns, MESSAGE_HEADER_BYTES + len(data))
+        self._grow_chunk(log_time_ns, log_time_ns, MESSAGE_HEADER_BYTES + len(data))
+        self._raise_failed_build()
 
     def write_block(
         self, channel_id: int, log_times_ns: np.ndarray, publish_times_ns: np.ndarray, payloads: np.ndarray
@@ -483,7 +527,10 @@ class BagFileWriter:
         def copy(begin: int, end: int, out: np.ndarray) -> None:
             out[:] = payloads[begin:end]
 
-        self.write_records(channel_id, log_times_ns, publish_times_ns, payloads.shape[1], copy, n=len(payloads))
+        # filled at once: the caller may reuse `payloads` after this call
+        self._add_records(channel_id, log_times_ns, publish_times_ns, payloads.shape[1], copy, len(payloads),
+                          deferred=False)
+        self._raise_failed_build()
 
     def write_records(
         self,
@@ -496,38 +543,14 @@ class BagFileWriter:
     ) -> None:
         """Add n messages of one channel whose CDR payloads of `payload_bytes` each are built in place:
         fill(begin, end, out) writes rows begin:end into `out`, an [end − begin, payload_bytes] uint8 view of
-        the message records (one copy, straight into the chunk). Large blocks are split at chunk size."""
-        self._require_channel(channel_id)
-        n = len(log_times_ns) if n is None else n
-        if len(log_times_ns) != n or len(publish_times_ns) != n:
-            raise BagError(f"{self.path}: {n} messages need {n} log and publish times, got {len(log_times_ns)} and "
-                           f"{len(publish_times_ns)}")
-        record_bytes = MESSAGE_HEADER_BYTES + payload_bytes
-        per_chunk = max(1, self.chunk_bytes // record_bytes)
-        log_times = np.asarray(log_times_ns, dtype=np.uint64)
-        publish_times = np.asarray(publish_times_ns, dtype=np.uint64)
-        for begin in range(0, n, per_chunk):
-            end = min(n, begin + per_chunk)
-            records = self._records_memory((end - begin) * record_bytes).reshape(end - begin, record_bytes)
-            header = records[:, :MESSAGE_HEADER_BYTES].view(_MESSAGE_HEADER)[:, 0]
-            sequence = self._sequence[channel_id]
-            header["opcode"] = Opcode.MESSAGE
-            header["length"] = 22 + payload_bytes
-            header["channel"] = channel_id
-            header["sequence"] = np.arange(sequence, sequence + end - begin, dtype=np.uint32)
-            header["log"] = log_times[begin:end]
-            header["pub"] = publish_times[begin:end]
-            fill(begin, end, records[:, MESSAGE_HEADER_BYTES:])
-            part = self._chunk.setdefault(channel_id, _ChannelPart())
-            part.seal_singles()
-            part.log_times.append(log_times[begin:end])
-            part.offsets.append(np.arange(end - begin, dtype=np.uint64) * np.uint64(record_bytes)
-                                + np.uint64(part.n_bytes))
-            part.pieces.append(records)
-            part.n_bytes += records.nbytes
-            self._sequence[channel_id] = sequence + end - begin
-            self._counted(channel_id, end - begin, int(log_times[begin:end].min()), int(log_times[begin:end].max()),
-                          records.nbytes)
+        the message records (one copy, straight into the chunk). Large blocks are split at chunk size.
+
+        fill runs later, on the compression thread of its chunk (so that building and compressing use every
+        core), and must therefore only read data that stays unchanged until finish(). When it raises, its chunk
+        is left out of the file and the error is raised by the next call of this writer (finish() still writes a
+        complete, readable file)."""
+        self._add_records(channel_id, log_times_ns, publish_times_ns, payload_bytes, fill, n, deferred=True)
+        self._raise_failed_build()
 
     def attach(self, name: str, media_type: str, data: bytes, log_time_ns: int = 0) -> None:
         """An MCAP attachment (e.g. the order data a renderer needs to re-simulate)."""
@@ -542,6 +565,7 @@ class BagFileWriter:
             AttachmentIndex(offset=offset, length=length, log_time=log_time_ns, create_time=log_time_ns,
                             data_size=len(data), name=name, media_type=media_type)
         )
+        self._raise_failed_build()
 
     def add_metadata(self, name: str, values: Mapping[str, str]) -> None:
         """An MCAP Metadata record (string → string)."""
@@ -555,8 +579,10 @@ class BagFileWriter:
         length = self._emit_record(Metadata(name=name, metadata=dict(values)))
         self._metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
         self._metadata_count += 1
+        self._raise_failed_build()
 
     def info(self) -> BagFileInfo:
+        """The messages written so far (a chunk counts once it is written)."""
         return BagFileInfo(
             path=self.path.name,
             topics=list(self._topics.values()),
@@ -569,9 +595,11 @@ class BagFileWriter:
         """Flush the last chunk, write the rosbag2 metadata record, the summary and the footer; close the file."""
         if self._finished or self._file is None:
             return self.info()
+        failure = None
         try:
             self._flush_chunk()
             self._drain_chunks()
+            failure, self._failed_build = self._failed_build, None
             serialized = _dump_yaml(bag_metadata([self.info()]))
             self.add_metadata(ROSBAG2_METADATA_RECORD, {"serialized_metadata": serialized, "ros_distro": ROS_DISTRO})
             self._emit_record(DataEnd(data_section_crc=0))
@@ -581,6 +609,8 @@ class BagFileWriter:
             if self._pool is not None:
                 self._pool.shutdown(wait=True, cancel_futures=True)
             self._file.close()
+        if failure is not None:
+            raise failure
         return self.info()
 
     # internals
@@ -594,10 +624,41 @@ class BagFileWriter:
         if channel_id not in self._channels:
             raise BagError(f"{self.path}: unknown channel id {channel_id} (known: {sorted(self._channels)})")
 
-    def _counted(self, channel_id: int, n: int, first_ns: int, last_ns: int, n_bytes: int) -> None:
-        self._counts[channel_id] += n
-        self._start_ns = first_ns if self._start_ns is None else min(self._start_ns, first_ns)
-        self._end_ns = max(self._end_ns, last_ns)
+    def _add_records(self, channel_id: int, log_times_ns: np.ndarray, publish_times_ns: np.ndarray,
+                     payload_bytes: int, fill: Callable[[int, int, np.ndarray], None], n: int | None,
+                     deferred: bool) -> None:
+        """Reserve the records of n messages in the chunks (split at chunk size) and fill them: now, or in the
+        chunk's compression job."""
+        self._require_channel(channel_id)
+        n = len(log_times_ns) if n is None else n
+        if len(log_times_ns) != n or len(publish_times_ns) != n:
+            raise BagError(f"{self.path}: {n} messages need {n} log and publish times, got {len(log_times_ns)} and "
+                           f"{len(publish_times_ns)}")
+        record_bytes = MESSAGE_HEADER_BYTES + payload_bytes
+        per_chunk = max(1, self.chunk_bytes // record_bytes)
+        log_times = np.asarray(log_times_ns, dtype=np.uint64)
+        publish_times = np.asarray(publish_times_ns, dtype=np.uint64)
+        for begin in range(0, n, per_chunk):
+            end = min(n, begin + per_chunk)
+            records = self._records_memory((end - begin) * record_bytes).reshape(end - begin, record_bytes)
+            build = functools.partial(_fill_records, records, channel_id, self._sequence[channel_id],
+                                      log_times[begin:end], publish_times[begin:end], fill, begin)
+            if deferred:
+                self._chunk_builds.append(build)
+            else:
+                build()
+            part = self._chunk.setdefault(channel_id, _ChannelPart())
+            part.seal_singles()
+            part.log_times.append(log_times[begin:end])
+            part.offsets.append(np.arange(end - begin, dtype=np.uint64) * np.uint64(record_bytes)
+                                + np.uint64(part.n_bytes))
+            part.pieces.append(records)
+            part.n_bytes += records.nbytes
+            self._sequence[channel_id] += end - begin
+            self._grow_chunk(int(log_times[begin:end].min()), int(log_times[begin:end].max()), records.nbytes)
+
+    def _grow_chunk(self, first_ns: int, last_ns: int, n_bytes: int) -> None:
+        """Account for records just added to the chunk; hand it to the pool when it is full."""
         if not self._chunk_bytes_now:
             self._chunk_start_ns, self._chunk_end_ns = first_ns, last_ns
         self._chunk_start_ns = min(self._chunk_start_ns, first_ns)
@@ -605,6 +666,11 @@ class BagFileWriter:
         self._chunk_bytes_now += n_bytes
         if self._chunk_bytes_now >= self.chunk_bytes:
             self._flush_chunk()
+
+    def _raise_failed_build(self) -> None:
+        if self._failed_build is not None:
+            failure, self._failed_build = self._failed_build, None
+            raise failure
 
     def _open_file(self) -> BufferedWriter:
         if self._file is None:
@@ -649,22 +715,35 @@ class BagFileWriter:
         self._chunk_bytes_now = 0
         for part in parts.values():
             part.seal_singles()
+        builds, self._chunk_builds = self._chunk_builds, []
         pieces = [piece for part in parts.values() for piece in part.pieces]
         size = sum(part.n_bytes for part in parts.values())
-        future = self._open_pool().submit(_compress, self.zstd_level, pieces, size)
-        self._pending.append((future, self._chunk_start_ns, self._chunk_end_ns, size, parts, arena))
+        future = self._open_pool().submit(_build_and_compress, self.zstd_level, builds, pieces, size)
+        self._pending.append(_PendingChunk(future, self._chunk_start_ns, self._chunk_end_ns, size, parts, arena))
         while len(self._pending) > self.compression_threads:
-            self._write_chunk(*self._pending.popleft())
+            self._write_chunk(self._pending.popleft())
 
     def _drain_chunks(self) -> None:
         while self._pending:
-            self._write_chunk(*self._pending.popleft())
+            self._write_chunk(self._pending.popleft())
 
-    def _write_chunk(self, future: Future[bytes], start: int, end: int, size: int,
-                     parts: dict[int, _ChannelPart], arena: np.ndarray | None) -> None:
-        compressed = future.result()
-        if arena is not None:
-            self._spare_arenas.append(arena)
+    def _write_chunk(self, chunk: _PendingChunk) -> None:
+        """Write a chunk the pool has finished, its message indexes, and count its messages; a chunk whose build
+        failed is left out (its error kept for the next call)."""
+        if chunk.arena is not None:
+            self._spare_arenas.append(chunk.arena)
+        try:
+            compressed = chunk.future.result()
+        except Exception as error:  # noqa: BLE001 - any error of a caller's fill; re-raised by the next call
+            error.add_note(f"{self.path}: the chunk of {sum(p.n_messages for p in chunk.parts.values())} messages "
+                           f"it was in is left out of the file")
+            self._failed_build = self._failed_build or error
+            return
+        start, end, size, parts = chunk.start_ns, chunk.end_ns, chunk.size, chunk.parts
+        for channel_id, part in parts.items():
+            self._counts[channel_id] += part.n_messages
+        self._start_ns = start if self._start_ns is None else min(self._start_ns, start)
+        self._end_ns = max(self._end_ns, end)
         crc = 0
         chunk_offset = self._offset
         compression = b"zstd"
