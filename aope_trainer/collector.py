@@ -39,11 +39,11 @@ from aope_sim_node.bag_episodes import write_replay_data
 from aope_sim_node.core import VecSimulator
 from aope_sim_node.orders import OrderSet, load_orders
 from aope_sim_node.wire_blocks import (
+    BlockEncoder,
     clock_ticks,
     decision_ticks,
     encode_block,
     encode_clocks,
-    encode_into,
     layout_for,
     stamps_ns,
 )
@@ -139,61 +139,79 @@ class EpisodeBagWriter:
         self.run = run
         self.backend = backend
         self.channels = {spec.name: writer.add_topic(spec) for spec in bag_topics(topics)}
+        # the order set's facts the messages carry, computed once (sha256 and the counts walk the order data)
+        self._order_fields = {"n_ship": orders.n_ship, "n_type": orders.n_type, "n_items": orders.n_items,
+                              "orders": orders.name, "orders_sha256": orders.sha256}
+        self._n_orders = orders.n_orders
 
     def write_message(self, topic: str, tick: int, message: Any) -> None:
-        layout = layout_for(message)
-        values = codec.values_of(message)
-        columns = {name: values[stride : stride + size] for name, size, stride in layout.dims
-                   if size > 0 and name != "wire_version"}
-        payload = encode_block(layout, columns, 1)
-        stamp = stamps_ns(np.array([tick]))
-        self.writer.write_block(self.channels[topic], stamp, stamp, payload)
+        self.write_messages(topic, [tick], [message])
+
+    def write_messages(self, topic: str, ticks: Sequence[int], messages: Sequence[Any]) -> None:
+        """Codec messages on one topic, stamped with their ticks; those of one layout go as one block."""
+        groups: dict[tuple[Any, ...], tuple[Any, list[int]]] = {}
+        for i, message in enumerate(messages):
+            layout = layout_for(message)
+            groups.setdefault(layout.dims, (layout, []))[1].append(i)
+        for layout, members in groups.values():
+            values = np.stack([codec.values_of(messages[i]) for i in members])
+            columns = {name: values[:, stride : stride + size] for name, size, stride in layout.dims
+                       if size > 0 and name != "wire_version"}
+            stamps = stamps_ns(np.asarray([ticks[i] for i in members]))
+            self.writer.write_block(self.channels[topic], stamps, stamps, encode_block(layout, columns, len(members)))
 
     def write_policy_infos(self, policy: JointPolicy, k_from: int = 0) -> None:
-        n_actions = (self.orders.n_ship, self.orders.n_type, 3, 4)
+        n_actions = (self._order_fields["n_ship"], self._order_fields["n_type"], 3, 4)
         for agent in AgentId:
             agent_policy = policy[agent]
             self.write_message(self.topics.policy_info(agent), 0, codec.PolicyInfoMsg(
                 agent=agent, change=0, k_from=k_from, obs_dim=OBS_DIMS[agent], n_actions=n_actions[agent],
                 rule_feature_dim=RULE_FEATURE_DIMS[agent], needs_actor_input=agent_policy.needs_actor_input,
-                needs_rule_features=agent_policy.needs_rule_features, n_ship=self.orders.n_ship,
-                n_type=self.orders.n_type, n_items=self.orders.n_items, policy=agent_policy.policy_id,
-                orders=self.orders.name, orders_sha256=self.orders.sha256,
+                needs_rule_features=agent_policy.needs_rule_features, policy=agent_policy.policy_id,
+                **self._order_fields,
             ))
 
     def write_episode_start(self, episode: int, seed: int, policy: JointPolicy) -> None:
-        self.write_message(self.topics.episode_start, 0, codec.EpisodeStartMsg(
-            run=self.run, episode=episode, seed=seed, t_ofs=self.orders.t_ofs, n_ship=self.orders.n_ship,
-            n_type=self.orders.n_type, n_items=self.orders.n_items, n_orders=self.orders.n_orders,
-            orders=self.orders.name, orders_sha256=self.orders.sha256, sim_version=simulator_version(),
-            backend=self.backend, policies={name: policy[agent].policy_id for name, agent in zip(AGENT_NAMES, AgentId)},
-        ))
+        self.write_message(self.topics.episode_start, 0, self.episode_start(episode, seed, policy))
 
     def write_episode_end(self, episode: int, seed: int, t_end: int, decisions: dict[str, int], n_clocks: int) -> None:
+        self.write_message(self.topics.episode_end, t_end, self.episode_end(episode, seed, t_end, decisions, n_clocks))
+
+    def episode_start(self, episode: int, seed: int, policy: JointPolicy) -> codec.EpisodeStartMsg:
+        return codec.EpisodeStartMsg(
+            run=self.run, episode=episode, seed=seed, t_ofs=self.orders.t_ofs, n_orders=self._n_orders,
+            **self._order_fields, sim_version=simulator_version(),
+            backend=self.backend, policies={name: policy[agent].policy_id for name, agent in zip(AGENT_NAMES, AgentId)},
+        )
+
+    def episode_end(self, episode: int, seed: int, t_end: int, decisions: dict[str, int],
+                    n_clocks: int) -> codec.EpisodeEndMsg:
         # the simulator node's published counts, in its key order
         published = {self.topics.request(agent): decisions[agent.name] for agent in AgentId}
         published[self.topics.applied] = sum(decisions.values())
         published[self.topics.episode_start] = 1
         published[self.topics.episode_end] = 1
         published[self.topics.clock] = n_clocks
-        self.write_message(self.topics.episode_end, t_end, codec.EpisodeEndMsg(
+        return codec.EpisodeEndMsg(
             run=self.run, episode=episode, seed=seed, t_end=t_end, makespan_s=t_end / 10, decisions=decisions,
             rejected=dict.fromkeys(codec.REJECT_REASONS, 0), duplicates=0, resent=0, published=published,
-        ))
+        )
 
     def write_batch(self, batch: EpisodeBatch) -> None:
         """Every message of the batch's episodes: starts, decisions agent by agent, the /clock messages, ends."""
-        for summary in batch.summaries:
-            self.write_episode_start(summary["episode"], summary["seed"], batch.policy)
+        summaries = batch.summaries
+        self.write_messages(self.topics.episode_start, [0] * len(summaries),
+                            [self.episode_start(s["episode"], s["seed"], batch.policy) for s in summaries])
         for agent, columns in batch.decisions.items():
             self.write_decisions(agent, batch.policy[agent].policy_id, columns)
         clocks = self._clock_ticks(batch)
         all_clocks = np.concatenate(list(clocks.values()))
         stamps = stamps_ns(all_clocks)
         self.writer.write_block(self.channels[self.topics.clock], stamps, stamps, encode_clocks(all_clocks))
-        for summary in batch.summaries:
-            self.write_episode_end(summary["episode"], summary["seed"], summary["t_end"], summary["decisions"],
-                                   len(clocks[summary["episode"]]))
+        self.write_messages(self.topics.episode_end, [s["t_end"] for s in summaries], [
+            self.episode_end(s["episode"], s["seed"], s["t_end"], s["decisions"], len(clocks[s["episode"]]))
+            for s in summaries
+        ])
 
     @staticmethod
     def _clock_ticks(batch: EpisodeBatch) -> dict[int, np.ndarray]:
@@ -204,16 +222,21 @@ class EpisodeBagWriter:
                                 for agent, columns in batch.decisions.items()])
         order = np.lexsort((ks, episodes))
         episodes, ticks = episodes[order], ticks[order]
-        return {summary["episode"]: clock_ticks(np.append(ticks[episodes == summary["episode"]], summary["t_end"]))
-                for summary in batch.summaries}
+        wanted = np.array([summary["episode"] for summary in batch.summaries])
+        begins, ends = np.searchsorted(episodes, wanted, "left"), np.searchsorted(episodes, wanted, "right")
+        return {summary["episode"]: clock_ticks(np.append(ticks[begin:end], summary["t_end"]))
+                for summary, begin, end in zip(batch.summaries, begins, ends)}
 
     def write_decisions(self, agent: AgentId, policy_id: str, steps: dict[str, np.ndarray]) -> None:
         """Requests, actions and applied decisions of one agent: columns episode, seed, k, conveyor, frame,
-        observation, mask, [rule_features], action, log_prob, global_state (rows in any order)."""
+        observation, mask, [rule_features], action, log_prob, global_state (rows in any order). They are written
+        episode by episode, in k order: consecutive messages then differ little, which makes the chunks compress
+        faster and smaller (the message indexes carry the log times, so readers do not depend on this order)."""
         n = len(steps["k"])
         if n == 0:
             return
-        stamps = stamps_ns(decision_ticks(np.full(n, agent), steps["k"], steps["frame"]))
+        order = np.lexsort((steps["k"], steps["episode"]))
+        stamps = stamps_ns(decision_ticks(np.full(n, agent), steps["k"], steps["frame"]))[order]
         uid = {"run": self.run, "episode": steps["episode"], "seed": steps["seed"], "k": steps["k"], "agent": int(agent)}
         first = {name: value[0] for name, value in steps.items()}
         request = codec.DecisionRequestMsg(
@@ -239,12 +262,12 @@ class EpisodeBagWriter:
             (self.topics.applied, applied, {**uid, "conveyor": steps["conveyor"], "frame": steps["frame"], **answer,
                                             "global_state": steps["global_state"]}),
         ):
-            layout = layout_for(prototype)
+            encoder = BlockEncoder(layout_for(prototype), columns)
 
-            def fill(begin: int, end: int, out: np.ndarray, layout: Any = layout, columns: Any = columns) -> None:
-                encode_into(layout, out, columns, begin)
+            def fill(begin: int, end: int, out: np.ndarray, encoder: BlockEncoder = encoder) -> None:
+                encoder.fill(order[begin:end], out)
 
-            self.writer.write_records(self.channels[topic], stamps, stamps, layout.message_bytes, fill, n=n)
+            self.writer.write_records(self.channels[topic], stamps, stamps, encoder.layout.message_bytes, fill, n=n)
 
 
 @dataclass(frozen=True)
