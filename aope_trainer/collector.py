@@ -237,17 +237,20 @@ class EpisodeBagWriter:
             return
         order = np.lexsort((steps["k"], steps["episode"]))
         stamps = stamps_ns(decision_ticks(np.full(n, agent), steps["k"], steps["frame"]))[order]
-        uid = {"run": self.run, "episode": steps["episode"], "seed": steps["seed"], "k": steps["k"], "agent": int(agent)}
+        # float64 once: the three topics share these columns (BlockEncoder would convert them for each)
+        floats = {name: np.ascontiguousarray(column, dtype=np.float64) for name, column in steps.items()}
+        uid = {"run": self.run, "episode": floats["episode"], "seed": floats["seed"], "k": floats["k"],
+               "agent": int(agent)}
         first = {name: value[0] for name, value in steps.items()}
         request = codec.DecisionRequestMsg(
             run=self.run, episode=first["episode"], seed=first["seed"], k=first["k"], agent=agent,
             conveyor=first["conveyor"], frame=first["frame"], attempt=0, observation=first["observation"],
             mask=first["mask"], rule_features=first.get("rule_features"),
         )
-        request_columns = {**uid, "conveyor": steps["conveyor"], "frame": steps["frame"], "attempt": 0,
-                           "observation": steps["observation"], "mask": steps["mask"]}
-        if "rule_features" in steps:
-            request_columns["rule_features"] = steps["rule_features"]
+        request_columns = {**uid, "conveyor": floats["conveyor"], "frame": floats["frame"], "attempt": 0,
+                           "observation": floats["observation"], "mask": floats["mask"]}
+        if "rule_features" in floats:
+            request_columns["rule_features"] = floats["rule_features"]
         action = codec.ActionMsg(run=self.run, episode=first["episode"], seed=first["seed"], k=first["k"],
                                  agent=agent, action=first["action"], log_prob=first["log_prob"], policy=policy_id)
         applied = codec.DecisionAppliedMsg(
@@ -255,12 +258,12 @@ class EpisodeBagWriter:
             conveyor=first["conveyor"], frame=first["frame"], action=first["action"], log_prob=first["log_prob"],
             global_state=first["global_state"], policy=policy_id,
         )
-        answer = {"action": steps["action"], "log_prob": steps["log_prob"]}
+        answer = {"action": floats["action"], "log_prob": floats["log_prob"]}
         for topic, prototype, columns in (
             (self.topics.request(agent), request, request_columns),
             (self.topics.action(agent), action, {**uid, **answer}),
-            (self.topics.applied, applied, {**uid, "conveyor": steps["conveyor"], "frame": steps["frame"], **answer,
-                                            "global_state": steps["global_state"]}),
+            (self.topics.applied, applied, {**uid, "conveyor": floats["conveyor"], "frame": floats["frame"], **answer,
+                                            "global_state": floats["global_state"]}),
         ):
             encoder = BlockEncoder(layout_for(prototype), columns)
 
