@@ -12,6 +12,7 @@ else lists its `problems`.
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable
+from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -39,6 +40,7 @@ __all__ = [
     "RequestColumns",
     "orders_from_bag",
     "read_episodes",
+    "take_rows",
     "write_replay_data",
 ]
 
@@ -68,9 +70,25 @@ class AppliedColumns:
     policy: np.ndarray
     """object [n]: policy id per decision"""
 
-    def rows(self, rows: slice | np.ndarray) -> AppliedColumns:
-        """A slice (views) or a selection (copies) of the rows."""
-        return AppliedColumns(*(getattr(self, name)[rows] for name in self.__dataclass_fields__))
+    def rows(self, rows: slice | np.ndarray, threads: int = 1) -> AppliedColumns:
+        """A slice (views) or a selection (copies; the global states' on `threads` threads) of the rows."""
+        return AppliedColumns(*(take_rows(getattr(self, name), rows, threads) for name in self.__dataclass_fields__))
+
+
+def take_rows(array: np.ndarray, rows: slice | np.ndarray, threads: int = 1) -> np.ndarray:
+    """array[rows]: a view for a slice; a big selection is copied on `threads` threads (numpy's take releases the
+    GIL)."""
+    if isinstance(rows, slice) or threads < 2 or array.dtype == object or len(rows) * array[:1].nbytes < 1 << 22:
+        return array[rows]
+    out = np.empty((len(rows), *array.shape[1:]), array.dtype)
+    bounds = np.linspace(0, len(rows), threads + 1).astype(np.int64).tolist()
+
+    def take(begin: int, end: int) -> None:
+        np.take(array, rows[begin:end], axis=0, out=out[begin:end], mode="clip")  # "clip": no buffered copy of out
+
+    with ThreadPoolExecutor(threads) as pool:
+        list(pool.map(take, bounds[:-1], bounds[1:]))
+    return out
 
 
 @dataclass(frozen=True)
@@ -224,11 +242,23 @@ def _decode_chunk(file: McapFile, blocks: ChunkBlocks) -> list[_Piece]:
         if message_type != FLOAT64_MULTI_ARRAY_TYPE:
             raise BagError(f"{file.path}: topic {topic} has type {message_type!r}: not an AOPE bag")
         try:
-            groups = decode_block(block.payloads)
+            groups = _decode_groups(block.payloads)
         except codec.CodecError as error:
             raise codec.CodecError(f"{file.path}: topic {topic}: {error}") from None
         pieces.extend(_piece(topic, group) for group in groups)
     return pieces
+
+
+def _decode_groups(payloads: np.ndarray) -> list[DecodedGroup]:
+    """decode_block, faster for the usual block whose messages all carry the first one's layout bytes: then only the
+    first message goes through decode_block's checks, and the others are compared with it byte for byte (and their
+    wire version checked). Any other block takes decode_block's general path, which splits it or names the error."""
+    [first] = decode_block(payloads[:1])
+    heads = payloads[:, : len(first.layout.prefix)]
+    values = payloads[:, len(first.layout.prefix) :].view("<f8")
+    if np.all(heads == heads[0]) and np.all(values[:, 0] == codec.WIRE_VERSION):
+        return [DecodedGroup(first.layout, np.arange(len(payloads)), values, first.first)]
+    return decode_block(payloads)
 
 
 def _piece(topic: str, group: DecodedGroup) -> _Piece:
@@ -269,17 +299,20 @@ class _Pool:
                            "read such bags one order set at a time")
         return widths.pop()
 
-    def scatter(self, name: str, positions: np.ndarray, out: np.ndarray) -> np.ndarray:
-        """out[positions[i]] = row i of the field `name`, skipping the rows whose position is -1: one copy."""
-        begin = 0
-        for piece in self.pieces:
+    def scatter(self, name: str, positions: np.ndarray, out: np.ndarray, executor: Executor) -> np.ndarray:
+        """out[positions[i]] = row i of the field `name`, skipping the rows whose position is -1: one copy, the
+        pieces spread over the executor's threads (they write disjoint rows; numpy releases the GIL)."""
+        begins = np.cumsum([0] + [piece.n for piece in self.pieces]).tolist()
+
+        def put(piece: _Piece, begin: int) -> None:
             where = positions[begin : begin + piece.n]
-            begin += piece.n
             keep = where >= 0
             if keep.all():
                 out[where] = piece.columns[name]
             elif keep.any():
                 out[where[keep]] = piece.columns[name][keep]
+
+        list(executor.map(put, self.pieces, begins))
         return out
 
 
@@ -374,8 +407,9 @@ def read_episodes(path: str | Path, *, salvage: bool = False, threads: int = 2) 
     if by_kind.get("action"):
         for uid, count in _key_counts(_Pool(by_kind["action"]).uids()):
             episode(uid).actions = count  # type: ignore[arg-type]
-    applied = _attach_applied(_Pool(by_kind.pop("decision_applied", [])), episode)
-    requests = _attach_requests(by_kind.pop("decision_request", []), episode)
+    with ThreadPoolExecutor(max(1, threads)) as executor:
+        applied = _attach_applied(_Pool(by_kind.pop("decision_applied", [])), episode, executor)
+        requests = _attach_requests(by_kind.pop("decision_request", []), episode, executor)
     for record in episodes.values():
         _check(record)
     policy_infos = [message for piece in by_kind.get("policy_info", []) for message in piece.messages
@@ -402,7 +436,7 @@ def _count_topics(pieces: list[_Piece], episode: EpisodeOf) -> None:
         record.topic_counts[names[code]] = record.topic_counts.get(names[code], 0) + count
 
 
-def _attach_applied(pool: _Pool, episode: EpisodeOf) -> AppliedColumns | None:
+def _attach_applied(pool: _Pool, episode: EpisodeOf, executor: Executor) -> AppliedColumns | None:
     """Pool the applied decisions (the first of each uid and k) sorted by (uid, k); give each episode its slice."""
     if not pool.n:
         return None
@@ -418,7 +452,8 @@ def _attach_applied(pool: _Pool, episode: EpisodeOf) -> AppliedColumns | None:
         frame=pool.column("frame")[picks],
         action=pool.column("action")[picks],
         log_prob=pool.column("log_prob")[picks],
-        global_state=pool.scatter("global_state", positions, np.empty((len(picks), pool.width("global_state")))),
+        global_state=pool.scatter("global_state", positions, np.empty((len(picks), pool.width("global_state"))),
+                                  executor),
         policy=policies[picks],
     )
     duplicates = np.concatenate([[0], np.cumsum(repeats)])
@@ -432,7 +467,7 @@ def _attach_applied(pool: _Pool, episode: EpisodeOf) -> AppliedColumns | None:
     return pooled
 
 
-def _attach_requests(pieces: list[_Piece], episode: EpisodeOf) -> dict[AgentId, RequestColumns]:
+def _attach_requests(pieces: list[_Piece], episode: EpisodeOf, executor: Executor) -> dict[AgentId, RequestColumns]:
     """Pool each agent's requests (the first send per uid and k) sorted by (uid, k); give each episode its slice.
     The actor input is assembled in place: observation and mask are copied once, straight into it."""
     pieces_by_agent: dict[int, list[_Piece]] = {}
@@ -454,8 +489,8 @@ def _attach_requests(pieces: list[_Piece], episode: EpisodeOf) -> dict[AgentId, 
         positions = _positions(picks, pool.n)
         frame = pool.column("frame")[picks]
         actor_input = np.empty((len(picks), obs_dim + n_actions + 1))
-        pool.scatter("observation", positions, actor_input[:, :obs_dim])
-        pool.scatter("mask", positions, actor_input[:, obs_dim : obs_dim + n_actions])
+        pool.scatter("observation", positions, actor_input[:, :obs_dim], executor)
+        pool.scatter("mask", positions, actor_input[:, obs_dim : obs_dim + n_actions], executor)
         actor_input[:, -1] = frame / FRAME_SCALE
         pooled[agent] = RequestColumns(k=k[picks], conveyor=pool.column("conveyor")[picks], frame=frame,
                                        actor_input=actor_input,

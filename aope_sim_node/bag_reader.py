@@ -40,7 +40,8 @@ __all__ = ["BagCorruptError", "ChunkBlocks", "McapFile", "MessageBlock", "bag_fi
            "stream_mcap"]
 
 _RECORD_PREFIX = struct.Struct("<BQ")
-_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+_YAML_LOADER = getattr(yaml, "CBaseLoader", yaml.BaseLoader)
+"""Only metadata.yaml's file names are read: plain strings, no type resolution needed."""
 _FOOTER_BYTES = 9 + 20 + len(MCAP_MAGIC)
 
 
@@ -279,9 +280,13 @@ def _blocks(path: Path, records: np.ndarray, log_times: np.ndarray, offsets: np.
     """Split one channel's messages of a chunk into runs of back-to-back records of equal size."""
     if len(offsets) == 0:
         return []
-    order = np.argsort(offsets, kind="stable")
-    offsets = offsets[order].astype(np.int64)
-    log_times = log_times[order]
+    offsets = offsets.astype(np.int64)
+    if np.any(offsets[1:] < offsets[:-1]):
+        order = np.argsort(offsets, kind="stable")
+        offsets, log_times = offsets[order], log_times[order]
+    rows = _one_run(records, offsets)
+    if rows is not None:
+        return [MessageBlock(log_times=log_times, payloads=rows[:, MESSAGE_HEADER_BYTES:])]
     if offsets[-1] + MESSAGE_HEADER_BYTES > len(records):
         raise BagCorruptError(f"{path}: message index points past the end of its chunk")
     length_bytes = records[offsets[:, None] + np.arange(1, 9)]
@@ -297,6 +302,22 @@ def _blocks(path: Path, records: np.ndarray, log_times: np.ndarray, offsets: np.
         rows = records[first : first + (end - begin) * record_size].reshape(end - begin, record_size)
         blocks.append(MessageBlock(log_times=log_times[begin:end], payloads=rows[:, MESSAGE_HEADER_BYTES:]))
     return blocks
+
+
+def _one_run(records: np.ndarray, offsets: np.ndarray) -> np.ndarray | None:
+    """The messages at the sorted offsets as [n, record size] rows when they are one run of back-to-back message
+    records of equal size (how our writer lays out a chunk), else None. Checks each row's opcode and length through
+    a strided view instead of gathering the header bytes."""
+    first, n = int(offsets[0]), len(offsets)
+    if first + 9 > len(records):
+        return None
+    size = 9 + int.from_bytes(records[first + 1 : first + 9].tobytes(), "little")
+    if size < MESSAGE_HEADER_BYTES or first + n * size > len(records) or np.any(np.diff(offsets) != size):
+        return None
+    rows = records[first : first + n * size].reshape(n, size)
+    if np.any(rows[:, 0] != Opcode.MESSAGE) or np.any(rows[:, 1:9] != rows[0, 1:9]):
+        return None
+    return rows
 
 
 # --- salvage: record-by-record scan ------------------------------------------------------------------------------

@@ -19,7 +19,7 @@ before the damage instead. A bag of another wire-format version raises codec.Cod
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +28,7 @@ import numpy as np
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import AgentId
 from aope_sim_node.bag_episodes import REPLAY_METADATA, BagEpisodes, EpisodeRecord, read_episodes
-from aope_trainer.rewards import illr_rewards, terminal_reward
+from aope_trainer.rewards import episodes_illr_rewards, terminal_reward
 
 __all__ = [
     "AgentTransitions",
@@ -104,8 +104,8 @@ class JointTransitions:
 
 def _slice_rows(columns: Any, rows: slice) -> Any:
     """The same transitions dataclass with every array field sliced (views)."""
-    arrays = {f.name: getattr(columns, f.name) for f in fields(columns)}
-    return replace(columns, **{name: value[rows] for name, value in arrays.items() if isinstance(value, np.ndarray)})
+    return type(columns)(**{name: value[rows] if isinstance(value, np.ndarray) else value
+                            for name, value in vars(columns).items()})
 
 
 @dataclass(frozen=True)
@@ -173,7 +173,7 @@ def read_dataset(path: str | Path, *, salvage: bool = False, threads: int = 2) -
                       f"{'; '.join(record.problems)}", IncompleteEpisodeWarning, stacklevel=2)
     if not complete or bag.applied is None:
         return Dataset(Path(path), [], None, {}, skipped, bag.damage)
-    joint, agents, counts = _pooled(bag, complete)
+    joint, agents, counts = _pooled(bag, complete, threads)
     return Dataset(Path(path), _episodes(complete, joint, agents, counts), joint, agents, skipped, bag.damage)
 
 
@@ -199,7 +199,7 @@ def _rows_of(slices: list[slice], total: int) -> slice | np.ndarray:
     return np.concatenate([np.arange(s.start, s.stop) for s in slices])
 
 
-def _pooled(bag: BagEpisodes, complete: list[EpisodeRecord]
+def _pooled(bag: BagEpisodes, complete: list[EpisodeRecord], threads: int
             ) -> tuple[JointTransitions, dict[AgentId, AgentTransitions], np.ndarray]:
     """Pooled joint and per-agent arrays of the complete episodes (sorted by uid, then k) and the decisions per
     episode and agent ([n_episodes, 4])."""
@@ -227,12 +227,10 @@ def _pooled(bag: BagEpisodes, complete: list[EpisodeRecord]
         requests = bag.requests[agent]
         request_rows = _rows_of([r.request_rows[agent] for r in complete if agent in r.request_rows], len(requests.k))
         requests = requests.rows(request_rows)
-        mine = applied.rows(rows)
+        mine = applied.rows(rows, threads)
         ilgr = np.zeros(rows.size)
         ilgr[np.cumsum(counts[:, agent])[counts[:, agent] > 0] - 1] = r_g[counts[:, agent] > 0]
-        bounds = np.cumsum(counts[:, agent]) - counts[:, agent]
-        illr = np.concatenate([illr_rewards(agent, mine.frame[b : b + n], t) for b, n, t in
-                               zip(bounds, counts[:, agent], t_end)])
+        illr = episodes_illr_rewards(agent, mine.frame, counts[:, agent], t_end)
         agents[agent] = AgentTransitions(
             agent=agent, episode=episode[rows], k=mine.k, conveyor=mine.conveyor, frame=mine.frame,
             actor_input=requests.actor_input, mask=requests.mask, action=mine.action, log_prob=mine.log_prob,

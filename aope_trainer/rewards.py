@@ -21,6 +21,7 @@ __all__ = [
     "FRAMEWORKS",
     "N_RESET_DECISIONS",
     "global_rewards",
+    "episodes_illr_rewards",
     "illr_rewards",
     "reward_scale",
     "terminal_reward",
@@ -42,18 +43,35 @@ def terminal_reward(t_end: int, t_ofs: float) -> float:
 def illr_rewards(agent: AgentId, frames: np.ndarray, t_end: int) -> np.ndarray:
     """ILLR rewards of one agent's decisions (frames in decision order; FR's first four are the reset ones)."""
     frames = np.asarray(frames, dtype=np.int64)
-    if frames.size == 0:
-        return np.zeros(0)
-    if np.any(np.diff(frames) < 0) or frames[-1] > t_end:
-        raise ValueError(f"{AgentId(agent).name} frames must be non-decreasing and <= t_end={t_end}")
+    return episodes_illr_rewards(agent, frames, np.array([frames.size]), np.array([t_end]))
+
+
+def episodes_illr_rewards(agent: AgentId, frames: np.ndarray, counts: np.ndarray, t_ends: np.ndarray) -> np.ndarray:
+    """illr_rewards of several episodes at once: frames holds each episode's decisions of the agent one episode after
+    the other, counts[i] of them for episode i, which ended at t_ends[i]."""
+    frames = np.asarray(frames, dtype=np.int64)
+    counts = np.asarray(counts, dtype=np.int64)
+    t_ends = np.asarray(t_ends, dtype=np.int64)
+    starts = np.cumsum(counts) - counts
+    lasts = (starts + counts - 1)[counts > 0]
+    within = np.arange(frames.size) - np.repeat(starts, counts)
+    decreasing = np.flatnonzero((np.diff(frames) < 0) & (within[1:] > 0))
+    late = np.flatnonzero(frames[lasts] > t_ends[counts > 0])
+    if decreasing.size or late.size:
+        episode = np.repeat(np.arange(counts.size), counts)[decreasing[0] + 1 if decreasing.size else lasts[late[0]]]
+        raise ValueError(f"{AgentId(agent).name} frames must be non-decreasing and <= t_end={t_ends[episode]}"
+                         + (f" (episode {episode} of {counts.size})" if counts.size > 1 else ""))
     physical = frames.copy()
     last_time = frames.copy()
     if agent == AgentId.FR:
-        n_reset = min(N_RESET_DECISIONS, frames.size)
-        physical[:n_reset] = 0
+        reset = within < N_RESET_DECISIONS
+        physical[reset] = 0
         # the original sets FR's last action time only during reset (§15.3, Q4)
-        last_time[n_reset:] = frames[n_reset - 1]
-    next_time = np.append(physical[1:], t_end)
+        last_reset = starts + np.minimum(N_RESET_DECISIONS, counts) - 1
+        last_time[~reset] = frames[np.repeat(last_reset, counts)[~reset]]
+    next_time = np.empty_like(physical)
+    next_time[:-1] = physical[1:]
+    next_time[lasts] = t_ends[counts > 0]
     return (last_time - next_time) / TICKS_PER_S
 
 
