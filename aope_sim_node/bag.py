@@ -730,8 +730,6 @@ class BagFileWriter:
     def _write_chunk(self, chunk: _PendingChunk) -> None:
         """Write a chunk the pool has finished, its message indexes, and count its messages; a chunk whose build
         failed is left out (its error kept for the next call)."""
-        if chunk.arena is not None:
-            self._spare_arenas.append(chunk.arena)
         try:
             compressed = chunk.future.result()
         except Exception as error:  # noqa: BLE001 - any error of a caller's fill; re-raised by the next call
@@ -739,6 +737,9 @@ class BagFileWriter:
                            f"it was in is left out of the file")
             self._failed_build = self._failed_build or error
             return
+        finally:
+            if chunk.arena is not None:  # the pool is done with it
+                self._spare_arenas.append(chunk.arena)
         start, end, size, parts = chunk.start_ns, chunk.end_ns, chunk.size, chunk.parts
         for channel_id, part in parts.items():
             self._counts[channel_id] += part.n_messages
