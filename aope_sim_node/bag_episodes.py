@@ -12,12 +12,13 @@ else lists its `problems`.
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable
-from concurrent.futures import Executor, ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import re
 import tempfile
+import threading
 
 import numpy as np
 
@@ -27,7 +28,7 @@ from aope_interfaces_py.topics import CLOCK_TYPE, FLOAT64_MULTI_ARRAY_TYPE
 from aope_sim_node.bag import BagError, BagFileWriter
 from aope_sim_node.bag_reader import ChunkBlocks, McapFile, bag_files, stream_mcap
 from aope_sim_node.orders import OrderSet, load_orders
-from aope_sim_node.wire_blocks import DecodedGroup, decode_block
+from aope_sim_node.wire_blocks import DecodedGroup, LayoutCache, decode_block
 
 __all__ = [
     "LOCATIONS_ATTACHMENT",
@@ -40,7 +41,6 @@ __all__ = [
     "RequestColumns",
     "orders_from_bag",
     "read_episodes",
-    "take_rows",
     "write_replay_data",
 ]
 
@@ -70,25 +70,9 @@ class AppliedColumns:
     policy: np.ndarray
     """object [n]: policy id per decision"""
 
-    def rows(self, rows: slice | np.ndarray, threads: int = 1) -> AppliedColumns:
-        """A slice (views) or a selection (copies; the global states' on `threads` threads) of the rows."""
-        return AppliedColumns(*(take_rows(getattr(self, name), rows, threads) for name in self.__dataclass_fields__))
-
-
-def take_rows(array: np.ndarray, rows: slice | np.ndarray, threads: int = 1) -> np.ndarray:
-    """array[rows]: a view for a slice; a big selection is copied on `threads` threads (numpy's take releases the
-    GIL)."""
-    if isinstance(rows, slice) or threads < 2 or array.dtype == object or len(rows) * array[:1].nbytes < 1 << 22:
-        return array[rows]
-    out = np.empty((len(rows), *array.shape[1:]), array.dtype)
-    bounds = np.linspace(0, len(rows), threads + 1).astype(np.int64).tolist()
-
-    def take(begin: int, end: int) -> None:
-        np.take(array, rows[begin:end], axis=0, out=out[begin:end], mode="clip")  # "clip": no buffered copy of out
-
-    with ThreadPoolExecutor(threads) as pool:
-        list(pool.map(take, bounds[:-1], bounds[1:]))
-    return out
+    def rows(self, rows: slice | np.ndarray) -> AppliedColumns:
+        """A slice (views) or a selection (copies) of the rows."""
+        return AppliedColumns(*(getattr(self, name)[rows] for name in self.__dataclass_fields__))
 
 
 @dataclass(frozen=True)
@@ -167,11 +151,22 @@ class BagEpisodes:
     policy_infos: list[codec.PolicyInfoMsg]
     topic_counts: dict[str, int]
     damage: list[str]
+    """salvage only: what stopped the scan of each damaged file"""
     applied: AppliedColumns | None
     """every applied decision of the bag (once per uid and k), sorted by (uid, k)"""
     requests: dict[AgentId, RequestColumns]
     """per agent, every request of the bag (first send per uid and k), sorted by (uid, k)"""
-    """salvage only: what stopped the scan of each damaged file"""
+    applied_source: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
+    """(table, rows): applied.global_state[i] is table[rows[i]]; the table is the decoded data as it lay in the
+    bag, so that applied_global_states can select back-to-back rows as a view"""
+
+    def applied_global_states(self, rows: np.ndarray, threads: int = 1) -> np.ndarray:
+        """applied.global_state[rows]: a view when those rows lay back to back in the bag (a writer that writes each
+        agent's decisions by uid and k does so for each agent's rows), else a copy on `threads` threads."""
+        if self.applied is None:
+            raise BagError(f"{self.path}: no applied decisions")
+        table, table_rows = self.applied_source or (self.applied.global_state, np.arange(len(self.applied.k)))
+        return _take_rows(table, table_rows[rows], threads)
 
     def recorder_reports(self) -> list[dict[str, str]]:
         return [f.metadata[RECORDER_METADATA] for f in self.files if RECORDER_METADATA in f.metadata]
@@ -203,78 +198,148 @@ EpisodeOf = Callable[[Uid], EpisodeRecord]
 """The record of a uid, created on first use."""
 
 _UID_FIELDS = ("run", "episode", "seed")
-_COPIED_FIELDS: dict[str, tuple[str, ...]] = {
-    "decision_applied": (*_UID_FIELDS, "k", "agent", "conveyor", "frame", "action", "log_prob", "global_state"),
-    "decision_request": (*_UID_FIELDS, "k", "agent", "conveyor", "frame", "observation", "mask"),
+_SCALAR_FIELDS: dict[str, tuple[str, ...]] = {
+    "decision_applied": (*_UID_FIELDS, "k", "agent", "conveyor", "frame", "action", "log_prob"),
+    "decision_request": (*_UID_FIELDS, "k", "agent", "conveyor", "frame"),
     "action": _UID_FIELDS,
 }
-"""The fields the reader keeps of each decision kind, copied out of the chunks as columns."""
-_VECTOR_FIELDS = {"global_state", "observation", "mask"}
-"""Copied as float64 [n, width]; the other fields as int64 [n], except log_prob: float64 [n]."""
+"""The one-value fields the reader keeps of each decision kind, copied out of the chunks as int64 columns (log_prob:
+float64)."""
+_VECTOR_FIELDS: dict[str, tuple[str, ...]] = {"decision_applied": ("global_state",),
+                                              "decision_request": ("observation", "mask")}
+"""Each kind's vector fields, copied side by side into one float64 row per message."""
+_SPARE_COLUMNS = {"decision_request": 1}
+"""Room at the end of each request row for the actor input's frame / FRAME_SCALE: request rows are actor inputs."""
 _DECODED_KINDS = {"episode_start", "episode_end", "policy_info"}
 """The few per-episode kinds, decoded message by message."""
 
 
 @dataclass
 class _Piece:
-    """The messages of one layout in one block of a chunk, decoded on a reader thread: the columns of
-    _COPIED_FIELDS (copies: the chunk is dropped afterwards), or the decoded messages of _DECODED_KINDS."""
+    """The messages of one layout in one block of a chunk, decoded on a reader thread: the fields of _SCALAR_FIELDS
+    and _VECTOR_FIELDS copied out of the chunk (it is dropped afterwards), or the decoded messages of _DECODED_KINDS."""
 
     topic: str
     kind: str
     """"" for /clock"""
     n: int
     columns: dict[str, np.ndarray] = field(default_factory=dict)
+    vectors: np.ndarray | None = None
+    """float64 [n, width]: the vector fields side by side (vector_columns), rows of the channel's arena if it has
+    one"""
+    vector_columns: dict[str, slice] = field(default_factory=dict)
+    arena: np.ndarray | None = None
+    arena_row: int = 0
+    """the arena row of vectors[0]"""
     policy: str = ""
     messages: list[codec.WireMessage] = field(default_factory=list)
 
 
-def _decode_chunk(file: McapFile, blocks: ChunkBlocks) -> list[_Piece]:
-    """Decode one chunk's messages into pieces. This runs on the reader's worker threads: the numpy copies release
-    the GIL, so decoding one chunk overlaps the decompression of the next."""
-    pieces = []
-    for channel_id, block in blocks:
-        topic = file.channels[channel_id].topic
-        message_type = file.topic_type(channel_id)
-        if message_type == CLOCK_TYPE:
-            pieces.append(_Piece(topic, "", len(block.log_times)))
-            continue
-        if message_type != FLOAT64_MULTI_ARRAY_TYPE:
-            raise BagError(f"{file.path}: topic {topic} has type {message_type!r}: not an AOPE bag")
-        try:
-            groups = _decode_groups(block.payloads)
-        except codec.CodecError as error:
-            raise codec.CodecError(f"{file.path}: topic {topic}: {error}") from None
-        pieces.extend(_piece(topic, group) for group in groups)
-    return pieces
+class _ChunkDecoder:
+    """stream_mcap's consumer for one file: decodes each chunk into pieces, on the reader's worker threads (the numpy
+    copies release the GIL, so decoding one chunk overlaps the decompression of the next).
 
+    Each channel gets an arena: a float64 table with one row per message of the channel in file order (the message
+    indexes give the counts before any chunk is read), into which the pieces copy their vector fields. When a
+    kind's messages lie in a channel in the order the reader wants them — a writer that writes each agent's
+    decisions by uid and k — a slice of the arena is the result itself and needs no second copy."""
 
-def _decode_groups(payloads: np.ndarray) -> list[DecodedGroup]:
-    """decode_block, faster for the usual block whose messages all carry the first one's layout bytes: then only the
-    first message goes through decode_block's checks, and the others are compared with it byte for byte (and their
-    wire version checked). Any other block takes decode_block's general path, which splits it or names the error."""
-    [first] = decode_block(payloads[:1])
-    heads = payloads[:, : len(first.layout.prefix)]
-    values = payloads[:, len(first.layout.prefix) :].view("<f8")
-    if np.all(heads == heads[0]) and np.all(values[:, 0] == codec.WIRE_VERSION):
-        return [DecodedGroup(first.layout, np.arange(len(payloads)), values, first.first)]
-    return decode_block(payloads)
+    def __init__(self) -> None:
+        self._arenas: dict[tuple[int, int], np.ndarray] = {}
+        self._layouts = LayoutCache()
+        self._lock = threading.Lock()
+
+    def __call__(self, file: McapFile, blocks: ChunkBlocks) -> list[_Piece]:
+        pieces = []
+        for channel_id, block in blocks:
+            topic = file.channels[channel_id].topic
+            message_type = file.topic_type(channel_id)
+            if message_type == CLOCK_TYPE:
+                pieces.append(_Piece(topic, "", len(block.log_times)))
+                continue
+            if message_type != FLOAT64_MULTI_ARRAY_TYPE:
+                raise BagError(f"{file.path}: topic {topic} has type {message_type!r}: not an AOPE bag")
+            try:
+                groups = self._groups(block.payloads)
+            except codec.CodecError as error:
+                raise codec.CodecError(f"{file.path}: topic {topic}: {error}") from None
+            for group in groups:
+                piece = _piece(topic, group)
+                if piece.kind in _VECTOR_FIELDS:
+                    self._copy_vectors(piece, group, file.indexed_counts.get(channel_id), channel_id, block.first_row)
+                pieces.append(piece)
+        return pieces
+
+    def _groups(self, payloads: np.ndarray) -> list[DecodedGroup]:
+        """decode_block, faster for the usual block whose messages all carry the first one's layout bytes: the
+        layout is recognised by a LayoutCache (parsed once per file), the first message decoded and checked by the
+        codec, the others compared with it byte for byte and their wire version checked. Any other block takes
+        decode_block's general path, which splits it or names the error."""
+        with self._lock:
+            layout = self._layouts.layout(payloads[0].tobytes())
+        heads = payloads[:, : len(layout.prefix)]
+        values = payloads[:, len(layout.prefix) :].view("<f8")
+        if np.all(heads == heads[0]) and np.all(values[:, 0] == codec.WIRE_VERSION):
+            first = codec.decode_any(layout.ros_message(values[0]))
+            return [DecodedGroup(layout, np.arange(len(payloads)), values, first)]
+        return decode_block(payloads)
+
+    def _copy_vectors(self, piece: _Piece, group: DecodedGroup, channel_rows: int | None, channel_id: int,
+                      first_row: int | None) -> None:
+        width = 0
+        for name in _VECTOR_FIELDS[piece.kind]:
+            part = group.layout.columns(name)
+            piece.vector_columns[name] = slice(width, width + part.stop - part.start)
+            width += part.stop - part.start
+        width += _SPARE_COLUMNS.get(piece.kind, 0)
+        rows = group.rows
+        if channel_rows is not None and first_row is not None and rows[-1] - rows[0] + 1 == len(rows):
+            piece.arena = self._arena(channel_id, channel_rows, width)
+            piece.arena_row = first_row + int(rows[0])
+            piece.vectors = piece.arena[piece.arena_row : piece.arena_row + piece.n]
+        else:
+            piece.vectors = np.empty((piece.n, width))
+        for name, columns in piece.vector_columns.items():
+            piece.vectors[:, columns] = group.values[:, group.layout.columns(name)]
+
+    def _arena(self, channel_id: int, rows: int, width: int) -> np.ndarray:
+        with self._lock:
+            arena = self._arenas.get((channel_id, width))
+            if arena is None:
+                arena = self._arenas[(channel_id, width)] = np.empty((rows, width))
+            return arena
 
 
 def _piece(topic: str, group: DecodedGroup) -> _Piece:
+    """A piece with the group's scalar fields or decoded messages (the vector fields are _ChunkDecoder's)."""
     kind = group.first.KIND
     piece = _Piece(topic, kind, len(group.rows))
     if kind in _DECODED_KINDS:
         piece.messages = [codec.decode_any(group.layout.ros_message(values)) for values in group.values]
-    for name in _COPIED_FIELDS.get(kind, ()):
-        source = group.values[:, group.layout.columns(name)]
-        if name in _VECTOR_FIELDS:
-            piece.columns[name] = np.array(source, dtype=np.float64, order="C")
-        else:
-            piece.columns[name] = source[:, 0].astype(np.float64 if name == "log_prob" else np.int64)
+    for name in _SCALAR_FIELDS.get(kind, ()):
+        column = group.values[:, group.layout.columns(name).start]
+        piece.columns[name] = column.astype(np.float64 if name == "log_prob" else np.int64)
     if kind == "decision_applied":
         piece.policy = group.layout.text("policy")
     return piece
+
+
+def _take_rows(array: np.ndarray, rows: np.ndarray, threads: int) -> np.ndarray:
+    """array[rows]: a view when the rows are consecutive, else a copy on `threads` threads (numpy's take releases
+    the GIL)."""
+    if len(rows) and rows[-1] - rows[0] + 1 == len(rows) and np.all(np.diff(rows) == 1):
+        return array[int(rows[0]) : int(rows[-1]) + 1]
+    if threads < 2 or len(rows) * array[:1].nbytes < 1 << 22:
+        return array[rows]
+    out = np.empty((len(rows), *array.shape[1:]), array.dtype)
+    bounds = np.linspace(0, len(rows), threads + 1).astype(np.int64).tolist()
+
+    def take(begin: int, end: int) -> None:
+        np.take(array, rows[begin:end], axis=0, out=out[begin:end], mode="clip")  # "clip": no buffered copy of out
+
+    with ThreadPoolExecutor(threads) as pool:
+        list(pool.map(take, bounds[:-1], bounds[1:]))
+    return out
 
 
 class _Pool:
@@ -292,27 +357,44 @@ class _Pool:
     def uids(self) -> list[np.ndarray]:
         return [self.column(name) for name in _UID_FIELDS]
 
-    def width(self, name: str) -> int:
-        widths = {piece.columns[name].shape[1] for piece in self.pieces}
-        if len(widths) > 1:
-            raise BagError(f"field {name!r} has several widths {sorted(widths)} in one bag (several order sets?): "
+    def vector_columns(self, name: str) -> slice:
+        """The columns of the vector field `name` in the rows of vectors()."""
+        layouts = {(piece.vector_columns[name].start, piece.vector_columns[name].stop) for piece in self.pieces}
+        if len(layouts) > 1:
+            widths = sorted({stop - start for start, stop in layouts})
+            raise BagError(f"field {name!r} has several widths {widths} in one bag (several order sets?): "
                            "read such bags one order set at a time")
-        return widths.pop()
+        return slice(*layouts.pop())
 
-    def scatter(self, name: str, positions: np.ndarray, out: np.ndarray, executor: Executor) -> np.ndarray:
-        """out[positions[i]] = row i of the field `name`, skipping the rows whose position is -1: one copy, the
-        pieces spread over the executor's threads (they write disjoint rows; numpy releases the GIL)."""
+    def arena(self) -> tuple[np.ndarray, int] | None:
+        """(the arena, the arena row of pool row 0) when the pieces lie back to back in one arena, in pool order."""
+        arena, row = self.pieces[0].arena, self.pieces[0].arena_row
+        for piece in self.pieces:
+            if arena is None or piece.arena is not arena or piece.arena_row != row:
+                return None
+            row += piece.n
+        return arena, self.pieces[0].arena_row
+
+    def vectors(self, picks: np.ndarray, threads: int) -> np.ndarray:
+        """The vector rows of the pool rows `picks`: a view of the arena when the pieces lie back to back in it and
+        the picks are consecutive, else one copy on `threads` threads."""
+        source = self.arena()
+        if source is not None:
+            return _take_rows(source[0], picks + source[1], threads)
+        out = np.empty((len(picks), self.pieces[0].vectors.shape[1]))
+        positions = _positions(picks, self.n)
         begins = np.cumsum([0] + [piece.n for piece in self.pieces]).tolist()
 
         def put(piece: _Piece, begin: int) -> None:
             where = positions[begin : begin + piece.n]
             keep = where >= 0
             if keep.all():
-                out[where] = piece.columns[name]
+                out[where] = piece.vectors
             elif keep.any():
-                out[where[keep]] = piece.columns[name][keep]
+                out[where[keep]] = piece.vectors[keep]
 
-        list(executor.map(put, self.pieces, begins))
+        with ThreadPoolExecutor(max(1, threads)) as pool:  # the pieces write disjoint rows; numpy releases the GIL
+            list(pool.map(put, self.pieces, begins))
         return out
 
 
@@ -379,7 +461,7 @@ def read_episodes(path: str | Path, *, salvage: bool = False, threads: int = 2) 
     files = []
     pieces: list[_Piece] = []
     for file_path in bag_files(path):
-        file, chunks = stream_mcap(file_path, _decode_chunk, salvage=salvage, threads=threads)
+        file, chunks = stream_mcap(file_path, _ChunkDecoder(), salvage=salvage, threads=threads)
         files.append(file)
         pieces.extend(piece for chunk in chunks for piece in chunk)
     topic_counts = {channel.topic: 0 for file in files for channel in file.channels.values()}
@@ -407,9 +489,8 @@ def read_episodes(path: str | Path, *, salvage: bool = False, threads: int = 2) 
     if by_kind.get("action"):
         for uid, count in _key_counts(_Pool(by_kind["action"]).uids()):
             episode(uid).actions = count  # type: ignore[arg-type]
-    with ThreadPoolExecutor(max(1, threads)) as executor:
-        applied = _attach_applied(_Pool(by_kind.pop("decision_applied", [])), episode, executor)
-        requests = _attach_requests(by_kind.pop("decision_request", []), episode, executor)
+    applied, applied_source = _attach_applied(_Pool(by_kind.pop("decision_applied", [])), episode, threads)
+    requests = _attach_requests(by_kind.pop("decision_request", []), episode, threads)
     for record in episodes.values():
         _check(record)
     policy_infos = [message for piece in by_kind.get("policy_info", []) for message in piece.messages
@@ -423,6 +504,7 @@ def read_episodes(path: str | Path, *, salvage: bool = False, threads: int = 2) 
         damage=[f.damage for f in files if f.damage],
         applied=applied,
         requests=requests,
+        applied_source=applied_source,
     )
 
 
@@ -436,14 +518,17 @@ def _count_topics(pieces: list[_Piece], episode: EpisodeOf) -> None:
         record.topic_counts[names[code]] = record.topic_counts.get(names[code], 0) + count
 
 
-def _attach_applied(pool: _Pool, episode: EpisodeOf, executor: Executor) -> AppliedColumns | None:
-    """Pool the applied decisions (the first of each uid and k) sorted by (uid, k); give each episode its slice."""
+def _attach_applied(pool: _Pool, episode: EpisodeOf, threads: int
+                    ) -> tuple[AppliedColumns | None, tuple[np.ndarray, np.ndarray] | None]:
+    """Pool the applied decisions (the first of each uid and k) sorted by (uid, k); give each episode its slice.
+    Also returns BagEpisodes.applied_source."""
     if not pool.n:
-        return None
+        return None, None
     uids = pool.uids()
     k = pool.column("k")
     picks, repeats = _first_of_each_key([*uids, k])
-    positions = _positions(picks, pool.n)
+    global_state = pool.vectors(picks, threads)[:, pool.vector_columns("global_state")]
+    source = pool.arena()
     policies = np.concatenate([np.full(piece.n, piece.policy, dtype=object) for piece in pool.pieces])
     pooled = AppliedColumns(
         k=k[picks],
@@ -452,8 +537,7 @@ def _attach_applied(pool: _Pool, episode: EpisodeOf, executor: Executor) -> Appl
         frame=pool.column("frame")[picks],
         action=pool.column("action")[picks],
         log_prob=pool.column("log_prob")[picks],
-        global_state=pool.scatter("global_state", positions, np.empty((len(picks), pool.width("global_state"))),
-                                  executor),
+        global_state=global_state,
         policy=policies[picks],
     )
     duplicates = np.concatenate([[0], np.cumsum(repeats)])
@@ -464,12 +548,12 @@ def _attach_applied(pool: _Pool, episode: EpisodeOf, executor: Executor) -> Appl
             record.problems.append(f"{repeated} decisions applied twice")
         record.applied = pooled.rows(rows)
         record.applied_rows = rows
-    return pooled
+    return pooled, None if source is None else (source[0], picks + source[1])
 
 
-def _attach_requests(pieces: list[_Piece], episode: EpisodeOf, executor: Executor) -> dict[AgentId, RequestColumns]:
+def _attach_requests(pieces: list[_Piece], episode: EpisodeOf, threads: int) -> dict[AgentId, RequestColumns]:
     """Pool each agent's requests (the first send per uid and k) sorted by (uid, k); give each episode its slice.
-    The actor input is assembled in place: observation and mask are copied once, straight into it."""
+    The request rows are the actor inputs (observation, mask, room for the frame column)."""
     pieces_by_agent: dict[int, list[_Piece]] = {}
     for piece in pieces:
         agents = piece.columns["agent"]
@@ -480,21 +564,18 @@ def _attach_requests(pieces: list[_Piece], episode: EpisodeOf, executor: Executo
     for agent_index, agent_pieces in sorted(pieces_by_agent.items()):
         agent = AgentId(agent_index)
         pool = _Pool(agent_pieces)
-        obs_dim, n_actions = pool.width("observation"), pool.width("mask")
+        observation, mask = pool.vector_columns("observation"), pool.vector_columns("mask")
+        obs_dim, n_actions = observation.stop - observation.start, mask.stop - mask.start
         if obs_dim != OBS_DIMS[agent]:
             raise BagError(f"{agent.name} requests carry {obs_dim} observation values, expected {OBS_DIMS[agent]}")
         uids = pool.uids()
         k = pool.column("k")
         picks, _ = _first_of_each_key([*uids, k])
-        positions = _positions(picks, pool.n)
         frame = pool.column("frame")[picks]
-        actor_input = np.empty((len(picks), obs_dim + n_actions + 1))
-        pool.scatter("observation", positions, actor_input[:, :obs_dim], executor)
-        pool.scatter("mask", positions, actor_input[:, obs_dim : obs_dim + n_actions], executor)
+        actor_input = pool.vectors(picks, threads)
         actor_input[:, -1] = frame / FRAME_SCALE
         pooled[agent] = RequestColumns(k=k[picks], conveyor=pool.column("conveyor")[picks], frame=frame,
-                                       actor_input=actor_input,
-                                       mask=actor_input[:, obs_dim : obs_dim + n_actions].astype(np.int8),
+                                       actor_input=actor_input, mask=actor_input[:, mask].astype(np.int8),
                                        obs_dim=obs_dim)
         for uid, rows in _uid_slices([column[picks] for column in uids]):
             record = episode(uid)

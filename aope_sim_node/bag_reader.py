@@ -57,6 +57,9 @@ class MessageBlock:
     """uint64 [n] ns"""
     payloads: np.ndarray
     """uint8 [n, size] CDR payloads"""
+    first_row: int | None = None
+    """position of the block's first message among all messages of its channel in the file, in file order (known
+    from the message indexes; None in a salvage read)"""
 
 
 @dataclass
@@ -71,6 +74,9 @@ class McapFile:
     attachments: dict[str, bytes] = field(default_factory=dict)
     blocks: dict[int, list[MessageBlock]] = field(default_factory=dict)
     """per channel id, in file order"""
+    indexed_counts: dict[int, int] = field(default_factory=dict)
+    """messages per channel id according to the message indexes (empty in a salvage read), known before any chunk
+    is decompressed"""
     statistics: Statistics | None = None
     damage: str | None = None
     """salvage only: what stopped the scan (None when the file was read whole)."""
@@ -240,17 +246,29 @@ def _read_indexed(path: Path, data: memoryview, threads: int,
         for record_offset in record_offsets:
             _keep(result, _parse(_KEPT_RECORDS[opcode], _record(path, data, record_offset, opcode)[1]))
 
-    def load(index: ChunkIndex) -> ChunkResult:
-        records = _decompress_chunk(path, data, index.chunk_start_offset)
-        blocks: ChunkBlocks = []
+    # every chunk's message index entries, and where its messages of each channel start in the channel's file order
+    chunk_indexes.sort(key=lambda index: index.chunk_start_offset)
+    chunk_entries: list[list[tuple[int, np.ndarray, int]]] = []
+    for index in chunk_indexes:
+        entries_of_chunk = []
         for channel_id, index_offset in index.message_index_offsets.items():
             _, body = _record(path, data, index_offset, Opcode.MESSAGE_INDEX)
-            entries = np.frombuffer(body, dtype="<u8", offset=6, count=(len(body) - 6) // 8).reshape(-1, 2)
-            blocks.extend((channel_id, block) for block in _blocks(path, records, entries[:, 0], entries[:, 1]))
+            entries = np.frombuffer(body, dtype="<u8", offset=6, count=(len(body) - 6) // 16 * 2).reshape(-1, 2)
+            first_row = result.indexed_counts.get(channel_id, 0)
+            result.indexed_counts[channel_id] = first_row + len(entries)
+            entries_of_chunk.append((channel_id, entries, first_row))
+        chunk_entries.append(entries_of_chunk)
+
+    def load(index: ChunkIndex, entries_of_chunk: list[tuple[int, np.ndarray, int]]) -> ChunkResult:
+        records = _decompress_chunk(path, data, index.chunk_start_offset)
+        blocks: ChunkBlocks = []
+        for channel_id, entries, first_row in entries_of_chunk:
+            blocks.extend((channel_id, block)
+                          for block in _blocks(path, records, entries[:, 0], entries[:, 1], first_row))
         return consume(result, blocks)
 
     with ThreadPoolExecutor(max(1, threads)) as pool:
-        return result, list(pool.map(load, chunk_indexes))
+        return result, list(pool.map(load, chunk_indexes, chunk_entries))
 
 
 def _decompress_chunk(path: Path, data: memoryview, offset: int) -> np.ndarray:
@@ -276,8 +294,10 @@ def _decompress_chunk(path: Path, data: memoryview, offset: int) -> np.ndarray:
     return np.frombuffer(records, dtype=np.uint8)
 
 
-def _blocks(path: Path, records: np.ndarray, log_times: np.ndarray, offsets: np.ndarray) -> list[MessageBlock]:
-    """Split one channel's messages of a chunk into runs of back-to-back records of equal size."""
+def _blocks(path: Path, records: np.ndarray, log_times: np.ndarray, offsets: np.ndarray,
+            first_row: int | None = None) -> list[MessageBlock]:
+    """Split one channel's messages of a chunk into runs of back-to-back records of equal size (first_row: the
+    channel position of the chunk's first message of the channel, when known)."""
     if len(offsets) == 0:
         return []
     offsets = offsets.astype(np.int64)
@@ -286,7 +306,7 @@ def _blocks(path: Path, records: np.ndarray, log_times: np.ndarray, offsets: np.
         offsets, log_times = offsets[order], log_times[order]
     rows = _one_run(records, offsets)
     if rows is not None:
-        return [MessageBlock(log_times=log_times, payloads=rows[:, MESSAGE_HEADER_BYTES:])]
+        return [MessageBlock(log_times=log_times, payloads=rows[:, MESSAGE_HEADER_BYTES:], first_row=first_row)]
     if offsets[-1] + MESSAGE_HEADER_BYTES > len(records):
         raise BagCorruptError(f"{path}: message index points past the end of its chunk")
     length_bytes = records[offsets[:, None] + np.arange(1, 9)]
@@ -300,7 +320,8 @@ def _blocks(path: Path, records: np.ndarray, log_times: np.ndarray, offsets: np.
         record_size = int(record_sizes[begin])
         first = int(offsets[begin])
         rows = records[first : first + (end - begin) * record_size].reshape(end - begin, record_size)
-        blocks.append(MessageBlock(log_times=log_times[begin:end], payloads=rows[:, MESSAGE_HEADER_BYTES:]))
+        blocks.append(MessageBlock(log_times=log_times[begin:end], payloads=rows[:, MESSAGE_HEADER_BYTES:],
+                                   first_row=None if first_row is None else first_row + begin))
     return blocks
 
 
@@ -374,4 +395,4 @@ def _scan_chunk(path: Path, result: McapFile, records: np.ndarray) -> ChunkBlock
             result.channels[channel.id] = channel
         offset += 9 + length
     return [(channel_id, block) for channel_id, (times, offsets) in per_channel.items()
-            for block in _blocks(path, records, np.asarray(times, dtype=np.uint64), np.asarray(offsets, dtype=np.uint64))]
+            for block in _blocks(path, records, np.asarray(times, np.uint64), np.asarray(offsets, np.uint64))]

@@ -206,7 +206,8 @@ def _pooled(bag: BagEpisodes, complete: list[EpisodeRecord], threads: int
     pooled = bag.applied
     if pooled is None:
         raise ValueError(f"{bag.path}: no applied decisions")
-    applied = pooled.rows(_rows_of([r.applied_rows for r in complete], len(pooled.k)))
+    complete_rows = _rows_of([r.applied_rows for r in complete], len(pooled.k))
+    applied = pooled.rows(complete_rows)
     ends = [_ended(r) for r in complete]
     counts = np.array([[end.decisions[agent.name] for agent in AgentId] for end, _ in ends]).reshape(-1, len(AgentId))
     sizes = counts.sum(axis=1)
@@ -227,15 +228,17 @@ def _pooled(bag: BagEpisodes, complete: list[EpisodeRecord], threads: int
         requests = bag.requests[agent]
         request_rows = _rows_of([r.request_rows[agent] for r in complete if agent in r.request_rows], len(requests.k))
         requests = requests.rows(request_rows)
-        mine = applied.rows(rows, threads)
         ilgr = np.zeros(rows.size)
         ilgr[np.cumsum(counts[:, agent])[counts[:, agent] > 0] - 1] = r_g[counts[:, agent] > 0]
-        illr = episodes_illr_rewards(agent, mine.frame, counts[:, agent], t_end)
+        frame = applied.frame[rows]
         agents[agent] = AgentTransitions(
-            agent=agent, episode=episode[rows], k=mine.k, conveyor=mine.conveyor, frame=mine.frame,
-            actor_input=requests.actor_input, mask=requests.mask, action=mine.action, log_prob=mine.log_prob,
-            policy=mine.policy, global_state=mine.global_state, t_end=t_end[episode[rows]],
-            reward_illr=illr, reward_ilgr=ilgr, reward_cdic=ilgr.copy(),
+            agent=agent, episode=episode[rows], k=applied.k[rows], conveyor=applied.conveyor[rows], frame=frame,
+            actor_input=requests.actor_input, mask=requests.mask, action=applied.action[rows],
+            log_prob=applied.log_prob[rows], policy=applied.policy[rows],
+            global_state=bag.applied_global_states(rows if isinstance(complete_rows, slice) else complete_rows[rows],
+                                                   threads),
+            t_end=t_end[episode[rows]], reward_illr=episodes_illr_rewards(agent, frame, counts[:, agent], t_end),
+            reward_ilgr=ilgr, reward_cdic=ilgr.copy(),
         )
     joint = JointTransitions(
         episode=episode, k=applied.k, agent=applied.agent, conveyor=applied.conveyor, frame=applied.frame,
