@@ -3,9 +3,10 @@
 Every AOPE message is a std_msgs/msg/Float64MultiArray (aope_interfaces_py.codec). Messages of one kind, agent and
 policy share a layout — the same dims — and differ only in their float64 data. Their CDR bytes are therefore a
 constant prefix (encapsulation header, layout, data length, padding) followed by the data, so n messages are
-encoded as one [n, size] uint8 array and decoded by slicing the data columns out of it. The layout always comes
-from the codec (`codec.layout_of` of a real message), and decoding checks one message per layout with the
-codec's own validation, so these blocks never drift from the wire format.
+encoded as one [n, size] uint8 array (numpy for small blocks, BlockEncoder and the C++ core for the collector's
+large ones) and decoded by slicing the data columns out of it. The layout always comes from the codec
+(`codec.layout_of` of a real message), and decoding checks one message per layout with the codec's own
+validation, so these blocks never drift from the wire format.
 
 CDR (little endian, XCDR1 as rmw_fastrtps writes it): 4-byte encapsulation header, then uint32 dim count; per dim
 a uint32 string length (with the NUL), the label, NUL, padding to 4, uint32 size, uint32 stride; uint32

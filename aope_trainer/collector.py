@@ -130,7 +130,9 @@ class _Steps:
 
 
 class EpisodeBagWriter:
-    """Writes AOPE wire messages of whole episode batches into one BagFileWriter, as numpy blocks."""
+    """Writes AOPE wire messages of whole episode batches into one BagFileWriter, as blocks; the decisions' bytes
+    are built by wire_blocks.BlockEncoder on the writer's compression threads, so the batch must stay unchanged
+    until the writer finishes."""
 
     def __init__(self, writer: BagFileWriter, orders: OrderSet, topics: Topics, run: int, backend: str) -> None:
         self.writer = writer
