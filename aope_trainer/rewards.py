@@ -60,7 +60,7 @@ def episodes_illr_rewards(agent: AgentId, frames: np.ndarray, counts: np.ndarray
     if decreasing.size or late.size:
         episode = np.repeat(np.arange(counts.size), counts)[decreasing[0] + 1 if decreasing.size else lasts[late[0]]]
         raise ValueError(f"{AgentId(agent).name} frames must be non-decreasing and <= t_end={t_ends[episode]}"
-                         + (f" (episode {episode} of {counts.size})" if counts.size > 1 else ""))
+                         + (f" (episode index {episode} of {counts.size})" if counts.size > 1 else ""))
     physical = frames.copy()
     last_time = frames.copy()
     if agent == AgentId.FR:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from aope_interfaces_py.agents import AgentId
-from aope_trainer.rewards import global_rewards, illr_rewards, reward_scale, terminal_reward
+from aope_trainer.rewards import episodes_illr_rewards, global_rewards, illr_rewards, reward_scale, terminal_reward
 
 
 @pytest.mark.parametrize(
@@ -40,6 +40,18 @@ def test_illr_other_agents_get_minus_elapsed_seconds() -> None:
 def test_illr_rejects_frames_out_of_order() -> None:
     with pytest.raises(ValueError, match="non-decreasing"):
         illr_rewards(AgentId.PC, np.array([5, 4]), t_end=10)
+
+
+@pytest.mark.parametrize("agent", [AgentId.FR, AgentId.PC])
+def test_illr_of_several_episodes_restarts_at_each_episode(agent: AgentId) -> None:
+    # episodes of 6, 0, 2 and 5 decisions: frames fall back at each new episode, FR's reset rule restarts there
+    episodes = [np.array([0, 1, 2, 3, 400, 900]), np.array([], np.int64), np.array([0, 1]), np.array([0, 1, 2, 3, 50])]
+    t_ends = np.array([1200, 30, 40, 80])
+    pooled = episodes_illr_rewards(agent, np.concatenate(episodes), np.array([len(e) for e in episodes]), t_ends)
+    expected = np.concatenate([illr_rewards(agent, frames, t_end) for frames, t_end in zip(episodes, t_ends)])
+    np.testing.assert_array_equal(pooled, expected)
+    with pytest.raises(ValueError, match=r"non-decreasing.*episode index 1 of 2"):
+        episodes_illr_rewards(agent, np.array([0, 5, 7, 6]), np.array([2, 2]), np.array([10, 10]))
 
 
 def test_global_rewards_and_scale() -> None:
