@@ -365,6 +365,14 @@ class _PendingChunk:
     arena: np.ndarray | None
 
 
+def _count_chunk(chunk: _PendingChunk, counts: dict[int, int], start_ns: int | None,
+                 end_ns: int) -> tuple[int | None, int]:
+    """Add the chunk's messages to the per-channel counts; returns the time range widened to the chunk's."""
+    for channel_id, part in chunk.parts.items():
+        counts[channel_id] += part.n_messages
+    return (chunk.start_ns if start_ns is None else min(start_ns, chunk.start_ns)), max(end_ns, chunk.end_ns)
+
+
 def _fill_records(records: np.ndarray, channel_id: int, first_sequence: int, log_times: np.ndarray,
                   publish_times: np.ndarray, fill: Callable[[int, int, np.ndarray], None], begin: int) -> None:
     """Write the Message records of rows begin … begin+len(records)−1 into `records` ([m, record bytes] uint8):
@@ -592,13 +600,7 @@ class BagFileWriter:
 
     def info(self) -> BagFileInfo:
         """The messages written so far (a chunk counts once it is written)."""
-        return BagFileInfo(
-            path=self.path.name,
-            topics=list(self._topics.values()),
-            message_counts={self._topics[c].name: n for c, n in self._counts.items()},
-            start_ns=self._start_ns or 0,
-            end_ns=self._end_ns,
-        )
+        return self._info(self._counts, self._start_ns, self._end_ns)
 
     def finish(self) -> BagFileInfo:
         """Flush the last chunk, write the rosbag2 metadata record, the summary and the footer; close the file."""
@@ -607,9 +609,13 @@ class BagFileWriter:
         failure = None
         try:
             self._flush_chunk()
+            # dumped while the last chunks compress, and again if one of them is left out
+            expected = self._info_once_written()
+            serialized = _dump_yaml(bag_metadata([expected]))
             self._drain_chunks()
             failure, self._failed_build = self._failed_build, None
-            serialized = _dump_yaml(bag_metadata([self.info()]))
+            if self.info() != expected:
+                serialized = _dump_yaml(bag_metadata([self.info()]))
             self.add_metadata(ROSBAG2_METADATA_RECORD, {"serialized_metadata": serialized, "ros_distro": ROS_DISTRO})
             self._emit_record(DataEnd(data_section_crc=0))
             self._write_summary()
@@ -623,6 +629,23 @@ class BagFileWriter:
         return self.info()
 
     # internals
+
+    def _info(self, counts: Mapping[int, int], start_ns: int | None, end_ns: int) -> BagFileInfo:
+        return BagFileInfo(
+            path=self.path.name,
+            topics=list(self._topics.values()),
+            message_counts={self._topics[c].name: n for c, n in counts.items()},
+            start_ns=start_ns or 0,
+            end_ns=end_ns,
+        )
+
+    def _info_once_written(self) -> BagFileInfo:
+        """info() as it will be once the chunks in the pool are written."""
+        counts = dict(self._counts)
+        start_ns, end_ns = self._start_ns, self._end_ns
+        for chunk in self._pending:
+            start_ns, end_ns = _count_chunk(chunk, counts, start_ns, end_ns)
+        return self._info(counts, start_ns, end_ns)
 
     def _require_open(self) -> None:
         if self._file is None or self._finished:
@@ -749,11 +772,8 @@ class BagFileWriter:
         finally:
             if chunk.arena is not None:  # the pool is done with it
                 self._spare_arenas.append(chunk.arena)
+        self._start_ns, self._end_ns = _count_chunk(chunk, self._counts, self._start_ns, self._end_ns)
         start, end, size, parts = chunk.start_ns, chunk.end_ns, chunk.size, chunk.parts
-        for channel_id, part in parts.items():
-            self._counts[channel_id] += part.n_messages
-        self._start_ns = start if self._start_ns is None else min(self._start_ns, start)
-        self._end_ns = max(self._end_ns, end)
         crc = 0
         chunk_offset = self._offset
         compression = b"zstd"

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 from mcap.reader import make_reader
 
 from aope_agents.registry import resolve
@@ -76,6 +77,8 @@ def test_a_fill_failing_on_a_compression_thread_is_raised_and_its_chunk_left_out
         reader = make_reader(stream)
         times = [message.log_time for _, _, message in reader.iter_messages()]
         assert reader.get_summary().statistics.message_count == info.message_count == len(times)
+        [rosbag2] = [record.metadata for record in reader.iter_metadata() if record.name == "rosbag2"]
+        assert yaml.safe_load(rosbag2["serialized_metadata"])["message_count"] == info.message_count
     assert set(range(N)) <= set(times) and 2 * N - 1 not in times
 
 
