@@ -7,6 +7,10 @@ arrays sorted by k; the few per-episode messages (start, end, policy info) as co
 An episode is complete when its bag holds its start and end, exactly one applied decision for every k of
 0..N−1 with N = the end message's decision count (per agent too), and a request for each of them. Anything
 else lists its `problems`.
+
+Each chunk is decoded on the worker thread that decompressed it, its vector fields (global states, observations
+and masks) copied straight into one float64 table per channel; when a writer wrote a channel's rows in (uid, k)
+order, the request columns and applied_global_states are views of that table, not copies.
 """
 
 from __future__ import annotations
