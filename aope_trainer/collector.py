@@ -200,12 +200,13 @@ class EpisodeBagWriter:
         )
 
     def write_batch(self, batch: EpisodeBatch) -> None:
-        """Every message of the batch's episodes: starts, decisions agent by agent, the /clock messages, ends."""
+        """Every message of the batch's episodes: decisions agent by agent, starts, the /clock messages, ends (the
+        decisions first: their chunks compress while the small messages are encoded)."""
         summaries = batch.summaries
-        self.write_messages(self.topics.episode_start, [0] * len(summaries),
-                            [self.episode_start(s["episode"], s["seed"], batch.policy) for s in summaries])
         for agent, columns in batch.decisions.items():
             self.write_decisions(agent, batch.policy[agent].policy_id, columns)
+        self.write_messages(self.topics.episode_start, [0] * len(summaries),
+                            [self.episode_start(s["episode"], s["seed"], batch.policy) for s in summaries])
         clocks = self._clock_ticks(batch)
         all_clocks = np.concatenate(list(clocks.values()))
         stamps = stamps_ns(all_clocks)
