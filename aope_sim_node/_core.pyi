@@ -11,8 +11,9 @@ carousel) are skipped in closed form; every decision, payload, snapshot and the 
 ticking one tick at a time (tests/test_core_cpp.py checks that). While events are recorded it ticks one by one.
 
 GIL policy: Sim's methods hold the GIL (each call is short). VecSim.reset/step and run_episodes release it while
-they simulate; run_episodes can also spread its episodes over n_threads C++ threads. fill_float64_payloads releases it while it
-copies (the bag writer's compression threads build their chunks with it in parallel).
+they simulate; run_episodes can also spread its episodes over n_threads C++ threads. fill_message_headers and
+fill_float64_payloads (the bag writer's record builders) release it while they copy, so the writer's compression
+threads build their chunks in parallel.
 
 Errors: an invalid action or a bad argument raises ValueError (the message names the agent, k, tick and the valid
 actions; the state is unchanged); calls out of order (before reset, after the end) and hitting the t_max cap of
@@ -220,3 +221,10 @@ def fill_float64_payloads(out: npt.NDArray[np.uint8], payload_template: bytes,
     copied double is checked: returns None, or (message index i, payload byte offset) of the first NaN or ±inf
     (the payloads before it are complete). ValueError for a bad shape, a field outside the payload, overlapping
     fields or a row outside a field."""
+
+def fill_message_headers(out: npt.NDArray[np.uint8], channel_id: int, first_sequence: int,
+                         log_times: npt.ArrayLike, publish_times: npt.ArrayLike) -> None:
+    """Write the 31-byte MCAP Message record header at the start of each row of out ([m, record_bytes] uint8 with
+    contiguous rows; GIL released): opcode 0x05, uint64 record length (record_bytes − 9), uint16 channel id,
+    uint32 sequence first_sequence + i, uint64 log_times[i], uint64 publish_times[i], little endian. ValueError
+    for a bad shape or a channel id or sequence outside uint16 / uint32."""

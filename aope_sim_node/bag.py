@@ -60,6 +60,8 @@ from mcap.records import (
 )
 from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
 
+from aope_sim_node import _core
+
 __all__ = [
     "BAG_METADATA_FILE",
     "MCAP_MAGIC",
@@ -86,9 +88,6 @@ LIBRARY = "aope-bag/1"
 MESSAGE_HEADER_BYTES = 31
 """opcode u8, record length u64, channel id u16, sequence u32, log_time u64, publish_time u64."""
 
-_MESSAGE_HEADER = np.dtype(
-    [("opcode", "u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"), ("log", "<u8"), ("pub", "<u8")]
-)
 _MESSAGE_HEADER_STRUCT = struct.Struct("<BQHIQQ")
 _DEFINITION_SEPARATOR = "=" * 80
 _PRIMITIVES = frozenset(
@@ -377,15 +376,8 @@ def _fill_records(records: np.ndarray, channel_id: int, first_sequence: int, log
                   publish_times: np.ndarray, fill: Callable[[int, int, np.ndarray], None], begin: int) -> None:
     """Write the Message records of rows begin … begin+len(records)−1 into `records` ([m, record bytes] uint8):
     their headers here, their payloads by `fill`."""
-    m = len(records)
-    header = records[:, :MESSAGE_HEADER_BYTES].view(_MESSAGE_HEADER)[:, 0]
-    header["opcode"] = Opcode.MESSAGE
-    header["length"] = records.shape[1] - 9
-    header["channel"] = channel_id
-    header["sequence"] = np.arange(first_sequence, first_sequence + m, dtype=np.uint32)
-    header["log"] = log_times
-    header["pub"] = publish_times
-    fill(begin, begin + m, records[:, MESSAGE_HEADER_BYTES:])
+    _core.fill_message_headers(records, channel_id, first_sequence, log_times, publish_times)
+    fill(begin, begin + len(records), records[:, MESSAGE_HEADER_BYTES:])
 
 
 def _build_and_compress(level: int, builds: list[Callable[[], None]], pieces: list[Any], size: int) -> bytes:

@@ -4,6 +4,7 @@ whose rows come in any order reads back, with every reader, as the same complete
 
 from __future__ import annotations
 
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,7 @@ from aope_agents.registry import resolve
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import AgentId
 from aope_interfaces_py.topics import Topics
+from aope_sim_node import _core
 from aope_sim_node.bag import BagFileWriter, OfferedQos, TopicSpec, write_bag_metadata
 from aope_sim_node.bag_episodes import read_episodes
 from aope_sim_node.core import VecSimulator
@@ -80,6 +82,17 @@ def test_a_fill_failing_on_a_compression_thread_is_raised_and_its_chunk_left_out
         [rosbag2] = [record.metadata for record in reader.iter_metadata() if record.name == "rosbag2"]
         assert yaml.safe_load(rosbag2["serialized_metadata"])["message_count"] == info.message_count
     assert set(range(N)) <= set(times) and 2 * N - 1 not in times
+
+
+def test_message_headers_are_mcap_message_records() -> None:
+    records = np.full((3, 40), 0xAA, np.uint8)
+    times = np.array([7, 2**40, 2**64 - 1], np.uint64)
+    _core.fill_message_headers(records, 513, 2**32 - 3, times, times[::-1].copy())
+    for i, row in enumerate(records):
+        assert row[:31].tobytes() == struct.pack("<BQHIQQ", 5, 31, 513, 2**32 - 3 + i, times[i], times[2 - i])
+        assert (row[31:] == 0xAA).all()
+    with pytest.raises(ValueError, match="sequence out of the uint16/uint32 range"):
+        _core.fill_message_headers(records, 1, 2**32 - 2, times, times)
 
 
 def _shuffled(batch: EpisodeBatch, seed: int) -> EpisodeBatch:

@@ -339,6 +339,30 @@ py::object fill_float64_payloads(py::array out, const py::bytes& payload_templat
     return py::make_tuple(found.message, found.payload_offset);
 }
 
+using UInt64Array = py::array_t<uint64_t, py::array::c_style | py::array::forcecast>;
+
+void fill_message_headers(py::array out, int channel_id, int64_t first_sequence, const UInt64Array& log_times,
+                          const UInt64Array& publish_times) {
+    if (out.dtype().kind() != 'u' || out.itemsize() != 1 || out.ndim() != 2 || out.strides(1) != 1 ||
+        out.shape(1) < 31)
+        throw std::invalid_argument("fill_message_headers: out must be an [m, record_bytes >= 31] uint8 array with "
+                                    "contiguous rows");
+    if (!out.writeable()) throw std::invalid_argument("fill_message_headers: out is read-only");
+    const int64_t m = out.shape(0);
+    if (log_times.size() != m || publish_times.size() != m)
+        throw std::invalid_argument("fill_message_headers: " + std::to_string(m) + " records need as many log and "
+                                    "publish times, got " + std::to_string(log_times.size()) + " and " +
+                                    std::to_string(publish_times.size()));
+    if (channel_id < 0 || channel_id > 0xFFFF || first_sequence < 0 || first_sequence + m > (int64_t(1) << 32))
+        throw std::invalid_argument("fill_message_headers: channel id or sequence out of the uint16/uint32 range");
+    auto* records = static_cast<uint8_t*>(out.mutable_data());
+    const ptrdiff_t row_stride = out.strides(0);
+    const size_t record_bytes = size_t(out.shape(1));
+    py::gil_scoped_release release;
+    aope::fill_message_headers(records, row_stride, record_bytes, uint16_t(channel_id), uint32_t(first_sequence),
+                               log_times.data(), publish_times.data(), m);
+}
+
 }  // namespace
 
 PYBIND11_MODULE(_core, m) {
@@ -348,8 +372,8 @@ Sim implements the Backend protocol of aope_sim_node/api.py; VecSim steps N epis
 numpy arrays in place; run_episodes plays built-in policies entirely in C++.
 
 GIL policy: Sim's methods hold the GIL (each call is short). VecSim.reset/step and run_episodes release it
-while they simulate; run_episodes can also spread episodes over n_threads C++ threads. fill_float64_payloads
-releases it while it copies.
+while they simulate; run_episodes can also spread episodes over n_threads C++ threads.
+fill_message_headers and fill_float64_payloads (the bag writer's record builders) release it while they copy.
 Errors: invalid actions and bad arguments raise ValueError, call-order errors and the t_max cap RuntimeError.)doc";
     m.attr("__version__") = MACRO_STRINGIFY(AOPE_VERSION_INFO);
     m.attr("TICK_CAP") = aope::kTickCap;
@@ -508,6 +532,10 @@ Errors: invalid actions and bad arguments raise ValueError, call-order errors an
           "Write m CDR payloads of float64-array messages into out [m, payload_bytes] (GIL released): the template "
           "bytes, and per field (payload_offset, float64 [n, width]) the values of row rows[i]. Returns None, or "
           "(message, payload_offset) of the first non-finite value (payloads before it are written).");
+    m.def("fill_message_headers", &fill_message_headers, py::arg("out"), py::arg("channel_id"),
+          py::arg("first_sequence"), py::arg("log_times"), py::arg("publish_times"),
+          "Write the 31-byte MCAP Message header at the start of each row of out [m, record_bytes] (GIL released): "
+          "opcode 5, record length, channel id, sequence first_sequence + i, log and publish time i.");
     m.def(
         "counter_hash",
         [](int64_t seed, int64_t agent, int64_t k, int64_t stream) {

@@ -57,4 +57,21 @@ NonFiniteValue fill_float64_payloads(uint8_t* out, ptrdiff_t out_stride, const u
     return found;
 }
 
+void fill_message_headers(uint8_t* out, ptrdiff_t out_stride, size_t record_bytes, uint16_t channel_id,
+                          uint32_t first_sequence, const uint64_t* log_times, const uint64_t* publish_times,
+                          int64_t m) {
+    static_assert(__BYTE_ORDER__ == __ORDER_LITTLE_ENDIAN__, "MCAP records are little endian");
+    const uint64_t length = record_bytes - 9;  // after the opcode and the length field
+    for (int64_t i = 0; i < m; ++i) {
+        uint8_t* header = out + i * out_stride;
+        const uint32_t sequence = first_sequence + static_cast<uint32_t>(i);
+        header[0] = 0x05;
+        std::memcpy(header + 1, &length, 8);
+        std::memcpy(header + 9, &channel_id, 2);
+        std::memcpy(header + 11, &sequence, 4);
+        std::memcpy(header + 15, log_times + i, 8);
+        std::memcpy(header + 23, publish_times + i, 8);
+    }
+}
+
 }  // namespace aope

@@ -1,6 +1,7 @@
-// CDR payloads of float64-array messages, built straight into a bag writer's record rows (the headless
-// collector's hot loop: ~140 MB per bag). Plain C++, no Python: the binding releases the GIL around it, so
-// the bag writer's compression threads build their own chunks in parallel.
+// MCAP Message records built straight into a bag writer's chunk memory: their headers, and the CDR payloads of
+// float64-array messages (the headless collector's hot loop: ~140 MB per bag). Plain C++, no Python: the
+// bindings release the GIL around these, so the bag writer's compression threads build their own chunks in
+// parallel.
 #pragma once
 
 #include <cstddef>
@@ -29,5 +30,12 @@ struct NonFiniteValue {
 NonFiniteValue fill_float64_payloads(uint8_t* out, ptrdiff_t out_stride, const uint8_t* payload_template,
                                      size_t payload_bytes, std::vector<Float64Field> fields, const int64_t* rows,
                                      int64_t m);
+
+// For i in 0..m-1, writes the 31-byte header of an MCAP Message record of record_bytes at out + i * out_stride:
+// opcode 0x05, uint64 record length (record_bytes - 9), uint16 channel id, uint32 sequence (first_sequence + i),
+// uint64 log time, uint64 publish time, all little endian. The payloads that follow are left alone.
+void fill_message_headers(uint8_t* out, ptrdiff_t out_stride, size_t record_bytes, uint16_t channel_id,
+                          uint32_t first_sequence, const uint64_t* log_times, const uint64_t* publish_times,
+                          int64_t m);
 
 }  // namespace aope
