@@ -180,6 +180,7 @@ class EpisodeBagWriter:
         self.write_message(self.topics.episode_end, t_end, self.episode_end(episode, seed, t_end, decisions, n_clocks))
 
     def episode_start(self, episode: int, seed: int, policy: JointPolicy) -> codec.EpisodeStartMsg:
+        """The episode_start message the simulator node publishes for this episode."""
         return codec.EpisodeStartMsg(
             run=self.run, episode=episode, seed=seed, t_ofs=self.orders.t_ofs, n_orders=self._n_orders,
             **self._order_fields, sim_version=simulator_version(),
@@ -188,7 +189,7 @@ class EpisodeBagWriter:
 
     def episode_end(self, episode: int, seed: int, t_end: int, decisions: dict[str, int],
                     n_clocks: int) -> codec.EpisodeEndMsg:
-        # the simulator node's published counts, in its key order
+        """The episode_end message the simulator node publishes, with its published counts in its key order."""
         published = {self.topics.request(agent): decisions[agent.name] for agent in AgentId}
         published[self.topics.applied] = sum(decisions.values())
         published[self.topics.episode_start] = 1
