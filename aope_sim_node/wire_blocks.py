@@ -42,6 +42,7 @@ __all__ = [
     "encode_clocks",
     "encode_block",
     "encode_into",
+    "episode_clock_ticks",
     "layout_for",
     "parse_layout",
     "stamps_ns",
@@ -365,16 +366,27 @@ def clock_ticks(targets: np.ndarray) -> np.ndarray:
     """The /clock values the simulator node publishes during one episode, given the physical ticks of its decisions
     in k order followed by t_end: each target once (even when the time did not move), and in between one clock per
     CLOCK_PERIOD_TICKS after the previous one while the target is more than that ahead."""
+    return episode_clock_ticks(targets, np.zeros(1, np.int64))[0]
+
+
+def episode_clock_ticks(targets: np.ndarray, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """clock_ticks of several episodes at once: `targets` holds each episode's targets one episode after another,
+    episode e from index starts[e] on (starts[0] = 0, increasing). Returns the clocks, episode after episode, and
+    each episode's number of clocks."""
     targets = np.asarray(targets, dtype=np.int64)
+    starts = np.asarray(starts, dtype=np.int64)
     if targets.size == 0:
-        return targets
-    gaps = np.diff(targets)
-    counts = np.maximum(1, -(-gaps // CLOCK_PERIOD_TICKS))
-    starts = np.repeat(targets[:-1], counts)
-    within = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
-    values = starts + CLOCK_PERIOD_TICKS * (within + 1)
-    values[np.cumsum(counts) - 1] = targets[1:]
-    return np.concatenate([targets[:1], values])
+        return targets, np.zeros(len(starts), np.int64)
+    # counts[i]: the clocks from target i (exclusive) to target i + 1 (inclusive)
+    counts = np.maximum(1, -(-np.diff(targets) // CLOCK_PERIOD_TICKS))
+    counts[starts[1:] - 1] = 1  # into the next episode: its first target, once
+    ends = np.cumsum(counts)
+    within = np.arange(counts.sum()) - np.repeat(ends - counts, counts)
+    values = np.repeat(targets[:-1], counts) + CLOCK_PERIOD_TICKS * (within + 1)
+    values[ends - 1] = targets[1:]
+    clocks = np.concatenate([targets[:1], values])
+    first_clocks = np.concatenate([[0], ends])[starts]
+    return clocks, np.diff(np.append(first_clocks, len(clocks)))
 
 
 def encode_clocks(ticks: np.ndarray) -> np.ndarray:

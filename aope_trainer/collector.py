@@ -40,10 +40,10 @@ from aope_sim_node.core import VecSimulator
 from aope_sim_node.orders import OrderSet, load_orders
 from aope_sim_node.wire_blocks import (
     BlockEncoder,
-    clock_ticks,
     decision_ticks,
     encode_block,
     encode_clocks,
+    episode_clock_ticks,
     layout_for,
     stamps_ns,
 )
@@ -208,18 +208,18 @@ class EpisodeBagWriter:
             self.write_decisions(agent, batch.policy[agent].policy_id, columns)
         self.write_messages(self.topics.episode_start, [0] * len(summaries),
                             [self.episode_start(s["episode"], s["seed"], batch.policy) for s in summaries])
-        clocks = self._clock_ticks(batch)
-        all_clocks = np.concatenate(list(clocks.values()))
-        stamps = stamps_ns(all_clocks)
-        self.writer.write_block(self.channels[self.topics.clock], stamps, stamps, encode_clocks(all_clocks))
+        clocks, n_clocks = self._clock_ticks(batch)
+        stamps = stamps_ns(clocks)
+        self.writer.write_block(self.channels[self.topics.clock], stamps, stamps, encode_clocks(clocks))
         self.write_messages(self.topics.episode_end, [s["t_end"] for s in summaries], [
-            self.episode_end(s["episode"], s["seed"], s["t_end"], s["decisions"], len(clocks[s["episode"]]))
-            for s in summaries
+            self.episode_end(s["episode"], s["seed"], s["t_end"], s["decisions"], n)
+            for s, n in zip(summaries, n_clocks)
         ])
 
     @staticmethod
-    def _clock_ticks(batch: EpisodeBatch) -> dict[int, np.ndarray]:
-        """The /clock values the simulator node would publish in each episode of the batch."""
+    def _clock_ticks(batch: EpisodeBatch) -> tuple[np.ndarray, list[int]]:
+        """The /clock values the simulator node would publish in the batch's episodes (episode after episode, in
+        the order of batch.summaries), and their number in each episode."""
         episodes = np.concatenate([columns["episode"] for columns in batch.decisions.values()])
         ks = np.concatenate([columns["k"] for columns in batch.decisions.values()])
         ticks = np.concatenate([decision_ticks(np.full(len(columns["k"]), agent), columns["k"], columns["frame"])
@@ -228,8 +228,12 @@ class EpisodeBagWriter:
         episodes, ticks = episodes[order], ticks[order]
         wanted = np.array([summary["episode"] for summary in batch.summaries])
         begins, ends = np.searchsorted(episodes, wanted, "left"), np.searchsorted(episodes, wanted, "right")
-        return {summary["episode"]: clock_ticks(np.append(ticks[begin:end], summary["t_end"]))
-                for summary, begin, end in zip(batch.summaries, begins, ends)}
+        # each episode's decision ticks in k order, then its t_end
+        parts = [part for summary, begin, end in zip(batch.summaries, begins, ends)
+                 for part in (ticks[begin:end], [summary["t_end"]])]
+        starts = np.concatenate([[0], np.cumsum(ends - begins + 1)[:-1]])
+        clocks, counts = episode_clock_ticks(np.concatenate(parts), starts)
+        return clocks, counts.tolist()
 
     def write_decisions(self, agent: AgentId, policy_id: str, steps: dict[str, np.ndarray]) -> None:
         """Requests, actions and applied decisions of one agent: columns episode, seed, k, conveyor, frame,

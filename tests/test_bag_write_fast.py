@@ -1,6 +1,7 @@
 """The fast write path: the C++ record builder writes the numpy encoder's bytes, in any row order; a non-finite
-value found on a compression thread still names its message and field and leaves a readable file; and a batch
-whose rows come in any order reads back, with every reader, as the same complete episodes."""
+value found on a compression thread still names its message and field and leaves a readable file; a batch whose
+rows come in any order reads back, with every reader, as the same complete episodes; and the clocks of a whole
+batch follow the simulator node's rule."""
 
 from __future__ import annotations
 
@@ -21,7 +22,14 @@ from aope_sim_node.bag import BagFileWriter, OfferedQos, TopicSpec, write_bag_me
 from aope_sim_node.bag_episodes import read_episodes
 from aope_sim_node.core import VecSimulator
 from aope_sim_node.orders import OrderSet
-from aope_sim_node.wire_blocks import BlockEncoder, encode_block, layout_for
+from aope_sim_node.wire_blocks import (
+    CLOCK_PERIOD_TICKS,
+    BlockEncoder,
+    clock_ticks,
+    encode_block,
+    episode_clock_ticks,
+    layout_for,
+)
 from aope_trainer.collector import EpisodeBagWriter, EpisodeBatch, simulate_batch
 from tests.test_bag_conformance import independent_readings
 
@@ -124,3 +132,28 @@ def test_rows_in_any_order_read_back_as_the_same_complete_episodes(tmp_path: Pat
     episodes = read_episodes(shuffled).episodes
     assert [record.complete for record in episodes] == [True] * 3
     assert sorted(record.seed for record in episodes) == [11, 12, 13]
+
+
+def _reference_clocks(targets: list[int]) -> list[int]:
+    """The simulator node's /clock rule, one target at a time: each target once, and while the next one is more than
+    a period ahead, one clock a period after the last."""
+    clocks = [targets[0]]
+    for target in targets[1:]:
+        while target - clocks[-1] > CLOCK_PERIOD_TICKS:
+            clocks.append(clocks[-1] + CLOCK_PERIOD_TICKS)
+        clocks.append(target)
+    return clocks
+
+
+def test_clock_ticks_of_many_episodes_follow_the_simulator_nodes_rule() -> None:
+    rng = np.random.default_rng(6)
+    episodes = []
+    for n in (1, 2, 7, 30):
+        steps = rng.choice([0, 1, CLOCK_PERIOD_TICKS, CLOCK_PERIOD_TICKS + 1, 5 * CLOCK_PERIOD_TICKS - 3], n - 1)
+        episodes.append(np.concatenate([[0], np.cumsum(steps)]).tolist())
+    starts = np.cumsum([0] + [len(targets) for targets in episodes[:-1]])
+    clocks, counts = episode_clock_ticks(np.concatenate(episodes), starts)
+    expected = [_reference_clocks(targets) for targets in episodes]
+    assert clocks.tolist() == [tick for one in expected for tick in one]
+    assert counts.tolist() == [len(one) for one in expected]
+    assert clock_ticks(episodes[3]).tolist() == expected[3]
