@@ -297,7 +297,8 @@ class RecorderNode(Node):
         details = ", ".join(f"{key[5:]} {value}" for key, value in report.items() if key.startswith("lost."))
         usage = resource.getrusage(resource.RUSAGE_SELF)
         log(f"recorded {info.message_count} messages of {report['episodes_checked']} finished episodes to "
-            f"{self.directory} (cpu {usage.ru_utime + usage.ru_stime:.2f} s): {lost} lost" + (f" (published/recorded: {details})" if details else ""))
+            f"{self.directory} (cpu {usage.ru_utime + usage.ru_stime:.2f} s): {lost} lost"
+            + (f" (published/recorded: {details})" if details else ""))
         return report
 
     def _write_replay_data(self) -> None:
