@@ -599,7 +599,8 @@ def _check(record: EpisodeRecord) -> None:
     n_expected = sum(record.end.decisions.values())
     if applied is None or len(applied.k) != n_expected or not np.array_equal(applied.k, np.arange(n_expected)):
         n = 0 if applied is None else len(applied.k)
-        problems.append(f"{n} applied decisions recorded, the episode end counts {n_expected} (k = 0..{n_expected - 1})")
+        problems.append(f"{n} applied decisions recorded, the episode end counts {n_expected} "
+                        f"(k = 0..{n_expected - 1})")
         return
     if record.decisions != record.end.decisions:
         problems.append(f"applied decisions per agent {record.decisions} differ from the end's {record.end.decisions}")

@@ -168,7 +168,8 @@ def stream_mcap(path: str | Path, consume: Callable[[McapFile, ChunkBlocks], Chu
     try:
         return _read_indexed(path, data, threads, consume)
     except BagCorruptError as error:
-        raise BagCorruptError(f"{error}; read it with salvage=True to keep the complete episodes before the damage") from None
+        raise BagCorruptError(f"{error}; read it with salvage=True to keep the complete episodes before the "
+                              "damage") from None
 
 
 # --- indexed reading --------------------------------------------------------------------------------------------
@@ -181,7 +182,8 @@ def _record(path: Path, data: memoryview, offset: int, expected: Opcode | None =
     opcode, length = _RECORD_PREFIX.unpack_from(data, offset)
     if offset + 9 + length > len(data):
         raise BagCorruptError(
-            f"{path}: truncated at byte {offset}: {Opcode(opcode).name if opcode in Opcode._value2member_map_ else opcode}"
+            f"{path}: truncated at byte {offset}: "
+            f"{Opcode(opcode).name if opcode in Opcode._value2member_map_ else opcode}"
             f" record of {length} bytes runs past the end of the file ({len(data)} bytes)"
         )
     if expected is not None and opcode != expected:
@@ -194,7 +196,9 @@ def _parse(record_type: Any, body: memoryview) -> Any:
     return record_type.read(ReadDataStream(BytesIO(body)))
 
 
-_KEPT_RECORDS = {Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel, Opcode.METADATA: Metadata, Opcode.ATTACHMENT: Attachment}
+_KEPT_RECORDS = {
+    Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel, Opcode.METADATA: Metadata, Opcode.ATTACHMENT: Attachment,
+}
 """The records both readers file into the result as they find them."""
 
 
