@@ -147,7 +147,6 @@ class RecorderNode(Node):
         self.directory = directory
         self.loss = LossCheck(self.topics.clock)
         self.last_message_s = time.monotonic()
-        self.received = 0
         self._clock_ns = 0
         self._request_ticks: dict[tuple[Uid, int], int] = {}
         """Sim tick of each pending request, to stamp its answer."""
@@ -179,14 +178,6 @@ class RecorderNode(Node):
         self._ready_timer = self.create_timer(_READY_CHECK_PERIOD_S, self._check_ready,
                                               clock=Clock(clock_type=ClockType.STEADY_TIME))
 
-    def take_waiting(self) -> None:
-        """Record every message waiting in the reader queues, topic by topic in Topics.all() order (requests
-        before the answers that are stamped with their tick)."""
-        for subscription in self._topic_subscriptions.values():
-            with subscription.handle:
-                while (taken := subscription.handle.take_message(subscription.msg_type, True)) is not None:
-                    subscription.callback(taken[0])
-
     def _check_ready(self) -> None:
         if any(self._topic_subscriptions[topic].get_publisher_count() == 0 for topic in self._awaited):
             return
@@ -213,7 +204,6 @@ class RecorderNode(Node):
     def _record(self, topic: str, messages: list[bytes]) -> None:
         """Stamp, count and write one topic's messages: those of one size as one numpy block."""
         self.last_message_s = time.monotonic()
-        self.received += len(messages)
         by_size: dict[int, list[bytes]] = {}
         for data in messages:
             by_size.setdefault(len(data), []).append(data)
