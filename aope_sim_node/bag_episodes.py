@@ -17,8 +17,9 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
+from typing import TypeVar
 
 import re
 import tempfile
@@ -45,6 +46,7 @@ __all__ = [
     "RequestColumns",
     "orders_from_bag",
     "read_episodes",
+    "select_rows",
     "write_replay_data",
 ]
 
@@ -57,6 +59,15 @@ LOCATIONS_ATTACHMENT = "locations.csv"
 
 Uid = tuple[int, int, int]
 """(run, episode, seed)"""
+Columns = TypeVar("Columns")
+
+
+def select_rows(columns: Columns, rows: slice | np.ndarray) -> Columns:
+    """The same columns dataclass with every array field indexed by `rows` (views for a slice, copies for a
+    selection); its other fields as they are."""
+    values = {spec.name: getattr(columns, spec.name) for spec in fields(columns)}  # type: ignore[arg-type]
+    return type(columns)(**{name: value[rows] if isinstance(value, np.ndarray) else value
+                            for name, value in values.items()})
 
 
 @dataclass(frozen=True)
@@ -76,7 +87,7 @@ class AppliedColumns:
 
     def rows(self, rows: slice | np.ndarray) -> AppliedColumns:
         """A slice (views) or a selection (copies) of the rows."""
-        return AppliedColumns(*(getattr(self, name)[rows] for name in self.__dataclass_fields__))
+        return select_rows(self, rows)
 
 
 @dataclass(frozen=True)
@@ -98,8 +109,8 @@ class RequestColumns:
         return self.actor_input[:, : self.obs_dim]
 
     def rows(self, rows: slice | np.ndarray) -> RequestColumns:
-        return RequestColumns(self.k[rows], self.conveyor[rows], self.frame[rows], self.actor_input[rows],
-                              self.mask[rows], self.obs_dim)
+        """A slice (views) or a selection (copies) of the rows."""
+        return select_rows(self, rows)
 
 
 @dataclass

@@ -21,13 +21,12 @@ from __future__ import annotations
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import AgentId
-from aope_sim_node.bag_episodes import REPLAY_METADATA, BagEpisodes, EpisodeRecord, read_episodes
+from aope_sim_node.bag_episodes import REPLAY_METADATA, BagEpisodes, EpisodeRecord, read_episodes, select_rows
 from aope_trainer.rewards import episodes_illr_rewards, terminal_reward
 
 __all__ = [
@@ -100,12 +99,6 @@ class JointTransitions:
 
     def __len__(self) -> int:
         return len(self.k)
-
-
-def _slice_rows(columns: Any, rows: slice) -> Any:
-    """The same transitions dataclass with every array field sliced (views)."""
-    return type(columns)(**{name: value[rows] if isinstance(value, np.ndarray) else value
-                            for name, value in vars(columns).items()})
 
 
 @dataclass(frozen=True)
@@ -260,9 +253,9 @@ def _episodes(complete: list[EpisodeRecord], joint: JointTransitions, agents: di
             uid=record.uid, t_end=end.t_end, t_ofs=start.t_ofs, orders=start.orders,
             orders_sha256=start.orders_sha256, terminal_reward=terminal_reward(end.t_end, start.t_ofs),
             duplicate_answers=end.duplicates,
-            agents={agent: _slice_rows(transitions, slice(int(agent_bounds[agent][index]),
+            agents={agent: select_rows(transitions, slice(int(agent_bounds[agent][index]),
                                                           int(agent_bounds[agent][index + 1])))
                     for agent, transitions in agents.items() if counts[index, agent]},
-            joint=_slice_rows(joint, slice(int(joint_bounds[index]), int(joint_bounds[index + 1]))),
+            joint=select_rows(joint, slice(int(joint_bounds[index]), int(joint_bounds[index + 1]))),
         ))
     return episodes
