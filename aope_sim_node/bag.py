@@ -15,8 +15,9 @@ What rosbag2's MCAP storage writes, and therefore what this writer writes (../sh
 Speed: training writes a bag of ~40k decisions per iteration, so messages are taken as blocks of equal-size CDR
 payloads per channel. Inside a chunk, messages are grouped by channel (MCAP does not require log-time order within
 a chunk; readers order through the message indexes). Each chunk is built and compressed on a small thread pool:
-write_records only reserves the chunk's memory, and the pool thread that compresses the chunk fills its records
-first (cache-warm, and in parallel with the caller, which goes on to the next chunk).
+write_records only notes how to build its records, and the pool thread that compresses the chunk builds them
+first, in a buffer of its own (cache-warm, and in parallel with the caller, which goes on to the next chunk without
+waiting: such chunks hold no memory until they are built, so they queue up freely).
 
 Time: this module never reads a clock. Callers pass log_time/publish_time in ns, computed from sim ticks by the
 one rule of aope_sim_node.wire_blocks.stamps_ns (aope_interfaces_py.agents.tick_to_ns of the sim tick).
@@ -30,6 +31,7 @@ import os
 import re
 import struct
 import sys
+import threading
 import zlib
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
@@ -321,12 +323,26 @@ def write_bag_metadata(
 # --- the .mcap file writer ---------------------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class _DeferredRecords:
+    """Message records of one block that the chunk's compression job builds, straight into its chunk buffer."""
+
+    shape: tuple[int, int]
+    """[messages, record bytes]"""
+    build: Callable[[np.ndarray], None]
+    """build(out) writes the records into out, a uint8 array of `shape`"""
+
+    @property
+    def nbytes(self) -> int:
+        return self.shape[0] * self.shape[1]
+
+
 @dataclass
 class _ChannelPart:
     """One channel's messages inside the chunk being built."""
 
     pieces: list[Any] = field(default_factory=list)
-    """bytes-like record runs, in order"""
+    """record runs, in order: bytes-like (built already) or _DeferredRecords"""
     log_times: list[np.ndarray] = field(default_factory=list)
     offsets: list[np.ndarray] = field(default_factory=list)
     """record offsets relative to this part's first byte"""
@@ -361,7 +377,8 @@ class _PendingChunk:
     end_ns: int
     size: int
     parts: dict[int, _ChannelPart]
-    arena: np.ndarray | None
+    owned_bytes: int
+    """the bytes of its records built already (held until the chunk is written); deferred ones cost nothing"""
 
 
 def _count_chunk(chunk: _PendingChunk, counts: dict[int, int], start_ns: int | None,
@@ -372,18 +389,40 @@ def _count_chunk(chunk: _PendingChunk, counts: dict[int, int], start_ns: int | N
     return (chunk.start_ns if start_ns is None else min(start_ns, chunk.start_ns)), max(end_ns, chunk.end_ns)
 
 
-def _fill_records(records: np.ndarray, channel_id: int, first_sequence: int, log_times: np.ndarray,
-                  publish_times: np.ndarray, fill: Callable[[int, int, np.ndarray], None], begin: int) -> None:
+def _fill_records(channel_id: int, first_sequence: int, log_times: np.ndarray, publish_times: np.ndarray,
+                  fill: Callable[[int, int, np.ndarray], None], begin: int, records: np.ndarray) -> None:
     """Write the Message records of rows begin … begin+len(records)−1 into `records` ([m, record bytes] uint8):
     their headers here, their payloads by `fill`."""
     _core.fill_message_headers(records, channel_id, first_sequence, log_times, publish_times)
     fill(begin, begin + len(records), records[:, MESSAGE_HEADER_BYTES:])
 
 
-def _build_and_compress(level: int, builds: list[Callable[[], None]], pieces: list[Any], size: int) -> bytes:
-    for build in builds:
-        build()
-    return _compress(level, pieces, size)
+class _ChunkBuffer(threading.local):
+    """Each compression thread's chunk memory, reused for every chunk it builds: fresh memory would cost a page
+    fault per 4 KiB, about a quarter of the building time."""
+
+    memory: np.ndarray | None = None
+
+    def take(self, n_bytes: int) -> np.ndarray:
+        if self.memory is None or len(self.memory) < n_bytes:
+            self.memory = np.empty(n_bytes, np.uint8)
+        return self.memory[:n_bytes]
+
+
+def _build_and_compress(level: int, pieces: list[Any], size: int, buffer: _ChunkBuffer) -> bytes:
+    """Lay the chunk's records out in this thread's buffer (building the deferred ones in place) and compress them
+    in one call: a handful of GIL hand-overs per chunk, which matter while the caller's thread runs Python."""
+    records = buffer.take(size)
+    position = 0
+    for piece in pieces:
+        if isinstance(piece, _DeferredRecords):
+            piece.build(records[position : position + piece.nbytes].reshape(piece.shape))
+            position += piece.nbytes
+        else:
+            data = np.frombuffer(piece, np.uint8)
+            records[position : position + len(data)] = data
+            position += len(data)
+    return _compress(level, records, size)
 
 
 _FAST_HASH_LOG = 12
@@ -391,15 +430,14 @@ _FAST_HASH_LOG = 12
 compresses our chunks ~10 % faster than level 1's own 2^14 for 0.5 % more bytes (64-episode LM bag)."""
 
 
-def _compress(level: int, pieces: list[Any], size: int) -> bytes:
-    """One zstd frame of the pieces (no join copy). The frame carries an XXH64 content checksum, which the
-    decompressor verifies; the chunk's CRC-32 field is left 0 ("not computed"), which saves a pass over the data."""
+def _compress(level: int, records: np.ndarray, size: int) -> bytes:
+    """One zstd frame of the chunk's records. The frame carries an XXH64 content checksum, which the decompressor
+    verifies; the chunk's CRC-32 field is left 0 ("not computed"), which saves a pass over the data."""
     frame = {"source_size": size, "write_checksum": 1, "write_content_size": 1}
     parameters = zstandard.ZstdCompressionParameters.from_level(level, **frame)
     if level <= 1 and parameters.hash_log > _FAST_HASH_LOG:
         parameters = zstandard.ZstdCompressionParameters.from_level(level, **frame, hash_log=_FAST_HASH_LOG)
-    compressor = zstandard.ZstdCompressor(compression_params=parameters).compressobj(size)
-    return b"".join([*(compressor.compress(piece) for piece in pieces), compressor.flush()])
+    return zstandard.ZstdCompressor(compression_params=parameters).compress(records)
 
 
 class BagFileWriter:
@@ -435,19 +473,16 @@ class BagFileWriter:
         self._start_ns: int | None = None
         self._end_ns = 0
         self._chunk: dict[int, _ChannelPart] = {}
-        self._chunk_builds: list[Callable[[], None]] = []
-        """the chunk's deferred record fills, run by the pool thread that compresses it"""
         self._chunk_bytes_now = 0
         self._chunk_start_ns = 0
         self._chunk_end_ns = 0
         self._pending: deque[_PendingChunk] = deque()
         self._failed_build: BaseException | None = None
         """the first error a deferred fill raised (its chunk is left out); raised by the next call"""
-        self._arena: np.ndarray | None = None
-        """The chunk's record memory: blocks are built in it, and it is reused once its chunk is written (fresh
-        memory would cost a page fault per 4 KiB, about a quarter of the writing time)."""
-        self._arena_used = 0
-        self._spare_arenas: list[np.ndarray] = []
+        self._owned_bytes_in_flight = 0
+        """the built records the pool still holds: bounded, so that a fast caller cannot queue up unbounded memory
+        (deferred records are built from the caller's data only when compressed, so they are free to queue)"""
+        self._buffer = _ChunkBuffer()
         self._pool: ThreadPoolExecutor | None = None
         self._chunk_indexes: list[ChunkIndex] = []
         self._attachment_indexes: list[AttachmentIndex] = []
@@ -664,13 +699,14 @@ class BagFileWriter:
         publish_times = np.asarray(publish_times_ns, dtype=np.uint64)
         for begin in range(0, n, per_chunk):
             end = min(n, begin + per_chunk)
-            records = self._records_memory((end - begin) * record_bytes).reshape(end - begin, record_bytes)
-            build = functools.partial(_fill_records, records, channel_id, self._sequence[channel_id],
+            if self._chunk_bytes_now and self._chunk_bytes_now + (end - begin) * record_bytes > self.chunk_bytes:
+                self._flush_chunk()
+            build = functools.partial(_fill_records, channel_id, self._sequence[channel_id],
                                       log_times[begin:end], publish_times[begin:end], fill, begin)
-            if deferred:
-                self._chunk_builds.append(build)
-            else:
-                build()
+            records: Any = _DeferredRecords((end - begin, record_bytes), build)
+            if not deferred:
+                records = np.empty(records.shape, np.uint8)
+                build(records)
             part = self._chunk.setdefault(channel_id, _ChannelPart())
             part.seal_singles()
             part.log_times.append(log_times[begin:end])
@@ -717,34 +753,23 @@ class BagFileWriter:
         self._emit(data)
         return len(data)
 
-    def _records_memory(self, n_bytes: int) -> np.ndarray:
-        """n_bytes of the current chunk's arena (a new chunk when it is full)."""
-        if n_bytes > self.chunk_bytes:
-            return np.empty(n_bytes, dtype=np.uint8)
-        if self._arena is not None and self._arena_used + n_bytes > len(self._arena):
-            self._flush_chunk()
-        if self._arena is None:
-            self._arena = self._spare_arenas.pop() if self._spare_arenas else np.empty(self.chunk_bytes, np.uint8)
-            self._arena_used = 0
-        memory = self._arena[self._arena_used : self._arena_used + n_bytes]
-        self._arena_used += n_bytes
-        return memory
-
     def _flush_chunk(self) -> None:
-        """Hand the chunk being built to the compression pool; keep at most `threads` chunks in flight."""
+        """Hand the chunk being built to the compression pool and write the chunks it has finished, in order. The
+        caller waits only while the pool holds more than `compression_threads` chunks of records built already."""
         if not self._chunk:
             return
         parts, self._chunk = self._chunk, {}
-        arena, self._arena = self._arena, None
         self._chunk_bytes_now = 0
         for part in parts.values():
             part.seal_singles()
-        builds, self._chunk_builds = self._chunk_builds, []
         pieces = [piece for part in parts.values() for piece in part.pieces]
         size = sum(part.n_bytes for part in parts.values())
-        future = self._open_pool().submit(_build_and_compress, self.zstd_level, builds, pieces, size)
-        self._pending.append(_PendingChunk(future, self._chunk_start_ns, self._chunk_end_ns, size, parts, arena))
-        while len(self._pending) > self.compression_threads:
+        owned = size - sum(piece.nbytes for piece in pieces if isinstance(piece, _DeferredRecords))
+        future = self._open_pool().submit(_build_and_compress, self.zstd_level, pieces, size, self._buffer)
+        self._pending.append(_PendingChunk(future, self._chunk_start_ns, self._chunk_end_ns, size, parts, owned))
+        self._owned_bytes_in_flight += owned
+        while self._pending and (self._pending[0].future.done()
+                                 or self._owned_bytes_in_flight > self.compression_threads * self.chunk_bytes):
             self._write_chunk(self._pending.popleft())
 
     def _drain_chunks(self) -> None:
@@ -762,8 +787,7 @@ class BagFileWriter:
             self._failed_build = self._failed_build or error
             return
         finally:
-            if chunk.arena is not None:  # the pool is done with it
-                self._spare_arenas.append(chunk.arena)
+            self._owned_bytes_in_flight -= chunk.owned_bytes
         self._start_ns, self._end_ns = _count_chunk(chunk, self._counts, self._start_ns, self._end_ns)
         start, end, size, parts = chunk.start_ns, chunk.end_ns, chunk.size, chunk.parts
         crc = 0
