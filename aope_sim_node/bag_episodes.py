@@ -16,7 +16,7 @@ order, the request columns and applied_global_states are views of that table, no
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import TypeVar
@@ -292,7 +292,7 @@ class _ChunkDecoder:
         decode_block's general path, which splits it or names the error."""
         with self._lock:
             layout = self._layouts.layout(payloads[0].tobytes())
-        heads = payloads[:, : len(layout.prefix)]
+        heads = payloads[:, : len(layout.prefix)].view("<u4")  # the prefix is whole words: 4× fewer comparisons
         values = payloads[:, len(layout.prefix) :].view("<f8")
         if np.all(heads == heads[0]) and np.all(values[:, 0] == codec.WIRE_VERSION):
             first = codec.decode_any(layout.ros_message(values[0]))
@@ -339,22 +339,60 @@ def _piece(topic: str, group: DecodedGroup) -> _Piece:
     return piece
 
 
+class _RowCopier:
+    """Copies rows of large tables on `threads` threads (numpy's take releases the GIL) in the background: a copy is
+    handed out at once and is complete once wait() (or the end of the with block) returns, so the caller's Python
+    work overlaps it."""
+
+    def __init__(self, threads: int) -> None:
+        self.threads = max(1, threads)
+        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+        self._copies: list[Future[None]] = []
+
+    def __enter__(self) -> _RowCopier:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.wait()
+
+    def wait(self) -> None:
+        """Wait for every copy handed out so far."""
+        try:
+            for copy in self._copies:
+                copy.result()
+        finally:
+            self._copies.clear()
+            if self._pool is not None:
+                self._pool.shutdown(wait=True)
+                self._pool = None
+
+    def run(self, work: Callable[[int, int], None], n: int) -> None:
+        """work(begin, end) for `threads` parts of range(n); now on this thread when there is no pool."""
+        if self._pool is None:
+            work(0, n)
+            return
+        bounds = np.linspace(0, n, self.threads + 1).astype(np.int64).tolist()
+        self._copies.extend(self._pool.submit(work, begin, end) for begin, end in zip(bounds[:-1], bounds[1:]))
+
+    def take(self, array: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """array[rows]: a view when the rows are consecutive, else a copy (small ones made at once)."""
+        if len(rows) and rows[-1] - rows[0] + 1 == len(rows) and np.all(np.diff(rows) == 1):
+            return array[int(rows[0]) : int(rows[-1]) + 1]
+        if self._pool is None or len(rows) * array[:1].nbytes < 1 << 22:
+            return array[rows]
+        out = np.empty((len(rows), *array.shape[1:]), array.dtype)
+
+        def take(begin: int, end: int) -> None:
+            np.take(array, rows[begin:end], axis=0, out=out[begin:end], mode="clip")  # "clip": no buffered copy of out
+
+        self.run(take, len(rows))
+        return out
+
+
 def _take_rows(array: np.ndarray, rows: np.ndarray, threads: int) -> np.ndarray:
-    """array[rows]: a view when the rows are consecutive, else a copy on `threads` threads (numpy's take releases
-    the GIL)."""
-    if len(rows) and rows[-1] - rows[0] + 1 == len(rows) and np.all(np.diff(rows) == 1):
-        return array[int(rows[0]) : int(rows[-1]) + 1]
-    if threads < 2 or len(rows) * array[:1].nbytes < 1 << 22:
-        return array[rows]
-    out = np.empty((len(rows), *array.shape[1:]), array.dtype)
-    bounds = np.linspace(0, len(rows), threads + 1).astype(np.int64).tolist()
-
-    def take(begin: int, end: int) -> None:
-        np.take(array, rows[begin:end], axis=0, out=out[begin:end], mode="clip")  # "clip": no buffered copy of out
-
-    with ThreadPoolExecutor(threads) as pool:
-        list(pool.map(take, bounds[:-1], bounds[1:]))
-    return out
+    """array[rows], a view when the rows are consecutive (see _RowCopier.take), complete on return."""
+    with _RowCopier(threads) as copier:
+        return copier.take(array, rows)
 
 
 class _Pool:
@@ -390,26 +428,26 @@ class _Pool:
             row += piece.n
         return arena, self.pieces[0].arena_row
 
-    def vectors(self, picks: np.ndarray, threads: int) -> np.ndarray:
+    def vectors(self, picks: np.ndarray, copier: _RowCopier) -> np.ndarray:
         """The vector rows of the pool rows `picks`: a view of the arena when the pieces lie back to back in it and
-        the picks are consecutive, else one copy on `threads` threads."""
+        the picks are consecutive, else one copy by `copier` (complete once it has waited)."""
         source = self.arena()
         if source is not None:
-            return _take_rows(source[0], picks + source[1], threads)
+            return copier.take(source[0], picks + source[1])
         out = np.empty((len(picks), self.pieces[0].vectors.shape[1]))
         positions = _positions(picks, self.n)
         begins = np.cumsum([0] + [piece.n for piece in self.pieces]).tolist()
 
-        def put(piece: _Piece, begin: int) -> None:
-            where = positions[begin : begin + piece.n]
-            keep = where >= 0
-            if keep.all():
-                out[where] = piece.vectors
-            elif keep.any():
-                out[where[keep]] = piece.vectors[keep]
+        def put(first: int, last: int) -> None:  # pieces first..last-1; they write disjoint rows
+            for piece, begin in zip(self.pieces[first:last], begins[first:last]):
+                where = positions[begin : begin + piece.n]
+                keep = where >= 0
+                if keep.all():
+                    out[where] = piece.vectors
+                elif keep.any():
+                    out[where[keep]] = piece.vectors[keep]
 
-        with ThreadPoolExecutor(max(1, threads)) as pool:  # the pieces write disjoint rows; numpy releases the GIL
-            list(pool.map(put, self.pieces, begins))
+        copier.run(put, len(self.pieces))
         return out
 
 
@@ -499,15 +537,17 @@ def read_episodes(path: str | Path, *, salvage: bool = False, threads: int = 2) 
                 setattr(record, kind[len("episode_"):], message)
                 record.topic_counts[piece.topic] = record.topic_counts.get(piece.topic, 0) + 1
 
-    for kind in ("action", "decision_request", "decision_applied"):
-        _count_topics(by_kind.get(kind, []), episode)
-    if by_kind.get("action"):
-        for uid, count in _key_counts(_Pool(by_kind["action"]).uids()):
-            episode(uid).actions = count  # type: ignore[arg-type]
-    applied, applied_source = _attach_applied(_Pool(by_kind.pop("decision_applied", [])), episode, threads)
-    requests = _attach_requests(by_kind.pop("decision_request", []), episode, threads)
-    for record in episodes.values():
-        _check(record)
+    # the applied global states are copied into (uid, k) order in the background, while the rest is pooled
+    with _RowCopier(threads) as copier:
+        applied, applied_source = _attach_applied(_Pool(by_kind.get("decision_applied", [])), episode, copier)
+        for kind in ("action", "decision_request", "decision_applied"):
+            _count_topics(by_kind.get(kind, []), episode)
+        if by_kind.get("action"):
+            for uid, count in _key_counts(_Pool(by_kind["action"]).uids()):
+                episode(uid).actions = count  # type: ignore[arg-type]
+        requests = _attach_requests(by_kind.pop("decision_request", []), episode, threads)
+        for record in episodes.values():
+            _check(record)
     policy_infos = [message for piece in by_kind.get("policy_info", []) for message in piece.messages
                     if isinstance(message, codec.PolicyInfoMsg)]
     return BagEpisodes(
@@ -533,16 +573,16 @@ def _count_topics(pieces: list[_Piece], episode: EpisodeOf) -> None:
         record.topic_counts[names[code]] = record.topic_counts.get(names[code], 0) + count
 
 
-def _attach_applied(pool: _Pool, episode: EpisodeOf, threads: int
+def _attach_applied(pool: _Pool, episode: EpisodeOf, copier: _RowCopier
                     ) -> tuple[AppliedColumns | None, tuple[np.ndarray, np.ndarray] | None]:
     """Pool the applied decisions (the first of each uid and k) sorted by (uid, k); give each episode its slice.
-    Also returns BagEpisodes.applied_source."""
+    Also returns BagEpisodes.applied_source. The global states are complete once `copier` has waited."""
     if not pool.n:
         return None, None
     uids = pool.uids()
     k = pool.column("k")
     picks, repeats = _first_of_each_key([*uids, k])
-    global_state = pool.vectors(picks, threads)[:, pool.vector_columns("global_state")]
+    global_state = pool.vectors(picks, copier)[:, pool.vector_columns("global_state")]
     source = pool.arena()
     policies = np.concatenate([np.full(piece.n, piece.policy, dtype=object) for piece in pool.pieces])
     pooled = AppliedColumns(
@@ -587,7 +627,8 @@ def _attach_requests(pieces: list[_Piece], episode: EpisodeOf, threads: int) -> 
         k = pool.column("k")
         picks, _ = _first_of_each_key([*uids, k])
         frame = pool.column("frame")[picks]
-        actor_input = pool.vectors(picks, threads)
+        with _RowCopier(threads) as copier:
+            actor_input = pool.vectors(picks, copier)
         actor_input[:, -1] = frame / FRAME_SCALE
         pooled[agent] = RequestColumns(k=k[picks], conveyor=pool.column("conveyor")[picks], frame=frame,
                                        actor_input=actor_input, mask=actor_input[:, mask].astype(np.int8),
