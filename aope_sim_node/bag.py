@@ -6,9 +6,11 @@ What rosbag2's MCAP storage writes, and therefore what this writer writes (../sh
   * channel metadata `offered_qos_profiles` (YAML, rosbag2 format 9) and `topic_type_hash` (RIHS01, from
     <prefix>/share/<pkg>/msg/<Type>.json);
   * a Metadata record `rosbag2` holding `serialized_metadata` (the file's rosbag2 metadata as YAML);
-  * zstd-compressed chunks (each zstd frame with its XXH64 content checksum, which the decompressor verifies; the
-    chunk's CRC-32 field is 0, "not computed", to spare a pass over the data), each followed by its message
-    indexes; a summary (with its CRC) of schemas, channels, statistics, chunk, attachment and metadata indexes and
+  * zstd-compressed chunks, each followed by its message indexes. A chunk's compressed data is one zstd frame
+    followed by a zstd skippable frame (which zstd decoders pass over) holding the CRC-32 of that frame: damage
+    is found by a pass over the compressed bytes (~7 % of the records) instead of an XXH64 content checksum over
+    all records; the chunk's own CRC-32 field (of the records) is 0, "not computed";
+  * a summary (with its CRC) of schemas, channels, statistics, chunk, attachment and metadata indexes and
     summary offsets; and `metadata.yaml` (version 9) in the directory, which may list several .mcap files (one per
     collector worker).
 
@@ -86,9 +88,16 @@ ROSBAG2_VERSION = 9
 ROS_DISTRO = "jazzy"
 BAG_METADATA_FILE = "metadata.yaml"
 ROSBAG2_METADATA_RECORD = "rosbag2"
-LIBRARY = "aope-bag/1"
+LIBRARY = "aope-bag/2"
+"""The Header's library of our files; from version 2 on, every zstd chunk ends with its CHUNK_CRC_FRAME."""
+CRC_FRAME_LIBRARIES = ("aope-bag/2",)
+"""Libraries whose files must end every zstd chunk with a CHUNK_CRC_FRAME (a reader finds one missing as damage)."""
 MESSAGE_HEADER_BYTES = 31
 """opcode u8, record length u64, channel id u16, sequence u32, log_time u64, publish_time u64."""
+CHUNK_CRC_FRAME = struct.Struct("<III")
+"""The zstd skippable frame that ends a chunk's compressed data: magic CHUNK_CRC_MAGIC, content size 4, and the
+CRC-32 of the compressed bytes before it."""
+CHUNK_CRC_MAGIC = 0x184D2A5A
 
 _MESSAGE_HEADER_STRUCT = struct.Struct("<BQHIQQ")
 _DEFINITION_SEPARATOR = "=" * 80
@@ -431,13 +440,14 @@ compresses our chunks ~10 % faster than level 1's own 2^14 for 0.5 % more bytes 
 
 
 def _compress(level: int, records: np.ndarray, size: int) -> bytes:
-    """One zstd frame of the chunk's records. The frame carries an XXH64 content checksum, which the decompressor
-    verifies; the chunk's CRC-32 field is left 0 ("not computed"), which saves a pass over the data."""
-    frame = {"source_size": size, "write_checksum": 1, "write_content_size": 1}
+    """The chunk's compressed data: one zstd frame of its records, without a content checksum (XXH64 over the
+    records costs ~13 % of the compression time, and as much again when reading), then the CHUNK_CRC_FRAME of it."""
+    frame = {"source_size": size, "write_checksum": 0, "write_content_size": 1}
     parameters = zstandard.ZstdCompressionParameters.from_level(level, **frame)
     if level <= 1 and parameters.hash_log > _FAST_HASH_LOG:
         parameters = zstandard.ZstdCompressionParameters.from_level(level, **frame, hash_log=_FAST_HASH_LOG)
-    return zstandard.ZstdCompressor(compression_params=parameters).compress(records)
+    compressed = zstandard.ZstdCompressor(compression_params=parameters).compress(records)
+    return compressed + CHUNK_CRC_FRAME.pack(CHUNK_CRC_MAGIC, 4, zlib.crc32(compressed))
 
 
 class BagFileWriter:

@@ -34,7 +34,15 @@ from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.records import Attachment, Channel, ChunkIndex, Footer, Header, Metadata, Schema, Statistics
 
-from aope_sim_node.bag import BAG_METADATA_FILE, MCAP_MAGIC, MESSAGE_HEADER_BYTES, BagError
+from aope_sim_node.bag import (
+    BAG_METADATA_FILE,
+    CHUNK_CRC_FRAME,
+    CHUNK_CRC_MAGIC,
+    CRC_FRAME_LIBRARIES,
+    MCAP_MAGIC,
+    MESSAGE_HEADER_BYTES,
+    BagError,
+)
 
 __all__ = ["BagCorruptError", "ChunkBlocks", "McapFile", "MessageBlock", "bag_files", "read_bag", "read_mcap",
            "stream_mcap"]
@@ -68,6 +76,8 @@ class McapFile:
 
     path: Path
     profile: str
+    library: str = ""
+    """the Header's library (the writer that made the file)"""
     schemas: dict[int, Schema] = field(default_factory=dict)
     channels: dict[int, Channel] = field(default_factory=dict)
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
@@ -227,7 +237,8 @@ def _read_indexed(path: Path, data: memoryview, threads: int,
         if crc != footer.summary_crc:
             raise BagCorruptError(f"{path}: summary CRC mismatch ({crc:#x} != {footer.summary_crc:#x})")
     _, header_body = _record(path, data, len(MCAP_MAGIC), Opcode.HEADER)
-    result = McapFile(path=path, profile=_parse(Header, header_body).profile)
+    header: Header = _parse(Header, header_body)
+    result = McapFile(path=path, profile=header.profile, library=header.library)
     chunk_indexes: list[ChunkIndex] = []
     metadata_offsets: list[int] = []
     attachment_offsets: list[int] = []
@@ -264,7 +275,7 @@ def _read_indexed(path: Path, data: memoryview, threads: int,
         chunk_entries.append(entries_of_chunk)
 
     def load(index: ChunkIndex, entries_of_chunk: list[tuple[int, np.ndarray, int]]) -> ChunkResult:
-        records = _decompress_chunk(path, data, index.chunk_start_offset)
+        records = _decompress_chunk(path, data, index.chunk_start_offset, result.library)
         blocks: ChunkBlocks = []
         for channel_id, entries, first_row in entries_of_chunk:
             blocks.extend((channel_id, block)
@@ -275,13 +286,25 @@ def _read_indexed(path: Path, data: memoryview, threads: int,
         return result, list(pool.map(load, chunk_indexes, chunk_entries))
 
 
-def _decompress_chunk(path: Path, data: memoryview, offset: int) -> np.ndarray:
+def _decompress_chunk(path: Path, data: memoryview, offset: int, library: str) -> np.ndarray:
+    """The records of the chunk at offset, checked against the CRC frame of its compressed data (required in the
+    files of CRC_FRAME_LIBRARIES) or the chunk's CRC-32 of its records (when not 0)."""
     _, body = _record(path, data, offset, Opcode.CHUNK)
     start, end, uncompressed_size, crc, compression_length = struct.unpack_from("<QQQII", body)
     compression = bytes(body[32 : 32 + compression_length]).decode()
     (records_length,) = struct.unpack_from("<Q", body, 32 + compression_length)
     payload_start = 32 + compression_length + 8
     compressed = body[payload_start : payload_start + records_length]
+    if compression == "zstd" and len(compressed) >= CHUNK_CRC_FRAME.size:
+        magic, content_size, compressed_crc = CHUNK_CRC_FRAME.unpack_from(compressed,
+                                                                          len(compressed) - CHUNK_CRC_FRAME.size)
+        if magic == CHUNK_CRC_MAGIC and content_size == 4:
+            compressed = compressed[: -CHUNK_CRC_FRAME.size]
+            if zlib.crc32(compressed) != compressed_crc:
+                raise BagCorruptError(f"{path}: chunk at byte {offset}: CRC mismatch of its compressed data")
+        elif library in CRC_FRAME_LIBRARIES:
+            raise BagCorruptError(f"{path}: chunk at byte {offset}: the CRC frame at the end of its compressed data "
+                                  f"is damaged or missing (every {library} chunk has one)")
     try:
         if compression == "zstd":
             records = zstandard.ZstdDecompressor().decompress(compressed, max_output_size=uncompressed_size)
@@ -358,11 +381,12 @@ def _scan(path: Path, data: memoryview, consume: Callable[[McapFile, ChunkBlocks
         try:
             opcode, body = _record(path, data, offset)
             if opcode == Opcode.HEADER:
-                result.profile = _parse(Header, body).profile
+                header = _parse(Header, body)
+                result.profile, result.library = header.profile, header.library
             elif opcode in _KEPT_RECORDS:
                 _keep(result, _parse(_KEPT_RECORDS[opcode], body))
             elif opcode == Opcode.CHUNK:
-                blocks = _scan_chunk(path, result, _decompress_chunk(path, data, offset))
+                blocks = _scan_chunk(path, result, _decompress_chunk(path, data, offset, result.library))
             elif opcode in (Opcode.DATA_END, Opcode.FOOTER):
                 return result, results
         except BagCorruptError as error:

@@ -9,6 +9,9 @@ from pathlib import Path
 import pytest
 
 from aope_agents.registry import resolve
+from mcap.reader import make_reader
+
+from aope_sim_node.bag import CHUNK_CRC_FRAME
 from aope_sim_node.bag_reader import BagCorruptError, read_mcap
 from aope_trainer.collector import Collector, CollectorConfig
 from aope_trainer.dataset import IncompleteEpisodeWarning, read_dataset
@@ -52,6 +55,26 @@ def test_corrupted_chunk_is_detected(bag: Path, tmp_path: Path) -> None:
         read_mcap(path)
     salvaged = read_mcap(path, salvage=True)
     assert salvaged.damage is not None
+
+
+def _first_chunk_data(path: Path) -> tuple[int, int]:
+    """(offset, length) of the first chunk's compressed data (after its header fields and compression name)."""
+    with path.open("rb") as stream:
+        index = make_reader(stream).get_summary().chunk_indexes[0]
+    return index.chunk_start_offset + 9 + 8 + 8 + 8 + 4 + 4 + len(index.compression) + 8, index.compressed_size
+
+
+@pytest.mark.parametrize("where", ["frame", "crc_frame"])
+def test_a_flipped_byte_in_a_chunks_compressed_data_or_its_crc_frame_is_detected(bag: Path, tmp_path: Path,
+                                                                                where: str) -> None:
+    path = _copy(bag, tmp_path)
+    data = bytearray(path.read_bytes())
+    start, length = _first_chunk_data(path)
+    data[start + length // 2 if where == "frame" else start + length - CHUNK_CRC_FRAME.size] ^= 0x10
+    path.write_bytes(bytes(data))
+    message = "CRC mismatch of its compressed data" if where == "frame" else "the CRC frame .* is damaged or missing"
+    with pytest.raises(BagCorruptError, match=rf"{path.name}: chunk at byte \d+: {message}"):
+        read_mcap(path)
 
 
 def test_not_an_mcap_file(tmp_path: Path) -> None:
