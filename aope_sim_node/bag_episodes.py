@@ -21,6 +21,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import TypeVar
 
+import functools
 import re
 import tempfile
 import threading
@@ -65,9 +66,15 @@ Columns = TypeVar("Columns")
 def select_rows(columns: Columns, rows: slice | np.ndarray) -> Columns:
     """The same columns dataclass with every array field indexed by `rows` (views for a slice, copies for a
     selection); its other fields as they are."""
-    values = {spec.name: getattr(columns, spec.name) for spec in fields(columns)}  # type: ignore[arg-type]
+    values = {name: getattr(columns, name) for name in _field_names(type(columns))}
     return type(columns)(**{name: value[rows] if isinstance(value, np.ndarray) else value
                             for name, value in values.items()})
+
+
+@functools.cache
+def _field_names(cls: type) -> tuple[str, ...]:
+    """A dataclass's field names (dataclasses.fields is slow for the thousands of row selections of a bag)."""
+    return tuple(spec.name for spec in fields(cls))
 
 
 @dataclass(frozen=True)
@@ -451,24 +458,46 @@ class _Pool:
         return out
 
 
+@dataclass(frozen=True)
+class _FoldedKeys:
+    """Integer key columns folded into one int64 key that sorts like them (most significant column first)."""
+
+    key: np.ndarray
+    columns: list[tuple[int, int, int]]
+    """per column (lowest value, number of values, its step in key)"""
+    span: int
+    """key lies in 0 .. span − 1"""
+
+    @staticmethod
+    def of(keys: list[np.ndarray]) -> _FoldedKeys | None:
+        """None when there are no rows or the ranges are too wide for one int64."""
+        if len(keys[0]) == 0:
+            return None
+        key = np.zeros(len(keys[0]), np.int64)
+        columns = []
+        span = 1
+        for column in reversed(keys):
+            low, high = int(column.min()), int(column.max())
+            if span * (high - low + 1) >= 1 << 62:
+                return None
+            key += (column - low) * span
+            columns.append((low, high - low + 1, span))
+            span *= high - low + 1
+        return _FoldedKeys(key, columns[::-1], span)
+
+
 def _sorted_runs(keys: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """(order sorting the rows by the integer key columns, most significant first; the start of each run of equal
     keys in that order). The sort is stable, so equal keys stay in file order. The columns are folded into one
     int64 key for a single argsort when their ranges allow, else sorted with lexsort."""
-    n = len(keys[0])
-    if n == 0:
+    if len(keys[0]) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    combined = np.zeros(n, np.int64)
-    span = 1
-    for column in reversed(keys):
-        low, high = int(column.min()), int(column.max())
-        if span * (high - low + 1) >= 1 << 62:
-            order = np.lexsort(keys[::-1])
-            return order, _run_starts([column[order] for column in keys])
-        combined += (column - low) * span
-        span *= high - low + 1
-    order = np.argsort(combined, kind="stable")
-    return order, _run_starts([combined[order]])
+    folded = _FoldedKeys.of(keys)
+    if folded is None:
+        order = np.lexsort(keys[::-1])
+        return order, _run_starts([column[order] for column in keys])
+    order = np.argsort(folded.key, kind="stable")
+    return order, _run_starts([folded.key[order]])
 
 
 def _run_starts(sorted_keys: list[np.ndarray]) -> np.ndarray:
@@ -480,7 +509,14 @@ def _run_starts(sorted_keys: list[np.ndarray]) -> np.ndarray:
 
 
 def _key_counts(keys: list[np.ndarray]) -> Iterable[tuple[tuple[int, ...], int]]:
-    """(key, rows with that key) for each distinct key, in key order."""
+    """(key, rows with that key) for each distinct key, in key order: counted in one pass when the folded keys span
+    few values (uids of one run: episodes × seeds), else by sorting."""
+    folded = _FoldedKeys.of(keys)
+    if folded is not None and folded.span <= 4 * len(keys[0]) + 4096:
+        counts = np.bincount(folded.key, minlength=folded.span)
+        present = np.flatnonzero(counts)
+        values = np.stack([present // step % size + low for low, size, step in folded.columns], axis=1)
+        return zip(map(tuple, values.tolist()), counts[present].tolist())
     order, starts = _sorted_runs(keys)
     firsts = np.stack([column[order[starts]] for column in keys], axis=1).tolist()
     return zip(map(tuple, firsts), np.diff(np.append(starts, len(order))).tolist())
