@@ -1,15 +1,18 @@
 """Start a deployment — the simulator node and the four agent nodes as five processes — and stop it cleanly.
 
     scripts/launch.sh [--orders LM] [--seed 1] [--episodes 1] [--policy F3-P7-R4-S2] [--real-time-factor 0]
-                      [--summary out.json] [--trace DIR] [--record DIR]
+                      [--summary out.json] [--trace DIR] [--record DIR [--recorder composed|standalone]]
 
 There is no ROS launch system in the wheels (STACK.md), so this is a small process supervisor. Discovery is by
 announcement: the simulator starts its first episode once the four agents' latched policy announcements (and,
-with --record, the recorder's ready announcement) arrived. On success, on Ctrl-C/SIGTERM and when any node
-fails, every process gets SIGINT, then SIGTERM after --grace-s, so that rclpy shuts down cleanly and leaves no
-Fast DDS file in /dev/shm; the children also get SIGTERM if this supervisor dies. Each node's output goes to
-<run dir>/<node>.log; one result line per episode is printed. The summary has the `episodes` list of
-evaluate.sh --json plus the ROS figures (start-up, episode wall times, round-trip latencies).
+with --record, the recorder's ready announcement) arrived. The recorder runs in the simulator's process
+(aope_sim_node.composed), or with --recorder standalone as a sixth process (aope_sim_node.recorder).
+
+On success, on Ctrl-C/SIGTERM and when any node fails, every process gets SIGINT, then SIGTERM after --grace-s,
+so that rclpy shuts down cleanly and leaves no Fast DDS file in /dev/shm; the children also get SIGTERM if this
+supervisor dies. Each node's output goes to <run dir>/<node>.log; one result line per episode is printed. The
+summary has the `episodes` list of evaluate.sh --json plus the ROS figures (start-up, episode wall times,
+round-trip latencies).
 
 Exit codes: 0 success, 1 a node failed (its log is named), 2 bad arguments, 130/143 stopped by SIGINT/SIGTERM.
 """
@@ -44,6 +47,7 @@ from aope_trainer.headless import code_revision, command_line, episode_json, wri
 __all__ = ["LaunchConfig", "Deployment", "main"]
 
 RECORDER_MODULE = "aope_sim_node.recorder"
+RECORDERS = ("composed", "standalone")
 RUNS_DIR = Path(__file__).resolve().parents[1] / "runs" / "ros"
 """Default parent of the run directories (runs/ is not tracked by git)."""
 _POLL_S = 0.05
@@ -66,6 +70,9 @@ class LaunchConfig:
     summary: str | None = option(None, help="write the run's results as JSON to this file")
     trace: str | None = option(None, help="write each episode's decision trace (vectors format) into this directory")
     record: str | None = option(None, help="record every topic into this bag directory (aope_sim_node.recorder)")
+    recorder: str = option("composed", help="with --record: composed = the recorder in the simulator's process, "
+                           "given the simulator's own messages in-process (aope_sim_node.composed); standalone = "
+                           "a process of its own that subscribes to every topic, as scripts/record.sh")
     run_dir: str | None = option(None, help="directory for the node logs (default <repository>/runs/ros/<date>-"
                                             "<run id>)")
     instance: str = option("", help="instance namespace in front of /aope (several deployments in one domain)")
@@ -83,6 +90,8 @@ class LaunchConfig:
             raise ValueError(f"--seed must be in 0..2^32-1, got {self.seed}")
         if self.real_time_factor < 0:
             raise ValueError(f"--real-time-factor must be >= 0, got {self.real_time_factor}")
+        if self.recorder not in RECORDERS:
+            raise ValueError(f"--recorder must be one of {', '.join(RECORDERS)}, got {self.recorder!r}")
         if self.grace_s <= 0:
             raise ValueError(f"--grace-s must be > 0, got {self.grace_s}")
         if self.run_id is not None and not 0 <= self.run_id <= 2**53:
@@ -121,6 +130,7 @@ class Deployment:
         self.env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
         self.env.setdefault("ROS_LOG_DIR", str(run_dir / "ros"))
         self.namespace = f"{normalize_instance(config.instance)}/{AOPE_NAMESPACE}"
+        self.standalone_recorder = bool(config.record) and config.recorder == "standalone"
 
     def _ros_args(self, parameters: dict[str, Any]) -> list[str]:
         # the node's console output is its log (<run dir>/<node>.log): no second log file per node
@@ -143,12 +153,14 @@ class Deployment:
     def start_all(self) -> None:
         config = self.config
         orders = {"orders": config.orders, "locations": config.locations}
-        if config.record:
+        if self.standalone_recorder:
             self.start(RECORDER_NODE, RECORDER_MODULE, {"output": config.record, **orders})
         for agent in AgentId:
             self.start(agent_node_name(agent), "aope_agents.node",
                        {"role": AGENT_NAMES[agent], **orders, "policy": self.policy})
-        self.start(SIM_NODE, "aope_sim_node.node", {
+        composed = bool(config.record) and not self.standalone_recorder
+        self.start(SIM_NODE, "aope_sim_node.composed" if composed else "aope_sim_node.node", {
+            **({"output": config.record} if composed else {}),
             **orders, "t_ofs": config.t_ofs, "backend": config.backend or None, "seed": config.seed,
             "episodes": config.episodes, "run_id": self.run_id, "real_time_factor": config.real_time_factor,
             "announce_timeout_s": config.announce_timeout_s, "answer_timeout_s": config.answer_timeout_s,
@@ -318,7 +330,7 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
             print(_result_line(result, config.episodes), flush=True)
     if forced:
         print(f"launch: had to force {', '.join(forced)}", file=sys.stderr)
-    if config.record and code == 0:
+    if deployment.standalone_recorder and code == 0:
         recorder = deployment.process(RECORDER_NODE)
         if recorder.popen.returncode != 0:
             print(f"launch: the recorder exited with code {recorder.popen.returncode} (log {recorder.log_path}):\n"

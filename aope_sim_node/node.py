@@ -26,6 +26,7 @@ import math
 import sys
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -176,6 +177,9 @@ class SimNode(Node):
 
     def __init__(self) -> None:
         super().__init__(SIM_NODE, namespace=f"/{AOPE_NAMESPACE}", enable_rosout=False)
+        self.tap: Callable[[str, bytes], None] | None = None
+        """Gets (topic, CDR bytes) of every message this node publishes, just before it goes out: the recorder
+        in this process (aope_sim_node.composed)."""
         self.config = declare_config(self, SimConfig)
         namespace = self.get_namespace()
         if not namespace.endswith(f"/{AOPE_NAMESPACE}"):
@@ -232,6 +236,11 @@ class SimNode(Node):
 
     def _publisher(self, topic: str, qos: Any) -> Any:
         return self.create_publisher(message_types()[0], topic, qos)
+
+    def published_topics(self) -> list[str]:
+        """The topics this node publishes on (what its tap sees)."""
+        return [*(self.topics.request(a) for a in AgentId), self.topics.applied, self.topics.episode_start,
+                self.topics.episode_end, self.topics.clock]
 
     def wait_for_delivery(self, timeout_s: float) -> bool:
         """Before exiting: wait until every subscriber (e.g. the recorder) acknowledged what was published, so
@@ -389,8 +398,7 @@ class SimNode(Node):
         return tick_to_s(tick) / self._real_time_factor if self._real_time_factor > 0 else 0.0
 
     def _publish_clock(self, episode: _Episode, tick: int) -> None:
-        self._clock_pub.publish(encode_clock(tick))
-        episode.published[self.topics.clock] += 1
+        self._send(self._clock_pub, self.topics.clock, encode_clock(tick))
         episode.clock_tick = tick
 
     def _ask(self, request: DecisionRequest) -> None:
@@ -425,10 +433,16 @@ class SimNode(Node):
 
     def _publish(self, publisher: Any, topic: str, message: Any) -> bytes:
         payload = encode_serialized(message)
-        publisher.publish(payload)
-        if self._episode is not None:
-            self._episode.published[topic] += 1
+        self._send(publisher, topic, payload)
         return payload
+
+    def _send(self, publisher: Any, topic: str, payload: bytes, counted: bool = False) -> None:
+        """Publish and count the message (`counted`: it is in the episode's counts already)."""
+        if self.tap is not None:
+            self.tap(topic, payload)  # first: the tap never sees an answer before its request
+        publisher.publish(payload)
+        if self._episode is not None and not counted:
+            self._episode.published[topic] += 1
 
     # ---- answers -------------------------------------------------------------------------------------------
 
@@ -555,7 +569,7 @@ class SimNode(Node):
             run=self.config.run_id, episode=episode.index, seed=episode.seed, t_end=end.t_end,
             makespan_s=end.makespan_s, decisions=dict(end.decisions), rejected=episode.rejected,
             duplicates=episode.duplicates, resent=episode.resent, published=episode.published)
-        self._end_pub.publish(encode_serialized(message))
+        self._send(self._end_pub, self.topics.episode_end, encode_serialized(message), counted=True)
         if episode.trace is not None:
             episode.trace.end(end.t_end, end.makespan_s, end.decisions)
             episode.trace.close()

@@ -26,9 +26,10 @@ import resource
 import signal
 import sys
 import time
+from collections import deque
+from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
-from types import FrameType
 from typing import Any
 
 import numpy as np
@@ -49,7 +50,8 @@ from aope_sim_node.bag_episodes import RECORDER_METADATA, write_replay_data
 from aope_sim_node.orders import OrderDataError, OrderSet, load_orders
 from aope_sim_node.wire_blocks import CLOCK_MESSAGE_BYTES, decode_block, decision_ticks
 
-__all__ = ["EXIT_CONFIG", "EXIT_LOST", "LossCheck", "RecorderConfig", "RecorderNode", "main"]
+__all__ = ["EXIT_CONFIG", "EXIT_LOST", "LossCheck", "RecorderConfig", "RecorderNode", "StopFlag", "main",
+           "spin_until_drained"]
 
 EXIT_LOST = 1
 EXIT_CONFIG = 2
@@ -133,7 +135,8 @@ class LossCheck:
 class RecorderNode(Node):
     """Records the deployment's topics; see the module docstring."""
 
-    def __init__(self) -> None:
+    def __init__(self, in_process_topics: Collection[str] = ()) -> None:
+        """`in_process_topics` come through deliver() from a node of this process instead of a subscription."""
         super().__init__(RECORDER_NODE, namespace=f"/{AOPE_NAMESPACE}")
         self.config = declare_config(self, RecorderConfig)
         namespace = self.get_namespace()
@@ -153,9 +156,16 @@ class RecorderNode(Node):
         self._starts: list[codec.EpisodeStartMsg] = []
         self._channels: dict[str, int] = {}
         self._topic_subscriptions: dict[str, Any] = {}
+        self._in_process = frozenset(in_process_topics)
+        self._waiting: dict[str, deque[bytes]] = {spec.name: deque() for spec in self.topics.all()}
+        """Per topic, messages handed over in-process or taken by the executor, for the next burst (deques:
+        appends and pops are atomic, so deliver() may run on any thread)."""
         self._awaited = [*(self.topics.request(a) for a in AgentId), *(self.topics.action(a) for a in AgentId),
                          self.topics.applied, self.topics.episode_start, self.topics.episode_end, self.topics.clock]
         """Topics whose publishers must be matched before the recorder announces that it is ready."""
+        unknown = self._in_process - set(self._waiting)
+        if unknown:
+            raise ConfigError(f"in-process topics {sorted(unknown)} are not AOPE topics")
         self.writer = BagFileWriter(directory / f"{directory.name}_0.mcap", zstd_level=self.config.zstd_level,
                                     chunk_bytes=self.config.chunk_bytes).start()
         try:
@@ -172,6 +182,8 @@ class RecorderNode(Node):
             profile = PROFILES[spec.qos]
             self._channels[spec.name] = self.writer.add_topic(
                 TopicSpec(spec.name, spec.type_name, OfferedQos.from_profile(profile)))
+            if spec.name in self._in_process:
+                continue
             self._topic_subscriptions[spec.name] = self.create_subscription(
                 message_type, spec.name, lambda data, topic=spec.name: self._on_message(topic, data), profile, raw=True)
         self._ready_pub = self.create_publisher(float_array, self.topics.recorder_ready, LATCHED_QOS)
@@ -179,27 +191,40 @@ class RecorderNode(Node):
                                               clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     def _check_ready(self) -> None:
-        if any(self._topic_subscriptions[topic].get_publisher_count() == 0 for topic in self._awaited):
+        if any(self._topic_subscriptions[topic].get_publisher_count() == 0 for topic in self._awaited
+               if topic not in self._in_process):
             return
         self._ready_timer.cancel()
         self._ready_pub.publish(codec.encode(codec.ReadyMsg(pid=os.getpid(), role="recorder",
                                                             node=self.get_fully_qualified_name())))
         self.get_logger().info("every simulator and agent publisher is matched: ready")
 
+    def deliver(self, topic: str, payload: bytes) -> None:
+        """Hand over a message published in this process (any thread): recorded with the next burst."""
+        self._waiting[topic].append(payload)
+
     def take_waiting(self) -> None:
-        """Record every message waiting in the reader queues, topic by topic in Topics.all() order (an agent's
-        requests before its answers, which are stamped with their request's tick)."""
-        for topic, subscription in self._topic_subscriptions.items():
-            messages = []
+        """Record every message waiting, topic by topic in Topics.all() order: an agent's requests before its
+        answers, which are stamped with their request's tick. The queues are emptied in the reverse order, so
+        that every answer taken has its request taken too."""
+        taken: dict[str, list[bytes]] = {}
+        for topic in reversed(self._channels):
+            waiting = self._waiting[topic]
+            messages = taken[topic] = [waiting.popleft() for _ in range(len(waiting))]
+            subscription = self._topic_subscriptions.get(topic)
+            if subscription is None:
+                continue
             with subscription.handle:
-                while (taken := subscription.handle.take_message(subscription.msg_type, True)) is not None:
-                    messages.append(taken[0])
-            if messages:
-                self._record(topic, messages)
+                while (message := subscription.handle.take_message(subscription.msg_type, True)) is not None:
+                    messages.append(message[0])
+        for topic in self._channels:
+            if taken[topic]:
+                self._record(topic, taken[topic])
 
     def _on_message(self, topic: str, data: bytes) -> None:
-        """The executor's path, for a message that arrives between two bursts."""
-        self._record(topic, [data])
+        """The executor's path, for a message that arrives between two bursts: kept for the next one (recorded
+        in topic order there, so that an answer never comes before its request)."""
+        self._waiting[topic].append(data)
 
     def _record(self, topic: str, messages: list[bytes]) -> None:
         """Stamp, count and write one topic's messages: those of one size as one numpy block."""
@@ -306,20 +331,24 @@ class RecorderNode(Node):
         })
 
 
-class _StopRequest:
-    """SIGINT/SIGTERM set a flag instead of shutting rclpy down, so the recorder can drain in-flight messages."""
+class StopFlag:
+    """Set once the recording is to end: the recorder then drains what is still in flight (spin_until_drained)."""
 
     def __init__(self) -> None:
         self.requested_s: float | None = None
-        for number in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(number, self._handle)
 
-    def _handle(self, number: int, frame: FrameType | None) -> None:
+    def request(self) -> None:
         if self.requested_s is None:
             self.requested_s = time.monotonic()
 
+    def on_signals(self) -> StopFlag:
+        """SIGINT/SIGTERM set the flag instead of shutting rclpy down, so that the recorder can drain."""
+        for number in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(number, lambda number, frame: self.request())
+        return self
 
-def _spin_until_drained(executor: Any, node: RecorderNode, stop: _StopRequest) -> None:
+
+def spin_until_drained(executor: Any, node: RecorderNode, stop: StopFlag) -> None:
     """Take messages in bursts: sleep poll_period_s while the (deep) reader queues fill, then take everything that
     is waiting straight from the subscriptions. Fewer wake-ups, and no executor between DDS and the bag, keep the
     recorder out of the way of the lockstep round trips it records; the executor only serves the ready timer and
@@ -340,14 +369,14 @@ def main(argv: list[str] | None = None) -> int:
     """Record until SIGINT/SIGTERM; returns the exit code."""
     if init_ros("aope_recorder", argv, signal_handler_options=SignalHandlerOptions.NO) is None:
         return EXIT_CONFIG
-    stop = _StopRequest()
+    stop = StopFlag().on_signals()
     node: RecorderNode | None = None
     code = 0
     try:
         node = RecorderNode()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
-        _spin_until_drained(executor, node, stop)
+        spin_until_drained(executor, node, stop)
     except (ConfigError, OrderDataError, BagError, ValueError) as error:
         print(f"aope_recorder: {error}", file=sys.stderr)
         return EXIT_CONFIG

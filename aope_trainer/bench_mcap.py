@@ -55,12 +55,13 @@ class RosRun:
 
 
 def run_ros_episodes(orders: str, policy: str, seed: int, episodes: int, work_dir: Path,
-                     record: Path | None = None, run_id: int = 0) -> RosRun:
+                     record: Path | None = None, run_id: int = 0, recorder: str = "composed") -> RosRun:
     """Run the deployment of scripts/launch.sh (and the recorder into `record`) for `episodes` episodes, on a
     ROS_DOMAIN_ID of its own; run_id 0 is also the headless collector's default, so the episode uids compare."""
     run_dir = work_dir / "logs"
     config = LaunchConfig(orders=orders, policy=policy, seed=seed, episodes=episodes, run_dir=str(run_dir),
-                          record=None if record is None else str(record), run_id=run_id, quiet=True)
+                          record=None if record is None else str(record), recorder=recorder, run_id=run_id,
+                          quiet=True)
     with claim_domain_id() as domain_id, _environment(ROS_DOMAIN_ID=str(domain_id)):
         code = launch(config, [])
     results = run_dir / "results.jsonl"

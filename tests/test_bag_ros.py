@@ -1,6 +1,8 @@
-"""Recording a real ROS deployment: the recorder's bag is complete (no loss, checked against the simulator's
-counts), readable by rosbags and mcap_ros2 alike, and holds the messages of a headless collection with the same
-seeds and policies, apart from stamps. record.sh finishes its file cleanly on SIGTERM."""
+"""Recording a real ROS deployment, with the recorder in the simulator's process (launch.sh's default) and as a
+process of its own: each bag is complete (no loss, checked against the simulator's counts), readable by rosbags
+and mcap_ros2 alike, and holds the messages of a headless collection with the same seeds and policies, apart from
+stamps; the two recorders' bags are equal, stamps included. record.sh finishes its file cleanly on SIGTERM, and
+so does the composed recorder when the deployment is stopped."""
 
 from __future__ import annotations
 
@@ -13,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 
 from aope_agents.registry import resolve
 from aope_interfaces_py.topics import Topics
@@ -32,14 +35,20 @@ SEEDS = [4, 5]
 ROOT = Path(__file__).resolve().parents[1]
 
 
+RECORDERS = ("composed", "standalone")
+
+
 @pytest.fixture(scope="module")
-def bags(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+def bags(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """The bags of one headless collection and of one ROS run per recorder, same seeds and policies."""
     work = tmp_path_factory.mktemp("ros")
-    run = run_ros_episodes("LM", POLICY, SEEDS[0], len(SEEDS), work, record=work / "ros_bag")
-    assert run.exit_code == 0 and len(run.episodes) == len(SEEDS), run.log_dir
+    for recorder in RECORDERS:
+        run = run_ros_episodes("LM", POLICY, SEEDS[0], len(SEEDS), work / recorder, record=work / f"{recorder}_bag",
+                               recorder=recorder)
+        assert run.exit_code == 0 and len(run.episodes) == len(SEEDS), run.log_dir
     with Collector(CollectorConfig(orders="LM", lockstep=2)) as collector:
         collector.collect(resolve(POLICY), SEEDS, work / "headless_bag")
-    return work / "ros_bag", work / "headless_bag"
+    return {name: work / f"{name}_bag" for name in (*RECORDERS, "headless")}
 
 
 def _contents(path: Path, skip: set[str]) -> dict[str, Counter]:
@@ -59,8 +68,9 @@ def _contents(path: Path, skip: set[str]) -> dict[str, Counter]:
     return contents
 
 
-def test_recording_is_complete_and_equals_the_headless_bag(bags: tuple[Path, Path]) -> None:
-    ros, headless = bags
+@pytest.mark.parametrize("recorder", RECORDERS)
+def test_recording_is_complete_and_equals_the_headless_bag(bags: dict[str, Path], recorder: str) -> None:
+    ros, headless = bags[recorder], bags["headless"]
     recorded = read_episodes(ros)
     assert [r.seed for r in recorded.episodes] == SEEDS
     assert all(r.complete for r in recorded.episodes), [r.problems for r in recorded.episodes]
@@ -79,8 +89,27 @@ def test_recording_is_complete_and_equals_the_headless_bag(bags: tuple[Path, Pat
         np.testing.assert_array_equal(a.joint.global_state, b.joint.global_state)
 
 
-def test_independent_readers_agree_on_the_ros_bag(bags: tuple[Path, Path]) -> None:
-    ros, _ = bags
+def _stamped(path: Path, skip: set[str]) -> Counter:
+    """The multiset of (topic, log time, publish time, CDR bytes) of a bag, read with the mcap library."""
+    stamped: Counter = Counter()
+    for file in sorted(path.glob("*.mcap")):
+        with file.open("rb") as stream:
+            for _, channel, message in make_reader(stream).iter_messages():
+                if channel.topic not in skip:
+                    stamped[channel.topic, message.log_time, message.publish_time, message.data] += 1
+    return stamped
+
+
+def test_the_composed_and_the_standalone_recorder_write_the_same_bag(bags: dict[str, Path]) -> None:
+    """Same messages, same stamps: the in-process hand-over and the subscriptions give one recording."""
+    skip = {Topics("").recorder_ready}  # the ready announcements name the recorder's pid
+    composed, standalone = (_stamped(bags[name], skip) for name in RECORDERS)
+    assert sum(composed.values()) > 0 and composed == standalone
+
+
+@pytest.mark.parametrize("recorder", RECORDERS)
+def test_independent_readers_agree_on_the_ros_bag(bags: dict[str, Path], recorder: str) -> None:
+    ros = bags[recorder]
     ours, by_rosbags, by_mcap_ros2, rosbags_counts = independent_readings(ros)
     assert by_rosbags == ours and by_mcap_ros2 == ours
     assert rosbags_counts == {topic: n for topic, n in read_episodes(ros).topic_counts.items() if n}

@@ -25,6 +25,8 @@ from ros_support import (
 )
 
 from aope_agents.traces import read_trace
+from aope_sim_node.bag_episodes import read_episodes
+from aope_sim_node.bag_reader import read_bag
 from aope_sim_node.node import trace_file_name
 from aope_sim_node.orders import load_orders
 from aope_trainer.headless import EpisodeRunner, episode_json
@@ -82,11 +84,11 @@ def test_ros_traces_equal_headless(tmp_path: Path, orders: str, policy: str, epi
                           headless_trace(tmp_path, orders, seed, policy))
 
 
-def _start_paced_launch(tmp_path: Path, env: dict[str, str]) -> subprocess.Popen[bytes]:
+def _start_paced_launch(tmp_path: Path, env: dict[str, str], *options: str) -> subprocess.Popen[bytes]:
     """A launcher whose episode takes about 50 s of wall time (real-time factor 100), so it is stopped midway."""
     return subprocess.Popen(
         module_command("aope_sim_node.launch", "--policy", "first-valid", "--real-time-factor", "100",
-                       "--run-dir", str(tmp_path / "run"), "--grace-s", "5"),
+                       "--run-dir", str(tmp_path / "run"), "--grace-s", "5", *options),
         env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=ROOT)
 
 
@@ -121,6 +123,31 @@ def test_ctrl_c_stops_every_node_cleanly(tmp_path: Path) -> None:
     assert launcher.returncode == 130, output
     assert "SIGINT received: stopping the nodes" in output and "had to force" not in output
     assert _gone(nodes) and segments and not leftover(segments)
+
+
+@pytest.mark.parametrize("recorder", ["composed", "standalone"])
+def test_ctrl_c_while_recording_leaves_a_finished_bag(tmp_path: Path, recorder: str) -> None:
+    out = tmp_path / "bag"
+    segments: set[str] = set()
+    with ros_environment(tmp_path) as env:
+        launcher = _start_paced_launch(tmp_path, env, "--record", str(out), "--recorder", recorder)
+        try:
+            nodes = _wait_for_first_request(launcher, tmp_path / "run", segments)
+            assert len(nodes) == (5 if recorder == "composed" else 6)
+            time.sleep(1.0)  # ~100 s of sim time: decisions of every agent
+            launcher.send_signal(signal.SIGINT)
+            output = launcher.communicate(timeout=60)[0].decode()
+        finally:
+            if launcher.poll() is None:
+                launcher.kill()
+    assert launcher.returncode == 130, output
+    assert "had to force" not in output and _gone(nodes) and not leftover(segments)
+    [file] = read_bag(out)
+    assert file.damage is None
+    bag = read_episodes(out)
+    [episode] = bag.episodes
+    assert not episode.complete and sum(episode.decisions.values()) > 0
+    assert bag.recorder_reports() == [{"lost_messages": "0", "episodes_checked": "0"}]
 
 
 def test_a_failing_node_stops_the_deployment(tmp_path: Path) -> None:

@@ -1,0 +1,116 @@
+"""The simulator node and the recorder in one process: what scripts/launch.sh --record runs by default.
+
+    python -m aope_sim_node.composed --ros-args -p output:=runs/x -p orders:=LM -p episodes:=3 [...]
+
+rclpy has no intra-process transport, so this is its counterpart of rosbag2's composed recorder: the recorder
+(aope_sim_node.recorder) gets every message the simulator publishes straight from the simulator — the very CDR
+bytes, handed over just before they go out — and subscribes over DDS to the other nodes' topics only (the
+agents' answers and announcements, run_episodes). Each DDS subscriber more of the simulator's requests, /clock and
+decision-applied messages slows the lockstep round trips down (bench_mcap.sh measures both ways;
+`launch.sh --recorder standalone` runs the recorder as a process of its own, like scripts/record.sh).
+
+Parameters: those of aope_sim_node.node and aope_sim_node.recorder (`orders` and `locations` are shared). The
+recorder runs on a thread of its own and takes its messages in bursts, as the standalone one does; once the
+simulator is done (or on SIGINT/SIGTERM) it drains what is in flight and finishes the bag. Exit code: the
+simulator's; 1 (recorder.EXIT_LOST) if the simulator succeeded but the recording lost messages; 5 if the recorder
+failed while recording (the simulator stops then).
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+from types import FrameType
+
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.signals import SignalHandlerOptions
+
+from aope_interfaces_py.params import ConfigError, init_ros, spin_until_done
+from aope_sim_node.bag import BagError
+from aope_sim_node.node import EXIT_CONFIG, SimNode
+from aope_sim_node.orders import OrderDataError
+from aope_sim_node.recorder import EXIT_LOST, RecorderNode, StopFlag, spin_until_drained
+
+__all__ = ["EXIT_RECORDER_FAILED", "main"]
+
+EXIT_RECORDER_FAILED = 5
+_DELIVERY_TIMEOUT_S = 5.0
+
+
+class _RecorderThread(threading.Thread):
+    """Spins the recorder until its stop flag is set and it drained; a failure ends the simulator too."""
+
+    def __init__(self, recorder: RecorderNode, sim: SimNode) -> None:
+        super().__init__(name="aope-recorder", daemon=True)
+        self.recorder = recorder
+        self.sim = sim
+        self.stop = StopFlag()
+
+    def run(self) -> None:
+        executor = SingleThreadedExecutor()
+        executor.add_node(self.recorder)
+        try:
+            spin_until_drained(executor, self.recorder, self.stop)
+        except Exception as error:  # noqa: BLE001 — reported, and the simulator is stopped with its own code
+            self.recorder.get_logger().fatal(f"recording failed: {type(error).__name__}: {error}")
+            if not self.sim.finished.done():
+                self.sim.finished.set_result(EXIT_RECORDER_FAILED)
+        finally:
+            executor.shutdown()
+
+
+def _interrupt(number: int, frame: FrameType | None) -> None:
+    raise KeyboardInterrupt  # SIGTERM too: the recorder then drains and finishes the bag in main's finally
+
+
+def _finish_recording(recorder: RecorderNode, code: int) -> int:
+    """Finish the bag; the exit code with the recording's outcome."""
+    try:
+        lost = int(recorder.finish()["lost_messages"])
+    except (BagError, OSError) as error:
+        recorder.get_logger().fatal(f"the bag could not be finished: {error}")
+        return code or EXIT_RECORDER_FAILED
+    return EXIT_LOST if code == 0 and lost else code
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the simulator's episodes while recording them; returns the exit code."""
+    if init_ros("aope_sim_node", argv, signal_handler_options=SignalHandlerOptions.NO) is None:
+        return EXIT_CONFIG
+    for number in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(number, _interrupt)
+    recorder: RecorderNode | None = None
+    sim: SimNode | None = None
+    thread: _RecorderThread | None = None
+    code = 0
+    try:
+        sim = SimNode()
+        recorder = RecorderNode(in_process_topics=sim.published_topics())
+        sim.tap = recorder.deliver
+        thread = _RecorderThread(recorder, sim)
+        thread.start()
+        spin_until_done(sim, sim.finished)
+        sim.wait_for_delivery(_DELIVERY_TIMEOUT_S)
+        code = int(sim.finished.result())
+    except (ConfigError, OrderDataError, BagError, ValueError) as error:
+        print(f"aope_sim_node.composed: {error}", file=sys.stderr)
+        code = EXIT_CONFIG
+    except KeyboardInterrupt:
+        code = 0
+    finally:
+        if thread is not None:
+            thread.stop.request()
+            thread.join()
+        if recorder is not None:
+            code = _finish_recording(recorder, code)
+            recorder.destroy_node()
+        if sim is not None:
+            sim.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
