@@ -48,7 +48,7 @@ from aope_interfaces_py.topics import AOPE_NAMESPACE, CLOCK_TYPE, RECORDER_NODE,
 from aope_sim_node.bag import BagError, BagFileWriter, OfferedQos, TopicSpec, write_bag_metadata
 from aope_sim_node.bag_episodes import RECORDER_METADATA, write_replay_data
 from aope_sim_node.orders import OrderDataError, OrderSet, load_orders
-from aope_sim_node.wire_blocks import CLOCK_MESSAGE_BYTES, decode_block, decision_ticks
+from aope_sim_node.wire_blocks import CLOCK_MESSAGE_BYTES, LayoutCache, decode_block, decision_ticks
 
 __all__ = ["EXIT_CONFIG", "EXIT_LOST", "LossCheck", "RecorderConfig", "RecorderNode", "StopFlag", "main",
            "spin_until_drained"]
@@ -100,7 +100,10 @@ class LossCheck:
         keyed = uids[uids[:, 0] >= 0]
         if len(keyed) == 0:
             return
-        distinct, counts = np.unique(keyed, axis=0, return_counts=True)
+        if (keyed == keyed[0]).all():  # the usual burst: one episode's messages
+            distinct, counts = keyed[:1], np.array([len(keyed)])
+        else:
+            distinct, counts = np.unique(keyed, axis=0, return_counts=True)
         for (run, episode, seed), count in zip(distinct.tolist(), counts.tolist()):
             key = ((run, episode, seed), topic)
             self.recorded[key] = self.recorded.get(key, 0) + count
@@ -149,6 +152,7 @@ class RecorderNode(Node):
             raise ConfigError(f"parameter 'output': {directory} is not empty (a bag is written into a new directory)")
         self.directory = directory
         self.loss = LossCheck(self.topics.clock)
+        self._layouts = LayoutCache()
         self.last_message_s = time.monotonic()
         self._clock_ns = 0
         self._request_ticks: dict[tuple[Uid, int], int] = {}
@@ -257,7 +261,7 @@ class RecorderNode(Node):
         """Fill the episode uid and sim tick of AOPE messages; what carries neither, malformed messages included,
         keeps −1 (recorded as sent, stamped with the last clock)."""
         try:
-            groups = decode_block(payloads)
+            groups = decode_block(payloads, self._layouts)
         except codec.CodecError:
             if len(payloads) > 1:  # one bad message must not cost the others their stamps
                 for row in range(len(payloads)):

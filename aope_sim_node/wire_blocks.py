@@ -309,19 +309,20 @@ class DecodedGroup:
     """the first message decoded and validated by aope_interfaces_py.codec"""
 
 
-def decode_block(payloads: np.ndarray) -> list[DecodedGroup]:
+def decode_block(payloads: np.ndarray, layouts: LayoutCache | None = None) -> list[DecodedGroup]:
     """Split equal-size CDR payloads [n, size] by layout; each group's values are a (strided, possibly unaligned)
     float64 view of the payloads when the whole block shares one layout, which is the usual case — no copy.
 
     The first message of each group is decoded and validated by the codec; the wire version is checked for every
     message. Finiteness is the writers' duty (the codec refuses NaN when encoding), so it is not re-checked here.
-    Raises codec.CodecError for another wire version or a malformed layout.
+    Raises codec.CodecError for another wire version or a malformed layout. `layouts` recognises layouts seen
+    before without parsing them again (the recorder's many small blocks).
     """
     groups = []
     remaining = np.arange(len(payloads))
     candidates = payloads
     while len(candidates):
-        layout = parse_layout(candidates[0])
+        layout = parse_layout(candidates[0]) if layouts is None else layouts.layout(candidates[0].tobytes())
         prefix, mask = layout.prefix_words
         same = np.all((candidates[:, : len(layout.prefix)].view("<u4") & mask) == prefix, axis=1)
         if same.all():
