@@ -26,6 +26,7 @@ __all__ = [
     "TopicSpec",
     "Topics",
     "agent_node_name",
+    "is_answer_topic",
     "normalize_instance",
 ]
 
@@ -69,6 +70,11 @@ def normalize_instance(instance: str) -> str:
 def agent_node_name(agent: AgentId) -> str:
     """'fr', 'pc', 'pr1', 'pr2': the agent node's name and the last part of its topic namespace."""
     return AGENT_NAMES[agent].lower()
+
+
+def is_answer_topic(name: str) -> bool:
+    """Whether `name` is an agent's answers topic (Topics.action) of any instance namespace."""
+    return any(name.endswith(f"/{AOPE_NAMESPACE}/{agent_node_name(agent)}/{_ACTION}") for agent in AgentId)
 
 
 @dataclass(frozen=True)

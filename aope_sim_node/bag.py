@@ -606,6 +606,12 @@ class BagFileWriter:
         self._add_records(channel_id, log_times_ns, publish_times_ns, payload_bytes, fill, n, deferred=True)
         self._raise_failed_build()
 
+    def end_chunk(self) -> None:
+        """End the chunk being built: later messages go into new chunks. Messages a reader may skip (see
+        bag_reader.stream_mcap) are best kept in chunks of their own, which it then need not decompress."""
+        self._require_open()
+        self._flush_chunk()
+
     def attach(self, name: str, media_type: str, data: bytes, log_time_ns: int = 0) -> None:
         """An MCAP attachment (e.g. the order data a renderer needs to re-simulate)."""
         self._require_open()

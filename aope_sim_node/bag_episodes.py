@@ -30,7 +30,7 @@ import numpy as np
 
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import AGENT_NAMES, FRAME_SCALE, OBS_DIMS, AgentId
-from aope_interfaces_py.topics import CLOCK_TYPE, FLOAT64_MULTI_ARRAY_TYPE
+from aope_interfaces_py.topics import CLOCK_TYPE, FLOAT64_MULTI_ARRAY_TYPE, is_answer_topic
 from aope_sim_node.bag import BagError, BagFileWriter
 from aope_sim_node.bag_reader import ChunkBlocks, McapFile, bag_files, stream_mcap
 from aope_sim_node.orders import OrderSet, load_orders
@@ -544,16 +544,28 @@ def _uid_slices(uids: list[np.ndarray]) -> list[tuple[Uid, slice]]:
             for (run, number, seed), begin, end in zip(firsts, starts.tolist(), ends.tolist())]
 
 
-def read_episodes(path: str | Path, *, salvage: bool = False, threads: int = 2) -> BagEpisodes:
+def read_episodes(path: str | Path, *, salvage: bool = False, threads: int = 2,
+                  skip_answers: bool = False) -> BagEpisodes:
     """Read a bag directory (or one .mcap file) into episodes. Each chunk is decoded as soon as it is decompressed
-    (stream_mcap), so the McapFiles of BagEpisodes.files hold no message blocks (read_bag gives those)."""
+    (stream_mcap), so the McapFiles of BagEpisodes.files hold no message blocks (read_bag gives those).
+
+    skip_answers=True leaves out the agents' answers and /clock, which training does not need (~10 % of the bytes;
+    the headless collector writes them into chunks of their own, which are then not decompressed): the episodes'
+    `actions` and `topic_counts` lack them, BagEpisodes.topic_counts takes their numbers from the message indexes
+    (0 when salvaging), and lost_messages() is not meaningful."""
     files = []
     pieces: list[_Piece] = []
     for file_path in bag_files(path):
-        file, chunks = stream_mcap(file_path, _ChunkDecoder(), salvage=salvage, threads=threads)
+        file, chunks = stream_mcap(file_path, _ChunkDecoder(), salvage=salvage, threads=threads,
+                                   skip=_is_answer_or_clock if skip_answers else None)
         files.append(file)
         pieces.extend(piece for chunk in chunks for piece in chunk)
     topic_counts = {channel.topic: 0 for file in files for channel in file.channels.values()}
+    if skip_answers:
+        for file in files:
+            for channel_id, count in file.indexed_counts.items():
+                if _is_answer_or_clock(file, channel_id):
+                    topic_counts[file.channels[channel_id].topic] += count
     by_kind: dict[str, list[_Piece]] = {}
     for piece in pieces:
         topic_counts[piece.topic] = topic_counts.get(piece.topic, 0) + piece.n
@@ -597,6 +609,10 @@ def read_episodes(path: str | Path, *, salvage: bool = False, threads: int = 2) 
         requests=requests,
         applied_source=applied_source,
     )
+
+
+def _is_answer_or_clock(file: McapFile, channel_id: int) -> bool:
+    return file.topic_type(channel_id) == CLOCK_TYPE or is_answer_topic(file.channels[channel_id].topic)
 
 
 def _count_topics(pieces: list[_Piece], episode: EpisodeOf) -> None:

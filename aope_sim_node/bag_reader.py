@@ -44,8 +44,8 @@ from aope_sim_node.bag import (
     BagError,
 )
 
-__all__ = ["BagCorruptError", "ChunkBlocks", "McapFile", "MessageBlock", "bag_files", "read_bag", "read_mcap",
-           "stream_mcap"]
+__all__ = ["BagCorruptError", "ChannelFilter", "ChunkBlocks", "McapFile", "MessageBlock", "bag_files", "read_bag",
+           "read_mcap", "stream_mcap"]
 
 _RECORD_PREFIX = struct.Struct("<BQ")
 _YAML_LOADER = getattr(yaml, "CBaseLoader", yaml.BaseLoader)
@@ -118,6 +118,8 @@ class McapFile:
 ChunkBlocks = list[tuple[int, MessageBlock]]
 """One chunk's messages: (channel id, block) in file order."""
 ChunkResult = TypeVar("ChunkResult")
+ChannelFilter = Callable[["McapFile", int], bool]
+"""(file, channel id) → whether to skip the channel's messages."""
 
 
 def bag_files(path: str | Path) -> list[Path]:
@@ -160,12 +162,16 @@ def read_mcap(path: str | Path, *, salvage: bool = False, threads: int = 2) -> M
 
 
 def stream_mcap(path: str | Path, consume: Callable[[McapFile, ChunkBlocks], ChunkResult], *, salvage: bool = False,
-                threads: int = 2) -> tuple[McapFile, list[ChunkResult]]:
+                threads: int = 2, skip: ChannelFilter | None = None) -> tuple[McapFile, list[ChunkResult]]:
     """Read one .mcap file chunk by chunk: consume(file, blocks) runs once per chunk, on `threads` worker threads
     (with salvage=True on the calling thread, up to the damage); the blocks are views into the decompressed chunk,
     which is dropped when consume returns, so consume copies what it keeps. Returns the file (schemas, channels,
     metadata and attachments, no blocks) and consume's results in file order. Errors raised by consume pass through
-    unchanged, also when salvaging."""
+    unchanged, also when salvaging.
+
+    Channels for which skip(file, channel id) is true are left out of the blocks; a chunk that holds nothing else
+    is not even decompressed (not so when salvaging, where the chunk's content is only known once decompressed).
+    Their message counts stay in McapFile.indexed_counts."""
     path = Path(path)
     try:
         data = memoryview(path.read_bytes())
@@ -174,9 +180,9 @@ def stream_mcap(path: str | Path, consume: Callable[[McapFile, ChunkBlocks], Chu
     if bytes(data[: len(MCAP_MAGIC)]) != MCAP_MAGIC:
         raise BagCorruptError(f"{path}: not an MCAP file (bad magic {bytes(data[:8])!r})")
     if salvage:
-        return _scan(path, data, consume)
+        return _scan(path, data, consume, skip)
     try:
-        return _read_indexed(path, data, threads, consume)
+        return _read_indexed(path, data, threads, consume, skip)
     except BagCorruptError as error:
         raise BagCorruptError(f"{error}; read it with salvage=True to keep the complete episodes before the "
                               "damage") from None
@@ -224,8 +230,8 @@ def _keep(result: McapFile, record: Schema | Channel | Metadata | Attachment) ->
         result.attachments[record.name] = record.data
 
 
-def _read_indexed(path: Path, data: memoryview, threads: int,
-                  consume: Callable[[McapFile, ChunkBlocks], ChunkResult]) -> tuple[McapFile, list[ChunkResult]]:
+def _read_indexed(path: Path, data: memoryview, threads: int, consume: Callable[[McapFile, ChunkBlocks], ChunkResult],
+                  skip: ChannelFilter | None) -> tuple[McapFile, list[ChunkResult]]:
     size = len(data)
     if size < len(MCAP_MAGIC) * 2 + _FOOTER_BYTES or bytes(data[-len(MCAP_MAGIC) :]) != MCAP_MAGIC:
         raise BagCorruptError(f"{path}: truncated: no MCAP footer at the end of the file ({size} bytes)")
@@ -271,8 +277,10 @@ def _read_indexed(path: Path, data: memoryview, threads: int,
             entries = np.frombuffer(body, dtype="<u8", offset=6, count=(len(body) - 6) // 16 * 2).reshape(-1, 2)
             first_row = result.indexed_counts.get(channel_id, 0)
             result.indexed_counts[channel_id] = first_row + len(entries)
-            entries_of_chunk.append((channel_id, entries, first_row))
+            if skip is None or not skip(result, channel_id):
+                entries_of_chunk.append((channel_id, entries, first_row))
         chunk_entries.append(entries_of_chunk)
+    read = [i for i, entries_of_chunk in enumerate(chunk_entries) if entries_of_chunk or skip is None]
 
     def load(index: ChunkIndex, entries_of_chunk: list[tuple[int, np.ndarray, int]]) -> ChunkResult:
         records = _decompress_chunk(path, data, index.chunk_start_offset, result.library)
@@ -283,7 +291,7 @@ def _read_indexed(path: Path, data: memoryview, threads: int,
         return consume(result, blocks)
 
     with ThreadPoolExecutor(max(1, threads)) as pool:
-        return result, list(pool.map(load, chunk_indexes, chunk_entries))
+        return result, list(pool.map(load, [chunk_indexes[i] for i in read], [chunk_entries[i] for i in read]))
 
 
 def _decompress_chunk(path: Path, data: memoryview, offset: int, library: str) -> np.ndarray:
@@ -371,8 +379,8 @@ def _one_run(records: np.ndarray, offsets: np.ndarray) -> np.ndarray | None:
 # --- salvage: record-by-record scan ------------------------------------------------------------------------------
 
 
-def _scan(path: Path, data: memoryview, consume: Callable[[McapFile, ChunkBlocks], ChunkResult]
-          ) -> tuple[McapFile, list[ChunkResult]]:
+def _scan(path: Path, data: memoryview, consume: Callable[[McapFile, ChunkBlocks], ChunkResult],
+          skip: ChannelFilter | None) -> tuple[McapFile, list[ChunkResult]]:
     result = McapFile(path=path, profile="")
     results: list[ChunkResult] = []
     offset = len(MCAP_MAGIC)
@@ -386,7 +394,9 @@ def _scan(path: Path, data: memoryview, consume: Callable[[McapFile, ChunkBlocks
             elif opcode in _KEPT_RECORDS:
                 _keep(result, _parse(_KEPT_RECORDS[opcode], body))
             elif opcode == Opcode.CHUNK:
-                blocks = _scan_chunk(path, result, _decompress_chunk(path, data, offset, result.library))
+                blocks = [(channel_id, block) for channel_id, block
+                          in _scan_chunk(path, result, _decompress_chunk(path, data, offset, result.library))
+                          if skip is None or not skip(result, channel_id)]
             elif opcode in (Opcode.DATA_END, Opcode.FOOTER):
                 return result, results
         except BagCorruptError as error:

@@ -20,7 +20,7 @@ from __future__ import annotations
 import functools
 import multiprocessing
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from importlib.metadata import PackageNotFoundError, version
@@ -201,16 +201,27 @@ class EpisodeBagWriter:
         )
 
     def write_batch(self, batch: EpisodeBatch) -> None:
-        """Every message of the batch's episodes: decisions agent by agent, starts, the /clock messages, ends (the
-        decisions first: their chunks compress while the small messages are encoded)."""
+        """Every message of the batch's episodes: requests and applied decisions agent by agent; in chunks of their
+        own the answers and the /clock messages, which a training reader skips without decompressing them
+        (read_episodes(skip_answers=True)); then starts and ends. The decisions come first: their chunks compress
+        while the small messages are encoded."""
         summaries = batch.summaries
+        answers = []
         for agent, columns in batch.decisions.items():
-            self.write_decisions(agent, batch.policy[agent].policy_id, columns)
-        self.write_messages(self.topics.episode_start, [0] * len(summaries),
-                            [self.episode_start(s["episode"], s["seed"], batch.policy) for s in summaries])
+            write = self._decision_writes(agent, batch.policy[agent].policy_id, columns)
+            if write:
+                write["request"]()
+                write["applied"]()
+                answers.append(write["action"])
+        self.writer.end_chunk()
+        for write_answers in answers:
+            write_answers()
         clocks, n_clocks = self._clock_ticks(batch)
         stamps = stamps_ns(clocks)
         self.writer.write_block(self.channels[self.topics.clock], stamps, stamps, encode_clocks(clocks))
+        self.writer.end_chunk()
+        self.write_messages(self.topics.episode_start, [0] * len(summaries),
+                            [self.episode_start(s["episode"], s["seed"], batch.policy) for s in summaries])
         self.write_messages(self.topics.episode_end, [s["t_end"] for s in summaries], [
             self.episode_end(s["episode"], s["seed"], s["t_end"], s["decisions"], n)
             for s, n in zip(summaries, n_clocks)
@@ -240,9 +251,15 @@ class EpisodeBagWriter:
         observation, mask, [rule_features], action, log_prob, global_state (rows in any order). They are written
         episode by episode, in k order: consecutive messages then differ little, which makes the chunks compress
         faster and smaller (the message indexes carry the log times, so readers do not depend on this order)."""
+        for write in self._decision_writes(agent, policy_id, steps).values():
+            write()
+
+    def _decision_writes(self, agent: AgentId, policy_id: str, steps: dict[str, np.ndarray]
+                         ) -> dict[str, Callable[[], None]]:
+        """write_decisions' three blocks, "request", "action" and "applied", each written when called."""
         n = len(steps["k"])
         if n == 0:
-            return
+            return {}
         order = np.lexsort((steps["k"], steps["episode"]))
         stamps = stamps_ns(decision_ticks(np.full(n, agent), steps["k"], steps["frame"]))[order]
         # float64 once: the three topics share these columns (BlockEncoder would convert them for each)
@@ -267,18 +284,23 @@ class EpisodeBagWriter:
             global_state=first["global_state"], policy=policy_id,
         )
         answer = {"action": floats["action"], "log_prob": floats["log_prob"]}
-        for topic, prototype, columns in (
-            (self.topics.request(agent), request, request_columns),
-            (self.topics.action(agent), action, {**uid, **answer}),
-            (self.topics.applied, applied, {**uid, "conveyor": floats["conveyor"], "frame": floats["frame"], **answer,
-                                            "global_state": floats["global_state"]}),
-        ):
+
+        def write(topic: str, prototype: codec.WireMessage, columns: dict[str, Any]) -> Callable[[], None]:
             encoder = BlockEncoder(layout_for(prototype), columns)
 
-            def fill(begin: int, end: int, out: np.ndarray, encoder: BlockEncoder = encoder) -> None:
+            def fill(begin: int, end: int, out: np.ndarray) -> None:
                 encoder.fill(order[begin:end], out)
 
-            self.writer.write_records(self.channels[topic], stamps, stamps, encoder.layout.message_bytes, fill, n=n)
+            return functools.partial(self.writer.write_records, self.channels[topic], stamps, stamps,
+                                     encoder.layout.message_bytes, fill, n=n)
+
+        return {
+            "request": write(self.topics.request(agent), request, request_columns),
+            "action": write(self.topics.action(agent), action, {**uid, **answer}),
+            "applied": write(self.topics.applied, applied, {**uid, "conveyor": floats["conveyor"],
+                                                            "frame": floats["frame"], **answer,
+                                                            "global_state": floats["global_state"]}),
+        }
 
 
 @dataclass(frozen=True)

@@ -153,7 +153,7 @@ class Dataset:
 
 def read_dataset(path: str | Path, *, salvage: bool = False, threads: int = 2) -> Dataset:
     """Read a bag (directory or .mcap file) into training transitions (see the module docstring)."""
-    bag = read_episodes(path, salvage=salvage, threads=threads)
+    bag = read_episodes(path, salvage=salvage, threads=threads, skip_answers=True)
     _check_wire_version(bag)
     complete: list[EpisodeRecord] = []
     skipped = []

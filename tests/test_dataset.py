@@ -105,3 +105,37 @@ def test_other_wire_version_is_refused(tmp_path: Path) -> None:
         writer.write_block(channel, np.zeros(1, np.uint64), np.zeros(1, np.uint64), payload)
     with pytest.raises(codec.CodecError, match=r"v2_0.mcap.*wire-format version 2 is not supported"):
         read_episodes(path)
+
+
+def test_answers_and_clock_lie_in_chunks_of_their_own_which_skip_answers_does_not_decompress(
+        lockstep_bag: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from mcap.reader import make_reader
+
+    from aope_interfaces_py.topics import is_answer_topic
+    from aope_sim_node import bag_reader
+
+    answer_chunks: set[tuple[str, int]] = set()
+    for path in lockstep_bag.glob("*.mcap"):
+        with path.open("rb") as stream:
+            summary = make_reader(stream).get_summary()
+        for index in summary.chunk_indexes:
+            topics = {summary.channels[channel].topic for channel in index.message_index_offsets}
+            answers = {topic for topic in topics if is_answer_topic(topic) or topic.endswith("/clock")}
+            assert answers in (set(), topics), f"{path.name}: a chunk mixes {sorted(topics)}"
+            if answers:
+                answer_chunks.add((path.name, index.chunk_start_offset))
+    assert answer_chunks
+    decompressed: set[tuple[str, int]] = set()
+    original = bag_reader._decompress_chunk
+    monkeypatch.setattr(bag_reader, "_decompress_chunk",
+                        lambda path, data, offset, library: decompressed.add((path.name, offset))
+                        or original(path, data, offset, library))
+    lean = read_episodes(lockstep_bag, skip_answers=True)
+    assert decompressed and answer_chunks.isdisjoint(decompressed)
+    whole = read_episodes(lockstep_bag)
+    assert answer_chunks <= decompressed
+    assert lean.topic_counts == whole.topic_counts
+    assert [record.uid for record in lean.episodes] == [record.uid for record in whole.episodes]
+    for full, skipped in zip(whole.episodes, lean.episodes):
+        assert skipped.complete and full.complete and skipped.actions == 0 < full.actions
+        np.testing.assert_array_equal(skipped.applied.global_state, full.applied.global_state)
