@@ -12,8 +12,8 @@ decision-applied messages slows the lockstep round trips down (bench_mcap.sh mea
 Parameters: those of aope_sim_node.node and aope_sim_node.recorder (`orders` and `locations` are shared). The
 recorder runs on a thread of its own and takes its messages in bursts, as the standalone one does; once the
 simulator is done (or on SIGINT/SIGTERM) it drains what is in flight and finishes the bag. Exit code: the
-simulator's; 1 (recorder.EXIT_LOST) if the simulator succeeded but the recording lost messages; 5 if the recorder
-failed while recording (the simulator stops then).
+simulator's (aope_sim_node.node); 5 if the recorder failed while recording (the simulator stops then); 6 if the
+simulator succeeded but the recording lost messages.
 """
 
 from __future__ import annotations
@@ -31,11 +31,12 @@ from aope_interfaces_py.params import ConfigError, init_ros, spin_until_done
 from aope_sim_node.bag import BagError
 from aope_sim_node.node import EXIT_CONFIG, SimNode
 from aope_sim_node.orders import OrderDataError
-from aope_sim_node.recorder import EXIT_LOST, RecorderNode, StopFlag, spin_until_drained
+from aope_sim_node.recorder import RecorderNode, StopFlag, spin_until_drained
 
-__all__ = ["EXIT_RECORDER_FAILED", "main"]
+__all__ = ["EXIT_RECORDER_FAILED", "EXIT_RECORDING_LOST", "main"]
 
 EXIT_RECORDER_FAILED = 5
+EXIT_RECORDING_LOST = 6
 _DELIVERY_TIMEOUT_S = 5.0
 
 
@@ -72,7 +73,7 @@ def _finish_recording(recorder: RecorderNode, code: int) -> int:
     except (BagError, OSError) as error:
         recorder.get_logger().fatal(f"the bag could not be finished: {error}")
         return code or EXIT_RECORDER_FAILED
-    return EXIT_LOST if code == 0 and lost else code
+    return EXIT_RECORDING_LOST if code == 0 and lost else code
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -29,6 +29,7 @@ import time
 from collections import deque
 from collections.abc import Collection
 from dataclasses import dataclass
+from itertools import repeat
 from pathlib import Path
 from typing import Any
 
@@ -279,9 +280,9 @@ class RecorderNode(Node):
                     ticks[row] = self._episode_message(layout.ros_message(message_values), kind)
                 continue
             ks = values[:, layout.columns("k")][:, 0].astype(np.int64)
-            keys = [((int(u[0]), int(u[1]), int(u[2])), int(k)) for u, k in zip(uid, ks)]
+            keys = list(zip(map(tuple, uid.tolist()), ks.tolist()))
             if kind == "action":
-                ticks[rows] = [self._request_ticks.get(key, -1) for key in keys]
+                ticks[rows] = list(map(self._request_ticks.get, keys, repeat(-1)))
                 continue
             agents = values[:, layout.columns("agent")][:, 0]
             frames = values[:, layout.columns("frame")][:, 0]

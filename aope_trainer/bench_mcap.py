@@ -3,7 +3,9 @@
     bench_mcap.sh [--json out.json] [--overhead-episodes 10] [--overhead-rounds 5] [--loss-episodes 100]
 
   record_overhead_pct        ROS episode wall time with the recorder vs without (same seeds, policy and orders;
-                             runs alternate), from the simulator node's per-episode wall_s (first request to end)
+                             runs alternate), from the simulator node's per-episode wall_s (first request to end),
+                             for launch.sh --record (the recorder in the simulator's process, aope_sim_node.composed);
+                             record_overhead_standalone_pct: the same for the recorder as a process of its own
   write_transitions_per_s    headless bag writing: 64 LM episodes held in memory (~40k decisions) → one .mcap file
   read_transitions_per_s     reading that bag (from the file, in a fresh process) into training transitions
   lost_messages_100_episodes messages the simulator published but the recording lacks, over 100 recorded episodes
@@ -153,6 +155,10 @@ def _headless_figures(config: BenchConfig, work: Path) -> dict[str, float]:
             "read_transitions_per_s": batch.n_decisions / min(reads)}
 
 
+_OVERHEAD_SETTINGS = ("plain", "composed", "standalone")
+"""No recorder; launch.sh --record's default recorder, in the simulator's process; the recorder as a process."""
+
+
 def _mean_wall(run: RosRun, what: str) -> float:
     if run.exit_code != 0 or not run.episodes:
         raise RuntimeError(f"{what}: launch exit {run.exit_code}, {len(run.episodes)} episodes (logs {run.log_dir})")
@@ -166,20 +172,24 @@ def main(argv: list[str] | None = None) -> int:
         figures: dict[str, Any] = _headless_figures(config, work)
         print(f"headless: {figures['transitions']} transitions, {figures['bag_mb']:.1f} MB, write "
               f"{figures['write_transitions_per_s']:.0f}/s, read {figures['read_transitions_per_s']:.0f}/s", flush=True)
-        # alternate the two settings, so that a change of the machine's load hits both alike
-        walls: dict[bool, list[float]] = {False: [], True: []}
+        # alternate the settings, so that a change of the machine's load hits all alike
+        walls: dict[str, list[float]] = {setting: [] for setting in _OVERHEAD_SETTINGS}
         for round_index in range(config.overhead_rounds):
-            for recording in (False, True):
-                name = f"{'recorded' if recording else 'plain'}{round_index}"
+            for setting in _OVERHEAD_SETTINGS:
+                name = f"{setting}{round_index}"
                 run = run_ros_episodes(config.orders, config.policy, config.seed, config.overhead_episodes,
-                                       work / name, record=work / f"{name}_bag" if recording else None)
-                walls[recording].append(_mean_wall(run, name))
-        without, with_recorder = float(np.mean(walls[False])), float(np.mean(walls[True]))
+                                       work / name, record=None if setting == "plain" else work / f"{name}_bag",
+                                       recorder="composed" if setting == "plain" else setting)
+                walls[setting].append(_mean_wall(run, name))
+        without = float(np.mean(walls["plain"]))
         figures["ros_s_per_episode_without_recorder"] = without
-        figures["ros_s_per_episode_with_recorder"] = with_recorder
-        figures["record_overhead_pct"] = 100.0 * (with_recorder / without - 1.0)
-        print(f"ROS: {without:.3f} s/episode without the recorder, {with_recorder:.3f} s with: "
-              f"{figures['record_overhead_pct']:+.1f} %", flush=True)
+        for setting, suffix in (("composed", ""), ("standalone", "_standalone")):
+            with_recorder = float(np.mean(walls[setting]))
+            figures[f"ros_s_per_episode_with_recorder{suffix}"] = with_recorder
+            figures[f"record_overhead{suffix}_pct"] = 100.0 * (with_recorder / without - 1.0)
+            print(f"ROS: {without:.3f} s/episode without the recorder, {with_recorder:.3f} s with the {setting} one: "
+                  f"{100.0 * (with_recorder / without - 1.0):+.1f} %", flush=True)
+        figures["ros_s_per_episode_runs"] = walls
         loss_run = run_ros_episodes(config.orders, config.policy, config.seed, config.loss_episodes, work / "loss",
                                     record=work / "loss_bag")
         bag = read_episodes(work / "loss_bag")
