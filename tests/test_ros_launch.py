@@ -108,19 +108,28 @@ def _gone(pids: list[int]) -> bool:
     return not any(Path(f"/proc/{pid}").exists() for pid in pids)
 
 
-def test_ctrl_c_stops_every_node_cleanly(tmp_path: Path) -> None:
+def _interrupt_paced_launch(tmp_path: Path, *options: str,
+                            after_s: float = 0.0) -> tuple[int, str, list[int], set[str]]:
+    """SIGINT to a paced launcher `after_s` after its first request: its exit code and output, the node pids, the
+    Fast DDS shared-memory files its nodes had open."""
     segments: set[str] = set()
     with ros_environment(tmp_path) as env:
-        launcher = _start_paced_launch(tmp_path, env)
+        launcher = _start_paced_launch(tmp_path, env, *options)
         try:
             nodes = _wait_for_first_request(launcher, tmp_path / "run", segments)
-            assert len(nodes) == 5
+            time.sleep(after_s)
             launcher.send_signal(signal.SIGINT)
             output = launcher.communicate(timeout=60)[0].decode()
         finally:
             if launcher.poll() is None:
                 launcher.kill()
-    assert launcher.returncode == 130, output
+    return launcher.returncode, output, nodes, segments
+
+
+def test_ctrl_c_stops_every_node_cleanly(tmp_path: Path) -> None:
+    code, output, nodes, segments = _interrupt_paced_launch(tmp_path)
+    assert len(nodes) == 5
+    assert code == 130, output
     assert "SIGINT received: stopping the nodes" in output and "had to force" not in output
     assert _gone(nodes) and segments and not leftover(segments)
 
@@ -128,19 +137,11 @@ def test_ctrl_c_stops_every_node_cleanly(tmp_path: Path) -> None:
 @pytest.mark.parametrize("recorder", ["composed", "standalone"])
 def test_ctrl_c_while_recording_leaves_a_finished_bag(tmp_path: Path, recorder: str) -> None:
     out = tmp_path / "bag"
-    segments: set[str] = set()
-    with ros_environment(tmp_path) as env:
-        launcher = _start_paced_launch(tmp_path, env, "--record", str(out), "--recorder", recorder)
-        try:
-            nodes = _wait_for_first_request(launcher, tmp_path / "run", segments)
-            assert len(nodes) == (5 if recorder == "composed" else 6)
-            time.sleep(1.0)  # ~100 s of sim time: decisions of every agent
-            launcher.send_signal(signal.SIGINT)
-            output = launcher.communicate(timeout=60)[0].decode()
-        finally:
-            if launcher.poll() is None:
-                launcher.kill()
-    assert launcher.returncode == 130, output
+    # 1 s: ~100 s of sim time, decisions of every agent
+    code, output, nodes, segments = _interrupt_paced_launch(tmp_path, "--record", str(out), "--recorder", recorder,
+                                                            after_s=1.0)
+    assert len(nodes) == (5 if recorder == "composed" else 6)
+    assert code == 130, output
     assert "had to force" not in output and _gone(nodes) and not leftover(segments)
     [file] = read_bag(out)
     assert file.damage is None
