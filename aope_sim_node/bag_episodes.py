@@ -636,7 +636,9 @@ def _attach_applied(pool: _Pool, episode: EpisodeOf, copier: _RowCopier
     picks, repeats = _first_of_each_key([*uids, k])
     global_state = pool.vectors(picks, copier)[:, pool.vector_columns("global_state")]
     source = pool.arena()
-    policies = np.concatenate([np.full(piece.n, piece.policy, dtype=object) for piece in pool.pieces])
+    # one small code per row, not an object array per piece: the object array is made once, for the picks
+    names, codes = np.unique([piece.policy for piece in pool.pieces], return_inverse=True)
+    policy_codes = np.repeat(codes, [piece.n for piece in pool.pieces])
     pooled = AppliedColumns(
         k=k[picks],
         agent=pool.column("agent")[picks],
@@ -645,7 +647,7 @@ def _attach_applied(pool: _Pool, episode: EpisodeOf, copier: _RowCopier
         action=pool.column("action")[picks],
         log_prob=pool.column("log_prob")[picks],
         global_state=global_state,
-        policy=policies[picks],
+        policy=np.asarray(names.tolist(), dtype=object)[policy_codes[picks]],
     )
     duplicates = np.concatenate([[0], np.cumsum(repeats)])
     for uid, rows in _uid_slices([column[picks] for column in uids]):
