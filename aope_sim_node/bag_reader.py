@@ -8,7 +8,8 @@ correctly too, just in smaller blocks.
 
 `stream_mcap(path, consume)` reads a file chunk by chunk instead: each chunk is decompressed and handed to
 `consume` on a worker thread and dropped when it returns, so decoding overlaps decompression and the decompressed
-file is never held whole (read_episodes uses it).
+file is never held whole (read_episodes uses it); channels a caller skips are not handed over, and chunks that
+hold nothing else are not decompressed.
 
 Damage: a file whose footer, summary or a chunk is damaged (truncated by a crash, bytes flipped) raises
 BagCorruptError naming the file and the damage. With salvage=True the file is instead scanned record by record

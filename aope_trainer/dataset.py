@@ -9,7 +9,8 @@
 Per transition: agent, conveyor, frame, actor input (observation ++ mask ++ [frame/5e4], §14), mask, the applied
 action, its log-probability and policy id, the critic's global state (§14.5) and the rewards of §15 — ILLR, ILGR
 and CDIC per agent, CDSC on the joint sequence — raw, computed with the episode's t_ofs (scale them with
-aope_trainer.rewards.reward_scale). Critic values are not stored: the trainer recomputes them.
+aope_trainer.rewards.reward_scale). Critic values are not stored: the trainer recomputes them. The agents' answers
+and /clock are not read (read_episodes(skip_answers=True)): the applied decisions carry what training needs.
 
 Episodes that are not complete in the bag (no end, missing decisions, …) are skipped with an
 IncompleteEpisodeWarning. A damaged file raises BagCorruptError naming it; salvage=True reads the complete episodes
