@@ -3,11 +3,12 @@
     python -m aope_sim_node.composed --ros-args -p output:=runs/x -p orders:=LM -p episodes:=3 [...]
 
 rclpy has no intra-process transport, so this is its counterpart of rosbag2's composed recorder: the recorder
-(aope_sim_node.recorder) gets every message the simulator publishes straight from the simulator — the very CDR
-bytes, handed over just before they go out — and subscribes over DDS to the other nodes' topics only (the
-agents' answers and announcements, run_episodes). Each DDS subscriber more of the simulator's requests, /clock and
-decision-applied messages slows the lockstep round trips down (bench_mcap.sh measures both ways;
-`launch.sh --recorder standalone` runs the recorder as a process of its own, like scripts/record.sh).
+(aope_sim_node.recorder) gets every message of a decision straight from the simulator, the very CDR bytes — what
+the simulator publishes (requests, /clock, decision-applied, episode start and end) just before it goes out, and
+the agents' answers as the simulator's subscriptions receive them — and subscribes over DDS to the rest (the
+announcements, run_episodes). Every DDS reader more of the per-decision messages slows the lockstep round trips
+down (bench_mcap.sh measures both ways); `launch.sh --recorder standalone` runs the recorder as a process of its
+own that subscribes to every topic, like scripts/record.sh, and writes the same bag (tested).
 
 Parameters: those of aope_sim_node.node and aope_sim_node.recorder (`orders` and `locations` are shared). The
 recorder runs on a thread of its own and takes its messages in bursts, as the standalone one does; once the
@@ -88,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     code = 0
     try:
         sim = SimNode()
-        recorder = RecorderNode(in_process_topics=sim.published_topics())
+        recorder = RecorderNode(in_process_topics=sim.tapped_topics())
         sim.tap = recorder.deliver
         thread = _RecorderThread(recorder, sim)
         thread.start()

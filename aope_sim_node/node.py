@@ -178,8 +178,9 @@ class SimNode(Node):
     def __init__(self) -> None:
         super().__init__(SIM_NODE, namespace=f"/{AOPE_NAMESPACE}", enable_rosout=False)
         self.tap: Callable[[str, bytes], None] | None = None
-        """Gets (topic, CDR bytes) of every message this node publishes, just before it goes out: the recorder
-        in this process (aope_sim_node.composed)."""
+        """Gets (topic, CDR bytes) of every message this node publishes, just before it goes out, and of every
+        answer it receives, before anything else is done with it: the recorder in this process
+        (aope_sim_node.composed)."""
         self.config = declare_config(self, SimConfig)
         namespace = self.get_namespace()
         if not namespace.endswith(f"/{AOPE_NAMESPACE}"):
@@ -237,10 +238,10 @@ class SimNode(Node):
     def _publisher(self, topic: str, qos: Any) -> Any:
         return self.create_publisher(message_types()[0], topic, qos)
 
-    def published_topics(self) -> list[str]:
-        """The topics this node publishes on (what its tap sees)."""
-        return [*(self.topics.request(a) for a in AgentId), self.topics.applied, self.topics.episode_start,
-                self.topics.episode_end, self.topics.clock]
+    def tapped_topics(self) -> list[str]:
+        """The topics whose messages the tap sees: all this node publishes, and the agents' answers."""
+        return [*(self.topics.request(a) for a in AgentId), *(self.topics.action(a) for a in AgentId),
+                self.topics.applied, self.topics.episode_start, self.topics.episode_end, self.topics.clock]
 
     def wait_for_delivery(self, timeout_s: float) -> bool:
         """Before exiting: wait until every subscriber (e.g. the recorder) acknowledged what was published, so
@@ -449,6 +450,8 @@ class SimNode(Node):
     def _on_action(self, agent: AgentId, message: bytes) -> None:
         received_s = time.monotonic()
         topic = self.topics.action(agent)
+        if self.tap is not None:
+            self.tap(topic, message)
         try:
             answer = decode_serialized(message, ActionMsg)
         except NonFiniteError as error:
