@@ -102,6 +102,8 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         code = 0
     finally:
+        for number in (signal.SIGINT, signal.SIGTERM):  # a second signal must not leave the bag unfinished
+            signal.signal(number, signal.SIG_IGN)
         if thread is not None:
             thread.stop.request()
             thread.join()

@@ -6,7 +6,9 @@ It subscribes (raw CDR, the publishers' QoS) to every topic of aope_interfaces_p
 itself on the latched `recorder/ready` topic once every simulator and agent publisher is matched (the simulator
 waits for that with wait_for_recorder:=true), and writes the messages through aope_sim_node.bag.BagFileWriter,
 taking them in bursts every poll_period_s (the reader queues are 1000 deep per topic; fewer wake-ups disturb the
-recorded round trips less). Stamps follow the bags' one rule (aope_sim_node.wire_blocks.stamps_ns): the sim
+recorded round trips less). Composed with the simulator in one process (aope_sim_node.composed, what
+launch.sh --record runs), it gets the per-decision topics through deliver() instead of subscriptions, and
+records them the same way. Stamps follow the bags' one rule (aope_sim_node.wire_blocks.stamps_ns): the sim
 tick at which the simulator sent the message — the decision's tick for requests, answers and applied decisions,
 0 for an episode start, t_end for its end, the value of a /clock message, and the last /clock for the rest.
 
@@ -205,7 +207,8 @@ class RecorderNode(Node):
         self.get_logger().info("every simulator and agent publisher is matched: ready")
 
     def deliver(self, topic: str, payload: bytes) -> None:
-        """Hand over a message published in this process (any thread): recorded with the next burst."""
+        """Hand over a message sent or received by a node of this process (any thread): recorded with the next
+        burst."""
         self._waiting[topic].append(payload)
 
     def take_waiting(self) -> None:
