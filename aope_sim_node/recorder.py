@@ -103,11 +103,10 @@ class LossCheck:
         keyed = uids[uids[:, 0] >= 0]
         if len(keyed) == 0:
             return
-        if (keyed == keyed[0]).all():  # the usual burst: one episode's messages
-            distinct, counts = keyed[:1], np.array([len(keyed)])
-        else:
-            distinct, counts = np.unique(keyed, axis=0, return_counts=True)
-        for (run, episode, seed), count in zip(distinct.tolist(), counts.tolist()):
+        # a burst holds runs of one episode's messages: count the runs (no sort)
+        starts = np.flatnonzero(np.r_[True, np.any(keyed[1:] != keyed[:-1], axis=1)])
+        counts = np.diff(np.r_[starts, len(keyed)])
+        for (run, episode, seed), count in zip(keyed[starts].tolist(), counts.tolist()):
             key = ((run, episode, seed), topic)
             self.recorded[key] = self.recorded.get(key, 0) + count
 
