@@ -71,7 +71,7 @@ class LaunchConfig:
     trace: str | None = option(None, help="write each episode's decision trace (vectors format) into this directory")
     record: str | None = option(None, help="record every topic into this bag directory (aope_sim_node.recorder)")
     recorder: str = option("composed", help="with --record: composed = the recorder in the simulator's process, "
-                           "given the simulator's own messages in-process (aope_sim_node.composed); standalone = "
+                           "given every per-decision message in-process (aope_sim_node.composed); standalone = "
                            "a process of its own that subscribes to every topic, as scripts/record.sh")
     run_dir: str | None = option(None, help="directory for the node logs (default <repository>/runs/ros/<date>-"
                                             "<run id>)")
