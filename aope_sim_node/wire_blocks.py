@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import struct
 from dataclasses import dataclass
+from functools import cached_property
 from types import SimpleNamespace
 from typing import Any
 
@@ -74,7 +75,7 @@ class ArrayLayout:
     significant: np.ndarray
     """indices of the prefix bytes that are not padding"""
 
-    @property
+    @cached_property
     def prefix_words(self) -> tuple[np.ndarray, np.ndarray]:
         """(prefix, mask) as little-endian uint32 words, the mask 0 on padding bytes: the prefix is a multiple of 4
         bytes long, so n prefixes compare as n × len/4 masked words."""
@@ -277,6 +278,8 @@ class LayoutCache:
     def __init__(self) -> None:
         self._known: dict[int, list[tuple[int, int, int, ArrayLayout]]] = {}
         self._count = 0
+        self.validated: set[bytes] = set()
+        """prefixes of the layouts one message of which the codec validated (decode_block checks one per layout)"""
 
     def layout(self, data: bytes) -> ArrayLayout:
         for size, mask, expected, layout in self._known.get(len(data), ()):
@@ -289,6 +292,7 @@ class LayoutCache:
         mask = int.from_bytes(mask_bytes.tobytes(), "little")
         if self._count >= self._MAX_LAYOUTS:  # ever-changing labels (e.g. many policy ids): start over
             self._known.clear()
+            self.validated.clear()
             self._count = 0
         self._known.setdefault(len(data), []).append(
             (size, mask, int.from_bytes(layout.prefix, "little") & mask, layout))
@@ -305,8 +309,9 @@ class DecodedGroup:
     """indices into the block"""
     values: np.ndarray
     """float64 [len(rows), n_values] (often a view of the block: copy what you keep)"""
-    first: Any
-    """the first message decoded and validated by aope_interfaces_py.codec"""
+    first: Any | None
+    """the first message decoded and validated by aope_interfaces_py.codec; None when decode_block's `layouts`
+    had seen a message of this layout validated before"""
 
 
 def decode_block(payloads: np.ndarray, layouts: LayoutCache | None = None) -> list[DecodedGroup]:
@@ -316,7 +321,8 @@ def decode_block(payloads: np.ndarray, layouts: LayoutCache | None = None) -> li
     The first message of each group is decoded and validated by the codec; the wire version is checked for every
     message. Finiteness is the writers' duty (the codec refuses NaN when encoding), so it is not re-checked here.
     Raises codec.CodecError for another wire version or a malformed layout. `layouts` recognises layouts seen
-    before without parsing them again (the recorder's many small blocks).
+    before without parsing them again, and validates one message per layout only (the recorder's many small
+    blocks).
     """
     groups = []
     remaining = np.arange(len(payloads))
@@ -330,7 +336,11 @@ def decode_block(payloads: np.ndarray, layouts: LayoutCache | None = None) -> li
         else:
             rows, members = remaining[same], candidates[same]
         values = members[:, len(layout.prefix) :].view("<f8")
-        first = codec.decode_any(layout.ros_message(values[0]))
+        first = None
+        if layouts is None or layout.prefix not in layouts.validated:
+            first = codec.decode_any(layout.ros_message(values[0]))
+            if layouts is not None:
+                layouts.validated.add(layout.prefix)
         if not np.all(values[:, 0] == codec.WIRE_VERSION):
             bad = values[values[:, 0] != codec.WIRE_VERSION, 0][0]
             raise codec.CodecError(f"wire-format version {bad:g} is not supported: this build reads version "
