@@ -28,7 +28,7 @@ import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
-from aope_interfaces_py.params import ConfigError, init_ros, spin_until_done
+from aope_interfaces_py.params import ConfigError, init_ros
 from aope_sim_node.bag import BagError
 from aope_sim_node.node import EXIT_CONFIG, SimNode
 from aope_sim_node.orders import OrderDataError
@@ -38,7 +38,6 @@ __all__ = ["EXIT_RECORDER_FAILED", "EXIT_RECORDING_LOST", "main"]
 
 EXIT_RECORDER_FAILED = 5
 EXIT_RECORDING_LOST = 6
-_DELIVERY_TIMEOUT_S = 5.0
 
 
 class _RecorderThread(threading.Thread):
@@ -93,9 +92,7 @@ def main(argv: list[str] | None = None) -> int:
         sim.tap = recorder.deliver
         thread = _RecorderThread(recorder, sim)
         thread.start()
-        spin_until_done(sim, sim.finished)
-        sim.wait_for_delivery(_DELIVERY_TIMEOUT_S)
-        code = int(sim.finished.result())
+        code = sim.run()
     except (ConfigError, OrderDataError, BagError, ValueError) as error:
         print(f"aope_sim_node.composed: {error}", file=sys.stderr)
         code = EXIT_CONFIG

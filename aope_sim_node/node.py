@@ -243,6 +243,14 @@ class SimNode(Node):
         return [*(self.topics.request(a) for a in AgentId), *(self.topics.action(a) for a in AgentId),
                 self.topics.applied, self.topics.episode_start, self.topics.episode_end, self.topics.clock]
 
+    def run(self) -> int:
+        """Spin until the episodes are done and what was published is delivered; the exit code."""
+        spin_until_done(self, self.finished)
+        if not self.wait_for_delivery(_DELIVERY_TIMEOUT_S):
+            self.get_logger().warn(f"some messages were not acknowledged by every subscriber within "
+                                   f"{_DELIVERY_TIMEOUT_S} s of the end")
+        return int(self.finished.result())
+
     def wait_for_delivery(self, timeout_s: float) -> bool:
         """Before exiting: wait until every subscriber (e.g. the recorder) acknowledged what was published, so
         that the last episode_end is not lost with the process. False if some were still unacknowledged."""
@@ -616,11 +624,7 @@ def main(argv: list[str] | None = None) -> int:
     node: SimNode | None = None
     try:
         node = SimNode()
-        spin_until_done(node, node.finished)
-        if not node.wait_for_delivery(_DELIVERY_TIMEOUT_S):
-            node.get_logger().warn(f"some messages were not acknowledged by every subscriber within "
-                                   f"{_DELIVERY_TIMEOUT_S} s of the end")
-        return int(node.finished.result())
+        return node.run()
     except (ConfigError, OrderDataError, ValueError) as error:
         print(f"aope_sim_node: {error}", file=sys.stderr)
         return EXIT_CONFIG

@@ -186,9 +186,9 @@ def main(argv: list[str] | None = None) -> int:
         for setting, suffix in (("composed", ""), ("standalone", "_standalone")):
             with_recorder = float(np.mean(walls[setting]))
             figures[f"ros_s_per_episode_with_recorder{suffix}"] = with_recorder
-            figures[f"record_overhead{suffix}_pct"] = 100.0 * (with_recorder / without - 1.0)
+            overhead = figures[f"record_overhead{suffix}_pct"] = 100.0 * (with_recorder / without - 1.0)
             print(f"ROS: {without:.3f} s/episode without the recorder, {with_recorder:.3f} s with the {setting} one: "
-                  f"{100.0 * (with_recorder / without - 1.0):+.1f} %", flush=True)
+                  f"{overhead:+.1f} %", flush=True)
         figures["ros_s_per_episode_runs"] = walls
         loss_run = run_ros_episodes(config.orders, config.policy, config.seed, config.loss_episodes, work / "loss",
                                     record=work / "loss_bag")
