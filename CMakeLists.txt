@@ -12,7 +12,8 @@ python_add_library(_core MODULE ${AOPE_CORE_SOURCES} WITH_SOABI)
 target_link_libraries(_core PRIVATE pybind11::headers)
 target_compile_definitions(_core PRIVATE AOPE_VERSION_INFO=${PROJECT_VERSION})
 target_compile_options(_core PRIVATE -O2 -Wall -Wextra)
-# the record builder's copy-and-check loops vectorise at -O3
-set_source_files_properties(${CMAKE_CURRENT_SOURCE_DIR}/aope_sim_node/src/records.cpp PROPERTIES COMPILE_OPTIONS -O3)
+# the record builder's copy-and-check loops and the stamper's prefix comparison vectorise at -O3
+set_source_files_properties(${CMAKE_CURRENT_SOURCE_DIR}/aope_sim_node/src/records.cpp
+                            ${CMAKE_CURRENT_SOURCE_DIR}/aope_sim_node/src/stamper.cpp PROPERTIES COMPILE_OPTIONS -O3)
 
 install(TARGETS _core DESTINATION aope_sim_node)

@@ -22,6 +22,8 @@ actions; the state is unchanged); calls out of order (before reset, after the en
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import numpy.typing as npt
 
@@ -221,6 +223,31 @@ def fill_float64_payloads(out: npt.NDArray[np.uint8], payload_template: bytes,
     copied double is checked: returns None, or (message index i, payload byte offset) of the first NaN or ±inf
     (the payloads before it are complete). ValueError for a bad shape, a field outside the payload, overlapping
     fields or a row outside a field."""
+
+class DecisionStamper:
+    """The recorder's per-message work on requests, answers and applied decisions
+    (aope_sim_node.wire_blocks.DecisionStamper wraps it): match each message against the registered layouts, read
+    its episode uid and stamp it with its decision's sim tick — the frame, or 0 for reset_agent's decisions
+    k < reset_decisions; an answer the tick of its pending request, which is forgotten once its decision is
+    applied. The GIL is released while it matches, stamps and copies."""
+
+    def __init__(self, reset_agent: int, reset_decisions: int, wire_version: float) -> None: ...
+    def add_layout(self, message_bytes: int, prefix: bytes, mask: bytes, kind: int, offsets: dict[str, int]) -> None:
+        """Register a validated Float64MultiArray layout of message_bytes: its CDR prefix compared under mask (0 on
+        padding), kind 0 request, 1 action, 2 applied, and the byte offset of each double read: wire_version,
+        run, episode, seed, k, and agent and frame but for answers. ValueError for an inconsistent layout."""
+    def clear_layouts(self) -> None:
+        """Forget every registered layout (pending requests are kept)."""
+    def stamp(self, messages: list[bytes], unknown_ok: bool) -> tuple[Any, ...]:
+        """(ticks int64 [n], python_rows int64 [m], blocks, uid_runs): ticks −1 where a message is not stamped;
+        python_rows the messages left to the caller (no registered layout, another wire version, fields that are
+        not integers); blocks one (payloads uint8 [c, size], rows int64 [c]) per message size in order of
+        appearance, every message in one; uid_runs ((run, episode, seed), count) per run of consecutive stamped
+        messages of one episode. When a message matches no layout and unknown_ok is false, nothing is stamped
+        and no state changes: (None, unknown_rows, None, None)."""
+    @property
+    def pending_requests(self) -> int:
+        """Requests whose decision is not applied yet."""
 
 def fill_message_headers(out: npt.NDArray[np.uint8], channel_id: int, first_sequence: int,
                          log_times: npt.ArrayLike, publish_times: npt.ArrayLike) -> None:

@@ -31,7 +31,6 @@ import time
 from collections import deque
 from collections.abc import Collection
 from dataclasses import dataclass
-from itertools import repeat
 from pathlib import Path
 from typing import Any
 
@@ -51,7 +50,7 @@ from aope_interfaces_py.topics import AOPE_NAMESPACE, CLOCK_TYPE, RECORDER_NODE,
 from aope_sim_node.bag import BagError, BagFileWriter, OfferedQos, TopicSpec, write_bag_metadata
 from aope_sim_node.bag_episodes import RECORDER_METADATA, write_replay_data
 from aope_sim_node.orders import OrderDataError, OrderSet, load_orders
-from aope_sim_node.wire_blocks import CLOCK_MESSAGE_BYTES, LayoutCache, decode_block, decision_ticks
+from aope_sim_node.wire_blocks import CLOCK_MESSAGE_BYTES, DecisionStamper, LayoutCache, decode_block
 
 __all__ = ["EXIT_CONFIG", "EXIT_LOST", "LossCheck", "RecorderConfig", "RecorderNode", "StopFlag", "main",
            "spin_until_drained"]
@@ -59,8 +58,6 @@ __all__ = ["EXIT_CONFIG", "EXIT_LOST", "LossCheck", "RecorderConfig", "RecorderN
 EXIT_LOST = 1
 EXIT_CONFIG = 2
 _READY_CHECK_PERIOD_S = 0.05
-_EPISODE_KINDS = frozenset(("decision_request", "action", "decision_applied", "episode_start", "episode_end"))
-"""The message kinds that carry an episode uid."""
 Uid = tuple[int, int, int]
 
 
@@ -97,17 +94,12 @@ class LossCheck:
         self.totals: dict[str, int] = {}
         self.published: dict[Uid, dict[str, int]] = {}
 
-    def count(self, uids: np.ndarray, topic: str) -> None:
-        """Count recorded messages: uids [n, 3] (run, episode, seed), rows of −1 for messages without one."""
-        self.totals[topic] = self.totals.get(topic, 0) + len(uids)
-        keyed = uids[uids[:, 0] >= 0]
-        if len(keyed) == 0:
-            return
-        # a burst holds runs of one episode's messages: count the runs (no sort)
-        starts = np.flatnonzero(np.r_[True, np.any(keyed[1:] != keyed[:-1], axis=1)])
-        counts = np.diff(np.r_[starts, len(keyed)])
-        for (run, episode, seed), count in zip(keyed[starts].tolist(), counts.tolist()):
-            key = ((run, episode, seed), topic)
+    def count(self, topic: str, messages: int, uid_runs: list[tuple[Uid, int]]) -> None:
+        """Count recorded messages of a topic: `messages` in all, of which uid_runs give ((run, episode, seed),
+        count) per run of one episode's messages (those without a uid are in no run)."""
+        self.totals[topic] = self.totals.get(topic, 0) + messages
+        for uid, count in uid_runs:
+            key = (uid, topic)
             self.recorded[key] = self.recorded.get(key, 0) + count
 
     def episode_end(self, uid: Uid, published: dict[str, int]) -> None:
@@ -157,8 +149,7 @@ class RecorderNode(Node):
         self._layouts = LayoutCache()
         self.last_message_s = time.monotonic()
         self._clock_ns = 0
-        self._request_ticks: dict[tuple[Uid, int], int] = {}
-        """Sim tick of each pending request, to stamp its answer."""
+        self._stamper = DecisionStamper(self._layouts)
         self._starts: list[codec.EpisodeStartMsg] = []
         self._channels: dict[str, int] = {}
         self._topic_subscriptions: dict[str, Any] = {}
@@ -236,74 +227,50 @@ class RecorderNode(Node):
     def _record(self, topic: str, messages: list[bytes]) -> None:
         """Stamp, count and write one topic's messages: those of one size as one numpy block."""
         self.last_message_s = time.monotonic()
-        by_size: dict[int, list[bytes]] = {}
-        for data in messages:
-            by_size.setdefault(len(data), []).append(data)
-        for same_size in by_size.values():
-            payloads = np.frombuffer(b"".join(same_size), dtype=np.uint8).reshape(len(same_size), -1)
-            uids = np.full((len(payloads), 3), -1, dtype=np.int64)
-            ticks = np.full(len(payloads), -1, dtype=np.int64)
+        stamped = self._stamper.stamp(messages, learn=topic != self.topics.clock)
+        ticks, uid_runs = stamped.ticks, stamped.uid_runs
+        if topic != self.topics.clock:
+            for row in stamped.unstamped:  # episode starts and ends, announcements, malformed messages
+                episode = self._episode_message(messages[row])
+                if episode is not None:
+                    uid, ticks[row] = episode
+                    uid_runs.append((uid, 1))
+        for payloads, rows in stamped.blocks:
             if topic == self.topics.clock:
-                self._clock_ticks(payloads, ticks)
-            else:
-                self._decision_ticks(payloads, uids, ticks)
-            stamps = np.where(ticks >= 0, ticks * tick_to_ns(1), self._clock_ns).astype(np.uint64)
+                ticks[rows] = self._clock_ticks(payloads)
+            block_ticks = ticks[rows]
+            stamps = np.where(block_ticks >= 0, block_ticks * tick_to_ns(1), self._clock_ns).astype(np.uint64)
             self.writer.write_block(self._channels[topic], stamps, stamps, payloads)
-            self.loss.count(uids, topic)
+        self.loss.count(topic, len(messages), uid_runs)
 
-    def _clock_ticks(self, payloads: np.ndarray, ticks: np.ndarray) -> None:
+    def _clock_ticks(self, payloads: np.ndarray) -> np.ndarray | int:
         if payloads.shape[1] != CLOCK_MESSAGE_BYTES:
-            return  # not a rosgraph_msgs/Clock: recorded as it came, stamped with the last clock
+            return -1  # not a rosgraph_msgs/Clock: recorded as it came, stamped with the last clock
         seconds = payloads[:, 4:8].copy().view("<i4")[:, 0].astype(np.int64)
         nanoseconds = payloads[:, 8:12].copy().view("<u4")[:, 0].astype(np.int64)
         clock_ns = seconds * 1_000_000_000 + nanoseconds
-        ticks[:] = clock_ns // tick_to_ns(1)
         self._clock_ns = int(clock_ns[-1])
+        return clock_ns // tick_to_ns(1)
 
-    def _decision_ticks(self, payloads: np.ndarray, uids: np.ndarray, ticks: np.ndarray) -> None:
-        """Fill the episode uid and sim tick of AOPE messages; what carries neither, malformed messages included,
-        keeps −1 (recorded as sent, stamped with the last clock)."""
+    def _episode_message(self, data: bytes) -> tuple[Uid, int] | None:
+        """The uid and tick of an episode start (0) or end (t_end), whose contents are kept; None for anything
+        else the stamper leaves alone, malformed messages included (recorded as sent, stamped with the last
+        clock)."""
         try:
-            groups = decode_block(payloads, self._layouts)
-        except codec.CodecError:
-            if len(payloads) > 1:  # one bad message must not cost the others their stamps
-                for row in range(len(payloads)):
-                    self._decision_ticks(payloads[row : row + 1], uids[row : row + 1], ticks[row : row + 1])
-            return
-        for group in groups:
+            (group,) = decode_block(np.frombuffer(data, np.uint8)[None], self._layouts)
             kind = group.layout.text("msg")
-            if kind not in _EPISODE_KINDS:
-                continue
-            values, rows, layout = group.values, group.rows, group.layout
-            uid = values[:, layout.columns("run").start : layout.columns("seed").stop].astype(np.int64)
-            uids[rows] = uid
-            if kind in ("episode_start", "episode_end"):
-                for row, message_values in zip(rows, values):
-                    ticks[row] = self._episode_message(layout.ros_message(message_values), kind)
-                continue
-            ks = values[:, layout.columns("k")][:, 0].astype(np.int64)
-            keys = list(zip(map(tuple, uid.tolist()), ks.tolist()))
-            if kind == "action":
-                ticks[rows] = list(map(self._request_ticks.get, keys, repeat(-1)))
-                continue
-            agents = values[:, layout.columns("agent")][:, 0]
-            frames = values[:, layout.columns("frame")][:, 0]
-            decision = decision_ticks(agents, ks, frames)
-            ticks[rows] = decision
-            if kind == "decision_request":
-                self._request_ticks.update(zip(keys, decision.tolist()))
-            else:  # applied: its answers are in
-                for key in keys:
-                    self._request_ticks.pop(key, None)
-
-    def _episode_message(self, message: Any, kind: str) -> int:
-        """Keep what an episode start or end tells; its tick (0, t_end)."""
-        if kind == "episode_start":
-            self._starts.append(codec.decode(message, codec.EpisodeStartMsg))
-            return 0
-        end = codec.decode(message, codec.EpisodeEndMsg)
-        self.loss.episode_end((end.run, end.episode, end.seed), end.published)
-        return end.t_end
+            if kind == "episode_start":
+                start = codec.decode(group.layout.ros_message(group.values[0]), codec.EpisodeStartMsg)
+                self._starts.append(start)
+                return (start.run, start.episode, start.seed), 0
+            if kind == "episode_end":
+                end = codec.decode(group.layout.ros_message(group.values[0]), codec.EpisodeEndMsg)
+                uid = (end.run, end.episode, end.seed)
+                self.loss.episode_end(uid, end.published)
+                return uid, end.t_end
+        except codec.CodecError:
+            pass
+        return None
 
     def finish(self) -> dict[str, str]:
         """Check for losses, write the report and the replay data, finish the file and write metadata.yaml."""

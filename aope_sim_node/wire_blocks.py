@@ -33,8 +33,10 @@ __all__ = [
     "CLOCK_MESSAGE_BYTES",
     "ArrayLayout",
     "BlockEncoder",
+    "DecisionStamper",
     "DecodedGroup",
     "LayoutCache",
+    "StampedMessages",
     "WireBlockError",
     "clock_ticks",
     "decision_tick",
@@ -281,6 +283,15 @@ class LayoutCache:
         self.validated: set[bytes] = set()
         """prefixes of the layouts one message of which the codec validated (decode_block checks one per layout)"""
 
+    def validate(self, layout: ArrayLayout, values: np.ndarray) -> Any | None:
+        """Decode and validate one message of `layout` (values: its float64 data) with the codec, the first time
+        the layout is met: the decoded message then, None afterwards. Raises codec.CodecError."""
+        if layout.prefix in self.validated:
+            return None
+        first = codec.decode_any(layout.ros_message(values))
+        self.validated.add(layout.prefix)
+        return first
+
     def layout(self, data: bytes) -> ArrayLayout:
         for size, mask, expected, layout in self._known.get(len(data), ()):
             if int.from_bytes(data[:size], "little") & mask == expected:
@@ -336,11 +347,10 @@ def decode_block(payloads: np.ndarray, layouts: LayoutCache | None = None) -> li
         else:
             rows, members = remaining[same], candidates[same]
         values = members[:, len(layout.prefix) :].view("<f8")
-        first = None
-        if layouts is None or layout.prefix not in layouts.validated:
+        if layouts is None:
             first = codec.decode_any(layout.ros_message(values[0]))
-            if layouts is not None:
-                layouts.validated.add(layout.prefix)
+        else:
+            first = layouts.validate(layout, values[0])
         if not np.all(values[:, 0] == codec.WIRE_VERSION):
             bad = values[values[:, 0] != codec.WIRE_VERSION, 0][0]
             raise codec.CodecError(f"wire-format version {bad:g} is not supported: this build reads version "
@@ -365,6 +375,66 @@ def decision_ticks(agents: np.ndarray, ks: np.ndarray, frames: np.ndarray) -> np
     ticks = np.asarray(frames, dtype=np.int64).copy()
     ticks[(np.asarray(agents) == AgentId.FR) & (np.asarray(ks) < N_RESET_DECISIONS)] = 0
     return ticks
+
+
+@dataclass(frozen=True)
+class StampedMessages:
+    """What DecisionStamper.stamp gives for a list of messages (n of them)."""
+
+    ticks: np.ndarray
+    """int64 [n] the decision's sim tick, −1 for a message not stamped"""
+    unstamped: list[int]
+    """the messages that are not a request, answer or applied decision of this wire version, left to the caller"""
+    blocks: list[tuple[np.ndarray, np.ndarray]]
+    """(payloads uint8 [c, size], their indices into the messages) per message size, in order of appearance"""
+    uid_runs: list[tuple[tuple[int, int, int], int]]
+    """((run, episode, seed), count) per run of consecutive stamped messages of one episode"""
+
+
+class DecisionStamper:
+    """decision_ticks for the recorder, message by message, in the compiled core (GIL released): each request,
+    answer and applied decision gets its episode uid and its decision's tick — an answer the tick of its pending
+    request (−1 when that request is not pending: a late or stray answer) — and each list of messages comes back as
+    one uint8 block per message size. Layouts are learnt through a LayoutCache: the first message of each is
+    validated by the codec."""
+
+    _KINDS = {"decision_request": 0, "action": 1, "decision_applied": 2}
+    """the message kinds stamped, and the core's code of each"""
+
+    def __init__(self, layouts: LayoutCache) -> None:
+        self._core = _core.DecisionStamper(int(AgentId.FR), N_RESET_DECISIONS, float(codec.WIRE_VERSION))
+        self._layouts = layouts
+        self._registered: set[bytes] = set()
+
+    def stamp(self, messages: list[bytes], learn: bool = True) -> StampedMessages:
+        """Stamp the messages; `learn`: learn the layouts of those that match none first (False for a topic
+        that carries no decisions, such as /clock)."""
+        ticks, unstamped, blocks, uid_runs = self._core.stamp(messages, not learn)
+        if ticks is None:  # layouts not seen yet: learn them, then stamp
+            self._learn(messages, unstamped.tolist())
+            ticks, unstamped, blocks, uid_runs = self._core.stamp(messages, True)
+        return StampedMessages(ticks, unstamped.tolist(), blocks, uid_runs)
+
+    def _learn(self, messages: list[bytes], rows: list[int]) -> None:
+        for row in rows:
+            data = messages[row]
+            try:
+                layout = self._layouts.layout(data)
+                if layout.prefix in self._registered or layout.message_bytes != len(data):
+                    continue
+                self._layouts.validate(layout, np.frombuffer(data, "<f8", offset=len(layout.prefix)))
+                kind = self._KINDS.get(layout.text("msg"))
+            except codec.CodecError:
+                continue  # malformed: left to the caller
+            if kind is None:
+                continue
+            if len(self._registered) >= LayoutCache._MAX_LAYOUTS:  # ever-changing labels: start over
+                self._core.clear_layouts()
+                self._registered.clear()
+            names = ("wire_version", "run", "episode", "seed", "k") + (("agent", "frame") if kind != 1 else ())
+            offsets = {name: len(layout.prefix) + 8 * layout.columns(name).start for name in names}
+            self._core.add_layout(len(data), layout.prefix, layout.prefix_words[1].tobytes(), kind, offsets)
+            self._registered.add(layout.prefix)
 
 
 def stamps_ns(ticks: np.ndarray) -> np.ndarray:

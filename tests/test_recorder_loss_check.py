@@ -1,5 +1,6 @@
 """The recorder's loss check: counts per (episode uid, topic) from bursts in which episodes interleave, compared
-with the episode ends' published counts (/clock over the whole recording)."""
+with the episode ends' published counts (/clock over the whole recording); and the stamper's runs of one
+episode's messages that feed it."""
 
 from __future__ import annotations
 
@@ -13,16 +14,16 @@ NO_UID = (-1, -1, -1)
 
 def test_interleaved_episodes_are_counted_per_uid() -> None:
     check = LossCheck("/clock")
-    check.count(np.array([A, A, B, NO_UID, A, B]), "/aope/sim/applied")
-    check.count(np.array([B]), "/aope/sim/applied")
+    check.count("/aope/sim/applied", 6, [(A, 2), (B, 1), (A, 1), (B, 1)])  # one message without a uid
+    check.count("/aope/sim/applied", 1, [(B, 1)])
     assert check.recorded == {(A, "/aope/sim/applied"): 3, (B, "/aope/sim/applied"): 3}
     assert check.totals == {"/aope/sim/applied": 7}
 
 
 def test_the_report_names_each_topic_with_losses() -> None:
     check = LossCheck("/clock")
-    check.count(np.array([A, A]), "/aope/sim/applied")
-    check.count(np.array([NO_UID] * 4), "/clock")
+    check.count("/aope/sim/applied", 2, [(A, 2)])
+    check.count("/clock", 4, [])
     check.episode_end(A, {"/aope/sim/applied": 3, "/clock": 5})
     check.episode_end(B, {"/aope/sim/applied": 0, "/clock": 0})
     assert check.report() == {"lost_messages": "2", "episodes_checked": "2", "lost./aope/sim/applied": "3/2",
@@ -31,7 +32,7 @@ def test_the_report_names_each_topic_with_losses() -> None:
 
 def test_a_complete_recording_reports_no_loss() -> None:
     check = LossCheck("/clock")
-    check.count(np.array([A, B]), "/aope/sim/episode_end")
+    check.count("/aope/sim/episode_end", 2, [(A, 1), (B, 1)])
     check.episode_end(A, {"/aope/sim/episode_end": 1})
     check.episode_end(B, {"/aope/sim/episode_end": 1})
     assert check.report() == {"lost_messages": "0", "episodes_checked": "2"}

@@ -16,6 +16,7 @@
 #include "py_random.hpp"
 #include "records.hpp"
 #include "sim.hpp"
+#include "stamper.hpp"
 
 #define STRINGIFY(x) #x
 #define MACRO_STRINGIFY(x) STRINGIFY(x)
@@ -363,6 +364,113 @@ void fill_message_headers(py::array out, int channel_id, int64_t first_sequence,
                                log_times.data(), publish_times.data(), m);
 }
 
+
+aope::DecisionLayout decision_layout(size_t message_bytes, const py::bytes& prefix, const py::bytes& mask, int kind,
+                                     const py::dict& offsets) {
+    aope::DecisionLayout layout;
+    layout.message_bytes = message_bytes;
+    const std::string prefix_bytes = prefix, mask_bytes = mask;
+    if (prefix_bytes.size() != mask_bytes.size() || prefix_bytes.size() > message_bytes)
+        throw std::invalid_argument("DecisionStamper.add_layout: prefix and mask must be equally long, within the "
+                                    "message");
+    if (kind < 0 || kind > 2)
+        throw std::invalid_argument("DecisionStamper.add_layout: kind must be 0 (request), 1 (action) or "
+                                    "2 (applied), got " + std::to_string(kind));
+    layout.kind = static_cast<aope::DecisionKind>(kind);
+    for (size_t i = 0; i < prefix_bytes.size(); ++i) {
+        layout.mask.push_back(uint8_t(mask_bytes[i]));
+        layout.prefix.push_back(uint8_t(prefix_bytes[i]) & layout.mask.back());
+    }
+    const bool decision = layout.kind != aope::DecisionKind::action;
+    std::vector<std::pair<const char*, size_t*>> fields = {
+        {"wire_version", &layout.wire_version}, {"run", &layout.run}, {"episode", &layout.episode},
+        {"seed", &layout.seed}, {"k", &layout.k}};
+    if (decision) fields.insert(fields.end(), {{"agent", &layout.agent}, {"frame", &layout.frame}});
+    for (auto [name, offset] : fields) {
+        if (!offsets.contains(name))
+            throw std::invalid_argument(std::string("DecisionStamper.add_layout: no offset of field ") + name);
+        *offset = offsets[name].cast<size_t>();
+        if (*offset < prefix_bytes.size() || *offset + 8 > message_bytes)
+            throw std::invalid_argument(std::string("DecisionStamper.add_layout: field ") + name +
+                                        " lies outside the message's values");
+    }
+    return layout;
+}
+
+// DecisionStamper.stamp: the messages' uids and ticks, and their payloads as one uint8 block per message size.
+py::tuple stamp_messages(aope::DecisionStamper& stamper, const py::list& messages, bool unknown_ok) {
+    const size_t n = messages.size();
+    std::vector<const uint8_t*> data(n);
+    std::vector<size_t> sizes(n);
+    std::vector<size_t> block_of(n);
+    std::vector<size_t> block_sizes, block_counts;
+    std::unordered_map<size_t, size_t> block_by_size;
+    for (size_t i = 0; i < n; ++i) {
+        PyObject* item = PyList_GET_ITEM(messages.ptr(), Py_ssize_t(i));
+        char* buffer;
+        Py_ssize_t length;
+        if (!PyBytes_Check(item) || PyBytes_AsStringAndSize(item, &buffer, &length) != 0)
+            throw std::invalid_argument("DecisionStamper.stamp: message " + std::to_string(i) + " is not bytes");
+        data[i] = reinterpret_cast<const uint8_t*>(buffer);
+        sizes[i] = size_t(length);
+        const auto [found, added] = block_by_size.try_emplace(sizes[i], block_sizes.size());
+        if (added) {
+            block_sizes.push_back(sizes[i]);
+            block_counts.push_back(0);
+        }
+        block_of[i] = found->second;
+        ++block_counts[found->second];
+    }
+    std::vector<const aope::DecisionLayout*> layouts(n);
+    std::vector<int64_t> unknown;
+    {
+        py::gil_scoped_release release;  // the bytes objects stay alive: `messages` holds them
+        for (size_t i = 0; i < n; ++i)
+            if (!(layouts[i] = stamper.match(data[i], sizes[i]))) unknown.push_back(int64_t(i));
+    }
+    if (!unknown.empty() && !unknown_ok)  // nothing stamped: the caller registers layouts and calls again
+        return py::make_tuple(py::none(), py::array_t<int64_t>(unknown.size(), unknown.data()), py::none(),
+                              py::none());
+    py::array_t<int64_t> ticks(n);
+    std::vector<py::array_t<uint8_t>> payloads;
+    std::vector<py::array_t<int64_t>> rows;
+    for (size_t b = 0; b < block_sizes.size(); ++b) {
+        payloads.emplace_back(std::vector<py::ssize_t>{py::ssize_t(block_counts[b]), py::ssize_t(block_sizes[b])});
+        rows.emplace_back(py::ssize_t(block_counts[b]));
+    }
+    std::vector<uint8_t*> payload_data;
+    std::vector<int64_t*> row_data;
+    for (size_t b = 0; b < block_sizes.size(); ++b) {
+        payload_data.push_back(payloads[b].mutable_data());
+        row_data.push_back(rows[b].mutable_data());
+    }
+    int64_t* tick_data = ticks.mutable_data();
+    std::vector<int64_t> python_rows;
+    std::vector<std::array<int64_t, 4>> runs;  // run, episode, seed, messages: consecutive stamped ones of a uid
+    {
+        py::gil_scoped_release release;
+        std::vector<size_t> filled(block_sizes.size(), 0);
+        for (size_t i = 0; i < n; ++i) {
+            int64_t uid[3];
+            tick_data[i] = -1;
+            if (!layouts[i] || !stamper.stamp(*layouts[i], data[i], uid, tick_data + i)) {
+                python_rows.push_back(int64_t(i));
+            } else if (!runs.empty() && runs.back()[0] == uid[0] && runs.back()[1] == uid[1] &&
+                       runs.back()[2] == uid[2]) {
+                ++runs.back()[3];
+            } else {
+                runs.push_back({uid[0], uid[1], uid[2], 1});
+            }
+            const size_t b = block_of[i];
+            std::memcpy(payload_data[b] + filled[b] * block_sizes[b], data[i], sizes[i]);
+            row_data[b][filled[b]++] = int64_t(i);
+        }
+    }
+    py::list blocks, uid_runs;
+    for (size_t b = 0; b < block_sizes.size(); ++b) blocks.append(py::make_tuple(payloads[b], rows[b]));
+    for (const auto& run : runs) uid_runs.append(py::make_tuple(py::make_tuple(run[0], run[1], run[2]), run[3]));
+    return py::make_tuple(ticks, py::array_t<int64_t>(python_rows.size(), python_rows.data()), blocks, uid_runs);
+}
 }  // namespace
 
 PYBIND11_MODULE(_core, m) {
@@ -527,6 +635,32 @@ Errors: invalid actions and bad arguments raise ValueError, call-order errors an
         py::arg("policy"), py::arg("n_threads") = 1, py::arg("skip_idle_ticks") = true,
         "Play one episode per seed with a built-in policy; returns (t_end int64 [N], decisions int64 [N, 4]).");
 
+
+    py::class_<aope::DecisionStamper>(
+        m, "DecisionStamper",
+        "The recorder's per-message work on requests, answers and applied decisions (GIL released): match each "
+        "message against the registered layouts, read its uid and stamp it with its decision's sim tick "
+        "(aope_sim_node.wire_blocks.decision_ticks; an answer takes its pending request's tick).")
+        .def(py::init<int64_t, int64_t, double>(), py::arg("reset_agent"), py::arg("reset_decisions"),
+             py::arg("wire_version"))
+        .def(
+            "add_layout",
+            [](aope::DecisionStamper& stamper, size_t message_bytes, const py::bytes& prefix, const py::bytes& mask,
+               int kind, const py::dict& offsets) {
+                stamper.add_layout(decision_layout(message_bytes, prefix, mask, kind, offsets));
+            },
+            py::arg("message_bytes"), py::arg("prefix"), py::arg("mask"), py::arg("kind"), py::arg("offsets"),
+            "Register a validated layout: kind 0 request, 1 action, 2 applied; offsets: the byte offset of each of "
+            "wire_version, run, episode, seed, k (and agent, frame but for answers) in the message.")
+        .def("clear_layouts", &aope::DecisionStamper::clear_layouts, "Forget every registered layout.")
+        .def("stamp", &stamp_messages, py::arg("messages"), py::arg("unknown_ok"),
+             "Stamp a list of CDR messages (bytes). Returns (ticks int64 [n], python_rows, blocks, uid_runs): "
+             "ticks -1 where a message is not stamped, python_rows the messages left to the caller (no registered "
+             "layout, another wire version, fields that are not integers), blocks one (payloads uint8 [c, size], "
+             "rows) per message size in order of appearance, uid_runs ((run, episode, seed), count) per run of "
+             "consecutive stamped messages of one episode. When a message matches no layout and unknown_ok is "
+             "false, nothing is stamped: (None, unknown_rows, None, None).")
+        .def_property_readonly("pending_requests", &aope::DecisionStamper::pending_requests);
     m.def("fill_float64_payloads", &fill_float64_payloads, py::arg("out"), py::arg("payload_template"),
           py::arg("fields"), py::arg("rows"),
           "Write m CDR payloads of float64-array messages into out [m, payload_bytes] (GIL released): the template "

@@ -1,0 +1,76 @@
+#include "stamper.hpp"
+
+#include <cmath>
+#include <cstring>
+#include <utility>
+
+namespace aope {
+
+namespace {
+
+double read_double(const uint8_t* data, size_t offset) {
+    double value;
+    std::memcpy(&value, data + offset, sizeof value);  // the doubles of a CDR payload need not be aligned
+    return value;
+}
+
+bool read_integer(const uint8_t* data, size_t offset, int64_t* out) {
+    const double value = read_double(data, offset);
+    if (!(value >= -9.2e18 && value <= 9.2e18) || value != std::floor(value)) return false;
+    *out = static_cast<int64_t>(value);
+    return true;
+}
+
+}  // namespace
+
+size_t DecisionStamper::KeyHash::operator()(const Key& key) const {
+    uint64_t hash = 0x9E3779B97F4A7C15ull;
+    for (int64_t part : key) hash = (hash ^ static_cast<uint64_t>(part)) * 0x100000001B3ull;
+    return static_cast<size_t>(hash ^ (hash >> 29));
+}
+
+DecisionStamper::DecisionStamper(int64_t reset_agent, int64_t reset_decisions, double wire_version)
+    : reset_agent_(reset_agent), reset_decisions_(reset_decisions), wire_version_(wire_version) {}
+
+void DecisionStamper::add_layout(DecisionLayout layout) {
+    layouts_[layout.message_bytes].push_back(std::move(layout));
+}
+
+const DecisionLayout* DecisionStamper::match(const uint8_t* data, size_t size) const {
+    const auto found = layouts_.find(size);
+    if (found == layouts_.end()) return nullptr;
+    for (const DecisionLayout& layout : found->second) {
+        // a branch-free pass over the whole prefix vectorises; layouts of one size rarely differ
+        uint8_t differs = 0;
+        for (size_t i = 0; i < layout.prefix.size(); ++i) differs |= (data[i] & layout.mask[i]) ^ layout.prefix[i];
+        if (!differs) return read_double(data, layout.wire_version) == wire_version_ ? &layout : nullptr;
+    }
+    return nullptr;
+}
+
+bool DecisionStamper::stamp(const DecisionLayout& layout, const uint8_t* data, int64_t* uid, int64_t* tick) {
+    Key key;
+    if (!read_integer(data, layout.run, &key[0]) || !read_integer(data, layout.episode, &key[1]) ||
+        !read_integer(data, layout.seed, &key[2]) || !read_integer(data, layout.k, &key[3]))
+        return false;
+    int64_t decision_tick = -1;
+    if (layout.kind == DecisionKind::action) {
+        const auto pending = request_ticks_.find(key);
+        if (pending != request_ticks_.end()) decision_tick = pending->second;
+    } else {
+        int64_t agent, frame;
+        if (!read_integer(data, layout.agent, &agent) || !read_integer(data, layout.frame, &frame)) return false;
+        decision_tick = agent == reset_agent_ && key[3] < reset_decisions_ ? 0 : frame;
+        if (layout.kind == DecisionKind::request)
+            request_ticks_[key] = decision_tick;
+        else
+            request_ticks_.erase(key);  // applied: its answers are in
+    }
+    uid[0] = key[0];
+    uid[1] = key[1];
+    uid[2] = key[2];
+    *tick = decision_tick;
+    return true;
+}
+
+}  // namespace aope

@@ -1,0 +1,57 @@
+// The recorder's per-message work on the decision messages (requests, answers, applied decisions): recognise each
+// message's layout among those registered, read its episode uid and decision fields, and stamp it with the sim
+// tick of aope_sim_node.wire_blocks.decision_ticks — for an answer, the tick of its pending request. Plain C++, no
+// Python: the binding releases the GIL while it runs, so the simulator's thread of a composed recorder goes on.
+#pragma once
+
+#include <array>
+#include <cstddef>
+#include <cstdint>
+#include <unordered_map>
+#include <vector>
+
+namespace aope {
+
+enum class DecisionKind : int { request = 0, action = 1, applied = 2 };
+
+// A Float64MultiArray layout the Python side parsed and validated: the CDR prefix (header, dims, data length)
+// compared under a mask that is 0 on padding bytes, and the byte offsets of the doubles read.
+struct DecisionLayout {
+    size_t message_bytes = 0;
+    std::vector<uint8_t> prefix;
+    std::vector<uint8_t> mask;
+    DecisionKind kind = DecisionKind::request;
+    size_t wire_version = 0, run = 0, episode = 0, seed = 0, k = 0;
+    size_t agent = 0, frame = 0;  // requests and applied decisions only
+};
+
+class DecisionStamper {
+public:
+    // The tick rule's exception: `reset_agent`'s decisions k < reset_decisions happen at tick 0.
+    DecisionStamper(int64_t reset_agent, int64_t reset_decisions, double wire_version);
+
+    void add_layout(DecisionLayout layout);
+    void clear_layouts() { layouts_.clear(); }
+
+    // The registered layout of one message, or nullptr (unknown, or of another wire version).
+    const DecisionLayout* match(const uint8_t* data, size_t size) const;
+
+    // Stamp a matched message: writes its uid[3] (run, episode, seed) and tick; requests are remembered until their
+    // decision is applied, answers take their request's tick (-1 when none is pending). False, with nothing
+    // written, when a field is not an integer in the int64 range (the message is left to the Python path).
+    bool stamp(const DecisionLayout& layout, const uint8_t* data, int64_t* uid, int64_t* tick);
+
+    size_t pending_requests() const { return request_ticks_.size(); }
+
+private:
+    using Key = std::array<int64_t, 4>;  // run, episode, seed, k
+    struct KeyHash {
+        size_t operator()(const Key& key) const;
+    };
+    int64_t reset_agent_, reset_decisions_;
+    double wire_version_;
+    std::unordered_map<size_t, std::vector<DecisionLayout>> layouts_;  // by message size
+    std::unordered_map<Key, int64_t, KeyHash> request_ticks_;
+};
+
+}  // namespace aope
