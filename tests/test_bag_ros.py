@@ -1,7 +1,7 @@
 """Recording a real ROS deployment, with the recorder in the simulator's process (launch.sh's default) and as a
 process of its own: each bag is complete (no loss, checked against the simulator's counts), readable by rosbags
-and mcap_ros2 alike, and holds the messages of a headless collection with the same seeds and policies, apart from
-stamps; the two recorders' bags are equal, stamps included. record.sh finishes its file cleanly on SIGTERM, and
+and mcap_ros2 alike, and holds the messages of a headless collection with the same seeds and policies, with the
+same stamps (the per-episode topics; announcements differ); the two recorders' bags are equal, stamps included. record.sh finishes its file cleanly on SIGTERM, and
 so does the composed recorder when the deployment is stopped."""
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ import pytest
 from mcap.reader import make_reader
 
 from aope_agents.registry import resolve
+from aope_interfaces_py.agents import AgentId
 from aope_interfaces_py.topics import Topics
 from aope_sim_node.bag_episodes import read_episodes
 from aope_sim_node.bag_reader import read_bag, read_mcap
@@ -105,6 +106,18 @@ def test_the_composed_and_the_standalone_recorder_write_the_same_bag(bags: dict[
     skip = {Topics("").recorder_ready}  # the ready announcements name the recorder's pid
     composed, standalone = (_stamped(bags[name], skip) for name in RECORDERS)
     assert sum(composed.values()) > 0 and composed == standalone
+
+
+@pytest.mark.parametrize("recorder", RECORDERS)
+def test_the_recorders_stamps_equal_the_headless_ones(bags: dict[str, Path], recorder: str) -> None:
+    """The recorder stamps what it receives (its DecisionStamper); the headless collector stamps what it
+    simulated (wire_blocks.stamps_ns of the decisions' ticks): every message of an episode gets the same stamps."""
+    topics = Topics("")
+    per_episode = {topics.clock, topics.applied, topics.episode_start, topics.episode_end,
+                   *(topics.request(agent) for agent in AgentId), *(topics.action(agent) for agent in AgentId)}
+    recorded, headless = (_stamped(bags[name], {t.name for t in topics.all()} - per_episode)
+                          for name in (recorder, "headless"))
+    assert sum(recorded.values()) > 0 and recorded == headless
 
 
 @pytest.mark.parametrize("recorder", RECORDERS)
