@@ -340,6 +340,8 @@ class _DeferredRecords:
     """[messages, record bytes]"""
     build: Callable[[np.ndarray], None]
     """build(out) writes the records into out, a uint8 array of `shape`"""
+    held_bytes: int = 0
+    """memory the build keeps alive until it runs (payloads handed over to the writer)"""
 
     @property
     def nbytes(self) -> int:
@@ -387,7 +389,8 @@ class _PendingChunk:
     size: int
     parts: dict[int, _ChannelPart]
     owned_bytes: int
-    """the bytes of its records built already (held until the chunk is written); deferred ones cost nothing"""
+    """the bytes of its records built already and of the payloads its deferred records hold (both held until the
+    chunk is written); other deferred records cost nothing"""
 
 
 def _count_chunk(chunk: _PendingChunk, counts: dict[int, int], start_ns: int | None,
@@ -570,9 +573,13 @@ class BagFileWriter:
         self._raise_failed_build()
 
     def write_block(
-        self, channel_id: int, log_times_ns: np.ndarray, publish_times_ns: np.ndarray, payloads: np.ndarray
+        self, channel_id: int, log_times_ns: np.ndarray, publish_times_ns: np.ndarray, payloads: np.ndarray,
+        handed_over: bool = False,
     ) -> None:
-        """Add n messages of one channel at once: payloads is an [n, size] uint8 array of CDR messages."""
+        """Add n messages of one channel at once: payloads is an [n, size] uint8 array of CDR messages. The
+        records are built at once, since the caller may reuse `payloads` after this call; `handed_over`: the
+        caller never changes `payloads` again, so they are copied later, by the compression thread of their
+        chunk, straight into its buffer (one copy less, and off the caller's thread)."""
         payloads = np.asarray(payloads)
         if payloads.ndim != 2 or payloads.dtype != np.uint8:
             raise BagError(f"{self.path}: write_block payloads must be [n, size] uint8, got {payloads.dtype} "
@@ -581,9 +588,8 @@ class BagFileWriter:
         def copy(begin: int, end: int, out: np.ndarray) -> None:
             out[:] = payloads[begin:end]
 
-        # filled at once: the caller may reuse `payloads` after this call
         self._add_records(channel_id, log_times_ns, publish_times_ns, payloads.shape[1], copy, len(payloads),
-                          deferred=False)
+                          deferred=handed_over, held_bytes=payloads.nbytes if handed_over else 0)
         self._raise_failed_build()
 
     def write_records(
@@ -701,9 +707,9 @@ class BagFileWriter:
 
     def _add_records(self, channel_id: int, log_times_ns: np.ndarray, publish_times_ns: np.ndarray,
                      payload_bytes: int, fill: Callable[[int, int, np.ndarray], None], n: int | None,
-                     deferred: bool) -> None:
+                     deferred: bool, held_bytes: int = 0) -> None:
         """Reserve the records of n messages in the chunks (split at chunk size) and fill them: now, or in the
-        chunk's compression job."""
+        chunk's compression job (which keeps `held_bytes` of the caller's memory alive until then)."""
         self._require_channel(channel_id)
         n = len(log_times_ns) if n is None else n
         if len(log_times_ns) != n or len(publish_times_ns) != n:
@@ -719,7 +725,7 @@ class BagFileWriter:
                 self._flush_chunk()
             build = functools.partial(_fill_records, channel_id, self._sequence[channel_id],
                                       log_times[begin:end], publish_times[begin:end], fill, begin)
-            records: Any = _DeferredRecords((end - begin, record_bytes), build)
+            records: Any = _DeferredRecords((end - begin, record_bytes), build, held_bytes * (end - begin) // n)
             if not deferred:
                 records = np.empty(records.shape, np.uint8)
                 build(records)
@@ -780,7 +786,7 @@ class BagFileWriter:
             part.seal_singles()
         pieces = [piece for part in parts.values() for piece in part.pieces]
         size = sum(part.n_bytes for part in parts.values())
-        owned = size - sum(piece.nbytes for piece in pieces if isinstance(piece, _DeferredRecords))
+        owned = size - sum(piece.nbytes - piece.held_bytes for piece in pieces if isinstance(piece, _DeferredRecords))
         future = self._open_pool().submit(_build_and_compress, self.zstd_level, pieces, size, self._buffer)
         self._pending.append(_PendingChunk(future, self._chunk_start_ns, self._chunk_end_ns, size, parts, owned))
         self._owned_bytes_in_flight += owned

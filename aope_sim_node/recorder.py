@@ -240,7 +240,7 @@ class RecorderNode(Node):
                 ticks[rows] = self._clock_ticks(payloads)
             block_ticks = ticks[rows]
             stamps = np.where(block_ticks >= 0, block_ticks * tick_to_ns(1), self._clock_ns).astype(np.uint64)
-            self.writer.write_block(self._channels[topic], stamps, stamps, payloads)
+            self.writer.write_block(self._channels[topic], stamps, stamps, payloads, handed_over=True)
         self.loss.count(topic, len(messages), uid_runs)
 
     def _clock_ticks(self, payloads: np.ndarray) -> np.ndarray | int:

@@ -1,5 +1,6 @@
 """The fast write path: the C++ record builder writes the numpy encoder's bytes, in any row order; a non-finite
-value found on a compression thread still names its message and field and leaves a readable file; a batch whose
+value found on a compression thread still names its message and field and leaves a readable file; payloads
+handed over to the writer give the file of payloads copied at once; a batch whose
 rows come in any order reads back, with every reader, as the same complete episodes; and the clocks of a whole
 batch follow the simulator node's rule."""
 
@@ -90,6 +91,27 @@ def test_a_fill_failing_on_a_compression_thread_is_raised_and_its_chunk_left_out
         [rosbag2] = [record.metadata for record in reader.iter_metadata() if record.name == "rosbag2"]
         assert yaml.safe_load(rosbag2["serialized_metadata"])["message_count"] == info.message_count
     assert set(range(N)) <= set(times) and 2 * N - 1 not in times
+
+
+def test_payloads_handed_over_to_the_writer_give_the_same_file(tmp_path: Path) -> None:
+    """write_block(handed_over=True) copies the payloads later, on the compression threads, and keeps them alive
+    until then: the same bytes as a block copied at once, over many chunks."""
+    layout, columns = _applied(np.random.default_rng(6))
+    payloads = encode_block(layout, columns, N)
+    files = []
+    for handed_over in (False, True):
+        path = tmp_path / f"handed_over_{handed_over}" / "bag_0.mcap"
+        with BagFileWriter(path, chunk_bytes=16 << 10) as writer:
+            channel = writer.add_topic(TopicSpec("/t", "std_msgs/msg/Float64MultiArray", OfferedQos(depth=1)))
+            for block in range(4):
+                times = np.arange(block * N, (block + 1) * N)
+                writer.write_block(channel, times, times, payloads.copy(), handed_over=handed_over)
+        files.append(path.read_bytes())
+    assert files[0] == files[1]
+    with (tmp_path / "handed_over_True" / "bag_0.mcap").open("rb") as stream:
+        messages = [(message.log_time, message.data) for _, _, message in make_reader(stream).iter_messages()]
+    assert [time for time, _ in messages] == list(range(4 * N))
+    assert all(data == payloads[time % N].tobytes() for time, data in messages)
 
 
 def test_message_headers_are_mcap_message_records() -> None:
