@@ -1,11 +1,16 @@
 """bench_mcap.sh: the recording figures of issue 4.
 
-    bench_mcap.sh [--json out.json] [--overhead-episodes 10] [--overhead-rounds 5] [--loss-episodes 100]
+    bench_mcap.sh [--json out.json] [--overhead-episodes 20] [--overhead-rounds 5] [--loss-episodes 100]
 
-  record_overhead_pct        ROS episode wall time with the recorder vs without (same seeds, policy and orders;
-                             runs alternate), from the simulator node's per-episode wall_s (first request to end),
-                             for launch.sh --record (the recorder in the simulator's process, aope_sim_node.composed);
-                             record_overhead_standalone_pct: the same for the recorder as a process of its own
+  record_overhead_pct        ROS episode wall time with the recorder vs without (same seeds, policy and orders),
+                             from the simulator node's per-episode wall_s (first request to end), for launch.sh
+                             --record (the recorder in the simulator's process, aope_sim_node.composed): the median
+                             over rounds of each round's overhead against the run without a recorder just before it
+                             (the settings alternate, so a round compares runs minutes apart, and one disturbed run
+                             moves the median less than a mean); record_overhead_rounds_pct lists them, and
+                             record_overhead_mean_pct is the ratio of the mean wall times over all rounds;
+                             record_overhead_standalone_pct (and _rounds_pct, _mean_pct): the same for the recorder
+                             as a process of its own
   write_transitions_per_s    headless bag writing: 64 LM episodes held in memory (~40k decisions) → one .mcap file
   read_transitions_per_s     reading that bag (from the file, in a fresh process) into training transitions
   lost_messages_100_episodes messages the simulator published but the recording lacks, over 100 recorded episodes
@@ -121,7 +126,7 @@ class BenchConfig:
     orders: str = option("LM", help="order set")
     policy: str = option("F3-P7-R4-S2", help="policy of the ROS runs (a rule combination)")
     seed: int = option(1, help="first seed")
-    overhead_episodes: int = option(10, help="ROS episodes per overhead run")
+    overhead_episodes: int = option(20, help="ROS episodes per overhead run")
     overhead_rounds: int = option(5, help="overhead runs without and with the recorder, alternating (the "
                                   "machine's speed drifts: more rounds give a steadier mean)")
     loss_episodes: int = option(100, help="recorded ROS episodes checked for losses")
@@ -186,9 +191,13 @@ def main(argv: list[str] | None = None) -> int:
         for setting, suffix in (("composed", ""), ("standalone", "_standalone")):
             with_recorder = float(np.mean(walls[setting]))
             figures[f"ros_s_per_episode_with_recorder{suffix}"] = with_recorder
-            overhead = figures[f"record_overhead{suffix}_pct"] = 100.0 * (with_recorder / without - 1.0)
+            rounds = [100.0 * (w / p - 1.0) for w, p in zip(walls[setting], walls["plain"])]
+            figures[f"record_overhead{suffix}_rounds_pct"] = rounds
+            figures[f"record_overhead{suffix}_mean_pct"] = 100.0 * (with_recorder / without - 1.0)
+            overhead = figures[f"record_overhead{suffix}_pct"] = float(np.median(rounds))
             print(f"ROS: {without:.3f} s/episode without the recorder, {with_recorder:.3f} s with the {setting} one: "
-                  f"{overhead:+.1f} %", flush=True)
+                  f"{overhead:+.1f} % (median of the rounds {', '.join(f'{r:+.1f}' for r in rounds)}; of the means "
+                  f"{figures[f'record_overhead{suffix}_mean_pct']:+.1f} %)", flush=True)
         figures["ros_s_per_episode_runs"] = walls
         loss_run = run_ros_episodes(config.orders, config.policy, config.seed, config.loss_episodes, work / "loss",
                                     record=work / "loss_bag")
