@@ -10,7 +10,10 @@ recorded round trips less). Composed with the simulator in one process (aope_sim
 launch.sh --record runs), it gets the per-decision topics through deliver() instead of subscriptions, and
 records them the same way. Stamps follow the bags' one rule (aope_sim_node.wire_blocks.stamps_ns): the sim
 tick at which the simulator sent the message — the decision's tick for requests, answers and applied decisions,
-0 for an episode start, t_end for its end, the value of a /clock message, and the last /clock for the rest.
+0 for an episode start, t_end for its end, the value of a /clock message, and the last /clock for the rest. The
+per-message work on the decisions (recognising the layout, reading the uid, stamping, pairing an answer with its
+request, grouping a burst by message size) runs in the compiled core, wire_blocks.DecisionStamper, without the
+GIL: the simulator's thread of the composed recorder goes on meanwhile.
 
 No loss: every episode end message lists what the simulator published on each topic during the episode; at the
 end of the recording the recorder compares those counts with what it recorded of that episode (for /clock, over
