@@ -275,7 +275,8 @@ class LayoutCache:
     far, each checked by comparing its prefix bytes under a padding mask as one integer — a few µs instead of the
     tens of µs of a parse."""
 
-    _MAX_LAYOUTS = 4096
+    MAX_LAYOUTS = 4096
+    """layouts kept before starting over (ever-changing labels, e.g. many policy ids)"""
 
     def __init__(self) -> None:
         self._known: dict[int, list[tuple[int, int, int, ArrayLayout]]] = {}
@@ -301,7 +302,7 @@ class LayoutCache:
         mask_bytes = np.zeros(size, np.uint8)
         mask_bytes[layout.significant] = 0xFF
         mask = int.from_bytes(mask_bytes.tobytes(), "little")
-        if self._count >= self._MAX_LAYOUTS:  # ever-changing labels (e.g. many policy ids): start over
+        if self._count >= self.MAX_LAYOUTS:  # ever-changing labels (e.g. many policy ids): start over
             self._known.clear()
             self.validated.clear()
             self._count = 0
@@ -396,7 +397,7 @@ class DecisionStamper:
     answer and applied decision gets its episode uid and its decision's tick — an answer the tick of its pending
     request (−1 when that request is not pending: a late or stray answer) — and each list of messages comes back as
     one uint8 block per message size. Layouts are learnt through a LayoutCache: the first message of each is
-    validated by the codec."""
+    validated by the codec. One thread at a time (the recorder's): the core keeps the pending requests."""
 
     _KINDS = {"decision_request": 0, "action": 1, "decision_applied": 2}
     """the message kinds stamped, and the core's code of each"""
@@ -428,10 +429,12 @@ class DecisionStamper:
                 continue  # malformed: left to the caller
             if kind is None:
                 continue
-            if len(self._registered) >= LayoutCache._MAX_LAYOUTS:  # ever-changing labels: start over
+            if len(self._registered) >= LayoutCache.MAX_LAYOUTS:  # ever-changing labels: start over
                 self._core.clear_layouts()
                 self._registered.clear()
-            names = ("wire_version", "run", "episode", "seed", "k") + (("agent", "frame") if kind != 1 else ())
+            names = ("wire_version", "run", "episode", "seed", "k")
+            if kind != self._KINDS["action"]:  # an answer's tick is its request's
+                names += ("agent", "frame")
             offsets = {name: len(layout.prefix) + 8 * layout.columns(name).start for name in names}
             self._core.add_layout(len(data), layout.prefix, layout.prefix_words[1].tobytes(), kind, offsets)
             self._registered.add(layout.prefix)

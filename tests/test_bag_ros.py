@@ -1,8 +1,9 @@
 """Recording a real ROS deployment, with the recorder in the simulator's process (launch.sh's default) and as a
 process of its own: each bag is complete (no loss, checked against the simulator's counts), readable by rosbags
 and mcap_ros2 alike, and holds the messages of a headless collection with the same seeds and policies, with the
-same stamps (the per-episode topics; announcements differ); the two recorders' bags are equal, stamps included. record.sh finishes its file cleanly on SIGTERM, and
-so does the composed recorder when the deployment is stopped."""
+same stamps (the per-episode topics; announcements differ); the two recorders' bags are equal, stamps included.
+record.sh finishes its file cleanly on SIGTERM, and so does the composed recorder when the deployment is
+stopped."""
 
 from __future__ import annotations
 
