@@ -1,6 +1,6 @@
 """bench_mcap.sh: the recording figures of issue 4.
 
-    bench_mcap.sh [--json out.json] [--overhead-episodes 20] [--overhead-rounds 5] [--loss-episodes 100]
+    bench_mcap.sh [--json out.json] [--overhead-episodes 30] [--overhead-rounds 7] [--loss-episodes 100]
 
   record_overhead_pct        ROS episode wall time with the recorder vs without (same seeds, policy and orders),
                              from the simulator node's per-episode wall_s (first request to end), for launch.sh
@@ -126,9 +126,9 @@ class BenchConfig:
     orders: str = option("LM", help="order set")
     policy: str = option("F3-P7-R4-S2", help="policy of the ROS runs (a rule combination)")
     seed: int = option(1, help="first seed")
-    overhead_episodes: int = option(20, help="ROS episodes per overhead run")
-    overhead_rounds: int = option(5, help="overhead runs without and with the recorder, alternating (the "
-                                  "machine's speed drifts: more rounds give a steadier mean)")
+    overhead_episodes: int = option(30, help="ROS episodes per overhead run")
+    overhead_rounds: int = option(7, help="overhead runs without and with the recorder, alternating (the "
+                                  "machine's speed drifts: more rounds give a steadier median)")
     loss_episodes: int = option(100, help="recorded ROS episodes checked for losses")
     throughput_episodes: int = option(64, help="episodes of the headless bag")
     repeats: int = option(3, help="headless write/read repetitions (the best is reported)")
