@@ -103,3 +103,29 @@ def test_a_layout_the_codec_refuses_is_never_learnt(bad: str) -> None:
         request[at : at + 8] = np.float64(7.0).tobytes()
     stamped = DecisionStamper(LayoutCache()).stamp([bytes(request)])
     assert stamped.unstamped == [0] and stamped.ticks.tolist() == [-1] and stamped.uid_runs == []
+
+
+def test_damaged_messages_never_break_the_burst() -> None:
+    """Bytes from the network: flipped, cut or padded copies of real messages are stamped or left to the caller,
+    and every message still comes back unchanged in its block."""
+    rng = np.random.default_rng(11)
+    originals = [make(0, k, AgentId(k % 4), *([10 * k] if make is not _answer else []))
+                 for k in range(4, 24) for make in (_request, _answer, _applied)]
+    stamper = DecisionStamper(LayoutCache())
+    for _ in range(300):
+        burst = []
+        for index in rng.integers(0, len(originals), 12):
+            message = bytearray(originals[index])
+            damage = rng.integers(0, 4)
+            if damage == 1:
+                message[rng.integers(0, len(message))] ^= 1 << int(rng.integers(0, 8))
+            elif damage == 2:
+                message = message[: rng.integers(0, len(message))]
+            elif damage == 3:
+                message += bytes(int(rng.integers(1, 16)))
+            burst.append(bytes(message))
+        stamped = stamper.stamp(burst)
+        returned = {int(row): payload.tobytes() for payloads, rows in stamped.blocks
+                    for payload, row in zip(payloads, rows)}
+        assert returned == dict(enumerate(burst))
+        assert all(stamped.ticks[row] == -1 for row in stamped.unstamped)
