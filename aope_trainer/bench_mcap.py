@@ -5,10 +5,12 @@
   record_overhead_pct        ROS episode wall time with the recorder vs without (same seeds, policy and orders),
                              from the simulator node's per-episode wall_s (first request to end), for launch.sh
                              --record (the recorder in the simulator's process, aope_sim_node.composed): the median
-                             over rounds of each round's overhead against the run without a recorder just before it
-                             (the settings alternate, so a round compares runs minutes apart, and one disturbed run
-                             moves the median less than a mean); record_overhead_rounds_pct lists them, and
-                             record_overhead_mean_pct is the ratio of the mean wall times over all rounds;
+                             over rounds of each round's overhead against the round's run without a recorder (a
+                             round runs the settings one after another, every other round in reverse order, so the
+                             runs of a pair are close in time and a steady drift of the machine's speed favours no
+                             setting; one disturbed run moves the median less than a mean);
+                             record_overhead_rounds_pct lists them, and record_overhead_mean_pct is the ratio of the
+                             mean wall times over all rounds;
                              record_overhead_standalone_pct (and _rounds_pct, _mean_pct): the same for the recorder
                              as a process of its own
   write_transitions_per_s    headless bag writing: 64 LM episodes held in memory (~40k decisions) → one .mcap file
@@ -180,7 +182,9 @@ def main(argv: list[str] | None = None) -> int:
         # alternate the settings, so that a change of the machine's load hits all alike
         walls: dict[str, list[float]] = {setting: [] for setting in _OVERHEAD_SETTINGS}
         for round_index in range(config.overhead_rounds):
-            for setting in _OVERHEAD_SETTINGS:
+            # every other round in reverse order: a steady drift of the machine's speed then favours no setting
+            order = _OVERHEAD_SETTINGS if round_index % 2 == 0 else _OVERHEAD_SETTINGS[::-1]
+            for setting in order:
                 name = f"{setting}{round_index}"
                 run = run_ros_episodes(config.orders, config.policy, config.seed, config.overhead_episodes,
                                        work / name, record=None if setting == "plain" else work / f"{name}_bag",
