@@ -11,8 +11,9 @@ down (bench_mcap.sh measures both ways); `launch.sh --recorder standalone` runs 
 own that subscribes to every topic, like scripts/record.sh, and writes the same bag (tested).
 
 Parameters: those of aope_sim_node.node and aope_sim_node.recorder (`orders` and `locations` are shared). The
-recorder runs on a thread of its own and takes its messages in bursts, as the standalone one does; once the
-simulator is done (or on SIGINT/SIGTERM) it drains what is in flight and finishes the bag. Exit code: the
+recorder runs on a thread of its own and takes its messages in bursts, as the standalone one does, but every
+poll_period_s = 0.5 s by default (recorder.ComposedRecorderConfig); once the simulator is done (or on
+SIGINT/SIGTERM) it drains what is in flight and finishes the bag. Exit code: the
 simulator's (aope_sim_node.node); 5 if the recorder failed while recording (the simulator stops then); 6 if the
 simulator succeeded but the recording lost messages.
 """
@@ -32,7 +33,7 @@ from aope_interfaces_py.params import ConfigError, init_ros
 from aope_sim_node.bag import BagError
 from aope_sim_node.node import EXIT_CONFIG, SimNode
 from aope_sim_node.orders import OrderDataError
-from aope_sim_node.recorder import RecorderNode, StopFlag, spin_until_drained
+from aope_sim_node.recorder import ComposedRecorderConfig, RecorderNode, StopFlag, spin_until_drained
 
 __all__ = ["EXIT_RECORDER_FAILED", "EXIT_RECORDING_LOST", "main"]
 
@@ -88,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     code = 0
     try:
         sim = SimNode()
-        recorder = RecorderNode(in_process_topics=sim.tapped_topics())
+        recorder = RecorderNode(in_process_topics=sim.tapped_topics(), config_class=ComposedRecorderConfig)
         sim.tap = recorder.deliver
         thread = _RecorderThread(recorder, sim)
         thread.start()

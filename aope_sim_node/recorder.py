@@ -8,7 +8,7 @@ waits for that with wait_for_recorder:=true), and writes the messages through ao
 taking them in bursts every poll_period_s (the reader queues are 1000 deep per topic; fewer wake-ups disturb the
 recorded round trips less). Composed with the simulator in one process (aope_sim_node.composed, what
 launch.sh --record runs), it gets the per-decision topics through deliver() instead of subscriptions, and
-records them the same way. Stamps follow the bags' one rule (aope_sim_node.wire_blocks.stamps_ns): the sim
+records them the same way, in bursts every 0.5 s (ComposedRecorderConfig). Stamps follow the bags' one rule (aope_sim_node.wire_blocks.stamps_ns): the sim
 tick at which the simulator sent the message — the decision's tick for requests, answers and applied decisions,
 0 for an episode start, t_end for its end, the value of a /clock message, and the last /clock for the rest. The
 per-message work on the decisions (recognising the layout, reading the uid, stamping, pairing an answer with its
@@ -55,12 +55,14 @@ from aope_sim_node.bag_episodes import RECORDER_METADATA, write_replay_data
 from aope_sim_node.orders import OrderDataError, OrderSet, load_orders
 from aope_sim_node.wire_blocks import CLOCK_MESSAGE_BYTES, DecisionStamper, LayoutCache, decode_block
 
-__all__ = ["EXIT_CONFIG", "EXIT_LOST", "LossCheck", "RecorderConfig", "RecorderNode", "StopFlag", "main",
-           "spin_until_drained"]
+__all__ = ["EXIT_CONFIG", "EXIT_LOST", "ComposedRecorderConfig", "LossCheck", "RecorderConfig", "RecorderNode",
+           "StopFlag", "main", "spin_until_drained"]
 
 EXIT_LOST = 1
 EXIT_CONFIG = 2
 _READY_CHECK_PERIOD_S = 0.05
+_SHORT_PERIOD_S = 0.1
+"""The longest sleep between bursts before the recorder is ready and once it is stopping."""
 Uid = tuple[int, int, int]
 
 
@@ -86,6 +88,18 @@ class RecorderConfig:
         if not self.orders:
             return None
         return load_orders(self.orders, locations=self.locations or None)
+
+
+@dataclass(frozen=True)
+class ComposedRecorderConfig(RecorderConfig):
+    """The recorder's parameters in the simulator's process (aope_sim_node.composed): its per-decision messages
+    are handed over in-process, not kept in reader queues, so it takes them in longer bursts — each burst costs
+    the simulator's process a few ms of CPU whatever its size (measured: 0.5 s instead of 0.1 s between bursts
+    halves the recording's overhead on the episode wall time)."""
+
+    poll_period_s: float = config_field(0.5, "sleep between bursts of taking the waiting messages (the per-decision "
+                                        "ones come in-process; the announcements' reader queues hold 1000)",
+                                        minimum=0.0, maximum=2.0)
 
 
 class LossCheck:
@@ -135,10 +149,12 @@ class LossCheck:
 class RecorderNode(Node):
     """Records the deployment's topics; see the module docstring."""
 
-    def __init__(self, in_process_topics: Collection[str] = ()) -> None:
+    def __init__(self, in_process_topics: Collection[str] = (),
+                 config_class: type[RecorderConfig] = RecorderConfig) -> None:
         """`in_process_topics` come through deliver() from a node of this process instead of a subscription."""
         super().__init__(RECORDER_NODE, namespace=f"/{AOPE_NAMESPACE}")
-        self.config = declare_config(self, RecorderConfig)
+        self.config = declare_config(self, config_class)
+        self.announced_ready = False
         namespace = self.get_namespace()
         if not namespace.endswith(f"/{AOPE_NAMESPACE}"):
             raise ConfigError(f"node namespace {namespace!r} must end in /{AOPE_NAMESPACE}")
@@ -197,6 +213,7 @@ class RecorderNode(Node):
         self._ready_timer.cancel()
         self._ready_pub.publish(codec.encode(codec.ReadyMsg(pid=os.getpid(), role="recorder",
                                                             node=self.get_fully_qualified_name())))
+        self.announced_ready = True
         self.get_logger().info("every simulator and agent publisher is matched: ready")
 
     def deliver(self, topic: str, payload: bytes) -> None:
@@ -332,7 +349,9 @@ def spin_until_drained(executor: Any, node: RecorderNode, stop: StopFlag) -> Non
     the parameter services."""
     config = node.config
     while True:
-        time.sleep(config.poll_period_s)
+        # short sleeps until ready (the simulator waits for it) and while draining (the deployment is ending)
+        settled = node.announced_ready and stop.requested_s is None
+        time.sleep(config.poll_period_s if settled else min(config.poll_period_s, _SHORT_PERIOD_S))
         node.take_waiting()
         executor.spin_once(timeout_sec=0)
         if stop.requested_s is None:
