@@ -8,12 +8,13 @@ waits for that with wait_for_recorder:=true), and writes the messages through ao
 taking them in bursts every poll_period_s (the reader queues are 1000 deep per topic; fewer wake-ups disturb the
 recorded round trips less). Composed with the simulator in one process (aope_sim_node.composed, what
 launch.sh --record runs), it gets the per-decision topics through deliver() instead of subscriptions, and
-records them the same way, in bursts every 0.5 s (ComposedRecorderConfig). Stamps follow the bags' one rule (aope_sim_node.wire_blocks.stamps_ns): the sim
-tick at which the simulator sent the message — the decision's tick for requests, answers and applied decisions,
-0 for an episode start, t_end for its end, the value of a /clock message, and the last /clock for the rest. The
-per-message work on the decisions (recognising the layout, reading the uid, stamping, pairing an answer with its
-request, grouping a burst by message size) runs in the compiled core, wire_blocks.DecisionStamper, without the
-GIL: the simulator's thread of the composed recorder goes on meanwhile.
+records them the same way, in bursts every 0.5 s (ComposedRecorderConfig). Stamps follow the bags' one rule
+(aope_sim_node.wire_blocks.stamps_ns): the sim tick at which the simulator sent the message — the decision's
+tick for requests, answers and applied decisions, 0 for an episode start, t_end for its end, the value of a
+/clock message, and the last /clock for the rest. The per-message work on the decisions (recognising the
+layout, reading the uid, stamping, pairing an answer with its request, grouping a burst by message size) runs in
+the compiled core, wire_blocks.DecisionStamper, without the GIL: the simulator's thread of the composed recorder
+goes on meanwhile.
 
 No loss: every episode end message lists what the simulator published on each topic during the episode; at the
 end of the recording the recorder compares those counts with what it recorded of that episode (for /clock, over
@@ -95,7 +96,7 @@ class ComposedRecorderConfig(RecorderConfig):
     """The recorder's parameters in the simulator's process (aope_sim_node.composed): its per-decision messages
     are handed over in-process, not kept in reader queues, so it takes them in longer bursts — each burst costs
     the simulator's process a few ms of CPU whatever its size (measured: 0.5 s instead of 0.1 s between bursts
-    halves the recording's overhead on the episode wall time)."""
+    takes the recording's overhead on the episode wall time from +11 % to +3 %)."""
 
     poll_period_s: float = config_field(0.5, "sleep between bursts of taking the waiting messages (the per-decision "
                                         "ones come in-process; the announcements' reader queues hold 1000)",
