@@ -143,6 +143,12 @@ class Topics:
     def clock(self) -> str:
         return f"{self.instance}/{_CLOCK}"
 
+    def per_episode(self) -> tuple[str, ...]:
+        """The topics of an episode's messages, which the simulator publishes or receives: requests, answers,
+        applied decisions, episode starts and ends, and /clock."""
+        return (*(self.request(a) for a in AgentId), *(self.action(a) for a in AgentId), self.applied,
+                self.episode_start, self.episode_end, self.clock)
+
     def all(self) -> tuple[TopicSpec, ...]:
         """Every topic of the deployment with its type and QoS profile name, agents in AgentId order."""
         specs = []

@@ -240,8 +240,7 @@ class SimNode(Node):
 
     def tapped_topics(self) -> list[str]:
         """The topics whose messages the tap sees: all this node publishes, and the agents' answers."""
-        return [*(self.topics.request(a) for a in AgentId), *(self.topics.action(a) for a in AgentId),
-                self.topics.applied, self.topics.episode_start, self.topics.episode_end, self.topics.clock]
+        return list(self.topics.per_episode())
 
     def run(self) -> int:
         """Spin until the episodes are done and what was published is delivered; the exit code."""

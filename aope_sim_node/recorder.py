@@ -47,7 +47,7 @@ from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock as ClockMsg
 
 from aope_interfaces_py import codec
-from aope_interfaces_py.agents import AgentId, tick_to_ns
+from aope_interfaces_py.agents import tick_to_ns
 from aope_interfaces_py.params import ConfigError, config_field, declare_config, init_ros
 from aope_interfaces_py.qos import LATCHED_QOS, PROFILES
 from aope_interfaces_py.topics import AOPE_NAMESPACE, CLOCK_TYPE, RECORDER_NODE, Topics
@@ -177,8 +177,7 @@ class RecorderNode(Node):
         self._waiting: dict[str, deque[bytes]] = {spec.name: deque() for spec in self.topics.all()}
         """Per topic, messages handed over in-process or taken by the executor, for the next burst (deques:
         appends and pops are atomic, so deliver() may run on any thread)."""
-        self._awaited = [*(self.topics.request(a) for a in AgentId), *(self.topics.action(a) for a in AgentId),
-                         self.topics.applied, self.topics.episode_start, self.topics.episode_end, self.topics.clock]
+        self._awaited = self.topics.per_episode()
         """Topics whose publishers must be matched before the recorder announces that it is ready."""
         unknown = self._in_process - set(self._waiting)
         if unknown:

@@ -19,7 +19,6 @@ import pytest
 from mcap.reader import make_reader
 
 from aope_agents.registry import resolve
-from aope_interfaces_py.agents import AgentId
 from aope_interfaces_py.topics import Topics
 from aope_sim_node.bag_episodes import read_episodes
 from aope_sim_node.bag_reader import read_bag, read_mcap
@@ -114,9 +113,7 @@ def test_the_recorders_stamps_equal_the_headless_ones(bags: dict[str, Path], rec
     """The recorder stamps what it receives (its DecisionStamper); the headless collector stamps what it
     simulated (wire_blocks.stamps_ns of the decisions' ticks): every message of an episode gets the same stamps."""
     topics = Topics("")
-    per_episode = {topics.clock, topics.applied, topics.episode_start, topics.episode_end,
-                   *(topics.request(agent) for agent in AgentId), *(topics.action(agent) for agent in AgentId)}
-    recorded, headless = (_stamped(bags[name], {t.name for t in topics.all()} - per_episode)
+    recorded, headless = (_stamped(bags[name], {t.name for t in topics.all()} - set(topics.per_episode()))
                           for name in (recorder, "headless"))
     assert sum(recorded.values()) > 0 and recorded == headless
 
