@@ -15,7 +15,7 @@ recorder runs on a thread of its own and takes its messages in bursts, as the st
 poll_period_s = 0.5 s by default (recorder.ComposedRecorderConfig); once the simulator is done (or on
 SIGINT/SIGTERM) it drains what is in flight and finishes the bag. Exit code: the
 simulator's (aope_sim_node.node); 5 if the recorder failed while recording (the simulator stops then); 6 if the
-simulator succeeded but the recording lost messages.
+simulator succeeded but the recording lost messages (or an episode's end).
 """
 
 from __future__ import annotations
@@ -70,11 +70,13 @@ def _interrupt(number: int, frame: FrameType | None) -> None:
 def _finish_recording(recorder: RecorderNode, code: int) -> int:
     """Finish the bag; the exit code with the recording's outcome."""
     try:
-        lost = int(recorder.finish()["lost_messages"])
+        report = recorder.finish()
     except (BagError, OSError) as error:
         recorder.get_logger().fatal(f"the bag could not be finished: {error}")
         return code or EXIT_RECORDER_FAILED
-    return EXIT_RECORDING_LOST if code == 0 and lost else code
+    # the simulator succeeded, so it ended every episode it started: an episode without its end lost the end
+    incomplete = int(report["lost_messages"]) + int(report["episodes_unfinished"])
+    return EXIT_RECORDING_LOST if code == 0 and incomplete else code
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -111,6 +111,7 @@ class LossCheck:
         self.recorded: dict[tuple[Uid, str], int] = {}
         self.totals: dict[str, int] = {}
         self.published: dict[Uid, dict[str, int]] = {}
+        self.started: set[Uid] = set()
 
     def count(self, topic: str, messages: int, uid_runs: list[tuple[Uid, int]]) -> None:
         """Count recorded messages of a topic: `messages` in all, of which uid_runs give ((run, episode, seed),
@@ -120,11 +121,16 @@ class LossCheck:
             key = (uid, topic)
             self.recorded[key] = self.recorded.get(key, 0) + count
 
+    def episode_start(self, uid: Uid) -> None:
+        self.started.add(uid)
+
     def episode_end(self, uid: Uid, published: dict[str, int]) -> None:
         self.published[uid] = published
 
     def report(self) -> dict[str, str]:
-        """lost_messages, episodes_checked and, per topic with losses, 'published/recorded'."""
+        """lost_messages, episodes_checked, episodes_unfinished (started, but no end recorded: stopped
+        mid-episode, or the end was lost — which no published counts can tell) and, per topic with losses,
+        'published/recorded'."""
         lost: dict[str, tuple[int, int]] = {}
         clocks_published = 0
         for uid, published in self.published.items():
@@ -142,6 +148,7 @@ class LossCheck:
         report = {
             "lost_messages": str(sum(published - recorded for published, recorded in lost.values())),
             "episodes_checked": str(len(self.published)),
+            "episodes_unfinished": str(len(self.started - set(self.published))),
         }
         report.update({f"lost.{topic}": f"{published}/{recorded}" for topic, (published, recorded) in lost.items()})
         return report
@@ -282,7 +289,9 @@ class RecorderNode(Node):
             if kind == "episode_start":
                 start = codec.decode(group.layout.ros_message(group.values[0]), codec.EpisodeStartMsg)
                 self._starts.append(start)
-                return (start.run, start.episode, start.seed), 0
+                uid = (start.run, start.episode, start.seed)
+                self.loss.episode_start(uid)
+                return uid, 0
             if kind == "episode_end":
                 end = codec.decode(group.layout.ros_message(group.values[0]), codec.EpisodeEndMsg)
                 uid = (end.run, end.episode, end.seed)
@@ -305,9 +314,11 @@ class RecorderNode(Node):
         log = self.get_logger().error if lost else self.get_logger().info
         details = ", ".join(f"{key[5:]} {value}" for key, value in report.items() if key.startswith("lost."))
         usage = resource.getrusage(resource.RUSAGE_SELF)
+        unfinished = int(report["episodes_unfinished"])
         log(f"recorded {info.message_count} messages of {report['episodes_checked']} finished episodes to "
             f"{self.directory} (cpu {usage.ru_utime + usage.ru_stime:.2f} s): {lost} lost"
-            + (f" (published/recorded: {details})" if details else ""))
+            + (f" (published/recorded: {details})" if details else "")
+            + (f"; {unfinished} episodes started without an end recorded" if unfinished else ""))
         return report
 
     def _write_replay_data(self) -> None:
@@ -352,12 +363,15 @@ def spin_until_drained(executor: Any, node: RecorderNode, stop: StopFlag) -> Non
         # short sleeps until ready (the simulator waits for it) and while draining (the deployment is ending)
         settled = node.announced_ready and stop.requested_s is None
         time.sleep(config.poll_period_s if settled else min(config.poll_period_s, _SHORT_PERIOD_S))
+        # read before the burst: only a burst begun after the stop may end the recording, so everything handed
+        # over before the stop is in it, however long the burst in progress at the stop took
+        stopping_since = stop.requested_s
         node.take_waiting()
         executor.spin_once(timeout_sec=0)
-        if stop.requested_s is None:
+        if stopping_since is None:
             continue
         now = time.monotonic()
-        if now - node.last_message_s >= config.drain_s or now - stop.requested_s >= config.drain_max_s:
+        if now - node.last_message_s >= config.drain_s or now - stopping_since >= config.drain_max_s:
             return
 
 

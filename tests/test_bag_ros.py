@@ -76,7 +76,8 @@ def test_recording_is_complete_and_equals_the_headless_bag(bags: dict[str, Path]
     assert [r.seed for r in recorded.episodes] == SEEDS
     assert all(r.complete for r in recorded.episodes), [r.problems for r in recorded.episodes]
     assert recorded.lost_messages() == 0
-    assert recorded.recorder_reports() == [{"lost_messages": "0", "episodes_checked": str(len(SEEDS))}]
+    assert recorded.recorder_reports() == [{"lost_messages": "0", "episodes_checked": str(len(SEEDS)),
+                                           "episodes_unfinished": "0"}]
     ends = [r.end for r in recorded.episodes]
     if any(end.resent or end.duplicates for end in ends):
         pytest.fail(f"requests were re-sent during the test run (machine overloaded?): {ends}")

@@ -26,8 +26,8 @@ def test_the_report_names_each_topic_with_losses() -> None:
     check.count("/clock", 4, [])
     check.episode_end(A, {"/aope/sim/applied": 3, "/clock": 5})
     check.episode_end(B, {"/aope/sim/applied": 0, "/clock": 0})
-    assert check.report() == {"lost_messages": "2", "episodes_checked": "2", "lost./aope/sim/applied": "3/2",
-                              "lost./clock": "5/4"}
+    assert check.report() == {"lost_messages": "2", "episodes_checked": "2", "episodes_unfinished": "0",
+                              "lost./aope/sim/applied": "3/2", "lost./clock": "5/4"}
 
 
 def test_a_complete_recording_reports_no_loss() -> None:
@@ -35,4 +35,15 @@ def test_a_complete_recording_reports_no_loss() -> None:
     check.count("/aope/sim/episode_end", 2, [(A, 1), (B, 1)])
     check.episode_end(A, {"/aope/sim/episode_end": 1})
     check.episode_end(B, {"/aope/sim/episode_end": 1})
-    assert check.report() == {"lost_messages": "0", "episodes_checked": "2"}
+    assert check.report() == {"lost_messages": "0", "episodes_checked": "2", "episodes_unfinished": "0"}
+
+
+def test_an_episode_whose_end_is_missing_is_reported_unfinished() -> None:
+    """Its end message held its published counts, so only its start tells of it."""
+    check = LossCheck("/clock")
+    check.episode_start(A)
+    check.episode_start(B)
+    check.count("/aope/sim/episode_start", 2, [(A, 1), (B, 1)])
+    check.count("/aope/sim/episode_end", 1, [(A, 1)])
+    check.episode_end(A, {"/aope/sim/episode_start": 1, "/aope/sim/episode_end": 1})
+    assert check.report() == {"lost_messages": "0", "episodes_checked": "1", "episodes_unfinished": "1"}

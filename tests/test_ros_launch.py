@@ -148,7 +148,7 @@ def test_ctrl_c_while_recording_leaves_a_finished_bag(tmp_path: Path, recorder: 
     bag = read_episodes(out)
     [episode] = bag.episodes
     assert not episode.complete and sum(episode.decisions.values()) > 0
-    assert bag.recorder_reports() == [{"lost_messages": "0", "episodes_checked": "0"}]
+    assert bag.recorder_reports() == [{"lost_messages": "0", "episodes_checked": "0", "episodes_unfinished": "1"}]
 
 
 def test_a_failing_node_stops_the_deployment(tmp_path: Path) -> None:
