@@ -18,11 +18,13 @@ goes on meanwhile.
 
 No loss: every episode end message lists what the simulator published on each topic during the episode; at the
 end of the recording the recorder compares those counts with what it recorded of that episode (for /clock, over
-the whole recording), writes the result as the `aope.recorder` metadata record and logs it. Exit codes: 0 after
-SIGINT/SIGTERM with nothing lost, 1 when messages were lost, 2 bad configuration.
+the whole recording), writes the result as the `aope.recorder` metadata record and logs it, with the episodes
+that started but have no end in the bag (a recording stopped mid-episode, or a lost end: the counts were in it).
+Exit codes: 0 after SIGINT/SIGTERM with nothing lost, 1 when messages were lost, 2 bad configuration.
 
-On SIGINT/SIGTERM it keeps recording until no message has arrived for `drain_s` (at most `drain_max_s`), then
-finishes the file in a `finally`, so messages still in flight when the deployment stops are kept.
+On SIGINT/SIGTERM it keeps recording until no message has arrived for `drain_s` (at most `drain_max_s`), with at
+least one burst begun after the stop, then finishes the file in a `finally`, so messages still in flight when the
+deployment stops are kept.
 """
 
 from __future__ import annotations
