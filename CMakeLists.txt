@@ -16,4 +16,4 @@ target_compile_options(_core PRIVATE -O2 -Wall -Wextra)
 set_source_files_properties(${CMAKE_CURRENT_SOURCE_DIR}/aope_sim_node/src/records.cpp
                             ${CMAKE_CURRENT_SOURCE_DIR}/aope_sim_node/src/stamper.cpp PROPERTIES COMPILE_OPTIONS -O3)
 
-install(TARGETS _core DESTINATION aope_sim_node)
+install(TARGETS _core DESTINATION aope_sim_node/sim)

@@ -38,7 +38,7 @@ OBS_DIMS: tuple[int, ...] = (7, 28, 27, 119)
 """Observation length per agent, before mask and time are appended (§14)."""
 
 RULE_FEATURE_DIMS: tuple[int, ...] = (4, 2, 2, 2)
-"""Columns of the §17 true-state feature table per agent (see aope_sim_node.core.rule_features docs)."""
+"""Columns of the §17 true-state feature table per agent (see aope_sim_node.sim.simulator.rule_features docs)."""
 
 NO_CONVEYOR = -1
 """Conveyor index carried by requests of agents other than PC."""

@@ -3,4 +3,4 @@
 # scripts/launch.sh [--orders LM] [--seed 1] [--episodes 1] [--policy SPEC] [--real-time-factor 0]
 #                   [--summary out.json] [--trace DIR] [--record DIR]   (--help lists every option)
 source "$(dirname "${BASH_SOURCE[0]}")/_common.sh"
-exec "$PY" -m aope_sim_node.launch "$@"
+exec "$PY" -m aope_agents.deploy.launch "$@"

@@ -18,4 +18,4 @@ while [ $# -gt 0 ]; do
     *) usage ;;
   esac
 done
-exec "$PY" -m aope_sim_node.recorder --ros-args "${params[@]}" "${remaps[@]}"
+exec "$PY" -m aope_sim_node.recording.recorder --ros-args "${params[@]}" "${remaps[@]}"

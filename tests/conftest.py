@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from aope_agents.counter_rng import choose_valid
-from aope_sim_node.orders import OrderSet, load_orders
+from aope_sim_node.sim.counter_rng import choose_valid
+from aope_sim_node.sim.orders import OrderSet, load_orders
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 VECTORS = SHARED / "vectors"

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from aope_agents.traces import Trace, read_trace
+from aope_sim_node.sim.traces import Trace, read_trace
 from aope_interfaces_py.domain import claim_domain_id
-from aope_trainer.trace import main as write_headless_trace
+from aope_trainer.evaluation.trace import main as write_headless_trace
 
 ROOT = Path(__file__).resolve().parents[1]
 VECTORS = ROOT.parent / "shared" / "vectors"

@@ -15,9 +15,9 @@ from mcap_ros2.decoder import DecoderFactory
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
-from aope_agents.registry import resolve
+from aope_agents.policies.registry import resolve
 from aope_interfaces_py import codec
-from aope_sim_node.bag import (
+from aope_sim_node.recording.bag_writer import (
     BagFileWriter,
     OfferedQos,
     TopicSpec,
@@ -25,8 +25,8 @@ from aope_sim_node.bag import (
     type_hash,
     write_bag_metadata,
 )
-from aope_sim_node.bag_reader import read_bag
-from aope_trainer.collector import Collector, CollectorConfig
+from aope_sim_node.recording.bag_reader import read_bag
+from aope_trainer.data.collector import Collector, CollectorConfig
 
 SHARE = Path(__import__("sys").prefix) / "share"
 

@@ -8,13 +8,13 @@ from pathlib import Path
 
 import pytest
 
-from aope_agents.registry import resolve
+from aope_agents.policies.registry import resolve
 from mcap.reader import make_reader
 
-from aope_sim_node.bag import CHUNK_CRC_FRAME
-from aope_sim_node.bag_reader import BagCorruptError, read_mcap
-from aope_trainer.collector import Collector, CollectorConfig
-from aope_trainer.dataset import IncompleteEpisodeWarning, read_dataset
+from aope_sim_node.recording.bag_writer import CHUNK_CRC_FRAME
+from aope_sim_node.recording.bag_reader import BagCorruptError, read_mcap
+from aope_trainer.data.collector import Collector, CollectorConfig
+from aope_trainer.data.dataset import IncompleteEpisodeWarning, read_dataset
 
 
 @pytest.fixture(scope="module")

@@ -10,13 +10,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from aope_agents.registry import resolve
+from aope_agents.policies.registry import resolve
 from aope_interfaces_py.topics import Topics
-from aope_sim_node.bag import BagFileWriter, TopicSpec
-from aope_sim_node.bag_episodes import read_episodes
-from aope_sim_node.bag_reader import BagCorruptError, McapFile, read_bag
-from aope_trainer.collector import Collector, CollectorConfig, bag_topics
-from aope_trainer.dataset import Dataset, IncompleteEpisodeWarning, read_dataset
+from aope_sim_node.recording.bag_writer import BagFileWriter, TopicSpec
+from aope_sim_node.recording.bag_episodes import read_episodes
+from aope_sim_node.recording.bag_reader import BagCorruptError, McapFile, read_bag
+from aope_trainer.data.collector import Collector, CollectorConfig, bag_topics
+from aope_trainer.data.dataset import Dataset, IncompleteEpisodeWarning, read_dataset
 
 SEEDS = (1, 2, 3)
 

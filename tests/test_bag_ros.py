@@ -18,15 +18,15 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from aope_agents.registry import resolve
+from aope_agents.policies.registry import resolve
 from aope_interfaces_py.topics import Topics
-from aope_sim_node.bag_episodes import read_episodes
-from aope_sim_node.bag_reader import read_bag, read_mcap
-from aope_sim_node.wire_blocks import decode_block
+from aope_sim_node.recording.bag_episodes import read_episodes
+from aope_sim_node.recording.bag_reader import read_bag, read_mcap
+from aope_sim_node.recording.wire_blocks import decode_block
 from aope_interfaces_py.domain import claim_domain_id
-from aope_trainer.bench_mcap import run_ros_episodes
-from aope_trainer.collector import Collector, CollectorConfig
-from aope_trainer.dataset import read_dataset
+from aope_trainer.bench.bench_mcap import run_ros_episodes
+from aope_trainer.data.collector import Collector, CollectorConfig
+from aope_trainer.data.dataset import read_dataset
 from tests.test_bag_conformance import independent_readings
 
 pytestmark = pytest.mark.ros

@@ -14,16 +14,16 @@ import pytest
 import yaml
 from mcap.reader import make_reader
 
-from aope_agents.registry import resolve
+from aope_agents.policies.registry import resolve
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import AgentId
 from aope_interfaces_py.topics import Topics
-from aope_sim_node import _core
-from aope_sim_node.bag import BagFileWriter, OfferedQos, TopicSpec, write_bag_metadata
-from aope_sim_node.bag_episodes import read_episodes
-from aope_sim_node.core import VecSimulator
-from aope_sim_node.orders import OrderSet
-from aope_sim_node.wire_blocks import (
+from aope_sim_node.sim import _core
+from aope_sim_node.recording.bag_writer import BagFileWriter, OfferedQos, TopicSpec, write_bag_metadata
+from aope_sim_node.recording.bag_episodes import read_episodes
+from aope_sim_node.sim.simulator import VecSimulator
+from aope_sim_node.sim.orders import OrderSet
+from aope_sim_node.recording.wire_blocks import (
     CLOCK_PERIOD_TICKS,
     BlockEncoder,
     clock_ticks,
@@ -31,7 +31,7 @@ from aope_sim_node.wire_blocks import (
     episode_clock_ticks,
     layout_for,
 )
-from aope_trainer.collector import EpisodeBagWriter, EpisodeBatch, simulate_batch
+from aope_trainer.data.collector import EpisodeBagWriter, EpisodeBatch, simulate_batch
 from tests.test_bag_conformance import independent_readings
 
 N = 300

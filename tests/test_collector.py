@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 import yaml
 
-from aope_agents.episode import run_episode
-from aope_agents.registry import resolve
+from aope_agents.rollout.episode import run_episode
+from aope_agents.policies.registry import resolve
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
-from aope_sim_node.bag import BagError
-from aope_sim_node.bag_episodes import orders_from_bag, read_episodes
-from aope_sim_node.core import Simulator
-from aope_sim_node.orders import OrderSet
-from aope_trainer.collector import Collector, CollectorConfig, main
+from aope_sim_node.recording.bag_writer import BagError
+from aope_sim_node.recording.bag_episodes import orders_from_bag, read_episodes
+from aope_sim_node.sim.simulator import Simulator
+from aope_sim_node.sim.orders import OrderSet
+from aope_trainer.data.collector import Collector, CollectorConfig, main
 from tests.conftest import VECTORS, read_trace
 
 
@@ -107,7 +107,7 @@ def test_cli_writes_a_bag_and_refuses_a_used_directory(tmp_path: Path, capsys: p
 
 
 def test_inspect_bag_reports_topics_episodes_and_losses(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from aope_sim_node.inspect_bag import main as inspect_main
+    from aope_sim_node.recording.inspect_bag import main as inspect_main
 
     with Collector(CollectorConfig(orders="LM", lockstep=2)) as collector:
         collector.collect(resolve("fr=F3,pc=random:1,pr1=R4,pr2=first-valid"), [7, 8], tmp_path / "bag")

@@ -12,18 +12,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from aope_agents.counter_rng import choose_valid, counter_hash
-from aope_agents.episode import run_episode
-from aope_agents.registry import resolve
+from aope_sim_node.sim.counter_rng import choose_valid, counter_hash
+from aope_agents.rollout.episode import run_episode
+from aope_agents.policies.registry import resolve
 from aope_interfaces_py.agents import OBS_DIMS, RULE_FEATURE_DIMS
-from aope_sim_node import _core
-from aope_sim_node.core import Simulator
-from aope_sim_node.orders import OrderSet, load_orders
+from aope_sim_node.sim import _core
+from aope_sim_node.sim.simulator import Simulator
+from aope_sim_node.sim.orders import OrderSet, load_orders
 from conftest import TRACE_FILES, random_action, read_trace
 
 STUB = Path(_core.__file__).resolve().parent / "_core.pyi"
 if not STUB.exists():  # editable installs keep the stub beside the sources
-    STUB = Path(__file__).resolve().parents[1] / "aope_sim_node" / "_core.pyi"
+    STUB = Path(__file__).resolve().parents[1] / "aope_sim_node" / "sim" / "_core.pyi"
 
 
 def make_sim(orders: OrderSet, skip: bool = True) -> _core.Sim:

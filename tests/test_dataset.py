@@ -8,18 +8,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from aope_agents.registry import resolve
+from aope_agents.policies.registry import resolve
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import AgentId
 from aope_interfaces_py.topics import Topics
-from aope_sim_node.bag import BagFileWriter
-from aope_sim_node.bag_episodes import read_episodes
-from aope_sim_node.core import VecSimulator
-from aope_sim_node.orders import OrderSet
-from aope_sim_node.wire_blocks import encode_block, layout_for
-from aope_trainer.collector import Collector, CollectorConfig, EpisodeBagWriter, bag_topics, simulate_batch
-from aope_trainer.dataset import IncompleteEpisodeWarning, read_dataset
-from aope_trainer.rewards import global_rewards, illr_rewards, terminal_reward
+from aope_sim_node.recording.bag_writer import BagFileWriter
+from aope_sim_node.recording.bag_episodes import read_episodes
+from aope_sim_node.sim.simulator import VecSimulator
+from aope_sim_node.sim.orders import OrderSet
+from aope_sim_node.recording.wire_blocks import encode_block, layout_for
+from aope_trainer.data.collector import Collector, CollectorConfig, EpisodeBagWriter, bag_topics, simulate_batch
+from aope_trainer.data.dataset import IncompleteEpisodeWarning, read_dataset
+from aope_trainer.data.rewards import global_rewards, illr_rewards, terminal_reward
 from tests.conftest import VECTORS, read_trace
 
 
@@ -112,7 +112,7 @@ def test_answers_and_clock_lie_in_chunks_of_their_own_which_skip_answers_does_no
     from mcap.reader import make_reader
 
     from aope_interfaces_py.topics import is_answer_topic
-    from aope_sim_node import bag_reader
+    from aope_sim_node.recording import bag_reader
 
     answer_chunks: set[tuple[str, int]] = set()
     for path in lockstep_bag.glob("*.mcap"):

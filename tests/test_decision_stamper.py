@@ -9,7 +9,7 @@ import pytest
 
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import OBS_DIMS, AgentId
-from aope_sim_node.wire_blocks import DecisionStamper, LayoutCache, decision_ticks
+from aope_sim_node.recording.wire_blocks import DecisionStamper, LayoutCache, decision_ticks
 
 RUN = 3
 N_ACTIONS = 5

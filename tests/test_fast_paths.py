@@ -8,8 +8,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from aope_agents.policy import PolicyRequest
-from aope_agents.rules import RulePolicy, choose_lexicographic, rule_keys
+from aope_agents.policies.policy import PolicyRequest
+from aope_agents.policies.rules import RulePolicy, choose_lexicographic, rule_keys
 from aope_interfaces_py.agents import OBS_DIMS, RULE_FEATURE_DIMS, AgentId
 from aope_interfaces_py.codec import (
     ActionMsg,

@@ -14,9 +14,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from aope_sim_node.orders import load_orders
-from aope_trainer.cli import option, parse_config
-from aope_trainer.headless import EpisodeRunner
+from aope_sim_node.sim.orders import load_orders
+from aope_interfaces_py.cli import option, parse_config
+from aope_agents.rollout.headless import EpisodeRunner
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_VECTORS = REPO_ROOT.parent / "shared" / "vectors"
@@ -96,7 +96,7 @@ def test_evaluate_writes_results_equal_to_an_in_process_run(tmp_path: Path) -> N
     assert data["orders_id"] == load_orders("HM").id()
     assert data["policy"] == "fr=F1,pc=random:4,pr1=R5,pr2=S2"
     assert re.fullmatch(r"[0-9a-f]{40}(\+dirty)?", data["code_revision"])
-    assert data["command"].startswith("python -m aope_trainer.evaluate --orders HM")
+    assert data["command"].startswith("python -m aope_trainer.evaluation.evaluate --orders HM")
     assert [e["seed"] for e in data["episodes"]] == [3, 4, 5, 6, 7, 8]
     makespans = np.array([e["makespan_s"] for e in data["episodes"]])
     assert data["mean_s"] == pytest.approx(makespans.mean())

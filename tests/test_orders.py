@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from aope_sim_node.orders import OrderDataError, OrderSet, load_orders
+from aope_sim_node.sim.orders import OrderDataError, OrderSet, load_orders
 
 
 def test_authors_statistics(lm: OrderSet, hm: OrderSet) -> None:

@@ -12,17 +12,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from aope_agents.basic import FirstValidPolicy, LastValidPolicy, RandomPolicy
-from aope_agents.counter_rng import choose_valid, counter_hash, counter_hash_batch
-from aope_agents.episode import run_episode, run_vec_episodes
-from aope_agents.errors import NoValidActionError, PolicySpecError, ReplayMismatchError, TraceFormatError
-from aope_agents.policy import Policy, PolicyBatch, PolicyRequest
-from aope_agents.registry import resolve, resolve_agent
-from aope_agents.rules import RulePolicy
-from aope_agents.traces import TraceWriter, read_trace
+from aope_agents.policies.basic import FirstValidPolicy, LastValidPolicy, RandomPolicy
+from aope_sim_node.sim.counter_rng import choose_valid, counter_hash, counter_hash_batch
+from aope_agents.rollout.episode import run_episode, run_vec_episodes
+from aope_agents.policies.errors import NoValidActionError, PolicySpecError, ReplayMismatchError
+from aope_sim_node.sim.traces import TraceFormatError
+from aope_agents.policies.policy import Policy, PolicyBatch, PolicyRequest
+from aope_agents.policies.registry import resolve, resolve_agent
+from aope_agents.policies.rules import RulePolicy
+from aope_sim_node.sim.traces import TraceWriter, read_trace
 from aope_interfaces_py.agents import RULE_FEATURE_DIMS, AgentId
-from aope_sim_node.core import Simulator, VecSimulator
-from aope_sim_node.orders import load_orders
+from aope_sim_node.sim.simulator import Simulator, VecSimulator
+from aope_sim_node.sim.orders import load_orders
 
 SHARED_VECTORS = Path(__file__).resolve().parents[1].parent / "shared" / "vectors"
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -175,8 +176,8 @@ def test_random_memo_of_the_agent_key_changes_nothing() -> None:
 
 
 def test_random_is_the_same_in_another_process() -> None:
-    code = ("import numpy as np; from aope_agents.basic import RandomPolicy;"
-            "from aope_agents.policy import PolicyBatch;"
+    code = ("import numpy as np; from aope_agents.policies.basic import RandomPolicy;"
+            "from aope_agents.policies.policy import PolicyBatch;"
             "from aope_interfaces_py.agents import AgentId;"
             "print(RandomPolicy(7).act_batch(PolicyBatch(AgentId.FR, np.arange(50), np.arange(50) * 3,"
             " np.ones((50, 42), np.int8)))[0].tolist())")

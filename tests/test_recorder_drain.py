@@ -14,7 +14,7 @@ from ros_support import ros_environment
 
 from aope_interfaces_py.codec import encode_clock, message_types
 from aope_interfaces_py.topics import Topics
-from aope_sim_node.recorder import RecorderNode, StopFlag, spin_until_drained
+from aope_sim_node.recording.recorder import RecorderNode, StopFlag, spin_until_drained
 
 pytestmark = pytest.mark.ros
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from aope_sim_node.recorder import LossCheck
+from aope_sim_node.recording.recorder import LossCheck
 
 A, B = (7, 0, 1), (7, 1, 2)
 NO_UID = (-1, -1, -1)

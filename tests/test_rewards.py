@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from aope_interfaces_py.agents import AgentId
-from aope_trainer.rewards import episodes_illr_rewards, global_rewards, illr_rewards, reward_scale, terminal_reward
+from aope_trainer.data.rewards import episodes_illr_rewards, global_rewards, illr_rewards, reward_scale, terminal_reward
 
 
 @pytest.mark.parametrize(

@@ -24,12 +24,12 @@ from ros_support import (
     watch_shm,
 )
 
-from aope_agents.traces import read_trace
-from aope_sim_node.bag_episodes import read_episodes
-from aope_sim_node.bag_reader import read_bag
-from aope_sim_node.node import trace_file_name
-from aope_sim_node.orders import load_orders
-from aope_trainer.headless import EpisodeRunner, episode_json
+from aope_sim_node.sim.traces import read_trace
+from aope_sim_node.recording.bag_episodes import read_episodes
+from aope_sim_node.recording.bag_reader import read_bag
+from aope_sim_node.ros.node import trace_file_name
+from aope_sim_node.sim.orders import load_orders
+from aope_agents.rollout.headless import EpisodeRunner, episode_json
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -76,7 +76,7 @@ def test_ros_traces_equal_headless(tmp_path: Path, orders: str, policy: str, epi
     traces = tmp_path / "traces"
     with ros_environment(tmp_path) as env:
         code, output, _ = _launch(
-            module_command("aope_sim_node.launch", "--orders", orders, "--seed", "7", "--episodes", str(episodes),
+            module_command("aope_agents.deploy.launch", "--orders", orders, "--seed", "7", "--episodes", str(episodes),
                            "--policy", policy, "--trace", str(traces), "--run-dir", str(tmp_path / "run")), env)
     assert code == 0, output
     for seed in range(7, 7 + episodes):
@@ -87,7 +87,7 @@ def test_ros_traces_equal_headless(tmp_path: Path, orders: str, policy: str, epi
 def _start_paced_launch(tmp_path: Path, env: dict[str, str], *options: str) -> subprocess.Popen[bytes]:
     """A launcher whose episode takes about 50 s of wall time (real-time factor 100), so it is stopped midway."""
     return subprocess.Popen(
-        module_command("aope_sim_node.launch", "--policy", "first-valid", "--real-time-factor", "100",
+        module_command("aope_agents.deploy.launch", "--policy", "first-valid", "--real-time-factor", "100",
                        "--run-dir", str(tmp_path / "run"), "--grace-s", "5", *options),
         env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=ROOT)
 

@@ -20,7 +20,7 @@ from rclpy.node import Node
 from ros_support import VECTORS, assert_same_trace, leftover, own_segments, ros_environment, wait_for
 from std_msgs.msg import MultiArrayDimension, MultiArrayLayout
 
-from aope_agents.traces import read_trace
+from aope_sim_node.sim.traces import read_trace
 from aope_interfaces_py.agents import AGENT_NAMES, OBS_DIMS, RULE_FEATURE_DIMS, AgentId
 from aope_interfaces_py.codec import (
     ActionMsg,
@@ -33,9 +33,9 @@ from aope_interfaces_py.codec import (
 )
 from aope_interfaces_py.qos import DECISION_QOS, LATCHED_QOS
 from aope_interfaces_py.topics import Topics, agent_node_name
-from aope_sim_node.launch import Deployment, LaunchConfig
-from aope_sim_node.node import EXIT_AGENT_LOST, EXIT_AGENTS_MISSING, trace_file_name
-from aope_sim_node.orders import load_orders
+from aope_agents.deploy.launch import Deployment, LaunchConfig
+from aope_sim_node.ros.node import EXIT_AGENT_LOST, EXIT_AGENTS_MISSING, trace_file_name
+from aope_sim_node.sim.orders import load_orders
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -52,12 +52,12 @@ def _deployment(tmp_path: Path, env: dict[str, str]) -> Deployment:
 
 def _start_agents(deployment: Deployment, agents: list[AgentId]) -> None:
     for agent in agents:
-        deployment.start(AGENT_NAMES[agent].lower(), "aope_agents.node",
+        deployment.start(AGENT_NAMES[agent].lower(), "aope_agents.ros.node",
                          {"role": AGENT_NAMES[agent], "orders": "LM", "policy": "first-valid"})
 
 
 def _start_sim(deployment: Deployment, tmp_path: Path, **parameters: Any) -> None:
-    deployment.start("sim", "aope_sim_node.node", {
+    deployment.start("sim", "aope_sim_node.ros.node", {
         "orders": "LM", "seed": 1, "episodes": 1, "run_id": deployment.run_id, "trace_dir": str(tmp_path),
         "results_path": str(deployment.results_path), "policy_label": "first-valid", **parameters})
 

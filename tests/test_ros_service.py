@@ -16,8 +16,8 @@ from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from ros_support import ROOT, ros_environment
 
-from aope_agents.episode import run_episode
-from aope_agents.registry import resolve
+from aope_agents.rollout.episode import run_episode
+from aope_agents.policies.registry import resolve
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 from aope_interfaces_py.codec import (
     EpisodeEndMsg,
@@ -29,9 +29,9 @@ from aope_interfaces_py.codec import (
 )
 from aope_interfaces_py.qos import COMMAND_QOS, EPISODE_QOS, LATCHED_QOS
 from aope_interfaces_py.topics import FLOAT64_MULTI_ARRAY_TYPE, Topics, agent_node_name
-from aope_sim_node.core import Simulator
-from aope_sim_node.launch import Deployment, LaunchConfig
-from aope_sim_node.orders import load_orders
+from aope_sim_node.sim.simulator import Simulator
+from aope_agents.deploy.launch import Deployment, LaunchConfig
+from aope_sim_node.sim.orders import load_orders
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -96,9 +96,9 @@ def test_serving_node_runs_requested_seeds_and_follows_a_live_policy_change(tmp_
         rclpy.init(context=context)
         try:
             for agent in AgentId:
-                deployment.start(AGENT_NAMES[agent].lower(), "aope_agents.node",
+                deployment.start(AGENT_NAMES[agent].lower(), "aope_agents.ros.node",
                                  {"role": AGENT_NAMES[agent], "orders": "LM", "policy": "first-valid"})
-            deployment.start("sim", "aope_sim_node.node", {"orders": "LM", "episodes": 0, "serve": True,
+            deployment.start("sim", "aope_sim_node.ros.node", {"orders": "LM", "episodes": 0, "serve": True,
                                                            "run_id": 9, "results_path": str(deployment.results_path)})
             client = _Client(context)
             first = client.run(1, (1, 2))

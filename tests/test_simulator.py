@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
-from aope_sim_node.api import DecisionRequest, EpisodeEnd, InvalidActionError, StepOrderError
-from aope_sim_node.core import Simulator, VecSimulator
-from aope_sim_node.orders import OrderSet, load_orders
-from aope_sim_node.reference import ReferenceSim
+from aope_sim_node.sim.contract import DecisionRequest, EpisodeEnd, InvalidActionError, StepOrderError
+from aope_sim_node.sim.simulator import Simulator, VecSimulator
+from aope_sim_node.sim.orders import OrderSet, load_orders
+from aope_sim_node.sim.reference import ReferenceSim
 from conftest import TRACE_FILES, random_action, read_trace
 
 BACKENDS = ["cpp", "python"]
@@ -260,7 +260,7 @@ def test_same_seed_same_episode(hm: OrderSet, backend: str) -> None:
 
 def test_safety_cap_raises(lm: OrderSet, monkeypatch: pytest.MonkeyPatch) -> None:
     """§1 / Q26: an episode that has not ended by t_max is an error, not a silently truncated episode."""
-    import aope_sim_node.reference as reference
+    import aope_sim_node.sim.reference as reference
 
     monkeypatch.setattr(reference, "T_MAX", 500)
     sim = ReferenceSim(*lm.backend_args())

@@ -1,4 +1,4 @@
-// Python bindings of the compiled AOPE core: Sim (the Backend protocol of aope_sim_node/api.py), VecSim
+// Python bindings of the compiled AOPE core: Sim (the Backend protocol of aope_sim_node/sim/contract.py), VecSim
 // (N episodes in lockstep, filling numpy arrays in place) and the built-in policy fast path.
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
@@ -476,7 +476,7 @@ py::tuple stamp_messages(aope::DecisionStamper& stamper, const py::list& message
 PYBIND11_MODULE(_core, m) {
     m.doc() = R"doc(AOPE compiled core: the tick-exact simulator of AOPE_SPEC.md (§1–§14, §17, §20) in C++.
 
-Sim implements the Backend protocol of aope_sim_node/api.py; VecSim steps N episodes in lockstep and fills
+Sim implements the Backend protocol of aope_sim_node/sim/contract.py; VecSim steps N episodes in lockstep and fills
 numpy arrays in place; run_episodes plays built-in policies entirely in C++.
 
 GIL policy: Sim's methods hold the GIL (each call is short). VecSim.reset/step and run_episodes release it
@@ -640,7 +640,7 @@ Errors: invalid actions and bad arguments raise ValueError, call-order errors an
         m, "DecisionStamper",
         "The recorder's per-message work on requests, answers and applied decisions (GIL released): match each "
         "message against the registered layouts, read its uid and stamp it with its decision's sim tick "
-        "(aope_sim_node.wire_blocks.decision_ticks; an answer takes its pending request's tick).")
+        "(aope_sim_node.recording.wire_blocks.decision_ticks; an answer takes its pending request's tick).")
         .def(py::init<int64_t, int64_t, double>(), py::arg("reset_agent"), py::arg("reset_decisions"),
              py::arg("wire_version"))
         .def(
@@ -676,7 +676,7 @@ Errors: invalid actions and bad arguments raise ValueError, call-order errors an
             return aope::counter_hash(seed, agent, k, stream);
         },
         py::arg("seed"), py::arg("agent"), py::arg("k"), py::arg("stream") = 0,
-        "aope_agents.counter_rng.counter_hash, as the built-in random policy computes it.");
+        "aope_sim_node.sim.counter_rng.counter_hash, as the built-in random policy computes it.");
     m.def(
         "counter_choose",
         [](const Int8Array& mask, int64_t seed, int64_t agent, int64_t k, int64_t stream) {

@@ -1,4 +1,4 @@
-// The counter-based generator of aope_agents/counter_rng.py, bit for bit: a draw depends only on its key
+// The counter-based generator of aope_sim_node/sim/counter_rng.py, bit for bit: a draw depends only on its key
 // (episode seed, agent, k, stream), so the built-in `random:N` policy equals the Python one.
 #pragma once
 

@@ -1,6 +1,6 @@
 // The recorder's per-message work on the decision messages (requests, answers, applied decisions): recognise each
 // message's layout among those registered, read its episode uid and decision fields, and stamp it with the sim
-// tick of aope_sim_node.wire_blocks.decision_ticks — for an answer, the tick of its pending request. Plain C++, no
+// tick of aope_sim_node.recording.wire_blocks.decision_ticks — for an answer, the tick of its pending request. Plain C++, no
 // Python: the binding releases the GIL while it runs, so the simulator's thread of a composed recorder goes on.
 #pragma once
 

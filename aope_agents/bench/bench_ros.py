@@ -1,0 +1,107 @@
+"""Benchmark of the ROS deployment: decision round trips and episode wall time over ROS against headless.
+
+    scripts/bench_ros.sh --json out.json
+
+Runs scripts/launch.sh's deployment (five processes, a rule policy) on a domain id of its own, for LM and HM,
+and the same episodes headless in this process. Figures:
+  p50_ms, p95_ms, p99_ms       round trip of a decision as the simulator node sees it (request published →
+                               valid answer received), over every decision of the LM and HM runs
+  LM_s_per_episode, HM_s_...   median wall time from an episode's first request to its end
+  startup_s                    from starting the processes to the first request (imports, discovery,
+                               announcements), reported apart
+  headless_LM_s_per_episode    median wall time of the same LM episodes headless (Simulator + policy in Python)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from aope_agents.rollout.episode import run_episode
+from aope_agents.policies.defaults import default_policy
+from aope_agents.policies.registry import resolve
+from aope_sim_node.sim.simulator import Simulator
+from aope_agents.deploy.launch import LaunchConfig, run
+from aope_sim_node.sim.orders import load_orders
+from aope_interfaces_py.domain import claim_domain_id
+from aope_interfaces_py.cli import option, parse_config
+from aope_agents.rollout.headless import write_json_atomic
+
+__all__ = ["BenchRosConfig", "main"]
+
+
+@dataclass(frozen=True)
+class BenchRosConfig:
+    """Options of scripts/bench_ros.sh."""
+
+    json: str | None = option(None, help="write the figures to this JSON file")
+    policy: str | None = option(None, help="policy spec of the agents (default: the best rule combination of each "
+                                           "order set, as scripts/launch.sh)")
+    episodes: int = option(10, help="episodes per order set over ROS (seeds 1..N)")
+    headless_episodes: int = option(20, help="episodes of the headless LM reference")
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1 or self.headless_episodes < 1:
+            raise ValueError(f"--episodes and --headless-episodes must be >= 1, got {self.episodes}, "
+                             f"{self.headless_episodes}")
+
+
+def _ros_run(config: BenchRosConfig, orders: str, work: Path) -> tuple[list[dict[str, Any]], float]:
+    """(the simulator's result lines, start-up seconds) of one deployment run."""
+    run_dir = work / orders
+    summary = run_dir / "summary.json"
+    code = run(LaunchConfig(orders=orders, episodes=config.episodes, policy=config.policy, run_dir=str(run_dir),
+                            summary=str(summary), quiet=True), [])
+    if code != 0:
+        raise RuntimeError(f"the {orders} deployment failed with exit code {code} (logs in {run_dir})")
+    rows = [json.loads(line) for line in (run_dir / "results.jsonl").read_text().splitlines()]
+    return rows, json.loads(summary.read_text())["ros"]["startup_s"]
+
+
+def _headless_s_per_episode(config: BenchRosConfig) -> float:
+    """The policy called from Python at each decision, as the agent nodes do (no built-in fast path)."""
+    orders = load_orders("LM")
+    sim, policy = Simulator(orders), resolve(config.policy or default_policy(orders))
+    run_episode(sim, policy, 1)  # warm-up: first allocations
+    times = []
+    for seed in range(1, config.headless_episodes + 1):
+        start = time.perf_counter()
+        run_episode(sim, policy, seed)
+        times.append(time.perf_counter() - start)
+    return float(np.median(times))
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        config = parse_config(BenchRosConfig, argv, prog="bench_ros.sh", description=__doc__.split("\n\n")[0])
+    except ValueError as error:
+        print(f"bench_ros: {error}", file=sys.stderr)
+        return 2
+    with tempfile.TemporaryDirectory(prefix="aope-bench-ros-") as work, claim_domain_id() as domain_id:
+        os.environ["ROS_DOMAIN_ID"] = str(domain_id)
+        os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+        results = {orders: _ros_run(config, orders, Path(work)) for orders in ("LM", "HM")}
+    samples = np.asarray([v for rows, _ in results.values() for r in rows for v in r["round_trip_samples_ms"]])
+    figures: dict[str, Any] = {f"p{q}_ms": round(float(np.percentile(samples, q)), 4) for q in (50, 95, 99)}
+    for orders, (rows, _) in results.items():
+        figures[f"{orders}_s_per_episode"] = round(float(np.median([r["wall_s"] for r in rows])), 4)
+    figures["startup_s"] = round(float(np.median([startup for _, startup in results.values()])), 3)
+    figures["headless_LM_s_per_episode"] = round(_headless_s_per_episode(config), 5)
+    figures["decisions"] = int(samples.size)
+    figures["policy"] = {orders: config.policy or default_policy(load_orders(orders)) for orders in results}
+    print(json.dumps(figures, indent=1))
+    if config.json:
+        write_json_atomic(config.json, figures)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,361 @@
+"""Start a deployment — the simulator node and the four agent nodes as five processes — and stop it cleanly.
+
+    scripts/launch.sh [--orders LM] [--seed 1] [--episodes 1] [--policy F3-P7-R4-S2] [--real-time-factor 0]
+                      [--summary out.json] [--trace DIR] [--record DIR [--recorder composed|standalone]]
+
+There is no ROS launch system in the wheels (STACK.md), so this is a small process supervisor. Discovery is by
+announcement: the simulator starts its first episode once the four agents' latched policy announcements (and,
+with --record, the recorder's ready announcement) arrived. The recorder runs in the simulator's process
+(aope_sim_node.recording.composed), or with --recorder standalone as a sixth process (aope_sim_node.recording.recorder).
+
+On success, on Ctrl-C/SIGTERM and when any node fails, every process gets SIGINT, then SIGTERM after --grace-s,
+so that rclpy shuts down cleanly and leaves no Fast DDS file in /dev/shm; the children also get SIGTERM if this
+supervisor dies. Each node's output goes to <run dir>/<node>.log; one result line per episode is printed. The
+summary has the `episodes` list of evaluate.sh --json plus the ROS figures (start-up, episode wall times,
+round-trip latencies).
+
+Exit codes: 0 success, 1 a node failed (its log is named), 2 bad arguments, 130/143 stopped by SIGINT/SIGTERM.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import os
+import secrets
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from types import FrameType
+from typing import IO, Any
+
+import numpy as np
+
+from aope_agents.policies.errors import PolicyError
+from aope_agents.policies.defaults import DEFAULT_POLICY, default_policy
+from aope_agents.policies.registry import resolve
+from aope_interfaces_py.agents import AGENT_NAMES, AgentId
+from aope_interfaces_py.topics import AOPE_NAMESPACE, RECORDER_NODE, SIM_NODE, agent_node_name, normalize_instance
+from aope_sim_node.sim.contract import EpisodeEnd
+from aope_sim_node.sim.orders import OrderDataError, load_orders
+from aope_interfaces_py.cli import option, parse_config
+from aope_agents.rollout.headless import code_revision, command_line, episode_json, write_json_atomic
+
+__all__ = ["LaunchConfig", "Deployment", "main"]
+
+RECORDER_MODULE = "aope_sim_node.recording.recorder"
+RECORDERS = ("composed", "standalone")
+RUNS_DIR = Path(__file__).resolve().parents[2] / "runs" / "ros"
+"""Default parent of the run directories (runs/ is not tracked by git)."""
+_POLL_S = 0.05
+_PR_SET_PDEATHSIG = 1
+
+
+@dataclass(frozen=True)
+class LaunchConfig:
+    """Options of scripts/launch.sh."""
+
+    orders: str = option("LM", help="LM | HM | PATH.csv | generated:low-mix:SEED | generated:high-mix:SEED")
+    locations: str | None = option(None, help="storage-location file for --orders PATH.csv")
+    t_ofs: float | None = option(None, help="t_ofs in ksec for user order data")
+    seed: int = option(1, help="first episode seed: the episodes use seed, seed+1, ...")
+    episodes: int = option(1, help="number of episodes")
+    policy: str | None = option(None, help="policy spec of aope_agents.policies.registry, joint or per agent "
+                                           "(fr=...,pc=...,pr1=...,pr2=...); default: the rule sweep's best "
+                                           "combination for the orders, else " + DEFAULT_POLICY)
+    real_time_factor: float = option(0.0, help="sim seconds per wall second; 0 = lockstep as fast as possible")
+    summary: str | None = option(None, help="write the run's results as JSON to this file")
+    trace: str | None = option(None, help="write each episode's decision trace (vectors format) into this directory")
+    record: str | None = option(None, help="record every topic into this bag directory (aope_sim_node.recording.recorder)")
+    recorder: str = option("composed", help="with --record: composed = the recorder in the simulator's process, "
+                           "given every per-decision message in-process (aope_sim_node.recording.composed); standalone = "
+                           "a process of its own that subscribes to every topic, as scripts/record.sh")
+    run_dir: str | None = option(None, help="directory for the node logs (default <repository>/runs/ros/<date>-"
+                                            "<run id>)")
+    instance: str = option("", help="instance namespace in front of /aope (several deployments in one domain)")
+    run_id: int | None = option(None, help="run id carried by every episode message (default: random)")
+    backend: str = option("", help="simulator backend cpp | python (default: $AOPE_SIM_BACKEND, else cpp)")
+    announce_timeout_s: float = option(30.0, help="seconds the simulator waits for the agents' announcements")
+    answer_timeout_s: float = option(1.0, help="seconds before a pending request is sent again")
+    grace_s: float = option(5.0, help="seconds between SIGINT and SIGTERM (and SIGTERM and SIGKILL) when stopping")
+    quiet: bool = option(False, help="no result line per episode")
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1:
+            raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
+        if not 0 <= self.seed < 2**32:
+            raise ValueError(f"--seed must be in 0..2^32-1, got {self.seed}")
+        if self.real_time_factor < 0:
+            raise ValueError(f"--real-time-factor must be >= 0, got {self.real_time_factor}")
+        if self.recorder not in RECORDERS:
+            raise ValueError(f"--recorder must be one of {', '.join(RECORDERS)}, got {self.recorder!r}")
+        if self.grace_s <= 0:
+            raise ValueError(f"--grace-s must be > 0, got {self.grace_s}")
+        if self.run_id is not None and not 0 <= self.run_id <= 2**53:
+            raise ValueError(f"--run-id must be in 0..2^53, got {self.run_id}")
+        normalize_instance(self.instance)
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: SIGTERM when the supervisor dies, so that no node outlives it."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+@dataclass
+class _Process:
+    name: str
+    command: list[str]
+    log_path: Path
+    popen: subprocess.Popen[bytes]
+    log: IO[bytes]
+
+
+class Deployment:
+    """The supervised processes of one run."""
+
+    def __init__(self, config: LaunchConfig, run_dir: Path, run_id: int, policy: str, policy_label: str,
+                 env: dict[str, str] | None = None) -> None:
+        self.config = config
+        self.policy = policy
+        self.run_dir = run_dir
+        self.run_id = run_id
+        self.policy_label = policy_label
+        self.results_path = run_dir / "results.jsonl"
+        self.processes: list[_Process] = []
+        self.env = dict(os.environ if env is None else env)
+        self.env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+        self.env.setdefault("ROS_LOG_DIR", str(run_dir / "ros"))
+        self.namespace = f"{normalize_instance(config.instance)}/{AOPE_NAMESPACE}"
+        self.standalone_recorder = bool(config.record) and config.recorder == "standalone"
+
+    def _ros_args(self, parameters: dict[str, Any]) -> list[str]:
+        # the node's console output is its log (<run dir>/<node>.log): no second log file per node
+        args = ["--ros-args", "--disable-external-lib-logs", "-r", f"__ns:={self.namespace}"]
+        for name, value in parameters.items():
+            if value is None:
+                continue
+            text = ("true" if value else "false") if isinstance(value, bool) else str(value)
+            args += ["-p", f"{name}:={text}"]
+        return args
+
+    def start(self, name: str, module: str, parameters: dict[str, Any]) -> None:
+        command = [sys.executable, "-m", module, *self._ros_args(parameters)]
+        log_path = self.run_dir / f"{name}.log"
+        log = log_path.open("wb")
+        popen = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                 env=self.env, start_new_session=True, preexec_fn=_die_with_parent)
+        self.processes.append(_Process(name, command, log_path, popen, log))
+
+    def start_all(self) -> None:
+        config = self.config
+        orders = {"orders": config.orders, "locations": config.locations}
+        if self.standalone_recorder:
+            self.start(RECORDER_NODE, RECORDER_MODULE, {"output": config.record, **orders})
+        for agent in AgentId:
+            self.start(agent_node_name(agent), "aope_agents.ros.node",
+                       {"role": AGENT_NAMES[agent], **orders, "policy": self.policy})
+        composed = bool(config.record) and not self.standalone_recorder
+        self.start(SIM_NODE, "aope_sim_node.recording.composed" if composed else "aope_sim_node.ros.node", {
+            **({"output": config.record} if composed else {}),
+            **orders, "t_ofs": config.t_ofs, "backend": config.backend or None, "seed": config.seed,
+            "episodes": config.episodes, "run_id": self.run_id, "real_time_factor": config.real_time_factor,
+            "announce_timeout_s": config.announce_timeout_s, "answer_timeout_s": config.answer_timeout_s,
+            "wait_for_recorder": bool(config.record), "trace_dir": config.trace,
+            "results_path": str(self.results_path), "policy_label": self.policy_label})
+
+    def process(self, name: str) -> _Process:
+        return next(p for p in self.processes if p.name == name)
+
+    def first_failure(self) -> _Process | None:
+        """A node other than the simulator that exited on its own (the simulator's exit is handled apart)."""
+        return next((p for p in self.processes if p.name != SIM_NODE and p.popen.poll() is not None), None)
+
+    def stop(self, order: list[str] | None = None) -> list[str]:
+        """SIGINT, then SIGTERM, then SIGKILL, each after the grace period; returns the names that needed more
+        than SIGINT. `order` stops those names first, one after the other (e.g. the simulator before the
+        recorder, so that the recorder drains the last messages)."""
+        needed_more = []
+        groups = [[p for p in self.processes if p.name == name] for name in order or []]
+        groups.append([p for p in self.processes if p.name not in (order or [])])
+        for group in groups:
+            for stop_signal in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+                running = [p for p in group if p.popen.poll() is None]
+                if not running:
+                    break
+                if stop_signal != signal.SIGINT:
+                    needed_more += [f"{p.name} ({stop_signal.name})" for p in running]
+                for p in running:
+                    p.popen.send_signal(stop_signal)
+                deadline = time.monotonic() + self.config.grace_s
+                while time.monotonic() < deadline and any(p.popen.poll() is None for p in running):
+                    time.sleep(_POLL_S)
+        for p in self.processes:
+            p.popen.wait()
+            p.log.close()
+        return needed_more
+
+
+def _tail(path: Path, lines: int = 8) -> str:
+    try:
+        text = path.read_text(errors="replace").splitlines()
+    except OSError:
+        return ""
+    return "\n".join(f"    {line}" for line in text[-lines:])
+
+
+class _ResultReader:
+    """Follows the simulator's results file (one JSON line per finished episode)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.offset = 0
+        self.results: list[dict[str, Any]] = []
+
+    def poll(self) -> list[dict[str, Any]]:
+        if not self.path.exists():
+            return []
+        with self.path.open("rb") as stream:
+            stream.seek(self.offset)
+            data = stream.read()
+        complete = data[: data.rfind(b"\n") + 1]
+        self.offset += len(complete)
+        new = [json.loads(line) for line in complete.decode().splitlines() if line.strip()]
+        self.results += new
+        return new
+
+
+def _result_line(result: dict[str, Any], total: int) -> str:
+    decisions = result["decisions"]
+    latency = result.get("round_trip_ms", {})
+    trouble = sum(result["rejected"].values()) + result["duplicates"] + result["resent"]
+    return (f"episode {result['episode'] + 1}/{total} seed {result['seed']}: makespan {result['makespan_s']:.1f} s "
+            f"(t_end {result['t_end']}), {sum(decisions.values())} decisions "
+            f"({' '.join(f'{k} {v}' for k, v in decisions.items())}), wall {result['wall_s']:.3f} s, round trip "
+            f"p50 {latency.get('p50', float('nan')):.3f} ms p99 {latency.get('p99', float('nan')):.3f} ms"
+            + (f", rejected {sum(result['rejected'].values())} duplicates {result['duplicates']} re-sent "
+               f"{result['resent']}" if trouble else ""))
+
+
+def _summary(config: LaunchConfig, argv: list[str], run_dir: Path, run_id: int, policy_label: str,
+             orders_id: dict[str, object], launched_s: float, results: list[dict[str, Any]]) -> dict[str, Any]:
+    samples = np.asarray([v for r in results for v in r["round_trip_samples_ms"]])
+    latency = ({f"p{q}_ms": float(np.percentile(samples, q)) for q in (50, 95, 99)} if samples.size else {})
+    return {
+        "orders": config.orders,
+        "orders_id": orders_id,
+        "policy": policy_label,
+        "command": command_line("aope_agents.deploy.launch", argv),
+        "code_revision": code_revision(),
+        "run_id": run_id,
+        "run_dir": str(run_dir),
+        "episodes": [episode_json(EpisodeEnd(r["seed"], r["t_end"], r["decisions"])) for r in results],
+        "ros": {
+            "startup_s": results[0]["first_request_monotonic_s"] - launched_s if results else None,
+            "episode_wall_s": [r["wall_s"] for r in results],
+            "round_trip": latency | {"decisions": int(samples.size)},
+            "rejected": {reason: sum(r["rejected"][reason] for r in results) for reason in
+                         (results[0]["rejected"] if results else {})},
+            "duplicates": sum(r["duplicates"] for r in results),
+            "resent": sum(r["resent"] for r in results),
+        },
+    }
+
+
+class _Stop(Exception):
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _raise_stop(signum: int, frame: FrameType | None) -> None:
+    raise _Stop(signum)
+
+
+def run(config: LaunchConfig, argv: list[str]) -> int:
+    launched_s = time.monotonic()
+    try:
+        orders = load_orders(config.orders, locations=config.locations, t_ofs=config.t_ofs)
+        policy = config.policy or default_policy(orders)
+        policy_label = resolve(policy).name
+    except (OrderDataError, PolicyError) as error:
+        print(f"launch: {error}", file=sys.stderr)
+        return 2
+    run_id = config.run_id if config.run_id is not None else secrets.randbelow(2**53)
+    run_dir = Path(config.run_dir or RUNS_DIR / f"{time.strftime('%Y%m%d-%H%M%S')}-{run_id:x}")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    for directory in (config.trace, config.record and Path(config.record).parent):
+        if directory:
+            Path(directory).mkdir(parents=True, exist_ok=True)
+    deployment = Deployment(config, run_dir, run_id, policy, policy_label)
+    reader = _ResultReader(deployment.results_path)
+    previous = {s: signal.signal(s, _raise_stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    code = 0
+    try:
+        deployment.start_all()
+        sim = deployment.process(SIM_NODE)
+        while True:
+            for result in reader.poll():
+                if not config.quiet:
+                    print(_result_line(result, config.episodes), flush=True)
+            failed = deployment.first_failure()
+            if failed is not None:
+                print(f"launch: node {failed.name} exited with code {failed.popen.returncode} before the end "
+                      f"(log {failed.log_path}):\n{_tail(failed.log_path)}", file=sys.stderr)
+                code = 1
+                break
+            if sim.popen.poll() is not None:
+                reader.poll()
+                code = sim.popen.returncode
+                if code != 0:
+                    print(f"launch: the simulator exited with code {code} (log {sim.log_path}):\n"
+                          f"{_tail(sim.log_path)}", file=sys.stderr)
+                break
+            time.sleep(_POLL_S)
+    except _Stop as stop:
+        print(f"launch: {stop} received: stopping the nodes", file=sys.stderr)
+        code = 128 + stop.signum
+    finally:
+        # ignore further Ctrl-C while stopping: a second one must not leave processes behind
+        for s in previous:
+            signal.signal(s, signal.SIG_IGN)
+        forced = deployment.stop(order=[SIM_NODE, RECORDER_NODE])
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    for result in reader.poll():
+        if not config.quiet:
+            print(_result_line(result, config.episodes), flush=True)
+    if forced:
+        print(f"launch: had to force {', '.join(forced)}", file=sys.stderr)
+    if deployment.standalone_recorder and code == 0:
+        recorder = deployment.process(RECORDER_NODE)
+        if recorder.popen.returncode != 0:
+            print(f"launch: the recorder exited with code {recorder.popen.returncode} (log {recorder.log_path}):\n"
+                  f"{_tail(recorder.log_path)}", file=sys.stderr)
+            code = 1
+    if code == 0 and len(reader.results) != config.episodes:
+        print(f"launch: {len(reader.results)} of {config.episodes} episodes finished (log "
+              f"{deployment.process(SIM_NODE).log_path})", file=sys.stderr)
+        code = 1
+    if config.summary:
+        write_json_atomic(config.summary, _summary(config, argv, run_dir, run_id, policy_label, orders.id(),
+                                                   launched_s, reader.results))
+    print(f"launch: logs in {run_dir}" + (f", summary {config.summary}" if config.summary else ""), file=sys.stderr)
+    return code
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        config = parse_config(LaunchConfig, argv, prog="launch.sh", description=__doc__.split("\n\n")[0])
+    except ValueError as error:
+        print(f"launch: {error}", file=sys.stderr)
+        return 2
+    return run(config, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

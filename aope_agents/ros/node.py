@@ -1,0 +1,271 @@
+"""One agent (FR, PC, PR1 or PR2) as a ROS 2 node: answers the simulator's decision requests with its policy.
+
+    python -m aope_agents.ros.node --ros-args -p role:=PC -p orders:=LM -p policy:=F3-P7-R4-S2
+
+`policy` is any spec of aope_agents.policies.registry (a joint spec gives this role's part); by default the rule sweep's
+best combination for the orders (aope_agents.policies.defaults), else F3-P7-R4-S2. The node
+announces its policy on the latched policy_info topic, which is how the simulator knows it is there and what it
+needs (rule features are sent only to a policy that reads them). Each decision k is answered once; a request sent again
+gets the same answer again (from a cache, without asking the policy twice).
+
+Live policy changes: setting the `policy` parameter resolves the new spec on a worker thread, off the decision
+path; the policy holder is then swapped in one assignment between two decisions and the change is announced
+(change counter + 1, k_from = the next decision). A spec that does not resolve is refused and logged, and the
+old policy keeps answering. Exit codes: 0 after SIGINT/SIGTERM, 2 bad configuration.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rcl_interfaces.msg import SetParametersResult
+
+from aope_agents.policies.errors import PolicyError
+from aope_agents.policies.policy import Policy, PolicyRequest
+from aope_agents.policies.registry import resolve_agent
+from aope_interfaces_py.agents import AGENT_NAMES, OBS_DIMS, RULE_FEATURE_DIMS, AgentId, agent_from_name
+from aope_interfaces_py.codec import (
+    ActionMsg,
+    CodecError,
+    DecisionRequestMsg,
+    PolicyInfoMsg,
+    decode_serialized,
+    encode_serialized,
+    message_types,
+)
+from aope_interfaces_py.params import (
+    ConfigError,
+    config_field,
+    declare_config,
+    init_ros,
+    spin_until_done,
+)
+from aope_interfaces_py.qos import DECISION_QOS, LATCHED_QOS
+from aope_interfaces_py.topics import AOPE_NAMESPACE, Topics, agent_node_name
+from aope_agents.policies.defaults import default_policy
+from aope_sim_node.sim.orders import OrderDataError, OrderSet, load_orders
+
+__all__ = ["EXIT_CONFIG", "AgentConfig", "AgentNode", "PolicyHolder", "main"]
+
+EXIT_CONFIG = 2
+_ANSWER_CACHE_SIZE = 64
+"""Answers kept for re-sent requests; the simulator only ever re-sends its one pending request."""
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """The agent node's parameters (one ROS parameter per field)."""
+
+    role: str = config_field("", "the agent this node plays: FR | PC | PR1 | PR2")
+    orders: str = config_field("LM", "order set: LM | HM | PATH.csv | generated:low-mix:SEED | generated:high-mix:SEED")
+    locations: str = config_field("", "storage-location file, for orders:=PATH.csv")
+    policy: str = config_field("", "policy spec (aope_agents.policies.registry; '' = the best rule combination for the "
+                                   "orders); may be changed at run time", dynamic=True)
+
+    def __post_init__(self) -> None:
+        try:
+            agent_from_name(self.role)
+        except ValueError as error:
+            raise ConfigError(f"parameter 'role': {error}") from None
+
+    @property
+    def agent(self) -> AgentId:
+        return agent_from_name(self.role)
+
+    def load_orders(self) -> OrderSet:
+        return load_orders(self.orders, locations=self.locations or None)
+
+
+@dataclass(frozen=True)
+class _Active:
+    """The policy that answers now, with its announcement number (replaced as a whole, never mutated)."""
+
+    policy: Policy
+    change: int
+    k_from: int
+
+
+class PolicyHolder:
+    """Holds the active policy; `active` is replaced in one assignment, so a decision sees the old or the new."""
+
+    def __init__(self, policy: Policy) -> None:
+        self.active = _Active(policy, change=0, k_from=0)
+        self._lock = threading.Lock()
+        """Serialises swaps (two parameter changes in a row), never taken on the decision path."""
+
+    def swap(self, policy: Policy, k_from: int) -> _Active:
+        with self._lock:
+            self.active = _Active(policy, change=self.active.change + 1, k_from=k_from)
+            return self.active
+
+
+class AgentNode(Node):
+    """Answers the requests of one agent; see the module docstring."""
+
+    def __init__(self, name: str) -> None:
+        super().__init__(name, namespace=f"/{AOPE_NAMESPACE}", enable_rosout=False)
+        self.config = declare_config(self, AgentConfig)
+        self.agent = self.config.agent
+        namespace = self.get_namespace()
+        if not namespace.endswith(f"/{AOPE_NAMESPACE}"):
+            raise ConfigError(f"node namespace {namespace!r} must end in /{AOPE_NAMESPACE}")
+        self.topics = Topics(namespace[: -len(AOPE_NAMESPACE) - 1])
+        self.orders = self.config.load_orders()
+        self.n_actions = (self.orders.n_ship, self.orders.n_type, 3, 4)[self.agent]
+        self.holder = PolicyHolder(self._resolve(self.config.policy or default_policy(self.orders)))
+        self.get_logger().info(f"config {self.config}; orders {self.orders.id()}; policy "
+                               f"{self.holder.active.policy.policy_id!r}")
+
+        float_array = message_types()[0]
+        self._action_pub = self.create_publisher(float_array, self.topics.action(self.agent), DECISION_QOS)
+        self._info_pub = self.create_publisher(float_array, self.topics.policy_info(self.agent), LATCHED_QOS)
+        # raw: the callback gets the CDR bytes, decoded directly by the codec (no Python message objects)
+        self.create_subscription(float_array, self.topics.request(self.agent), self._on_request, DECISION_QOS,
+                                 raw=True)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._answers: OrderedDict[tuple[int, int, int, int], bytes] = OrderedDict()
+        self._next_k = 0
+        self.latencies_ms: list[float] = []
+        """Time from receiving a request to publishing its answer, per answered (not re-sent) decision."""
+        self.refused = 0
+        self._announce(self.holder.active)
+
+    def _resolve(self, spec: str) -> Policy:
+        try:
+            return resolve_agent(spec, self.agent)
+        except PolicyError as error:
+            raise ConfigError(f"parameter 'policy': {error}") from None
+
+    def _announce(self, active: _Active) -> None:
+        policy = active.policy
+        self._info_pub.publish(encode_serialized(PolicyInfoMsg(
+            agent=self.agent, change=active.change, k_from=active.k_from, obs_dim=OBS_DIMS[self.agent],
+            n_actions=self.n_actions, rule_feature_dim=RULE_FEATURE_DIMS[self.agent],
+            needs_actor_input=policy.needs_actor_input, needs_rule_features=policy.needs_rule_features,
+            n_ship=self.orders.n_ship, n_type=self.orders.n_type, n_items=self.orders.n_items,
+            policy=policy.policy_id, orders=self.orders.name, orders_sha256=self.orders.sha256)))
+
+    def _on_request(self, message: bytes) -> None:
+        received = time.perf_counter()
+        topic = self.topics.request(self.agent)
+        try:
+            request = decode_serialized(message, DecisionRequestMsg)
+        except CodecError as error:
+            self._refuse(f"{topic}: request ignored: {error}")
+            return
+        if request.agent != self.agent:
+            self._refuse(f"{topic}: request for agent {AGENT_NAMES[request.agent]} ignored (this is "
+                         f"{AGENT_NAMES[self.agent]})")
+            return
+        key = (request.run, request.episode, request.seed, request.k)
+        cached = self._answers.get(key)
+        if cached is not None:
+            self._action_pub.publish(cached)
+            return
+        policy = self.holder.active.policy  # one read: this decision uses exactly this policy
+        if policy.needs_rule_features and request.rule_features is None:
+            # the simulator has not seen this policy's announcement yet; its re-send will carry them
+            self._refuse(f"{topic}: request k {request.k} carries no rule features, which {policy.policy_id!r} "
+                         "needs: waiting for the request to be sent again")
+            return
+        policy_request = PolicyRequest(
+            seed=request.seed, k=request.k, agent=self.agent, conveyor=request.conveyor, frame=request.frame,
+            mask=request.mask, actor_input=request.actor_input() if policy.needs_actor_input else None,
+            rule_features=request.rule_features)
+        try:
+            action, log_prob = policy.act(policy_request)
+        except PolicyError as error:
+            self._refuse(f"{topic}: policy {policy.policy_id!r} failed on k {request.k}: {error}: no answer sent")
+            return
+        if not (0 <= action < request.mask.size and request.mask[action]):
+            self._refuse(f"{topic}: policy {policy.policy_id!r} chose action {action} for k {request.k}, which the "
+                         f"mask {np.flatnonzero(request.mask).tolist()} does not allow: no answer sent")
+            return
+        answer = encode_serialized(ActionMsg.trusted(run=request.run, episode=request.episode, seed=request.seed,
+                                             k=request.k, agent=self.agent, action=action, log_prob=log_prob,
+                                             policy=policy.policy_id))
+        self._action_pub.publish(answer)
+        self.latencies_ms.append((time.perf_counter() - received) * 1e3)
+        self._answers[key] = answer
+        if len(self._answers) > _ANSWER_CACHE_SIZE:
+            self._answers.popitem(last=False)
+        self._next_k = request.k + 1
+
+    def _refuse(self, message: str) -> None:
+        self.refused += 1
+        self.get_logger().error(message)
+
+    def _on_set_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        for parameter in parameters:
+            if parameter.name == "policy":
+                if not isinstance(parameter.value, str) or not parameter.value.strip():
+                    return SetParametersResult(successful=False, reason="policy must be a non-empty spec string")
+                # resolving may load a checkpoint: do it beside the executor, never in a decision's way
+                threading.Thread(target=self._swap, args=(parameter.value,), name="policy-swap", daemon=True).start()
+        return SetParametersResult(successful=True)
+
+    def _swap(self, spec: str) -> None:
+        try:
+            policy = resolve_agent(spec, self.agent)
+        except PolicyError as error:
+            self.get_logger().error(f"parameter 'policy': {error}; {self.holder.active.policy.policy_id!r} keeps "
+                                    "answering")
+            return
+        active = self.holder.swap(policy, k_from=self._next_k)
+        self._announce(active)
+        self.get_logger().info(f"policy {policy.policy_id!r} answers from k {active.k_from} (change {active.change})")
+
+    def latency_report(self) -> str:
+        if not self.latencies_ms:
+            return "no decisions answered"
+        values = np.asarray(self.latencies_ms)
+        return (f"{values.size} decisions answered, decision latency p50 {np.percentile(values, 50):.3f} ms p99 "
+                f"{np.percentile(values, 99):.3f} ms max {values.max():.3f} ms; {self.refused} requests refused")
+
+
+def _node_name(args: list[str]) -> str:
+    """'fr' | 'pc' | 'pr1' | 'pr2' from a `role:=X` parameter on the command line (the node is named before its
+    parameters can be read); 'agent' when there is none, which the role check then reports."""
+    for arg in args:
+        name, sep, value = arg.partition(":=")
+        if sep and name == "role":
+            try:
+                return agent_node_name(agent_from_name(value))
+            except ValueError:
+                break
+    return "agent"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the agent node until SIGINT/SIGTERM."""
+    args = init_ros("aope_agent_node", argv)
+    if args is None:
+        return EXIT_CONFIG
+    node: AgentNode | None = None
+    try:
+        node = AgentNode(_node_name(args))
+        spin_until_done(node)
+    except (ConfigError, OrderDataError, ValueError) as error:
+        print(f"aope_agent_node: {error}", file=sys.stderr)
+        return EXIT_CONFIG
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.get_logger().info(node.latency_report())
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,90 @@
+"""What a user asks of a bag: its topics and counts, the episodes in it, and whether anything was lost.
+
+    python -m aope_sim_node.recording.inspect_bag DIR [--json out.json] [--salvage]
+
+JSON: {"path", "files", "topics": {topic: count}, "lost_messages": n,
+       "episodes": [{"run", "episode", "seed", "makespan_s", "decisions": {"FR": n, ...}, "complete",
+                     "problems", "policies": {"FR": [...], ...}, "duplicate_answers"}], "damage": [...]}
+`lost_messages` counts what the simulator published (episode end messages) but the bag lacks; `decisions` are the
+applied decisions recorded per agent; `policies` the policy ids whose answers were applied.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+from aope_interfaces_py import codec
+from aope_sim_node.recording.bag_writer import BagError
+from aope_sim_node.recording.bag_episodes import BagEpisodes, read_episodes
+
+__all__ = ["bag_report", "main"]
+
+
+def bag_report(bag: BagEpisodes) -> dict[str, Any]:
+    episodes = []
+    for record in bag.episodes:
+        episodes.append({
+            "run": record.uid[0],
+            "episode": record.uid[1],
+            "seed": record.seed,
+            "makespan_s": record.end.makespan_s if record.end is not None else None,
+            "decisions": record.decisions,
+            "complete": record.complete,
+            "problems": list(record.problems),
+            "policies": record.policies(),
+            "duplicate_answers": record.end.duplicates if record.end is not None else None,
+        })
+    return {
+        "path": str(bag.path),
+        "files": [str(f.path) for f in bag.files],
+        "topics": dict(bag.topic_counts),
+        "lost_messages": bag.lost_messages(),
+        "episodes": episodes,
+        "damage": list(bag.damage),
+    }
+
+
+def _print(report: dict[str, Any]) -> None:
+    print(f"bag {report['path']}: {len(report['files'])} file(s), {sum(report['topics'].values())} messages, "
+          f"{report['lost_messages']} lost")
+    for topic, count in report["topics"].items():
+        print(f"  {count:8d}  {topic}")
+    for episode in report["episodes"]:
+        state = "complete" if episode["complete"] else "INCOMPLETE: " + "; ".join(episode["problems"])
+        makespan = "-" if episode["makespan_s"] is None else f"{episode['makespan_s']:.1f} s"
+        policies = ", ".join(f"{agent} {'/'.join(ids) or '-'}" for agent, ids in episode["policies"].items())
+        print(f"  run {episode['run']} episode {episode['episode']} seed {episode['seed']}: makespan {makespan}, "
+              f"{sum(episode['decisions'].values())} decisions ({policies}), duplicates "
+              f"{episode['duplicate_answers']}, {state}")
+    for damage in report["damage"]:
+        print(f"  damaged: {damage}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="inspect_bag.sh", description=__doc__.split("\n\n")[0])
+    parser.add_argument("bag", help="bag directory (or one .mcap file)")
+    parser.add_argument("--json", default=None, help="also write the report as JSON to this file")
+    parser.add_argument("--salvage", action="store_true",
+                        help="read a damaged file record by record up to the damage instead of failing")
+    args = parser.parse_args(argv)
+    try:
+        report = bag_report(read_episodes(Path(args.bag), salvage=args.salvage))
+    except (BagError, codec.CodecError) as error:
+        print(f"inspect_bag: {error}", file=sys.stderr)
+        return 2
+    if args.json:  # before printing: a reader that closes the pipe early (| head) must not cost the file
+        Path(args.json).write_text(json.dumps(report, indent=1) + "\n")
+    try:
+        _print(report)
+    except BrokenPipeError:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error when Python flushes
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,407 @@
+"""The recorder: a ROS 2 node that writes every AOPE topic and /clock to a rosbag2-conformant MCAP bag directory.
+
+    python -m aope_sim_node.recording.recorder --ros-args -p output:=runs/x [-p orders:=LM] [-r __ns:=/cell2/aope]
+
+It subscribes (raw CDR, the publishers' QoS) to every topic of aope_interfaces_py.topics.Topics.all(), announces
+itself on the latched `recorder/ready` topic once every simulator and agent publisher is matched (the simulator
+waits for that with wait_for_recorder:=true), and writes the messages through aope_sim_node.recording.bag_writer.BagFileWriter,
+taking them in bursts every poll_period_s (the reader queues are 1000 deep per topic; fewer wake-ups disturb the
+recorded round trips less). Composed with the simulator in one process (aope_sim_node.recording.composed, what
+launch.sh --record runs), it gets the per-decision topics through deliver() instead of subscriptions, and
+records them the same way, in bursts every 0.5 s (ComposedRecorderConfig). Stamps follow the bags' one rule
+(aope_sim_node.recording.wire_blocks.stamps_ns): the sim tick at which the simulator sent the message — the decision's
+tick for requests, answers and applied decisions, 0 for an episode start, t_end for its end, the value of a
+/clock message, and the last /clock for the rest. The per-message work on the decisions (recognising the
+layout, reading the uid, stamping, pairing an answer with its request, grouping a burst by message size) runs in
+the compiled core, wire_blocks.DecisionStamper, without the GIL: the simulator's thread of the composed recorder
+goes on meanwhile.
+
+No loss: every episode end message lists what the simulator published on each topic during the episode; at the
+end of the recording the recorder compares those counts with what it recorded of that episode (for /clock, over
+the whole recording), writes the result as the `aope.recorder` metadata record and logs it, with the episodes
+that started but have no end in the bag (a recording stopped mid-episode, or a lost end: the counts were in it).
+Exit codes: 0 after SIGINT/SIGTERM with nothing lost, 1 when messages were lost, 2 bad configuration.
+
+On SIGINT/SIGTERM it keeps recording until no message has arrived for `drain_s` (at most `drain_max_s`), with at
+least one burst begun after the stop, then finishes the file in a `finally`, so messages still in flight when the
+deployment stops are kept.
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+import signal
+import sys
+import time
+from collections import deque
+from collections.abc import Collection
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import rclpy
+from rclpy.clock import Clock, ClockType
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
+from rosgraph_msgs.msg import Clock as ClockMsg
+
+from aope_interfaces_py import codec
+from aope_interfaces_py.agents import tick_to_ns
+from aope_interfaces_py.params import ConfigError, config_field, declare_config, init_ros
+from aope_interfaces_py.qos import LATCHED_QOS, PROFILES
+from aope_interfaces_py.topics import AOPE_NAMESPACE, CLOCK_TYPE, RECORDER_NODE, Topics
+from aope_sim_node.recording.bag_writer import BagError, BagFileWriter, OfferedQos, TopicSpec, write_bag_metadata
+from aope_sim_node.recording.bag_episodes import RECORDER_METADATA, write_replay_data
+from aope_sim_node.sim.orders import OrderDataError, OrderSet, load_orders
+from aope_sim_node.recording.wire_blocks import CLOCK_MESSAGE_BYTES, DecisionStamper, LayoutCache, decode_block
+
+__all__ = ["EXIT_CONFIG", "EXIT_LOST", "ComposedRecorderConfig", "LossCheck", "RecorderConfig", "RecorderNode",
+           "StopFlag", "main", "spin_until_drained"]
+
+EXIT_LOST = 1
+EXIT_CONFIG = 2
+_READY_CHECK_PERIOD_S = 0.05
+_SHORT_PERIOD_S = 0.1
+"""The longest sleep between bursts before the recorder is ready and once it is stopping."""
+Uid = tuple[int, int, int]
+
+
+@dataclass(frozen=True)
+class RecorderConfig:
+    """The recorder's parameters (one ROS parameter per field)."""
+
+    output: str = config_field("", "bag directory to create (it must not exist yet, or be empty)")
+    orders: str = config_field("", "order set of the run, attached to the bag for replay ('' = none): LM | HM | ...")
+    locations: str = config_field("", "storage-location file, for orders:=PATH.csv")
+    zstd_level: int = config_field(1, "zstd level of the chunks", minimum=-7, maximum=19)
+    chunk_bytes: int = config_field(1 << 20, "uncompressed bytes per chunk", minimum=4096)
+    poll_period_s: float = config_field(0.1, "sleep between bursts of taking the waiting messages (the reader "
+                                        "queues hold 1000 per topic)", minimum=0.0, maximum=0.5)
+    drain_s: float = config_field(0.3, "after SIGINT/SIGTERM, stop once no message came for this long", minimum=0.0)
+    drain_max_s: float = config_field(5.0, "after SIGINT/SIGTERM, stop after this long in any case", minimum=0.0)
+
+    def __post_init__(self) -> None:
+        if not self.output:
+            raise ConfigError("parameter 'output' is required: the bag directory to write")
+
+    def load_orders(self) -> OrderSet | None:
+        if not self.orders:
+            return None
+        return load_orders(self.orders, locations=self.locations or None)
+
+
+@dataclass(frozen=True)
+class ComposedRecorderConfig(RecorderConfig):
+    """The recorder's parameters in the simulator's process (aope_sim_node.recording.composed): its per-decision messages
+    are handed over in-process, not kept in reader queues, so it takes them in longer bursts — each burst costs
+    the simulator's process a few ms of CPU whatever its size (measured: 0.5 s instead of 0.1 s between bursts
+    takes the recording's overhead on the episode wall time from +11 % to +3 %)."""
+
+    poll_period_s: float = config_field(0.5, "sleep between bursts of taking the waiting messages (the per-decision "
+                                        "ones come in-process; the announcements' reader queues hold 1000)",
+                                        minimum=0.0, maximum=2.0)
+
+
+class LossCheck:
+    """Recorded messages per (episode uid, topic) against each episode end's published counts."""
+
+    def __init__(self, clock_topic: str) -> None:
+        self.clock_topic = clock_topic
+        self.recorded: dict[tuple[Uid, str], int] = {}
+        self.totals: dict[str, int] = {}
+        self.published: dict[Uid, dict[str, int]] = {}
+        self.started: set[Uid] = set()
+
+    def count(self, topic: str, messages: int, uid_runs: list[tuple[Uid, int]]) -> None:
+        """Count recorded messages of a topic: `messages` in all, of which uid_runs give ((run, episode, seed),
+        count) per run of one episode's messages (those without a uid are in no run)."""
+        self.totals[topic] = self.totals.get(topic, 0) + messages
+        for uid, count in uid_runs:
+            key = (uid, topic)
+            self.recorded[key] = self.recorded.get(key, 0) + count
+
+    def episode_start(self, uid: Uid) -> None:
+        self.started.add(uid)
+
+    def episode_end(self, uid: Uid, published: dict[str, int]) -> None:
+        self.published[uid] = published
+
+    def report(self) -> dict[str, str]:
+        """lost_messages, episodes_checked, episodes_unfinished (started, but no end recorded: stopped
+        mid-episode, or the end was lost — which no published counts can tell) and, per topic with losses,
+        'published/recorded'."""
+        lost: dict[str, tuple[int, int]] = {}
+        clocks_published = 0
+        for uid, published in self.published.items():
+            for topic, count in published.items():
+                if topic == self.clock_topic:
+                    clocks_published += count
+                    continue
+                recorded = self.recorded.get((uid, topic), 0)
+                if recorded < count:
+                    before = lost.get(topic, (0, 0))
+                    lost[topic] = (before[0] + count, before[1] + recorded)
+        clocks_recorded = self.totals.get(self.clock_topic, 0)
+        if clocks_recorded < clocks_published:
+            lost[self.clock_topic] = (clocks_published, clocks_recorded)
+        report = {
+            "lost_messages": str(sum(published - recorded for published, recorded in lost.values())),
+            "episodes_checked": str(len(self.published)),
+            "episodes_unfinished": str(len(self.started - set(self.published))),
+        }
+        report.update({f"lost.{topic}": f"{published}/{recorded}" for topic, (published, recorded) in lost.items()})
+        return report
+
+
+class RecorderNode(Node):
+    """Records the deployment's topics; see the module docstring."""
+
+    def __init__(self, in_process_topics: Collection[str] = (),
+                 config_class: type[RecorderConfig] = RecorderConfig) -> None:
+        """`in_process_topics` come through deliver() from a node of this process instead of a subscription."""
+        super().__init__(RECORDER_NODE, namespace=f"/{AOPE_NAMESPACE}")
+        self.config = declare_config(self, config_class)
+        self.announced_ready = False
+        namespace = self.get_namespace()
+        if not namespace.endswith(f"/{AOPE_NAMESPACE}"):
+            raise ConfigError(f"node namespace {namespace!r} must end in /{AOPE_NAMESPACE}")
+        self.topics = Topics(namespace[: -len(AOPE_NAMESPACE) - 1])
+        self.orders = self.config.load_orders()
+        directory = Path(self.config.output)
+        if directory.exists() and any(directory.iterdir()):
+            raise ConfigError(f"parameter 'output': {directory} is not empty (a bag is written into a new directory)")
+        self.directory = directory
+        self.loss = LossCheck(self.topics.clock)
+        self._layouts = LayoutCache()
+        self.last_message_s = time.monotonic()
+        self._clock_ns = 0
+        self._stamper = DecisionStamper(self._layouts)
+        self._starts: list[codec.EpisodeStartMsg] = []
+        self._channels: dict[str, int] = {}
+        self._topic_subscriptions: dict[str, Any] = {}
+        self._in_process = frozenset(in_process_topics)
+        self._waiting: dict[str, deque[bytes]] = {spec.name: deque() for spec in self.topics.all()}
+        """Per topic, messages handed over in-process or taken by the executor, for the next burst (deques:
+        appends and pops are atomic, so deliver() may run on any thread)."""
+        self._awaited = self.topics.per_episode()
+        """Topics whose publishers must be matched before the recorder announces that it is ready."""
+        unknown = self._in_process - set(self._waiting)
+        if unknown:
+            raise ConfigError(f"in-process topics {sorted(unknown)} are not AOPE topics")
+        self.writer = BagFileWriter(directory / f"{directory.name}_0.mcap", zstd_level=self.config.zstd_level,
+                                    chunk_bytes=self.config.chunk_bytes).start()
+        try:
+            self._subscribe()
+        except BaseException:
+            self.writer.finish()  # never leave a file without its summary
+            raise
+        self.get_logger().info(f"config {self.config}; recording {len(self._channels)} topics to {directory}")
+
+    def _subscribe(self) -> None:
+        float_array = codec.message_types()[0]
+        for spec in self.topics.all():
+            message_type = ClockMsg if spec.type_name == CLOCK_TYPE else float_array
+            profile = PROFILES[spec.qos]
+            self._channels[spec.name] = self.writer.add_topic(
+                TopicSpec(spec.name, spec.type_name, OfferedQos.from_profile(profile)))
+            if spec.name in self._in_process:
+                continue
+            self._topic_subscriptions[spec.name] = self.create_subscription(
+                message_type, spec.name, lambda data, topic=spec.name: self._on_message(topic, data), profile, raw=True)
+        self._ready_pub = self.create_publisher(float_array, self.topics.recorder_ready, LATCHED_QOS)
+        self._ready_timer = self.create_timer(_READY_CHECK_PERIOD_S, self._check_ready,
+                                              clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def _check_ready(self) -> None:
+        if any(self._topic_subscriptions[topic].get_publisher_count() == 0 for topic in self._awaited
+               if topic not in self._in_process):
+            return
+        self._ready_timer.cancel()
+        self._ready_pub.publish(codec.encode(codec.ReadyMsg(pid=os.getpid(), role="recorder",
+                                                            node=self.get_fully_qualified_name())))
+        self.announced_ready = True
+        self.get_logger().info("every simulator and agent publisher is matched: ready")
+
+    def deliver(self, topic: str, payload: bytes) -> None:
+        """Hand over a message sent or received by a node of this process (any thread): recorded with the next
+        burst."""
+        self._waiting[topic].append(payload)
+
+    def take_waiting(self) -> None:
+        """Record every message waiting, topic by topic in Topics.all() order: an agent's requests before its
+        answers, which are stamped with their request's tick. The queues are emptied in the reverse order, so
+        that every answer taken has its request taken too."""
+        taken: dict[str, list[bytes]] = {}
+        for topic in reversed(self._channels):
+            waiting = self._waiting[topic]
+            messages = taken[topic] = [waiting.popleft() for _ in range(len(waiting))]
+            subscription = self._topic_subscriptions.get(topic)
+            if subscription is None:
+                continue
+            with subscription.handle:
+                while (message := subscription.handle.take_message(subscription.msg_type, True)) is not None:
+                    messages.append(message[0])
+        for topic in self._channels:
+            if taken[topic]:
+                self._record(topic, taken[topic])
+
+    def _on_message(self, topic: str, data: bytes) -> None:
+        """The executor's path, for a message that arrives between two bursts: kept for the next one (recorded
+        in topic order there, so that an answer never comes before its request)."""
+        self._waiting[topic].append(data)
+
+    def _record(self, topic: str, messages: list[bytes]) -> None:
+        """Stamp, count and write one topic's messages: those of one size as one numpy block."""
+        self.last_message_s = time.monotonic()
+        stamped = self._stamper.stamp(messages, learn=topic != self.topics.clock)
+        ticks, uid_runs = stamped.ticks, stamped.uid_runs
+        if topic != self.topics.clock:
+            for row in stamped.unstamped:  # episode starts and ends, announcements, malformed messages
+                episode = self._episode_message(messages[row])
+                if episode is not None:
+                    uid, ticks[row] = episode
+                    uid_runs.append((uid, 1))
+        for payloads, rows in stamped.blocks:
+            if topic == self.topics.clock:
+                ticks[rows] = self._clock_ticks(payloads)
+            block_ticks = ticks[rows]
+            stamps = np.where(block_ticks >= 0, block_ticks * tick_to_ns(1), self._clock_ns).astype(np.uint64)
+            self.writer.write_block(self._channels[topic], stamps, stamps, payloads, handed_over=True)
+        self.loss.count(topic, len(messages), uid_runs)
+
+    def _clock_ticks(self, payloads: np.ndarray) -> np.ndarray | int:
+        if payloads.shape[1] != CLOCK_MESSAGE_BYTES:
+            return -1  # not a rosgraph_msgs/Clock: recorded as it came, stamped with the last clock
+        seconds = payloads[:, 4:8].copy().view("<i4")[:, 0].astype(np.int64)
+        nanoseconds = payloads[:, 8:12].copy().view("<u4")[:, 0].astype(np.int64)
+        clock_ns = seconds * 1_000_000_000 + nanoseconds
+        self._clock_ns = int(clock_ns[-1])
+        return clock_ns // tick_to_ns(1)
+
+    def _episode_message(self, data: bytes) -> tuple[Uid, int] | None:
+        """The uid and tick of an episode start (0) or end (t_end), whose contents are kept; None for anything
+        else the stamper leaves alone, malformed messages included (recorded as sent, stamped with the last
+        clock)."""
+        try:
+            (group,) = decode_block(np.frombuffer(data, np.uint8)[None], self._layouts)
+            kind = group.layout.text("msg")
+            if kind == "episode_start":
+                start = codec.decode(group.layout.ros_message(group.values[0]), codec.EpisodeStartMsg)
+                self._starts.append(start)
+                uid = (start.run, start.episode, start.seed)
+                self.loss.episode_start(uid)
+                return uid, 0
+            if kind == "episode_end":
+                end = codec.decode(group.layout.ros_message(group.values[0]), codec.EpisodeEndMsg)
+                uid = (end.run, end.episode, end.seed)
+                self.loss.episode_end(uid, end.published)
+                return uid, end.t_end
+        except codec.CodecError:
+            pass
+        return None
+
+    def finish(self) -> dict[str, str]:
+        """Check for losses, write the report and the replay data, finish the file and write metadata.yaml."""
+        report = self.loss.report()
+        try:
+            self.writer.add_metadata(RECORDER_METADATA, report)
+            self._write_replay_data()
+        finally:
+            info = self.writer.finish()
+            write_bag_metadata(self.directory, [info])
+        lost = int(report["lost_messages"])
+        log = self.get_logger().error if lost else self.get_logger().info
+        details = ", ".join(f"{key[5:]} {value}" for key, value in report.items() if key.startswith("lost."))
+        usage = resource.getrusage(resource.RUSAGE_SELF)
+        unfinished = int(report["episodes_unfinished"])
+        log(f"recorded {info.message_count} messages of {report['episodes_checked']} finished episodes to "
+            f"{self.directory} (cpu {usage.ru_utime + usage.ru_stime:.2f} s): {lost} lost"
+            + (f" (published/recorded: {details})" if details else "")
+            + (f"; {unfinished} episodes started without an end recorded" if unfinished else ""))
+        return report
+
+    def _write_replay_data(self) -> None:
+        orders = self.orders
+        if orders is not None and any(start.orders_sha256 != orders.sha256 for start in self._starts):
+            self.get_logger().error(f"parameter 'orders' {orders.name} ({orders.sha256}) is not the order set of "
+                                    "the recorded episodes: no order data attached")
+            orders = None
+        write_replay_data(self.writer, orders, {
+            "run": ",".join(sorted({str(start.run) for start in self._starts})),
+            "seeds": ",".join(str(start.seed) for start in self._starts),
+            "sim_version": ",".join(sorted({start.sim_version for start in self._starts})),
+            "policies": ";".join(sorted({",".join(f"{k}={v}" for k, v in start.policies.items())
+                                         for start in self._starts})),
+        })
+
+
+class StopFlag:
+    """Set once the recording is to end: the recorder then drains what is still in flight (spin_until_drained)."""
+
+    def __init__(self) -> None:
+        self.requested_s: float | None = None
+
+    def request(self) -> None:
+        if self.requested_s is None:
+            self.requested_s = time.monotonic()
+
+    def on_signals(self) -> StopFlag:
+        """SIGINT/SIGTERM set the flag instead of shutting rclpy down, so that the recorder can drain."""
+        for number in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(number, lambda number, frame: self.request())
+        return self
+
+
+def spin_until_drained(executor: Any, node: RecorderNode, stop: StopFlag) -> None:
+    """Take messages in bursts: sleep poll_period_s while the (deep) reader queues fill, then take everything that
+    is waiting straight from the subscriptions. Fewer wake-ups, and no executor between DDS and the bag, keep the
+    recorder out of the way of the lockstep round trips it records; the executor only serves the ready timer and
+    the parameter services."""
+    config = node.config
+    while True:
+        # short sleeps until ready (the simulator waits for it) and while draining (the deployment is ending)
+        settled = node.announced_ready and stop.requested_s is None
+        time.sleep(config.poll_period_s if settled else min(config.poll_period_s, _SHORT_PERIOD_S))
+        # read before the burst: only a burst begun after the stop may end the recording, so everything handed
+        # over before the stop is in it, however long the burst in progress at the stop took
+        stopping_since = stop.requested_s
+        node.take_waiting()
+        executor.spin_once(timeout_sec=0)
+        if stopping_since is None:
+            continue
+        now = time.monotonic()
+        if now - node.last_message_s >= config.drain_s or now - stopping_since >= config.drain_max_s:
+            return
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Record until SIGINT/SIGTERM; returns the exit code."""
+    if init_ros("aope_recorder", argv, signal_handler_options=SignalHandlerOptions.NO) is None:
+        return EXIT_CONFIG
+    stop = StopFlag().on_signals()
+    node: RecorderNode | None = None
+    code = 0
+    try:
+        node = RecorderNode()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        spin_until_drained(executor, node, stop)
+    except (ConfigError, OrderDataError, BagError, ValueError) as error:
+        print(f"aope_recorder: {error}", file=sys.stderr)
+        return EXIT_CONFIG
+    except ExternalShutdownException:
+        pass
+    finally:
+        if node is not None:
+            report = node.finish()
+            code = EXIT_LOST if int(report["lost_messages"]) else 0
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,639 @@
+"""The simulator as a ROS 2 node: the clock source, asking the four agent nodes for every decision.
+
+    python -m aope_sim_node.ros.node --ros-args -p orders:=LM -p seed:=1 -p episodes:=1
+
+Lockstep by default: each decision request waits for its answer (`real_time_factor` > 0 paces sim time
+against wall time instead of running as fast as possible). Before the first request the node waits until all
+four agents have announced their policy (latched policy_info), never by counting subscribers; an agent that
+does not announce within `announce_timeout_s` ends the node with exit code 3 and a message naming it.
+
+Answers are checked (aope_interfaces_py.codec, then episode, k, range and mask); a refused answer is logged
+with its reason and counted in the episode_end message, and the request stays pending. A pending request is
+sent again every `answer_timeout_s` (and at once when its agent re-announces itself, e.g. after a restart),
+so an agent killed and restarted mid-episode loses no decision and none is applied twice; after
+`agent_lost_timeout_s` without an answer the node gives up with exit code 4.
+
+It runs `episodes` episodes (seeds seed, seed+1, ...) and exits 0, or with `serve:=true` stays up and runs
+the episodes asked for on the run_episodes topic (a list of seeds per message). Exit codes: 0 done, 2 bad
+configuration, 3 agents missing at start, 4 agent lost mid-episode.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import json
+import math
+import sys
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import rclpy
+from rclpy.clock import Clock, ClockType
+from rclpy.duration import Duration
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.task import Future
+from rcl_interfaces.msg import SetParametersResult
+from rosgraph_msgs.msg import Clock as ClockMsg
+
+from aope_sim_node.sim.traces import TraceWriter
+from aope_interfaces_py.agents import AGENT_NAMES, TICKS_PER_S, AgentId, tick_to_s
+from aope_interfaces_py.codec import (
+    REJECT_REASONS,
+    ActionMsg,
+    CodecError,
+    DecisionAppliedMsg,
+    DecisionRequestMsg,
+    EpisodeEndMsg,
+    EpisodeStartMsg,
+    NonFiniteError,
+    PolicyInfoMsg,
+    ReadyMsg,
+    RunEpisodesMsg,
+    decode_serialized,
+    encode_clock,
+    encode_serialized,
+    message_types,
+)
+from aope_interfaces_py.params import (
+    ConfigError,
+    config_field,
+    declare_config,
+    init_ros,
+    spin_until_done,
+)
+from aope_interfaces_py.qos import CLOCK_QOS, COMMAND_QOS, DECISION_QOS, EPISODE_QOS, LATCHED_QOS
+from aope_interfaces_py.topics import AOPE_NAMESPACE, SIM_NODE, Topics
+from aope_sim_node.sim.contract import DecisionRequest, EpisodeEnd
+from aope_sim_node.sim.simulator import Simulator
+from aope_sim_node.sim.orders import OrderDataError, OrderSet, load_orders
+
+__all__ = ["EXIT_AGENT_LOST", "EXIT_AGENTS_MISSING", "EXIT_CONFIG", "SimConfig", "SimNode", "main", "trace_file_name"]
+
+EXIT_CONFIG = 2
+EXIT_AGENTS_MISSING = 3
+EXIT_AGENT_LOST = 4
+
+CLOCK_PERIOD_TICKS = 10 * TICKS_PER_S
+"""/clock goes out at every decision and at least every 10 s of sim time."""
+_WATCHDOG_PERIOD_S = 0.05
+_DELIVERY_TIMEOUT_S = 5.0
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """The simulator node's parameters (one ROS parameter per field)."""
+
+    orders: str = config_field("LM", "order set: LM | HM | PATH.csv | generated:low-mix:SEED | generated:high-mix:SEED")
+    locations: str = config_field("", "storage-location file, for orders:=PATH.csv")
+    t_ofs: float = config_field(0.0, "t_ofs in ksec of the terminal reward (0 = the order set's own)", minimum=0.0)
+    backend: str = config_field("", "simulator backend cpp | python ('' = $AOPE_SIM_BACKEND, else cpp)")
+    seed: int = config_field(1, "seed of the first episode; the start episodes use seed, seed+1, ...",
+                             minimum=0, maximum=2**32 - 1)
+    episodes: int = config_field(1, "episodes to run at start", minimum=0)
+    serve: bool = config_field(False, "after the start episodes, stay up and run the seeds sent on run_episodes")
+    run_id: int = config_field(0, "run id carried in every episode message (the episode uid is run, episode, seed)",
+                               minimum=0, maximum=2**53)
+    real_time_factor: float = config_field(0.0, "sim seconds per wall second; 0 = as fast as the agents answer",
+                                           minimum=0.0, dynamic=True)
+    announce_timeout_s: float = config_field(30.0, "wall seconds to wait for the four agents' announcements",
+                                             minimum=0.1)
+    answer_timeout_s: float = config_field(1.0, "wall seconds before a pending request is sent again", minimum=0.01)
+    agent_lost_timeout_s: float = config_field(60.0, "wall seconds without a valid answer before giving up",
+                                               minimum=0.1)
+    wait_for_recorder: bool = config_field(False, "also wait for the recorder's ready announcement before starting")
+    trace_dir: str = config_field("", "write each episode's decision trace (vectors format) into this directory")
+    results_path: str = config_field("", "append one JSON line per episode (results and round-trip latencies)")
+    policy_label: str = config_field("", "policy name for trace headers ('' = from the agents' policy ids)")
+
+    def __post_init__(self) -> None:
+        if self.backend not in ("", "cpp", "python"):
+            raise ConfigError(f"parameter 'backend' must be '', 'cpp' or 'python', got {self.backend!r}")
+        if self.episodes == 0 and not self.serve:
+            raise ConfigError("parameter 'episodes' is 0 and 'serve' is false: there is nothing to run")
+        if self.agent_lost_timeout_s < self.answer_timeout_s:
+            raise ConfigError(f"parameter 'agent_lost_timeout_s' ({self.agent_lost_timeout_s}) must be at least "
+                              f"'answer_timeout_s' ({self.answer_timeout_s})")
+
+    def load_orders(self) -> OrderSet:
+        return load_orders(self.orders, locations=self.locations or None, t_ofs=self.t_ofs or None)
+
+
+def trace_file_name(orders: str, seed: int, policy: str) -> str:
+    """'<orders>_seed<S>_<policy>.jsonl.gz' as in ../shared/vectors (unsafe characters become '_')."""
+    safe = "".join(ch if ch.isalnum() or ch in "._-" else "_" for ch in f"{Path(orders).stem}_seed{seed}_{policy}")
+    return f"{safe}.jsonl.gz"
+
+
+def _percentiles(samples: list[float]) -> dict[str, float]:
+    if not samples:
+        return {}
+    values = np.asarray(samples)
+    return {f"p{q}": float(np.percentile(values, q)) for q in (50, 95, 99)} | {"max": float(values.max())}
+
+
+@dataclass
+class _Pending:
+    """The decision the simulator waits for."""
+
+    request: DecisionRequest
+    rule_features: bool
+    first_sent_s: float
+    last_sent_s: float
+    attempt: int = 0
+    sent: Any = None
+    """The first Float64MultiArray sent for it (a trace is written from the messages sent)."""
+
+
+@dataclass
+class _Episode:
+    """Bookkeeping of the running episode."""
+
+    index: int
+    seed: int
+    started_s: float
+    cpu_started_s: float
+    """This process's CPU time at the start (the result reports the simulator node's CPU per episode)."""
+    published: dict[str, int]
+    rejected: dict[str, int]
+    duplicates: int = 0
+    resent: int = 0
+    clock_tick: int = -1
+    """Last tick sent on /clock."""
+    applied: int = 0
+    """Decisions applied so far: answers for a smaller k are duplicates."""
+    round_trips_ms: list[float] = field(default_factory=list)
+    trace: TraceWriter | None = None
+
+
+class SimNode(Node):
+    """Wraps aope_sim_node.sim.simulator.Simulator; see the module docstring."""
+
+    def __init__(self) -> None:
+        super().__init__(SIM_NODE, namespace=f"/{AOPE_NAMESPACE}", enable_rosout=False)
+        self.tap: Callable[[str, bytes], None] | None = None
+        """Gets (topic, CDR bytes) of every message this node publishes, just before it goes out, and of every
+        answer it receives, before anything else is done with it: the recorder in this process
+        (aope_sim_node.recording.composed)."""
+        self.config = declare_config(self, SimConfig)
+        namespace = self.get_namespace()
+        if not namespace.endswith(f"/{AOPE_NAMESPACE}"):
+            raise ConfigError(f"node namespace {namespace!r} must end in /{AOPE_NAMESPACE} (remap it to "
+                              f"<instance>/{AOPE_NAMESPACE})")
+        self.topics = Topics(namespace[: -len(AOPE_NAMESPACE) - 1])
+        self.orders = self.config.load_orders()
+        self.sim = Simulator(self.orders, self.config.backend or None)
+        self.n_actions = self.sim.dims.n_actions
+        self.sim_version = importlib.metadata.version("aope")
+        self.finished: Future = Future()
+        """Completed with the exit code when the node is done."""
+        self.get_logger().info(f"config {self.config}; orders {self.orders.id()}; backend {self.sim.backend}; "
+                               f"topics under {self.topics.node_namespace}")
+
+        self._request_pubs = [self._publisher(self.topics.request(a), DECISION_QOS) for a in AgentId]
+        self._applied_pub = self._publisher(self.topics.applied, EPISODE_QOS)
+        self._start_pub = self._publisher(self.topics.episode_start, EPISODE_QOS)
+        self._end_pub = self._publisher(self.topics.episode_end, EPISODE_QOS)
+        self._clock_pub = self.create_publisher(ClockMsg, self.topics.clock, CLOCK_QOS)
+        float_array = message_types()[0]
+        for agent in AgentId:
+            self.create_subscription(float_array, self.topics.action(agent),
+                                     lambda msg, agent=agent: self._on_action(agent, msg), DECISION_QOS,
+                                     raw=True)
+            self.create_subscription(float_array, self.topics.policy_info(agent),
+                                     lambda msg, agent=agent: self._on_policy_info(agent, msg), LATCHED_QOS,
+                                     raw=True)
+        # raw: the callbacks get the CDR bytes, decoded directly by the codec (no Python message objects)
+        self.create_subscription(float_array, self.topics.run_episodes, self._on_run_episodes, COMMAND_QOS,
+                                 raw=True)
+        self.create_subscription(float_array, self.topics.recorder_ready, self._on_recorder_ready, LATCHED_QOS,
+                                 raw=True)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._watchdog = self.create_timer(_WATCHDOG_PERIOD_S, self._on_watchdog, clock=self._steady)
+        self._pace_timer: Any = None
+        self._real_time_factor = self.config.real_time_factor
+
+        self._policies: dict[AgentId, PolicyInfoMsg] = {}
+        self._refused: dict[AgentId, str] = {}
+        """Why an agent's latest announcement was not accepted (shown if the start-up wait fails)."""
+        self._recorder_ready = not self.config.wait_for_recorder
+        self._seeds: deque[int] = deque(range(self.config.seed, self.config.seed + self.config.episodes))
+        self._episode_count = 0
+        self._episode: _Episode | None = None
+        self._pending: _Pending | None = None
+        self._next_global_state: np.ndarray | None = None
+        self._started_s = time.monotonic()
+        self._announce_deadline_s = self._started_s + self.config.announce_timeout_s
+        self._first_request_s: float | None = None
+        self._results = Path(self.config.results_path) if self.config.results_path else None
+
+    def _publisher(self, topic: str, qos: Any) -> Any:
+        return self.create_publisher(message_types()[0], topic, qos)
+
+    def tapped_topics(self) -> list[str]:
+        """The topics whose messages the tap sees: all this node publishes, and the agents' answers."""
+        return list(self.topics.per_episode())
+
+    def run(self) -> int:
+        """Spin until the episodes are done and what was published is delivered; the exit code."""
+        spin_until_done(self, self.finished)
+        if not self.wait_for_delivery(_DELIVERY_TIMEOUT_S):
+            self.get_logger().warn(f"some messages were not acknowledged by every subscriber within "
+                                   f"{_DELIVERY_TIMEOUT_S} s of the end")
+        return int(self.finished.result())
+
+    def wait_for_delivery(self, timeout_s: float) -> bool:
+        """Before exiting: wait until every subscriber (e.g. the recorder) acknowledged what was published, so
+        that the last episode_end is not lost with the process. False if some were still unacknowledged."""
+        deadline = time.monotonic() + timeout_s
+        publishers = [*self._request_pubs, self._applied_pub, self._start_pub, self._end_pub, self._clock_pub]
+        return all(p.wait_for_all_acked(Duration(seconds=max(0.0, deadline - time.monotonic())))
+                   for p in publishers)
+
+    # ---- start-up: announcements -------------------------------------------------------------------------
+
+    def _on_policy_info(self, agent: AgentId, message: bytes) -> None:
+        topic = self.topics.policy_info(agent)
+        try:
+            info = decode_serialized(message, PolicyInfoMsg)
+            problem = self._announcement_problem(agent, info)
+        except CodecError as error:
+            problem = str(error)
+        if problem:
+            self._refused[agent] = problem
+            self.get_logger().error(f"{topic}: announcement refused: {problem}")
+            return
+        self._refused.pop(agent, None)
+        previous = self._policies.get(agent)
+        self._policies[agent] = info
+        self.get_logger().info(f"{topic}: {AGENT_NAMES[agent]} announced policy {info.policy!r} (change "
+                               f"{info.change}, from k {info.k_from}, rule features "
+                               f"{'yes' if info.needs_rule_features else 'no'})")
+        pending = self._pending
+        if pending is not None and pending.request.agent == agent and previous is not None:
+            # the agent restarted or swapped its policy: ask again now instead of waiting for the timeout
+            self._send_request(pending, resend=True)
+        self._maybe_start()
+
+    def _announcement_problem(self, agent: AgentId, info: PolicyInfoMsg) -> str:
+        if info.agent != agent:
+            return f"it names agent {AGENT_NAMES[info.agent]} on the topic of {AGENT_NAMES[agent]}"
+        if info.orders_sha256 != self.orders.sha256:
+            return (f"the agent runs orders {info.orders!r} (sha256 {info.orders_sha256[:12]}…) but the simulator "
+                    f"runs {self.orders.name!r} (sha256 {self.orders.sha256[:12]}…)")
+        if info.n_actions != self.n_actions[agent]:
+            return f"n_actions {info.n_actions}, expected {self.n_actions[agent]}"
+        return ""
+
+    def _on_recorder_ready(self, message: bytes) -> None:
+        try:
+            ready = decode_serialized(message, ReadyMsg)
+        except CodecError as error:
+            self.get_logger().error(f"{self.topics.recorder_ready}: {error}")
+            return
+        self.get_logger().info(f"{self.topics.recorder_ready}: {ready.role} {ready.node} (pid {ready.pid}) ready")
+        self._recorder_ready = True
+        self._maybe_start()
+
+    def _maybe_start(self) -> None:
+        if self._episode is None and self._ready() and self._seeds:
+            self._start_episode(self._seeds.popleft())
+
+    def _ready(self) -> bool:
+        return len(self._policies) == len(AgentId) and self._recorder_ready
+
+    def _on_run_episodes(self, message: bytes) -> None:
+        try:
+            request = decode_serialized(message, RunEpisodesMsg)
+        except CodecError as error:
+            self.get_logger().error(f"{self.topics.run_episodes}: request refused: {error}")
+            return
+        if not self.config.serve:
+            self.get_logger().warn(f"{self.topics.run_episodes}: request {request.request_id} ignored: serve is "
+                                   "false")
+            return
+        bad = [seed for seed in request.seeds if not 0 <= seed < 2**32]
+        if bad:
+            self.get_logger().error(f"{self.topics.run_episodes}: request {request.request_id} refused: seeds must "
+                                    f"be in 0..2^32-1, got {bad}")
+            return
+        self.get_logger().info(f"{self.topics.run_episodes}: request {request.request_id}: seeds {request.seeds}")
+        self._seeds.extend(request.seeds)
+        self._maybe_start()
+
+    def _on_set_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        for parameter in parameters:
+            if parameter.name == "real_time_factor":
+                value = parameter.value
+                if not isinstance(value, (int, float)) or isinstance(value, bool) or value < 0:
+                    return SetParametersResult(successful=False, reason=f"real_time_factor must be >= 0, got "
+                                                                        f"{value!r}")
+                self._real_time_factor = float(value)
+                if self._episode is not None:  # pace from here on, not from the episode's start
+                    self._episode.started_s = time.monotonic() - self._sim_elapsed_s()
+        return SetParametersResult(successful=True)
+
+    # ---- episodes ------------------------------------------------------------------------------------------
+
+    def _start_episode(self, seed: int) -> None:
+        now = time.monotonic()
+        topics = self.topics
+        zero_counts = {topic: 0 for topic in (*(topics.request(a) for a in AgentId), topics.applied,
+                                              topics.episode_start, topics.episode_end, topics.clock)}
+        episode = _Episode(index=self._episode_count, seed=seed, started_s=now, cpu_started_s=time.process_time(),
+                           published=zero_counts,
+                           rejected=dict.fromkeys(REJECT_REASONS, 0))
+        self._episode_count += 1
+        self._episode = episode
+        policies = {AGENT_NAMES[a]: self._policies[a].policy for a in AgentId}
+        if self.config.trace_dir:
+            label = self.config.policy_label or _policies_label(policies)
+            path = Path(self.config.trace_dir) / trace_file_name(self.orders.name, seed, label)
+            episode.trace = TraceWriter(path, dataset=self.orders.name, seed=seed, policy=label)
+        self._publish(self._start_pub, topics.episode_start, EpisodeStartMsg(
+            run=self.config.run_id, episode=episode.index, seed=seed, t_ofs=self.orders.t_ofs,
+            n_ship=self.orders.n_ship, n_type=self.orders.n_type, n_items=self.orders.n_items,
+            n_orders=self.orders.n_orders, orders=self.orders.name, orders_sha256=self.orders.sha256,
+            sim_version=self.sim_version, backend=self.sim.backend, policies=policies))
+        self.get_logger().info(f"episode {episode.index}: seed {seed}, policies {policies}")
+        self._advance(self.sim.reset(seed))
+
+    def _advance(self, step: DecisionRequest | EpisodeEnd) -> None:
+        """Move sim time to the next decision (or the end): /clock on the way, paced if real_time_factor > 0.
+
+        The decision's own /clock goes out right after its request, to keep it off the round trip."""
+        episode = self._episode
+        if episode is None:
+            return
+        target = self.sim.tick if isinstance(step, DecisionRequest) else step.t_end
+        rtf = self._real_time_factor
+        while True:
+            last = episode.clock_tick
+            next_clock = last + CLOCK_PERIOD_TICKS if last >= 0 and target - last > CLOCK_PERIOD_TICKS else target
+            if rtf > 0:
+                wait_s = episode.started_s + tick_to_s(next_clock) / rtf - time.monotonic()
+                if wait_s > 0.0005:
+                    self._pace_timer = self.create_timer(wait_s, lambda: self._on_pace(step), clock=self._steady)
+                    return
+            if next_clock == target:
+                break
+            self._publish_clock(episode, next_clock)
+        if isinstance(step, DecisionRequest):
+            self._ask(step)
+            self._publish_clock(episode, target)
+        else:
+            self._publish_clock(episode, target)
+            self._end_episode(episode, step)
+
+    def _on_pace(self, step: DecisionRequest | EpisodeEnd) -> None:
+        if self._pace_timer is not None:
+            self._pace_timer.cancel()
+            self.destroy_timer(self._pace_timer)
+            self._pace_timer = None
+        self._advance(step)
+
+    def _sim_elapsed_s(self) -> float:
+        episode = self._episode
+        tick = episode.clock_tick if episode is not None and episode.clock_tick >= 0 else 0
+        return tick_to_s(tick) / self._real_time_factor if self._real_time_factor > 0 else 0.0
+
+    def _publish_clock(self, episode: _Episode, tick: int) -> None:
+        self._send(self._clock_pub, self.topics.clock, encode_clock(tick))
+        episode.clock_tick = tick
+
+    def _ask(self, request: DecisionRequest) -> None:
+        now = time.monotonic()
+        if self._first_request_s is None:
+            self._first_request_s = now
+            self.get_logger().info(f"first request {now - self._started_s:.3f} s after start")
+        info = self._policies[request.agent]
+        self._pending = _Pending(request=request, rule_features=info.needs_rule_features, first_sent_s=now,
+                                 last_sent_s=now)
+        self._pending.sent = self._send_request(self._pending, resend=False)
+        # built while the agent thinks: the critic state before the action, for the decision-applied message
+        self._next_global_state = self.sim.global_state()
+
+    def _send_request(self, pending: _Pending, resend: bool) -> Any:
+        """Publish the pending request (again, with the agent's current needs, when resend) and return it."""
+        episode = self._episode
+        if episode is None:
+            raise RuntimeError("a decision is pending outside an episode")
+        request = pending.request
+        if resend:
+            pending.attempt += 1
+            pending.last_sent_s = time.monotonic()
+            episode.resent += 1
+            pending.rule_features = self._policies[request.agent].needs_rule_features
+        message = DecisionRequestMsg.trusted(  # the core's own arrays; the agents' decoding validates them
+            run=self.config.run_id, episode=episode.index, seed=episode.seed, k=request.k, agent=request.agent,
+            conveyor=request.conveyor, frame=request.frame, attempt=pending.attempt,
+            observation=self.sim.observation(), mask=request.mask,
+            rule_features=self.sim.rule_features() if pending.rule_features else None)
+        return self._publish(self._request_pubs[request.agent], self.topics.request(request.agent), message)
+
+    def _publish(self, publisher: Any, topic: str, message: Any) -> bytes:
+        payload = encode_serialized(message)
+        self._send(publisher, topic, payload)
+        return payload
+
+    def _send(self, publisher: Any, topic: str, payload: bytes, counted: bool = False) -> None:
+        """Publish and count the message (`counted`: it is in the episode's counts already)."""
+        if self.tap is not None:
+            self.tap(topic, payload)  # first: the tap never sees an answer before its request
+        publisher.publish(payload)
+        if self._episode is not None and not counted:
+            self._episode.published[topic] += 1
+
+    # ---- answers -------------------------------------------------------------------------------------------
+
+    def _on_action(self, agent: AgentId, message: bytes) -> None:
+        received_s = time.monotonic()
+        topic = self.topics.action(agent)
+        if self.tap is not None:
+            self.tap(topic, message)
+        try:
+            answer = decode_serialized(message, ActionMsg)
+        except NonFiniteError as error:
+            self._reject(topic, "nan", str(error))
+            return
+        except CodecError as error:
+            self._reject(topic, "malformed", str(error))
+            return
+        episode, pending = self._episode, self._pending
+        reason = self._refusal(agent, answer, episode, pending)
+        if reason is not None:
+            self._reject(topic, *reason)
+            return
+        assert episode is not None and pending is not None  # _refusal accepts only then
+        episode.round_trips_ms.append((received_s - pending.last_sent_s) * 1e3)
+        request = pending.request
+        global_state = self._next_global_state
+        self._pending = None
+        step = self.sim.step(answer.action)
+        episode.applied += 1
+        applied = DecisionAppliedMsg.trusted(  # values from the core and the validated answer
+            run=self.config.run_id, episode=episode.index, seed=episode.seed, k=request.k, agent=request.agent,
+            conveyor=request.conveyor, frame=request.frame, action=answer.action, log_prob=answer.log_prob,
+            global_state=global_state, policy=answer.policy)
+        if isinstance(step, DecisionRequest) and self._real_time_factor == 0:
+            # the next request first: the decision-applied message is not on the round trip's critical path
+            self._advance(step)
+            self._publish_applied(episode, pending, applied)
+        else:
+            self._publish_applied(episode, pending, applied)
+            self._advance(step)
+
+    def _publish_applied(self, episode: _Episode, pending: _Pending, applied: DecisionAppliedMsg) -> None:
+        payload = self._publish(self._applied_pub, self.topics.applied, applied)
+        if episode.trace is not None:
+            # the trace is written from the very messages sent: what a recording of them would give
+            request = decode_serialized(pending.sent, DecisionRequestMsg)
+            done = decode_serialized(payload, DecisionAppliedMsg)
+            episode.trace.decision(done.agent, done.frame, done.action, request.mask, request.actor_input(),
+                                   done.global_state)
+
+    def _refusal(self, agent: AgentId, answer: ActionMsg, episode: _Episode | None,
+                 pending: _Pending | None) -> tuple[str, str] | None:
+        """(reason, explanation) when the answer cannot be applied to the pending decision, else None."""
+        uid = f"run {answer.run} episode {answer.episode} seed {answer.seed} k {answer.k}"
+        if answer.agent != agent:
+            return "unknown", f"answer names agent {AGENT_NAMES[answer.agent]} on the topic of {AGENT_NAMES[agent]}"
+        if answer.run != self.config.run_id or (episode is not None and answer.episode < episode.index) or (
+                episode is None and answer.episode < self._episode_count):
+            return "stale", f"answer for {uid} belongs to an earlier episode or run"
+        if episode is None or answer.episode != episode.index or answer.seed != episode.seed:
+            return "unknown", f"answer for {uid} matches no running episode"
+        if answer.k < episode.applied:
+            return "duplicate", f"answer for {uid}: decision {answer.k} was already applied"
+        if pending is None or answer.k != pending.request.k or pending.request.agent != agent:
+            return "unknown", f"answer for {uid}: no such decision was requested from {AGENT_NAMES[agent]}"
+        n_actions = self.n_actions[agent]
+        if answer.action >= n_actions:
+            return "out_of_range", f"answer for {uid}: action {answer.action} is outside 0..{n_actions - 1}"
+        if not pending.request.mask[answer.action]:
+            return "masked", f"answer for {uid}: action {answer.action} is masked out (not legal now)"
+        return None
+
+    def _reject(self, topic: str, reason: str, explanation: str) -> None:
+        episode = self._episode
+        if reason == "duplicate":
+            if episode is not None:
+                episode.duplicates += 1
+            self.get_logger().warn(f"{topic}: duplicate answer ignored: {explanation}")
+            return
+        if episode is not None:
+            episode.rejected[reason] += 1
+        self.get_logger().error(f"{topic}: answer rejected ({reason}): {explanation}")
+
+    def _on_watchdog(self) -> None:
+        now = time.monotonic()
+        if self._episode is None and not self._ready() and self._episode_count == 0:
+            if now > self._announce_deadline_s:
+                self._fail(EXIT_AGENTS_MISSING, self._missing_message())
+            return
+        pending = self._pending
+        if pending is None:
+            return
+        if now - pending.first_sent_s > self.config.agent_lost_timeout_s:
+            name = AGENT_NAMES[pending.request.agent]
+            self._fail(EXIT_AGENT_LOST, f"no valid answer from {name} for decision {pending.request.k} within "
+                                        f"{self.config.agent_lost_timeout_s} s ({pending.attempt} re-sends): giving up")
+        elif now - pending.last_sent_s > self.config.answer_timeout_s:
+            self.get_logger().warn(f"{self.topics.request(pending.request.agent)}: no answer for decision "
+                                   f"{pending.request.k} after {self.config.answer_timeout_s} s: sending it again")
+            self._send_request(pending, resend=True)
+
+    def _missing_message(self) -> str:
+        missing = [AGENT_NAMES[a] for a in AgentId if a not in self._policies]
+        parts = []
+        if missing:
+            reasons = [f"{AGENT_NAMES[a]}: {why}" for a, why in self._refused.items()]
+            parts.append(f"no policy announcement from {', '.join(missing)} within "
+                         f"{self.config.announce_timeout_s} s (topics "
+                         f"{', '.join(self.topics.policy_info(AgentId[n]) for n in missing)})"
+                         + (f"; refused: {'; '.join(reasons)}" if reasons else "")
+                         + ": are the agent nodes running, with the same ROS_DOMAIN_ID and orders?")
+        if not self._recorder_ready:
+            parts.append(f"no recorder announcement on {self.topics.recorder_ready}")
+        return "; ".join(parts)
+
+    def _fail(self, code: int, message: str) -> None:
+        self.get_logger().fatal(message)
+        if self._episode is not None and self._episode.trace is not None:
+            self._episode.trace.close()  # an unfinished trace is discarded by TraceWriter
+        if not self.finished.done():
+            self.finished.set_result(code)
+
+    def _end_episode(self, episode: _Episode, end: EpisodeEnd) -> None:
+        wall_s = time.monotonic() - episode.started_s
+        episode.published[self.topics.episode_end] += 1  # the message counts itself
+        message = EpisodeEndMsg(
+            run=self.config.run_id, episode=episode.index, seed=episode.seed, t_end=end.t_end,
+            makespan_s=end.makespan_s, decisions=dict(end.decisions), rejected=episode.rejected,
+            duplicates=episode.duplicates, resent=episode.resent, published=episode.published)
+        self._send(self._end_pub, self.topics.episode_end, encode_serialized(message), counted=True)
+        if episode.trace is not None:
+            episode.trace.end(end.t_end, end.makespan_s, end.decisions)
+            episode.trace.close()
+        result = {
+            "seed": end.seed, "makespan_s": end.makespan_s, "t_end": end.t_end, "decisions": dict(end.decisions),
+            "run": self.config.run_id, "episode": episode.index, "wall_s": wall_s,
+            "sim_node_cpu_s": time.process_time() - episode.cpu_started_s,
+            "first_request_monotonic_s": self._first_request_s,
+            "rejected": episode.rejected, "duplicates": episode.duplicates, "resent": episode.resent,
+            "round_trip_ms": _percentiles(episode.round_trips_ms),
+            "round_trip_samples_ms": [round(v, 4) for v in episode.round_trips_ms],
+        }
+        if self._results is not None:
+            with self._results.open("a", encoding="utf-8") as stream:
+                stream.write(json.dumps(result) + "\n")
+        latency = result["round_trip_ms"]
+        self.get_logger().info(
+            f"episode {episode.index} seed {end.seed}: makespan {end.makespan_s:.1f} s (t_end {end.t_end}), "
+            f"{end.n_decisions} decisions, wall {wall_s:.3f} s, round trip p50 {latency.get('p50', math.nan):.3f} "
+            f"ms p99 {latency.get('p99', math.nan):.3f} ms, rejected {sum(episode.rejected.values())}, duplicates "
+            f"{episode.duplicates}, re-sent {episode.resent}")
+        self._episode = None
+        if self._seeds:
+            self._start_episode(self._seeds.popleft())
+        elif not self.config.serve and not self.finished.done():
+            self.finished.set_result(0)
+
+
+def _policies_label(policies: dict[str, str]) -> str:
+    """A trace header's policy when the launcher gave none: the common id, else 'fr=…,pc=…,pr1=…,pr2=…'."""
+    ids = set(policies.values())
+    if len(ids) == 1:
+        return ids.pop()
+    return ",".join(f"{name.lower()}={policy_id}" for name, policy_id in policies.items())
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the node until its episodes are done (or SIGINT/SIGTERM); returns the exit code."""
+    if init_ros("aope_sim_node", argv) is None:
+        return EXIT_CONFIG
+    node: SimNode | None = None
+    try:
+        node = SimNode()
+        return node.run()
+    except (ConfigError, OrderDataError, ValueError) as error:
+        print(f"aope_sim_node: {error}", file=sys.stderr)
+        return EXIT_CONFIG
+    except (KeyboardInterrupt, ExternalShutdownException):
+        return 0
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

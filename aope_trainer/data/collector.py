@@ -1,0 +1,537 @@
+"""Headless collection: episodes run with VecSimulator and written as the same wire messages the ROS deployment
+publishes (requests, actions, applied decisions, episode start and end, policy info), to a bag directory with one
+.mcap file per worker and a metadata.yaml listing them all.
+
+    with Collector(CollectorConfig(orders="LM", workers=2)) as collector:
+        result = collector.collect(resolve("random:0"), seeds=range(1, 65), out="runs/it0001")
+
+Policies (or learned weights inside a policy object) are handed over in memory with each collect() call; the
+worker processes, each holding its simulators, live as long as the Collector. Episode seeds follow
+`--seed S --episodes N` → S … S+N−1, and each episode's uid is (config.run, its index in `seeds`, seed).
+
+Stamps follow aope_sim_node.recording.wire_blocks.stamps_ns: the physical sim tick of each message (its decision's tick, 0 for
+the episode start and the policy info, t_end for the episode end, the clock's own value). No clock is read. The
+/clock messages are those the simulator node publishes (wire_blocks.clock_ticks), so that a headless bag holds
+the messages of a ROS one.
+"""
+
+from __future__ import annotations
+
+import functools
+import multiprocessing
+import sys
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from aope_agents.policies.policy import PolicyBatch
+from aope_agents.policies.registry import JointPolicy, resolve
+from aope_interfaces_py import codec
+from aope_interfaces_py.agents import AGENT_NAMES, OBS_DIMS, RULE_FEATURE_DIMS, AgentId
+from aope_interfaces_py.topics import Topics
+from aope_sim_node.recording.bag_writer import BagError, BagFileInfo, BagFileWriter, OfferedQos, TopicSpec, write_bag_metadata
+from aope_sim_node.recording.bag_episodes import write_replay_data
+from aope_sim_node.sim.simulator import VecSimulator
+from aope_sim_node.sim.orders import OrderSet, load_orders
+from aope_sim_node.recording.wire_blocks import (
+    BlockEncoder,
+    decision_ticks,
+    encode_block,
+    encode_clocks,
+    episode_clock_ticks,
+    layout_for,
+    stamps_ns,
+)
+from aope_interfaces_py.cli import option, parse_config
+
+__all__ = [
+    "CollectResult",
+    "CollectCommand",
+    "Collector",
+    "CollectorConfig",
+    "EpisodeBagWriter",
+    "EpisodeBatch",
+    "bag_topics",
+    "main",
+    "simulate_batch",
+    "simulator_version",
+]
+
+
+
+@functools.lru_cache(maxsize=1)
+def simulator_version() -> str:
+    """The installed aope package version (pyproject.toml), as episode_start.sim_version."""
+    try:
+        return version("aope")
+    except PackageNotFoundError:
+        return "0+unknown"
+
+
+def bag_topics(topics: Topics) -> list[TopicSpec]:
+    """Every AOPE topic with its type and offered QoS, from aope_interfaces_py."""
+    from aope_interfaces_py.qos import PROFILES  # rclpy.qos: only its enums, no ROS process
+
+    return [TopicSpec(spec.name, spec.type_name, OfferedQos.from_profile(PROFILES[spec.qos])) for spec in topics.all()]
+
+
+@dataclass(frozen=True)
+class CollectorConfig:
+    """How headless collection runs and writes."""
+
+    orders: str = "LM"
+    """LM | HM | PATH.csv | generated:low-mix:SEED | generated:high-mix:SEED"""
+    locations: str | None = None
+    """storage-location file for a PATH.csv order set"""
+    t_ofs: float | None = None
+    """t_ofs in ksec for user data (LM/HM bring their own)"""
+    instance: str = ""
+    """instance namespace of the topic names, as in the ROS deployment"""
+    run: int = 0
+    """run id of the episode uids"""
+    workers: int = 1
+    """worker processes (1 = collect in this process)"""
+    lockstep: int = 16
+    """episodes each worker steps together in one VecSimulator"""
+    zstd_level: int = 1
+    chunk_bytes: int = 4 << 20
+    backend: str | None = None
+    """simulator backend (None: $AOPE_SIM_BACKEND, else the compiled core)"""
+
+    def __post_init__(self) -> None:
+        if self.workers < 1:
+            raise ValueError(f"CollectorConfig.workers must be >= 1, got {self.workers}")
+        if self.lockstep < 1:
+            raise ValueError(f"CollectorConfig.lockstep must be >= 1, got {self.lockstep}")
+        if self.run < 0:
+            raise ValueError(f"CollectorConfig.run must be >= 0, got {self.run}")
+
+    def load_orders(self) -> OrderSet:
+        return load_orders(self.orders, locations=self.locations, t_ofs=self.t_ofs)
+
+
+@dataclass
+class _Steps:
+    """One agent's decisions of a batch, appended step by step."""
+
+    columns: dict[str, list[np.ndarray]] = field(default_factory=dict)
+
+    def add(self, **values: np.ndarray) -> None:
+        for name, value in values.items():
+            self.columns.setdefault(name, []).append(value)
+
+    def stacked(self) -> dict[str, np.ndarray]:
+        return {name: np.concatenate(parts) for name, parts in self.columns.items()}
+
+
+class EpisodeBagWriter:
+    """Writes AOPE wire messages of whole episode batches into one BagFileWriter, as blocks; the decisions' bytes
+    are built by wire_blocks.BlockEncoder on the writer's compression threads, so the batch must stay unchanged
+    until the writer finishes."""
+
+    def __init__(self, writer: BagFileWriter, orders: OrderSet, topics: Topics, run: int, backend: str) -> None:
+        self.writer = writer
+        self.orders = orders
+        self.topics = topics
+        self.run = run
+        self.backend = backend
+        self.channels = {spec.name: writer.add_topic(spec) for spec in bag_topics(topics)}
+        # the order set's facts the messages carry, computed once (sha256 and the counts walk the order data)
+        self._order_fields = {"n_ship": orders.n_ship, "n_type": orders.n_type, "n_items": orders.n_items,
+                              "orders": orders.name, "orders_sha256": orders.sha256}
+        self._n_orders = orders.n_orders
+
+    def write_message(self, topic: str, tick: int, message: Any) -> None:
+        self.write_messages(topic, [tick], [message])
+
+    def write_messages(self, topic: str, ticks: Sequence[int], messages: Sequence[Any]) -> None:
+        """Codec messages on one topic, stamped with their ticks; those of one layout go as one block."""
+        groups: dict[tuple[Any, ...], tuple[Any, list[int]]] = {}
+        for i, message in enumerate(messages):
+            layout = layout_for(message)
+            groups.setdefault(layout.dims, (layout, []))[1].append(i)
+        for layout, members in groups.values():
+            values = np.stack([codec.values_of(messages[i]) for i in members])
+            columns = {name: values[:, stride : stride + size] for name, size, stride in layout.dims
+                       if size > 0 and name != "wire_version"}
+            stamps = stamps_ns(np.asarray([ticks[i] for i in members]))
+            self.writer.write_block(self.channels[topic], stamps, stamps, encode_block(layout, columns, len(members)))
+
+    def write_policy_infos(self, policy: JointPolicy, k_from: int = 0) -> None:
+        n_actions = (self._order_fields["n_ship"], self._order_fields["n_type"], 3, 4)
+        for agent in AgentId:
+            agent_policy = policy[agent]
+            self.write_message(self.topics.policy_info(agent), 0, codec.PolicyInfoMsg(
+                agent=agent, change=0, k_from=k_from, obs_dim=OBS_DIMS[agent], n_actions=n_actions[agent],
+                rule_feature_dim=RULE_FEATURE_DIMS[agent], needs_actor_input=agent_policy.needs_actor_input,
+                needs_rule_features=agent_policy.needs_rule_features, policy=agent_policy.policy_id,
+                **self._order_fields,
+            ))
+
+    def write_episode_start(self, episode: int, seed: int, policy: JointPolicy) -> None:
+        self.write_message(self.topics.episode_start, 0, self.episode_start(episode, seed, policy))
+
+    def write_episode_end(self, episode: int, seed: int, t_end: int, decisions: dict[str, int], n_clocks: int) -> None:
+        self.write_message(self.topics.episode_end, t_end, self.episode_end(episode, seed, t_end, decisions, n_clocks))
+
+    def episode_start(self, episode: int, seed: int, policy: JointPolicy) -> codec.EpisodeStartMsg:
+        """The episode_start message the simulator node publishes for this episode."""
+        return codec.EpisodeStartMsg(
+            run=self.run, episode=episode, seed=seed, t_ofs=self.orders.t_ofs, n_orders=self._n_orders,
+            **self._order_fields, sim_version=simulator_version(),
+            backend=self.backend, policies={name: policy[agent].policy_id for name, agent in zip(AGENT_NAMES, AgentId)},
+        )
+
+    def episode_end(self, episode: int, seed: int, t_end: int, decisions: dict[str, int],
+                    n_clocks: int) -> codec.EpisodeEndMsg:
+        """The episode_end message the simulator node publishes, with its published counts in its key order."""
+        published = {self.topics.request(agent): decisions[agent.name] for agent in AgentId}
+        published[self.topics.applied] = sum(decisions.values())
+        published[self.topics.episode_start] = 1
+        published[self.topics.episode_end] = 1
+        published[self.topics.clock] = n_clocks
+        return codec.EpisodeEndMsg(
+            run=self.run, episode=episode, seed=seed, t_end=t_end, makespan_s=t_end / 10, decisions=decisions,
+            rejected=dict.fromkeys(codec.REJECT_REASONS, 0), duplicates=0, resent=0, published=published,
+        )
+
+    def write_batch(self, batch: EpisodeBatch) -> None:
+        """Every message of the batch's episodes: requests and applied decisions agent by agent; in chunks of their
+        own the answers and the /clock messages, which a training reader skips without decompressing them
+        (read_episodes(skip_answers=True)); then starts and ends. The decisions come first: their chunks compress
+        while the small messages are encoded."""
+        summaries = batch.summaries
+        answers = []
+        for agent, columns in batch.decisions.items():
+            write = self._decision_writes(agent, batch.policy[agent].policy_id, columns)
+            if write:
+                write["request"]()
+                write["applied"]()
+                answers.append(write["action"])
+        self.writer.end_chunk()
+        for write_answers in answers:
+            write_answers()
+        clocks, n_clocks = self._clock_ticks(batch)
+        stamps = stamps_ns(clocks)
+        self.writer.write_block(self.channels[self.topics.clock], stamps, stamps, encode_clocks(clocks))
+        self.writer.end_chunk()
+        self.write_messages(self.topics.episode_start, [0] * len(summaries),
+                            [self.episode_start(s["episode"], s["seed"], batch.policy) for s in summaries])
+        self.write_messages(self.topics.episode_end, [s["t_end"] for s in summaries], [
+            self.episode_end(s["episode"], s["seed"], s["t_end"], s["decisions"], n)
+            for s, n in zip(summaries, n_clocks)
+        ])
+
+    @staticmethod
+    def _clock_ticks(batch: EpisodeBatch) -> tuple[np.ndarray, list[int]]:
+        """The /clock values the simulator node would publish in the batch's episodes (episode after episode, in
+        the order of batch.summaries), and their number in each episode."""
+        episodes = np.concatenate([columns["episode"] for columns in batch.decisions.values()])
+        ks = np.concatenate([columns["k"] for columns in batch.decisions.values()])
+        ticks = np.concatenate([decision_ticks(np.full(len(columns["k"]), agent), columns["k"], columns["frame"])
+                                for agent, columns in batch.decisions.items()])
+        order = np.lexsort((ks, episodes))
+        episodes, ticks = episodes[order], ticks[order]
+        wanted = np.array([summary["episode"] for summary in batch.summaries])
+        begins, ends = np.searchsorted(episodes, wanted, "left"), np.searchsorted(episodes, wanted, "right")
+        # each episode's decision ticks in k order, then its t_end
+        parts = [part for summary, begin, end in zip(batch.summaries, begins, ends)
+                 for part in (ticks[begin:end], [summary["t_end"]])]
+        starts = np.concatenate([[0], np.cumsum(ends - begins + 1)[:-1]])
+        clocks, counts = episode_clock_ticks(np.concatenate(parts), starts)
+        return clocks, counts.tolist()
+
+    def write_decisions(self, agent: AgentId, policy_id: str, steps: dict[str, np.ndarray]) -> None:
+        """Requests, actions and applied decisions of one agent: columns episode, seed, k, conveyor, frame,
+        observation, mask, [rule_features], action, log_prob, global_state (rows in any order). They are written
+        episode by episode, in k order: consecutive messages then differ little, which makes the chunks compress
+        faster and smaller (the message indexes carry the log times, so readers do not depend on this order)."""
+        for write in self._decision_writes(agent, policy_id, steps).values():
+            write()
+
+    def _decision_writes(self, agent: AgentId, policy_id: str, steps: dict[str, np.ndarray]
+                         ) -> dict[str, Callable[[], None]]:
+        """write_decisions' three blocks, "request", "action" and "applied", each written when called."""
+        n = len(steps["k"])
+        if n == 0:
+            return {}
+        order = np.lexsort((steps["k"], steps["episode"]))
+        stamps = stamps_ns(decision_ticks(np.full(n, agent), steps["k"], steps["frame"]))[order]
+        # float64 once: the three topics share these columns (BlockEncoder would convert them for each)
+        floats = {name: np.ascontiguousarray(column, dtype=np.float64) for name, column in steps.items()}
+        uid = {"run": self.run, "episode": floats["episode"], "seed": floats["seed"], "k": floats["k"],
+               "agent": int(agent)}
+        first = {name: value[0] for name, value in steps.items()}
+        request = codec.DecisionRequestMsg(
+            run=self.run, episode=first["episode"], seed=first["seed"], k=first["k"], agent=agent,
+            conveyor=first["conveyor"], frame=first["frame"], attempt=0, observation=first["observation"],
+            mask=first["mask"], rule_features=first.get("rule_features"),
+        )
+        request_columns = {**uid, "conveyor": floats["conveyor"], "frame": floats["frame"], "attempt": 0,
+                           "observation": floats["observation"], "mask": floats["mask"]}
+        if "rule_features" in floats:
+            request_columns["rule_features"] = floats["rule_features"]
+        action = codec.ActionMsg(run=self.run, episode=first["episode"], seed=first["seed"], k=first["k"],
+                                 agent=agent, action=first["action"], log_prob=first["log_prob"], policy=policy_id)
+        applied = codec.DecisionAppliedMsg(
+            run=self.run, episode=first["episode"], seed=first["seed"], k=first["k"], agent=agent,
+            conveyor=first["conveyor"], frame=first["frame"], action=first["action"], log_prob=first["log_prob"],
+            global_state=first["global_state"], policy=policy_id,
+        )
+        answer = {"action": floats["action"], "log_prob": floats["log_prob"]}
+
+        def write(topic: str, prototype: codec.WireMessage, columns: dict[str, Any]) -> Callable[[], None]:
+            encoder = BlockEncoder(layout_for(prototype), columns)
+
+            def fill(begin: int, end: int, out: np.ndarray) -> None:
+                encoder.fill(order[begin:end], out)
+
+            return functools.partial(self.writer.write_records, self.channels[topic], stamps, stamps,
+                                     encoder.layout.message_bytes, fill, n=n)
+
+        return {
+            "request": write(self.topics.request(agent), request, request_columns),
+            "action": write(self.topics.action(agent), action, {**uid, **answer}),
+            "applied": write(self.topics.applied, applied, {**uid, "conveyor": floats["conveyor"],
+                                                            "frame": floats["frame"], **answer,
+                                                            "global_state": floats["global_state"]}),
+        }
+
+
+@dataclass(frozen=True)
+class EpisodeBatch:
+    """Episodes simulated together, held in memory until written."""
+
+    policy: JointPolicy
+    summaries: list[dict[str, Any]]
+    """per episode: episode, seed, t_end, makespan_s, decisions"""
+    decisions: dict[AgentId, dict[str, np.ndarray]]
+    """per agent, the columns of EpisodeBagWriter.write_decisions"""
+
+    @property
+    def n_decisions(self) -> int:
+        return sum(len(columns["k"]) for columns in self.decisions.values())
+
+
+def simulate_batch(vec: VecSimulator, policy: JointPolicy, seeds: Sequence[int], first_episode: int) -> EpisodeBatch:
+    """Run vec.n episodes (one per seed) in lockstep, keeping every decision's wire-message content."""
+    if len(seeds) != vec.n:
+        raise ValueError(f"simulate_batch: {len(seeds)} seeds for a VecSimulator of {vec.n} episodes")
+    vec.reset(np.asarray(seeds, dtype=np.int64))
+    steps = {agent: _Steps() for agent in AgentId}
+    actions = np.zeros(vec.n, np.int64)
+    needs_features = {agent: policy[agent].needs_rule_features for agent in AgentId}
+    while not vec.all_done:
+        pending = [AgentId(a) for a in np.unique(vec.agent[~vec.done])]
+        actor_inputs = vec.actor_inputs()
+        global_states = vec.global_states()
+        rule_features = vec.rule_features() if any(needs_features[a] for a in pending) else None
+        for agent in pending:
+            rows = np.flatnonzero(vec.agent == agent)
+            n_actions = vec.dims.n_actions[agent]
+            masks = vec.masks[rows, :n_actions].copy()
+            features = None
+            if needs_features[agent] and rule_features is not None:
+                features = rule_features[rows, :n_actions, : RULE_FEATURE_DIMS[agent]].copy()
+            batch = PolicyBatch(
+                agent=agent, seeds=vec.seeds[rows], ks=vec.k[rows], masks=masks,
+                actor_inputs=(actor_inputs[rows, : vec.dims.actor_input[agent]]
+                              if policy[agent].needs_actor_input else None),
+                rule_features=features,
+            )
+            chosen, log_probs = policy[agent].act_batch(batch)
+            actions[rows] = chosen
+            record = {
+                "episode": rows + first_episode, "seed": vec.seeds[rows], "k": vec.k[rows],
+                "conveyor": vec.conveyor[rows], "frame": vec.frame[rows],
+                "observation": actor_inputs[rows, : OBS_DIMS[agent]], "mask": masks,
+                "action": np.asarray(chosen, dtype=np.int64), "log_prob": np.asarray(log_probs, dtype=np.float64),
+                "global_state": global_states[rows],
+            }
+            if features is not None:
+                record["rule_features"] = features
+            steps[agent].add(**record)
+        vec.step(actions)
+    summaries = [
+        {"episode": first_episode + i, "seed": int(seed), "t_end": int(vec.t_end[i]),
+         "makespan_s": int(vec.t_end[i]) / 10, "decisions": dict(zip(AGENT_NAMES, map(int, vec.decisions[i])))}
+        for i, seed in enumerate(seeds)
+    ]
+    return EpisodeBatch(policy, summaries, {agent: steps[agent].stacked() for agent in AgentId if steps[agent].columns})
+
+
+@dataclass(frozen=True)
+class _Task:
+    path: Path
+    policy: JointPolicy
+    seeds: tuple[int, ...]
+    first_episode: int
+
+
+class _Worker:
+    """The simulators of one process, reused for every task it gets."""
+
+    def __init__(self, config: CollectorConfig) -> None:
+        self.config = config
+        self.orders = config.load_orders()
+        self._vecs: dict[int, VecSimulator] = {}
+
+    def vec(self, n: int) -> VecSimulator:
+        """A VecSimulator of exactly n episodes (the last batch of a task may be smaller), made once."""
+        if n not in self._vecs:
+            self._vecs[n] = VecSimulator(self.orders, n, backend=self.config.backend)
+        return self._vecs[n]
+
+    def run(self, task: _Task) -> tuple[BagFileInfo, list[dict[str, Any]]]:
+        config = self.config
+        summaries: list[dict[str, Any]] = []
+        with BagFileWriter(task.path, zstd_level=config.zstd_level, chunk_bytes=config.chunk_bytes) as writer:
+            out = EpisodeBagWriter(writer, self.orders, Topics(config.instance), config.run,
+                                   self.vec(min(config.lockstep, len(task.seeds))).backend)
+            write_replay_data(writer, self.orders, {
+                "sim_version": simulator_version(),
+                "run": str(config.run),
+                "seeds": ",".join(str(seed) for seed in task.seeds),
+                "policies": ",".join(f"{name}={task.policy[agent].policy_id}"
+                                     for name, agent in zip(AGENT_NAMES, AgentId)),
+                "collector": repr(asdict(config)),
+            })
+            out.write_policy_infos(task.policy)
+            for begin in range(0, len(task.seeds), config.lockstep):
+                chunk = task.seeds[begin : begin + config.lockstep]
+                batch = simulate_batch(self.vec(len(chunk)), task.policy, chunk, task.first_episode + begin)
+                out.write_batch(batch)
+                summaries += batch.summaries
+        return writer.info(), summaries
+
+
+_WORKER: _Worker | None = None
+
+
+def _init_worker(config: CollectorConfig) -> None:
+    global _WORKER
+    _WORKER = _Worker(config)
+
+
+def _run_task(task: _Task) -> tuple[BagFileInfo, list[dict[str, Any]]]:
+    if _WORKER is None:
+        raise RuntimeError("collector worker used before its initializer ran")
+    return _WORKER.run(task)
+
+
+@dataclass(frozen=True)
+class CollectResult:
+    directory: Path
+    files: list[BagFileInfo]
+    episodes: list[dict[str, Any]]
+    """one summary per seed, in the order of the seeds: episode, seed, t_end, makespan_s, decisions"""
+
+
+class Collector:
+    """Reusable headless collection (see the module docstring). Close it, or use it as a context manager."""
+
+    def __init__(self, config: CollectorConfig) -> None:
+        self.config = config
+        self._pool: ProcessPoolExecutor | None = None
+        self._local: _Worker | None = None
+        if config.workers > 1:
+            self._pool = ProcessPoolExecutor(config.workers, mp_context=multiprocessing.get_context("spawn"),
+                                             initializer=_init_worker, initargs=(config,))
+        else:
+            self._local = _Worker(config)
+
+    def __enter__(self) -> Collector:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def collect(self, policy: JointPolicy, seeds: Sequence[int], out: str | Path) -> CollectResult:
+        """Run one episode per seed and write them to the bag directory `out` (which must not hold a bag yet)."""
+        seeds = [int(seed) for seed in seeds]
+        if not seeds:
+            raise ValueError("collect() needs at least one seed")
+        directory = Path(out)
+        if directory.exists() and any(directory.iterdir()):
+            raise BagError(f"{directory}: output directory is not empty (a bag is written into a new directory)")
+        directory.mkdir(parents=True, exist_ok=True)
+        n_files = min(self.config.workers, len(seeds))
+        share = -(-len(seeds) // n_files)
+        tasks = [
+            _Task(directory / f"{directory.name}_{i}.mcap", policy, tuple(seeds[i * share : (i + 1) * share]), i * share)
+            for i in range(n_files)
+            if seeds[i * share : (i + 1) * share]
+        ]
+        if self._pool is not None:
+            results = list(self._pool.map(_run_task, tasks))
+        elif self._local is not None:
+            results = [self._local.run(task) for task in tasks]
+        else:
+            raise BagError("collector is closed")
+        infos = [info for info, _ in results]
+        episodes = [summary for _, summaries in results for summary in summaries]
+        orders = self._local.orders if self._local is not None else self.config.load_orders()
+        write_bag_metadata(directory, infos, {
+            "aope.wire_version": str(codec.WIRE_VERSION),
+            "aope.orders": orders.name,
+            "aope.orders_sha256": orders.sha256,
+            "aope.run": str(self.config.run),
+            "aope.seeds": ",".join(map(str, seeds)),
+        })
+        return CollectResult(directory, infos, episodes)
+
+
+@dataclass(frozen=True)
+class CollectCommand:
+    """collect.sh: episodes S … S+N−1 of one policy, written headless to a new bag directory."""
+
+    out: str = option(help="bag directory to create")
+    orders: str = option("LM", help="LM | HM | PATH.csv | generated:low-mix:SEED | generated:high-mix:SEED")
+    locations: str | None = option(None, help="storage-location file for --orders PATH.csv")
+    t_ofs: float | None = option(None, help="t_ofs in ksec for user order data (LM/HM bring their own)")
+    policy: str = option("random:0", help="policy spec of aope_agents.policies.registry")
+    episodes: int = option(1, help="number of episodes N")
+    seed: int = option(1, help="first seed S")
+    workers: int = option(1, help="worker processes, one .mcap file each")
+    lockstep: int = option(16, help="episodes stepped together per worker")
+    run: int = option(0, help="run id of the episode uids")
+    instance: str = option("", help="instance namespace of the topic names")
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1 or self.seed < 0:
+            raise ValueError(f"--episodes must be >= 1 and --seed >= 0, got {self.episodes} and {self.seed}")
+
+    def collector_config(self) -> CollectorConfig:
+        return CollectorConfig(orders=self.orders, locations=self.locations, t_ofs=self.t_ofs, instance=self.instance,
+                               run=self.run, workers=self.workers, lockstep=self.lockstep)
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        command = parse_config(CollectCommand, argv, "collect.sh", "Headless episodes written to a new bag directory.")
+        policy = resolve(command.policy)
+        with Collector(command.collector_config()) as collector:
+            result = collector.collect(policy, range(command.seed, command.seed + command.episodes), command.out)
+    except (BagError, ValueError) as error:
+        print(f"collect: {error}", file=sys.stderr)
+        return 2
+    for summary in result.episodes:
+        print(f"episode {summary['episode']} seed {summary['seed']}: makespan {summary['makespan_s']:.1f} s, "
+              f"{sum(summary['decisions'].values())} decisions")
+    print(f"wrote {result.directory} ({len(result.files)} file(s), "
+          f"{sum(info.message_count for info in result.files)} messages)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,115 @@
+"""Evaluate a policy spec on N episodes: a table of makespan statistics and, with --json, the full results.
+
+    python -m aope_trainer.evaluation.evaluate --orders LM --policy F3-P7-R4-S2 --episodes 192 --seed 1 --json out.json
+
+Seeds S..S+N−1; episodes run over --jobs processes. The JSON holds orders, orders_id, t_ofs, policy, mean_s,
+std_s (numpy std, ddof 0), min_s, max_s, seeds, config, command, code_revision and every episode's seed,
+makespan_s, t_end and decision counts.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from aope_agents.policies.errors import PolicyError
+from aope_agents.policies.registry import resolve
+from aope_sim_node.sim.contract import EpisodeEnd, SimError
+from aope_sim_node.sim.orders import OrderDataError, OrderSet
+from aope_interfaces_py.cli import option, parse_config
+from aope_agents.rollout.headless import (
+    OrdersConfig,
+    ParallelConfig,
+    Task,
+    code_revision,
+    command_line,
+    episode_json,
+    run_in_pool,
+    seed_range,
+    write_json_atomic,
+)
+
+__all__ = ["EvaluateConfig", "evaluate", "format_table", "main", "makespan_summary"]
+
+_TASKS_PER_JOB = 8
+"""Work units per worker: small enough to balance the load, large enough to keep the overhead low."""
+
+
+def makespan_summary(ends: Sequence[EpisodeEnd]) -> dict[str, float]:
+    makespans = np.array([end.makespan_s for end in ends])
+    return {"mean_s": float(makespans.mean()), "std_s": float(makespans.std()), "min_s": float(makespans.min()),
+            "max_s": float(makespans.max())}
+
+
+def evaluate(orders: OrderSet, policy_spec: str, seeds: Sequence[int], jobs: int,
+             progress: bool = True) -> list[EpisodeEnd]:
+    """Episode ends in seed order."""
+    chunk = max(1, -(-len(seeds) // (jobs * _TASKS_PER_JOB)))
+    tasks = [Task(policy_spec, tuple(seeds[i:i + chunk])) for i in range(0, len(seeds), chunk)]
+    by_task: dict[int, list[EpisodeEnd]] = {}
+    for index, ends in run_in_pool(orders, tasks, jobs, f"evaluate {policy_spec}", progress):
+        by_task[index] = ends
+    return [end for index in range(len(tasks)) for end in by_task[index]]
+
+
+def format_table(rows: Sequence[tuple[str, int, dict[str, float]]]) -> str:
+    lines = [f"{'policy':<32} {'episodes':>8} {'mean_s':>9} {'± std_s':>9} {'min_s':>9} {'max_s':>9}"]
+    for name, n, summary in rows:
+        lines.append(f"{name:<32} {n:>8} {summary['mean_s']:>9.1f} {summary['std_s']:>9.1f} {summary['min_s']:>9.1f}"
+                     f" {summary['max_s']:>9.1f}")
+    return "\n".join(lines)
+
+
+@dataclass(frozen=True, kw_only=True)
+class EvaluateConfig(ParallelConfig, OrdersConfig):
+    policy: str = option(help="policy spec (aope_agents.policies.registry), e.g. F3-P7-R4-S2")
+    seed: int = option(1, help="first episode seed S")
+    episodes: int = option(192, help="number of episodes N: seeds S..S+N-1")
+    json: str | None = option(None, help="write the results to this JSON file")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        seed_range(self.seed, self.episodes)
+
+    @property
+    def seeds(self) -> list[int]:
+        return seed_range(self.seed, self.episodes)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        config = parse_config(EvaluateConfig, argv, "evaluate", __doc__.split("\n\n")[0])
+        orders = config.load_orders()
+        policy_name = resolve(config.policy).name
+        seeds = config.seeds
+        ends = evaluate(orders, config.policy, seeds, config.jobs, progress=not config.no_progress)
+    except (OrderDataError, PolicyError, SimError, ValueError) as error:
+        print(f"evaluate: {error}", file=sys.stderr)
+        return 2
+    summary = makespan_summary(ends)
+    print(f"orders {orders.name} (sha256 {orders.sha256[:12]}), seeds {seeds[0]}..{seeds[-1]}")
+    print(format_table([(policy_name, len(ends), summary)]))
+    if config.json:
+        result: dict[str, Any] = {
+            "orders": orders.name,
+            "orders_id": orders.id(),
+            "t_ofs": orders.t_ofs,
+            "policy": policy_name,
+            **summary,
+            "seeds": {"first": seeds[0], "count": len(seeds)},
+            "config": asdict(config),
+            "command": command_line("aope_trainer.evaluation.evaluate", argv),
+            "code_revision": code_revision(),
+            "episodes": [episode_json(end) for end in ends],
+        }
+        write_json_atomic(config.json, result)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
