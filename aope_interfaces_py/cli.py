@@ -22,9 +22,10 @@ C = TypeVar("C")
 _SCALARS = (int, float, str)
 
 
-def option(default: Any = dataclasses.MISSING, *, help: str) -> Any:
-    """A config field with its command-line help (no default: a required option)."""
-    return dataclasses.field(default=default, metadata={"help": help})
+def option(default: Any = dataclasses.MISSING, *, help: str, flag: str | None = None) -> Any:
+    """A config field with its command-line help (no default: a required option); `flag` replaces the flag made
+    from the field name where that name cannot be a Python identifier (e.g. `--from`)."""
+    return dataclasses.field(default=default, metadata={"help": help, "flag": flag})
 
 
 def _scalar_type(annotation: Any, where: str) -> tuple[type, bool]:
@@ -44,7 +45,7 @@ def parse_config(cls: type[C], argv: Sequence[str] | None, prog: str, descriptio
     parser = argparse.ArgumentParser(prog=prog, description=description)
     hints = typing.get_type_hints(cls)
     for spec in dataclasses.fields(cls):  # type: ignore[arg-type]
-        flag = "--" + spec.name.replace("_", "-")
+        flag = spec.metadata.get("flag") or "--" + spec.name.replace("_", "-")
         kind, optional = _scalar_type(hints[spec.name], f"{cls.__name__}.{spec.name}")
         help_text = spec.metadata.get("help", "")
         if kind is bool:

@@ -15,6 +15,11 @@ from aope_sim_node.sim.orders import OrderSet, load_orders
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 VECTORS = SHARED / "vectors"
 TRACE_FILES = sorted(VECTORS.glob("*.jsonl.gz"))
+TEST_DATA = Path(__file__).resolve().parent / "data"
+SPEC_END_TICKS = json.loads((TEST_DATA / "spec_end_ticks.json").read_text())
+"""§19.2 as data: "index_policies" (orders, policy, seeds, t_end, decisions) and "rules" (orders, policy, seed, t_end)"""
+INDEX_POLICY_ROWS = SPEC_END_TICKS["index_policies"]
+RULE_ROWS = [(row["orders"], row["policy"], row["seed"], row["t_end"]) for row in SPEC_END_TICKS["rules"]]
 
 
 def read_trace(path: Path) -> tuple[dict, list[dict], dict]:

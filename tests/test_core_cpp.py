@@ -19,7 +19,7 @@ from aope_interfaces_py.agents import OBS_DIMS, RULE_FEATURE_DIMS
 from aope_sim_node.sim import _core
 from aope_sim_node.sim.simulator import Simulator
 from aope_sim_node.sim.orders import OrderSet, load_orders
-from conftest import TRACE_FILES, random_action, read_trace
+from conftest import INDEX_POLICY_ROWS, RULE_ROWS, TRACE_FILES, random_action, read_trace
 
 STUB = Path(_core.__file__).resolve().parent / "_core.pyi"
 if not STUB.exists():  # editable installs keep the stub beside the sources
@@ -126,29 +126,12 @@ def test_events_switch_skipping_off_without_changing_the_episode(lm: OrderSet) -
 
 # ------------------------------------------------------------------------------------------ built-in policies
 
-END_TICKS = {  # AOPE_SPEC.md §19.2: (dataset, policy) → T_end and decision counts for seeds 1, 2, 3
-    ("LM", "first-valid"): ([51189, 50228, 51408], [(42, 169, 201, 201), (42, 171, 201, 201), (42, 170, 201, 201)]),
-    ("LM", "last-valid"): ([55987, 55786, 56587], [(42, 171, 201, 201), (42, 169, 201, 201), (42, 167, 201, 201)]),
-    ("HM", "first-valid"): ([51291, 52725, 50991], [(41, 185, 200, 200)] * 3),
-    ("HM", "last-valid"): ([52731, 49310, 50853], [(41, 186, 200, 200), (41, 184, 200, 200), (41, 182, 200, 200)]),
-}
-
-RULE_ROWS = [  # AOPE_SPEC.md §19.2, checked against the original simulator
-    ("LM", "F3-P2-R5-S7", 100, 46891),
-    ("LM", "F6-P2-R3-S2", 103, 43526),
-    ("LM", "F0-P4-R0-S4", 105, 47067),
-    ("HM", "F7-P2-R5-S1", 101, 52853),
-    ("HM", "F6-P5-R6-S3", 104, 47131),
-    ("HM", "F5-P0-R4-S2", 105, 38909),
-]
-
-
-@pytest.mark.parametrize(("dataset", "policy"), list(END_TICKS), ids=[f"{d}-{p}" for d, p in END_TICKS])
-def test_builtin_index_policies_end_ticks(dataset: str, policy: str) -> None:
-    t_end, decisions = _core.run_episodes(*load_orders(dataset).backend_args(), np.array([1, 2, 3]), policy)
-    ticks, counts = END_TICKS[(dataset, policy)]
-    assert t_end.tolist() == ticks
-    assert [tuple(row) for row in decisions.tolist()] == counts
+@pytest.mark.parametrize("row", INDEX_POLICY_ROWS, ids=[f"{r['orders']}-{r['policy']}" for r in INDEX_POLICY_ROWS])
+def test_builtin_index_policies_end_ticks(row: dict) -> None:
+    t_end, decisions = _core.run_episodes(*load_orders(row["orders"]).backend_args(), np.array(row["seeds"]),
+                                          row["policy"])
+    assert t_end.tolist() == row["t_end"]
+    assert decisions.tolist() == row["decisions"]
 
 
 @pytest.mark.parametrize(("dataset", "policy", "seed", "t_end"), RULE_ROWS, ids=[f"{r[0]}-{r[1]}" for r in RULE_ROWS])

@@ -24,6 +24,7 @@ from aope_sim_node.sim.traces import TraceWriter, read_trace
 from aope_interfaces_py.agents import RULE_FEATURE_DIMS, AgentId
 from aope_sim_node.sim.simulator import Simulator, VecSimulator
 from aope_sim_node.sim.orders import load_orders
+from tests.conftest import RULE_ROWS
 
 SHARED_VECTORS = Path(__file__).resolve().parents[1].parent / "shared" / "vectors"
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -320,14 +321,7 @@ def test_batched_driver_equals_single_episodes(spec: str) -> None:
     assert batched == [run_episode(sim, policy, seed) for seed in seeds]
 
 
-@pytest.mark.parametrize(("dataset", "spec", "seed", "t_end"), [
-    ("LM", "F3-P2-R5-S7", 100, 46891),
-    ("LM", "F6-P2-R3-S2", 103, 43526),
-    ("LM", "F0-P4-R0-S4", 105, 47067),
-    ("HM", "F7-P2-R5-S1", 101, 52853),
-    ("HM", "F6-P5-R6-S3", 104, 47131),
-    ("HM", "F5-P0-R4-S2", 105, 38909),
-])
+@pytest.mark.parametrize(("dataset", "spec", "seed", "t_end"), RULE_ROWS, ids=[f"{r[0]}-{r[1]}" for r in RULE_ROWS])
 def test_rules_reproduce_the_spec_rule_vectors(dataset: str, spec: str, seed: int, t_end: int) -> None:
     """AOPE_SPEC.md §19.2: rule runs of the §17 reading (PR1 head item) checked against the original simulator."""
     assert run_episode(Simulator(load_orders(dataset)), resolve(spec), seed).t_end == t_end

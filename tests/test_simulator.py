@@ -15,7 +15,7 @@ from aope_sim_node.sim.contract import DecisionRequest, EpisodeEnd, InvalidActio
 from aope_sim_node.sim.simulator import Simulator, VecSimulator
 from aope_sim_node.sim.orders import OrderSet, load_orders
 from aope_sim_node.sim.reference import ReferenceSim
-from conftest import TRACE_FILES, random_action, read_trace
+from conftest import INDEX_POLICY_ROWS, TRACE_FILES, random_action, read_trace
 
 BACKENDS = ["cpp", "python"]
 
@@ -47,23 +47,15 @@ def run_index_policy(sim: Simulator, seed: int, highest: bool) -> EpisodeEnd:
     return request
 
 
-END_TICKS = {  # AOPE_SPEC.md §19.2
-    ("LM", False): ([51189, 50228, 51408], [(42, 169, 201, 201), (42, 171, 201, 201), (42, 170, 201, 201)]),
-    ("LM", True): ([55987, 55786, 56587], [(42, 171, 201, 201), (42, 169, 201, 201), (42, 167, 201, 201)]),
-    ("HM", False): ([51291, 52725, 50991], [(41, 185, 200, 200)] * 3),
-    ("HM", True): ([52731, 49310, 50853], [(41, 186, 200, 200), (41, 184, 200, 200), (41, 182, 200, 200)]),
-}
-
-
 @pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize(("dataset", "highest"), list(END_TICKS), ids=["LM-lowest", "LM-highest", "HM-lowest", "HM-highest"])
-def test_end_ticks_of_index_policies(dataset: str, highest: bool, backend: str) -> None:
-    sim = Simulator(load_orders(dataset), backend)
-    ticks, counts = END_TICKS[(dataset, highest)]
-    for seed, t_end, count in zip((1, 2, 3), ticks, counts):
-        end = run_index_policy(sim, seed, highest)
+@pytest.mark.parametrize("row", INDEX_POLICY_ROWS, ids=[f"{r['orders']}-{r['policy']}" for r in INDEX_POLICY_ROWS])
+def test_end_ticks_of_index_policies(row: dict, backend: str) -> None:
+    """§19.2 (tests/data/spec_end_ticks.json): lowest / highest valid index, driven from Python."""
+    sim = Simulator(load_orders(row["orders"]), backend)
+    for seed, t_end, count in zip(row["seeds"], row["t_end"], row["decisions"], strict=True):
+        end = run_index_policy(sim, seed, highest=row["policy"] == "last-valid")
         assert end.t_end == t_end, f"seed {seed}"
-        assert tuple(end.decisions.values()) == count, f"seed {seed}"
+        assert list(end.decisions.values()) == count, f"seed {seed}"
 
 
 @pytest.mark.parametrize("backend", BACKENDS)

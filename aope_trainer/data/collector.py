@@ -20,6 +20,7 @@ from __future__ import annotations
 import functools
 import multiprocessing
 import sys
+import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
@@ -387,9 +388,11 @@ class _Worker:
             self._vecs[n] = VecSimulator(self.orders, n, backend=self.config.backend)
         return self._vecs[n]
 
-    def run(self, task: _Task) -> tuple[BagFileInfo, list[dict[str, Any]]]:
+    def run(self, task: _Task) -> tuple[BagFileInfo, list[dict[str, Any]], tuple[float, float]]:
+        """Simulate and write the task's episodes; also returns the seconds spent (simulating, writing)."""
         config = self.config
         summaries: list[dict[str, Any]] = []
+        simulate_s = write_s = 0.0
         with BagFileWriter(task.path, zstd_level=config.zstd_level, chunk_bytes=config.chunk_bytes) as writer:
             out = EpisodeBagWriter(writer, self.orders, Topics(config.instance), config.run,
                                    self.vec(min(config.lockstep, len(task.seeds))).backend)
@@ -404,10 +407,14 @@ class _Worker:
             out.write_policy_infos(task.policy)
             for begin in range(0, len(task.seeds), config.lockstep):
                 chunk = task.seeds[begin : begin + config.lockstep]
+                started = time.perf_counter()
                 batch = simulate_batch(self.vec(len(chunk)), task.policy, chunk, task.first_episode + begin)
+                simulated = time.perf_counter()
                 out.write_batch(batch)
+                simulate_s += simulated - started
+                write_s += time.perf_counter() - simulated
                 summaries += batch.summaries
-        return writer.info(), summaries
+        return writer.info(), summaries, (simulate_s, write_s)
 
 
 _WORKER: _Worker | None = None
@@ -418,7 +425,7 @@ def _init_worker(config: CollectorConfig) -> None:
     _WORKER = _Worker(config)
 
 
-def _run_task(task: _Task) -> tuple[BagFileInfo, list[dict[str, Any]]]:
+def _run_task(task: _Task) -> tuple[BagFileInfo, list[dict[str, Any]], tuple[float, float]]:
     if _WORKER is None:
         raise RuntimeError("collector worker used before its initializer ran")
     return _WORKER.run(task)
@@ -430,6 +437,10 @@ class CollectResult:
     files: list[BagFileInfo]
     episodes: list[dict[str, Any]]
     """one summary per seed, in the order of the seeds: episode, seed, t_end, makespan_s, decisions"""
+    simulate_s: float = 0.0
+    """seconds the workers spent simulating (summed over workers; the rest of their time went to writing)"""
+    write_s: float = 0.0
+    """seconds the workers spent encoding and writing the bag (summed over workers)"""
 
 
 class Collector:
@@ -478,8 +489,8 @@ class Collector:
             results = [self._local.run(task) for task in tasks]
         else:
             raise BagError("collector is closed")
-        infos = [info for info, _ in results]
-        episodes = [summary for _, summaries in results for summary in summaries]
+        infos = [info for info, _, _ in results]
+        episodes = [summary for _, summaries, _ in results for summary in summaries]
         orders = self._local.orders if self._local is not None else self.config.load_orders()
         write_bag_metadata(directory, infos, {
             "aope.wire_version": str(codec.WIRE_VERSION),
@@ -488,7 +499,7 @@ class Collector:
             "aope.run": str(self.config.run),
             "aope.seeds": ",".join(map(str, seeds)),
         })
-        return CollectResult(directory, infos, episodes)
+        return CollectResult(directory, infos, episodes, sum(t[0] for *_, t in results), sum(t[1] for *_, t in results))
 
 
 @dataclass(frozen=True)

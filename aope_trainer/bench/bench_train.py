@@ -1,0 +1,91 @@
+"""Benchmark training iterations: seconds per iteration and its split, per framework and order set.
+
+    python -m aope_trainer.bench.bench_train --json bench_train.json [--frameworks cdsc,illr] [--orders LM,HM]
+
+Each row runs train.sh's own Trainer in a temporary run directory (preset `paper` by default: 64 episodes
+collected headless with the current learned policies by --workers processes, written as a bag, read back, one
+PPO update, log row and checkpoint) for --warmup + --iterations iterations and reports the median of the timed
+ones: iteration_s (wall), collect_s, write_s, read_s, update_s and the transitions per iteration. The figures are
+wall time on this machine: they hold only when nothing else runs (say what did, beside a figure).
+"""
+
+from __future__ import annotations
+
+import statistics
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from aope_agents.rollout.headless import code_revision, command_line, write_json_atomic
+from aope_interfaces_py.cli import option, parse_config
+from aope_trainer.train.learning import FRAMEWORKS
+from aope_trainer.train.run import TrainConfig, Trainer
+
+__all__ = ["BenchTrainConfig", "bench_row", "main"]
+
+_SPLIT = ("collect_s", "write_s", "read_s", "update_s")
+
+
+@dataclass(frozen=True)
+class BenchTrainConfig:
+    frameworks: str = option(",".join(FRAMEWORKS), help="comma-separated frameworks")
+    orders: str = option("LM,HM", help="comma-separated order sets")
+    preset: str = option("paper", help="hyper-parameter preset")
+    iterations: int = option(5, help="timed iterations per row (the median is reported)")
+    warmup: int = option(1, help="untimed iterations first")
+    workers: int = option(2, help="collection worker processes")
+    json: str | None = option(None, help="write the rows to this JSON file")
+
+    def __post_init__(self) -> None:
+        unknown = [name for name in self.frameworks.split(",") if name not in FRAMEWORKS]
+        if unknown:
+            raise ValueError(f"--frameworks: unknown {', '.join(unknown)} (known: {', '.join(FRAMEWORKS)})")
+        if self.iterations < 1 or self.warmup < 0:
+            raise ValueError(f"--iterations must be >= 1 and --warmup >= 0, got {self.iterations}, {self.warmup}")
+
+
+def bench_row(framework: str, orders: str, config: BenchTrainConfig) -> dict[str, Any]:
+    with tempfile.TemporaryDirectory(prefix="bench_train_") as run_dir:
+        train = TrainConfig(framework=framework, orders=orders, preset=config.preset,
+                            iterations=config.warmup + config.iterations, out=str(Path(run_dir) / "run"),
+                            workers=config.workers, no_progress=True)
+        rows = []
+        with Trainer(train, train.load_orders(), "bench") as trainer:
+            for iteration in range(1, train.iterations + 1):
+                rows.append(trainer.collect_and_update(iteration)[1])
+    timed = rows[config.warmup:]
+    row: dict[str, Any] = {"framework": framework, "orders": orders, "preset": config.preset,
+                           "iteration_s": statistics.median(r["iter_s"] for r in timed)}
+    row.update({name: statistics.median(r[name] for r in timed) for name in _SPLIT})
+    row["transitions"] = int(statistics.median(r["transitions"] for r in timed))
+    return row
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        config = parse_config(BenchTrainConfig, argv, "bench_train.sh", __doc__.split("\n\n")[0])
+    except ValueError as error:
+        print(f"bench_train: {error}", file=sys.stderr)
+        return 2
+    print(f"{'framework':<9} {'orders':<6} {'iteration_s':>11} " + " ".join(f"{n:>9}" for n in _SPLIT)
+          + f" {'transitions':>11}")
+    rows = []
+    for orders in config.orders.split(","):
+        for framework in config.frameworks.split(","):
+            row = bench_row(framework, orders, config)
+            rows.append(row)
+            print(f"{framework:<9} {orders:<6} {row['iteration_s']:>11.3f} "
+                  + " ".join(f"{row[n]:>9.3f}" for n in _SPLIT) + f" {row['transitions']:>11}", flush=True)
+    if config.json:
+        write_json_atomic(config.json, [
+            {**row, "command": command_line("aope_trainer.bench.bench_train", argv), "code_revision": code_revision()}
+            for row in rows
+        ])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,95 @@
+"""A run's log: `RUN/log.csv`, one row per iteration, and the same numbers as TensorBoard scalars in `RUN/tb/`.
+
+The columns are fixed by the first row (TIMING_COLUMNS tell which ones a resumed or repeated run may differ in).
+A resumed run keeps the rows up to its checkpoint's iteration and drops any written after it, so the log of an
+interrupted and resumed run equals that of an uninterrupted one, timing columns aside.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+__all__ = ["BASE_COLUMNS", "TIMING_COLUMNS", "RunLog", "read_log"]
+
+BASE_COLUMNS = ("iteration", "episodes", "transitions", "makespan_mean_s", "makespan_std_s", "return_mean",
+                "eval_makespan_mean_s", "lr_actor", "lr_critic")
+TIMING_COLUMNS = ("iter_s", "collect_s", "write_s", "read_s", "update_s", "eval_s")
+"""wall-clock seconds: the only columns that depend on the machine"""
+
+
+def read_log(path: str | Path) -> list[dict[str, str]]:
+    with open(path, newline="", encoding="utf-8") as file:
+        return list(csv.DictReader(file))
+
+
+def _text(value: Any) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return ""
+    if isinstance(value, float):
+        return repr(value)  # shortest exact form: logs compare equal only when the numbers are
+    return str(value)
+
+
+class RunLog:
+    """Appends iteration rows to RUN/log.csv and TensorBoard; `keep_until(i)` first when resuming."""
+
+    def __init__(self, run_dir: Path, tensorboard: bool = True) -> None:
+        self.path = run_dir / "log.csv"
+        self._columns: list[str] | None = None
+        self._tensorboard_dir = run_dir / "tb" if tensorboard else None
+        self._tensorboard: Any = None
+        if self.path.exists():
+            with open(self.path, newline="", encoding="utf-8") as file:
+                header = next(csv.reader(file), None)
+            self._columns = header or None
+
+    def keep_until(self, iteration: int) -> None:
+        """Drop the rows after `iteration` (written by a run that was interrupted before its next checkpoint)."""
+        if not self.path.exists() or self._columns is None:
+            return
+        rows = [row for row in read_log(self.path) if int(row["iteration"]) <= iteration]
+        buffer = io.StringIO()
+        writer = csv.DictWriter(buffer, self._columns, lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(rows)
+        partial = self.path.with_name(self.path.name + ".partial")
+        partial.write_text(buffer.getvalue(), encoding="utf-8")
+        os.replace(partial, self.path)
+
+    def write(self, row: dict[str, Any]) -> None:
+        if self._columns is None:
+            extra = sorted(key for key in row if key not in BASE_COLUMNS and key not in TIMING_COLUMNS)
+            self._columns = [*BASE_COLUMNS, *extra, *TIMING_COLUMNS]
+            with open(self.path, "w", newline="", encoding="utf-8") as file:
+                csv.writer(file, lineterminator="\n").writerow(self._columns)
+        unknown = sorted(set(row) - set(self._columns))
+        if unknown:
+            raise ValueError(f"{self.path}: row has columns the log does not: {', '.join(unknown)}")
+        with open(self.path, "a", newline="", encoding="utf-8") as file:
+            csv.writer(file, lineterminator="\n").writerow([_text(row.get(column)) for column in self._columns])
+            file.flush()
+            os.fsync(file.fileno())
+        self._scalars(row)
+
+    def _scalars(self, row: dict[str, Any]) -> None:
+        if self._tensorboard_dir is None:
+            return
+        if self._tensorboard is None:
+            from torch.utils.tensorboard import SummaryWriter  # only runs that log to TensorBoard need it
+
+            self._tensorboard = SummaryWriter(str(self._tensorboard_dir))
+        step = int(row["iteration"])
+        for key, value in row.items():
+            if key != "iteration" and isinstance(value, (int, float)) and not math.isnan(float(value)):
+                self._tensorboard.add_scalar(key, value, step)
+        self._tensorboard.flush()
+
+    def close(self) -> None:
+        if self._tensorboard is not None:
+            self._tensorboard.close()
+            self._tensorboard = None

@@ -1,0 +1,287 @@
+"""train.sh: PPO for one framework, iteration by iteration, from episodes recorded as bags.
+
+    python -m aope_trainer.train.run --framework cdsc --orders LM --preset paper --iterations 5000 --seed 1 \
+        --out runs/cdsc-lm-s1 [--lam 0.5] [--workers 2] [--eval-every 25] [--resume]
+
+Each iteration: collect the preset's episodes (64 for `paper`) with the current policies — headless worker
+processes by default, or the bags under `--from DIR` (one per iteration, in name order, recorded with the run's
+current policies) — write them as a bag, read the bag back (aope_trainer.data.dataset), update (aope_trainer.ppo),
+log a row of RUN/log.csv (and TensorBoard, RUN/tb/) and checkpoint into RUN/checkpoints/: `latest` every iteration
+(with the resume state: optimisers, schedules, generators), `iter_NNNNNN` every `checkpoint_every` iterations
+and `best` on a new best. "Best" is the lowest `eval_makespan_mean_s` with `--eval-every K` (held-out seeds,
+aope_trainer.train.seeds), else — as the paper's code — the highest mean return of the collected episodes.
+Episode seeds follow aope_trainer.train.seeds; RUN/run.json holds the config, the preset's differences from
+`paper`, the command and the code revision. `--resume` continues from RUN/checkpoints/latest with the same log as
+an uninterrupted run (timing columns aside).
+"""
+
+from __future__ import annotations
+
+import shutil
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from aope_agents.policies.errors import PolicyError
+from aope_agents.rollout.episode import run_vec_episodes
+from aope_agents.rollout.headless import OrdersConfig, code_revision, command_line, write_json_atomic
+from aope_interfaces_py.agents import AGENT_NAMES
+from aope_interfaces_py.cli import option, parse_config
+from aope_sim_node.recording.bag_writer import BagError
+from aope_sim_node.sim.contract import SimError
+from aope_sim_node.sim.orders import OrderDataError, OrderSet
+from aope_sim_node.sim.simulator import Dimensions, VecSimulator
+from aope_trainer.data.collector import Collector, CollectorConfig
+from aope_trainer.data.dataset import Dataset, read_dataset
+from aope_trainer.train import learning
+from aope_trainer.train.log import RunLog
+from aope_trainer.train.seeds import selection_seeds, training_seeds
+
+__all__ = ["TrainConfig", "Trainer", "main"]
+
+_COLLECT_SOURCES = ("headless", "ros")
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrainConfig(OrdersConfig):
+    """One training run (train.sh)."""
+
+    framework: str = option(help="cdsc | cdsc-mc | cdic | ilgr | illr")
+    iterations: int = option(help="train until this iteration (a resumed run continues up to it)")
+    out: str = option(help="run directory (log.csv, run.json, checkpoints/, bags/)")
+    preset: str = option("paper", help="hyper-parameter preset of aope_trainer.ppo.config")
+    seed: int = option(1, help="run seed: network initialisation, shuffles and the training episode seeds")
+    lam: float | None = option(None, help="GAE lambda of cdsc (default: the preset's; cdsc-mc is 1, TD(0) is 0)")
+    workers: int = option(2, help="collection worker processes")
+    lockstep: int = option(16, help="episodes each worker steps together (one forward pass per agent)")
+    eval_every: int = option(0, help="evaluate every K iterations on held-out seeds (0: never)")
+    eval_episodes: int = option(64, help="episodes of each periodic evaluation")
+    collect: str = option("headless", help="headless | ros (a serving launch.sh deployment)")
+    from_dir: str | None = option(None, flag="--from", help="update from the bag directories under DIR, in name order")
+    keep_bags: bool = option(False, help="keep every iteration's bag (default: only the last)")
+    resume: bool = option(False, help="continue the run in --out from its latest checkpoint")
+    no_progress: bool = option(False, help="no progress bar")
+
+    def __post_init__(self) -> None:
+        learning.check_framework(self.framework)
+        if self.iterations < 1:
+            raise ValueError(f"--iterations must be >= 1, got {self.iterations}")
+        if not 0 <= self.seed < 1 << 32:
+            raise ValueError(f"--seed must be 0..{(1 << 32) - 1}, got {self.seed}")
+        if self.lam is not None and not 0.0 <= self.lam <= 1.0:
+            raise ValueError(f"--lam must be in [0, 1], got {self.lam}")
+        if self.lam is not None and self.framework not in ("cdsc", "cdsc-mc"):
+            raise ValueError(f"--lam applies to cdsc (GAE) only, not to {self.framework}")
+        if self.workers < 1 or self.lockstep < 1:
+            raise ValueError(f"--workers and --lockstep must be >= 1, got {self.workers} and {self.lockstep}")
+        if self.eval_every < 0:
+            raise ValueError(f"--eval-every must be >= 0, got {self.eval_every}")
+        selection_seeds(self.eval_episodes)
+        if self.collect not in _COLLECT_SOURCES:
+            raise ValueError(f"--collect must be one of {', '.join(_COLLECT_SOURCES)}, got {self.collect!r}")
+        if self.from_dir is not None and self.collect != "headless":
+            raise ValueError("--from replaces collection: give it without --collect")
+
+    @property
+    def run_dir(self) -> Path:
+        return Path(self.out)
+
+
+class Trainer:
+    """The state of one run between iterations: the learner, the checkpoints, the log, the best so far."""
+
+    def __init__(self, config: TrainConfig, orders: OrderSet, command: str) -> None:
+        self.config = config
+        self.orders = orders
+        self.dims = Dimensions(orders)
+        self.ppo = learning.ppo_config(config.framework, config.preset, config.lam)
+        self.learner = learning.new_learner(config.framework, self.dims, self.ppo, config.seed)
+        self.checkpoints = learning.RunCheckpointer(config.run_dir, config.framework, orders, self.ppo, config.seed)
+        self.first_iteration = 1
+        self.best: float | None = None
+        self._collector: Collector | None = None
+        if config.resume:
+            resumed = self.checkpoints.resume(self.learner)
+            self.first_iteration, self.best = resumed.iteration + 1, resumed.best
+        elif (config.run_dir / "log.csv").exists() or (config.run_dir / "checkpoints").exists():
+            raise ValueError(f"--out {config.run_dir}: holds a run already (continue it with --resume, or choose"
+                             f" another directory)")
+        config.run_dir.mkdir(parents=True, exist_ok=True)
+        self.log = RunLog(config.run_dir)
+        self.log.keep_until(self.first_iteration - 1)
+        write_json_atomic(config.run_dir / "run.json", {
+            "config": asdict(config), "ppo": asdict(self.ppo),
+            "preset_differences": learning.preset_differences(config.preset),
+            "orders": orders.name, "orders_id": orders.id(), "t_ofs": orders.t_ofs,
+            "seed_rule": "aope_trainer.train.seeds: 200001 + counter_hash(S, i, j, 0x7EA1) mod (2^32 - 200001)",
+            "command": command, "code_revision": code_revision(),
+        })
+
+    def __enter__(self) -> Trainer:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self.log.close()
+        if self._collector is not None:
+            self._collector.close()
+            self._collector = None
+
+    def collect_and_update(self, iteration: int) -> tuple[Path, dict[str, Any]]:
+        """One iteration from headless collection; returns the iteration's bag and its log row."""
+        config = self.config
+        if self._collector is None:
+            self._collector = Collector(CollectorConfig(orders=config.orders, locations=config.locations,
+                                                        t_ofs=config.t_ofs, workers=config.workers,
+                                                        lockstep=config.lockstep, run=config.seed))
+        bag = config.run_dir / "bags" / f"iter_{iteration:06d}"
+        if bag.exists():  # left by an interrupted iteration: it is collected again, identically
+            shutil.rmtree(bag)
+        started = time.perf_counter()
+        result = self._collector.collect(self.acting_policy(),
+                                         training_seeds(config.seed, iteration, self.ppo.episodes_per_iteration), bag)
+        wall = time.perf_counter() - started
+        # the workers' own split of their time, applied to the wall time of the whole collection
+        share = result.write_s / max(result.simulate_s + result.write_s, 1e-9)
+        timings = {"collect_s": wall * (1 - share), "write_s": wall * share}
+        return bag, self._update(iteration, bag, timings, check_policies=False)
+
+    def update_from(self, iteration: int, bag: Path) -> dict[str, Any]:
+        """One iteration from a bag recorded elsewhere (--from): refused unless recorded with the current policies."""
+        return self._update(iteration, bag, {}, check_policies=True)
+
+    def _update(self, iteration: int, bag: Path, timings: dict[str, float], check_policies: bool) -> dict[str, Any]:
+        started = time.perf_counter()
+        data = read_dataset(bag)
+        timings["read_s"] = time.perf_counter() - started
+        if check_policies:
+            learning.check_on_policy(data, self.acting_policy())
+        return self.finish_iteration(iteration, data, timings)
+
+    def acting_policy(self) -> learning.JointPolicy:
+        return learning.acting_policy(self.learner, self.config.framework, self.orders)
+
+    def iteration_row(self, iteration: int, data: Dataset, diagnostics: dict[str, float],
+                      timings: dict[str, float]) -> dict[str, Any]:
+        makespans = np.array([episode.makespan_s for episode in data.episodes])
+        returns = np.array([episode.terminal_reward for episode in data.episodes])
+        return {
+            "iteration": iteration, "episodes": len(data.episodes), "transitions": data.n_transitions,
+            "makespan_mean_s": float(makespans.mean()), "makespan_std_s": float(makespans.std()),
+            "return_mean": float(returns.mean()), **self.learner_rates(), **diagnostics, **timings,
+        }
+
+    def learner_rates(self) -> dict[str, float]:
+        rates = self.learner.learning_rates()
+        return {"lr_actor": rates["actor"], "lr_critic": rates["critic"]}
+
+    def evaluate(self) -> float:
+        """Mean makespan of the current (updated) policies on the held-out selection seeds."""
+        seeds = selection_seeds(self.config.eval_episodes)
+        policy = self.acting_policy()
+        width = min(len(seeds), 64)
+        vec = VecSimulator(self.orders, width)
+        ends = []
+        for begin in range(0, len(seeds), width):
+            chunk = seeds[begin : begin + width]
+            if len(chunk) != vec.n:
+                vec = VecSimulator(self.orders, len(chunk))
+            ends += run_vec_episodes(vec, policy, chunk)
+        return float(np.mean([end.makespan_s for end in ends]))
+
+    def finish_iteration(self, iteration: int, data: Dataset, timings: dict[str, float]) -> dict[str, Any]:
+        started = time.perf_counter()
+        diagnostics = self.learner.update(data)
+        timings["update_s"] = time.perf_counter() - started
+        eval_makespan = None
+        if self.config.eval_every and iteration % self.config.eval_every == 0:
+            started = time.perf_counter()
+            eval_makespan = self.evaluate()
+            timings["eval_s"] = time.perf_counter() - started
+        row = self.iteration_row(iteration, data, diagnostics, timings)
+        row["eval_makespan_mean_s"] = eval_makespan
+        improved = self._improves(row)
+        row["iter_s"] = sum(timings.values())
+        self.log.write(row)
+        self.checkpoints.save(self.learner, iteration, best=self.best,
+                              periodic=iteration % self.ppo.checkpoint_every == 0, is_best=improved)
+        return row
+
+    def _improves(self, row: dict[str, Any]) -> bool:
+        """Lower held-out makespan with --eval-every (only at evaluations), else higher mean return."""
+        if self.config.eval_every:
+            score = row["eval_makespan_mean_s"]
+            if score is None:
+                return False
+            better = self.best is None or score < self.best
+        else:
+            score = row["return_mean"]
+            better = self.best is None or score > self.best
+        if better:
+            self.best = score
+        return better
+
+
+def _bag_dirs(source: Path) -> list[Path]:
+    dirs = sorted(path for path in source.iterdir() if path.is_dir())
+    if not dirs:
+        raise ValueError(f"--from {source}: no bag directories in it")
+    return dirs
+
+
+def _train(config: TrainConfig, trainer: Trainer) -> None:
+    sources = _bag_dirs(Path(config.from_dir)) if config.from_dir is not None else None
+    last = config.iterations
+    if sources is not None:
+        last = min(last, trainer.first_iteration - 1 + len(sources))
+    bar = tqdm(total=last, initial=trainer.first_iteration - 1, desc=f"train {config.framework}", unit="it",
+               disable=config.no_progress, smoothing=0.1)
+    with bar, trainer:
+        previous: Path | None = None
+        for iteration in range(trainer.first_iteration, last + 1):
+            if sources is None:
+                bag, row = trainer.collect_and_update(iteration)
+                if previous is not None and not config.keep_bags:
+                    shutil.rmtree(previous, ignore_errors=True)
+                previous = bag
+            else:
+                row = trainer.update_from(iteration, sources[iteration - trainer.first_iteration])
+            evaluated = row["eval_makespan_mean_s"]
+            bar.set_postfix_str(f"makespan {row['makespan_mean_s']:.0f} s"
+                                + (f", eval {evaluated:.0f} s" if evaluated is not None else ""))
+            bar.update(1)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        config = parse_config(TrainConfig, argv, "train.sh", __doc__.split("\n\n")[0])
+        if config.from_dir is not None and not Path(config.from_dir).is_dir():
+            raise ValueError(f"--from {config.from_dir}: not a directory")
+        if config.collect == "ros":
+            raise ValueError("--collect ros: not available yet (needs launch.sh --serve); use headless collection")
+        trainer = Trainer(config, config.load_orders(), command_line("aope_trainer.train.run", argv))
+        if trainer.first_iteration > config.iterations:
+            print(f"train: {config.run_dir} is at iteration {trainer.first_iteration - 1} already"
+                  f" (--iterations {config.iterations})")
+            return 0
+        _train(config, trainer)
+    except (BagError, OrderDataError, PolicyError, SimError, ValueError) as error:
+        print(f"train: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"train: interrupted; continue with --resume --out {config.run_dir}", file=sys.stderr)
+        return 130
+    print(f"train: {config.run_dir}: {', '.join(AGENT_NAMES)} checkpoints in {config.run_dir / 'checkpoints'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
