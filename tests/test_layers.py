@@ -5,6 +5,7 @@ inside a function, fails here with its file and line."""
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 import pytest
@@ -113,3 +114,16 @@ def test_the_check_names_a_cycle_hop_by_hop(tmp_path):
                             "aope_agents/b.py": "from aope_agents.a import x\n",
                             "aope_agents/c.py": "from aope_agents import a\n"})
     assert import_cycles(root) == ["aope_agents/a.py:3 -> aope_agents/b.py:1", "aope_agents/b.py:1 -> aope_agents/a.py:3"]
+
+
+def test_the_readme_map_matches_the_tree():
+    """Every package directory with modules of its own is in README.md's map, and every directory the map names exists."""
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    section = readme[readme.index("## Map of the code"):]
+    section = section[: section.find("\n## ", 1)]
+    packages = {path.parent.relative_to(ROOT).as_posix() for path in _modules(ROOT).values() if path.name != "__init__.py"}
+    missing = sorted(package for package in packages if f"`{package}/`" not in section)
+    assert not missing, f"README.md's map of the code does not name: {', '.join(missing)}"
+    named = set(re.findall(r"`((?:aope_\w+)(?:/\w+)*)/`", section))
+    gone = sorted(name for name in named if not (ROOT / name).is_dir())
+    assert not gone, f"README.md's map of the code names directories that do not exist: {', '.join(gone)}"
