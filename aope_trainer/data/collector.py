@@ -39,6 +39,7 @@ from aope_sim_node.recording.bag_writer import BagError, BagFileInfo, BagFileWri
 from aope_sim_node.recording.bag_episodes import write_replay_data
 from aope_sim_node.sim.simulator import VecSimulator
 from aope_sim_node.sim.orders import OrderSet, load_orders
+from aope_trainer.data.ray_workers import RayPool
 from aope_sim_node.recording.wire_blocks import (
     BlockEncoder,
     decision_ticks,
@@ -103,6 +104,8 @@ class CollectorConfig:
     chunk_bytes: int = 4 << 20
     backend: str | None = None
     """simulator backend (None: $AOPE_SIM_BACKEND, else the compiled core)"""
+    ray: str | None = None
+    """run the workers as Ray actors: "local" (a private instance on 127.0.0.1) or a cluster address"""
 
     def __post_init__(self) -> None:
         if self.workers < 1:
@@ -366,6 +369,10 @@ def simulate_batch(vec: VecSimulator, policy: JointPolicy, seeds: Sequence[int],
     return EpisodeBatch(policy, summaries, {agent: steps[agent].stacked() for agent in AgentId if steps[agent].columns})
 
 
+TaskResult = tuple[BagFileInfo, list[dict[str, Any]], tuple[float, float]]
+"""what a worker returns for a task: the file written, the episode summaries, (simulate_s, write_s)"""
+
+
 @dataclass(frozen=True)
 class _Task:
     path: Path
@@ -388,7 +395,7 @@ class _Worker:
             self._vecs[n] = VecSimulator(self.orders, n, backend=self.config.backend)
         return self._vecs[n]
 
-    def run(self, task: _Task) -> tuple[BagFileInfo, list[dict[str, Any]], tuple[float, float]]:
+    def run(self, task: _Task) -> TaskResult:
         """Simulate and write the task's episodes; also returns the seconds spent (simulating, writing)."""
         config = self.config
         summaries: list[dict[str, Any]] = []
@@ -425,7 +432,7 @@ def _init_worker(config: CollectorConfig) -> None:
     _WORKER = _Worker(config)
 
 
-def _run_task(task: _Task) -> tuple[BagFileInfo, list[dict[str, Any]], tuple[float, float]]:
+def _run_task(task: _Task) -> TaskResult:
     if _WORKER is None:
         raise RuntimeError("collector worker used before its initializer ran")
     return _WORKER.run(task)
@@ -449,8 +456,11 @@ class Collector:
     def __init__(self, config: CollectorConfig) -> None:
         self.config = config
         self._pool: ProcessPoolExecutor | None = None
+        self._ray: RayPool | None = None
         self._local: _Worker | None = None
-        if config.workers > 1:
+        if config.ray is not None:
+            self._ray = RayPool(config)
+        elif config.workers > 1:
             self._pool = ProcessPoolExecutor(config.workers, mp_context=multiprocessing.get_context("spawn"),
                                              initializer=_init_worker, initargs=(config,))
         else:
@@ -466,6 +476,9 @@ class Collector:
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
+        if self._ray is not None:
+            self._ray.close()
+            self._ray = None
 
     def collect(self, policy: JointPolicy, seeds: Sequence[int], out: str | Path) -> CollectResult:
         """Run one episode per seed and write them to the bag directory `out` (which must not hold a bag yet)."""
@@ -483,7 +496,9 @@ class Collector:
             for i in range(n_files)
             if seeds[i * share : (i + 1) * share]
         ]
-        if self._pool is not None:
+        if self._ray is not None:
+            results = self._ray.run(tasks)
+        elif self._pool is not None:
             results = list(self._pool.map(_run_task, tasks))
         elif self._local is not None:
             results = [self._local.run(task) for task in tasks]

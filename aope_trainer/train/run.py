@@ -63,6 +63,7 @@ class TrainConfig(OrdersConfig):
     eval_episodes: int = option(64, help="episodes of each periodic evaluation")
     collect: str = option("headless", help="headless | ros (a serving launch.sh deployment)")
     from_dir: str | None = option(None, flag="--from", help="update from the bag directories under DIR, in name order")
+    ray: str | None = option(None, help="collection workers as Ray actors: local (a private 127.0.0.1 instance) or ADDRESS")
     keep_bags: bool = option(False, help="keep every iteration's bag (default: only the last)")
     resume: bool = option(False, help="continue the run in --out from its latest checkpoint")
     no_progress: bool = option(False, help="no progress bar")
@@ -84,8 +85,10 @@ class TrainConfig(OrdersConfig):
         selection_seeds(self.eval_episodes)
         if self.collect not in _COLLECT_SOURCES:
             raise ValueError(f"--collect must be one of {', '.join(_COLLECT_SOURCES)}, got {self.collect!r}")
-        if self.from_dir is not None and self.collect != "headless":
-            raise ValueError("--from replaces collection: give it without --collect")
+        if self.from_dir is not None and (self.collect != "headless" or self.ray is not None):
+            raise ValueError("--from replaces collection: give it without --collect or --ray")
+        if self.ray is not None and self.collect != "headless":
+            raise ValueError("--ray runs headless collection workers: give it without --collect ros")
 
     @property
     def run_dir(self) -> Path:
@@ -140,7 +143,8 @@ class Trainer:
         if self._collector is None:
             self._collector = Collector(CollectorConfig(orders=config.orders, locations=config.locations,
                                                         t_ofs=config.t_ofs, workers=config.workers,
-                                                        lockstep=config.lockstep, run=config.seed))
+                                                        lockstep=config.lockstep, run=config.seed,
+                                                        ray=config.ray))
         bag = config.run_dir / "bags" / f"iter_{iteration:06d}"
         if bag.exists():  # left by an interrupted iteration: it is collected again, identically
             shutil.rmtree(bag)
