@@ -15,6 +15,8 @@ __all__ = [
     "OBS_DIMS",
     "RULE_FEATURE_DIMS",
     "TICKS_PER_S",
+    "N_RESET_DECISIONS",
+    "CLOCK_PERIOD_TICKS",
     "AgentId",
     "agent_from_name",
     "tick_to_ns",
@@ -48,6 +50,12 @@ TICKS_PER_S = 10
 
 FRAME_SCALE = 5e4
 """The actor input's last element is frame / FRAME_SCALE (§14)."""
+
+N_RESET_DECISIONS = 4
+"""FR's decisions at reset, frames 0..3, while the physical time stays 0 (§1)."""
+
+CLOCK_PERIOD_TICKS = 10 * TICKS_PER_S
+"""The simulator publishes /clock at every decision and at least every 10 s of sim time."""
 
 
 def agent_from_name(name: str) -> AgentId:

@@ -76,6 +76,7 @@ __all__ = [
     "REJECT_REASONS",
     "WIRE_VERSION",
     "ActionMsg",
+    "CDR_LE_HEADER",
     "CodecError",
     "DecisionAppliedMsg",
     "DecisionRequestMsg",
@@ -691,7 +692,8 @@ def decode_any(ros_message: Any) -> WireMessage:
 # uint32 data_offset; uint32 value count; padding to 8; the float64 values. Alignment counts from after the
 # header. Writing and reading these bytes directly saves rclpy's conversion to and from Python message objects,
 # which costs more than the rest of a decision's handling (raw subscriptions and publish(bytes) take them).
-_CDR_HEADER = b"\x00\x01\x00\x00"
+CDR_LE_HEADER = b"\x00\x01\x00\x00"
+"""CDR encapsulation: little-endian plain CDR, options 0 (the first 4 bytes of every message)"""
 _U32 = struct.Struct("<I")
 _U32_PAIR = struct.Struct("<II")
 _cdr_prefix_cache: dict[tuple[tuple[str, int, int], ...], bytes] = {}
@@ -700,7 +702,7 @@ _cdr_prefix_cache: dict[tuple[tuple[str, int, int], ...], bytes] = {}
 def _cdr_prefix(dims: tuple[tuple[str, int, int], ...], n_values: int) -> bytes:
     prefix = _cdr_prefix_cache.get(dims)
     if prefix is None:
-        out = bytearray(_CDR_HEADER)
+        out = bytearray(CDR_LE_HEADER)
         out += _U32.pack(len(dims))
         for label, size, stride in dims:
             text = label.encode()
@@ -806,13 +808,13 @@ _CLOCK = struct.Struct("<4siI")
 def encode_clock(tick: int) -> bytes:
     """CDR bytes of the rosgraph_msgs/msg/Clock at a sim tick (stamp = tick_to_ns(tick)): header, sec, nanosec."""
     seconds, nanoseconds = divmod(tick_to_ns(tick), 1_000_000_000)
-    return _CLOCK.pack(_CDR_HEADER, seconds, nanoseconds)
+    return _CLOCK.pack(CDR_LE_HEADER, seconds, nanoseconds)
 
 
 def _parse_cdr_fully(payload: bytes) -> tuple[_Array, int]:
     """The message and the length of its prefix (the bytes before the first value)."""
     try:
-        if payload[:4] != _CDR_HEADER:
+        if payload[:4] != CDR_LE_HEADER:
             raise ValueError(f"encapsulation header {payload[:4].hex()} is not CDR little endian")
         (n_dims,) = _U32.unpack_from(payload, 4)
         position = 8

@@ -16,7 +16,7 @@ from mcap.reader import make_reader
 
 from aope_agents.policies.registry import resolve
 from aope_interfaces_py import codec
-from aope_interfaces_py.agents import AgentId
+from aope_interfaces_py.agents import CLOCK_PERIOD_TICKS, AgentId
 from aope_interfaces_py.topics import Topics
 from aope_sim_node.sim import _core
 from aope_sim_node.recording.bag_writer import BagFileWriter, OfferedQos, TopicSpec, write_bag_metadata
@@ -24,7 +24,6 @@ from aope_sim_node.recording.bag_episodes import read_episodes
 from aope_sim_node.sim.simulator import VecSimulator
 from aope_sim_node.sim.orders import OrderSet
 from aope_sim_node.recording.wire_blocks import (
-    CLOCK_PERIOD_TICKS,
     BlockEncoder,
     clock_ticks,
     encode_block,

@@ -53,6 +53,7 @@ from aope_interfaces_py.qos import DECISION_QOS, LATCHED_QOS
 from aope_interfaces_py.topics import AOPE_NAMESPACE, Topics, agent_node_name
 from aope_agents.policies.defaults import default_policy
 from aope_sim_node.sim.orders import OrderDataError, OrderSet, load_orders
+from aope_sim_node.sim.simulator import Dimensions
 
 __all__ = ["EXIT_CONFIG", "AgentConfig", "AgentNode", "PolicyHolder", "main"]
 
@@ -120,7 +121,7 @@ class AgentNode(Node):
             raise ConfigError(f"node namespace {namespace!r} must end in /{AOPE_NAMESPACE}")
         self.topics = Topics(namespace[: -len(AOPE_NAMESPACE) - 1])
         self.orders = self.config.load_orders()
-        self.n_actions = (self.orders.n_ship, self.orders.n_type, 3, 4)[self.agent]
+        self.n_actions = Dimensions(self.orders).n_actions[self.agent]
         self.holder = PolicyHolder(self._resolve(self.config.policy or default_policy(self.orders)))
         self.get_logger().info(f"config {self.config}; orders {self.orders.id()}; policy "
                                f"{self.holder.active.policy.policy_id!r}")

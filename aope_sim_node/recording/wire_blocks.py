@@ -25,11 +25,11 @@ from typing import Any
 import numpy as np
 
 from aope_interfaces_py import codec
-from aope_interfaces_py.agents import TICKS_PER_S, AgentId, tick_to_ns
+from aope_interfaces_py.agents import CLOCK_PERIOD_TICKS, N_RESET_DECISIONS, AgentId, tick_to_ns
+from aope_interfaces_py.codec import CDR_LE_HEADER
 from aope_sim_node.sim import _core
 
 __all__ = [
-    "CLOCK_PERIOD_TICKS",
     "CLOCK_MESSAGE_BYTES",
     "ArrayLayout",
     "BlockEncoder",
@@ -51,12 +51,8 @@ __all__ = [
     "stamps_ns",
 ]
 
-CDR_LE_HEADER = b"\x00\x01\x00\x00"
-CLOCK_PERIOD_TICKS = 10 * TICKS_PER_S
-"""The simulator node publishes /clock at every decision and at least every 10 s of sim time."""
 CLOCK_MESSAGE_BYTES = 12
 """rosgraph_msgs/msg/Clock in CDR: encapsulation header, int32 sec, uint32 nanosec."""
-N_RESET_DECISIONS = 4
 _U32 = struct.Struct("<I")
 
 

@@ -43,7 +43,7 @@ from rcl_interfaces.msg import SetParametersResult
 from rosgraph_msgs.msg import Clock as ClockMsg
 
 from aope_sim_node.sim.traces import TraceWriter
-from aope_interfaces_py.agents import AGENT_NAMES, TICKS_PER_S, AgentId, tick_to_s
+from aope_interfaces_py.agents import AGENT_NAMES, CLOCK_PERIOD_TICKS, AgentId, tick_to_s
 from aope_interfaces_py.codec import (
     REJECT_REASONS,
     ActionMsg,
@@ -80,8 +80,6 @@ EXIT_CONFIG = 2
 EXIT_AGENTS_MISSING = 3
 EXIT_AGENT_LOST = 4
 
-CLOCK_PERIOD_TICKS = 10 * TICKS_PER_S
-"""/clock goes out at every decision and at least every 10 s of sim time."""
 _WATCHDOG_PERIOD_S = 0.05
 _DELIVERY_TIMEOUT_S = 5.0
 

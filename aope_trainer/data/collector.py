@@ -459,7 +459,7 @@ class Collector:
         self._ray: RayPool | None = None
         self._local: _Worker | None = None
         if config.ray is not None:
-            self._ray = RayPool(config)
+            self._ray = RayPool(config.ray, config.workers, functools.partial(_Worker, config))
         elif config.workers > 1:
             self._pool = ProcessPoolExecutor(config.workers, mp_context=multiprocessing.get_context("spawn"),
                                              initializer=_init_worker, initargs=(config,))

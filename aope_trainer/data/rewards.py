@@ -15,11 +15,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from aope_interfaces_py.agents import TICKS_PER_S, AgentId
+from aope_interfaces_py.agents import N_RESET_DECISIONS, TICKS_PER_S, AgentId
 
 __all__ = [
     "FRAMEWORKS",
-    "N_RESET_DECISIONS",
     "global_rewards",
     "episodes_illr_rewards",
     "illr_rewards",
@@ -28,8 +27,6 @@ __all__ = [
 ]
 
 FRAMEWORKS = ("ILLR", "ILGR", "CDIC", "CDSC")
-N_RESET_DECISIONS = 4
-"""FR's decisions at reset, frames 0..3, while the physical time stays 0 (§1)."""
 
 
 def terminal_reward(t_end: int, t_ofs: float) -> float:

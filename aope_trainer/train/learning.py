@@ -1,0 +1,127 @@
+"""What the training loop takes from the layers below: the learner (aope_trainer.ppo), the acting policies and
+the checkpoint files (aope_agents.learned), joined here so the loop reads as a loop."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from aope_agents.learned.checkpoint import (
+    FRAMEWORKS,
+    CheckpointError,
+    CheckpointMeta,
+    RunCheckpoints,
+    read_checkpoint,
+    weights_sha256,
+)
+from aope_agents.learned.mlp import MaskedActor
+from aope_agents.learned.policy import LearnedPolicy, learned_policy_id
+from aope_agents.policies.errors import PolicyError
+from aope_agents.policies.policy import PolicySource
+from aope_agents.policies.registry import JointPolicy
+from aope_agents.rollout.headless import code_revision
+from aope_interfaces_py.agents import AGENT_NAMES, AgentId
+from aope_sim_node.sim.orders import OrderSet
+from aope_trainer.data.dataset import Dataset
+from aope_trainer.ppo.config import PPOConfig, make_config, preset_differences
+from aope_trainer.ppo.learner import Learner
+
+__all__ = [
+    "FRAMEWORKS",
+    "JointPolicy",
+    "OffPolicyBagError",
+    "Resumed",
+    "RunCheckpointer",
+    "acting_policy",
+    "check_framework",
+    "check_on_policy",
+    "new_learner",
+    "ppo_config",
+    "preset_differences",
+]
+
+TRAINER_STATE = "trainer_state.pt"
+"""the extra file of a run's checkpoints: the learner's resume state and the loop's best score"""
+
+
+class OffPolicyBagError(PolicyError, ValueError):
+    """A bag handed to --from that was not recorded with the run's current policies (PPO is on-policy)."""
+
+
+def check_framework(name: str) -> None:
+    if name not in FRAMEWORKS:
+        raise ValueError(f"--framework must be one of {', '.join(FRAMEWORKS)}, got {name!r}")
+
+
+def ppo_config(framework: str, preset: str, lam: float | None) -> PPOConfig:
+    return make_config(framework, preset, lam)
+
+
+def new_learner(framework: str, dims: object, config: PPOConfig, seed: int) -> Learner:
+    return Learner(framework, dims, config, seed)
+
+
+def acting_policy(learner: Learner, framework: str, orders: OrderSet, source: str = "train") -> JointPolicy:
+    """The learner's current actors as the four agents' (sampling) policies, ids as any learned policy's."""
+    actors = learner.actor_state_dicts()
+    policies = []
+    for agent in AgentId:
+        state_dict = actors[agent]
+        policy_id = learned_policy_id(framework, orders.name, weights_sha256(state_dict), greedy=False)
+        policies.append(LearnedPolicy(agent, MaskedActor(state_dict), policy_id, False,
+                                      PolicySource(spec=source, path=source)))
+    return JointPolicy(tuple(policies))  # type: ignore[arg-type]
+
+
+def check_on_policy(data: Dataset, policy: JointPolicy) -> None:
+    """Refuse a bag any of whose transitions were answered by another policy than the run's current one."""
+    for agent in AgentId:
+        if agent not in data.agents:
+            continue
+        expected = policy[agent].policy_id
+        found = sorted(set(np.asarray(data.agents[agent].policy, dtype=object).tolist()) - {expected})
+        if found:
+            raise OffPolicyBagError(f"{data.path}: {AGENT_NAMES[agent]} decisions were answered by"
+                                    f" {', '.join(map(str, found))}, not by the run's current policy {expected}"
+                                    f" (PPO learns on-policy: record the bag with the run's latest checkpoint)")
+
+
+@dataclass(frozen=True)
+class Resumed:
+    iteration: int
+    best: float | None
+
+
+class RunCheckpointer:
+    """Writes a run's checkpoints (latest every iteration, periodic, best) and reads them back to resume."""
+
+    def __init__(self, run_dir: Path, framework: str, orders: OrderSet, config: PPOConfig, seed: int) -> None:
+        self.checkpoints = RunCheckpoints(run_dir)
+        self.framework, self.orders, self.config, self.seed = framework, orders, config, seed
+        self._revision = code_revision()
+
+    def save(self, learner: Learner, iteration: int, best: float | None, periodic: bool, is_best: bool) -> None:
+        meta = CheckpointMeta.for_orders(self.framework, self.orders, hyper_parameters=asdict(self.config),
+                                         iteration=iteration, seed=self.seed, code_revision=self._revision,
+                                         hidden=self.config.hidden)
+        actors = {AGENT_NAMES[agent]: state for agent, state in learner.actor_state_dicts().items()}
+        self.checkpoints.save(meta, actors, learner.critic_state_dicts(),
+                              extra={TRAINER_STATE: {"learner": learner.state_dict(), "best": best}}, periodic=periodic,
+                              best=is_best)
+
+    def resume(self, learner: Learner) -> Resumed:
+        path = self.checkpoints.path("latest")
+        if not path.is_dir():
+            raise CheckpointError(f"--resume: {path} does not exist (nothing to resume)")
+        checkpoint = read_checkpoint(path)
+        meta = checkpoint.meta
+        if (meta.framework, meta.orders_sha256, meta.seed) != (self.framework, self.orders.sha256, self.seed):
+            raise CheckpointError(f"--resume: {path} is a {meta.framework} checkpoint of orders {meta.orders}"
+                                  f" (sha256 {meta.orders_sha256[:12]}) and seed {meta.seed}; the command asks for"
+                                  f" {self.framework} on {self.orders.name} (sha256 {self.orders.sha256[:12]}),"
+                                  f" seed {self.seed}")
+        state = checkpoint.load_extra(TRAINER_STATE)
+        learner.load_state_dict(state["learner"])
+        return Resumed(meta.iteration, state["best"])

@@ -1,0 +1,112 @@
+"""train.sh end to end, as real processes on the `tiny` preset: every framework trains, logs and checkpoints; its
+checkpoints serve as policies; --resume after a real interruption equals an uninterrupted run; --from takes only
+bags of the run's current policies; Ray workers give the process pool's log."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from aope_trainer.train.log import TIMING_COLUMNS, read_log
+from aope_trainer.ppo.config import FRAMEWORKS
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def script(name: str, *args: object) -> list[str]:
+    return ["bash", str(REPO_ROOT / "scripts" / f"{name}.sh"), *map(str, args)]
+
+
+def run(name: str, *args: object, expect: int = 0, timeout: float = 300) -> subprocess.CompletedProcess[str]:
+    result = subprocess.run(script(name, *args), cwd=REPO_ROOT, capture_output=True, text=True, timeout=timeout)
+    assert result.returncode == expect, f"{name} exited {result.returncode}:\n{result.stdout}\n{result.stderr}"
+    return result
+
+
+def train(out: Path, *args: object, framework: str = "cdsc", iterations: int = 3, expect: int = 0
+          ) -> subprocess.CompletedProcess[str]:
+    return run("train", "--framework", framework, "--orders", "LM", "--preset", "tiny", "--iterations", iterations,
+               "--seed", 3, "--out", out, "--workers", 1, "--no-progress", *args, expect=expect)
+
+
+def without_timing(rows: list[dict[str, str]]) -> list[dict[str, str]]:
+    return [{key: value for key, value in row.items() if key not in TIMING_COLUMNS} for row in rows]
+
+
+@pytest.mark.parametrize("framework", FRAMEWORKS)
+def test_each_framework_trains_logs_and_checkpoints(tmp_path: Path, framework: str) -> None:
+    out = tmp_path / "run"
+    train(out, framework=framework, iterations=4)
+    rows = read_log(out / "log.csv")
+    assert [int(row["iteration"]) for row in rows] == [1, 2, 3, 4]
+    assert all(int(row["episodes"]) == 4 and float(row["makespan_mean_s"]) > 2000 for row in rows)
+    for column in ("makespan_std_s", "return_mean", "iter_s", "collect_s", "write_s", "read_s", "update_s",
+                   "FR_actor_loss", "PC_clip_frac", "PR1_approx_kl", "PR2_explained_variance"):
+        assert all(row[column] != "" for row in rows), column
+    critic = "critic_loss" if framework.startswith("cdsc") else "PR1_critic_loss"
+    assert float(rows[-1][critic]) < float(rows[0][critic]), [row[critic] for row in rows]
+    checkpoints = out / "checkpoints"
+    assert {path.name for path in checkpoints.iterdir()} >= {"latest", "best", "iter_000001", "iter_000004"}
+    assert list((out / "bags").iterdir()) == [out / "bags" / "iter_000004"]  # only the last bag is kept
+    assert (out / "tb").is_dir() and any((out / "tb").iterdir())
+    # the checkpoint is a policy: evaluate it (sampled and greedy) through the registry
+    result = run("evaluate", "--orders", "LM", "--policy", f"ckpt:{out}", "--episodes", 2, "--jobs", 1,
+                 "--no-progress")
+    assert f"{framework}:LM@" in result.stdout
+    run("evaluate", "--orders", "LM", "--policy", f"ckpt:{out}@iter=1:greedy", "--episodes", 1, "--jobs", 1,
+        "--no-progress")
+
+
+def test_resume_after_an_interruption_equals_an_uninterrupted_run(tmp_path: Path) -> None:
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    train(whole, iterations=5)
+    process = subprocess.Popen(script("train", "--framework", "cdsc", "--orders", "LM", "--preset", "tiny",
+                                      "--iterations", 5, "--seed", 3, "--out", cut, "--workers", 1, "--no-progress"),
+                               cwd=REPO_ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                               start_new_session=True)
+    deadline = time.monotonic() + 240
+    while not ((cut / "log.csv").exists() and len(read_log(cut / "log.csv")) >= 2):
+        assert process.poll() is None and time.monotonic() < deadline, "the run ended before it could be cut"
+        time.sleep(0.05)
+    os.killpg(process.pid, signal.SIGKILL)  # no clean-up of any kind: the machine "went away"
+    process.wait()
+    assert len(read_log(cut / "log.csv")) < 5
+    train(cut, "--resume", iterations=5)
+    assert without_timing(read_log(cut / "log.csv")) == without_timing(read_log(whole / "log.csv"))
+
+
+def test_an_existing_run_needs_resume_and_resume_needs_a_run(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    result = train(out, "--resume", iterations=1, expect=2)
+    assert "nothing to resume" in result.stderr and not (out / "log.csv").exists()
+    train(out, iterations=1)
+    result = train(out, iterations=2, expect=2)
+    assert "--resume" in result.stderr and len(read_log(out / "log.csv")) == 1
+
+
+def test_from_bags_takes_only_the_runs_current_policies(tmp_path: Path) -> None:
+    out, bags = tmp_path / "run", tmp_path / "bags"
+    train(out, iterations=1)
+    run("collect", "--orders", "LM", "--policy", f"ckpt:{out}", "--episodes", 3, "--seed", 500, "--out",
+        bags / "a_current")
+    train(out, "--resume", "--from", bags, iterations=2)
+    rows = read_log(out / "log.csv")
+    assert [int(row["iteration"]) for row in rows] == [1, 2] and int(rows[1]["episodes"]) == 3
+    # the run moved on: the same bag is now off-policy, and so is any other policy's
+    run("collect", "--orders", "LM", "--policy", "random", "--episodes", 1, "--seed", 9, "--out", bags / "b_random")
+    result = train(out, "--resume", "--from", bags, iterations=3, expect=2)
+    assert "not by the run's current policy" in result.stderr and "PPO learns on-policy" in result.stderr
+    assert len(read_log(out / "log.csv")) == 2
+
+
+@pytest.mark.slow
+def test_ray_workers_give_the_process_pools_log(tmp_path: Path) -> None:
+    processes, ray = tmp_path / "processes", tmp_path / "ray"
+    train(processes, "--workers", 2, iterations=2)
+    train(ray, "--workers", 2, "--ray", "local", iterations=2)
+    assert without_timing(read_log(ray / "log.csv")) == without_timing(read_log(processes / "log.csv"))
