@@ -15,5 +15,9 @@ target_compile_options(_core PRIVATE -O2 -Wall -Wextra)
 # the record builder's copy-and-check loops and the stamper's prefix comparison vectorise at -O3
 set_source_files_properties(${CMAKE_CURRENT_SOURCE_DIR}/aope_sim_node/src/records.cpp
                             ${CMAKE_CURRENT_SOURCE_DIR}/aope_sim_node/src/stamper.cpp PROPERTIES COMPILE_OPTIONS -O3)
+# the actor's rows must not depend on each other or on the SIMD width: no fused multiply-add (mlp.hpp); its 8-float
+# vectors live in always-inlined helpers, so the ABI note on passing them does not apply
+set_source_files_properties(${CMAKE_CURRENT_SOURCE_DIR}/aope_sim_node/src/mlp.cpp
+                            PROPERTIES COMPILE_OPTIONS "-O3;-ffp-contract=off;-Wno-psabi")
 
 install(TARGETS _core DESTINATION aope_sim_node/sim)

@@ -209,6 +209,24 @@ def counter_hash(seed: int, agent: int, k: int, stream: int = 0) -> int:
 def counter_choose(mask: npt.ArrayLike, seed: int, agent: int, k: int, stream: int = 0) -> int:
     """The action the built-in random:stream policy takes for this mask and key."""
 
+class MlpActor:
+    """The §16.1 actor in float32 with the §16.2 masked distribution (aope_agents.learned.mlp); every row's result
+    depends on that row alone, bit for bit, whatever the batch size, thread count or SIMD width (mlp.hpp)."""
+
+    def __init__(self, layers: list[tuple[npt.ArrayLike, npt.ArrayLike]]) -> None:
+        """layers: [(weight float32 [out, in], bias float32 [out]), ...] in order, tanh between them."""
+    @property
+    def input_dim(self) -> int: ...
+    @property
+    def n_actions(self) -> int: ...
+    def logits(self, x: npt.ArrayLike) -> npt.NDArray[np.float32]:
+        """Logits [rows, n_actions] of the actor inputs x float64 [rows, input_dim] (rounded to float32 first)."""
+    def act(self, x: npt.ArrayLike, masks: npt.ArrayLike, seeds: npt.ArrayLike, agent: int, ks: npt.ArrayLike,
+            stream: int, greedy: bool) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+        """(actions, log_probs) of p = softmax(logits), q = p ⊙ mask, π̂ = q/Σq: sampled by inverse CDF in index
+        order with u = top 53 bits of counter_hash(seeds[r], agent, ks[r], stream) / 2^53 and log π̂(a), or greedy
+        (the first argmax of q, log_prob 0). ValueError naming the row when a mask has no valid action."""
+
 def noise_normals(seed: int, n: int) -> npt.NDArray[np.float64]:
     """The first n noise draws normalvariate(0, 0.2) after random.seed(seed), as the simulator makes them."""
 

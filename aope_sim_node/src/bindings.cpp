@@ -12,6 +12,7 @@
 #include <utility>
 
 #include "counter_rng.hpp"
+#include "mlp.hpp"
 #include "policies.hpp"
 #include "py_random.hpp"
 #include "records.hpp"
@@ -471,6 +472,33 @@ py::tuple stamp_messages(aope::DecisionStamper& stamper, const py::list& message
     for (const auto& run : runs) uid_runs.append(py::make_tuple(py::make_tuple(run[0], run[1], run[2]), run[3]));
     return py::make_tuple(ticks, py::array_t<int64_t>(python_rows.size(), python_rows.data()), blocks, uid_runs);
 }
+
+using Float32Array = py::array_t<float, py::array::c_style | py::array::forcecast>;
+using Float64Array = py::array_t<double, py::array::c_style | py::array::forcecast>;
+
+// An MlpActor from [(weight float32 [out, in], bias float32 [out]), ...] in PyTorch's layout.
+aope::MlpActor make_mlp_actor(const std::vector<std::pair<Float32Array, Float32Array>>& layers) {
+    std::vector<const float*> weights, biases;
+    std::vector<int> ins, outs;
+    for (size_t l = 0; l < layers.size(); ++l) {
+        const auto& [weight, bias] = layers[l];
+        if (weight.ndim() != 2 || bias.ndim() != 1 || bias.shape(0) != weight.shape(0))
+            throw std::invalid_argument("MlpActor: layer " + std::to_string(l) + " needs weight [out, in] and bias [out]");
+        weights.push_back(weight.data());
+        biases.push_back(bias.data());
+        ins.push_back(int(weight.shape(1)));
+        outs.push_back(int(weight.shape(0)));
+    }
+    return aope::MlpActor(weights, biases, ins, outs);
+}
+
+// The rows of a [rows, width] array argument, with an error naming it when its shape is not that.
+py::ssize_t checked_rows(const py::array& array, const char* name, py::ssize_t width) {
+    if (array.ndim() != 2 || array.shape(1) != width)
+        throw std::invalid_argument(std::string("MlpActor: ") + name + " must have shape [rows, " +
+                                    std::to_string(width) + "]");
+    return array.shape(0);
+}
 }  // namespace
 
 PYBIND11_MODULE(_core, m) {
@@ -688,6 +716,55 @@ Errors: invalid actions and bad arguments raise ValueError, call-order errors an
         },
         py::arg("mask"), py::arg("seed"), py::arg("agent"), py::arg("k"), py::arg("stream") = 0,
         "The action the built-in random:stream policy takes for this mask and key.");
+
+    py::class_<aope::MlpActor>(
+        m, "MlpActor",
+        "The §16.1 actor in float32 with the §16.2 masked distribution (aope_agents.learned.mlp); every row's "
+        "result depends on that row alone, bit for bit (see mlp.hpp). GIL released while it computes.")
+        .def(py::init(&make_mlp_actor), py::arg("layers"),
+             "layers: [(weight float32 [out, in], bias float32 [out]), ...] in order, tanh between them.")
+        .def_property_readonly("input_dim", &aope::MlpActor::input_dim)
+        .def_property_readonly("n_actions", &aope::MlpActor::n_actions)
+        .def(
+            "logits",
+            [](const aope::MlpActor& actor, const Float64Array& x) {
+                const py::ssize_t rows = checked_rows(x, "x", actor.input_dim());
+                py::array_t<float> out({rows, py::ssize_t(actor.n_actions())});
+                const double* in = x.data();
+                float* data = out.mutable_data();
+                {
+                    py::gil_scoped_release release;
+                    actor.logits(in, rows, data);
+                }
+                return out;
+            },
+            py::arg("x"), "Logits float32 [rows, n_actions] of the actor inputs x [rows, input_dim].")
+        .def(
+            "act",
+            [](const aope::MlpActor& actor, const Float64Array& x, const Int8Array& masks, const Int64Array& seeds,
+               int64_t agent, const Int64Array& ks, int64_t stream, bool greedy) {
+                const py::ssize_t rows = checked_rows(x, "x", actor.input_dim());
+                if (checked_rows(masks, "masks", actor.n_actions()) != rows || seeds.ndim() != 1 ||
+                    seeds.shape(0) != rows || ks.ndim() != 1 || ks.shape(0) != rows)
+                    throw std::invalid_argument("MlpActor.act: x, masks, seeds and ks must have the same rows");
+                py::array_t<int64_t> actions(rows);
+                py::array_t<double> log_probs(rows);
+                const double* in = x.data();
+                const int8_t* mask = masks.data();
+                const int64_t* seed = seeds.data();
+                const int64_t* k = ks.data();
+                int64_t* action = actions.mutable_data();
+                double* log_prob = log_probs.mutable_data();
+                {
+                    py::gil_scoped_release release;
+                    actor.act(in, mask, rows, seed, agent, k, stream, greedy, action, log_prob);
+                }
+                return py::make_tuple(actions, log_probs);
+            },
+            py::arg("x"), py::arg("masks"), py::arg("seeds"), py::arg("agent"), py::arg("ks"), py::arg("stream"),
+            py::arg("greedy"),
+            "(actions int64 [rows], log_probs float64 [rows]): sampled with the counter generator keyed by "
+            "(seeds[r], agent, ks[r], stream), or greedy (argmax of q, log_prob 0).");
     m.def(
         "noise_normals",
         [](int64_t seed, int64_t n) {
