@@ -69,7 +69,7 @@ def _ros_run(config: BenchRosConfig, orders: str, work: Path) -> tuple[list[dict
 def _headless_s_per_episode(config: BenchRosConfig) -> float:
     """The policy called from Python at each decision, as the agent nodes do (no built-in fast path)."""
     orders = load_orders("LM")
-    sim, policy = Simulator(orders), resolve(config.policy or default_policy(orders))
+    sim, policy = Simulator(orders), resolve(config.policy or default_policy(orders), orders)
     run_episode(sim, policy, 1)  # warm-up: first allocations
     times = []
     for seed in range(1, config.headless_episodes + 1):

@@ -36,7 +36,7 @@ import numpy as np
 
 from aope_agents.policies.errors import PolicyError
 from aope_agents.policies.defaults import DEFAULT_POLICY, default_policy
-from aope_agents.policies.registry import resolve
+from aope_agents.policies.registry import JointPolicy, resolve
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 from aope_interfaces_py.topics import AOPE_NAMESPACE, RECORDER_NODE, SIM_NODE, agent_node_name, normalize_instance
 from aope_sim_node.sim.contract import EpisodeEnd
@@ -240,14 +240,15 @@ def _result_line(result: dict[str, Any], total: int) -> str:
                f"{result['resent']}" if trouble else ""))
 
 
-def _summary(config: LaunchConfig, argv: list[str], run_dir: Path, run_id: int, policy_label: str,
+def _summary(config: LaunchConfig, argv: list[str], run_dir: Path, run_id: int, policy: JointPolicy,
              orders_id: dict[str, object], launched_s: float, results: list[dict[str, Any]]) -> dict[str, Any]:
     samples = np.asarray([v for r in results for v in r["round_trip_samples_ms"]])
     latency = ({f"p{q}_ms": float(np.percentile(samples, q)) for q in (50, 95, 99)} if samples.size else {})
     return {
         "orders": config.orders,
         "orders_id": orders_id,
-        "policy": policy_label,
+        "policy": policy.name,
+        "policies": policy.provenance,
         "command": command_line("aope_agents.deploy.launch", argv),
         "code_revision": code_revision(),
         "run_id": run_id,
@@ -280,7 +281,8 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
     try:
         orders = load_orders(config.orders, locations=config.locations, t_ofs=config.t_ofs)
         policy = config.policy or default_policy(orders)
-        policy_label = resolve(policy).name
+        joint = resolve(policy, orders)
+        policy_label = joint.name
     except (OrderDataError, PolicyError) as error:
         print(f"launch: {error}", file=sys.stderr)
         return 2
@@ -341,7 +343,7 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
               f"{deployment.process(SIM_NODE).log_path})", file=sys.stderr)
         code = 1
     if config.summary:
-        write_json_atomic(config.summary, _summary(config, argv, run_dir, run_id, policy_label, orders.id(),
+        write_json_atomic(config.summary, _summary(config, argv, run_dir, run_id, joint, orders.id(),
                                                    launched_s, reader.results))
     print(f"launch: logs in {run_dir}" + (f", summary {config.summary}" if config.summary else ""), file=sys.stderr)
     return code

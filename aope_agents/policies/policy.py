@@ -13,7 +13,17 @@ import numpy as np
 
 from aope_interfaces_py.agents import AgentId
 
-__all__ = ["Policy", "PolicyBatch", "PolicyRequest"]
+__all__ = ["Policy", "PolicyBatch", "PolicyRequest", "PolicySource"]
+
+
+@dataclass(frozen=True)
+class PolicySource:
+    """Where a policy's parameters came from (learned policies carry one as `source`; rules need none)."""
+
+    spec: str
+    """the agent spec that was resolved, e.g. 'ckpt:runs/a@best'"""
+    path: str
+    """the file or directory read, e.g. 'runs/a/checkpoints/best'"""
 
 
 @dataclass(frozen=True)

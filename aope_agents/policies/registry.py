@@ -7,11 +7,16 @@ Spec grammar (whitespace around parts is ignored):
                  | ROLE=AGENT_SPEC(,ROLE=AGENT_SPEC)*  ROLE in fr, pc, pr1, pr2, default; all four agents
                                                        named, or the rest taken from default=
     AGENT_SPEC  := random | random:N | first-valid | last-valid | replay:FILE | F<i> | P<j> | R<k> | S<l>
+                 | ckpt:PATH[@best|@iter=N][:greedy] | authors:DIR[:greedy]
+                 | cdsc | cdsc-mc | cdic | ilgr | illr [:greedy]    (aope_agents.learned.policy)
                  | KIND:ARGUMENT                       any kind added with register_policy_kind()
 
-Extension point: learned policies (checkpoints, greedy or sampled) register their own kind, e.g.
-`register_policy_kind("cdsc", load_checkpoint_policy)` makes 'cdsc:run/ckpt.pt' resolve; the builder receives
-the text after the colon and returns a factory that makes the policy of a given agent.
+A joint spec is per agent when it starts with ROLE=, so an '=' inside a spec ('ckpt:RUN@iter=25') is no role.
+resolve(spec, orders) takes the order set in use: learned kinds pick their bundled weights by it and refuse
+weights made for other order data before anything runs (the other kinds ignore it).
+
+Extension point: a kind's builder receives the text after the colon (None without one) and the order set (or
+None), and returns a factory that makes the policy of a given agent.
 """
 
 from __future__ import annotations
@@ -20,11 +25,13 @@ import re
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from aope_agents.learned.policy import LEARNED_KINDS
 from aope_agents.policies.basic import FirstValidPolicy, LastValidPolicy, RandomPolicy
 from aope_agents.policies.errors import PolicySpecError, ReplayTraceError
-from aope_agents.policies.policy import Policy
+from aope_agents.policies.policy import Policy, PolicySource
 from aope_agents.policies.replay import ReplayPolicy
 from aope_agents.policies.rules import RULE_LETTERS, RulePolicy, parse_rule
+from aope_sim_node.sim.orders import OrderSet
 from aope_sim_node.sim.traces import TraceFormatError, read_trace
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 
@@ -40,14 +47,16 @@ __all__ = [
 AgentPolicyFactory = Callable[[AgentId], Policy]
 """Makes the policy of one agent (raises PolicySpecError when the spec cannot serve that agent)."""
 
-PolicyKindBuilder = Callable[[str | None], AgentPolicyFactory]
-"""Parses the argument after 'KIND:' (None when there is no colon) once, and returns the per-agent factory."""
+PolicyKindBuilder = Callable[[str | None, OrderSet | None], AgentPolicyFactory]
+"""Parses the argument after 'KIND:' (None when there is no colon) once, for the order set in use (None when the
+caller has none), and returns the per-agent factory."""
 
 _BUILTIN_TYPES = (FirstValidPolicy, LastValidPolicy, RandomPolicy, RulePolicy)
 """Policies the compiled core also implements (aope_sim_node/src/policies.hpp)."""
 
 _ROLE_NAMES = {name.lower(): AgentId[name] for name in AGENT_NAMES}
 _DEFAULT_ROLE = "default"
+_PER_AGENT = re.compile(rf"\s*({'|'.join([*_ROLE_NAMES, _DEFAULT_ROLE])})\s*=", re.IGNORECASE)
 _RULE_COMBINATION = re.compile(r"F\d+-P\d+-R\d+-S\d+")
 
 
@@ -56,7 +65,7 @@ def _no_argument(kind: str, argument: str | None) -> None:
         raise PolicySpecError(f"policy {kind!r} takes no argument, got {kind}:{argument}")
 
 
-def _random(argument: str | None) -> AgentPolicyFactory:
+def _random(argument: str | None, orders: OrderSet | None) -> AgentPolicyFactory:
     if argument is None:
         policy = RandomPolicy()
     elif argument.isdigit():
@@ -66,19 +75,19 @@ def _random(argument: str | None) -> AgentPolicyFactory:
     return lambda agent: policy
 
 
-def _first_valid(argument: str | None) -> AgentPolicyFactory:
+def _first_valid(argument: str | None, orders: OrderSet | None) -> AgentPolicyFactory:
     _no_argument("first-valid", argument)
     policy = FirstValidPolicy()
     return lambda agent: policy
 
 
-def _last_valid(argument: str | None) -> AgentPolicyFactory:
+def _last_valid(argument: str | None, orders: OrderSet | None) -> AgentPolicyFactory:
     _no_argument("last-valid", argument)
     policy = LastValidPolicy()
     return lambda agent: policy
 
 
-def _replay(argument: str | None) -> AgentPolicyFactory:
+def _replay(argument: str | None, orders: OrderSet | None) -> AgentPolicyFactory:
     if not argument:
         raise PolicySpecError("replay needs a trace file: replay:FILE")
     try:
@@ -94,6 +103,7 @@ _KINDS: dict[str, PolicyKindBuilder] = {
     "first-valid": _first_valid,
     "last-valid": _last_valid,
     "replay": _replay,
+    **LEARNED_KINDS,
 }
 
 
@@ -117,7 +127,7 @@ def _rule_factory(agent_of_rule: AgentId, index: int, text: str) -> AgentPolicyF
     return make
 
 
-def _agent_factory(text: str) -> AgentPolicyFactory:
+def _agent_factory(text: str, orders: OrderSet | None) -> AgentPolicyFactory:
     """Parse one AGENT_SPEC."""
     rule = parse_rule(text)
     if rule is not None:
@@ -127,7 +137,7 @@ def _agent_factory(text: str) -> AgentPolicyFactory:
     if builder is None:
         raise PolicySpecError(f"unknown policy {text!r}: expected one of {', '.join(sorted(_KINDS))}, a rule"
                               f" F0..F7 / P0..P7 / R0..R7 / S0..S7, or a combination like F3-P7-R4-S2")
-    return builder(argument if colon else None)
+    return builder(argument if colon else None, orders)
 
 
 @dataclass(frozen=True)
@@ -148,6 +158,19 @@ class JointPolicy:
         if len(set(ids)) == 1:
             return ids[0]
         return ",".join(f"{name.lower()}={policy_id}" for name, policy_id in zip(AGENT_NAMES, ids, strict=True))
+
+    @property
+    def provenance(self) -> dict[str, dict[str, str]]:
+        """Agent name → {"policy_id"} plus, for policies read from files (learned ones), their "spec" and "path":
+        what every result, summary and bag records of the policies that ran."""
+        entries = {}
+        for name, policy in zip(AGENT_NAMES, self.policies, strict=True):
+            entry = {"policy_id": policy.policy_id}
+            source = getattr(policy, "source", None)
+            if isinstance(source, PolicySource):
+                entry |= {"spec": source.spec, "path": source.path}
+            entries[name] = entry
+        return entries
 
     @property
     def builtin_ids(self) -> tuple[str, str, str, str] | None:
@@ -184,22 +207,22 @@ def _joint_texts(spec: str) -> dict[AgentId, str]:
     spec = spec.strip()
     if not spec:
         raise PolicySpecError("empty policy spec")
-    if "=" in spec:
+    if _PER_AGENT.match(spec):
         return _per_agent_texts(spec)
     if _RULE_COMBINATION.fullmatch(spec):
         return dict(zip(AgentId, spec.split("-"), strict=True))
     return dict.fromkeys(AgentId, spec)
 
 
-def resolve(spec: str) -> JointPolicy:
-    """The four agents' policies for a joint spec (see the module docstring)."""
+def resolve(spec: str, orders: OrderSet | None = None) -> JointPolicy:
+    """The four agents' policies for a joint spec (see the module docstring) on the order set in use."""
     texts = _joint_texts(spec)
     factories: dict[str, AgentPolicyFactory] = {}
     policies = []
     for agent, text in texts.items():
         # one parse per distinct text, so e.g. a replayed trace is read once for all agents
         if text not in factories:
-            factories[text] = _agent_factory(text)
+            factories[text] = _agent_factory(text, orders)
         try:
             policies.append(factories[text](agent))
         except PolicySpecError as error:
@@ -207,10 +230,10 @@ def resolve(spec: str) -> JointPolicy:
     return JointPolicy(tuple(policies))  # type: ignore[arg-type]
 
 
-def resolve_agent(spec: str, agent: AgentId) -> Policy:
+def resolve_agent(spec: str, agent: AgentId, orders: OrderSet | None = None) -> Policy:
     """The policy of one agent (e.g. for the ROS agent node of that role): a joint spec or an AGENT_SPEC."""
     texts = _joint_texts(spec)
     try:
-        return _agent_factory(texts[AgentId(agent)])(AgentId(agent))
+        return _agent_factory(texts[AgentId(agent)], orders)(AgentId(agent))
     except PolicySpecError as error:
         raise PolicySpecError(f"policy spec {spec!r} for {AGENT_NAMES[agent]}: {error}") from None

@@ -20,7 +20,7 @@ from typing import Any
 from tqdm import tqdm
 
 from aope_agents.rollout.episode import run_episode
-from aope_agents.policies.registry import resolve
+from aope_agents.policies.registry import JointPolicy, resolve
 from aope_sim_node.sim.contract import EpisodeEnd
 from aope_sim_node.sim.simulator import Simulator, run_builtin_episodes
 from aope_sim_node.sim.orders import OrderSet, load_orders
@@ -114,9 +114,13 @@ class EpisodeRunner:
         self.orders = orders
         self.sim = Simulator(orders)
         self.fast_path = fast_path and self.sim.backend == "cpp"
+        self._policies: dict[str, JointPolicy] = {}
+        """Resolved once per spec: a learned spec reads its checkpoint once per worker, not once per task."""
 
     def run(self, policy_spec: str, seeds: Sequence[int]) -> list[EpisodeEnd]:
-        policy = resolve(policy_spec)
+        if policy_spec not in self._policies:
+            self._policies[policy_spec] = resolve(policy_spec, self.orders)
+        policy = self._policies[policy_spec]
         if self.fast_path and policy.builtin_ids is not None:
             return run_builtin_episodes(self.orders, policy.builtin_ids, seeds)
         return [run_episode(self.sim, policy, seed) for seed in seeds]

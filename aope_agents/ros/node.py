@@ -141,7 +141,7 @@ class AgentNode(Node):
 
     def _resolve(self, spec: str) -> Policy:
         try:
-            return resolve_agent(spec, self.agent)
+            return resolve_agent(spec, self.agent, self.orders)
         except PolicyError as error:
             raise ConfigError(f"parameter 'policy': {error}") from None
 
@@ -215,7 +215,7 @@ class AgentNode(Node):
 
     def _swap(self, spec: str) -> None:
         try:
-            policy = resolve_agent(spec, self.agent)
+            policy = resolve_agent(spec, self.agent, self.orders)
         except PolicyError as error:
             self.get_logger().error(f"parameter 'policy': {error}; {self.holder.active.policy.policy_id!r} keeps "
                                     "answering")

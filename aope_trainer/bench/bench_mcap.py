@@ -146,7 +146,7 @@ def _headless_figures(config: BenchConfig, work: Path) -> dict[str, float]:
 
     orders = load_orders(config.orders)
     seeds = list(range(config.seed, config.seed + config.throughput_episodes))
-    batch = simulate_batch(VecSimulator(orders, len(seeds)), resolve("random:0"), seeds, 0)
+    batch = simulate_batch(VecSimulator(orders, len(seeds)), resolve("random:0", orders), seeds, 0)
     writes, reads = [], []
     for repeat in range(config.repeats):
         directory = work / f"headless{repeat}"

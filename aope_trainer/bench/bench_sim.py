@@ -53,18 +53,18 @@ def measure(run: Callable[[int], Sequence[EpisodeEnd]], repeats: int, first_seed
 
 def _python_called(orders: OrderSet, spec: str, episodes: int) -> Callable[[int], list[EpisodeEnd]]:
     sim = Simulator(orders)
-    policy = resolve(spec)
+    policy = resolve(spec, orders)
     return lambda first: [run_episode(sim, policy, seed) for seed in range(first, first + episodes)]
 
 
 def _vectorised(orders: OrderSet) -> Callable[[int], list[EpisodeEnd]]:
     vec = VecSimulator(orders, _VEC_EPISODES)
-    policy = resolve("random")
+    policy = resolve("random", orders)
     return lambda first: run_vec_episodes(vec, policy, range(first, first + _VEC_EPISODES))
 
 
 def _built_in(orders: OrderSet, spec: str, episodes: int) -> Callable[[int], list[EpisodeEnd]]:
-    policy_ids = resolve(spec).builtin_ids
+    policy_ids = resolve(spec, orders).builtin_ids
     if policy_ids is None:
         raise ValueError(f"policy {spec!r} has no built-in fast path")
     return lambda first: run_builtin_episodes(orders, policy_ids, range(first, first + episodes))

@@ -3,7 +3,7 @@ publishes (requests, actions, applied decisions, episode start and end, policy i
 .mcap file per worker and a metadata.yaml listing them all.
 
     with Collector(CollectorConfig(orders="LM", workers=2)) as collector:
-        result = collector.collect(resolve("random:0"), seeds=range(1, 65), out="runs/it0001")
+        result = collector.collect(resolve("random:0", load_orders("LM")), seeds=range(1, 65), out="runs/it0001")
 
 Policies (or learned weights inside a policy object) are handed over in memory with each collect() call; the
 worker processes, each holding its simulators, live as long as the Collector. Episode seeds follow
@@ -18,6 +18,7 @@ the messages of a ROS one.
 from __future__ import annotations
 
 import functools
+import json
 import multiprocessing
 import sys
 from collections.abc import Callable, Sequence
@@ -399,6 +400,7 @@ class _Worker:
                 "seeds": ",".join(str(seed) for seed in task.seeds),
                 "policies": ",".join(f"{name}={task.policy[agent].policy_id}"
                                      for name, agent in zip(AGENT_NAMES, AgentId)),
+                "policy_provenance": json.dumps(task.policy.provenance),
                 "collector": repr(asdict(config)),
             })
             out.write_policy_infos(task.policy)
@@ -519,8 +521,9 @@ class CollectCommand:
 def main(argv: list[str] | None = None) -> int:
     try:
         command = parse_config(CollectCommand, argv, "collect.sh", "Headless episodes written to a new bag directory.")
-        policy = resolve(command.policy)
-        with Collector(command.collector_config()) as collector:
+        config = command.collector_config()
+        policy = resolve(command.policy, config.load_orders())
+        with Collector(config) as collector:
             result = collector.collect(policy, range(command.seed, command.seed + command.episodes), command.out)
     except (BagError, ValueError) as error:
         print(f"collect: {error}", file=sys.stderr)

@@ -2,7 +2,8 @@
 
     python -m aope_trainer.evaluation.evaluate --orders LM --policy F3-P7-R4-S2 --episodes 192 --seed 1 --json out.json
 
-Seeds S..S+N−1; episodes run over --jobs processes. The JSON holds orders, orders_id, t_ofs, policy, mean_s,
+Seeds S..S+N−1; episodes run over --jobs processes. The JSON holds orders, orders_id, t_ofs, policy, policies
+(per agent: policy_id, and spec and path for learned policies), mean_s,
 std_s (numpy std, ddof 0), min_s, max_s, seeds, config, command, code_revision and every episode's seed,
 makespan_s, t_end and decision counts.
 """
@@ -85,7 +86,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         config = parse_config(EvaluateConfig, argv, "evaluate", __doc__.split("\n\n")[0])
         orders = config.load_orders()
-        policy_name = resolve(config.policy).name
+        policy = resolve(config.policy, orders)
+        policy_name = policy.name
         seeds = config.seeds
         ends = evaluate(orders, config.policy, seeds, config.jobs, progress=not config.no_progress)
     except (OrderDataError, PolicyError, SimError, ValueError) as error:
@@ -100,6 +102,7 @@ def main(argv: list[str] | None = None) -> int:
             "orders_id": orders.id(),
             "t_ofs": orders.t_ofs,
             "policy": policy_name,
+            "policies": policy.provenance,
             **summary,
             "seeds": {"first": seeds[0], "count": len(seeds)},
             "config": asdict(config),

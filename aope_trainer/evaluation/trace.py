@@ -34,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         config = parse_config(TraceConfig, argv, "trace", __doc__.split("\n\n")[0])
         orders = config.load_orders()
-        policy = resolve(config.policy)
+        policy = resolve(config.policy, orders)
         sim = Simulator(orders)
         with TraceWriter(config.out, dataset=orders.name, seed=config.seed, policy=policy.name) as writer:
 
