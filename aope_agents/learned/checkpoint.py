@@ -53,6 +53,7 @@ __all__ = [
     "critic_keys",
     "read_checkpoint",
     "resolve_checkpoint",
+    "shared_critic",
     "weights_sha256",
     "write_checkpoint",
 ]

@@ -39,11 +39,13 @@ from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 from aope_sim_node.sim.orders import OrderSet
 
 __all__ = [
+    "AUTHORS_CRITIC_FILE",
     "AUTHORS_FRAMEWORK",
     "BUNDLED_DIR",
     "LEARNED_KINDS",
     "LearnedPolicy",
     "authors_actor_files",
+    "authors_model_file",
     "bundled_checkpoint",
     "learned_policy_id",
 ]
@@ -53,6 +55,9 @@ BUNDLED_DIR = Path(__file__).resolve().parent / "bundled"
 
 AUTHORS_FRAMEWORK = "authors"
 """The framework part of the ids of policies loaded from the authors' files (which do not say their framework)."""
+
+AUTHORS_CRITIC_FILE = "model_critic.pt"
+"""CDSC's shared critic in the authors' files (their Critic's state_dict)."""
 
 GREEDY_SUFFIX = ":greedy"
 _AUTHORS_LOG_FILE = re.compile(r"model_(FR|PC|PR1|PR2)_rs(\d+)_ts(\d+)_ep(\d+)\.pt")
@@ -178,12 +183,17 @@ def _bundled(framework: str) -> Callable[[str | None, OrderSet | None], AgentFac
     return build
 
 
+def authors_model_file(name: str) -> str:
+    """The authors' file of one agent's network: model_<AGENT>.pt."""
+    return f"model_{name}.pt"
+
+
 def authors_actor_files(directory: Path) -> dict[str, Path]:
     """Agent name → the authors' file holding its actor: DIR/model_<AGENT>.pt, else the latest
     model_<AGENT>_rs<S>_ts<T>_ep<N>.pt of one training log in DIR."""
     if not directory.is_dir():
         raise CheckpointError(f"authors:{directory}: not a directory")
-    plain = {name: directory / f"model_{name}.pt" for name in AGENT_NAMES}
+    plain = {name: directory / authors_model_file(name) for name in AGENT_NAMES}
     if all(path.is_file() for path in plain.values()):
         return plain
     logs: dict[tuple[int, int], dict[str, dict[int, Path]]] = {}
@@ -194,7 +204,7 @@ def authors_actor_files(directory: Path) -> dict[str, Path]:
     if not logs:
         present = [name for name, path in plain.items() if path.is_file()]
         raise CheckpointError(f"authors:{directory}: expected model_FR.pt, model_PC.pt, model_PR1.pt and model_PR2.pt"
-                              f" (found {', '.join(f'model_{n}.pt' for n in present) or 'none'}) or the"
+                              f" (found {', '.join(map(authors_model_file, present)) or 'none'}) or the"
                               f" model_<AGENT>_rs<S>_ts<T>_ep<N>.pt files of a training log")
     if len(logs) > 1:
         raise CheckpointError(f"authors:{directory}: files of several training logs (rs, ts) = {sorted(logs)}; put one"

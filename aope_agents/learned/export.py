@@ -1,0 +1,105 @@
+"""Export a checkpoint in the authors' format, so that their scripts load our policies (AOPE_SPEC.md §16.1).
+
+    scripts/export_policy.sh POLICY --orders LM --format authors --out DIR
+
+POLICY is `ckpt:PATH[@best|@iter=N]` or a bundled framework (`cdsc`, `cdsc-mc`, `cdic`, `ilgr`, `illr`); it is
+checked against the order set first. The authors' PPO code saves, for CDSC, the state_dict of each agent's Actor
+(DIR/model_FR.pt, model_PC.pt, model_PR1.pt, model_PR2.pt: actor.0.weight … actor.4.bias) and of the shared
+Critic (DIR/model_critic.pt: critic.0.weight …); for ILLR, ILGR and CDIC the state_dict of each agent's
+ActorCritic (actor.* then critic.* in one model_<AGENT>.pt; CDIC's critic reads the global state). float32.
+`authors:DIR` loads the result back.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from aope_agents.learned.checkpoint import (
+    FRAMEWORKS,
+    SHARED_CRITIC,
+    Checkpoint,
+    CheckpointError,
+    check_fits,
+    read_checkpoint,
+    resolve_checkpoint,
+    shared_critic,
+)
+from aope_agents.learned.policy import AUTHORS_CRITIC_FILE, authors_model_file, bundled_checkpoint
+from aope_agents.policies.errors import PolicyError, PolicySpecError
+from aope_agents.rollout.headless import OrdersConfig
+from aope_interfaces_py.agents import AGENT_NAMES
+from aope_interfaces_py.cli import option, parse_config
+from aope_sim_node.sim.orders import OrderDataError, OrderSet
+
+__all__ = ["FORMATS", "ExportConfig", "checkpoint_path", "export_authors", "main"]
+
+FORMATS = ("authors",)
+
+@dataclass(frozen=True, kw_only=True)
+class ExportConfig(OrdersConfig):
+    policy: str = option(help="ckpt:PATH[@best|@iter=N] or a bundled framework (cdsc, cdsc-mc, cdic, ilgr, illr)")
+    format: str = option("authors", help="authors: model_<AGENT>.pt (+ model_critic.pt for CDSC) as their code saves")
+    out: str = option(help="directory to write the files into (created; existing model files are not replaced)")
+
+    def __post_init__(self) -> None:
+        if self.format not in FORMATS:
+            raise ValueError(f"--format must be one of {', '.join(FORMATS)}, got {self.format!r}")
+
+
+def checkpoint_path(spec: str, orders: OrderSet) -> Path:
+    """The checkpoint directory behind a ckpt: or bundled policy spec."""
+    kind, colon, argument = spec.strip().partition(":")
+    if kind == "ckpt" and argument:
+        return resolve_checkpoint(argument)
+    if kind in FRAMEWORKS and not colon:
+        return bundled_checkpoint(kind, orders)
+    raise PolicySpecError(f"cannot export {spec!r}: expected ckpt:PATH[@best|@iter=N] or one of {', '.join(FRAMEWORKS)}"
+                          f" (a :greedy suffix selects how to act, not weights)")
+
+
+def export_authors(checkpoint: Checkpoint, out: str | Path) -> list[Path]:
+    """Write the checkpoint's networks as the authors' files into `out`; returns the files written."""
+    import torch  # deferred: only weight files need it
+
+    out = Path(out)
+    files: dict[str, dict[str, torch.Tensor]] = {}
+    for name in AGENT_NAMES:
+        state_dict = dict(checkpoint.actors[name])
+        if not shared_critic(checkpoint.meta.framework):
+            state_dict |= checkpoint.critics[name]  # ActorCritic: actor.* then critic.*
+        files[authors_model_file(name)] = state_dict
+    if shared_critic(checkpoint.meta.framework):
+        files[AUTHORS_CRITIC_FILE] = dict(checkpoint.critics[SHARED_CRITIC])
+    taken = [file for file in files if (out / file).exists()]
+    if taken:
+        raise CheckpointError(f"{out}: {', '.join(taken)} already exist (export into a new directory)")
+    out.mkdir(parents=True, exist_ok=True)
+    for file, state_dict in files.items():
+        torch.save({key: value.to(torch.float32).contiguous() for key, value in state_dict.items()}, out / file)
+    return [out / file for file in files]
+
+
+def main(argv: list[str] | None = None) -> int:
+    """export_policy.sh: a leading POLICY argument is taken as --policy."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and not argv[0].startswith("-"):
+        argv = ["--policy", argv[0], *argv[1:]]
+    try:
+        config = parse_config(ExportConfig, argv, "export_policy.sh", __doc__.split("\n\n")[0])
+        orders = config.load_orders()
+        path = checkpoint_path(config.policy, orders)
+        checkpoint = read_checkpoint(path)
+        check_fits(checkpoint.meta, orders, f"checkpoint {path}")
+        written = export_authors(checkpoint, config.out)
+    except (OrderDataError, PolicyError, ValueError) as error:
+        print(f"export_policy: {error}", file=sys.stderr)
+        return 2
+    print(f"{checkpoint.meta.framework} checkpoint {path} (iteration {checkpoint.meta.iteration}) →"
+          f" {', '.join(str(file) for file in written)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
