@@ -26,7 +26,7 @@ from aope_agents.learned.checkpoint import (
     resolve_checkpoint,
     shared_critic,
 )
-from aope_agents.learned.policy import AUTHORS_CRITIC_FILE, authors_model_file, bundled_checkpoint
+from aope_agents.learned.policy import AUTHORS_CRITIC_FILE, GREEDY_SUFFIX, authors_model_file, bundled_checkpoint
 from aope_agents.policies.errors import PolicyError, PolicySpecError
 from aope_agents.rollout.headless import OrdersConfig
 from aope_interfaces_py.agents import AGENT_NAMES
@@ -51,7 +51,7 @@ class ExportConfig(OrdersConfig):
 def checkpoint_path(spec: str, orders: OrderSet) -> Path:
     """The checkpoint directory behind a ckpt: or bundled policy spec."""
     kind, colon, argument = spec.strip().partition(":")
-    if kind == "ckpt" and argument:
+    if kind == "ckpt" and argument and not argument.endswith(GREEDY_SUFFIX):
         return resolve_checkpoint(argument)
     if kind in FRAMEWORKS and not colon:
         return bundled_checkpoint(kind, orders)

@@ -42,6 +42,7 @@ __all__ = [
     "AUTHORS_CRITIC_FILE",
     "AUTHORS_FRAMEWORK",
     "BUNDLED_DIR",
+    "GREEDY_SUFFIX",
     "LEARNED_KINDS",
     "LearnedPolicy",
     "authors_actor_files",
