@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import re
+import subprocess
 import sys
 import time
 from collections.abc import Iterator
@@ -74,6 +75,22 @@ def watch_shm(pids: list[int], seen: set[str]) -> None:
 
 def leftover(files: set[str]) -> set[str]:
     return {path for path in files if os.path.exists(path)}
+
+
+def run_launch(command: list[str], env: dict[str, str], timeout_s: float = 120.0) -> tuple[int, str, set[str]]:
+    """Run the launcher; returns (exit code, output, the shared-memory segments its nodes owned)."""
+    process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=ROOT)
+    segments: set[str] = set()
+    deadline = time.monotonic() + timeout_s
+    try:
+        while process.poll() is None and time.monotonic() < deadline:
+            watch_shm(children(process.pid), segments)
+            time.sleep(0.05)
+    finally:
+        if process.poll() is None:
+            process.terminate()  # the launcher stops its nodes on SIGTERM
+    output = process.communicate(timeout=60)[0].decode()
+    return process.returncode, output, segments
 
 
 def headless_trace(tmp_path: Path, orders: str, seed: int, policy: str) -> Trace:

@@ -20,6 +20,7 @@ from ros_support import (
     headless_trace,
     leftover,
     module_command,
+    run_launch,
     ros_environment,
     watch_shm,
 )
@@ -34,26 +35,10 @@ from aope_agents.rollout.headless import EpisodeRunner, episode_json
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 
-def _launch(command: list[str], env: dict[str, str], timeout_s: float = 120.0) -> tuple[int, str, set[str]]:
-    """Run the launcher; returns (exit code, output, the shared-memory segments its nodes owned)."""
-    process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=ROOT)
-    segments: set[str] = set()
-    deadline = time.monotonic() + timeout_s
-    try:
-        while process.poll() is None and time.monotonic() < deadline:
-            watch_shm(children(process.pid), segments)
-            time.sleep(0.05)
-    finally:
-        if process.poll() is None:
-            process.terminate()  # the launcher stops its nodes on SIGTERM
-    output = process.communicate(timeout=60)[0].decode()
-    return process.returncode, output, segments
-
-
 def test_launch_sh_first_valid_reproduces_the_original(tmp_path: Path) -> None:
     summary, traces = tmp_path / "summary.json", tmp_path / "traces"
     with ros_environment(tmp_path) as env:
-        code, output, segments = _launch(
+        code, output, segments = run_launch(
             [str(ROOT / "scripts" / "launch.sh"), "--orders", "LM", "--seed", "1", "--policy", "first-valid",
              "--summary", str(summary), "--trace", str(traces), "--run-dir", str(tmp_path / "run")], env)
     assert code == 0, output
@@ -75,7 +60,7 @@ def test_launch_sh_first_valid_reproduces_the_original(tmp_path: Path) -> None:
 def test_ros_traces_equal_headless(tmp_path: Path, orders: str, policy: str, episodes: int) -> None:
     traces = tmp_path / "traces"
     with ros_environment(tmp_path) as env:
-        code, output, _ = _launch(
+        code, output, _ = run_launch(
             module_command("aope_agents.deploy.launch", "--orders", orders, "--seed", "7", "--episodes", str(episodes),
                            "--policy", policy, "--trace", str(traces), "--run-dir", str(tmp_path / "run")), env)
     assert code == 0, output
