@@ -182,11 +182,14 @@ void MlpActor::act(const double* x, const int8_t* masks, int64_t rows, const int
         double top = z[0];
         for (int a = 1; a < n; ++a) top = std::max(top, double(z[a]));
         double total = 0.0;
-        for (int a = 0; a < n; ++a) total += std::exp(double(z[a]) - top);
+        for (int a = 0; a < n; ++a) {
+            q[size_t(a)] = std::exp(double(z[a]) - top);
+            total += q[size_t(a)];
+        }
         double valid_total = 0.0;
         int last_valid = -1;
         for (int a = 0; a < n; ++a) {
-            q[size_t(a)] = mask[a] ? std::exp(double(z[a]) - top) / total : 0.0;
+            q[size_t(a)] = mask[a] ? q[size_t(a)] / total : 0.0;
             valid_total += q[size_t(a)];
             if (mask[a]) last_valid = a;
         }
