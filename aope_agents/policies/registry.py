@@ -11,7 +11,7 @@ Spec grammar (whitespace around parts is ignored):
                  | cdsc | cdsc-mc | cdic | ilgr | illr [:greedy]    (aope_agents.learned.policy)
                  | KIND:ARGUMENT                       any kind added with register_policy_kind()
 
-A joint spec is per agent when it starts with ROLE=, so an '=' inside a spec ('ckpt:RUN@iter=25') is no role.
+A joint spec is per agent when an '=' comes before any ':', so 'ckpt:RUN@iter=25' is one agent spec.
 resolve(spec, orders) takes the order set in use: learned kinds pick their bundled weights by it and refuse
 weights made for other order data before anything runs (the other kinds ignore it).
 
@@ -56,7 +56,6 @@ _BUILTIN_TYPES = (FirstValidPolicy, LastValidPolicy, RandomPolicy, RulePolicy)
 
 _ROLE_NAMES = {name.lower(): AgentId[name] for name in AGENT_NAMES}
 _DEFAULT_ROLE = "default"
-_PER_AGENT = re.compile(rf"\s*({'|'.join([*_ROLE_NAMES, _DEFAULT_ROLE])})\s*=", re.IGNORECASE)
 _RULE_COMBINATION = re.compile(r"F\d+-P\d+-R\d+-S\d+")
 
 
@@ -207,7 +206,8 @@ def _joint_texts(spec: str) -> dict[AgentId, str]:
     spec = spec.strip()
     if not spec:
         raise PolicySpecError("empty policy spec")
-    if _PER_AGENT.match(spec):
+    role, equals, _ = spec.partition("=")
+    if equals and ":" not in role:  # 'ROLE=…'; an '=' after a kind's colon belongs to its argument
         return _per_agent_texts(spec)
     if _RULE_COMBINATION.fullmatch(spec):
         return dict(zip(AgentId, spec.split("-"), strict=True))
