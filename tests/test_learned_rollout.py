@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from learned_support import make_checkpoint
 
+from aope_agents.deploy.launch import main as launch_main
 from aope_agents.policies.registry import resolve
 from aope_agents.rollout.episode import run_episode
 from aope_interfaces_py.agents import AGENT_NAMES
@@ -20,6 +21,7 @@ from aope_sim_node.sim.orders import OrderSet, load_orders
 from aope_sim_node.sim.simulator import Simulator
 from aope_sim_node.sim.traces import read_trace
 from aope_trainer.data.collector import Collector, CollectorConfig
+from aope_trainer.data.collector import main as collect_main
 from aope_trainer.data.dataset import read_dataset
 from aope_trainer.evaluation.evaluate import main as evaluate_main
 from aope_trainer.evaluation.trace import main as trace_main
@@ -54,10 +56,15 @@ def test_evaluate_is_the_same_in_one_or_two_processes(tmp_path: Path, checkpoint
                                              "path": str(checkpoint)}
 
 
-def test_evaluate_refuses_a_checkpoint_of_other_orders_before_running(tmp_path: Path, checkpoint: Path,
-                                                                      capsys: pytest.CaptureFixture[str]) -> None:
+def test_commands_refuse_a_checkpoint_of_other_orders_before_running(tmp_path: Path, checkpoint: Path,
+                                                                     capsys: pytest.CaptureFixture[str]) -> None:
     assert evaluate_main(["--orders", "HM", "--policy", f"ckpt:{checkpoint}", "--episodes", "1", "--no-progress"]) == 2
     assert "was trained on LM" in capsys.readouterr().err
+    assert collect_main(["--orders", "HM", "--policy", f"ckpt:{checkpoint}", "--out", str(tmp_path / "bag")]) == 2
+    assert "was trained on LM" in capsys.readouterr().err and not (tmp_path / "bag").exists()
+    # the launcher refuses before it starts a process or makes its run directory
+    assert launch_main(["--orders", "HM", "--policy", f"ckpt:{checkpoint}", "--run-dir", str(tmp_path / "run")]) == 2
+    assert "was trained on LM" in capsys.readouterr().err and not (tmp_path / "run").exists()
 
 
 def _bag_answers(path: Path) -> dict[int, tuple[list[int], list[float], list[str]]]:
