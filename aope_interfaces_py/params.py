@@ -11,18 +11,33 @@ from __future__ import annotations
 import dataclasses
 import os
 import sys
+import threading
+import weakref
 from typing import Any, TypeVar
 
 import rclpy
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
+from rcl_interfaces.srv import (
+    DescribeParameters,
+    GetParameters,
+    GetParameterTypes,
+    ListParameters,
+    SetParameters,
+    SetParametersAtomically,
+)
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
+from rclpy.parameter_service import ParameterService
+from rclpy.qos import qos_profile_parameters
 from rclpy.task import Future
 from rclpy.utilities import remove_ros_args
 
 __all__ = [
     "ConfigError",
+    "ParameterServer",
     "config_field",
     "declare_config",
     "default_discovery_to_localhost",
@@ -132,3 +147,53 @@ def spin_until_done(node: Node, done: Future | None = None) -> None:
     finally:
         executor.remove_node(node)
         executor.shutdown()
+
+
+_SERVICES = (
+    (DescribeParameters, "describe_parameters", "_describe_parameters_callback"),
+    (GetParameters, "get_parameters", "_get_parameters_callback"),
+    (GetParameterTypes, "get_parameter_types", "_get_parameter_types_callback"),
+    (ListParameters, "list_parameters", "_list_parameters_callback"),
+    (SetParameters, "set_parameters", "_set_parameters_callback"),
+    (SetParametersAtomically, "set_parameters_atomically", "_set_parameters_atomically_callback"),
+)
+"""rclpy's six parameter services: type, name under the node, ParameterService method that answers."""
+
+
+class _ServiceOf(ParameterService):
+    """rclpy's answers about `owner`'s parameters, on services that `host` offers under `owner`'s name."""
+
+    def __init__(self, owner: Node, host: Node, group: MutuallyExclusiveCallbackGroup) -> None:
+        # not super().__init__(): that would create the services on `owner`, spun by its own executor
+        self._node_weak_ref = weakref.ref(owner)
+        base = owner.get_fully_qualified_name()
+        for service_type, leaf, answer in _SERVICES:
+            host.create_service(service_type, f"{base}/{leaf}", getattr(self, answer),
+                                qos_profile=qos_profile_parameters, callback_group=group)
+
+
+class ParameterServer:
+    """The parameter services of `node` (created with start_parameter_services=False) in a callback group and on
+    an executor thread of their own, so that an on-set callback that checks a new value thoroughly (reads a file,
+    loads a checkpoint) never holds up the node's other callbacks; the services keep the node's names
+    (<node>/set_parameters, …). close() before destroying the node."""
+
+    def __init__(self, node: Node) -> None:
+        self._host = Node(f"{node.get_name()}_parameters", namespace=node.get_namespace(), context=node.context,
+                          enable_rosout=False, start_parameter_services=False)
+        _ServiceOf(node, self._host, MutuallyExclusiveCallbackGroup())
+        self._executor = SingleThreadedExecutor(context=node.context)
+        self._executor.add_node(self._host)
+        self._thread = threading.Thread(target=self._spin, name=f"{node.get_name()}-parameters", daemon=True)
+        self._thread.start()
+
+    def _spin(self) -> None:
+        try:
+            self._executor.spin()
+        except ExternalShutdownException:  # SIGTERM shut the context down: nothing left to serve
+            pass
+
+    def close(self) -> None:
+        self._executor.shutdown(timeout_sec=_SPIN_SLICE_S)
+        self._thread.join(timeout=_SPIN_SLICE_S)
+        self._host.destroy_node()

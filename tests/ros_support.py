@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import re
+import subprocess
 import sys
 import time
 from collections.abc import Iterator
@@ -33,6 +34,12 @@ def ros_environment(tmp_path: Path) -> Iterator[dict[str, str]]:
 
 def module_command(module: str, *args: str) -> list[str]:
     return [sys.executable, "-m", module, *args]
+
+
+def ctl(env: dict[str, str], *args: str, timeout_s: float = 60) -> subprocess.CompletedProcess[str]:
+    """scripts/aope_ctl.sh ARGS as a user runs it."""
+    return subprocess.run([str(ROOT / "scripts" / "aope_ctl.sh"), *args], env=env, capture_output=True, text=True,
+                          timeout=timeout_s)
 
 
 def children(pid: int) -> list[int]:

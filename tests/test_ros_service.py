@@ -4,7 +4,6 @@ parameter, and an agent's policy changed at run time answers the next episode (r
 from __future__ import annotations
 
 import json
-import subprocess
 import time
 from pathlib import Path
 from typing import Any
@@ -14,7 +13,7 @@ import rclpy
 from rclpy.context import Context
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
-from ros_support import ROOT, ros_environment
+from ros_support import ctl, ros_environment
 
 from aope_agents.rollout.episode import run_episode
 from aope_agents.policies.registry import resolve
@@ -73,8 +72,7 @@ class _Client:
 
 
 def _ctl(env: dict[str, str], *args: str) -> str:
-    done = subprocess.run([str(ROOT / "scripts" / "aope_ctl.sh"), *args], env=env, capture_output=True, text=True,
-                          timeout=60)
+    done = ctl(env, *args)
     assert done.returncode == 0, done.stderr
     return done.stdout
 

@@ -30,6 +30,19 @@ class ReplayPolicy:
     def policy_id(self) -> str:
         return f"replay:{self._spec_path}"
 
+    def check_fits(self, agent: AgentId, n_actions: int, orders_name: str) -> None:
+        """Before any decision (e.g. before an agent node takes this policy): the trace was recorded on these
+        orders and its decisions of `agent` have `n_actions` actions; ReplayMismatchError names what differs."""
+        dataset = self.trace.header.get("dataset")
+        if dataset != orders_name:
+            raise ReplayMismatchError(f"replay of {self.trace.path}: the trace was recorded on orders {dataset!r},"
+                                      f" this agent runs {orders_name!r}")
+        for decision in self.trace.decisions:
+            if decision.agent == agent and decision.mask.size != n_actions:
+                raise ReplayMismatchError(f"replay of {self.trace.path}, decision k={decision.k}: "
+                                          f"{AGENT_NAMES[agent]} has {decision.mask.size} actions in the trace, "
+                                          f"{n_actions} here")
+
     def _action(self, k: int, agent: AgentId, frame: int | None, mask: np.ndarray) -> int:
         where = f"replay of {self.trace.path}, decision k={k}"
         if not 0 <= k < len(self.trace.decisions):

@@ -8,10 +8,14 @@ announces its policy on the latched policy_info topic, which is how the simulato
 needs (rule features are sent only to a policy that reads them). Each decision k is answered once; a request sent again
 gets the same answer again (from a cache, without asking the policy twice).
 
-Live policy changes: setting the `policy` parameter resolves the new spec on a worker thread, off the decision
-path; the policy holder is then swapped in one assignment between two decisions and the change is announced
-(change counter + 1, k_from = the next decision). A spec that does not resolve is refused and logged, and the
-old policy keeps answering. Exit codes: 0 after SIGINT/SIGTERM, 2 bad configuration.
+Live policy changes: setting the `policy` parameter checks the new spec completely before the set is answered —
+it parses, names a policy this agent can play, its files exist and fit the node's orders and action counts —
+on the parameter services' own executor thread (aope_interfaces_py.params.ParameterServer), so decisions keep
+flowing meanwhile. A spec that fails is refused with the reason (the caller, e.g. `aope_ctl.sh param set`, gets
+it) and the old policy keeps answering. An accepted one is already built: once the parameter is stored, the
+policy holder is swapped in one assignment between two decisions and the change is announced (change counter +
+1, k_from = the next decision), so `policy` always names the policy that answers. The start-up policy gets the
+same checks. Exit codes: 0 after SIGINT/SIGTERM, 2 bad configuration.
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ from rcl_interfaces.msg import SetParametersResult
 from aope_agents.policies.errors import PolicyError
 from aope_agents.policies.policy import Policy, PolicyRequest
 from aope_agents.policies.registry import resolve_agent
+from aope_agents.policies.replay import ReplayPolicy
 from aope_interfaces_py.agents import AGENT_NAMES, OBS_DIMS, RULE_FEATURE_DIMS, AgentId, agent_from_name
 from aope_interfaces_py.codec import (
     ActionMsg,
@@ -44,6 +49,7 @@ from aope_interfaces_py.codec import (
 )
 from aope_interfaces_py.params import (
     ConfigError,
+    ParameterServer,
     config_field,
     declare_config,
     init_ros,
@@ -112,7 +118,8 @@ class AgentNode(Node):
     """Answers the requests of one agent; see the module docstring."""
 
     def __init__(self, name: str) -> None:
-        super().__init__(name, namespace=f"/{AOPE_NAMESPACE}", enable_rosout=False)
+        super().__init__(name, namespace=f"/{AOPE_NAMESPACE}", enable_rosout=False,
+                         start_parameter_services=False)  # served by self.parameter_server
         self.config = declare_config(self, AgentConfig)
         self.agent = self.config.agent
         namespace = self.get_namespace()
@@ -131,19 +138,30 @@ class AgentNode(Node):
         # raw: the callback gets the CDR bytes, decoded directly by the codec (no Python message objects)
         self.create_subscription(float_array, self.topics.request(self.agent), self._on_request, DECISION_QOS,
                                  raw=True)
+        self._accepted: Policy | None = None
+        """The policy of a `policy` value just accepted, swapped in once the value is stored."""
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_post_set_parameters_callback(self._on_parameters_set)
         self._answers: OrderedDict[tuple[int, int, int, int], bytes] = OrderedDict()
         self._next_k = 0
         self.latencies_ms: list[float] = []
         """Time from receiving a request to publishing its answer, per answered (not re-sent) decision."""
         self.refused = 0
         self._announce(self.holder.active)
+        self.parameter_server = ParameterServer(self)
 
     def _resolve(self, spec: str) -> Policy:
         try:
-            return resolve_agent(spec, self.agent)
+            return self._checked_policy(spec)
         except PolicyError as error:
             raise ConfigError(f"parameter 'policy': {error}") from None
+
+    def _checked_policy(self, spec: str) -> Policy:
+        """This agent's policy of `spec`, checked against the node's orders and action count (PolicyError)."""
+        policy = resolve_agent(spec, self.agent)
+        if isinstance(policy, ReplayPolicy):
+            policy.check_fits(self.agent, self.n_actions, self.orders.name)
+        return policy
 
     def _announce(self, active: _Active) -> None:
         policy = active.policy
@@ -205,20 +223,23 @@ class AgentNode(Node):
         self.get_logger().error(message)
 
     def _on_set_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        """Runs on the parameter server's thread: may take as long as the checks need."""
         for parameter in parameters:
             if parameter.name == "policy":
+                keeps = f"{self.holder.active.policy.policy_id!r} keeps answering"
                 if not isinstance(parameter.value, str) or not parameter.value.strip():
-                    return SetParametersResult(successful=False, reason="policy must be a non-empty spec string")
-                # resolving may load a checkpoint: do it beside the executor, never in a decision's way
-                threading.Thread(target=self._swap, args=(parameter.value,), name="policy-swap", daemon=True).start()
+                    return SetParametersResult(successful=False, reason=f"policy must be a non-empty spec string, "
+                                                                        f"got {parameter.value!r}; {keeps}")
+                try:
+                    self._accepted = self._checked_policy(parameter.value)
+                except PolicyError as error:
+                    self.get_logger().error(f"parameter 'policy' refused: {error}; {keeps}")
+                    return SetParametersResult(successful=False, reason=f"{error}; {keeps}")
         return SetParametersResult(successful=True)
 
-    def _swap(self, spec: str) -> None:
-        try:
-            policy = resolve_agent(spec, self.agent)
-        except PolicyError as error:
-            self.get_logger().error(f"parameter 'policy': {error}; {self.holder.active.policy.policy_id!r} keeps "
-                                    "answering")
+    def _on_parameters_set(self, parameters: list[Parameter]) -> None:
+        policy, self._accepted = self._accepted, None
+        if policy is None or not any(parameter.name == "policy" for parameter in parameters):
             return
         active = self.holder.swap(policy, k_from=self._next_k)
         self._announce(active)
@@ -262,6 +283,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if node is not None:
             node.get_logger().info(node.latency_report())
+            node.parameter_server.close()
             node.destroy_node()
         rclpy.try_shutdown()
     return 0
