@@ -2,8 +2,9 @@
 
 Each field becomes one option: `screen_episodes` → `--screen-episodes`; its type gives the argument type (int,
 float, str, optionally `| None`; a bool is a flag that defaults to False); `option(help=...)` gives the help text;
-a field without a default is a required option. The dataclass's __post_init__ validates the values, and the
-program reports its ValueError like any other bad input.
+a field without a default is a required option. The dataclass's __post_init__ validates the values — output
+paths too, with check_output_file / check_output_directory, so that a bad one stops the command before any work
+starts — and the program reports its ValueError like any other bad input (one line, exit 2).
 """
 
 from __future__ import annotations
@@ -13,9 +14,10 @@ import dataclasses
 import types
 import typing
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any, TypeVar
 
-__all__ = ["option", "parse_config"]
+__all__ = ["check_output_directory", "check_output_file", "option", "parse_config"]
 
 C = TypeVar("C")
 
@@ -55,3 +57,28 @@ def parse_config(cls: type[C], argv: Sequence[str] | None, prog: str, descriptio
             shown = "" if optional and spec.default is None else f" (default {spec.default})"
             parser.add_argument(flag, dest=spec.name, type=kind, default=spec.default, help=help_text + shown)
     return cls(**vars(parser.parse_args(argv)))
+
+
+def check_output_file(flag: str, path: str | None) -> None:
+    """A file the command writes (often only at its end): not a directory, and its directory exists. ValueError
+    naming the flag and the value; None (not asked for) passes."""
+    if path is None:
+        return
+    target = Path(path)
+    if target.is_dir():
+        raise ValueError(f"{flag} {path}: is a directory, expected the file to write")
+    if not target.parent.is_dir():
+        raise ValueError(f"{flag} {path}: {target.parent} is not an existing directory")
+
+
+def check_output_directory(flag: str, path: str | None, new: bool = False) -> None:
+    """A directory the command writes into, created with its parents when missing: it and its nearest existing
+    ancestor are directories; `new` (a bag): missing or empty. ValueError naming the flag and the value."""
+    if path is None:
+        return
+    target = Path(path)
+    ancestor = next(a for a in (target.absolute(), *target.absolute().parents) if a.exists())
+    if not ancestor.is_dir():
+        raise ValueError(f"{flag} {path}: {ancestor} is a file, expected a directory")
+    if new and target.is_dir() and any(target.iterdir()):
+        raise ValueError(f"{flag} {path}: the directory is not empty (a bag is written into a new directory)")

@@ -33,7 +33,7 @@ from aope_agents.deploy.launch import LaunchConfig, run
 from aope_sim_node.sim.orders import load_orders
 from aope_interfaces_py.domain import claim_domain_id
 from aope_interfaces_py.cli import option, parse_config
-from aope_agents.rollout.headless import write_json_atomic
+from aope_agents.rollout.headless import check_results_file, provenance, write_json_atomic
 
 __all__ = ["BenchRosConfig", "main"]
 
@@ -52,6 +52,7 @@ class BenchRosConfig:
         if self.episodes < 1 or self.headless_episodes < 1:
             raise ValueError(f"--episodes and --headless-episodes must be >= 1, got {self.episodes}, "
                              f"{self.headless_episodes}")
+        check_results_file("--json", self.json)
 
 
 def _ros_run(config: BenchRosConfig, orders: str, work: Path) -> tuple[list[dict[str, Any]], float]:
@@ -80,6 +81,7 @@ def _headless_s_per_episode(config: BenchRosConfig) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
     try:
         config = parse_config(BenchRosConfig, argv, prog="bench_ros.sh", description=__doc__.split("\n\n")[0])
     except ValueError as error:
@@ -97,6 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     figures["headless_LM_s_per_episode"] = round(_headless_s_per_episode(config), 5)
     figures["decisions"] = int(samples.size)
     figures["policy"] = {orders: config.policy or default_policy(load_orders(orders)) for orders in results}
+    figures.update(provenance("aope_agents.bench.bench_ros", argv))
     print(json.dumps(figures, indent=1))
     if config.json:
         write_json_atomic(config.json, figures)

@@ -39,10 +39,10 @@ from aope_agents.policies.defaults import DEFAULT_POLICY, default_policy
 from aope_agents.policies.registry import resolve
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 from aope_interfaces_py.topics import AOPE_NAMESPACE, RECORDER_NODE, SIM_NODE, agent_node_name, normalize_instance
-from aope_sim_node.sim.contract import EpisodeEnd
+from aope_sim_node.sim.contract import EpisodeEnd, episode_seeds
 from aope_sim_node.sim.orders import OrderDataError, load_orders
-from aope_interfaces_py.cli import option, parse_config
-from aope_agents.rollout.headless import code_revision, command_line, episode_json, write_json_atomic
+from aope_interfaces_py.cli import check_output_directory, check_output_file, option, parse_config
+from aope_agents.rollout.headless import episode_json, provenance, write_json_atomic
 
 __all__ = ["LaunchConfig", "Deployment", "main"]
 
@@ -86,8 +86,7 @@ class LaunchConfig:
     def __post_init__(self) -> None:
         if self.episodes < 1:
             raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
-        if not 0 <= self.seed < 2**32:
-            raise ValueError(f"--seed must be in 0..2^32-1, got {self.seed}")
+        episode_seeds(self.seed, self.episodes)
         if self.real_time_factor < 0:
             raise ValueError(f"--real-time-factor must be >= 0, got {self.real_time_factor}")
         if self.recorder not in RECORDERS:
@@ -97,6 +96,10 @@ class LaunchConfig:
         if self.run_id is not None and not 0 <= self.run_id <= 2**53:
             raise ValueError(f"--run-id must be in 0..2^53, got {self.run_id}")
         normalize_instance(self.instance)
+        check_output_file("--summary", self.summary)
+        check_output_directory("--trace", self.trace)
+        check_output_directory("--record", self.record, new=True)
+        check_output_directory("--run-dir", self.run_dir)
 
 
 def _die_with_parent() -> None:
@@ -248,8 +251,7 @@ def _summary(config: LaunchConfig, argv: list[str], run_dir: Path, run_id: int, 
         "orders": config.orders,
         "orders_id": orders_id,
         "policy": policy_label,
-        "command": command_line("aope_agents.deploy.launch", argv),
-        "code_revision": code_revision(),
+        **provenance("aope_agents.deploy.launch", argv),
         "run_id": run_id,
         "run_dir": str(run_dir),
         "episodes": [episode_json(EpisodeEnd(r["seed"], r["t_end"], r["decisions"])) for r in results],

@@ -21,25 +21,31 @@ from tqdm import tqdm
 
 from aope_agents.rollout.episode import run_episode
 from aope_agents.policies.registry import resolve
-from aope_sim_node.sim.contract import EpisodeEnd
+from aope_sim_node.sim.contract import EpisodeEnd, episode_seeds
 from aope_sim_node.sim.simulator import Simulator, run_builtin_episodes
 from aope_sim_node.sim.orders import OrderSet, load_orders
-from aope_interfaces_py.cli import option
+from aope_interfaces_py.cli import check_output_file, option
 
 __all__ = [
     "EpisodeRunner",
     "OrdersConfig",
     "ParallelConfig",
+    "COMMITTED_RESULTS",
     "Task",
+    "check_results_file",
     "code_revision",
     "command_line",
     "episode_json",
+    "provenance",
     "run_in_pool",
     "seed_range",
     "write_json_atomic",
 ]
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
+COMMITTED_RESULTS = REPO_ROOT / "aope_trainer" / "results"
+"""Where the measured results that the README quotes are committed."""
+_DIRTY = "+dirty"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -67,12 +73,10 @@ class ParallelConfig:
 
 
 def seed_range(first: int, count: int, option_prefix: str = "") -> list[int]:
-    """Seeds first .. first+count−1, with an error naming the option (e.g. --screen-episodes) when empty."""
+    """Seeds first .. first+count−1 (episode_seeds' rule), with errors naming the options (e.g. --screen-seed)."""
     if count < 1:
         raise ValueError(f"--{option_prefix}episodes must be >= 1, got {count}")
-    if first < 0:
-        raise ValueError(f"--{option_prefix}seed must be >= 0, got {first}")
-    return list(range(first, first + count))
+    return list(episode_seeds(first, count, f"--{option_prefix}seed", f"--{option_prefix}episodes"))
 
 
 def code_revision() -> str:
@@ -84,11 +88,28 @@ def code_revision() -> str:
                                  capture_output=True, text=True, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
-    return head + ("+dirty" if changes else "")
+    return head + (_DIRTY if changes else "")
 
 
 def command_line(module: str, argv: Sequence[str]) -> str:
     return shlex.join(["python", "-m", module, *argv])
+
+
+def provenance(module: str, argv: Sequence[str]) -> dict[str, str]:
+    """What every results file carries: the command that made it and the code revision it ran."""
+    return {"command": command_line(module, argv), "code_revision": code_revision()}
+
+
+def check_results_file(flag: str, path: str | None) -> None:
+    """A results file to write (cli.check_output_file), and one in COMMITTED_RESULTS only from committed code:
+    a figure must name the revision that made it, so a tree with uncommitted changes is refused before any
+    work starts (ValueError naming the flag and the value)."""
+    check_output_file(flag, path)
+    if path is not None and Path(path).resolve().is_relative_to(COMMITTED_RESULTS.resolve()):
+        revision = code_revision()
+        if revision.endswith(_DIRTY) or revision == "unknown":
+            raise ValueError(f"{flag} {path}: results committed in {COMMITTED_RESULTS.relative_to(REPO_ROOT)}/ must "
+                             f"come from committed code, but the revision is {revision} (commit first)")
 
 
 def write_json_atomic(path: str | Path, data: Any) -> None:

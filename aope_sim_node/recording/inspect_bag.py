@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from aope_interfaces_py import codec
+from aope_interfaces_py.cli import check_output_file
 from aope_sim_node.recording.bag_writer import BagError
 from aope_sim_node.recording.bag_episodes import BagEpisodes, read_episodes
 
@@ -73,8 +74,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="read a damaged file record by record up to the damage instead of failing")
     args = parser.parse_args(argv)
     try:
+        check_output_file("--json", args.json)
         report = bag_report(read_episodes(Path(args.bag), salvage=args.salvage))
-    except (BagError, codec.CodecError) as error:
+    except (BagError, codec.CodecError, ValueError) as error:
         print(f"inspect_bag: {error}", file=sys.stderr)
         return 2
     if args.json:  # before printing: a reader that closes the pipe early (| head) must not cost the file

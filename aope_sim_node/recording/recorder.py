@@ -50,6 +50,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import tick_to_ns
+from aope_interfaces_py.cli import check_output_directory
 from aope_interfaces_py.params import ConfigError, config_field, declare_config, init_ros
 from aope_interfaces_py.qos import LATCHED_QOS, PROFILES
 from aope_interfaces_py.topics import AOPE_NAMESPACE, CLOCK_TYPE, RECORDER_NODE, Topics
@@ -171,8 +172,10 @@ class RecorderNode(Node):
         self.topics = Topics(namespace[: -len(AOPE_NAMESPACE) - 1])
         self.orders = self.config.load_orders()
         directory = Path(self.config.output)
-        if directory.exists() and any(directory.iterdir()):
-            raise ConfigError(f"parameter 'output': {directory} is not empty (a bag is written into a new directory)")
+        try:
+            check_output_directory("parameter 'output'", str(directory), new=True)
+        except ValueError as error:
+            raise ConfigError(str(error)) from None
         self.directory = directory
         self.loss = LossCheck(self.topics.clock)
         self._layouts = LayoutCache()

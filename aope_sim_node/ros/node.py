@@ -70,7 +70,7 @@ from aope_interfaces_py.params import (
 )
 from aope_interfaces_py.qos import CLOCK_QOS, COMMAND_QOS, DECISION_QOS, EPISODE_QOS, LATCHED_QOS
 from aope_interfaces_py.topics import AOPE_NAMESPACE, SIM_NODE, Topics
-from aope_sim_node.sim.contract import DecisionRequest, EpisodeEnd
+from aope_sim_node.sim.contract import SEED_LIMIT, DecisionRequest, EpisodeEnd, episode_seeds
 from aope_sim_node.sim.simulator import Simulator
 from aope_sim_node.sim.orders import OrderDataError, OrderSet, load_orders
 
@@ -95,7 +95,7 @@ class SimConfig:
     t_ofs: float = config_field(0.0, "t_ofs in ksec of the terminal reward (0 = the order set's own)", minimum=0.0)
     backend: str = config_field("", "simulator backend cpp | python ('' = $AOPE_SIM_BACKEND, else cpp)")
     seed: int = config_field(1, "seed of the first episode; the start episodes use seed, seed+1, ...",
-                             minimum=0, maximum=2**32 - 1)
+                             minimum=0, maximum=SEED_LIMIT - 1)
     episodes: int = config_field(1, "episodes to run at start", minimum=0)
     serve: bool = config_field(False, "after the start episodes, stay up and run the seeds sent on run_episodes")
     run_id: int = config_field(0, "run id carried in every episode message (the episode uid is run, episode, seed)",
@@ -115,6 +115,10 @@ class SimConfig:
     def __post_init__(self) -> None:
         if self.backend not in ("", "cpp", "python"):
             raise ConfigError(f"parameter 'backend' must be '', 'cpp' or 'python', got {self.backend!r}")
+        try:
+            episode_seeds(self.seed, self.episodes, "parameter 'seed'", "parameter 'episodes'")
+        except ValueError as error:
+            raise ConfigError(str(error)) from None
         if self.episodes == 0 and not self.serve:
             raise ConfigError("parameter 'episodes' is 0 and 'serve' is false: there is nothing to run")
         if self.agent_lost_timeout_s < self.answer_timeout_s:
@@ -225,7 +229,7 @@ class SimNode(Node):
         self._refused: dict[AgentId, str] = {}
         """Why an agent's latest announcement was not accepted (shown if the start-up wait fails)."""
         self._recorder_ready = not self.config.wait_for_recorder
-        self._seeds: deque[int] = deque(range(self.config.seed, self.config.seed + self.config.episodes))
+        self._seeds: deque[int] = deque(episode_seeds(self.config.seed, self.config.episodes))
         self._episode_count = 0
         self._episode: _Episode | None = None
         self._pending: _Pending | None = None
@@ -320,10 +324,10 @@ class SimNode(Node):
             self.get_logger().warn(f"{self.topics.run_episodes}: request {request.request_id} ignored: serve is "
                                    "false")
             return
-        bad = [seed for seed in request.seeds if not 0 <= seed < 2**32]
+        bad = [seed for seed in request.seeds if not 0 <= seed < SEED_LIMIT]
         if bad:
             self.get_logger().error(f"{self.topics.run_episodes}: request {request.request_id} refused: seeds must "
-                                    f"be in 0..2^32-1, got {bad}")
+                                    f"be in 0..{SEED_LIMIT - 1}, got {bad}")
             return
         self.get_logger().info(f"{self.topics.run_episodes}: request {request.request_id}: seeds {request.seeds}")
         self._seeds.extend(request.seeds)

@@ -30,13 +30,30 @@ import numpy as np
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId, tick_to_s
 
 __all__ = [
+    "SEED_LIMIT",
     "Backend",
     "DecisionRequest",
     "EpisodeEnd",
     "SimError",
     "InvalidActionError",
     "StepOrderError",
+    "episode_seeds",
 ]
+
+SEED_LIMIT = 2**32
+"""Episode seeds are integers 0 <= seed < 2^32 (the key of the noise generator, AOPE_SPEC.md §13)."""
+
+
+def episode_seeds(first: int, count: int, seed_name: str = "--seed", count_name: str = "--episodes") -> range:
+    """The seeds first … first+count−1 of `count` (>= 0) episodes: the one seed rule of every command,
+    0 <= S and S + N − 1 < 2^32, checked before any work starts. The ValueError names the option (or
+    parameter) and its value, e.g. '--seed 4294967295 with --episodes 2 (last seed 4294967296): …'."""
+    if first < 0 or first + max(count, 1) - 1 >= SEED_LIMIT:
+        given = f"{seed_name} {first}"
+        if count > 1:
+            given += f" with {count_name} {count} (last seed {first + count - 1})"
+        raise ValueError(f"{given}: episode seeds must lie in 0..{SEED_LIMIT - 1} (0 <= S and S + N - 1 < 2^32)")
+    return range(first, first + count)
 
 
 class SimError(Exception):

@@ -28,7 +28,14 @@ from collections.abc import Sequence
 import numpy as np
 
 from aope_interfaces_py.agents import AGENT_NAMES, OBS_DIMS, RULE_FEATURE_DIMS, AgentId
-from aope_sim_node.sim.contract import Backend, DecisionRequest, EpisodeEnd, InvalidActionError, StepOrderError
+from aope_sim_node.sim.contract import (
+    Backend,
+    DecisionRequest,
+    EpisodeEnd,
+    InvalidActionError,
+    StepOrderError,
+    episode_seeds,
+)
 from aope_sim_node.sim.orders import OrderSet
 from aope_sim_node.sim.reference import CRITIC_BASE, ReferenceSim
 
@@ -112,9 +119,7 @@ class Simulator:
         return self._pending
 
     def reset(self, seed: int) -> DecisionRequest:
-        if not 0 <= int(seed) < 2**32:
-            raise ValueError(f"episode seed must be an integer in 0..2^32-1, got {seed!r}")
-        self._seed = int(seed)
+        self._seed = episode_seeds(int(seed), 1, "episode seed")[0]
         self._sim.reset(self._seed)
         return self._next()
 

@@ -42,10 +42,12 @@ from aope_interfaces_py.domain import claim_domain_id
 from aope_interfaces_py.topics import Topics
 from aope_sim_node.recording.bag_writer import BagFileWriter, write_bag_metadata
 from aope_sim_node.recording.bag_episodes import read_episodes
+from aope_sim_node.sim.contract import episode_seeds
 from aope_sim_node.sim.simulator import VecSimulator
 from aope_agents.deploy.launch import LaunchConfig
 from aope_agents.deploy.launch import run as launch
 from aope_interfaces_py.cli import option, parse_config
+from aope_agents.rollout.headless import check_results_file, provenance, write_json_atomic
 from aope_trainer.data.collector import EpisodeBagWriter, simulate_batch
 
 __all__ = ["BenchConfig", "RosRun", "main", "run_ros_episodes"]
@@ -139,13 +141,16 @@ class BenchConfig:
         for name in ("overhead_episodes", "overhead_rounds", "loss_episodes", "throughput_episodes", "repeats"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        # every run starts at --seed: the longest one reaches furthest
+        episode_seeds(self.seed, max(self.overhead_episodes, self.loss_episodes, self.throughput_episodes))
+        check_results_file("--json", self.json)
 
 
 def _headless_figures(config: BenchConfig, work: Path) -> dict[str, float]:
     from aope_sim_node.sim.orders import load_orders
 
     orders = load_orders(config.orders)
-    seeds = list(range(config.seed, config.seed + config.throughput_episodes))
+    seeds = list(episode_seeds(config.seed, config.throughput_episodes))
     batch = simulate_batch(VecSimulator(orders, len(seeds)), resolve("random:0"), seeds, 0)
     writes, reads = [], []
     for repeat in range(config.repeats):
@@ -173,7 +178,12 @@ def _mean_wall(run: RosRun, what: str) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
-    config = parse_config(BenchConfig, argv, "bench_mcap.sh", "Recording overhead, bag throughput, losses.")
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        config = parse_config(BenchConfig, argv, "bench_mcap.sh", "Recording overhead, bag throughput, losses.")
+    except ValueError as error:
+        print(f"bench_mcap: {error}", file=sys.stderr)
+        return 2
     with tempfile.TemporaryDirectory(prefix="aope-bench-mcap-") as temporary:
         work = Path(temporary)
         figures: dict[str, Any] = _headless_figures(config, work)
@@ -213,8 +223,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"losses: {figures['lost_messages_100_episodes']} messages over {config.loss_episodes} recorded "
               f"episodes ({complete} complete), launch exit {loss_run.exit_code}", flush=True)
     figures["config"] = asdict(config)
+    figures.update(provenance("aope_trainer.bench.bench_mcap", argv))
     if config.json:
-        Path(config.json).write_text(json.dumps(figures, indent=1) + "\n")
+        write_json_atomic(config.json, figures)
     return 0
 
 

@@ -28,7 +28,7 @@ from aope_sim_node.sim.contract import EpisodeEnd
 from aope_sim_node.sim.simulator import Simulator, VecSimulator, run_builtin_episodes
 from aope_sim_node.sim.orders import OrderSet, load_orders
 from aope_interfaces_py.cli import option, parse_config
-from aope_agents.rollout.headless import code_revision, command_line, write_json_atomic
+from aope_agents.rollout.headless import check_results_file, provenance, write_json_atomic
 
 __all__ = ["BenchConfig", "main", "measure"]
 
@@ -81,6 +81,7 @@ class BenchConfig:
     def __post_init__(self) -> None:
         if self.episodes < 1 or self.repeats < 1:
             raise ValueError(f"--episodes and --repeats must be >= 1, got {self.episodes}, {self.repeats}")
+        check_results_file("--json", self.json)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -111,8 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     if config.json:
         for row in rows:
             row["config"] = asdict(config)
-            row["command"] = command_line("aope_trainer.bench.bench_sim", argv)
-            row["code_revision"] = code_revision()
+            row.update(provenance("aope_trainer.bench.bench_sim", argv))
         write_json_atomic(config.json, rows)
     return 0
 

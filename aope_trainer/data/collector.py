@@ -36,6 +36,7 @@ from aope_interfaces_py.agents import AGENT_NAMES, OBS_DIMS, RULE_FEATURE_DIMS, 
 from aope_interfaces_py.topics import Topics
 from aope_sim_node.recording.bag_writer import BagError, BagFileInfo, BagFileWriter, OfferedQos, TopicSpec, write_bag_metadata
 from aope_sim_node.recording.bag_episodes import write_replay_data
+from aope_sim_node.sim.contract import episode_seeds
 from aope_sim_node.sim.simulator import VecSimulator
 from aope_sim_node.sim.orders import OrderSet, load_orders
 from aope_sim_node.recording.wire_blocks import (
@@ -47,7 +48,7 @@ from aope_sim_node.recording.wire_blocks import (
     layout_for,
     stamps_ns,
 )
-from aope_interfaces_py.cli import option, parse_config
+from aope_interfaces_py.cli import check_output_directory, option, parse_config
 
 __all__ = [
     "CollectResult",
@@ -462,8 +463,10 @@ class Collector:
         if not seeds:
             raise ValueError("collect() needs at least one seed")
         directory = Path(out)
-        if directory.exists() and any(directory.iterdir()):
-            raise BagError(f"{directory}: output directory is not empty (a bag is written into a new directory)")
+        try:
+            check_output_directory("out", str(directory), new=True)
+        except ValueError as error:
+            raise BagError(str(error)) from None
         directory.mkdir(parents=True, exist_ok=True)
         n_files = min(self.config.workers, len(seeds))
         share = -(-len(seeds) // n_files)
@@ -508,8 +511,10 @@ class CollectCommand:
     instance: str = option("", help="instance namespace of the topic names")
 
     def __post_init__(self) -> None:
-        if self.episodes < 1 or self.seed < 0:
-            raise ValueError(f"--episodes must be >= 1 and --seed >= 0, got {self.episodes} and {self.seed}")
+        if self.episodes < 1:
+            raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
+        episode_seeds(self.seed, self.episodes)
+        check_output_directory("--out", self.out, new=True)
 
     def collector_config(self) -> CollectorConfig:
         return CollectorConfig(orders=self.orders, locations=self.locations, t_ofs=self.t_ofs, instance=self.instance,
@@ -521,7 +526,7 @@ def main(argv: list[str] | None = None) -> int:
         command = parse_config(CollectCommand, argv, "collect.sh", "Headless episodes written to a new bag directory.")
         policy = resolve(command.policy)
         with Collector(command.collector_config()) as collector:
-            result = collector.collect(policy, range(command.seed, command.seed + command.episodes), command.out)
+            result = collector.collect(policy, episode_seeds(command.seed, command.episodes), command.out)
     except (BagError, ValueError) as error:
         print(f"collect: {error}", file=sys.stderr)
         return 2

@@ -25,9 +25,9 @@ from aope_agents.rollout.headless import (
     OrdersConfig,
     ParallelConfig,
     Task,
-    code_revision,
-    command_line,
+    check_results_file,
     episode_json,
+    provenance,
     run_in_pool,
     seed_range,
     write_json_atomic,
@@ -74,6 +74,7 @@ class EvaluateConfig(ParallelConfig, OrdersConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         seed_range(self.seed, self.episodes)
+        check_results_file("--json", self.json)
 
     @property
     def seeds(self) -> list[int]:
@@ -103,8 +104,7 @@ def main(argv: list[str] | None = None) -> int:
             **summary,
             "seeds": {"first": seeds[0], "count": len(seeds)},
             "config": asdict(config),
-            "command": command_line("aope_trainer.evaluation.evaluate", argv),
-            "code_revision": code_revision(),
+            **provenance("aope_trainer.evaluation.evaluate", argv),
             "episodes": [episode_json(end) for end in ends],
         }
         write_json_atomic(config.json, result)

@@ -33,6 +33,7 @@ from aope_agents.rollout.headless import (
     code_revision,
     command_line,
     run_in_pool,
+    check_results_file,
     seed_range,
     write_json_atomic,
 )
@@ -84,6 +85,7 @@ class SweepConfig(ParallelConfig, OrdersConfig):
         seed_range(self.screen_seed, self.screen_episodes, "screen-")
         seed_range(self.final_seed, self.final_episodes, "final-")
         parse_rule_sets(self.rules)
+        check_results_file("--json", self.json)
 
     @property
     def screen_seeds(self) -> list[int]:

@@ -14,10 +14,10 @@ from aope_agents.rollout.episode import run_episode
 from aope_agents.policies.errors import PolicyError
 from aope_agents.policies.registry import resolve
 from aope_sim_node.sim.traces import TraceWriter
-from aope_sim_node.sim.contract import DecisionRequest, SimError
+from aope_sim_node.sim.contract import DecisionRequest, SimError, episode_seeds
 from aope_sim_node.sim.simulator import Simulator
 from aope_sim_node.sim.orders import OrderDataError
-from aope_interfaces_py.cli import option, parse_config
+from aope_interfaces_py.cli import check_output_file, option, parse_config
 from aope_agents.rollout.headless import OrdersConfig
 
 __all__ = ["TraceConfig", "main"]
@@ -28,6 +28,10 @@ class TraceConfig(OrdersConfig):
     seed: int = option(1, help="episode seed")
     policy: str = option(help="policy spec (aope_agents.policies.registry)")
     out: str = option(help="output trace, .jsonl.gz")
+
+    def __post_init__(self) -> None:
+        episode_seeds(self.seed, 1)
+        check_output_file("--out", self.out)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,134 @@
+"""Every command checks its seeds and output paths before any work starts: one line naming the flag and its value,
+exit 2, nothing created or started (the real entry points as processes). The seed rule is one for all:
+0 <= S and S + N - 1 < 2^32."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from ros_support import ROOT, ros_environment
+
+LAST_SEED = 2**32 - 1
+SEED_RULE = f"episode seeds must lie in 0..{LAST_SEED} (0 <= S and S + N - 1 < 2^32)"
+
+
+def _run(module: str, *args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    base = {**os.environ, "PYTHONPATH": str(ROOT)} if env is None else env
+    return subprocess.run([sys.executable, "-m", module, *args], cwd=ROOT, env=base, capture_output=True, text=True,
+                          timeout=120)
+
+
+def _refused(done: subprocess.CompletedProcess[str], prog: str, start: str, end: str) -> None:
+    assert done.returncode == 2, done
+    assert done.stdout == ""
+    [line] = done.stderr.splitlines()
+    assert line.startswith(f"{prog}: {start}") and line.endswith(end), line
+
+
+SEEDS = [
+    ("aope_trainer.evaluation.evaluate", "evaluate", ["--policy", "random", "--seed", str(LAST_SEED), "--episodes",
+                                                      "2"], f"--seed {LAST_SEED} with --episodes 2 (last seed {2**32})"),
+    ("aope_trainer.evaluation.evaluate", "evaluate", ["--policy", "random", "--seed", str(2**32), "--episodes",
+                                                      "1"], f"--seed {2**32}"),
+    ("aope_trainer.evaluation.evaluate", "evaluate", ["--policy", "random", "--seed", str(2**64 + 1), "--episodes",
+                                                      "1"],
+     f"--seed {2**64 + 1}"),
+    ("aope_trainer.evaluation.evaluate", "evaluate", ["--policy", "random", "--seed", "-1", "--episodes", "1"],
+     "--seed -1"),
+    ("aope_trainer.data.collector", "collect", ["--seed", str(2**32), "--out", "{tmp}/bag"], f"--seed {2**32}"),
+    ("aope_trainer.evaluation.trace", "trace", ["--policy", "random", "--seed", str(2**32), "--out",
+                                                "{tmp}/t.jsonl.gz"], f"--seed {2**32}"),
+    ("aope_trainer.evaluation.rule_sweep", "rule_sweep", ["--final-seed", str(LAST_SEED - 8), "--final-episodes",
+                                                          "10", "--json", "{tmp}/sweep.json"],
+     f"--final-seed {LAST_SEED - 8} with --final-episodes 10 (last seed {2**32})"),
+    ("aope_agents.deploy.launch", "launch", ["--seed", str(LAST_SEED), "--episodes", "2", "--run-dir", "{tmp}/run"],
+     f"--seed {LAST_SEED} with --episodes 2 (last seed {2**32})"),
+]
+
+
+@pytest.mark.parametrize(("module", "prog", "args", "start"), SEEDS)
+def test_one_seed_rule_for_every_command(tmp_path: Path, module: str, prog: str, args: list[str], start: str) -> None:
+    done = _run(module, *(arg.format(tmp=tmp_path) for arg in args))
+    _refused(done, prog, start + ":", SEED_RULE)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_the_last_seed_is_a_seed() -> None:
+    done = _run("aope_trainer.evaluation.evaluate", "--policy", "random", "--seed", str(LAST_SEED), "--episodes", "1",
+                "--jobs", "1", "--no-progress")
+    assert done.returncode == 0, done.stderr
+    assert f"seeds {LAST_SEED}..{LAST_SEED}" in done.stdout
+
+
+@pytest.mark.ros
+def test_the_simulator_node_checks_the_seed_rule_before_its_first_episode(tmp_path: Path) -> None:
+    with ros_environment(tmp_path) as env:
+        done = _run("aope_sim_node.ros.node", "--ros-args", "-p", f"seed:={LAST_SEED}", "-p", "episodes:=2", env=env)
+    _refused(done, "aope_sim_node", f"parameter 'seed' {LAST_SEED} with parameter 'episodes' 2", SEED_RULE)
+
+
+def _outputs(tmp_path: Path) -> list[tuple[str, str, list[str], str]]:
+    (tmp_path / "a_file").write_text("")
+    (tmp_path / "bag").mkdir()
+    (tmp_path / "bag" / "bag_0.mcap").write_text("")
+    missing = tmp_path / "missing"
+    return [
+        ("aope_agents.deploy.launch", "launch", ["--summary", f"{missing}/s.json"],
+         f"--summary {missing}/s.json: {missing} is not an existing directory"),
+        ("aope_agents.deploy.launch", "launch", ["--trace", f"{tmp_path}/a_file"],
+         f"--trace {tmp_path}/a_file: {tmp_path}/a_file is a file, expected a directory"),
+        ("aope_agents.deploy.launch", "launch", ["--record", f"{tmp_path}/bag"],
+         f"--record {tmp_path}/bag: the directory is not empty (a bag is written into a new directory)"),
+        ("aope_trainer.evaluation.trace", "trace", ["--policy", "random", "--out", str(tmp_path)],
+         f"--out {tmp_path}: is a directory, expected the file to write"),
+        ("aope_trainer.evaluation.evaluate", "evaluate", ["--policy", "random", "--json", f"{missing}/e.json"],
+         f"--json {missing}/e.json: {missing} is not an existing directory"),
+        ("aope_trainer.data.collector", "collect", ["--out", f"{tmp_path}/bag"],
+         f"--out {tmp_path}/bag: the directory is not empty (a bag is written into a new directory)"),
+        ("aope_trainer.bench.bench_sim", "bench_sim", ["--json", f"{missing}/b.json"],
+         f"--json {missing}/b.json: {missing} is not an existing directory"),
+        ("aope_trainer.bench.bench_mcap", "bench_mcap", ["--json", f"{missing}/b.json"],
+         f"--json {missing}/b.json: {missing} is not an existing directory"),
+        ("aope_agents.bench.bench_ros", "bench_ros", ["--json", f"{missing}/b.json"],
+         f"--json {missing}/b.json: {missing} is not an existing directory"),
+        ("aope_sim_node.recording.inspect_bag", "inspect_bag", [f"{tmp_path}/bag", "--json", f"{missing}/r.json"],
+         f"--json {missing}/r.json: {missing} is not an existing directory"),
+    ]
+
+
+@pytest.mark.parametrize("case", range(10))
+def test_output_paths_are_checked_before_any_work(tmp_path: Path, case: int) -> None:
+    module, prog, args, message = _outputs(tmp_path)[case]
+    before = sorted(tmp_path.rglob("*"))
+    run_dir = tmp_path / "run"
+    done = _run(module, *args, *(["--run-dir", str(run_dir)] if prog == "launch" else []))
+    _refused(done, prog, message, message)
+    assert sorted(tmp_path.rglob("*")) == before  # no run directory, no log, no bag, no partial file
+
+
+def _dirty_repository(path: Path) -> dict[str, str]:
+    """A git repository with an uncommitted change, as the environment that makes `git` in the commands use it."""
+    path.mkdir()
+    git = ["git", "-c", "user.name=t", "-c", "user.email=t@t", "-C", str(path)]
+    subprocess.run([*git, "init", "-q"], check=True)
+    (path / "f").write_text("1")
+    subprocess.run([*git, "add", "f"], check=True)
+    subprocess.run([*git, "commit", "-qm", "f"], check=True)
+    (path / "f").write_text("2")
+    return {**os.environ, "PYTHONPATH": str(ROOT), "GIT_DIR": str(path / ".git"), "GIT_WORK_TREE": str(path)}
+
+
+def test_committed_results_come_from_committed_code(tmp_path: Path) -> None:
+    env = _dirty_repository(tmp_path / "repo")
+    target = ROOT / "aope_trainer" / "results" / "test_dirty_refused.json"
+    try:
+        done = _run("aope_trainer.bench.bench_sim", "--json", str(target), env=env)
+        _refused(done, "bench_sim", f"--json {target}: results committed in aope_trainer/results/ must come from "
+                 "committed code, but the revision is ", "+dirty (commit first)")
+        assert not target.exists()
+    finally:
+        target.unlink(missing_ok=True)
