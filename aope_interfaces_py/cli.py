@@ -11,13 +11,15 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
+import sys
 import types
 import typing
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
-__all__ = ["check_output_directory", "check_output_file", "option", "parse_config"]
+__all__ = ["check_output_directory", "check_output_file", "option", "parse_config", "silence_closed_stdout"]
 
 C = TypeVar("C")
 
@@ -82,3 +84,9 @@ def check_output_directory(flag: str, path: str | None, new: bool = False) -> No
         raise ValueError(f"{flag} {path}: {ancestor} is a file, expected a directory")
     if new and target.is_dir() and any(target.iterdir()):
         raise ValueError(f"{flag} {path}: the directory is not empty (a bag is written into a new directory)")
+
+
+def silence_closed_stdout() -> None:
+    """After a BrokenPipeError on stdout (its reader, e.g. `| head`, has gone): send the rest to /dev/null, so
+    that Python's flush at exit raises no second error."""
+    os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())

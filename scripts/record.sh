@@ -2,9 +2,26 @@
 # Record every AOPE topic and /clock of a running deployment: record.sh DIR [--orders LM] [--instance /ns]
 # Stops on SIGINT/SIGTERM (Ctrl-C), closing the bag properly; exit 1 when messages were lost.
 source "$(dirname "${BASH_SOURCE[0]}")/_common.sh"
-usage() { echo "usage: record.sh DIR [--orders SPEC] [--locations FILE] [--instance /ns]" >&2; exit 2; }
+synopsis="usage: record.sh DIR [--orders SPEC] [--locations FILE] [--instance /ns]"
+usage() { echo "$synopsis (see --help)" >&2; exit 2; }
 case ${1:-} in
-  -h|--help) echo "usage: record.sh DIR [--orders SPEC] [--locations FILE] [--instance /ns]"; exit 0 ;;
+  -h|--help)
+    cat <<HELP
+$synopsis
+
+Records every AOPE topic and /clock of a running deployment into the new bag directory DIR (rosbag2 MCAP:
+metadata.yaml + .mcap files), until SIGINT or SIGTERM (Ctrl-C), then closes the bag properly.
+
+  DIR              bag directory to create (it must not exist yet, or be empty)
+  --orders SPEC    the deployment's order set, embedded in the bag: LM (default) | HM | PATH.csv |
+                   generated:low-mix:SEED | generated:high-mix:SEED
+  --locations FILE storage-location file, for --orders PATH.csv
+  --instance /ns   the deployment's instance namespace (as launch.sh --instance)
+
+The simulator's episode ends list what it published; the recorder checks its bag against them and reports lost
+messages on exit. Exit codes: 0 recorded without loss, 1 messages were lost, 2 bad arguments.
+HELP
+    exit 0 ;;
   ""|-*) usage ;;
 esac
 out=$1; shift

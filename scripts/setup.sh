@@ -2,6 +2,20 @@
 # Creates .venv with the pinned requirements and builds the compiled core. Idempotent: when neither the
 # requirements nor the core's sources changed since the last run it returns at once (a hash check).
 set -euo pipefail
+case ${1:-} in
+  -h|--help)
+    cat <<'HELP'
+usage: scripts/setup.sh
+
+Creates .venv in the repository with the pinned requirements.txt (ROS 2 Jazzy wheels, numpy, torch, mcap, ...)
+and builds the compiled simulator core (scikit-build-core). Every other script runs it first; when neither the
+requirements nor the core's sources changed since the last run it returns at once. AOPE_PYTHON picks the
+interpreter that creates the venv (default python3, 3.11). Takes no arguments.
+HELP
+    exit 0 ;;
+  "") ;;
+  *) echo "setup.sh: unexpected argument '$1' (see --help)" >&2; exit 2 ;;
+esac
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 venv="$root/.venv"
 python_bin=${AOPE_PYTHON:-python3}

@@ -1,7 +1,7 @@
 """Start a deployment — the simulator node and the four agent nodes as five processes — and stop it cleanly.
 
     scripts/launch.sh [--orders LM] [--seed 1] [--episodes 1] [--policy F3-P7-R4-S2] [--real-time-factor 0]
-                      [--summary out.json] [--trace DIR] [--record DIR [--recorder composed|standalone]]
+                      [--summary out.json] [--trace DIR] [--record DIR [--recorder composed|standalone]] [--serve]
 
 There is no ROS launch system in the wheels (STACK.md), so this is a small process supervisor. Discovery is by
 announcement: the simulator starts its first episode once the four agents' latched policy announcements (and,
@@ -14,7 +14,12 @@ supervisor dies. Each node's output goes to <run dir>/<node>.log; one result lin
 summary has the `episodes` list of evaluate.sh --json plus the ROS figures (start-up, episode wall times,
 round-trip latencies).
 
-Exit codes: 0 success, 1 a node failed (its log is named), 2 bad arguments, 130/143 stopped by SIGINT/SIGTERM.
+With --serve the simulator stays up after the start episodes (--episodes, 0 allowed) and runs the seeds asked
+for on its run_episodes topic (`scripts/aope_ctl.sh run-episodes SEED…`), printing a result line for each,
+until Ctrl-C/SIGTERM, which is then the normal end (exit 0).
+
+Exit codes: 0 success, 1 a node failed (its log is named), 2 bad arguments, 130/143 stopped by SIGINT/SIGTERM
+(without --serve).
 """
 
 from __future__ import annotations
@@ -82,10 +87,13 @@ class LaunchConfig:
     answer_timeout_s: float = option(1.0, help="seconds before a pending request is sent again")
     grace_s: float = option(5.0, help="seconds between SIGINT and SIGTERM (and SIGTERM and SIGKILL) when stopping")
     quiet: bool = option(False, help="no result line per episode")
+    serve: bool = option(False, help="after the start episodes (--episodes, may be 0) keep the simulator up, running "
+                                     "the seeds sent on its run_episodes topic (scripts/aope_ctl.sh run-episodes "
+                                     "SEED...) until Ctrl-C")
 
     def __post_init__(self) -> None:
-        if self.episodes < 1:
-            raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
+        if self.episodes < (0 if self.serve else 1):
+            raise ValueError(f"--episodes must be >= {0 if self.serve else 1}, got {self.episodes}")
         episode_seeds(self.seed, self.episodes)
         if self.real_time_factor < 0:
             raise ValueError(f"--real-time-factor must be >= 0, got {self.real_time_factor}")
@@ -165,7 +173,7 @@ class Deployment:
         self.start(SIM_NODE, "aope_sim_node.recording.composed" if composed else "aope_sim_node.ros.node", {
             **({"output": config.record} if composed else {}),
             **orders, "t_ofs": config.t_ofs, "backend": config.backend or None, "seed": config.seed,
-            "episodes": config.episodes, "run_id": self.run_id, "real_time_factor": config.real_time_factor,
+            "episodes": config.episodes, "serve": config.serve, "run_id": self.run_id, "real_time_factor": config.real_time_factor,
             "announce_timeout_s": config.announce_timeout_s, "answer_timeout_s": config.answer_timeout_s,
             "wait_for_recorder": bool(config.record), "trace_dir": config.trace,
             "results_path": str(self.results_path), "policy_label": self.policy_label})
@@ -231,11 +239,13 @@ class _ResultReader:
         return new
 
 
-def _result_line(result: dict[str, Any], total: int) -> str:
+def _result_line(result: dict[str, Any], config: LaunchConfig) -> str:
     decisions = result["decisions"]
     latency = result.get("round_trip_ms", {})
     trouble = sum(result["rejected"].values()) + result["duplicates"] + result["resent"]
-    return (f"episode {result['episode'] + 1}/{total} seed {result['seed']}: makespan {result['makespan_s']:.1f} s "
+    # a serving deployment has no total: its episodes are asked for while it runs
+    number = f"{result['episode'] + 1}" + ("" if config.serve else f"/{config.episodes}")
+    return (f"episode {number} seed {result['seed']}: makespan {result['makespan_s']:.1f} s "
             f"(t_end {result['t_end']}), {sum(decisions.values())} decisions "
             f"({' '.join(f'{k} {v}' for k, v in decisions.items())}), wall {result['wall_s']:.3f} s, round trip "
             f"p50 {latency.get('p50', float('nan')):.3f} ms p99 {latency.get('p99', float('nan')):.3f} ms"
@@ -302,7 +312,7 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
         while True:
             for result in reader.poll():
                 if not config.quiet:
-                    print(_result_line(result, config.episodes), flush=True)
+                    print(_result_line(result, config), flush=True)
             failed = deployment.first_failure()
             if failed is not None:
                 print(f"launch: node {failed.name} exited with code {failed.popen.returncode} before the end "
@@ -319,7 +329,7 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
             time.sleep(_POLL_S)
     except _Stop as stop:
         print(f"launch: {stop} received: stopping the nodes", file=sys.stderr)
-        code = 128 + stop.signum
+        code = 0 if config.serve else 128 + stop.signum
     finally:
         # ignore further Ctrl-C while stopping: a second one must not leave processes behind
         for s in previous:
@@ -329,7 +339,7 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
             signal.signal(s, handler)
     for result in reader.poll():
         if not config.quiet:
-            print(_result_line(result, config.episodes), flush=True)
+            print(_result_line(result, config), flush=True)
     if forced:
         print(f"launch: had to force {', '.join(forced)}", file=sys.stderr)
     if deployment.standalone_recorder and code == 0:
@@ -338,7 +348,8 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
             print(f"launch: the recorder exited with code {recorder.popen.returncode} (log {recorder.log_path}):\n"
                   f"{_tail(recorder.log_path)}", file=sys.stderr)
             code = 1
-    if code == 0 and len(reader.results) != config.episodes:
+    finished = len(reader.results)
+    if code == 0 and (finished < config.episodes if config.serve else finished != config.episodes):
         print(f"launch: {len(reader.results)} of {config.episodes} episodes finished (log "
               f"{deployment.process(SIM_NODE).log_path})", file=sys.stderr)
         code = 1

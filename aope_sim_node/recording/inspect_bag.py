@@ -13,13 +13,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 from typing import Any
 
 from aope_interfaces_py import codec
-from aope_interfaces_py.cli import check_output_file
+from aope_interfaces_py.cli import check_output_file, silence_closed_stdout
 from aope_sim_node.recording.bag_writer import BagError
 from aope_sim_node.recording.bag_episodes import BagEpisodes, read_episodes
 
@@ -84,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         _print(report)
     except BrokenPipeError:
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error when Python flushes
+        silence_closed_stdout()
     return 0
 
 

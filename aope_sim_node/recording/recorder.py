@@ -163,7 +163,7 @@ class RecorderNode(Node):
     def __init__(self, in_process_topics: Collection[str] = (),
                  config_class: type[RecorderConfig] = RecorderConfig) -> None:
         """`in_process_topics` come through deliver() from a node of this process instead of a subscription."""
-        super().__init__(RECORDER_NODE, namespace=f"/{AOPE_NAMESPACE}")
+        super().__init__(RECORDER_NODE, namespace=f"/{AOPE_NAMESPACE}", enable_rosout=False)
         self.config = declare_config(self, config_class)
         self.announced_ready = False
         namespace = self.get_namespace()

@@ -1,12 +1,18 @@
-"""Small stand-ins for the ros2 CLI (not installable here): list topics, echo decoded messages, get/set parameters.
+"""Small stand-ins for the ros2 CLI (not installable here): list topics, echo decoded messages, get/set parameters,
+and ask a serving simulator node for episodes.
 
     scripts/aope_ctl.sh topics                         topics with types and publisher/subscriber counts
     scripts/aope_ctl.sh echo /aope/sim/episode_end -n 1   N messages, decoded with aope_interfaces_py.codec
     scripts/aope_ctl.sh param list /aope/pc
     scripts/aope_ctl.sh param get /aope/pc policy
     scripts/aope_ctl.sh param set /aope/pc policy random:3
+    scripts/aope_ctl.sh run-episodes 1 2 3             (launch.sh --serve) one episode per seed; prints their ends
+    scripts/aope_ctl.sh --instance /cell2 param get pc policy
 
-Values given to `param set` are parsed like `-p name:=value` (YAML: 3 is an integer, 0.5 a float, true a bool).
+Names: a full name is used as given, except that with --instance one under /aope (or /clock) is taken inside
+the instance; a short name is relative to <instance>/aope ('pc', 'sim/episode_end'; 'clock' is <instance>/clock).
+With --instance, `topics` lists the instance's topics only. Values given to `param set` are parsed like
+`-p name:=value` (YAML: 3 is an integer, 0.5 a float, true a bool).
 Exit codes: 0 done, 1 nothing received / refused / not found in time, 2 bad arguments.
 """
 
@@ -16,6 +22,7 @@ import argparse
 import dataclasses
 import json
 import os
+import secrets
 import sys
 import time
 from typing import Any
@@ -31,10 +38,20 @@ from rclpy.qos import QoSProfile
 from rclpy.task import Future
 from rosgraph_msgs.msg import Clock as ClockMsg
 
-from aope_interfaces_py.codec import CodecError, decode_any, message_types
+from aope_interfaces_py.cli import silence_closed_stdout
+from aope_interfaces_py.codec import (
+    CodecError,
+    EpisodeEndMsg,
+    RunEpisodesMsg,
+    decode,
+    decode_any,
+    encode_serialized,
+    message_types,
+)
 from aope_interfaces_py.params import default_discovery_to_localhost
-from aope_interfaces_py.qos import EPISODE_QOS, PROFILES
+from aope_interfaces_py.qos import COMMAND_QOS, EPISODE_QOS, PROFILES
 from aope_interfaces_py.topics import CLOCK_TYPE, Topics
+from aope_sim_node.sim.contract import episode_seeds
 
 __all__ = ["main"]
 
@@ -55,11 +72,25 @@ def _parser() -> argparse.ArgumentParser:
     echo.add_argument("--full", action="store_true", help="print arrays in full (default: first values)")
     param = commands.add_parser("param", help="list, get or set a node's parameters")
     param.add_argument("action", choices=("list", "get", "set"))
-    param.add_argument("node", help="fully qualified node name, e.g. /aope/pc")
+    param.add_argument("node", help="node name, e.g. /aope/pc or pc")
     param.add_argument("name", nargs="?")
     param.add_argument("value", nargs="?")
     param.add_argument("--timeout-s", type=float, default=10.0, help="wait this long for the node (default 10)")
+    run = commands.add_parser("run-episodes", help="ask a serving simulator node (launch.sh --serve) for one episode "
+                                                   "per seed and print each episode's end")
+    run.add_argument("seeds", type=int, nargs="+", metavar="SEED")
+    run.add_argument("--timeout-s", type=float, default=600.0,
+                     help="give up when the episodes have not ended after this long (default 600)")
     return parser
+
+
+def full_name(name: str, topics: Topics) -> str:
+    """A node or topic name as the user gave it, inside the instance of `topics` (see the module docstring)."""
+    plain = Topics("")
+    if name.startswith("/"):
+        inside = name == plain.clock or name.startswith(f"{plain.node_namespace}/")
+        return topics.instance + name if inside else name
+    return topics.clock if f"/{name}" == plain.clock else f"{topics.node_namespace}/{name}"
 
 
 def _spin_until(executor: EventsExecutor, done: Future, timeout_s: float) -> bool:
@@ -82,7 +113,17 @@ def _jsonable(value: Any, full: bool) -> Any:
     return value
 
 
-def _list_topics(node: Node, executor: EventsExecutor, wait_s: float) -> int:
+def _decoded_json(message: Any, full: bool) -> str:
+    """One AOPE message as a JSON line: its kind and fields (long arrays shortened unless `full`)."""
+    try:
+        decoded = decode_any(message)
+    except CodecError as error:
+        return json.dumps({"error": str(error)})
+    fields = {f.name: _jsonable(getattr(decoded, f.name), full) for f in dataclasses.fields(decoded)}
+    return json.dumps({"msg": decoded.KIND, **fields})
+
+
+def _list_topics(node: Node, executor: EventsExecutor, wait_s: float, instance: str) -> int:
     # discovery has no end signal when listing everything: participants show up one by one over about 1.5 s,
     # so list once another node's topics appeared, 2 s have passed and the graph stayed unchanged for 1 s
     own = {name for name, _ in node.get_topic_names_and_types()}
@@ -98,6 +139,8 @@ def _list_topics(node: Node, executor: EventsExecutor, wait_s: float) -> int:
         elif any(name not in own for name, _ in seen) and now - started >= 2.0 and now - stable_since >= 1.0:
             break
     for name, types in seen:
+        if instance and not name.startswith(f"{instance}/"):
+            continue
         print(f"{name}  [{', '.join(types)}]  publishers {node.count_publishers(name)}, subscribers "
               f"{node.count_subscribers(name)}")
     return 0
@@ -116,12 +159,7 @@ def _echo(node: Node, executor: EventsExecutor, topic: str, count: int, timeout_
         if is_clock:
             text = json.dumps({"clock_ns": message.clock.sec * 1_000_000_000 + message.clock.nanosec})
         else:
-            try:
-                decoded = decode_any(message)
-                fields = {f.name: _jsonable(getattr(decoded, f.name), full) for f in dataclasses.fields(decoded)}
-                text = json.dumps({"msg": decoded.KIND, **fields})
-            except CodecError as error:
-                text = json.dumps({"error": str(error)})
+            text = _decoded_json(message, full)
         print(text, flush=True)
         received += 1
         if received >= count:
@@ -130,6 +168,43 @@ def _echo(node: Node, executor: EventsExecutor, topic: str, count: int, timeout_
     node.create_subscription(ClockMsg if is_clock else message_types()[0], topic, on_message, qos)
     if not _spin_until(executor, done, timeout_s):
         print(f"aope_ctl: {received} of {count} messages on {topic} within {timeout_s} s", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _run_episodes(node: Node, executor: EventsExecutor, seeds: list[int], timeout_s: float, topics: Topics) -> int:
+    float_array = message_types()[0]
+    publisher = node.create_publisher(float_array, topics.run_episodes, COMMAND_QOS)
+    expected = list(seeds)
+    ended: list[int] = []
+    done: Future = Future()
+
+    def on_end(message: Any) -> None:
+        # the ends of these seeds in their order; a serving node may run other requests' episodes in between
+        try:
+            end = decode(message, EpisodeEndMsg)
+        except CodecError as error:
+            print(f"aope_ctl: {topics.episode_end}: {error}", file=sys.stderr)
+            return
+        if len(ended) < len(expected) and end.seed == expected[len(ended)]:
+            ended.append(end.seed)
+            print(_decoded_json(message, full=False), flush=True)
+            if len(ended) == len(expected):
+                done.set_result(True)
+
+    ends = node.create_subscription(float_array, topics.episode_end, on_end, EPISODE_QOS)
+    deadline = time.monotonic() + timeout_s
+    # matched both ways before asking, so that neither the request nor the first end is lost to discovery
+    while (publisher.get_subscription_count() == 0 or ends.get_publisher_count() == 0) and time.monotonic() < deadline:
+        _spin_until(executor, Future(), _SPIN_SLICE_S)
+    if publisher.get_subscription_count() == 0 or ends.get_publisher_count() == 0:
+        print(f"aope_ctl: no simulator node on {topics.run_episodes} within {timeout_s} s (is launch.sh --serve "
+              "running, with the same ROS_DOMAIN_ID and --instance?)", file=sys.stderr)
+        return 1
+    publisher.publish(encode_serialized(RunEpisodesMsg(request_id=secrets.randbelow(2**31), seeds=tuple(seeds))))
+    if not _spin_until(executor, done, max(0.0, deadline - time.monotonic())):
+        print(f"aope_ctl: {len(ended)} of {len(expected)} episodes ended within {timeout_s} s (seeds {expected}; "
+              "the simulator's log says why)", file=sys.stderr)
         return 1
     return 0
 
@@ -185,9 +260,15 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(sys.argv[1:] if argv is None else argv)
     try:
         topics = Topics(args.instance)
+        if args.command == "run-episodes":
+            for seed in args.seeds:
+                episode_seeds(seed, 1, "SEED")
     except ValueError as error:
         print(f"aope_ctl: {error}", file=sys.stderr)
         return 2
+    for name in ("topic", "node"):
+        if getattr(args, name, None):
+            setattr(args, name, full_name(getattr(args, name), topics))
     default_discovery_to_localhost()
     rclpy.init(args=["aope_ctl"])
     node: Node | None = None
@@ -196,10 +277,18 @@ def main(argv: list[str] | None = None) -> int:
         executor = EventsExecutor()
         executor.add_node(node)
         if args.command == "topics":
-            return _list_topics(node, executor, args.wait_s)
-        if args.command == "echo":
-            return _echo(node, executor, args.topic, args.count, args.timeout_s, args.full, topics)
-        return _param(node, executor, args)
+            code = _list_topics(node, executor, args.wait_s, topics.instance)
+        elif args.command == "echo":
+            code = _echo(node, executor, args.topic, args.count, args.timeout_s, args.full, topics)
+        elif args.command == "run-episodes":
+            code = _run_episodes(node, executor, args.seeds, args.timeout_s, topics)
+        else:
+            code = _param(node, executor, args)
+        sys.stdout.flush()  # here, where a closed pipe is caught, not at the interpreter's exit
+        return code
+    except BrokenPipeError:  # e.g. `aope_ctl.sh topics | head`: the reader has all it wanted
+        silence_closed_stdout()
+        return 0
     except (KeyboardInterrupt, ExternalShutdownException):
         return 0
     finally:

@@ -27,7 +27,7 @@ import sys
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -197,7 +197,9 @@ class SimNode(Node):
         self.sim_version = importlib.metadata.version("aope")
         self.finished: Future = Future()
         """Completed with the exit code when the node is done."""
-        self.get_logger().info(f"config {self.config}; orders {self.orders.id()}; backend {self.sim.backend}; "
+        # the t_ofs that counts: parameter 0 stands for the order set's own (LM 6.6, HM 6.4)
+        shown = replace(self.config, t_ofs=self.orders.t_ofs)
+        self.get_logger().info(f"config {shown}; orders {self.orders.id()}; backend {self.sim.backend}; "
                                f"topics under {self.topics.node_namespace}")
 
         self._request_pubs = [self._publisher(self.topics.request(a), DECISION_QOS) for a in AgentId]

@@ -141,6 +141,9 @@ def load_orders(spec: str, locations: str | os.PathLike[str] | None = None, t_of
     elif spec.startswith("generated:"):
         order_set = _generate_from_spec(spec)
     else:
+        if locations is None and not (spec.endswith(".csv") or Path(spec).exists()):
+            raise OrderDataError(f"--orders {spec}: not a known order set; expected {', '.join(_AUTHORS_FILES)}, "
+                                 "generated:low-mix:SEED, generated:high-mix:SEED or PATH.csv with --locations PATH")
         if locations is None:
             raise OrderDataError(f"--orders {spec}: a user order file needs --locations PATH (one location per type)")
         order_set = _read_files(Path(spec).stem, Path(spec), Path(locations))

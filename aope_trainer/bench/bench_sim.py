@@ -33,6 +33,9 @@ from aope_agents.rollout.headless import check_results_file, provenance, write_j
 __all__ = ["BenchConfig", "main", "measure"]
 
 _VEC_EPISODES = 64
+_WARM_UP_CPU_S = 1.0
+"""CPU seconds of the first case before the first row: one warm-up run per case left the process's first row
+cold (10.8–12.9 ms against 6.3–6.9 ms per random LM episode once warm)."""
 
 
 def measure(run: Callable[[int], Sequence[EpisodeEnd]], repeats: int, first_seed: int = 1) -> dict[str, float]:
@@ -49,6 +52,14 @@ def measure(run: Callable[[int], Sequence[EpisodeEnd]], repeats: int, first_seed
         ms_per_episode.append(1000 * elapsed / len(ends))
         decisions_per_s.append(sum(end.n_decisions for end in ends) / elapsed)
     return {"ms_per_episode": statistics.median(ms_per_episode), "decisions_per_s": statistics.median(decisions_per_s)}
+
+
+def _warm_up(run: Callable[[int], Sequence[EpisodeEnd]], cpu_s: float) -> None:
+    """Run `run` on fresh seeds until it has taken `cpu_s` of this process's CPU time."""
+    start, first = time.process_time(), 1
+    while time.process_time() - start < cpu_s:
+        run(first)
+        first += 1000
 
 
 def _python_called(orders: OrderSet, spec: str, episodes: int) -> Callable[[int], list[EpisodeEnd]]:
@@ -103,6 +114,8 @@ def main(argv: list[str] | None = None) -> int:
         if backend == "cpp":
             cases += [(policy, "built-in", _built_in(orders, policy, _VEC_EPISODES))
                       for policy in ("random:0", "first-valid", config.rules)]
+        if not rows:
+            _warm_up(cases[0][2], _WARM_UP_CPU_S)
         for policy, path, run in cases:
             row = {"orders": orders.name, "policy": policy, "path": path, "backend": backend,
                    **measure(run, config.repeats)}
