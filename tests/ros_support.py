@@ -83,6 +83,48 @@ def leftover(files: set[str]) -> set[str]:
     return {path for path in files if os.path.exists(path)}
 
 
+def mapped_ports(pid: int) -> set[str]:
+    """The Fast DDS port segments a process maps: its own and those of every participant it sends to. A
+    SIGKILLed process never detaches from them, so they outlive everyone else (each with its mutex)."""
+    try:
+        lines = Path(f"/proc/{pid}/maps").read_text().splitlines()
+    except OSError:
+        return set()
+    return {line.split()[-1] for line in lines if re.search(r" /dev/shm/fastrtps_port\d+$", line)}
+
+
+def unused(files: set[str]) -> set[str]:
+    """Those of the existing `files` that no live process maps (by device and inode: a process in another mount
+    namespace maps another file of the same name)."""
+    identities = {}
+    for path in files:
+        try:
+            status = os.stat(path)
+        except OSError:
+            continue
+        identities[(status.st_dev, status.st_ino)] = path
+    in_use: set[str] = set()
+    for maps in Path("/proc").glob("[0-9]*/maps"):
+        try:
+            lines = maps.read_text().splitlines()
+        except OSError:
+            continue
+        for fields in (line.split() for line in lines if _SHM in line):
+            major, minor = fields[3].split(":")
+            path = identities.get((os.makedev(int(major, 16), int(minor, 16)), int(fields[4])))
+            if path is not None:
+                in_use.add(path)
+    return set(identities.values()) - in_use
+
+
+def remove_unused_ports(ports: set[str]) -> None:
+    """Remove the port segments (with their lock files and mutexes) that a SIGKILLed process left and no one maps
+    any more."""
+    for port in unused(ports):
+        for path in (port, f"{port}_el", f"{_SHM}sem.{Path(port).name}_mutex"):
+            Path(path).unlink(missing_ok=True)
+
+
 def headless_trace(tmp_path: Path, orders: str, seed: int, policy: str) -> Trace:
     out = tmp_path / f"headless_{orders}_{seed}_{re.sub(r'[^A-Za-z0-9.-]', '_', policy)}.jsonl.gz"
     if write_headless_trace(["--orders", orders, "--seed", str(seed), "--policy", policy, "--out", str(out)]) != 0:

@@ -17,7 +17,16 @@ import rclpy
 from rclpy.context import Context
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
-from ros_support import VECTORS, assert_same_trace, leftover, own_segments, ros_environment, wait_for
+from ros_support import (
+    VECTORS,
+    assert_same_trace,
+    leftover,
+    mapped_ports,
+    own_segments,
+    remove_unused_ports,
+    ros_environment,
+    wait_for,
+)
 from std_msgs.msg import MultiArrayDimension, MultiArrayLayout
 
 from aope_sim_node.sim.traces import read_trace
@@ -165,6 +174,7 @@ def test_bad_answers_are_rejected_counted_and_resent(tmp_path: Path, monkeypatch
 def test_agent_killed_and_restarted_mid_episode(tmp_path: Path) -> None:
     with ros_environment(tmp_path) as env:
         deployment = _deployment(tmp_path, env)
+        ports: set[str] = set()
         try:
             _start_agents(deployment, list(AgentId))
             # paced (≈ 3.4 s of wall time for the episode), so that the kill lands in the middle
@@ -174,6 +184,7 @@ def test_agent_killed_and_restarted_mid_episode(tmp_path: Path) -> None:
             time.sleep(1.0)
             victim = deployment.process("pr2")
             segments = own_segments(victim.popen.pid)
+            ports = mapped_ports(victim.popen.pid)
             victim.popen.send_signal(signal.SIGKILL)
             victim.popen.wait()
             victim.name = "pr2 (killed)"
@@ -183,7 +194,11 @@ def test_agent_killed_and_restarted_mid_episode(tmp_path: Path) -> None:
             _start_agents(deployment, [AgentId.PR2])
             deployment.process("sim").popen.wait(90)
         finally:
+            for process in deployment.processes:  # the survivors share the victim's ports
+                ports |= mapped_ports(process.popen.pid)
             deployment.stop(order=["sim"])
+            # and the port segments it had mapped, once every node of the deployment is gone
+            remove_unused_ports(ports)
     log = sim_log.read_text()
     assert deployment.process("sim").popen.returncode == 0, log
     assert f"{TOPICS.request(AgentId.PR2)}: no answer for decision" in log and "sending it again" in log, log
@@ -191,6 +206,7 @@ def test_agent_killed_and_restarted_mid_episode(tmp_path: Path) -> None:
     assert result["makespan_s"] == 5118.9 and sum(result["rejected"].values()) == 0 and result["resent"] >= 1
     assert_same_trace(read_trace(tmp_path / trace_file_name("LM", 1, "first-valid")), read_trace(REFERENCE))
     assert segments and not leftover(segments)
+    assert ports  # what the cleanup above removed: without it, each stayed in /dev/shm with its mutex
 
 
 def test_missing_agent_fails_with_a_clear_message(tmp_path: Path) -> None:

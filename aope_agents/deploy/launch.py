@@ -104,10 +104,13 @@ class LaunchConfig:
         if self.run_id is not None and not 0 <= self.run_id <= 2**53:
             raise ValueError(f"--run-id must be in 0..2^53, got {self.run_id}")
         normalize_instance(self.instance)
-        check_output_file("--summary", self.summary)
+        check_output_directory("--run-dir", self.run_dir)
+        in_run_dir = self.summary is not None and self.run_dir is not None and Path(self.summary).parent == Path(
+            self.run_dir)
+        if not in_run_dir:  # the run directory is made before the summary is written
+            check_output_file("--summary", self.summary)
         check_output_directory("--trace", self.trace)
         check_output_directory("--record", self.record, new=True)
-        check_output_directory("--run-dir", self.run_dir)
 
 
 def _die_with_parent() -> None:
