@@ -71,42 +71,39 @@ def test_the_simulator_node_checks_the_seed_rule_before_its_first_episode(tmp_pa
     _refused(done, "aope_sim_node", f"parameter 'seed' {LAST_SEED} with parameter 'episodes' 2", SEED_RULE)
 
 
-def _outputs(tmp_path: Path) -> list[tuple[str, str, list[str], str]]:
+NOT_A_DIRECTORY = "{t}/missing is not an existing directory"
+NOT_EMPTY = "the directory is not empty (a bag is written into a new directory)"
+OUTPUTS = [
+    # (module, prog, arguments, message); {t} is the test's directory: a_file, a non-empty bag/, no missing/
+    ("aope_agents.deploy.launch", "launch", ["--summary", "{t}/missing/s.json"],
+     "--summary {t}/missing/s.json: " + NOT_A_DIRECTORY),
+    ("aope_agents.deploy.launch", "launch", ["--trace", "{t}/a_file"],
+     "--trace {t}/a_file: {t}/a_file is a file, expected a directory"),
+    ("aope_agents.deploy.launch", "launch", ["--record", "{t}/bag"], "--record {t}/bag: " + NOT_EMPTY),
+    ("aope_trainer.evaluation.trace", "trace", ["--policy", "random", "--out", "{t}"],
+     "--out {t}: is a directory, expected the file to write"),
+    ("aope_trainer.data.collector", "collect", ["--out", "{t}/bag"], "--out {t}/bag: " + NOT_EMPTY),
+    *((module, prog, [*before, "--json", "{t}/missing/r.json"], "--json {t}/missing/r.json: " + NOT_A_DIRECTORY)
+      for module, prog, before in (
+          ("aope_trainer.evaluation.evaluate", "evaluate", ["--policy", "random"]),
+          ("aope_trainer.bench.bench_sim", "bench_sim", []),
+          ("aope_trainer.bench.bench_mcap", "bench_mcap", []),
+          ("aope_agents.bench.bench_ros", "bench_ros", []),
+          ("aope_sim_node.recording.inspect_bag", "inspect_bag", ["{t}/bag"]),
+      )),
+]
+
+
+@pytest.mark.parametrize(("module", "prog", "args", "message"), OUTPUTS)
+def test_output_paths_are_checked_before_any_work(tmp_path: Path, module: str, prog: str, args: list[str],
+                                                  message: str) -> None:
     (tmp_path / "a_file").write_text("")
     (tmp_path / "bag").mkdir()
     (tmp_path / "bag" / "bag_0.mcap").write_text("")
-    missing = tmp_path / "missing"
-    return [
-        ("aope_agents.deploy.launch", "launch", ["--summary", f"{missing}/s.json"],
-         f"--summary {missing}/s.json: {missing} is not an existing directory"),
-        ("aope_agents.deploy.launch", "launch", ["--trace", f"{tmp_path}/a_file"],
-         f"--trace {tmp_path}/a_file: {tmp_path}/a_file is a file, expected a directory"),
-        ("aope_agents.deploy.launch", "launch", ["--record", f"{tmp_path}/bag"],
-         f"--record {tmp_path}/bag: the directory is not empty (a bag is written into a new directory)"),
-        ("aope_trainer.evaluation.trace", "trace", ["--policy", "random", "--out", str(tmp_path)],
-         f"--out {tmp_path}: is a directory, expected the file to write"),
-        ("aope_trainer.evaluation.evaluate", "evaluate", ["--policy", "random", "--json", f"{missing}/e.json"],
-         f"--json {missing}/e.json: {missing} is not an existing directory"),
-        ("aope_trainer.data.collector", "collect", ["--out", f"{tmp_path}/bag"],
-         f"--out {tmp_path}/bag: the directory is not empty (a bag is written into a new directory)"),
-        ("aope_trainer.bench.bench_sim", "bench_sim", ["--json", f"{missing}/b.json"],
-         f"--json {missing}/b.json: {missing} is not an existing directory"),
-        ("aope_trainer.bench.bench_mcap", "bench_mcap", ["--json", f"{missing}/b.json"],
-         f"--json {missing}/b.json: {missing} is not an existing directory"),
-        ("aope_agents.bench.bench_ros", "bench_ros", ["--json", f"{missing}/b.json"],
-         f"--json {missing}/b.json: {missing} is not an existing directory"),
-        ("aope_sim_node.recording.inspect_bag", "inspect_bag", [f"{tmp_path}/bag", "--json", f"{missing}/r.json"],
-         f"--json {missing}/r.json: {missing} is not an existing directory"),
-    ]
-
-
-@pytest.mark.parametrize("case", range(10))
-def test_output_paths_are_checked_before_any_work(tmp_path: Path, case: int) -> None:
-    module, prog, args, message = _outputs(tmp_path)[case]
     before = sorted(tmp_path.rglob("*"))
-    run_dir = tmp_path / "run"
-    done = _run(module, *args, *(["--run-dir", str(run_dir)] if prog == "launch" else []))
-    _refused(done, prog, message, message)
+    run_dir = ["--run-dir", str(tmp_path / "run")] if prog == "launch" else []
+    done = _run(module, *(arg.format(t=tmp_path) for arg in args), *run_dir)
+    _refused(done, prog, message.format(t=tmp_path), message.format(t=tmp_path))
     assert sorted(tmp_path.rglob("*")) == before  # no run directory, no log, no bag, no partial file
 
 
