@@ -50,6 +50,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import tick_to_ns
+from aope_interfaces_py.cli import check_output_directory
 from aope_interfaces_py.params import ConfigError, config_field, declare_config, init_ros
 from aope_interfaces_py.qos import LATCHED_QOS, PROFILES
 from aope_interfaces_py.topics import AOPE_NAMESPACE, CLOCK_TYPE, RECORDER_NODE, Topics
@@ -162,7 +163,7 @@ class RecorderNode(Node):
     def __init__(self, in_process_topics: Collection[str] = (),
                  config_class: type[RecorderConfig] = RecorderConfig) -> None:
         """`in_process_topics` come through deliver() from a node of this process instead of a subscription."""
-        super().__init__(RECORDER_NODE, namespace=f"/{AOPE_NAMESPACE}")
+        super().__init__(RECORDER_NODE, namespace=f"/{AOPE_NAMESPACE}", enable_rosout=False)
         self.config = declare_config(self, config_class)
         self.announced_ready = False
         namespace = self.get_namespace()
@@ -171,8 +172,10 @@ class RecorderNode(Node):
         self.topics = Topics(namespace[: -len(AOPE_NAMESPACE) - 1])
         self.orders = self.config.load_orders()
         directory = Path(self.config.output)
-        if directory.exists() and any(directory.iterdir()):
-            raise ConfigError(f"parameter 'output': {directory} is not empty (a bag is written into a new directory)")
+        try:
+            check_output_directory("parameter 'output'", str(directory), new=True)
+        except ValueError as error:
+            raise ConfigError(str(error)) from None
         self.directory = directory
         self.loss = LossCheck(self.topics.clock)
         self._layouts = LayoutCache()
