@@ -7,8 +7,11 @@ and the same episodes headless in this process. Figures:
   p50_ms, p95_ms, p99_ms       round trip of a decision as the simulator node sees it (request published →
                                valid answer received), over every decision of the LM and HM runs
   LM_s_per_episode, HM_s_...   median wall time from an episode's first request to its end
-  startup_s                    from starting the processes to the first request (imports, discovery,
-                               announcements), reported apart
+  launch_to_first_request_s    median over every launch (the two above and --launches short LM ones) from
+                               starting the processes to the first request (imports, discovery,
+                               announcements); goal ≤ 1 s
+  last_episode_to_exit_s       median over the same launches from the last episode's end to every process
+                               stopped (the simulator's delivery wait, the nodes' shut-down); goal ≤ 0.3 s
   headless_LM_s_per_episode    median wall time of the same LM episodes headless (Simulator + policy in Python)
 """
 
@@ -47,23 +50,24 @@ class BenchRosConfig:
                                            "order set, as scripts/launch.sh)")
     episodes: int = option(10, help="episodes per order set over ROS (seeds 1..N)")
     headless_episodes: int = option(20, help="episodes of the headless LM reference")
+    launches: int = option(5, help="extra one-episode LM launches for the start-up and exit figures")
 
     def __post_init__(self) -> None:
-        if self.episodes < 1 or self.headless_episodes < 1:
-            raise ValueError(f"--episodes and --headless-episodes must be >= 1, got {self.episodes}, "
-                             f"{self.headless_episodes}")
+        if self.episodes < 1 or self.headless_episodes < 1 or self.launches < 0:
+            raise ValueError(f"--episodes and --headless-episodes must be >= 1 and --launches >= 0, got "
+                             f"{self.episodes}, {self.headless_episodes}, {self.launches}")
 
 
-def _ros_run(config: BenchRosConfig, orders: str, work: Path) -> tuple[list[dict[str, Any]], float]:
-    """(the simulator's result lines, start-up seconds) of one deployment run."""
-    run_dir = work / orders
+def _ros_run(config: BenchRosConfig, orders: str, episodes: int, run_dir: Path) -> tuple[list[dict[str, Any]],
+                                                                                         dict[str, Any]]:
+    """(the simulator's result lines, the summary's ROS figures) of one deployment run."""
     summary = run_dir / "summary.json"
-    code = run(LaunchConfig(orders=orders, episodes=config.episodes, policy=config.policy, run_dir=str(run_dir),
+    code = run(LaunchConfig(orders=orders, episodes=episodes, policy=config.policy, run_dir=str(run_dir),
                             summary=str(summary), quiet=True), [])
     if code != 0:
         raise RuntimeError(f"the {orders} deployment failed with exit code {code} (logs in {run_dir})")
     rows = [json.loads(line) for line in (run_dir / "results.jsonl").read_text().splitlines()]
-    return rows, json.loads(summary.read_text())["ros"]["startup_s"]
+    return rows, json.loads(summary.read_text())["ros"]
 
 
 def _headless_s_per_episode(config: BenchRosConfig) -> float:
@@ -88,12 +92,17 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="aope-bench-ros-") as work, claim_domain_id() as domain_id:
         os.environ["ROS_DOMAIN_ID"] = str(domain_id)
         os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-        results = {orders: _ros_run(config, orders, Path(work)) for orders in ("LM", "HM")}
+        results = {orders: _ros_run(config, orders, config.episodes, Path(work) / orders) for orders in ("LM", "HM")}
+        launches = [ros for _, ros in results.values()]
+        launches += [_ros_run(config, "LM", 1, Path(work) / f"short{i}")[1] for i in range(config.launches)]
     samples = np.asarray([v for rows, _ in results.values() for r in rows for v in r["round_trip_samples_ms"]])
     figures: dict[str, Any] = {f"p{q}_ms": round(float(np.percentile(samples, q)), 4) for q in (50, 95, 99)}
     for orders, (rows, _) in results.items():
         figures[f"{orders}_s_per_episode"] = round(float(np.median([r["wall_s"] for r in rows])), 4)
-    figures["startup_s"] = round(float(np.median([startup for _, startup in results.values()])), 3)
+    for name, key in (("launch_to_first_request_s", "startup_s"), ("last_episode_to_exit_s", "shutdown_s")):
+        values = [ros[key] for ros in launches]
+        figures[name] = round(float(np.median(values)), 3)
+        figures[f"{name}_all"] = [round(value, 3) for value in values]
     figures["headless_LM_s_per_episode"] = round(_headless_s_per_episode(config), 5)
     figures["decisions"] = int(samples.size)
     figures["policy"] = {orders: config.policy or default_policy(load_orders(orders)) for orders in results}

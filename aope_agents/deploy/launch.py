@@ -11,8 +11,8 @@ with --record, the recorder's ready announcement) arrived. The recorder runs in 
 On success, on Ctrl-C/SIGTERM and when any node fails, every process gets SIGINT, then SIGTERM after --grace-s,
 so that rclpy shuts down cleanly and leaves no Fast DDS file in /dev/shm; the children also get SIGTERM if this
 supervisor dies. Each node's output goes to <run dir>/<node>.log; one result line per episode is printed. The
-summary has the `episodes` list of evaluate.sh --json plus the ROS figures (start-up, episode wall times,
-round-trip latencies).
+summary has the `episodes` list of evaluate.sh --json plus the ROS figures (start-up: launch to first request;
+shut-down: last episode end to every process stopped; episode wall times, round-trip latencies).
 
 Exit codes: 0 success, 1 a node failed (its log is named), 2 bad arguments, 130/143 stopped by SIGINT/SIGTERM.
 """
@@ -241,7 +241,8 @@ def _result_line(result: dict[str, Any], total: int) -> str:
 
 
 def _summary(config: LaunchConfig, argv: list[str], run_dir: Path, run_id: int, policy_label: str,
-             orders_id: dict[str, object], launched_s: float, results: list[dict[str, Any]]) -> dict[str, Any]:
+             orders_id: dict[str, object], launched_s: float, stopped_s: float,
+             results: list[dict[str, Any]]) -> dict[str, Any]:
     samples = np.asarray([v for r in results for v in r["round_trip_samples_ms"]])
     latency = ({f"p{q}_ms": float(np.percentile(samples, q)) for q in (50, 95, 99)} if samples.size else {})
     return {
@@ -255,6 +256,7 @@ def _summary(config: LaunchConfig, argv: list[str], run_dir: Path, run_id: int, 
         "episodes": [episode_json(EpisodeEnd(r["seed"], r["t_end"], r["decisions"])) for r in results],
         "ros": {
             "startup_s": results[0]["first_request_monotonic_s"] - launched_s if results else None,
+            "shutdown_s": stopped_s - results[-1]["ended_monotonic_s"] if results else None,
             "episode_wall_s": [r["wall_s"] for r in results],
             "round_trip": latency | {"decisions": int(samples.size)},
             "rejected": {reason: sum(r["rejected"][reason] for r in results) for reason in
@@ -323,6 +325,7 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
         for s in previous:
             signal.signal(s, signal.SIG_IGN)
         forced = deployment.stop(order=[SIM_NODE, RECORDER_NODE])
+        stopped_s = time.monotonic()
         for s, handler in previous.items():
             signal.signal(s, handler)
     for result in reader.poll():
@@ -342,7 +345,7 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
         code = 1
     if config.summary:
         write_json_atomic(config.summary, _summary(config, argv, run_dir, run_id, policy_label, orders.id(),
-                                                   launched_s, reader.results))
+                                                   launched_s, stopped_s, reader.results))
     print(f"launch: logs in {run_dir}" + (f", summary {config.summary}" if config.summary else ""), file=sys.stderr)
     return code
 

@@ -587,7 +587,7 @@ class SimNode(Node):
             "seed": end.seed, "makespan_s": end.makespan_s, "t_end": end.t_end, "decisions": dict(end.decisions),
             "run": self.config.run_id, "episode": episode.index, "wall_s": wall_s,
             "sim_node_cpu_s": time.process_time() - episode.cpu_started_s,
-            "first_request_monotonic_s": self._first_request_s,
+            "first_request_monotonic_s": self._first_request_s, "ended_monotonic_s": time.monotonic(),
             "rejected": episode.rejected, "duplicates": episode.duplicates, "resent": episode.resent,
             "round_trip_ms": _percentiles(episode.round_trips_ms),
             "round_trip_samples_ms": [round(v, 4) for v in episode.round_trips_ms],
