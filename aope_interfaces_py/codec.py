@@ -1,4 +1,4 @@
-"""The one AOPE wire format: our messages as labelled std_msgs/msg/Float64MultiArray (wire version 1).
+"""The one AOPE wire format: our messages as labelled std_msgs/msg/Float64MultiArray (wire version 2).
 
 No new message types can be generated here (no rosidl generator), so every AOPE message is a
 `std_msgs/msg/Float64MultiArray` whose layout describes it; only `/clock` is a rosgraph_msgs/msg/Clock.
@@ -31,14 +31,16 @@ carry k, agent, conveyor (PC: 0..2, else NO_CONVEYOR) and frame. Fields per kind
   episode_end       run episode seed t_end makespan_s decisions.{FR,PC,PR1,PR2}
                     rejected.{malformed,unknown,stale,out_of_range,masked,nan} duplicates resent
                     published.<topic> (one per topic the simulator published on, this episode included)
-  policy_info       agent change k_from obs_dim n_actions rule_feature_dim needs_actor_input needs_rule_features
-                    n_ship n_type n_items policy= orders= orders_sha256=
+  policy_info       run agent change k_from obs_dim n_actions rule_feature_dim needs_actor_input
+                    needs_rule_features n_ship n_type n_items policy= orders= orders_sha256=
   run_episodes      request_id seeds
   ready             pid role= node=
+  node_info         run pid role= node= host=
 
 `attempt` counts re-sends of one request (0 = first send); `change` counts an agent's policy announcements
 (0 = the first), `k_from` is the first k the announced policy answers. `ready` is a latched announcement of
-an auxiliary node (the recorder) that the simulator can be asked to wait for.
+an auxiliary node (the recorder) that the simulator can be asked to wait for. `node_info` is the latched
+announcement of a deployment's member (aope_interfaces_py.deployment): the run it belongs to and the process.
 
 API: the message dataclasses validate on construction (CodecError). `encode(msg)` / `decode(ros_msg, Kind)` /
 `decode_any(ros_msg)` work on Python Float64MultiArray objects; `encode_serialized(msg)` /
@@ -81,6 +83,7 @@ __all__ = [
     "DecisionRequestMsg",
     "EpisodeEndMsg",
     "EpisodeStartMsg",
+    "NodeInfoMsg",
     "NonFiniteError",
     "PolicyInfoMsg",
     "ReadyMsg",
@@ -98,8 +101,9 @@ __all__ = [
     "values_of",
 ]
 
-WIRE_VERSION = 1
-"""Bumped on any change of fields or their meaning; decoders refuse every other version."""
+WIRE_VERSION = 2
+"""Bumped on any change of fields or their meaning; decoders refuse every other version (2: the run id in
+policy_info, node_info)."""
 
 REJECT_REASONS: tuple[str, ...] = ("malformed", "unknown", "stale", "out_of_range", "masked", "nan")
 """Why the simulator refused an answer (counted per episode in episode_end.rejected)."""
@@ -442,6 +446,8 @@ class PolicyInfoMsg(_Message):
 
     KIND: ClassVar[str] = "policy_info"
 
+    run: int
+    """The run id of the deployment the agent belongs to: only that run's simulator takes it."""
     agent: AgentId
     change: int
     k_from: int
@@ -459,6 +465,7 @@ class PolicyInfoMsg(_Message):
 
     def __post_init__(self) -> None:
         kind = self.KIND
+        self._set("run", _int_field(self.run, kind, "run", 0))
         agent = _agent_field(self.agent, kind)
         self._set("agent", agent)
         self._set("change", _int_field(self.change, kind, "change", 0))
@@ -510,6 +517,27 @@ class ReadyMsg(_Message):
         self._set("node", _text_field(self.node, kind, "node"))
 
 
+@dataclass(frozen=True)
+class NodeInfoMsg(_Message):
+    """A node announces that it belongs to the deployment of run `run` (latched, once)."""
+
+    KIND: ClassVar[str] = "node_info"
+
+    run: int
+    pid: int
+    role: str
+    """'sim' or the agent's name (FR, PC, PR1, PR2): one node per role and run."""
+    node: str
+    host: str
+
+    def __post_init__(self) -> None:
+        kind = self.KIND
+        self._set("run", _int_field(self.run, kind, "run", 0))
+        self._set("pid", _int_field(self.pid, kind, "pid", 0))
+        for name in ("role", "node", "host"):
+            self._set(name, _text_field(getattr(self, name), kind, name))
+
+
 WireMessage = (
     DecisionRequestMsg
     | ActionMsg
@@ -519,6 +547,7 @@ WireMessage = (
     | PolicyInfoMsg
     | RunEpisodesMsg
     | ReadyMsg
+    | NodeInfoMsg
 )
 _CLASSES: dict[str, type[_Message]] = {
     cls.KIND: cls
@@ -531,10 +560,11 @@ _CLASSES: dict[str, type[_Message]] = {
         PolicyInfoMsg,
         RunEpisodesMsg,
         ReadyMsg,
+        NodeInfoMsg,
     )
 }
 MESSAGE_KINDS: tuple[str, ...] = tuple(_CLASSES)
-"""The `msg=` labels of wire version 1."""
+"""The `msg=` labels of the wire version."""
 
 M = TypeVar("M", bound=_Message)
 

@@ -10,18 +10,22 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import signal
 import sys
+from pathlib import Path
 from typing import Any, TypeVar
 
 import rclpy
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
+from rclpy.executors import ExternalShutdownException
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from rclpy.task import Future
 from rclpy.utilities import remove_ros_args
 
 __all__ = [
+    "FASTDDS_PROFILES",
     "ConfigError",
     "config_field",
     "declare_config",
@@ -31,9 +35,11 @@ __all__ = [
     "spin_until_done",
 ]
 
-_SPIN_SLICE_S = 0.25
+FASTDDS_PROFILES = Path(__file__).with_name("fastdds_profiles.xml")
+"""The Fast DDS defaults of every AOPE process (the file says why)."""
+_SPIN_SLICE_S = 0.05
 """Longest single spin call: the EventsExecutor busy-waits when spun without a timeout (measured: one full core)
-and only notices SIGINT/SIGTERM between calls."""
+and only notices SIGINT/SIGTERM between calls, so this is how long a node takes to see a stop signal."""
 
 C = TypeVar("C")
 
@@ -100,8 +106,10 @@ def parameter_value(name: str, value: Any, kind: type) -> Any:
 
 
 def default_discovery_to_localhost() -> None:
-    """Loopback-only discovery unless the user chose otherwise on purpose (STACK.md)."""
+    """Loopback-only discovery unless the user chose otherwise on purpose (STACK.md), and the project's Fast DDS
+    profile (FASTDDS_PROFILES: a 50 ms heartbeat, so that acknowledgements come at once) unless the user gave one."""
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(FASTDDS_PROFILES))
 
 
 def init_ros(program: str, argv: list[str] | None, **init_options: Any) -> list[str] | None:
@@ -121,14 +129,25 @@ def init_ros(program: str, argv: list[str] | None, **init_options: Any) -> list[
 
 
 def spin_until_done(node: Node, done: Future | None = None) -> None:
-    """Spin `node` on an EventsExecutor (the one that meets our latency figures, STACK.md) until `done` completes
-    or the context shuts down; SIGINT raises KeyboardInterrupt, SIGTERM ExternalShutdownException."""
+    """Spin `node` on an EventsExecutor (the one that meets our latency figures, STACK.md) until `done` completes;
+    SIGINT raises KeyboardInterrupt, SIGTERM ExternalShutdownException.
+
+    Both are raised here, between two spin calls, never inside a callback: the interpreter's default SIGINT
+    handler raised KeyboardInterrupt wherever the main thread was, often in a callback, where the executor logged
+    it as a FATAL exception with its traceback (seen after Ctrl-C's in the simulator's log)."""
     executor = EventsExecutor()
     executor.add_node(node)
     until = done if done is not None else Future()
+    received: list[int] = []
+    previous = {number: signal.signal(number, lambda number, frame: received.append(number))
+                for number in (signal.SIGINT, signal.SIGTERM)}
     try:
-        while not until.done():
+        while not until.done() and not received:
             executor.spin_until_future_complete(until, timeout_sec=_SPIN_SLICE_S)
     finally:
+        for number, handler in previous.items():
+            signal.signal(number, handler)
         executor.remove_node(node)
         executor.shutdown()
+    if received:
+        raise KeyboardInterrupt if received[0] == signal.SIGINT else ExternalShutdownException()

@@ -48,6 +48,7 @@ _EPISODE_START = "episode_start"
 _EPISODE_END = "episode_end"
 _RUN_EPISODES = "run_episodes"
 _READY = "ready"
+_NODES = "nodes"
 _CLOCK = "clock"
 
 _INSTANCE_PATTERN = re.compile(r"^(/[A-Za-z][A-Za-z0-9_]*)*$")
@@ -138,6 +139,12 @@ class Topics:
     @property
     def recorder_ready(self) -> str:
         return f"{self.node_namespace}/{RECORDER_NODE}/{_READY}"
+
+    @property
+    def nodes(self) -> str:
+        """The members' announcements (codec.NodeInfoMsg); not in all(): they name processes, so a recording,
+        which must be the same for every run of the same episodes, leaves them out."""
+        return f"{self.node_namespace}/{_NODES}"
 
     @property
     def clock(self) -> str:

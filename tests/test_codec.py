@@ -23,6 +23,7 @@ from aope_interfaces_py.codec import (
     DecisionRequestMsg,
     EpisodeEndMsg,
     EpisodeStartMsg,
+    NodeInfoMsg,
     NonFiniteError,
     PolicyInfoMsg,
     ReadyMsg,
@@ -100,6 +101,7 @@ def _samples() -> list:
             published={"/aope/fr/request": 42, "/clock": 615},
         ),
         PolicyInfoMsg(
+            run=2**40,
             agent=AgentId.PR2,
             change=1,
             k_from=40,
@@ -117,6 +119,7 @@ def _samples() -> list:
         ),
         RunEpisodesMsg(request_id=4, seeds=(1, 2, 2**40)),
         ReadyMsg(pid=4242, role="recorder", node="/aope/recorder"),
+        NodeInfoMsg(run=7, pid=4243, role="PC", node="/cell2/aope/pc", host="box-1"),
     ]
 
 
@@ -208,7 +211,7 @@ def test_layout_is_contiguous_and_labelled() -> None:
 def test_another_wire_version_is_refused_first() -> None:
     message = encode(_request())
     message.data[0] = WIRE_VERSION + 1
-    with pytest.raises(CodecError, match=r"wire-format version 2 is not supported"):
+    with pytest.raises(CodecError, match=rf"wire-format version {WIRE_VERSION + 1} is not supported"):
         decode_any(message)
 
 
@@ -217,8 +220,8 @@ def test_another_wire_version_is_refused_first() -> None:
     [
         ([], [], r"not an AOPE message"),
         ([("version", 1, 0), ("msg=action", 0, 1)], [1.0], r"dim\[0\] must be"),
-        ([("wire_version", 1, 0), ("kind=action", 0, 1)], [1.0], r"dim\[1\] must be"),
-        ([("wire_version", 1, 0), ("msg=teleport", 0, 1)], [1.0], r"unknown message kind 'teleport'"),
+        ([("wire_version", 1, 0), ("kind=action", 0, 1)], [float(WIRE_VERSION)], r"dim\[1\] must be"),
+        ([("wire_version", 1, 0), ("msg=teleport", 0, 1)], [float(WIRE_VERSION)], r"unknown message kind 'teleport'"),
     ],
 )
 def test_headers_are_checked(dims: list[tuple[str, int, int]], data: list[float], pattern: str) -> None:
@@ -304,6 +307,7 @@ def test_construction_validates_too() -> None:
         )
     with pytest.raises(CodecError, match=r"field 'obs_dim' = 8 is outside 7..7"):
         PolicyInfoMsg(
+            run=0,
             agent=AgentId.FR,
             change=0,
             k_from=0,

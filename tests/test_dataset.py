@@ -95,15 +95,16 @@ def test_incomplete_episode_is_skipped_with_a_warning(tmp_path: Path, lm: OrderS
 
 
 def test_other_wire_version_is_refused(tmp_path: Path) -> None:
-    path = tmp_path / "v2" / "v2_0.mcap"
+    other = codec.WIRE_VERSION + 1
+    path = tmp_path / f"v{other}" / f"v{other}_0.mcap"
     message = codec.ReadyMsg(pid=1, role="x", node="/x")
     layout = layout_for(message)
     payload = encode_block(layout, {"pid": 1}, 1)
-    payload[0, len(layout.prefix) : len(layout.prefix) + 8] = np.frombuffer(np.float64(2.0).tobytes(), np.uint8)
+    payload[0, len(layout.prefix) : len(layout.prefix) + 8] = np.frombuffer(np.float64(other).tobytes(), np.uint8)
     with BagFileWriter(path) as writer:
         channel = writer.add_topic(bag_topics(Topics(""))[0])
         writer.write_block(channel, np.zeros(1, np.uint64), np.zeros(1, np.uint64), payload)
-    with pytest.raises(codec.CodecError, match=r"v2_0.mcap.*wire-format version 2 is not supported"):
+    with pytest.raises(codec.CodecError, match=rf"v{other}_0.mcap.*wire-format version {other} is not supported"):
         read_episodes(path)
 
 

@@ -40,13 +40,14 @@ from aope_sim_node.sim.orders import load_orders
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 TOPICS = Topics("")
+_RUN_ID = 5
 REFERENCE = VECTORS / "LM_seed1_first-valid.jsonl.gz"
 
 
 def _deployment(tmp_path: Path, env: dict[str, str]) -> Deployment:
     run_dir = tmp_path / "run"
     run_dir.mkdir()
-    return Deployment(LaunchConfig(grace_s=5.0), run_dir, run_id=5, policy="first-valid",
+    return Deployment(LaunchConfig(grace_s=5.0), run_dir, run_id=_RUN_ID, policy="first-valid",
                       policy_label="first-valid", env=env)
 
 
@@ -58,7 +59,7 @@ def _start_agents(deployment: Deployment, agents: list[AgentId]) -> None:
 
 def _start_sim(deployment: Deployment, tmp_path: Path, **parameters: Any) -> None:
     deployment.start("sim", "aope_sim_node.ros.node", {
-        "orders": "LM", "seed": 1, "episodes": 1, "run_id": deployment.run_id, "trace_dir": str(tmp_path),
+        "orders": "LM", "seed": 1, "episodes": 1, "trace_dir": str(tmp_path),
         "results_path": str(deployment.results_path), "policy_label": "first-valid", **parameters})
 
 
@@ -79,7 +80,7 @@ class _HandMadePc:
         info = self.node.create_publisher(float_array, TOPICS.policy_info(AgentId.PC), LATCHED_QOS)
         orders = load_orders("LM")
         info.publish(encode(PolicyInfoMsg(
-            agent=AgentId.PC, change=0, k_from=0, obs_dim=OBS_DIMS[AgentId.PC], n_actions=orders.n_type,
+            run=_RUN_ID, agent=AgentId.PC, change=0, k_from=0, obs_dim=OBS_DIMS[AgentId.PC], n_actions=orders.n_type,
             rule_feature_dim=RULE_FEATURE_DIMS[AgentId.PC], needs_actor_input=False, needs_rule_features=False,
             n_ship=orders.n_ship, n_type=orders.n_type, n_items=orders.n_items, policy="first-valid",
             orders=orders.name, orders_sha256=orders.sha256)))
@@ -118,6 +119,7 @@ class _HandMadePc:
             garbage,
             with_nan,
             self._answer(request, k=request.k + 3),
+            self._answer(request, run=request.run + 1),  # another deployment's, twice: ignored, said once
             self._answer(request, run=request.run + 1),
             self._answer(request, action=self.n_type),
             self._answer(request, action=int(np.flatnonzero(request.mask == 0)[0])),
@@ -150,11 +152,12 @@ def test_bad_answers_are_rejected_counted_and_resent(tmp_path: Path, monkeypatch
     sim_log = (deployment.run_dir / "sim.log").read_text()
     assert sim.returncode == 0, sim_log
     result = _result(deployment)
-    assert result["rejected"] == {"malformed": 1, "unknown": 1, "stale": 1, "out_of_range": 1, "masked": 1,
+    assert result["rejected"] == {"malformed": 1, "unknown": 1, "stale": 0, "out_of_range": 1, "masked": 1,
                                   "nan": 1}, sim_log
+    assert sim_log.count(f"another deployment (run {_RUN_ID + 1})") == 1, sim_log
     assert result["duplicates"] >= 1 and result["resent"] >= 1 and pc.attempts_seen[0] >= 1
     for problem in ("(malformed): not an AOPE message", "(nan): action message: field 'log_prob' holds nan",
-                    "(unknown): answer for", "(stale): answer for run 6", "(out_of_range): answer for",
+                    "(unknown): answer for", "(out_of_range): answer for",
                     "is outside 0..15", "(masked): answer for", "duplicate answer ignored", "sending it again"):
         assert problem in sim_log, problem
     # none of it changed what counted

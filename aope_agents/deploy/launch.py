@@ -8,13 +8,20 @@ announcement: the simulator starts its first episode once the four agents' latch
 with --record, the recorder's ready announcement) arrived. The recorder runs in the simulator's process
 (aope_sim_node.recording.composed), or with --recorder standalone as a sixth process (aope_sim_node.recording.recorder).
 
-On success, on Ctrl-C/SIGTERM and when any node fails, every process gets SIGINT, then SIGTERM after --grace-s,
-so that rclpy shuts down cleanly and leaves no Fast DDS file in /dev/shm; the children also get SIGTERM if this
-supervisor dies. Each node's output goes to <run dir>/<node>.log; one result line per episode is printed. The
-summary has the `episodes` list of evaluate.sh --json plus the ROS figures (start-up: launch to first request;
+The five nodes get the run id (parameter run_id), which binds them into one deployment
+(aope_interfaces_py.deployment): two launches on one ROS domain without --instance each give their own results.
+
+On success, on Ctrl-C/SIGTERM and as soon as any node exits before the end (its reason, the last error line of
+its log, is printed), every process gets SIGINT, then SIGTERM after --grace-s, so that rclpy shuts down cleanly
+and leaves no Fast DDS file in /dev/shm; the children also get SIGTERM if this supervisor dies. Each node's output goes to <run dir>/<node>.log; one result line per episode is printed.
+The summary has the `episodes` list of evaluate.sh --json plus the ROS figures (start-up: launch to first request;
 shut-down: last episode end to every process stopped; episode wall times, round-trip latencies).
 
-Exit codes: 0 success, 1 a node failed (its log is named), 2 bad arguments, 130/143 stopped by SIGINT/SIGTERM.
+Exit codes: 0 success; 1 an agent node (or the standalone recorder) exited before the end, or episodes are
+missing; a failed simulator's own code passes through: 2 bad configuration, 3 agents missing at start, 4 agent
+lost mid-episode, 5 the composed recorder failed, 6 the composed recording lost a message or an episode end,
+7 a second simulator in the deployment (aope_sim_node.ros.node, aope_sim_node.recording.composed); 2 also for
+bad arguments; 130/143 stopped by SIGINT/SIGTERM.
 """
 
 from __future__ import annotations
@@ -22,7 +29,9 @@ from __future__ import annotations
 import ctypes
 import json
 import os
+import re
 import secrets
+import select
 import signal
 import subprocess
 import sys
@@ -44,13 +53,16 @@ from aope_sim_node.sim.orders import OrderDataError, load_orders
 from aope_interfaces_py.cli import option, parse_config
 from aope_agents.rollout.headless import code_revision, command_line, episode_json, write_json_atomic
 
-__all__ = ["LaunchConfig", "Deployment", "main"]
+__all__ = ["LaunchConfig", "Deployment", "failure_reason", "main"]
 
 RECORDER_MODULE = "aope_sim_node.recording.recorder"
 RECORDERS = ("composed", "standalone")
 RUNS_DIR = Path(__file__).resolve().parents[2] / "runs" / "ros"
 """Default parent of the run directories (runs/ is not tracked by git)."""
 _POLL_S = 0.05
+"""Longest wait between two looks at the results file; a process's exit ends the wait at once (its pidfd)."""
+_LOG_STAMP = re.compile(r"^\[(\w+)\] \[[0-9.]+\] ")
+"""The level and wall-clock stamp that start each line of a node's ROS log."""
 _PR_SET_PDEATHSIG = 1
 
 
@@ -112,6 +124,8 @@ class _Process:
     log_path: Path
     popen: subprocess.Popen[bytes]
     log: IO[bytes]
+    pidfd: int
+    """Readable once the process has exited (select() on it waits for the exit without polling)."""
 
 
 class Deployment:
@@ -143,12 +157,13 @@ class Deployment:
         return args
 
     def start(self, name: str, module: str, parameters: dict[str, Any]) -> None:
-        command = [sys.executable, "-m", module, *self._ros_args(parameters)]
+        """Start one node of the deployment, bound to it by the run id."""
+        command = [sys.executable, "-m", module, *self._ros_args({"run_id": self.run_id, **parameters})]
         log_path = self.run_dir / f"{name}.log"
         log = log_path.open("wb")
         popen = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                  env=self.env, start_new_session=True, preexec_fn=_die_with_parent)
-        self.processes.append(_Process(name, command, log_path, popen, log))
+        self.processes.append(_Process(name, command, log_path, popen, log, os.pidfd_open(popen.pid)))
 
     def start_all(self) -> None:
         config = self.config
@@ -162,13 +177,19 @@ class Deployment:
         self.start(SIM_NODE, "aope_sim_node.recording.composed" if composed else "aope_sim_node.ros.node", {
             **({"output": config.record} if composed else {}),
             **orders, "t_ofs": config.t_ofs, "backend": config.backend or None, "seed": config.seed,
-            "episodes": config.episodes, "run_id": self.run_id, "real_time_factor": config.real_time_factor,
+            "episodes": config.episodes, "real_time_factor": config.real_time_factor,
             "announce_timeout_s": config.announce_timeout_s, "answer_timeout_s": config.answer_timeout_s,
             "wait_for_recorder": bool(config.record), "trace_dir": config.trace,
             "results_path": str(self.results_path), "policy_label": self.policy_label})
 
     def process(self, name: str) -> _Process:
         return next(p for p in self.processes if p.name == name)
+
+    def wait_for_exit(self, processes: list[_Process], timeout_s: float) -> None:
+        """Until one of `processes` exits or `timeout_s` passes."""
+        running = [p.pidfd for p in processes if p.popen.poll() is None]
+        if running and timeout_s > 0:
+            select.select(running, [], [], timeout_s)
 
     def first_failure(self) -> _Process | None:
         """A node other than the simulator that exited on its own (the simulator's exit is handled apart)."""
@@ -192,19 +213,27 @@ class Deployment:
                     p.popen.send_signal(stop_signal)
                 deadline = time.monotonic() + self.config.grace_s
                 while time.monotonic() < deadline and any(p.popen.poll() is None for p in running):
-                    time.sleep(_POLL_S)
+                    self.wait_for_exit(running, deadline - time.monotonic())
         for p in self.processes:
             p.popen.wait()
             p.log.close()
+            os.close(p.pidfd)
         return needed_more
 
 
-def _tail(path: Path, lines: int = 8) -> str:
+def failure_reason(path: Path) -> str:
+    """Why a node ended, from its log: the last [ERROR] or [FATAL] line, else the last line that is no ROS
+    [INFO]/[WARN]/[DEBUG] line (a message or traceback on stderr); the stamp left out."""
     try:
-        text = path.read_text(errors="replace").splitlines()
-    except OSError:
-        return ""
-    return "\n".join(f"    {line}" for line in text[-lines:])
+        lines = [line for line in path.read_text(errors="replace").splitlines() if line.strip()]
+    except OSError as error:
+        return f"its log cannot be read ({error})"
+    levels = [(match.group(1) if (match := _LOG_STAMP.match(line)) else None, line) for line in lines]
+    for wanted in (("ERROR", "FATAL"), (None,)):
+        found = [line for level, line in levels if level in wanted]
+        if found:
+            return _LOG_STAMP.sub(r"[\1] ", found[-1])
+    return "its log holds no error line"
 
 
 class _ResultReader:
@@ -305,18 +334,18 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
                     print(_result_line(result, config.episodes), flush=True)
             failed = deployment.first_failure()
             if failed is not None:
-                print(f"launch: node {failed.name} exited with code {failed.popen.returncode} before the end "
-                      f"(log {failed.log_path}):\n{_tail(failed.log_path)}", file=sys.stderr)
+                print(f"launch: node {failed.name} exited with code {failed.popen.returncode} before the end: "
+                      f"{failure_reason(failed.log_path)} (log {failed.log_path})", file=sys.stderr)
                 code = 1
                 break
             if sim.popen.poll() is not None:
                 reader.poll()
                 code = sim.popen.returncode
                 if code != 0:
-                    print(f"launch: the simulator exited with code {code} (log {sim.log_path}):\n"
-                          f"{_tail(sim.log_path)}", file=sys.stderr)
+                    print(f"launch: the simulator exited with code {code}: {failure_reason(sim.log_path)} (log "
+                          f"{sim.log_path})", file=sys.stderr)
                 break
-            time.sleep(_POLL_S)
+            deployment.wait_for_exit(deployment.processes, _POLL_S)
     except _Stop as stop:
         print(f"launch: {stop} received: stopping the nodes", file=sys.stderr)
         code = 128 + stop.signum
@@ -336,8 +365,8 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
     if deployment.standalone_recorder and code == 0:
         recorder = deployment.process(RECORDER_NODE)
         if recorder.popen.returncode != 0:
-            print(f"launch: the recorder exited with code {recorder.popen.returncode} (log {recorder.log_path}):\n"
-                  f"{_tail(recorder.log_path)}", file=sys.stderr)
+            print(f"launch: the recorder exited with code {recorder.popen.returncode}: "
+                  f"{failure_reason(recorder.log_path)} (log {recorder.log_path})", file=sys.stderr)
             code = 1
     if code == 0 and len(reader.results) != config.episodes:
         print(f"launch: {len(reader.results)} of {config.episodes} episodes finished (log "

@@ -11,7 +11,14 @@ gets the same answer again (from a cache, without asking the policy twice).
 Live policy changes: setting the `policy` parameter resolves the new spec on a worker thread, off the decision
 path; the policy holder is then swapped in one assignment between two decisions and the change is announced
 (change counter + 1, k_from = the next decision). A spec that does not resolve is refused and logged, and the
-old policy keeps answering. Exit codes: 0 after SIGINT/SIGTERM, 2 bad configuration.
+old policy keeps answering.
+
+The node belongs to the deployment of its `run_id` (aope_interfaces_py.deployment): it answers only that run's
+requests, says once per run id when another deployment shares its topics, and ends when a second agent of its
+role appears in its run. A policy that fails on a decision (a replay trace that does not fit, an action the
+mask forbids) ends the node with the reason: the same request would fail again. Exit codes: 0 after
+SIGINT/SIGTERM, 2 bad configuration, 3 the policy failed on a decision, 7 a second agent of this role in the
+deployment (EXIT_CONFLICT).
 """
 
 from __future__ import annotations
@@ -27,12 +34,14 @@ import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.task import Future
 from rcl_interfaces.msg import SetParametersResult
 
 from aope_agents.policies.errors import PolicyError
 from aope_agents.policies.policy import Policy, PolicyRequest
 from aope_agents.policies.registry import resolve_agent
 from aope_interfaces_py.agents import AGENT_NAMES, OBS_DIMS, RULE_FEATURE_DIMS, AgentId, agent_from_name
+from aope_interfaces_py.deployment import EXIT_CONFLICT, Membership
 from aope_interfaces_py.codec import (
     ActionMsg,
     CodecError,
@@ -54,9 +63,10 @@ from aope_interfaces_py.topics import AOPE_NAMESPACE, Topics, agent_node_name
 from aope_agents.policies.defaults import default_policy
 from aope_sim_node.sim.orders import OrderDataError, OrderSet, load_orders
 
-__all__ = ["EXIT_CONFIG", "AgentConfig", "AgentNode", "PolicyHolder", "main"]
+__all__ = ["EXIT_CONFIG", "EXIT_POLICY_FAILED", "AgentConfig", "AgentNode", "PolicyHolder", "main"]
 
 EXIT_CONFIG = 2
+EXIT_POLICY_FAILED = 3
 _ANSWER_CACHE_SIZE = 64
 """Answers kept for re-sent requests; the simulator only ever re-sends its one pending request."""
 
@@ -70,6 +80,8 @@ class AgentConfig:
     locations: str = config_field("", "storage-location file, for orders:=PATH.csv")
     policy: str = config_field("", "policy spec (aope_agents.policies.registry; '' = the best rule combination for the "
                                    "orders); may be changed at run time", dynamic=True)
+    run_id: int = config_field(0, "run id of the deployment: only this run's requests are answered", minimum=0,
+                               maximum=2**53)
 
     def __post_init__(self) -> None:
         try:
@@ -137,6 +149,10 @@ class AgentNode(Node):
         self.latencies_ms: list[float] = []
         """Time from receiving a request to publishing its answer, per answered (not re-sent) decision."""
         self.refused = 0
+        self.finished: Future = Future()
+        """Completed with the exit code when the node has to end on its own."""
+        self.members = Membership(self, self.topics, self.config.run_id, AGENT_NAMES[self.agent],
+                                  lambda message: self._fail(EXIT_CONFLICT, message))
         self._announce(self.holder.active)
 
     def _resolve(self, spec: str) -> Policy:
@@ -148,7 +164,8 @@ class AgentNode(Node):
     def _announce(self, active: _Active) -> None:
         policy = active.policy
         self._info_pub.publish(encode_serialized(PolicyInfoMsg(
-            agent=self.agent, change=active.change, k_from=active.k_from, obs_dim=OBS_DIMS[self.agent],
+            run=self.config.run_id, agent=self.agent, change=active.change, k_from=active.k_from,
+            obs_dim=OBS_DIMS[self.agent],
             n_actions=self.n_actions, rule_feature_dim=RULE_FEATURE_DIMS[self.agent],
             needs_actor_input=policy.needs_actor_input, needs_rule_features=policy.needs_rule_features,
             n_ship=self.orders.n_ship, n_type=self.orders.n_type, n_items=self.orders.n_items,
@@ -161,6 +178,8 @@ class AgentNode(Node):
             request = decode_serialized(message, DecisionRequestMsg)
         except CodecError as error:
             self._refuse(f"{topic}: request ignored: {error}")
+            return
+        if self.members.foreign(request.run, f"a request on {topic}"):
             return
         if request.agent != self.agent:
             self._refuse(f"{topic}: request for agent {AGENT_NAMES[request.agent]} ignored (this is "
@@ -184,11 +203,12 @@ class AgentNode(Node):
         try:
             action, log_prob = policy.act(policy_request)
         except PolicyError as error:
-            self._refuse(f"{topic}: policy {policy.policy_id!r} failed on k {request.k}: {error}: no answer sent")
+            self._fail(EXIT_POLICY_FAILED, f"{topic}: policy {policy.policy_id!r} failed on k {request.k}: {error}")
             return
         if not (0 <= action < request.mask.size and request.mask[action]):
-            self._refuse(f"{topic}: policy {policy.policy_id!r} chose action {action} for k {request.k}, which the "
-                         f"mask {np.flatnonzero(request.mask).tolist()} does not allow: no answer sent")
+            self._fail(EXIT_POLICY_FAILED, f"{topic}: policy {policy.policy_id!r} chose action {action} for k "
+                                           f"{request.k}, which the mask {np.flatnonzero(request.mask).tolist()} "
+                                           "does not allow")
             return
         answer = encode_serialized(ActionMsg.trusted(run=request.run, episode=request.episode, seed=request.seed,
                                              k=request.k, agent=self.agent, action=action, log_prob=log_prob,
@@ -203,6 +223,12 @@ class AgentNode(Node):
     def _refuse(self, message: str) -> None:
         self.refused += 1
         self.get_logger().error(message)
+
+    def _fail(self, code: int, message: str) -> None:
+        """End the node: no answer is sent any more, and main() returns `code`."""
+        self.get_logger().fatal(message)
+        if not self.finished.done():
+            self.finished.set_result(code)
 
     def _on_set_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
         for parameter in parameters:
@@ -253,18 +279,18 @@ def main(argv: list[str] | None = None) -> int:
     node: AgentNode | None = None
     try:
         node = AgentNode(_node_name(args))
-        spin_until_done(node)
+        spin_until_done(node, node.finished)
+        return int(node.finished.result())
     except (ConfigError, OrderDataError, ValueError) as error:
         print(f"aope_agent_node: {error}", file=sys.stderr)
         return EXIT_CONFIG
     except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        return 0
     finally:
         if node is not None:
             node.get_logger().info(node.latency_report())
             node.destroy_node()
         rclpy.try_shutdown()
-    return 0
 
 
 if __name__ == "__main__":

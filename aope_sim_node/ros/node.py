@@ -14,8 +14,12 @@ so an agent killed and restarted mid-episode loses no decision and none is appli
 `agent_lost_timeout_s` without an answer the node gives up with exit code 4.
 
 It runs `episodes` episodes (seeds seed, seed+1, ...) and exits 0, or with `serve:=true` stays up and runs
-the episodes asked for on the run_episodes topic (a list of seeds per message). Exit codes: 0 done, 2 bad
-configuration, 3 agents missing at start, 4 agent lost mid-episode.
+the episodes asked for on the run_episodes topic (a list of seeds per message).
+
+The node belongs to the deployment of its `run_id` (aope_interfaces_py.deployment): it takes only that run's
+agents' announcements and answers, says once per run id when another deployment shares its topics, and ends
+when a second simulator of its run appears. Exit codes: 0 done, 2 bad configuration, 3 agents missing at start,
+4 agent lost mid-episode, 7 a second simulator in the deployment (EXIT_CONFLICT).
 """
 
 from __future__ import annotations
@@ -44,6 +48,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 
 from aope_sim_node.sim.traces import TraceWriter
 from aope_interfaces_py.agents import AGENT_NAMES, TICKS_PER_S, AgentId, tick_to_s
+from aope_interfaces_py.deployment import EXIT_CONFLICT, Membership
 from aope_interfaces_py.codec import (
     REJECT_REASONS,
     ActionMsg,
@@ -98,8 +103,9 @@ class SimConfig:
                              minimum=0, maximum=2**32 - 1)
     episodes: int = config_field(1, "episodes to run at start", minimum=0)
     serve: bool = config_field(False, "after the start episodes, stay up and run the seeds sent on run_episodes")
-    run_id: int = config_field(0, "run id carried in every episode message (the episode uid is run, episode, seed)",
-                               minimum=0, maximum=2**53)
+    run_id: int = config_field(0, "run id of the deployment, carried in every episode message (the episode uid is "
+                                  "run, episode, seed); only agents of this run are answered", minimum=0,
+                               maximum=2**53)
     real_time_factor: float = config_field(0.0, "sim seconds per wall second; 0 = as fast as the agents answer",
                                            minimum=0.0, dynamic=True)
     announce_timeout_s: float = config_field(30.0, "wall seconds to wait for the four agents' announcements",
@@ -234,6 +240,8 @@ class SimNode(Node):
         self._announce_deadline_s = self._started_s + self.config.announce_timeout_s
         self._first_request_s: float | None = None
         self._results = Path(self.config.results_path) if self.config.results_path else None
+        self.members = Membership(self, self.topics, self.config.run_id, SIM_NODE,
+                                  lambda message: self._fail(EXIT_CONFLICT, message))
 
     def _publisher(self, topic: str, qos: Any) -> Any:
         return self.create_publisher(message_types()[0], topic, qos)
@@ -264,6 +272,8 @@ class SimNode(Node):
         topic = self.topics.policy_info(agent)
         try:
             info = decode_serialized(message, PolicyInfoMsg)
+            if self.members.foreign(info.run, f"{AGENT_NAMES[agent]}'s announcement on {topic}"):
+                return
             problem = self._announcement_problem(agent, info)
         except CodecError as error:
             problem = str(error)
@@ -457,16 +467,17 @@ class SimNode(Node):
     def _on_action(self, agent: AgentId, message: bytes) -> None:
         received_s = time.monotonic()
         topic = self.topics.action(agent)
-        if self.tap is not None:
-            self.tap(topic, message)
         try:
             answer = decode_serialized(message, ActionMsg)
-        except NonFiniteError as error:
-            self._reject(topic, "nan", str(error))
-            return
         except CodecError as error:
-            self._reject(topic, "malformed", str(error))
+            if self.tap is not None:
+                self.tap(topic, message)
+            self._reject(topic, "nan" if isinstance(error, NonFiniteError) else "malformed", str(error))
             return
+        if self.members.foreign(answer.run, f"an answer on {topic}"):
+            return  # another deployment's: neither recorded nor counted here
+        if self.tap is not None:
+            self.tap(topic, message)
         episode, pending = self._episode, self._pending
         reason = self._refusal(agent, answer, episode, pending)
         if reason is not None:
@@ -506,9 +517,9 @@ class SimNode(Node):
         uid = f"run {answer.run} episode {answer.episode} seed {answer.seed} k {answer.k}"
         if answer.agent != agent:
             return "unknown", f"answer names agent {AGENT_NAMES[answer.agent]} on the topic of {AGENT_NAMES[agent]}"
-        if answer.run != self.config.run_id or (episode is not None and answer.episode < episode.index) or (
+        if (episode is not None and answer.episode < episode.index) or (
                 episode is None and answer.episode < self._episode_count):
-            return "stale", f"answer for {uid} belongs to an earlier episode or run"
+            return "stale", f"answer for {uid} belongs to an earlier episode"
         if episode is None or answer.episode != episode.index or answer.seed != episode.seed:
             return "unknown", f"answer for {uid} matches no running episode"
         if answer.k < episode.applied:

@@ -167,7 +167,7 @@ class EpisodeBagWriter:
         for agent in AgentId:
             agent_policy = policy[agent]
             self.write_message(self.topics.policy_info(agent), 0, codec.PolicyInfoMsg(
-                agent=agent, change=0, k_from=k_from, obs_dim=OBS_DIMS[agent], n_actions=n_actions[agent],
+                run=self.run, agent=agent, change=0, k_from=k_from, obs_dim=OBS_DIMS[agent], n_actions=n_actions[agent],
                 rule_feature_dim=RULE_FEATURE_DIMS[agent], needs_actor_input=agent_policy.needs_actor_input,
                 needs_rule_features=agent_policy.needs_rule_features, policy=agent_policy.policy_id,
                 **self._order_fields,
