@@ -5,7 +5,8 @@ watches the others' announcements. Two deployments on one ROS domain without an 
 topic; requests and answers carry the run id, so each node drops what belongs to another run and says so once
 per run id (`Membership.foreign`). A node of the same run and role in another process is a second simulator or a
 second agent of the same role: both nodes see each other's announcement and end with EXIT_CONFLICT and a
-message naming both. An agent restarted after a crash meets no announcement of the process it replaces (a new
+message naming both. The first to see it stays in the graph for CONFLICT_LINGER_S before it exits (`linger`):
+the other may not have discovered it yet, and would never meet its announcement once it is gone. An agent restarted after a crash meets no announcement of the process it replaces (a new
 participant never discovers a dead one), so a restart is no conflict.
 """
 
@@ -13,18 +14,22 @@ from __future__ import annotations
 
 import os
 import socket
+import time
 from collections.abc import Callable
 
 from rclpy.node import Node
 
 from aope_interfaces_py.codec import CodecError, NodeInfoMsg, decode_serialized, encode_serialized, message_types
-from aope_interfaces_py.qos import LATCHED_QOS
+from aope_interfaces_py.qos import LATCHED_QOS, LATCHED_READER_QOS
 from aope_interfaces_py.topics import Topics
 
-__all__ = ["EXIT_CONFLICT", "Membership"]
+__all__ = ["CONFLICT_LINGER_S", "EXIT_CONFLICT", "Membership"]
 
 EXIT_CONFLICT = 7
 """Exit code of a node that met a second node of its role in its deployment."""
+CONFLICT_LINGER_S = 2.0
+"""How long a node that met a second one of its role keeps its announcement up before exiting: several
+discovery announcement periods (0.25 s, aope_interfaces_py/fastdds_profiles.xml), with room for a loaded machine."""
 
 
 def _describe(info: NodeInfoMsg) -> str:
@@ -44,8 +49,9 @@ class Membership:
         self._topic = topics.nodes
         self._on_conflict = on_conflict
         self._foreign: set[int] = set()
+        self._conflict_s: float | None = None
         self._publisher = node.create_publisher(float_array, self._topic, LATCHED_QOS)
-        node.create_subscription(float_array, self._topic, self._on_info, LATCHED_QOS, raw=True)
+        node.create_subscription(float_array, self._topic, self._on_info, LATCHED_READER_QOS, raw=True)
         self._publisher.publish(encode_serialized(self.me))
 
     def foreign(self, run: int, what: str) -> bool:
@@ -69,5 +75,12 @@ class Membership:
         if self.foreign(info.run, f"the announcement of {_describe(info)} on {self._topic}"):
             return
         if info.role == me.role and (info.pid, info.host) != (me.pid, me.host):
+            self._conflict_s = time.monotonic()
             self._on_conflict(f"two {me.role} nodes in the deployment of run {me.run}: {_describe(me)} (this one) "
                               f"and {_describe(info)}; a deployment has one of each")
+
+    def linger(self) -> None:
+        """After a conflict: keep this node (and its announcement) in the graph until CONFLICT_LINGER_S after it,
+        so that the other node meets it too (the middleware delivers it; nothing needs to be spun)."""
+        if self._conflict_s is not None:
+            time.sleep(max(0.0, self._conflict_s + CONFLICT_LINGER_S - time.monotonic()))

@@ -8,7 +8,8 @@ from __future__ import annotations
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-__all__ = ["CLOCK_QOS", "COMMAND_QOS", "DECISION_QOS", "EPISODE_QOS", "LATCHED_QOS", "PROFILES", "STREAM_DEPTH"]
+__all__ = ["CLOCK_QOS", "COMMAND_QOS", "DECISION_QOS", "EPISODE_QOS", "LATCHED_QOS", "LATCHED_READER_QOS", "PROFILES",
+           "STREAM_DEPTH"]
 
 STREAM_DEPTH = 1000
 """Keep-last depth of the streaming topics: more than a slow subscriber can fall behind during one episode."""
@@ -26,6 +27,9 @@ EPISODE_QOS = _reliable(DurabilityPolicy.VOLATILE, STREAM_DEPTH)
 """Decision-applied, episode start and episode end."""
 LATCHED_QOS = _reliable(DurabilityPolicy.TRANSIENT_LOCAL, 1)
 """Announcements (policy info, recorder ready): a late joiner gets the last one."""
+LATCHED_READER_QOS = _reliable(DurabilityPolicy.TRANSIENT_LOCAL, 100)
+"""Subscriptions to announcements: a topic without keys has one history for all its writers, so a depth of 1
+kept only one of the announcements that several writers (two deployments on one domain) delivered at once."""
 COMMAND_QOS = _reliable(DurabilityPolicy.VOLATILE, 100)
 """Episode requests to a serving simulator (the sender waits for a match before publishing)."""
 CLOCK_QOS = _reliable(DurabilityPolicy.VOLATILE, STREAM_DEPTH)

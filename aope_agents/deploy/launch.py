@@ -13,9 +13,10 @@ The five nodes get the run id (parameter run_id), which binds them into one depl
 
 On success, on Ctrl-C/SIGTERM and as soon as any node exits before the end (its reason, the last error line of
 its log, is printed), every process gets SIGINT, then SIGTERM after --grace-s, so that rclpy shuts down cleanly
-and leaves no Fast DDS file in /dev/shm; the children also get SIGTERM if this supervisor dies. Each node's output goes to <run dir>/<node>.log; one result line per episode is printed.
-The summary has the `episodes` list of evaluate.sh --json plus the ROS figures (start-up: launch to first request;
-shut-down: last episode end to every process stopped; episode wall times, round-trip latencies).
+and leaves no Fast DDS file in /dev/shm; the children also get SIGTERM if this supervisor dies. Each node's
+output goes to <run dir>/<node>.log; one result line per episode is printed. The summary has the `episodes`
+list of evaluate.sh --json plus the ROS figures (start-up: launch to first request; shut-down: last episode end
+to every process stopped; episode wall times, round-trip latencies).
 
 Exit codes: 0 success; 1 an agent node (or the standalone recorder) exited before the end, or episodes are
 missing; a failed simulator's own code passes through: 2 bad configuration, 3 agents missing at start, 4 agent

@@ -289,6 +289,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if node is not None:
             node.get_logger().info(node.latency_report())
+            node.members.linger()
             node.destroy_node()
         rclpy.try_shutdown()
 

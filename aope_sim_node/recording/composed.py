@@ -111,6 +111,7 @@ def main(argv: list[str] | None = None) -> int:
             code = _finish_recording(recorder, code)
             recorder.destroy_node()
         if sim is not None:
+            sim.members.linger()
             sim.destroy_node()
         rclpy.try_shutdown()
     return code

@@ -73,7 +73,7 @@ from aope_interfaces_py.params import (
     init_ros,
     spin_until_done,
 )
-from aope_interfaces_py.qos import CLOCK_QOS, COMMAND_QOS, DECISION_QOS, EPISODE_QOS, LATCHED_QOS
+from aope_interfaces_py.qos import CLOCK_QOS, COMMAND_QOS, DECISION_QOS, EPISODE_QOS, LATCHED_READER_QOS
 from aope_interfaces_py.topics import AOPE_NAMESPACE, SIM_NODE, Topics
 from aope_sim_node.sim.contract import DecisionRequest, EpisodeEnd
 from aope_sim_node.sim.simulator import Simulator
@@ -213,13 +213,13 @@ class SimNode(Node):
                                      lambda msg, agent=agent: self._on_action(agent, msg), DECISION_QOS,
                                      raw=True)
             self.create_subscription(float_array, self.topics.policy_info(agent),
-                                     lambda msg, agent=agent: self._on_policy_info(agent, msg), LATCHED_QOS,
-                                     raw=True)
+                                     lambda msg, agent=agent: self._on_policy_info(agent, msg),
+                                     LATCHED_READER_QOS, raw=True)
         # raw: the callbacks get the CDR bytes, decoded directly by the codec (no Python message objects)
         self.create_subscription(float_array, self.topics.run_episodes, self._on_run_episodes, COMMAND_QOS,
                                  raw=True)
-        self.create_subscription(float_array, self.topics.recorder_ready, self._on_recorder_ready, LATCHED_QOS,
-                                 raw=True)
+        self.create_subscription(float_array, self.topics.recorder_ready, self._on_recorder_ready,
+                                 LATCHED_READER_QOS, raw=True)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -642,6 +642,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     finally:
         if node is not None:
+            node.members.linger()
             node.destroy_node()
         rclpy.try_shutdown()
 
