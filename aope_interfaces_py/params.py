@@ -13,7 +13,7 @@ import os
 import signal
 import sys
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, NoReturn, TypeVar
 
 import rclpy
 
@@ -30,6 +30,7 @@ __all__ = [
     "config_field",
     "declare_config",
     "default_discovery_to_localhost",
+    "end_process",
     "init_ros",
     "parameter_value",
     "spin_until_done",
@@ -151,3 +152,15 @@ def spin_until_done(node: Node, done: Future | None = None) -> None:
         executor.shutdown()
     if received:
         raise KeyboardInterrupt if received[0] == signal.SIGINT else ExternalShutdownException()
+
+
+def end_process(code: int) -> NoReturn:
+    """End a node's process with `code` after its main() shut rclpy down (`raise SystemExit(main())`'s stand-in).
+
+    The context is destroyed here, and with it the DDS participant and its shared-memory files; then the process
+    ends without the interpreter's teardown, which waited ~0.2 s more for Fast DDS's static objects (measured),
+    and a launch waited for that in each of its nodes."""
+    rclpy.utilities.get_default_context().destroy()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

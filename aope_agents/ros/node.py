@@ -55,6 +55,7 @@ from aope_interfaces_py.params import (
     ConfigError,
     config_field,
     declare_config,
+    end_process,
     init_ros,
     spin_until_done,
 )
@@ -295,4 +296,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    end_process(main())

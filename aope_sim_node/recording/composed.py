@@ -29,7 +29,7 @@ import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
-from aope_interfaces_py.params import ConfigError, init_ros
+from aope_interfaces_py.params import ConfigError, end_process, init_ros
 from aope_sim_node.recording.bag_writer import BagError
 from aope_sim_node.ros.node import EXIT_CONFIG, SimNode
 from aope_sim_node.sim.orders import OrderDataError
@@ -118,4 +118,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    end_process(main())
