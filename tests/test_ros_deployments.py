@@ -31,6 +31,14 @@ def _start_launch(tmp_path: Path, env: dict[str, str], name: str, *options: str)
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
+def _deployment(tmp_path: Path, env: dict[str, str], name: str, run_id: int) -> Deployment:
+    """Nodes started by the test (not by a launcher) as members of the deployment of `run_id`."""
+    run_dir = tmp_path / name
+    run_dir.mkdir()
+    return Deployment(LaunchConfig(grace_s=5.0), run_dir, run_id=run_id, policy="first-valid",
+                      policy_label="first-valid", env=env)
+
+
 def test_two_launches_on_one_domain_give_their_solo_results(tmp_path: Path) -> None:
     # different policies and seeds: an answer taken from the other deployment would change the makespans; paced
     # (about 1 s of wall time per episode) so that the two runs overlap
@@ -61,10 +69,7 @@ def test_two_launches_on_one_domain_give_their_solo_results(tmp_path: Path) -> N
 
 def test_a_second_simulator_of_a_deployment_ends_both_naming_both(tmp_path: Path) -> None:
     with ros_environment(tmp_path) as env:
-        run_dir = tmp_path / "other"
-        run_dir.mkdir()
-        other = Deployment(LaunchConfig(grace_s=5.0), run_dir, run_id=21, policy="first-valid",
-                           policy_label="first-valid", env=env)
+        other = _deployment(tmp_path, env, "other", 21)
         try:
             other.start("sim", "aope_sim_node.ros.node", {"orders": "LM"})
             started = time.monotonic()
@@ -75,7 +80,7 @@ def test_a_second_simulator_of_a_deployment_ends_both_naming_both(tmp_path: Path
         finally:
             other.stop()
     assert launch.returncode == EXIT_CONFLICT, output
-    other_log = (run_dir / "sim.log").read_text()
+    other_log = (other.run_dir / "sim.log").read_text()
     pids = {other.process("sim").popen.pid, *map(int, re.findall(r"pid (\d+)", output))}
     assert f"the simulator exited with code {EXIT_CONFLICT}: [FATAL] [aope.sim]: two sim nodes in the deployment " \
            "of run 21" in output
@@ -85,10 +90,7 @@ def test_a_second_simulator_of_a_deployment_ends_both_naming_both(tmp_path: Path
 
 def test_a_second_agent_of_a_role_ends_both_naming_both(tmp_path: Path) -> None:
     with ros_environment(tmp_path) as env:
-        run_dir = tmp_path / "run"
-        run_dir.mkdir()
-        deployment = Deployment(LaunchConfig(grace_s=5.0), run_dir, run_id=22, policy="first-valid",
-                                policy_label="first-valid", env=env)
+        deployment = _deployment(tmp_path, env, "run", 22)
         try:
             for name in ("pc", "pc_again"):
                 deployment.start(name, "aope_agents.ros.node", {"role": "PC", "orders": "LM"})
@@ -98,7 +100,7 @@ def test_a_second_agent_of_a_role_ends_both_naming_both(tmp_path: Path) -> None:
     assert codes == [EXIT_CONFLICT, EXIT_CONFLICT]
     pids = [deployment.process(name).popen.pid for name in ("pc", "pc_again")]
     for name in ("pc", "pc_again"):
-        log = (run_dir / f"{name}.log").read_text()
+        log = (deployment.run_dir / f"{name}.log").read_text()
         assert "two PC nodes in the deployment of run 22" in log and all(f"pid {pid}" in log for pid in pids), log
 
 
