@@ -29,7 +29,7 @@ import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
-from aope_interfaces_py.params import ConfigError, init_ros
+from aope_interfaces_py.params import ConfigError, end_process, init_ros
 from aope_sim_node.recording.bag_writer import BagError
 from aope_sim_node.ros.node import EXIT_CONFIG, SimNode
 from aope_sim_node.sim.orders import OrderDataError
@@ -111,10 +111,11 @@ def main(argv: list[str] | None = None) -> int:
             code = _finish_recording(recorder, code)
             recorder.destroy_node()
         if sim is not None:
+            sim.members.linger()
             sim.destroy_node()
         rclpy.try_shutdown()
     return code
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    end_process(main())
