@@ -31,6 +31,7 @@ carry k, agent, conveyor (PC: 0..2, else NO_CONVEYOR) and frame. Fields per kind
   episode_end       run episode seed t_end makespan_s decisions.{FR,PC,PR1,PR2}
                     rejected.{malformed,unknown,stale,out_of_range,masked,nan} duplicates resent
                     published.<topic> (one per topic the simulator published on, this episode included)
+                    received.<topic> (one per answer topic; absent in recordings made before it existed)
   policy_info       agent change k_from obs_dim n_actions rule_feature_dim needs_actor_input needs_rule_features
                     n_ship n_type n_items policy= orders= orders_sha256=
   run_episodes      request_id seeds
@@ -423,6 +424,9 @@ class EpisodeEndMsg(_EpisodeMessage):
     """Requests sent again after a timeout."""
     published: dict[str, int]
     """Messages the simulator published per topic in this episode, this episode_end included."""
+    received: dict[str, int] = field(default_factory=dict)
+    """Answers the simulator received per answer topic that carried this episode's uid (accepted or not); empty in
+    the recordings made before it was added (an absent map decodes as empty, so the wire version stays 1)."""
 
     def __post_init__(self) -> None:
         kind = self.KIND
@@ -434,6 +438,12 @@ class EpisodeEndMsg(_EpisodeMessage):
         self._set("duplicates", _int_field(self.duplicates, kind, "duplicates", 0))
         self._set("resent", _int_field(self.resent, kind, "resent", 0))
         self._set("published", _count_map(self.published, kind, "published", None))
+        self._set("received", _count_map(self.received, kind, "received", None))
+
+    def message_counts(self) -> dict[str, int]:
+        """The episode's messages per topic that the simulator sent or received: what a complete recording of the
+        episode holds (at least)."""
+        return {**self.published, **self.received}
 
 
 @dataclass(frozen=True)

@@ -1,5 +1,6 @@
-"""Damaged bags: a truncated or corrupted file gives an error naming it; salvage keeps the complete episodes
-before the damage."""
+"""Damaged bags: a truncated or corrupted file gives an error naming it and the CLI flag that salvages it; salvage
+keeps every episode that ended before the damage complete, and loses only the episode in flight (the chunks hold
+whole episodes, bag_writer.EpisodeChunks)."""
 
 from __future__ import annotations
 
@@ -11,8 +12,9 @@ import pytest
 from aope_agents.policies.registry import resolve
 from mcap.reader import make_reader
 
+from aope_sim_node.recording.bag_episodes import read_episodes
 from aope_sim_node.recording.bag_writer import CHUNK_CRC_FRAME
-from aope_sim_node.recording.bag_reader import BagCorruptError, read_mcap
+from aope_sim_node.recording.bag_reader import BagCorruptError, bag_files, read_mcap
 from aope_trainer.data.collector import Collector, CollectorConfig
 from aope_trainer.data.dataset import IncompleteEpisodeWarning, read_dataset
 
@@ -26,6 +28,40 @@ def bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+def assert_salvage_loses_only_the_episode_in_flight(bag: Path, tmp_path: Path, cuts: list[float]) -> list[int]:
+    """Cut the bag's (one) file at each fraction of its size and salvage it: every episode whose end is kept is
+    complete, at most one episode of which something is kept is not (the one in flight at the cut), the complete
+    ones are the first ones, and a later cut keeps at least as many. Returns the complete episodes per cut."""
+    whole = read_episodes(bag)
+    assert whole.episodes and all(record.complete for record in whole.episodes)
+    uids = [record.uid for record in whole.episodes]
+    [data] = [path.read_bytes() for path in bag_files(bag)]
+    kept = []
+    for cut in cuts:
+        path = tmp_path / f"cut{cut:.3f}.mcap"
+        path.write_bytes(data[: int(len(data) * cut)])
+        salvaged = read_episodes(path, salvage=True)
+        finished = [record for record in salvaged.episodes if record.end is not None]
+        assert all(record.complete for record in finished), (cut, [(r.uid, r.problems) for r in finished])
+        incomplete = [record.uid for record in salvaged.episodes if not record.complete]
+        assert len(incomplete) <= 1, (cut, [(r.uid, r.problems) for r in salvaged.episodes if not r.complete])
+        complete = [record.uid for record in salvaged.episodes if record.complete]
+        assert complete == uids[: len(complete)], cut
+        kept.append(len(complete))
+    assert kept == sorted(kept), kept
+    return kept
+
+
+def test_a_lockstep_collection_cut_anywhere_keeps_every_episode_before_the_cut(tmp_path: Path) -> None:
+    """Lockstep episodes are simulated together but written one after another: a cut loses one of them, not the
+    batch (the issue: a cut bag gave one complete episode of about three before the cut)."""
+    out = tmp_path / "lockstep"
+    with Collector(CollectorConfig(orders="LM", lockstep=6, chunk_bytes=256 << 10)) as collector:
+        collector.collect(resolve("random:3"), range(1, 7), out)
+    kept = assert_salvage_loses_only_the_episode_in_flight(out, tmp_path, [i / 20 for i in range(1, 20)])
+    assert kept[9] >= 2 and kept[-1] >= 5, kept  # at half the size about half the six episodes
+
+
 def _copy(bag: Path, tmp_path: Path) -> Path:
     target = tmp_path / "damaged"
     shutil.copytree(bag, target)
@@ -36,7 +72,7 @@ def test_truncated_file_names_itself_and_salvage_keeps_earlier_episodes(bag: Pat
     path = _copy(bag, tmp_path)
     data = path.read_bytes()
     path.write_bytes(data[: int(len(data) * 0.6)])
-    with pytest.raises(BagCorruptError, match=rf"{path.name}: truncated.*salvage=True"):
+    with pytest.raises(BagCorruptError, match=rf"{path.name}: truncated.*inspect_bag.sh --salvage"):
         read_dataset(path.parent)
     with pytest.warns(IncompleteEpisodeWarning):
         salvaged = read_dataset(path.parent, salvage=True)

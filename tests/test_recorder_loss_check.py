@@ -1,12 +1,11 @@
 """The recorder's loss check: counts per (episode uid, topic) from bursts in which episodes interleave, compared
-with the episode ends' published counts (/clock over the whole recording); and the stamper's runs of one
-episode's messages that feed it."""
+with the episode ends' counts of what the simulator sent and received (/clock over the whole recording)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from aope_sim_node.recording.recorder import LossCheck
+from aope_sim_node.recording.recorder import LossCheck, recording_incomplete
 
 A, B = (7, 0, 1), (7, 1, 2)
 NO_UID = (-1, -1, -1)
@@ -39,11 +38,31 @@ def test_a_complete_recording_reports_no_loss() -> None:
 
 
 def test_an_episode_whose_end_is_missing_is_reported_unfinished() -> None:
-    """Its end message held its published counts, so only its start tells of it."""
+    """Its end message held its counts, so only its other messages tell of it: a start, or (a recording begun
+    mid-episode) any decision."""
     check = LossCheck("/clock")
-    check.episode_start(A)
-    check.episode_start(B)
-    check.count("/aope/sim/episode_start", 2, [(A, 1), (B, 1)])
+    check.count("/aope/sim/episode_start", 1, [(A, 1)])
+    check.count("/aope/pc/request", 3, [(B, 3)])
     check.count("/aope/sim/episode_end", 1, [(A, 1)])
     check.episode_end(A, {"/aope/sim/episode_start": 1, "/aope/sim/episode_end": 1})
-    assert check.report() == {"lost_messages": "0", "episodes_checked": "1", "episodes_unfinished": "1"}
+    report = check.report()
+    assert report == {"lost_messages": "0", "episodes_checked": "1", "episodes_unfinished": "1"}
+    assert recording_incomplete(report) == 1
+
+
+def test_answers_the_simulator_received_are_checked_too() -> None:
+    """The issue's case: a standalone recorder that missed agents' answers reported 0 lost, counting only what the
+    simulator published; the end's message_counts hold the answers it received as well."""
+    from aope_interfaces_py.codec import REJECT_REASONS, EpisodeEndMsg
+
+    end = EpisodeEndMsg(run=7, episode=0, seed=1, t_end=9, makespan_s=0.9, decisions={"FR": 1, "PC": 2, "PR1": 0,
+                        "PR2": 0}, rejected=dict.fromkeys(REJECT_REASONS, 0), duplicates=0, resent=0,
+                        published={"/aope/pc/request": 2}, received={"/aope/pc/action": 2})
+    check = LossCheck("/clock")
+    check.count("/aope/pc/request", 2, [(A, 2)])
+    check.count("/aope/pc/action", 1, [(A, 1)])
+    check.episode_end(A, end.message_counts())
+    report = check.report()
+    assert report == {"lost_messages": "1", "episodes_checked": "1", "episodes_unfinished": "0",
+                      "lost./aope/pc/action": "2/1"}
+    assert recording_incomplete(report) == 1

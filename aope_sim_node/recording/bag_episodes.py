@@ -5,8 +5,9 @@ episodes of lockstep collection and several worker files read correctly. Decisio
 arrays sorted by k; the few per-episode messages (start, end, policy info) as codec message objects.
 
 An episode is complete when its bag holds its start and end, exactly one applied decision for every k of
-0..N−1 with N = the end message's decision count (per agent too), and a request for each of them. Anything
-else lists its `problems`.
+0..N−1 with N = the end message's decision count (per agent too), a request for each of them, and at least as
+many messages on each topic that carries the uid as the end says the simulator sent or received in the episode
+(EpisodeEndMsg.message_counts: re-sent requests and the agents' answers too). Anything else lists its `problems`.
 
 Each chunk is decoded on the worker thread that decompressed it, its vector fields (global states, observations
 and masks) copied straight into one float64 table per channel; when a writer wrote a channel's rows in (uid, k)
@@ -194,26 +195,35 @@ class BagEpisodes:
         return [f.metadata[RECORDER_METADATA] for f in self.files if RECORDER_METADATA in f.metadata]
 
     def clock_topics(self) -> set[str]:
-        return {c.topic for f in self.files for i, c in f.channels.items() if f.topic_type(i) == CLOCK_TYPE}
+        return _clock_topics(self.files)
 
     def lost_messages(self) -> int:
-        """Messages the simulator published but the bag lacks. Per episode and topic for the topics that carry
-        the episode uid (from each episode end's published counts); over the whole bag for /clock, whose
-        messages carry no uid. (A recorder also writes its own live check: recorder_reports().)"""
+        """Messages the simulator sent or received but the bag lacks. Per episode and topic for the topics that
+        carry the episode uid (from each episode end's EpisodeEndMsg.message_counts); over the whole bag for /clock,
+        whose messages carry no uid. (A recorder also writes its own live check: recorder_reports().)"""
         lost = 0
         clock_topics = self.clock_topics()
-        clocks_published: dict[str, int] = {}
+        clocks_expected: dict[str, int] = {}
         for episode in self.episodes:
             if episode.end is None:
                 continue
-            for topic, published in episode.end.published.items():
-                if topic in clock_topics or topic.endswith("/clock"):
-                    clocks_published[topic] = clocks_published.get(topic, 0) + published
+            for topic, expected in episode.end.message_counts().items():
+                if _is_clock(topic, clock_topics):
+                    clocks_expected[topic] = clocks_expected.get(topic, 0) + expected
                 else:
-                    lost += max(0, published - episode.topic_counts.get(topic, 0))
-        for topic, published in clocks_published.items():
-            lost += max(0, published - self.topic_counts.get(topic, 0))
+                    lost += max(0, expected - episode.topic_counts.get(topic, 0))
+        for topic, expected in clocks_expected.items():
+            lost += max(0, expected - self.topic_counts.get(topic, 0))
         return lost
+
+
+def _clock_topics(files: list[McapFile]) -> set[str]:
+    return {c.topic for f in files for i, c in f.channels.items() if f.topic_type(i) == CLOCK_TYPE}
+
+
+def _is_clock(topic: str, clock_topics: set[str]) -> bool:
+    """Whether an episode end's count is of /clock (whose messages carry no uid), also when the bag has no channel."""
+    return topic in clock_topics or topic.endswith("/clock")
 
 
 EpisodeOf = Callable[[Uid], EpisodeRecord]
@@ -594,8 +604,13 @@ def read_episodes(path: str | Path, *, salvage: bool = False, threads: int = 2,
             for uid, count in _key_counts(_Pool(by_kind["action"]).uids()):
                 episode(uid).actions = count  # type: ignore[arg-type]
         requests = _attach_requests(by_kind.pop("decision_request", []), episode, threads)
+        clock_topics = _clock_topics(files)
+
+        def counted(topic: str) -> bool:
+            return not _is_clock(topic, clock_topics) and not (skip_answers and is_answer_topic(topic))
+
         for record in episodes.values():
-            _check(record)
+            _check(record, counted)
     policy_infos = [message for piece in by_kind.get("policy_info", []) for message in piece.messages
                     if isinstance(message, codec.PolicyInfoMsg)]
     return BagEpisodes(
@@ -694,13 +709,18 @@ def _attach_requests(pieces: list[_Piece], episode: EpisodeOf, threads: int) -> 
     return pooled
 
 
-def _check(record: EpisodeRecord) -> None:
+def _check(record: EpisodeRecord, counted: Callable[[str], bool]) -> None:
+    """List what the episode lacks; `counted(topic)`: whether the topic's messages were counted per episode."""
     problems = record.problems
     if record.start is None:
         problems.append("no episode_start")
     if record.end is None:
         problems.append("no episode_end (the episode did not finish in this bag)")
         return
+    for topic, expected in record.end.message_counts().items():
+        recorded = record.topic_counts.get(topic, 0)
+        if counted(topic) and recorded < expected:
+            problems.append(f"{topic}: {recorded} of the {expected} messages the simulator sent or received")
     applied = record.applied
     n_expected = sum(record.end.decisions.values())
     if applied is None or len(applied.k) != n_expected or not np.array_equal(applied.k, np.arange(n_expected)):

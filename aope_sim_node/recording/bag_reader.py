@@ -185,8 +185,8 @@ def stream_mcap(path: str | Path, consume: Callable[[McapFile, ChunkBlocks], Chu
     try:
         return _read_indexed(path, data, threads, consume, skip)
     except BagCorruptError as error:
-        raise BagCorruptError(f"{error}; read it with salvage=True to keep the complete episodes before the "
-                              "damage") from None
+        raise BagCorruptError(f"{error}; scripts/inspect_bag.sh --salvage (salvage=True in Python) keeps the "
+                              "complete episodes before the damage") from None
 
 
 # --- indexed reading --------------------------------------------------------------------------------------------

@@ -68,6 +68,9 @@ from aope_sim_node.sim import _core
 
 __all__ = [
     "BAG_METADATA_FILE",
+    "EPISODE_BODY",
+    "EPISODE_END",
+    "EPISODE_START",
     "MCAP_MAGIC",
     "MESSAGE_HEADER_BYTES",
     "ROSBAG2_VERSION",
@@ -75,6 +78,9 @@ __all__ = [
     "BagError",
     "BagFileInfo",
     "BagFileWriter",
+    "EpisodeChunks",
+    "EpisodePart",
+    "EpisodeUid",
     "OfferedQos",
     "TopicSpec",
     "bag_metadata",
@@ -885,3 +891,57 @@ class BagFileWriter:
         self._emit_record(Footer(summary_start=summary_start, summary_offset_start=summary_offset_start,
                                  summary_crc=crc))
         self._emit(MCAP_MAGIC)
+
+
+# --- chunks by episode -------------------------------------------------------------------------------------------
+
+EpisodeUid = tuple[int, int, int]
+"""(run, episode, seed): the uid every episode message carries."""
+EpisodePart = int
+EPISODE_START: EpisodePart = 0
+EPISODE_BODY: EpisodePart = 1
+EPISODE_END: EpisodePart = 2
+
+
+class EpisodeChunks:
+    """Lays a writer's messages out by episode, so that a file cut anywhere (a crash, a full disk) loses only the
+    episode in flight: the salvage reader keeps every chunk before the damage, and every episode whose end lies in
+    one of them has all its messages there.
+
+    Both bag writers (the recorder's bursts, the collector's batches) queue their writes here — closures that write
+    blocks of one episode's messages (or of none) — and write() does them: first those of no episode, then
+    episode by episode in uid order, each as a chunk of the messages a reader may skip (answers and /clock:
+    read_episodes(skip_answers=True) then need not decompress it), then its start, its other messages and its end,
+    after which the chunk ends (so the episode's start shares a chunk with its first decisions, and the next
+    episode begins a chunk of its own)."""
+
+    def __init__(self, writer: BagFileWriter) -> None:
+        self.writer = writer
+        self._shared: list[Callable[[], None]] = []
+        self._episodes: dict[EpisodeUid, list[tuple[EpisodePart, bool, Callable[[], None]]]] = {}
+
+    def add(self, uid: EpisodeUid | None, write: Callable[[], None], *, part: EpisodePart = EPISODE_BODY,
+            skippable: bool = False) -> None:
+        """Queue a write of messages of episode `uid` (None: of no episode); part EPISODE_END is its end."""
+        if uid is None:
+            self._shared.append(write)
+        else:
+            self._episodes.setdefault(uid, []).append((part, skippable, write))
+
+    def write(self) -> None:
+        """Do the queued writes (see the class docstring)."""
+        shared, episodes, self._shared, self._episodes = self._shared, self._episodes, [], {}
+        for write in shared:
+            write()
+        for uid in sorted(episodes):
+            writes = episodes[uid]
+            skippable = [write for _, skip, write in writes if skip]
+            if skippable:
+                self.writer.end_chunk()
+                for write in skippable:
+                    write()
+                self.writer.end_chunk()
+            for _, _, write in sorted((entry for entry in writes if not entry[1]), key=lambda entry: entry[0]):
+                write()
+            if any(part == EPISODE_END for part, _, _ in writes):
+                self.writer.end_chunk()

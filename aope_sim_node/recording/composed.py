@@ -33,7 +33,13 @@ from aope_interfaces_py.params import ConfigError, init_ros
 from aope_sim_node.recording.bag_writer import BagError
 from aope_sim_node.ros.node import EXIT_CONFIG, SimNode
 from aope_sim_node.sim.orders import OrderDataError
-from aope_sim_node.recording.recorder import ComposedRecorderConfig, RecorderNode, StopFlag, spin_until_drained
+from aope_sim_node.recording.recorder import (
+    ComposedRecorderConfig,
+    RecorderNode,
+    StopFlag,
+    recording_incomplete,
+    spin_until_drained,
+)
 
 __all__ = ["EXIT_RECORDER_FAILED", "EXIT_RECORDING_LOST", "main"]
 
@@ -75,8 +81,7 @@ def _finish_recording(recorder: RecorderNode, code: int) -> int:
         recorder.get_logger().fatal(f"the bag could not be finished: {error}")
         return code or EXIT_RECORDER_FAILED
     # the simulator succeeded, so it ended every episode it started: an episode without its end lost the end
-    incomplete = int(report["lost_messages"]) + int(report["episodes_unfinished"])
-    return EXIT_RECORDING_LOST if code == 0 and incomplete else code
+    return EXIT_RECORDING_LOST if code == 0 and recording_incomplete(report) else code
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -3,8 +3,10 @@
     python -m aope_sim_node.recording.recorder --ros-args -p output:=runs/x [-p orders:=LM] [-r __ns:=/cell2/aope]
 
 It subscribes (raw CDR, the publishers' QoS) to every topic of aope_interfaces_py.topics.Topics.all(), announces
-itself on the latched `recorder/ready` topic once every simulator and agent publisher is matched (the simulator
-waits for that with wait_for_recorder:=true), and writes the messages through aope_sim_node.recording.bag_writer.BagFileWriter,
+itself on the latched `recorder/ready` topic once every simulator and agent publisher is matched (a simulator that
+finds a publisher on that topic waits for it before its first episode, and with wait_for_recorder:=true for one in
+any case), withdraws the announcement when they are gone (a recorder outliving a deployment waits again for the
+next one), and writes the messages through aope_sim_node.recording.bag_writer.BagFileWriter,
 taking them in bursts every poll_period_s (the reader queues are 1000 deep per topic; fewer wake-ups disturb the
 recorded round trips less). Composed with the simulator in one process (aope_sim_node.recording.composed, what
 launch.sh --record runs), it gets the per-decision topics through deliver() instead of subscriptions, and
@@ -14,13 +16,15 @@ tick for requests, answers and applied decisions, 0 for an episode start, t_end 
 /clock message, and the last /clock for the rest. The per-message work on the decisions (recognising the
 layout, reading the uid, stamping, pairing an answer with its request, grouping a burst by message size) runs in
 the compiled core, wire_blocks.DecisionStamper, without the GIL: the simulator's thread of the composed recorder
-goes on meanwhile.
+goes on meanwhile. Each burst is written episode by episode (bag_writer.EpisodeChunks), so that a bag cut short
+keeps every episode that ended before the cut.
 
-No loss: every episode end message lists what the simulator published on each topic during the episode; at the
-end of the recording the recorder compares those counts with what it recorded of that episode (for /clock, over
-the whole recording), writes the result as the `aope.recorder` metadata record and logs it, with the episodes
-that started but have no end in the bag (a recording stopped mid-episode, or a lost end: the counts were in it).
-Exit codes: 0 after SIGINT/SIGTERM with nothing lost, 1 when messages were lost, 2 bad configuration.
+No loss: every episode end message lists what the simulator published and received (the agents' answers) on each
+topic during the episode; at the end of the recording the recorder compares those counts with what it recorded of
+that episode (for /clock, over the whole recording), writes the result as the `aope.recorder` metadata record and
+logs it, with the episodes recorded in part but without their end (a recording started or stopped mid-episode, or
+a lost end: the counts were in it). Exit codes: 0 after SIGINT/SIGTERM with every recorded episode complete, 1
+when messages were lost or an episode lacks its end (recording_incomplete), 2 bad configuration.
 
 On SIGINT/SIGTERM it keeps recording until no message has arrived for `drain_s` (at most `drain_max_s`), with at
 least one burst begun after the stop, then finishes the file in a `finally`, so messages still in flight when the
@@ -29,6 +33,7 @@ deployment stops are kept.
 
 from __future__ import annotations
 
+import functools
 import os
 import resource
 import signal
@@ -52,14 +57,24 @@ from aope_interfaces_py import codec
 from aope_interfaces_py.agents import tick_to_ns
 from aope_interfaces_py.params import ConfigError, config_field, declare_config, init_ros
 from aope_interfaces_py.qos import LATCHED_QOS, PROFILES
-from aope_interfaces_py.topics import AOPE_NAMESPACE, CLOCK_TYPE, RECORDER_NODE, Topics
-from aope_sim_node.recording.bag_writer import BagError, BagFileWriter, OfferedQos, TopicSpec, write_bag_metadata
+from aope_interfaces_py.topics import AOPE_NAMESPACE, CLOCK_TYPE, RECORDER_NODE, Topics, is_answer_topic
+from aope_sim_node.recording.bag_writer import (
+    EPISODE_BODY,
+    EPISODE_END,
+    EPISODE_START,
+    BagError,
+    BagFileWriter,
+    EpisodeChunks,
+    OfferedQos,
+    TopicSpec,
+    write_bag_metadata,
+)
 from aope_sim_node.recording.bag_episodes import RECORDER_METADATA, write_replay_data
 from aope_sim_node.sim.orders import OrderDataError, OrderSet, load_orders
 from aope_sim_node.recording.wire_blocks import CLOCK_MESSAGE_BYTES, DecisionStamper, LayoutCache, decode_block
 
 __all__ = ["EXIT_CONFIG", "EXIT_LOST", "ComposedRecorderConfig", "LossCheck", "RecorderConfig", "RecorderNode",
-           "StopFlag", "main", "spin_until_drained"]
+           "StopFlag", "main", "recording_incomplete", "spin_until_drained"]
 
 EXIT_LOST = 1
 EXIT_CONFIG = 2
@@ -106,14 +121,16 @@ class ComposedRecorderConfig(RecorderConfig):
 
 
 class LossCheck:
-    """Recorded messages per (episode uid, topic) against each episode end's published counts."""
+    """Recorded messages per (episode uid, topic) against what each episode end says the simulator sent and received
+    in the episode (codec.EpisodeEndMsg.message_counts; /clock over the whole recording)."""
 
     def __init__(self, clock_topic: str) -> None:
         self.clock_topic = clock_topic
         self.recorded: dict[tuple[Uid, str], int] = {}
         self.totals: dict[str, int] = {}
-        self.published: dict[Uid, dict[str, int]] = {}
-        self.started: set[Uid] = set()
+        self.expected: dict[Uid, dict[str, int]] = {}
+        self.seen: set[Uid] = set()
+        """the episodes of which a message was recorded"""
 
     def count(self, topic: str, messages: int, uid_runs: list[tuple[Uid, int]]) -> None:
         """Count recorded messages of a topic: `messages` in all, of which uid_runs give ((run, episode, seed),
@@ -122,38 +139,42 @@ class LossCheck:
         for uid, count in uid_runs:
             key = (uid, topic)
             self.recorded[key] = self.recorded.get(key, 0) + count
+            self.seen.add(uid)
 
-    def episode_start(self, uid: Uid) -> None:
-        self.started.add(uid)
-
-    def episode_end(self, uid: Uid, published: dict[str, int]) -> None:
-        self.published[uid] = published
+    def episode_end(self, uid: Uid, expected: dict[str, int]) -> None:
+        """An episode's end was recorded, with its messages per topic (EpisodeEndMsg.message_counts)."""
+        self.expected[uid] = expected
 
     def report(self) -> dict[str, str]:
-        """lost_messages, episodes_checked, episodes_unfinished (started, but no end recorded: stopped
-        mid-episode, or the end was lost — which no published counts can tell) and, per topic with losses,
-        'published/recorded'."""
+        """lost_messages, episodes_checked, episodes_unfinished (recorded in part, but no end recorded: stopped
+        mid-episode, or the end was lost — which no counts can tell) and, per topic with losses,
+        'expected/recorded'."""
         lost: dict[str, tuple[int, int]] = {}
-        clocks_published = 0
-        for uid, published in self.published.items():
-            for topic, count in published.items():
+        clocks_expected = 0
+        for uid, expected in self.expected.items():
+            for topic, count in expected.items():
                 if topic == self.clock_topic:
-                    clocks_published += count
+                    clocks_expected += count
                     continue
                 recorded = self.recorded.get((uid, topic), 0)
                 if recorded < count:
                     before = lost.get(topic, (0, 0))
                     lost[topic] = (before[0] + count, before[1] + recorded)
         clocks_recorded = self.totals.get(self.clock_topic, 0)
-        if clocks_recorded < clocks_published:
-            lost[self.clock_topic] = (clocks_published, clocks_recorded)
+        if clocks_recorded < clocks_expected:
+            lost[self.clock_topic] = (clocks_expected, clocks_recorded)
         report = {
-            "lost_messages": str(sum(published - recorded for published, recorded in lost.values())),
-            "episodes_checked": str(len(self.published)),
-            "episodes_unfinished": str(len(self.started - set(self.published))),
+            "lost_messages": str(sum(expected - recorded for expected, recorded in lost.values())),
+            "episodes_checked": str(len(self.expected)),
+            "episodes_unfinished": str(len(self.seen - set(self.expected))),
         }
-        report.update({f"lost.{topic}": f"{published}/{recorded}" for topic, (published, recorded) in lost.items()})
+        report.update({f"lost.{topic}": f"{expected}/{recorded}" for topic, (expected, recorded) in lost.items()})
         return report
+
+
+def recording_incomplete(report: dict[str, str]) -> int:
+    """Lost messages and unfinished episodes of a LossCheck report: a recording is complete when this is 0."""
+    return int(report["lost_messages"]) + int(report["episodes_unfinished"])
 
 
 class RecorderNode(Node):
@@ -180,6 +201,10 @@ class RecorderNode(Node):
         self._clock_ns = 0
         self._stamper = DecisionStamper(self._layouts)
         self._starts: list[codec.EpisodeStartMsg] = []
+        self._episode_starts: list[Uid] = []
+        """the uids of the episode starts recorded, in order"""
+        self._clock_position = -1
+        """the index in _episode_starts of the episode the last /clock belonged to (−1: none known)"""
         self._channels: dict[str, int] = {}
         self._topic_subscriptions: dict[str, Any] = {}
         self._in_process = frozenset(in_process_topics)
@@ -216,14 +241,22 @@ class RecorderNode(Node):
                                               clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     def _check_ready(self) -> None:
-        if any(self._topic_subscriptions[topic].get_publisher_count() == 0 for topic in self._awaited
-               if topic not in self._in_process):
+        matched = all(self._topic_subscriptions[topic].get_publisher_count() > 0 for topic in self._awaited
+                      if topic not in self._in_process)
+        if matched == self.announced_ready:
             return
-        self._ready_timer.cancel()
-        self._ready_pub.publish(codec.encode(codec.ReadyMsg(pid=os.getpid(), role="recorder",
-                                                            node=self.get_fully_qualified_name())))
-        self.announced_ready = True
-        self.get_logger().info("every simulator and agent publisher is matched: ready")
+        self.announced_ready = matched
+        if matched:
+            self._ready_pub.publish(codec.encode(codec.ReadyMsg(pid=os.getpid(), role="recorder",
+                                                                node=self.get_fully_qualified_name())))
+            self.get_logger().info("every simulator and agent publisher is matched: ready")
+            return
+        # the deployment is gone: withdraw the latched announcement (a new publisher holds none), so that the next
+        # simulator waits until this recorder has matched it too
+        float_array = codec.message_types()[0]
+        self.destroy_publisher(self._ready_pub)
+        self._ready_pub = self.create_publisher(float_array, self.topics.recorder_ready, LATCHED_QOS)
+        self.get_logger().info("a simulator or agent publisher is gone: not ready until it is matched again")
 
     def deliver(self, topic: str, payload: bytes) -> None:
         """Hand over a message sent or received by a node of this process (any thread): recorded with the next
@@ -233,7 +266,8 @@ class RecorderNode(Node):
     def take_waiting(self) -> None:
         """Record every message waiting, topic by topic in Topics.all() order: an agent's requests before its
         answers, which are stamped with their request's tick. The queues are emptied in the reverse order, so
-        that every answer taken has its request taken too."""
+        that every answer taken has its request taken too. The burst is written episode by episode
+        (bag_writer.EpisodeChunks)."""
         taken: dict[str, list[bytes]] = {}
         for topic in reversed(self._channels):
             waiting = self._waiting[topic]
@@ -244,33 +278,73 @@ class RecorderNode(Node):
             with subscription.handle:
                 while (message := subscription.handle.take_message(subscription.msg_type, True)) is not None:
                     messages.append(message[0])
+        chunks = EpisodeChunks(self.writer)
         for topic in self._channels:
             if taken[topic]:
-                self._record(topic, taken[topic])
+                self._record(topic, taken[topic], chunks)
+        chunks.write()
 
     def _on_message(self, topic: str, data: bytes) -> None:
         """The executor's path, for a message that arrives between two bursts: kept for the next one (recorded
         in topic order there, so that an answer never comes before its request)."""
         self._waiting[topic].append(data)
 
-    def _record(self, topic: str, messages: list[bytes]) -> None:
-        """Stamp, count and write one topic's messages: those of one size as one numpy block."""
+    def _record(self, topic: str, messages: list[bytes], chunks: EpisodeChunks) -> None:
+        """Stamp and count one topic's messages and queue their writes, per episode those of one size as one numpy
+        block."""
         self.last_message_s = time.monotonic()
-        stamped = self._stamper.stamp(messages, learn=topic != self.topics.clock)
+        clock = topic == self.topics.clock
+        stamped = self._stamper.stamp(messages, learn=not clock)
         ticks, uid_runs = stamped.ticks, stamped.uid_runs
-        if topic != self.topics.clock:
+        uids: list[Uid | None] = [None]
+        codes = np.zeros(len(messages), np.int64)
+        """per message, its uid's index in `uids` (0: none)"""
+        if uid_runs:
+            rows = np.ones(len(messages), bool)
+            rows[stamped.unstamped] = False
+            codes[rows] = np.repeat(np.arange(1, len(uid_runs) + 1), [count for _, count in uid_runs])
+            uids += [uid for uid, _ in uid_runs]
+        if not clock:
             for row in stamped.unstamped:  # episode starts and ends, announcements, malformed messages
                 episode = self._episode_message(messages[row])
                 if episode is not None:
                     uid, ticks[row] = episode
                     uid_runs.append((uid, 1))
+                    codes[row] = len(uids)
+                    uids.append(uid)
+        part = {self.topics.episode_start: EPISODE_START, self.topics.episode_end: EPISODE_END}.get(topic, EPISODE_BODY)
+        skippable = clock or is_answer_topic(topic)
         for payloads, rows in stamped.blocks:
-            if topic == self.topics.clock:
-                ticks[rows] = self._clock_ticks(payloads)
+            if clock:
+                ticks[rows], codes[rows], uids = self._clock_episodes(payloads)
             block_ticks = ticks[rows]
             stamps = np.where(block_ticks >= 0, block_ticks * tick_to_ns(1), self._clock_ns).astype(np.uint64)
-            self.writer.write_block(self._channels[topic], stamps, stamps, payloads, handed_over=True)
+            block_codes = codes[rows]
+            present = np.unique(block_codes).tolist()
+            for code in present:
+                members = slice(None) if len(present) == 1 else block_codes == code
+                chunks.add(uids[code], functools.partial(self.writer.write_block, self._channels[topic],
+                                                         stamps[members], stamps[members], payloads[members],
+                                                         handed_over=True), part=part, skippable=skippable)
         self.loss.count(topic, len(messages), uid_runs)
+
+    def _clock_episodes(self, payloads: np.ndarray) -> tuple[np.ndarray | int, np.ndarray | int, list[Uid | None]]:
+        """(ticks, uid codes, uids) of a block of /clock messages. A clock carries no uid, but each episode's clocks
+        start again from its first decision's tick (0) after the last one's t_end: at each drop the clocks go on
+        with the next episode started."""
+        previous_ns = self._clock_ns
+        clock_ticks = self._clock_ticks(payloads)
+        if isinstance(clock_ticks, int):
+            return clock_ticks, 0, [None]
+        values = clock_ticks * tick_to_ns(1)
+        positions = np.full(len(values), self._clock_position, np.int64)
+        """per clock, its episode's index in _episode_starts (−1: none known)"""
+        for drop in np.flatnonzero(values < np.concatenate([[previous_ns], values[:-1]])).tolist():
+            self._clock_position = min(self._clock_position + 1, len(self._episode_starts) - 1)
+            positions[drop:] = self._clock_position
+        low = max(0, int(positions[0]))  # the positions never decrease
+        return clock_ticks, np.where(positions >= 0, positions - low + 1, 0), [
+            None, *self._episode_starts[low : self._clock_position + 1]]
 
     def _clock_ticks(self, payloads: np.ndarray) -> np.ndarray | int:
         if payloads.shape[1] != CLOCK_MESSAGE_BYTES:
@@ -292,12 +366,12 @@ class RecorderNode(Node):
                 start = codec.decode(group.layout.ros_message(group.values[0]), codec.EpisodeStartMsg)
                 self._starts.append(start)
                 uid = (start.run, start.episode, start.seed)
-                self.loss.episode_start(uid)
+                self._episode_starts.append(uid)
                 return uid, 0
             if kind == "episode_end":
                 end = codec.decode(group.layout.ros_message(group.values[0]), codec.EpisodeEndMsg)
                 uid = (end.run, end.episode, end.seed)
-                self.loss.episode_end(uid, end.published)
+                self.loss.episode_end(uid, end.message_counts())
                 return uid, end.t_end
         except codec.CodecError:
             pass
@@ -313,14 +387,14 @@ class RecorderNode(Node):
             info = self.writer.finish()
             write_bag_metadata(self.directory, [info])
         lost = int(report["lost_messages"])
-        log = self.get_logger().error if lost else self.get_logger().info
+        log = self.get_logger().error if recording_incomplete(report) else self.get_logger().info
         details = ", ".join(f"{key[5:]} {value}" for key, value in report.items() if key.startswith("lost."))
         usage = resource.getrusage(resource.RUSAGE_SELF)
         unfinished = int(report["episodes_unfinished"])
         log(f"recorded {info.message_count} messages of {report['episodes_checked']} finished episodes to "
             f"{self.directory} (cpu {usage.ru_utime + usage.ru_stime:.2f} s): {lost} lost"
-            + (f" (published/recorded: {details})" if details else "")
-            + (f"; {unfinished} episodes started without an end recorded" if unfinished else ""))
+            + (f" (sent or received by the simulator/recorded: {details})" if details else "")
+            + (f"; {unfinished} episodes recorded without their end: incomplete" if unfinished else ""))
         return report
 
     def _write_replay_data(self) -> None:
@@ -397,7 +471,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if node is not None:
             report = node.finish()
-            code = EXIT_LOST if int(report["lost_messages"]) else 0
+            code = EXIT_LOST if recording_incomplete(report) else 0
             node.destroy_node()
         rclpy.try_shutdown()
     return code

@@ -5,7 +5,9 @@
 Lockstep by default: each decision request waits for its answer (`real_time_factor` > 0 paces sim time
 against wall time instead of running as fast as possible). Before the first request the node waits until all
 four agents have announced their policy (latched policy_info), never by counting subscribers; an agent that
-does not announce within `announce_timeout_s` ends the node with exit code 3 and a message naming it.
+does not announce within `announce_timeout_s` ends the node with exit code 3 and a message naming it. A recorder
+running already (found as a publisher on recorder/ready) is waited for too, until it announces that it is ready,
+at most `recorder_timeout_s` after the agents (then with a warning), so that it records the whole run.
 
 Answers are checked (aope_interfaces_py.codec, then episode, k, range and mask); a refused answer is logged
 with its reason and counted in the episode_end message, and the request stays pending. A pending request is
@@ -108,6 +110,9 @@ class SimConfig:
     agent_lost_timeout_s: float = config_field(60.0, "wall seconds without a valid answer before giving up",
                                                minimum=0.1)
     wait_for_recorder: bool = config_field(False, "also wait for the recorder's ready announcement before starting")
+    recorder_timeout_s: float = config_field(10.0, "wall seconds to wait, once the agents are there, for the ready "
+                                             "announcement of a recorder found on recorder/ready (then start without "
+                                             "it, with a warning)", minimum=0.0)
     trace_dir: str = config_field("", "write each episode's decision trace (vectors format) into this directory")
     results_path: str = config_field("", "append one JSON line per episode (results and round-trip latencies)")
     policy_label: str = config_field("", "policy name for trace headers ('' = from the agents' policy ids)")
@@ -161,6 +166,8 @@ class _Episode:
     cpu_started_s: float
     """This process's CPU time at the start (the result reports the simulator node's CPU per episode)."""
     published: dict[str, int]
+    received: dict[str, int]
+    """Answers received per answer topic that carried this episode's uid (the recorder checks both counts)."""
     rejected: dict[str, int]
     duplicates: int = 0
     resent: int = 0
@@ -224,7 +231,11 @@ class SimNode(Node):
         self._policies: dict[AgentId, PolicyInfoMsg] = {}
         self._refused: dict[AgentId, str] = {}
         """Why an agent's latest announcement was not accepted (shown if the start-up wait fails)."""
-        self._recorder_ready = not self.config.wait_for_recorder
+        self._ready_recorders: set[str] = set()
+        """The nodes whose ready announcement arrived (recorders)."""
+        self._recorder_wait_s: float | None = None
+        """When the agents were there and a recorder found on the graph was not ready yet."""
+        self._recorder_wait_over = False
         self._seeds: deque[int] = deque(range(self.config.seed, self.config.seed + self.config.episodes))
         self._episode_count = 0
         self._episode: _Episode | None = None
@@ -300,7 +311,7 @@ class SimNode(Node):
             self.get_logger().error(f"{self.topics.recorder_ready}: {error}")
             return
         self.get_logger().info(f"{self.topics.recorder_ready}: {ready.role} {ready.node} (pid {ready.pid}) ready")
-        self._recorder_ready = True
+        self._ready_recorders.add(ready.node)
         self._maybe_start()
 
     def _maybe_start(self) -> None:
@@ -308,7 +319,31 @@ class SimNode(Node):
             self._start_episode(self._seeds.popleft())
 
     def _ready(self) -> bool:
-        return len(self._policies) == len(AgentId) and self._recorder_ready
+        return len(self._policies) == len(AgentId) and self._recorders_ready()
+
+    def _recorders_ready(self) -> bool:
+        """Every recorder found (a publisher on recorder/ready: it records from before the first episode) has
+        announced that it is ready, and one has with wait_for_recorder; a found one is waited for only
+        recorder_timeout_s after the agents are there."""
+        required = int(self.config.wait_for_recorder)
+        found = self.count_publishers(self.topics.recorder_ready)
+        ready = len(self._ready_recorders)
+        if ready >= max(required, found) or self._recorder_wait_over:
+            return True
+        if ready < required:
+            return False  # the announce timeout ends the wait
+        now = time.monotonic()
+        if self._recorder_wait_s is None:
+            self._recorder_wait_s = now
+            self.get_logger().info(f"{self.topics.recorder_ready}: waiting up to {self.config.recorder_timeout_s} s "
+                                   f"for {found - ready} recorder(s) found there to announce that they are ready")
+        if now - self._recorder_wait_s <= self.config.recorder_timeout_s:
+            return False
+        self.get_logger().warn(f"{self.topics.recorder_ready}: {found - ready} recorder(s) found there did not "
+                               f"announce within {self.config.recorder_timeout_s} s: starting without them (their "
+                               "bags will lack the first messages)")
+        self._recorder_wait_over = True
+        return True
 
     def _on_run_episodes(self, message: bytes) -> None:
         try:
@@ -349,7 +384,7 @@ class SimNode(Node):
         zero_counts = {topic: 0 for topic in (*(topics.request(a) for a in AgentId), topics.applied,
                                               topics.episode_start, topics.episode_end, topics.clock)}
         episode = _Episode(index=self._episode_count, seed=seed, started_s=now, cpu_started_s=time.process_time(),
-                           published=zero_counts,
+                           published=zero_counts, received={topics.action(a): 0 for a in AgentId},
                            rejected=dict.fromkeys(REJECT_REASONS, 0))
         self._episode_count += 1
         self._episode = episode
@@ -468,6 +503,9 @@ class SimNode(Node):
             self._reject(topic, "malformed", str(error))
             return
         episode, pending = self._episode, self._pending
+        if episode is not None and (answer.run, answer.episode, answer.seed) == (self.config.run_id, episode.index,
+                                                                                 episode.seed):
+            episode.received[topic] += 1
         reason = self._refusal(agent, answer, episode, pending)
         if reason is not None:
             self._reject(topic, *reason)
@@ -535,8 +573,10 @@ class SimNode(Node):
 
     def _on_watchdog(self) -> None:
         now = time.monotonic()
-        if self._episode is None and not self._ready() and self._episode_count == 0:
-            if now > self._announce_deadline_s:
+        if self._episode is None and self._episode_count == 0:
+            if self._ready():
+                self._maybe_start()  # a recorder found on the graph may have left
+            elif now > self._announce_deadline_s and self._recorder_wait_s is None:
                 self._fail(EXIT_AGENTS_MISSING, self._missing_message())
             return
         pending = self._pending
@@ -561,7 +601,7 @@ class SimNode(Node):
                          f"{', '.join(self.topics.policy_info(AgentId[n]) for n in missing)})"
                          + (f"; refused: {'; '.join(reasons)}" if reasons else "")
                          + ": are the agent nodes running, with the same ROS_DOMAIN_ID and orders?")
-        if not self._recorder_ready:
+        if self.config.wait_for_recorder and not self._ready_recorders:
             parts.append(f"no recorder announcement on {self.topics.recorder_ready}")
         return "; ".join(parts)
 
@@ -578,7 +618,8 @@ class SimNode(Node):
         message = EpisodeEndMsg(
             run=self.config.run_id, episode=episode.index, seed=episode.seed, t_end=end.t_end,
             makespan_s=end.makespan_s, decisions=dict(end.decisions), rejected=episode.rejected,
-            duplicates=episode.duplicates, resent=episode.resent, published=episode.published)
+            duplicates=episode.duplicates, resent=episode.resent, published=episode.published,
+            received=episode.received)
         self._send(self._end_pub, self.topics.episode_end, encode_serialized(message), counted=True)
         if episode.trace is not None:
             episode.trace.end(end.t_end, end.makespan_s, end.decisions)
