@@ -1,21 +1,30 @@
 """Claiming a ROS_DOMAIN_ID of one's own (no ROS import): tests and benchmarks isolate their deployments this way.
+And announcing a recorder to the simulators started later on the same machine and domain.
 
 Processes on different domain ids do not see each other (STACK.md); a lock file per id in the temporary directory
 makes the claim exclusive among everyone who claims through this function, in any process.
+
+A recorder started before a deployment must record it whole, so the simulator waits for it before its first
+episode; but DDS finds a participant that was there first only at its next announcement (STACK.md: ~1.5 s), later
+than the agents are there. So a recorder also announces itself with a file (announce_recorder), which a starting
+simulator reads at once (announced_recorders).
 """
 
 from __future__ import annotations
 
 import fcntl
+import os
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import IO
 
-__all__ = ["DOMAIN_LOCK_DIR", "claim_domain_id"]
+__all__ = ["DOMAIN_LOCK_DIR", "RECORDER_DIR", "announce_recorder", "announced_recorders", "claim_domain_id"]
 
 DOMAIN_LOCK_DIR = Path(tempfile.gettempdir()) / "aope-ros-domains"
+RECORDER_DIR = Path(tempfile.gettempdir()) / "aope-recorders"
+"""One file per running recorder: '<ROS_DOMAIN_ID>-<pid>', holding its ready topic."""
 
 
 @contextmanager
@@ -36,3 +45,44 @@ def claim_domain_id() -> Iterator[int]:
             handle.close()
         return
     raise RuntimeError(f"no free ROS domain id in 1..100 (locks in {DOMAIN_LOCK_DIR})")
+
+
+def _domain_id() -> str:
+    return os.environ.get("ROS_DOMAIN_ID") or "0"
+
+
+@contextmanager
+def announce_recorder(ready_topic: str) -> Iterator[None]:
+    """While the block runs, this process is announced as a recorder whose ready announcement comes on
+    `ready_topic` (the file is removed at the end; one left by a killed process counts for nothing)."""
+    RECORDER_DIR.mkdir(exist_ok=True)
+    path = RECORDER_DIR / f"{_domain_id()}-{os.getpid()}"
+    path.write_text(ready_topic)
+    try:
+        yield
+    finally:
+        path.unlink(missing_ok=True)
+
+
+def announced_recorders(ready_topic: str) -> set[int]:
+    """The pids of the running processes of this machine and ROS_DOMAIN_ID announced as recorders on this topic."""
+    pids = set()
+    for path in RECORDER_DIR.glob(f"{_domain_id()}-*"):
+        try:
+            pid = int(path.name.rpartition("-")[2])
+            announced = path.read_text() == ready_topic
+        except (OSError, ValueError):
+            continue
+        if announced and _running(pid):
+            pids.add(pid)
+    return pids
+
+
+def _running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except PermissionError:
+        return True  # another user's
+    except OSError:
+        return False
+    return True

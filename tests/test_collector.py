@@ -13,11 +13,13 @@ import yaml
 from aope_agents.rollout.episode import run_episode
 from aope_agents.policies.registry import resolve
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
-from aope_sim_node.recording.bag_writer import BagError
+from aope_interfaces_py.topics import Topics
+from aope_sim_node.recording.bag_writer import BagError, BagFileWriter
 from aope_sim_node.recording.bag_episodes import orders_from_bag, read_episodes
+from aope_sim_node.recording.bag_reader import read_bag
 from aope_sim_node.sim.simulator import Simulator
 from aope_sim_node.sim.orders import OrderSet
-from aope_trainer.data.collector import Collector, CollectorConfig, main
+from aope_trainer.data.collector import Collector, CollectorConfig, bag_topics, main
 from tests.conftest import VECTORS, read_trace
 
 
@@ -115,7 +117,7 @@ def test_inspect_bag_reports_topics_episodes_and_losses(tmp_path: Path, capsys: 
     assert inspect_main([str(tmp_path / "bag"), "--json", str(report_path)]) == 0
     assert "seed 7" in capsys.readouterr().out
     report = json.loads(report_path.read_text())
-    assert report["lost_messages"] == 0
+    assert report["lost_messages"] == 0 and report["complete"]
     assert report["topics"]["/aope/sim/episode_end"] == 2 and report["topics"]["/clock"] > 0
     assert [e["seed"] for e in report["episodes"]] == [7, 8]
     first = report["episodes"][0]
@@ -124,3 +126,31 @@ def test_inspect_bag_reports_topics_episodes_and_losses(tmp_path: Path, capsys: 
     assert sum(first["decisions"].values()) == report["topics"]["/aope/sim/applied"] - sum(
         report["episodes"][1]["decisions"].values())
     assert inspect_main([str(tmp_path / "missing")]) == 2
+
+
+def test_a_bag_that_lacks_one_answer_is_incomplete_and_inspect_bag_says_so(tmp_path: Path,
+                                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    """The episode end counts the answers the simulator received: a bag without one of them is not complete (the
+    issue: a recorder that missed a third of the answers reported 0 lost and inspect_bag 'complete')."""
+    from aope_sim_node.recording.inspect_bag import main as inspect_main
+
+    with Collector(CollectorConfig(orders="LM")) as collector:
+        collector.collect(resolve("random:1"), [7], tmp_path / "bag")
+    [file] = read_bag(tmp_path / "bag")
+    answers = Topics("").action(AgentId.PC)
+    out = tmp_path / "lacking"
+    with BagFileWriter(out / "lacking_0.mcap") as writer:
+        channels = {spec.name: writer.add_topic(spec) for spec in bag_topics(Topics(""))}
+        dropped = 0
+        for channel_id, channel in file.channels.items():
+            for block in file.blocks.get(channel_id, []):
+                keep = slice(1, None) if channel.topic == answers and not dropped else slice(None)
+                dropped += channel.topic == answers and not dropped
+                writer.write_block(channels[channel.topic], block.log_times[keep], block.log_times[keep],
+                                   block.payloads[keep])
+    [episode] = read_episodes(out).episodes
+    assert not episode.complete and any(answers in problem for problem in episode.problems), episode.problems
+    assert read_episodes(out).lost_messages() == 1
+    assert inspect_main([str(out)]) == 1
+    assert "INCOMPLETE" in capsys.readouterr().out
+    assert inspect_main([str(tmp_path / "bag")]) == 0

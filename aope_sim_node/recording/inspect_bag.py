@@ -5,8 +5,13 @@
 JSON: {"path", "files", "topics": {topic: count}, "lost_messages": n,
        "episodes": [{"run", "episode", "seed", "makespan_s", "decisions": {"FR": n, ...}, "complete",
                      "problems", "policies": {"FR": [...], ...}, "duplicate_answers"}], "damage": [...]}
-`lost_messages` counts what the simulator published (episode end messages) but the bag lacks; `decisions` are the
-applied decisions recorded per agent; `policies` the policy ids whose answers were applied.
+`lost_messages` counts what the simulator sent or received (its episode end messages say so) but the bag lacks;
+an episode is complete when every one of its messages is in the bag (bag_episodes); `decisions` are the applied
+decisions recorded per agent; `policies` the policy ids whose answers were applied; `complete`: no message lost
+and every episode complete, as the recorder's own check (recorder.recording_incomplete) counts it.
+
+Exit codes: 0 the bag is complete, 1 it lacks messages or holds an incomplete episode (or a damaged file read with
+--salvage), 2 it cannot be read.
 """
 
 from __future__ import annotations
@@ -39,19 +44,23 @@ def bag_report(bag: BagEpisodes) -> dict[str, Any]:
             "policies": record.policies(),
             "duplicate_answers": record.end.duplicates if record.end is not None else None,
         })
+    lost = bag.lost_messages()
     return {
         "path": str(bag.path),
         "files": [str(f.path) for f in bag.files],
         "topics": dict(bag.topic_counts),
-        "lost_messages": bag.lost_messages(),
+        "lost_messages": lost,
         "episodes": episodes,
         "damage": list(bag.damage),
+        "complete": not lost and not bag.damage and all(record.complete for record in bag.episodes),
     }
 
 
 def _print(report: dict[str, Any]) -> None:
+    incomplete = sum(not episode["complete"] for episode in report["episodes"])
     print(f"bag {report['path']}: {len(report['files'])} file(s), {sum(report['topics'].values())} messages, "
-          f"{report['lost_messages']} lost")
+          f"{report['lost_messages']} lost, {incomplete} of {len(report['episodes'])} episodes incomplete: "
+          + ("complete" if report["complete"] else "INCOMPLETE"))
     for topic, count in report["topics"].items():
         print(f"  {count:8d}  {topic}")
     for episode in report["episodes"]:
@@ -83,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
         _print(report)
     except BrokenPipeError:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error when Python flushes
-    return 0
+    return 0 if report["complete"] else 1
 
 
 if __name__ == "__main__":

@@ -3,9 +3,10 @@
     python -m aope_sim_node.recording.recorder --ros-args -p output:=runs/x [-p orders:=LM] [-r __ns:=/cell2/aope]
 
 It subscribes (raw CDR, the publishers' QoS) to every topic of aope_interfaces_py.topics.Topics.all(), announces
-itself on the latched `recorder/ready` topic once every simulator and agent publisher is matched (a simulator that
-finds a publisher on that topic waits for it before its first episode, and with wait_for_recorder:=true for one in
-any case), withdraws the announcement when they are gone (a recorder outliving a deployment waits again for the
+itself to the simulators started on this machine (aope_interfaces_py.domain.announce_recorder) and on the latched
+`recorder/ready` topic once every simulator and agent publisher is matched (a simulator that knows of a recorder,
+from that announcement or as a publisher on the topic, waits for it before its first episode, and with
+wait_for_recorder:=true for one in any case), withdraws the announcement when they are gone (a recorder outliving a deployment waits again for the
 next one), and writes the messages through aope_sim_node.recording.bag_writer.BagFileWriter,
 taking them in bursts every poll_period_s (the reader queues are 1000 deep per topic; fewer wake-ups disturb the
 recorded round trips less). Composed with the simulator in one process (aope_sim_node.recording.composed, what
@@ -55,6 +56,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import tick_to_ns
+from aope_interfaces_py.domain import announce_recorder
 from aope_interfaces_py.params import ConfigError, config_field, declare_config, init_ros
 from aope_interfaces_py.qos import LATCHED_QOS, PROFILES
 from aope_interfaces_py.topics import AOPE_NAMESPACE, CLOCK_TYPE, RECORDER_NODE, Topics, is_answer_topic
@@ -462,7 +464,8 @@ def main(argv: list[str] | None = None) -> int:
         node = RecorderNode()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
-        spin_until_drained(executor, node, stop)
+        with announce_recorder(node.topics.recorder_ready):
+            spin_until_drained(executor, node, stop)
     except (ConfigError, OrderDataError, BagError, ValueError) as error:
         print(f"aope_recorder: {error}", file=sys.stderr)
         return EXIT_CONFIG

@@ -6,8 +6,9 @@ Lockstep by default: each decision request waits for its answer (`real_time_fact
 against wall time instead of running as fast as possible). Before the first request the node waits until all
 four agents have announced their policy (latched policy_info), never by counting subscribers; an agent that
 does not announce within `announce_timeout_s` ends the node with exit code 3 and a message naming it. A recorder
-running already (found as a publisher on recorder/ready) is waited for too, until it announces that it is ready,
-at most `recorder_timeout_s` after the agents (then with a warning), so that it records the whole run.
+running already (announced on this machine, aope_interfaces_py.domain, or found as a publisher on recorder/ready)
+is waited for too, until it announces that it is ready, at most `recorder_timeout_s` after the agents (then with a
+warning), so that it records the whole run.
 
 Answers are checked (aope_interfaces_py.codec, then episode, k, range and mask); a refused answer is logged
 with its reason and counted in the episode_end message, and the request stays pending. A pending request is
@@ -63,6 +64,7 @@ from aope_interfaces_py.codec import (
     encode_serialized,
     message_types,
 )
+from aope_interfaces_py.domain import announced_recorders
 from aope_interfaces_py.params import (
     ConfigError,
     config_field,
@@ -231,8 +233,8 @@ class SimNode(Node):
         self._policies: dict[AgentId, PolicyInfoMsg] = {}
         self._refused: dict[AgentId, str] = {}
         """Why an agent's latest announcement was not accepted (shown if the start-up wait fails)."""
-        self._ready_recorders: set[str] = set()
-        """The nodes whose ready announcement arrived (recorders)."""
+        self._ready_recorders: dict[int, str] = {}
+        """pid → node of the recorders whose ready announcement arrived."""
         self._recorder_wait_s: float | None = None
         """When the agents were there and a recorder found on the graph was not ready yet."""
         self._recorder_wait_over = False
@@ -311,7 +313,7 @@ class SimNode(Node):
             self.get_logger().error(f"{self.topics.recorder_ready}: {error}")
             return
         self.get_logger().info(f"{self.topics.recorder_ready}: {ready.role} {ready.node} (pid {ready.pid}) ready")
-        self._ready_recorders.add(ready.node)
+        self._ready_recorders[ready.pid] = ready.node
         self._maybe_start()
 
     def _maybe_start(self) -> None:
@@ -322,26 +324,27 @@ class SimNode(Node):
         return len(self._policies) == len(AgentId) and self._recorders_ready()
 
     def _recorders_ready(self) -> bool:
-        """Every recorder found (a publisher on recorder/ready: it records from before the first episode) has
-        announced that it is ready, and one has with wait_for_recorder; a found one is waited for only
-        recorder_timeout_s after the agents are there."""
+        """Every recorder known to be running (announced on this machine, or found as a publisher on recorder/ready)
+        has announced on that topic that it is ready, and one has with wait_for_recorder; a known one is waited
+        for only recorder_timeout_s after the agents are there."""
+        topic = self.topics.recorder_ready
         required = int(self.config.wait_for_recorder)
-        found = self.count_publishers(self.topics.recorder_ready)
-        ready = len(self._ready_recorders)
-        if ready >= max(required, found) or self._recorder_wait_over:
+        unready = announced_recorders(topic) - set(self._ready_recorders)
+        missing = max(len(unready), self.count_publishers(topic) - len(self._ready_recorders))
+        if (len(self._ready_recorders) >= required and missing <= 0) or self._recorder_wait_over:
             return True
-        if ready < required:
+        if len(self._ready_recorders) < required:
             return False  # the announce timeout ends the wait
         now = time.monotonic()
+        which = f"{missing} recorder(s)" + (f" (pid {', '.join(map(str, sorted(unready)))})" if unready else "")
         if self._recorder_wait_s is None:
             self._recorder_wait_s = now
-            self.get_logger().info(f"{self.topics.recorder_ready}: waiting up to {self.config.recorder_timeout_s} s "
-                                   f"for {found - ready} recorder(s) found there to announce that they are ready")
+            self.get_logger().info(f"{topic}: waiting up to {self.config.recorder_timeout_s} s for {which} running "
+                                   "already to announce that they are ready")
         if now - self._recorder_wait_s <= self.config.recorder_timeout_s:
             return False
-        self.get_logger().warn(f"{self.topics.recorder_ready}: {found - ready} recorder(s) found there did not "
-                               f"announce within {self.config.recorder_timeout_s} s: starting without them (their "
-                               "bags will lack the first messages)")
+        self.get_logger().warn(f"{topic}: {which} did not announce within {self.config.recorder_timeout_s} s: "
+                               "starting without them (their bags will lack the first messages)")
         self._recorder_wait_over = True
         return True
 
