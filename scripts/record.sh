@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Record every AOPE topic and /clock of a running deployment: record.sh DIR [--orders LM] [--instance /ns]
-# Stops on SIGINT/SIGTERM (Ctrl-C), closing the bag properly; exit 1 when messages were lost.
+# Stops on SIGINT/SIGTERM (Ctrl-C), closing the bag properly; exit 1 when a recorded episode is incomplete (a message
+# lost, or no end). Started before a launch, it records the whole run (the simulator waits for it).
 source "$(dirname "${BASH_SOURCE[0]}")/_common.sh"
 usage() { echo "usage: record.sh DIR [--orders SPEC] [--locations FILE] [--instance /ns]" >&2; exit 2; }
 case ${1:-} in

@@ -98,6 +98,7 @@ def _samples() -> list:
             duplicates=3,
             resent=1,
             published={"/aope/fr/request": 42, "/clock": 615},
+            received={"/aope/fr/action": 43},
         ),
         PolicyInfoMsg(
             agent=AgentId.PR2,
@@ -350,3 +351,17 @@ def test_clock_bytes_are_rclpy_clock_messages() -> None:
     clock = deserialize_message(encode_clock(51189), Clock)
     assert (clock.clock.sec, clock.clock.nanosec) == (5118, 900_000_000)
     assert serialize_message(clock) == encode_clock(51189)
+
+
+def test_an_episode_end_of_a_bag_made_before_received_existed_decodes_with_no_answers_counted() -> None:
+    """The received counts are new in the episode end; older bags' ends (the same layout without them) still decode,
+    and message_counts() then holds what the simulator published."""
+    end = EpisodeEndMsg(run=1, episode=0, seed=1, t_end=1, makespan_s=0.1, decisions={"FR": 1, "PC": 0, "PR1": 0,
+                        "PR2": 0}, rejected=dict.fromkeys(REJECT_REASONS, 0), duplicates=0, resent=0,
+                        published={"/aope/fr/request": 1}, received={"/aope/fr/action": 2})
+    old = decode_serialized(encode_serialized(dataclasses.replace(end, received={})))
+    assert [label for label, _, _ in layout_of(old) if label.startswith("received")] == []
+    assert isinstance(old, EpisodeEndMsg) and old.received == {}
+    assert old.message_counts() == {"/aope/fr/request": 1}
+    assert decode_serialized(encode_serialized(end)).message_counts() == {"/aope/fr/request": 1,
+                                                                        "/aope/fr/action": 2}

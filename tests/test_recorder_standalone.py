@@ -1,8 +1,8 @@
 """The standalone recorder (scripts/record.sh) against real deployments: started before a lockstep launch it
 records the whole run (the simulator waits for it), and a recorder that falls behind — suspended with SIGSTOP
 while the deployment runs on — reports what it lost in its report, its exit code and inspect_bag alike (the issue:
-89 messages kept, both episodes incomplete, "0 lost" and exit 0). A launch.sh --record bag cut anywhere keeps
-every episode that ended before the cut."""
+89 messages kept, both episodes incomplete, "0 lost" and exit 0); the wait for a recorder is bounded. A
+launch.sh --record bag cut anywhere keeps every episode that ended before the cut."""
 
 from __future__ import annotations
 
@@ -16,6 +16,8 @@ from pathlib import Path
 import pytest
 from ros_support import ros_environment, wait_for
 
+from aope_interfaces_py.domain import announce_recorder
+from aope_interfaces_py.topics import Topics
 from aope_sim_node.recording.bag_episodes import read_episodes
 from aope_sim_node.recording.inspect_bag import main as inspect_main
 from tests.test_bag_damage import assert_salvage_loses_only_the_episode_in_flight
@@ -112,3 +114,19 @@ def test_a_launch_record_bag_cut_anywhere_keeps_every_episode_before_the_cut(tmp
     assert finished.returncode == 0, finished.stdout + finished.stderr
     kept = assert_salvage_loses_only_the_episode_in_flight(out, tmp_path, CUTS)
     assert kept[len(CUTS) // 2] >= 1 and kept[-1] >= 3, kept
+
+
+def test_the_simulator_waits_for_an_announced_recorder_only_so_long(tmp_path: Path,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """A process announced as a recorder that never says it is ready (this test) holds the first episode back for
+    recorder_timeout_s, then the simulator starts with a warning naming it."""
+    with ros_environment(tmp_path) as env:
+        monkeypatch.setenv("ROS_DOMAIN_ID", env["ROS_DOMAIN_ID"])
+        with announce_recorder(Topics("").recorder_ready):
+            finished = subprocess.run([str(SCRIPTS / "launch.sh"), "--episodes", "1", "--run-dir",
+                                       str(tmp_path / "run")], env=env, capture_output=True, text=True, timeout=180)
+    assert finished.returncode == 0, finished.stdout + finished.stderr
+    sim_log = (tmp_path / "run" / "sim.log").read_text()
+    waiting = f"waiting up to 10.0 s for 1 recorder(s) (pid {os.getpid()}) running already"
+    gave_up = f"1 recorder(s) (pid {os.getpid()}) did not announce within 10.0 s: starting without them"
+    assert -1 < sim_log.find(waiting) < sim_log.find(gave_up) < sim_log.find("episode 0: seed 1"), sim_log
