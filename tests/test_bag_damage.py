@@ -28,10 +28,12 @@ def bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-def assert_salvage_loses_only_the_episode_in_flight(bag: Path, tmp_path: Path, cuts: list[float]) -> list[int]:
+def assert_salvage_loses_only_the_episode_in_flight(bag: Path, tmp_path: Path, cuts: list[float],
+                                                    in_flight: int = 1) -> list[int]:
     """Cut the bag's (one) file at each fraction of its size and salvage it: every episode whose end is kept is
-    complete, at most one episode of which something is kept is not (the one in flight at the cut), the complete
-    ones are the first ones, and a later cut keeps at least as many. Returns the complete episodes per cut."""
+    complete, at most `in_flight` episodes of which something is kept are not (those written at the cut: one, or
+    a lockstep batch), the complete ones are the first ones, and a later cut keeps at least as many. Returns the
+    complete episodes per cut."""
     whole = read_episodes(bag)
     assert whole.episodes and all(record.complete for record in whole.episodes)
     uids = [record.uid for record in whole.episodes]
@@ -44,7 +46,7 @@ def assert_salvage_loses_only_the_episode_in_flight(bag: Path, tmp_path: Path, c
         finished = [record for record in salvaged.episodes if record.end is not None]
         assert all(record.complete for record in finished), (cut, [(r.uid, r.problems) for r in finished])
         incomplete = [record.uid for record in salvaged.episodes if not record.complete]
-        assert len(incomplete) <= 1, (cut, [(r.uid, r.problems) for r in salvaged.episodes if not r.complete])
+        assert len(incomplete) <= in_flight, (cut, [(r.uid, r.problems) for r in salvaged.episodes if not r.complete])
         complete = [record.uid for record in salvaged.episodes if record.complete]
         assert complete == uids[: len(complete)], cut
         kept.append(len(complete))
@@ -52,14 +54,16 @@ def assert_salvage_loses_only_the_episode_in_flight(bag: Path, tmp_path: Path, c
     return kept
 
 
-def test_a_lockstep_collection_cut_anywhere_keeps_every_episode_before_the_cut(tmp_path: Path) -> None:
-    """Lockstep episodes are simulated together but written one after another: a cut loses one of them, not the
-    batch (the issue: a cut bag gave one complete episode of about three before the cut)."""
-    out = tmp_path / "lockstep"
-    with Collector(CollectorConfig(orders="LM", lockstep=6, chunk_bytes=256 << 10)) as collector:
+@pytest.mark.parametrize("lockstep", [1, 2])
+def test_a_collection_cut_anywhere_keeps_every_episode_before_the_cut(tmp_path: Path, lockstep: int) -> None:
+    """A cut loses the episode being written (or the lockstep batch, simulated and written together), never one
+    before it: the collector's half of the layout that test_recorder_standalone checks for a ROS recording."""
+    out = tmp_path / "bag"
+    with Collector(CollectorConfig(orders="LM", lockstep=lockstep, chunk_bytes=256 << 10)) as collector:
         collector.collect(resolve("random:3"), range(1, 7), out)
-    kept = assert_salvage_loses_only_the_episode_in_flight(out, tmp_path, [i / 20 for i in range(1, 20)])
-    assert kept[9] >= 2 and kept[-1] >= 5, kept  # at half the size about half the six episodes
+    kept = assert_salvage_loses_only_the_episode_in_flight(out, tmp_path, [i / 20 for i in range(1, 20)],
+                                                           in_flight=lockstep)
+    assert kept[9] >= 2 and kept[-1] >= 6 - lockstep, kept  # at half the size about half the six episodes
 
 
 def _copy(bag: Path, tmp_path: Path) -> Path:

@@ -913,7 +913,8 @@ class EpisodeChunks:
     episode by episode in uid order, each as a chunk of the messages a reader may skip (answers and /clock:
     read_episodes(skip_answers=True) then need not decompress it), then its start, its other messages and its end,
     after which the chunk ends (so the episode's start shares a chunk with its first decisions, and the next
-    episode begins a chunk of its own)."""
+    episode begins a chunk of its own). A caller that writes several episodes at once (the collector's lockstep
+    batch) may give them all one uid: they then share their chunks, and a cut loses them together."""
 
     def __init__(self, writer: BagFileWriter) -> None:
         self.writer = writer

@@ -161,24 +161,16 @@ class EpisodeBagWriter:
 
     def write_messages(self, topic: str, ticks: Sequence[int], messages: Sequence[Any]) -> None:
         """Codec messages on one topic, stamped with their ticks; those of one layout go as one block."""
-        for members, stamps, block in self._encoded(ticks, messages):
-            self.writer.write_block(self.channels[topic], stamps, stamps, block)
-
-    @staticmethod
-    def _encoded(ticks: Sequence[int], messages: Sequence[Any]) -> list[tuple[list[int], np.ndarray, np.ndarray]]:
-        """(message indices, their stamps, their CDR bytes as one block) per layout of the messages."""
         groups: dict[tuple[Any, ...], tuple[Any, list[int]]] = {}
         for i, message in enumerate(messages):
             layout = layout_for(message)
             groups.setdefault(layout.dims, (layout, []))[1].append(i)
-        encoded = []
         for layout, members in groups.values():
             values = np.stack([codec.values_of(messages[i]) for i in members])
             columns = {name: values[:, stride : stride + size] for name, size, stride in layout.dims
                        if size > 0 and name != "wire_version"}
-            encoded.append((members, stamps_ns(np.asarray([ticks[i] for i in members])),
-                            encode_block(layout, columns, len(members))))
-        return encoded
+            stamps = stamps_ns(np.asarray([ticks[i] for i in members]))
+            self.writer.write_block(self.channels[topic], stamps, stamps, encode_block(layout, columns, len(members)))
 
     def write_policy_infos(self, policy: JointPolicy, k_from: int = 0) -> None:
         n_actions = (self._order_fields["n_ship"], self._order_fields["n_type"], 3, 4)
@@ -221,39 +213,30 @@ class EpisodeBagWriter:
         )
 
     def write_batch(self, batch: EpisodeBatch) -> None:
-        """Every message of the batch's episodes, episode by episode (bag_writer.EpisodeChunks: a file cut short keeps
-        every episode written before the cut): each episode's answers and /clock messages in a chunk of their own,
-        which a training reader skips without decompressing it (read_episodes(skip_answers=True)), then its start,
-        its requests and applied decisions agent by agent, and its end."""
+        """Every message of the batch's episodes, laid out by bag_writer.EpisodeChunks as one group (they were
+        simulated together, and a cut of the file loses them together, never an episode of another batch): the
+        answers and the /clock messages in a chunk of their own, which a training reader skips without
+        decompressing it (read_episodes(skip_answers=True)); then the starts, the requests and applied decisions
+        agent by agent, and the ends, after which the chunk ends. One group, not one per episode: each chunk's
+        messages of one channel are one block to read, and episode by episode made 10× more blocks (the training
+        read of a 64-episode batch took 1.6× as long)."""
         summaries = batch.summaries
-        uids = [(self.run, summary["episode"], summary["seed"]) for summary in summaries]
-        uid_of = dict(zip((summary["episode"] for summary in summaries), uids))
+        group = (self.run, summaries[0]["episode"], summaries[0]["seed"])
         chunks = EpisodeChunks(self.writer)
         for agent, columns in batch.decisions.items():
-            episodes, writes = self._decision_writes(agent, batch.policy[agent].policy_id, columns)
-            numbers, begins = np.unique(episodes, return_index=True)
-            ends = np.append(begins[1:], len(episodes))
-            for number, begin, end in zip(numbers.tolist(), begins.tolist(), ends.tolist()):
-                for name, write in writes.items():
-                    chunks.add(uid_of[number], functools.partial(write, begin, end), skippable=name == "action")
+            for name, write in self._decision_writes(agent, batch.policy[agent].policy_id, columns).items():
+                chunks.add(group, write, skippable=name == "action")
         clocks, n_clocks = self._clock_ticks(batch)
-        stamps, payloads = stamps_ns(clocks), encode_clocks(clocks)
-        for uid, end, n in zip(uids, np.cumsum(n_clocks).tolist(), n_clocks):
-            chunks.add(uid, functools.partial(self.writer.write_block, self.channels[self.topics.clock],
-                                              stamps[end - n : end], stamps[end - n : end], payloads[end - n : end]),
-                       skippable=True)
-        for topic, part, ticks, messages in (
-            (self.topics.episode_start, EPISODE_START, [0] * len(summaries),
-             [self.episode_start(s["episode"], s["seed"], batch.policy) for s in summaries]),
-            (self.topics.episode_end, EPISODE_END, [s["t_end"] for s in summaries],
-             [self.episode_end(s["episode"], s["seed"], s["t_end"], s["decisions"], n)
-              for s, n in zip(summaries, n_clocks)]),
-        ):
-            for members, message_stamps, block in self._encoded(ticks, messages):
-                for row, i in enumerate(members):
-                    chunks.add(uids[i], functools.partial(self.writer.write_block, self.channels[topic],
-                                                          message_stamps[row : row + 1], message_stamps[row : row + 1],
-                                                          block[row : row + 1]), part=part)
+        stamps = stamps_ns(clocks)
+        chunks.add(group, functools.partial(self.writer.write_block, self.channels[self.topics.clock], stamps, stamps,
+                                            encode_clocks(clocks)), skippable=True)
+        chunks.add(group, functools.partial(
+            self.write_messages, self.topics.episode_start, [0] * len(summaries),
+            [self.episode_start(s["episode"], s["seed"], batch.policy) for s in summaries]), part=EPISODE_START)
+        chunks.add(group, functools.partial(
+            self.write_messages, self.topics.episode_end, [s["t_end"] for s in summaries],
+            [self.episode_end(s["episode"], s["seed"], s["t_end"], s["decisions"], n)
+             for s, n in zip(summaries, n_clocks)]), part=EPISODE_END)
         chunks.write()
 
     @staticmethod
@@ -280,18 +263,16 @@ class EpisodeBagWriter:
         observation, mask, [rule_features], action, log_prob, global_state (rows in any order). They are written
         episode by episode, in k order: consecutive messages then differ little, which makes the chunks compress
         faster and smaller (the message indexes carry the log times, so readers do not depend on this order)."""
-        episodes, writes = self._decision_writes(agent, policy_id, steps)
-        for write in writes.values():
-            write(0, len(episodes))
+        for write in self._decision_writes(agent, policy_id, steps).values():
+            write()
 
     def _decision_writes(self, agent: AgentId, policy_id: str, steps: dict[str, np.ndarray]
-                         ) -> tuple[np.ndarray, dict[str, Callable[[int, int], None]]]:
-        """write_decisions' rows sorted by (episode, k): their episode numbers, and three writers, "request",
-        "action" and "applied", each writing the sorted rows begin:end of its topic when called."""
+                         ) -> dict[str, Callable[[], None]]:
+        """write_decisions' three blocks, "request", "action" and "applied", each written when called."""
         n = len(steps["k"])
-        order = np.lexsort((steps["k"], steps["episode"]))
         if n == 0:
-            return order, {}
+            return {}
+        order = np.lexsort((steps["k"], steps["episode"]))
         stamps = stamps_ns(decision_ticks(np.full(n, agent), steps["k"], steps["frame"]))[order]
         # float64 once: the three topics share these columns (BlockEncoder would convert them for each)
         floats = {name: np.ascontiguousarray(column, dtype=np.float64) for name, column in steps.items()}
@@ -316,19 +297,16 @@ class EpisodeBagWriter:
         )
         answer = {"action": floats["action"], "log_prob": floats["log_prob"]}
 
-        def write(topic: str, prototype: codec.WireMessage, columns: dict[str, Any]) -> Callable[[int, int], None]:
+        def write(topic: str, prototype: codec.WireMessage, columns: dict[str, Any]) -> Callable[[], None]:
             encoder = BlockEncoder(layout_for(prototype), columns)
 
-            def write_rows(low: int, high: int) -> None:
-                def fill(begin: int, end: int, out: np.ndarray) -> None:
-                    encoder.fill(order[low + begin : low + end], out)
+            def fill(begin: int, end: int, out: np.ndarray) -> None:
+                encoder.fill(order[begin:end], out)
 
-                self.writer.write_records(self.channels[topic], stamps[low:high], stamps[low:high],
-                                          encoder.layout.message_bytes, fill, n=high - low)
+            return functools.partial(self.writer.write_records, self.channels[topic], stamps, stamps,
+                                     encoder.layout.message_bytes, fill, n=n)
 
-            return write_rows
-
-        return steps["episode"][order], {
+        return {
             "request": write(self.topics.request(agent), request, request_columns),
             "action": write(self.topics.action(agent), action, {**uid, **answer}),
             "applied": write(self.topics.applied, applied, {**uid, "conveyor": floats["conveyor"],
