@@ -36,7 +36,17 @@ from aope_agents.policies.registry import JointPolicy, resolve
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import AGENT_NAMES, OBS_DIMS, RULE_FEATURE_DIMS, AgentId
 from aope_interfaces_py.topics import Topics
-from aope_sim_node.recording.bag_writer import BagError, BagFileInfo, BagFileWriter, OfferedQos, TopicSpec, write_bag_metadata
+from aope_sim_node.recording.bag_writer import (
+    EPISODE_END,
+    EPISODE_START,
+    BagError,
+    BagFileInfo,
+    BagFileWriter,
+    EpisodeChunks,
+    OfferedQos,
+    TopicSpec,
+    write_bag_metadata,
+)
 from aope_sim_node.recording.bag_episodes import write_replay_data
 from aope_sim_node.sim.contract import episode_seeds
 from aope_sim_node.sim.simulator import VecSimulator
@@ -195,7 +205,8 @@ class EpisodeBagWriter:
 
     def episode_end(self, episode: int, seed: int, t_end: int, decisions: dict[str, int],
                     n_clocks: int) -> codec.EpisodeEndMsg:
-        """The episode_end message the simulator node publishes, with its published counts in its key order."""
+        """The episode_end message the simulator node publishes, with its published and received counts in their key
+        order."""
         published = {self.topics.request(agent): decisions[agent.name] for agent in AgentId}
         published[self.topics.applied] = sum(decisions.values())
         published[self.topics.episode_start] = 1
@@ -204,34 +215,35 @@ class EpisodeBagWriter:
         return codec.EpisodeEndMsg(
             run=self.run, episode=episode, seed=seed, t_end=t_end, makespan_s=t_end / 10, decisions=decisions,
             rejected=dict.fromkeys(codec.REJECT_REASONS, 0), duplicates=0, resent=0, published=published,
+            received={self.topics.action(agent): decisions[agent.name] for agent in AgentId},
         )
 
     def write_batch(self, batch: EpisodeBatch) -> None:
-        """Every message of the batch's episodes: requests and applied decisions agent by agent; in chunks of their
-        own the answers and the /clock messages, which a training reader skips without decompressing them
-        (read_episodes(skip_answers=True)); then starts and ends. The decisions come first: their chunks compress
-        while the small messages are encoded."""
+        """Every message of the batch's episodes, laid out by bag_writer.EpisodeChunks as one group (they were
+        simulated together, and a cut of the file loses them together, never an episode of another batch): the
+        answers and the /clock messages in a chunk of their own, which a training reader skips without
+        decompressing it (read_episodes(skip_answers=True)); then the starts, the requests and applied decisions
+        agent by agent, and the ends, after which the chunk ends. One group, not one per episode: each chunk's
+        messages of one channel are one block to read, and episode by episode made 10× more blocks (the training
+        read of a 64-episode batch took 1.6× as long)."""
         summaries = batch.summaries
-        answers = []
+        group = (self.run, summaries[0]["episode"], summaries[0]["seed"])
+        chunks = EpisodeChunks(self.writer)
         for agent, columns in batch.decisions.items():
-            write = self._decision_writes(agent, batch.policy[agent].policy_id, columns)
-            if write:
-                write["request"]()
-                write["applied"]()
-                answers.append(write["action"])
-        self.writer.end_chunk()
-        for write_answers in answers:
-            write_answers()
+            for name, write in self._decision_writes(agent, batch.policy[agent].policy_id, columns).items():
+                chunks.add(group, write, skippable=name == "action")
         clocks, n_clocks = self._clock_ticks(batch)
         stamps = stamps_ns(clocks)
-        self.writer.write_block(self.channels[self.topics.clock], stamps, stamps, encode_clocks(clocks))
-        self.writer.end_chunk()
-        self.write_messages(self.topics.episode_start, [0] * len(summaries),
-                            [self.episode_start(s["episode"], s["seed"], batch.policy) for s in summaries])
-        self.write_messages(self.topics.episode_end, [s["t_end"] for s in summaries], [
-            self.episode_end(s["episode"], s["seed"], s["t_end"], s["decisions"], n)
-            for s, n in zip(summaries, n_clocks)
-        ])
+        chunks.add(group, functools.partial(self.writer.write_block, self.channels[self.topics.clock], stamps, stamps,
+                                            encode_clocks(clocks)), skippable=True)
+        chunks.add(group, functools.partial(
+            self.write_messages, self.topics.episode_start, [0] * len(summaries),
+            [self.episode_start(s["episode"], s["seed"], batch.policy) for s in summaries]), part=EPISODE_START)
+        chunks.add(group, functools.partial(
+            self.write_messages, self.topics.episode_end, [s["t_end"] for s in summaries],
+            [self.episode_end(s["episode"], s["seed"], s["t_end"], s["decisions"], n)
+             for s, n in zip(summaries, n_clocks)]), part=EPISODE_END)
+        chunks.write()
 
     @staticmethod
     def _clock_ticks(batch: EpisodeBatch) -> tuple[np.ndarray, list[int]]:
