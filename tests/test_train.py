@@ -45,8 +45,9 @@ def test_each_framework_trains_logs_and_checkpoints(tmp_path: Path, framework: s
     rows = read_log(out / "log.csv")
     assert [int(row["iteration"]) for row in rows] == [1, 2, 3, 4]
     assert all(int(row["episodes"]) == 4 and float(row["makespan_mean_s"]) > 2000 for row in rows)
+    variance = "critic_explained_variance" if framework.startswith("cdsc") else "PR2_explained_variance"
     for column in ("makespan_std_s", "return_mean", "iter_s", "collect_s", "write_s", "read_s", "update_s",
-                   "FR_actor_loss", "PC_clip_frac", "PR1_approx_kl", "PR2_explained_variance"):
+                   "FR_actor_loss", "PC_clip_frac", "PR1_approx_kl", variance):
         assert all(row[column] != "" for row in rows), column
     critic = "critic_loss" if framework.startswith("cdsc") else "PR1_critic_loss"
     assert float(rows[-1][critic]) < float(rows[0][critic]), [row[critic] for row in rows]

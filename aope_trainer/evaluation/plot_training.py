@@ -4,7 +4,8 @@
 
 writes `makespan.png` (mean makespan of the collected episodes per iteration, one line per run, with the held-out
 evaluation as markers where the run has them; like the paper's Fig. 2a) and `explained_variance.png` (one panel
-per agent, each run's explained variance of its critic: the paper's Fig. 2b/2c; for CDSC the shared critic's).
+per agent with each run's explained variance of that agent's critic, like the paper's Fig. 2b/2c; CDSC's one shared
+critic is drawn in every panel, dashed).
 A run's label is its directory name.
 """
 
@@ -76,10 +77,11 @@ def plot_runs(runs: list[Path], out: Path) -> list[Path]:
     figure, axes = plt.subplots(2, 2, figsize=(10, 7), sharex=True)
     for axis, agent in zip(axes.flat, AGENT_NAMES, strict=True):
         for label, rows in logs.items():
-            name = f"{agent}_explained_variance"
-            if name in rows[0]:
-                values = _column(rows, name)
-                axis.plot(_column(rows, "iteration"), _smooth(values), label=label)
+            own, shared = f"{agent}_explained_variance", "critic_explained_variance"
+            if own in rows[0] or shared in rows[0]:
+                values = _column(rows, own if own in rows[0] else shared)
+                axis.plot(_column(rows, "iteration"), _smooth(values), "-" if own in rows[0] else "--",
+                          label=label if own in rows[0] else f"{label} (shared critic)")
         axis.set_title(agent)
         axis.set_ylim(-1.0, 1.05)
         axis.grid(alpha=0.3)
