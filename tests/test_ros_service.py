@@ -1,5 +1,6 @@
 """A serving simulator node runs the episodes asked for on run_episodes; aope_ctl.sh lists, echoes and sets a
-parameter, and an agent's policy changed at run time answers the next episode (real processes, own domain)."""
+parameter, and an agent's policy changed at run time — to a rule, then to a learned checkpoint — answers the next
+episode (real processes, own domain)."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ import rclpy
 from rclpy.context import Context
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
+from learned_support import make_checkpoint
 from ros_support import ROOT, ros_environment
 
 from aope_agents.rollout.episode import run_episode
@@ -80,7 +82,8 @@ def _ctl(env: dict[str, str], *args: str) -> str:
 
 
 def _headless_makespan(policy: str, seed: int) -> float:
-    return run_episode(Simulator(load_orders("LM")), resolve(policy), seed).makespan_s
+    lm = load_orders("LM")
+    return run_episode(Simulator(lm), resolve(policy, lm), seed).makespan_s
 
 
 def test_serving_node_runs_requested_seeds_and_follows_a_live_policy_change(tmp_path: Path,
@@ -123,6 +126,14 @@ def test_serving_node_runs_requested_seeds_and_follows_a_live_policy_change(tmp_
             assert again.episode == 2
             mixed = "fr=first-valid,pc=random:3,pr1=first-valid,pr2=first-valid"
             assert again.makespan_s == _headless_makespan(mixed, 1) != 5118.9
+
+            # a learned checkpoint set live, as a trainer collecting over ROS does every iteration
+            make_checkpoint(tmp_path / "ckpt", load_orders("LM"), seed=2, output_gain=1.0)
+            _ctl(env, "param", "set", pc_node, "policy", f"ckpt:{tmp_path / 'ckpt'}")
+            client.spin_until(lambda: client.pc_info[-1].change == 2, 60, "the checkpoint's announcement")
+            assert client.pc_info[-1].policy.startswith("cdsc:LM@") and client.pc_info[-1].needs_actor_input
+            [learned] = client.run(3, (1,))
+            assert learned.makespan_s == _headless_makespan(mixed.replace("random:3", f"ckpt:{tmp_path / 'ckpt'}"), 1)
             client.node.destroy_node()
         finally:
             rclpy.try_shutdown(context=context)
@@ -130,6 +141,6 @@ def test_serving_node_runs_requested_seeds_and_follows_a_live_policy_change(tmp_
     assert not forced
     assert deployment.process("sim").popen.returncode == 0
     results = [json.loads(line) for line in deployment.results_path.read_text().splitlines()]
-    assert [r["seed"] for r in results] == [1, 2, 1]
+    assert [r["seed"] for r in results] == [1, 2, 1, 1]
     pc_log = (run_dir / "pc.log").read_text()
     assert "policy 'random:3' answers from k" in pc_log
