@@ -4,6 +4,7 @@ overwrite, and the errors — a missing file, wrong sizes, another order set, a 
 from __future__ import annotations
 
 import json
+import threading
 from pathlib import Path
 
 import pytest
@@ -84,6 +85,32 @@ def test_overwrite_is_atomic_and_leaves_nothing_behind(tmp_path: Path, lm) -> No
     assert first.weights_sha256 != second.weights_sha256
     assert read_checkpoint(tmp_path / "c").meta.weights_sha256 == second.weights_sha256
     assert [p.name for p in tmp_path.iterdir()] == ["c"]
+
+
+def test_reading_while_the_directory_is_rewritten(tmp_path: Path, lm) -> None:
+    """A reader of `latest` while a trainer replaces it gets one whole checkpoint or the other, never a mix."""
+    networks = [_state_dicts(lm, "cdsc", seed) for seed in (1, 2)]
+    written = [write_checkpoint(tmp_path / "c", _meta(lm, iteration=i), *networks[i]) for i in (0, 1)]
+    stop = threading.Event()
+
+    def rewrite() -> None:
+        i = 0
+        while not stop.is_set():
+            write_checkpoint(tmp_path / "c", _meta(lm, iteration=i % 2), *networks[i % 2])
+            i += 1
+
+    writer = threading.Thread(target=rewrite)
+    writer.start()
+    try:
+        seen = set()
+        for _ in range(12):
+            checkpoint = read_checkpoint(tmp_path / "c")
+            assert checkpoint.meta.weights_sha256 == written[checkpoint.meta.iteration].weights_sha256
+            seen.add(checkpoint.meta.iteration)
+    finally:
+        stop.set()
+        writer.join()
+    assert seen == {0, 1}
 
 
 def test_run_directory_and_selectors(tmp_path: Path, lm) -> None:

@@ -20,6 +20,7 @@ import ctypes
 import ctypes.util
 import datetime
 import hashlib
+import io
 import json
 import os
 import re
@@ -158,17 +159,16 @@ class CheckpointMeta:
                    iteration=iteration, seed=seed, code_revision=code_revision)
 
     @classmethod
-    def from_json(cls, path: Path) -> CheckpointMeta:
+    def from_json(cls, path: Path, text: str) -> CheckpointMeta:
+        """The meta of `text`, the content of the file `path` (named in errors)."""
         try:
-            data = json.loads(path.read_text(encoding="utf-8"))
+            data = json.loads(text)
             if data.get("format_version") != FORMAT_VERSION:
                 raise CheckpointError(f"{path}: format_version {data.get('format_version')!r}, this code reads"
                                       f" {FORMAT_VERSION}")
             data["dims"] = CheckpointDims(**{key: value if key == "global_state" else tuple(value)
                                              for key, value in data["dims"].items()})
             return cls(**data)
-        except OSError as error:
-            raise CheckpointError(f"{path}: cannot read the checkpoint's metadata: {error.strerror}") from None
         except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as error:
             raise CheckpointError(f"{path}: not a checkpoint meta.json ({type(error).__name__}: {error})") from None
 
@@ -311,12 +311,11 @@ def write_checkpoint(directory: str | Path, meta: CheckpointMeta, actors: Mappin
     return meta
 
 
-def _load_state_dict(path: Path) -> dict[str, Any]:
+def _state_dict_of(path: Path, data: bytes) -> dict[str, Any]:
+    """The state_dict in the bytes of the file `path`, loaded weights-only and checked to be float32 tensors."""
     torch = _torch()
-    if not path.is_file():
-        raise CheckpointError(f"{path}: missing (the checkpoint {path.parent} is incomplete)")
     try:
-        loaded = torch.load(path, map_location="cpu", weights_only=True)
+        loaded = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as error:  # torch raises several types for a damaged or foreign file
         raise CheckpointError(f"{path}: not a weights-only PyTorch file ({type(error).__name__}: {error})") from None
     if not isinstance(loaded, Mapping) or not all(isinstance(value, torch.Tensor) for value in loaded.values()):
@@ -327,16 +326,73 @@ def _load_state_dict(path: Path) -> dict[str, Any]:
     return dict(loaded)
 
 
+_READ_ATTEMPTS = 10
+
+
+class _Replaced(Exception):
+    """The directory was swapped out (and is being deleted) while it was read."""
+
+
+class _Directory:
+    """Files read through one open directory: all from the same checkpoint even if the path is swapped meanwhile."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        try:
+            self.fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+        except OSError as error:
+            raise CheckpointError(f"{path}: cannot open the checkpoint directory: {error.strerror}") from None
+
+    def close(self) -> None:
+        os.close(self.fd)
+
+    def read(self, name: str) -> bytes:
+        try:
+            with open(name, "rb", opener=lambda file, flags: os.open(file, flags, dir_fd=self.fd)) as stream:
+                return stream.read()
+        except FileNotFoundError:
+            if self._replaced():
+                raise _Replaced from None
+            raise CheckpointError(f"{self.path / name}: missing (the checkpoint {self.path} is incomplete)") from None
+        except OSError as error:
+            raise CheckpointError(f"{self.path / name}: cannot read: {error.strerror}") from None
+
+    def names(self) -> list[str]:
+        return os.listdir(self.fd)
+
+    def _replaced(self) -> bool:
+        try:
+            return os.stat(self.path).st_ino != os.fstat(self.fd).st_ino
+        except OSError:
+            return True
+
+
 def read_checkpoint(path: str | Path) -> Checkpoint:
-    """Read and check one checkpoint directory (see resolve_checkpoint for run directories and @best)."""
+    """Read and check one checkpoint directory (see resolve_checkpoint for run directories and @best).
+
+    The files are read through one open directory, so a directory replaced meanwhile (a trainer rewriting
+    `latest`) never gives a mix of two checkpoints; the read then starts again on the new one."""
     path = Path(path)
     if not (path / META_FILE).is_file():
         raise CheckpointError(f"{path}: not a checkpoint directory (no {META_FILE})")
-    meta = CheckpointMeta.from_json(path / META_FILE)
+    for _ in range(_READ_ATTEMPTS):
+        directory = _Directory(path)
+        try:
+            return _read(directory)
+        except _Replaced:
+            continue
+        finally:
+            directory.close()
+    raise CheckpointError(f"{path}: replaced {_READ_ATTEMPTS} times while being read")
+
+
+def _read(directory: _Directory) -> Checkpoint:
+    path = directory.path
+    meta = CheckpointMeta.from_json(path / META_FILE, directory.read(META_FILE).decode("utf-8"))
     actors = {}
     for agent, name in enumerate(AGENT_NAMES):
         file = path / _actor_file(name)
-        state_dict = _load_state_dict(file)
+        state_dict = _state_dict_of(file, directory.read(file.name))
         _check_state_dict(file, state_dict,
                           _expected_shapes(meta, "actor", meta.dims.actor_input[agent], meta.dims.n_actions[agent]))
         digest = weights_sha256(state_dict)
@@ -346,11 +402,11 @@ def read_checkpoint(path: str | Path) -> Checkpoint:
         actors[name] = state_dict
     critics = {}
     for key, (file_name, n_in) in _critic_slots(meta).items():
-        state_dict = _load_state_dict(path / file_name)
+        state_dict = _state_dict_of(path / file_name, directory.read(file_name))
         _check_state_dict(path / file_name, state_dict, _expected_shapes(meta, "critic", n_in, 1))
         critics[key] = state_dict
     known = {META_FILE, *map(_actor_file, AGENT_NAMES), *(file for file, _ in _critic_slots(meta).values())}
-    extra = tuple(sorted(entry.name for entry in path.iterdir() if entry.name not in known))
+    extra = tuple(sorted(name for name in directory.names() if name not in known))
     return Checkpoint(path, meta, actors, critics, extra)
 
 
