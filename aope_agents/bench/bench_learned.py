@@ -22,8 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from aope_agents.learned.mlp import MaskedActor
-from aope_agents.learned.policy import LearnedPolicy, learned_policy_id
+from aope_agents.learned.policy import learned_policy
 from aope_agents.policies.policy import PolicyBatch, PolicyRequest, PolicySource
 from aope_agents.policies.registry import JointPolicy, resolve
 from aope_agents.rollout.episode import run_vec_episodes
@@ -55,8 +54,7 @@ def _random_policy(orders: OrderSet, seed: int) -> JointPolicy:
         for layer, (rows, columns, gain) in zip((0, 2, 4), sizes, strict=True):
             state_dict[f"actor.{layer}.weight"] = _orthogonal(rng, rows, columns, gain)
             state_dict[f"actor.{layer}.bias"] = np.zeros(rows, np.float32)
-        policy_id = learned_policy_id("bench", orders.name, f"{seed:08x}", greedy=False)
-        policies.append(LearnedPolicy(agent, MaskedActor(state_dict), policy_id, False, PolicySource("bench", "")))
+        policies.append(learned_policy(agent, "cdsc", orders.name, state_dict, False, PolicySource("bench", "")))
     return JointPolicy(tuple(policies))  # type: ignore[arg-type]
 
 

@@ -48,6 +48,7 @@ __all__ = [
     "authors_actor_files",
     "authors_model_file",
     "bundled_checkpoint",
+    "learned_policy",
     "learned_policy_id",
 ]
 
@@ -130,6 +131,14 @@ def _needs_orders(kind: str, orders: OrderSet | None) -> OrderSet:
     return orders
 
 
+def learned_policy(agent: AgentId, framework: str, orders_name: str, state_dict: Mapping[str, Any], greedy: bool,
+                   source: PolicySource) -> LearnedPolicy:
+    """One agent's policy from its actor's state_dict (e.g. a trainer's current weights, without a checkpoint);
+    JointPolicy(tuple(learned_policy(a, …) for a in AgentId)) makes the joint policy."""
+    policy_id = learned_policy_id(framework, orders_name, weights_sha256(state_dict), greedy)
+    return LearnedPolicy(agent, MaskedActor(state_dict), policy_id, greedy, source)
+
+
 def _factory(framework: str, orders_name: str, actors: Mapping[str, Mapping[str, Any]], greedy: bool,
              source: PolicySource) -> AgentFactory:
     """Build each agent's policy once, on first use."""
@@ -138,9 +147,7 @@ def _factory(framework: str, orders_name: str, actors: Mapping[str, Mapping[str,
     def make(agent: AgentId) -> Policy:
         agent = AgentId(agent)
         if agent not in built:
-            state_dict = actors[AGENT_NAMES[agent]]
-            policy_id = learned_policy_id(framework, orders_name, weights_sha256(state_dict), greedy)
-            built[agent] = LearnedPolicy(agent, MaskedActor(state_dict), policy_id, greedy, source)
+            built[agent] = learned_policy(agent, framework, orders_name, actors[AGENT_NAMES[agent]], greedy, source)
         return built[agent]
 
     return make
