@@ -3,10 +3,12 @@
     scripts/bench_learned.sh [--orders LM,HM] [--batch 16] [--json out.json]
 
 Networks: the §16.1 actors with random orthogonal weights (numpy, seeded; speed does not depend on the values).
+Times are this process's CPU time (time.process_time, as bench_sim), so other work on the machine disturbs them
+less than wall time.
 Figures per order set:
-  act_batch_us.<AGENT>      median µs of one LearnedPolicy.act_batch call on `batch` rows (the lockstep width)
-  act_us.<AGENT>            median µs of one act() call (one decision, as the ROS agent node answers)
-  lockstep_episodes_s       wall time of `batch` whole episodes in one VecSimulator with the learned policies
+  act_batch_us.<AGENT>      median CPU µs of one LearnedPolicy.act_batch call on `batch` rows (the lockstep width)
+  act_us.<AGENT>            median CPU µs of one act() call (one decision, as the ROS agent node answers)
+  lockstep_episodes_s       CPU time of `batch` whole episodes in one VecSimulator with the learned policies
   random_lockstep_episodes_s  the same episodes with random:0 (the simulator's share of that time)
 """
 
@@ -63,10 +65,10 @@ def _median_us(call: Callable[[], object], repeats: int) -> float:
         call()
     samples = []
     for _ in range(5):
-        start = time.perf_counter()
+        start = time.process_time()
         for _ in range(repeats):
             call()
-        samples.append((time.perf_counter() - start) / repeats * 1e6)
+        samples.append((time.process_time() - start) / repeats * 1e6)
     return statistics.median(samples)
 
 
@@ -99,9 +101,9 @@ def bench_orders(orders: OrderSet, config: BenchLearnedConfig) -> dict[str, Any]
     seeds = list(range(1, rows + 1))
     timings = {}
     for name, policy in (("lockstep_episodes_s", joint), ("random_lockstep_episodes_s", resolve("random:0", orders))):
-        start = time.perf_counter()
+        start = time.process_time()
         run_vec_episodes(vec, policy, seeds)
-        timings[name] = time.perf_counter() - start
+        timings[name] = time.process_time() - start
     return {"orders": orders.name, "batch": rows, "act_batch_us": act_batch_us, "act_us": act_us, **timings}
 
 
