@@ -334,7 +334,8 @@ class _Replaced(Exception):
 
 
 class _Directory:
-    """Files read through one open directory: all from the same checkpoint even if the path is swapped meanwhile."""
+    """A checkpoint's files opened at once through one open directory: all from the same checkpoint even if the
+    path is swapped meanwhile (an open file stays readable after the old directory is deleted)."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
@@ -342,23 +343,33 @@ class _Directory:
             self.fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
         except OSError as error:
             raise CheckpointError(f"{path}: cannot open the checkpoint directory: {error.strerror}") from None
+        self.files: dict[str, Any] = {}
+        try:
+            self.names = os.listdir(self.fd)
+            for name in self.names:
+                if name == META_FILE or name.endswith(".pt") and name.startswith(("actor_", "critic")):
+                    self.files[name] = open(name, "rb", opener=self._opener)
+        except FileNotFoundError:
+            self.close()
+            raise _Replaced from None
+        except OSError as error:
+            self.close()
+            raise CheckpointError(f"{path}: cannot read the checkpoint: {error.strerror}") from None
+
+    def _opener(self, name: str, flags: int) -> int:
+        return os.open(name, flags, dir_fd=self.fd)
 
     def close(self) -> None:
+        for stream in self.files.values():
+            stream.close()
         os.close(self.fd)
 
     def read(self, name: str) -> bytes:
-        try:
-            with open(name, "rb", opener=lambda file, flags: os.open(file, flags, dir_fd=self.fd)) as stream:
-                return stream.read()
-        except FileNotFoundError:
-            if self._replaced():
-                raise _Replaced from None
-            raise CheckpointError(f"{self.path / name}: missing (the checkpoint {self.path} is incomplete)") from None
-        except OSError as error:
-            raise CheckpointError(f"{self.path / name}: cannot read: {error.strerror}") from None
-
-    def names(self) -> list[str]:
-        return os.listdir(self.fd)
+        if name not in self.files:
+            if self._replaced():  # listed after the old directory's deletion began
+                raise _Replaced
+            raise CheckpointError(f"{self.path / name}: missing (the checkpoint {self.path} is incomplete)")
+        return self.files[name].read()
 
     def _replaced(self) -> bool:
         try:
@@ -376,13 +387,14 @@ def read_checkpoint(path: str | Path) -> Checkpoint:
     if not (path / META_FILE).is_file():
         raise CheckpointError(f"{path}: not a checkpoint directory (no {META_FILE})")
     for _ in range(_READ_ATTEMPTS):
-        directory = _Directory(path)
         try:
-            return _read(directory)
+            directory = _Directory(path)
+            try:
+                return _read(directory)
+            finally:
+                directory.close()
         except _Replaced:
             continue
-        finally:
-            directory.close()
     raise CheckpointError(f"{path}: replaced {_READ_ATTEMPTS} times while being read")
 
 
@@ -406,7 +418,7 @@ def _read(directory: _Directory) -> Checkpoint:
         _check_state_dict(path / file_name, state_dict, _expected_shapes(meta, "critic", n_in, 1))
         critics[key] = state_dict
     known = {META_FILE, *map(_actor_file, AGENT_NAMES), *(file for file, _ in _critic_slots(meta).values())}
-    extra = tuple(sorted(name for name in directory.names() if name not in known))
+    extra = tuple(sorted(name for name in directory.names if name not in known))
     return Checkpoint(path, meta, actors, critics, extra)
 
 
