@@ -6,7 +6,7 @@ The forward pass runs in the compiled core (aope_sim_node/src/mlp.hpp) in float3
 trainer updates, and gives the same bits for any batch size and thread count: every output is its bias plus the
 products added one input after another (no BLAS, whose kernels change the order with the batch shape), without
 fused multiply-adds, with a tanh built from IEEE basic operations. So an episode is the same in one process or
-many, batched or not, headless or over ROS. One call on a batch of 16 LM rows takes 25–35 µs of CPU on the
+many, batched or not, headless or over ROS. One call on a batch of 16 LM rows takes 24–36 µs of CPU on the
 project's machine (scripts/bench_learned.sh); the AVX2 build is chosen at load time where the CPU has it.
 
 Sampling draws u from the counter-based generator aope_sim_node.sim.counter_rng keyed by (episode seed, agent,
