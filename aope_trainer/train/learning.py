@@ -14,10 +14,8 @@ from aope_agents.learned.checkpoint import (
     CheckpointMeta,
     RunCheckpoints,
     read_checkpoint,
-    weights_sha256,
 )
-from aope_agents.learned.mlp import MaskedActor
-from aope_agents.learned.policy import LearnedPolicy, learned_policy_id
+from aope_agents.learned.policy import learned_policy
 from aope_agents.policies.errors import PolicyError
 from aope_agents.policies.policy import PolicySource
 from aope_agents.policies.registry import JointPolicy
@@ -66,13 +64,8 @@ def new_learner(framework: str, dims: object, config: PPOConfig, seed: int) -> L
 def acting_policy(learner: Learner, framework: str, orders: OrderSet, source: str = "train") -> JointPolicy:
     """The learner's current actors as the four agents' (sampling) policies, ids as any learned policy's."""
     actors = learner.actor_state_dicts()
-    policies = []
-    for agent in AgentId:
-        state_dict = actors[agent]
-        policy_id = learned_policy_id(framework, orders.name, weights_sha256(state_dict), greedy=False)
-        policies.append(LearnedPolicy(agent, MaskedActor(state_dict), policy_id, False,
-                                      PolicySource(spec=source, path=source)))
-    return JointPolicy(tuple(policies))  # type: ignore[arg-type]
+    return JointPolicy(tuple(learned_policy(agent, framework, orders.name, actors[agent], False,  # type: ignore[arg-type]
+                                            PolicySource(spec=source, path=source)) for agent in AgentId))
 
 
 def check_on_policy(data: Dataset, policy: JointPolicy) -> None:
