@@ -12,7 +12,6 @@ import torch
 from learned_support import make_checkpoint, random_networks
 
 from aope_agents.learned.checkpoint import (
-    CHECKPOINT_EVERY,
     SHARED_CRITIC,
     CheckpointError,
     CheckpointMeta,
@@ -113,11 +112,16 @@ def test_reading_while_the_directory_is_rewritten(tmp_path: Path, lm) -> None:
     assert seen == {0, 1}
 
 
+CHECKPOINT_EVERY = 25
+"""the trainer's periodic checkpoints in this test (the paper's)"""
+
+
 def test_run_directory_and_selectors(tmp_path: Path, lm) -> None:
     run = RunCheckpoints(tmp_path / "run")
     actors, critics = _state_dicts(lm, "cdsc")
     for iteration in (CHECKPOINT_EVERY - 1, CHECKPOINT_EVERY, CHECKPOINT_EVERY + 1):
-        written = run.save(_meta(lm, iteration=iteration), actors, critics, best=iteration == CHECKPOINT_EVERY)
+        written = run.save(_meta(lm, iteration=iteration), actors, critics, best=iteration == CHECKPOINT_EVERY,
+                           periodic=iteration % CHECKPOINT_EVERY == 0)
         assert (run.path("latest") in written) and (run.path(iteration) in written) == (iteration % 25 == 0)
     assert run.iterations() == [CHECKPOINT_EVERY]
     assert resolve_checkpoint(str(tmp_path / "run")) == run.path("latest")

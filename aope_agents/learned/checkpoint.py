@@ -7,7 +7,7 @@
     CKPT/meta.json                                          CheckpointMeta
     CKPT/<extra>                                            files of the trainer's own (e.g. trainer_state.pt)
 
-A run directory keeps RUN/checkpoints/iter_NNNNNN/ (every CHECKPOINT_EVERY iterations), RUN/checkpoints/latest/
+A run directory keeps RUN/checkpoints/iter_NNNNNN/ (the trainer's periodic ones), RUN/checkpoints/latest/
 and RUN/checkpoints/best/; every one is a full checkpoint directory, written into a temporary directory and
 renamed into place (an existing one is swapped out in one rename). Weights are read with
 torch.load(weights_only=True) and checked against meta.json, naming file and key. torch is imported only when a
@@ -38,7 +38,6 @@ from aope_sim_node.sim.orders import OrderSet
 from aope_sim_node.sim.simulator import Dimensions
 
 __all__ = [
-    "CHECKPOINT_EVERY",
     "FRAMEWORKS",
     "FORMAT_VERSION",
     "META_FILE",
@@ -70,8 +69,6 @@ SHARED_CRITIC = "shared"
 
 FORMAT_VERSION = 1
 META_FILE = "meta.json"
-CHECKPOINT_EVERY = 25
-"""Iterations between the periodic checkpoints iter_NNNNNN of a run, as in the paper's code."""
 
 _LAYERS = (0, 2, 4)
 """Indices of the Linear layers in the authors' nn.Sequential (tanh at 1 and 3)."""
@@ -491,11 +488,11 @@ class RunCheckpoints:
                       if (match := _ITERATION_DIR.fullmatch(entry.name)) and (entry / META_FILE).is_file())
 
     def save(self, meta: CheckpointMeta, actors: Mapping[str, StateDict], critics: Mapping[str, StateDict],
-             extra: Mapping[str, Any] | None = None, best: bool = False) -> list[Path]:
-        """Write `latest`, `iter_NNNNNN` when meta.iteration is a multiple of CHECKPOINT_EVERY, and `best` when
-        asked; returns the directories written."""
+             extra: Mapping[str, Any] | None = None, best: bool = False, periodic: bool = False) -> list[Path]:
+        """Write `latest`, `iter_NNNNNN` when `periodic` (the trainer's schedule) and `best` when asked; returns the
+        directories written."""
         kinds: list[str | int] = [_LATEST]
-        if meta.iteration % CHECKPOINT_EVERY == 0:
+        if periodic:
             kinds.append(meta.iteration)
         if best:
             kinds.append(_BEST)
