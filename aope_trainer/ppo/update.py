@@ -282,6 +282,8 @@ class _Stack:
         self.dh2 = torch.empty(self.n, batch, hidden, dtype=self.dtype)
         self.tmp1 = torch.empty(self.n, batch, hidden, dtype=self.dtype)
         self.tmp2 = torch.empty(self.n, batch, hidden, dtype=self.dtype)
+        self.z3 = torch.empty(self.n, batch, self.out_max, dtype=self.dtype)
+        self.dz3 = torch.empty(self.n, batch, self.out_max, dtype=self.dtype)
 
     def _linears(self, i: int) -> list[nn.Linear]:
         return [layer for layer in self.modules[i] if isinstance(layer, nn.Linear)]
@@ -323,17 +325,15 @@ class _Stack:
                 entry["exp_avg_sq"] = layouts[2][index][i][region].clone()
 
     def pack(self, columns: list[list[np.ndarray]], plans: list[np.ndarray]) -> None:
-        """Packed float32 rows (network i's columns side by side; one zero row at the end for padded batch slots)
-        and the gather indices of every step."""
-        width = sum(part.shape[1] for part in columns[0])
+        """Packed rows (network i's columns side by side; one zero row at the end for padded batch slots) and the
+        gather indices of every step."""
+        self.part_widths = [part.shape[1] for part in columns[0]]
+        width = sum(self.part_widths)
         sizes = [len(parts[0]) for parts in columns]
         rows = np.zeros((sum(sizes) + 1, width), torch.empty(0, dtype=self.dtype).numpy().dtype)
         starts = np.concatenate([[0], np.cumsum(sizes)])
         for i, parts in enumerate(columns):
-            col = 0
-            for part in parts:
-                rows[starts[i] : starts[i + 1], col : col + part.shape[1]] = part
-                col += part.shape[1]
+            rows[starts[i] : starts[i + 1]] = np.concatenate(parts, axis=1)
         self.rows = torch.from_numpy(rows)
         self.row_buffer = torch.empty(self.n * max(self.batch, 1), width, dtype=self.dtype)
         pad = sum(sizes)
@@ -341,39 +341,68 @@ class _Stack:
         for i, plan in enumerate(plans):
             index[: len(plan), i, : plan.shape[1] if plan.size else 0] = plan + starts[i]
         self.index = torch.from_numpy(index.reshape(self.max_steps, -1))
+        self._prefixes: dict[int, _Prefix] = {}
 
-    def gather(self, s: int, m: int) -> torch.Tensor:
-        size = m * self.batch
-        out = torch.index_select(self.rows, 0, self.index[s, :size], out=self.row_buffer[:size])
-        return out.view(m, self.batch, -1)
+    def prefix(self, s: int) -> _Prefix:
+        """Step s's gathered rows, in the views of its active networks (built once per prefix length)."""
+        m = int(self.active[s])
+        if m not in self._prefixes:
+            self._prefixes[m] = _Prefix(self, m)
+        view = self._prefixes[m]
+        torch.index_select(self.rows, 0, self.index[s, : view.size], out=view.rows)
+        return view
 
-    def hidden(self, m: int, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        h1 = _tanh(torch.baddbmm(self.b1[:m].unsqueeze(1), x, self.w1[:m].transpose(1, 2), beta=2, alpha=2,
-                                 out=self.h1[:m]))
-        h2 = _tanh(torch.baddbmm(self.b2[:m].unsqueeze(1), h1, self.w2[:m].transpose(1, 2), beta=2, alpha=2,
-                                 out=self.h2[:m]))
-        return h1, h2
+    def hidden(self, v: _Prefix) -> None:
+        _tanh(torch.baddbmm(v.b1, v.x, v.w1t, beta=2, alpha=2, out=v.h1))
+        _tanh(torch.baddbmm(v.b2, v.h1, v.w2t, beta=2, alpha=2, out=v.h2))
 
-    def backward(self, m: int, x: torch.Tensor, h1: torch.Tensor, h2: torch.Tensor, dz3: torch.Tensor) -> None:
-        """Gradients of all layers into self.grad, from the output layer's gradient dz3 [m, batch, out]."""
-        torch.bmm(dz3.transpose(1, 2), h2, out=self.gw3[:m])
-        torch.sum(dz3, 1, out=self.gb3[:m])
-        dz2 = torch.bmm(dz3, self.w3[:m], out=self.dh2[:m])
-        dz2.sub_(torch.mul(h2, h2, out=self.tmp2[:m]).mul_(dz2))  # tanh' = 1 − h²
-        torch.bmm(dz2.transpose(1, 2), h1, out=self.gw2[:m])
-        torch.sum(dz2, 1, out=self.gb2[:m])
-        dz1 = torch.bmm(dz2, self.w2[:m], out=self.dh1[:m])
-        dz1.sub_(torch.mul(h1, h1, out=self.tmp1[:m]).mul_(dz1))
-        torch.bmm(dz1.transpose(1, 2), x, out=self.gw1[:m])
-        torch.sum(dz1, 1, out=self.gb1[:m])
+    def backward(self, v: _Prefix) -> None:
+        """Gradients of all layers into self.grad, from the output layer's gradient in v.dz3 [m, batch, out]."""
+        torch.bmm(v.dz3t, v.h2, out=v.gw3)
+        torch.sum(v.dz3, 1, out=v.gb3)
+        dz2 = torch.bmm(v.dz3, v.w3, out=v.dh2)
+        dz2.sub_(torch.mul(v.h2, v.h2, out=v.tmp2).mul_(dz2))  # tanh' = 1 − h²
+        torch.bmm(v.dh2t, v.h1, out=v.gw2)
+        torch.sum(dz2, 1, out=v.gb2)
+        dz1 = torch.bmm(dz2, v.w2, out=v.dh1)
+        dz1.sub_(torch.mul(v.h1, v.h1, out=v.tmp1).mul_(dz1))
+        torch.bmm(v.dh1t, v.x, out=v.gw1)
+        torch.sum(dz1, 1, out=v.gb1)
 
-    def adam(self, m: int) -> None:
-        """torch.optim.Adam's step on the m active networks at once (its fused kernel; per-network step counts)."""
-        torch._foreach_add_(self.step_counts[:m], 1)
-        torch._fused_adam_(self.param_rows[:m], self.grad_rows[:m], self.exp_avg_rows[:m], self.exp_avg_sq_rows[:m],
-                           [], self.step_counts[:m], lr=self.lr, beta1=self.config.adam_beta1,
-                           beta2=self.config.adam_beta2, weight_decay=0.0, eps=self.config.adam_eps, amsgrad=False,
-                           maximize=False)
+    def adam(self, v: _Prefix) -> None:
+        """torch.optim.Adam's step on the active networks at once (its fused kernel; per-network step counts)."""
+        torch._foreach_add_(v.step_counts, 1)
+        torch._fused_adam_(v.params, v.grads, v.exp_avgs, v.exp_avg_sqs, [], v.step_counts, lr=self.lr,
+                           beta1=self.config.adam_beta1, beta2=self.config.adam_beta2, weight_decay=0.0,
+                           eps=self.config.adam_eps, amsgrad=False, maximize=False)
+
+
+class _Prefix:
+    """The views of a stack's first m networks that a step uses: layers, gradients, activations and the packed
+    row columns (parts of width 1 keep a trailing dimension of 1)."""
+
+    def __init__(self, stack: _Stack, m: int) -> None:
+        batch = stack.batch
+        self.size = m * batch
+        self.rows = stack.row_buffer[: self.size]
+        rows = self.rows.view(m, batch, -1)
+        bounds = np.concatenate([[0], np.cumsum(stack.part_widths)])
+        self.parts = [rows[:, :, a:b] for a, b in zip(bounds[:-1], bounds[1:])]
+        self.x = self.parts[0]
+        self.b1, self.b2, self.b3 = (b[:m].unsqueeze(1) for b in (stack.b1, stack.b2, stack.b3))
+        self.w1t, self.w2t, self.w3t = (w[:m].transpose(1, 2) for w in (stack.w1, stack.w2, stack.w3))
+        self.w2, self.w3 = stack.w2[:m], stack.w3[:m]
+        self.gw1, self.gb1, self.gw2, self.gb2, self.gw3, self.gb3 = (
+            g[:m] for g in (stack.gw1, stack.gb1, stack.gw2, stack.gb2, stack.gw3, stack.gb3))
+        self.h1, self.h2, self.dh1, self.dh2, self.tmp1, self.tmp2 = (
+            t[:m] for t in (stack.h1, stack.h2, stack.dh1, stack.dh2, stack.tmp1, stack.tmp2))
+        self.dh1t, self.dh2t = self.dh1.transpose(1, 2), self.dh2.transpose(1, 2)
+        self.z3 = stack.z3[:m]
+        self.dz3 = stack.dz3[:m]
+        self.dz3t = self.dz3.transpose(1, 2)
+        self.params, self.grads = stack.param_rows[:m], stack.grad_rows[:m]
+        self.exp_avgs, self.exp_avg_sqs = stack.exp_avg_rows[:m], stack.exp_avg_sq_rows[:m]
+        self.step_counts = stack.step_counts[:m]
 
 
 def _tanh(doubled: torch.Tensor) -> torch.Tensor:
@@ -404,22 +433,17 @@ class _ActorStack(_Stack):
             scale = np.full((n, 1), -1.0 / max(agent_plan.shape[1], 1), d.inputs.dtype)
             columns.append([inputs, log_mask, one_hot, d.advantages[:, None], d.old_log_probs[:, None], scale])
         self.pack(columns, plans)
-        self.ratios = torch.empty(self.max_steps, self.n, max(self.batch, 1), dtype=self.dtype)
-        self.z3 = torch.empty(self.n, max(self.batch, 1), self.out_max, dtype=self.dtype)
-        self.dz3 = torch.empty_like(self.z3)
+        self.ratios = torch.empty(self.max_steps, self.n, max(self.batch, 1), 1, dtype=self.dtype)
 
     def step(self, s: int) -> None:
-        m, a, width = int(self.active[s]), self.out_max, self.in_max
-        rows = self.gather(s, m)
-        x = rows[:, :, :width]
-        log_mask, one_hot = rows[:, :, width : width + a], rows[:, :, width + a : width + 2 * a]
-        advantage, old_log_prob, scale = (rows[:, :, width + 2 * a + j] for j in range(3))
-        h1, h2 = self.hidden(m, x)
-        log_pi = torch.baddbmm(self.b3[:m].unsqueeze(1), h2, self.w3[:m].transpose(1, 2), out=self.z3[:m])
+        v = self.prefix(s)
+        _, log_mask, one_hot, advantage, old_log_prob, scale = v.parts
+        self.hidden(v)
+        log_pi = torch.baddbmm(v.b3, v.h2, v.w3t, out=v.z3)
         log_pi = torch.log_softmax(log_pi.add_(log_mask), -1)
-        pi = torch.exp(log_pi, out=self.dz3[:m])
-        log_ratio = (log_pi * one_hot).sum(-1).sub_(old_log_prob)
-        ratio = torch.exp(log_ratio, out=self.ratios[s, :m])
+        pi = torch.exp(log_pi, out=v.dz3)
+        log_ratio = (log_pi * one_hot).sum(-1, keepdim=True).sub_(old_log_prob)
+        ratio = torch.exp(log_ratio, out=self.ratios[s, : len(v.params)])
         surrogate = ratio * advantage
         clipped = torch.clamp(ratio, 1 - self.config.clip, 1 + self.config.clip).mul_(advantage)
         # d(−mean min(ρA, clip(ρ)A))/d log π̂(a) = −ρA/batch where the unclipped term is the minimum, else 0
@@ -427,12 +451,12 @@ class _ActorStack(_Stack):
         if self.config.ent_coef:
             # d(−c·mean H)/dz_j = (c/batch)·π_j·(log π_j + H), H = −Σ π log π
             entropy = -(pi * log_pi).sum(-1, keepdim=True)
-            entropy_term = (pi * (log_pi + entropy)).mul_((-self.config.ent_coef * scale).unsqueeze(-1))
-        dz3 = pi.neg_().add_(one_hot).mul_(coefficient.unsqueeze(-1))  # (onehot − π)·coefficient
+            entropy_term = (pi * (log_pi + entropy)).mul_(scale * -self.config.ent_coef)
+        dz3 = pi.neg_().add_(one_hot).mul_(coefficient)  # (onehot − π)·coefficient
         if self.config.ent_coef:
             dz3.add_(entropy_term)
-        self.backward(m, x, h1, h2, dz3)
-        self.adam(m)
+        self.backward(v)
+        self.adam(v)
 
 
 class _CriticStack(_Stack):
@@ -451,19 +475,16 @@ class _CriticStack(_Stack):
             scale = np.full((len(d), 1), 2.0 * config.vf_coef / max(key_plan.shape[1], 1), d.inputs.dtype)
             columns.append([inputs, d.returns[:, None], scale])
         self.pack(columns, plans)
-        self.values = torch.empty(self.max_steps, self.n, max(self.batch, 1), dtype=self.dtype)
-        self.dz3 = torch.empty(self.n, max(self.batch, 1), 1, dtype=self.dtype)
+        self.values = torch.empty(self.max_steps, self.n, max(self.batch, 1), 1, dtype=self.dtype)
 
     def step(self, s: int) -> None:
-        m, width = int(self.active[s]), self.in_max
-        rows = self.gather(s, m)
-        x, target, scale = rows[:, :, :width], rows[:, :, width : width + 1], rows[:, :, width + 1 : width + 2]
-        h1, h2 = self.hidden(m, x)
-        value = torch.baddbmm(self.b3[:m].unsqueeze(1), h2, self.w3[:m].transpose(1, 2),
-                              out=self.values[s, :m].unsqueeze(-1))
-        dz3 = torch.sub(value, target, out=self.dz3[:m]).mul_(scale)  # d(vf·mean (V − C)²)/dV
-        self.backward(m, x, h1, h2, dz3)
-        self.adam(m)
+        v = self.prefix(s)
+        _, target, scale = v.parts
+        self.hidden(v)
+        value = torch.baddbmm(v.b3, v.h2, v.w3t, out=self.values[s, : len(v.params)])
+        torch.sub(value, target, out=v.dz3).mul_(scale)  # d(vf·mean (V − C)²)/dV
+        self.backward(v)
+        self.adam(v)
 
 
 def _by_steps(keys: list, plans: dict) -> list:
@@ -501,10 +522,10 @@ def fast_update(nets: Networks, data: UpdateData, plan: Plan, config: PPOConfig,
     values: dict[str, np.ndarray] = {}
     if actors is not None:
         actors.store()
-        ratios = {a: actors.ratios[: len(plan.actors[a]), i, : plan.actors[a].shape[1]].numpy().copy()
+        ratios = {a: actors.ratios[: len(plan.actors[a]), i, : plan.actors[a].shape[1], 0].numpy().copy()
                   for i, a in enumerate(agents)}
     if critics is not None:
         critics.store()
-        values = {k: critics.values[: len(plan.critics[k]), i, : plan.critics[k].shape[1]].numpy().copy()
+        values = {k: critics.values[: len(plan.critics[k]), i, : plan.critics[k].shape[1], 0].numpy().copy()
                   for i, k in enumerate(keys)}
     return _diagnostics(data, plan, config, ratios, values)
