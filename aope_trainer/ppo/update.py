@@ -272,7 +272,9 @@ class _Stack:
         if len(rates) != 1:
             raise ValueError(f"stacked networks need one learning rate, got {sorted(rates)}")
         self.lr = float(rates.pop())
-        self.step_counts = [torch.tensor(float(steps)) for steps in self.steps]
+        # Adam step counts: one float32 tensor (one add per step), 0-d views for the fused kernel
+        self.step_count = torch.tensor(self.steps, dtype=torch.float32)
+        self.step_counts = list(self.step_count.unbind(0))
         self.param_rows, self.grad_rows, self.exp_avg_rows, self.exp_avg_sq_rows = (
             list(buffer.unbind(0)) for buffer in (self.param, self.grad, self.exp_avg, self.exp_avg_sq))
         batch = max(self.batch, 1)
@@ -371,7 +373,7 @@ class _Stack:
 
     def adam(self, v: _Prefix) -> None:
         """torch.optim.Adam's step on the active networks at once (its fused kernel; per-network step counts)."""
-        torch._foreach_add_(v.step_counts, 1)
+        v.step_count.add_(1)
         torch._fused_adam_(v.params, v.grads, v.exp_avgs, v.exp_avg_sqs, [], v.step_counts, lr=self.lr,
                            beta1=self.config.adam_beta1, beta2=self.config.adam_beta2, weight_decay=0.0,
                            eps=self.config.adam_eps, amsgrad=False, maximize=False)
@@ -402,7 +404,7 @@ class _Prefix:
         self.dz3t = self.dz3.transpose(1, 2)
         self.params, self.grads = stack.param_rows[:m], stack.grad_rows[:m]
         self.exp_avgs, self.exp_avg_sqs = stack.exp_avg_rows[:m], stack.exp_avg_sq_rows[:m]
-        self.step_counts = stack.step_counts[:m]
+        self.step_count, self.step_counts = stack.step_count[:m], stack.step_counts[:m]
 
 
 def _tanh(doubled: torch.Tensor) -> torch.Tensor:
