@@ -65,7 +65,8 @@ def _as_double(data: UpdateData) -> UpdateData:
     return UpdateData(
         data.framework,
         {a: ActorData(d.inputs.astype(np.float64), d.masks.astype(np.float64), d.actions,
-                      d.old_log_probs.astype(np.float64), d.advantages.astype(np.float64)) for a, d in data.actors.items()},
+                      d.old_log_probs.astype(np.float64), d.advantages.astype(np.float64))
+         for a, d in data.actors.items()},
         {k: CriticData(d.inputs.astype(np.float64), d.returns.astype(np.float64)) for k, d in data.critics.items()},
     )
 
@@ -106,7 +107,8 @@ def test_fast_update_equals_the_reference(bags: dict[str, Dataset], dims: Dimens
         if bag == "two":
             assert min(len(p) for p in plan.actors.values()) >= 2 and max(len(p) for p in plan.critics.values()) >= 10
         else:
-            assert plan.actors[AgentId.FR].shape == (2, len(data.actors[AgentId.FR])) and len(data.actors[AgentId.FR]) < 64
+            n_fr = len(data.actors[AgentId.FR])
+            assert n_fr < 64 and plan.actors[AgentId.FR].shape == (2, n_fr)
         got = fast_update(fast, data, plan, config, threads=1 + round_)
         expected = reference_update(reference, data, plan, config)
         _assert_same_state(fast, reference, atol=1e-5)

@@ -326,18 +326,24 @@ class _Stack:
                 entry["exp_avg"] = layouts[1][index][i][region].clone()
                 entry["exp_avg_sq"] = layouts[2][index][i][region].clone()
 
-    def pack(self, columns: list[list[np.ndarray]], plans: list[np.ndarray]) -> None:
-        """Packed rows (network i's columns side by side; one zero row at the end for padded batch slots) and the
-        gather indices of every step."""
-        self.part_widths = [part.shape[1] for part in columns[0]]
-        width = sum(self.part_widths)
-        sizes = [len(parts[0]) for parts in columns]
-        rows = np.zeros((sum(sizes) + 1, width), torch.empty(0, dtype=self.dtype).numpy().dtype)
+    def pack(self, widths: list[int], columns: list[list[np.ndarray | float]], plans: list[np.ndarray]) -> None:
+        """Packed rows and the gather indices of every step: network i's columns side by side, part j in `widths[j]`
+        columns (an array narrower than that is zero-padded, a float fills its column), one zero row at the end
+        for padded batch slots."""
+        self.part_widths = widths
+        bounds = np.concatenate([[0], np.cumsum(widths)])
+        sizes = [len(parts[0]) for parts in columns]  # type: ignore[arg-type]
+        rows = np.zeros((sum(sizes) + 1, bounds[-1]), torch.empty(0, dtype=self.dtype).numpy().dtype)
         starts = np.concatenate([[0], np.cumsum(sizes)])
         for i, parts in enumerate(columns):
-            rows[starts[i] : starts[i + 1]] = np.concatenate(parts, axis=1)
+            for j, part in enumerate(parts):
+                target = rows[starts[i] : starts[i + 1], bounds[j] : bounds[j + 1]]
+                if isinstance(part, np.ndarray):
+                    target[:, : part.shape[1] if part.ndim == 2 else 1] = part.reshape(len(target), -1)
+                else:
+                    target[:] = part
         self.rows = torch.from_numpy(rows)
-        self.row_buffer = torch.empty(self.n * max(self.batch, 1), width, dtype=self.dtype)
+        self.row_buffer = torch.empty(self.n * max(self.batch, 1), int(bounds[-1]), dtype=self.dtype)
         pad = sum(sizes)
         index = np.full((self.max_steps, self.n, max(self.batch, 1)), pad, np.int64)
         for i, plan in enumerate(plans):
@@ -422,19 +428,17 @@ class _ActorStack(_Stack):
                          [data.actors[a].inputs.shape[1] for a in agents],
                          [data.actors[a].masks.shape[1] for a in agents], plans, config)
         self.agents = agents
-        columns = []
+        columns: list[list[np.ndarray | float]] = []
         for agent, agent_plan in zip(agents, plans):
             d = data.actors[agent]
-            n, width, actions = len(d), d.inputs.shape[1], d.masks.shape[1]
-            inputs = np.zeros((n, self.in_max), d.inputs.dtype)
-            inputs[:, :width] = d.inputs
+            n, actions = len(d), d.masks.shape[1]
             log_mask = np.full((n, self.out_max), _MASKED_LOGIT, d.inputs.dtype)
             log_mask[:, :actions][d.masks > 0] = 0.0
             one_hot = np.zeros((n, self.out_max), d.inputs.dtype)
             one_hot[np.arange(n), d.actions] = 1.0
-            scale = np.full((n, 1), -1.0 / max(agent_plan.shape[1], 1), d.inputs.dtype)
-            columns.append([inputs, log_mask, one_hot, d.advantages[:, None], d.old_log_probs[:, None], scale])
-        self.pack(columns, plans)
+            columns.append([d.inputs, log_mask, one_hot, d.advantages, d.old_log_probs,
+                            -1.0 / max(agent_plan.shape[1], 1)])
+        self.pack([self.in_max, self.out_max, self.out_max, 1, 1, 1], columns, plans)
         self.ratios = torch.empty(self.max_steps, self.n, max(self.batch, 1), 1, dtype=self.dtype)
 
     def step(self, s: int) -> None:
@@ -469,14 +473,10 @@ class _CriticStack(_Stack):
         super().__init__([nets.critics[k].critic for k in keys], [nets.critic_optimizers[k] for k in keys],
                          [data.critics[k].inputs.shape[1] for k in keys], [1] * len(keys), plans, config)
         self.keys = keys
-        columns = []
-        for key, key_plan in zip(keys, plans):
-            d = data.critics[key]
-            inputs = np.zeros((len(d), self.in_max), d.inputs.dtype)
-            inputs[:, : d.inputs.shape[1]] = d.inputs
-            scale = np.full((len(d), 1), 2.0 * config.vf_coef / max(key_plan.shape[1], 1), d.inputs.dtype)
-            columns.append([inputs, d.returns[:, None], scale])
-        self.pack(columns, plans)
+        columns: list[list[np.ndarray | float]] = [
+            [data.critics[key].inputs, data.critics[key].returns, 2.0 * config.vf_coef / max(key_plan.shape[1], 1)]
+            for key, key_plan in zip(keys, plans)]
+        self.pack([self.in_max, 1, 1], columns, plans)
         self.values = torch.empty(self.max_steps, self.n, max(self.batch, 1), 1, dtype=self.dtype)
 
     def step(self, s: int) -> None:
