@@ -10,10 +10,17 @@ import subprocess
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 
+from aope_agents.learned.checkpoint import read_checkpoint
+from aope_sim_node.sim.orders import load_orders
+from aope_sim_node.sim.simulator import Dimensions
+from aope_trainer.data.dataset import read_dataset
+from aope_trainer.ppo.config import FRAMEWORKS, make_config
+from aope_trainer.ppo.learner import Learner
 from aope_trainer.train.log import TIMING_COLUMNS, read_log
-from aope_trainer.ppo.config import FRAMEWORKS
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -34,6 +41,24 @@ def train(out: Path, *args: object, framework: str = "cdsc", iterations: int = 3
                "--seed", 3, "--out", out, "--workers", 1, "--no-progress", *args, expect=expect)
 
 
+def critic_losses(bag: Path, framework: str, checkpoint: Path) -> tuple[float, float]:
+    """Mean squared error of the run's critics on a bag's returns: at initialisation (a learner of the run's seed)
+    and with the checkpoint's critics."""
+    learner = Learner(framework, Dimensions(load_orders("LM")), make_config(framework, "tiny"), seed=3)
+    prepared, _ = learner.prepare(read_dataset(bag))
+
+    def loss() -> float:
+        with torch.no_grad():
+            return float(np.mean([torch.mean((learner.nets.critics[key](torch.from_numpy(data.inputs)).squeeze(-1)
+                                              - torch.from_numpy(data.returns)) ** 2).item()
+                                  for key, data in prepared.critics.items()]))
+
+    before = loss()
+    saved = read_checkpoint(checkpoint)
+    learner.load_weights(saved.actors, saved.critics)
+    return before, loss()
+
+
 def without_timing(rows: list[dict[str, str]]) -> list[dict[str, str]]:
     return [{key: value for key, value in row.items() if key not in TIMING_COLUMNS} for row in rows]
 
@@ -41,7 +66,7 @@ def without_timing(rows: list[dict[str, str]]) -> list[dict[str, str]]:
 @pytest.mark.parametrize("framework", FRAMEWORKS)
 def test_each_framework_trains_logs_and_checkpoints(tmp_path: Path, framework: str) -> None:
     out = tmp_path / "run"
-    train(out, framework=framework, iterations=4)
+    train(out, "--keep-bags", framework=framework, iterations=4)
     rows = read_log(out / "log.csv")
     assert [int(row["iteration"]) for row in rows] == [1, 2, 3, 4]
     assert all(int(row["episodes"]) == 4 and float(row["makespan_mean_s"]) > 2000 for row in rows)
@@ -49,11 +74,13 @@ def test_each_framework_trains_logs_and_checkpoints(tmp_path: Path, framework: s
     for column in ("makespan_std_s", "return_mean", "iter_s", "collect_s", "write_s", "read_s", "update_s",
                    "FR_actor_loss", "PC_clip_frac", "PR1_approx_kl", variance):
         assert all(row[column] != "" for row in rows), column
-    critic = "critic_loss" if framework.startswith("cdsc") else "PR1_critic_loss"
-    assert float(rows[-1][critic]) < float(rows[0][critic]), [row[critic] for row in rows]
     checkpoints = out / "checkpoints"
     assert {path.name for path in checkpoints.iterdir()} >= {"latest", "best", "iter_000001", "iter_000004"}
-    assert list((out / "bags").iterdir()) == [out / "bags" / "iter_000004"]  # only the last bag is kept
+    assert sorted(path.name for path in (out / "bags").iterdir()) == [f"iter_00000{i}" for i in range(1, 5)]
+    # the critics read back from the last checkpoint fit the last iteration's returns better than at the start
+    # (ILLR's and ILGR's FR returns are ~1e5 s-scaled sums (Q4), so theirs fall by little in 4 tiny iterations)
+    before, after = critic_losses(out / "bags" / "iter_000004", framework, checkpoints / "latest")
+    assert after < before, (before, after)
     assert (out / "tb").is_dir() and any((out / "tb").iterdir())
     # the checkpoint is a policy: evaluate it (sampled and greedy) through the registry
     result = run("evaluate", "--orders", "LM", "--policy", f"ckpt:{out}", "--episodes", 2, "--jobs", 1,

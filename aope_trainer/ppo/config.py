@@ -14,6 +14,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
+from aope_agents.learned.checkpoint import FRAMEWORKS
+
 __all__ = [
     "FRAMEWORKS",
     "PRESETS",
@@ -24,8 +26,6 @@ __all__ = [
     "preset_differences",
 ]
 
-FRAMEWORKS = ("cdsc", "cdsc-mc", "cdic", "ilgr", "illr")
-"""The framework names of the command lines, checkpoints and logs."""
 
 
 @dataclass(frozen=True)

@@ -177,14 +177,15 @@ class Trainer:
         makespans = np.array([episode.makespan_s for episode in data.episodes])
         returns = np.array([episode.terminal_reward for episode in data.episodes])
         return {
-            "iteration": iteration, "episodes": len(data.episodes), "transitions": data.n_transitions,
+            **diagnostics, "iteration": iteration, "episodes": len(data.episodes), "transitions": data.n_transitions,
             "makespan_mean_s": float(makespans.mean()), "makespan_std_s": float(makespans.std()),
-            "return_mean": float(returns.mean()), **self.learner_rates(), **diagnostics, **timings,
+            "return_mean": float(returns.mean()), **self.learner_rates(), **timings,
         }
 
     def learner_rates(self) -> dict[str, float]:
-        rates = self.learner.learning_rates()
-        return {"lr_actor": rates["actor"], "lr_critic": rates["critic"]}
+        """The learning rates of the update just made (its index is learner.iteration − 1)."""
+        factor = self.ppo.lr_factor(self.learner.iteration - 1)
+        return {"lr_actor": self.ppo.lr_actor * factor, "lr_critic": self.ppo.lr_critic * factor}
 
     def evaluate(self) -> float:
         """Mean makespan of the current (updated) policies on the held-out selection seeds."""
