@@ -572,7 +572,7 @@ class SimNode(Node):
                          f"{self.config.announce_timeout_s} s (topics "
                          f"{', '.join(self.topics.policy_info(AgentId[n]) for n in missing)})"
                          + (f"; refused: {'; '.join(reasons)}" if reasons else "")
-                         + ": are the agent nodes running, with the same ROS_DOMAIN_ID and orders?")
+                         + ": are the agent nodes running, with the same ROS_DOMAIN_ID, run_id and orders?")
         if not self._recorder_ready:
             parts.append(f"no recorder announcement on {self.topics.recorder_ready}")
         return "; ".join(parts)
