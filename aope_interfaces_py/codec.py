@@ -55,7 +55,7 @@ from __future__ import annotations
 import array
 import functools
 import struct
-import warnings
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from enum import Enum
@@ -617,18 +617,17 @@ def values_of(message: _Message) -> np.ndarray:
 
 @functools.cache
 def message_types() -> tuple[type, type, type]:
-    """(Float64MultiArray, MultiArrayLayout, MultiArrayDimension) with their C type support loaded.
-
-    Loading the type support imports `lark`, which imports the deprecated `sre_parse` and `sre_constants`, so warns
-    (an error in our tests); it happens once per process, here, with that one warning silenced.
-    """
+    """(Float64MultiArray, MultiArrayLayout, MultiArrayDimension) with their C type support loaded."""
     from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayout
 
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=r"module 'sre_\w+' is deprecated", category=DeprecationWarning)
-        Float64MultiArray.__class__.__import_type_support__()  # type: ignore[attr-defined]
+    Float64MultiArray.__class__.__import_type_support__()  # type: ignore[attr-defined]
     return Float64MultiArray, MultiArrayLayout, MultiArrayDimension
 
+
+# ROS messages load their type support through rosidl_generator_py, whose package also imports its code generator
+# (lark, rosidl_parser, ...: ~0.1 s of CPU in every node's start-up, measured, and lark warns that sre_parse is
+# deprecated) unless that import fails, which the package tolerates; nothing here generates code.
+sys.modules.setdefault("rosidl_generator_py.generate_py_impl", None)  # type: ignore[arg-type]
 
 _layout_cache: dict[tuple[tuple[str, int, int], ...], Any] = {}
 

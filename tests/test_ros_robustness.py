@@ -73,7 +73,7 @@ class _HandMadePc:
     excludes an action; that decision's first request goes unanswered, so the simulator has to send it again."""
 
     def __init__(self, context: Context) -> None:
-        float_array = message_types()[0]  # first: it loads the ROS type support with its warning silenced
+        float_array = message_types()[0]  # first: the codec keeps rosidl's code generator (lark, which warns) out
         self.node = Node(agent_node_name(AgentId.PC), namespace=TOPICS.node_namespace, context=context,
                          enable_rosout=False)
         self.actions = self.node.create_publisher(float_array, TOPICS.action(AgentId.PC), DECISION_QOS)

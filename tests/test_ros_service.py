@@ -42,7 +42,7 @@ class _Client:
     """What a trainer collecting over ROS does: ask for seeds, wait for their episode ends."""
 
     def __init__(self, context: Context) -> None:
-        float_array = message_types()[0]  # first: it loads the ROS type support with its warning silenced
+        float_array = message_types()[0]  # first: the codec keeps rosidl's code generator (lark, which warns) out
         self.node = Node("test_client", context=context, enable_rosout=False)
         self.requests = self.node.create_publisher(float_array, TOPICS.run_episodes, COMMAND_QOS)
         self.ends: list[EpisodeEndMsg] = []

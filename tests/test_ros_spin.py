@@ -26,7 +26,7 @@ def test_a_stop_signal_waits_for_the_running_callback(tmp_path: Path, monkeypatc
     with ros_environment(tmp_path) as env:
         for name in ("ROS_DOMAIN_ID", "ROS_LOG_DIR", "ROS_AUTOMATIC_DISCOVERY_RANGE"):
             monkeypatch.setenv(name, env[name])
-        message_types()  # first: it loads the ROS type support with its warning silenced
+        message_types()  # first: the codec keeps rosidl's code generator (lark, which warns) out of the process
         rclpy.init()
         try:
             node = Node("spin_test", enable_rosout=False)
