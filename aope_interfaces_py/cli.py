@@ -10,12 +10,14 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
+import sys
 import types
 import typing
 from collections.abc import Sequence
-from typing import Any, TypeVar
+from typing import Any, NoReturn, TypeVar
 
-__all__ = ["option", "parse_config"]
+__all__ = ["exit_now", "option", "parse_config"]
 
 C = TypeVar("C")
 
@@ -55,3 +57,12 @@ def parse_config(cls: type[C], argv: Sequence[str] | None, prog: str, descriptio
             shown = "" if optional and spec.default is None else f" (default {spec.default})"
             parser.add_argument(flag, dest=spec.name, type=kind, default=spec.default, help=help_text + shown)
     return cls(**vars(parser.parse_args(argv)))
+
+
+def exit_now(code: int) -> NoReturn:
+    """End the process with `code` once main() has finished and closed everything it wrote (a program's
+    `raise SystemExit(main())` stand-in): the interpreter's teardown of the loaded extension modules takes 0.1 s
+    and more (measured), which a user or a supervisor waits for."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

@@ -5,8 +5,8 @@ watches the others' announcements. Two deployments on one ROS domain without an 
 topic; requests and answers carry the run id, so each node drops what belongs to another run and says so once
 per run id (`Membership.foreign`). A node of the same run and role in another process is a second simulator or a
 second agent of the same role: both nodes see each other's announcement and end with EXIT_CONFLICT and a
-message naming both. The first to see it stays in the graph for CONFLICT_LINGER_S before it exits (`linger`):
-the other may not have discovered it yet, and would never meet its announcement once it is gone. An agent restarted after a crash meets no announcement of the process it replaces (a new
+message naming both. A node that saw the conflict stays in the graph until the other has its announcement too
+(`linger`): the other may not have discovered it yet, and would never meet its announcement once it is gone. An agent restarted after a crash meets no announcement of the process it replaces (a new
 participant never discovers a dead one), so a restart is no conflict.
 """
 
@@ -17,6 +17,7 @@ import socket
 import time
 from collections.abc import Callable
 
+from rclpy.duration import Duration
 from rclpy.node import Node
 
 from aope_interfaces_py.codec import CodecError, NodeInfoMsg, decode_serialized, encode_serialized, message_types
@@ -27,9 +28,10 @@ __all__ = ["CONFLICT_LINGER_S", "EXIT_CONFLICT", "Membership"]
 
 EXIT_CONFLICT = 7
 """Exit code of a node that met a second node of its role in its deployment."""
-CONFLICT_LINGER_S = 2.0
-"""How long a node that met a second one of its role keeps its announcement up before exiting: several
-discovery announcement periods (0.25 s, aope_interfaces_py/fastdds_profiles.xml), with room for a loaded machine."""
+CONFLICT_LINGER_S = 10.0
+"""The longest a node that met a second one of its role waits, before exiting, for the other to have its
+announcement (2 s were too short on a loaded machine: the other never learnt of the conflict)."""
+_LINGER_POLL_S = 0.05
 
 
 def _describe(info: NodeInfoMsg) -> str:
@@ -80,7 +82,17 @@ class Membership:
                               f"and {_describe(info)}; a deployment has one of each")
 
     def linger(self) -> None:
-        """After a conflict: keep this node (and its announcement) in the graph until CONFLICT_LINGER_S after it,
-        so that the other node meets it too (the middleware delivers it; nothing needs to be spun)."""
-        if self._conflict_s is not None:
-            time.sleep(max(0.0, self._conflict_s + CONFLICT_LINGER_S - time.monotonic()))
+        """After a conflict, before the node is destroyed: wait (at most CONFLICT_LINGER_S after the conflict)
+        until the other node has this announcement: the graph lists its subscription (a second one of this
+        node's name), every subscription it lists is matched, and every matched one acknowledged. The middleware
+        delivers it; nothing needs to be spun."""
+        if self._conflict_s is None:
+            return
+        node, topic, deadline = self._node, self._topic, self._conflict_s + CONFLICT_LINGER_S
+        while time.monotonic() < deadline:
+            mine = [e for e in node.get_subscriptions_info_by_topic(topic)
+                    if (e.node_name, e.node_namespace) == (node.get_name(), node.get_namespace())]
+            if len(mine) >= 2 and self._publisher.get_subscription_count() >= node.count_subscribers(topic):
+                self._publisher.wait_for_all_acked(Duration(seconds=max(0.0, deadline - time.monotonic())))
+                return
+            time.sleep(_LINGER_POLL_S)

@@ -24,6 +24,8 @@ from rclpy.node import Node
 from rclpy.task import Future
 from rclpy.utilities import remove_ros_args
 
+from aope_interfaces_py.cli import exit_now
+
 __all__ = [
     "FASTDDS_PROFILES",
     "ConfigError",
@@ -161,6 +163,4 @@ def end_process(code: int) -> NoReturn:
     ends without the interpreter's teardown, which waited ~0.2 s more for Fast DDS's static objects (measured),
     and a launch waited for that in each of its nodes."""
     rclpy.utilities.get_default_context().destroy()
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(code)
+    exit_now(code)

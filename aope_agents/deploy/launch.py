@@ -51,7 +51,7 @@ from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 from aope_interfaces_py.topics import AOPE_NAMESPACE, RECORDER_NODE, SIM_NODE, agent_node_name, normalize_instance
 from aope_sim_node.sim.contract import EpisodeEnd
 from aope_sim_node.sim.orders import OrderDataError, load_orders
-from aope_interfaces_py.cli import option, parse_config
+from aope_interfaces_py.cli import exit_now, option, parse_config
 from aope_agents.rollout.headless import code_revision, command_line, episode_json, write_json_atomic
 
 __all__ = ["LaunchConfig", "Deployment", "failure_reason", "main"]
@@ -391,4 +391,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    exit_now(main())
