@@ -17,9 +17,9 @@ import types
 import typing
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, NoReturn, TypeVar
 
-__all__ = ["check_output_directory", "check_output_file", "option", "parse_config", "silence_closed_stdout"]
+__all__ = ["check_output_directory", "check_output_file", "exit_now", "option", "parse_config", "silence_closed_stdout"]
 
 C = TypeVar("C")
 
@@ -91,3 +91,12 @@ def silence_closed_stdout() -> None:
     """After a BrokenPipeError on stdout (its reader, e.g. `| head`, has gone): send the rest to /dev/null, so
     that Python's flush at exit raises no second error."""
     os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+
+def exit_now(code: int) -> NoReturn:
+    """End the process with `code` once main() has finished and closed everything it wrote (a program's
+    `raise SystemExit(main())` stand-in): the interpreter's teardown of the loaded extension modules takes 0.1 s
+    and more (measured), which a user or a supervisor waits for."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

@@ -56,7 +56,7 @@ from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 from aope_interfaces_py.topics import AOPE_NAMESPACE, RECORDER_NODE, SIM_NODE, agent_node_name, normalize_instance
 from aope_sim_node.sim.contract import EpisodeEnd, episode_seeds
 from aope_sim_node.sim.orders import OrderDataError, load_orders
-from aope_interfaces_py.cli import check_output_directory, check_output_file, option, parse_config
+from aope_interfaces_py.cli import check_output_directory, check_output_file, exit_now, option, parse_config
 from aope_agents.rollout.headless import episode_json, provenance, write_json_atomic
 
 __all__ = ["LaunchConfig", "Deployment", "failure_reason", "main"]
@@ -409,4 +409,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    exit_now(main())
