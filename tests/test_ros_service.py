@@ -15,7 +15,7 @@ from rclpy.context import Context
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from learned_support import make_checkpoint
-from ros_support import ROOT, ctl, ros_environment
+from ros_support import ctl, ros_environment
 
 from aope_agents.rollout.episode import run_episode
 from aope_agents.policies.registry import resolve
