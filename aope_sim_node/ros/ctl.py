@@ -209,6 +209,15 @@ def _run_episodes(node: Node, executor: EventsExecutor, seeds: list[int], timeou
     return 0
 
 
+def _answered(executor: EventsExecutor, future: Future, args: argparse.Namespace) -> bool:
+    """Whether the node answered the parameter request within --timeout-s (if not, says so)."""
+    if _spin_until(executor, future, args.timeout_s):
+        return True
+    print(f"aope_ctl: {args.node} did not answer 'param {args.action}' within {args.timeout_s} s (--timeout-s)",
+          file=sys.stderr)
+    return False
+
+
 def _param(node: Node, executor: EventsExecutor, args: argparse.Namespace) -> int:
     client = AsyncParameterClient(node, args.node)
     deadline = time.monotonic() + args.timeout_s
@@ -219,7 +228,7 @@ def _param(node: Node, executor: EventsExecutor, args: argparse.Namespace) -> in
         return 1
     if args.action == "list":
         future = client.list_parameters()
-        if not _spin_until(executor, future, args.timeout_s):
+        if not _answered(executor, future, args):
             return 1
         for name in sorted(future.result().result.names):
             print(name)
@@ -229,7 +238,7 @@ def _param(node: Node, executor: EventsExecutor, args: argparse.Namespace) -> in
         return 2
     if args.action == "get":
         future = client.get_parameters([args.name])
-        if not _spin_until(executor, future, args.timeout_s):
+        if not _answered(executor, future, args):
             return 1
         values = future.result().values
         if not values or values[0].type == 0:
@@ -246,7 +255,7 @@ def _param(node: Node, executor: EventsExecutor, args: argparse.Namespace) -> in
         if isinstance(parameter_value_to_python(current.result().values[0]), float) and type(value) is int:
             value = float(value)  # '0' for a double parameter means 0.0
     future = client.set_parameters([Parameter(args.name, value=value)])
-    if not _spin_until(executor, future, args.timeout_s):
+    if not _answered(executor, future, args):
         return 1
     result = future.result().results[0]
     if not result.successful:
