@@ -13,7 +13,11 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
+import pytest
+import rclpy
+from rclpy.context import Context
 
+from aope_agents.deploy.launch import Deployment, LaunchConfig
 from aope_sim_node.sim.traces import Trace, read_trace
 from aope_interfaces_py.domain import claim_domain_id
 from aope_trainer.evaluation.trace import main as write_headless_trace
@@ -30,6 +34,27 @@ def ros_environment(tmp_path: Path) -> Iterator[dict[str, str]]:
         yield {**os.environ, "ROS_DOMAIN_ID": str(domain_id), "ROS_LOG_DIR": str(tmp_path / "ros_log"),
                "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
                "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
+
+
+def make_deployment(tmp_path: Path, env: dict[str, str], run_id: int, instance: str = "") -> Deployment:
+    """A supervisor for the processes a test starts, logging into tmp_path/run (first-valid by default)."""
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    return Deployment(LaunchConfig(instance=instance, grace_s=5.0), run_dir, run_id=run_id, policy="first-valid",
+                      policy_label="first-valid", env=env)
+
+
+@contextmanager
+def ros_context(env: dict[str, str], monkeypatch: pytest.MonkeyPatch) -> Iterator[Context]:
+    """An rclpy context in the test's own process, on the domain of `env` (ros_environment)."""
+    for name in ("ROS_DOMAIN_ID", "ROS_LOG_DIR", "ROS_AUTOMATIC_DISCOVERY_RANGE"):
+        monkeypatch.setenv(name, env[name])
+    context = Context()
+    rclpy.init(context=context)
+    try:
+        yield context
+    finally:
+        rclpy.try_shutdown(context=context)
 
 
 def module_command(module: str, *args: str) -> list[str]:

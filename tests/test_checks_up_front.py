@@ -31,7 +31,8 @@ def _refused(done: subprocess.CompletedProcess[str], prog: str, start: str, end:
 
 SEEDS = [
     ("aope_trainer.evaluation.evaluate", "evaluate", ["--policy", "random", "--seed", str(LAST_SEED), "--episodes",
-                                                      "2"], f"--seed {LAST_SEED} with --episodes 2 (last seed {2**32})"),
+                                                      "2"],
+     f"--seed {LAST_SEED} with --episodes 2 (last seed {2**32})"),
     ("aope_trainer.evaluation.evaluate", "evaluate", ["--policy", "random", "--seed", str(2**32), "--episodes",
                                                       "1"], f"--seed {2**32}"),
     ("aope_trainer.evaluation.evaluate", "evaluate", ["--policy", "random", "--seed", str(2**64 + 1), "--episodes",

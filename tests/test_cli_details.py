@@ -13,9 +13,8 @@ import sys
 from pathlib import Path
 
 import pytest
-from ros_support import ROOT, ctl, ros_environment
+from ros_support import ROOT, ctl, make_deployment, ros_environment
 
-from aope_agents.deploy.launch import Deployment, LaunchConfig
 from aope_interfaces_py.agents import AgentId
 from aope_interfaces_py.topics import Topics
 
@@ -69,11 +68,8 @@ def test_a_closed_pipe_ends_the_listing_quietly(tmp_path: Path) -> None:
 @pytest.mark.ros
 @pytest.mark.slow
 def test_short_names_inside_an_instance(tmp_path: Path) -> None:
-    run_dir = tmp_path / "run"
-    run_dir.mkdir()
     with ros_environment(tmp_path) as env:
-        deployment = Deployment(LaunchConfig(instance="/a", grace_s=5.0), run_dir, run_id=4, policy="first-valid",
-                                policy_label="first-valid", env=env)
+        deployment = make_deployment(tmp_path, env, run_id=4, instance="/a")
         try:
             deployment.start("pc", "aope_agents.ros.node", {"role": "PC", "orders": "LM", "policy": "first-valid"})
             for node in ("pc", "/aope/pc", "/a/aope/pc"):

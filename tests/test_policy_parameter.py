@@ -11,13 +11,10 @@ import time
 from pathlib import Path
 
 import pytest
-import rclpy
-from rclpy.context import Context
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
-from ros_support import VECTORS, ctl, ros_environment, wait_for
+from ros_support import VECTORS, ctl, make_deployment, ros_context, ros_environment, wait_for
 
-from aope_agents.deploy.launch import Deployment, LaunchConfig
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 from aope_interfaces_py.codec import message_types
 from aope_interfaces_py.qos import EPISODE_QOS
@@ -46,11 +43,8 @@ not fit the node's orders."""
 
 
 def test_a_refused_policy_says_why_and_the_old_one_keeps_answering(tmp_path: Path) -> None:
-    run_dir = tmp_path / "run"
-    run_dir.mkdir()
     with ros_environment(tmp_path) as env:
-        deployment = Deployment(LaunchConfig(grace_s=5.0), run_dir, run_id=3, policy="first-valid",
-                                policy_label="first-valid", env=env)
+        deployment = make_deployment(tmp_path, env, run_id=3)
         try:
             deployment.start("pc", "aope_agents.ros.node", {"role": "PC", "orders": "LM", "policy": "first-valid"})
             for spec, reason in REFUSED:
@@ -75,7 +69,7 @@ def test_a_refused_policy_says_why_and_the_old_one_keeps_answering(tmp_path: Pat
             forced = deployment.stop()
     assert not forced
     assert deployment.process("pc").popen.returncode == 0
-    log = (run_dir / "pc.log").read_text()
+    log = (deployment.run_dir / "pc.log").read_text()
     assert "parameter 'policy' refused" in log and "policy 'random:3' answers from k 0 (change 1)" in log
 
 
@@ -93,48 +87,42 @@ def _slow_trace(path: Path, copies: int) -> Path:
 
 def test_decisions_keep_flowing_while_a_policy_is_checked(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     slow = _slow_trace(tmp_path / "slow.jsonl.gz", copies=30)
-    run_dir = tmp_path / "run"
-    run_dir.mkdir()
     with ros_environment(tmp_path) as env:
-        for name in ("ROS_DOMAIN_ID", "ROS_LOG_DIR", "ROS_AUTOMATIC_DISCOVERY_RANGE"):
-            monkeypatch.setenv(name, env[name])
-        deployment = Deployment(LaunchConfig(grace_s=5.0), run_dir, run_id=6, policy="first-valid",
-                                policy_label="first-valid", env=env)
-        context = Context()
-        rclpy.init(context=context)
+        deployment = make_deployment(tmp_path, env, run_id=6)
         applied: list[float] = []
         stop = threading.Event()
-        spinner: threading.Thread | None = None
         try:
-            float_array = message_types()[0]  # first: it loads the ROS type support with its warning silenced
-            node = Node("test_applied", context=context, enable_rosout=False)
-            node.create_subscription(float_array, TOPICS.applied, lambda _: applied.append(time.monotonic()),
-                                     EPISODE_QOS, raw=True)
-            executor = EventsExecutor(context=context)
-            executor.add_node(node)
-            spinner = threading.Thread(target=lambda: [executor.spin_once(timeout_sec=0.05) for _ in
-                                                       iter(stop.is_set, True)])
-            spinner.start()
-            for agent in AgentId:
-                deployment.start(agent_node_name(agent), "aope_agents.ros.node",
-                                 {"role": AGENT_NAMES[agent], "orders": "LM", "policy": "first-valid"})
-            # paced: the episode lasts about 50 s of wall time, decisions every few ms
-            deployment.start("sim", "aope_sim_node.ros.node", {
-                "orders": "LM", "episodes": 1, "run_id": 6, "real_time_factor": 100.0,
-                "results_path": str(deployment.results_path)})
-            wait_for(lambda: len(applied) > 10, 60, "the first decisions")
-            began = time.monotonic()
-            refused = ctl(env, "param", "set", PC_NODE, "policy", f"replay:{slow}", "--timeout-s", "100",
-                          timeout_s=120)
-            ended = time.monotonic()
-            assert refused.returncode == 1 and "recorded on orders 'HM'" in refused.stderr, refused
-            during = [t for t in applied if began <= t <= ended]
-            gaps = [b - a for a, b in zip([began, *during], [*during, ended])]
-            # a check on the decisions' executor would stop them for as long as it reads (most of the call)
-            assert during and max(gaps) < (ended - began) / 3, (ended - began, max(gaps), len(during))
+            with ros_context(env, monkeypatch) as context:
+                float_array = message_types()[0]  # first: it loads the ROS type support with its warning silenced
+                node = Node("test_applied", context=context, enable_rosout=False)
+                node.create_subscription(float_array, TOPICS.applied, lambda _: applied.append(time.monotonic()),
+                                         EPISODE_QOS, raw=True)
+                executor = EventsExecutor(context=context)
+                executor.add_node(node)
+                spinner = threading.Thread(target=lambda: [executor.spin_once(timeout_sec=0.05) for _ in
+                                                           iter(stop.is_set, True)])
+                spinner.start()
+                try:
+                    for agent in AgentId:
+                        deployment.start(agent_node_name(agent), "aope_agents.ros.node",
+                                         {"role": AGENT_NAMES[agent], "orders": "LM", "policy": "first-valid"})
+                    # paced: the episode would last about 50 s of wall time, decisions every few ms
+                    deployment.start("sim", "aope_sim_node.ros.node", {
+                        "orders": "LM", "episodes": 1, "run_id": 6, "real_time_factor": 100.0,
+                        "results_path": str(deployment.results_path)})
+                    wait_for(lambda: len(applied) > 10, 60, "the first decisions")
+                    began = time.monotonic()
+                    refused = ctl(env, "param", "set", PC_NODE, "policy", f"replay:{slow}", "--timeout-s", "100",
+                                  timeout_s=120)
+                    ended = time.monotonic()
+                finally:
+                    stop.set()
+                    spinner.join()
+                node.destroy_node()
         finally:
-            stop.set()
-            if spinner is not None:
-                spinner.join()
-            rclpy.try_shutdown(context=context)
             deployment.stop(order=["sim"])
+    assert refused.returncode == 1 and "recorded on orders 'HM'" in refused.stderr, refused
+    during = [t for t in applied if began <= t <= ended]
+    gaps = [b - a for a, b in zip([began, *during], [*during, ended])]
+    # a check on the decisions' executor would stop them for as long as it reads (most of the call)
+    assert during and max(gaps) < (ended - began) / 3, (ended - began, max(gaps), len(during))

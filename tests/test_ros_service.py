@@ -9,11 +9,10 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-import rclpy
 from rclpy.context import Context
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
-from ros_support import ctl, ros_environment
+from ros_support import ctl, make_deployment, ros_context, ros_environment
 
 from aope_agents.rollout.episode import run_episode
 from aope_agents.policies.registry import resolve
@@ -29,7 +28,6 @@ from aope_interfaces_py.codec import (
 from aope_interfaces_py.qos import COMMAND_QOS, EPISODE_QOS, LATCHED_QOS
 from aope_interfaces_py.topics import FLOAT64_MULTI_ARRAY_TYPE, Topics, agent_node_name
 from aope_sim_node.sim.simulator import Simulator
-from aope_agents.deploy.launch import Deployment, LaunchConfig
 from aope_sim_node.sim.orders import load_orders
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
@@ -83,51 +81,45 @@ def _headless_makespan(policy: str, seed: int) -> float:
 
 def test_serving_node_runs_requested_seeds_and_follows_a_live_policy_change(tmp_path: Path,
                                                                             monkeypatch: pytest.MonkeyPatch) -> None:
-    run_dir = tmp_path / "run"
-    run_dir.mkdir()
     with ros_environment(tmp_path) as env:
-        for name in ("ROS_DOMAIN_ID", "ROS_LOG_DIR", "ROS_AUTOMATIC_DISCOVERY_RANGE"):
-            monkeypatch.setenv(name, env[name])
-        deployment = Deployment(LaunchConfig(grace_s=5.0), run_dir, run_id=9, policy="first-valid",
-                                policy_label="first-valid", env=env)
-        context = Context()
-        rclpy.init(context=context)
+        deployment = make_deployment(tmp_path, env, run_id=9)
         try:
-            for agent in AgentId:
-                deployment.start(AGENT_NAMES[agent].lower(), "aope_agents.ros.node",
-                                 {"role": AGENT_NAMES[agent], "orders": "LM", "policy": "first-valid"})
-            deployment.start("sim", "aope_sim_node.ros.node", {"orders": "LM", "episodes": 0, "serve": True,
-                                                           "run_id": 9, "results_path": str(deployment.results_path)})
-            client = _Client(context)
-            first = client.run(1, (1, 2))
-            assert [(end.seed, end.episode) for end in first] == [(1, 0), (2, 1)]
-            assert first[0].makespan_s == 5118.9 == _headless_makespan("first-valid", 1)
+            with ros_context(env, monkeypatch) as context:
+                for agent in AgentId:
+                    deployment.start(AGENT_NAMES[agent].lower(), "aope_agents.ros.node",
+                                     {"role": AGENT_NAMES[agent], "orders": "LM", "policy": "first-valid"})
+                deployment.start("sim", "aope_sim_node.ros.node", {
+                    "orders": "LM", "episodes": 0, "serve": True, "run_id": 9,
+                    "results_path": str(deployment.results_path)})
+                client = _Client(context)
+                first = client.run(1, (1, 2))
+                assert [(end.seed, end.episode) for end in first] == [(1, 0), (2, 1)]
+                assert first[0].makespan_s == 5118.9 == _headless_makespan("first-valid", 1)
 
-            # a listing is a snapshot of discovery, which trickles in under load: ask again, at most 3 times
-            applied = f"{TOPICS.applied}  [{FLOAT64_MULTI_ARRAY_TYPE}]"
-            listings = []
-            while len(listings) < 3 and (not listings or applied not in listings[-1]):
-                listings.append(_ctl(env, "topics"))
-            assert applied in listings[-1], listings
-            pc_node = f"{TOPICS.node_namespace}/{agent_node_name(AgentId.PC)}"
-            assert json.loads(_ctl(env, "param", "get", pc_node, "policy")) == "first-valid"
-            assert f'{pc_node}: policy = "random:3"' in _ctl(env, "param", "set", pc_node, "policy", "random:3")
-            client.spin_until(lambda: client.pc_info and client.pc_info[-1].change == 1, 30, "the re-announcement")
-            assert client.pc_info[-1].policy == "random:3"
-            echoed = json.loads(_ctl(env, "echo", TOPICS.policy_info(AgentId.PC), "-n", "1").splitlines()[0])
-            assert echoed["msg"] == "policy_info" and echoed["policy"] == "random:3"
+                # a listing is a snapshot of discovery, which trickles in under load: ask again, at most 3 times
+                applied = f"{TOPICS.applied}  [{FLOAT64_MULTI_ARRAY_TYPE}]"
+                listings = []
+                while len(listings) < 3 and (not listings or applied not in listings[-1]):
+                    listings.append(_ctl(env, "topics"))
+                assert applied in listings[-1], listings
+                pc_node = f"{TOPICS.node_namespace}/{agent_node_name(AgentId.PC)}"
+                assert json.loads(_ctl(env, "param", "get", pc_node, "policy")) == "first-valid"
+                assert f'{pc_node}: policy = "random:3"' in _ctl(env, "param", "set", pc_node, "policy", "random:3")
+                client.spin_until(lambda: client.pc_info and client.pc_info[-1].change == 1, 30, "the re-announcement")
+                assert client.pc_info[-1].policy == "random:3"
+                echoed = json.loads(_ctl(env, "echo", TOPICS.policy_info(AgentId.PC), "-n", "1").splitlines()[0])
+                assert echoed["msg"] == "policy_info" and echoed["policy"] == "random:3"
 
-            [again] = client.run(2, (1,))
-            assert again.episode == 2
-            mixed = "fr=first-valid,pc=random:3,pr1=first-valid,pr2=first-valid"
-            assert again.makespan_s == _headless_makespan(mixed, 1) != 5118.9
-            client.node.destroy_node()
+                [again] = client.run(2, (1,))
+                assert again.episode == 2
+                mixed = "fr=first-valid,pc=random:3,pr1=first-valid,pr2=first-valid"
+                assert again.makespan_s == _headless_makespan(mixed, 1) != 5118.9
+                client.node.destroy_node()
         finally:
-            rclpy.try_shutdown(context=context)
             forced = deployment.stop(order=["sim"])
     assert not forced
     assert deployment.process("sim").popen.returncode == 0
     results = [json.loads(line) for line in deployment.results_path.read_text().splitlines()]
     assert [r["seed"] for r in results] == [1, 2, 1]
-    pc_log = (run_dir / "pc.log").read_text()
+    pc_log = (deployment.run_dir / "pc.log").read_text()
     assert "policy 'random:3' answers from k" in pc_log

@@ -176,7 +176,8 @@ class Deployment:
         self.start(SIM_NODE, "aope_sim_node.recording.composed" if composed else "aope_sim_node.ros.node", {
             **({"output": config.record} if composed else {}),
             **orders, "t_ofs": config.t_ofs, "backend": config.backend or None, "seed": config.seed,
-            "episodes": config.episodes, "serve": config.serve, "run_id": self.run_id, "real_time_factor": config.real_time_factor,
+            "episodes": config.episodes, "serve": config.serve, "run_id": self.run_id,
+            "real_time_factor": config.real_time_factor,
             "announce_timeout_s": config.announce_timeout_s, "answer_timeout_s": config.answer_timeout_s,
             "wait_for_recorder": bool(config.record), "trace_dir": config.trace,
             "results_path": str(self.results_path), "policy_label": self.policy_label})

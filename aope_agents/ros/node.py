@@ -232,7 +232,7 @@ class AgentNode(Node):
                                                                         f"got {parameter.value!r}; {keeps}")
                 try:
                     self._accepted = self._checked_policy(parameter.value)
-                except PolicyError as error:
+                except (PolicyError, OSError, ValueError) as error:  # a loader's file errors too: never fatal here
                     self.get_logger().error(f"parameter 'policy' refused: {error}; {keeps}")
                     return SetParametersResult(successful=False, reason=f"{error}; {keeps}")
         return SetParametersResult(successful=True)

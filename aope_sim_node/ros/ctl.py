@@ -84,7 +84,7 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def full_name(name: str, topics: Topics) -> str:
+def _full_name(name: str, topics: Topics) -> str:
     """A node or topic name as the user gave it, inside the instance of `topics` (see the module docstring)."""
     plain = Topics("")
     if name.startswith("/"):
@@ -277,7 +277,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     for name in ("topic", "node"):
         if getattr(args, name, None):
-            setattr(args, name, full_name(getattr(args, name), topics))
+            setattr(args, name, _full_name(getattr(args, name), topics))
     default_discovery_to_localhost()
     rclpy.init(args=["aope_ctl"])
     node: Node | None = None
