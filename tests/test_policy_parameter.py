@@ -106,9 +106,9 @@ def test_decisions_keep_flowing_while_a_policy_is_checked(tmp_path: Path, monkey
                     for agent in AgentId:
                         deployment.start(agent_node_name(agent), "aope_agents.ros.node",
                                          {"role": AGENT_NAMES[agent], "orders": "LM", "policy": "first-valid"})
-                    # paced: the episode would last about 50 s of wall time, decisions every few ms
+                    # paced: two episodes of about 17 s of wall time each, at most 0.4 s between two decisions
                     deployment.start("sim", "aope_sim_node.ros.node", {
-                        "orders": "LM", "episodes": 1, "run_id": 6, "real_time_factor": 100.0,
+                        "orders": "LM", "episodes": 2, "run_id": 6, "real_time_factor": 300.0,
                         "results_path": str(deployment.results_path)})
                     wait_for(lambda: len(applied) > 10, 60, "the first decisions")
                     began = time.monotonic()
