@@ -19,7 +19,15 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NoReturn, TypeVar
 
-__all__ = ["check_output_directory", "check_output_file", "exit_now", "option", "parse_config", "silence_closed_stdout"]
+__all__ = [
+    "check_output_directory",
+    "check_output_file",
+    "exit_now",
+    "option",
+    "parse_command",
+    "parse_config",
+    "silence_closed_stdout",
+]
 
 C = TypeVar("C")
 
@@ -60,6 +68,16 @@ def parse_config(cls: type[C], argv: Sequence[str] | None, prog: str, descriptio
             shown = "" if optional and spec.default is None else f" (default {spec.default})"
             parser.add_argument(flag, dest=spec.name, type=kind, default=spec.default, help=help_text + shown)
     return cls(**vars(parser.parse_args(argv)))
+
+
+def parse_command(cls: type[C], argv: Sequence[str] | None, prog: str, doc: str) -> C | None:
+    """parse_config for a program's main(): argv None means sys.argv[1:], the description is the first paragraph
+    of `doc`; a bad value is printed as one line `<prog>: <error>` and gives None (main then returns 2)."""
+    try:
+        return parse_config(cls, sys.argv[1:] if argv is None else argv, prog, doc.split("\n\n")[0])
+    except ValueError as error:
+        print(f"{prog.removesuffix('.sh')}: {error}", file=sys.stderr)
+        return None
 
 
 def check_output_file(flag: str, path: str | None) -> None:

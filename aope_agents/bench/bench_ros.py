@@ -35,7 +35,7 @@ from aope_sim_node.sim.simulator import Simulator
 from aope_agents.deploy.launch import LaunchConfig, run
 from aope_sim_node.sim.orders import load_orders
 from aope_interfaces_py.domain import claim_domain_id
-from aope_interfaces_py.cli import option, parse_config
+from aope_interfaces_py.cli import option, parse_command
 from aope_agents.rollout.headless import check_results_file, provenance, write_json_atomic
 
 __all__ = ["BenchRosConfig", "main"]
@@ -86,10 +86,8 @@ def _headless_s_per_episode(config: BenchRosConfig) -> float:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    try:
-        config = parse_config(BenchRosConfig, argv, prog="bench_ros.sh", description=__doc__.split("\n\n")[0])
-    except ValueError as error:
-        print(f"bench_ros: {error}", file=sys.stderr)
+    config = parse_command(BenchRosConfig, argv, "bench_ros.sh", __doc__)
+    if config is None:
         return 2
     with tempfile.TemporaryDirectory(prefix="aope-bench-ros-") as work, claim_domain_id() as domain_id:
         os.environ["ROS_DOMAIN_ID"] = str(domain_id)

@@ -68,7 +68,8 @@ from aope_interfaces_py.params import (
 from aope_interfaces_py.qos import DECISION_QOS, LATCHED_QOS
 from aope_interfaces_py.topics import AOPE_NAMESPACE, Topics, agent_node_name
 from aope_agents.policies.defaults import default_policy
-from aope_sim_node.sim.orders import OrderDataError, OrderSet, load_orders
+from aope_sim_node.ros.node import OrderParameters
+from aope_sim_node.sim.orders import OrderDataError
 from aope_sim_node.sim.simulator import Dimensions
 
 __all__ = ["EXIT_CONFIG", "EXIT_POLICY_FAILED", "AgentConfig", "AgentNode", "PolicyHolder", "main"]
@@ -80,12 +81,10 @@ _ANSWER_CACHE_SIZE = 64
 
 
 @dataclass(frozen=True)
-class AgentConfig:
+class AgentConfig(OrderParameters):
     """The agent node's parameters (one ROS parameter per field)."""
 
     role: str = config_field("", "the agent this node plays: FR | PC | PR1 | PR2")
-    orders: str = config_field("LM", "order set: LM | HM | PATH.csv | generated:low-mix:SEED | generated:high-mix:SEED")
-    locations: str = config_field("", "storage-location file, for orders:=PATH.csv")
     policy: str = config_field("", "policy spec (aope_agents.policies.registry; '' = the best rule combination for the "
                                    "orders); may be changed at run time", dynamic=True)
     run_id: int = config_field(0, "run id of the deployment: only this run's requests are answered", minimum=0,
@@ -100,9 +99,6 @@ class AgentConfig:
     @property
     def agent(self) -> AgentId:
         return agent_from_name(self.role)
-
-    def load_orders(self) -> OrderSet:
-        return load_orders(self.orders, locations=self.locations or None)
 
 
 @dataclass(frozen=True)

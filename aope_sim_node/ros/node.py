@@ -84,7 +84,16 @@ from aope_sim_node.sim.contract import SEED_LIMIT, DecisionRequest, EpisodeEnd, 
 from aope_sim_node.sim.simulator import Simulator
 from aope_sim_node.sim.orders import OrderDataError, OrderSet, load_orders
 
-__all__ = ["EXIT_AGENT_LOST", "EXIT_AGENTS_MISSING", "EXIT_CONFIG", "SimConfig", "SimNode", "main", "trace_file_name"]
+__all__ = [
+    "EXIT_AGENT_LOST",
+    "EXIT_AGENTS_MISSING",
+    "EXIT_CONFIG",
+    "OrderParameters",
+    "SimConfig",
+    "SimNode",
+    "main",
+    "trace_file_name",
+]
 
 EXIT_CONFIG = 2
 EXIT_AGENTS_MISSING = 3
@@ -95,12 +104,21 @@ _DELIVERY_TIMEOUT_S = 5.0
 
 
 @dataclass(frozen=True)
-class SimConfig:
-    """The simulator node's parameters (one ROS parameter per field)."""
+class OrderParameters:
+    """The order set a node works on: parameters shared by the nodes of a deployment (their configs embed these)."""
 
     orders: str = config_field("LM", "order set: LM | HM | PATH.csv | generated:low-mix:SEED | generated:high-mix:SEED")
     locations: str = config_field("", "storage-location file, for orders:=PATH.csv")
     t_ofs: float = config_field(0.0, "t_ofs in ksec of the terminal reward (0 = the order set's own)", minimum=0.0)
+
+    def load_orders(self) -> OrderSet:
+        return load_orders(self.orders, locations=self.locations or None, t_ofs=self.t_ofs or None)
+
+
+@dataclass(frozen=True)
+class SimConfig(OrderParameters):
+    """The simulator node's parameters (one ROS parameter per field)."""
+
     backend: str = config_field("", "simulator backend cpp | python ('' = $AOPE_SIM_BACKEND, else cpp)")
     seed: int = config_field(1, "seed of the first episode; the start episodes use seed, seed+1, ...",
                              minimum=0, maximum=SEED_LIMIT - 1)
@@ -136,9 +154,6 @@ class SimConfig:
         if self.agent_lost_timeout_s < self.answer_timeout_s:
             raise ConfigError(f"parameter 'agent_lost_timeout_s' ({self.agent_lost_timeout_s}) must be at least "
                               f"'answer_timeout_s' ({self.answer_timeout_s})")
-
-    def load_orders(self) -> OrderSet:
-        return load_orders(self.orders, locations=self.locations or None, t_ofs=self.t_ofs or None)
 
 
 def trace_file_name(orders: str, seed: int, policy: str) -> str:

@@ -27,7 +27,7 @@ from aope_agents.policies.registry import resolve
 from aope_sim_node.sim.contract import EpisodeEnd
 from aope_sim_node.sim.simulator import Simulator, VecSimulator, run_builtin_episodes
 from aope_sim_node.sim.orders import OrderSet, load_orders
-from aope_interfaces_py.cli import option, parse_config
+from aope_interfaces_py.cli import option, parse_command
 from aope_agents.rollout.headless import check_results_file, provenance, write_json_atomic
 
 __all__ = ["BenchConfig", "main", "measure"]
@@ -97,10 +97,8 @@ class BenchConfig:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    try:
-        config = parse_config(BenchConfig, argv, "bench_sim", __doc__.split("\n\n")[0])
-    except ValueError as error:
-        print(f"bench_sim: {error}", file=sys.stderr)
+    config = parse_command(BenchConfig, argv, "bench_sim", __doc__)
+    if config is None:
         return 2
     rows: list[dict[str, Any]] = []
     for spec in config.orders.split(","):

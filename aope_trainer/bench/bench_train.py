@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from aope_agents.rollout.headless import code_revision, command_line, write_json_atomic
-from aope_interfaces_py.cli import option, parse_config
+from aope_interfaces_py.cli import option, parse_command
 from aope_trainer.train.learning import FRAMEWORKS
 from aope_trainer.train.run import TrainConfig, Trainer
 
@@ -65,10 +65,8 @@ def bench_row(framework: str, orders: str, config: BenchTrainConfig) -> dict[str
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    try:
-        config = parse_config(BenchTrainConfig, argv, "bench_train.sh", __doc__.split("\n\n")[0])
-    except ValueError as error:
-        print(f"bench_train: {error}", file=sys.stderr)
+    config = parse_command(BenchTrainConfig, argv, "bench_train.sh", __doc__)
+    if config is None:
         return 2
     print(f"{'framework':<9} {'orders':<6} {'iteration_s':>11} " + " ".join(f"{n:>9}" for n in _SPLIT)
           + f" {'transitions':>11}")

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from aope_agents.policies.registry import resolve
-from aope_interfaces_py.cli import option, parse_config
+from aope_interfaces_py.cli import option, parse_command
 from aope_sim_node.sim.simulator import Dimensions
 from aope_trainer.data.collector import Collector, CollectorConfig
 from aope_trainer.data.dataset import Dataset, read_dataset
@@ -69,10 +69,8 @@ def time_updates(framework: str, dims: Dimensions, data: Dataset, repeats: int, 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    try:
-        config = parse_config(BenchUpdateConfig, argv, "bench_update", __doc__.split("\n\n")[0])
-    except ValueError as error:
-        print(f"bench_update: {error}", file=sys.stderr)
+    config = parse_command(BenchUpdateConfig, argv, "bench_update", __doc__)
+    if config is None:
         return 2
     with tempfile.TemporaryDirectory() as tmp, Collector(CollectorConfig(orders=config.orders)) as collector:
         collector.collect(resolve("random"), range(1, config.episodes + 1), Path(tmp) / "bag")
