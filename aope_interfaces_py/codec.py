@@ -100,7 +100,8 @@ __all__ = [
 ]
 
 WIRE_VERSION = 1
-"""Bumped on any change of fields or their meaning; decoders refuse every other version."""
+"""Bumped on any change of fields or their meaning; decoders refuse every other version. A count map added as a
+message's last field (episode_end.received) keeps it: where it is absent, it decodes as empty."""
 
 REJECT_REASONS: tuple[str, ...] = ("malformed", "unknown", "stale", "out_of_range", "masked", "nan")
 """Why the simulator refused an answer (counted per episode in episode_end.rejected)."""

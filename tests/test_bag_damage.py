@@ -31,9 +31,9 @@ def bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def assert_salvage_loses_only_the_episode_in_flight(bag: Path, tmp_path: Path, cuts: list[float],
                                                     in_flight: int = 1) -> list[int]:
     """Cut the bag's (one) file at each fraction of its size and salvage it: every episode whose end is kept is
-    complete, at most `in_flight` episodes of which something is kept are not (those written at the cut: one, or
-    a lockstep batch), the complete ones are the first ones, and a later cut keeps at least as many. Returns the
-    complete episodes per cut."""
+    complete (and the /clock messages of those episodes are kept), at most `in_flight` episodes of which something
+    is kept are not (those written at the cut: one, or a lockstep batch), the complete ones are the first ones, and
+    a later cut keeps at least as many. Returns the complete episodes per cut."""
     whole = read_episodes(bag)
     assert whole.episodes and all(record.complete for record in whole.episodes)
     uids = [record.uid for record in whole.episodes]
@@ -45,6 +45,7 @@ def assert_salvage_loses_only_the_episode_in_flight(bag: Path, tmp_path: Path, c
         salvaged = read_episodes(path, salvage=True)
         finished = [record for record in salvaged.episodes if record.end is not None]
         assert all(record.complete for record in finished), (cut, [(r.uid, r.problems) for r in finished])
+        assert salvaged.lost_messages() == 0, cut  # /clock too, counted over the bag
         incomplete = [record.uid for record in salvaged.episodes if not record.complete]
         assert len(incomplete) <= in_flight, (cut, [(r.uid, r.problems) for r in salvaged.episodes if not r.complete])
         complete = [record.uid for record in salvaged.episodes if record.complete]

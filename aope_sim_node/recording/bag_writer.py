@@ -21,6 +21,9 @@ write_records only notes how to build its records, and the pool thread that comp
 first, in a buffer of its own (cache-warm, and in parallel with the caller, which goes on to the next chunk without
 waiting: such chunks hold no memory until they are built, so they queue up freely).
 
+Salvage: EpisodeChunks lays the recorder's bursts and the collector's batches out so that every chunk ends with an
+episode's end (or holds only the one in flight): a file cut short keeps every episode that ended before the cut.
+
 Time: this module never reads a clock. Callers pass log_time/publish_time in ns, computed from sim ticks by the
 one rule of aope_sim_node.recording.wire_blocks.stamps_ns (aope_interfaces_py.agents.tick_to_ns of the sim tick).
 """

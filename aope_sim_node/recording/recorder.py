@@ -6,8 +6,9 @@ It subscribes (raw CDR, the publishers' QoS) to every topic of aope_interfaces_p
 itself to the simulators started on this machine (aope_interfaces_py.domain.announce_recorder) and on the latched
 `recorder/ready` topic once every simulator and agent publisher is matched (a simulator that knows of a recorder,
 from that announcement or as a publisher on the topic, waits for it before its first episode, and with
-wait_for_recorder:=true for one in any case), withdraws the announcement when they are gone (a recorder outliving a deployment waits again for the
-next one), and writes the messages through aope_sim_node.recording.bag_writer.BagFileWriter,
+wait_for_recorder:=true for one in any case), withdraws the announcement when they are gone (a recorder
+outliving a deployment waits again for the next one), and writes the messages through
+aope_sim_node.recording.bag_writer.BagFileWriter,
 taking them in bursts every poll_period_s (the reader queues are 1000 deep per topic; fewer wake-ups disturb the
 recorded round trips less). Composed with the simulator in one process (aope_sim_node.recording.composed, what
 launch.sh --record runs), it gets the per-decision topics through deliver() instead of subscriptions, and
@@ -333,8 +334,8 @@ class RecorderNode(Node):
     def _clock_episodes(self, payloads: np.ndarray) -> tuple[np.ndarray | int, np.ndarray | int, list[Uid | None]]:
         """(ticks, uid codes, uids) of a block of /clock messages. A clock carries no uid, but each episode's clocks
         start again from its first decision's tick (0) after the last one's t_end: at each drop the clocks go on
-        with the next episode started."""
-        previous_ns = self._clock_ns
+        with the next episode started (the first clock after a start with none before it begins that episode)."""
+        previous_ns = self._clock_ns if self._clock_position >= 0 else np.iinfo(np.int64).max
         clock_ticks = self._clock_ticks(payloads)
         if isinstance(clock_ticks, int):
             return clock_ticks, 0, [None]
