@@ -113,8 +113,9 @@ class SimConfig:
                                                minimum=0.1)
     wait_for_recorder: bool = config_field(False, "also wait for the recorder's ready announcement before starting")
     recorder_timeout_s: float = config_field(10.0, "wall seconds to wait, once the agents are there, for the ready "
-                                             "announcement of a recorder found on recorder/ready (then start without "
-                                             "it, with a warning)", minimum=0.0)
+                                             "announcement of a recorder running already (announced on this machine "
+                                             "or found on recorder/ready; then start without it, with a warning)",
+                                             minimum=0.0)
     trace_dir: str = config_field("", "write each episode's decision trace (vectors format) into this directory")
     results_path: str = config_field("", "append one JSON line per episode (results and round-trip latencies)")
     policy_label: str = config_field("", "policy name for trace headers ('' = from the agents' policy ids)")
@@ -236,7 +237,7 @@ class SimNode(Node):
         self._ready_recorders: dict[int, str] = {}
         """pid → node of the recorders whose ready announcement arrived."""
         self._recorder_wait_s: float | None = None
-        """When the agents were there and a recorder found on the graph was not ready yet."""
+        """When the agents were there and a recorder known to be running was not ready yet."""
         self._recorder_wait_over = False
         self._seeds: deque[int] = deque(range(self.config.seed, self.config.seed + self.config.episodes))
         self._episode_count = 0
@@ -578,7 +579,7 @@ class SimNode(Node):
         now = time.monotonic()
         if self._episode is None and self._episode_count == 0:
             if self._ready():
-                self._maybe_start()  # a recorder found on the graph may have left
+                self._maybe_start()  # the wait for a recorder ends with time, or when it leaves: no message tells
             elif now > self._announce_deadline_s and self._recorder_wait_s is None:
                 self._fail(EXIT_AGENTS_MISSING, self._missing_message())
             return
