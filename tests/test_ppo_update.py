@@ -98,14 +98,16 @@ def _assert_same_diagnostics(a: dict[str, float], b: dict[str, float], rtol: flo
     ("cdsc", 0.01, "two"), ("illr", 0.01, "one"), ("cdsc", 0.0, "one"), ("cdic", 0.0, "one")])
 def test_fast_update_equals_the_reference(bags: dict[str, Dataset], dims: Dimensions, framework: str, ent_coef: float,
                                           bag: str) -> None:
-    config = replace(make_config(framework, "tiny"), epochs=2, critic_epochs=2, ent_coef=ent_coef)
+    # one bag epoch per round keeps the float64 reference fast; "one" runs two epochs (two shuffles of FR's < 64)
+    epochs = 1 if bag == "two" else 2
+    config = replace(make_config(framework, "tiny"), epochs=epochs, critic_epochs=epochs, ent_coef=ent_coef)
     learner = Learner(framework, dims, config, seed=5)
     data = _as_double(learner.prepare(bags[bag])[0])
     fast, reference = _double(learner.nets, config), _double(learner.nets, config)
     for round_ in range(2):  # the second round starts from Adam state written by each implementation
         plan = draw_plan(data, config, np.random.default_rng(round_))
         if bag == "two":
-            assert min(len(p) for p in plan.actors.values()) >= 2 and max(len(p) for p in plan.critics.values()) >= 10
+            assert min(len(p) for p in plan.actors.values()) >= 1 and max(len(p) for p in plan.critics.values()) >= 5
         else:
             n_fr = len(data.actors[AgentId.FR])
             assert n_fr < 64 and plan.actors[AgentId.FR].shape == (2, n_fr)

@@ -68,12 +68,14 @@ class Learner:
         self.torch_generator = torch.Generator().manual_seed(self.seed)
         self.shuffle_rng = np.random.default_rng(self.seed)
         hidden, generator = config.hidden, self.torch_generator
-        actors = {agent: Actor(dims.actor_input[agent], dims.n_actions[agent], hidden, generator) for agent in AgentId}
-        if self.framework.shared_critic:
-            critics = {SHARED: Critic(dims.global_state, hidden, generator)}
-        else:
-            critics = {agent.name: Critic(dims.global_state if self.framework.critic_on_global_state
-                                          else dims.actor_input[agent], hidden, generator) for agent in AgentId}
+        with single_threaded_torch():  # the orthogonal init's QR decompositions
+            actors = {agent: Actor(dims.actor_input[agent], dims.n_actions[agent], hidden, generator)
+                      for agent in AgentId}
+            if self.framework.shared_critic:
+                critics = {SHARED: Critic(dims.global_state, hidden, generator)}
+            else:
+                critics = {agent.name: Critic(dims.global_state if self.framework.critic_on_global_state
+                                              else dims.actor_input[agent], hidden, generator) for agent in AgentId}
         self.nets = Networks(
             actors=actors, critics=critics,
             actor_optimizers={a: self._adam(net, config.lr_actor) for a, net in actors.items()},
