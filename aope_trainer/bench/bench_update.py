@@ -11,16 +11,17 @@ returns and advantages, and the PPO steps.
 
 from __future__ import annotations
 
-import json
+import os
 import statistics
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 from aope_agents.policies.registry import resolve
+from aope_agents.rollout.headless import code_revision, command_line, write_json_atomic
 from aope_interfaces_py.cli import option, parse_config
 from aope_sim_node.sim.simulator import Dimensions
 from aope_trainer.data.collector import Collector, CollectorConfig
@@ -86,7 +87,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{framework:<9} {row['transitions']:>11} {row['update_s']:9.3f} {reference}", flush=True)
         rows.append(row)
     if config.json:
-        Path(config.json).write_text(json.dumps(rows, indent=2) + "\n")
+        for row in rows:
+            row["config"] = asdict(config)
+            row["command"] = command_line("aope_trainer.bench.bench_update", argv)
+            row["code_revision"] = code_revision()
+            row["load_average"] = os.getloadavg()  # other processes share the two cores
+        write_json_atomic(config.json, rows)
     return 0
 
 
