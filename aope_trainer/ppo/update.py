@@ -2,7 +2,8 @@
 
 Both take the same networks (torch modules with their torch.optim.Adam), the same prepared data and the same
 minibatch plan (drawn once from the learner's seeded generator by draw_plan), and give the same parameters, Adam
-state and diagnostics (tests/test_ppo_update.py, to 1e-5).
+state and diagnostics (tests/test_ppo_update.py: to 1e-5 in float64; in float32, Adam's first steps, ≈ lr·sign(g),
+turn the rounding noise of near-zero gradients into differences of up to ~1e-4 on a few weights).
 
   ILLR, ILGR, CDIC  per agent, `epochs` epochs; in each minibatch a critic step, then an actor step
   CDSC              the shared critic for `critic_epochs` epochs, then each actor for `epochs` epochs
@@ -16,9 +17,11 @@ otherwise FR, PC, PR1, PR2, `epochs` each, one shuffle shared by the agent's cri
 The fast implementation: the critics' and the actors' updates are independent chains (the advantages are fixed
 at collection), so every network of a kind is stacked into [n, P] parameter, gradient and Adam buffers (TorchRL
 MultiAgentMLP style: zero-padded inputs, masked-out padded logits, so the maths is exact) and the stacks take one
-batched step per loop step, with hand-written forward, backward and Adam (torch without autograd, preallocated
-buffers, one gather of packed rows per step). Networks that run out of minibatches leave the stack: each stack
-orders its networks by their number of steps, so the active ones are always a prefix.
+batched step per loop step, with hand-written forward and backward passes (torch without autograd, preallocated
+buffers and views, one gather of packed rows per step, tanh as 2·sigmoid(2x) − 1) and torch's fused Adam kernel
+with per-network step counts. Networks that run out of minibatches leave the stack: each stack orders its networks
+by their number of steps, so the active ones are always a prefix. The critics' stack and the actors' stack run on
+two threads (torch ops release the GIL), each with one intra-op thread.
 
 Diagnostics (stable keys): <AGENT>_actor_loss (mean over minibatches of the clipped surrogate, entropy left out),
 <AGENT>_clip_frac (last minibatch: |ρ − 1| > ε), <AGENT>_approx_kl (mean((ρ − 1) − log ρ): mean over minibatches
