@@ -77,6 +77,7 @@ from aope_interfaces_py.agents import (
 __all__ = [
     "MESSAGE_KINDS",
     "REJECT_REASONS",
+    "READABLE_WIRE_VERSIONS",
     "WIRE_VERSION",
     "ActionMsg",
     "CDR_LE_HEADER",
@@ -112,6 +113,9 @@ REJECT_REASONS: tuple[str, ...] = ("malformed", "unknown", "stale", "out_of_rang
 """Why the simulator refused an answer (counted per episode in episode_end.rejected)."""
 
 _MAX_EXACT_INT = 2**53
+READABLE_WIRE_VERSIONS = (1, 2)
+"""What decoders read: version 1 (recordings made before the run id joined policy_info) as version 2 with
+run = 0, the run id every deployment had then; every other kind kept its layout."""
 _VERSION_LABEL = "wire_version"
 _KIND_KEY = "msg"
 
@@ -694,8 +698,9 @@ def _kind(array_message: _Array) -> str:
     if entries[0] != (_VERSION_LABEL, 1, 0):
         raise CodecError(f"not an AOPE message: dim[0] must be ('{_VERSION_LABEL}', 1, 0), got {entries[0]}")
     version = float(data[0])
-    if version != WIRE_VERSION:
-        raise CodecError(f"wire-format version {version:g} is not supported: this build reads version {WIRE_VERSION}")
+    if version not in READABLE_WIRE_VERSIONS:
+        raise CodecError(f"wire-format version {version:g} is not supported: this build reads versions"
+                         f" {', '.join(map(str, READABLE_WIRE_VERSIONS))}")
     label, size, _ = entries[1]
     key, sep, kind = label.partition("=")
     if key != _KIND_KEY or not sep or size != 0:
@@ -709,7 +714,21 @@ def _decode_array(array_message: _Array, expected: type[M] | None) -> Any:
     kind = _kind(array_message)
     if expected is not None and kind != expected.KIND:
         raise CodecError(f"expected a {expected.KIND} message, got {kind}")
+    if array_message.data[0] != WIRE_VERSION:
+        array_message = _from_version_1(array_message, kind)
     return _decode_kind(array_message, _CLASSES[kind])
+
+
+def _from_version_1(array_message: _Array, kind: str) -> _Array:
+    """A version-1 message in the current layout (READABLE_WIRE_VERSIONS)."""
+    data = array_message.data.copy()
+    data[0] = WIRE_VERSION
+    if kind != PolicyInfoMsg.KIND:
+        return _Array(array_message.entries, array_message.data_offset, data)
+    head, rest = array_message.entries[:2], array_message.entries[2:]  # wire_version, msg=policy_info
+    run_stride = head[1][2]
+    entries = (*head, ("run", 1, run_stride), *((label, size, stride + 1) for label, size, stride in rest))
+    return _Array(entries, array_message.data_offset, np.insert(data, run_stride, 0.0))
 
 
 def kind_of(ros_message: Any) -> str:

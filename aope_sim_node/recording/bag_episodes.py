@@ -311,7 +311,7 @@ class _ChunkDecoder:
             layout = self._layouts.layout(payloads[0].tobytes())
         heads = payloads[:, : len(layout.prefix)].view("<u4")  # the prefix is whole words: 4× fewer comparisons
         values = payloads[:, len(layout.prefix) :].view("<f8")
-        if np.all(heads == heads[0]) and np.all(values[:, 0] == codec.WIRE_VERSION):
+        if np.all(heads == heads[0]) and np.all(values[:, 0] == values[0, 0]):  # one version (the codec checks it)
             first = codec.decode_any(layout.ros_message(values[0]))
             return [DecodedGroup(layout, np.arange(len(payloads)), values, first)]
         return decode_block(payloads)

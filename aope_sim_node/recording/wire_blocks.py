@@ -348,10 +348,11 @@ def decode_block(payloads: np.ndarray, layouts: LayoutCache | None = None) -> li
             first = codec.decode_any(layout.ros_message(values[0]))
         else:
             first = layouts.validate(layout, values[0])
-        if not np.all(values[:, 0] == codec.WIRE_VERSION):
-            bad = values[values[:, 0] != codec.WIRE_VERSION, 0][0]
-            raise codec.CodecError(f"wire-format version {bad:g} is not supported: this build reads version "
-                                   f"{codec.WIRE_VERSION}")
+        readable = np.isin(values[:, 0], codec.READABLE_WIRE_VERSIONS)
+        if not readable.all():  # request, action and applied kept their layout through every readable version
+            bad = values[~readable, 0][0]
+            raise codec.CodecError(f"wire-format version {bad:g} is not supported: this build reads versions "
+                                   f"{', '.join(map(str, codec.READABLE_WIRE_VERSIONS))}")
         groups.append(DecodedGroup(layout, rows, values, first))
         remaining = remaining[~same]
         candidates = candidates[~same]

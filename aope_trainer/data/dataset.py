@@ -174,9 +174,9 @@ def read_dataset(path: str | Path, *, salvage: bool = False, threads: int = 2) -
 def _check_wire_version(bag: BagEpisodes) -> None:
     for file in bag.files:
         version = file.metadata.get(REPLAY_METADATA, {}).get("wire_version")
-        if version is not None and version != str(codec.WIRE_VERSION):
+        if version is not None and version not in map(str, codec.READABLE_WIRE_VERSIONS):
             raise codec.CodecError(f"{file.path}: wire-format version {version} is not supported: this build reads "
-                                   f"version {codec.WIRE_VERSION}")
+                                   f"versions {', '.join(map(str, codec.READABLE_WIRE_VERSIONS))}")
 
 
 def _ended(record: EpisodeRecord) -> tuple[codec.EpisodeEndMsg, codec.EpisodeStartMsg]:
