@@ -14,6 +14,7 @@ import signal
 import sys
 import threading
 import weakref
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NoReturn, TypeVar
 
@@ -41,6 +42,7 @@ from aope_interfaces_py.cli import exit_now
 
 __all__ = [
     "FASTDDS_PROFILES",
+    "EXIT_CONFIG",
     "ConfigError",
     "ParameterServer",
     "config_field",
@@ -49,6 +51,7 @@ __all__ = [
     "end_process",
     "init_ros",
     "parameter_value",
+    "run_node",
     "spin_until_done",
 ]
 
@@ -143,6 +146,36 @@ def init_ros(program: str, argv: list[str] | None, **init_options: Any) -> list[
         return None
     rclpy.init(args=args, **init_options)
     return args
+
+
+N = TypeVar("N", bound=Node)
+
+EXIT_CONFIG = 2
+"""Every node's exit code for a bad parameter, order set or command line."""
+
+
+def run_node(program: str, argv: list[str] | None, build: Callable[[list[str]], N], run: Callable[[N], int],
+             close: Callable[[N], None]) -> int:
+    """The main() of a node: ROS initialised (init_ros), the node built from the arguments and run for its exit
+    code; a bad configuration (ValueError, e.g. ConfigError) is one line `<program>: <error>` and EXIT_CONFIG;
+    SIGINT/SIGTERM end it with 0; then the node is closed, destroyed, and rclpy shut down."""
+    args = init_ros(program, argv)
+    if args is None:
+        return EXIT_CONFIG
+    node: N | None = None
+    try:
+        node = build(args)
+        return run(node)
+    except ValueError as error:
+        print(f"{program}: {error}", file=sys.stderr)
+        return EXIT_CONFIG
+    except (KeyboardInterrupt, ExternalShutdownException):
+        return 0
+    finally:
+        if node is not None:
+            close(node)
+            node.destroy_node()
+        rclpy.try_shutdown()
 
 
 def spin_until_done(node: Node, done: Future | None = None) -> None:

@@ -27,15 +27,12 @@ deployment (EXIT_CONFLICT).
 
 from __future__ import annotations
 
-import sys
 import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.task import Future
@@ -61,20 +58,19 @@ from aope_interfaces_py.params import (
     ParameterServer,
     config_field,
     declare_config,
+    EXIT_CONFIG,
     end_process,
-    init_ros,
+    run_node,
     spin_until_done,
 )
 from aope_interfaces_py.qos import DECISION_QOS, LATCHED_QOS
 from aope_interfaces_py.topics import AOPE_NAMESPACE, Topics, agent_node_name
 from aope_agents.policies.defaults import default_policy
 from aope_sim_node.ros.node import OrderParameters
-from aope_sim_node.sim.orders import OrderDataError
 from aope_sim_node.sim.simulator import Dimensions
 
 __all__ = ["EXIT_CONFIG", "EXIT_POLICY_FAILED", "AgentConfig", "AgentNode", "PolicyHolder", "main"]
 
-EXIT_CONFIG = 2
 EXIT_POLICY_FAILED = 3
 _ANSWER_CACHE_SIZE = 64
 """Answers kept for re-sent requests; the simulator only ever re-sends its one pending request."""
@@ -291,27 +287,19 @@ def _node_name(args: list[str]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the agent node until SIGINT/SIGTERM."""
-    args = init_ros("aope_agent_node", argv)
-    if args is None:
-        return EXIT_CONFIG
-    node: AgentNode | None = None
-    try:
-        node = AgentNode(_node_name(args))
-        spin_until_done(node, node.finished)
-        return int(node.finished.result())
-    except (ConfigError, OrderDataError, ValueError) as error:
-        print(f"aope_agent_node: {error}", file=sys.stderr)
-        return EXIT_CONFIG
-    except (KeyboardInterrupt, ExternalShutdownException):
-        return 0
-    finally:
-        if node is not None:
-            node.get_logger().info(node.latency_report())
-            node.parameter_server.close()
-            node.members.linger()
-            node.destroy_node()
-        rclpy.try_shutdown()
+    """Run the agent node until SIGINT/SIGTERM (or its policy fails)."""
+    return run_node("aope_agent_node", argv, lambda args: AgentNode(_node_name(args)), _spin, _close)
+
+
+def _spin(node: AgentNode) -> int:
+    spin_until_done(node, node.finished)
+    return int(node.finished.result())
+
+
+def _close(node: AgentNode) -> None:
+    node.get_logger().info(node.latency_report())
+    node.parameter_server.close()
+    node.members.linger()
 
 
 if __name__ == "__main__":

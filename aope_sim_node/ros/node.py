@@ -30,7 +30,6 @@ from __future__ import annotations
 import importlib.metadata
 import json
 import math
-import sys
 import time
 from collections import deque
 from collections.abc import Callable
@@ -39,10 +38,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import rclpy
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.task import Future
@@ -74,15 +71,16 @@ from aope_interfaces_py.params import (
     ConfigError,
     config_field,
     declare_config,
+    EXIT_CONFIG,
     end_process,
-    init_ros,
+    run_node,
     spin_until_done,
 )
 from aope_interfaces_py.qos import CLOCK_QOS, COMMAND_QOS, DECISION_QOS, EPISODE_QOS, LATCHED_READER_QOS
 from aope_interfaces_py.topics import AOPE_NAMESPACE, SIM_NODE, Topics
 from aope_sim_node.sim.contract import SEED_LIMIT, DecisionRequest, EpisodeEnd, episode_seeds
 from aope_sim_node.sim.simulator import Simulator
-from aope_sim_node.sim.orders import OrderDataError, OrderSet, load_orders
+from aope_sim_node.sim.orders import OrderSet, load_orders
 
 __all__ = [
     "EXIT_AGENT_LOST",
@@ -95,7 +93,6 @@ __all__ = [
     "trace_file_name",
 ]
 
-EXIT_CONFIG = 2
 EXIT_AGENTS_MISSING = 3
 EXIT_AGENT_LOST = 4
 
@@ -694,22 +691,7 @@ def _policies_label(policies: dict[str, str]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the node until its episodes are done (or SIGINT/SIGTERM); returns the exit code."""
-    if init_ros("aope_sim_node", argv) is None:
-        return EXIT_CONFIG
-    node: SimNode | None = None
-    try:
-        node = SimNode()
-        return node.run()
-    except (ConfigError, OrderDataError, ValueError) as error:
-        print(f"aope_sim_node: {error}", file=sys.stderr)
-        return EXIT_CONFIG
-    except (KeyboardInterrupt, ExternalShutdownException):
-        return 0
-    finally:
-        if node is not None:
-            node.members.linger()
-            node.destroy_node()
-        rclpy.try_shutdown()
+    return run_node("aope_sim_node", argv, lambda args: SimNode(), SimNode.run, lambda node: node.members.linger())
 
 
 if __name__ == "__main__":
