@@ -217,6 +217,8 @@ class RecorderNode(Node):
         self._waiting: dict[str, deque[bytes]] = {spec.name: deque() for spec in self.topics.all()}
         """Per topic, messages handed over in-process or taken by the executor, for the next burst (deques:
         appends and pops are atomic, so deliver() may run on any thread)."""
+        self._last_latched: dict[str, bytes] = {}
+        """per latched topic, the last sample recorded: DDS hands it out again when a writer matches anew"""
         self._awaited = self.topics.per_episode()
         """Topics whose publishers must be matched before the recorder announces that it is ready."""
         unknown = self._in_process - set(self._waiting)
@@ -240,6 +242,8 @@ class RecorderNode(Node):
                 TopicSpec(spec.name, spec.type_name, OfferedQos.from_profile(profile)))
             if spec.name in self._in_process:
                 continue
+            if spec.qos == "latched":
+                self._last_latched[spec.name] = b""
             self._topic_subscriptions[spec.name] = self.create_subscription(
                 message_type, spec.name, lambda data, topic=spec.name: self._on_message(topic, data), profile, raw=True)
         self._ready_pub = self.create_publisher(float_array, self.topics.recorder_ready, LATCHED_QOS)
@@ -293,6 +297,10 @@ class RecorderNode(Node):
     def _on_message(self, topic: str, data: bytes) -> None:
         """The executor's path, for a message that arrives between two bursts: kept for the next one (recorded
         in topic order there, so that an answer never comes before its request)."""
+        if topic in self._last_latched:
+            if data == self._last_latched[topic]:
+                return  # the latched sample delivered again (the writer matched anew), not a new announcement
+            self._last_latched[topic] = bytes(data)
         self._waiting[topic].append(data)
 
     def _record(self, topic: str, messages: list[bytes], chunks: EpisodeChunks) -> None:
