@@ -138,3 +138,22 @@ def test_ray_workers_give_the_process_pools_log(tmp_path: Path) -> None:
     train(processes, "--workers", 2, iterations=2)
     train(ray, "--workers", 2, "--ray", "local", iterations=2)
     assert without_timing(read_log(ray / "log.csv")) == without_timing(read_log(processes / "log.csv"))
+
+
+@pytest.mark.ros
+def test_from_a_bag_recorded_over_ros_with_the_runs_checkpoint(tmp_path: Path) -> None:
+    """A deployment running the run's latest checkpoint records a bag (launch.sh --record); train.sh --from takes
+    it as the next iteration's data."""
+    from ros_support import module_command, ros_environment, run_launch
+
+    out, bags = tmp_path / "run", tmp_path / "bags"
+    train(out, iterations=1)
+    with ros_environment(tmp_path) as env:
+        code, output, _ = run_launch(
+            module_command("aope_agents.deploy.launch", "--orders", "LM", "--seed", "700", "--episodes", "2",
+                           "--policy", f"ckpt:{out}", "--record", str(bags / "ros_bag"),
+                           "--run-dir", str(tmp_path / "ros_run")), env, timeout_s=180.0)
+    assert code == 0, output
+    train(out, "--resume", "--from", bags, iterations=2)
+    rows = read_log(out / "log.csv")
+    assert [int(row["iteration"]) for row in rows] == [1, 2] and int(rows[1]["episodes"]) == 2
