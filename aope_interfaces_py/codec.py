@@ -35,10 +35,12 @@ carry k, agent, conveyor (PC: 0..2, else NO_CONVEYOR) and frame. Fields per kind
   policy_info       run agent change k_from obs_dim n_actions rule_feature_dim needs_actor_input
                     needs_rule_features n_ship n_type n_items policy= orders= orders_sha256=
   run_episodes      request_id seeds
+  run_episodes_done run request_id episodes bag=
   ready             pid role= node=
   node_info         run pid role= node= host=
 
-`attempt` counts re-sends of one request (0 = first send); `change` counts an agent's policy announcements
+`run_episodes_done` is the simulator's word that the last of a request's episodes ended (`bag` = the closed bag
+of the request with the composed recorder's split_requests, else `-`). `attempt` counts re-sends of one request (0 = first send); `change` counts an agent's policy announcements
 (0 = the first), `k_from` is the first k the announced policy answers. `ready` is a latched announcement of
 an auxiliary node (the recorder) that the simulator can be asked to wait for. `node_info` is the latched
 announcement of a deployment's member (aope_interfaces_py.deployment): the run it belongs to and the process.
@@ -90,6 +92,7 @@ __all__ = [
     "NonFiniteError",
     "PolicyInfoMsg",
     "ReadyMsg",
+    "RunEpisodesDoneMsg",
     "RunEpisodesMsg",
     "WireMessage",
     "decode",
@@ -517,6 +520,26 @@ class RunEpisodesMsg(_Message):
 
 
 @dataclass(frozen=True)
+class RunEpisodesDoneMsg(_Message):
+    """A serving simulator node says that the last of a request's episodes ended (and its bag is closed)."""
+
+    KIND: ClassVar[str] = "run_episodes_done"
+    NO_BAG: ClassVar[str] = "-"
+
+    run: int
+    request_id: int
+    episodes: int
+    bag: str
+    """the directory of the request's closed bag (recorded with split_requests), else NO_BAG"""
+
+    def __post_init__(self) -> None:
+        kind = self.KIND
+        for name in ("run", "request_id", "episodes"):
+            self._set(name, _int_field(getattr(self, name), kind, name, 0))
+        self._set("bag", _text_field(self.bag, kind, "bag"))
+
+
+@dataclass(frozen=True)
 class ReadyMsg(_Message):
     """An auxiliary node (e.g. the recorder) announces that it is subscribed and ready (latched)."""
 
@@ -562,6 +585,7 @@ WireMessage = (
     | EpisodeEndMsg
     | PolicyInfoMsg
     | RunEpisodesMsg
+    | RunEpisodesDoneMsg
     | ReadyMsg
     | NodeInfoMsg
 )
@@ -575,6 +599,7 @@ _CLASSES: dict[str, type[_Message]] = {
         EpisodeEndMsg,
         PolicyInfoMsg,
         RunEpisodesMsg,
+        RunEpisodesDoneMsg,
         ReadyMsg,
         NodeInfoMsg,
     )

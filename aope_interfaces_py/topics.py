@@ -47,6 +47,7 @@ _APPLIED = "applied"
 _EPISODE_START = "episode_start"
 _EPISODE_END = "episode_end"
 _RUN_EPISODES = "run_episodes"
+_RUN_EPISODES_DONE = "run_episodes_done"
 _READY = "ready"
 _NODES = "nodes"
 _CLOCK = "clock"
@@ -137,6 +138,11 @@ class Topics:
         return self._sim_topic(_RUN_EPISODES)
 
     @property
+    def run_episodes_done(self) -> str:
+        """The serving simulator node's word that a request's episodes all ended (and their bag is closed)."""
+        return self._sim_topic(_RUN_EPISODES_DONE)
+
+    @property
     def recorder_ready(self) -> str:
         return f"{self.node_namespace}/{RECORDER_NODE}/{_READY}"
 
@@ -167,6 +173,7 @@ class Topics:
         specs.append(TopicSpec(self.episode_start, FLOAT64_MULTI_ARRAY_TYPE, "episode"))
         specs.append(TopicSpec(self.episode_end, FLOAT64_MULTI_ARRAY_TYPE, "episode"))
         specs.append(TopicSpec(self.run_episodes, FLOAT64_MULTI_ARRAY_TYPE, "command"))
+        specs.append(TopicSpec(self.run_episodes_done, FLOAT64_MULTI_ARRAY_TYPE, "command"))
         specs.append(TopicSpec(self.recorder_ready, FLOAT64_MULTI_ARRAY_TYPE, "latched"))
         specs.append(TopicSpec(self.clock, CLOCK_TYPE, "clock"))
         return tuple(specs)

@@ -81,6 +81,8 @@ OUTPUTS = [
     ("aope_agents.deploy.launch", "launch", ["--trace", "{t}/a_file"],
      "--trace {t}/a_file: {t}/a_file is a file, expected a directory"),
     ("aope_agents.deploy.launch", "launch", ["--record", "{t}/bag"], "--record {t}/bag: " + NOT_EMPTY),
+    ("aope_agents.deploy.launch", "launch", ["--record", "{t}/bags", "--bag-per-request"],
+     "--bag-per-request needs --serve and --record DIR with the composed recorder"),
     ("aope_trainer.evaluation.trace", "trace", ["--policy", "random", "--out", "{t}"],
      "--out {t}: is a directory, expected the file to write"),
     ("aope_trainer.data.collector", "collect", ["--out", "{t}/bag"], "--out {t}/bag: " + NOT_EMPTY),

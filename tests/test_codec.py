@@ -27,6 +27,7 @@ from aope_interfaces_py.codec import (
     NonFiniteError,
     PolicyInfoMsg,
     ReadyMsg,
+    RunEpisodesDoneMsg,
     RunEpisodesMsg,
     decode,
     decode_any,
@@ -119,6 +120,7 @@ def _samples() -> list:
             orders_sha256="cd" * 32,
         ),
         RunEpisodesMsg(request_id=4, seeds=(1, 2, 2**40)),
+        RunEpisodesDoneMsg(run=7, request_id=4, episodes=3, bag="/tmp/bags/request_4"),
         ReadyMsg(pid=4242, role="recorder", node="/aope/recorder"),
         NodeInfoMsg(run=7, pid=4243, role="PC", node="/cell2/aope/pc", host="box-1"),
     ]

@@ -29,16 +29,18 @@ def script(name: str, *args: object) -> list[str]:
     return ["bash", str(REPO_ROOT / "scripts" / f"{name}.sh"), *map(str, args)]
 
 
-def run(name: str, *args: object, expect: int = 0, timeout: float = 300) -> subprocess.CompletedProcess[str]:
-    result = subprocess.run(script(name, *args), cwd=REPO_ROOT, capture_output=True, text=True, timeout=timeout)
+def run(name: str, *args: object, expect: int = 0, timeout: float = 300, env: dict[str, str] | None = None
+        ) -> subprocess.CompletedProcess[str]:
+    result = subprocess.run(script(name, *args), cwd=REPO_ROOT, capture_output=True, text=True, timeout=timeout,
+                            env=env)
     assert result.returncode == expect, f"{name} exited {result.returncode}:\n{result.stdout}\n{result.stderr}"
     return result
 
 
-def train(out: Path, *args: object, framework: str = "cdsc", iterations: int = 3, expect: int = 0
-          ) -> subprocess.CompletedProcess[str]:
+def train(out: Path, *args: object, framework: str = "cdsc", iterations: int = 3, expect: int = 0,
+          env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
     return run("train", "--framework", framework, "--orders", "LM", "--preset", "tiny", "--iterations", iterations,
-               "--seed", 3, "--out", out, "--workers", 1, "--no-progress", *args, expect=expect)
+               "--seed", 3, "--out", out, "--workers", 1, "--no-progress", *args, expect=expect, env=env)
 
 
 def critic_losses(bag: Path, framework: str, checkpoint: Path) -> tuple[float, float]:
@@ -157,3 +159,27 @@ def test_from_a_bag_recorded_over_ros_with_the_runs_checkpoint(tmp_path: Path) -
     train(out, "--resume", "--from", bags, iterations=2)
     rows = read_log(out / "log.csv")
     assert [int(row["iteration"]) for row in rows] == [1, 2] and int(rows[1]["episodes"]) == 2
+
+
+@pytest.mark.ros
+def test_collect_ros_gives_the_headless_log_with_one_deployment_and_a_bag_per_iteration(tmp_path: Path) -> None:
+    """--collect ros: one serving deployment stays up for both iterations, its agents take the second iteration's
+    checkpoint as their `policy` parameter, the recorder closes one bag per request; the episodes, and so the
+    log, are those of headless collection."""
+    from ros_support import ros_environment
+
+    headless, ros = tmp_path / "headless", tmp_path / "ros"
+    train(headless, iterations=2)
+    with ros_environment(tmp_path) as env:
+        train(ros, "--collect", "ros", "--keep-bags", iterations=2, env=env)
+    assert without_timing(read_log(ros / "log.csv")) == without_timing(read_log(headless / "log.csv"))
+    first, second = (read_dataset(ros / "bags" / f"iter_00000{i}") for i in (1, 2))
+    assert len(first.episodes) == len(second.episodes) == 4
+    policies = [set(np.asarray(data.agents[0].policy, dtype=object).tolist()) for data in (first, second)]
+    assert len(policies[0]) == len(policies[1]) == 1 and policies[0] != policies[1]
+    (deployment,) = (ros / "ros").iterdir()  # one deployment for the run
+    sim_log = (deployment / "logs" / "sim.log").read_text()
+    assert "request 1 done" in sim_log and "request 2 done" in sim_log
+    assert sim_log.count("announced policy") == 8  # four at the start, four after the swap
+    assert "SIGINT received" in (deployment / "logs" / "launch.log").read_text()
+    assert not (deployment / "bags").exists() and not (deployment / "acting").exists()

@@ -1,7 +1,8 @@
 """Start a deployment — the simulator node and the four agent nodes as five processes — and stop it cleanly.
 
     scripts/launch.sh [--orders LM] [--seed 1] [--episodes 1] [--policy F3-P7-R4-S2] [--real-time-factor 0]
-                      [--summary out.json] [--trace DIR] [--record DIR [--recorder composed|standalone]] [--serve]
+                      [--summary out.json] [--trace DIR] [--record DIR [--recorder composed|standalone]]
+                      [--serve [--bag-per-request]]
 
 There is no ROS launch system in the wheels (STACK.md), so this is a small process supervisor. Discovery is by
 announcement: the simulator starts its first episode once the four agents' latched policy announcements (and,
@@ -13,7 +14,9 @@ The five nodes get the run id (parameter run_id), which binds them into one depl
 
 With --serve the simulator stays up after the start episodes (--episodes, 0 allowed) and runs the seeds asked
 for on its run_episodes topic (`scripts/aope_ctl.sh run-episodes SEED…`), printing a result line for each,
-until Ctrl-C/SIGTERM, which is then the normal end (exit 0).
+until Ctrl-C/SIGTERM, which is then the normal end (exit 0). With --record DIR --bag-per-request each request's
+episodes go into a bag of their own, DIR/request_<id>, closed when the request's last episode has ended; the
+simulator then says so on run_episodes_done, naming the bag (what `train.sh --collect ros` waits for).
 
 On success, on Ctrl-C/SIGTERM and as soon as any node exits before the end (its reason, the last error line of
 its log, is printed), every process gets SIGINT, then SIGTERM after --grace-s, so that rclpy shuts down cleanly
@@ -103,6 +106,8 @@ class LaunchConfig:
     serve: bool = option(False, help="after the start episodes (--episodes, may be 0) keep the simulator up, running "
                                      "the seeds sent on its run_episodes topic (scripts/aope_ctl.sh run-episodes "
                                      "SEED...) until Ctrl-C")
+    bag_per_request: bool = option(False, help="with --serve --record DIR: one bag per run_episodes request, "
+                                               "DIR/request_<id>, closed when its last episode has ended")
 
     def __post_init__(self) -> None:
         if self.episodes < (0 if self.serve else 1):
@@ -124,6 +129,8 @@ class LaunchConfig:
             check_output_file("--summary", self.summary)
         check_output_directory("--trace", self.trace)
         check_output_directory("--record", self.record, new=True)
+        if self.bag_per_request and not (self.serve and self.record and self.recorder == "composed"):
+            raise ValueError("--bag-per-request needs --serve and --record DIR with the composed recorder")
 
 
 def _die_with_parent() -> None:
@@ -190,7 +197,7 @@ class Deployment:
                        {"role": AGENT_NAMES[agent], **orders, "policy": self.policy})
         composed = bool(config.record) and not self.standalone_recorder
         self.start(SIM_NODE, "aope_sim_node.recording.composed" if composed else "aope_sim_node.ros.node", {
-            **({"output": config.record} if composed else {}),
+            **({"output": config.record, "split_requests": config.bag_per_request} if composed else {}),
             **orders, "t_ofs": config.t_ofs, "backend": config.backend or None, "seed": config.seed,
             "episodes": config.episodes, "serve": config.serve, "real_time_factor": config.real_time_factor,
             "announce_timeout_s": config.announce_timeout_s, "answer_timeout_s": config.answer_timeout_s,

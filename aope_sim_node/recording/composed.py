@@ -15,7 +15,8 @@ recorder runs on a thread of its own and takes its messages in bursts, as the st
 poll_period_s = 0.5 s by default (recorder.ComposedRecorderConfig); once the simulator is done (or on
 SIGINT/SIGTERM) it drains what is in flight and finishes the bag. Exit code: the
 simulator's (aope_sim_node.ros.node); 5 if the recorder failed while recording (the simulator stops then); 6 if the
-simulator succeeded but the recording lost messages (or an episode's end).
+simulator succeeded but the recording lost messages (or an episode's end). With split_requests:=true the bags are
+split by run_episodes request (aope_sim_node.recording.recorder).
 """
 
 from __future__ import annotations
@@ -81,7 +82,8 @@ def _finish_recording(recorder: RecorderNode, code: int) -> int:
         recorder.get_logger().fatal(f"the bag could not be finished: {error}")
         return code or EXIT_RECORDER_FAILED
     # the simulator succeeded, so it ended every episode it started: an episode without its end lost the end
-    return EXIT_RECORDING_LOST if code == 0 and recording_incomplete(report) else code
+    incomplete = recording_incomplete(report) or recorder.incomplete_bags
+    return EXIT_RECORDING_LOST if code == 0 and incomplete else code
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -98,6 +100,8 @@ def main(argv: list[str] | None = None) -> int:
         sim = SimNode()
         recorder = RecorderNode(in_process_topics=sim.tapped_topics(), config_class=ComposedRecorderConfig)
         sim.tap = recorder.deliver
+        if recorder.split_requests:
+            sim.on_request_done = recorder.finish_request_bag
         thread = _RecorderThread(recorder, sim)
         thread.start()
         code = sim.run()

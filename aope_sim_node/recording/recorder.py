@@ -31,6 +31,12 @@ when messages were lost or an episode lacks its end (recording_incomplete), 2 ba
 On SIGINT/SIGTERM it keeps recording until no message has arrived for `drain_s` (at most `drain_max_s`), with at
 least one burst begun after the stop, then finishes the file in a `finally`, so messages still in flight when the
 deployment stops are kept.
+
+Composed with split_requests:=true (launch.sh --serve --record DIR --bag-per-request), `output` is a directory of
+bags: the recording goes into output/recording, and when the simulator's last episode of a run_episodes request
+has ended (before it says so on run_episodes_done, which carries the bag's path) that bag is finished, loss
+check included, and becomes output/request_<id>; the recording goes on in a new output/recording. Each request's
+bag holds its episodes whole, and what else came since the bag before (announcements).
 """
 
 from __future__ import annotations
@@ -40,6 +46,7 @@ import os
 import resource
 import signal
 import sys
+import threading
 import time
 from collections import deque
 from collections.abc import Collection
@@ -83,6 +90,8 @@ __all__ = ["EXIT_CONFIG", "EXIT_LOST", "ComposedRecorderConfig", "LossCheck", "R
 EXIT_LOST = 1
 EXIT_CONFIG = 2
 _READY_CHECK_PERIOD_S = 0.05
+CURRENT_BAG = "recording"
+"""split_requests: the bag being written, under `output`"""
 _SHORT_PERIOD_S = 0.1
 """The longest sleep between bursts before the recorder is ready and once it is stopping."""
 Uid = tuple[int, int, int]
@@ -122,6 +131,9 @@ class ComposedRecorderConfig(RecorderConfig):
     poll_period_s: float = config_field(0.5, "sleep between bursts of taking the waiting messages (the per-decision "
                                         "ones come in-process; the announcements' reader queues hold 1000)",
                                         minimum=0.0, maximum=2.0)
+    split_requests: bool = config_field(False, "one bag per run_episodes request: output/request_<id>, finished "
+                                               "when the request's last episode has ended (the rest in "
+                                               "output/recording)")
 
 
 class LossCheck:
@@ -195,22 +207,20 @@ class RecorderNode(Node):
             raise ConfigError(f"node namespace {namespace!r} must end in /{AOPE_NAMESPACE}")
         self.topics = Topics(namespace[: -len(AOPE_NAMESPACE) - 1])
         self.orders = self.config.load_orders()
-        directory = Path(self.config.output)
+        self.output = Path(self.config.output)
         try:
-            check_output_directory("parameter 'output'", str(directory), new=True)
+            check_output_directory("parameter 'output'", str(self.output), new=True)
         except ValueError as error:
             raise ConfigError(str(error)) from None
-        self.directory = directory
-        self.loss = LossCheck(self.topics.clock)
+        self.split_requests = isinstance(self.config, ComposedRecorderConfig) and self.config.split_requests
+        self.incomplete_bags: list[Path] = []
+        """split_requests: the request bags finished with losses or unfinished episodes"""
+        self._lock = threading.RLock()
+        """held by a burst and by finishing a bag: the simulator's thread finishes request bags"""
         self._layouts = LayoutCache()
         self.last_message_s = time.monotonic()
         self._clock_ns = 0
         self._stamper = DecisionStamper(self._layouts)
-        self._starts: list[codec.EpisodeStartMsg] = []
-        self._episode_starts: list[Uid] = []
-        """the uids of the episode starts recorded, in order"""
-        self._clock_position = -1
-        """the index in _episode_starts of the episode the last /clock belonged to (−1: none known)"""
         self._channels: dict[str, int] = {}
         self._topic_subscriptions: dict[str, Any] = {}
         self._in_process = frozenset(in_process_topics)
@@ -224,22 +234,50 @@ class RecorderNode(Node):
         unknown = self._in_process - set(self._waiting)
         if unknown:
             raise ConfigError(f"in-process topics {sorted(unknown)} are not AOPE topics")
-        self.writer = BagFileWriter(directory / f"{directory.name}_0.mcap", zstd_level=self.config.zstd_level,
-                                    chunk_bytes=self.config.chunk_bytes).start()
+        self._start_bag(self.output / CURRENT_BAG if self.split_requests else self.output)
         try:
             self._subscribe()
         except BaseException:
             self.writer.finish()  # never leave a file without its summary
             raise
-        self.get_logger().info(f"config {self.config}; recording {len(self._channels)} topics to {directory}")
+        self.get_logger().info(f"config {self.config}; recording {len(self._channels)} topics to {self.directory}")
+
+    def _start_bag(self, directory: Path) -> None:
+        """Begin a bag: its file, its channels (one per topic) and its episodes' bookkeeping."""
+        self.directory = directory
+        self.writer = BagFileWriter(directory / f"{directory.name}_0.mcap", zstd_level=self.config.zstd_level,
+                                    chunk_bytes=self.config.chunk_bytes).start()
+        for spec in self.topics.all():
+            self._channels[spec.name] = self.writer.add_topic(
+                TopicSpec(spec.name, spec.type_name, OfferedQos.from_profile(PROFILES[spec.qos])))
+        self.loss = LossCheck(self.topics.clock)
+        self._starts: list[codec.EpisodeStartMsg] = []
+        self._episode_starts: list[Uid] = []
+        """the uids of the episode starts recorded, in order"""
+        self._clock_position = -1
+        """the index in _episode_starts of the episode the last /clock belonged to (−1: none known)"""
+
+    def finish_request_bag(self, request_id: int) -> str:
+        """split_requests, on the simulator's thread once a request's last episode has ended (everything of it is
+        handed over): finish the bag as output/request_<id> and go on in a new one; returns the finished bag."""
+        with self._lock:
+            self.take_waiting()
+            report = self.finish()
+            final = self.output / f"request_{request_id}"
+            repeat = 1
+            while final.exists():  # a request id used again
+                final, repeat = self.output / f"request_{request_id}.{repeat}", repeat + 1
+            self.directory.rename(final)
+            if recording_incomplete(report):
+                self.incomplete_bags.append(final)
+            self._start_bag(self.output / CURRENT_BAG)
+        return str(final.resolve())
 
     def _subscribe(self) -> None:
         float_array = codec.message_types()[0]
         for spec in self.topics.all():
             message_type = ClockMsg if spec.type_name == CLOCK_TYPE else float_array
             profile = PROFILES[spec.qos]
-            self._channels[spec.name] = self.writer.add_topic(
-                TopicSpec(spec.name, spec.type_name, OfferedQos.from_profile(profile)))
             if spec.name in self._in_process:
                 continue
             if spec.qos == "latched":
@@ -278,6 +316,10 @@ class RecorderNode(Node):
         answers, which are stamped with their request's tick. The queues are emptied in the reverse order, so
         that every answer taken has its request taken too. The burst is written episode by episode
         (bag_writer.EpisodeChunks)."""
+        with self._lock:
+            self._take_waiting()
+
+    def _take_waiting(self) -> None:
         taken: dict[str, list[bytes]] = {}
         for topic in reversed(self._channels):
             waiting = self._waiting[topic]
@@ -393,6 +435,10 @@ class RecorderNode(Node):
 
     def finish(self) -> dict[str, str]:
         """Check for losses, write the report and the replay data, finish the file and write metadata.yaml."""
+        with self._lock:
+            return self._finish()
+
+    def _finish(self) -> dict[str, str]:
         report = self.loss.report()
         try:
             self.writer.add_metadata(RECORDER_METADATA, report)

@@ -17,7 +17,9 @@ so an agent killed and restarted mid-episode loses no decision and none is appli
 `agent_lost_timeout_s` without an answer the node gives up with exit code 4.
 
 It runs `episodes` episodes (seeds seed, seed+1, ...) and exits 0, or with `serve:=true` stays up and runs
-the episodes asked for on the run_episodes topic (a list of seeds per message).
+the episodes asked for on the run_episodes topic (a list of seeds per message, in the order they come); when a
+request's last episode has ended it says so on run_episodes_done (with the request's closed bag when the
+composed recorder splits its bags by request).
 
 The node belongs to the deployment of its `run_id` (aope_interfaces_py.deployment): it takes only that run's
 agents' announcements and answers, says once per run id when another deployment shares its topics, and ends
@@ -60,6 +62,7 @@ from aope_interfaces_py.codec import (
     NonFiniteError,
     PolicyInfoMsg,
     ReadyMsg,
+    RunEpisodesDoneMsg,
     RunEpisodesMsg,
     decode_serialized,
     encode_clock,
@@ -186,6 +189,8 @@ class _Episode:
 
     index: int
     seed: int
+    request_id: int | None
+    """the run_episodes request it belongs to (None: a start episode)"""
     started_s: float
     cpu_started_s: float
     """This process's CPU time at the start (the result reports the simulator node's CPU per episode)."""
@@ -212,6 +217,9 @@ class SimNode(Node):
         """Gets (topic, CDR bytes) of every message this node publishes, just before it goes out, and of every
         answer it receives, before anything else is done with it: the recorder in this process
         (aope_sim_node.recording.composed)."""
+        self.on_request_done: Callable[[int], str] | None = None
+        """Called with a request id once the request's last episode ended, before run_episodes_done goes out;
+        returns the request's closed bag (the composed recorder splitting its bags by request)."""
         self.config = declare_config(self, SimConfig)
         namespace = self.get_namespace()
         if not namespace.endswith(f"/{AOPE_NAMESPACE}"):
@@ -233,6 +241,7 @@ class SimNode(Node):
         self._applied_pub = self._publisher(self.topics.applied, EPISODE_QOS)
         self._start_pub = self._publisher(self.topics.episode_start, EPISODE_QOS)
         self._end_pub = self._publisher(self.topics.episode_end, EPISODE_QOS)
+        self._done_pub = self._publisher(self.topics.run_episodes_done, COMMAND_QOS)
         self._clock_pub = self.create_publisher(ClockMsg, self.topics.clock, CLOCK_QOS)
         float_array = message_types()[0]
         for agent in AgentId:
@@ -262,7 +271,11 @@ class SimNode(Node):
         self._recorder_wait_s: float | None = None
         """When the agents were there and a recorder known to be running was not ready yet."""
         self._recorder_wait_over = False
-        self._seeds: deque[int] = deque(episode_seeds(self.config.seed, self.config.episodes))
+        self._seeds: deque[tuple[int, int | None]] = deque(
+            (seed, None) for seed in episode_seeds(self.config.seed, self.config.episodes))
+        """(seed, request id) of the episodes to run, in order"""
+        self._requests: dict[int, list[int]] = {}
+        """request id → [episodes of it not ended yet, episodes in it]"""
         self._episode_count = 0
         self._episode: _Episode | None = None
         self._pending: _Pending | None = None
@@ -346,7 +359,7 @@ class SimNode(Node):
 
     def _maybe_start(self) -> None:
         if self._episode is None and self._ready() and self._seeds:
-            self._start_episode(self._seeds.popleft())
+            self._start_episode(*self._seeds.popleft())
 
     def _ready(self) -> bool:
         return len(self._policies) == len(AgentId) and self._recorders_ready()
@@ -391,8 +404,13 @@ class SimNode(Node):
             self.get_logger().error(f"{self.topics.run_episodes}: request {request.request_id} refused: seeds must "
                                     f"be in 0..{SEED_LIMIT - 1}, got {bad}")
             return
+        if request.request_id in self._requests:
+            self.get_logger().error(f"{self.topics.run_episodes}: request {request.request_id} refused: a request "
+                                    "with this id is still running")
+            return
         self.get_logger().info(f"{self.topics.run_episodes}: request {request.request_id}: seeds {request.seeds}")
-        self._seeds.extend(request.seeds)
+        self._requests[request.request_id] = [len(request.seeds)] * 2
+        self._seeds.extend((seed, request.request_id) for seed in request.seeds)
         self._maybe_start()
 
     def _on_set_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
@@ -409,13 +427,13 @@ class SimNode(Node):
 
     # ---- episodes ------------------------------------------------------------------------------------------
 
-    def _start_episode(self, seed: int) -> None:
+    def _start_episode(self, seed: int, request_id: int | None) -> None:
         now = time.monotonic()
         topics = self.topics
         zero_counts = {topic: 0 for topic in (*(topics.request(a) for a in AgentId), topics.applied,
                                               topics.episode_start, topics.episode_end, topics.clock)}
-        episode = _Episode(index=self._episode_count, seed=seed, started_s=now, cpu_started_s=time.process_time(),
-                           published=zero_counts, received={topics.action(a): 0 for a in AgentId},
+        episode = _Episode(index=self._episode_count, seed=seed, request_id=request_id, started_s=now,
+                           cpu_started_s=time.process_time(), published=zero_counts, received={topics.action(a): 0 for a in AgentId},
                            rejected=dict.fromkeys(REJECT_REASONS, 0))
         self._episode_count += 1
         self._episode = episode
@@ -675,10 +693,23 @@ class SimNode(Node):
             f"ms p99 {latency.get('p99', math.nan):.3f} ms, rejected {sum(episode.rejected.values())}, duplicates "
             f"{episode.duplicates}, re-sent {episode.resent}")
         self._episode = None
+        if episode.request_id is not None:
+            self._requests[episode.request_id][0] -= 1
+            if not self._requests[episode.request_id][0]:
+                self._request_done(episode.request_id)
         if self._seeds:
-            self._start_episode(self._seeds.popleft())
+            self._start_episode(*self._seeds.popleft())
         elif not self.config.serve and not self.finished.done():
             self.finished.set_result(0)
+
+
+    def _request_done(self, request_id: int) -> None:
+        _, episodes = self._requests.pop(request_id)
+        bag = self.on_request_done(request_id) if self.on_request_done is not None else RunEpisodesDoneMsg.NO_BAG
+        self.get_logger().info(f"{self.topics.run_episodes}: request {request_id} done (bag {bag})")
+        # not through the tap: a recorder takes it from DDS, in the bag after the request's own
+        self._done_pub.publish(encode_serialized(RunEpisodesDoneMsg(
+            run=self.config.run_id, request_id=request_id, episodes=episodes, bag=bag)))
 
 
 def _policies_label(policies: dict[str, str]) -> str:

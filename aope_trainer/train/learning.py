@@ -14,6 +14,7 @@ from aope_agents.learned.checkpoint import (
     CheckpointMeta,
     RunCheckpoints,
     read_checkpoint,
+    write_checkpoint,
 )
 from aope_agents.learned.policy import learned_policy
 from aope_agents.policies.errors import PolicyError
@@ -96,13 +97,22 @@ class RunCheckpointer:
         self._revision = code_revision()
 
     def save(self, learner: Learner, iteration: int, best: float | None, periodic: bool, is_best: bool) -> None:
-        meta = CheckpointMeta.for_orders(self.framework, self.orders, hyper_parameters=asdict(self.config),
-                                         iteration=iteration, seed=self.seed, code_revision=self._revision,
-                                         hidden=self.config.hidden)
-        actors = {AGENT_NAMES[agent]: state for agent, state in learner.actor_state_dicts().items()}
-        self.checkpoints.save(meta, actors, learner.critic_state_dicts(),
+        self.checkpoints.save(self._meta(iteration), self._actors(learner), learner.critic_state_dicts(),
                               extra={TRAINER_STATE: {"learner": learner.state_dict(), "best": best}}, periodic=periodic,
                               best=is_best)
+
+    def save_acting(self, learner: Learner, iteration: int, directory: Path) -> None:
+        """The weights after `iteration` updates as a plain checkpoint (no resume state): what agent nodes load."""
+        write_checkpoint(directory, self._meta(iteration), self._actors(learner), learner.critic_state_dicts())
+
+    def _meta(self, iteration: int) -> CheckpointMeta:
+        return CheckpointMeta.for_orders(self.framework, self.orders, hyper_parameters=asdict(self.config),
+                                         iteration=iteration, seed=self.seed, code_revision=self._revision,
+                                         hidden=self.config.hidden)
+
+    @staticmethod
+    def _actors(learner: Learner) -> dict[str, object]:
+        return {AGENT_NAMES[agent]: state for agent, state in learner.actor_state_dicts().items()}
 
     def resume(self, learner: Learner) -> Resumed:
         path = self.checkpoints.path("latest")

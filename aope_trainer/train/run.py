@@ -4,8 +4,10 @@
         --out runs/cdsc-lm-s1 [--lam 0.5] [--workers 2] [--eval-every 25] [--resume]
 
 Each iteration: collect the preset's episodes (64 for `paper`) with the current policies — headless worker
-processes by default, or the bags under `--from DIR` (one per iteration, in name order, recorded with the run's
-current policies) — write them as a bag, read the bag back (aope_trainer.data.dataset), update (aope_trainer.ppo),
+processes by default; with `--collect ros` a serving ROS deployment that stays up across iterations
+(aope_trainer.data.ros_collection: the agents get each new checkpoint as their `policy` parameter, the recorder
+closes one bag per request); or the bags under `--from DIR` (one per iteration, in name order, recorded with the
+run's current policies) — write them as a bag, read the bag back (aope_trainer.data.dataset), update (aope_trainer.ppo),
 log a row of RUN/log.csv (and TensorBoard, RUN/tb/) and checkpoint into RUN/checkpoints/: `latest` every iteration
 (with the resume state: optimisers, schedules, generators), `iter_NNNNNN` every `checkpoint_every` iterations
 and `best` on a new best. "Best" is the lowest `eval_makespan_mean_s` with `--eval-every K` (held-out seeds,
@@ -38,6 +40,7 @@ from aope_sim_node.sim.orders import OrderDataError, OrderSet
 from aope_sim_node.sim.simulator import Dimensions, VecSimulator
 from aope_trainer.data.collector import Collector, CollectorConfig
 from aope_trainer.data.dataset import Dataset, read_dataset
+from aope_trainer.data.ros_collection import RosCollectionError, RosCollector, RosDeploymentConfig
 from aope_trainer.train import learning
 from aope_trainer.train.log import RunLog
 from aope_trainer.train.seeds import selection_seeds, training_seeds
@@ -108,6 +111,7 @@ class Trainer:
         self.first_iteration = 1
         self.best: float | None = None
         self._collector: Collector | None = None
+        self._ros: RosCollector | None = None
         if config.resume:
             resumed = self.checkpoints.resume(self.learner)
             self.first_iteration, self.best = resumed.iteration + 1, resumed.best
@@ -136,26 +140,43 @@ class Trainer:
         if self._collector is not None:
             self._collector.close()
             self._collector = None
+        if self._ros is not None:
+            self._ros.close()
+            self._ros = None
 
     def collect_and_update(self, iteration: int) -> tuple[Path, dict[str, Any]]:
-        """One iteration from headless collection; returns the iteration's bag and its log row."""
+        """One iteration from headless or ROS collection; returns the iteration's bag and its log row."""
         config = self.config
+        bag = config.run_dir / "bags" / f"iter_{iteration:06d}"
+        if bag.exists():  # left by an interrupted iteration: it is collected again, identically
+            shutil.rmtree(bag)
+        seeds = training_seeds(config.seed, iteration, self.ppo.episodes_per_iteration)
+        if config.collect == "ros":
+            return bag, self._update(iteration, bag, {"collect_s": self._collect_ros(iteration, seeds, bag),
+                                                      "write_s": 0.0}, check_policies=True)
         if self._collector is None:
             self._collector = Collector(CollectorConfig(orders=config.orders, locations=config.locations,
                                                         t_ofs=config.t_ofs, workers=config.workers,
                                                         lockstep=config.lockstep, run=config.seed,
                                                         ray=config.ray))
-        bag = config.run_dir / "bags" / f"iter_{iteration:06d}"
-        if bag.exists():  # left by an interrupted iteration: it is collected again, identically
-            shutil.rmtree(bag)
         started = time.perf_counter()
-        result = self._collector.collect(self.acting_policy(),
-                                         training_seeds(config.seed, iteration, self.ppo.episodes_per_iteration), bag)
+        result = self._collector.collect(self.acting_policy(), seeds, bag)
         wall = time.perf_counter() - started
         # the workers' own split of their time, applied to the wall time of the whole collection
         share = result.write_s / max(result.simulate_s + result.write_s, 1e-9)
         timings = {"collect_s": wall * (1 - share), "write_s": wall * share}
         return bag, self._update(iteration, bag, timings, check_policies=False)
+
+    def _collect_ros(self, iteration: int, seeds: list[int], bag: Path) -> float:
+        """The iteration's episodes from the serving deployment (started at the first); its wall seconds (the
+        recorder writes while the episodes run: no write time of its own)."""
+        config = self.config
+        if self._ros is None:
+            self._ros = RosCollector(RosDeploymentConfig(orders=config.orders, locations=config.locations,
+                                                         t_ofs=config.t_ofs, directory=config.run_dir / "ros"))
+        acting = self._ros.acting_dir(iteration)
+        self.checkpoints.save_acting(self.learner, iteration - 1, acting)
+        return self._ros.collect(acting, self.acting_policy(), seeds, bag, request_id=iteration)
 
     def update_from(self, iteration: int, bag: Path) -> dict[str, Any]:
         """One iteration from a bag recorded elsewhere (--from): refused unless recorded with the current policies."""
@@ -270,8 +291,6 @@ def main(argv: list[str] | None = None) -> int:
         config = parse_config(TrainConfig, argv, "train.sh", __doc__.split("\n\n")[0])
         if config.from_dir is not None and not Path(config.from_dir).is_dir():
             raise ValueError(f"--from {config.from_dir}: not a directory")
-        if config.collect == "ros":
-            raise ValueError("--collect ros: not available yet (needs launch.sh --serve); use headless collection")
         trainer = Trainer(config, config.load_orders(), command_line("aope_trainer.train.run", argv))
         if trainer.first_iteration > config.iterations:
             print(f"train: {config.run_dir} is at iteration {trainer.first_iteration - 1} already"
@@ -281,6 +300,9 @@ def main(argv: list[str] | None = None) -> int:
     except (BagError, OrderDataError, PolicyError, SimError, ValueError) as error:
         print(f"train: {error}", file=sys.stderr)
         return 2
+    except RosCollectionError as error:
+        print(f"train: --collect ros: {error}; continue with --resume --out {config.run_dir}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"train: interrupted; continue with --resume --out {config.run_dir}", file=sys.stderr)
         return 130
