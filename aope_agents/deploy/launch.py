@@ -35,6 +35,7 @@ bad arguments; 130/143 stopped by SIGINT/SIGTERM
 
 from __future__ import annotations
 
+import compileall
 import ctypes
 import json
 import os
@@ -73,6 +74,10 @@ _POLL_S = 0.05
 _LOG_STAMP = re.compile(r"^\[(\w+)\] \[[0-9.]+\] ")
 """The level and wall-clock stamp that start each line of a node's ROS log."""
 _PR_SET_PDEATHSIG = 1
+_NODE_PACKAGES = ("aope_interfaces_py", "aope_sim_node", "aope_agents")
+_SINGLE_THREADED = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")
+"""A node's numpy and torch work is on single decisions: a BLAS or OpenMP thread pool per process would only cost
+start-up CPU (measured: ~0.12 s per node on 2 cores) and contend with the four other nodes."""
 
 
 @dataclass(frozen=True)
@@ -165,6 +170,8 @@ class Deployment:
         self.env = dict(os.environ if env is None else env)
         self.env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
         self.env.setdefault("ROS_LOG_DIR", str(run_dir / "ros"))
+        for name in _SINGLE_THREADED:
+            self.env.setdefault(name, "1")
         self.namespace = f"{normalize_instance(config.instance)}/{AOPE_NAMESPACE}"
         self.standalone_recorder = bool(config.record) and config.recorder == "standalone"
 
@@ -189,6 +196,11 @@ class Deployment:
 
     def start_all(self) -> None:
         config = self.config
+        if sys.flags.dont_write_bytecode:
+            # the nodes would not write their bytecode either, and compile every module at every start (~0.2 s)
+            root = Path(__file__).resolve().parents[2]
+            for package in _NODE_PACKAGES:
+                compileall.compile_dir(root / package, quiet=1)
         orders = {"orders": config.orders, "locations": config.locations}
         if self.standalone_recorder:
             self.start(RECORDER_NODE, RECORDER_MODULE, {"output": config.record, **orders})
