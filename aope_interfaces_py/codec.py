@@ -34,6 +34,7 @@ carry k, agent, conveyor (PC: 0..2, else NO_CONVEYOR) and frame. Fields per kind
                     received.<topic> (one per answer topic; absent in recordings made before it existed)
   policy_info       run agent change k_from obs_dim n_actions rule_feature_dim needs_actor_input
                     needs_rule_features n_ship n_type n_items policy= orders= orders_sha256=
+                    [source.spec= source.path=] (a policy read from files; absent in recordings before it)
   run_episodes      request_id seeds
   run_episodes_done run request_id episodes bag=
   ready             pid role= node=
@@ -481,10 +482,15 @@ class PolicyInfoMsg(_Message):
     policy: str
     orders: str
     orders_sha256: str
+    source: dict[str, str] = field(default_factory=dict)
+    """"spec" and "path" of a policy read from files (aope_agents.policies.policy.PolicySource), else empty"""
 
     def __post_init__(self) -> None:
         kind = self.KIND
         self._set("run", _int_field(self.run, kind, "run", 0))
+        if set(self.source) - {"spec", "path"}:
+            raise _fail(kind, f"field 'source' may hold 'spec' and 'path' only, got {sorted(self.source)}")
+        self._set("source", {key: _text_field(value, kind, f"source.{key}") for key, value in self.source.items()})
         agent = _agent_field(self.agent, kind)
         self._set("agent", agent)
         self._set("change", _int_field(self.change, kind, "change", 0))

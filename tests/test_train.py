@@ -4,6 +4,7 @@ bags of the run's current policies; Ray workers give the process pool's log."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -13,8 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from mcap.reader import make_reader
 
 from aope_agents.learned.checkpoint import read_checkpoint
+from aope_sim_node.recording.bag_episodes import REPLAY_METADATA
 from aope_sim_node.sim.orders import load_orders
 from aope_sim_node.sim.simulator import Dimensions
 from aope_trainer.data.dataset import read_dataset
@@ -156,6 +159,15 @@ def test_from_a_bag_recorded_over_ros_with_the_runs_checkpoint(tmp_path: Path) -
                            "--policy", f"ckpt:{out}", "--record", str(bags / "ros_bag"),
                            "--run-dir", str(tmp_path / "ros_run")), env, timeout_s=180.0)
     assert code == 0, output
+    # the bag names the policies' source (an independent reader: the mcap library)
+    (mcap_file,) = (bags / "ros_bag").glob("*.mcap")
+    with mcap_file.open("rb") as stream:
+        replay = next(record for record in make_reader(stream).iter_metadata() if record.name == REPLAY_METADATA)
+    provenance = json.loads(replay.metadata["policy_provenance"])
+    assert set(provenance) == {"FR", "PC", "PR1", "PR2"}
+    for entry in provenance.values():
+        assert entry["spec"] == f"ckpt:{out}" and entry["path"].endswith("checkpoints/latest")
+        assert entry["policy_id"].startswith("cdsc:LM@")
     train(out, "--resume", "--from", bags, iterations=2)
     rows = read_log(out / "log.csv")
     assert [int(row["iteration"]) for row in rows] == [1, 2] and int(rows[1]["episodes"]) == 2

@@ -39,9 +39,11 @@ __all__ = [
     "AgentPolicyFactory",
     "JointPolicy",
     "PolicyKindBuilder",
+    "provenance",
     "register_policy_kind",
     "resolve",
     "resolve_agent",
+    "source_of",
 ]
 
 AgentPolicyFactory = Callable[[AgentId], Policy]
@@ -139,6 +141,17 @@ def _agent_factory(text: str, orders: OrderSet | None) -> AgentPolicyFactory:
     return builder(argument if colon else None, orders)
 
 
+def source_of(policy: Policy) -> dict[str, str]:
+    """{"spec", "path"} of a policy read from files (learned ones), else {}."""
+    source = getattr(policy, "source", None)
+    return {"spec": source.spec, "path": source.path} if isinstance(source, PolicySource) else {}
+
+
+def provenance(policy: Policy) -> dict[str, str]:
+    """{"policy_id"} plus, for a policy read from files, its "spec" and "path"."""
+    return {"policy_id": policy.policy_id, **source_of(policy)}
+
+
 @dataclass(frozen=True)
 class JointPolicy:
     """The four agents' policies, indexable by AgentId."""
@@ -162,14 +175,7 @@ class JointPolicy:
     def provenance(self) -> dict[str, dict[str, str]]:
         """Agent name → {"policy_id"} plus, for policies read from files (learned ones), their "spec" and "path":
         what every result, summary and bag records of the policies that ran."""
-        entries = {}
-        for name, policy in zip(AGENT_NAMES, self.policies, strict=True):
-            entry = {"policy_id": policy.policy_id}
-            source = getattr(policy, "source", None)
-            if isinstance(source, PolicySource):
-                entry |= {"spec": source.spec, "path": source.path}
-            entries[name] = entry
-        return entries
+        return {name: provenance(policy) for name, policy in zip(AGENT_NAMES, self.policies, strict=True)}
 
     @property
     def builtin_ids(self) -> tuple[str, str, str, str] | None:

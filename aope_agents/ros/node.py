@@ -40,15 +40,15 @@ from rcl_interfaces.msg import SetParametersResult
 
 from aope_agents.policies.errors import PolicyError
 from aope_agents.policies.policy import Policy, PolicyRequest
+from aope_agents.policies.announcement import OrderFacts, policy_info
 from aope_agents.policies.registry import resolve_agent
 from aope_agents.policies.replay import ReplayPolicy
-from aope_interfaces_py.agents import AGENT_NAMES, OBS_DIMS, RULE_FEATURE_DIMS, AgentId, agent_from_name
+from aope_interfaces_py.agents import AGENT_NAMES, AgentId, agent_from_name
 from aope_interfaces_py.deployment import EXIT_CONFLICT, Membership
 from aope_interfaces_py.codec import (
     ActionMsg,
     CodecError,
     DecisionRequestMsg,
-    PolicyInfoMsg,
     decode_serialized,
     encode_serialized,
     message_types,
@@ -67,7 +67,6 @@ from aope_interfaces_py.qos import DECISION_QOS, LATCHED_QOS
 from aope_interfaces_py.topics import AOPE_NAMESPACE, Topics, agent_node_name
 from aope_agents.policies.defaults import default_policy
 from aope_sim_node.ros.node import OrderParameters
-from aope_sim_node.sim.simulator import Dimensions
 
 __all__ = ["EXIT_CONFIG", "EXIT_POLICY_FAILED", "AgentConfig", "AgentNode", "PolicyHolder", "main"]
 
@@ -133,7 +132,8 @@ class AgentNode(Node):
             raise ConfigError(f"node namespace {namespace!r} must end in /{AOPE_NAMESPACE}")
         self.topics = Topics(namespace[: -len(AOPE_NAMESPACE) - 1])
         self.orders = self.config.load_orders()
-        self.n_actions = Dimensions(self.orders).n_actions[self.agent]
+        self._facts = OrderFacts(self.orders)
+        self.n_actions = self._facts.n_actions[self.agent]
         self.holder = PolicyHolder(self._resolve(self.config.policy or default_policy(self.orders)))
         self.get_logger().info(f"config {self.config}; orders {self.orders.id()}; policy "
                                f"{self.holder.active.policy.policy_id!r}")
@@ -174,14 +174,8 @@ class AgentNode(Node):
         return policy
 
     def _announce(self, active: _Active) -> None:
-        policy = active.policy
-        self._info_pub.publish(encode_serialized(PolicyInfoMsg(
-            run=self.config.run_id, agent=self.agent, change=active.change, k_from=active.k_from,
-            obs_dim=OBS_DIMS[self.agent],
-            n_actions=self.n_actions, rule_feature_dim=RULE_FEATURE_DIMS[self.agent],
-            needs_actor_input=policy.needs_actor_input, needs_rule_features=policy.needs_rule_features,
-            n_ship=self.orders.n_ship, n_type=self.orders.n_type, n_items=self.orders.n_items,
-            policy=policy.policy_id, orders=self.orders.name, orders_sha256=self.orders.sha256)))
+        self._info_pub.publish(encode_serialized(policy_info(self.config.run_id, self.agent, active.policy,
+                                                             self._facts, active.change, active.k_from)))
 
     def _on_request(self, message: bytes) -> None:
         received = time.perf_counter()

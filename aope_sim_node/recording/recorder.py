@@ -42,6 +42,7 @@ bag holds its episodes whole, and what else came since the bag before (announcem
 from __future__ import annotations
 
 import functools
+import json
 import os
 import resource
 import signal
@@ -63,7 +64,7 @@ from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock as ClockMsg
 
 from aope_interfaces_py import codec
-from aope_interfaces_py.agents import tick_to_ns
+from aope_interfaces_py.agents import AGENT_NAMES, tick_to_ns
 from aope_interfaces_py.cli import check_output_directory
 from aope_interfaces_py.domain import announce_recorder
 from aope_interfaces_py.params import ConfigError, config_field, declare_config, init_ros
@@ -252,6 +253,9 @@ class RecorderNode(Node):
                 TopicSpec(spec.name, spec.type_name, OfferedQos.from_profile(PROFILES[spec.qos])))
         self.loss = LossCheck(self.topics.clock)
         self._starts: list[codec.EpisodeStartMsg] = []
+        self._announced: dict[str, dict[str, dict[str, str]]] = {}
+        """agent → policy id → its provenance ({"policy_id"} and, for a policy read from files, "spec", "path"),
+        from the policy announcements recorded"""
         self._episode_starts: list[Uid] = []
         """the uids of the episode starts recorded, in order"""
         self._clock_position = -1
@@ -414,7 +418,7 @@ class RecorderNode(Node):
     def _episode_message(self, data: bytes) -> tuple[Uid, int] | None:
         """The uid and tick of an episode start (0) or end (t_end), whose contents are kept; None for anything
         else the stamper leaves alone, malformed messages included (recorded as sent, stamped with the last
-        clock)."""
+        clock). A policy announcement's provenance is kept for the bag's replay data."""
         try:
             (group,) = decode_block(np.frombuffer(data, np.uint8)[None], self._layouts)
             kind = group.layout.text("msg")
@@ -424,6 +428,11 @@ class RecorderNode(Node):
                 uid = (start.run, start.episode, start.seed)
                 self._episode_starts.append(uid)
                 return uid, 0
+            if kind == "policy_info":
+                info = codec.decode(group.layout.ros_message(group.values[0]), codec.PolicyInfoMsg)
+                self._announced.setdefault(AGENT_NAMES[info.agent], {})[info.policy] = {"policy_id": info.policy,
+                                                                                        **info.source}
+                return None
             if kind == "episode_end":
                 end = codec.decode(group.layout.ros_message(group.values[0]), codec.EpisodeEndMsg)
                 uid = (end.run, end.episode, end.seed)
@@ -469,6 +478,10 @@ class RecorderNode(Node):
             "sim_version": ",".join(sorted({start.sim_version for start in self._starts})),
             "policies": ";".join(sorted({",".join(f"{k}={v}" for k, v in start.policies.items())
                                          for start in self._starts})),
+            # as the headless collector's (agent → provenance); a list where an agent announced several
+            "policy_provenance": json.dumps({agent: entries[0] if len(entries) == 1 else entries
+                                             for agent, entries in ((agent, list(by_id.values()))
+                                                                    for agent, by_id in self._announced.items())}),
         })
 
 

@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from aope_agents.policies.announcement import OrderFacts, policy_info
 from aope_agents.policies.policy import PolicyBatch
 from aope_agents.policies.registry import JointPolicy, resolve
 from aope_interfaces_py import codec
@@ -157,9 +158,7 @@ class EpisodeBagWriter:
         self.run = run
         self.backend = backend
         self.channels = {spec.name: writer.add_topic(spec) for spec in bag_topics(topics)}
-        # the order set's facts the messages carry, computed once (sha256 and the counts walk the order data)
-        self._order_fields = {"n_ship": orders.n_ship, "n_type": orders.n_type, "n_items": orders.n_items,
-                              "orders": orders.name, "orders_sha256": orders.sha256}
+        self._facts = OrderFacts(orders)
         self._n_orders = orders.n_orders
 
     def write_message(self, topic: str, tick: int, message: Any) -> None:
@@ -179,15 +178,9 @@ class EpisodeBagWriter:
             self.writer.write_block(self.channels[topic], stamps, stamps, encode_block(layout, columns, len(members)))
 
     def write_policy_infos(self, policy: JointPolicy, k_from: int = 0) -> None:
-        n_actions = (self._order_fields["n_ship"], self._order_fields["n_type"], 3, 4)
         for agent in AgentId:
-            agent_policy = policy[agent]
-            self.write_message(self.topics.policy_info(agent), 0, codec.PolicyInfoMsg(
-                run=self.run, agent=agent, change=0, k_from=k_from, obs_dim=OBS_DIMS[agent], n_actions=n_actions[agent],
-                rule_feature_dim=RULE_FEATURE_DIMS[agent], needs_actor_input=agent_policy.needs_actor_input,
-                needs_rule_features=agent_policy.needs_rule_features, policy=agent_policy.policy_id,
-                **self._order_fields,
-            ))
+            self.write_message(self.topics.policy_info(agent), 0,
+                               policy_info(self.run, agent, policy[agent], self._facts, k_from=k_from))
 
     def write_episode_start(self, episode: int, seed: int, policy: JointPolicy) -> None:
         self.write_message(self.topics.episode_start, 0, self.episode_start(episode, seed, policy))
@@ -199,7 +192,7 @@ class EpisodeBagWriter:
         """The episode_start message the simulator node publishes for this episode."""
         return codec.EpisodeStartMsg(
             run=self.run, episode=episode, seed=seed, t_ofs=self.orders.t_ofs, n_orders=self._n_orders,
-            **self._order_fields, sim_version=simulator_version(),
+            **self._facts.fields, sim_version=simulator_version(),
             backend=self.backend, policies={name: policy[agent].policy_id for name, agent in zip(AGENT_NAMES, AgentId)},
         )
 
