@@ -63,6 +63,8 @@ SHARED = "shared"
 """Key of CDSC's one critic; the per-agent critics are keyed by agent name."""
 
 _MASKED_LOGIT = -1e30
+_EXP_FLOOR = -80.0
+"""e^−80 ≈ 1.8e-35: below it a probability is rounded to 0 in float32 sums"""
 """Added to the logits of invalid (and padded) actions: exp gives exactly 0, and 0 × it stays finite."""
 
 
@@ -422,8 +424,8 @@ def _tanh(doubled: torch.Tensor) -> torch.Tensor:
 
 
 class _ActorStack(_Stack):
-    """Packed row: input (padded) | log-mask (0 or _MASKED_LOGIT) | one-hot action | advantage | old log-prob |
-    −1/batch (0 in the padding row)."""
+    """Packed row: input (padded) | log-mask (0 or _MASKED_LOGIT) | valid (1 or 0) | one-hot action | advantage |
+    old log-prob | −1/batch (0 in the padding row)."""
 
     def __init__(self, agents: list[AgentId], nets: Networks, data: UpdateData, plan: Plan, config: PPOConfig) -> None:
         plans = [plan.actors[agent] for agent in agents]
@@ -437,20 +439,23 @@ class _ActorStack(_Stack):
             n, actions = len(d), d.masks.shape[1]
             log_mask = np.full((n, self.out_max), _MASKED_LOGIT, d.inputs.dtype)
             log_mask[:, :actions][d.masks > 0] = 0.0
+            valid = (log_mask == 0.0).astype(d.inputs.dtype)
             one_hot = np.zeros((n, self.out_max), d.inputs.dtype)
             one_hot[np.arange(n), d.actions] = 1.0
-            columns.append([d.inputs, log_mask, one_hot, d.advantages, d.old_log_probs,
+            columns.append([d.inputs, log_mask, valid, one_hot, d.advantages, d.old_log_probs,
                             -1.0 / max(agent_plan.shape[1], 1)])
-        self.pack([self.in_max, self.out_max, self.out_max, 1, 1, 1], columns, plans)
+        self.pack([self.in_max, self.out_max, self.out_max, self.out_max, 1, 1, 1], columns, plans)
         self.ratios = torch.empty(self.max_steps, self.n, max(self.batch, 1), 1, dtype=self.dtype)
 
     def step(self, s: int) -> None:
         v = self.prefix(s)
-        _, log_mask, one_hot, advantage, old_log_prob, scale = v.parts
+        _, log_mask, valid, one_hot, advantage, old_log_prob, scale = v.parts
         self.hidden(v)
         log_pi = torch.baddbmm(v.b3, v.h2, v.w3t, out=v.z3)
         log_pi = torch.log_softmax(log_pi.add_(log_mask), -1)
-        pi = torch.exp(log_pi, out=v.dz3)
+        # exp of the masked entries' ~−1e30 takes torch's slow path (measured: 190 µs instead of 16 µs a step):
+        # clamped, then the masked ones set to exactly 0 (a valid π below e^−80 counts as e^−80: nothing)
+        pi = torch.exp(torch.clamp(log_pi, min=_EXP_FLOOR, out=v.dz3), out=v.dz3).mul_(valid)
         log_ratio = (log_pi * one_hot).sum(-1, keepdim=True).sub_(old_log_prob)
         ratio = torch.exp(log_ratio, out=self.ratios[s, : len(v.params)])
         surrogate = ratio * advantage

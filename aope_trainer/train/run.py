@@ -61,7 +61,8 @@ class TrainConfig(OrdersConfig):
     seed: int = option(1, help="run seed: network initialisation, shuffles and the training episode seeds")
     lam: float | None = option(None, help="GAE lambda of cdsc (default: the preset's; cdsc-mc is 1, TD(0) is 0)")
     workers: int = option(2, help="collection worker processes")
-    lockstep: int = option(16, help="episodes each worker steps together (one forward pass per agent)")
+    lockstep: int = option(32, help="episodes each worker steps together (one forward pass per agent; 32: the "
+                                    "paper's 64 episodes are one batch per worker of two)")
     eval_every: int = option(0, help="evaluate every K iterations on held-out seeds (0: never)")
     eval_episodes: int = option(64, help="episodes of each periodic evaluation")
     collect: str = option("headless", help="headless | ros (a serving launch.sh deployment)")
