@@ -80,11 +80,14 @@ def seed_range(first: int, count: int, option_prefix: str = "") -> list[int]:
 
 
 def code_revision() -> str:
-    """`git rev-parse HEAD` of the repository, with '+dirty' when tracked files differ from it."""
+    """`git rev-parse HEAD` of the repository, with '+dirty' when tracked files differ from it — the committed
+    results (aope_trainer/results/) aside: they are what the code makes (a training run beside keeps changing its
+    state there), not code."""
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True,
                               check=True).stdout.strip()
-        changes = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO_ROOT,
+        changes = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".",
+                                  f":(exclude){COMMITTED_RESULTS.relative_to(REPO_ROOT)}"], cwd=REPO_ROOT,
                                  capture_output=True, text=True, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
