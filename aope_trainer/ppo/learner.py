@@ -102,7 +102,8 @@ class Learner:
         return {**diagnostics, **extra, "transitions": float(data.n_transitions)}
 
     def _values(self, key: str, inputs: np.ndarray) -> np.ndarray:
-        with torch.no_grad(), single_threaded_torch():
+        # one large forward pass over the iteration: torch's intra-op threads pay here (bitwise the same values)
+        with torch.no_grad():
             return self.nets.critics[key](torch.from_numpy(_f32(inputs))).squeeze(-1).double().numpy()
 
     def _check_dims(self, data: Dataset) -> None:
