@@ -15,7 +15,7 @@ import os
 import sys
 import types
 import typing
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn, TypeVar
 
@@ -78,6 +78,17 @@ def parse_command(cls: type[C], argv: Sequence[str] | None, prog: str, doc: str)
     except ValueError as error:
         print(f"{prog.removesuffix('.sh')}: {error}", file=sys.stderr)
         return None
+
+
+def command_main(cls: type[C], prog: str, doc: str, run: Callable[[C, list[str]], int]
+                 ) -> Callable[[Sequence[str] | None], int]:
+    """A program's main(argv=None): argv (None: sys.argv[1:]) parsed into `cls` by parse_command — a bad value is
+    one line and exit 2 — then run(config, argv), whose code it returns (argv: for the provenance)."""
+    def main(argv: Sequence[str] | None = None) -> int:
+        arguments = list(sys.argv[1:] if argv is None else argv)
+        config = parse_command(cls, arguments, prog, doc)
+        return 2 if config is None else run(config, arguments)
+    return main
 
 
 def check_output_file(flag: str, path: str | None) -> None:

@@ -265,6 +265,18 @@ class _Message:
     def _set(self, name: str, value: Any) -> None:
         object.__setattr__(self, name, value)
 
+    def __post_init__(self) -> None:
+        """The plain rule, for messages of counts, ids and names only: every integer >= 0, every text one
+        non-empty line. Messages with other fields or bounds check them in their own __post_init__."""
+        for spec in self.WIRE_FIELDS:
+            value = getattr(self, spec.name)
+            if spec.type is _Type.INT:
+                self._set(spec.name, _int_field(value, self.KIND, spec.name, 0))
+            elif spec.type is _Type.TEXT:
+                self._set(spec.name, _text_field(value, self.KIND, spec.name))
+            else:
+                raise TypeError(f"{type(self).__name__}.{spec.name}: a {spec.type.value} needs a check of its own")
+
     @classmethod
     def trusted(cls: type[M], **values: Any) -> M:
         """Build without validation, for values that come straight from the simulator or a policy on the
@@ -538,12 +550,6 @@ class RunEpisodesDoneMsg(_Message):
     bag: str
     """the directory of the request's closed bag (recorded with split_requests), else NO_BAG"""
 
-    def __post_init__(self) -> None:
-        kind = self.KIND
-        for name in ("run", "request_id", "episodes"):
-            self._set(name, _int_field(getattr(self, name), kind, name, 0))
-        self._set("bag", _text_field(self.bag, kind, "bag"))
-
 
 @dataclass(frozen=True)
 class ReadyMsg(_Message):
@@ -554,12 +560,6 @@ class ReadyMsg(_Message):
     pid: int
     role: str
     node: str
-
-    def __post_init__(self) -> None:
-        kind = self.KIND
-        self._set("pid", _int_field(self.pid, kind, "pid", 0))
-        self._set("role", _text_field(self.role, kind, "role"))
-        self._set("node", _text_field(self.node, kind, "node"))
 
 
 @dataclass(frozen=True)
@@ -574,13 +574,6 @@ class NodeInfoMsg(_Message):
     """'sim' or the agent's name (FR, PC, PR1, PR2): one node per role and run."""
     node: str
     host: str
-
-    def __post_init__(self) -> None:
-        kind = self.KIND
-        self._set("run", _int_field(self.run, kind, "run", 0))
-        self._set("pid", _int_field(self.pid, kind, "pid", 0))
-        for name in ("role", "node", "host"):
-            self._set(name, _text_field(getattr(self, name), kind, name))
 
 
 WireMessage = (

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 import tempfile
 import time
 from dataclasses import dataclass
@@ -35,7 +34,7 @@ from aope_sim_node.sim.simulator import Simulator
 from aope_agents.deploy.launch import LaunchConfig, run
 from aope_sim_node.sim.orders import load_orders
 from aope_interfaces_py.domain import claim_domain_id
-from aope_interfaces_py.cli import option, parse_command
+from aope_interfaces_py.cli import command_main, option
 from aope_agents.rollout.headless import check_results_file, provenance, write_json_atomic
 
 __all__ = ["BenchRosConfig", "main"]
@@ -84,11 +83,7 @@ def _headless_s_per_episode(config: BenchRosConfig) -> float:
     return float(np.median(times))
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    config = parse_command(BenchRosConfig, argv, "bench_ros.sh", __doc__)
-    if config is None:
-        return 2
+def _run(config: BenchRosConfig, argv: list[str]) -> int:
     with tempfile.TemporaryDirectory(prefix="aope-bench-ros-") as work, claim_domain_id() as domain_id:
         os.environ["ROS_DOMAIN_ID"] = str(domain_id)
         os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -111,6 +106,8 @@ def main(argv: list[str] | None = None) -> int:
     if config.json:
         write_json_atomic(config.json, figures)
     return 0
+
+main = command_main(BenchRosConfig, "bench_ros.sh", __doc__, _run)
 
 
 if __name__ == "__main__":

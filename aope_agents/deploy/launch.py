@@ -60,7 +60,7 @@ from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 from aope_interfaces_py.topics import AOPE_NAMESPACE, RECORDER_NODE, SIM_NODE, agent_node_name, normalize_instance
 from aope_sim_node.sim.contract import EpisodeEnd, episode_seeds
 from aope_sim_node.sim.orders import OrderDataError, load_orders
-from aope_interfaces_py.cli import check_output_directory, check_output_file, exit_now, option, parse_command
+from aope_interfaces_py.cli import check_output_directory, check_output_file, command_main, exit_now, option
 from aope_agents.rollout.headless import episode_json, provenance, write_json_atomic
 
 __all__ = ["LaunchConfig", "Deployment", "failure_reason", "main"]
@@ -417,12 +417,8 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
     return code
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    config = parse_command(LaunchConfig, argv, "launch.sh", __doc__)
-    if config is None:
-        return 2
-    return run(config, argv)
+
+main = command_main(LaunchConfig, "launch.sh", __doc__, run)
 
 
 if __name__ == "__main__":

@@ -16,7 +16,6 @@ another process holds is not counted).
 from __future__ import annotations
 
 import statistics
-import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -27,7 +26,7 @@ from aope_agents.policies.registry import resolve
 from aope_sim_node.sim.contract import EpisodeEnd
 from aope_sim_node.sim.simulator import Simulator, VecSimulator, run_builtin_episodes
 from aope_sim_node.sim.orders import OrderSet, load_orders
-from aope_interfaces_py.cli import option, parse_command
+from aope_interfaces_py.cli import command_main, option
 from aope_agents.rollout.headless import check_results_file, provenance, write_json_atomic
 
 __all__ = ["BenchConfig", "main", "measure"]
@@ -95,11 +94,7 @@ class BenchConfig:
         check_results_file("--json", self.json)
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    config = parse_command(BenchConfig, argv, "bench_sim", __doc__)
-    if config is None:
-        return 2
+def _run(config: BenchConfig, argv: list[str]) -> int:
     rows: list[dict[str, Any]] = []
     for spec in config.orders.split(","):
         orders = load_orders(spec.strip())
@@ -126,6 +121,8 @@ def main(argv: list[str] | None = None) -> int:
             row.update(provenance("aope_trainer.bench.bench_sim", argv))
         write_json_atomic(config.json, rows)
     return 0
+
+main = command_main(BenchConfig, "bench_sim", __doc__, _run)
 
 
 if __name__ == "__main__":

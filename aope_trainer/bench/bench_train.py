@@ -18,8 +18,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from aope_agents.rollout.headless import code_revision, command_line, write_json_atomic
-from aope_interfaces_py.cli import option, parse_command
+from aope_agents.rollout.headless import provenance, write_json_atomic
+from aope_interfaces_py.cli import command_main, option
 from aope_trainer.train.learning import FRAMEWORKS
 from aope_trainer.train.run import TrainConfig, Trainer
 
@@ -63,11 +63,7 @@ def bench_row(framework: str, orders: str, config: BenchTrainConfig) -> dict[str
     return row
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    config = parse_command(BenchTrainConfig, argv, "bench_train.sh", __doc__)
-    if config is None:
-        return 2
+def _run(config: BenchTrainConfig, argv: list[str]) -> int:
     print(f"{'framework':<9} {'orders':<6} {'iteration_s':>11} " + " ".join(f"{n:>9}" for n in _SPLIT)
           + f" {'transitions':>11}")
     rows = []
@@ -79,10 +75,11 @@ def main(argv: list[str] | None = None) -> int:
                   + " ".join(f"{row[n]:>9.3f}" for n in _SPLIT) + f" {row['transitions']:>11}", flush=True)
     if config.json:
         write_json_atomic(config.json, [
-            {**row, "command": command_line("aope_trainer.bench.bench_train", argv), "code_revision": code_revision()}
-            for row in rows
+            {**row, **provenance("aope_trainer.bench.bench_train", argv)} for row in rows
         ])
     return 0
+
+main = command_main(BenchTrainConfig, "bench_train.sh", __doc__, _run)
 
 
 if __name__ == "__main__":

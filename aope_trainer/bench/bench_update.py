@@ -21,8 +21,8 @@ from pathlib import Path
 from typing import Any
 
 from aope_agents.policies.registry import resolve
-from aope_agents.rollout.headless import code_revision, command_line, write_json_atomic
-from aope_interfaces_py.cli import option, parse_command
+from aope_agents.rollout.headless import provenance, write_json_atomic
+from aope_interfaces_py.cli import command_main, option
 from aope_sim_node.sim.simulator import Dimensions
 from aope_trainer.data.collector import Collector, CollectorConfig
 from aope_trainer.data.dataset import Dataset, read_dataset
@@ -68,11 +68,7 @@ def time_updates(framework: str, dims: Dimensions, data: Dataset, repeats: int, 
     return row
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    config = parse_command(BenchUpdateConfig, argv, "bench_update", __doc__)
-    if config is None:
-        return 2
+def _run(config: BenchUpdateConfig, argv: list[str]) -> int:
     with tempfile.TemporaryDirectory() as tmp, Collector(CollectorConfig(orders=config.orders)) as collector:
         collector.collect(resolve("random"), range(1, config.episodes + 1), Path(tmp) / "bag")
         data = read_dataset(Path(tmp) / "bag")
@@ -87,11 +83,12 @@ def main(argv: list[str] | None = None) -> int:
     if config.json:
         for row in rows:
             row["config"] = asdict(config)
-            row["command"] = command_line("aope_trainer.bench.bench_update", argv)
-            row["code_revision"] = code_revision()
+            row.update(provenance("aope_trainer.bench.bench_update", argv))
             row["load_average"] = os.getloadavg()  # other processes share the two cores
         write_json_atomic(config.json, rows)
     return 0
+
+main = command_main(BenchUpdateConfig, "bench_update", __doc__, _run)
 
 
 if __name__ == "__main__":
