@@ -53,16 +53,8 @@ from aope_interfaces_py.codec import (
     encode_serialized,
     message_types,
 )
-from aope_interfaces_py.params import (
-    ConfigError,
-    ParameterServer,
-    config_field,
-    declare_config,
-    EXIT_CONFIG,
-    end_process,
-    run_node,
-    spin_until_done,
-)
+from aope_interfaces_py.params import (EXIT_CONFIG, ConfigError, ParameterServer, config_field, declare_config,
+                                       end_process, run_node, spin_until_done)
 from aope_interfaces_py.qos import DECISION_QOS, LATCHED_QOS
 from aope_interfaces_py.topics import AOPE_NAMESPACE, Topics, agent_node_name
 from aope_agents.policies.defaults import default_policy

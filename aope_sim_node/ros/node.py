@@ -37,7 +37,7 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from rclpy.clock import Clock, ClockType
@@ -70,15 +70,8 @@ from aope_interfaces_py.codec import (
     message_types,
 )
 from aope_interfaces_py.domain import announced_recorders
-from aope_interfaces_py.params import (
-    ConfigError,
-    config_field,
-    declare_config,
-    EXIT_CONFIG,
-    end_process,
-    run_node,
-    spin_until_done,
-)
+from aope_interfaces_py.params import (EXIT_CONFIG, ConfigError, config_field, declare_config, end_process, run_node,
+                                       spin_until_done)
 from aope_interfaces_py.qos import CLOCK_QOS, COMMAND_QOS, DECISION_QOS, EPISODE_QOS, LATCHED_READER_QOS
 from aope_interfaces_py.topics import AOPE_NAMESPACE, SIM_NODE, Topics
 from aope_sim_node.sim.contract import SEED_LIMIT, DecisionRequest, EpisodeEnd, episode_seeds
@@ -99,6 +92,7 @@ __all__ = [
 EXIT_AGENTS_MISSING = 3
 EXIT_AGENT_LOST = 4
 
+M = TypeVar("M")
 _WATCHDOG_PERIOD_S = 0.05
 _DELIVERY_TIMEOUT_S = 5.0
 
@@ -347,11 +341,17 @@ class SimNode(Node):
             return f"n_actions {info.n_actions}, expected {self.n_actions[agent]}"
         return ""
 
-    def _on_recorder_ready(self, message: bytes) -> None:
+    def _decoded(self, message: bytes, kind: type[M], topic: str, refused: str = "") -> M | None:
+        """The message decoded, or None with the codec's reason logged."""
         try:
-            ready = decode_serialized(message, ReadyMsg)
+            return decode_serialized(message, kind)
         except CodecError as error:
-            self.get_logger().error(f"{self.topics.recorder_ready}: {error}")
+            self.get_logger().error(f"{topic}: {refused}{error}")
+            return None
+
+    def _on_recorder_ready(self, message: bytes) -> None:
+        ready = self._decoded(message, ReadyMsg, self.topics.recorder_ready)
+        if ready is None:
             return
         self.get_logger().info(f"{self.topics.recorder_ready}: {ready.role} {ready.node} (pid {ready.pid}) ready")
         self._ready_recorders[ready.pid] = ready.node
@@ -390,10 +390,8 @@ class SimNode(Node):
         return True
 
     def _on_run_episodes(self, message: bytes) -> None:
-        try:
-            request = decode_serialized(message, RunEpisodesMsg)
-        except CodecError as error:
-            self.get_logger().error(f"{self.topics.run_episodes}: request refused: {error}")
+        request = self._decoded(message, RunEpisodesMsg, self.topics.run_episodes, "request refused: ")
+        if request is None:
             return
         if not self.config.serve:
             self.get_logger().warn(f"{self.topics.run_episodes}: request {request.request_id} ignored: serve is "
@@ -433,8 +431,8 @@ class SimNode(Node):
         zero_counts = {topic: 0 for topic in (*(topics.request(a) for a in AgentId), topics.applied,
                                               topics.episode_start, topics.episode_end, topics.clock)}
         episode = _Episode(index=self._episode_count, seed=seed, request_id=request_id, started_s=now,
-                           cpu_started_s=time.process_time(), published=zero_counts, received={topics.action(a): 0 for a in AgentId},
-                           rejected=dict.fromkeys(REJECT_REASONS, 0))
+                           cpu_started_s=time.process_time(), published=zero_counts,
+                           received={topics.action(a): 0 for a in AgentId}, rejected=dict.fromkeys(REJECT_REASONS, 0))
         self._episode_count += 1
         self._episode = episode
         policies = {AGENT_NAMES[a]: self._policies[a].policy for a in AgentId}
