@@ -34,8 +34,9 @@ import numpy as np
 from aope_agents.policies.announcement import OrderFacts, policy_info
 from aope_agents.policies.policy import PolicyBatch
 from aope_agents.policies.registry import JointPolicy, resolve
+from aope_agents.rollout.episode import run_vec_episodes
 from aope_interfaces_py import codec
-from aope_interfaces_py.agents import AGENT_NAMES, OBS_DIMS, RULE_FEATURE_DIMS, AgentId
+from aope_interfaces_py.agents import AGENT_NAMES, OBS_DIMS, AgentId
 from aope_interfaces_py.topics import Topics
 from aope_sim_node.recording.bag_writer import (
     EPISODE_END,
@@ -329,50 +330,46 @@ class EpisodeBatch:
         return sum(len(columns["k"]) for columns in self.decisions.values())
 
 
+class _DecisionRecorder:
+    """The lockstep hook of simulate_batch: keeps every decision's wire-message content, per agent."""
+
+    needs_actor_inputs = True
+    """the observation is in every request"""
+
+    def __init__(self, first_episode: int) -> None:
+        self.first_episode = first_episode
+        self.steps = {agent: _Steps() for agent in AgentId}
+        self._vec: VecSimulator | None = None
+        self._global_states = np.zeros((0, 0))
+
+    def begin_step(self, vec: VecSimulator) -> None:
+        self._vec = vec
+        self._global_states = vec.global_states()
+
+    def answered(self, agent: AgentId, rows: np.ndarray, batch: PolicyBatch, actor_inputs: np.ndarray | None,
+                 actions: np.ndarray, log_probs: np.ndarray) -> None:
+        vec = self._vec
+        assert vec is not None and actor_inputs is not None  # begin_step came first; needs_actor_inputs
+        record = {
+            "episode": rows + self.first_episode, "seed": batch.seeds, "k": batch.ks,
+            "conveyor": vec.conveyor[rows], "frame": vec.frame[rows],
+            "observation": actor_inputs[rows, : OBS_DIMS[agent]], "mask": batch.masks,
+            "action": np.asarray(actions, dtype=np.int64), "log_prob": np.asarray(log_probs, dtype=np.float64),
+            "global_state": self._global_states[rows],
+        }
+        if batch.rule_features is not None:
+            record["rule_features"] = batch.rule_features
+        self.steps[agent].add(**record)
+
+
 def simulate_batch(vec: VecSimulator, policy: JointPolicy, seeds: Sequence[int], first_episode: int) -> EpisodeBatch:
-    """Run vec.n episodes (one per seed) in lockstep, keeping every decision's wire-message content."""
-    if len(seeds) != vec.n:
-        raise ValueError(f"simulate_batch: {len(seeds)} seeds for a VecSimulator of {vec.n} episodes")
-    vec.reset(np.asarray(seeds, dtype=np.int64))
-    steps = {agent: _Steps() for agent in AgentId}
-    actions = np.zeros(vec.n, np.int64)
-    needs_features = {agent: policy[agent].needs_rule_features for agent in AgentId}
-    while not vec.all_done:
-        pending = [AgentId(a) for a in np.unique(vec.agent[~vec.done])]
-        actor_inputs = vec.actor_inputs()
-        global_states = vec.global_states()
-        rule_features = vec.rule_features() if any(needs_features[a] for a in pending) else None
-        for agent in pending:
-            rows = np.flatnonzero(vec.agent == agent)
-            n_actions = vec.dims.n_actions[agent]
-            masks = vec.masks[rows, :n_actions].copy()
-            features = None
-            if needs_features[agent] and rule_features is not None:
-                features = rule_features[rows, :n_actions, : RULE_FEATURE_DIMS[agent]].copy()
-            batch = PolicyBatch(
-                agent=agent, seeds=vec.seeds[rows], ks=vec.k[rows], masks=masks,
-                actor_inputs=(actor_inputs[rows, : vec.dims.actor_input[agent]]
-                              if policy[agent].needs_actor_input else None),
-                rule_features=features,
-            )
-            chosen, log_probs = policy[agent].act_batch(batch)
-            actions[rows] = chosen
-            record = {
-                "episode": rows + first_episode, "seed": vec.seeds[rows], "k": vec.k[rows],
-                "conveyor": vec.conveyor[rows], "frame": vec.frame[rows],
-                "observation": actor_inputs[rows, : OBS_DIMS[agent]], "mask": masks,
-                "action": np.asarray(chosen, dtype=np.int64), "log_prob": np.asarray(log_probs, dtype=np.float64),
-                "global_state": global_states[rows],
-            }
-            if features is not None:
-                record["rule_features"] = features
-            steps[agent].add(**record)
-        vec.step(actions)
-    summaries = [
-        {"episode": first_episode + i, "seed": int(seed), "t_end": int(vec.t_end[i]),
-         "makespan_s": int(vec.t_end[i]) / 10, "decisions": dict(zip(AGENT_NAMES, map(int, vec.decisions[i])))}
-        for i, seed in enumerate(seeds)
-    ]
+    """Run vec.n episodes (one per seed) in lockstep (run_vec_episodes), keeping every decision's wire-message
+    content."""
+    recorder = _DecisionRecorder(first_episode)
+    ends = run_vec_episodes(vec, policy, seeds, recorder)
+    summaries = [{"episode": first_episode + i, "seed": end.seed, "t_end": end.t_end, "makespan_s": end.makespan_s,
+                  "decisions": end.decisions} for i, end in enumerate(ends)]
+    steps = recorder.steps
     return EpisodeBatch(policy, summaries, {agent: steps[agent].stacked() for agent in AgentId if steps[agent].columns})
 
 
