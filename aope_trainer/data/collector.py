@@ -24,7 +24,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
@@ -35,6 +35,7 @@ from aope_agents.policies.announcement import OrderFacts, policy_info
 from aope_agents.policies.policy import PolicyBatch
 from aope_agents.policies.registry import JointPolicy, resolve
 from aope_agents.rollout.episode import run_vec_episodes
+from aope_agents.rollout.headless import OrdersConfig
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import AGENT_NAMES, OBS_DIMS, AgentId
 from aope_interfaces_py.topics import Topics
@@ -52,7 +53,7 @@ from aope_sim_node.recording.bag_writer import (
 from aope_sim_node.recording.bag_episodes import write_replay_data
 from aope_sim_node.sim.contract import episode_seeds
 from aope_sim_node.sim.simulator import VecSimulator
-from aope_sim_node.sim.orders import OrderSet, load_orders
+from aope_sim_node.sim.orders import OrderSet
 from aope_trainer.data.ray_workers import RayPool
 from aope_sim_node.recording.wire_blocks import (
     BlockEncoder,
@@ -96,41 +97,23 @@ def bag_topics(topics: Topics) -> list[TopicSpec]:
     return [TopicSpec(spec.name, spec.type_name, OfferedQos.from_profile(PROFILES[spec.qos])) for spec in topics.all()]
 
 
-@dataclass(frozen=True)
-class CollectorConfig:
-    """How headless collection runs and writes."""
+@dataclass(frozen=True, kw_only=True)
+class CollectorConfig(OrdersConfig):
+    """How headless collection runs and writes (collect.sh's options too)."""
 
-    orders: str = "LM"
-    """LM | HM | PATH.csv | generated:low-mix:SEED | generated:high-mix:SEED"""
-    locations: str | None = None
-    """storage-location file for a PATH.csv order set"""
-    t_ofs: float | None = None
-    """t_ofs in ksec for user data (LM/HM bring their own)"""
-    instance: str = ""
-    """instance namespace of the topic names, as in the ROS deployment"""
-    run: int = 0
-    """run id of the episode uids"""
-    workers: int = 1
-    """worker processes (1 = collect in this process)"""
-    lockstep: int = 16
-    """episodes each worker steps together in one VecSimulator"""
-    zstd_level: int = 1
-    chunk_bytes: int = 4 << 20
-    backend: str | None = None
-    """simulator backend (None: $AOPE_SIM_BACKEND, else the compiled core)"""
-    ray: str | None = None
-    """run the workers as Ray actors: "local" (a private instance on 127.0.0.1) or a cluster address"""
+    instance: str = option("", help="instance namespace of the topic names, as in the ROS deployment")
+    run: int = option(0, help="run id of the episode uids")
+    workers: int = option(1, help="worker processes, one .mcap file each (1 = collect in this process)")
+    lockstep: int = option(16, help="episodes each worker steps together in one VecSimulator")
+    zstd_level: int = option(1, help="zstd level of the chunks")
+    chunk_bytes: int = option(4 << 20, help="uncompressed bytes per chunk")
+    backend: str | None = option(None, help="simulator backend cpp | python (default: $AOPE_SIM_BACKEND, else cpp)")
+    ray: str | None = option(None, help="the workers as Ray actors: local (a private 127.0.0.1 instance) or ADDRESS")
 
     def __post_init__(self) -> None:
-        if self.workers < 1:
-            raise ValueError(f"CollectorConfig.workers must be >= 1, got {self.workers}")
-        if self.lockstep < 1:
-            raise ValueError(f"CollectorConfig.lockstep must be >= 1, got {self.lockstep}")
-        if self.run < 0:
-            raise ValueError(f"CollectorConfig.run must be >= 0, got {self.run}")
-
-    def load_orders(self) -> OrderSet:
-        return load_orders(self.orders, locations=self.locations, t_ofs=self.t_ofs)
+        for name, low in (("workers", 1), ("lockstep", 1), ("run", 0)):
+            if getattr(self, name) < low:
+                raise ValueError(f"--{name} must be >= {low}, got {getattr(self, name)}")
 
 
 @dataclass
@@ -524,37 +507,28 @@ class Collector:
         return CollectResult(directory, infos, episodes, sum(t[0] for *_, t in results), sum(t[1] for *_, t in results))
 
 
-@dataclass(frozen=True)
-class CollectCommand:
+@dataclass(frozen=True, kw_only=True)
+class CollectCommand(CollectorConfig):
     """collect.sh: episodes S … S+N−1 of one policy, written headless to a new bag directory."""
 
     out: str = option(help="bag directory to create")
-    orders: str = option("LM", help="LM | HM | PATH.csv | generated:low-mix:SEED | generated:high-mix:SEED")
-    locations: str | None = option(None, help="storage-location file for --orders PATH.csv")
-    t_ofs: float | None = option(None, help="t_ofs in ksec for user order data (LM/HM bring their own)")
     policy: str = option("random:0", help="policy spec of aope_agents.policies.registry")
     episodes: int = option(1, help="number of episodes N")
     seed: int = option(1, help="first seed S")
-    workers: int = option(1, help="worker processes, one .mcap file each")
-    lockstep: int = option(16, help="episodes stepped together per worker")
-    run: int = option(0, help="run id of the episode uids")
-    instance: str = option("", help="instance namespace of the topic names")
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.episodes < 1:
             raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
         episode_seeds(self.seed, self.episodes)
         check_output_directory("--out", self.out, new=True)
 
-    def collector_config(self) -> CollectorConfig:
-        return CollectorConfig(orders=self.orders, locations=self.locations, t_ofs=self.t_ofs, instance=self.instance,
-                               run=self.run, workers=self.workers, lockstep=self.lockstep)
-
 
 def main(argv: list[str] | None = None) -> int:
     try:
         command = parse_config(CollectCommand, argv, "collect.sh", "Headless episodes written to a new bag directory.")
-        config = command.collector_config()
+        # the collector's own options only: what the bag's metadata records of the collection
+        config = CollectorConfig(**{spec.name: getattr(command, spec.name) for spec in fields(CollectorConfig)})
         policy = resolve(command.policy, config.load_orders())
         with Collector(config) as collector:
             result = collector.collect(policy, episode_seeds(command.seed, command.episodes), command.out)
