@@ -68,7 +68,7 @@ def test_a_refused_policy_says_why_and_the_old_one_keeps_answering(tmp_path: Pat
         finally:
             forced = deployment.stop()
     assert not forced
-    assert deployment.process("pc").popen.returncode == 0
+    assert deployment.process("pc").handle.returncode == 0
     log = (deployment.run_dir / "pc.log").read_text()
     assert "parameter 'policy' refused" in log and "policy 'random:3' answers from k 0 (change 1)" in log
 

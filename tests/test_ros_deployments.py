@@ -7,6 +7,7 @@ fails stops the launch at once with that node's reason, and a failed simulator's
 from __future__ import annotations
 
 import json
+import os
 import re
 import subprocess
 import time
@@ -76,12 +77,12 @@ def test_a_second_simulator_of_a_deployment_ends_both_naming_both(tmp_path: Path
             launch = _start_launch(tmp_path, env, "run", "--run-id", "21")
             output = launch.communicate(timeout=120)[0]
             took_s = time.monotonic() - started
-            other_code = other.process("sim").popen.wait(60)
+            other_code = other.process("sim").handle.wait(60)
         finally:
             other.stop()
     assert launch.returncode == EXIT_CONFLICT, output
     other_log = (other.run_dir / "sim.log").read_text()
-    pids = {other.process("sim").popen.pid, *map(int, re.findall(r"pid (\d+)", output))}
+    pids = {other.process("sim").handle.pid, *map(int, re.findall(r"pid (\d+)", output))}
     assert f"the simulator exited with code {EXIT_CONFLICT}: [FATAL] [aope.sim]: two sim nodes in the deployment " \
            "of run 21" in output
     assert len(pids) == 2 and all(f"pid {pid}" in output and f"pid {pid}" in other_log for pid in pids), output
@@ -94,11 +95,11 @@ def test_a_second_agent_of_a_role_ends_both_naming_both(tmp_path: Path) -> None:
         try:
             for name in ("pc", "pc_again"):
                 deployment.start(name, "aope_agents.ros.node", {"role": "PC", "orders": "LM"})
-            codes = [deployment.process(name).popen.wait(60) for name in ("pc", "pc_again")]
+            codes = [deployment.process(name).handle.wait(60) for name in ("pc", "pc_again")]
         finally:
             deployment.stop()
     assert codes == [EXIT_CONFLICT, EXIT_CONFLICT]
-    pids = [deployment.process(name).popen.pid for name in ("pc", "pc_again")]
+    pids = [deployment.process(name).handle.pid for name in ("pc", "pc_again")]
     for name in ("pc", "pc_again"):
         log = (deployment.run_dir / f"{name}.log").read_text()
         assert "two PC nodes in the deployment of run 22" in log and all(f"pid {pid}" in log for pid in pids), log
@@ -131,3 +132,45 @@ def test_a_failed_simulator_passes_its_code_through(tmp_path: Path) -> None:
     assert launch.returncode == 2, output
     assert "parameter 'backend' must be '', 'cpp' or 'python', got 'bogus'" in output, output
 
+
+
+def _deployment_nodes(launcher_pid: int) -> dict[str, int]:
+    """Process name → pid of the nodes below `launcher_pid` (its fork server's children)."""
+    parents, names = {}, {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            text = stat.read_text()
+        except OSError:  # ended meanwhile
+            continue
+        pid, rest = int(text.split(" ", 1)[0]), text[text.rindex(")") + 2:].split()
+        parents[pid], names[pid] = int(rest[1]), text[text.index("(") + 1:text.rindex(")")]
+    servers = [pid for pid, parent in parents.items() if parent == launcher_pid]
+    return {names[pid]: pid for pid, parent in parents.items() if parent in servers}
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def test_the_nodes_are_processes_of_their_own_that_end_with_a_killed_launcher(tmp_path: Path) -> None:
+    with ros_environment(tmp_path) as env:
+        launch = _start_launch(tmp_path, env, "run", "--serve", "--episodes", "0")
+        try:
+            sim_log = tmp_path / "run" / "sim.log"
+            deadline = time.monotonic() + 60
+            while not (sim_log.exists() and sim_log.read_text().count("announced policy") == 4):
+                assert launch.poll() is None and time.monotonic() < deadline, launch.stdout.read()  # type: ignore
+                time.sleep(0.1)
+            nodes = _deployment_nodes(launch.pid)
+            assert sorted(nodes) == ["aope-fr", "aope-pc", "aope-pr1", "aope-pr2", "aope-sim"]
+            assert all(os.getsid(pid) == pid for pid in nodes.values())  # Ctrl-C in a terminal reaches only the launcher
+        finally:
+            launch.kill()
+            launch.communicate()
+        deadline = time.monotonic() + 20
+        while any(map(_alive, nodes.values())) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not [name for name, pid in nodes.items() if _alive(pid)]

@@ -149,7 +149,7 @@ def test_bad_answers_are_rejected_counted_and_resent(tmp_path: Path, monkeypatch
             executor.add_node(pc.node)
             _start_agents(deployment, [AgentId.FR, AgentId.PR1, AgentId.PR2])
             _start_sim(deployment, tmp_path, answer_timeout_s=0.3)
-            sim = deployment.process("sim").popen
+            sim = deployment.process("sim").handle
             deadline = time.monotonic() + 90
             while sim.poll() is None and time.monotonic() < deadline:
                 executor.spin_once(timeout_sec=0.05)
@@ -186,24 +186,24 @@ def test_agent_killed_and_restarted_mid_episode(tmp_path: Path) -> None:
             wait_for(lambda: "first request" in sim_log.read_text(), 60, "the first request")
             time.sleep(1.0)
             victim = deployment.process("pr2")
-            segments = own_segments(victim.popen.pid)
-            ports = mapped_ports(victim.popen.pid)
-            victim.popen.send_signal(signal.SIGKILL)
-            victim.popen.wait()
+            segments = own_segments(victim.handle.pid)
+            ports = mapped_ports(victim.handle.pid)
+            victim.handle.send_signal(signal.SIGKILL)
+            victim.handle.wait()
             victim.name = "pr2 (killed)"
             # a SIGKILLed process cannot remove its shared-memory files: remove exactly the ones it owned
             for path in segments:
                 Path(path).unlink(missing_ok=True)
             _start_agents(deployment, [AgentId.PR2])
-            deployment.process("sim").popen.wait(90)
+            deployment.process("sim").handle.wait(90)
         finally:
             for process in deployment.processes:  # the survivors share the victim's ports
-                ports |= mapped_ports(process.popen.pid)
+                ports |= mapped_ports(process.handle.pid)
             deployment.stop(order=["sim"])
             # and the port segments it had mapped, once every node of the deployment is gone
             remove_unused_ports(ports)
     log = sim_log.read_text()
-    assert deployment.process("sim").popen.returncode == 0, log
+    assert deployment.process("sim").handle.returncode == 0, log
     assert f"{TOPICS.request(AgentId.PR2)}: no answer for decision" in log and "sending it again" in log, log
     result = _result(deployment)
     assert result["makespan_s"] == 5118.9 and sum(result["rejected"].values()) == 0 and result["resent"] >= 1
@@ -219,7 +219,7 @@ def test_missing_agent_fails_with_a_clear_message(tmp_path: Path) -> None:
             _start_agents(deployment, [AgentId.FR, AgentId.PC, AgentId.PR1])
             started = time.monotonic()
             _start_sim(deployment, tmp_path, announce_timeout_s=3.0)
-            code = deployment.process("sim").popen.wait(60)
+            code = deployment.process("sim").handle.wait(60)
             waited = time.monotonic() - started
         finally:
             deployment.stop(order=["sim"])
@@ -238,8 +238,8 @@ def test_an_agent_that_stays_away_ends_the_episode_with_a_clear_message(tmp_path
             _start_sim(deployment, tmp_path, answer_timeout_s=0.3, agent_lost_timeout_s=2.0, real_time_factor=1500.0)
             sim_log = deployment.run_dir / "sim.log"
             wait_for(lambda: "first request" in sim_log.read_text(), 60, "the first request")
-            deployment.process("pr1").popen.send_signal(signal.SIGINT)  # it stops for good, cleanly
-            code = deployment.process("sim").popen.wait(60)
+            deployment.process("pr1").handle.send_signal(signal.SIGINT)  # it stops for good, cleanly
+            code = deployment.process("sim").handle.wait(60)
         finally:
             deployment.stop(order=["sim"])
     log = sim_log.read_text()

@@ -129,7 +129,7 @@ def test_serving_node_runs_requested_seeds_and_follows_a_live_policy_change(tmp_
         finally:
             forced = deployment.stop(order=["sim"])
     assert not forced
-    assert deployment.process("sim").popen.returncode == 0
+    assert deployment.process("sim").handle.returncode == 0
     results = [json.loads(line) for line in deployment.results_path.read_text().splitlines()]
     assert [r["seed"] for r in results] == [1, 2, 1, 1]
     pc_log = (deployment.run_dir / "pc.log").read_text()

@@ -4,7 +4,9 @@
                       [--summary out.json] [--trace DIR] [--record DIR [--recorder composed|standalone]]
                       [--serve [--bag-per-request]]
 
-There is no ROS launch system in the wheels (STACK.md), so this is a small process supervisor. Discovery is by
+There is no ROS launch system in the wheels (STACK.md), so this is a small process supervisor. The nodes are
+forked from one process that imported their modules once (aope_agents.deploy.forkserver): start-up CPU on two
+cores. Discovery is by
 announcement: the simulator starts its first episode once the four agents' latched policy announcements (and,
 with --record, the recorder's ready announcement) arrived. The recorder runs in the simulator's process
 (aope_sim_node.recording.composed), or with --recorder standalone as a sixth process (aope_sim_node.recording.recorder).
@@ -36,20 +38,17 @@ bad arguments; 130/143 stopped by SIGINT/SIGTERM
 from __future__ import annotations
 
 import compileall
-import ctypes
 import json
 import os
 import re
 import secrets
-import select
 import signal
-import subprocess
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
 
@@ -62,6 +61,7 @@ from aope_sim_node.sim.contract import EpisodeEnd, episode_seeds
 from aope_sim_node.sim.orders import OrderDataError, load_orders
 from aope_interfaces_py.cli import check_output_directory, check_output_file, command_main, exit_now, option
 from aope_agents.rollout.headless import episode_json, provenance, write_json_atomic
+from aope_agents.deploy.forkserver import ForkServer, NodeProcess
 
 __all__ = ["LaunchConfig", "Deployment", "failure_reason", "main"]
 
@@ -70,10 +70,10 @@ RECORDERS = ("composed", "standalone")
 RUNS_DIR = Path(__file__).resolve().parents[2] / "runs" / "ros"
 """Default parent of the run directories (runs/ is not tracked by git)."""
 _POLL_S = 0.05
-"""Longest wait between two looks at the results file; a process's exit ends the wait at once (its pidfd)."""
+"""Longest wait between two looks at the results file; a process's exit ends the wait at once (the fork
+server's report)."""
 _LOG_STAMP = re.compile(r"^\[(\w+)\] \[[0-9.]+\] ")
 """The level and wall-clock stamp that start each line of a node's ROS log."""
-_PR_SET_PDEATHSIG = 1
 _NODE_PACKAGES = ("aope_interfaces_py", "aope_sim_node", "aope_agents")
 _SINGLE_THREADED = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")
 """A node's numpy and torch work is on single decisions: a BLAS or OpenMP thread pool per process would only cost
@@ -138,21 +138,11 @@ class LaunchConfig:
             raise ValueError("--bag-per-request needs --serve and --record DIR with the composed recorder")
 
 
-def _die_with_parent() -> None:
-    """In the child before exec: SIGTERM when the supervisor dies, so that no node outlives it."""
-    libc = ctypes.CDLL(None, use_errno=True)
-    libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
-
-
 @dataclass
 class _Process:
     name: str
-    command: list[str]
     log_path: Path
-    popen: subprocess.Popen[bytes]
-    log: IO[bytes]
-    pidfd: int
-    """Readable once the process has exited (select() on it waits for the exit without polling)."""
+    handle: NodeProcess
 
 
 class Deployment:
@@ -174,6 +164,7 @@ class Deployment:
             self.env.setdefault(name, "1")
         self.namespace = f"{normalize_instance(config.instance)}/{AOPE_NAMESPACE}"
         self.standalone_recorder = bool(config.record) and config.recorder == "standalone"
+        self._server: ForkServer | None = None
 
     def _ros_args(self, parameters: dict[str, Any]) -> list[str]:
         # the node's console output is its log (<run dir>/<node>.log): no second log file per node
@@ -187,20 +178,19 @@ class Deployment:
 
     def start(self, name: str, module: str, parameters: dict[str, Any]) -> None:
         """Start one node of the deployment, bound to it by the run id."""
-        command = [sys.executable, "-m", module, *self._ros_args({"run_id": self.run_id, **parameters})]
+        if self._server is None:
+            if sys.flags.dont_write_bytecode:
+                # the server would not write the nodes' bytecode either, and compile every module at every start
+                root = Path(__file__).resolve().parents[2]
+                for package in _NODE_PACKAGES:
+                    compileall.compile_dir(root / package, quiet=1)
+            self._server = ForkServer(self.env, self.run_dir / "forkserver.log")
         log_path = self.run_dir / f"{name}.log"
-        log = log_path.open("wb")
-        popen = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                 env=self.env, start_new_session=True, preexec_fn=_die_with_parent)
-        self.processes.append(_Process(name, command, log_path, popen, log, os.pidfd_open(popen.pid)))
+        argv = self._ros_args({"run_id": self.run_id, **parameters})
+        self.processes.append(_Process(name, log_path, self._server.start(name, module, argv, log_path)))
 
     def start_all(self) -> None:
         config = self.config
-        if sys.flags.dont_write_bytecode:
-            # the nodes would not write their bytecode either, and compile every module at every start (~0.2 s)
-            root = Path(__file__).resolve().parents[2]
-            for package in _NODE_PACKAGES:
-                compileall.compile_dir(root / package, quiet=1)
         orders = {"orders": config.orders, "locations": config.locations}
         if self.standalone_recorder:
             self.start(RECORDER_NODE, RECORDER_MODULE, {"output": config.record, **orders})
@@ -221,13 +211,12 @@ class Deployment:
 
     def wait_for_exit(self, processes: list[_Process], timeout_s: float) -> None:
         """Until one of `processes` exits or `timeout_s` passes."""
-        running = [p.pidfd for p in processes if p.popen.poll() is None]
-        if running and timeout_s > 0:
-            select.select(running, [], [], timeout_s)
+        if self._server is not None and timeout_s > 0 and any(p.handle.poll() is None for p in processes):
+            self._server.wait_for_reports(timeout_s)  # each report is a node's end
 
     def first_failure(self) -> _Process | None:
         """A node other than the simulator that exited on its own (the simulator's exit is handled apart)."""
-        return next((p for p in self.processes if p.name != SIM_NODE and p.popen.poll() is not None), None)
+        return next((p for p in self.processes if p.name != SIM_NODE and p.handle.poll() is not None), None)
 
     def stop(self, order: list[str] | None = None) -> list[str]:
         """SIGINT, then SIGTERM, then SIGKILL, each after the grace period; returns the names that needed more
@@ -238,20 +227,20 @@ class Deployment:
         groups.append([p for p in self.processes if p.name not in (order or [])])
         for group in groups:
             for stop_signal in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
-                running = [p for p in group if p.popen.poll() is None]
+                running = [p for p in group if p.handle.poll() is None]
                 if not running:
                     break
                 if stop_signal != signal.SIGINT:
                     needed_more += [f"{p.name} ({stop_signal.name})" for p in running]
                 for p in running:
-                    p.popen.send_signal(stop_signal)
+                    p.handle.send_signal(stop_signal)
                 deadline = time.monotonic() + self.config.grace_s
-                while time.monotonic() < deadline and any(p.popen.poll() is None for p in running):
+                while time.monotonic() < deadline and any(p.handle.poll() is None for p in running):
                     self.wait_for_exit(running, deadline - time.monotonic())
         for p in self.processes:
-            p.popen.wait()
-            p.log.close()
-            os.close(p.pidfd)
+            p.handle.wait()
+        if self._server is not None:
+            self._server.close()
         return needed_more
 
 
@@ -371,13 +360,13 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
                     print(_result_line(result, config), flush=True)
             failed = deployment.first_failure()
             if failed is not None:
-                print(f"launch: node {failed.name} exited with code {failed.popen.returncode} before the end: "
+                print(f"launch: node {failed.name} exited with code {failed.handle.returncode} before the end: "
                       f"{failure_reason(failed.log_path)} (log {failed.log_path})", file=sys.stderr)
                 code = 1
                 break
-            if sim.popen.poll() is not None:
+            if sim.handle.poll() is not None:
                 reader.poll()
-                code = sim.popen.returncode
+                code = sim.handle.returncode
                 if code != 0:
                     print(f"launch: the simulator exited with code {code}: {failure_reason(sim.log_path)} (log "
                           f"{sim.log_path})", file=sys.stderr)
@@ -401,8 +390,8 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
         print(f"launch: had to force {', '.join(forced)}", file=sys.stderr)
     if deployment.standalone_recorder and code == 0:
         recorder = deployment.process(RECORDER_NODE)
-        if recorder.popen.returncode != 0:
-            print(f"launch: the recorder exited with code {recorder.popen.returncode}: "
+        if recorder.handle.returncode != 0:
+            print(f"launch: the recorder exited with code {recorder.handle.returncode}: "
                   f"{failure_reason(recorder.log_path)} (log {recorder.log_path})", file=sys.stderr)
             code = 1
     finished = len(reader.results)
