@@ -58,9 +58,9 @@ from aope_agents.policies.registry import JointPolicy, resolve
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 from aope_interfaces_py.topics import AOPE_NAMESPACE, RECORDER_NODE, SIM_NODE, agent_node_name, normalize_instance
 from aope_sim_node.sim.contract import EpisodeEnd, episode_seeds
-from aope_sim_node.sim.orders import OrderDataError, load_orders
+from aope_sim_node.sim.orders import OrderDataError
 from aope_interfaces_py.cli import check_output_directory, check_output_file, command_main, exit_now, option
-from aope_agents.rollout.headless import episode_json, provenance, write_json_atomic
+from aope_agents.rollout.headless import OrdersConfig, episode_json, provenance, write_json_atomic
 from aope_agents.deploy.forkserver import ForkServer, NodeProcess
 
 __all__ = ["LaunchConfig", "Deployment", "failure_reason", "main"]
@@ -81,12 +81,9 @@ start-up CPU (measured: ~0.12 s per node on 2 cores) and contend with the four o
 
 
 @dataclass(frozen=True)
-class LaunchConfig:
+class LaunchConfig(OrdersConfig):
     """Options of scripts/launch.sh."""
 
-    orders: str = option("LM", help="LM | HM | PATH.csv | generated:low-mix:SEED | generated:high-mix:SEED")
-    locations: str | None = option(None, help="storage-location file for --orders PATH.csv")
-    t_ofs: float | None = option(None, help="t_ofs in ksec for user order data")
     seed: int = option(1, help="first episode seed: the episodes use seed, seed+1, ...")
     episodes: int = option(1, help="number of episodes")
     policy: str | None = option(None, help="policy spec of aope_agents.policies.registry, joint or per agent "
@@ -334,7 +331,7 @@ def _raise_stop(signum: int, frame: FrameType | None) -> None:
 def run(config: LaunchConfig, argv: list[str]) -> int:
     launched_s = time.monotonic()
     try:
-        orders = load_orders(config.orders, locations=config.locations, t_ofs=config.t_ofs)
+        orders = config.load_orders()
         policy = config.policy or default_policy(orders)
         joint = resolve(policy, orders)
         policy_label = joint.name
