@@ -200,32 +200,16 @@ public:
     }
 
     py::array_t<double> fill_actor_inputs() {
-        double* out = actor_inputs_.mutable_data();
-        for (size_t i = 0; i < envs_.size(); ++i, out += d_max_) {
-            std::fill(out, out + d_max_, 0.0);
-            if (live(i)) envs_[i].actor_input(out);
-        }
-        return actor_inputs_;
+        return fill_rows(actor_inputs_, d_max_, [](const Sim& sim, double* row) { sim.actor_input(row); });
     }
 
     py::array_t<double> fill_global_states() {
-        const int g = orders_.global_dim();
-        double* out = global_states_.mutable_data();
-        for (size_t i = 0; i < envs_.size(); ++i, out += g) {
-            std::fill(out, out + g, 0.0);
-            if (live(i)) envs_[i].global_state(out);
-        }
-        return global_states_;
+        return fill_rows(global_states_, orders_.global_dim(),
+                         [](const Sim& sim, double* row) { sim.global_state(row); });
     }
 
     py::array_t<double> fill_rule_features() {
-        const int row = a_max_ * 4;
-        double* out = rule_features_.mutable_data();
-        for (size_t i = 0; i < envs_.size(); ++i, out += row) {
-            std::fill(out, out + row, 0.0);
-            if (live(i)) envs_[i].rule_features(out, 4);
-        }
-        return rule_features_;
+        return fill_rows(rule_features_, a_max_ * 4, [](const Sim& sim, double* row) { sim.rule_features(row, 4); });
     }
 
     const aope::Orders& orders() const { return orders_; }
@@ -249,6 +233,18 @@ public:
 
 private:
     bool live(size_t i) const { return envs_[i].is_reset() && !envs_[i].done(); }
+
+    // The fill_* loop: each episode's row of `array` ([N, width]) zeroed, then written by write(sim, row) while the
+    // episode is live (a template, so the writer is inlined as in a hand-written loop).
+    template <class WriteRow>
+    py::array_t<double> fill_rows(py::array_t<double>& array, int width, WriteRow write) {
+        double* row = array.mutable_data();
+        for (size_t i = 0; i < envs_.size(); ++i, row += width) {
+            std::fill(row, row + width, 0.0);
+            if (live(i)) write(envs_[i], row);
+        }
+        return array;
+    }
 
     void check_length(const Int64Array& array, const char* name) const {
         if (array.ndim() != 1 || array.shape(0) != size()) {
