@@ -22,6 +22,7 @@ from typing import Any, NoReturn, TypeVar
 __all__ = [
     "check_output_directory",
     "check_output_file",
+    "command_main",
     "exit_now",
     "option",
     "parse_command",
@@ -76,18 +77,30 @@ def parse_command(cls: type[C], argv: Sequence[str] | None, prog: str, doc: str)
     try:
         return parse_config(cls, sys.argv[1:] if argv is None else argv, prog, doc.split("\n\n")[0])
     except ValueError as error:
-        print(f"{prog.removesuffix('.sh')}: {error}", file=sys.stderr)
+        _report(prog, error)
         return None
 
 
-def command_main(cls: type[C], prog: str, doc: str, run: Callable[[C, list[str]], int]
-                 ) -> Callable[[Sequence[str] | None], int]:
+def _report(prog: str, error: Exception) -> None:
+    """The one line of a bad input: `<prog>: <error>` on stderr (prog without .sh)."""
+    print(f"{prog.removesuffix('.sh')}: {error}", file=sys.stderr)
+
+
+def command_main(cls: type[C], prog: str, doc: str, run: Callable[[C, list[str]], int],
+                 errors: tuple[type[Exception], ...] = ()) -> Callable[[Sequence[str] | None], int]:
     """A program's main(argv=None): argv (None: sys.argv[1:]) parsed into `cls` by parse_command — a bad value is
-    one line and exit 2 — then run(config, argv), whose code it returns (argv: for the provenance)."""
+    one line and exit 2 — then run(config, argv), whose code it returns (argv: for the provenance); an error of
+    one of the `errors` types that run raises (bad input found while working) is reported the same way."""
     def main(argv: Sequence[str] | None = None) -> int:
         arguments = list(sys.argv[1:] if argv is None else argv)
         config = parse_command(cls, arguments, prog, doc)
-        return 2 if config is None else run(config, arguments)
+        if config is None:
+            return 2
+        try:
+            return run(config, arguments)
+        except errors as error:
+            _report(prog, error)
+            return 2
     return main
 
 

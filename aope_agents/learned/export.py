@@ -30,7 +30,7 @@ from aope_agents.learned.policy import AUTHORS_CRITIC_FILE, GREEDY_SUFFIX, autho
 from aope_agents.policies.errors import PolicyError, PolicySpecError
 from aope_agents.rollout.headless import OrdersConfig
 from aope_interfaces_py.agents import AGENT_NAMES
-from aope_interfaces_py.cli import option, parse_config
+from aope_interfaces_py.cli import command_main, option
 from aope_sim_node.sim.orders import OrderDataError, OrderSet
 
 __all__ = ["FORMATS", "ExportConfig", "checkpoint_path", "export_authors", "main"]
@@ -81,24 +81,26 @@ def export_authors(checkpoint: Checkpoint, out: str | Path) -> list[Path]:
     return [out / file for file in files]
 
 
+def _run(config: ExportConfig, argv: list[str]) -> int:
+    orders = config.load_orders()
+    path = checkpoint_path(config.policy, orders)
+    checkpoint = read_checkpoint(path)
+    check_fits(checkpoint.meta, orders, f"checkpoint {path}")
+    written = export_authors(checkpoint, config.out)
+    print(f"{checkpoint.meta.framework} checkpoint {path} (iteration {checkpoint.meta.iteration}) →"
+          f" {', '.join(str(file) for file in written)}")
+    return 0
+
+
+_main = command_main(ExportConfig, "export_policy.sh", __doc__, _run, errors=(OrderDataError, PolicyError, ValueError))
+
+
 def main(argv: list[str] | None = None) -> int:
     """export_policy.sh: a leading POLICY argument is taken as --policy."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and not argv[0].startswith("-"):
         argv = ["--policy", argv[0], *argv[1:]]
-    try:
-        config = parse_config(ExportConfig, argv, "export_policy.sh", __doc__.split("\n\n")[0])
-        orders = config.load_orders()
-        path = checkpoint_path(config.policy, orders)
-        checkpoint = read_checkpoint(path)
-        check_fits(checkpoint.meta, orders, f"checkpoint {path}")
-        written = export_authors(checkpoint, config.out)
-    except (OrderDataError, PolicyError, ValueError) as error:
-        print(f"export_policy: {error}", file=sys.stderr)
-        return 2
-    print(f"{checkpoint.meta.framework} checkpoint {path} (iteration {checkpoint.meta.iteration}) →"
-          f" {', '.join(str(file) for file in written)}")
-    return 0
+    return _main(argv)
 
 
 if __name__ == "__main__":

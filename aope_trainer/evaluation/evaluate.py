@@ -10,7 +10,6 @@ makespan_s, t_end and decision counts.
 
 from __future__ import annotations
 
-import sys
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -21,7 +20,7 @@ from aope_agents.policies.errors import PolicyError
 from aope_agents.policies.registry import resolve
 from aope_sim_node.sim.contract import EpisodeEnd, SimError
 from aope_sim_node.sim.orders import OrderDataError, OrderSet
-from aope_interfaces_py.cli import option, parse_config
+from aope_interfaces_py.cli import command_main, option
 from aope_agents.rollout.headless import (
     OrdersConfig,
     ParallelConfig,
@@ -82,18 +81,12 @@ class EvaluateConfig(ParallelConfig, OrdersConfig):
         return seed_range(self.seed, self.episodes)
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    try:
-        config = parse_config(EvaluateConfig, argv, "evaluate", __doc__.split("\n\n")[0])
-        orders = config.load_orders()
-        policy = resolve(config.policy, orders)
-        policy_name = policy.name
-        seeds = config.seeds
-        ends = evaluate(orders, config.policy, seeds, config.jobs, progress=not config.no_progress)
-    except (OrderDataError, PolicyError, SimError, ValueError) as error:
-        print(f"evaluate: {error}", file=sys.stderr)
-        return 2
+def _run(config: EvaluateConfig, argv: list[str]) -> int:
+    orders = config.load_orders()
+    policy = resolve(config.policy, orders)
+    policy_name = policy.name
+    seeds = config.seeds
+    ends = evaluate(orders, config.policy, seeds, config.jobs, progress=not config.no_progress)
     summary = makespan_summary(ends)
     print(f"orders {orders.name} (sha256 {orders.sha256[:12]}), seeds {seeds[0]}..{seeds[-1]}")
     print(format_table([(policy_name, len(ends), summary)]))
@@ -112,6 +105,10 @@ def main(argv: list[str] | None = None) -> int:
         }
         write_json_atomic(config.json, result)
     return 0
+
+
+main = command_main(EvaluateConfig, "evaluate", __doc__, _run,
+                    errors=(OrderDataError, PolicyError, SimError, ValueError))
 
 
 if __name__ == "__main__":

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import itertools
 import json
-import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -24,7 +23,7 @@ from aope_agents.policies.rules import RULE_LETTERS, RULES_PER_AGENT, parse_rule
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 from aope_sim_node.sim.contract import EpisodeEnd, SimError
 from aope_sim_node.sim.orders import OrderDataError, OrderSet
-from aope_interfaces_py.cli import option, parse_config
+from aope_interfaces_py.cli import command_main, option
 from aope_trainer.evaluation.evaluate import format_table, makespan_summary
 from aope_agents.rollout.headless import (
     OrdersConfig,
@@ -198,15 +197,9 @@ def sweep(orders: OrderSet, config: SweepConfig, command: str) -> dict[str, Any]
     return {**state.header, **state.summary}
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    try:
-        config = parse_config(SweepConfig, argv, "rule_sweep", __doc__.split("\n\n")[0])
-        orders = config.load_orders()
-        result = sweep(orders, config, command_line("aope_trainer.evaluation.rule_sweep", argv))
-    except (OrderDataError, PolicyError, SimError, ValueError) as error:
-        print(f"rule_sweep: {error}", file=sys.stderr)
-        return 2
+def _run(config: SweepConfig, argv: list[str]) -> int:
+    orders = config.load_orders()
+    result = sweep(orders, config, command_line("aope_trainer.evaluation.rule_sweep", argv))
     final = result["final_seeds"]
     print(f"orders {orders.name}: best of {len(result['top'])} re-evaluated on seeds {final['first']}.."
           f"{final['first'] + final['count'] - 1} (screening mean in the last column)")
@@ -216,6 +209,10 @@ def main(argv: list[str] | None = None) -> int:
                     for i, line in enumerate(table)))
     print(f"best {result['best']['name']}: {result['best_mean_s']:.1f} ± {result['best_std_s']:.1f} s")
     return 0
+
+
+main = command_main(SweepConfig, "rule_sweep", __doc__, _run,
+                    errors=(OrderDataError, PolicyError, SimError, ValueError))
 
 
 if __name__ == "__main__":

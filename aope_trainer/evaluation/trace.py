@@ -7,7 +7,6 @@ The file format (reader and writer) lives in aope_sim_node.sim.traces; `replay:F
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass
 
 from aope_agents.rollout.episode import run_episode
@@ -17,7 +16,7 @@ from aope_sim_node.sim.traces import TraceWriter
 from aope_sim_node.sim.contract import DecisionRequest, SimError, episode_seeds
 from aope_sim_node.sim.simulator import Simulator
 from aope_sim_node.sim.orders import OrderDataError
-from aope_interfaces_py.cli import check_output_file, option, parse_config
+from aope_interfaces_py.cli import check_output_file, command_main, option
 from aope_agents.rollout.headless import OrdersConfig
 
 __all__ = ["TraceConfig", "main"]
@@ -34,26 +33,25 @@ class TraceConfig(OrdersConfig):
         check_output_file("--out", self.out)
 
 
-def main(argv: list[str] | None = None) -> int:
-    try:
-        config = parse_config(TraceConfig, argv, "trace", __doc__.split("\n\n")[0])
-        orders = config.load_orders()
-        policy = resolve(config.policy, orders)
-        sim = Simulator(orders)
-        with TraceWriter(config.out, dataset=orders.name, seed=config.seed, policy=policy.name) as writer:
+def _run(config: TraceConfig, argv: list[str]) -> int:
+    orders = config.load_orders()
+    policy = resolve(config.policy, orders)
+    sim = Simulator(orders)
+    with TraceWriter(config.out, dataset=orders.name, seed=config.seed, policy=policy.name) as writer:
 
-            def record(request: DecisionRequest, action: int, log_prob: float) -> None:
-                writer.decision(request.agent, request.frame, action, request.mask, sim.actor_input(),
-                                sim.global_state())
+        def record(request: DecisionRequest, action: int, log_prob: float) -> None:
+            writer.decision(request.agent, request.frame, action, request.mask, sim.actor_input(),
+                            sim.global_state())
 
-            end = run_episode(sim, policy, config.seed, on_decision=record)
-            writer.end(end.t_end, end.makespan_s, end.decisions)
-    except (OrderDataError, PolicyError, SimError, ValueError, OSError) as error:
-        print(f"trace: {error}", file=sys.stderr)
-        return 2
+        end = run_episode(sim, policy, config.seed, on_decision=record)
+        writer.end(end.t_end, end.makespan_s, end.decisions)
     print(f"{config.out}: {orders.name} seed {config.seed} {policy.name}: {end.n_decisions} decisions,"
           f" t_end {end.t_end} ({end.makespan_s:.1f} s)")
     return 0
+
+
+main = command_main(TraceConfig, "trace", __doc__, _run,
+                    errors=(OrderDataError, PolicyError, SimError, ValueError, OSError))
 
 
 if __name__ == "__main__":
