@@ -44,6 +44,7 @@ __all__ = [
     "REPLAY_METADATA",
     "AppliedColumns",
     "BagEpisodes",
+    "DecisionColumns",
     "EpisodeRecord",
     "RequestColumns",
     "orders_from_bag",
@@ -79,13 +80,27 @@ def _field_names(cls: type) -> tuple[str, ...]:
 
 
 @dataclass(frozen=True)
-class AppliedColumns:
-    """The decisions that counted (decision_applied messages), sorted by (episode uid, k)."""
+class DecisionColumns:
+    """Base of the column sets of decisions: every array field holds one row per decision, all in one order."""
 
     k: np.ndarray
-    agent: np.ndarray
+    """int64 [n]: position in the episode's joint sequence"""
     conveyor: np.ndarray
     frame: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.k)
+
+    def rows(self: Columns, rows: slice | np.ndarray) -> Columns:
+        """A slice (views) or a selection (copies) of the rows."""
+        return select_rows(self, rows)
+
+
+@dataclass(frozen=True)
+class AppliedColumns(DecisionColumns):
+    """The decisions that counted (decision_applied messages), sorted by (episode uid, k)."""
+
+    agent: np.ndarray
     action: np.ndarray
     log_prob: np.ndarray
     global_state: np.ndarray
@@ -93,18 +108,11 @@ class AppliedColumns:
     policy: np.ndarray
     """object [n]: policy id per decision"""
 
-    def rows(self, rows: slice | np.ndarray) -> AppliedColumns:
-        """A slice (views) or a selection (copies) of the rows."""
-        return select_rows(self, rows)
-
 
 @dataclass(frozen=True)
-class RequestColumns:
+class RequestColumns(DecisionColumns):
     """One agent's decision requests, the first send of each k, sorted by (episode uid, k)."""
 
-    k: np.ndarray
-    conveyor: np.ndarray
-    frame: np.ndarray
     actor_input: np.ndarray
     """float64 [n, obs + n_actions + 1]: observation ++ mask ++ [frame / FRAME_SCALE] (§14), as the simulator
     builds it"""
@@ -115,10 +123,6 @@ class RequestColumns:
     @property
     def observation(self) -> np.ndarray:
         return self.actor_input[:, : self.obs_dim]
-
-    def rows(self, rows: slice | np.ndarray) -> RequestColumns:
-        """A slice (views) or a selection (copies) of the rows."""
-        return select_rows(self, rows)
 
 
 @dataclass

@@ -27,7 +27,15 @@ import numpy as np
 
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import AgentId
-from aope_sim_node.recording.bag_episodes import REPLAY_METADATA, BagEpisodes, EpisodeRecord, read_episodes, select_rows
+from aope_sim_node.recording.bag_episodes import (
+    REPLAY_METADATA,
+    AppliedColumns,
+    BagEpisodes,
+    DecisionColumns,
+    EpisodeRecord,
+    read_episodes,
+    select_rows,
+)
 from aope_trainer.data.rewards import episodes_illr_rewards, terminal_reward
 
 __all__ = [
@@ -45,16 +53,12 @@ class IncompleteEpisodeWarning(UserWarning):
 
 
 @dataclass(frozen=True)
-class AgentTransitions:
+class AgentTransitions(DecisionColumns):
     """One agent's transitions (of one episode, or pooled over episodes), in decision order."""
 
     agent: AgentId
     episode: np.ndarray
     """int64 [n]: index of the transition's episode in Dataset.episodes"""
-    k: np.ndarray
-    """int64 [n]: position in the episode's joint sequence"""
-    conveyor: np.ndarray
-    frame: np.ndarray
     actor_input: np.ndarray
     """float64 [n, obs + n_actions + 1]"""
     mask: np.ndarray
@@ -71,35 +75,22 @@ class AgentTransitions:
     reward_ilgr: np.ndarray
     reward_cdic: np.ndarray
 
-    def __len__(self) -> int:
-        return len(self.k)
-
     @property
     def rewards(self) -> dict[str, np.ndarray]:
         return {"ILLR": self.reward_illr, "ILGR": self.reward_ilgr, "CDIC": self.reward_cdic}
 
 
 @dataclass(frozen=True)
-class JointTransitions:
-    """All decisions in the §16.4 order (by k within each episode): the CDSC sequence."""
+class JointTransitions(AppliedColumns):
+    """All decisions in the §16.4 order (by k within each episode): the CDSC sequence — the applied decisions of
+    the complete episodes with their episode, their row in their agent's transitions and the CDSC reward."""
 
     episode: np.ndarray
     """int64 [N]: index of the decision's episode in Dataset.episodes"""
-    k: np.ndarray
-    agent: np.ndarray
-    conveyor: np.ndarray
-    frame: np.ndarray
-    action: np.ndarray
-    log_prob: np.ndarray
-    policy: np.ndarray
-    global_state: np.ndarray
     agent_index: np.ndarray
     """int64 [N]: the row of each decision in its agent's transitions of the same episode"""
     reward: np.ndarray
     """float64 [N]: CDSC, 0 everywhere and R_g at each episode's last decision"""
-
-    def __len__(self) -> int:
-        return len(self.k)
 
 
 @dataclass(frozen=True)
@@ -234,11 +225,7 @@ def _pooled(bag: BagEpisodes, complete: list[EpisodeRecord], threads: int
             t_end=t_end[episode[rows]], reward_illr=episodes_illr_rewards(agent, frame, counts[:, agent], t_end),
             reward_ilgr=ilgr, reward_cdic=ilgr.copy(),
         )
-    joint = JointTransitions(
-        episode=episode, k=applied.k, agent=applied.agent, conveyor=applied.conveyor, frame=applied.frame,
-        action=applied.action, log_prob=applied.log_prob, policy=applied.policy, global_state=applied.global_state,
-        agent_index=agent_index, reward=joint_reward,
-    )
+    joint = JointTransitions(**vars(applied), episode=episode, agent_index=agent_index, reward=joint_reward)
     return joint, agents, counts
 
 
