@@ -69,11 +69,20 @@ _EXP_FLOOR = -80.0
 
 
 @dataclass(frozen=True)
-class ActorData:
-    """One agent's transitions for its actor, float32 / int64."""
+class _NetworkData:
+    """What one network's minibatches are drawn from: a row of every array per transition."""
 
     inputs: np.ndarray
-    """[n, actor input]"""
+    """[n, the network's input size]"""
+
+    def __len__(self) -> int:
+        return len(self.inputs)
+
+
+@dataclass(frozen=True)
+class ActorData(_NetworkData):
+    """One agent's transitions for its actor (inputs: its actor inputs), float32 / int64."""
+
     masks: np.ndarray
     """[n, n_actions], 1 = valid"""
     actions: np.ndarray
@@ -82,19 +91,12 @@ class ActorData:
     advantages: np.ndarray
     """scaled as §15.4 says"""
 
-    def __len__(self) -> int:
-        return len(self.actions)
-
 
 @dataclass(frozen=True)
-class CriticData:
+class CriticData(_NetworkData):
     """One critic's inputs and targets C, float32."""
 
-    inputs: np.ndarray
     returns: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.returns)
 
 
 @dataclass(frozen=True)
