@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from typing import overload
 
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 
@@ -88,6 +89,21 @@ class TopicSpec:
     qos: str
 
 
+class _SimTopic:
+    """A Topics attribute that names a topic of the simulator's namespace: <instance>/aope/sim/<leaf>."""
+
+    def __init__(self, leaf: str, doc: str | None = None) -> None:
+        self.leaf = leaf
+        self.__doc__ = doc
+
+    @overload
+    def __get__(self, topics: None, owner: type) -> _SimTopic: ...
+    @overload
+    def __get__(self, topics: Topics, owner: type) -> str: ...
+    def __get__(self, topics: Topics | None, owner: type) -> _SimTopic | str:
+        return self if topics is None else f"{topics.node_namespace}/{SIM_NODE}/{self.leaf}"
+
+
 @dataclass(frozen=True)
 class Topics:
     """All topic names of one deployment."""
@@ -105,9 +121,6 @@ class Topics:
     def _agent_topic(self, agent: AgentId, leaf: str) -> str:
         return f"{self.node_namespace}/{agent_node_name(agent)}/{leaf}"
 
-    def _sim_topic(self, leaf: str) -> str:
-        return f"{self.node_namespace}/{SIM_NODE}/{leaf}"
-
     def request(self, agent: AgentId) -> str:
         """Decision requests for one agent (simulator → agent)."""
         return self._agent_topic(agent, _REQUEST)
@@ -120,27 +133,12 @@ class Topics:
         """The agent's latched policy announcement."""
         return self._agent_topic(agent, _POLICY_INFO)
 
-    @property
-    def applied(self) -> str:
-        return self._sim_topic(_APPLIED)
-
-    @property
-    def episode_start(self) -> str:
-        return self._sim_topic(_EPISODE_START)
-
-    @property
-    def episode_end(self) -> str:
-        return self._sim_topic(_EPISODE_END)
-
-    @property
-    def run_episodes(self) -> str:
-        """Episode requests (a list of seeds) to a serving simulator node."""
-        return self._sim_topic(_RUN_EPISODES)
-
-    @property
-    def run_episodes_done(self) -> str:
-        """The serving simulator node's word that a request's episodes all ended (and their bag is closed)."""
-        return self._sim_topic(_RUN_EPISODES_DONE)
+    applied = _SimTopic(_APPLIED)
+    episode_start = _SimTopic(_EPISODE_START)
+    episode_end = _SimTopic(_EPISODE_END)
+    run_episodes = _SimTopic(_RUN_EPISODES, "Episode requests (a list of seeds) to a serving simulator node.")
+    run_episodes_done = _SimTopic(_RUN_EPISODES_DONE, "The serving simulator node's word that a request's episodes"
+                                                      " all ended (and their bag is closed).")
 
     @property
     def recorder_ready(self) -> str:
