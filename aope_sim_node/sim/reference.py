@@ -11,12 +11,15 @@ from __future__ import annotations
 import random
 from collections.abc import Callable, Generator
 from dataclasses import dataclass, field
+from typing import Generic, TypeVar
 
 import numpy as np
 
 from aope_interfaces_py.agents import AGENT_NAMES, FRAME_SCALE, NO_CONVEYOR, AgentId
 
 __all__ = ["ReferenceSim", "T_MAX", "X_END", "norm"]
+
+T = TypeVar("T")
 
 # --- layout constants (§3) ---
 N_SLOTS = 4
@@ -114,6 +117,19 @@ class _Robot:
         return True
 
 
+class _ReadOnly(Generic[T]):
+    """A Backend property that shows one attribute of the episode state as it is, read-only like a property."""
+
+    def __init__(self, attribute: str) -> None:
+        self.attribute = attribute
+
+    def __get__(self, sim: ReferenceSim, owner: type) -> T:
+        return getattr(sim, self.attribute)
+
+    def __set__(self, sim: ReferenceSim, value: object) -> None:
+        raise AttributeError(f"read-only ({self.attribute}): the episode state changes through reset() and step()")
+
+
 class ReferenceSim:
     """Backend protocol of aope_sim_node.sim.contract, in pure Python."""
 
@@ -173,33 +189,16 @@ class ReferenceSim:
         self._episode_gen = self._episode()
         next(self._episode_gen)  # runs to the first reset decision
 
-    @property
-    def done(self) -> bool:
-        return self._done
-
-    @property
-    def k(self) -> int:
-        return self._k
+    done = _ReadOnly[bool]("_done")
+    k = _ReadOnly[int]("_k")
+    conveyor = _ReadOnly[int]("_conv_id")
+    frame = _ReadOnly[int]("_frame")
+    tick = _ReadOnly[int]("t")
+    t_end = _ReadOnly[int]("_t_end")
 
     @property
     def agent(self) -> int:
         return int(self._agent)
-
-    @property
-    def conveyor(self) -> int:
-        return self._conv_id
-
-    @property
-    def frame(self) -> int:
-        return self._frame
-
-    @property
-    def tick(self) -> int:
-        return self.t
-
-    @property
-    def t_end(self) -> int:
-        return self._t_end
 
     @property
     def decision_counts(self) -> tuple[int, int, int, int]:
