@@ -74,6 +74,11 @@ def children(pid: int) -> list[int]:
         return []
 
 
+def launched_nodes(launcher_pid: int) -> list[int]:
+    """The node processes of a launcher: the children of its fork server (aope_agents.deploy.forkserver)."""
+    return [node for server in children(launcher_pid) for node in children(server)]
+
+
 def owned_shm_files(pid: int) -> set[str]:
     """The /dev/shm files a process holds a lock on: Fast DDS locks its own segments' '_el' files (and port
     files), while it only maps the segments of the participants it talks to."""
@@ -115,7 +120,7 @@ def run_launch(command: list[str], env: dict[str, str], timeout_s: float = 120.0
     deadline = time.monotonic() + timeout_s
     try:
         while process.poll() is None and time.monotonic() < deadline:
-            watch_shm(children(process.pid), segments)
+            watch_shm(launched_nodes(process.pid), segments)
             time.sleep(0.05)
     finally:
         if process.poll() is None:

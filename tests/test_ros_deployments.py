@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
-from ros_support import ROOT, VECTORS, module_command, ros_environment
+from ros_support import ROOT, VECTORS, launched_nodes, module_command, ros_environment
 
 from aope_agents.deploy.launch import Deployment, LaunchConfig
 from aope_agents.ros.node import EXIT_POLICY_FAILED
@@ -134,20 +134,6 @@ def test_a_failed_simulator_passes_its_code_through(tmp_path: Path) -> None:
 
 
 
-def _deployment_nodes(launcher_pid: int) -> dict[str, int]:
-    """Process name → pid of the nodes below `launcher_pid` (its fork server's children)."""
-    parents, names = {}, {}
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            text = stat.read_text()
-        except OSError:  # ended meanwhile
-            continue
-        pid, rest = int(text.split(" ", 1)[0]), text[text.rindex(")") + 2:].split()
-        parents[pid], names[pid] = int(rest[1]), text[text.index("(") + 1:text.rindex(")")]
-    servers = [pid for pid, parent in parents.items() if parent == launcher_pid]
-    return {names[pid]: pid for pid, parent in parents.items() if parent in servers}
-
-
 def _alive(pid: int) -> bool:
     try:
         return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
@@ -164,7 +150,7 @@ def test_the_nodes_are_processes_of_their_own_that_end_with_a_killed_launcher(tm
             while not (sim_log.exists() and sim_log.read_text().count("announced policy") == 4):
                 assert launch.poll() is None and time.monotonic() < deadline, launch.stdout.read()  # type: ignore
                 time.sleep(0.1)
-            nodes = _deployment_nodes(launch.pid)
+            nodes = {Path(f"/proc/{pid}/comm").read_text().strip(): pid for pid in launched_nodes(launch.pid)}
             assert sorted(nodes) == ["aope-fr", "aope-pc", "aope-pr1", "aope-pr2", "aope-sim"]
             assert all(os.getsid(pid) == pid for pid in nodes.values())  # Ctrl-C in a terminal reaches only the launcher
         finally:

@@ -16,8 +16,8 @@ from ros_support import (
     ROOT,
     VECTORS,
     assert_same_trace,
-    children,
     headless_trace,
+    launched_nodes,
     leftover,
     module_command,
     run_launch,
@@ -81,7 +81,7 @@ def _wait_for_first_request(launcher: subprocess.Popen[bytes], run_dir: Path, se
     deadline = time.monotonic() + 60
     sim_log = run_dir / "sim.log"
     while time.monotonic() < deadline and launcher.poll() is None:
-        nodes = children(launcher.pid)
+        nodes = launched_nodes(launcher.pid)
         watch_shm(nodes, segments)
         if sim_log.exists() and "first request" in sim_log.read_text():
             return nodes
@@ -142,7 +142,7 @@ def test_a_failing_node_stops_the_deployment(tmp_path: Path) -> None:
         launcher = _start_paced_launch(tmp_path, env)
         try:
             nodes = _wait_for_first_request(launcher, tmp_path / "run", segments)
-            pr2 = next(pid for pid in nodes if "role:=PR2" in Path(f"/proc/{pid}/cmdline").read_text())
+            pr2 = next(pid for pid in nodes if Path(f"/proc/{pid}/comm").read_text().strip() == "aope-pr2")
             os.kill(pr2, signal.SIGTERM)  # the agent ends cleanly, but before the episode does
             output = launcher.communicate(timeout=60)[0].decode()
         finally:
