@@ -29,6 +29,8 @@ import traceback
 from pathlib import Path
 from typing import Any, NoReturn
 
+from aope_interfaces_py.cli import exit_now
+
 __all__ = ["ForkServer", "NodeProcess"]
 
 _PR_SET_NAME = 15
@@ -212,3 +214,4 @@ def serve() -> None:
 
 if __name__ == "__main__":
     serve()
+    exit_now(0)  # without the interpreter's teardown of what the nodes' modules loaded (~0.1 s)
