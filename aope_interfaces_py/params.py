@@ -1,10 +1,5 @@
-"""What every AOPE node shares: parameters generated from its config dataclass, loopback discovery, spinning.
-
-Each config field becomes one declared parameter: its default gives the type, `field(metadata=...)` gives the
-description ("help"), an optional integer/float range ("min"/"max") and whether it may change at run time
-("dynamic", read-only otherwise). The node reads all of them once into the dataclass, whose __post_init__
-validates them (ConfigError names the parameter and the bad value).
-"""
+"""What every AOPE node shares: parameters generated from its config dataclass (fields made by
+aope_interfaces_py.param_fields.config_field), loopback discovery, spinning."""
 
 from __future__ import annotations
 
@@ -39,13 +34,12 @@ from rclpy.task import Future
 from rclpy.utilities import remove_ros_args
 
 from aope_interfaces_py.cli import exit_now
+from aope_interfaces_py.param_fields import ConfigError
 
 __all__ = [
     "FASTDDS_PROFILES",
     "EXIT_CONFIG",
-    "ConfigError",
     "ParameterServer",
-    "config_field",
     "declare_config",
     "default_discovery_to_localhost",
     "end_process",
@@ -69,17 +63,6 @@ _PARAMETER_TYPES = {
     float: ParameterType.PARAMETER_DOUBLE,
     str: ParameterType.PARAMETER_STRING,
 }
-
-
-class ConfigError(ValueError):
-    """A configuration value that is out of range or malformed; the message names the parameter."""
-
-
-def config_field(default: Any, help: str, minimum: float | None = None, maximum: float | None = None,
-                 dynamic: bool = False) -> Any:
-    """A dataclass field that is also a ROS parameter (see the module docstring)."""
-    return dataclasses.field(default=default, metadata={"help": help, "min": minimum, "max": maximum,
-                                                        "dynamic": dynamic})
 
 
 def _descriptor(spec: dataclasses.Field[Any], kind: type) -> ParameterDescriptor:

@@ -110,6 +110,19 @@ def test_output_paths_are_checked_before_any_work(tmp_path: Path, module: str, p
     assert sorted(tmp_path.rglob("*")) == before  # no run directory, no log, no bag, no partial file
 
 
+@pytest.mark.parametrize(("args", "message"), [
+    (["--real-time-factor", "-1"], "--real-time-factor must be >= 0.0, got -1.0"),
+    (["--announce-timeout-s", "0"], "--announce-timeout-s must be >= 0.1, got 0.0"),
+    (["--answer-timeout-s", "0.001"], "--answer-timeout-s must be >= 0.01, got 0.001"),
+])
+def test_launch_checks_the_simulator_options_by_the_simulator_nodes_ranges(tmp_path: Path, args: list[str],
+                                                                            message: str) -> None:
+    # the simulator node would refuse them only once the five processes run (its SimConfig declares the ranges)
+    done = _run("aope_agents.deploy.launch", *args, "--run-dir", str(tmp_path / "run"))
+    _refused(done, "launch", message, message)
+    assert not (tmp_path / "run").exists()
+
+
 def _dirty_repository(path: Path) -> dict[str, str]:
     """A git repository with an uncommitted change, as the environment that makes `git` in the commands use it."""
     path.mkdir()

@@ -38,6 +38,7 @@ bad arguments; 130/143 stopped by SIGINT/SIGTERM
 from __future__ import annotations
 
 import compileall
+import dataclasses
 import json
 import os
 import re
@@ -57,6 +58,7 @@ from aope_agents.policies.defaults import DEFAULT_POLICY, default_policy
 from aope_agents.policies.registry import JointPolicy, resolve
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 from aope_interfaces_py.topics import AOPE_NAMESPACE, RECORDER_NODE, SIM_NODE, agent_node_name, normalize_instance
+from aope_sim_node.ros.config import SimConfig
 from aope_sim_node.sim.contract import EpisodeEnd, episode_seeds
 from aope_sim_node.sim.orders import OrderDataError
 from aope_interfaces_py.cli import check_output_directory, check_output_file, command_main, exit_now, option
@@ -80,16 +82,27 @@ _SINGLE_THREADED = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")
 start-up CPU (measured: ~0.12 s per node on 2 cores) and contend with the four other nodes."""
 
 
+_SIM_FIELDS = {spec.name: spec for spec in dataclasses.fields(SimConfig)}
+
+
+def sim_option(name: str, help: str | None = None) -> Any:
+    """A launch.sh option that is passed on as the simulator node's parameter `name`: SimConfig's default, range
+    and description (`help` replaces the description where the command line says more)."""
+    spec = _SIM_FIELDS[name]
+    return dataclasses.field(default=spec.default, metadata={
+        **spec.metadata, "help": help or spec.metadata["help"], "sim_parameter": True})
+
+
 @dataclass(frozen=True)
 class LaunchConfig(OrdersConfig):
     """Options of scripts/launch.sh."""
 
-    seed: int = option(1, help="first episode seed: the episodes use seed, seed+1, ...")
-    episodes: int = option(1, help="number of episodes")
+    seed: int = sim_option("seed")
+    episodes: int = sim_option("episodes", help="number of episodes")
     policy: str | None = option(None, help="policy spec of aope_agents.policies.registry, joint or per agent "
                                            "(fr=...,pc=...,pr1=...,pr2=...); default: the rule sweep's best "
                                            "combination for the orders, else " + DEFAULT_POLICY)
-    real_time_factor: float = option(0.0, help="sim seconds per wall second; 0 = lockstep as fast as possible")
+    real_time_factor: float = sim_option("real_time_factor")
     summary: str | None = option(None, help="write the run's results as JSON to this file")
     trace: str | None = option(None, help="write each episode's decision trace (vectors format) into this directory")
     record: str | None = option(None, help="record every topic into this bag directory (aope_sim_node.recording.recorder)")
@@ -100,14 +113,14 @@ class LaunchConfig(OrdersConfig):
                                             "<run id>)")
     instance: str = option("", help="instance namespace in front of /aope (several deployments in one domain)")
     run_id: int | None = option(None, help="run id carried by every episode message (default: random)")
-    backend: str = option("", help="simulator backend cpp | python (default: $AOPE_SIM_BACKEND, else cpp)")
-    announce_timeout_s: float = option(30.0, help="seconds the simulator waits for the agents' announcements")
-    answer_timeout_s: float = option(1.0, help="seconds before a pending request is sent again")
+    backend: str = sim_option("backend")
+    announce_timeout_s: float = sim_option("announce_timeout_s")
+    answer_timeout_s: float = sim_option("answer_timeout_s")
     grace_s: float = option(5.0, help="seconds between SIGINT and SIGTERM (and SIGTERM and SIGKILL) when stopping")
     quiet: bool = option(False, help="no result line per episode")
-    serve: bool = option(False, help="after the start episodes (--episodes, may be 0) keep the simulator up, running "
-                                     "the seeds sent on its run_episodes topic (scripts/aope_ctl.sh run-episodes "
-                                     "SEED...) until Ctrl-C")
+    serve: bool = sim_option("serve", help="after the start episodes (--episodes, may be 0) keep the simulator up, "
+                                          "running the seeds sent on its run_episodes topic (scripts/aope_ctl.sh "
+                                          "run-episodes SEED...) until Ctrl-C")
     bag_per_request: bool = option(False, help="with --serve --record DIR: one bag per run_episodes request, "
                                                "DIR/request_<id>, closed when its last episode has ended")
 
@@ -115,8 +128,13 @@ class LaunchConfig(OrdersConfig):
         if self.episodes < (0 if self.serve else 1):
             raise ValueError(f"--episodes must be >= {0 if self.serve else 1}, got {self.episodes}")
         episode_seeds(self.seed, self.episodes)
-        if self.real_time_factor < 0:
-            raise ValueError(f"--real-time-factor must be >= 0, got {self.real_time_factor}")
+        for name in self.sim_parameters(every=True):
+            value, low, high = getattr(self, name), _SIM_FIELDS[name].metadata["min"], _SIM_FIELDS[name].metadata["max"]
+            flag = "--" + name.replace("_", "-")
+            if low is not None and value < low:
+                raise ValueError(f"{flag} must be >= {low}, got {value}")
+            if high is not None and value > high:
+                raise ValueError(f"{flag} must be <= {high}, got {value}")
         if self.recorder not in RECORDERS:
             raise ValueError(f"--recorder must be one of {', '.join(RECORDERS)}, got {self.recorder!r}")
         if self.grace_s <= 0:
@@ -133,6 +151,12 @@ class LaunchConfig(OrdersConfig):
         check_output_directory("--record", self.record, new=True)
         if self.bag_per_request and not (self.serve and self.record and self.recorder == "composed"):
             raise ValueError("--bag-per-request needs --serve and --record DIR with the composed recorder")
+
+    def sim_parameters(self, every: bool = False) -> dict[str, Any]:
+        """The options that are simulator parameters (sim_option), by name: those set to other than the node's
+        default (what a launch passes on), or `every` one."""
+        return {spec.name: getattr(self, spec.name) for spec in dataclasses.fields(self)
+                if spec.metadata.get("sim_parameter") and (every or getattr(self, spec.name) != spec.default)}
 
 
 @dataclass
@@ -197,9 +221,7 @@ class Deployment:
         composed = bool(config.record) and not self.standalone_recorder
         self.start(SIM_NODE, "aope_sim_node.recording.composed" if composed else "aope_sim_node.ros.node", {
             **({"output": config.record, "split_requests": config.bag_per_request} if composed else {}),
-            **orders, "t_ofs": config.t_ofs, "backend": config.backend or None, "seed": config.seed,
-            "episodes": config.episodes, "serve": config.serve, "real_time_factor": config.real_time_factor,
-            "announce_timeout_s": config.announce_timeout_s, "answer_timeout_s": config.answer_timeout_s,
+            **orders, "t_ofs": config.t_ofs, **config.sim_parameters(),
             "wait_for_recorder": bool(config.record), "trace_dir": config.trace,
             "results_path": str(self.results_path), "policy_label": self.policy_label})
 

@@ -53,12 +53,13 @@ from aope_interfaces_py.codec import (
     encode_serialized,
     message_types,
 )
-from aope_interfaces_py.params import (EXIT_CONFIG, ConfigError, ParameterServer, config_field, declare_config,
-                                       end_process, run_node, spin_until_done)
+from aope_interfaces_py.param_fields import ConfigError, config_field
+from aope_interfaces_py.params import (EXIT_CONFIG, ParameterServer, declare_config, end_process, run_node,
+                                       spin_until_done)
 from aope_interfaces_py.qos import DECISION_QOS, LATCHED_QOS
 from aope_interfaces_py.topics import AOPE_NAMESPACE, Topics, agent_node_name
 from aope_agents.policies.defaults import default_policy
-from aope_sim_node.ros.node import OrderParameters
+from aope_sim_node.ros.config import OrderParameters
 
 __all__ = ["EXIT_CONFIG", "EXIT_POLICY_FAILED", "AgentConfig", "AgentNode", "PolicyHolder", "main"]
 

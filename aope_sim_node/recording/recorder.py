@@ -67,7 +67,8 @@ from aope_interfaces_py import codec
 from aope_interfaces_py.agents import AGENT_NAMES, tick_to_ns
 from aope_interfaces_py.cli import check_output_directory
 from aope_interfaces_py.domain import announce_recorder
-from aope_interfaces_py.params import ConfigError, config_field, declare_config, init_ros
+from aope_interfaces_py.param_fields import ConfigError, config_field
+from aope_interfaces_py.params import declare_config, init_ros
 from aope_interfaces_py.qos import LATCHED_QOS, PROFILES
 from aope_interfaces_py.topics import AOPE_NAMESPACE, CLOCK_TYPE, RECORDER_NODE, Topics, is_answer_topic
 from aope_sim_node.recording.bag_writer import (

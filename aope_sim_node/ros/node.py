@@ -70,20 +70,18 @@ from aope_interfaces_py.codec import (
     message_types,
 )
 from aope_interfaces_py.domain import announced_recorders
-from aope_interfaces_py.params import (EXIT_CONFIG, ConfigError, config_field, declare_config, end_process, run_node,
-                                       spin_until_done)
+from aope_interfaces_py.param_fields import ConfigError
+from aope_interfaces_py.params import EXIT_CONFIG, declare_config, end_process, run_node, spin_until_done
 from aope_interfaces_py.qos import CLOCK_QOS, COMMAND_QOS, DECISION_QOS, EPISODE_QOS, LATCHED_READER_QOS
 from aope_interfaces_py.topics import AOPE_NAMESPACE, SIM_NODE, Topics
+from aope_sim_node.ros.config import SimConfig
 from aope_sim_node.sim.contract import SEED_LIMIT, DecisionRequest, EpisodeEnd, episode_seeds
 from aope_sim_node.sim.simulator import Simulator
-from aope_sim_node.sim.orders import OrderSet, load_orders
 
 __all__ = [
     "EXIT_AGENT_LOST",
     "EXIT_AGENTS_MISSING",
     "EXIT_CONFIG",
-    "OrderParameters",
-    "SimConfig",
     "SimNode",
     "main",
     "trace_file_name",
@@ -95,60 +93,6 @@ EXIT_AGENT_LOST = 4
 M = TypeVar("M")
 _WATCHDOG_PERIOD_S = 0.05
 _DELIVERY_TIMEOUT_S = 5.0
-
-
-@dataclass(frozen=True)
-class OrderParameters:
-    """The order set a node works on: parameters shared by the nodes of a deployment (their configs embed these)."""
-
-    orders: str = config_field("LM", "order set: LM | HM | PATH.csv | generated:low-mix:SEED | generated:high-mix:SEED")
-    locations: str = config_field("", "storage-location file, for orders:=PATH.csv")
-    t_ofs: float = config_field(0.0, "t_ofs in ksec of the terminal reward (0 = the order set's own)", minimum=0.0)
-
-    def load_orders(self) -> OrderSet:
-        return load_orders(self.orders, locations=self.locations or None, t_ofs=self.t_ofs or None)
-
-
-@dataclass(frozen=True)
-class SimConfig(OrderParameters):
-    """The simulator node's parameters (one ROS parameter per field)."""
-
-    backend: str = config_field("", "simulator backend cpp | python ('' = $AOPE_SIM_BACKEND, else cpp)")
-    seed: int = config_field(1, "seed of the first episode; the start episodes use seed, seed+1, ...",
-                             minimum=0, maximum=SEED_LIMIT - 1)
-    episodes: int = config_field(1, "episodes to run at start", minimum=0)
-    serve: bool = config_field(False, "after the start episodes, stay up and run the seeds sent on run_episodes")
-    run_id: int = config_field(0, "run id of the deployment, carried in every episode message (the episode uid is "
-                                  "run, episode, seed); only agents of this run are answered", minimum=0,
-                               maximum=2**53)
-    real_time_factor: float = config_field(0.0, "sim seconds per wall second; 0 = as fast as the agents answer",
-                                           minimum=0.0, dynamic=True)
-    announce_timeout_s: float = config_field(30.0, "wall seconds to wait for the four agents' announcements",
-                                             minimum=0.1)
-    answer_timeout_s: float = config_field(1.0, "wall seconds before a pending request is sent again", minimum=0.01)
-    agent_lost_timeout_s: float = config_field(60.0, "wall seconds without a valid answer before giving up",
-                                               minimum=0.1)
-    wait_for_recorder: bool = config_field(False, "also wait for the recorder's ready announcement before starting")
-    recorder_timeout_s: float = config_field(10.0, "wall seconds to wait, once the agents are there, for the ready "
-                                             "announcement of a recorder running already (announced on this machine "
-                                             "or found on recorder/ready; then start without it, with a warning)",
-                                             minimum=0.0)
-    trace_dir: str = config_field("", "write each episode's decision trace (vectors format) into this directory")
-    results_path: str = config_field("", "append one JSON line per episode (results and round-trip latencies)")
-    policy_label: str = config_field("", "policy name for trace headers ('' = from the agents' policy ids)")
-
-    def __post_init__(self) -> None:
-        if self.backend not in ("", "cpp", "python"):
-            raise ConfigError(f"parameter 'backend' must be '', 'cpp' or 'python', got {self.backend!r}")
-        try:
-            episode_seeds(self.seed, self.episodes, "parameter 'seed'", "parameter 'episodes'")
-        except ValueError as error:
-            raise ConfigError(str(error)) from None
-        if self.episodes == 0 and not self.serve:
-            raise ConfigError("parameter 'episodes' is 0 and 'serve' is false: there is nothing to run")
-        if self.agent_lost_timeout_s < self.answer_timeout_s:
-            raise ConfigError(f"parameter 'agent_lost_timeout_s' ({self.agent_lost_timeout_s}) must be at least "
-                              f"'answer_timeout_s' ({self.answer_timeout_s})")
 
 
 def trace_file_name(orders: str, seed: int, policy: str) -> str:
