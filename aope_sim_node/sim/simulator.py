@@ -33,6 +33,7 @@ from aope_sim_node.sim.contract import (
     DecisionRequest,
     EpisodeEnd,
     InvalidActionError,
+    SEED_LIMIT,
     StepOrderError,
     episode_seeds,
 )
@@ -286,9 +287,9 @@ class VecSimulator:
         seeds = np.asarray(seeds, dtype=np.int64)
         if seeds.shape != (self.n,):
             raise ValueError(f"reset needs {self.n} seeds, got shape {seeds.shape}")
-        outside = seeds[(seeds < 0) | (seeds >= 2**32)]
+        outside = seeds[(seeds < 0) | (seeds >= SEED_LIMIT)]
         if outside.size:
-            raise ValueError(f"episode seeds must be integers in 0..2^32-1, got {int(outside[0])}")
+            raise ValueError(f"episode seeds must be integers in 0..{SEED_LIMIT - 1}, got {int(outside[0])}")
         self._impl.reset(seeds)
 
     def step(self, actions: Sequence[int] | np.ndarray) -> None:

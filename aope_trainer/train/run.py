@@ -35,7 +35,7 @@ from aope_agents.rollout.headless import OrdersConfig, code_revision, command_li
 from aope_interfaces_py.agents import AGENT_NAMES
 from aope_interfaces_py.cli import option, parse_config
 from aope_sim_node.recording.bag_writer import BagError
-from aope_sim_node.sim.contract import SimError
+from aope_sim_node.sim.contract import SEED_LIMIT, SimError
 from aope_sim_node.sim.orders import OrderDataError, OrderSet
 from aope_sim_node.sim.simulator import Dimensions, VecSimulator
 from aope_trainer.data.collector import Collector, CollectorConfig
@@ -76,8 +76,8 @@ class TrainConfig(OrdersConfig):
         learning.check_framework(self.framework)
         if self.iterations < 1:
             raise ValueError(f"--iterations must be >= 1, got {self.iterations}")
-        if not 0 <= self.seed < 1 << 32:
-            raise ValueError(f"--seed must be 0..{(1 << 32) - 1}, got {self.seed}")
+        if not 0 <= self.seed < SEED_LIMIT:
+            raise ValueError(f"--seed must be 0..{SEED_LIMIT - 1}, got {self.seed}")
         if self.lam is not None and not 0.0 <= self.lam <= 1.0:
             raise ValueError(f"--lam must be in [0, 1], got {self.lam}")
         if self.lam is not None and self.framework not in ("cdsc", "cdsc-mc"):

@@ -14,6 +14,7 @@ so a resumed run, a run with more workers or another collection source draws exa
 
 from __future__ import annotations
 
+from aope_sim_node.sim.contract import SEED_LIMIT
 from aope_sim_node.sim.counter_rng import counter_hash
 
 __all__ = ["EVALUATION_SEEDS", "SELECTION_SEEDS", "TRAINING_SEED_STREAM", "selection_seeds", "training_seeds"]
@@ -24,7 +25,6 @@ SELECTION_SEEDS = range(100_001, 200_001)
 """the part of EVALUATION_SEEDS used to pick a run's best checkpoint (--eval-every)"""
 TRAINING_SEED_STREAM = 0x7EA1
 """the counter_rng stream of training seeds (policy sampling uses other streams)"""
-_SEED_LIMIT = 1 << 32
 
 
 def training_seeds(run_seed: int, iteration: int, n: int) -> list[int]:
@@ -33,7 +33,7 @@ def training_seeds(run_seed: int, iteration: int, n: int) -> list[int]:
         raise ValueError(f"training seeds need run seed >= 0, iteration >= 1 and n >= 1, got {run_seed},"
                          f" {iteration}, {n}")
     base = EVALUATION_SEEDS.stop
-    return [base + counter_hash(run_seed, iteration, j, TRAINING_SEED_STREAM) % (_SEED_LIMIT - base) for j in range(n)]
+    return [base + counter_hash(run_seed, iteration, j, TRAINING_SEED_STREAM) % (SEED_LIMIT - base) for j in range(n)]
 
 
 def selection_seeds(n: int) -> list[int]:
