@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 from ros_support import ROOT, VECTORS, launched_nodes, module_command, ros_environment
 
+from aope_agents.deploy.forkserver import ForkServerError
 from aope_agents.deploy.launch import Deployment, LaunchConfig
 from aope_agents.ros.node import EXIT_POLICY_FAILED
 from aope_agents.rollout.headless import EpisodeRunner, episode_json
@@ -160,3 +161,17 @@ def test_the_nodes_are_processes_of_their_own_that_end_with_a_killed_launcher(tm
         while any(map(_alive, nodes.values())) and time.monotonic() < deadline:
             time.sleep(0.1)
         assert not [name for name, pid in nodes.items() if _alive(pid)]
+
+
+def test_a_node_that_cannot_be_started_is_an_error_naming_it_and_the_others_run_on(tmp_path: Path) -> None:
+    with ros_environment(tmp_path) as env:
+        deployment = _deployment(tmp_path, env, "run", run_id=9)
+        try:
+            deployment.start("fr", "aope_agents.ros.node", {"role": "FR", "policy": "first-valid"})
+            with pytest.raises(ForkServerError, match=r"cannot start pc: module aope_agents\.no_such_node: "
+                                                      r"ModuleNotFoundError"):
+                deployment.start("pc", "aope_agents.no_such_node", {})
+            assert deployment.process("fr").handle.poll() is None
+        finally:
+            deployment.stop()
+    assert deployment.process("fr").handle.returncode == 0

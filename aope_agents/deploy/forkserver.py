@@ -10,7 +10,7 @@ the supervisor; each started node is a NodeProcess with Popen's interface (pid, 
 returncode). The server dies with the supervisor, and its nodes with it (SIGTERM).
 
 Protocol, one JSON object per line: supervisor → server `{"name", "module", "argv", "log"}`; server → supervisor
-`{"started": pid}` for each request, in order, and `{"exited": pid, "code": c}` (Popen's returncode: negative
+`{"started": pid}` (or `{"refused": reason}`) for each request, in order, and `{"exited": pid, "code": c}` (Popen's returncode: negative
 for a signal) when a node ends. The server ends when its stdin is closed and every node has ended.
 """
 
@@ -31,7 +31,7 @@ from typing import Any, NoReturn
 
 from aope_interfaces_py.cli import exit_now
 
-__all__ = ["ForkServer", "NodeProcess"]
+__all__ = ["ForkServer", "ForkServerError", "NodeProcess"]
 
 _PR_SET_NAME = 15
 _PR_SET_PDEATHSIG = 1
@@ -61,6 +61,10 @@ class _Lines:
             self.closed = True
         *lines, self._pending = (self._pending + chunk).split(b"\n")
         return [json.loads(line) for line in lines]
+
+
+class ForkServerError(RuntimeError):
+    """A node the fork server could not start (its module does not import), or the server itself ended."""
 
 
 def _write(fd: int, message: dict[str, Any]) -> None:
@@ -112,8 +116,8 @@ class ForkServer:
         self._requests = self._popen.stdin
         self._reports = _Lines(self._popen.stdout.fileno())
         self._pids: list[int] = []
-        self._unclaimed: list[int] = []
-        """Started nodes whose start() has not returned yet."""
+        self._unclaimed: list[int | str] = []
+        """Answers to start requests that start() has not returned yet: a pid, or why the node did not start."""
         self.codes: dict[int, int] = {}
         """Exit code of each node that ended, by pid."""
         self.log_path = log_path
@@ -127,9 +131,12 @@ class ForkServer:
         self._requests.flush()
         while not self._unclaimed:
             if self._reports.closed:
-                raise RuntimeError(f"the fork server ended before starting {module}: see {self.log_path}")
+                raise ForkServerError(f"the fork server ended before starting {name}: see {self.log_path}")
             self.wait_for_reports(None)
-        return NodeProcess(self, self._unclaimed.pop(0))
+        answer = self._unclaimed.pop(0)
+        if isinstance(answer, str):
+            raise ForkServerError(f"cannot start {name}: {answer}")
+        return NodeProcess(self, answer)
 
     def wait_for_reports(self, timeout_s: float | None) -> None:
         """Take the server's reports that arrive within `timeout_s` (None: until one arrives)."""
@@ -140,6 +147,8 @@ class ForkServer:
                 if "started" in report:
                     self._pids.append(report["started"])
                     self._unclaimed.append(report["started"])
+                elif "refused" in report:
+                    self._unclaimed.append(report["refused"])
                 else:
                     self.codes[report["exited"]] = report["code"]
         if self._reports.closed:  # the server ended; so did its nodes (SIGTERM), or they were reported
@@ -155,12 +164,14 @@ class ForkServer:
         self._popen.stdout.close()  # type: ignore[union-attr]
 
 
-def _run_node(request: dict[str, Any], module: Any, inherited: list[int]) -> NoReturn:
+def _run_node(request: dict[str, Any], module: Any, inherited: list[int], server: int) -> NoReturn:
     """In the forked child: the node's own session, log and signal handlers, then its main()."""
     code = 1
     try:
         os.setsid()
         die_with_parent()
+        if os.getppid() != server:  # the server ended before the death signal was set: so does this node
+            os._exit(1)
         _libc.prctl(_PR_SET_NAME, f"aope-{request['name']}".encode()[:15])
         for fd in inherited:
             os.close(fd)
@@ -180,6 +191,8 @@ def _run_node(request: dict[str, Any], module: Any, inherited: list[int]) -> NoR
         end_process(code)
     except SystemExit as exit_request:
         code = exit_request.code if isinstance(exit_request.code, int) else 1
+    except KeyboardInterrupt:  # SIGINT before the node's own handling began: a stop all the same
+        code = 0
     except BaseException:
         traceback.print_exc()
     sys.stdout.flush()
@@ -192,6 +205,7 @@ def serve() -> None:
     die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the supervisor stops the nodes; the server waits for them
     requests = _Lines(0)
+    server = os.getpid()
     children: dict[int, int] = {}
     """pid of each running node by its pidfd"""
     while not requests.closed or children:
@@ -199,10 +213,14 @@ def serve() -> None:
         for fd in select.select(watched, [], [])[0]:
             if fd == requests.fd:
                 for request in requests.read():
-                    module = importlib.import_module(request["module"])
+                    try:
+                        module = importlib.import_module(request["module"])
+                    except Exception as error:  # a broken install: said to the supervisor, the other nodes run on
+                        _write(1, {"refused": f"module {request['module']}: {type(error).__name__}: {error}"})
+                        continue
                     pid = os.fork()
                     if pid == 0:
-                        _run_node(request, module, list(children))
+                        _run_node(request, module, list(children), server)
                     children[os.pidfd_open(pid)] = pid
                     _write(1, {"started": pid})
             else:

@@ -27,7 +27,8 @@ output goes to <run dir>/<node>.log; one result line per episode is printed. The
 list of evaluate.sh --json plus the ROS figures (start-up: launch to first request; shut-down: last episode end
 to every process stopped; episode wall times, round-trip latencies).
 
-Exit codes: 0 success; 1 an agent node (or the standalone recorder) exited before the end, or episodes are
+Exit codes: 0 success; 1 an agent node (or the standalone recorder) exited before the end, a node could not
+be started, or episodes are
 missing; a failed simulator's own code passes through: 2 bad configuration, 3 agents missing at start, 4 agent
 lost mid-episode, 5 the composed recorder failed, 6 the composed recording lost a message or an episode end,
 7 a second simulator in the deployment (aope_sim_node.ros.node, aope_sim_node.recording.composed); 2 also for
@@ -63,7 +64,7 @@ from aope_sim_node.sim.contract import EpisodeEnd, episode_seeds
 from aope_sim_node.sim.orders import OrderDataError
 from aope_interfaces_py.cli import check_output_directory, check_output_file, command_main, exit_now, option
 from aope_agents.rollout.headless import OrdersConfig, episode_json, provenance, write_json_atomic
-from aope_agents.deploy.forkserver import ForkServer, NodeProcess
+from aope_agents.deploy.forkserver import ForkServer, ForkServerError, NodeProcess
 
 __all__ = ["LaunchConfig", "Deployment", "failure_reason", "main"]
 
@@ -394,6 +395,9 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
     except _Stop as stop:
         print(f"launch: {stop} received: stopping the nodes", file=sys.stderr)
         code = 0 if config.serve else 128 + stop.signum
+    except ForkServerError as error:
+        print(f"launch: {error}", file=sys.stderr)
+        code = 1
     finally:
         # ignore further Ctrl-C while stopping: a second one must not leave processes behind
         for s in previous:
