@@ -168,6 +168,10 @@ def test_a_node_that_cannot_be_started_is_an_error_naming_it_and_the_others_run_
         deployment = _deployment(tmp_path, env, "run", run_id=9)
         try:
             deployment.start("fr", "aope_agents.ros.node", {"role": "FR", "policy": "first-valid"})
+            fr_log, deadline = tmp_path / "run" / "fr.log", time.monotonic() + 60
+            while "config AgentConfig" not in fr_log.read_text():  # up (a stop before its start-up ends races it)
+                assert time.monotonic() < deadline, fr_log.read_text()
+                time.sleep(0.05)
             with pytest.raises(ForkServerError, match=r"cannot start pc: module aope_agents\.no_such_node: "
                                                       r"ModuleNotFoundError"):
                 deployment.start("pc", "aope_agents.no_such_node", {})

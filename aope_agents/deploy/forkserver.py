@@ -127,8 +127,11 @@ class ForkServer:
         `log_path` (there, empty, at once)."""
         log_path.write_bytes(b"")
         request = {"name": name, "module": module, "argv": argv, "log": str(log_path)}
-        self._requests.write(json.dumps(request).encode() + b"\n")
-        self._requests.flush()
+        try:
+            self._requests.write(json.dumps(request).encode() + b"\n")
+            self._requests.flush()
+        except BrokenPipeError:
+            self.wait_for_reports(None)  # its end, then the check below
         while not self._unclaimed:
             if self._reports.closed:
                 raise ForkServerError(f"the fork server ended before starting {name}: see {self.log_path}")
