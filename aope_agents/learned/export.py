@@ -1,13 +1,16 @@
-"""Export a checkpoint in the authors' format, so that their scripts load our policies (AOPE_SPEC.md §16.1).
+"""Export a checkpoint's networks: in the authors' format, so that their scripts load our policies (AOPE_SPEC.md
+§16.1), or as a checkpoint of ours without the trainer's resume state (how a policy is bundled).
 
     scripts/export_policy.sh POLICY --orders LM --format authors --out DIR
+    scripts/export_policy.sh ckpt:RUN@best --orders LM --format checkpoint --out aope_agents/learned/bundled/cdsc_LM
 
 POLICY is `ckpt:PATH[@best|@iter=N]` or a bundled framework (`cdsc`, `cdsc-mc`, `cdic`, `ilgr`, `illr`); it is
 checked against the order set first. The authors' PPO code saves, for CDSC, the state_dict of each agent's Actor
 (DIR/model_FR.pt, model_PC.pt, model_PR1.pt, model_PR2.pt: actor.0.weight … actor.4.bias) and of the shared
 Critic (DIR/model_critic.pt: critic.0.weight …); for ILLR, ILGR and CDIC the state_dict of each agent's
 ActorCritic (actor.* then critic.* in one model_<AGENT>.pt; CDIC's critic reads the global state). float32.
-`authors:DIR` loads the result back.
+`authors:DIR` loads the result back. `checkpoint` writes meta.json, the actors and the critics (framework, orders,
+iteration, seed and code revision of the source kept; the actors' sha256 and so the policy ids unchanged).
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from aope_agents.learned.checkpoint import (
     read_checkpoint,
     resolve_checkpoint,
     shared_critic,
+    write_checkpoint,
 )
 from aope_agents.learned.policy import AUTHORS_CRITIC_FILE, GREEDY_SUFFIX, authors_model_file, bundled_checkpoint
 from aope_agents.policies.errors import PolicyError, PolicySpecError
@@ -33,15 +37,15 @@ from aope_interfaces_py.agents import AGENT_NAMES
 from aope_interfaces_py.cli import command_main, option
 from aope_sim_node.sim.orders import OrderDataError, OrderSet
 
-__all__ = ["FORMATS", "ExportConfig", "checkpoint_path", "export_authors", "main"]
+__all__ = ["FORMATS", "ExportConfig", "checkpoint_path", "export_authors", "export_checkpoint", "main"]
 
-FORMATS = ("authors",)
 
 @dataclass(frozen=True, kw_only=True)
 class ExportConfig(OrdersConfig):
     policy: str = option(help="ckpt:PATH[@best|@iter=N] or a bundled framework (cdsc, cdsc-mc, cdic, ilgr, illr)")
-    format: str = option("authors", help="authors: model_<AGENT>.pt (+ model_critic.pt for CDSC) as their code saves")
-    out: str = option(help="directory to write the files into (created; existing model files are not replaced)")
+    format: str = option("authors", help="authors: model_<AGENT>.pt (+ model_critic.pt for CDSC) as their code saves;"
+                                         " checkpoint: our checkpoint directory without the trainer's state")
+    out: str = option(help="directory to write into (created; existing model files or checkpoints are not replaced)")
 
     def __post_init__(self) -> None:
         if self.format not in FORMATS:
@@ -81,12 +85,27 @@ def export_authors(checkpoint: Checkpoint, out: str | Path) -> list[Path]:
     return [out / file for file in files]
 
 
+def export_checkpoint(checkpoint: Checkpoint, out: str | Path) -> list[Path]:
+    """Write the checkpoint's meta and networks, not its extra files, as a new checkpoint directory `out`."""
+    out = Path(out)
+    if out.exists():
+        raise CheckpointError(f"{out} already exists (export into a new directory)")
+    written = write_checkpoint(out, checkpoint.meta, checkpoint.actors, checkpoint.critics)
+    if written.weights_sha256 != checkpoint.meta.weights_sha256:
+        raise CheckpointError(f"{out}: the written actors' sha256 differ from {checkpoint.path}'s")
+    return sorted(out.iterdir())
+
+
+_EXPORTERS = {"authors": export_authors, "checkpoint": export_checkpoint}
+FORMATS = tuple(_EXPORTERS)
+
+
 def _run(config: ExportConfig, argv: list[str]) -> int:
     orders = config.load_orders()
     path = checkpoint_path(config.policy, orders)
     checkpoint = read_checkpoint(path)
     check_fits(checkpoint.meta, orders, f"checkpoint {path}")
-    written = export_authors(checkpoint, config.out)
+    written = _EXPORTERS[config.format](checkpoint, config.out)
     print(f"{checkpoint.meta.framework} checkpoint {path} (iteration {checkpoint.meta.iteration}) →"
           f" {', '.join(str(file) for file in written)}")
     return 0
