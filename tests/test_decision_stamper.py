@@ -10,6 +10,7 @@ import pytest
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import OBS_DIMS, AgentId
 from aope_sim_node.recording.wire_blocks import DecisionStamper, LayoutCache, decision_ticks
+from aope_sim_node.sim import _core
 
 RUN = 3
 N_ACTIONS = 5
@@ -56,9 +57,22 @@ def test_requests_answers_and_applied_decisions_get_their_decisions_tick() -> No
         assert stamped.uid_runs == [((RUN, 0, 100), 30), ((RUN, 1, 101), 30)]
     assert expected[:4].tolist() == [0, 0, 0, 0] and expected[4] > 0  # FR's reset decisions happen at tick 0
 
-    # once applied, a decision's request is no longer pending: a late (duplicate) answer gets no tick
+    # an answer taken after its decision_applied (the two come from two publishers) still gets its decision's tick
     late = stamper.stamp([_answer(0, 7, decisions[7][2])])
-    assert late.ticks.tolist() == [-1] and late.unstamped == [] and late.uid_runs == [((RUN, 0, 100), 1)]
+    assert late.ticks.tolist() == [expected[7]] and late.unstamped == [] and late.uid_runs == [((RUN, 0, 100), 1)]
+    stray = stamper.stamp([_answer(0, 99, AgentId.PC)])  # to a request never seen: no tick
+    assert stray.ticks.tolist() == [-1] and stray.uid_runs == [((RUN, 0, 100), 1)]
+
+
+def test_the_recently_applied_decisions_are_bounded() -> None:
+    stamper = DecisionStamper(LayoutCache())
+    generation = _core.DecisionStamper.APPLIED_GENERATION
+    first = [(0, k, AgentId.PR1, 10 + k) for k in range(4, 8)]
+    stamper.stamp([_request(*d) for d in first] + [_applied(*d) for d in first])
+    later = [(1, k, AgentId.PR2, k) for k in range(4, 4 + 2 * generation)]
+    stamper.stamp([_applied(*d) for d in later])  # two generations more: the first ones are forgotten
+    assert stamper.stamp([_answer(*d[:3]) for d in first]).ticks.tolist() == [-1] * 4
+    assert stamper.stamp([_answer(*later[-1][:3])]).ticks.tolist() == [later[-1][3]]
 
 
 def test_messages_it_cannot_stamp_are_left_to_the_caller_and_still_in_the_blocks() -> None:

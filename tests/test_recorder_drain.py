@@ -1,18 +1,30 @@
-"""The recorder's stop: whatever was handed over before the stop is in the bag, even when the stop lands in the
-middle of a slow burst (a loaded machine) — the composed recorder once lost the simulator's last messages so."""
+"""The recorder's bursts on a real RecorderNode and a real bag: whatever was handed over before the stop is in the
+bag, even when the stop lands in the middle of a slow burst (a loaded machine) — the composed recorder once lost the
+simulator's last messages so; and an answer taken in a later burst than its decision_applied (the standalone
+recorder gets the two from two publishers) keeps its decision's stamp."""
 
 from __future__ import annotations
 
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import rclpy
 from mcap.reader import make_reader
 from rclpy.executors import SingleThreadedExecutor
 from ros_support import ros_environment
 
-from aope_interfaces_py.codec import encode_clock, message_types
+from aope_interfaces_py.agents import OBS_DIMS, AgentId, tick_to_ns
+from aope_interfaces_py.codec import (
+    NO_CONVEYOR,
+    ActionMsg,
+    DecisionAppliedMsg,
+    DecisionRequestMsg,
+    encode_clock,
+    encode_serialized,
+    message_types,
+)
 from aope_interfaces_py.topics import Topics
 from aope_sim_node.recording.recorder import RecorderNode, StopFlag, spin_until_drained
 
@@ -39,8 +51,36 @@ class _StoppedInASlowBurst(RecorderNode):
             time.sleep(DRAIN_S * 1.5)
 
 
-def test_a_message_handed_over_during_the_burst_of_the_stop_is_recorded(tmp_path: Path,
-                                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+class _AnswerAfterItsApplied(RecorderNode):
+    """The simulator's request and decision_applied of one PR1 decision at tick 1234 are taken in the first burst,
+    the agent's answer in the second."""
+
+    FRAME = 1234
+
+    def __init__(self, stop: StopFlag) -> None:
+        topics = Topics("")
+        super().__init__(in_process_topics=[topics.request(AgentId.PR1), topics.action(AgentId.PR1), topics.applied])
+        self.stop = stop
+        uid = {"run": 5, "episode": 0, "seed": 9, "k": 7, "agent": AgentId.PR1}
+        self.deliver(topics.request(AgentId.PR1), encode_serialized(DecisionRequestMsg(
+            **uid, conveyor=NO_CONVEYOR, frame=self.FRAME, attempt=0, observation=np.zeros(OBS_DIMS[AgentId.PR1]),
+            mask=np.ones(3, np.int8))))
+        self.deliver(topics.applied, encode_serialized(DecisionAppliedMsg(
+            **uid, conveyor=NO_CONVEYOR, frame=self.FRAME, action=1, log_prob=-1.0, global_state=np.zeros(4),
+            policy="first-valid")))
+        self.answer: bytes | None = encode_serialized(ActionMsg(**uid, action=1, log_prob=-1.0, policy="first-valid"))
+
+    def take_waiting(self) -> None:
+        super().take_waiting()
+        if self.answer is not None:
+            self.deliver(self.topics.action(AgentId.PR1), self.answer)
+            self.answer = None
+        else:
+            self.stop.request()
+
+
+def _record(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, make_recorder) -> dict[str, list[int]]:
+    """Run the recorder made by make_recorder(stop) until drained; the log times of its bag per topic."""
     out = tmp_path / "bag"
     with ros_environment(tmp_path) as env:
         for name in ("ROS_DOMAIN_ID", "ROS_LOG_DIR", "ROS_AUTOMATIC_DISCOVERY_RANGE"):
@@ -50,7 +90,7 @@ def test_a_message_handed_over_during_the_burst_of_the_stop_is_recorded(tmp_path
         try:
             message_types()  # first: it loads the ROS type support with its warning silenced
             stop = StopFlag()
-            recorder = _StoppedInASlowBurst(stop, encode_clock(3601 * 10))
+            recorder = make_recorder(stop)
             executor = SingleThreadedExecutor()
             executor.add_node(recorder)
             spin_until_drained(executor, recorder, stop)
@@ -59,7 +99,22 @@ def test_a_message_handed_over_during_the_burst_of_the_stop_is_recorded(tmp_path
             recorder.destroy_node()
         finally:
             rclpy.try_shutdown()
+    stamps: dict[str, list[int]] = {}
     with next(out.glob("*.mcap")).open("rb") as stream:
-        clocks = [message.log_time for _, channel, message in make_reader(stream).iter_messages()
-                  if channel.topic == "/clock"]
-    assert clocks == [3601 * 1_000_000_000]
+        for _, channel, message in make_reader(stream).iter_messages():
+            stamps.setdefault(channel.topic, []).append(message.log_time)
+    return stamps
+
+
+def test_a_message_handed_over_during_the_burst_of_the_stop_is_recorded(tmp_path: Path,
+                                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    stamps = _record(tmp_path, monkeypatch, lambda stop: _StoppedInASlowBurst(stop, encode_clock(3601 * 10)))
+    assert stamps["/clock"] == [3601 * 1_000_000_000]
+
+
+def test_an_answer_taken_after_its_decision_applied_keeps_its_decisions_stamp(tmp_path: Path,
+                                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    stamps = _record(tmp_path, monkeypatch, _AnswerAfterItsApplied)
+    topics, stamp = Topics(""), tick_to_ns(_AnswerAfterItsApplied.FRAME)
+    assert stamps[topics.request(AgentId.PR1)] == stamps[topics.applied] == [stamp]
+    assert stamps[topics.action(AgentId.PR1)] == [stamp]

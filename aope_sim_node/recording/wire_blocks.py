@@ -391,8 +391,9 @@ class StampedMessages:
 
 class DecisionStamper:
     """decision_ticks for the recorder, message by message, in the compiled core (GIL released): each request,
-    answer and applied decision gets its episode uid and its decision's tick — an answer the tick of its pending
-    request (−1 when that request is not pending: a late or stray answer) — and each list of messages comes back as
+    answer and applied decision gets its episode uid and its decision's tick — an answer the tick of its request,
+    pending or recently applied (a standalone recorder may take the simulator's decision_applied before the agent's
+    answer; −1 for an answer to a request it never saw) — and each list of messages comes back as
     one uint8 block per message size. Layouts are learnt through a LayoutCache: the first message of each is
     validated by the codec. One thread at a time (the recorder's): the core keeps the pending requests."""
 

@@ -22,7 +22,7 @@ actions; the state is unchanged); calls out of order (before reset, after the en
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import numpy.typing as npt
@@ -246,8 +246,10 @@ class DecisionStamper:
     """The recorder's per-message work on requests, answers and applied decisions
     (aope_sim_node.recording.wire_blocks.DecisionStamper wraps it): match each message against the registered layouts, read
     its episode uid and stamp it with its decision's sim tick — the frame, or 0 for reset_agent's decisions
-    k < reset_decisions; an answer the tick of its pending request, which is forgotten once its decision is
-    applied. The GIL is released while it matches, stamps and copies."""
+    k < reset_decisions; an answer the tick of its request, pending or among the recently applied ones (two
+    generations of APPLIED_GENERATION decisions), else −1. The GIL is released while it matches, stamps and copies."""
+
+    APPLIED_GENERATION: ClassVar[int]
 
     def __init__(self, reset_agent: int, reset_decisions: int, wire_version: float) -> None: ...
     def add_layout(self, message_bytes: int, prefix: bytes, mask: bytes, kind: int, offsets: dict[str, int]) -> None:

@@ -684,7 +684,10 @@ Errors: invalid actions and bad arguments raise ValueError, call-order errors an
              "rows) per message size in order of appearance, uid_runs ((run, episode, seed), count) per run of "
              "consecutive stamped messages of one episode. When a message matches no layout and unknown_ok is "
              "false, nothing is stamped: (None, unknown_rows, None, None).")
-        .def_property_readonly("pending_requests", &aope::DecisionStamper::pending_requests);
+        .def_property_readonly("pending_requests", &aope::DecisionStamper::pending_requests)
+        .def_property_readonly_static("APPLIED_GENERATION", [](py::object) {
+            return aope::DecisionStamper::kAppliedGeneration;
+        }, "how many applied decisions a generation of the recently applied ones holds (two are kept)");
     m.def("fill_float64_payloads", &fill_float64_payloads, py::arg("out"), py::arg("payload_template"),
           py::arg("fields"), py::arg("rows"),
           "Write m CDR payloads of float64-array messages into out [m, payload_bytes] (GIL released): the template "

@@ -2,6 +2,7 @@
 
 #include <cmath>
 #include <cstring>
+#include <initializer_list>
 #include <utility>
 
 namespace aope {
@@ -53,24 +54,41 @@ bool DecisionStamper::stamp(const DecisionLayout& layout, const uint8_t* data, i
     if (!read_integer(data, layout.run, &key[0]) || !read_integer(data, layout.episode, &key[1]) ||
         !read_integer(data, layout.seed, &key[2]) || !read_integer(data, layout.k, &key[3]))
         return false;
-    int64_t decision_tick = -1;
+    int64_t decision_tick;
     if (layout.kind == DecisionKind::action) {
-        const auto pending = request_ticks_.find(key);
-        if (pending != request_ticks_.end()) decision_tick = pending->second;
+        decision_tick = answer_tick(key);
     } else {
         int64_t agent, frame;
         if (!read_integer(data, layout.agent, &agent) || !read_integer(data, layout.frame, &frame)) return false;
         decision_tick = agent == reset_agent_ && key[3] < reset_decisions_ ? 0 : frame;
-        if (layout.kind == DecisionKind::request)
+        if (layout.kind == DecisionKind::request) {
             request_ticks_[key] = decision_tick;
-        else
-            request_ticks_.erase(key);  // applied: its answers are in
+        } else {
+            request_ticks_.erase(key);
+            remember_applied(key, decision_tick);
+        }
     }
     uid[0] = key[0];
     uid[1] = key[1];
     uid[2] = key[2];
     *tick = decision_tick;
     return true;
+}
+
+void DecisionStamper::remember_applied(const Key& key, int64_t tick) {
+    if (applied_ticks_.size() >= kAppliedGeneration) {  // bounded: the oldest generation is forgotten
+        older_applied_ticks_ = std::move(applied_ticks_);
+        applied_ticks_ = Ticks();
+    }
+    applied_ticks_[key] = tick;
+}
+
+int64_t DecisionStamper::answer_tick(const Key& key) const {
+    for (const Ticks* ticks : {&request_ticks_, &applied_ticks_, &older_applied_ticks_}) {
+        const auto found = ticks->find(key);
+        if (found != ticks->end()) return found->second;
+    }
+    return -1;
 }
 
 }  // namespace aope

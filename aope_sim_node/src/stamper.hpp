@@ -36,12 +36,17 @@ public:
     // The registered layout of one message, or nullptr (unknown, or of another wire version).
     const DecisionLayout* match(const uint8_t* data, size_t size) const;
 
-    // Stamp a matched message: writes its uid[3] (run, episode, seed) and tick; requests are remembered until their
-    // decision is applied, answers take their request's tick (-1 when none is pending). False, with nothing
-    // written, when a field is not an integer in the int64 range (the message is left to the Python path).
+    // Stamp a matched message: writes its uid[3] (run, episode, seed) and tick; answers take their request's tick
+    // (-1 when that request was never seen). Requests are pending until their decision is applied, then kept among
+    // the recently applied ones: a standalone recorder can receive the simulator's decision_applied before the
+    // agent's answer it applied (two publishers), and a late duplicate answer is still its decision's. False, with
+    // nothing written, when a field is not an integer in the int64 range (the message is left to the Python path).
     bool stamp(const DecisionLayout& layout, const uint8_t* data, int64_t* uid, int64_t* tick);
 
     size_t pending_requests() const { return request_ticks_.size(); }
+
+    // How many applied decisions a generation of the recently applied ones holds (two generations are kept).
+    static constexpr size_t kAppliedGeneration = size_t{1} << 16;
 
 private:
     using Key = std::array<int64_t, 4>;  // run, episode, seed, k
@@ -51,7 +56,11 @@ private:
     int64_t reset_agent_, reset_decisions_;
     double wire_version_;
     std::unordered_map<size_t, std::vector<DecisionLayout>> layouts_;  // by message size
-    std::unordered_map<Key, int64_t, KeyHash> request_ticks_;
+    using Ticks = std::unordered_map<Key, int64_t, KeyHash>;
+    Ticks request_ticks_;
+    Ticks applied_ticks_, older_applied_ticks_;  // the recently applied decisions, newest generation first
+    void remember_applied(const Key& key, int64_t tick);
+    int64_t answer_tick(const Key& key) const;
 };
 
 }  // namespace aope
