@@ -51,31 +51,35 @@ class _StoppedInASlowBurst(RecorderNode):
             time.sleep(DRAIN_S * 1.5)
 
 
-class _AnswerAfterItsApplied(RecorderNode):
-    """The simulator's request and decision_applied of one PR1 decision at tick 1234 are taken in the first burst,
-    the agent's answer in the second."""
+class _ScriptedBursts(RecorderNode):
+    """Before each burst, the messages of the next step of `script` are handed over as they would arrive; after the
+    last, the recording stops. The messages are one PR1 decision at tick FRAME: its request and decision_applied
+    (the simulator's) and its answer (the agent's)."""
 
     FRAME = 1234
 
-    def __init__(self, stop: StopFlag) -> None:
+    def __init__(self, stop: StopFlag, script: list[list[str]]) -> None:
         topics = Topics("")
-        super().__init__(in_process_topics=[topics.request(AgentId.PR1), topics.action(AgentId.PR1), topics.applied])
+        self.messages = {"request": topics.request(AgentId.PR1), "answer": topics.action(AgentId.PR1),
+                         "applied": topics.applied}
+        super().__init__(in_process_topics=list(self.messages.values()))
         self.stop = stop
+        self.script = list(script)
         uid = {"run": 5, "episode": 0, "seed": 9, "k": 7, "agent": AgentId.PR1}
-        self.deliver(topics.request(AgentId.PR1), encode_serialized(DecisionRequestMsg(
-            **uid, conveyor=NO_CONVEYOR, frame=self.FRAME, attempt=0, observation=np.zeros(OBS_DIMS[AgentId.PR1]),
-            mask=np.ones(3, np.int8))))
-        self.deliver(topics.applied, encode_serialized(DecisionAppliedMsg(
-            **uid, conveyor=NO_CONVEYOR, frame=self.FRAME, action=1, log_prob=-1.0, global_state=np.zeros(4),
-            policy="first-valid")))
-        self.answer: bytes | None = encode_serialized(ActionMsg(**uid, action=1, log_prob=-1.0, policy="first-valid"))
+        self.payloads = {
+            "request": encode_serialized(DecisionRequestMsg(
+                **uid, conveyor=NO_CONVEYOR, frame=self.FRAME, attempt=0, observation=np.zeros(OBS_DIMS[AgentId.PR1]),
+                mask=np.ones(3, np.int8))),
+            "answer": encode_serialized(ActionMsg(**uid, action=1, log_prob=-1.0, policy="first-valid")),
+            "applied": encode_serialized(DecisionAppliedMsg(
+                **uid, conveyor=NO_CONVEYOR, frame=self.FRAME, action=1, log_prob=-1.0, global_state=np.zeros(4),
+                policy="first-valid"))}
 
     def take_waiting(self) -> None:
+        for name in self.script.pop(0) if self.script else ():
+            self.deliver(self.messages[name], self.payloads[name])
         super().take_waiting()
-        if self.answer is not None:
-            self.deliver(self.topics.action(AgentId.PR1), self.answer)
-            self.answer = None
-        else:
+        if not self.script:
             self.stop.request()
 
 
@@ -112,9 +116,19 @@ def test_a_message_handed_over_during_the_burst_of_the_stop_is_recorded(tmp_path
     assert stamps["/clock"] == [3601 * 1_000_000_000]
 
 
-def test_an_answer_taken_after_its_decision_applied_keeps_its_decisions_stamp(tmp_path: Path,
-                                                                             monkeypatch: pytest.MonkeyPatch) -> None:
-    stamps = _record(tmp_path, monkeypatch, _AnswerAfterItsApplied)
-    topics, stamp = Topics(""), tick_to_ns(_AnswerAfterItsApplied.FRAME)
+@pytest.mark.parametrize("script", [[["request", "applied"], ["answer"]],  # the agent's answer comes in last
+                                    [["answer"], ["request"], ["applied"]],  # ... or first
+                                    [["answer"], [], ["request", "applied"]]])
+def test_an_answer_keeps_its_decisions_stamp_whichever_publisher_comes_first(tmp_path: Path,
+                                                                            monkeypatch: pytest.MonkeyPatch,
+                                                                            script: list[list[str]]) -> None:
+    stamps = _record(tmp_path, monkeypatch, lambda stop: _ScriptedBursts(stop, script))
+    topics, stamp = Topics(""), tick_to_ns(_ScriptedBursts.FRAME)
     assert stamps[topics.request(AgentId.PR1)] == stamps[topics.applied] == [stamp]
     assert stamps[topics.action(AgentId.PR1)] == [stamp]
+
+
+def test_an_answer_whose_request_never_comes_is_recorded_at_the_end(tmp_path: Path,
+                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    stamps = _record(tmp_path, monkeypatch, lambda stop: _ScriptedBursts(stop, [["answer"]]))
+    assert stamps == {Topics("").action(AgentId.PR1): [0]}  # the last clock: none yet

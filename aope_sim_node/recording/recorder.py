@@ -96,6 +96,9 @@ CURRENT_BAG = "recording"
 """split_requests: the bag being written, under `output`"""
 _SHORT_PERIOD_S = 0.1
 """The longest sleep between bursts before the recorder is ready and once it is stopping."""
+_ANSWER_HOLD_S = 1.0
+"""How long an answer whose request has not been taken yet waits for it (the request comes from the simulator, the
+answer from an agent: a loaded machine may deliver them to a standalone recorder the other way round)."""
 Uid = tuple[int, int, int]
 
 
@@ -229,6 +232,8 @@ class RecorderNode(Node):
         self._waiting: dict[str, deque[bytes]] = {spec.name: deque() for spec in self.topics.all()}
         """Per topic, messages handed over in-process or taken by the executor, for the next burst (deques:
         appends and pops are atomic, so deliver() may run on any thread)."""
+        self._held: dict[str, list[tuple[bytes, float]]] = {}
+        """Per answer topic, answers held back for their request (_ANSWER_HOLD_S), with the time each was taken."""
         self._last_latched: dict[str, bytes] = {}
         """per latched topic, the last sample recorded: DDS hands it out again when a writer matches anew"""
         self._awaited = self.topics.per_episode()
@@ -319,16 +324,19 @@ class RecorderNode(Node):
     def take_waiting(self) -> None:
         """Record every message waiting, topic by topic in Topics.all() order: an agent's requests before its
         answers, which are stamped with their request's tick. The queues are emptied in the reverse order, so
-        that every answer taken has its request taken too. The burst is written episode by episode
-        (bag_writer.EpisodeChunks)."""
+        that every answer taken has its request taken too when the request was delivered first; an answer whose
+        request is not in yet is held back for it (_ANSWER_HOLD_S at most; a bag's last burst holds nothing). The
+        burst is written episode by episode (bag_writer.EpisodeChunks)."""
         with self._lock:
             self._take_waiting()
 
-    def _take_waiting(self) -> None:
+    def _take_waiting(self, final: bool = False) -> None:
+        """`final`: the last burst of a bag, which holds nothing back."""
         taken: dict[str, list[bytes]] = {}
         for topic in reversed(self._channels):
             waiting = self._waiting[topic]
-            messages = taken[topic] = [waiting.popleft() for _ in range(len(waiting))]
+            messages = taken[topic] = [payload for payload, _ in self._held.get(topic, ())]
+            messages += [waiting.popleft() for _ in range(len(waiting))]
             subscription = self._topic_subscriptions.get(topic)
             if subscription is None:
                 continue
@@ -336,9 +344,12 @@ class RecorderNode(Node):
                 while (message := subscription.handle.take_message(subscription.msg_type, True)) is not None:
                     messages.append(message[0])
         chunks = EpisodeChunks(self.writer)
+        now = time.monotonic()
         for topic in self._channels:
             if taken[topic]:
-                self._record(topic, taken[topic], chunks)
+                held = self._held.pop(topic, [])
+                since = np.array([taken_s for _, taken_s in held] + [now] * (len(taken[topic]) - len(held)))
+                self._record(topic, taken[topic], chunks, None if final else since)
         chunks.write()
 
     def _on_message(self, topic: str, data: bytes) -> None:
@@ -350,13 +361,21 @@ class RecorderNode(Node):
             self._last_latched[topic] = bytes(data)
         self._waiting[topic].append(data)
 
-    def _record(self, topic: str, messages: list[bytes], chunks: EpisodeChunks) -> None:
+    def _record(self, topic: str, messages: list[bytes], chunks: EpisodeChunks, taken_s: np.ndarray | None) -> None:
         """Stamp and count one topic's messages and queue their writes, per episode those of one size as one numpy
-        block."""
+        block. `taken_s`: when each message was first taken, to hold back an answer whose request is not in yet
+        (None: hold nothing)."""
         self.last_message_s = time.monotonic()
         clock = topic == self.topics.clock
         stamped = self._stamper.stamp(messages, learn=not clock)
         ticks, uid_runs = stamped.ticks, stamped.uid_runs
+        if taken_s is not None and is_answer_topic(topic):
+            hold = (ticks < 0) & (self.last_message_s - taken_s < _ANSWER_HOLD_S)
+            hold[stamped.unstamped] = False
+            if hold.any():
+                self._held[topic] = [(messages[row], float(taken_s[row])) for row in np.flatnonzero(hold).tolist()]
+                self._record(topic, [message for message, held in zip(messages, hold) if not held], chunks, None)
+                return
         uids: list[Uid | None] = [None]
         codes = np.zeros(len(messages), np.int64)
         """per message, its uid's index in `uids` (0: none)"""
@@ -449,6 +468,8 @@ class RecorderNode(Node):
             return self._finish()
 
     def _finish(self) -> dict[str, str]:
+        if self._held:
+            self._take_waiting(final=True)
         report = self.loss.report()
         try:
             self.writer.add_metadata(RECORDER_METADATA, report)
