@@ -24,6 +24,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeVar
 
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
@@ -58,6 +59,7 @@ _REQUEST_TIMEOUT_S = 120.0
 _EPISODE_TIMEOUT_S = 10.0
 """a request may take _REQUEST_TIMEOUT_S plus this per episode (a lockstep LM episode takes ~0.3 s)"""
 _STOP_TIMEOUT_S = 30.0
+_RunMessage = TypeVar("_RunMessage", EpisodeEndMsg, PolicyInfoMsg, RunEpisodesDoneMsg)
 
 
 class DeploymentError(RuntimeError):
@@ -200,7 +202,7 @@ class ServingDeployment:
         if end is not None:
             self._ends[end.seed] = end
 
-    def _decoded(self, message: bytes, message_class):  # type: ignore[no-untyped-def]
+    def _decoded(self, message: bytes, message_class: type[_RunMessage]) -> _RunMessage | None:
         """The message if it is one of this deployment's (its run id), else None; the simulator logs bad ones."""
         try:
             decoded = decode_serialized(message, message_class)
