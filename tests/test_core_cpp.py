@@ -256,15 +256,14 @@ def test_call_order_and_bad_specs(lm: OrderSet) -> None:
 
 
 def test_stub_matches_the_module() -> None:
+    def declared(body: list[ast.stmt]) -> set[str]:
+        """The functions and annotated names (constants, class attributes) a stub body declares."""
+        return ({node.name for node in body if isinstance(node, ast.FunctionDef)}
+                | {node.target.id for node in body if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)})
+
     tree = ast.parse(STUB.read_text(encoding="utf-8"))
-    stub: dict[str, set[str]] = {}
-    for node in tree.body:
-        if isinstance(node, ast.ClassDef):
-            stub[node.name] = {n.name for n in node.body if isinstance(n, ast.FunctionDef)}
-        elif isinstance(node, ast.FunctionDef):
-            stub[node.name] = set()
-        elif isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
-            stub[node.target.id] = set()
+    stub: dict[str, set[str]] = {name: set() for name in declared(tree.body)}
+    stub |= {node.name: declared(node.body) for node in tree.body if isinstance(node, ast.ClassDef)}
     exported = {name for name in dir(_core) if not name.startswith("__")} | {"__version__"}
     assert set(stub) == exported
     for name, members in stub.items():
