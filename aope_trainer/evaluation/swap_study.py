@@ -13,8 +13,9 @@ their `policy` parameter — the swap while the system runs — and gives the sa
 
 BASE and SWAP are single policy specs for all agents (`cdsc`, `illr`, `ckpt:RUN@best`, a rule combination, …).
 The JSON holds orders, orders_id, t_ofs, base, swap, over, seeds, per configuration (`rows`: agent — FR, PC, PR1,
-PR2, or "none" for the base and "all" for the swap everywhere —, spec, policy, policies, mean_s, std_s,
-change_pct, change_pct_ci95, welch_t, welch_df, p_value, makespans_s), config, command and code_revision.
+PR2, or "none" for the base and "all" for the swap everywhere —, spec, policy, policies, mean_s, std_s (ddof 0, as
+evaluate.sh; the t-test uses ddof 1), change_pct, change_pct_ci95, welch_t, welch_df, p_value, makespans_s), config,
+command and code_revision.
 """
 
 from __future__ import annotations
