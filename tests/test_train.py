@@ -113,6 +113,38 @@ def test_resume_after_an_interruption_equals_an_uninterrupted_run(tmp_path: Path
     assert without_timing(read_log(cut / "log.csv")) == without_timing(read_log(whole / "log.csv"))
 
 
+def _children(pid: int) -> set[int]:
+    return {int(child) for task in Path(f"/proc/{pid}/task").iterdir()
+            for child in (task / "children").read_text().split()}
+
+
+def test_sigterm_stops_a_background_run_cleanly_with_its_workers(tmp_path: Path) -> None:
+    """As `nohup train.sh … &` starts it: SIGINT ignored, so SIGTERM is how it is stopped."""
+    out = tmp_path / "run"
+    process = subprocess.Popen(script("train", "--framework", "illr", "--orders", "LM", "--preset", "tiny",
+                                      "--iterations", 50, "--seed", 3, "--out", out, "--workers", 2, "--no-progress"),
+                               cwd=REPO_ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    deadline = time.monotonic() + 240
+    while not ((out / "log.csv").exists() and len(read_log(out / "log.csv")) >= 1):
+        assert process.poll() is None and time.monotonic() < deadline, "the run ended before it could be stopped"
+        time.sleep(0.05)
+    workers = _children(process.pid)  # bash exec'd python: the process is the trainer
+    assert workers
+    process.send_signal(signal.SIGINT)  # ignored, as in the background
+    time.sleep(1.0)
+    assert process.poll() is None
+    process.send_signal(signal.SIGTERM)
+    _, err = process.communicate(timeout=60)
+    assert process.returncode == 143 and "interrupted; continue with --resume" in err, err
+    deadline = time.monotonic() + 10
+    while any(Path(f"/proc/{pid}").exists() for pid in workers) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not any(Path(f"/proc/{pid}").exists() for pid in workers), "a worker outlived its run"
+    rows = read_log(out / "log.csv")
+    assert read_checkpoint(out / "checkpoints" / "latest").meta.iteration >= int(rows[-1]["iteration"]) - 1
+
+
 def test_an_existing_run_needs_resume_and_resume_needs_a_run(tmp_path: Path) -> None:
     out = tmp_path / "run"
     result = train(out, "--resume", iterations=1, expect=2)

@@ -14,12 +14,14 @@ and `best` on a new best. "Best" is the lowest `eval_makespan_mean_s` with `--ev
 aope_trainer.train.seeds), else — as the paper's code — the highest mean return of the collected episodes.
 Episode seeds follow aope_trainer.train.seeds; RUN/run.json holds the config, the preset's differences from
 `paper`, the command and the code revision. `--resume` continues from RUN/checkpoints/latest with the same log as
-an uninterrupted run (timing columns aside).
+an uninterrupted run (timing columns aside). Ctrl-C (exit 130) or SIGTERM (exit 143; the way to stop a run started
+in the background with `nohup … &`, whose SIGINT the shell ignores) stops a run cleanly, its workers with it.
 """
 
 from __future__ import annotations
 
 import shutil
+import signal
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -286,8 +288,18 @@ def _train(config: TrainConfig, trainer: Trainer) -> None:
             bar.update(1)
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM: stops a run as Ctrl-C does (how a run started in the background, whose SIGINT the shell ignores,
+    is stopped cleanly: its worker processes end with it, its checkpoints are written atomically)."""
+
+
+def _raise_terminated(signum: int, frame: object) -> None:
+    raise _Terminated
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         config = parse_config(TrainConfig, argv, "train.sh", __doc__.split("\n\n")[0])
         if config.from_dir is not None and not Path(config.from_dir).is_dir():
@@ -304,9 +316,9 @@ def main(argv: list[str] | None = None) -> int:
     except RosCollectionError as error:
         print(f"train: --collect ros: {error}; continue with --resume --out {config.run_dir}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as stop:
         print(f"train: interrupted; continue with --resume --out {config.run_dir}", file=sys.stderr)
-        return 130
+        return 143 if isinstance(stop, _Terminated) else 130
     print(f"train: {config.run_dir}: {', '.join(AGENT_NAMES)} checkpoints in {config.run_dir / 'checkpoints'}")
     return 0
 
