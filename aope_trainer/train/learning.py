@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -43,6 +44,11 @@ __all__ = [
 
 TRAINER_STATE = "trainer_state.pt"
 """the extra file of a run's checkpoints: the learner's resume state and the loop's best score"""
+
+
+def _without_weights(state: dict[str, Any]) -> dict[str, Any]:
+    """A learner state without its networks' weights, which a checkpoint holds as its own files."""
+    return {key: value for key, value in state.items() if key not in ("actors", "critics")}
 
 
 class OffPolicyBagError(PolicyError, ValueError):
@@ -98,8 +104,8 @@ class RunCheckpointer:
 
     def save(self, learner: Learner, iteration: int, best: float | None, periodic: bool, is_best: bool) -> None:
         self.checkpoints.save(self._meta(iteration), self._actors(learner), learner.critic_state_dicts(),
-                              extra={TRAINER_STATE: {"learner": learner.state_dict(), "best": best}}, periodic=periodic,
-                              best=is_best)
+                              extra={TRAINER_STATE: {"learner": _without_weights(learner.state_dict()), "best": best}},
+                              periodic=periodic, best=is_best)
 
     def save_acting(self, learner: Learner, iteration: int, directory: Path) -> None:
         """The weights after `iteration` updates as a plain checkpoint (no resume state): what agent nodes load."""
@@ -126,5 +132,7 @@ class RunCheckpointer:
                                   f" {self.framework} on {self.orders.name} (sha256 {self.orders.sha256[:12]}),"
                                   f" seed {self.seed}")
         state = checkpoint.load_extra(TRAINER_STATE)
-        learner.load_state_dict(state["learner"])
+        # the weights are the checkpoint's own files (float32, as the learner's); a state written before they were
+        # left out of it carries the same bits again
+        learner.load_state_dict({**state["learner"], "actors": checkpoint.actors, "critics": checkpoint.critics})
         return Resumed(meta.iteration, state["best"])
