@@ -2,48 +2,113 @@
 
     python -m aope_trainer.evaluation.plot_training runs/cdsc-lm-s1 runs/illr-lm-s1 --out plots/
 
-writes `makespan.png` (mean makespan of the collected episodes per iteration, one line per run, with the held-out
-evaluation as markers where the run has them; like the paper's Fig. 2a) and `explained_variance.png` (one panel
-per agent with each run's explained variance of that agent's critic, like the paper's Fig. 2b/2c; CDSC's one shared
-critic is drawn in every panel, dashed).
-A run's label is its directory name.
+writes, for the runs given (one order set at a time, to compare frameworks as the paper does):
+- `makespan.png`, like the paper's Fig. 2b: per run the held-out evaluation's mean makespan (markers and line,
+  where the run evaluates) and the mean makespan of the collected training episodes (its trailing mean, and the
+  raw values faint);
+- `explained_variance.png`, like the paper's Fig. 2c: one panel per agent, per run the explained variance of the
+  critic that values that agent's transitions (for CDSC the one shared critic, on that agent's transitions).
+Every smoothed curve is a trailing mean over the last `SMOOTHING` logged iterations; the first iterations average
+the fewer values there are (no padding). A run's label is its directory name.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from aope_interfaces_py.agents import AGENT_NAMES
 from aope_trainer.train.log import read_log
 
-__all__ = ["main", "plot_runs"]
+__all__ = ["SMOOTHING", "learning_curve_figures", "main", "plot_runs", "trailing_mean"]
 
-_SMOOTHING = 10
-"""iterations of the running mean drawn over each raw curve"""
+SMOOTHING = 10
+"""iterations of the trailing mean drawn over each raw curve"""
 
 
 def _column(rows: list[dict[str, str]], name: str) -> np.ndarray:
     return np.array([float(row[name]) if row.get(name, "") != "" else np.nan for row in rows])
 
 
-def _smooth(values: np.ndarray) -> np.ndarray:
-    window = min(_SMOOTHING, len(values))
-    kernel = np.ones(window) / window
-    padded = np.concatenate([np.full(window - 1, values[0]), values])
-    return np.convolve(padded, kernel, mode="valid")
+def trailing_mean(values: np.ndarray, window: int = SMOOTHING) -> np.ndarray:
+    """Mean of the finite values among each point and the window − 1 before it (NaN where there is none)."""
+    finite = np.isfinite(values)
+    sums = np.concatenate([[0.0], np.cumsum(np.where(finite, values, 0.0))])
+    counts = np.concatenate([[0], np.cumsum(finite)])
+    ends = np.arange(1, len(values) + 1)
+    starts = np.maximum(ends - window, 0)
+    n = counts[ends] - counts[starts]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(n > 0, (sums[ends] - sums[starts]) / n, np.nan)
 
 
-def plot_runs(runs: list[Path], out: Path) -> list[Path]:
-    """Write the two PNG files for the runs; returns their paths."""
+def _framework(run: Path) -> str | None:
+    """The run's framework from its run.json (None for a log without one)."""
+    try:
+        return json.loads((run / "run.json").read_text(encoding="utf-8"))["config"]["framework"]
+    except (OSError, ValueError, KeyError):
+        return None
+
+
+def _iteration_label(logs: dict[str, list[dict[str, str]]]) -> str:
+    episodes = {row["episodes"] for rows in logs.values() for row in rows}
+    return f"iteration ({episodes.pop()} episodes each)" if len(episodes) == 1 else "iteration"
+
+
+def learning_curve_figures(logs: dict[str, list[dict[str, str]]], frameworks: dict[str, str | None]
+                           ) -> tuple[Any, Any]:
+    """The makespan figure and the explained-variance figure of the runs' logs (label → rows)."""
     import matplotlib
 
     matplotlib.use("Agg")  # files only: no display here
     from matplotlib import pyplot as plt
 
+    makespan_figure, axis = plt.subplots(figsize=(8, 5))
+    for label, rows in logs.items():
+        iterations = _column(rows, "iteration")
+        makespan = _column(rows, "makespan_mean_s")
+        evaluated = _column(rows, "eval_makespan_mean_s")
+        (line,) = axis.plot(iterations, trailing_mean(makespan), linewidth=0.9, alpha=0.6,
+                            label=f"{label} (training episodes, {SMOOTHING}-iteration trailing mean)")
+        axis.plot(iterations, makespan, color=line.get_color(), alpha=0.15, linewidth=0.6)
+        held_out = np.isfinite(evaluated)
+        if held_out.any():
+            axis.plot(iterations[held_out], evaluated[held_out], "o-", color=line.get_color(), markersize=2.5,
+                      linewidth=1.2, label=f"{label} (held-out evaluation)")
+    axis.set_xlabel(_iteration_label(logs))
+    axis.set_ylabel("makespan T_c [s]")
+    axis.grid(alpha=0.3)
+    axis.legend(fontsize=8)
+    makespan_figure.tight_layout()
+
+    variance_figure, axes = plt.subplots(2, 2, figsize=(10, 7), sharex=True)
+    for axis, agent in zip(axes.flat, AGENT_NAMES, strict=True):
+        for label, rows in logs.items():
+            column = f"{agent}_explained_variance"
+            if column in rows[0]:
+                shared = " (shared critic)" if frameworks.get(label) in ("cdsc", "cdsc-mc") else ""
+                axis.plot(_column(rows, "iteration"), trailing_mean(_column(rows, column)), label=label + shared)
+        axis.set_title(agent)
+        axis.set_ylim(-1.0, 1.05)
+        axis.grid(alpha=0.3)
+    for axis in axes[1]:
+        axis.set_xlabel(_iteration_label(logs))
+    for axis in axes[:, 0]:
+        axis.set_ylabel("explained variance")
+    axes[0, 0].legend(fontsize=8)
+    variance_figure.suptitle(f"explained variance of each agent's critic, {SMOOTHING}-iteration trailing mean "
+                             "(last minibatch of each update)", fontsize=10)
+    variance_figure.tight_layout()
+    return makespan_figure, variance_figure
+
+
+def plot_runs(runs: list[Path], out: Path) -> list[Path]:
+    """Write the two PNG files for the runs; returns their paths."""
     logs = {}
     for run in runs:
         path = run / "log.csv"
@@ -53,48 +118,15 @@ def plot_runs(runs: list[Path], out: Path) -> list[Path]:
         if not rows:
             raise ValueError(f"{path}: no iterations logged yet")
         logs[run.name] = rows
+    figures = learning_curve_figures(logs, {run.name: _framework(run) for run in runs})
     out.mkdir(parents=True, exist_ok=True)
+    written = [out / "makespan.png", out / "explained_variance.png"]
+    from matplotlib import pyplot as plt
 
-    figure, axis = plt.subplots(figsize=(8, 5))
-    for label, rows in logs.items():
-        iterations = _column(rows, "iteration")
-        makespan = _column(rows, "makespan_mean_s")
-        (line,) = axis.plot(iterations, _smooth(makespan), label=f"{label} (training episodes)")
-        axis.plot(iterations, makespan, color=line.get_color(), alpha=0.25, linewidth=0.8)
-        evaluated = _column(rows, "eval_makespan_mean_s")
-        if np.isfinite(evaluated).any():
-            axis.plot(iterations, evaluated, "o", color=line.get_color(), markersize=3,
-                      label=f"{label} (held-out evaluation)")
-    axis.set_xlabel("iteration (64 episodes each in the paper preset)")
-    axis.set_ylabel("makespan T_c [s]")
-    axis.grid(alpha=0.3)
-    axis.legend(fontsize=8)
-    makespan_png = out / "makespan.png"
-    figure.tight_layout()
-    figure.savefig(makespan_png, dpi=120)
-    plt.close(figure)
-
-    figure, axes = plt.subplots(2, 2, figsize=(10, 7), sharex=True)
-    for axis, agent in zip(axes.flat, AGENT_NAMES, strict=True):
-        for label, rows in logs.items():
-            own, shared = f"{agent}_explained_variance", "critic_explained_variance"
-            if own in rows[0] or shared in rows[0]:
-                values = _column(rows, own if own in rows[0] else shared)
-                axis.plot(_column(rows, "iteration"), _smooth(values), "-" if own in rows[0] else "--",
-                          label=label if own in rows[0] else f"{label} (shared critic)")
-        axis.set_title(agent)
-        axis.set_ylim(-1.0, 1.05)
-        axis.grid(alpha=0.3)
-    for axis in axes[1]:
-        axis.set_xlabel("iteration")
-    for axis in axes[:, 0]:
-        axis.set_ylabel("explained variance")
-    axes[0, 0].legend(fontsize=8)
-    variance_png = out / "explained_variance.png"
-    figure.tight_layout()
-    figure.savefig(variance_png, dpi=120)
-    plt.close(figure)
-    return [makespan_png, variance_png]
+    for figure, path in zip(figures, written, strict=True):
+        figure.savefig(path, dpi=120)
+        plt.close(figure)
+    return written
 
 
 def main(argv: list[str] | None = None) -> int:
