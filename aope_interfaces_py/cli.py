@@ -4,7 +4,9 @@ Each field becomes one option: `screen_episodes` → `--screen-episodes`; its ty
 float, str, optionally `| None`; a bool is a flag that defaults to False); `option(help=...)` gives the help text;
 a field without a default is a required option. The dataclass's __post_init__ validates the values — output
 paths too, with check_output_file / check_output_directory, so that a bad one stops the command before any work
-starts — and the program reports its ValueError like any other bad input (one line, exit 2).
+starts — and the program reports its ValueError like any other bad input (one line, exit 2). `prog` is the
+command's name, with or without .sh: the usage line names the script a user runs (`usage: evaluate.sh ...`), a
+bad input's line the command (`evaluate: ...`).
 """
 
 from __future__ import annotations
@@ -55,7 +57,7 @@ def _scalar_type(annotation: Any, where: str) -> tuple[type, bool]:
 
 def parse_config(cls: type[C], argv: Sequence[str] | None, prog: str, description: str) -> C:
     """Build the parser for the dataclass `cls`, parse argv and return the config (argparse exits on bad syntax)."""
-    parser = argparse.ArgumentParser(prog=prog, description=description)
+    parser = argparse.ArgumentParser(prog=prog.removesuffix(".sh") + ".sh", description=description)
     hints = typing.get_type_hints(cls)
     for spec in dataclasses.fields(cls):  # type: ignore[arg-type]
         flag = spec.metadata.get("flag") or "--" + spec.name.replace("_", "-")

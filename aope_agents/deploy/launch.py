@@ -60,7 +60,7 @@ from aope_agents.policies.registry import JointPolicy, resolve
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 from aope_interfaces_py.topics import AOPE_NAMESPACE, RECORDER_NODE, SIM_NODE, agent_node_name, normalize_instance
 from aope_sim_node.ros.config import SimConfig
-from aope_sim_node.sim.contract import EpisodeEnd, episode_seeds
+from aope_sim_node.sim.contract import EpisodeEnd, episode_line, episode_seeds
 from aope_sim_node.sim.orders import OrderDataError
 from aope_interfaces_py.cli import check_output_directory, check_output_file, command_main, exit_now, option
 from aope_agents.rollout.headless import OrdersConfig, episode_json, provenance, write_json_atomic
@@ -75,6 +75,9 @@ RUNS_DIR = Path(__file__).resolve().parents[2] / "runs" / "ros"
 _POLL_S = 0.05
 """Longest wait between two looks at the results file; a process's exit ends the wait at once (the fork
 server's report)."""
+_PROGRESS_EVERY_S = 5.0
+"""A running episode's sim time is shown (stderr) after every so many wall seconds of it: paced and slow episodes
+only, a fast lockstep one has ended long before."""
 _LOG_STAMP = re.compile(r"^\[(\w+)\] \[[0-9.]+\] ")
 """The level and wall-clock stamp that start each line of a node's ROS log."""
 _NODE_PACKAGES = ("aope_interfaces_py", "aope_sim_node", "aope_agents")
@@ -178,6 +181,7 @@ class Deployment:
         self.run_id = run_id
         self.policy_label = policy_label
         self.results_path = run_dir / "results.jsonl"
+        self.progress_path = run_dir / "progress.json"
         self.processes: list[_Process] = []
         self.env = dict(os.environ if env is None else env)
         self.env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -224,7 +228,8 @@ class Deployment:
             **({"output": config.record, "split_requests": config.bag_per_request} if composed else {}),
             **orders, "t_ofs": config.t_ofs, **config.sim_parameters(),
             "wait_for_recorder": bool(config.record), "trace_dir": config.trace,
-            "results_path": str(self.results_path), "policy_label": self.policy_label})
+            "results_path": str(self.results_path), "progress_path": str(self.progress_path),
+            "policy_label": self.policy_label})
 
     def process(self, name: str) -> _Process:
         return next(p for p in self.processes if p.name == name)
@@ -300,15 +305,42 @@ class _ResultReader:
         return new
 
 
+class _Progress:
+    """The running episode's progress lines, from the progress file the simulator rewrites every second."""
+
+    def __init__(self, path: Path, config: LaunchConfig) -> None:
+        self.path = path
+        self.total = "" if config.serve else f"/{config.episodes}"
+        self.next_look_s = 0.0
+        self.shown = (-1, 0)
+        """(episode, lines shown of it)"""
+
+    def line(self, ended: int) -> str | None:
+        """The line due now, if any, `ended` episodes having ended so far."""
+        now = time.monotonic()
+        if now < self.next_look_s:
+            return None
+        self.next_look_s = now + 1.0  # the file changes once a second
+        try:
+            progress = json.loads(self.path.read_text(encoding="utf-8"))
+        except (OSError, ValueError):  # no episode has run for a second yet
+            return None
+        episode = progress["episode"]
+        shown = self.shown[1] if self.shown[0] == episode else 0
+        if episode < ended or progress["wall_s"] < (shown + 1) * _PROGRESS_EVERY_S:
+            return None
+        self.shown = (episode, shown + 1)
+        return (f"episode {episode + 1}{self.total} seed {progress['seed']}: running, sim {progress['sim_s']:.0f} s "
+                f"(wall {progress['wall_s']:.0f} s)")
+
+
 def _result_line(result: dict[str, Any], config: LaunchConfig) -> str:
     decisions = result["decisions"]
     latency = result.get("round_trip_ms", {})
     trouble = sum(result["rejected"].values()) + result["duplicates"] + result["resent"]
-    # a serving deployment has no total: its episodes are asked for while it runs
-    number = f"{result['episode'] + 1}" + ("" if config.serve else f"/{config.episodes}")
-    return (f"episode {number} seed {result['seed']}: makespan {result['makespan_s']:.1f} s "
-            f"(t_end {result['t_end']}), {sum(decisions.values())} decisions "
-            f"({' '.join(f'{k} {v}' for k, v in decisions.items())}), wall {result['wall_s']:.3f} s, round trip "
+    end = EpisodeEnd(result["seed"], result["t_end"], decisions)
+    return (episode_line(result["episode"] + 1, None if config.serve else config.episodes, end) +
+            f", wall {result['wall_s']:.3f} s, round trip "
             f"p50 {latency.get('p50', float('nan')):.3f} ms p99 {latency.get('p99', float('nan')):.3f} ms"
             + (f", rejected {sum(result['rejected'].values())} duplicates {result['duplicates']} re-sent "
                f"{result['resent']}" if trouble else ""))
@@ -369,6 +401,7 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
             Path(directory).mkdir(parents=True, exist_ok=True)
     deployment = Deployment(config, run_dir, run_id, policy, policy_label)
     reader = _ResultReader(deployment.results_path)
+    progress = _Progress(deployment.progress_path, config)
     previous = {s: signal.signal(s, _raise_stop) for s in (signal.SIGINT, signal.SIGTERM)}
     code = 0
     try:
@@ -378,6 +411,8 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
             for result in reader.poll():
                 if not config.quiet:
                     print(_result_line(result, config), flush=True)
+            if not config.quiet and (line := progress.line(len(reader.results))):
+                print(line, file=sys.stderr, flush=True)
             failed = deployment.first_failure()
             if failed is not None:
                 print(f"launch: node {failed.name} exited with code {failed.handle.returncode} before the end: "

@@ -53,6 +53,8 @@ class SimConfig(OrderParameters):
                                              minimum=0.0)
     trace_dir: str = config_field("", "write each episode's decision trace (vectors format) into this directory")
     results_path: str = config_field("", "append one JSON line per episode (results and round-trip latencies)")
+    progress_path: str = config_field("", "while an episode runs, rewrite this JSON file every second with its "
+                                          "episode, seed and sim time so far (launch.sh shows slow episodes' progress)")
     policy_label: str = config_field("", "policy name for trace headers ('' = from the agents' policy ids)")
 
     def __post_init__(self) -> None:

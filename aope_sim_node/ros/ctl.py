@@ -6,7 +6,8 @@ and ask a serving simulator node for episodes.
     scripts/aope_ctl.sh param list /aope/pc
     scripts/aope_ctl.sh param get /aope/pc policy
     scripts/aope_ctl.sh param set /aope/pc policy random:3
-    scripts/aope_ctl.sh run-episodes 1 2 3             (launch.sh --serve) one episode per seed; prints their ends
+    scripts/aope_ctl.sh run-episodes 1 2 3             (launch.sh --serve) one episode per seed; a line per end
+    scripts/aope_ctl.sh run-episodes 1 2 3 --json      ... each end as a JSON line (its episode_end message)
     scripts/aope_ctl.sh --instance /cell2 param get pc policy
 
 Names: a full name is used as given, except that with --instance one under /aope (or /clock) is taken inside
@@ -51,7 +52,7 @@ from aope_interfaces_py.codec import (
 from aope_interfaces_py.params import default_discovery_to_localhost
 from aope_interfaces_py.qos import COMMAND_QOS, EPISODE_QOS, PROFILES
 from aope_interfaces_py.topics import CLOCK_TYPE, Topics
-from aope_sim_node.sim.contract import episode_seeds
+from aope_sim_node.sim.contract import EpisodeEnd, episode_line, episode_seeds
 
 __all__ = ["main"]
 
@@ -81,6 +82,8 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("seeds", type=int, nargs="+", metavar="SEED")
     run.add_argument("--timeout-s", type=float, default=600.0,
                      help="give up when the episodes have not ended after this long (default 600)")
+    run.add_argument("--json", action="store_true",
+                     help="print each end as its episode_end message in JSON (default: a line like launch.sh's)")
     return parser
 
 
@@ -172,7 +175,8 @@ def _echo(node: Node, executor: EventsExecutor, topic: str, count: int, timeout_
     return 0
 
 
-def _run_episodes(node: Node, executor: EventsExecutor, seeds: list[int], timeout_s: float, topics: Topics) -> int:
+def _run_episodes(node: Node, executor: EventsExecutor, seeds: list[int], timeout_s: float, topics: Topics,
+                  as_json: bool) -> int:
     float_array = message_types()[0]
     publisher = node.create_publisher(float_array, topics.run_episodes, COMMAND_QOS)
     expected = list(seeds)
@@ -188,7 +192,9 @@ def _run_episodes(node: Node, executor: EventsExecutor, seeds: list[int], timeou
             return
         if len(ended) < len(expected) and end.seed == expected[len(ended)]:
             ended.append(end.seed)
-            print(_decoded_json(message, full=False), flush=True)
+            line = (_decoded_json(message, full=False) if as_json else
+                    episode_line(len(ended), len(expected), EpisodeEnd(end.seed, end.t_end, end.decisions)))
+            print(line, flush=True)
             if len(ended) == len(expected):
                 done.set_result(True)
 
@@ -290,7 +296,7 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "echo":
             code = _echo(node, executor, args.topic, args.count, args.timeout_s, args.full, topics)
         elif args.command == "run-episodes":
-            code = _run_episodes(node, executor, args.seeds, args.timeout_s, topics)
+            code = _run_episodes(node, executor, args.seeds, args.timeout_s, topics, args.json)
         else:
             code = _param(node, executor, args)
         sys.stdout.flush()  # here, where a closed pipe is caught, not at the interpreter's exit

@@ -32,6 +32,7 @@ from __future__ import annotations
 import importlib.metadata
 import json
 import math
+import os
 import time
 from collections import deque
 from collections.abc import Callable
@@ -92,6 +93,8 @@ EXIT_AGENT_LOST = 4
 
 M = TypeVar("M")
 _WATCHDOG_PERIOD_S = 0.05
+_PROGRESS_PERIOD_S = 1.0
+"""Wall seconds between two rewrites of the progress file (progress_path)."""
 _DELIVERY_TIMEOUT_S = 5.0
 
 
@@ -222,6 +225,8 @@ class SimNode(Node):
         self._announce_deadline_s = self._started_s + self.config.announce_timeout_s
         self._first_request_s: float | None = None
         self._results = Path(self.config.results_path) if self.config.results_path else None
+        if self.config.progress_path:
+            self.create_timer(_PROGRESS_PERIOD_S, self._write_progress, clock=self._steady)
         self.members = Membership(self, self.topics, self.config.run_id, SIM_NODE,
                                   lambda message: self._fail(EXIT_CONFLICT, message))
 
@@ -430,6 +435,19 @@ class SimNode(Node):
         episode = self._episode
         tick = episode.clock_tick if episode is not None and episode.clock_tick >= 0 else 0
         return tick_to_s(tick) / self._real_time_factor if self._real_time_factor > 0 else 0.0
+
+    def _write_progress(self) -> None:
+        """The running episode's sim time so far into the progress file (replaced whole: a reader never sees a
+        part)."""
+        episode = self._episode
+        if episode is None:
+            return
+        path = Path(self.config.progress_path)
+        partial = path.with_name(path.name + ".partial")
+        partial.write_text(json.dumps({"episode": episode.index, "seed": episode.seed,
+                                       "sim_s": tick_to_s(max(episode.clock_tick, 0)),
+                                       "wall_s": time.monotonic() - episode.started_s}), encoding="utf-8")
+        os.replace(partial, path)
 
     def _publish_clock(self, episode: _Episode, tick: int) -> None:
         self._send(self._clock_pub, self.topics.clock, encode_clock(tick))

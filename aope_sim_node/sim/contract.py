@@ -37,6 +37,7 @@ __all__ = [
     "SimError",
     "InvalidActionError",
     "StepOrderError",
+    "episode_line",
     "episode_seeds",
 ]
 
@@ -105,6 +106,15 @@ class EpisodeEnd:
     @property
     def n_decisions(self) -> int:
         return sum(self.decisions.values())
+
+
+def episode_line(number: int, total: int | None, end: EpisodeEnd) -> str:
+    """The line a command prints when an episode has ended, e.g. 'episode 2/3 seed 5: makespan 3352.9 s (t_end
+    33529), 3020 decisions (FR 4 PC 1000 PR1 1008 PR2 1008)'. `number` counts from 1 (a bag's and a message's
+    episode index from 0); `total` None: a serving deployment's episodes, asked for while it runs."""
+    counts = " ".join(f"{agent} {n}" for agent, n in end.decisions.items())
+    return (f"episode {number}{'' if total is None else f'/{total}'} seed {end.seed}: makespan {end.makespan_s:.1f} s"
+            f" (t_end {end.t_end}), {end.n_decisions} decisions ({counts})")
 
 
 class Backend(Protocol):

@@ -51,7 +51,7 @@ from aope_sim_node.recording.bag_writer import (
     write_bag_metadata,
 )
 from aope_sim_node.recording.bag_episodes import write_replay_data
-from aope_sim_node.sim.contract import episode_seeds
+from aope_sim_node.sim.contract import EpisodeEnd, episode_line, episode_seeds
 from aope_sim_node.sim.simulator import VecSimulator
 from aope_sim_node.sim.orders import OrderSet
 from aope_trainer.data.ray_workers import RayPool
@@ -535,9 +535,9 @@ def main(argv: list[str] | None = None) -> int:
     except (BagError, ValueError) as error:
         print(f"collect: {error}", file=sys.stderr)
         return 2
-    for summary in result.episodes:
-        print(f"episode {summary['episode']} seed {summary['seed']}: makespan {summary['makespan_s']:.1f} s, "
-              f"{sum(summary['decisions'].values())} decisions")
+    for summary in result.episodes:  # counted from 1 here, from 0 in the bag
+        print(episode_line(summary["episode"] + 1, len(result.episodes),
+                           EpisodeEnd(summary["seed"], summary["t_end"], summary["decisions"])))
     print(f"wrote {result.directory} ({len(result.files)} file(s), "
           f"{sum(info.message_count for info in result.files)} messages)")
     return 0

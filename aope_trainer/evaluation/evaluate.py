@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from aope_agents.policies.errors import PolicyError
-from aope_agents.policies.registry import resolve
+from aope_agents.policies.registry import JointPolicy, resolve
 from aope_sim_node.sim.contract import EpisodeEnd, SimError
 from aope_sim_node.sim.orders import OrderDataError, OrderSet
 from aope_interfaces_py.cli import command_main, option
@@ -33,7 +33,7 @@ from aope_agents.rollout.headless import (
     write_json_atomic,
 )
 
-__all__ = ["EvaluateConfig", "evaluate", "format_table", "main", "makespan_summary"]
+__all__ = ["EvaluateConfig", "agent_policy_lines", "evaluate", "format_table", "main", "makespan_summary"]
 
 _TASKS_PER_JOB = 8
 """Work units per worker: small enough to balance the load, large enough to keep the overhead low."""
@@ -57,11 +57,24 @@ def evaluate(orders: OrderSet, policy_spec: str, seeds: Sequence[int], jobs: int
 
 
 def format_table(rows: Sequence[tuple[str, int, dict[str, float]]]) -> str:
-    lines = [f"{'policy':<32} {'episodes':>8} {'mean_s':>9} {'± std_s':>9} {'min_s':>9} {'max_s':>9}"]
+    """One row per policy: its name, the episode count and the makespan statistics; the name column as wide as its
+    longest entry."""
+    width = max(len("policy"), *(len(name) for name, _, _ in rows))
+    lines = [f"{'policy':<{width}} {'episodes':>8} {'mean_s':>9} {'± std_s':>9} {'min_s':>9} {'max_s':>9}"]
     for name, n, summary in rows:
-        lines.append(f"{name:<32} {n:>8} {summary['mean_s']:>9.1f} {summary['std_s']:>9.1f} {summary['min_s']:>9.1f}"
-                     f" {summary['max_s']:>9.1f}")
+        lines.append(f"{name:<{width}} {n:>8} {summary['mean_s']:>9.1f} {summary['std_s']:>9.1f}"
+                     f" {summary['min_s']:>9.1f} {summary['max_s']:>9.1f}")
     return "\n".join(lines)
+
+
+def agent_policy_lines(spec: str, policy: JointPolicy) -> list[str]:
+    """What `spec` resolved to, one line per agent (its policy id and, for a policy read from files, the path),
+    unless the spec itself names every agent's policy id (e.g. 'F3-P7-R4-S2', 'first-valid')."""
+    if policy.name == spec.strip():
+        return []
+    return [f"policy {spec.strip()}, per agent:"] + [
+        f"  {name:<3} {source['policy_id']}" + (f"  ({source['path']})" if "path" in source else "")
+        for name, source in policy.provenance.items()]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -84,18 +97,19 @@ class EvaluateConfig(ParallelConfig, OrdersConfig):
 def _run(config: EvaluateConfig, argv: list[str]) -> int:
     orders = config.load_orders()
     policy = resolve(config.policy, orders)
-    policy_name = policy.name
     seeds = config.seeds
     ends = evaluate(orders, config.policy, seeds, config.jobs, progress=not config.no_progress)
     summary = makespan_summary(ends)
     print(f"orders {orders.name} (sha256 {orders.sha256[:12]}), seeds {seeds[0]}..{seeds[-1]}")
-    print(format_table([(policy_name, len(ends), summary)]))
+    for line in agent_policy_lines(config.policy, policy):
+        print(line)
+    print(format_table([(config.policy, len(ends), summary)]))
     if config.json:
         result: dict[str, Any] = {
             "orders": orders.name,
             "orders_id": orders.id(),
             "t_ofs": orders.t_ofs,
-            "policy": policy_name,
+            "policy": policy.name,
             "policies": policy.provenance,
             **summary,
             "seeds": {"first": seeds[0], "count": len(seeds)},

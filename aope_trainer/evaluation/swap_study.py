@@ -123,6 +123,7 @@ def _headless_runner(config: SwapStudyConfig, orders: OrderSet) -> Runner:
 def _study(config: SwapStudyConfig, orders: OrderSet, run: Runner) -> list[dict[str, Any]]:
     rows = []
     base_makespans: np.ndarray | None = None
+    print(_TABLE_HEADER, flush=True)
     for agent, spec in swap_specs(config.base, config.swap):
         policy = resolve(spec, orders)
         makespans = np.array(run(spec, policy))
@@ -137,16 +138,21 @@ def _study(config: SwapStudyConfig, orders: OrderSet, run: Runner) -> list[dict[
     return rows
 
 
+_TABLE_HEADER = (f"{'swapped':<7} {'mean_s':>9}   {'std_s':>6}    {'change':>9} {'95 % interval':>18} {'t':>7}"
+                 f" {'p':>8}  spec")
+"""The study's table: a row per configuration, its spec last and whole (the columns before it have fixed widths)."""
+
+
 def _format_row(row: dict[str, Any]) -> str:
-    text = f"{row['agent']:<5} {row['spec']:<40.40} {row['mean_s']:>9.1f} ± {row['std_s']:>6.1f} s"
+    change = interval = t = p = ""
     if "change_pct" in row:
         ci = row["change_pct_ci95"]
-        text += f"  {row['change_pct']:>+7.2f} %"
-        if ci is not None:
-            text += f" [{ci[0]:+.2f}, {ci[1]:+.2f}]"
+        change = f"{row['change_pct']:+.2f} %"
+        interval = f"[{ci[0]:+.2f}, {ci[1]:+.2f}]" if ci is not None else ""
         if row["p_value"] is not None:
-            text += f"  t {row['welch_t']:.2f}  p {row['p_value']:.2g}"
-    return text
+            t, p = f"{row['welch_t']:.2f}", f"{row['p_value']:.2g}"
+    return (f"{row['agent']:<7} {row['mean_s']:>9.1f} ± {row['std_s']:>6.1f} s  {change:>9} {interval:>18} {t:>7}"
+            f" {p:>8}  {row['spec']}")
 
 
 def plot_study(rows: Sequence[dict[str, Any]], title: str, out: str | Path) -> None:
@@ -185,8 +191,8 @@ def _run(config: SwapStudyConfig, argv: list[str]) -> int:
     for _, spec in swap_specs(config.base, config.swap):
         resolve(spec, orders)  # every configuration's policies exist and fit before anything runs
     seeds = config.seeds
-    print(f"orders {orders.name} (sha256 {orders.sha256[:12]}), seeds {seeds[0]}..{seeds[-1]}, base {config.base},"
-          f" swap {config.swap}, over {config.over}")
+    print(f"orders {orders.name} (sha256 {orders.sha256[:12]}), seeds {seeds[0]}..{seeds[-1]}, over {config.over}")
+    print(f"base {config.base}\nswap {config.swap}")
     if config.over == "ros":
         request_ids = itertools.count(1)
         with ServingDeployment(Path(config.ros_dir), config.orders, config.locations, config.t_ofs) as deployment:
