@@ -95,18 +95,23 @@ def test_serve_mode_from_the_command_line(tmp_path: Path) -> None:
         try:
             asked = ctl(env, "run-episodes", "1", "2", "--timeout-s", "90", timeout_s=120)
             assert asked.returncode == 0, asked.stderr
-            ends = [json.loads(line) for line in asked.stdout.splitlines()]
-            assert [(end["msg"], end["seed"], end["episode"]) for end in ends] == [("episode_end", 1, 0),
-                                                                                 ("episode_end", 2, 1)]
-            assert ends[0]["makespan_s"] == FIRST_VALID_LM_SEED1_S
+            # a line per end as launch prints it, counted within the request
+            first, second = asked.stdout.splitlines()
+            assert first == (f"episode 1/2 seed 1: makespan {FIRST_VALID_LM_SEED1_S} s (t_end 51189), 613 decisions"
+                             " (FR 42 PC 169 PR1 201 PR2 201)")
+            assert second.startswith("episode 2/2 seed 2: makespan "), second
+            as_json = ctl(env, "run-episodes", "3", "--json", "--timeout-s", "90", timeout_s=120)
+            assert as_json.returncode == 0, as_json.stderr
+            [end] = [json.loads(line) for line in as_json.stdout.splitlines()]
+            assert (end["msg"], end["seed"], end["episode"]) == ("episode_end", 3, 2)  # the deployment's index
             assert launch.poll() is None  # still serving
         finally:
             launch.send_signal(signal.SIGINT)
             out, err = launch.communicate(timeout=60)
     assert launch.returncode == 0, err
-    assert f"episode 1 seed 1: makespan {FIRST_VALID_LM_SEED1_S} s" in out and "episode 2 seed 2:" in out, out
+    assert f"episode 1 seed 1: makespan {FIRST_VALID_LM_SEED1_S} s" in out and "episode 3 seed 3:" in out, out
     summary = json.loads((tmp_path / "summary.json").read_text())
-    assert [episode["seed"] for episode in summary["episodes"]] == [1, 2]
+    assert [episode["seed"] for episode in summary["episodes"]] == [1, 2, 3]
 
 
 @pytest.mark.ros
