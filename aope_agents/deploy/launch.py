@@ -24,9 +24,9 @@ On success, on Ctrl-C/SIGTERM and as soon as any node exits before the end (its 
 its log, is printed), every process gets SIGINT, then SIGTERM after --grace-s, so that rclpy shuts down cleanly
 and leaves no Fast DDS file in /dev/shm; the children also get SIGTERM if this supervisor dies. Each node's
 output goes to <run dir>/<node>.log; one result line per episode is printed (`episode i/N ...`, i from 1), and,
-on stderr, the running episode's sim time after every 5 wall seconds of it (paced or slow episodes). The summary has the `episodes`
-list of evaluate.sh --json plus the ROS figures (start-up: launch to first request; shut-down: last episode end
-to every process stopped; episode wall times, round-trip latencies).
+on stderr, the running episode's sim time after every 5 wall seconds of it (paced or slow episodes). The summary
+has the `episodes` list of evaluate.sh --json plus the ROS figures (start-up: launch to first request; shut-down:
+last episode end to every process stopped; episode wall times, round-trip latencies).
 
 Exit codes: 0 success; 1 an agent node (or the standalone recorder) exited before the end, a node could not
 be started, or episodes are

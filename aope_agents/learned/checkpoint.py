@@ -316,9 +316,11 @@ def _state_dict_of(path: Path, data: bytes) -> dict[str, Any]:
         loaded = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as error:  # torch raises several types for a damaged or foreign file
         if not zipfile.is_zipfile(io.BytesIO(data)):  # a PyTorch file is a zip archive, whose end a cut file lacks
-            raise CheckpointError(f"{path}: truncated or corrupt ({len(data)} bytes, not a whole PyTorch file)") from None
+            raise CheckpointError(f"{path}: truncated or corrupt ({len(data)} bytes, not a whole PyTorch file)"
+                                  ) from None
         first_line = str(error).strip().partition("\n")[0]  # torch's messages go on for lines
-        raise CheckpointError(f"{path}: not a weights-only PyTorch file ({type(error).__name__}: {first_line})") from None
+        raise CheckpointError(f"{path}: not a weights-only PyTorch file ({type(error).__name__}: {first_line})"
+                              ) from None
     if not isinstance(loaded, Mapping) or not all(isinstance(value, torch.Tensor) for value in loaded.values()):
         raise CheckpointError(f"{path}: expected a state_dict (parameter name → tensor)")
     for key, value in loaded.items():
