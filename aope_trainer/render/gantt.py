@@ -1,0 +1,154 @@
+"""Gantt charts of an episode's status events: one lane per unit, coloured by status, with each unit's
+utilisation (working time / T_end); and the comparison of two policies on one time axis with their time per status.
+
+Units and statuses are those of the simulator's status events (aope_sim_node.sim.simulator's docstring): FR slots
+0..3, PC conveyors 0..2, PR1 and PR2; a status is (status, reason), e.g. ("waiting", "carousel").
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.axes import Axes  # noqa: E402
+from matplotlib.patches import Patch  # noqa: E402
+
+from aope_interfaces_py.agents import tick_to_s  # noqa: E402
+
+__all__ = ["STATUSES", "UNITS", "StatusIntervals", "plot_comparison", "plot_gantt", "status_intervals"]
+
+UNITS: tuple[tuple[str, int], ...] = (*((("FR", slot) for slot in range(4))), *((("PC", c) for c in range(3))),
+                                      ("PR1", 0), ("PR2", 0))
+"""(process, index) of every unit, in lane order (top to bottom)"""
+
+Status = tuple[str, str]
+STATUSES: dict[Status, str] = {
+    ("working", ""): "#2e8b57",
+    ("loading", ""): "#8fd19e",
+    ("swapping", "box swap"): "#9467bd",
+    ("blocked", "upstream item"): "#d62728",
+    ("waiting", "pick point"): "#ff7f0e",
+    ("waiting", "carousel"): "#f2c12e",
+    ("idle", ""): "#c7c7c7",
+    ("idle", "not started"): "#ececec",
+}
+"""every status the simulator reports, with its colour (legend order)"""
+WORKING: Status = ("working", "")
+NOT_STARTED: Status = ("idle", "not started")
+
+
+def unit_name(unit: tuple[str, int]) -> str:
+    process, index = unit
+    return {"FR": f"FR slot {index}", "PC": f"PC conveyor {index}"}.get(process, process)
+
+
+@dataclass(frozen=True)
+class StatusIntervals:
+    """Each unit's statuses as back-to-back intervals [start, end) in ticks from its first event to T_end."""
+
+    t_end: int
+    lanes: dict[tuple[str, int], list[tuple[int, int, Status]]]
+
+    def time_in(self, unit: tuple[str, int], status: Status) -> int:
+        return sum(end - start for start, end, s in self.lanes[unit] if s == status)
+
+    def utilisation(self, unit: tuple[str, int]) -> float:
+        """Working time / T_end."""
+        return self.time_in(unit, WORKING) / self.t_end
+
+
+def status_intervals(events: Sequence[tuple[int, str, int, str, str]], t_end: int) -> StatusIntervals:
+    """The intervals of the status events of one episode: each status lasts until the unit's next event, the last
+    until T_end. Every unit reports at the first update (tick 4, after FR's four reset decisions); before it the
+    units count as not started."""
+    changes: dict[tuple[str, int], list[tuple[int, Status]]] = {unit: [] for unit in UNITS}
+    for tick, process, index, status, reason in events:
+        if (status, reason) not in STATUSES:
+            raise ValueError(f"status event at tick {tick}: unknown status {status!r} / {reason!r} of "
+                             f"{process} {index}")
+        changes[(process, index)].append((tick, (status, reason)))
+    lanes = {}
+    for unit, unit_changes in changes.items():
+        if not unit_changes:
+            raise ValueError(f"no status events of {unit_name(unit)}")
+        if unit_changes[0][0] > 0:
+            unit_changes.insert(0, (0, NOT_STARTED))
+        ends = [tick for tick, _ in unit_changes[1:]] + [t_end]
+        lanes[unit] = [(tick, end, status) for (tick, status), end in zip(unit_changes, ends) if end > tick]
+    return StatusIntervals(t_end, lanes)
+
+
+def _status_label(status: Status) -> str:
+    return status[0] + (f" ({status[1]})" if status[1] else "")
+
+
+def _draw_lanes(ax: Axes, intervals: StatusIntervals, title: str) -> None:
+    for row, unit in enumerate(UNITS):
+        for status in STATUSES:
+            spans = [(tick_to_s(start), tick_to_s(end - start))
+                     for start, end, s in intervals.lanes[unit] if s == status]
+            if spans:
+                ax.broken_barh(spans, (row - 0.4, 0.8), facecolors=STATUSES[status], linewidth=0)
+        ax.text(1.005, row, f"{intervals.utilisation(unit):.0%}", transform=ax.get_yaxis_transform(),
+                va="center", fontsize=8)
+    ax.set_yticks(range(len(UNITS)), [unit_name(unit) for unit in UNITS], fontsize=8)
+    ax.set_ylim(len(UNITS) - 0.5, -0.5)
+    ax.set_title(title, fontsize=9, loc="left")
+    ax.text(1.005, -0.75, "working", transform=ax.get_yaxis_transform(), fontsize=7, va="center")
+
+
+def _legend(fig: plt.Figure) -> None:
+    fig.legend(handles=[Patch(color=colour, label=_status_label(status)) for status, colour in STATUSES.items()],
+               loc="lower center", ncol=4, fontsize=7, frameon=False)
+
+
+def plot_gantt(intervals: StatusIntervals, title: str, path: str | Path) -> None:
+    """One chart: a lane per unit, the utilisation at the end of each lane."""
+    fig, ax = plt.subplots(figsize=(11, 4.2))
+    _draw_lanes(ax, intervals, f"{title}: T_end {tick_to_s(intervals.t_end):.1f} s")
+    ax.set_xlim(0, tick_to_s(intervals.t_end))
+    ax.set_xlabel("sim time (s)")
+    fig.subplots_adjust(left=0.1, right=0.94, top=0.92, bottom=0.25)
+    _legend(fig)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_comparison(runs: Sequence[tuple[str, StatusIntervals]], title: str, path: str | Path) -> None:
+    """Two runs' Gantt charts one above the other on one time axis, and a bar chart of each unit's time per
+    status for every run (bars side by side per unit)."""
+    fig = plt.figure(figsize=(11, 3.2 * len(runs) + 3.6))
+    grid = fig.add_gridspec(len(runs) + 1, 1, height_ratios=[3] * len(runs) + [2.6], hspace=0.45)
+    longest = max(tick_to_s(intervals.t_end) for _, intervals in runs)
+    first = None
+    for row, (name, intervals) in enumerate(runs):
+        ax = fig.add_subplot(grid[row], sharex=first)
+        first = first or ax
+        _draw_lanes(ax, intervals, f"{name}: T_end {tick_to_s(intervals.t_end):.1f} s")
+        ax.set_xlim(0, longest)
+    first.figure.axes[-1].set_xlabel("sim time (s)")
+    bars = fig.add_subplot(grid[len(runs)])
+    width = 0.8 / len(runs)
+    for offset, (name, intervals) in enumerate(runs):
+        x = [unit_position + (offset - (len(runs) - 1) / 2) * width for unit_position in range(len(UNITS))]
+        bottom = [0.0] * len(UNITS)
+        for status, colour in STATUSES.items():
+            heights = [tick_to_s(intervals.time_in(unit, status)) for unit in UNITS]
+            bars.bar(x, heights, width * 0.92, bottom=bottom, color=colour, edgecolor="white", linewidth=0.3)
+            bottom = [b + h for b, h in zip(bottom, heights)]
+        for position in x:
+            bars.text(position, 0, "AB"[offset], ha="center", va="bottom", fontsize=6, color="white")
+    bars.set_xticks(range(len(UNITS)), [unit_name(unit) for unit in UNITS], fontsize=8)
+    bars.set_ylabel("time (s)", fontsize=8)
+    letters = ", ".join(f"{letter} = {name}" for letter, (name, _) in zip("AB", runs))
+    bars.set_title(f"time per status and unit: {letters}", fontsize=9, loc="left")
+    fig.suptitle(title, fontsize=10)
+    fig.subplots_adjust(left=0.1, right=0.94, top=0.94, bottom=0.09)
+    _legend(fig)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
