@@ -186,6 +186,7 @@ def test_render_sh_writes_the_animation_and_the_gantt_chart_of_a_collected_bag(t
     assert animation.read_bytes()[4:8] == b"ftyp" and 0 < animation.stat().st_size <= 3 << 20
     assert gantt.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "episode_6.mp4" in result.stdout
+    assert b"code revision" in animation.read_bytes()
 
 
 def test_headless_gif_and_comparison(tmp_path: Path) -> None:
@@ -201,6 +202,14 @@ def test_headless_gif_and_comparison(tmp_path: Path) -> None:
     assert (out / "gantt_7.png").stat().st_size > 0
     assert main(["--compare", "first-valid,F3-P7-R4-S2", "--orders", "LM", "--seed", "7", "--out", str(out)]) == 0
     assert (out / "compare_7.png").read_bytes()[:4] == b"\x89PNG"
+    # each file names the command that made it and the code revision
+    from PIL import Image
+
+    assert b"--policy first-valid --format gif" in (out / "episode_7.gif").read_bytes()
+    for name in ("gantt_7.png", "compare_7.png"):
+        with Image.open(out / name) as image:
+            assert "python -m aope_trainer.render.render" in image.text["Description"]
+            assert "code revision" in image.text["Description"]
 
 
 @pytest.mark.parametrize("argv, message", [

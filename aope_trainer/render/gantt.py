@@ -107,19 +107,21 @@ def _legend(fig: plt.Figure) -> None:
                loc="lower center", ncol=4, fontsize=7, frameon=False)
 
 
-def plot_gantt(intervals: StatusIntervals, title: str, path: str | Path) -> None:
-    """One chart: a lane per unit, the utilisation at the end of each lane."""
+def plot_gantt(intervals: StatusIntervals, title: str, path: str | Path, description: str = "") -> None:
+    """One chart: a lane per unit, the utilisation at the end of each lane (`description`: the PNG's
+    Description text, e.g. the command and code revision)."""
     fig, ax = plt.subplots(figsize=(11, 4.2))
     _draw_lanes(ax, intervals, f"{title}: T_end {tick_to_s(intervals.t_end):.1f} s")
     ax.set_xlim(0, tick_to_s(intervals.t_end))
     ax.set_xlabel("sim time (s)")
     fig.subplots_adjust(left=0.1, right=0.94, top=0.92, bottom=0.25)
     _legend(fig)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, metadata={"Description": description})
     plt.close(fig)
 
 
-def plot_comparison(runs: Sequence[tuple[str, StatusIntervals]], title: str, path: str | Path) -> None:
+def plot_comparison(runs: Sequence[tuple[str, StatusIntervals]], title: str, path: str | Path,
+                    description: str = "") -> None:
     """Two runs' Gantt charts one above the other on one time axis, and a bar chart of each unit's time per
     status for every run (bars side by side per unit)."""
     fig = plt.figure(figsize=(11, 3.2 * len(runs) + 3.6))
@@ -150,5 +152,5 @@ def plot_comparison(runs: Sequence[tuple[str, StatusIntervals]], title: str, pat
     fig.suptitle(title, fontsize=10)
     fig.subplots_adjust(left=0.1, right=0.94, top=0.94, bottom=0.09)
     _legend(fig)
-    fig.savefig(path, dpi=100)
+    fig.savefig(path, dpi=100, metadata={"Description": description})
     plt.close(fig)

@@ -26,7 +26,7 @@ from tqdm import tqdm
 
 from aope_agents.policies.errors import PolicyError
 from aope_agents.policies.registry import resolve
-from aope_agents.rollout.headless import OrdersConfig, check_results_file
+from aope_agents.rollout.headless import OrdersConfig, check_results_file, provenance
 from aope_interfaces_py.agents import TICKS_PER_S, tick_to_s
 from aope_interfaces_py.cli import check_output_directory, command_main, option
 from aope_sim_node.recording.bag_writer import BagError
@@ -116,31 +116,46 @@ def frame_models(episode: SimulatedEpisode, orders: OrderSet, fps: float, speed:
         yield frame_model(episode.snapshots[index], orders, episode.labels[index])
 
 
-def write_animation(models: Iterator[FrameModel], n_frames: int, path: Path, fps: float, progress: bool) -> int:
+def write_animation(models: Iterator[FrameModel], n_frames: int, path: Path, fps: float, progress: bool,
+                    comment: str = "") -> int:
     """Draw and encode the frames with imageio-ffmpeg's ffmpeg (H.264 for .mp4; .gif through a palette of the
-    frames' own colours, only the changed pixels per frame); returns the file's size."""
+    frames' own colours, only the changed pixels per frame), `comment` in the file's comment; returns the file's
+    size."""
     gif = path.suffix == ".gif"
     writer = imageio_ffmpeg.write_frames(
         str(path), (WIDTH, HEIGHT), fps=fps, codec="gif" if gif else "libx264",
         pix_fmt_out="pal8" if gif else "yuv420p", quality=None if gif else 5, macro_block_size=8,
         output_params=["-vf", "split[a][b];[a]palettegen=stats_mode=full:reserve_transparent=1[p];"
-                              "[b][p]paletteuse=dither=none:diff_mode=rectangle"] if gif else ["-preset", "fast"],
+                              "[b][p]paletteuse=dither=none:diff_mode=rectangle"] if gif
+        else ["-preset", "fast", "-metadata", f"comment={comment}"],
         ffmpeg_log_level="error")
     writer.send(None)
     for model in tqdm(models, total=n_frames, desc=path.name, unit="frame", disable=not progress, mininterval=0.5):
         writer.send(np.asarray(draw(model).convert("RGB")))
     writer.close()
+    if gif and comment:
+        _add_gif_comment(path, comment)
     return path.stat().st_size
 
 
-def _render_episode(config: RenderConfig, orders: OrderSet, episode: SimulatedEpisode, title: str,
-                    out: Path) -> None:
+def _add_gif_comment(path: Path, comment: str) -> None:
+    """A GIF comment extension before the trailer (ffmpeg's GIF muxer writes no metadata)."""
+    data = path.read_bytes()
+    if not data.endswith(b"\x3b"):
+        raise ValueError(f"{path}: not a complete GIF file")
+    text = comment.encode()
+    blocks = b"".join(bytes([len(part)]) + part for part in (text[i : i + 255] for i in range(0, len(text), 255)))
+    path.write_bytes(data[:-1] + b"\x21\xfe" + blocks + b"\x00\x3b")
+
+
+def _render_episode(config: RenderConfig, orders: OrderSet, episode: SimulatedEpisode, title: str, out: Path,
+                    description: str) -> None:
     animation = out / f"episode_{episode.seed}.{config.format}"
     gantt = out / f"gantt_{episode.seed}.png"
     n_frames = len(frame_ticks(episode.t_end, config.fps, config.speed))
     size = write_animation(frame_models(episode, orders, config.fps, config.speed), n_frames, animation,
-                           config.fps, not config.no_progress)
-    plot_gantt(status_intervals(episode.events, episode.t_end), title, gantt)
+                           config.fps, not config.no_progress, description)
+    plot_gantt(status_intervals(episode.events, episode.t_end), title, gantt, description)
     print(f"{animation}: {n_frames} frames, {size / 1e6:.2f} MB; {gantt}")
     if size > MAX_ANIMATION_BYTES:
         raise ValueError(f"{animation}: {size / 1e6:.2f} MB, more than {MAX_ANIMATION_BYTES / 1e6:.2f} MB: "
@@ -154,6 +169,8 @@ def _outputs(config: RenderConfig, out: Path, seed: int | None) -> list[Path]:
 
 
 def _run(config: RenderConfig, argv: list[str]) -> int:
+    made_by = provenance("aope_trainer.render.render", argv)
+    description = f"{made_by['command']} (code revision {made_by['code_revision']})"
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     if config.bag is not None:
@@ -170,7 +187,8 @@ def _run(config: RenderConfig, argv: list[str]) -> int:
             episode = simulate_recorded(orders, recorded)
         except ReplayMismatchError as error:
             raise ReplayMismatchError(f"{config.bag}: {error}") from None
-        _render_episode(config, orders, episode, f"{Path(config.bag).name}, {recorded.name} ({orders.name})", out)
+        _render_episode(config, orders, episode, f"{Path(config.bag).name}, {recorded.name} ({orders.name})", out,
+                        description)
         return 0
     for path in _outputs(config, out, config.seed):
         check_results_file("--out", str(path))
@@ -178,14 +196,15 @@ def _run(config: RenderConfig, argv: list[str]) -> int:
     if config.policy is not None:
         policy = resolve(config.policy, orders)
         episode = simulate_policy(orders, policy, config.seed)
-        _render_episode(config, orders, episode, f"{config.policy} on {orders.name}, seed {config.seed}", out)
+        _render_episode(config, orders, episode, f"{config.policy} on {orders.name}, seed {config.seed}", out,
+                        description)
         return 0
     runs = []
     for spec in config.compare_specs:
         episode = simulate_policy(orders, resolve(spec, orders), config.seed)
         runs.append((spec, status_intervals(episode.events, episode.t_end)))
     path = out / f"compare_{config.seed}.png"
-    plot_comparison(runs, f"{orders.name}, seed {config.seed}: where the time goes", path)
+    plot_comparison(runs, f"{orders.name}, seed {config.seed}: where the time goes", path, description)
     print(f"{path}: " + ", ".join(f"{spec} T_end {tick_to_s(intervals.t_end):.1f} s" for spec, intervals in runs))
     return 0
 
