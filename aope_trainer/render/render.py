@@ -16,6 +16,7 @@ reports its state at decisions); frames are `speed` sim seconds per wall second 
 from __future__ import annotations
 
 import bisect
+import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -199,9 +200,10 @@ def _run(config: RenderConfig, argv: list[str]) -> int:
         _render_episode(config, orders, episode, f"{config.policy} on {orders.name}, seed {config.seed}", out,
                         description)
         return 0
+    policies = [(spec, resolve(spec, orders)) for spec in config.compare_specs]  # both checked before either runs
     runs = []
-    for spec in config.compare_specs:
-        episode = simulate_policy(orders, resolve(spec, orders), config.seed)
+    for spec, policy in policies:
+        episode = simulate_policy(orders, policy, config.seed)
         runs.append((spec, status_intervals(episode.events, episode.t_end)))
     path = out / f"compare_{config.seed}.png"
     plot_comparison(runs, f"{orders.name}, seed {config.seed}: where the time goes", path, description)
@@ -216,8 +218,6 @@ _main = command_main(RenderConfig, "render", __doc__, _run,
 
 def main(argv: list[str] | None = None) -> int:
     """A first argument that is not an option is the bag (render.sh BAG ...)."""
-    import sys
-
     arguments = list(sys.argv[1:] if argv is None else argv)
     if arguments and not arguments[0].startswith("-"):
         arguments = ["--bag", *arguments]
