@@ -3,6 +3,7 @@ whose drawn model is the snapshot at their tick, and its Gantt chart of the stat
 
 from __future__ import annotations
 
+import os
 import subprocess
 from pathlib import Path
 
@@ -12,6 +13,7 @@ import pytest
 from aope_agents.policies.registry import resolve
 from aope_agents.rollout.episode import run_episode
 from aope_interfaces_py.agents import AgentId
+from aope_interfaces_py.domain import claim_domain_id
 from aope_interfaces_py.topics import Topics
 from aope_sim_node.recording.bag_episodes import read_episodes
 from aope_sim_node.recording.bag_reader import read_bag
@@ -187,6 +189,27 @@ def test_render_sh_writes_the_animation_and_the_gantt_chart_of_a_collected_bag(t
     assert gantt.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "episode_6.mp4" in result.stdout
     assert b"code revision" in animation.read_bytes()
+
+
+def test_render_sh_renders_an_episode_of_a_ros_recording(tmp_path: Path) -> None:
+    """launch.sh --record: the ROS bag's episode re-simulates decision for decision; the labels are the policy ids
+    the agent nodes answered with."""
+    bag = tmp_path / "ros"
+    with claim_domain_id() as domain_id:
+        environment = {**os.environ, "ROS_DOMAIN_ID": str(domain_id), "ROS_LOG_DIR": str(tmp_path / "log")}
+        launched = subprocess.run([ROOT / "scripts" / "launch.sh", "--episodes", "2", "--seed", "21", "--policy",
+                                   "random", "--record", bag, "--run-dir", tmp_path / "run"], env=environment,
+                                  capture_output=True, text=True, timeout=180)
+    assert launched.returncode == 0, launched.stdout + launched.stderr
+    orders, episodes = replay_inputs(bag)
+    assert [(e.number, e.seed) for e in episodes] == [(1, 21), (2, 22)]
+    episode = simulate_recorded(orders, episodes[1])
+    assert set(episode.labels) == {tuple(read_episodes(bag).episodes[1].start.policies.values())}
+    out = tmp_path / "render"
+    result = subprocess.run([ROOT / "scripts" / "render.sh", bag, "--episode", "2", "--out", out, "--fps", "1",
+                             "--no-progress"], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert (out / "episode_22.mp4").stat().st_size > 0 and (out / "gantt_22.png").stat().st_size > 0
 
 
 def test_headless_gif_and_comparison(tmp_path: Path) -> None:
