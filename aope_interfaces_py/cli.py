@@ -26,6 +26,7 @@ __all__ = [
     "check_output_file",
     "command_main",
     "exit_now",
+    "flag_of",
     "option",
     "parse_command",
     "parse_config",
@@ -41,6 +42,11 @@ def option(default: Any = dataclasses.MISSING, *, help: str, flag: str | None = 
     """A config field with its command-line help (no default: a required option); `flag` replaces the flag made
     from the field name where that name cannot be a Python identifier (e.g. `--from`)."""
     return dataclasses.field(default=default, metadata={"help": help, "flag": flag})
+
+
+def flag_of(spec: dataclasses.Field[Any]) -> str:
+    """The command-line flag of a config field: `--` and its name with dashes, unless `option(flag=…)` names it."""
+    return spec.metadata.get("flag") or "--" + spec.name.replace("_", "-")
 
 
 def _scalar_type(annotation: Any, where: str) -> tuple[type, bool]:
@@ -60,7 +66,7 @@ def parse_config(cls: type[C], argv: Sequence[str] | None, prog: str, descriptio
     parser = argparse.ArgumentParser(prog=prog.removesuffix(".sh") + ".sh", description=description)
     hints = typing.get_type_hints(cls)
     for spec in dataclasses.fields(cls):  # type: ignore[arg-type]
-        flag = spec.metadata.get("flag") or "--" + spec.name.replace("_", "-")
+        flag = flag_of(spec)
         kind, optional = _scalar_type(hints[spec.name], f"{cls.__name__}.{spec.name}")
         help_text = spec.metadata.get("help", "")
         if kind is bool:

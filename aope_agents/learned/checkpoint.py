@@ -495,13 +495,15 @@ class RunCheckpoints:
 
     def save(self, meta: CheckpointMeta, actors: Mapping[str, StateDict], critics: Mapping[str, StateDict],
              extra: Mapping[str, Any] | None = None, best: bool = False, periodic: bool = False) -> list[Path]:
-        """Write `latest`, `iter_NNNNNN` when `periodic` (the trainer's schedule) and `best` when asked; returns the
-        directories written."""
-        kinds: list[str | int] = [_LATEST]
+        """Write `iter_NNNNNN` when `periodic` (the trainer's schedule), `best` when asked and `latest`, in that
+        order: a stop between two writes leaves `latest` at the iteration before, whose resume writes them all
+        again, so `latest` is never ahead of a promised `iter_NNNNNN`; returns the directories written."""
+        kinds: list[str | int] = []
         if periodic:
             kinds.append(meta.iteration)
         if best:
             kinds.append(_BEST)
+        kinds.append(_LATEST)
         written = []
         for kind in kinds:
             write_checkpoint(self.path(kind), meta, actors, critics, extra)

@@ -17,12 +17,14 @@ the messages of a ROS one.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import multiprocessing
+import signal
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, fields
 from importlib.metadata import PackageNotFoundError, version
@@ -417,7 +419,23 @@ _WORKER: _Worker | None = None
 
 def _init_worker(config: CollectorConfig) -> None:
     global _WORKER
+    # the parent stops the workers: a terminal's Ctrl-C, sent to the whole process group, is none of theirs (it
+    # came blocked with the process, see _sigint_held, and is dropped here)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     _WORKER = _Worker(config)
+
+
+@contextlib.contextmanager
+def _sigint_held() -> Iterator[None]:
+    """SIGINT blocked in this thread while it may start worker processes, which inherit the mask: a Ctrl-C during
+    their start-up waits in them until _init_worker ignores it (multiprocessing.resource_tracker starts its
+    process so). The parent's own SIGINT is not lost: another thread takes it, or it comes once the block ends."""
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 def _run_task(task: _Task) -> TaskResult:
@@ -489,7 +507,9 @@ class Collector:
         if self._ray is not None:
             results = self._ray.run(tasks)
         elif self._pool is not None:
-            results = list(self._pool.map(_run_task, tasks))
+            with _sigint_held():  # the first collection starts the worker processes
+                futures = [self._pool.submit(_run_task, task) for task in tasks]
+            results = [future.result() for future in futures]
         elif self._local is not None:
             results = [self._local.run(task) for task in tasks]
         else:

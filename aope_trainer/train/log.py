@@ -2,19 +2,25 @@
 
 The columns are fixed by the first row (TIMING_COLUMNS tell which ones a resumed or repeated run may differ in).
 A resumed run keeps the rows up to its checkpoint's iteration and drops any written after it, so the log of an
-interrupted and resumed run equals that of an uninterrupted one, timing columns aside.
+interrupted and resumed run equals that of an uninterrupted one, timing columns aside. Numbers are written as
+`%.7g` (float32 precision and a little more: the learner computes in float32), wall seconds to the millisecond;
+a log written before that rule is rewritten in it by
+
+    python -m aope_trainer.train.log --reformat RUN/log.csv
 """
 
 from __future__ import annotations
 
+import argparse
 import csv
 import io
 import math
 import os
+import sys
 from pathlib import Path
 from typing import Any
 
-__all__ = ["BASE_COLUMNS", "TIMING_COLUMNS", "RunLog", "read_log"]
+__all__ = ["BASE_COLUMNS", "TIMING_COLUMNS", "RunLog", "read_log", "reformat_log"]
 
 BASE_COLUMNS = ("iteration", "episodes", "transitions", "makespan_mean_s", "makespan_std_s", "return_mean",
                 "eval_makespan_mean_s", "lr_actor", "lr_critic")
@@ -27,12 +33,43 @@ def read_log(path: str | Path) -> list[dict[str, str]]:
         return list(csv.DictReader(file))
 
 
-def _text(value: Any) -> str:
+def _text(column: str, value: Any) -> str:
+    """A cell as log.csv holds it: empty for none, wall seconds to 3 decimals, other floats as %.7g."""
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return ""
     if isinstance(value, float):
-        return repr(value)  # shortest exact form: logs compare equal only when the numbers are
+        return f"{value:.3f}" if column in TIMING_COLUMNS else f"{value:.7g}"
     return str(value)
+
+
+def _write_rows(path: Path, columns: list[str], rows: list[dict[str, Any]]) -> None:
+    """The whole log at once, atomically (a stop half-way leaves the previous file)."""
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(columns)
+    writer.writerows([_text(column, row.get(column)) for column in columns] for row in rows)
+    partial = path.with_name(path.name + ".partial")
+    partial.write_text(buffer.getvalue(), encoding="utf-8")
+    os.replace(partial, path)
+
+
+def _number(cell: str) -> int | float | None:
+    """A cell read back: integers stay exact, anything else is a float."""
+    if cell == "":
+        return None
+    try:
+        return int(cell)
+    except ValueError:
+        return float(cell)
+
+
+def reformat_log(path: str | Path) -> None:
+    """Rewrite a log.csv written before the %.7g / 3-decimal rule in it (the same rows and columns)."""
+    path = Path(path)
+    rows = read_log(path)
+    with open(path, newline="", encoding="utf-8") as file:
+        columns = next(csv.reader(file))
+    _write_rows(path, columns, [{column: _number(row[column]) for column in columns} for row in rows])
 
 
 class RunLog:
@@ -53,13 +90,7 @@ class RunLog:
         if not self.path.exists() or self._columns is None:
             return
         rows = [row for row in read_log(self.path) if int(row["iteration"]) <= iteration]
-        buffer = io.StringIO()
-        writer = csv.DictWriter(buffer, self._columns, lineterminator="\n")
-        writer.writeheader()
-        writer.writerows(rows)
-        partial = self.path.with_name(self.path.name + ".partial")
-        partial.write_text(buffer.getvalue(), encoding="utf-8")
-        os.replace(partial, self.path)
+        _write_rows(self.path, self._columns, rows)
 
     def write(self, row: dict[str, Any]) -> None:
         if self._columns is None:
@@ -71,7 +102,7 @@ class RunLog:
         if unknown:
             raise ValueError(f"{self.path}: row has columns the log does not: {', '.join(unknown)}")
         with open(self.path, "a", newline="", encoding="utf-8") as file:
-            csv.writer(file, lineterminator="\n").writerow([_text(row.get(column)) for column in self._columns])
+            csv.writer(file, lineterminator="\n").writerow([_text(column, row.get(column)) for column in self._columns])
             file.flush()
             os.fsync(file.fileno())
         self._scalars(row)
@@ -93,3 +124,15 @@ class RunLog:
         if self._tensorboard is not None:
             self._tensorboard.close()
             self._tensorboard = None
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m aope_trainer.train.log", description=reformat_log.__doc__)
+    parser.add_argument("--reformat", metavar="LOG_CSV", nargs="+", required=True)
+    for path in parser.parse_args(argv).reformat:
+        reformat_log(path)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

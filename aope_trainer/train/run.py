@@ -1,30 +1,36 @@
 """train.sh: PPO for one framework, iteration by iteration, from episodes recorded as bags.
 
-    python -m aope_trainer.train.run --framework cdsc --orders LM --preset paper --iterations 5000 --seed 1 \
+    python -m aope_trainer.train --framework cdsc --orders LM --preset paper --iterations 5000 --seed 1 \
         --out runs/cdsc-lm-s1 [--lam 0.5] [--workers 2] [--eval-every 25] [--resume]
 
-Each iteration: collect the preset's episodes (64 for `paper`) with the current policies — headless worker
-processes by default; with `--collect ros` a serving ROS deployment that stays up across iterations
+A new run starts in a new or empty directory with RUN/run.json and RUN/checkpoints/latest at iteration 0 (all that
+`--iterations 0` writes). Each iteration: collect the preset's episodes (64 for `paper`) with the current policies —
+headless worker processes by default; with `--collect ros` a serving ROS deployment that stays up across iterations
 (aope_trainer.data.ros_collection: the agents get each new checkpoint as their `policy` parameter, the recorder
-closes one bag per request); or the bags under `--from DIR` (one per iteration, in name order, recorded with the
-run's current policies) — write them as a bag, read the bag back (aope_trainer.data.dataset), update (aope_trainer.ppo),
-log a row of RUN/log.csv (and TensorBoard, RUN/tb/) and checkpoint into RUN/checkpoints/: `latest` every iteration
-(with the resume state: optimisers, schedules, generators), `iter_NNNNNN` every `checkpoint_every` iterations
-and `best` on a new best. "Best" is the lowest `eval_makespan_mean_s` with `--eval-every K` (held-out seeds,
-aope_trainer.train.seeds), else — as the paper's code — the highest mean return of the collected episodes.
-Episode seeds follow aope_trainer.train.seeds; RUN/run.json holds the config, the preset's differences from
-`paper`, the command and the code revision. `--resume` continues from RUN/checkpoints/latest with the same log as
-an uninterrupted run (timing columns aside). Ctrl-C (exit 130) or SIGTERM (exit 143; the way to stop a run started
-in the background with `nohup … &`, whose SIGINT the shell ignores) stops a run cleanly, its workers with it.
+closes one bag per request); or the bag `--from BAG`, or the bags under `--from DIR` (one per iteration, in name
+order, recorded with the run's current policies) — write them as a bag, read the bag back
+(aope_trainer.data.dataset), update (aope_trainer.ppo), log a row of RUN/log.csv (and TensorBoard, RUN/tb/) and
+checkpoint into RUN/checkpoints/: `latest` every iteration (with the resume state: optimisers, schedules,
+generators), `iter_NNNNNN` every `checkpoint_every` iterations and `best` on a new best. "Best" is the lowest
+`eval_makespan_mean_s` with `--eval-every K` (held-out seeds, aope_trainer.train.seeds), else — as the paper's code
+— the highest mean return of the collected episodes. Episode seeds follow aope_trainer.train.seeds; RUN/run.json
+holds the config, the preset's differences from `paper`, the command and the code revision. `--resume` continues
+from RUN/checkpoints/latest with the same log as an uninterrupted run (timing columns aside); it refuses any setting
+that changes a logged number (all but `--workers`, `--ray`, `--collect`, `--keep-bags` and a higher `--iterations`),
+one line per difference. Ctrl-C (exit 130; the workers ignore the SIGINT a terminal sends to the whole process
+group) or SIGTERM (exit 143; the way to stop a run started in the background with `nohup … &`, whose SIGINT the
+shell ignores) stops a run cleanly, its workers with it: one line with the resume hint. Bad input is refused with
+one line and exit 2: before anything is written when it can be seen up front; a new run refused at its first
+iteration leaves nothing behind; a later one keeps its finished iterations and gives the resume hint.
 """
 
 from __future__ import annotations
 
+import json
 import shutil
-import signal
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +41,7 @@ from aope_agents.policies.errors import PolicyError
 from aope_agents.rollout.episode import run_vec_episodes
 from aope_agents.rollout.headless import OrdersConfig, code_revision, command_line, write_json_atomic
 from aope_interfaces_py.agents import AGENT_NAMES
-from aope_interfaces_py.cli import option, parse_config
+from aope_interfaces_py.cli import check_output_directory, flag_of, option, parse_config
 from aope_sim_node.recording.bag_writer import BagError
 from aope_sim_node.sim.contract import SEED_LIMIT, SimError
 from aope_sim_node.sim.orders import OrderDataError, OrderSet
@@ -43,13 +49,20 @@ from aope_sim_node.sim.simulator import Dimensions, VecSimulator
 from aope_trainer.data.collector import Collector, CollectorConfig
 from aope_trainer.data.dataset import Dataset, read_dataset
 from aope_trainer.data.ros_collection import RosCollectionError, RosCollector, RosDeploymentConfig
+from aope_trainer.ppo.config import PPOConfig
 from aope_trainer.train import learning
 from aope_trainer.train.log import RunLog
 from aope_trainer.train.seeds import selection_seeds, training_seeds
+from aope_trainer.train.stop import exit_code, stop_signals
 
 __all__ = ["TrainConfig", "Trainer", "main"]
 
 _COLLECT_SOURCES = ("headless", "ros")
+_RESUME_MAY_CHANGE = ("workers", "ray", "collect", "keep_bags")
+"""settings a resumed run may change: how its episodes are collected and which bags are kept, not which episodes"""
+_PER_CALL = ("out", "from_dir", "resume", "no_progress")
+"""options of one call, not settings of the run"""
+_RUN_JSON = "run.json"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -57,7 +70,8 @@ class TrainConfig(OrdersConfig):
     """One training run (train.sh)."""
 
     framework: str = option(help="cdsc | cdsc-mc | cdic | ilgr | illr")
-    iterations: int = option(help="train until this iteration (a resumed run continues up to it)")
+    iterations: int = option(help="train until this iteration (a resumed run continues up to it; 0: a new run's"
+                                  " checkpoints/latest only, for --from)")
     out: str = option(help="run directory (log.csv, run.json, checkpoints/, bags/)")
     preset: str = option("paper", help="hyper-parameter preset of aope_trainer.ppo.config")
     seed: int = option(1, help="run seed: network initialisation, shuffles and the training episode seeds")
@@ -68,7 +82,8 @@ class TrainConfig(OrdersConfig):
     eval_every: int = option(0, help="evaluate every K iterations on held-out seeds (0: never)")
     eval_episodes: int = option(64, help="episodes of each periodic evaluation")
     collect: str = option("headless", help="headless | ros (a serving launch.sh deployment)")
-    from_dir: str | None = option(None, flag="--from", help="update from the bag directories under DIR, in name order")
+    from_dir: str | None = option(None, flag="--from", help="update from the bag BAG, or from the bag directories under"
+                                                           " DIR in name order (recorded with the run's latest)")
     ray: str | None = option(None, help="collection workers as Ray actors: local (a private 127.0.0.1 instance) or ADDRESS")
     keep_bags: bool = option(False, help="keep every iteration's bag (default: only the last)")
     resume: bool = option(False, help="continue the run in --out from its latest checkpoint")
@@ -76,8 +91,8 @@ class TrainConfig(OrdersConfig):
 
     def __post_init__(self) -> None:
         learning.check_framework(self.framework)
-        if self.iterations < 1:
-            raise ValueError(f"--iterations must be >= 1, got {self.iterations}")
+        if self.iterations < 0:
+            raise ValueError(f"--iterations must be >= 0, got {self.iterations}")
         if not 0 <= self.seed < SEED_LIMIT:
             raise ValueError(f"--seed must be 0..{SEED_LIMIT - 1}, got {self.seed}")
         if self.lam is not None and not 0.0 <= self.lam <= 1.0:
@@ -111,35 +126,82 @@ class Trainer:
         self.ppo = learning.ppo_config(config.framework, config.preset, config.lam)
         self.learner = learning.new_learner(config.framework, self.dims, self.ppo, config.seed)
         self.checkpoints = learning.RunCheckpointer(config.run_dir, config.framework, orders, self.ppo, config.seed)
+        self.command = command
         self.first_iteration = 1
         self.best: float | None = None
+        self.finished = 0
+        """iterations this call has finished"""
+        self.log: RunLog | None = None
         self._collector: Collector | None = None
         self._ros: RosCollector | None = None
+        self._new_directory: bool | None = None
+        """a new run, once opened: whether it made its directory (else the directory was empty)"""
+        self._recorded: dict[str, Any] | None = None
         if config.resume:
+            self._recorded = _recorded_run(config.run_dir)
+            differences = _resume_differences(self._recorded, config, self.ppo)
+            if differences:
+                raise ValueError("\n".join(differences))
             resumed = self.checkpoints.resume(self.learner)
             self.first_iteration, self.best = resumed.iteration + 1, resumed.best
-        elif (config.run_dir / "log.csv").exists() or (config.run_dir / "checkpoints").exists():
-            raise ValueError(f"--out {config.run_dir}: holds a run already (continue it with --resume, or choose"
-                             f" another directory)")
-        config.run_dir.mkdir(parents=True, exist_ok=True)
-        self.log = RunLog(config.run_dir)
-        self.log.keep_until(self.first_iteration - 1)
-        write_json_atomic(config.run_dir / "run.json", {
-            "config": asdict(config), "ppo": asdict(self.ppo),
-            "preset_differences": learning.preset_differences(config.preset),
-            "orders": orders.name, "orders_id": orders.id(), "t_ofs": orders.t_ofs,
-            "seed_rule": "aope_trainer.train.seeds: 200001 + counter_hash(S, i, j, 0x7EA1) mod (2^32 - 200001)",
-            "command": command, "code_revision": code_revision(),
-        })
+        else:
+            _check_new_run_directory(config.run_dir)
+
+    @property
+    def opened(self) -> bool:
+        return self.log is not None
+
+    def open(self) -> None:
+        """Write what the run starts with: a new run its directory, checkpoints/latest at iteration 0 and run.json
+        (so that it resumes from any stop); a resumed run its run.json, with this call added to its resumes."""
+        config = self.config
+        with stop_signals.held():
+            if self._recorded is None:
+                self._new_directory = not config.run_dir.exists()
+                config.run_dir.mkdir(parents=True, exist_ok=True)
+                self.checkpoints.save(self.learner, 0, best=None, periodic=False, is_best=False)
+                record = {
+                    "config": asdict(config), "ppo": asdict(self.ppo),
+                    "preset_differences": learning.preset_differences(config.preset),
+                    "orders": self.orders.name, "orders_id": self.orders.id(), "t_ofs": self.orders.t_ofs,
+                    "seed_rule": "aope_trainer.train.seeds: 200001 + counter_hash(S, i, j, 0x7EA1) mod (2^32 - 200001)",
+                    "command": self.command, "code_revision": code_revision(), "resumes": [],
+                }
+            else:
+                recorded = self._recorded
+                changed = {name: getattr(config, name) for name in (*_RESUME_MAY_CHANGE, "iterations")}
+                record = {**recorded, "config": {**recorded["config"], **changed},
+                          "resumes": [*recorded.get("resumes", []), {
+                              "iteration": self.first_iteration - 1, "command": self.command,
+                              "code_revision": code_revision()}]}
+            write_json_atomic(config.run_dir / _RUN_JSON, record)
+            self.log = RunLog(config.run_dir)
+            self.log.keep_until(self.first_iteration - 1)
+
+    def discard_if_unused(self) -> bool:
+        """After a refusal: remove a new run that finished no iteration (its directory was new or empty, so this
+        leaves nothing behind); True if it did."""
+        if self._new_directory is None or self.finished:
+            return False
+        self.close()
+        if self._new_directory:
+            shutil.rmtree(self.config.run_dir)
+        else:
+            for entry in self.config.run_dir.iterdir():
+                shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
+        return True
 
     def __enter__(self) -> Trainer:
+        if not self.opened:
+            self.open()
         return self
 
     def __exit__(self, *exc_info: object) -> None:
         self.close()
 
     def close(self) -> None:
-        self.log.close()
+        if self.log is not None:
+            self.log.close()
         if self._collector is not None:
             self._collector.close()
             self._collector = None
@@ -238,9 +300,12 @@ class Trainer:
         row["eval_makespan_mean_s"] = eval_makespan
         improved = self._improves(row)
         row["iter_s"] = sum(timings.values())
-        self.log.write(row)
-        self.checkpoints.save(self.learner, iteration, best=self.best,
-                              periodic=iteration % self.ppo.checkpoint_every == 0, is_best=improved)
+        assert self.log is not None, "a Trainer is opened (open() or `with`) before its first iteration"
+        with stop_signals.held():  # the row and the checkpoints of an iteration, or none of them
+            self.log.write(row)
+            self.checkpoints.save(self.learner, iteration, best=self.best,
+                                  periodic=iteration % self.ppo.checkpoint_every == 0, is_best=improved)
+            self.finished += 1
         return row
 
     def _improves(self, row: dict[str, Any]) -> bool:
@@ -258,15 +323,69 @@ class Trainer:
         return better
 
 
-def _bag_dirs(source: Path) -> list[Path]:
+def _recorded_run(run_dir: Path) -> dict[str, Any]:
+    path = run_dir / _RUN_JSON
+    if not path.is_file():
+        raise ValueError(f"--resume: {path} does not exist (nothing to resume)")
+    return json.loads(path.read_text(encoding="utf-8"))
+
+
+def _shown(value: object) -> str:
+    return "none" if value is None else str(value)
+
+
+def _resume_differences(recorded: dict[str, Any], config: TrainConfig, ppo: PPOConfig) -> list[str]:
+    """The run's recorded settings that the command changes, one line each (none: it may resume)."""
+    ran = recorded["config"]
+    lines = []
+    for spec in fields(TrainConfig):
+        name = spec.name
+        if name in _RESUME_MAY_CHANGE or name in _PER_CALL or name not in ran:
+            continue
+        # --lam's none is the preset's λ: compare the λ each one trains with
+        before, now = (recorded["ppo"]["lam"], ppo.lam) if name == "lam" else (ran[name], getattr(config, name))
+        if name == "iterations":
+            if now < before:
+                lines.append(f"--resume: --iterations {now} is below the run's {before} (it may only go up)")
+        elif before != now:
+            lines.append(f"--resume: {flag_of(spec)} {_shown(now)} differs from the run's {_shown(before)} (a"
+                         f" resume may change only --workers, --ray, --collect, --keep-bags and --iterations, up)")
+    if not lines:  # the same flags: the code's preset may still have changed since
+        ran_ppo = recorded["ppo"]
+        lines += [f"--resume: --preset {config.preset} now sets {name} {value}, the run's was {ran_ppo[name]}"
+                  for name, value in asdict(ppo).items() if name in ran_ppo and ran_ppo[name] != value]
+    return lines
+
+
+def _check_new_run_directory(run_dir: Path) -> None:
+    """A new run goes into a new or empty directory (checked before anything is written)."""
+    if any((run_dir / name).exists() for name in (_RUN_JSON, "log.csv", "checkpoints")):
+        raise ValueError(f"--out {run_dir}: holds a run already (continue it with --resume, or choose another"
+                         f" directory)")
+    try:
+        check_output_directory("--out", str(run_dir), new=True)
+    except ValueError:
+        raise ValueError(f"--out {run_dir}: neither a new or empty directory nor a run (a new run needs one"
+                         f" of its own)") from None
+
+
+def _bag_sources(from_dir: str | None) -> list[Path] | None:
+    """--from's bags, in the order they are used: BAG itself (a directory of .mcap files), else the directories
+    under DIR by name."""
+    if from_dir is None:
+        return None
+    source = Path(from_dir)
+    if not source.is_dir():
+        raise ValueError(f"--from {source}: not a directory")
+    if any(source.glob("*.mcap")):
+        return [source]
     dirs = sorted(path for path in source.iterdir() if path.is_dir())
     if not dirs:
-        raise ValueError(f"--from {source}: no bag directories in it")
+        raise ValueError(f"--from {source}: neither a bag nor a directory of bags")
     return dirs
 
 
-def _train(config: TrainConfig, trainer: Trainer) -> None:
-    sources = _bag_dirs(Path(config.from_dir)) if config.from_dir is not None else None
+def _train(config: TrainConfig, trainer: Trainer, sources: list[Path] | None) -> None:
     last = config.iterations
     if sources is not None:
         last = min(last, trainer.first_iteration - 1 + len(sources))
@@ -288,37 +407,38 @@ def _train(config: TrainConfig, trainer: Trainer) -> None:
             bar.update(1)
 
 
-class _Terminated(KeyboardInterrupt):
-    """SIGTERM: stops a run as Ctrl-C does (how a run started in the background, whose SIGINT the shell ignores,
-    is stopped cleanly: its worker processes end with it, its checkpoints are written atomically)."""
-
-
-def _raise_terminated(signum: int, frame: object) -> None:
-    raise _Terminated
+def _resume_hint(config: TrainConfig) -> str:
+    return f"continue with --resume --out {config.run_dir}"
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    signal.signal(signal.SIGTERM, _raise_terminated)
+    stop_signals.install()  # again, for a caller of main() that did not
+    config: TrainConfig | None = None
+    trainer: Trainer | None = None
     try:
         config = parse_config(TrainConfig, argv, "train.sh", __doc__.split("\n\n")[0])
-        if config.from_dir is not None and not Path(config.from_dir).is_dir():
-            raise ValueError(f"--from {config.from_dir}: not a directory")
-        trainer = Trainer(config, config.load_orders(), command_line("aope_trainer.train.run", argv))
-        if trainer.first_iteration > config.iterations:
+        sources = _bag_sources(config.from_dir)
+        trainer = Trainer(config, config.load_orders(), command_line("aope_trainer.train", argv))
+        if config.resume and trainer.first_iteration > config.iterations:
             print(f"train: {config.run_dir} is at iteration {trainer.first_iteration - 1} already"
                   f" (--iterations {config.iterations})")
             return 0
-        _train(config, trainer)
+        _train(config, trainer, sources)
     except (BagError, OrderDataError, PolicyError, SimError, ValueError) as error:
-        print(f"train: {error}", file=sys.stderr)
+        lines = str(error).splitlines()
+        if config is not None and trainer is not None and trainer.opened and not trainer.discard_if_unused():
+            lines[-1] += f"; {_resume_hint(config)}"
+        print("\n".join(f"train: {line}" for line in lines), file=sys.stderr)
         return 2
     except RosCollectionError as error:
-        print(f"train: --collect ros: {error}; continue with --resume --out {config.run_dir}", file=sys.stderr)
+        assert config is not None
+        print(f"train: --collect ros: {error}; {_resume_hint(config)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as stop:
-        print(f"train: interrupted; continue with --resume --out {config.run_dir}", file=sys.stderr)
-        return 143 if isinstance(stop, _Terminated) else 130
+        hint = _resume_hint(config) if config is not None and trainer is not None and trainer.opened else None
+        print(f"train: interrupted; {hint or 'nothing written'}", file=sys.stderr)
+        return exit_code(stop)
     print(f"train: {config.run_dir}: {', '.join(AGENT_NAMES)} checkpoints in {config.run_dir / 'checkpoints'}")
     return 0
 
