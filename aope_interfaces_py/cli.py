@@ -12,12 +12,15 @@ bad input's line the command (`evaluate: ...`).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import os
+import signal
 import sys
+import threading
 import types
 import typing
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, NoReturn, TypeVar
 
@@ -31,6 +34,7 @@ __all__ = [
     "parse_command",
     "parse_config",
     "silence_closed_stdout",
+    "stop_signals_held",
 ]
 
 C = TypeVar("C")
@@ -141,6 +145,27 @@ def silence_closed_stdout() -> None:
     """After a BrokenPipeError on stdout (its reader, e.g. `| head`, has gone): send the rest to /dev/null, so
     that Python's flush at exit raises no second error."""
     os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+
+@contextlib.contextmanager
+def stop_signals_held() -> Iterator[None]:
+    """SIGINT and SIGTERM wait while the block runs: their Python handlers (a KeyboardInterrupt, say) run when it
+    ends, so that what it writes or starts is done whole. Only the main thread runs handlers; elsewhere a no-op."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    received: list[tuple[int, Any]] = []
+    held = {number: handler for number in (signal.SIGINT, signal.SIGTERM)
+            if callable(handler := signal.getsignal(number))}
+    for number in held:
+        signal.signal(number, lambda number, frame: received.append((number, frame)))
+    try:
+        yield
+    finally:
+        for number, handler in held.items():
+            signal.signal(number, handler)
+        for number, frame in received[:1]:
+            held[number](number, frame)
 
 
 def exit_now(code: int) -> NoReturn:

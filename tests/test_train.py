@@ -1,11 +1,13 @@
 """train.sh end to end, as real processes on the `tiny` preset: every framework trains, logs and checkpoints; its
-checkpoints serve as policies; --resume after a real interruption equals an uninterrupted run; --from takes only
-bags of the run's current policies; Ray workers give the process pool's log."""
+checkpoints serve as policies; --resume after a real interruption equals an uninterrupted run and refuses changed
+settings; Ctrl-C to the process group and SIGTERM stop a run with one line; outputs are checked up front; --from
+takes only bags of the run's current policies, from a new run on; Ray workers give the process pool's log."""
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import time
@@ -136,13 +138,132 @@ def test_sigterm_stops_a_background_run_cleanly_with_its_workers(tmp_path: Path)
     assert process.poll() is None
     process.send_signal(signal.SIGTERM)
     _, err = process.communicate(timeout=60)
-    assert process.returncode == 143 and "interrupted; continue with --resume" in err, err
+    assert process.returncode == 143 and err.splitlines() == [f"train: interrupted; continue with --resume --out {out}"], err
     deadline = time.monotonic() + 10
     while any(Path(f"/proc/{pid}").exists() for pid in workers) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not any(Path(f"/proc/{pid}").exists() for pid in workers), "a worker outlived its run"
     rows = read_log(out / "log.csv")
     assert read_checkpoint(out / "checkpoints" / "latest").meta.iteration >= int(rows[-1]["iteration"]) - 1
+
+
+def _files(directory: Path) -> dict[str, bytes]:
+    return {str(path.relative_to(directory)): path.read_bytes() for path in sorted(directory.rglob("*"))
+            if path.is_file()}
+
+
+def _checkpoints_as_promised(out: Path) -> int:
+    """The run's latest iteration, after checking that the log has exactly its rows and that every periodic
+    checkpoint up to it exists (every iteration for `tiny`)."""
+    latest = read_checkpoint(out / "checkpoints" / "latest").meta.iteration
+    rows = read_log(out / "log.csv") if (out / "log.csv").exists() else []
+    assert [int(row["iteration"]) for row in rows] == list(range(1, latest + 1))
+    missing = [i for i in range(1, latest + 1) if not (out / "checkpoints" / f"iter_{i:06d}").is_dir()]
+    assert not missing, f"latest is at {latest} without iter_N for N in {missing}"
+    return latest
+
+
+def test_ctrl_c_to_the_process_group_stops_cleanly_at_any_moment(tmp_path: Path) -> None:
+    """A terminal's Ctrl-C is SIGINT to the whole process group, the pool's workers too. Sent as the workers start
+    (their imports), right as an iteration's row is written (its checkpoints follow), and mid-iteration: each time
+    one line with the resume hint, exit 130, and the next --resume finds every promised checkpoint."""
+    out = tmp_path / "run"
+    log = out / "log.csv"
+
+    def size() -> int:
+        return log.stat().st_size if log.exists() else 0
+
+    def workers_starting(process: subprocess.Popen[str], _: int) -> bool:
+        return len(_children(process.pid)) >= 2  # multiprocessing's resource tracker and a worker
+
+    def row_written(_: subprocess.Popen[str], before: int) -> bool:
+        return size() > before
+
+    def mid_iteration(process: subprocess.Popen[str], before: int) -> bool:
+        if size() > before and not hasattr(mid_iteration, "seen"):
+            mid_iteration.seen = time.monotonic()  # type: ignore[attr-defined]
+        return time.monotonic() - getattr(mid_iteration, "seen", float("inf")) > 0.3
+
+    for moment in (workers_starting, row_written, mid_iteration):
+        resume = ("--resume",) if out.exists() else ()
+        process = subprocess.Popen(script("train", "--framework", "cdsc", "--orders", "LM", "--preset", "tiny",
+                                          "--iterations", 50, "--seed", 3, "--out", out, "--workers", 2,
+                                          "--no-progress", *resume),
+                                   cwd=REPO_ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                   start_new_session=True)
+        before = size()
+        deadline = time.monotonic() + 120
+        while not moment(process, before):
+            assert process.poll() is None and time.monotonic() < deadline, (moment.__name__, process.stderr.read())
+            time.sleep(0.002)
+        os.killpg(process.pid, signal.SIGINT)
+        _, err = process.communicate(timeout=60)
+        assert process.returncode == 130, (moment.__name__, process.returncode, err)
+        assert err.splitlines() == [f"train: interrupted; continue with --resume --out {out}"], (moment.__name__, err)
+        _checkpoints_as_promised(out)
+    assert _checkpoints_as_promised(out) >= 1
+
+
+def test_resume_refuses_changed_settings_with_a_line_each_and_writes_nothing(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    train(out, iterations=1)
+    before = _files(out)
+    result = train(out, "--resume", "--preset", "paper", "--lam", 0.3, "--eval-every", 5, "--eval-episodes", 8,
+                   "--iterations", 0, expect=2)
+    lines = result.stderr.splitlines()
+    assert len(lines) == 5 and all(line.startswith("train: --resume: ") for line in lines), result.stderr
+    for flag, value, ran in (("--preset", "paper", "tiny"), ("--lam", 0.3, 0.75), ("--eval-every", 5, 0),
+                             ("--eval-episodes", 8, 64)):
+        assert any(f"{flag} {value} differs from the run's {ran}" in line for line in lines), (flag, result.stderr)
+    assert any("--iterations 0 is below the run's 1" in line for line in lines), result.stderr
+    assert _files(out) == before
+
+
+def test_outputs_are_checked_before_anything_is_written(tmp_path: Path) -> None:
+    a_file, stranger, empty = tmp_path / "notes.txt", tmp_path / "notes", tmp_path / "empty"
+    a_file.write_text("mine")
+    stranger.mkdir()
+    (stranger / "todo.txt").write_text("mine")
+    empty.mkdir()
+    for out in (a_file, stranger):
+        result = train(out, iterations=1, expect=2)
+        assert result.stderr.splitlines() == [f"train: --out {out}: neither a new or empty directory nor a run (a"
+                                              f" new run needs one of its own)"], result.stderr
+    assert a_file.read_text() == "mine" and _files(stranger) == {"todo.txt": b"mine"}
+    result = train(tmp_path / "run", "--from", empty, iterations=1, expect=2)
+    assert result.stderr.splitlines() == [f"train: --from {empty}: neither a bag nor a directory of bags"]
+    assert not (tmp_path / "run").exists()
+
+
+def test_from_a_new_run_one_bag_per_call_and_only_the_runs_current_policies(tmp_path: Path) -> None:
+    """The README's loop: --iterations 0 makes the run's first checkpoint, collect.sh records a bag with it, and
+    each --resume --from BAG --iterations N+1 trains on one bag. A bag of another policy refuses a new run without
+    leaving anything behind; a later one, off-policy once the run has moved on, stops it with the resume hint,
+    keeping what it trained."""
+    out, bags, foreign, empty = tmp_path / "run", tmp_path / "bags", tmp_path / "foreign", tmp_path / "empty"
+    run("collect", "--orders", "LM", "--policy", "random", "--episodes", 1, "--seed", 9, "--out", foreign / "random")
+    empty.mkdir()
+    result = train(empty, "--from", foreign, iterations=1, expect=2)
+    assert len(result.stderr.splitlines()) == 1 and "not by the run's current policy" in result.stderr
+    assert "PPO learns on-policy" in result.stderr and empty.is_dir() and not any(empty.iterdir())
+    train(out, iterations=0)
+    assert read_checkpoint(out / "checkpoints" / "latest").meta.iteration == 0 and not (out / "log.csv").exists()
+    run("collect", "--orders", "LM", "--policy", f"ckpt:{out}", "--episodes", 2, "--seed", 500, "--out", bags / "a")
+    shutil.copytree(bags / "a", bags / "b")  # recorded with iteration 0's policies: iteration 2 refuses it
+    result = train(out, "--resume", "--from", bags, iterations=2, expect=2)
+    (line,) = result.stderr.splitlines()
+    assert "not by the run's current policy" in line and line.endswith(f"; continue with --resume --out {out}")
+    assert _checkpoints_as_promised(out) == 1
+    run("collect", "--orders", "LM", "--policy", f"ckpt:{out}", "--episodes", 3, "--seed", 600, "--out",
+        tmp_path / "next")
+    # the same settings (λ as the preset's), and the ones a resume may change
+    train(out, "--resume", "--from", tmp_path / "next", "--lam", 0.75, "--workers", 2, "--keep-bags", iterations=2)
+    rows = read_log(out / "log.csv")
+    assert [(int(row["iteration"]), int(row["episodes"])) for row in rows] == [(1, 2), (2, 3)]
+    assert _checkpoints_as_promised(out) == 2
+    recorded = json.loads((out / "run.json").read_text())
+    assert recorded["config"]["iterations"] == 2 and recorded["config"]["workers"] == 2
+    assert [entry["iteration"] for entry in recorded["resumes"]] == [0, 1]
 
 
 def test_an_existing_run_needs_resume_and_resume_needs_a_run(tmp_path: Path) -> None:
@@ -152,21 +273,6 @@ def test_an_existing_run_needs_resume_and_resume_needs_a_run(tmp_path: Path) -> 
     train(out, iterations=1)
     result = train(out, iterations=2, expect=2)
     assert "--resume" in result.stderr and len(read_log(out / "log.csv")) == 1
-
-
-def test_from_bags_takes_only_the_runs_current_policies(tmp_path: Path) -> None:
-    out, bags = tmp_path / "run", tmp_path / "bags"
-    train(out, iterations=1)
-    run("collect", "--orders", "LM", "--policy", f"ckpt:{out}", "--episodes", 3, "--seed", 500, "--out",
-        bags / "a_current")
-    train(out, "--resume", "--from", bags, iterations=2)
-    rows = read_log(out / "log.csv")
-    assert [int(row["iteration"]) for row in rows] == [1, 2] and int(rows[1]["episodes"]) == 3
-    # the run moved on: the same bag is now off-policy, and so is any other policy's
-    run("collect", "--orders", "LM", "--policy", "random", "--episodes", 1, "--seed", 9, "--out", bags / "b_random")
-    result = train(out, "--resume", "--from", bags, iterations=3, expect=2)
-    assert "not by the run's current policy" in result.stderr and "PPO learns on-policy" in result.stderr
-    assert len(read_log(out / "log.csv")) == 2
 
 
 @pytest.mark.slow

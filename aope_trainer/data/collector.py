@@ -66,7 +66,7 @@ from aope_sim_node.recording.wire_blocks import (
     layout_for,
     stamps_ns,
 )
-from aope_interfaces_py.cli import check_output_directory, option, parse_config
+from aope_interfaces_py.cli import check_output_directory, option, parse_config, stop_signals_held
 
 __all__ = [
     "CollectResult",
@@ -420,20 +420,22 @@ _WORKER: _Worker | None = None
 def _init_worker(config: CollectorConfig) -> None:
     global _WORKER
     # the parent stops the workers: a terminal's Ctrl-C, sent to the whole process group, is none of theirs (it
-    # came blocked with the process, see _sigint_held, and is dropped here)
+    # came blocked with the process, see _workers_starting, and is dropped here)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     _WORKER = _Worker(config)
 
 
 @contextlib.contextmanager
-def _sigint_held() -> Iterator[None]:
-    """SIGINT blocked in this thread while it may start worker processes, which inherit the mask: a Ctrl-C during
-    their start-up waits in them until _init_worker ignores it (multiprocessing.resource_tracker starts its
-    process so). The parent's own SIGINT is not lost: another thread takes it, or it comes once the block ends."""
+def _workers_starting() -> Iterator[None]:
+    """While this thread may start worker processes: SIGINT blocked in it, and so in the processes, which inherit
+    the mask (a Ctrl-C during their start-up waits in them until _init_worker ignores it, as
+    multiprocessing.resource_tracker starts its process); and this process's own stop held until they are started
+    (a KeyboardInterrupt half-way through sending a worker its start-up data made it die with a traceback)."""
     previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
     try:
-        yield
+        with stop_signals_held():
+            yield
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
@@ -507,7 +509,7 @@ class Collector:
         if self._ray is not None:
             results = self._ray.run(tasks)
         elif self._pool is not None:
-            with _sigint_held():  # the first collection starts the worker processes
+            with _workers_starting():  # the first collection starts them
                 futures = [self._pool.submit(_run_task, task) for task in tasks]
             results = [future.result() for future in futures]
         elif self._local is not None:

@@ -3,9 +3,9 @@ its imports (seconds of torch): a Ctrl-C at any moment is one line."""
 
 import sys
 
-from aope_trainer.train.stop import exit_code, stop_signals
+from aope_trainer.train.stop import exit_code, install_stop_signals
 
-stop_signals.install()
+install_stop_signals()
 try:
     from aope_trainer.train.run import main
 except KeyboardInterrupt as stop:

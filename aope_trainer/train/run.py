@@ -41,7 +41,7 @@ from aope_agents.policies.errors import PolicyError
 from aope_agents.rollout.episode import run_vec_episodes
 from aope_agents.rollout.headless import OrdersConfig, code_revision, command_line, write_json_atomic
 from aope_interfaces_py.agents import AGENT_NAMES
-from aope_interfaces_py.cli import check_output_directory, flag_of, option, parse_config
+from aope_interfaces_py.cli import check_output_directory, flag_of, option, parse_config, stop_signals_held
 from aope_sim_node.recording.bag_writer import BagError
 from aope_sim_node.sim.contract import SEED_LIMIT, SimError
 from aope_sim_node.sim.orders import OrderDataError, OrderSet
@@ -53,7 +53,7 @@ from aope_trainer.ppo.config import PPOConfig
 from aope_trainer.train import learning
 from aope_trainer.train.log import RunLog
 from aope_trainer.train.seeds import selection_seeds, training_seeds
-from aope_trainer.train.stop import exit_code, stop_signals
+from aope_trainer.train.stop import exit_code, install_stop_signals
 
 __all__ = ["TrainConfig", "Trainer", "main"]
 
@@ -155,7 +155,7 @@ class Trainer:
         """Write what the run starts with: a new run its directory, checkpoints/latest at iteration 0 and run.json
         (so that it resumes from any stop); a resumed run its run.json, with this call added to its resumes."""
         config = self.config
-        with stop_signals.held():
+        with stop_signals_held():
             if self._recorded is None:
                 self._new_directory = not config.run_dir.exists()
                 config.run_dir.mkdir(parents=True, exist_ok=True)
@@ -301,7 +301,7 @@ class Trainer:
         improved = self._improves(row)
         row["iter_s"] = sum(timings.values())
         assert self.log is not None, "a Trainer is opened (open() or `with`) before its first iteration"
-        with stop_signals.held():  # the row and the checkpoints of an iteration, or none of them
+        with stop_signals_held():  # the row and the checkpoints of an iteration, or none of them
             self.log.write(row)
             self.checkpoints.save(self.learner, iteration, best=self.best,
                                   periodic=iteration % self.ppo.checkpoint_every == 0, is_best=improved)
@@ -413,7 +413,7 @@ def _resume_hint(config: TrainConfig) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    stop_signals.install()  # again, for a caller of main() that did not
+    install_stop_signals()  # again, for a caller of main() that did not
     config: TrainConfig | None = None
     trainer: Trainer | None = None
     try:
