@@ -10,6 +10,7 @@ import os
 import shutil
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -113,6 +114,31 @@ def test_resume_after_an_interruption_equals_an_uninterrupted_run(tmp_path: Path
     assert len(read_log(cut / "log.csv")) < 5
     train(cut, "--resume", iterations=5)
     assert without_timing(read_log(cut / "log.csv")) == without_timing(read_log(whole / "log.csv"))
+    assert_log_format(read_log(whole / "log.csv"))
+
+
+def assert_log_format(rows: list[dict[str, str]]) -> None:
+    """log.csv's numbers: wall seconds to 3 decimals, integers as such, every other number as %.7g."""
+    for row in rows:
+        for column, cell in row.items():
+            if cell == "" or column in ("iteration", "episodes", "transitions"):
+                continue
+            expected = f"{float(cell):.3f}" if column in TIMING_COLUMNS else f"{float(cell):.7g}"
+            assert cell == expected, (column, cell)
+
+
+def test_log_reformat_rewrites_an_older_log_in_the_format(tmp_path: Path) -> None:
+    """The logs written before the format (repr of each float) are rewritten in it, rows and columns unchanged."""
+    log = tmp_path / "log.csv"
+    log.write_text("iteration,episodes,makespan_mean_s,eval_makespan_mean_s,FR_approx_kl,critic_loss,iter_s\n"
+                   "1,64,3012.3484375,,1.2345678901234e-05,1723456789.25,2.71828182\n"
+                   "2,64,2999.0,2950.125,0.0,123.0,3.0\n")
+    subprocess.run([sys.executable, "-m", "aope_trainer.train.log", "--reformat",
+                    str(log)], cwd=REPO_ROOT, check=True, timeout=60)
+    assert log.read_text() == ("iteration,episodes,makespan_mean_s,eval_makespan_mean_s,FR_approx_kl,critic_loss,"
+                               "iter_s\n1,64,3012.348,,1.234568e-05,1.723457e+09,2.718\n"
+                               "2,64,2999,2950.125,0,123,3.000\n")
+    assert_log_format(read_log(log))
 
 
 def _children(pid: int) -> set[int]:
