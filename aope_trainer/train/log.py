@@ -102,7 +102,8 @@ class RunLog:
         if unknown:
             raise ValueError(f"{self.path}: row has columns the log does not: {', '.join(unknown)}")
         with open(self.path, "a", newline="", encoding="utf-8") as file:
-            csv.writer(file, lineterminator="\n").writerow([_text(column, row.get(column)) for column in self._columns])
+            cells = [_text(column, row.get(column)) for column in self._columns]
+            csv.writer(file, lineterminator="\n").writerow(cells)
             file.flush()
             os.fsync(file.fileno())
         self._scalars(row)
