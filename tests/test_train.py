@@ -205,10 +205,12 @@ def test_ctrl_c_to_the_process_group_stops_cleanly_at_any_moment(tmp_path: Path)
     def row_written(_: subprocess.Popen[str], before: int) -> bool:
         return size() > before
 
-    def mid_iteration(process: subprocess.Popen[str], before: int) -> bool:
-        if size() > before and not hasattr(mid_iteration, "seen"):
-            mid_iteration.seen = time.monotonic()  # type: ignore[attr-defined]
-        return time.monotonic() - getattr(mid_iteration, "seen", float("inf")) > 0.3
+    row_seen: list[float] = []
+
+    def mid_iteration(_: subprocess.Popen[str], before: int) -> bool:  # 0.3 s after a row: collecting the next
+        if size() > before and not row_seen:
+            row_seen.append(time.monotonic())
+        return bool(row_seen) and time.monotonic() - row_seen[0] > 0.3
 
     for moment in (workers_starting, row_written, mid_iteration):
         resume = ("--resume",) if out.exists() else ()
