@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from learned_support import random_networks
@@ -58,7 +59,7 @@ def test_checkpoint_export_keeps_networks_and_ids_and_drops_the_trainer_state(tm
     assert copy.meta.weights_sha256 == source.meta.weights_sha256
     for networks in ("actors", "critics"):
         for name, state_dict in getattr(source, networks).items():
-            assert all(torch.equal(getattr(copy, networks)[name][key], value) for key, value in state_dict.items())
+            assert all(np.array_equal(getattr(copy, networks)[name][key], value) for key, value in state_dict.items())
     assert ([p.policy_id for p in resolve(f"ckpt:{out}", lm).policies]
             == [p.policy_id for p in resolve(f"ckpt:{tmp_path / 'source'}", lm).policies])
     capsys.readouterr()

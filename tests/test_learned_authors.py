@@ -5,8 +5,10 @@ their training logs — with the same actions as the checkpoint."""
 from __future__ import annotations
 
 import shutil
+import zipfile
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from learned_support import Actor, ActorCritic, Critic, make_checkpoint
@@ -47,10 +49,10 @@ def test_cdsc_export_is_the_authors_layout(tmp_path: Path, lm: OrderSet) -> None
     for agent, name in enumerate(AGENT_NAMES):
         actor = Actor(dims.actor_input[agent], dims.n_actions[agent])
         _strict_load(actor, out / f"model_{name}.pt")
-        assert all(torch.equal(actor.state_dict()[k], v) for k, v in saved.actors[name].items())
+        assert all(np.array_equal(actor.state_dict()[k].numpy(), v) for k, v in saved.actors[name].items())
     critic = Critic(dims.global_state)
     _strict_load(critic, out / "model_critic.pt")
-    assert all(torch.equal(critic.state_dict()[k], v) for k, v in saved.critics["shared"].items())
+    assert all(np.array_equal(critic.state_dict()[k].numpy(), v) for k, v in saved.critics["shared"].items())
 
 
 @pytest.mark.parametrize(("framework", "global_critic"), [("cdic", True), ("ilgr", False)])
@@ -65,7 +67,7 @@ def test_il_export_is_one_actor_critic_per_agent(tmp_path: Path, lm: OrderSet, f
         module = ActorCritic(dims.actor_input[agent], dims.n_actions[agent], critic_in)
         _strict_load(module, out / f"model_{name}.pt")
         assert list(torch.load(out / f"model_{name}.pt", weights_only=True))[:6] == list(saved.actors[name])
-        assert all(torch.equal(module.state_dict()[k], v) for k, v in saved.critics[name].items())
+        assert all(np.array_equal(module.state_dict()[k].numpy(), v) for k, v in saved.critics[name].items())
 
 
 @pytest.mark.parametrize("framework", ["cdsc", "illr"])
@@ -83,6 +85,16 @@ def test_authors_dir_plays_like_the_checkpoint(tmp_path: Path, lm: OrderSet, fra
             runs.append((end, answers))
         assert runs[0] == runs[1]
     assert theirs.provenance["FR"]["path"] == str(out)
+
+
+def test_authors_files_in_torchs_format_before_1_6_load_too(tmp_path: Path, lm: OrderSet) -> None:
+    checkpoint, out = _export(tmp_path, lm, "illr")
+    for name in AGENT_NAMES:
+        path = out / f"model_{name}.pt"
+        torch.save(torch.load(path, weights_only=True), path, _use_new_zipfile_serialization=False)
+        assert not zipfile.is_zipfile(path)
+    ours, theirs = resolve(f"ckpt:{checkpoint}", lm), resolve(f"authors:{out}", lm)
+    assert [p.policy_id.split("@")[1] for p in theirs.policies] == [p.policy_id.split("@")[1] for p in ours.policies]
 
 
 def test_authors_training_log_takes_the_latest_episode(tmp_path: Path, lm: OrderSet) -> None:

@@ -7,6 +7,7 @@ import json
 import threading
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from learned_support import make_checkpoint, random_networks
@@ -58,10 +59,10 @@ def test_round_trip(tmp_path: Path, lm, framework: str) -> None:
     assert written.hyper_parameters == {"lr_actor": 3e-4, "epochs": 5} and written.orders_sha256 == lm.sha256
     for name in AGENT_NAMES:
         assert list(checkpoint.actors[name]) == list(actor_keys())
-        assert all(torch.equal(checkpoint.actors[name][k], v) for k, v in actors[name].items())
+        assert all(np.array_equal(checkpoint.actors[name][k], v.numpy()) for k, v in actors[name].items())
         assert written.weights_sha256[name] == weights_sha256(actors[name])
     for key, critic in critics.items():
-        assert all(torch.equal(checkpoint.critics[key][k], v) for k, v in critic.items())
+        assert all(np.array_equal(checkpoint.critics[key][k], v.numpy()) for k, v in critic.items())
     assert set(checkpoint.critics) == ({SHARED_CRITIC} if framework == "cdsc" else set(AGENT_NAMES))
     assert checkpoint.extra_files == ("trainer_state.pt",)
     assert checkpoint.load_extra("trainer_state.pt")["step"].item() == 3

@@ -9,9 +9,10 @@
 
 A run directory keeps RUN/checkpoints/iter_NNNNNN/ (the trainer's periodic ones), RUN/checkpoints/latest/
 and RUN/checkpoints/best/; every one is a full checkpoint directory, written into a temporary directory and
-renamed into place (an existing one is swapped out in one rename). Weights are read with
-torch.load(weights_only=True) and checked against meta.json, naming file and key. torch is imported only when a
-file is read or written, so resolving a policy spec that needs no checkpoint costs nothing.
+renamed into place (an existing one is swapped out in one rename). Weights are read without torch, into numpy
+arrays (aope_agents.learned.torch_file: only tensors and dicts, nothing else a pickle could ask for), and checked
+against meta.json, naming file and key: an agent process that acts with a checkpoint never imports torch. torch
+is imported only to write a checkpoint and to read the trainer's extra files (the trainer has it anyway).
 """
 
 from __future__ import annotations
@@ -20,7 +21,6 @@ import ctypes
 import ctypes.util
 import datetime
 import hashlib
-import io
 import json
 import os
 import re
@@ -31,7 +31,10 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from aope_agents.learned.mlp import as_float32
+from aope_agents.learned.torch_file import TorchFileError, read_tensors
 from aope_agents.policies.errors import PolicyError
 from aope_interfaces_py.agents import AGENT_NAMES
 from aope_sim_node.sim.orders import OrderSet
@@ -52,6 +55,7 @@ __all__ = [
     "check_fits",
     "critic_keys",
     "read_checkpoint",
+    "read_state_dict",
     "resolve_checkpoint",
     "shared_critic",
     "weights_sha256",
@@ -59,7 +63,7 @@ __all__ = [
 ]
 
 StateDict = Mapping[str, Any]
-"""Parameter name → torch.Tensor or numpy array."""
+"""Parameter name → torch.Tensor or numpy array (read_checkpoint gives numpy arrays)."""
 
 FRAMEWORKS = ("cdsc", "cdsc-mc", "cdic", "ilgr", "illr")
 """The §16.3 frameworks; cdsc-mc is CDSC with λ = 1 (§16.4)."""
@@ -175,7 +179,7 @@ class CheckpointMeta:
 
 @dataclass(frozen=True)
 class Checkpoint:
-    """A checkpoint as read: its metadata and its state_dicts (torch tensors, float32)."""
+    """A checkpoint as read: its metadata and its state_dicts (numpy float32 arrays)."""
 
     path: Path
     meta: CheckpointMeta
@@ -308,19 +312,24 @@ def write_checkpoint(directory: str | Path, meta: CheckpointMeta, actors: Mappin
     return meta
 
 
-def _state_dict_of(path: Path, data: bytes) -> dict[str, Any]:
-    """The state_dict in the bytes of the file `path`, loaded weights-only and checked to be float32 tensors."""
-    torch = _torch()
+def read_state_dict(path: Path, data: bytes) -> dict[str, np.ndarray]:
+    """The state_dict (parameter name → numpy array, of the dtype stored) in the bytes of the PyTorch file `path`."""
     try:
-        loaded = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
-    except Exception as error:  # torch raises several types for a damaged or foreign file
-        raise CheckpointError(f"{path}: not a weights-only PyTorch file ({type(error).__name__}: {error})") from None
-    if not isinstance(loaded, Mapping) or not all(isinstance(value, torch.Tensor) for value in loaded.values()):
-        raise CheckpointError(f"{path}: expected a state_dict (parameter name → tensor)")
-    for key, value in loaded.items():
-        if value.dtype != torch.float32:
-            raise CheckpointError(f"{path}: {key} is {value.dtype}, expected torch.float32")
+        loaded = read_tensors(data)
+    except TorchFileError as error:
+        raise CheckpointError(f"{path}: {error}") from None
+    if not isinstance(loaded, Mapping) or not all(isinstance(value, np.ndarray) for value in loaded.values()):
+        raise CheckpointError(f"{path}: expected a state_dict (parameter name → tensor), got {type(loaded).__name__}")
     return dict(loaded)
+
+
+def _state_dict_of(path: Path, data: bytes) -> dict[str, np.ndarray]:
+    """The state_dict in the bytes of the checkpoint file `path`, checked to be float32 tensors."""
+    state_dict = read_state_dict(path, data)
+    for key, value in state_dict.items():
+        if value.dtype != np.float32:
+            raise CheckpointError(f"{path}: {key} is {value.dtype}, expected float32")
+    return state_dict
 
 
 _READ_ATTEMPTS = 10

@@ -30,6 +30,7 @@ from aope_agents.learned.checkpoint import (
     shared_critic,
     write_checkpoint,
 )
+from aope_agents.learned.mlp import as_float32
 from aope_agents.learned.policy import AUTHORS_CRITIC_FILE, GREEDY_SUFFIX, authors_model_file, bundled_checkpoint
 from aope_agents.policies.errors import PolicyError, PolicySpecError
 from aope_agents.rollout.headless import OrdersConfig
@@ -81,7 +82,7 @@ def export_authors(checkpoint: Checkpoint, out: str | Path) -> list[Path]:
         raise CheckpointError(f"{out}: {', '.join(taken)} already exist (export into a new directory)")
     out.mkdir(parents=True, exist_ok=True)
     for file, state_dict in files.items():
-        torch.save({key: value.to(torch.float32).contiguous() for key, value in state_dict.items()}, out / file)
+        torch.save({key: torch.from_numpy(as_float32(value)) for key, value in state_dict.items()}, out / file)
     return [out / file for file in files]
 
 

@@ -29,10 +29,12 @@ from aope_agents.learned.checkpoint import (
     actor_keys,
     check_fits,
     read_checkpoint,
+    read_state_dict,
     resolve_checkpoint,
     weights_sha256,
 )
-from aope_agents.learned.mlp import MaskedActor
+from aope_agents.learned.mlp import MaskedActor, as_float32
+from aope_agents.learned.torch_file import is_legacy_torch_file
 from aope_agents.policies.errors import NoValidActionError, PolicySpecError
 from aope_agents.policies.policy import Policy, PolicyBatch, PolicyRequest, PolicySource
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
@@ -226,22 +228,35 @@ def authors_actor_files(directory: Path) -> dict[str, Path]:
     return {name: files[name][latest] for name in AGENT_NAMES}
 
 
-def _authors_actors(directory: Path, orders: OrderSet) -> dict[str, dict[str, Any]]:
-    """Each agent's actor.* parameters from the authors' files, checked against the order set's sizes."""
-    import torch  # deferred: only weight files need it
+def _authors_state_dict(path: Path) -> dict[str, Any]:
+    """The state_dict of one of the authors' files, read without torch — unless torch before 1.6 wrote it."""
+    try:
+        data = path.read_bytes()
+    except OSError as error:
+        raise CheckpointError(f"{path}: cannot be read: {error.strerror}") from None
+    if not is_legacy_torch_file(data):
+        return read_state_dict(path, data)
+    import torch  # deferred: only files in torch's old format need it
 
+    try:
+        loaded = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # torch raises several types for a damaged or foreign file
+        raise CheckpointError(f"{path}: not a weights-only PyTorch file ({type(error).__name__}: {error})") from None
+    if not isinstance(loaded, Mapping) or not all(isinstance(value, torch.Tensor) for value in loaded.values()):
+        raise CheckpointError(f"{path}: expected a state_dict (parameter name → tensor), got {type(loaded).__name__}")
+    return {key: value.numpy() for key, value in loaded.items()}
+
+
+def _authors_actors(directory: Path, orders: OrderSet) -> dict[str, dict[str, Any]]:
+    """Each agent's actor.* parameters (as float32) from the authors' files, checked against the order set's sizes."""
     dims = CheckpointDims.of(orders)
     actors = {}
     for agent, (name, path) in enumerate(authors_actor_files(directory).items()):
-        try:
-            loaded = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as error:  # torch raises several types for a damaged or foreign file
-            raise CheckpointError(f"{path}: not a weights-only PyTorch file ({type(error).__name__}: {error})") from None
-        if not isinstance(loaded, Mapping) or any(key not in loaded for key in actor_keys()):
-            keys = list(loaded) if isinstance(loaded, Mapping) else type(loaded).__name__
+        loaded = _authors_state_dict(path)
+        if any(key not in loaded for key in actor_keys()):
             raise CheckpointError(f"{path}: expected an Actor or ActorCritic state_dict with {list(actor_keys())},"
-                                  f" got {keys}")
-        actor = {key: loaded[key].float() for key in actor_keys()}
+                                  f" got {list(loaded)}")
+        actor = {key: as_float32(loaded[key]) for key in actor_keys()}
         n_in, n_out = actor["actor.0.weight"].shape[1], actor["actor.4.weight"].shape[0]
         if (n_in, n_out) != (dims.actor_input[agent], dims.n_actions[agent]):
             raise CheckpointError(f"{path}: the actor maps {n_in} inputs to {n_out} actions, but {name} on the order set"

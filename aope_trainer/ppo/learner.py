@@ -170,16 +170,17 @@ class Learner:
         """Each Critic's state_dict (critic.0.weight …): key "shared" for CDSC, agent names otherwise."""
         return {key: _copy(critic.state_dict()) for key, critic in self.nets.critics.items()}
 
-    def load_weights(self, actors: dict[Any, StateDict], critics: dict[str, StateDict]) -> None:
-        """Start from a checkpoint's weights (strict: every key and shape must match); optimisers stay as they are."""
+    def load_weights(self, actors: dict[Any, dict[str, Any]], critics: dict[str, dict[str, Any]]) -> None:
+        """Start from a checkpoint's weights, tensors or numpy arrays (strict: every key and shape must match);
+        optimisers stay as they are."""
         named = {(a if isinstance(a, AgentId) else agent_from_name(str(a))): sd for a, sd in actors.items()}
         if set(named) != set(self.nets.actors) or set(critics) != set(self.nets.critics):
             raise ValueError(f"load_weights: expected actors {[a.name for a in AgentId]} and critics "
                              f"{sorted(self.nets.critics)}, got {sorted(a.name for a in named)} and {sorted(critics)}")
         for agent, state in named.items():
-            self.nets.actors[agent].load_state_dict(state)
+            self.nets.actors[agent].load_state_dict(_tensors(state))
         for key, state in critics.items():
-            self.nets.critics[key].load_state_dict(state)
+            self.nets.critics[key].load_state_dict(_tensors(state))
 
     # ------------------------------------------------------------------------------------------------ resume
 
@@ -211,6 +212,11 @@ class Learner:
         self.seed = int(state["seed"])
         self.shuffle_rng.bit_generator.state = state["shuffle_rng"]
         self.torch_generator.set_state(state["torch_generator"])
+
+
+def _tensors(state: dict[str, Any]) -> StateDict:
+    """A state_dict of tensors (read_checkpoint gives numpy arrays)."""
+    return {key: torch.as_tensor(value) for key, value in state.items()}
 
 
 def _copy(state: StateDict) -> StateDict:
