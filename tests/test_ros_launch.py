@@ -16,12 +16,17 @@ from ros_support import (
     ROOT,
     VECTORS,
     assert_same_trace,
+    children,
     headless_trace,
     launched_nodes,
     leftover,
+    mapped_ports,
     module_command,
+    own_segments,
+    remove_unused_ports,
     run_launch,
     ros_environment,
+    wait_for,
     watch_shm,
 )
 
@@ -30,6 +35,7 @@ from aope_sim_node.recording.bag_episodes import read_episodes
 from aope_sim_node.recording.bag_reader import read_bag
 from aope_sim_node.ros.node import trace_file_name
 from aope_sim_node.sim.orders import load_orders
+from aope_agents.deploy.launch import EXIT_NODE_KILLED
 from aope_agents.rollout.headless import EpisodeRunner, episode_json
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
@@ -151,3 +157,43 @@ def test_a_failing_node_stops_the_deployment(tmp_path: Path) -> None:
     assert launcher.returncode == 1, output
     assert "node pr2 exited with code 0 before the end" in output
     assert _gone(nodes) and not leftover(segments)
+
+
+def _comm(pid: int) -> str:
+    return Path(f"/proc/{pid}/comm").read_text().strip()
+
+
+@pytest.mark.parametrize(("victim", "code", "line"), [
+    ("aope-sim", EXIT_NODE_KILLED, "launch: aope-sim killed by SIGKILL (log {run}/sim.log)"),
+    ("aope-pr1", EXIT_NODE_KILLED, "launch: aope-pr1 killed by SIGKILL (log {run}/pr1.log)"),
+    # its nodes end too (SIGTERM), but no one saw how: no signal is named for them
+    ("fork server", 1, "launch: the fork server ended, and with it aope-{first} (see {run}/forkserver.log)"),
+])
+def test_a_node_killed_by_a_signal_makes_launch_exit_8(tmp_path: Path, victim: str, code: int, line: str) -> None:
+    segments: set[str] = set()
+    killed: set[str] = set()
+    ports: set[str] = set()
+    with ros_environment(tmp_path) as env:
+        launcher = _start_paced_launch(tmp_path, env)
+        try:
+            nodes = _wait_for_first_request(launcher, tmp_path / "run", segments)
+            pid = children(launcher.pid)[0] if victim == "fork server" else next(
+                pid for pid in nodes if _comm(pid) == victim)
+            killed = own_segments(pid)
+            ports = {port for node in nodes for port in mapped_ports(node)}
+            os.kill(pid, signal.SIGKILL)
+            output = launcher.communicate(timeout=60)[0].decode()
+        finally:
+            if launcher.poll() is None:
+                launcher.kill()
+            # a SIGKILLed process cannot remove its shared-memory files: remove exactly the ones it owned
+            for path in killed:
+                Path(path).unlink(missing_ok=True)
+            remove_unused_ports(ports)
+    assert launcher.returncode == code, output
+    said = [text for text in output.splitlines() if "killed by" in text or "fork server ended" in text]
+    assert said == [line.format(run=tmp_path / "run", first="fr")], output
+    if victim == "fork server":  # without their server, the nodes end on its death signal, unwatched
+        wait_for(lambda: _gone(nodes), 10, "the nodes' end")
+    assert _gone(nodes) and not leftover(segments)
+

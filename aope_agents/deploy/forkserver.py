@@ -11,7 +11,8 @@ returncode). The server dies with the supervisor, and its nodes with it (SIGTERM
 
 Protocol, one JSON object per line: supervisor → server `{"name", "module", "argv", "log"}`; server → supervisor
 `{"started": pid}` (or `{"refused": reason}`) for each request, in order, and `{"exited": pid, "code": c}` (Popen's returncode: negative
-for a signal) when a node ends. The server ends when its stdin is closed and every node has ended.
+for a signal) when a node ends. The server ends when its stdin is closed and every node has ended; a node whose
+end it could not report (the server itself was killed) is `lost`.
 """
 
 from __future__ import annotations
@@ -31,12 +32,19 @@ from typing import Any, NoReturn
 
 from aope_interfaces_py.cli import exit_now
 
-__all__ = ["ForkServer", "ForkServerError", "NodeProcess"]
+__all__ = ["ForkServer", "ForkServerError", "NodeProcess", "process_name"]
 
 _PR_SET_NAME = 15
 _PR_SET_PDEATHSIG = 1
 _LOST = -int(signal.SIGKILL)
-"""The code of a node whose end the server could not report (the server itself was killed)."""
+"""The returncode given to a node whose end the server could not report (NodeProcess.lost says so)."""
+_PROCESS_NAME_BYTES = 15
+"""The kernel keeps 15 bytes of a process name (comm)."""
+
+
+def process_name(name: str) -> str:
+    """The process name of node `name` (what ps and top show): aope-`name`."""
+    return f"aope-{name}"
 
 
 _libc = ctypes.CDLL(None, use_errno=True)
@@ -82,6 +90,11 @@ class NodeProcess:
     def returncode(self) -> int | None:
         return self.server.codes.get(self.pid)
 
+    @property
+    def lost(self) -> bool:
+        """The server ended before reporting this node's end: its returncode says nothing about how it ended."""
+        return self.pid in self.server.lost
+
     def poll(self) -> int | None:
         if self.returncode is None:
             self.server.wait_for_reports(0.0)
@@ -120,10 +133,12 @@ class ForkServer:
         """Answers to start requests that start() has not returned yet: a pid, or why the node did not start."""
         self.codes: dict[int, int] = {}
         """Exit code of each node that ended, by pid."""
+        self.lost: set[int] = set()
+        """The nodes whose end the server did not report."""
         self.log_path = log_path
 
     def start(self, name: str, module: str, argv: list[str], log_path: Path) -> NodeProcess:
-        """Fork node `name` (its process name: aope-`name`), which runs `module`.main(argv) with its output in
+        """Fork node `name` (its process name: process_name(name)), which runs `module`.main(argv) with its output in
         `log_path` (there, empty, at once)."""
         log_path.write_bytes(b"")
         request = {"name": name, "module": module, "argv": argv, "log": str(log_path)}
@@ -157,7 +172,9 @@ class ForkServer:
         if self._reports.closed:  # the server ended; so did its nodes (SIGTERM), or they were reported
             self._popen.wait()
             for pid in self._pids:
-                self.codes.setdefault(pid, _LOST)
+                if pid not in self.codes:
+                    self.codes[pid] = _LOST
+                    self.lost.add(pid)
 
     def close(self) -> None:
         """After every node has ended: the server ends too."""
@@ -175,7 +192,7 @@ def _run_node(request: dict[str, Any], module: Any, inherited: list[int], server
         die_with_parent()
         if os.getppid() != server:  # the server ended before the death signal was set: so does this node
             os._exit(1)
-        _libc.prctl(_PR_SET_NAME, f"aope-{request['name']}".encode()[:15])
+        _libc.prctl(_PR_SET_NAME, process_name(request["name"]).encode()[:_PROCESS_NAME_BYTES])
         for fd in inherited:
             os.close(fd)
         log = os.open(request["log"], os.O_WRONLY | os.O_APPEND)

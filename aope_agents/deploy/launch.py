@@ -28,12 +28,12 @@ list of evaluate.sh --json plus the ROS figures (start-up: launch to first reque
 to every process stopped; episode wall times, round-trip latencies).
 
 Exit codes: 0 success; 1 an agent node (or the standalone recorder) exited before the end, a node could not
-be started, or episodes are
-missing; a failed simulator's own code passes through: 2 bad configuration, 3 agents missing at start, 4 agent
-lost mid-episode, 5 the composed recorder failed, 6 the composed recording lost a message or an episode end,
-7 a second simulator in the deployment (aope_sim_node.ros.node, aope_sim_node.recording.composed); 2 also for
-bad arguments; 130/143 stopped by SIGINT/SIGTERM
-(without --serve).
+be started, or episodes are missing; a failed simulator's own code passes through: 2 bad configuration, 3 agents
+missing at start, 4 agent lost mid-episode, 5 the composed recorder failed, 6 the composed recording lost a
+message or an episode end, 7 a second simulator in the deployment (aope_sim_node.ros.node,
+aope_sim_node.recording.composed); 2 also for bad arguments; 8 a node (the simulator too) was ended by a signal
+that launch did not send, said in one line (`launch: aope-sim killed by SIGKILL`); 130/143 stopped by
+SIGINT/SIGTERM (without --serve).
 """
 
 from __future__ import annotations
@@ -64,10 +64,13 @@ from aope_sim_node.sim.contract import EpisodeEnd, episode_seeds
 from aope_sim_node.sim.orders import OrderDataError
 from aope_interfaces_py.cli import check_output_directory, check_output_file, command_main, exit_now, option
 from aope_agents.rollout.headless import OrdersConfig, episode_json, provenance, write_json_atomic
-from aope_agents.deploy.forkserver import ForkServer, ForkServerError, NodeProcess
+from aope_agents.deploy.forkserver import ForkServer, ForkServerError, NodeProcess, process_name
 
-__all__ = ["LaunchConfig", "Deployment", "failure_reason", "main"]
+__all__ = ["EXIT_NODE_KILLED", "LaunchConfig", "Deployment", "failure_reason", "main"]
 
+EXIT_NODE_KILLED = 8
+"""A node was ended by a signal this supervisor did not send (a node's own codes pass through, so a signal's
+negative returncode must not: it would come out as 256 - n)."""
 RECORDER_MODULE = "aope_sim_node.recording.recorder"
 RECORDERS = ("composed", "standalone")
 RUNS_DIR = Path(__file__).resolve().parents[2] / "runs" / "ros"
@@ -341,6 +344,34 @@ def _summary(config: LaunchConfig, argv: list[str], run_dir: Path, run_id: int, 
     }
 
 
+def _signal_name(number: int) -> str:
+    try:
+        return signal.Signals(number).name
+    except ValueError:  # a real-time signal has no name of its own
+        return f"signal {number}"
+
+
+def _early_end(process: _Process) -> int:
+    """Say in one line why `process`, which has ended, did so before the deployment's end (a failure, or a signal
+    from outside); the launch's exit code."""
+    code = process.handle.wait()
+    if process.handle.lost:
+        print(f"launch: the fork server ended, and with it {process_name(process.name)} (see "
+              f"{process.handle.server.log_path})", file=sys.stderr)
+        return 1
+    if code < 0:
+        print(f"launch: {process_name(process.name)} killed by {_signal_name(-code)} (log {process.log_path})",
+              file=sys.stderr)
+        return EXIT_NODE_KILLED
+    if process.name == SIM_NODE:
+        print(f"launch: the simulator exited with code {code}: {failure_reason(process.log_path)} (log "
+              f"{process.log_path})", file=sys.stderr)
+        return code
+    print(f"launch: node {process.name} exited with code {code} before the end: {failure_reason(process.log_path)}"
+          f" (log {process.log_path})", file=sys.stderr)
+    return 1
+
+
 class _Stop(Exception):
     def __init__(self, signum: int) -> None:
         super().__init__(signal.Signals(signum).name)
@@ -380,16 +411,11 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
                     print(_result_line(result, config), flush=True)
             failed = deployment.first_failure()
             if failed is not None:
-                print(f"launch: node {failed.name} exited with code {failed.handle.returncode} before the end: "
-                      f"{failure_reason(failed.log_path)} (log {failed.log_path})", file=sys.stderr)
-                code = 1
+                code = _early_end(failed)
                 break
             if sim.handle.poll() is not None:
                 reader.poll()
-                code = sim.handle.returncode
-                if code != 0:
-                    print(f"launch: the simulator exited with code {code}: {failure_reason(sim.log_path)} (log "
-                          f"{sim.log_path})", file=sys.stderr)
+                code = _early_end(sim) if sim.handle.returncode != 0 else 0
                 break
             deployment.wait_for_exit(deployment.processes, _POLL_S)
     except _Stop as stop:
