@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import time
@@ -196,4 +197,33 @@ def test_a_node_killed_by_a_signal_makes_launch_exit_8(tmp_path: Path, victim: s
     if victim == "fork server":  # without their server, the nodes end on its death signal, unwatched
         wait_for(lambda: _gone(nodes), 10, "the nodes' end")
     assert _gone(nodes) and not leftover(segments)
+
+
+def test_a_slow_start_says_what_it_waits_for(tmp_path: Path) -> None:
+    """An agent held back (stopped before it could announce) keeps the simulator from its first request: launch
+    says so, once, naming it; continued, the run ends normally."""
+    errors = tmp_path / "launch.err"
+    with ros_environment(tmp_path) as env, errors.open("wb") as stderr:
+        launcher = subprocess.Popen(
+            module_command("aope_agents.deploy.launch", "--policy", "first-valid", "--run-dir", str(tmp_path / "run")),
+            env=env, stdout=subprocess.PIPE, stderr=stderr, cwd=ROOT)
+        try:
+            held = []
+            wait_for(lambda: held.extend(pid for pid in launched_nodes(launcher.pid) if _comm(pid) == "aope-pr2")
+                     or held, 60, "the pr2 node", poll_s=0.005)
+            os.kill(held[0], signal.SIGSTOP)
+            try:
+                wait_for(lambda: "waits for" in errors.read_text(), 30, "launch's line")
+            finally:
+                os.kill(held[0], signal.SIGCONT)
+            output = launcher.communicate(timeout=60)[0].decode()
+        finally:
+            if launcher.poll() is None:
+                launcher.kill()
+    said = errors.read_text()
+    assert launcher.returncode == 0, said
+    [line] = [text for text in said.splitlines() if "waits for" in text]
+    assert re.fullmatch(r"launch: no request \d+\.\d s after the launch: the simulator waits for the policy "
+                        r"announcements of (\w+, )*pr2 \(loading their policies, or discovery; logs .*\)", line)
+    assert len([text for text in output.splitlines() if text.startswith("episode 1/1 ")]) == 1, output
 

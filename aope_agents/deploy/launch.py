@@ -59,7 +59,7 @@ from aope_agents.policies.defaults import DEFAULT_POLICY, default_policy
 from aope_agents.policies.registry import JointPolicy, resolve
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 from aope_interfaces_py.topics import AOPE_NAMESPACE, RECORDER_NODE, SIM_NODE, agent_node_name, normalize_instance
-from aope_sim_node.ros.config import SimConfig
+from aope_sim_node.ros.config import ANNOUNCED_POLICY, SimConfig
 from aope_sim_node.sim.contract import EpisodeEnd, episode_seeds
 from aope_sim_node.sim.orders import OrderDataError
 from aope_interfaces_py.cli import check_output_directory, check_output_file, command_main, exit_now, option
@@ -78,6 +78,8 @@ RUNS_DIR = Path(__file__).resolve().parents[2] / "runs" / "ros"
 _POLL_S = 0.05
 """Longest wait between two looks at the results file; a process's exit ends the wait at once (the fork
 server's report)."""
+_SLOW_START_S = 2.0
+"""Without a first request this long after the launch, launch says once what the simulator still waits for."""
 _LOG_STAMP = re.compile(r"^\[(\w+)\] \[[0-9.]+\] ")
 """The level and wall-clock stamp that start each line of a node's ROS log."""
 _NODE_PACKAGES = ("aope_interfaces_py", "aope_sim_node", "aope_agents")
@@ -282,6 +284,31 @@ def failure_reason(path: Path) -> str:
     return "its log holds no error line"
 
 
+class _StartupWatch:
+    """Says once, on stderr, which agents the simulator still waits for when its first request is slow to come
+    (read from its log: each accepted announcement is a line there)."""
+
+    def __init__(self, sim_log: Path, launched_s: float) -> None:
+        self.sim_log = sim_log
+        self.launched_s = launched_s
+        self.done = False
+
+    def check(self) -> None:
+        waited_s = time.monotonic() - self.launched_s
+        if self.done or waited_s < _SLOW_START_S:
+            return
+        self.done = True
+        try:
+            log = self.sim_log.read_text(errors="replace")
+        except OSError:  # not started yet
+            log = ""
+        missing = [agent_node_name(agent) for agent in AgentId if f"{AGENT_NAMES[agent]} {ANNOUNCED_POLICY}" not in log]
+        if missing:  # the first request waits for all four
+            print(f"launch: no request {waited_s:.1f} s after the launch: the simulator waits for the policy"
+                  f" announcements of {', '.join(missing)} (loading their policies, or discovery; logs"
+                  f" {self.sim_log.parent})", file=sys.stderr, flush=True)
+
+
 class _ResultReader:
     """Follows the simulator's results file (one JSON line per finished episode)."""
 
@@ -405,10 +432,12 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
     try:
         deployment.start_all()
         sim = deployment.process(SIM_NODE)
+        startup = _StartupWatch(sim.log_path, launched_s)
         while True:
             for result in reader.poll():
                 if not config.quiet:
                     print(_result_line(result, config), flush=True)
+            startup.check()
             failed = deployment.first_failure()
             if failed is not None:
                 code = _early_end(failed)

@@ -1,7 +1,7 @@
 """The simulator node's parameters, and the order-set parameters every node of a deployment shares.
 
-Apart from the node (no ROS import), so that the launcher declares its options from these fields without
-loading rclpy.
+Apart from the node (no ROS import), so that the launcher declares its options from these fields (and reads the
+node's log, ANNOUNCED_POLICY) without loading rclpy.
 """
 
 from __future__ import annotations
@@ -12,7 +12,10 @@ from aope_interfaces_py.param_fields import ConfigError, config_field
 from aope_sim_node.sim.contract import SEED_LIMIT, episode_seeds
 from aope_sim_node.sim.orders import OrderSet, load_orders
 
-__all__ = ["OrderParameters", "SimConfig"]
+__all__ = ["ANNOUNCED_POLICY", "OrderParameters", "SimConfig"]
+
+ANNOUNCED_POLICY = "announced policy"
+"""The simulator's log says '<AGENT> announced policy …' for each announcement it accepts (launch reads it)."""
 
 
 @dataclass(frozen=True)

@@ -74,7 +74,7 @@ from aope_interfaces_py.param_fields import ConfigError
 from aope_interfaces_py.params import EXIT_CONFIG, declare_config, end_process, run_node, spin_until_done
 from aope_interfaces_py.qos import CLOCK_QOS, COMMAND_QOS, DECISION_QOS, EPISODE_QOS, LATCHED_READER_QOS
 from aope_interfaces_py.topics import AOPE_NAMESPACE, SIM_NODE, Topics
-from aope_sim_node.ros.config import SimConfig
+from aope_sim_node.ros.config import ANNOUNCED_POLICY, SimConfig
 from aope_sim_node.sim.contract import SEED_LIMIT, DecisionRequest, EpisodeEnd, episode_seeds
 from aope_sim_node.sim.simulator import Simulator
 
@@ -266,7 +266,7 @@ class SimNode(Node):
         self._refused.pop(agent, None)
         previous = self._policies.get(agent)
         self._policies[agent] = info
-        self.get_logger().info(f"{topic}: {AGENT_NAMES[agent]} announced policy {info.policy!r} (change "
+        self.get_logger().info(f"{topic}: {AGENT_NAMES[agent]} {ANNOUNCED_POLICY} {info.policy!r} (change "
                                f"{info.change}, from k {info.k_from}, rule features "
                                f"{'yes' if info.needs_rule_features else 'no'})")
         pending = self._pending
