@@ -126,6 +126,34 @@ def test_ctrl_c_stops_every_node_cleanly(tmp_path: Path) -> None:
     assert _gone(nodes) and segments and not leftover(segments)
 
 
+def test_sigterm_while_the_first_node_starts_stops_it_too(tmp_path: Path) -> None:
+    """SIGTERM while the launcher waits for the fork server to start its first node (the server imports the
+    node's module first): that node, started after the launcher stopped asking, is stopped too — it was left
+    running, and the launcher waited for it forever."""
+    run_dir = tmp_path / "run"
+    seen: set[int] = set()
+    with ros_environment(tmp_path) as env:
+        launcher = subprocess.Popen(
+            module_command("aope_agents.deploy.launch", "--policy", "first-valid", "--run-dir", str(run_dir)),
+            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=ROOT)
+        try:
+            wait_for(lambda: (run_dir / "fr.log").exists(), 60, "the request for the first node", poll_s=0.002)
+            launcher.send_signal(signal.SIGTERM)
+            deadline = time.monotonic() + 30
+            while launcher.poll() is None and time.monotonic() < deadline:
+                seen.update(launched_nodes(launcher.pid))
+                time.sleep(0.01)
+            output = launcher.communicate(timeout=1)[0].decode() if launcher.poll() is not None else ""
+        finally:
+            if launcher.poll() is None:
+                for pid in seen:  # what the launcher would not stop
+                    os.kill(pid, signal.SIGTERM)
+                launcher.kill()
+    assert launcher.returncode == 143, output
+    assert "SIGTERM received: stopping the nodes" in output
+    assert _gone(list(seen))
+
+
 @pytest.mark.parametrize("recorder", ["composed", "standalone"])
 def test_ctrl_c_while_recording_leaves_a_finished_bag(tmp_path: Path, recorder: str) -> None:
     out = tmp_path / "bag"

@@ -177,9 +177,16 @@ class ForkServer:
                     self.lost.add(pid)
 
     def close(self) -> None:
-        """After every node has ended: the server ends too."""
+        """After every node handed out has ended: the server ends too. A node it started that start() never handed
+        out (the supervisor was stopped while asking for it) gets SIGTERM here: the server would wait for it."""
         self._requests.close()
-        while not self._reports.closed:
+        while True:
+            for answer in self._unclaimed:
+                if isinstance(answer, int):
+                    NodeProcess(self, answer).send_signal(signal.SIGTERM)
+            self._unclaimed.clear()
+            if self._reports.closed:
+                break
             self.wait_for_reports(None)
         self._popen.stdout.close()  # type: ignore[union-attr]
 
