@@ -2,17 +2,19 @@
 
     scripts/bench_ros.sh --json out.json
 
-Runs scripts/launch.sh's deployment (five processes, a rule policy) on a domain id of its own, for LM and HM,
-and the same episodes headless in this process. Figures:
+Runs scripts/launch.sh's deployment (five processes, a rule policy or --policy) on a domain id of its own, for
+each of --orders (LM and HM; a policy bundled for LM only, `--policy cdsc`, needs `--orders LM`), and the same
+episodes headless in this process. Figures:
   p50_ms, p95_ms, p99_ms       round trip of a decision as the simulator node sees it (request published →
-                               valid answer received), over every decision of the LM and HM runs
+                               valid answer received), over every decision of the runs
   LM_s_per_episode, HM_s_...   median wall time from an episode's first request to its end
-  launch_to_first_request_s    median over every launch (the two above and --launches short LM ones) from
-                               starting the processes to the first request (imports, discovery,
-                               announcements); goal ≤ 1 s
+  launch_to_first_request_s    median over every launch (the ones above and --launches short ones of the first
+                               order set) from starting the processes to the first request (imports, policy
+                               loading, discovery, announcements); goal ≤ 1 s
   last_episode_to_exit_s       median over the same launches from the last episode's end to every process
                                stopped (the simulator's delivery wait, the nodes' shut-down); goal ≤ 0.3 s
-  headless_LM_s_per_episode    median wall time of the same LM episodes headless (Simulator + policy in Python)
+  headless_<O>_s_per_episode   median wall time of the first order set's episodes headless (Simulator + policy
+                               in Python)
 """
 
 from __future__ import annotations
@@ -47,6 +49,8 @@ class BenchRosConfig:
     json: str | None = option(None, help="write the figures to this JSON file")
     policy: str | None = option(None, help="policy spec of the agents (default: the best rule combination of each "
                                            "order set, as scripts/launch.sh)")
+    orders: str = option("LM,HM", help="the order sets, comma-separated (the start-up launches and the headless "
+                                       "reference use the first)")
     episodes: int = option(10, help="episodes per order set over ROS (seeds 1..N)")
     headless_episodes: int = option(20, help="episodes of the headless LM reference")
     launches: int = option(5, help="extra one-episode LM launches for the start-up and exit figures")
@@ -56,6 +60,15 @@ class BenchRosConfig:
             raise ValueError(f"--episodes and --headless-episodes must be >= 1 and --launches >= 0, got "
                              f"{self.episodes}, {self.headless_episodes}, {self.launches}")
         check_results_file("--json", self.json)
+        if not self.order_sets:
+            raise ValueError(f"--orders must name at least one order set, got {self.orders!r}")
+        for name in self.order_sets:  # a policy that does not fit an order set: said before any launch
+            orders = load_orders(name)
+            resolve(self.policy or default_policy(orders), orders)
+
+    @property
+    def order_sets(self) -> list[str]:
+        return [name.strip() for name in self.orders.split(",") if name.strip()]
 
 
 def _ros_run(config: BenchRosConfig, orders: str, episodes: int, run_dir: Path) -> tuple[list[dict[str, Any]],
@@ -72,7 +85,7 @@ def _ros_run(config: BenchRosConfig, orders: str, episodes: int, run_dir: Path) 
 
 def _headless_s_per_episode(config: BenchRosConfig) -> float:
     """The policy called from Python at each decision, as the agent nodes do (no built-in fast path)."""
-    orders = load_orders("LM")
+    orders = load_orders(config.order_sets[0])
     sim, policy = Simulator(orders), resolve(config.policy or default_policy(orders), orders)
     run_episode(sim, policy, 1)  # warm-up: first allocations
     times = []
@@ -87,9 +100,11 @@ def _run(config: BenchRosConfig, argv: list[str]) -> int:
     with tempfile.TemporaryDirectory(prefix="aope-bench-ros-") as work, claim_domain_id() as domain_id:
         os.environ["ROS_DOMAIN_ID"] = str(domain_id)
         os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-        results = {orders: _ros_run(config, orders, config.episodes, Path(work) / orders) for orders in ("LM", "HM")}
+        results = {orders: _ros_run(config, orders, config.episodes, Path(work) / orders)
+                   for orders in config.order_sets}
         launches = [ros for _, ros in results.values()]
-        launches += [_ros_run(config, "LM", 1, Path(work) / f"short{i}")[1] for i in range(config.launches)]
+        launches += [_ros_run(config, config.order_sets[0], 1, Path(work) / f"short{i}")[1]
+                     for i in range(config.launches)]
     samples = np.asarray([v for rows, _ in results.values() for r in rows for v in r["round_trip_samples_ms"]])
     figures: dict[str, Any] = {f"p{q}_ms": round(float(np.percentile(samples, q)), 4) for q in (50, 95, 99)}
     for orders, (rows, _) in results.items():
@@ -98,7 +113,7 @@ def _run(config: BenchRosConfig, argv: list[str]) -> int:
         values = [ros[key] for ros in launches]
         figures[name] = round(float(np.median(values)), 3)
         figures[f"{name}_all"] = [round(value, 3) for value in values]
-    figures["headless_LM_s_per_episode"] = round(_headless_s_per_episode(config), 5)
+    figures[f"headless_{config.order_sets[0]}_s_per_episode"] = round(_headless_s_per_episode(config), 5)
     figures["decisions"] = int(samples.size)
     figures["policy"] = {orders: config.policy or default_policy(load_orders(orders)) for orders in results}
     figures.update(provenance("aope_agents.bench.bench_ros", argv))
