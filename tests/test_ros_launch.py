@@ -10,6 +10,7 @@ import re
 import signal
 import subprocess
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -100,15 +101,21 @@ def _gone(pids: list[int]) -> bool:
     return not any(Path(f"/proc/{pid}").exists() for pid in pids)
 
 
-def _interrupt_paced_launch(tmp_path: Path, *options: str,
-                            after_s: float = 0.0) -> tuple[int, str, list[int], set[str]]:
-    """SIGINT to a paced launcher `after_s` after its first request: its exit code and output, the node pids, the
-    Fast DDS shared-memory files its nodes had open."""
+def _comm(pid: int) -> str:
+    return Path(f"/proc/{pid}/comm").read_text().strip()
+
+
+def _interrupt_paced_launch(tmp_path: Path, *options: str, after_s: float = 0.0,
+                            look: Callable[[list[int]], None] | None = None) -> tuple[int, str, list[int], set[str]]:
+    """SIGINT to a paced launcher `after_s` after its first request (once `look` has seen its nodes): its exit code
+    and output, the node pids, the Fast DDS shared-memory files its nodes had open."""
     segments: set[str] = set()
     with ros_environment(tmp_path) as env:
         launcher = _start_paced_launch(tmp_path, env, *options)
         try:
             nodes = _wait_for_first_request(launcher, tmp_path / "run", segments)
+            if look is not None:
+                look(nodes)
             time.sleep(after_s)
             launcher.send_signal(signal.SIGINT)
             output = launcher.communicate(timeout=60)[0].decode()
@@ -154,6 +161,25 @@ def test_sigterm_while_the_first_node_starts_stops_it_too(tmp_path: Path) -> Non
     assert _gone(list(seen))
 
 
+def _mapped_libraries(pid: int) -> set[str]:
+    return {Path(line.split()[-1]).name for line in Path(f"/proc/{pid}/maps").read_text().splitlines()
+            if line.endswith(".so") or ".so." in line}
+
+
+def test_no_node_of_a_learned_launch_loads_torch(tmp_path: Path) -> None:
+    """torch's import was most of a `--policy cdsc` launch's start-up, once in each agent: no node loads it now
+    (its libraries would be mapped)."""
+    libraries: dict[str, set[str]] = {}
+    code, output, _, _ = _interrupt_paced_launch(
+        tmp_path, "--policy", "cdsc", "--seed", "10001",
+        look=lambda nodes: libraries.update({_comm(pid): _mapped_libraries(pid) for pid in nodes}))
+    assert code == 130, output
+    assert sorted(libraries) == ["aope-fr", "aope-pc", "aope-pr1", "aope-pr2", "aope-sim"]
+    for node, names in libraries.items():
+        assert any(name.startswith("_core.") for name in names), (node, sorted(names))  # the actors' forward pass
+        assert not any(name.startswith(("libtorch", "libc10")) for name in names), (node, sorted(names))
+
+
 @pytest.mark.parametrize("recorder", ["composed", "standalone"])
 def test_ctrl_c_while_recording_leaves_a_finished_bag(tmp_path: Path, recorder: str) -> None:
     out = tmp_path / "bag"
@@ -186,10 +212,6 @@ def test_a_failing_node_stops_the_deployment(tmp_path: Path) -> None:
     assert launcher.returncode == 1, output
     assert "node pr2 exited with code 0 before the end" in output
     assert _gone(nodes) and not leftover(segments)
-
-
-def _comm(pid: int) -> str:
-    return Path(f"/proc/{pid}/comm").read_text().strip()
 
 
 @pytest.mark.parametrize(("victim", "code", "line"), [

@@ -8,7 +8,8 @@ There is no ROS launch system in the wheels (STACK.md), so this is a small proce
 forked from one process that imported their modules once (aope_agents.deploy.forkserver): start-up CPU on two
 cores. Discovery is by
 announcement: the simulator starts its first episode once the four agents' latched policy announcements (and,
-with --record, the recorder's ready announcement) arrived. The recorder runs in the simulator's process
+with --record, the recorder's ready announcement) arrived; 2 s after the launch without a first request, one
+line on stderr names the agents the simulator still waits for. The recorder runs in the simulator's process
 (aope_sim_node.recording.composed), or with --recorder standalone as a sixth process (aope_sim_node.recording.recorder).
 
 The five nodes get the run id (parameter run_id), which binds them into one deployment
