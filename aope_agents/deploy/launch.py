@@ -85,7 +85,7 @@ _LOG_STAMP = re.compile(r"^\[(\w+)\] \[[0-9.]+\] ")
 """The level and wall-clock stamp that start each line of a node's ROS log."""
 _NODE_PACKAGES = ("aope_interfaces_py", "aope_sim_node", "aope_agents")
 _SINGLE_THREADED = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")
-"""A node's numpy and torch work is on single decisions: a BLAS or OpenMP thread pool per process would only cost
+"""A node's numpy work is on single decisions: a BLAS or OpenMP thread pool per process would only cost
 start-up CPU (measured: ~0.12 s per node on 2 cores) and contend with the four other nodes."""
 
 

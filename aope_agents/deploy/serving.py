@@ -53,7 +53,7 @@ __all__ = ["DeploymentError", "ServedRequest", "ServingDeployment"]
 
 _SPIN_SLICE_S = 0.05
 _START_TIMEOUT_S = 120.0
-"""the deployment's start-up (five interpreters, torch in four) and the agents' first announcements"""
+"""the start-up (forking the nodes, loading their policies) and the agents' first announcements, on a loaded machine"""
 _SWAP_TIMEOUT_S = 60.0
 _REQUEST_TIMEOUT_S = 120.0
 _EPISODE_TIMEOUT_S = 10.0

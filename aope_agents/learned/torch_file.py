@@ -2,16 +2,16 @@
 
 torch.save (since PyTorch 1.6) writes a zip archive whose entries all sit under one directory <name>/:
 
-    <name>/data.pkl      a pickle of the saved object, each tensor in it rebuilt by
-                         torch._utils._rebuild_tensor_v2(storage, offset, size, stride, requires_grad, hooks[, metadata])
-                         from a storage given as the persistent id ('storage', torch.<Type>Storage, key, location, numel)
+    <name>/data.pkl      a pickle of the saved object, each tensor in it rebuilt by torch._utils.
+                         _rebuild_tensor_v2(storage, offset, size, stride, requires_grad, hooks[, metadata]) from
+                         a storage given as the persistent id ('storage', torch.<Type>Storage, key, location, numel)
     <name>/data/<key>    that storage's raw bytes, little-endian (as <name>/byteorder says, where present)
     <name>/version, …    torch's own bookkeeping (not needed here)
 
 read_tensors unpickles data.pkl with an Unpickler that knows nothing but dicts, OrderedDicts, tensors and their
 storages; any other global in the pickle is refused, so that a file cannot run code when it is read (torch.load
 runs what a pickle asks unless weights_only=True). It costs milliseconds where importing torch costs seconds of a
-launch's start-up, in each of the four agent processes (README, "Running over ROS 2"). Files in the format before
+launch's start-up, in each of the four agent processes (README, "Policies"). Files in the format before
 PyTorch 1.6, a bare pickle, are recognised (is_legacy_torch_file) and left to torch.
 """
 
@@ -35,7 +35,7 @@ _STORAGE_DTYPES = {
 """torch's storage types that numpy can hold, by class name (torch.<name>), with numpy's type code."""
 _PICKLE_ENTRY = re.compile(r"[^/]+/data\.pkl")
 _LEGACY_MAGIC = b"\x80\x02\x8a\x0a\x6c\xfc\x9c\x46\xf9\x20\x6a\xa8\x50\x19"
-"""The start of a file in torch's format before 1.6: protocol 2, then the pickled magic number 0x1950a86a20f9469cfc6c."""
+"""The start of a file in torch's format before 1.6: pickle protocol 2, then the magic number 0x1950a86a20f9469cfc6c."""
 
 
 class TorchFileError(ValueError):
@@ -53,7 +53,7 @@ def _rebuild_tensor(storage: np.ndarray, offset: int, size: tuple[int, ...], str
     """torch._utils._rebuild_tensor_v2: the view (offset, size, stride in elements) of a storage, as an array of its
     own (writable, C-contiguous); requires_grad, hooks and metadata mean nothing to an array."""
     if len(size) != len(stride) or offset < 0 or any(n < 0 for n in size) or any(s < 0 for s in stride):
-        raise TorchFileError(f"a tensor of size {list(size)}, stride {list(stride)} and offset {offset}")
+        raise TorchFileError(f"a tensor of impossible size {list(size)}, stride {list(stride)} or offset {offset}")
     if 0 in size:
         return np.zeros(size, storage.dtype)
     last = offset + sum((n - 1) * s for n, s in zip(size, stride))
