@@ -107,7 +107,8 @@ def test_a_checkpoint_file_that_is_not_tensors_is_refused_naming_the_file(tmp_pa
     (checkpoint / "actor_PC.pt").write_bytes(good[: len(good) // 2])
     with pytest.raises(CheckpointError) as cut:
         read_checkpoint(checkpoint)
-    assert str(cut.value) == f"{checkpoint / 'actor_PC.pt'}: not a zip archive (truncated, or not a PyTorch file)"
+    assert str(cut.value) == (f"{checkpoint / 'actor_PC.pt'}: truncated or corrupt ({len(good) // 2} bytes, not a"
+                              f" whole PyTorch file)")
     # one weight changed inside the archive: its checksum says so before any weight is used
     damaged = bytearray(good)
     damaged[good.index(b"data/0") + 200] ^= 0xFF

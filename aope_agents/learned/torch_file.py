@@ -110,9 +110,10 @@ def read_tensors(data: bytes) -> Any:
     says what is wrong, without the file's name (the caller knows it)."""
     try:
         archive = zipfile.ZipFile(io.BytesIO(data))
-    except zipfile.BadZipFile:
-        what = "torch's format before 1.6" if is_legacy_torch_file(data) else "truncated, or not a PyTorch file"
-        raise TorchFileError(f"not a zip archive ({what})") from None
+    except zipfile.BadZipFile:  # a zip archive's directory is at its end, which a cut file lacks
+        if is_legacy_torch_file(data):
+            raise TorchFileError("in torch's format before 1.6, not a zip archive") from None
+        raise TorchFileError(f"truncated or corrupt ({len(data)} bytes, not a whole PyTorch file)") from None
     with archive:
         pickles = [name for name in archive.namelist() if _PICKLE_ENTRY.fullmatch(name)]
         if len(pickles) != 1:
