@@ -303,7 +303,8 @@ class _StartupWatch:
             log = self.sim_log.read_text(errors="replace")
         except OSError:  # not started yet
             log = ""
-        missing = [agent_node_name(agent) for agent in AgentId if f"{AGENT_NAMES[agent]} {ANNOUNCED_POLICY}" not in log]
+        missing = [agent_node_name(agent) for agent in AgentId
+                   if f"{AGENT_NAMES[agent]} {ANNOUNCED_POLICY}" not in log]
         if missing:  # the first request waits for all four
             print(f"launch: no request {waited_s:.1f} s after the launch: the simulator waits for the policy"
                   f" announcements of {', '.join(missing)} (loading their policies, or discovery; logs"
