@@ -234,6 +234,10 @@ def test_a_node_killed_by_a_signal_makes_launch_exit_8(tmp_path: Path, victim: s
             ports = {port for node in nodes for port in mapped_ports(node)}
             os.kill(pid, signal.SIGKILL)
             output = launcher.communicate(timeout=60)[0].decode()
+            if victim == "fork server":
+                # its nodes end on its death signal, unwatched, and do not all remove their shared-memory files
+                wait_for(lambda: _gone(nodes), 10, "the nodes' end")
+                killed = set(segments)
         finally:
             if launcher.poll() is None:
                 launcher.kill()
@@ -244,8 +248,6 @@ def test_a_node_killed_by_a_signal_makes_launch_exit_8(tmp_path: Path, victim: s
     assert launcher.returncode == code, output
     said = [text for text in output.splitlines() if "killed by" in text or "fork server ended" in text]
     assert said == [line.format(run=tmp_path / "run", first="fr")], output
-    if victim == "fork server":  # without their server, the nodes end on its death signal, unwatched
-        wait_for(lambda: _gone(nodes), 10, "the nodes' end")
     assert _gone(nodes) and not leftover(segments)
 
 
