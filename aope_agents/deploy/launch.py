@@ -8,7 +8,8 @@ There is no ROS launch system in the wheels (STACK.md), so this is a small proce
 forked from one process that imported their modules once (aope_agents.deploy.forkserver): start-up CPU on two
 cores. Discovery is by
 announcement: the simulator starts its first episode once the four agents' latched policy announcements (and,
-with --record, the recorder's ready announcement) arrived. The recorder runs in the simulator's process
+with --record, the recorder's ready announcement) arrived; 2 s after the launch without a first request, one
+line on stderr names the agents the simulator still waits for. The recorder runs in the simulator's process
 (aope_sim_node.recording.composed), or with --recorder standalone as a sixth process (aope_sim_node.recording.recorder).
 
 The five nodes get the run id (parameter run_id), which binds them into one deployment
@@ -29,12 +30,12 @@ has the `episodes` list of evaluate.sh --json plus the ROS figures (start-up: la
 last episode end to every process stopped; episode wall times, round-trip latencies).
 
 Exit codes: 0 success; 1 an agent node (or the standalone recorder) exited before the end, a node could not
-be started, or episodes are
-missing; a failed simulator's own code passes through: 2 bad configuration, 3 agents missing at start, 4 agent
-lost mid-episode, 5 the composed recorder failed, 6 the composed recording lost a message or an episode end,
-7 a second simulator in the deployment (aope_sim_node.ros.node, aope_sim_node.recording.composed); 2 also for
-bad arguments; 130/143 stopped by SIGINT/SIGTERM
-(without --serve).
+be started, or episodes are missing; a failed simulator's own code passes through: 2 bad configuration, 3 agents
+missing at start, 4 agent lost mid-episode, 5 the composed recorder failed, 6 the composed recording lost a
+message or an episode end, 7 a second simulator in the deployment (aope_sim_node.ros.node,
+aope_sim_node.recording.composed); 2 also for bad arguments; 8 a node (the simulator too) was ended by a signal
+that launch did not send, said in one line (`launch: aope-sim killed by SIGKILL`); 130/143 stopped by
+SIGINT/SIGTERM (without --serve).
 """
 
 from __future__ import annotations
@@ -60,15 +61,18 @@ from aope_agents.policies.defaults import DEFAULT_POLICY, default_policy
 from aope_agents.policies.registry import JointPolicy, resolve
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 from aope_interfaces_py.topics import AOPE_NAMESPACE, RECORDER_NODE, SIM_NODE, agent_node_name, normalize_instance
-from aope_sim_node.ros.config import SimConfig
+from aope_sim_node.ros.config import ANNOUNCED_POLICY, SimConfig
 from aope_sim_node.sim.contract import EpisodeEnd, episode_line, episode_seeds
 from aope_sim_node.sim.orders import OrderDataError
 from aope_interfaces_py.cli import check_output_directory, check_output_file, command_main, exit_now, option
 from aope_agents.rollout.headless import OrdersConfig, episode_json, provenance, write_json_atomic
-from aope_agents.deploy.forkserver import ForkServer, ForkServerError, NodeProcess
+from aope_agents.deploy.forkserver import ForkServer, ForkServerError, NodeProcess, process_name
 
-__all__ = ["LaunchConfig", "Deployment", "failure_reason", "main"]
+__all__ = ["EXIT_NODE_KILLED", "LaunchConfig", "Deployment", "failure_reason", "main"]
 
+EXIT_NODE_KILLED = 8
+"""A node was ended by a signal this supervisor did not send (a node's own codes pass through, so a signal's
+negative returncode must not: it would come out as 256 - n)."""
 RECORDER_MODULE = "aope_sim_node.recording.recorder"
 RECORDERS = ("composed", "standalone")
 RUNS_DIR = Path(__file__).resolve().parents[2] / "runs" / "ros"
@@ -79,11 +83,13 @@ server's report)."""
 _PROGRESS_EVERY_S = 5.0
 """A running episode's sim time is shown (stderr) after every so many wall seconds of it: paced and slow episodes
 only, a fast lockstep one has ended long before."""
+_SLOW_START_S = 2.0
+"""Without a first request this long after the launch, launch says once what the simulator still waits for."""
 _LOG_STAMP = re.compile(r"^\[(\w+)\] \[[0-9.]+\] ")
 """The level and wall-clock stamp that start each line of a node's ROS log."""
 _NODE_PACKAGES = ("aope_interfaces_py", "aope_sim_node", "aope_agents")
 _SINGLE_THREADED = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")
-"""A node's numpy and torch work is on single decisions: a BLAS or OpenMP thread pool per process would only cost
+"""A node's numpy work is on single decisions: a BLAS or OpenMP thread pool per process would only cost
 start-up CPU (measured: ~0.12 s per node on 2 cores) and contend with the four other nodes."""
 
 
@@ -285,6 +291,32 @@ def failure_reason(path: Path) -> str:
     return "its log holds no error line"
 
 
+class _StartupWatch:
+    """Says once, on stderr, which agents the simulator still waits for when its first request is slow to come
+    (read from its log: each accepted announcement is a line there)."""
+
+    def __init__(self, sim_log: Path, launched_s: float) -> None:
+        self.sim_log = sim_log
+        self.launched_s = launched_s
+        self.done = False
+
+    def check(self) -> None:
+        waited_s = time.monotonic() - self.launched_s
+        if self.done or waited_s < _SLOW_START_S:
+            return
+        self.done = True
+        try:
+            log = self.sim_log.read_text(errors="replace")
+        except OSError:  # not started yet
+            log = ""
+        missing = [agent_node_name(agent) for agent in AgentId
+                   if f"{AGENT_NAMES[agent]} {ANNOUNCED_POLICY}" not in log]
+        if missing:  # the first request waits for all four
+            print(f"launch: no request {waited_s:.1f} s after the launch: the simulator waits for the policy"
+                  f" announcements of {', '.join(missing)} (loading their policies, or discovery; logs"
+                  f" {self.sim_log.parent})", file=sys.stderr, flush=True)
+
+
 class _ResultReader:
     """Follows the simulator's results file (one JSON line per finished episode)."""
 
@@ -374,6 +406,34 @@ def _summary(config: LaunchConfig, argv: list[str], run_dir: Path, run_id: int, 
     }
 
 
+def _signal_name(number: int) -> str:
+    try:
+        return signal.Signals(number).name
+    except ValueError:  # a real-time signal has no name of its own
+        return f"signal {number}"
+
+
+def _early_end(process: _Process) -> int:
+    """Say in one line why `process`, which has ended, did so before the deployment's end (a failure, or a signal
+    from outside); the launch's exit code."""
+    code = process.handle.wait()
+    if process.handle.lost:
+        print(f"launch: the fork server ended, and with it {process_name(process.name)} (see "
+              f"{process.handle.server.log_path})", file=sys.stderr)
+        return 1
+    if code < 0:
+        print(f"launch: {process_name(process.name)} killed by {_signal_name(-code)} (log {process.log_path})",
+              file=sys.stderr)
+        return EXIT_NODE_KILLED
+    if process.name == SIM_NODE:
+        print(f"launch: the simulator exited with code {code}: {failure_reason(process.log_path)} (log "
+              f"{process.log_path})", file=sys.stderr)
+        return code
+    print(f"launch: node {process.name} exited with code {code} before the end: {failure_reason(process.log_path)}"
+          f" (log {process.log_path})", file=sys.stderr)
+    return 1
+
+
 class _Stop(Exception):
     def __init__(self, signum: int) -> None:
         super().__init__(signal.Signals(signum).name)
@@ -408,24 +468,21 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
     try:
         deployment.start_all()
         sim = deployment.process(SIM_NODE)
+        startup = _StartupWatch(sim.log_path, launched_s)
         while True:
             for result in reader.poll():
                 if not config.quiet:
                     print(_result_line(result, config), flush=True)
             if not config.quiet and (line := progress.line(len(reader.results))):
                 print(line, file=sys.stderr, flush=True)
+            startup.check()
             failed = deployment.first_failure()
             if failed is not None:
-                print(f"launch: node {failed.name} exited with code {failed.handle.returncode} before the end: "
-                      f"{failure_reason(failed.log_path)} (log {failed.log_path})", file=sys.stderr)
-                code = 1
+                code = _early_end(failed)
                 break
             if sim.handle.poll() is not None:
                 reader.poll()
-                code = sim.handle.returncode
-                if code != 0:
-                    print(f"launch: the simulator exited with code {code}: {failure_reason(sim.log_path)} (log "
-                          f"{sim.log_path})", file=sys.stderr)
+                code = _early_end(sim) if sim.handle.returncode != 0 else 0
                 break
             deployment.wait_for_exit(deployment.processes, _POLL_S)
     except _Stop as stop:
