@@ -29,18 +29,19 @@ def _script(name: str, *args: str | Path, env: dict[str, str] | None = None,
 
 
 def test_every_script_help_names_the_script(capsys: pytest.CaptureFixture[str]) -> None:
-    """A script that only runs `python -m MODULE "$@"` is that module's main (called here: one interpreter's
-    imports instead of eighteen); the others run as they are."""
+    """A script that only runs `python -m MODULE "$@"` of a module with a main is that main (called here: one
+    interpreter's imports instead of eighteen); the others run as they are."""
     for script in sorted((ROOT / "scripts").glob("*.sh")):
         if script.name in _OWN_HELP:
             continue
         module = _EXEC_MODULE.search(script.read_text())
-        if module is None:
+        main = getattr(importlib.import_module(module.group(1)), "main", None) if module else None
+        if main is None:  # a script of its own, or a package's __main__ (which runs when imported)
             done = _script(script.name, "--help")
             code, out = done.returncode, done.stdout
         else:
             with pytest.raises(SystemExit) as exited:
-                importlib.import_module(module.group(1)).main(["--help"])
+                main(["--help"])
             code, out = exited.value.code, capsys.readouterr().out
         assert code == 0, script.name
         assert out.startswith(f"usage: {script.name} "), (script.name, out[:80])
