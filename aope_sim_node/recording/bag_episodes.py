@@ -49,6 +49,7 @@ __all__ = [
     "RequestColumns",
     "orders_from_bag",
     "read_episodes",
+    "replay_metadata",
     "select_rows",
     "write_replay_data",
 ]
@@ -744,24 +745,33 @@ def _check(record: EpisodeRecord, counted: Callable[[str], bool]) -> None:
 # --- replay data: what a renderer needs to re-simulate the recorded episodes -------------------------------------
 
 
+def replay_metadata(orders: OrderSet | None, values: dict[str, str]) -> dict[str, str]:
+    """The REPLAY_METADATA record: wire_version, the orders id, sha256 and t_ofs (when the order data is attached)
+    and the caller's values (run, seeds, policies, sim_version, ...)."""
+    metadata = {"wire_version": str(codec.WIRE_VERSION)}
+    if orders is not None:
+        metadata.update({"orders": orders.name, "orders_sha256": orders.sha256, "t_ofs": repr(orders.t_ofs),
+                         "n_ship": str(orders.n_ship), "n_type": str(orders.n_type), "n_items": str(orders.n_items)})
+    return metadata | values
+
+
 def write_replay_data(writer: BagFileWriter, orders: OrderSet | None, values: dict[str, str]) -> None:
     """Attach the order data (CSV in the authors' format, storage locations) and write the REPLAY_METADATA record
-    (wire_version, orders id, t_ofs and the caller's values: run, seeds, policies, sim_version, ...). The applied
-    actions and the seeds are in the messages themselves."""
-    metadata = {"wire_version": str(codec.WIRE_VERSION)}
+    (replay_metadata). Written before the first episode, so that a bag cut short still has them; the applied
+    actions and each episode's seed are in its messages (its start message comes first)."""
     if orders is not None:
         writer.attach(ORDERS_ATTACHMENT, "text/csv", orders.csv_text().encode())
         writer.attach(LOCATIONS_ATTACHMENT, "text/csv", orders.locations_text().encode())
-        metadata.update({"orders": orders.name, "orders_sha256": orders.sha256, "t_ofs": repr(orders.t_ofs),
-                         "n_ship": str(orders.n_ship), "n_type": str(orders.n_type), "n_items": str(orders.n_items)})
-    metadata.update(values)
-    writer.add_metadata(REPLAY_METADATA, metadata)
+    writer.add_metadata(REPLAY_METADATA, replay_metadata(orders, values))
 
 
 def orders_from_bag(file: McapFile) -> OrderSet:
-    """The order set a bag file was recorded with, rebuilt from its attachments and checked against its sha256."""
+    """The order set a bag file was recorded with, rebuilt from its attachments and checked against its sha256
+    (the last REPLAY_METADATA record's: a recorder writes one before the first episode and a fuller one at the
+    end, which names no order set when the episodes were of another one)."""
     metadata = file.metadata.get(REPLAY_METADATA)
-    if metadata is None or ORDERS_ATTACHMENT not in file.attachments or LOCATIONS_ATTACHMENT not in file.attachments:
+    if (metadata is None or "orders_sha256" not in metadata or ORDERS_ATTACHMENT not in file.attachments
+            or LOCATIONS_ATTACHMENT not in file.attachments):
         raise BagError(f"{file.path}: no order data attached (record {REPLAY_METADATA!r} and "
                        f"{ORDERS_ATTACHMENT}/{LOCATIONS_ATTACHMENT})")
     name = re.sub(r"[^A-Za-z0-9_.-]", "_", metadata.get("orders", "orders"))

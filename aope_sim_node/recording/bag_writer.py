@@ -23,6 +23,9 @@ waiting: such chunks hold no memory until they are built, so they queue up freel
 
 Salvage: EpisodeChunks lays the recorder's bursts and the collector's batches out so that every chunk ends with an
 episode's end (or holds only the one in flight): a file cut short keeps every episode that ended before the cut.
+The file is buffered (1 MiB) and chunks wait in the compression pool, so what a process killed with SIGKILL leaves
+is what flush() made it hand to the OS (with fsync=True, to the disk as well): the recorder flushes after each
+burst that holds an episode's end, before that end is reported.
 
 Time: this module never reads a clock. Callers pass log_time/publish_time in ns, computed from sim ticks by the
 one rule of aope_sim_node.recording.wire_blocks.stamps_ns (aope_interfaces_py.agents.tick_to_ns of the sim tick).
@@ -478,8 +481,12 @@ class BagFileWriter:
         chunk_bytes: int = 4 << 20,
         compression_threads: int = 2,
         library: str = LIBRARY,
+        fsync: bool = False,
     ) -> None:
+        """`fsync`: flush() and finish() also make the OS write the file to the disk (a recorder of a deployment:
+        what it reported survives a crash of the machine too)."""
         self.path = Path(path)
+        self.fsync = fsync
         self.zstd_level = zstd_level
         self.chunk_bytes = chunk_bytes
         self.compression_threads = max(1, compression_threads)
@@ -627,6 +634,16 @@ class BagFileWriter:
         self._require_open()
         self._flush_chunk()
 
+    def flush(self) -> None:
+        """Write every message added so far (ending the chunk being built and waiting for the compression pool) and
+        hand the file's bytes to the OS, and with fsync to the disk: a process killed afterwards leaves them in the
+        file, where the salvage reader finds them."""
+        self._require_open()
+        self._flush_chunk()
+        self._drain_chunks()
+        self._sync()
+        self._raise_failed_build()
+
     def attach(self, name: str, media_type: str, data: bytes, log_time_ns: int = 0) -> None:
         """An MCAP attachment (e.g. the order data a renderer needs to re-simulate)."""
         self._require_open()
@@ -677,6 +694,7 @@ class BagFileWriter:
             self.add_metadata(ROSBAG2_METADATA_RECORD, {"serialized_metadata": serialized, "ros_distro": ROS_DISTRO})
             self._emit_record(DataEnd(data_section_crc=0))
             self._write_summary()
+            self._sync()
         finally:
             self._finished = True
             if self._pool is not None:
@@ -772,6 +790,12 @@ class BagFileWriter:
         if self._pool is None:
             raise BagError(f"{self.path}: writer is not started")
         return self._pool
+
+    def _sync(self) -> None:
+        file = self._open_file()
+        file.flush()
+        if self.fsync:
+            os.fsync(file.fileno())
 
     def _emit(self, data: bytes | memoryview) -> None:
         self._open_file().write(data)
@@ -913,11 +937,12 @@ class EpisodeChunks:
 
     Both bag writers (the recorder's bursts, the collector's batches) queue their writes here — closures that write
     blocks of one episode's messages (or of none) — and write() does them: first those of no episode, then
-    episode by episode in uid order, each as a chunk of the messages a reader may skip (answers and /clock:
-    read_episodes(skip_answers=True) then need not decompress it), then its start, its other messages and its end,
-    after which the chunk ends (so the episode's start shares a chunk with its first decisions, and the next
-    episode begins a chunk of its own). A caller that writes several episodes at once (the collector's lockstep
-    batch) may give them all one uid: they then share their chunks, and a cut loses them together."""
+    episode by episode in uid order, each as its start (which carries its seed, orders and policies: what
+    re-simulating it needs, ahead of all its other messages), a chunk of the messages a reader may skip (answers
+    and /clock: read_episodes(skip_answers=True) then need not decompress it), its other messages and its end,
+    after which the chunk ends (so the next episode begins a chunk of its own). A caller that writes several
+    episodes at once (the collector's lockstep batch) may give them all one uid: they then share their chunks, and
+    a cut loses them together."""
 
     def __init__(self, writer: BagFileWriter) -> None:
         self.writer = writer
@@ -939,13 +964,16 @@ class EpisodeChunks:
             write()
         for uid in sorted(episodes):
             writes = episodes[uid]
+            for write in [write for part, skip, write in writes if part == EPISODE_START and not skip]:
+                write()
             skippable = [write for _, skip, write in writes if skip]
             if skippable:
                 self.writer.end_chunk()
                 for write in skippable:
                     write()
                 self.writer.end_chunk()
-            for _, _, write in sorted((entry for entry in writes if not entry[1]), key=lambda entry: entry[0]):
+            for _, _, write in sorted((entry for entry in writes if not entry[1] and entry[0] != EPISODE_START),
+                                      key=lambda entry: entry[0]):
                 write()
             if any(part == EPISODE_END for part, _, _ in writes):
                 self.writer.end_chunk()

@@ -13,7 +13,9 @@ own that subscribes to every topic, like scripts/record.sh, and writes the same 
 Parameters: those of aope_sim_node.ros.node and aope_sim_node.recording.recorder (`orders` and `locations` are shared). The
 recorder runs on a thread of its own and takes its messages in bursts, as the standalone one does, but every
 poll_period_s = 0.5 s by default (recorder.ComposedRecorderConfig); once the simulator is done (or on
-SIGINT/SIGTERM) it drains what is in flight and finishes the bag. Exit code: the
+SIGINT/SIGTERM) it drains what is in flight and finishes the bag. The simulator writes and logs an episode's result
+only once the recorder has the episode in the bag file, flushed and synced (recorder.RecorderNode.when_recorded):
+a crash of this process never loses an episode whose result was shown. Exit code: the
 simulator's (aope_sim_node.ros.node); 5 if the recorder failed while recording (the simulator stops then); 6 if the
 simulator succeeded but the recording lost messages (or an episode's end). With split_requests:=true the bags are
 split by run_episodes request (aope_sim_node.recording.recorder).
@@ -101,6 +103,7 @@ def main(argv: list[str] | None = None) -> int:
         sim = SimNode()
         recorder = RecorderNode(in_process_topics=sim.tapped_topics(), config_class=ComposedRecorderConfig)
         sim.tap = recorder.deliver
+        sim.when_recorded = recorder.when_recorded
         if recorder.split_requests:
             sim.on_request_done = recorder.finish_request_bag
         thread = _RecorderThread(recorder, sim)

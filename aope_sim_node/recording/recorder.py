@@ -21,6 +21,13 @@ the compiled core, wire_blocks.DecisionStamper, without the GIL: the simulator's
 goes on meanwhile. Each burst is written episode by episode (bag_writer.EpisodeChunks), so that a bag cut short
 keeps every episode that ended before the cut.
 
+Crash safety: the order data (parameter `orders`) is attached at the start of the file, and each episode's
+start message, which carries its seed, comes before its other messages. After a burst that completes an episode
+(its end and every message the end counts recorded), the file is flushed and synced (BagFileWriter.flush, on the
+recorder's thread), and only then is the episode reported: composed, the simulator writes and prints its result
+(when_recorded); standalone, the recorder logs `episode E seed S (run R): in the bag file`. So a recorder killed
+at any moment leaves a bag whose salvage read keeps every episode reported, and can re-simulate it.
+
 No loss: every episode end message lists what the simulator published and received (the agents' answers) on each
 topic during the episode; at the end of the recording the recorder compares those counts with what it recorded of
 that episode (for /clock, over the whole recording), writes the result as the `aope.recorder` metadata record and
@@ -50,7 +57,7 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Collection
+from collections.abc import Callable, Collection
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -82,7 +89,12 @@ from aope_sim_node.recording.bag_writer import (
     TopicSpec,
     write_bag_metadata,
 )
-from aope_sim_node.recording.bag_episodes import RECORDER_METADATA, write_replay_data
+from aope_sim_node.recording.bag_episodes import (
+    RECORDER_METADATA,
+    REPLAY_METADATA,
+    replay_metadata,
+    write_replay_data,
+)
 from aope_sim_node.sim.orders import OrderDataError, OrderSet, load_orders
 from aope_sim_node.recording.wire_blocks import CLOCK_MESSAGE_BYTES, DecisionStamper, LayoutCache, decode_block
 
@@ -166,6 +178,12 @@ class LossCheck:
         """An episode's end was recorded, with its messages per topic (EpisodeEndMsg.message_counts)."""
         self.expected[uid] = expected
 
+    def whole(self, uid: Uid) -> bool:
+        """Whether every message of the ended episode `uid` that its end counts is recorded (/clock aside: its
+        messages carry no uid)."""
+        return all(self.recorded.get((uid, topic), 0) >= count for topic, count in self.expected[uid].items()
+                   if topic != self.clock_topic)
+
     def report(self) -> dict[str, str]:
         """lost_messages, episodes_checked, episodes_unfinished (recorded in part, but no end recorded: stopped
         mid-episode, or the end was lost — which no counts can tell) and, per topic with losses,
@@ -220,6 +238,8 @@ class RecorderNode(Node):
         self.split_requests = isinstance(self.config, ComposedRecorderConfig) and self.config.split_requests
         self.incomplete_bags: list[Path] = []
         """split_requests: the request bags finished with losses or unfinished episodes"""
+        self._on_recorded: dict[Uid, Callable[[], None]] = {}
+        """per episode uid, what reports it once it is in the bag file (when_recorded)"""
         self._lock = threading.RLock()
         """held by a burst and by finishing a bag: the simulator's thread finishes request bags"""
         self._layouts = LayoutCache()
@@ -253,10 +273,15 @@ class RecorderNode(Node):
         """Begin a bag: its file, its channels (one per topic) and its episodes' bookkeeping."""
         self.directory = directory
         self.writer = BagFileWriter(directory / f"{directory.name}_0.mcap", zstd_level=self.config.zstd_level,
-                                    chunk_bytes=self.config.chunk_bytes).start()
+                                    chunk_bytes=self.config.chunk_bytes, fsync=True).start()
         for spec in self.topics.all():
             self._channels[spec.name] = self.writer.add_topic(
                 TopicSpec(spec.name, spec.type_name, OfferedQos.from_profile(PROFILES[spec.qos])))
+        # the order data first, on disk before any episode: a bag cut short can still be re-simulated
+        write_replay_data(self.writer, self.orders, {})
+        self.writer.flush()
+        self._unreported: list[Uid] = []
+        """the episodes whose end was recorded, not yet reported as in the file (_report_recorded)"""
         self.loss = LossCheck(self.topics.clock)
         self._starts: list[codec.EpisodeStartMsg] = []
         self._announced: dict[str, dict[str, dict[str, str]]] = {}
@@ -316,6 +341,13 @@ class RecorderNode(Node):
         self._ready_pub = self.create_publisher(float_array, self.topics.recorder_ready, LATCHED_QOS)
         self.get_logger().info("a simulator or agent publisher is gone: not ready until it is matched again")
 
+    def when_recorded(self, uid: Uid, report: Callable[[], None]) -> None:
+        """Call report() once episode `uid` is in the bag file — its end and every message the end counts recorded,
+        written and synced — on the recorder's thread, or at the latest when the bag is finished (then also when
+        messages of it were lost). Call it before the episode's end is delivered. An ended episode nobody asked
+        about is logged instead."""
+        self._on_recorded[uid] = report
+
     def deliver(self, topic: str, payload: bytes) -> None:
         """Hand over a message sent or received by a node of this process (any thread): recorded with the next
         burst."""
@@ -351,6 +383,26 @@ class RecorderNode(Node):
                 since = np.array([taken_s for _, taken_s in held] + [now] * (len(taken[topic]) - len(held)))
                 self._record(topic, taken[topic], chunks, None if final else since)
         chunks.write()
+        if not final:
+            self._report_recorded()
+
+    def _report_recorded(self, finished: bool = False) -> None:
+        """Report the ended episodes that are whole in the bag (LossCheck.whole; none while an answer is held back)
+        once the file is flushed and synced: their results are printed, or this recorder logs them, only when a
+        process killed afterwards leaves them in its bag. `finished`: the bag is finished, report every one."""
+        ready = [uid for uid in self._unreported if finished or (not self._held and self.loss.whole(uid))]
+        if not ready:
+            return
+        if not finished:
+            self.writer.flush()
+        self._unreported = [uid for uid in self._unreported if uid not in ready]
+        for uid in ready:
+            report = self._on_recorded.pop(uid, None)
+            if report is not None:
+                report()
+            else:
+                whole = "" if self.loss.whole(uid) else " (without all its messages)"
+                self.get_logger().info(f"episode {uid[1]} seed {uid[2]} (run {uid[0]}): in the bag file{whole}")
 
     def _on_message(self, topic: str, data: bytes) -> None:
         """The executor's path, for a message that arrives between two bursts: kept for the next one (recorded
@@ -457,6 +509,7 @@ class RecorderNode(Node):
                 end = codec.decode(group.layout.ros_message(group.values[0]), codec.EpisodeEndMsg)
                 uid = (end.run, end.episode, end.seed)
                 self.loss.episode_end(uid, end.message_counts())
+                self._unreported.append(uid)
                 return uid, end.t_end
         except codec.CodecError:
             pass
@@ -477,6 +530,7 @@ class RecorderNode(Node):
         finally:
             info = self.writer.finish()
             write_bag_metadata(self.directory, [info])
+        self._report_recorded(finished=True)
         lost = int(report["lost_messages"])
         log = self.get_logger().error if recording_incomplete(report) else self.get_logger().info
         details = ", ".join(f"{key[5:]} {value}" for key, value in report.items() if key.startswith("lost."))
@@ -489,12 +543,14 @@ class RecorderNode(Node):
         return report
 
     def _write_replay_data(self) -> None:
+        """The REPLAY_METADATA record again, with what the episodes told (the order data is attached at the start
+        of the file)."""
         orders = self.orders
         if orders is not None and any(start.orders_sha256 != orders.sha256 for start in self._starts):
             self.get_logger().error(f"parameter 'orders' {orders.name} ({orders.sha256}) is not the order set of "
-                                    "the recorded episodes: no order data attached")
+                                    "the recorded episodes: its order data is not theirs")
             orders = None
-        write_replay_data(self.writer, orders, {
+        self.writer.add_metadata(REPLAY_METADATA, replay_metadata(orders, {
             "run": ",".join(sorted({str(start.run) for start in self._starts})),
             "seeds": ",".join(str(start.seed) for start in self._starts),
             "sim_version": ",".join(sorted({start.sim_version for start in self._starts})),
@@ -504,7 +560,7 @@ class RecorderNode(Node):
             "policy_provenance": json.dumps({agent: entries[0] if len(entries) == 1 else entries
                                              for agent, entries in ((agent, list(by_id.values()))
                                                                     for agent, by_id in self._announced.items())}),
-        })
+        }))
 
 
 class StopFlag:

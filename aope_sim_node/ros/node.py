@@ -29,6 +29,7 @@ when a second simulator of its run appears. Exit codes: 0 done, 2 bad configurat
 
 from __future__ import annotations
 
+import functools
 import importlib.metadata
 import json
 import math
@@ -155,6 +156,10 @@ class SimNode(Node):
         """Gets (topic, CDR bytes) of every message this node publishes, just before it goes out, and of every
         answer it receives, before anything else is done with it: the recorder in this process
         (aope_sim_node.recording.composed)."""
+        self.when_recorded: Callable[[tuple[int, int, int], Callable[[], None]], None] | None = None
+        """With the composed recorder: given an ended episode's uid (before its end goes out) and the function that
+        writes and logs its result, calls that function once the episode is in the bag file
+        (recorder.RecorderNode.when_recorded), so that a result is never shown for an episode a crash can lose."""
         self.on_request_done: Callable[[int], str] | None = None
         """Called with a request id once the request's last episode ended, before run_episodes_done goes out;
         returns the request's closed bag (the composed recorder splitting its bags by request)."""
@@ -612,10 +617,6 @@ class SimNode(Node):
             makespan_s=end.makespan_s, decisions=dict(end.decisions), rejected=episode.rejected,
             duplicates=episode.duplicates, resent=episode.resent, published=episode.published,
             received=episode.received)
-        self._send(self._end_pub, self.topics.episode_end, encode_serialized(message), counted=True)
-        if episode.trace is not None:
-            episode.trace.end(end.t_end, end.makespan_s, end.decisions)
-            episode.trace.close()
         result = {
             "seed": end.seed, "makespan_s": end.makespan_s, "t_end": end.t_end, "decisions": dict(end.decisions),
             "run": self.config.run_id, "episode": episode.index, "wall_s": wall_s,
@@ -625,15 +626,20 @@ class SimNode(Node):
             "round_trip_ms": _percentiles(episode.round_trips_ms),
             "round_trip_samples_ms": [round(v, 4) for v in episode.round_trips_ms],
         }
-        if self._results is not None:
-            with self._results.open("a", encoding="utf-8") as stream:
-                stream.write(json.dumps(result) + "\n")
         latency = result["round_trip_ms"]
-        self.get_logger().info(
+        report = functools.partial(self._report, result, (
             f"episode {episode.index} seed {end.seed}: makespan {end.makespan_s:.1f} s (t_end {end.t_end}), "
             f"{end.n_decisions} decisions, wall {wall_s:.3f} s, round trip p50 {latency.get('p50', math.nan):.3f} "
             f"ms p99 {latency.get('p99', math.nan):.3f} ms, rejected {sum(episode.rejected.values())}, duplicates "
-            f"{episode.duplicates}, re-sent {episode.resent}")
+            f"{episode.duplicates}, re-sent {episode.resent}"))
+        if self.when_recorded is not None:
+            self.when_recorded((message.run, message.episode, message.seed), report)
+        self._send(self._end_pub, self.topics.episode_end, encode_serialized(message), counted=True)
+        if episode.trace is not None:
+            episode.trace.end(end.t_end, end.makespan_s, end.decisions)
+            episode.trace.close()
+        if self.when_recorded is None:
+            report()
         self._episode = None
         if episode.request_id is not None:
             self._requests[episode.request_id][0] -= 1
@@ -644,6 +650,13 @@ class SimNode(Node):
         elif not self.config.serve and not self.finished.done():
             self.finished.set_result(0)
 
+
+    def _report(self, result: dict[str, Any], line: str) -> None:
+        """An ended episode's result: a line of the results file (what launch.sh prints) and of the log."""
+        if self._results is not None:
+            with self._results.open("a", encoding="utf-8") as stream:
+                stream.write(json.dumps(result) + "\n")
+        self.get_logger().info(line)
 
     def _request_done(self, request_id: int) -> None:
         _, episodes = self._requests.pop(request_id)
