@@ -144,7 +144,7 @@ def test_a_killed_standalone_recorder_keeps_every_episode_it_logged(tmp_path: Pa
                      "the recorder's bag file")
             launcher = _launch(tmp_path, env, "--episodes", "6")
             try:
-                wait_for(lambda: len(_LOGGED.findall(log_path.read_text())) >= 2, 120,
+                wait_for(lambda: len(_LOGGED.findall(log_path.read_text())) >= 2, 60,
                          "the recorder's log of a second episode in its bag file", poll_s=0.01)
                 os.killpg(recorder.pid, signal.SIGKILL)
                 recorder.wait()
