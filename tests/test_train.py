@@ -191,10 +191,11 @@ def test_from_a_bag_recorded_over_ros_with_the_runs_checkpoint(tmp_path: Path) -
                            "--policy", f"ckpt:{out}", "--record", str(bags / "ros_bag"),
                            "--run-dir", str(tmp_path / "ros_run")), env, timeout_s=180.0)
     assert code == 0, output
-    # the bag names the policies' source (an independent reader: the mcap library)
+    # the bag names the policies' source (an independent reader: the mcap library) in its last replay record (the
+    # first, written before any episode, holds the order data's)
     (mcap_file,) = (bags / "ros_bag").glob("*.mcap")
     with mcap_file.open("rb") as stream:
-        replay = next(record for record in make_reader(stream).iter_metadata() if record.name == REPLAY_METADATA)
+        *_, replay = (record for record in make_reader(stream).iter_metadata() if record.name == REPLAY_METADATA)
     provenance = json.loads(replay.metadata["policy_provenance"])
     assert set(provenance) == {"FR", "PC", "PR1", "PR2"}
     for entry in provenance.values():

@@ -57,7 +57,9 @@ __all__ = [
 RECORDER_METADATA = "aope.recorder"
 """MCAP Metadata record in which the recorder reports its no-loss check (lost_messages, per-topic counts)."""
 REPLAY_METADATA = "aope"
-"""MCAP Metadata record with what re-simulating the bag's episodes needs besides its messages."""
+"""MCAP Metadata record with what re-simulating the bag's episodes needs besides its messages. A recorder writes it
+before the first episode (with the order data) and again, with the run's seeds and policies, when the bag is
+finished: the last one counts."""
 ORDERS_ATTACHMENT = "orders.csv"
 LOCATIONS_ATTACHMENT = "locations.csv"
 
