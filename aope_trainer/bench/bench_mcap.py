@@ -15,6 +15,11 @@
                              as a process of its own
   write_transitions_per_s    headless bag writing: 64 LM episodes held in memory (~40k decisions) → one .mcap file
   read_transitions_per_s     reading that bag (from the file, in a fresh process) into training transitions
+  flush_cpu_ms_per_episode   what the recorder's crash safety costs: process CPU per episode of writing the LM
+                             episodes one by one with BagFileWriter.flush() (pool drained, file flushed and synced)
+                             after each, as the recorder does before an episode is reported, minus the same writes
+                             without it (alternating, medians of --repeats each); flush_wall_ms the flush's own
+                             median wall time (on the recorder's thread, not the simulator's)
   lost_messages_100_episodes messages the simulator published but the recording lacks, over 100 recorded episodes
 
 Each run of the ROS deployment is scripts/launch.sh's (aope_agents.deploy.launch: simulator node, four agent nodes,
@@ -167,6 +172,33 @@ def _headless_figures(config: BenchConfig, work: Path) -> dict[str, float]:
             "read_transitions_per_s": batch.n_decisions / min(reads)}
 
 
+def _flush_figures(config: BenchConfig, work: Path) -> dict[str, float]:
+    from aope_sim_node.sim.orders import load_orders
+
+    orders = load_orders(config.orders)
+    policy = resolve(config.policy, orders)
+    simulator = VecSimulator(orders, 1)
+    batches = [simulate_batch(simulator, policy, [seed], episode)
+               for episode, seed in enumerate(episode_seeds(config.seed, config.throughput_episodes))]
+    cpu: dict[bool, list[float]] = {True: [], False: []}
+    flush_walls = []
+    for repeat in range(2 * config.repeats):
+        flushing = repeat % 2 == 0
+        started = time.process_time()
+        with BagFileWriter(work / f"flush{repeat}.mcap", fsync=True) as writer:
+            out = EpisodeBagWriter(writer, orders, Topics(""), 0, simulator.backend)
+            out.write_policy_infos(policy)
+            for batch in batches:
+                out.write_batch(batch)
+                if flushing:
+                    flush_started = time.perf_counter()
+                    writer.flush()
+                    flush_walls.append(time.perf_counter() - flush_started)
+        cpu[flushing].append(time.process_time() - started)
+    added = (float(np.median(cpu[True])) - float(np.median(cpu[False]))) / len(batches)
+    return {"flush_cpu_ms_per_episode": 1e3 * added, "flush_wall_ms": 1e3 * float(np.median(flush_walls))}
+
+
 _OVERHEAD_SETTINGS = ("plain", "composed", "standalone")
 """No recorder; launch.sh --record's default recorder, in the simulator's process; the recorder as a process."""
 
@@ -189,6 +221,9 @@ def main(argv: list[str] | None = None) -> int:
         figures: dict[str, Any] = _headless_figures(config, work)
         print(f"headless: {figures['transitions']} transitions, {figures['bag_mb']:.1f} MB, write "
               f"{figures['write_transitions_per_s']:.0f}/s, read {figures['read_transitions_per_s']:.0f}/s", flush=True)
+        figures.update(_flush_figures(config, work))
+        print(f"flush after each episode: {figures['flush_cpu_ms_per_episode']:+.2f} ms of CPU per episode, the flush "
+              f"{figures['flush_wall_ms']:.2f} ms of wall time (median)", flush=True)
         # alternate the settings, so that a change of the machine's load hits all alike
         walls: dict[str, list[float]] = {setting: [] for setting in _OVERHEAD_SETTINGS}
         for round_index in range(config.overhead_rounds):
