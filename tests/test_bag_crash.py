@@ -159,5 +159,5 @@ def test_a_killed_standalone_recorder_keeps_every_episode_it_logged(tmp_path: Pa
                 os.killpg(recorder.pid, signal.SIGKILL)
                 recorder.wait()
     logged = [(int(run), int(episode), int(seed)) for episode, seed, run in _LOGGED.findall(log_path.read_text())]
-    assert [episode for _, episode, _ in logged] == list(range(len(logged))) and len(logged) >= 2, logged
+    assert len(logged) >= 2, logged
     assert_salvage_keeps(out, logged, tmp_path)

@@ -12,10 +12,13 @@ import pytest
 from aope_agents.policies.registry import resolve
 from mcap.reader import make_reader
 
-from aope_sim_node.recording.bag_episodes import read_episodes
-from aope_sim_node.recording.bag_writer import CHUNK_CRC_FRAME
+from aope_interfaces_py.topics import Topics
+from aope_sim_node.recording.bag_episodes import orders_from_bag, read_episodes, write_replay_data
+from aope_sim_node.recording.bag_writer import CHUNK_CRC_FRAME, BagFileWriter
 from aope_sim_node.recording.bag_reader import BagCorruptError, bag_files, read_mcap
-from aope_trainer.data.collector import Collector, CollectorConfig
+from aope_sim_node.sim.orders import load_orders
+from aope_sim_node.sim.simulator import VecSimulator
+from aope_trainer.data.collector import Collector, CollectorConfig, EpisodeBagWriter, simulate_batch
 from aope_trainer.data.dataset import IncompleteEpisodeWarning, read_dataset
 
 
@@ -65,6 +68,25 @@ def test_a_collection_cut_anywhere_keeps_every_episode_before_the_cut(tmp_path: 
     kept = assert_salvage_loses_only_the_episode_in_flight(out, tmp_path, [i / 20 for i in range(1, 20)],
                                                            in_flight=lockstep)
     assert kept[9] >= 2 and kept[-1] >= 6 - lockstep, kept  # at half the size about half the six episodes
+
+
+def test_what_flush_wrote_is_in_the_file_before_it_is_finished(tmp_path: Path) -> None:
+    """BagFileWriter.flush(): the file as a process killed right after it leaves it (a copy of the open file)
+    salvages every episode written before the flush, with the order data written before the first."""
+    orders = load_orders("LM")
+    policy = resolve("first-valid")
+    simulator = VecSimulator(orders, 1)
+    with BagFileWriter(tmp_path / "open.mcap", fsync=True) as writer:
+        out = EpisodeBagWriter(writer, orders, Topics(""), 0, simulator.backend)
+        write_replay_data(writer, orders, {})
+        out.write_policy_infos(policy)
+        for seed in (1, 2):
+            out.write_batch(simulate_batch(simulator, policy, [seed], seed - 1))
+        writer.flush()
+        shutil.copy(writer.path, tmp_path / "killed.mcap")
+    salvaged = read_episodes(tmp_path / "killed.mcap", salvage=True)
+    assert [(record.seed, record.complete) for record in salvaged.episodes] == [(1, True), (2, True)]
+    assert orders_from_bag(salvaged.files[0]).sha256 == orders.sha256
 
 
 def _copy(bag: Path, tmp_path: Path) -> Path:
