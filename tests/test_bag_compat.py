@@ -10,6 +10,7 @@ import numpy as np
 
 from aope_agents.policies.registry import resolve
 from aope_interfaces_py.agents import AgentId
+from aope_sim_node.recording.bag_episodes import orders_from_bag, read_episodes
 from aope_sim_node.sim.orders import load_orders
 from aope_trainer.data.collector import Collector, CollectorConfig
 from aope_trainer.data.dataset import read_dataset
@@ -23,6 +24,7 @@ def test_a_version_1_bag_gives_the_transitions_of_a_new_one(tmp_path: Path) -> N
         collector.collect(resolve("F3-P7-R4-S2", load_orders("LM")), [5], tmp_path / "new")
     old, new = read_dataset(OLD_BAG), read_dataset(tmp_path / "new")
     assert [e.t_end for e in old.episodes] == [e.t_end for e in new.episodes] == [33393]
+    assert orders_from_bag(read_episodes(OLD_BAG).files[0]).sha256 == load_orders("LM").sha256  # its replay data
     for agent in AgentId:
         a, b = old.agent(agent), new.agent(agent)
         for field in ("k", "frame", "actor_input", "mask", "action", "global_state", "reward_illr", "reward_cdic"):

@@ -770,7 +770,8 @@ def write_replay_data(writer: BagFileWriter, orders: OrderSet | None, values: di
 def orders_from_bag(file: McapFile) -> OrderSet:
     """The order set a bag file was recorded with, rebuilt from its attachments and checked against its sha256
     (the last REPLAY_METADATA record's: a recorder writes one before the first episode and a fuller one at the
-    end, which names no order set when the episodes were of another one)."""
+    end, which names no order set when the episodes were of another one). A bag cut short has only the first:
+    re-simulate an episode with it when its start message's orders_sha256 is the same."""
     metadata = file.metadata.get(REPLAY_METADATA)
     if (metadata is None or "orders_sha256" not in metadata or ORDERS_ATTACHMENT not in file.attachments
             or LOCATIONS_ATTACHMENT not in file.attachments):
