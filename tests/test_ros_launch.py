@@ -38,6 +38,7 @@ from aope_sim_node.recording.bag_reader import read_bag
 from aope_sim_node.ros.node import trace_file_name
 from aope_sim_node.sim.orders import load_orders
 from aope_agents.deploy.launch import EXIT_NODE_KILLED
+from aope_agents.policies.defaults import default_policy
 from aope_agents.rollout.headless import EpisodeRunner, episode_json
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
@@ -279,3 +280,24 @@ def test_a_slow_start_says_what_it_waits_for(tmp_path: Path) -> None:
                         r"announcements of (\w+, )*pr2 \(loading their policies, or discovery; logs .*\)", line)
     assert len([text for text in output.splitlines() if text.startswith("episode 1/1 ")]) == 1, output
 
+
+
+def test_launch_without_a_policy_runs_the_bundled_cdsc_else_the_best_rules(tmp_path: Path) -> None:
+    """The main command: the bundled CDSC on LM (its headless episode); an order set with none bundled, its best
+    rules and one line saying so."""
+    generated = load_orders("generated:high-mix:3")
+    for orders, expected in (("LM", "cdsc"), ("generated:high-mix:3", default_policy(generated))):
+        summary = tmp_path / f"summary_{expected}.json"
+        with ros_environment(tmp_path) as env:
+            code, output, _ = run_launch([str(ROOT / "scripts" / "launch.sh"), "--orders", orders, "--seed", "10001",
+                                          "--summary", str(summary), "--run-dir", str(tmp_path / expected)], env)
+        assert code == 0, output
+        data = json.loads(summary.read_text())
+        headless = EpisodeRunner(load_orders(orders)).run(expected, [10001])
+        assert data["episodes"] == [episode_json(end) for end in headless]
+        notes = [line for line in output.splitlines() if "is bundled" in line]
+        if expected == "cdsc":
+            assert {agent["spec"] for agent in data["policies"].values()} == {"cdsc"} and not notes, output
+        else:
+            assert notes == [f"launch: no cdsc policy is bundled for {generated.name}; running the best rules "
+                             f"{expected}"], output

@@ -56,20 +56,23 @@ from typing import Any
 
 import numpy as np
 
-from aope_agents.policies.errors import PolicyError
+from aope_agents.learned.policy import bundled_checkpoint
+from aope_agents.policies.errors import PolicyError, PolicySpecError
 from aope_agents.policies.defaults import DEFAULT_POLICY, default_policy
 from aope_agents.policies.registry import JointPolicy, resolve
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 from aope_interfaces_py.topics import AOPE_NAMESPACE, RECORDER_NODE, SIM_NODE, agent_node_name, normalize_instance
 from aope_sim_node.ros.config import ANNOUNCED_POLICY, SimConfig
 from aope_sim_node.sim.contract import EpisodeEnd, episode_line, episode_seeds
-from aope_sim_node.sim.orders import OrderDataError
+from aope_sim_node.sim.orders import OrderDataError, OrderSet
 from aope_interfaces_py.cli import check_output_directory, check_output_file, command_main, exit_now, option
 from aope_agents.rollout.headless import OrdersConfig, episode_json, provenance, write_json_atomic
 from aope_agents.deploy.forkserver import ForkServer, ForkServerError, NodeProcess, process_name
 
-__all__ = ["EXIT_NODE_KILLED", "LaunchConfig", "Deployment", "failure_reason", "main"]
+__all__ = ["EXIT_NODE_KILLED", "LAUNCH_FRAMEWORK", "LaunchConfig", "Deployment", "failure_reason", "main"]
 
+LAUNCH_FRAMEWORK = "cdsc"
+"""launch's default policy: the framework whose policy is bundled for the order set in use (the paper's best)."""
 EXIT_NODE_KILLED = 8
 """A node was ended by a signal this supervisor did not send (a node's own codes pass through, so a signal's
 negative returncode must not: it would come out as 256 - n)."""
@@ -111,8 +114,9 @@ class LaunchConfig(OrdersConfig):
     seed: int = sim_option("seed")
     episodes: int = sim_option("episodes", help="number of episodes")
     policy: str | None = option(None, help="policy spec of aope_agents.policies.registry, joint or per agent "
-                                           "(fr=...,pc=...,pr1=...,pr2=...); default: the rule sweep's best "
-                                           "combination for the orders, else " + DEFAULT_POLICY)
+                                           f"(fr=...,pc=...,pr1=...,pr2=...); default: {LAUNCH_FRAMEWORK}, the "
+                                           "policy bundled for the orders, else the rule sweep's best combination "
+                                           "for them, else " + DEFAULT_POLICY)
     real_time_factor: float = sim_option("real_time_factor")
     summary: str | None = option(None, help="write the run's results as JSON to this file")
     trace: str | None = option(None, help="write each episode's decision trace (vectors format) into this directory")
@@ -444,11 +448,23 @@ def _raise_stop(signum: int, frame: FrameType | None) -> None:
     raise _Stop(signum)
 
 
+def _launch_default(orders: OrderSet) -> str:
+    """The bundled CDSC policy of the order set, else its best rules, said in one line (stderr)."""
+    try:
+        bundled_checkpoint(LAUNCH_FRAMEWORK, orders)
+        return LAUNCH_FRAMEWORK
+    except PolicySpecError:
+        rules = default_policy(orders)
+        print(f"launch: no {LAUNCH_FRAMEWORK} policy is bundled for {orders.name}; running the best rules {rules}",
+              file=sys.stderr)
+        return rules
+
+
 def run(config: LaunchConfig, argv: list[str]) -> int:
     launched_s = time.monotonic()
     try:
         orders = config.load_orders()
-        policy = config.policy or default_policy(orders)
+        policy = config.policy or _launch_default(orders)
         joint = resolve(policy, orders)
         policy_label = joint.name
     except (OrderDataError, PolicyError) as error:
