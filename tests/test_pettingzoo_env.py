@@ -11,15 +11,14 @@ import pytest
 from pettingzoo.test import api_test, seed_test
 
 from aope_agents.policies.basic import RandomPolicy
-from aope_agents.policies.policy import PolicyRequest
 from aope_agents.policies.registry import resolve
 from aope_agents.rollout.episode import run_episode
-from aope_interfaces_py.agents import AGENT_NAMES, NO_CONVEYOR, AgentId
+from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 from aope_sim_node.sim.contract import InvalidActionError
 from aope_sim_node.sim.orders import OrderSet
 from aope_sim_node.sim.simulator import Simulator
 from aope_trainer.data.rewards import illr_rewards, terminal_reward
-from aope_trainer.envs.pettingzoo import env
+from aope_trainer.envs.pettingzoo import env, turn_request
 from aope_trainer.evaluation.evaluate import evaluate
 
 ADVISORY_WARNINGS = (
@@ -34,13 +33,6 @@ ADVISORY_WARNINGS = (
 """api_test's style advice that our agents knowingly differ from: the paper's names, per-agent sizes, unbounded
 inputs, and the zeros a terminated agent observes (its turn is over; the live turns' observations are checked
 against the simulator below). Any other warning (NaN, non-0/1 mask, all-zero mask, ...) fails the test."""
-
-
-def _random_action(policy: RandomPolicy, agent: str, observation: dict, info: dict) -> int:
-    """policy's draw for the turn, from what the environment hands out (mask in the observation, seed and k in info)."""
-    request = PolicyRequest(seed=info["seed"], k=info["k"], agent=AgentId[agent], conveyor=NO_CONVEYOR,
-                            frame=info["frame"], mask=observation["action_mask"])
-    return policy.act(request)[0]
 
 
 @pytest.mark.parametrize("orders", ["LM", "HM"])
@@ -68,13 +60,13 @@ def test_random_loop_gives_evaluate_makespans(lm: OrderSet) -> None:
             observation, _, terminated, _, info = warehouse.last()
             if terminated and agent == "FR":
                 ends.append((info["makespan_s"], {a: warehouse.infos[a]["decisions"] for a in AGENT_NAMES}))
-            warehouse.step(None if terminated else _random_action(policy, agent, observation, info))
+            warehouse.step(None if terminated else policy.act(turn_request(agent, observation, info))[0])
     assert ends == [(end.makespan_s, end.decisions) for end in expected]
 
 
 @pytest.mark.parametrize("reward", ["local", "global"])
 def test_turns_observations_state_and_rewards_match_the_simulator(lm: OrderSet, reward: str) -> None:
-    """Each turn is the simulator's pending decision (agent, k, frame, mask, actor input, CDSC state), and each
+    """Each turn is the simulator's pending decision (agent, k, frame, conveyor, mask, actor input, CDSC state), and each
     agent's rewards, the one reaching it at each turn after its first and the one at termination, are the §15
     rewards of its decisions computed from the whole episode."""
     seed = 7
@@ -82,7 +74,7 @@ def test_turns_observations_state_and_rewards_match_the_simulator(lm: OrderSet, 
     sim = Simulator(lm)
 
     def record(request, action, _log_prob):  # the direct path: what the simulator asked, and the answer
-        decisions.append((AGENT_NAMES[request.agent], request.k, request.frame, request.mask.copy(),
+        decisions.append((AGENT_NAMES[request.agent], request.k, request.frame, request.conveyor, request.mask.copy(),
                           sim.actor_input().astype(np.float32), sim.global_state().astype(np.float32), action))
 
     end = run_episode(sim, resolve("random:1", lm), seed, on_decision=record)
@@ -97,8 +89,8 @@ def test_turns_observations_state_and_rewards_match_the_simulator(lm: OrderSet, 
             received[agent].append(cumulative)
             warehouse.step(None)
             continue
-        name, k, frame, mask, actor_input, state, action = next(turns)
-        assert (agent, info["k"], info["frame"]) == (name, k, frame)
+        name, k, frame, conveyor, mask, actor_input, state, action = next(turns)
+        assert (agent, info["k"], info["frame"], info["conveyor"]) == (name, k, frame, conveyor)
         np.testing.assert_array_equal(observation["action_mask"], mask)
         np.testing.assert_array_equal(observation["observation"], actor_input)
         np.testing.assert_array_equal(warehouse.state(), state)

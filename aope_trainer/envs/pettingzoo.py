@@ -14,7 +14,7 @@
 | observations | {"observation": the actor input of §14 (obs ++ mask ++ frame/5e4) as float32, "action_mask": int8 0/1}; an agent whose turn it is not sees zeros in both (the simulator builds inputs only for the pending decision) |
 | state() | the CDSC critic state of §14.5 for the pending decision, float32 (242 values LM, 320 HM) |
 | rewards | "global": R_g of §15.2 on each agent's last decision, 0 on the others (ILGR / CDIC); "local": ILLR of §15.3 with its FR quirk. An agent's reward for a decision reaches it at its next turn (in `last()`), the reward for its last decision at termination. Unscaled: §15.4's × 100/n_i needs the agent's decision count n_i, known only at the end, when `infos[agent]["decisions"]` carries it |
-| infos | {"seed", "k", "frame"} of the agent's pending or latest decision ({} before its first); at termination also "t_end" (ticks), "makespan_s" and "decisions" (that agent's n_i) |
+| infos | {"seed", "k", "frame", "conveyor"} of the agent's pending or latest decision (conveyor: PC's deciding one, −1 for the others) ({} before its first); at termination also "t_end" (ticks), "makespan_s" and "decisions" (that agent's n_i) |
 | episode end | every agent terminates at once, when the simulator reports the episode's end; there is no truncation |
 | seeds | reset(seed) runs episode `seed` (the seed of evaluate.sh's episodes) and seeds each agent's action and observation space with seed + its index; reset() runs the previous episode's seed + 1, or a seed from OS entropy if there was none |
 
@@ -30,13 +30,14 @@ import numpy as np
 from pettingzoo import AECEnv
 from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
-from aope_interfaces_py.agents import AGENT_NAMES, AgentId
+from aope_agents.policies.policy import PolicyRequest
+from aope_interfaces_py.agents import AGENT_NAMES, N_RESET_DECISIONS, AgentId
 from aope_sim_node.sim.contract import SEED_LIMIT, DecisionRequest, EpisodeEnd
 from aope_sim_node.sim.orders import OrderSet, load_orders
 from aope_sim_node.sim.simulator import Simulator
 from aope_trainer.data.rewards import illr_rewards, terminal_reward
 
-__all__ = ["REWARD_SETTINGS", "WarehouseEnv", "env"]
+__all__ = ["REWARD_SETTINGS", "WarehouseEnv", "env", "turn_request"]
 
 REWARD_SETTINGS = ("global", "local")
 """§15.2 (ILGR / CDIC) and §15.3 (ILLR)."""
@@ -46,6 +47,15 @@ def env(orders: str | OrderSet = "LM", reward: str = "global", render_mode: str 
     """The environment, wrapped so that step() or observe() before reset() raises a clear error. An illegal action
     raises the simulator's InvalidActionError, naming it, and leaves the episode as it was."""
     return OrderEnforcingWrapper(WarehouseEnv(orders, reward, render_mode))
+
+
+def turn_request(agent: str, observation: dict[str, np.ndarray], info: dict[str, Any]) -> PolicyRequest:
+    """A live turn as our policies see a decision, so that any of them plays the environment: random:N draws the
+    same actions as in evaluate.sh (keyed by seed, agent and k). The actor input is the observation's float32
+    copy, so a learned policy's probabilities may differ from the headless ones in the last bits."""
+    return PolicyRequest(seed=info["seed"], k=info["k"], agent=AgentId[agent], conveyor=info["conveyor"],
+                         frame=info["frame"], mask=observation["action_mask"],
+                         actor_input=observation["observation"].astype(np.float64))
 
 
 class _RewardRule:
@@ -66,9 +76,13 @@ class _RewardRule:
         frames.append(frame)
         if len(frames) < 2:
             return None
-        # the episode's own rule over the decisions so far: as if the episode ended at this frame, the previous
-        # decision's reward is already the final one (its next decision is the pending one)
-        return float(illr_rewards(agent, np.array(frames), frame)[-2]) if self.local else 0.0
+        if not self.local:
+            return 0.0
+        # the episode's own rule over the decisions so far, as if the episode ended at this frame: the previous
+        # decision's reward is already final (its next decision is the pending one). It depends only on the
+        # reset decisions (FR's quirk) and the last two, so that window keeps each turn's cost constant.
+        window = frames if len(frames) <= N_RESET_DECISIONS + 2 else frames[:N_RESET_DECISIONS] + frames[-2:]
+        return float(illr_rewards(agent, np.array(window), frame)[-2])
 
     def end(self, agent: AgentId, t_end: int) -> float:
         """The reward of `agent`'s last decision in an episode that ended at t_end."""
@@ -181,7 +195,8 @@ class WarehouseEnv(AECEnv[str, dict[str, np.ndarray], int]):
         name = AGENT_NAMES[request.agent]
         self.agent_selection = name
         self._observation = None
-        self.infos[name] = {"seed": request.seed, "k": request.k, "frame": request.frame}
+        self.infos[name] = {"seed": request.seed, "k": request.k, "frame": request.frame,
+                            "conveyor": request.conveyor}
         previous = self._rewards.turn(request.agent, request.frame)
         if previous is not None:
             self.rewards[name] = previous
