@@ -66,8 +66,8 @@ def test_random_loop_gives_evaluate_makespans(lm: OrderSet) -> None:
 
 @pytest.mark.parametrize("reward", ["local", "global"])
 def test_turns_observations_state_and_rewards_match_the_simulator(lm: OrderSet, reward: str) -> None:
-    """Each turn is the simulator's pending decision (agent, k, frame, conveyor, mask, actor input, CDSC state), and each
-    agent's rewards, the one reaching it at each turn after its first and the one at termination, are the §15
+    """Each turn is the simulator's pending decision (agent, k, frame, conveyor, mask, actor input, CDSC state), and
+    each agent's rewards, the one reaching it at each turn after its first and the one at termination, are the §15
     rewards of its decisions computed from the whole episode."""
     seed = 7
     decisions: list[tuple] = []

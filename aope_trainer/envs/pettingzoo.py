@@ -7,16 +7,24 @@
         observation, reward, terminated, truncated, info = warehouse.last()
         warehouse.step(None if terminated else warehouse.action_space(agent).sample(observation["action_mask"]))
 
-| what | value |
-|---|---|
-| agents | "FR", "PC", "PR1", "PR2"; `agent_selection` is the agent of the simulator's pending decision, so the agents take turns in the simulator's decision order (FR's four reset decisions first) |
-| actions | Discrete(n): FR n_ship, PC n_type, PR1 3, PR2 4 (LM 121 / 28 / 3 / 4) |
-| observations | {"observation": the actor input of §14 (obs ++ mask ++ frame/5e4) as float32, "action_mask": int8 0/1}; an agent whose turn it is not sees zeros in both (the simulator builds inputs only for the pending decision) |
-| state() | the CDSC critic state of §14.5 for the pending decision, float32 (242 values LM, 320 HM) |
-| rewards | "global": R_g of §15.2 on each agent's last decision, 0 on the others (ILGR / CDIC); "local": ILLR of §15.3 with its FR quirk. An agent's reward for a decision reaches it at its next turn (in `last()`), the reward for its last decision at termination. Unscaled: §15.4's × 100/n_i needs the agent's decision count n_i, known only at the end, when `infos[agent]["decisions"]` carries it |
-| infos | {"seed", "k", "frame", "conveyor"} of the agent's pending or latest decision (conveyor: PC's deciding one, −1 for the others) ({} before its first); at termination also "t_end" (ticks), "makespan_s" and "decisions" (that agent's n_i) |
-| episode end | every agent terminates at once, when the simulator reports the episode's end; there is no truncation |
-| seeds | reset(seed) runs episode `seed` (the seed of evaluate.sh's episodes) and seeds each agent's action and observation space with seed + its index; reset() runs the previous episode's seed + 1, or a seed from OS entropy if there was none |
+  agents        "FR", "PC", "PR1", "PR2". agent_selection is the agent of the simulator's pending decision, so the
+                agents take turns in the simulator's decision order (FR's four reset decisions first).
+  actions       Discrete(n): FR n_ship, PC n_type, PR1 3, PR2 4 (LM 42 / 16 / 3 / 4, HM 41 / 95 / 3 / 4).
+  observations  {"observation": the actor input of §14 (obs ++ mask ++ frame/5e4) as float32, "action_mask": int8
+                0/1}. An agent whose turn it is not sees zeros in both: the simulator builds inputs only for the
+                pending decision.
+  state()       the CDSC critic state of §14.5 for the pending decision, float32 (242 values LM, 320 HM).
+  rewards       "global": R_g of §15.2 on each agent's last decision, 0 on the others (ILGR / CDIC); "local":
+                ILLR of §15.3 with its FR quirk. An agent's reward for a decision reaches it at its next turn (in
+                last()), the reward for its last decision at termination. Unscaled: §15.4's × 100/n_i needs the
+                agent's decision count n_i, known only at the end, when infos[agent]["decisions"] carries it.
+  infos         {"seed", "k", "frame", "conveyor"} of the agent's pending or latest decision ({} before its
+                first; conveyor: PC's deciding one, −1 for the others); at termination also "t_end" (ticks),
+                "makespan_s" and "decisions" (that agent's n_i).
+  episode end   every agent terminates at once, when the simulator reports the episode's end; no truncation.
+  seeds         reset(seed) runs episode `seed` (as evaluate.sh's seeds) and seeds each agent's action and
+                observation space with seed + its index; reset() runs the previous episode's seed + 1, or a seed
+                from OS entropy if there was none.
 
 Versions: aope_v0, the first.
 """
@@ -43,7 +51,8 @@ REWARD_SETTINGS = ("global", "local")
 """§15.2 (ILGR / CDIC) and §15.3 (ILLR)."""
 
 
-def env(orders: str | OrderSet = "LM", reward: str = "global", render_mode: str | None = None) -> OrderEnforcingWrapper:
+def env(orders: str | OrderSet = "LM", reward: str = "global",
+        render_mode: str | None = None) -> OrderEnforcingWrapper:
     """The environment, wrapped so that step() or observe() before reset() raises a clear error. An illegal action
     raises the simulator's InvalidActionError, naming it, and leaves the episode as it was."""
     return OrderEnforcingWrapper(WarehouseEnv(orders, reward, render_mode))
@@ -89,7 +98,9 @@ class _RewardRule:
         frames = self.frames[agent]
         if not frames:
             return 0.0
-        return float(illr_rewards(agent, np.array(frames), t_end)[-1]) if self.local else terminal_reward(t_end, self.t_ofs)
+        if not self.local:
+            return terminal_reward(t_end, self.t_ofs)
+        return float(illr_rewards(agent, np.array(frames), t_end)[-1])
 
 
 class WarehouseEnv(AECEnv[str, dict[str, np.ndarray], int]):
@@ -134,13 +145,12 @@ class WarehouseEnv(AECEnv[str, dict[str, np.ndarray], int]):
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None) -> None:
         """Start episode `seed` (see the module docstring for seed=None); `options` are not used."""
+        given = seed is not None
         if seed is None:
-            seed = self._next_seed if self._next_seed is not None else int(np.random.SeedSequence().entropy) % SEED_LIMIT
-            seed_spaces = False
-        else:
-            seed_spaces = True
+            seed = (self._next_seed if self._next_seed is not None
+                    else int(np.random.SeedSequence().entropy) % SEED_LIMIT)
         request = self._sim.reset(seed)  # checks the seed's range before anything else changes
-        if seed_spaces:
+        if given:
             for index, name in enumerate(self.possible_agents):
                 self.action_spaces[name].seed(seed + index)
                 self.observation_spaces[name].seed(seed + index)
