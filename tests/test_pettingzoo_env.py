@@ -46,12 +46,14 @@ def test_pettingzoo_api_and_seed_tests_pass(orders: str) -> None:
     assert not unexpected
 
 
-def test_random_loop_gives_evaluate_makespans(lm: OrderSet) -> None:
+@pytest.mark.parametrize("orders_name", ["LM", "HM"])
+def test_random_loop_gives_evaluate_makespans(orders_name: str, request: pytest.FixtureRequest) -> None:
     """Our random:N draws over the AEC loop end the episodes of `evaluate --policy random:N` (the compiled core's
     own random policy) with the same makespans and decision counts, on 16 seeds."""
+    orders = request.getfixturevalue(orders_name.lower())
     seeds = list(range(101, 117))
-    expected = evaluate(lm, "random:3", seeds, jobs=1, progress=False)
-    warehouse = env(lm)
+    expected = evaluate(orders, "random:3", seeds, jobs=1, progress=False)
+    warehouse = env(orders)
     policy = RandomPolicy(3)
     ends = []
     for seed in seeds:
