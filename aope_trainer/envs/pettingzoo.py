@@ -189,9 +189,7 @@ class WarehouseEnv(AECEnv[str, dict[str, np.ndarray], int]):
         return self._observation
 
     def state(self) -> np.ndarray:
-        if self._sim.pending is None:
-            raise RuntimeError("state() describes the pending decision: the episode has ended (or not started); "
-                               "call reset()")
+        """The pending decision's CDSC state; after the end the simulator's StepOrderError says there is none."""
         return self._sim.global_state().astype(np.float32)
 
     def render(self) -> None:
