@@ -12,12 +12,15 @@ bad input's line the command (`evaluate: ...`).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import os
+import signal
 import sys
+import threading
 import types
 import typing
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, NoReturn, TypeVar
 
@@ -26,10 +29,12 @@ __all__ = [
     "check_output_file",
     "command_main",
     "exit_now",
+    "flag_of",
     "option",
     "parse_command",
     "parse_config",
     "silence_closed_stdout",
+    "stop_signals_held",
 ]
 
 C = TypeVar("C")
@@ -41,6 +46,11 @@ def option(default: Any = dataclasses.MISSING, *, help: str, flag: str | None = 
     """A config field with its command-line help (no default: a required option); `flag` replaces the flag made
     from the field name where that name cannot be a Python identifier (e.g. `--from`)."""
     return dataclasses.field(default=default, metadata={"help": help, "flag": flag})
+
+
+def flag_of(spec: dataclasses.Field[Any]) -> str:
+    """The command-line flag of a config field: `--` and its name with dashes, unless `option(flag=…)` names it."""
+    return spec.metadata.get("flag") or "--" + spec.name.replace("_", "-")
 
 
 def _scalar_type(annotation: Any, where: str) -> tuple[type, bool]:
@@ -60,7 +70,7 @@ def parse_config(cls: type[C], argv: Sequence[str] | None, prog: str, descriptio
     parser = argparse.ArgumentParser(prog=prog.removesuffix(".sh") + ".sh", description=description)
     hints = typing.get_type_hints(cls)
     for spec in dataclasses.fields(cls):  # type: ignore[arg-type]
-        flag = spec.metadata.get("flag") or "--" + spec.name.replace("_", "-")
+        flag = flag_of(spec)
         kind, optional = _scalar_type(hints[spec.name], f"{cls.__name__}.{spec.name}")
         help_text = spec.metadata.get("help", "")
         if kind is bool:
@@ -135,6 +145,27 @@ def silence_closed_stdout() -> None:
     """After a BrokenPipeError on stdout (its reader, e.g. `| head`, has gone): send the rest to /dev/null, so
     that Python's flush at exit raises no second error."""
     os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+
+@contextlib.contextmanager
+def stop_signals_held() -> Iterator[None]:
+    """SIGINT and SIGTERM wait while the block runs: their Python handlers (a KeyboardInterrupt, say) run when it
+    ends, so that what it writes or starts is done whole. Only the main thread runs handlers; elsewhere a no-op."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    received: list[tuple[int, Any]] = []
+    held = {number: handler for number in (signal.SIGINT, signal.SIGTERM)
+            if callable(handler := signal.getsignal(number))}
+    for number in held:
+        signal.signal(number, lambda number, frame: received.append((number, frame)))
+    try:
+        yield
+    finally:
+        for number, handler in held.items():
+            signal.signal(number, handler)
+        for number, frame in received[:1]:
+            held[number](number, frame)
 
 
 def exit_now(code: int) -> NoReturn:

@@ -9,9 +9,10 @@
 
 A run directory keeps RUN/checkpoints/iter_NNNNNN/ (the trainer's periodic ones), RUN/checkpoints/latest/
 and RUN/checkpoints/best/; every one is a full checkpoint directory, written into a temporary directory and
-renamed into place (an existing one is swapped out in one rename). Weights are read with
-torch.load(weights_only=True) and checked against meta.json, naming file and key. torch is imported only when a
-file is read or written, so resolving a policy spec that needs no checkpoint costs nothing.
+renamed into place (an existing one is swapped out in one rename). Weights are read without torch, into numpy
+arrays (aope_agents.learned.torch_file: only tensors and dicts, nothing else a pickle could ask for), and checked
+against meta.json, naming file and key: an agent process that acts with a checkpoint never imports torch. torch
+is imported only to write a checkpoint and to read the trainer's extra files (the trainer has it anyway).
 """
 
 from __future__ import annotations
@@ -20,7 +21,6 @@ import ctypes
 import ctypes.util
 import datetime
 import hashlib
-import io
 import json
 import os
 import re
@@ -32,7 +32,10 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from aope_agents.learned.mlp import as_float32
+from aope_agents.learned.torch_file import TorchFileError, read_tensors
 from aope_agents.policies.errors import PolicyError
 from aope_interfaces_py.agents import AGENT_NAMES
 from aope_sim_node.sim.orders import OrderSet
@@ -53,6 +56,7 @@ __all__ = [
     "check_fits",
     "critic_keys",
     "read_checkpoint",
+    "read_state_dict",
     "resolve_checkpoint",
     "shared_critic",
     "weights_sha256",
@@ -60,7 +64,7 @@ __all__ = [
 ]
 
 StateDict = Mapping[str, Any]
-"""Parameter name → torch.Tensor or numpy array."""
+"""Parameter name → torch.Tensor or numpy array (read_checkpoint gives numpy arrays)."""
 
 FRAMEWORKS = ("cdsc", "cdsc-mc", "cdic", "ilgr", "illr")
 """The §16.3 frameworks; cdsc-mc is CDSC with λ = 1 (§16.4)."""
@@ -176,7 +180,7 @@ class CheckpointMeta:
 
 @dataclass(frozen=True)
 class Checkpoint:
-    """A checkpoint as read: its metadata and its state_dicts (torch tensors, float32)."""
+    """A checkpoint as read: its metadata and its state_dicts (numpy float32 arrays)."""
 
     path: Path
     meta: CheckpointMeta
@@ -309,24 +313,24 @@ def write_checkpoint(directory: str | Path, meta: CheckpointMeta, actors: Mappin
     return meta
 
 
-def _state_dict_of(path: Path, data: bytes) -> dict[str, Any]:
-    """The state_dict in the bytes of the file `path`, loaded weights-only and checked to be float32 tensors."""
-    torch = _torch()
+def read_state_dict(path: Path, data: bytes) -> dict[str, np.ndarray]:
+    """The state_dict (parameter name → numpy array, of the dtype stored) in the bytes of the PyTorch file `path`."""
     try:
-        loaded = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
-    except Exception as error:  # torch raises several types for a damaged or foreign file
-        if not zipfile.is_zipfile(io.BytesIO(data)):  # a PyTorch file is a zip archive, whose end a cut file lacks
-            raise CheckpointError(f"{path}: truncated or corrupt ({len(data)} bytes, not a whole PyTorch file)"
-                                  ) from None
-        first_line = str(error).strip().partition("\n")[0]  # torch's messages go on for lines
-        raise CheckpointError(f"{path}: not a weights-only PyTorch file ({type(error).__name__}: {first_line})"
-                              ) from None
-    if not isinstance(loaded, Mapping) or not all(isinstance(value, torch.Tensor) for value in loaded.values()):
-        raise CheckpointError(f"{path}: expected a state_dict (parameter name → tensor)")
-    for key, value in loaded.items():
-        if value.dtype != torch.float32:
-            raise CheckpointError(f"{path}: {key} is {value.dtype}, expected torch.float32")
+        loaded = read_tensors(data)
+    except TorchFileError as error:
+        raise CheckpointError(f"{path}: {error}") from None
+    if not isinstance(loaded, Mapping) or not all(isinstance(value, np.ndarray) for value in loaded.values()):
+        raise CheckpointError(f"{path}: expected a state_dict (parameter name → tensor), got {type(loaded).__name__}")
     return dict(loaded)
+
+
+def _state_dict_of(path: Path, data: bytes) -> dict[str, np.ndarray]:
+    """The state_dict in the bytes of the checkpoint file `path`, checked to be float32 tensors."""
+    state_dict = read_state_dict(path, data)
+    for key, value in state_dict.items():
+        if value.dtype != np.float32:
+            raise CheckpointError(f"{path}: {key} is {value.dtype}, expected float32")
+    return state_dict
 
 
 _READ_ATTEMPTS = 10
@@ -495,13 +499,15 @@ class RunCheckpoints:
 
     def save(self, meta: CheckpointMeta, actors: Mapping[str, StateDict], critics: Mapping[str, StateDict],
              extra: Mapping[str, Any] | None = None, best: bool = False, periodic: bool = False) -> list[Path]:
-        """Write `latest`, `iter_NNNNNN` when `periodic` (the trainer's schedule) and `best` when asked; returns the
-        directories written."""
-        kinds: list[str | int] = [_LATEST]
+        """Write `iter_NNNNNN` when `periodic` (the trainer's schedule), `best` when asked and `latest`, in that
+        order: a stop between two writes leaves `latest` at the iteration before, whose resume writes them all
+        again, so `latest` is never ahead of a promised `iter_NNNNNN`; returns the directories written."""
+        kinds: list[str | int] = []
         if periodic:
             kinds.append(meta.iteration)
         if best:
             kinds.append(_BEST)
+        kinds.append(_LATEST)
         written = []
         for kind in kinds:
             write_checkpoint(self.path(kind), meta, actors, critics, extra)

@@ -17,12 +17,14 @@ the messages of a ROS one.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import multiprocessing
+import signal
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, fields
 from importlib.metadata import PackageNotFoundError, version
@@ -64,7 +66,7 @@ from aope_sim_node.recording.wire_blocks import (
     layout_for,
     stamps_ns,
 )
-from aope_interfaces_py.cli import check_output_directory, option, parse_config
+from aope_interfaces_py.cli import check_output_directory, option, parse_config, stop_signals_held
 
 __all__ = [
     "CollectResult",
@@ -417,7 +419,25 @@ _WORKER: _Worker | None = None
 
 def _init_worker(config: CollectorConfig) -> None:
     global _WORKER
+    # the parent stops the workers: a terminal's Ctrl-C, sent to the whole process group, is none of theirs (it
+    # came blocked with the process, see _workers_starting, and is dropped here)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     _WORKER = _Worker(config)
+
+
+@contextlib.contextmanager
+def _workers_starting() -> Iterator[None]:
+    """While this thread may start worker processes: SIGINT blocked in it, and so in the processes, which inherit
+    the mask (a Ctrl-C during their start-up waits in them until _init_worker ignores it, as
+    multiprocessing.resource_tracker starts its process); and this process's own stop held until they are started
+    (a KeyboardInterrupt half-way through sending a worker its start-up data made it die with a traceback)."""
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        with stop_signals_held():
+            yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 def _run_task(task: _Task) -> TaskResult:
@@ -489,7 +509,9 @@ class Collector:
         if self._ray is not None:
             results = self._ray.run(tasks)
         elif self._pool is not None:
-            results = list(self._pool.map(_run_task, tasks))
+            with _workers_starting():  # the first collection starts them
+                futures = [self._pool.submit(_run_task, task) for task in tasks]
+            results = [future.result() for future in futures]
         elif self._local is not None:
             results = [self._local.run(task) for task in tasks]
         else:
