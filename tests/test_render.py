@@ -15,9 +15,15 @@ from aope_agents.rollout.episode import run_episode
 from aope_interfaces_py.agents import AgentId
 from aope_interfaces_py.domain import claim_domain_id
 from aope_interfaces_py.topics import Topics
-from aope_sim_node.recording.bag_episodes import read_episodes
+from aope_sim_node.recording.bag_episodes import (
+    LOCATIONS_ATTACHMENT,
+    ORDERS_ATTACHMENT,
+    REPLAY_METADATA,
+    read_episodes,
+    replay_metadata,
+)
 from aope_sim_node.recording.bag_reader import read_bag
-from aope_sim_node.recording.bag_writer import BagFileWriter
+from aope_sim_node.recording.bag_writer import BagError, BagFileWriter
 from aope_sim_node.recording.wire_blocks import parse_layout
 from aope_sim_node.sim.orders import load_orders
 from aope_sim_node.sim.simulator import Simulator
@@ -113,6 +119,27 @@ def test_gantt_intervals_add_up_to_t_end_and_give_the_events_utilisation() -> No
     assert end.t_end == episode.t_end  # the same episode evaluate.sh runs
 
 
+def _copy_bag(bag: Path, out: Path, edit_applied=None, replay_data=None) -> None:
+    """A copy of the bag written by our writer: each block of applied decisions through `edit_applied(payloads)`
+    (in place), the order data and replay metadata replaced by `replay_data` ((attachments, metadata record))."""
+    applied_topic = Topics("").applied
+    out.mkdir()
+    for file in read_bag(bag):
+        with BagFileWriter(out / file.path.name) as writer:
+            channels = {spec.name: writer.add_topic(spec) for spec in bag_topics(Topics(""))}
+            for channel_id, channel in file.channels.items():
+                for block in file.blocks.get(channel_id, []):
+                    payloads = block.payloads.copy()
+                    if channel.topic == applied_topic and edit_applied is not None:
+                        edit_applied(payloads)
+                    writer.write_block(channels[channel.topic], block.log_times, block.log_times, payloads)
+            attachments, metadata = replay_data or (file.attachments, file.metadata[REPLAY_METADATA])
+            for name, data in attachments.items():
+                writer.attach(name, "text/csv", data)
+            for name, values in file.metadata.items():
+                writer.add_metadata(name, metadata if name == REPLAY_METADATA else values)
+
+
 def _altered_copy(bag: Path, out: Path) -> tuple[int, int, int]:
     """A copy of the bag in which the first episode's applied action of one PC decision with a choice is another
     valid action: (k, recorded action, new action)."""
@@ -122,27 +149,25 @@ def _altered_copy(bag: Path, out: Path) -> tuple[int, int, int]:
     k = int(requests.k[row])
     old = int(record.applied.action[k])
     new = int(next(a for a in np.flatnonzero(requests.mask[row]) if a != old))
-    applied_topic = Topics("").applied
-    out.mkdir()
-    for file in read_bag(bag):
-        with BagFileWriter(out / file.path.name) as writer:
-            channels = {spec.name: writer.add_topic(spec) for spec in bag_topics(Topics(""))}
-            for channel_id, channel in file.channels.items():
-                for block in file.blocks.get(channel_id, []):
-                    payloads = block.payloads.copy()
-                    if channel.topic == applied_topic:
-                        layout = parse_layout(payloads[0])
-                        values = {label: payloads[:, layout.value_offset(label): layout.value_offset(label) + 8]
-                                  .copy().view("<f8")[:, 0] for label in ("seed", "k")}
-                        for i in np.flatnonzero((values["seed"] == record.seed) & (values["k"] == k)):
-                            offset = layout.value_offset("action")
-                            payloads[i, offset: offset + 8] = np.frombuffer(np.float64(new).tobytes(), np.uint8)
-                    writer.write_block(channels[channel.topic], block.log_times, block.log_times, payloads)
-            for name, data in file.attachments.items():
-                writer.attach(name, "text/csv", data)
-            for name, values in file.metadata.items():
-                writer.add_metadata(name, values)
+
+    def alter(payloads: np.ndarray) -> None:
+        layout = parse_layout(payloads[0])
+        values = {label: payloads[:, layout.value_offset(label): layout.value_offset(label) + 8].copy()
+                  .view("<f8")[:, 0] for label in ("seed", "k")}
+        offset = layout.value_offset("action")
+        for i in np.flatnonzero((values["seed"] == record.seed) & (values["k"] == k)):
+            payloads[i, offset: offset + 8] = np.frombuffer(np.float64(new).tobytes(), np.uint8)
+
+    _copy_bag(bag, out, edit_applied=alter)
     return k, old, new
+
+
+def test_episodes_of_other_order_data_than_the_attached_are_refused(bag: Path, tmp_path: Path) -> None:
+    hm = load_orders("HM")
+    attachments = {ORDERS_ATTACHMENT: hm.csv_text().encode(), LOCATIONS_ATTACHMENT: hm.locations_text().encode()}
+    _copy_bag(bag, tmp_path / "other", replay_data=(attachments, replay_metadata(hm, {})))
+    with pytest.raises(BagError, match=r"episode 1/2 seed 3 ran on orders LM .* the bag's order data is HM"):
+        replay_inputs(tmp_path / "other")
 
 
 def test_a_bag_whose_action_was_altered_is_refused_naming_the_decision(bag: Path, tmp_path: Path,
@@ -247,6 +272,20 @@ def test_bad_arguments_are_one_line_before_any_work(argv: list[str], message: st
     assert main([*argv, "--out", str(tmp_path / "out")]) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_a_bag_cut_short_renders_an_episode_that_ended_before_the_cut_with_salvage(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with Collector(CollectorConfig(orders="LM", lockstep=1, chunk_bytes=256 << 10)) as collector:
+        collector.collect(resolve("first-valid"), [1, 2, 3], tmp_path / "whole")
+    [data] = [path.read_bytes() for path in (tmp_path / "whole").glob("*.mcap")]
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.8)])
+    out = tmp_path / "out"
+    assert main([str(cut), "--out", str(out), "--fps", "1", "--no-progress"]) == 2
+    assert "--salvage" in capsys.readouterr().err
+    assert main([str(cut), "--salvage", "--out", str(out), "--fps", "1", "--no-progress"]) == 0
+    assert (out / "episode_1.mp4").exists() and (out / "gantt_1.png").exists()
 
 
 def test_an_episode_the_bag_lacks_is_named(bag: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

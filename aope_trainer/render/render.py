@@ -53,6 +53,7 @@ FORMATS = ("mp4", "gif")
 class RenderConfig(OrdersConfig):
     bag: str | None = option(None, help="bag directory or .mcap file to render (also the first argument)")
     episode: int = option(1, help="the i of `episode i/N` of the bag's episode to render")
+    salvage: bool = option(False, help="a bag cut short: render one of the episodes that ended before the damage")
     seed: int | None = option(None, help="episode seed without a bag (with --policy or --compare)")
     policy: str | None = option(None, help="policy spec of a headless episode (aope_agents.policies.registry)")
     compare: str | None = option(None, help="SPEC_A,SPEC_B: their Gantt charts and time per status, one figure")
@@ -175,7 +176,7 @@ def _run(config: RenderConfig, argv: list[str]) -> int:
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     if config.bag is not None:
-        orders, episodes = replay_inputs(config.bag)
+        orders, episodes = replay_inputs(config.bag, salvage=config.salvage)
         chosen = [episode for episode in episodes if episode.number == config.episode]
         if not chosen:
             count = episodes[0].count if episodes else 0

@@ -55,10 +55,12 @@ class RecordedEpisode:
         return f"episode {self.number}/{self.count} seed {self.seed}"
 
 
-def replay_inputs(bag_path: str | Path) -> tuple[OrderSet, list[RecordedEpisode]]:
-    """The order data and the complete episodes of a bag (directory or .mcap file), numbered among all its
-    episodes. The one reader of a bag's replay data: re-point it here when the bag layout moves."""
-    bag = read_episodes(bag_path, skip_answers=True)
+def replay_inputs(bag_path: str | Path, salvage: bool = False) -> tuple[OrderSet, list[RecordedEpisode]]:
+    """The order data and the complete episodes of a bag (directory or .mcap file; `salvage`: of a bag cut short,
+    the episodes that ended before the damage), numbered among all its episodes; an episode recorded on other
+    order data than the attached one is refused. The one reader of a bag's replay data: re-point it here when the
+    bag layout moves."""
+    bag = read_episodes(bag_path, salvage=salvage, skip_answers=True)
     with_orders = [file for file in bag.files if file.attachments]
     if not with_orders:
         raise BagError(f"{bag_path}: no order data attached: this bag cannot be re-simulated")
@@ -67,6 +69,10 @@ def replay_inputs(bag_path: str | Path) -> tuple[OrderSet, list[RecordedEpisode]
     for number, record in enumerate(bag.episodes, 1):
         if not record.complete or record.applied is None or record.end is None:
             continue
+        if record.start is not None and record.start.orders_sha256 != orders.sha256:
+            raise BagError(f"{bag_path}: episode {number}/{len(bag.episodes)} seed {record.seed} ran on orders "
+                           f"{record.start.orders} (sha256 {record.start.orders_sha256[:12]}), the bag's order data "
+                           f"is {orders.name} (sha256 {orders.sha256[:12]})")
         applied = record.applied
         episodes.append(RecordedEpisode(
             number=number, count=len(bag.episodes), seed=record.seed, t_end=record.end.t_end, agent=applied.agent,
