@@ -137,9 +137,8 @@ def test_launch_record_gives_the_headless_episodes(tmp_path: Path) -> None:
     with claim_domain_id() as domain_id:
         environment = {**os.environ, "ROS_DOMAIN_ID": str(domain_id), "ROS_LOG_DIR": str(tmp_path / "log")}
         finished = subprocess.run([str(ROOT / "scripts" / "launch.sh"), "--episodes", "3", "--policy", "F3-P7-R4-S2",
-                                       "--record", str(out),
-                                   "--run-dir", str(tmp_path / "run")], env=environment, capture_output=True,
-                                  text=True, timeout=180)
+                                   "--record", str(out), "--run-dir", str(tmp_path / "run")], env=environment,
+                                  capture_output=True, text=True, timeout=180)
     assert finished.returncode == 0, finished.stdout + finished.stderr
     recorded = read_dataset(out)
     assert [episode.seed for episode in recorded.episodes] == [1, 2, 3] and not recorded.skipped
