@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from aope_agents.learned.frameworks import FRAMEWORKS, SHARED_CRITIC, framework_spec
 from aope_agents.learned.mlp import as_float32
 from aope_agents.learned.torch_file import TorchFileError, read_tensors
 from aope_agents.policies.errors import PolicyError
@@ -66,12 +67,6 @@ __all__ = [
 StateDict = Mapping[str, Any]
 """Parameter name → torch.Tensor or numpy array (read_checkpoint gives numpy arrays)."""
 
-FRAMEWORKS = ("cdsc", "cdsc-mc", "cdic", "ilgr", "illr")
-"""The §16.3 frameworks; cdsc-mc is CDSC with λ = 1 (§16.4)."""
-
-SHARED_CRITIC = "shared"
-"""The key of CDSC's one critic in Checkpoint.critics (the others are keyed by agent name)."""
-
 FORMAT_VERSION = 1
 META_FILE = "meta.json"
 
@@ -97,8 +92,8 @@ def critic_keys() -> tuple[str, ...]:
 
 
 def shared_critic(framework: str) -> bool:
-    """CDSC (and its MC variant) train one critic for all agents; the other frameworks one per agent."""
-    return framework.startswith("cdsc")
+    """Whether the framework trains one critic for all agents (SHARED_CRITIC) rather than one per agent."""
+    return framework_spec(framework).shared_critic
 
 
 @dataclass(frozen=True)
@@ -117,8 +112,8 @@ class CheckpointDims:
         return cls(tuple(dims.actor_input), tuple(dims.n_actions), dims.global_state)  # type: ignore[arg-type]
 
     def critic_input(self, framework: str, agent: int) -> int:
-        """§16.3: the global state for CDSC and CDIC, the agent's own actor input for ILLR and ILGR."""
-        return self.global_state if framework.startswith(("cdsc", "cdic")) else self.actor_input[agent]
+        """§16.3: the global state or the agent's own actor input, as the framework's table entry says."""
+        return self.global_state if framework_spec(framework).critic_on_global_state else self.actor_input[agent]
 
 
 @dataclass(frozen=True)

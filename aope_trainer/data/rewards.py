@@ -9,6 +9,8 @@ Each agent gets exactly one reward per decision (§15.1). Rewards are returned r
   ILGR   R_g at each agent's last decision, 0 elsewhere (§15.2);
   CDIC   the same rewards as ILGR (only the critic input differs);
   CDSC   R_g at the last decision of the joint sequence, 0 elsewhere (§16.4).
+
+Which framework trains on which of them is the `reward` of its entry in aope_agents.learned.frameworks.
 """
 
 from __future__ import annotations
@@ -18,16 +20,12 @@ import numpy as np
 from aope_interfaces_py.agents import N_RESET_DECISIONS, TICKS_PER_S, AgentId
 
 __all__ = [
-    "FRAMEWORKS",
     "global_rewards",
     "episodes_illr_rewards",
     "illr_rewards",
     "reward_scale",
     "terminal_reward",
 ]
-
-FRAMEWORKS = ("ILLR", "ILGR", "CDIC", "CDSC")
-
 
 def terminal_reward(t_end: int, t_ofs: float) -> float:
     """R_g of §15.2 (the code's branches): d = t_ofs − T_end/10/1000; 2d⁴ − 2 if d > 0, else −2|d|⁴ − 2."""

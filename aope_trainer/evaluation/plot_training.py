@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from aope_agents.learned.frameworks import FRAMEWORKS, framework_spec
 from aope_interfaces_py.agents import AGENT_NAMES
 from aope_trainer.train.log import read_log
 
@@ -91,7 +92,8 @@ def learning_curve_figures(logs: dict[str, list[dict[str, str]]], frameworks: di
         for label, rows in logs.items():
             column = f"{agent}_explained_variance"
             if column in rows[0]:
-                shared = " (shared critic)" if frameworks.get(label) in ("cdsc", "cdsc-mc") else ""
+                framework = frameworks.get(label)
+                shared = " (shared critic)" if framework in FRAMEWORKS and framework_spec(framework).shared_critic else ""
                 axis.plot(_column(rows, "iteration"), trailing_mean(_column(rows, column)), label=label + shared)
         axis.set_title(agent)
         axis.set_ylim(-1.0, 1.05)

@@ -3,9 +3,8 @@
     config = make_config("cdsc", "paper", lam=0.5)     # the paper's best LM setting
     preset_differences("tiny")                         # [(field, paper value, tiny value), ...] for logs/README
 
-Frameworks (§16.3): `cdsc` (one shared critic on the global state, asynchronous GAE over the joint sequence),
-`cdsc-mc` (the same with λ = 1, Q18), `cdic` (a critic per agent on the global state), `ilgr` and `illr` (a
-critic per agent on its own actor input; global or local rewards). Presets: `paper` (the code's values) and
+The frameworks (§16.3: `FRAMEWORKS`, `Framework`, `framework_spec`) are aope_agents.learned.frameworks' table, read
+here for the update and its λ. Presets: `paper` (the code's values) and
 `tiny` (a few episodes and one epoch per iteration, for tests).
 """
 
@@ -14,7 +13,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
-from aope_agents.learned.checkpoint import FRAMEWORKS
+from aope_agents.learned.frameworks import FRAMEWORKS, Framework, framework_spec
 
 __all__ = [
     "FRAMEWORKS",
@@ -25,43 +24,6 @@ __all__ = [
     "make_config",
     "preset_differences",
 ]
-
-
-
-@dataclass(frozen=True)
-class Framework:
-    """What distinguishes the frameworks in the update (§16.3)."""
-
-    name: str
-    shared_critic: bool
-    """one critic for all agents on the joint sequence (CDSC), else one per agent"""
-    critic_on_global_state: bool
-    """critic input = the §14.5 global state (CDSC, CDIC), else the agent's own actor input (ILLR, ILGR)"""
-    reward: str
-    """key of AgentTransitions.rewards (ILLR, ILGR, CDIC), or CDSC for the joint sequence's reward"""
-    kl_over_minibatches: bool
-    """approx-KL averaged over minibatches (CDSC, CDIC) rather than from the last one (ILLR, ILGR) (§16.5)"""
-    lam: float | None = None
-    """fixed GAE λ (cdsc-mc: 1), else the config's"""
-
-
-_FRAMEWORKS = {
-    spec.name: spec
-    for spec in (
-        Framework("cdsc", True, True, "CDSC", True),
-        Framework("cdsc-mc", True, True, "CDSC", True, lam=1.0),
-        Framework("cdic", False, True, "CDIC", True),
-        Framework("ilgr", False, False, "ILGR", False),
-        Framework("illr", False, False, "ILLR", False),
-    )
-}
-
-
-def framework_spec(name: str) -> Framework:
-    """The framework of a name, with an error listing the valid ones."""
-    if name not in _FRAMEWORKS:
-        raise ValueError(f"unknown framework {name!r}: expected one of {', '.join(FRAMEWORKS)}")
-    return _FRAMEWORKS[name]
 
 
 @dataclass(frozen=True)
@@ -171,7 +133,7 @@ def make_config(framework: str, preset: str = "paper", lam: float | None = None)
     """The config of a framework and preset, with an optional λ override (CDSC only; cdsc-mc fixes λ = 1)."""
     spec = framework_spec(framework)
     config = _preset(preset)
-    if lam is not None and not spec.shared_critic:
+    if lam is not None and not spec.takes_lam:
         raise ValueError(f"lam applies to cdsc only (framework {framework!r} has no GAE), got lam={lam}")
     if spec.lam is not None:
         if lam is not None and lam != spec.lam:

@@ -6,7 +6,7 @@ iteration's dataset (AOPE_SPEC.md §16.3–16.5). Framework-agnostic for the tra
     learner.actor_state_dicts()                               # {AgentId: Actor state_dict}: what checkpoints store
     torch.save(learner.state_dict(), path)                    # full resume state; Learner.load_state_dict
 
-Critics: CDSC (and cdsc-mc) one shared critic on the global state (key "shared"); CDIC one per agent on the global
+Critics: CDSC (and cdsc-mc) one shared critic on the global state (key SHARED_CRITIC); CDIC one per agent on the global
 state; ILLR and ILGR one per agent on the agent's actor input (keys = agent names). V at collection time is
 recomputed from the stored inputs with the current critic(s) before the update (the critic that collected is the
 current one: PPO is on-policy, and bags carry no values). Returns and advantages are per episode: per-agent MC with
@@ -28,14 +28,14 @@ from typing import Any
 import numpy as np
 import torch
 
+from aope_agents.learned.frameworks import SHARED_CRITIC, framework_spec
 from aope_interfaces_py.agents import AgentId, agent_from_name
 from aope_sim_node.sim.simulator import Dimensions
 from aope_trainer.data.dataset import Dataset
-from aope_trainer.ppo.config import PPOConfig, framework_spec
+from aope_trainer.ppo.config import PPOConfig
 from aope_trainer.ppo.maths import async_gae_segments, explained_variance, mc_returns_segments, scaled_rewards
 from aope_trainer.ppo.networks import Actor, Critic
 from aope_trainer.ppo.update import (
-    SHARED,
     ActorData,
     CriticData,
     Networks,
@@ -72,7 +72,7 @@ class Learner:
             actors = {agent: Actor(dims.actor_input[agent], dims.n_actions[agent], hidden, generator)
                       for agent in AgentId}
             if self.framework.shared_critic:
-                critics = {SHARED: Critic(dims.global_state, hidden, generator)}
+                critics = {SHARED_CRITIC: Critic(dims.global_state, hidden, generator)}
             else:
                 critics = {agent.name: Critic(dims.global_state if self.framework.critic_on_global_state
                                               else dims.actor_input[agent], hidden, generator) for agent in AgentId}
@@ -136,10 +136,10 @@ class Learner:
             if joint is None:
                 raise ValueError(f"{data.path}: no joint sequence")
             counts = np.bincount(joint.episode, minlength=n_episodes)
-            values = self._values(SHARED, joint.global_state)
+            values = self._values(SHARED_CRITIC, joint.global_state)
             returns, advantages = async_gae_segments(joint.frame, values, joint.reward, counts, config.lam,
                                                      config.gamma, config.zeta_ticks)
-            critics[SHARED] = CriticData(_f32(joint.global_state), _f32(returns))
+            critics[SHARED_CRITIC] = CriticData(_f32(joint.global_state), _f32(returns))
             actor_advantages = scaled_rewards(advantages, counts)  # × 100/N per episode, as the rewards of §15.4
             for agent in AgentId:
                 rows = joint.agent == agent

@@ -41,13 +41,13 @@ import numpy as np
 import torch
 from torch import nn
 
+from aope_agents.learned.frameworks import SHARED_CRITIC, Framework
 from aope_interfaces_py.agents import AgentId
-from aope_trainer.ppo.config import Framework, PPOConfig
+from aope_trainer.ppo.config import PPOConfig
 from aope_trainer.ppo.maths import explained_variance, minibatch_indices
 from aope_trainer.ppo.networks import Actor, Critic, masked_log_prob
 
 __all__ = [
-    "SHARED",
     "ActorData",
     "CriticData",
     "Networks",
@@ -59,13 +59,10 @@ __all__ = [
     "single_threaded_torch",
 ]
 
-SHARED = "shared"
-"""Key of CDSC's one critic; the per-agent critics are keyed by agent name."""
-
 _MASKED_LOGIT = -1e30
+"""Added to the logits of invalid (and padded) actions: exp gives exactly 0, and 0 × it stays finite."""
 _EXP_FLOOR = -80.0
 """e^−80 ≈ 1.8e-35: below it a probability is rounded to 0 in float32 sums"""
-"""Added to the logits of invalid (and padded) actions: exp gives exactly 0, and 0 × it stays finite."""
 
 
 @dataclass(frozen=True)
@@ -104,7 +101,7 @@ class UpdateData:
     framework: Framework
     actors: dict[AgentId, ActorData]
     critics: dict[str, CriticData]
-    """SHARED (CDSC) or the agent names"""
+    """SHARED_CRITIC (CDSC) or the agent names"""
 
 
 @dataclass
@@ -133,7 +130,8 @@ def _epochs(n: int, epochs: int, size: int, rng: np.random.Generator) -> np.ndar
 def draw_plan(data: UpdateData, config: PPOConfig, rng: np.random.Generator) -> Plan:
     """The update's minibatches, shuffled in the documented order (module docstring)."""
     if data.framework.shared_critic:
-        critics = {SHARED: _epochs(len(data.critics[SHARED]), config.critic_epochs, config.minibatch, rng)}
+        critics = {SHARED_CRITIC: _epochs(len(data.critics[SHARED_CRITIC]), config.critic_epochs, config.minibatch,
+                                          rng)}
         actors = {agent: _epochs(len(d), config.epochs, config.minibatch, rng) for agent, d in data.actors.items()}
         return Plan(actors, critics)
     actors = {agent: _epochs(len(d), config.epochs, config.minibatch, rng) for agent, d in data.actors.items()}
@@ -162,9 +160,9 @@ def _diagnostics(data: UpdateData, plan: Plan, config: PPOConfig, ratios: dict[A
             continue
         returns = data.critics[key].returns[plan.critics[key]].astype(np.float64)
         loss = config.vf_coef * ((value.astype(np.float64) - returns) ** 2).mean(axis=1)
-        prefix = "critic" if key == SHARED else f"{key}_critic"
+        prefix = "critic" if key == SHARED_CRITIC else f"{key}_critic"
         out[f"{prefix}_loss"] = float(loss.mean())
-        out["critic_explained_variance" if key == SHARED else f"{key}_explained_variance"] = explained_variance(
+        out["critic_explained_variance" if key == SHARED_CRITIC else f"{key}_explained_variance"] = explained_variance(
             returns[-1], value[-1])
     return out
 
@@ -219,9 +217,10 @@ def _reference_update(nets: Networks, data: UpdateData, plan: Plan, config: PPOC
     ratios: dict[AgentId, list[np.ndarray]] = {agent: [] for agent in data.actors}
     values: dict[str, list[np.ndarray]] = {key: [] for key in data.critics}
     if data.framework.shared_critic:
-        for batch in plan.critics[SHARED]:
-            values[SHARED].append(_critic_step(nets.critics[SHARED], nets.critic_optimizers[SHARED],
-                                               data.critics[SHARED], batch, config))
+        for batch in plan.critics[SHARED_CRITIC]:
+            values[SHARED_CRITIC].append(_critic_step(nets.critics[SHARED_CRITIC],
+                                                      nets.critic_optimizers[SHARED_CRITIC],
+                                                      data.critics[SHARED_CRITIC], batch, config))
         for agent, actor_data in data.actors.items():
             for batch in plan.actors[agent]:
                 ratios[agent].append(_actor_step(nets.actors[agent], nets.actor_optimizers[agent], actor_data, batch,

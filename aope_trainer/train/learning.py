@@ -10,13 +10,13 @@ from typing import Any
 import numpy as np
 
 from aope_agents.learned.checkpoint import (
-    FRAMEWORKS,
     CheckpointError,
     CheckpointMeta,
     RunCheckpoints,
     read_checkpoint,
     write_checkpoint,
 )
+from aope_agents.learned.frameworks import FRAMEWORKS, framework_spec
 from aope_agents.learned.policy import learned_policy
 from aope_agents.policies.errors import PolicyError
 from aope_agents.policies.policy import PolicySource
@@ -37,6 +37,7 @@ __all__ = [
     "acting_policy",
     "check_framework",
     "check_on_policy",
+    "framework_spec",
     "new_learner",
     "ppo_config",
     "preset_differences",

@@ -69,7 +69,7 @@ _RUN_JSON = "run.json"
 class TrainConfig(OrdersConfig):
     """One training run (train.sh)."""
 
-    framework: str = option(help="cdsc | cdsc-mc | cdic | ilgr | illr")
+    framework: str = option(help=" | ".join(learning.FRAMEWORKS))
     iterations: int = option(help="train until this iteration (a resumed run continues up to it; 0: a new run's"
                                   " checkpoints/latest only, for --from)")
     out: str = option(help="run directory (log.csv, run.json, checkpoints/, bags/)")
@@ -97,7 +97,7 @@ class TrainConfig(OrdersConfig):
             raise ValueError(f"--seed must be 0..{SEED_LIMIT - 1}, got {self.seed}")
         if self.lam is not None and not 0.0 <= self.lam <= 1.0:
             raise ValueError(f"--lam must be in [0, 1], got {self.lam}")
-        if self.lam is not None and self.framework not in ("cdsc", "cdsc-mc"):
+        if self.lam is not None and not learning.framework_spec(self.framework).takes_lam:
             raise ValueError(f"--lam applies to cdsc (GAE) only, not to {self.framework}")
         if self.workers < 1 or self.lockstep < 1:
             raise ValueError(f"--workers and --lockstep must be >= 1, got {self.workers} and {self.lockstep}")
