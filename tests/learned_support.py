@@ -9,7 +9,13 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from aope_agents.learned.checkpoint import SHARED_CRITIC, CheckpointDims, CheckpointMeta, write_checkpoint
+from aope_agents.learned.checkpoint import (
+    SHARED_CRITIC,
+    CheckpointDims,
+    CheckpointMeta,
+    shared_critic,
+    write_checkpoint,
+)
 from aope_interfaces_py.agents import AGENT_NAMES
 from aope_sim_node.sim.orders import OrderSet
 
@@ -67,7 +73,7 @@ def random_networks(orders: OrderSet, framework: str, seed: int, output_gain: fl
     if output_gain is not None:
         for actor in actors.values():
             nn.init.orthogonal_(actor.actor[4].weight, gain=output_gain, generator=generator)
-    if framework.startswith("cdsc"):
+    if shared_critic(framework):
         critics = {SHARED_CRITIC: Critic(dims.global_state, generator)}
     else:
         critics = {name: Critic(dims.critic_input(framework, a), generator) for a, name in enumerate(AGENT_NAMES)}

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from aope_agents.learned.frameworks import JOINT_REWARD, REWARD_KEYS
 from aope_agents.policies.registry import resolve
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import AgentId
@@ -55,6 +56,7 @@ def test_transitions_of_a_reference_trace(tmp_path: Path) -> None:
         np.testing.assert_array_equal(transitions.rewards["ILLR"], illr_rewards(agent, frames, end["t_end"]))
         np.testing.assert_array_equal(transitions.rewards["ILGR"], global_rewards(len(rows), r_g))
         np.testing.assert_array_equal(transitions.rewards["CDIC"], transitions.rewards["ILGR"])
+        assert {*transitions.rewards, JOINT_REWARD} == set(REWARD_KEYS)  # a column for each framework's reward
         # the joint sequence points back at the agent's rows
         mine = joint.agent == agent
         np.testing.assert_array_equal(joint.agent_index[mine], np.arange(len(rows)))

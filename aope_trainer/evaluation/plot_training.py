@@ -93,7 +93,8 @@ def learning_curve_figures(logs: dict[str, list[dict[str, str]]], frameworks: di
             column = f"{agent}_explained_variance"
             if column in rows[0]:
                 framework = frameworks.get(label)
-                shared = " (shared critic)" if framework in FRAMEWORKS and framework_spec(framework).shared_critic else ""
+                shared_critic = framework in FRAMEWORKS and framework_spec(framework).shared_critic
+                shared = " (shared critic)" if shared_critic else ""
                 axis.plot(_column(rows, "iteration"), trailing_mean(_column(rows, column)), label=label + shared)
         axis.set_title(agent)
         axis.set_ylim(-1.0, 1.05)
