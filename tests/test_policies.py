@@ -214,6 +214,23 @@ def test_replay_returns_the_trace_actions_and_names_mismatches(tmp_path: Path) -
         replay.act(request(AgentId.FR, [1, 1, 0], frame=9, k=2))
 
 
+def test_every_kind_checks_its_fit_through_the_policy_protocol(tmp_path: Path) -> None:
+    """The agent node asks every policy, whatever its kind, whether it fits before taking it: only a replay of
+    other orders or other action counts refuses (learned kinds are checked when resolved for the orders)."""
+    path = tmp_path / "small.jsonl.gz"
+    write_small_trace(path)
+    lm = load_orders("LM")
+    for spec in ("random", "first-valid", "last-valid", "F3", f"replay:{path}", "cdsc"):
+        policy = resolve_agent(spec, AgentId.FR, lm)
+        assert isinstance(policy, Policy)
+        policy.check_fits(AgentId.FR, 3, "LM")
+    replay = resolve_agent(f"replay:{path}", AgentId.FR)
+    with pytest.raises(ReplayMismatchError, match="recorded on orders 'LM', this agent runs 'HM'"):
+        replay.check_fits(AgentId.FR, 3, "HM")
+    with pytest.raises(ReplayMismatchError, match="k=0: FR has 3 actions in the trace, 42 here"):
+        replay.check_fits(AgentId.FR, 42, "LM")
+
+
 def test_read_shared_trace() -> None:
     trace = read_trace(SHARED_VECTORS / "LM_seed1_first-valid.jsonl.gz")
     assert trace.header == {"kind": "header", "dataset": "LM", "seed": 1, "policy": "first-valid", "format": 1}

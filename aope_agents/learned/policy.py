@@ -91,6 +91,9 @@ class LearnedPolicy:
     def policy_id(self) -> str:
         return self._policy_id
 
+    def check_fits(self, agent: AgentId, n_actions: int, orders_name: str) -> None:
+        """Nothing to check: resolve() checks the weights against the order set it is given."""
+
     def _check_agent(self, agent: AgentId) -> None:
         if agent != self.agent:
             raise PolicySpecError(f"policy {self.policy_id} is the actor of {AGENT_NAMES[self.agent]}, asked to"

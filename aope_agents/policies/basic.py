@@ -13,6 +13,7 @@ import numpy as np
 from aope_sim_node.sim.counter_rng import agent_key, choose_valid_batch, choose_valid_keyed
 from aope_agents.policies.errors import NoValidActionError
 from aope_agents.policies.policy import PolicyBatch, PolicyRequest
+from aope_interfaces_py.agents import AgentId
 
 __all__ = ["FirstValidPolicy", "LastValidPolicy", "RandomPolicy"]
 
@@ -45,6 +46,9 @@ class RandomPolicy:
     def policy_id(self) -> str:
         return f"random:{self.stream}"
 
+    def check_fits(self, agent: AgentId, n_actions: int, orders_name: str) -> None:
+        """Nothing to check: any mask of any agent has its valid actions."""
+
     def act(self, request: PolicyRequest) -> tuple[int, float]:
         seed, agent, key = self._last_key
         if seed != request.seed or agent != request.agent:
@@ -75,6 +79,9 @@ class _IndexPolicy:
     @staticmethod
     def _choose(valid: np.ndarray) -> np.ndarray:
         raise NotImplementedError
+
+    def check_fits(self, agent: AgentId, n_actions: int, orders_name: str) -> None:
+        """Nothing to check: any mask of any agent has its valid actions."""
 
     def act(self, request: PolicyRequest) -> tuple[int, float]:
         return int(self._choose(_valid_rows(request.mask[None, :], np.array([request.k])))[0]), 0.0

@@ -76,6 +76,11 @@ class Policy(Protocol):
     @property
     def needs_rule_features(self) -> bool: ...
 
+    def check_fits(self, agent: AgentId, n_actions: int, orders_name: str) -> None:
+        """Before any decision: raise a PolicyError naming what differs when this policy cannot answer `agent`'s
+        decisions of `n_actions` actions on the orders `orders_name` (a replay trace of other orders); policies
+        that fit any agent, or were already checked when resolved for the orders, check nothing here."""
+
     def act(self, request: PolicyRequest) -> tuple[int, float]:
         """Return (action, log-probability); 0.0 for deterministic policies."""
 

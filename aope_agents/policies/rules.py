@@ -158,6 +158,9 @@ class RulePolicy:
     def policy_id(self) -> str:
         return f"{RULE_LETTERS[self.agent]}{self.index}"
 
+    def check_fits(self, agent: AgentId, n_actions: int, orders_name: str) -> None:
+        """Nothing to check: the registry gives a rule to its own agent only, and any orders have rule features."""
+
     def _choose(self, agent: AgentId, masks: np.ndarray, features: np.ndarray | None, ks: np.ndarray) -> np.ndarray:
         if agent != self.agent:
             raise ValueError(f"rule {self.policy_id} is for {AGENT_NAMES[self.agent]}, asked for {AGENT_NAMES[agent]}"

@@ -42,7 +42,6 @@ from aope_agents.policies.errors import PolicyError
 from aope_agents.policies.policy import Policy, PolicyRequest
 from aope_agents.policies.announcement import OrderFacts, policy_info
 from aope_agents.policies.registry import resolve_agent
-from aope_agents.policies.replay import ReplayPolicy
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId, agent_from_name
 from aope_interfaces_py.deployment import EXIT_CONFLICT, Membership
 from aope_interfaces_py.codec import (
@@ -162,8 +161,7 @@ class AgentNode(Node):
     def _checked_policy(self, spec: str) -> Policy:
         """This agent's policy of `spec`, checked against the node's orders and action count (PolicyError)."""
         policy = resolve_agent(spec, self.agent, self.orders)
-        if isinstance(policy, ReplayPolicy):
-            policy.check_fits(self.agent, self.n_actions, self.orders.name)
+        policy.check_fits(self.agent, self.n_actions, self.orders.name)
         return policy
 
     def _announce(self, active: _Active) -> None:
