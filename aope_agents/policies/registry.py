@@ -8,15 +8,15 @@ Spec grammar (whitespace around parts is ignored):
                                                        named, or the rest taken from default=
     AGENT_SPEC  := random | random:N | first-valid | last-valid | replay:FILE | F<i> | P<j> | R<k> | S<l>
                  | ckpt:PATH[@best|@iter=N][:greedy] | authors:DIR[:greedy]
-                 | cdsc | cdsc-mc | cdic | ilgr | illr [:greedy]    (aope_agents.learned.policy)
-                 | KIND:ARGUMENT                       any kind added with register_policy_kind()
+                 | FRAMEWORK[:greedy]                  a bundled policy, FRAMEWORK as in aope_agents.learned.frameworks
 
 A joint spec is per agent when an '=' comes before any ':', so 'ckpt:RUN@iter=25' is one agent spec.
 resolve(spec, orders) takes the order set in use: learned kinds pick their bundled weights by it and refuse
 weights made for other order data before anything runs (the other kinds ignore it).
 
-Extension point: a kind's builder receives the text after the colon (None without one) and the order set (or
-None), and returns a factory that makes the policy of a given agent.
+A policy kind is one entry of _KINDS (the learned kinds: aope_agents.learned.policy.LEARNED_KINDS, merged in):
+its builder receives the text after the colon (None without one) and the order set (or None), and returns a
+factory that makes the policy of a given agent.
 """
 
 from __future__ import annotations
@@ -40,7 +40,6 @@ __all__ = [
     "JointPolicy",
     "PolicyKindBuilder",
     "provenance",
-    "register_policy_kind",
     "resolve",
     "resolve_agent",
     "source_of",
@@ -106,15 +105,6 @@ _KINDS: dict[str, PolicyKindBuilder] = {
     "replay": _replay,
     **LEARNED_KINDS,
 }
-
-
-def register_policy_kind(kind: str, builder: PolicyKindBuilder) -> None:
-    """Add a policy kind (e.g. a checkpoint loader); its specs are 'KIND' or 'KIND:ARGUMENT'."""
-    if not re.fullmatch(r"[a-z][a-z0-9_-]*", kind) or parse_rule(kind.upper()) is not None:
-        raise PolicySpecError(f"policy kind must be a lower-case name that is not a rule name, got {kind!r}")
-    if kind in _KINDS:
-        raise PolicySpecError(f"policy kind {kind!r} is already registered")
-    _KINDS[kind] = builder
 
 
 def _rule_factory(agent_of_rule: AgentId, index: int, text: str) -> AgentPolicyFactory:
