@@ -102,7 +102,6 @@ __all__ = [
     "encode",
     "encode_clock",
     "encode_serialized",
-    "kind_of",
     "layout_of",
     "message_types",
     "values_of",
@@ -452,7 +451,7 @@ class EpisodeEndMsg(_EpisodeMessage):
     """Messages the simulator published per topic in this episode, this episode_end included."""
     received: dict[str, int] = field(default_factory=dict)
     """Answers the simulator received per answer topic that carried this episode's uid (accepted or not); empty in
-    the recordings made before it was added (an absent map decodes as empty, so the wire version stays 1)."""
+    the recordings made before it was added (an absent map decodes as empty, so adding it kept the wire version)."""
 
     def __post_init__(self) -> None:
         kind = self.KIND
@@ -753,11 +752,6 @@ def _from_version_1(array_message: _Array, kind: str) -> _Array:
     run_stride = head[1][2]
     entries = (*head, ("run", 1, run_stride), *((label, size, stride + 1) for label, size, stride in rest))
     return _Array(entries, array_message.data_offset, np.insert(data, run_stride, 0.0))
-
-
-def kind_of(ros_message: Any) -> str:
-    """The `msg=` kind of a Float64MultiArray after checking the wire version (CodecError otherwise)."""
-    return _kind(_Array.of(ros_message))
 
 
 def decode(ros_message: Any, expected: type[M]) -> M:

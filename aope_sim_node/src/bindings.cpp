@@ -1,5 +1,7 @@
-// Python bindings of the compiled AOPE core: Sim (the Backend protocol of aope_sim_node/sim/contract.py), VecSim
-// (N episodes in lockstep, filling numpy arrays in place) and the built-in policy fast path.
+// Python bindings of the compiled AOPE core (_core): Sim (the Backend protocol of aope_sim_node/sim/contract.py),
+// VecSim (N episodes in lockstep, filling numpy arrays in place), the built-in policies (run_episodes, the counter
+// generator, the noise draws), the recorder's DecisionStamper and MCAP record fillers, and MlpActor (the learned
+// actors' batch-invariant forward pass).
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>
