@@ -140,7 +140,7 @@ def test_rosbags_and_mcap_ros2_read_the_same_messages(bag: Path) -> None:
     assert rosbags_counts == {topic: len(items) for topic, items in ours.items()}
 
 
-def test_single_messages_and_blocks_mix_in_one_file(tmp_path: Path) -> None:
+def test_blocks_of_one_and_of_many_messages_mix_in_one_file(tmp_path: Path) -> None:
     from rclpy.serialization import serialize_message
 
     message = codec.encode(codec.ReadyMsg(pid=1, role="test", node="/n"))
@@ -148,11 +148,11 @@ def test_single_messages_and_blocks_mix_in_one_file(tmp_path: Path) -> None:
     path = tmp_path / "mixed" / "mixed_0.mcap"
     with BagFileWriter(path, chunk_bytes=4096) as writer:
         channel = writer.add_topic(TopicSpec("/t", "std_msgs/msg/Float64MultiArray", OfferedQos(depth=1)))
+        row = np.frombuffer(data, np.uint8)[None, :]
         for i in range(50):
-            writer.write(channel, i, i, data)
-        block = np.tile(np.frombuffer(data, np.uint8), (200, 1))
-        writer.write_block(channel, np.arange(50, 250), np.arange(50, 250), block)
-        writer.write(channel, 999, 999, data)
+            writer.write_block(channel, np.array([i]), np.array([i]), row)
+        writer.write_block(channel, np.arange(50, 250), np.arange(50, 250), np.tile(row, (200, 1)))
+        writer.write_block(channel, np.array([999]), np.array([999]), row)
     write_bag_metadata(path.parent, [writer.info()])
     [file] = read_bag(path.parent)
     assert file.message_counts() == {"/t": 251}

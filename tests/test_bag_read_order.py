@@ -53,7 +53,8 @@ def _write(files: list[McapFile], messages: list[tuple[str, int, bytes]], path: 
         for name, values in files[0].metadata.items():
             writer.add_metadata(name, values)
         for topic, log_time, payload in messages:
-            writer.write(channels[topic], log_time, log_time, payload)
+            times = np.array([log_time], np.uint64)
+            writer.write_block(channels[topic], times, times, np.frombuffer(payload, np.uint8)[None, :])
     return path
 
 

@@ -111,7 +111,6 @@ CHUNK_CRC_FRAME = struct.Struct("<III")
 CRC-32 of the compressed bytes before it."""
 CHUNK_CRC_MAGIC = 0x184D2A5A
 
-_MESSAGE_HEADER_STRUCT = struct.Struct("<BQHIQQ")
 _DEFINITION_SEPARATOR = "=" * 80
 _PRIMITIVES = frozenset(
     "bool byte char float32 float64 int8 uint8 int16 uint16 int32 uint32 int64 uint64 string wstring".split()
@@ -370,25 +369,10 @@ class _ChannelPart:
     offsets: list[np.ndarray] = field(default_factory=list)
     """record offsets relative to this part's first byte"""
     n_bytes: int = 0
-    single_log_times: list[int] = field(default_factory=list)
-    single_offsets: list[int] = field(default_factory=list)
-    single_records: bytearray = field(default_factory=bytearray)
-
-    def seal_singles(self) -> None:
-        if self.single_log_times:
-            self.pieces.append(bytes(self.single_records))
-            self.log_times.append(np.asarray(self.single_log_times, dtype=np.uint64))
-            self.offsets.append(np.asarray(self.single_offsets, dtype=np.uint64))
-            self.n_bytes += len(self.single_records)
-            self.single_log_times, self.single_offsets, self.single_records = [], [], bytearray()
-
-    @property
-    def total_bytes(self) -> int:
-        return self.n_bytes + len(self.single_records)
 
     @property
     def n_messages(self) -> int:
-        return sum(len(times) for times in self.log_times) + len(self.single_log_times)
+        return sum(len(times) for times in self.log_times)
 
 
 @dataclass
@@ -574,20 +558,6 @@ class BagFileWriter:
         self._raise_failed_build()
         return channel_id
 
-    def write(self, channel_id: int, log_time_ns: int, publish_time_ns: int, data: bytes) -> None:
-        """Add one message (the recorder's path)."""
-        self._require_channel(channel_id)
-        part = self._chunk.setdefault(channel_id, _ChannelPart())
-        part.single_offsets.append(part.total_bytes)
-        part.single_log_times.append(log_time_ns)
-        part.single_records += _MESSAGE_HEADER_STRUCT.pack(
-            Opcode.MESSAGE, 22 + len(data), channel_id, self._sequence[channel_id], log_time_ns, publish_time_ns
-        )
-        part.single_records += data
-        self._sequence[channel_id] += 1
-        self._grow_chunk(log_time_ns, log_time_ns, MESSAGE_HEADER_BYTES + len(data))
-        self._raise_failed_build()
-
     def write_block(
         self, channel_id: int, log_times_ns: np.ndarray, publish_times_ns: np.ndarray, payloads: np.ndarray,
         handed_over: bool = False,
@@ -757,7 +727,6 @@ class BagFileWriter:
                 records = np.empty(records.shape, np.uint8)
                 build(records)
             part = self._chunk.setdefault(channel_id, _ChannelPart())
-            part.seal_singles()
             part.log_times.append(log_times[begin:end])
             part.offsets.append(np.arange(end - begin, dtype=np.uint64) * np.uint64(record_bytes)
                                 + np.uint64(part.n_bytes))
@@ -815,8 +784,6 @@ class BagFileWriter:
             return
         parts, self._chunk = self._chunk, {}
         self._chunk_bytes_now = 0
-        for part in parts.values():
-            part.seal_singles()
         pieces = [piece for part in parts.values() for piece in part.pieces]
         size = sum(part.n_bytes for part in parts.values())
         owned = size - sum(piece.nbytes - piece.held_bytes for piece in pieces if isinstance(piece, _DeferredRecords))
