@@ -3,6 +3,7 @@
 
     scripts/export_policy.sh POLICY --orders LM --format authors --out DIR
     scripts/export_policy.sh ckpt:RUN@best --orders LM --format checkpoint --out aope_agents/learned/bundled/cdsc_LM
+    scripts/export_policy.sh cdsc --orders LM --format onnx --out DIR       DIR/FR.onnx … (aope_agents.learned.onnx_file)
 
 POLICY is `ckpt:PATH[@best|@iter=N]` or a bundled framework (`cdsc`, `cdsc-mc`, `cdic`, `ilgr`, `illr`); it is
 checked against the order set first. The authors' PPO code saves, for CDSC, the state_dict of each agent's Actor
@@ -31,6 +32,7 @@ from aope_agents.learned.checkpoint import (
     write_checkpoint,
 )
 from aope_agents.learned.mlp import as_float32
+from aope_agents.learned.onnx_file import export_onnx
 from aope_agents.learned.policy import AUTHORS_CRITIC_FILE, GREEDY_SUFFIX, authors_model_file, bundled_checkpoint
 from aope_agents.policies.errors import PolicyError, PolicySpecError
 from aope_agents.rollout.headless import OrdersConfig
@@ -45,7 +47,8 @@ __all__ = ["FORMATS", "ExportConfig", "checkpoint_path", "export_authors", "expo
 class ExportConfig(OrdersConfig):
     policy: str = option(help="ckpt:PATH[@best|@iter=N] or a bundled framework (cdsc, cdsc-mc, cdic, ilgr, illr)")
     format: str = option("authors", help="authors: model_<AGENT>.pt (+ model_critic.pt for CDSC) as their code saves;"
-                                         " checkpoint: our checkpoint directory without the trainer's state")
+                                         " checkpoint: our checkpoint directory without the trainer's state;"
+                                         " onnx: <AGENT>.onnx for ONNX Runtime")
     out: str = option(help="directory to write into (created; existing model files or checkpoints are not replaced)")
 
     def __post_init__(self) -> None:
@@ -97,7 +100,7 @@ def export_checkpoint(checkpoint: Checkpoint, out: str | Path) -> list[Path]:
     return sorted(out.iterdir())
 
 
-_EXPORTERS = {"authors": export_authors, "checkpoint": export_checkpoint}
+_EXPORTERS = {"authors": export_authors, "checkpoint": export_checkpoint, "onnx": export_onnx}
 FORMATS = tuple(_EXPORTERS)
 
 

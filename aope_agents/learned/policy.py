@@ -52,6 +52,8 @@ __all__ = [
     "bundled_checkpoint",
     "learned_policy",
     "learned_policy_id",
+    "needs_orders",
+    "split_greedy",
 ]
 
 BUNDLED_DIR = Path(__file__).resolve().parent / "bundled"
@@ -120,13 +122,14 @@ class LearnedPolicy:
             raise ValueError(f"policy {self.policy_id}: {error}") from None
 
 
-def _split_greedy(argument: str) -> tuple[str, bool]:
+def split_greedy(argument: str) -> tuple[str, bool]:
+    """(the argument without a :greedy suffix, whether it had one)"""
     if argument.endswith(GREEDY_SUFFIX):
         return argument[: -len(GREEDY_SUFFIX)], True
     return argument, False
 
 
-def _needs_orders(kind: str, orders: OrderSet | None) -> OrderSet:
+def needs_orders(kind: str, orders: OrderSet | None) -> OrderSet:
     if orders is None:
         raise PolicySpecError(f"policy {kind!r} needs the order set in use (resolve(spec, orders)) to check its"
                               f" networks against it")
@@ -165,9 +168,9 @@ def _checkpoint_factory(kind: str, spec: str, path: Path, greedy: bool, orders: 
 def _ckpt(argument: str | None, orders: OrderSet | None) -> AgentFactory:
     if not argument:
         raise PolicySpecError("ckpt needs a checkpoint or run directory: ckpt:PATH[@best|@iter=N][:greedy]")
-    text, greedy = _split_greedy(argument)
+    text, greedy = split_greedy(argument)
     return _checkpoint_factory("ckpt", f"ckpt:{argument}", resolve_checkpoint(text), greedy,
-                               _needs_orders("ckpt", orders))
+                               needs_orders("ckpt", orders))
 
 
 def bundled_checkpoint(framework: str, orders: OrderSet) -> Path:
@@ -185,7 +188,7 @@ def _bundled(framework: str) -> Callable[[str | None, OrderSet | None], AgentFac
     def build(argument: str | None, orders: OrderSet | None) -> AgentFactory:
         if argument not in (None, GREEDY_SUFFIX[1:]):
             raise PolicySpecError(f"policy {framework!r} takes only the suffix :greedy, got {framework}:{argument}")
-        orders = _needs_orders(framework, orders)
+        orders = needs_orders(framework, orders)
         spec = framework if argument is None else f"{framework}:{argument}"
         return _checkpoint_factory(framework, spec, bundled_checkpoint(framework, orders), argument is not None,
                                    orders)
@@ -269,8 +272,8 @@ def _authors_actors(directory: Path, orders: OrderSet) -> dict[str, dict[str, An
 def _authors(argument: str | None, orders: OrderSet | None) -> AgentFactory:
     if not argument:
         raise PolicySpecError("authors needs the directory of the authors' model files: authors:DIR[:greedy]")
-    text, greedy = _split_greedy(argument)
-    orders = _needs_orders("authors", orders)
+    text, greedy = split_greedy(argument)
+    orders = needs_orders("authors", orders)
     directory = Path(text)
     return _factory(AUTHORS_FRAMEWORK, orders.name, _authors_actors(directory, orders), greedy,
                     PolicySource(spec=f"authors:{argument}", path=str(directory)))

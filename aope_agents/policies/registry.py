@@ -8,6 +8,7 @@ Spec grammar (whitespace around parts is ignored):
                                                        named, or the rest taken from default=
     AGENT_SPEC  := random | random:N | first-valid | last-valid | replay:FILE | F<i> | P<j> | R<k> | S<l>
                  | ckpt:PATH[@best|@iter=N][:greedy] | authors:DIR[:greedy]
+                 | onnx:DIR[:greedy]                   exported ONNX files (aope_agents.learned.onnx_file)
                  | cdsc | cdsc-mc | cdic | ilgr | illr [:greedy]    (aope_agents.learned.policy)
                  | KIND:ARGUMENT                       any kind added with register_policy_kind()
 
@@ -25,6 +26,7 @@ import re
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from aope_agents.learned.onnx_file import ONNX_KIND, onnx_policy_kind
 from aope_agents.learned.policy import LEARNED_KINDS
 from aope_agents.policies.basic import FirstValidPolicy, LastValidPolicy, RandomPolicy
 from aope_agents.policies.errors import PolicySpecError, ReplayTraceError
@@ -105,6 +107,7 @@ _KINDS: dict[str, PolicyKindBuilder] = {
     "last-valid": _last_valid,
     "replay": _replay,
     **LEARNED_KINDS,
+    ONNX_KIND: onnx_policy_kind,
 }
 
 
