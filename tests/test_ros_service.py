@@ -16,6 +16,8 @@ from rclpy.node import Node
 from learned_support import make_checkpoint
 from ros_support import ctl, make_deployment, ros_context, ros_environment
 
+from aope_agents.learned.checkpoint import read_checkpoint
+from aope_agents.learned.onnx_file import export_onnx
 from aope_agents.rollout.episode import run_episode
 from aope_agents.policies.registry import resolve
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
@@ -125,12 +127,21 @@ def test_serving_node_runs_requested_seeds_and_follows_a_live_policy_change(tmp_
                 assert client.pc_info[-1].policy.startswith("cdsc:LM@") and client.pc_info[-1].needs_actor_input
                 [learned] = client.run(3, (1,))
                 assert learned.makespan_s == _headless_makespan(mixed.replace("random:3", f"ckpt:{tmp_path / 'ckpt'}"), 1)
+
+                # the same weights exported to ONNX, set live: the agent process loads ONNX Runtime only now
+                export_onnx(read_checkpoint(tmp_path / "ckpt"), tmp_path / "onnx")
+                _ctl(env, "param", "set", pc_node, "policy", f"onnx:{tmp_path / 'onnx'}:greedy")
+                client.spin_until(lambda: client.pc_info[-1].change == 3, 60, "the ONNX policy's announcement")
+                assert client.pc_info[-1].policy.startswith("onnx:cdsc:LM@")
+                [exported] = client.run(4, (1,))
+                greedy = mixed.replace("random:3", f"ckpt:{tmp_path / 'ckpt'}:greedy")  # the checkpoint, greedy
+                assert exported.makespan_s == _headless_makespan(greedy, 1)
                 client.node.destroy_node()
         finally:
             forced = deployment.stop(order=["sim"])
     assert not forced
     assert deployment.process("sim").handle.returncode == 0
     results = [json.loads(line) for line in deployment.results_path.read_text().splitlines()]
-    assert [r["seed"] for r in results] == [1, 2, 1, 1]
+    assert [r["seed"] for r in results] == [1, 2, 1, 1, 1]
     pc_log = (deployment.run_dir / "pc.log").read_text()
     assert "policy 'random:3' answers from k" in pc_log
