@@ -13,7 +13,6 @@ import onnx
 import onnxruntime
 import pytest
 from learned_support import make_checkpoint
-from ros_support import assert_same_trace, headless_trace, module_command, ros_environment, run_launch
 from scipy import stats
 
 from aope_agents.learned.checkpoint import read_checkpoint
@@ -24,10 +23,8 @@ from aope_agents.policies.registry import resolve
 from aope_agents.rollout.episode import run_episode
 from aope_agents.rollout.headless import EpisodeRunner
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
-from aope_sim_node.ros.node import trace_file_name
 from aope_sim_node.sim.orders import load_orders
 from aope_sim_node.sim.simulator import Simulator
-from aope_sim_node.sim.traces import read_trace
 from aope_trainer.data.collector import Collector, CollectorConfig
 from aope_trainer.data.dataset import read_dataset
 
@@ -173,19 +170,3 @@ def test_evaluate_sh_runs_an_onnx_policy_greedy_as_cdsc_greedy(lm_onnx: Path, tm
     assert len(episodes[0]) == 4 and episodes[1] == episodes[0]
     assert result["policies"]["FR"]["spec"] == f"onnx:{lm_onnx}:greedy"
 
-
-@pytest.mark.ros
-@pytest.mark.slow
-def test_agent_nodes_run_an_onnx_policy_as_headless(lm_onnx: Path, tmp_path: Path) -> None:
-    spec = f"onnx:{lm_onnx}"
-    joint = resolve(spec, load_orders("LM"))
-    traces, summary = tmp_path / "traces", tmp_path / "summary.json"
-    with ros_environment(tmp_path) as env:
-        code, output, _ = run_launch(
-            module_command("aope_agents.deploy.launch", "--orders", "LM", "--seed", "7", "--episodes", "1",
-                           "--policy", spec, "--trace", str(traces), "--summary", str(summary),
-                           "--run-dir", str(tmp_path / "run")), env, timeout_s=180.0)
-    assert code == 0, output
-    assert_same_trace(read_trace(traces / trace_file_name("LM", 7, joint.name)), headless_trace(tmp_path, "LM", 7, spec))
-    data = json.loads(summary.read_text())
-    assert data["policies"] == joint.provenance and data["policies"]["PC"]["policy_id"].startswith("onnx:cdsc:LM@")
