@@ -144,7 +144,9 @@ class EpisodeRunner:
     def run(self, policy_spec: str, seeds: Sequence[int]) -> list[EpisodeEnd]:
         if policy_spec not in self._policies:
             self._policies[policy_spec] = resolve(policy_spec, self.orders)
-        policy = self._policies[policy_spec]
+        return self.run_policy(self._policies[policy_spec], seeds)
+
+    def run_policy(self, policy: JointPolicy, seeds: Sequence[int]) -> list[EpisodeEnd]:
         if self.fast_path and policy.builtin_ids is not None:
             return run_builtin_episodes(self.orders, policy.builtin_ids, seeds)
         return [run_episode(self.sim, policy, seed) for seed in seeds]

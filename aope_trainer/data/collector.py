@@ -373,9 +373,9 @@ class _Task:
 class _Worker:
     """The simulators of one process, reused for every task it gets."""
 
-    def __init__(self, config: CollectorConfig) -> None:
+    def __init__(self, config: CollectorConfig, orders: OrderSet) -> None:
         self.config = config
-        self.orders = config.load_orders()
+        self.orders = orders
         self._vecs: dict[int, VecSimulator] = {}
 
     def vec(self, n: int) -> VecSimulator:
@@ -417,13 +417,13 @@ class _Worker:
 _WORKER: _Worker | None = None
 
 
-def _init_worker(config: CollectorConfig) -> None:
+def _init_worker(config: CollectorConfig, orders: OrderSet) -> None:
     global _WORKER
     # the parent stops the workers: a terminal's Ctrl-C, sent to the whole process group, is none of theirs (it
     # came blocked with the process, see _workers_starting, and is dropped here)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
-    _WORKER = _Worker(config)
+    _WORKER = _Worker(config, orders)
 
 
 @contextlib.contextmanager
@@ -463,16 +463,18 @@ class Collector:
 
     def __init__(self, config: CollectorConfig) -> None:
         self.config = config
+        self.orders = config.load_orders()
+        """read here once and handed to every worker: a worker (a Ray actor on another machine) needs no order files"""
         self._pool: ProcessPoolExecutor | None = None
         self._ray: RayPool | None = None
         self._local: _Worker | None = None
         if config.ray is not None:
-            self._ray = RayPool(config.ray, config.workers, functools.partial(_Worker, config))
+            self._ray = RayPool(config.ray, config.workers, functools.partial(_Worker, config, self.orders))
         elif config.workers > 1:
             self._pool = ProcessPoolExecutor(config.workers, mp_context=multiprocessing.get_context("spawn"),
-                                             initializer=_init_worker, initargs=(config,))
+                                             initializer=_init_worker, initargs=(config, self.orders))
         else:
-            self._local = _Worker(config)
+            self._local = _Worker(config, self.orders)
 
     def __enter__(self) -> Collector:
         return self
@@ -518,11 +520,10 @@ class Collector:
             raise BagError("collector is closed")
         infos = [info for info, _, _ in results]
         episodes = [summary for _, summaries, _ in results for summary in summaries]
-        orders = self._local.orders if self._local is not None else self.config.load_orders()
         write_bag_metadata(directory, infos, {
             "aope.wire_version": str(codec.WIRE_VERSION),
-            "aope.orders": orders.name,
-            "aope.orders_sha256": orders.sha256,
+            "aope.orders": self.orders.name,
+            "aope.orders_sha256": self.orders.sha256,
             "aope.run": str(self.config.run),
             "aope.seeds": ",".join(map(str, seeds)),
         })

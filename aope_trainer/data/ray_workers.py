@@ -6,21 +6,68 @@ whatever storage the workers have. The episodes are those of the process pool bi
 only on its seed and the policies handed over with the call.
 
 `ray="local"` starts a private Ray instance on 127.0.0.1 with one CPU per worker, no dashboard and no usage
-statistics (nothing leaves the machine); any other value is the address of a running cluster (`ray.init(address)`).
+statistics (nothing leaves the machine); any other value is the address HOST:PORT of a running cluster
+(`ray.init(address)`, e.g. one of scripts/ray_cluster.sh), and one where nothing answers is a ValueError naming it.
+Everything a worker needs travels with the actor and its tasks (the order set, the policies' weights): the
+workers' machines need the installed project only.
 """
 
 from __future__ import annotations
 
 import os
+import socket
 import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any, Protocol
 
-__all__ = ["LOCAL", "FileTask", "RayPool", "TaskRunner"]
+__all__ = ["LOCAL", "FileTask", "RayPool", "TaskRunner", "connect", "ray_environment"]
 
 LOCAL = "local"
+_CONNECT_TIMEOUT_S = 5.0
+
+
+def ray_environment(address: str) -> dict[str, str]:
+    """What Ray must find in the environment before it is imported: no usage statistics, and for a cluster on
+    this machine, a one-machine Ray — Ray 2.60 otherwise replaces 127.0.0.1 by the machine's non-loopback
+    address, in the address it connects to and in the address it advertises."""
+    host = address.rsplit(":", 1)[0]
+    loopback = address == LOCAL or host == "localhost" or host.startswith("127.")
+    return {"RAY_USAGE_STATS_ENABLED": "0", **({"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"} if loopback else {})}
+
+
+def _check_answers(address: str) -> None:
+    """ValueError naming the address unless something listens there (ray.init would retry for a minute)."""
+    host, _, port = address.rpartition(":")
+    if not host or not port.isdigit():
+        raise ValueError(f"--ray {address}: expected local or HOST:PORT of a running Ray cluster")
+    try:
+        socket.create_connection((host, int(port)), timeout=_CONNECT_TIMEOUT_S).close()
+    except OSError as error:
+        raise ValueError(f"--ray {address}: no Ray cluster answers there ({error.strerror or error})") from None
+
+
+def connect(address: str, cpus: int) -> bool:
+    """Make this process a Ray driver: of a private instance with `cpus` CPUs (address local) or of the cluster
+    at `address`; False if it was one already (then the caller must not shut Ray down)."""
+    for name, value in ray_environment(address).items():
+        os.environ.setdefault(name, value)
+    if address != LOCAL:
+        _check_answers(address)
+    import ray
+
+    if ray.is_initialized():
+        return False
+    if address == LOCAL:
+        ray.init(num_cpus=cpus, include_dashboard=False, _node_ip_address="127.0.0.1", configure_logging=False,
+                 log_to_driver=False)
+        return True
+    try:
+        ray.init(address=address, log_to_driver=False)
+    except (ConnectionError, RuntimeError) as error:  # e.g. not a Ray cluster, or a token that is not its own
+        raise ValueError(f"--ray {address}: {str(error).splitlines()[0]}") from None
+    return True
 
 
 class FileTask(Protocol):
@@ -53,17 +100,10 @@ class RayPool:
     """`workers` Ray actors, each holding a worker of `make_worker` (picklable) and running tasks one after another."""
 
     def __init__(self, address: str, workers: int, make_worker: Callable[[], TaskRunner]) -> None:
-        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+        self._started = connect(address, workers)
         import ray
 
         self._ray = ray
-        self._started = not ray.is_initialized()
-        if self._started:
-            if address == LOCAL:
-                ray.init(num_cpus=workers, include_dashboard=False, _node_ip_address="127.0.0.1",
-                         configure_logging=False, log_to_driver=False)
-            else:
-                ray.init(address=address, log_to_driver=False)
         actor = ray.remote(num_cpus=1)(_RayWorker)
         self._actors = [actor.remote(make_worker) for _ in range(workers)]
 

@@ -21,7 +21,9 @@ from aope_agents.policies.registry import JointPolicy, resolve
 from aope_sim_node.sim.contract import EpisodeEnd, SimError
 from aope_sim_node.sim.orders import OrderDataError, OrderSet
 from aope_interfaces_py.cli import command_main, option
+from aope_trainer.data.ray_workers import connect
 from aope_agents.rollout.headless import (
+    EpisodeRunner,
     OrdersConfig,
     ParallelConfig,
     Task,
@@ -46,14 +48,37 @@ def makespan_summary(ends: Sequence[EpisodeEnd]) -> dict[str, float]:
 
 
 def evaluate(orders: OrderSet, policy_spec: str, seeds: Sequence[int], jobs: int,
-             progress: bool = True) -> list[EpisodeEnd]:
-    """Episode ends in seed order."""
+             progress: bool = True, ray: str | None = None) -> list[EpisodeEnd]:
+    """Episode ends in seed order; with `ray` (local or ADDRESS, see data.ray_workers), as Ray tasks."""
     chunk = max(1, -(-len(seeds) // (jobs * _TASKS_PER_JOB)))
     tasks = [Task(policy_spec, tuple(seeds[i:i + chunk])) for i in range(0, len(seeds), chunk)]
+    if ray is not None:
+        return _evaluate_on_ray(ray, orders, resolve(policy_spec, orders), tasks, jobs)
     by_task: dict[int, list[EpisodeEnd]] = {}
     for index, ends in run_in_pool(orders, tasks, jobs, f"evaluate {policy_spec}", progress):
         by_task[index] = ends
     return [end for index in range(len(tasks)) for end in by_task[index]]
+
+
+def _run_episodes(orders: OrderSet, policy: JointPolicy, seeds: Sequence[int]) -> list[EpisodeEnd]:
+    return EpisodeRunner(orders).run_policy(policy, seeds)
+
+
+def _evaluate_on_ray(address: str, orders: OrderSet, policy: JointPolicy, tasks: Sequence[Task],
+                     jobs: int) -> list[EpisodeEnd]:
+    """The tasks as Ray tasks, given the order set and the resolved policy (its weights) rather than their names:
+    a worker's machine needs no order or checkpoint files."""
+    started = connect(address, jobs)
+    import ray
+
+    try:
+        run = ray.remote(num_cpus=1)(_run_episodes)
+        orders_ref, policy_ref = ray.put(orders), ray.put(policy)  # sent once per node, not once per task
+        return [end for ends in ray.get([run.remote(orders_ref, policy_ref, task.seeds) for task in tasks])
+                for end in ends]
+    finally:
+        if started:
+            ray.shutdown()
 
 
 def format_table(rows: Sequence[tuple[str, int, dict[str, float]]]) -> str:
@@ -83,6 +108,7 @@ class EvaluateConfig(ParallelConfig, OrdersConfig):
     seed: int = option(1, help="first episode seed S")
     episodes: int = option(192, help="number of episodes N: seeds S..S+N-1")
     json: str | None = option(None, help="write the results to this JSON file")
+    ray: str | None = option(None, help="the episodes as Ray tasks: local (a private 127.0.0.1 instance) or ADDRESS")
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -98,7 +124,7 @@ def _run(config: EvaluateConfig, argv: list[str]) -> int:
     orders = config.load_orders()
     policy = resolve(config.policy, orders)
     seeds = config.seeds
-    ends = evaluate(orders, config.policy, seeds, config.jobs, progress=not config.no_progress)
+    ends = evaluate(orders, config.policy, seeds, config.jobs, progress=not config.no_progress, ray=config.ray)
     summary = makespan_summary(ends)
     print(f"orders {orders.name} (sha256 {orders.sha256[:12]}), seeds {seeds[0]}..{seeds[-1]}")
     for line in agent_policy_lines(config.policy, policy):
