@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import subprocess
 import time
 from pathlib import Path
@@ -16,8 +17,11 @@ from aope_trainer.data.ray_cluster import process_tree
 from aope_trainer.train.log import read_log
 from test_train import REPO_ROOT, run, script, train, without_timing
 
-UNREACHABLE = "127.0.0.1:1"
-"""A loopback port where nothing listens."""
+def unused_loopback_port() -> int:
+    """A loopback port where nothing listens (above 1023: Ray refuses lower ports before it tries to connect)."""
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
 
 
 def evaluate(json_path: Path, *args: object, env: dict[str, str] | None = None) -> dict:
@@ -40,11 +44,13 @@ def listening_sockets(pids: list[int]) -> list[str]:
 def test_an_address_where_no_cluster_answers_is_one_line_and_exit_2(tmp_path: Path, command: str) -> None:
     args = (["--framework", "cdsc", "--orders", "LM", "--preset", "tiny", "--iterations", 1, "--out", tmp_path / "run"]
             if command == "train" else ["--orders", "LM", "--policy", "random:0", "--episodes", 2])
+    unreachable = f"127.0.0.1:{unused_loopback_port()}"
     started = time.monotonic()
-    result = run(command, *args, "--ray", UNREACHABLE, expect=2, timeout=60)
+    result = run(command, *args, "--ray", unreachable, expect=2, timeout=90)
     assert time.monotonic() - started < 10
-    assert result.stderr.strip().splitlines() == [result.stderr.strip()] and UNREACHABLE in result.stderr
+    assert result.stderr.strip().splitlines() == [result.stderr.strip()] and unreachable in result.stderr
     assert "Traceback" not in result.stderr
+    assert not (tmp_path / "run").exists()
 
 
 def test_train_and_evaluate_on_a_cluster_give_the_local_results(tmp_path: Path) -> None:

@@ -22,7 +22,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any, Protocol
 
-__all__ = ["LOCAL", "FileTask", "RayPool", "TaskRunner", "connect", "ray_environment"]
+__all__ = ["LOCAL", "FileTask", "RayPool", "TaskRunner", "check_address", "connect", "ray_environment"]
 
 LOCAL = "local"
 _CONNECT_TIMEOUT_S = 5.0
@@ -37,8 +37,11 @@ def ray_environment(address: str) -> dict[str, str]:
     return {"RAY_USAGE_STATS_ENABLED": "0", **({"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"} if loopback else {})}
 
 
-def _check_answers(address: str) -> None:
-    """ValueError naming the address unless something listens there (ray.init would retry for a minute)."""
+def check_address(address: str) -> None:
+    """ValueError naming the address unless it is local or something listens there (ray.init would retry for a
+    minute): what a command checks before it starts any work."""
+    if address == LOCAL:
+        return
     host, _, port = address.rpartition(":")
     if not host or not port.isdigit():
         raise ValueError(f"--ray {address}: expected local or HOST:PORT of a running Ray cluster")
@@ -53,8 +56,7 @@ def connect(address: str, cpus: int) -> bool:
     at `address`; False if it was one already (then the caller must not shut Ray down)."""
     for name, value in ray_environment(address).items():
         os.environ.setdefault(name, value)
-    if address != LOCAL:
-        _check_answers(address)
+    check_address(address)
     import ray
 
     if ray.is_initialized():
@@ -85,15 +87,13 @@ class _RayWorker:
 
     def __init__(self, make_worker: Callable[[], TaskRunner]) -> None:
         self._worker = make_worker()
-        self._scratch = Path(tempfile.mkdtemp(prefix="aope_ray_worker_"))
 
     def run(self, task: FileTask) -> tuple[bytes, Any]:
-        local = self._scratch / task.path.name
-        try:
+        # a directory per task, not per actor: a killed actor would leave its directory behind
+        with tempfile.TemporaryDirectory(prefix="aope_ray_worker_") as scratch:
+            local = Path(scratch) / task.path.name
             result = self._worker.run(replace(task, path=local))  # type: ignore[type-var]
             return local.read_bytes(), result
-        finally:
-            local.unlink(missing_ok=True)
 
 
 class RayPool:

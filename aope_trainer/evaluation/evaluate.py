@@ -21,7 +21,7 @@ from aope_agents.policies.registry import JointPolicy, resolve
 from aope_sim_node.sim.contract import EpisodeEnd, SimError
 from aope_sim_node.sim.orders import OrderDataError, OrderSet
 from aope_interfaces_py.cli import command_main, option
-from aope_trainer.data.ray_workers import connect
+from aope_trainer.data.ray_workers import check_address, connect
 from aope_agents.rollout.headless import (
     EpisodeRunner,
     OrdersConfig,
@@ -114,6 +114,8 @@ class EvaluateConfig(ParallelConfig, OrdersConfig):
         super().__post_init__()
         seed_range(self.seed, self.episodes)
         check_results_file("--json", self.json)
+        if self.ray is not None:
+            check_address(self.ray)
 
     @property
     def seeds(self) -> list[int]:

@@ -48,6 +48,7 @@ from aope_sim_node.sim.orders import OrderDataError, OrderSet
 from aope_sim_node.sim.simulator import Dimensions, VecSimulator
 from aope_trainer.data.collector import Collector, CollectorConfig
 from aope_trainer.data.dataset import Dataset, read_dataset
+from aope_trainer.data.ray_workers import check_address
 from aope_trainer.data.ros_collection import RosCollectionError, RosCollector, RosDeploymentConfig
 from aope_trainer.ppo.config import PPOConfig
 from aope_trainer.train import learning
@@ -110,6 +111,8 @@ class TrainConfig(OrdersConfig):
             raise ValueError("--from replaces collection: give it without --collect or --ray")
         if self.ray is not None and self.collect != "headless":
             raise ValueError("--ray runs headless collection workers: give it without --collect ros")
+        if self.ray is not None:
+            check_address(self.ray)
 
     @property
     def run_dir(self) -> Path:
