@@ -13,7 +13,6 @@ from pathlib import Path
 
 import pytest
 
-from aope_trainer.data.ray_cluster import process_tree
 from aope_trainer.train.log import read_log
 from test_train import REPO_ROOT, run, script, train, without_timing
 
@@ -54,6 +53,8 @@ def test_an_address_where_no_cluster_answers_is_one_line_and_exit_2(tmp_path: Pa
 
 
 def test_train_and_evaluate_on_a_cluster_give_the_local_results(tmp_path: Path) -> None:
+    from aope_trainer.data.ray_cluster import process_tree
+
     cluster_dir = tmp_path / "cluster"
     # the cluster's workers find no order data: the order set must travel with the tasks
     cluster_env = {**os.environ, "AOPE_ORDER_DIR": str(tmp_path / "no_order_data")}
