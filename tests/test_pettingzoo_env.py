@@ -20,6 +20,7 @@ from aope_sim_node.sim.simulator import Simulator
 from aope_trainer.data.rewards import illr_rewards, terminal_reward
 from aope_trainer.envs.pettingzoo import env, turn_request
 from aope_trainer.evaluation.evaluate import evaluate
+from aope_trainer.render.scene import draw, frame_model
 
 ADVISORY_WARNINGS = (
     "We recommend agents to be named in the format",
@@ -124,8 +125,6 @@ def test_only_the_deciding_agent_observes_and_reset_continues_the_seeds(lm: Orde
 def test_bad_input_is_refused_with_its_name(lm: OrderSet) -> None:
     with pytest.raises(ValueError, match="reward='ILLR'"):
         env(lm, reward="ILLR")
-    with pytest.raises(NotImplementedError, match="issue 19"):
-        env(lm, render_mode="rgb_array")
     with pytest.raises(ValueError, match="render_mode='human'"):
         env(lm, render_mode="human")
     warehouse = env(lm)
@@ -139,3 +138,23 @@ def test_bad_input_is_refused_with_its_name(lm: OrderSet) -> None:
     assert (warehouse.agent_selection, warehouse.infos["FR"]["k"]) == ("FR", 0)  # nothing changed
     warehouse.step(int(np.flatnonzero(mask)[0]))
     assert warehouse.infos[warehouse.agent_selection]["k"] == 1
+
+
+def test_rgb_array_is_the_renderers_frame_of_the_pending_decision(lm: OrderSet) -> None:
+    """render() draws what render.sh draws for the same state: an independent Simulator, given the same actions."""
+    warehouse, reference = env(lm, render_mode="rgb_array"), Simulator(lm)
+    warehouse.reset(seed=5)
+    request = reference.reset(5)
+    first = warehouse.render()
+    assert first.dtype == np.uint8 and first.ndim == 3 and first.shape[2] == 3
+    for _ in range(200):
+        action = int(np.flatnonzero(warehouse.observe(warehouse.agent_selection)["action_mask"])[0])
+        warehouse.step(action)
+        request = reference.step(action)
+    expected = np.asarray(draw(frame_model(reference.snapshot(), lm, ("env",) * 4)).convert("RGB"))
+    frame = warehouse.render()
+    assert np.array_equal(frame, expected) and not np.array_equal(frame, first)
+    assert request.agent == AGENT_NAMES.index(warehouse.agent_selection)
+    plain = env(lm)
+    plain.reset(seed=5)
+    assert plain.render() is None

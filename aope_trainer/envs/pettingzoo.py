@@ -44,6 +44,7 @@ from aope_sim_node.sim.contract import SEED_LIMIT, DecisionRequest, EpisodeEnd
 from aope_sim_node.sim.orders import OrderSet, load_orders
 from aope_sim_node.sim.simulator import Simulator
 from aope_trainer.data.rewards import illr_rewards, terminal_reward
+from aope_trainer.render.scene import draw, frame_model
 
 __all__ = ["REWARD_SETTINGS", "WarehouseEnv", "env", "turn_request"]
 
@@ -106,16 +107,13 @@ class _RewardRule:
 class WarehouseEnv(AECEnv[str, dict[str, np.ndarray], int]):
     """The raw AEC environment; `env()` wraps it. See the module docstring for its spaces, rewards and infos."""
 
-    metadata = {"name": "aope_v0", "render_modes": [], "is_parallelizable": False}
+    metadata = {"name": "aope_v0", "render_modes": ["rgb_array"], "is_parallelizable": False}
 
     def __init__(self, orders: str | OrderSet = "LM", reward: str = "global", render_mode: str | None = None) -> None:
         if reward not in REWARD_SETTINGS:
             raise ValueError(f"reward={reward!r}: expected one of {', '.join(map(repr, REWARD_SETTINGS))}")
-        if render_mode == "rgb_array":
-            raise NotImplementedError("render_mode='rgb_array' needs the warehouse renderer of issue 19, which has "
-                                      "not landed; use render_mode=None")
-        if render_mode is not None:
-            raise ValueError(f"render_mode={render_mode!r}: expected None (or 'rgb_array' once issue 19 lands)")
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode={render_mode!r}: expected None or 'rgb_array'")
         super().__init__()
         self.render_mode = render_mode
         self.orders = load_orders(orders) if isinstance(orders, str) else orders
@@ -192,9 +190,13 @@ class WarehouseEnv(AECEnv[str, dict[str, np.ndarray], int]):
         """The pending decision's CDSC state; after the end the simulator's StepOrderError says there is none."""
         return self._sim.global_state().astype(np.float32)
 
-    def render(self) -> None:
-        """Nothing to render with render_mode None (the only mode until issue 19's renderer lands)."""
-        return None
+    def render(self) -> np.ndarray | None:
+        """With render_mode "rgb_array", the warehouse at the pending decision as render.sh draws it (uint8, H × W
+        × 3; the agents' labels are "env": the environment does not know who acts); else None."""
+        if self.render_mode is None:
+            return None
+        model = frame_model(self._sim.snapshot(), self.orders, ("env",) * len(AGENT_NAMES))
+        return np.asarray(draw(model).convert("RGB"))
 
     def close(self) -> None:
         """Nothing to release: the simulator lives in this process."""
