@@ -149,8 +149,9 @@ class AgentNode(Node):
         """Completed with the exit code when the node has to end on its own."""
         self.members = Membership(self, self.topics, self.config.run_id, AGENT_NAMES[self.agent],
                                   lambda message: self._fail(EXIT_CONFLICT, message))
-        self._announce(self.holder.active)
         self.parameter_server = ParameterServer(self)
+        # last: the announcement says the node is whole (a first request, or a stop, may follow at once)
+        self._announce(self.holder.active)
 
     def _resolve(self, spec: str) -> Policy:
         try:
