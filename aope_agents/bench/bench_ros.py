@@ -48,7 +48,7 @@ class BenchRosConfig:
 
     json: str | None = option(None, help="write the figures to this JSON file")
     policy: str | None = option(None, help="policy spec of the agents (default: the best rule combination of each "
-                                           "order set, as scripts/launch.sh)")
+                                           "order set, as the agent node)")
     orders: str = option("LM,HM", help="the order sets, comma-separated (the start-up launches and the headless "
                                        "reference use the first)")
     episodes: int = option(10, help="episodes per order set over ROS (seeds 1..N)")
