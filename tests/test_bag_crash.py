@@ -19,11 +19,10 @@ from pathlib import Path
 import pytest
 from ros_support import ROOT, launched_nodes, module_command, ros_environment, wait_for
 
-from aope_sim_node.recording.bag_episodes import BagEpisodes, orders_from_bag, read_episodes
+from aope_sim_node.recording.bag_episodes import BagEpisodes, read_episodes
 from aope_sim_node.recording.inspect_bag import main as inspect_main
-from aope_sim_node.sim.contract import EpisodeEnd
 from aope_sim_node.sim.orders import load_orders
-from aope_sim_node.sim.simulator import Simulator
+from aope_trainer.render.replay import replay_inputs, simulate_recorded
 
 pytestmark = pytest.mark.ros
 
@@ -68,25 +67,14 @@ def _printed(run_dir: Path) -> list[tuple[int, int, int]]:
     return [(row["run"], row["episode"], row["seed"]) for row in map(json.loads, lines)]
 
 
-def assert_resimulates(bag: BagEpisodes) -> None:
-    """Every complete episode replays, from the order data and seed the bag embeds and its applied actions, to the
-    recorded end: the same agent asked at every k, and the same end tick and decision counts."""
-    [file] = bag.files
-    orders = orders_from_bag(file)
+def assert_resimulates(out: Path, bag: BagEpisodes) -> None:
+    """Every complete episode replays from the order data and seed the bag embeds and its applied actions, with the
+    renderer's re-simulation (render.replay): the same request and critic state at every k, the same end."""
+    orders, episodes = replay_inputs(out, salvage=True)
     assert orders.sha256 == load_orders("LM").sha256
-    simulator = Simulator(orders)
-    for record in bag.episodes:
-        if not record.complete:
-            continue
-        assert record.start is not None and record.end is not None and record.applied is not None
-        assert record.start.orders_sha256 == orders.sha256
-        step = simulator.reset(record.seed)
-        for k, agent, action in zip(record.applied.k.tolist(), record.applied.agent.tolist(),
-                                    record.applied.action.tolist()):
-            assert not isinstance(step, EpisodeEnd) and (step.k, int(step.agent)) == (k, agent), (record.uid, k)
-            step = simulator.step(action)
-        assert isinstance(step, EpisodeEnd), record.uid
-        assert (step.t_end, step.decisions) == (record.end.t_end, record.end.decisions), record.uid
+    assert [episode.seed for episode in episodes] == [record.seed for record in bag.episodes if record.complete]
+    for episode in episodes:
+        simulate_recorded(orders, episode)  # ReplayMismatchError names the first decision that differs
 
 
 def assert_salvage_keeps(out: Path, printed: list[tuple[int, int, int]], tmp_path: Path) -> BagEpisodes:
@@ -98,7 +86,7 @@ def assert_salvage_keeps(out: Path, printed: list[tuple[int, int, int]], tmp_pat
     inspect_main([str(out), "--salvage", "--json", str(report)])
     kept = {(e["run"], e["episode"], e["seed"]) for e in json.loads(report.read_text())["episodes"] if e["complete"]}
     assert set(printed) <= kept
-    assert_resimulates(bag)
+    assert_resimulates(out, bag)
     return bag
 
 

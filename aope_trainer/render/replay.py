@@ -1,8 +1,8 @@
 """What rendering takes from a bag, and the re-simulation of a recorded episode that checks every decision.
 
 `replay_inputs` is the one place that knows where a bag keeps what re-simulating needs (today: the order data
-attached at the bag's end by bag_episodes.write_replay_data, the seeds and applied decisions in the messages, read
-by bag_episodes.read_episodes). `simulate` runs one episode with status events on and a snapshot at every
+attached at the bag's start by the recorders and the collector, the seeds and applied decisions in the messages,
+read by bag_episodes.read_episodes). `simulate` runs one episode with status events on and a snapshot at every
 decision, either replaying a recording (each step checked against it) or asking a policy.
 """
 
