@@ -98,6 +98,11 @@ class ServingDeployment:
     def started(self) -> bool:
         return self._launch is not None
 
+    @property
+    def launch_pid(self) -> int | None:
+        """The PID of the deployment's launch supervisor (its nodes are its fork server's children)."""
+        return None if self._launch is None else self._launch.pid
+
     def use_policy(self, spec: str, policy: JointPolicy) -> None:
         """Make `spec` (whose policies are `policy`) the agents' policy: the deployment starts with it, or the four
         agent nodes take it live; returns once all four announce its ids."""

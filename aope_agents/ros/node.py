@@ -44,6 +44,7 @@ from aope_agents.policies.announcement import OrderFacts, policy_info
 from aope_agents.policies.registry import resolve_agent
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId, agent_from_name
 from aope_interfaces_py.deployment import EXIT_CONFLICT, Membership
+from aope_interfaces_py.memtrace import EpisodeSnapshots
 from aope_interfaces_py.codec import (
     ActionMsg,
     CodecError,
@@ -150,6 +151,7 @@ class AgentNode(Node):
         self.members = Membership(self, self.topics, self.config.run_id, AGENT_NAMES[self.agent],
                                   lambda message: self._fail(EXIT_CONFLICT, message))
         self.parameter_server = ParameterServer(self)
+        self._snapshots = EpisodeSnapshots.from_env(agent_node_name(self.agent))
         # last: the announcement says the node is whole (a first request, or a stop, may follow at once)
         self._announce(self.holder.active)
 
@@ -183,6 +185,8 @@ class AgentNode(Node):
             self._refuse(f"{topic}: request for agent {AGENT_NAMES[request.agent]} ignored (this is "
                          f"{AGENT_NAMES[self.agent]})")
             return
+        if self._snapshots is not None:
+            self._snapshots.episodes_seen(request.episode)  # the episodes before this request's
         key = (request.run, request.episode, request.seed, request.k)
         cached = self._answers.get(key)
         if cached is not None:

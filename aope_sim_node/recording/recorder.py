@@ -74,6 +74,7 @@ from aope_interfaces_py import codec
 from aope_interfaces_py.agents import AGENT_NAMES, tick_to_ns
 from aope_interfaces_py.cli import check_output_directory
 from aope_interfaces_py.domain import announce_recorder
+from aope_interfaces_py.memtrace import EpisodeSnapshots
 from aope_interfaces_py.param_fields import ConfigError, config_field
 from aope_interfaces_py.params import declare_config, init_ros
 from aope_interfaces_py.qos import LATCHED_QOS, PROFILES
@@ -261,6 +262,9 @@ class RecorderNode(Node):
         unknown = self._in_process - set(self._waiting)
         if unknown:
             raise ConfigError(f"in-process topics {sorted(unknown)} are not AOPE topics")
+        self._snapshots = None if self._in_process else EpisodeSnapshots.from_env(RECORDER_NODE)
+        """the standalone recorder's (the composed one's process is the simulator's, which dumps them)"""
+        self._episodes_ended = 0
         self._start_bag(self.output / CURRENT_BAG if self.split_requests else self.output)
         try:
             self._subscribe()
@@ -510,6 +514,9 @@ class RecorderNode(Node):
                 uid = (end.run, end.episode, end.seed)
                 self.loss.episode_end(uid, end.message_counts())
                 self._unreported.append(uid)
+                self._episodes_ended += 1
+                if self._snapshots is not None:
+                    self._snapshots.episodes_seen(self._episodes_ended)
                 return uid, end.t_end
         except codec.CodecError:
             pass

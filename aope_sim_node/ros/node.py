@@ -72,6 +72,7 @@ from aope_interfaces_py.codec import (
     message_types,
 )
 from aope_interfaces_py.domain import announced_recorders
+from aope_interfaces_py.memtrace import EpisodeSnapshots
 from aope_interfaces_py.param_fields import ConfigError
 from aope_interfaces_py.params import EXIT_CONFIG, declare_config, end_process, run_node, spin_until_done
 from aope_interfaces_py.qos import CLOCK_QOS, COMMAND_QOS, DECISION_QOS, EPISODE_QOS, LATCHED_READER_QOS
@@ -234,6 +235,7 @@ class SimNode(Node):
             self.create_timer(_PROGRESS_PERIOD_S, self._write_progress, clock=self._steady)
         self.members = Membership(self, self.topics, self.config.run_id, SIM_NODE,
                                   lambda message: self._fail(EXIT_CONFLICT, message))
+        self._snapshots = EpisodeSnapshots.from_env(SIM_NODE)
 
     def _publisher(self, topic: str, qos: Any) -> Any:
         return self.create_publisher(message_types()[0], topic, qos)
@@ -659,6 +661,8 @@ class SimNode(Node):
         if self.when_recorded is None:
             report()
         self._episode = None
+        if self._snapshots is not None:
+            self._snapshots.episodes_seen(self._episode_count)
         if episode.request_id is not None:
             self._requests[episode.request_id][0] -= 1
             if not self._requests[episode.request_id][0]:
