@@ -176,7 +176,10 @@ def spin_until_done(node: Node, done: Future | None = None) -> None:
                 for number in (signal.SIGINT, signal.SIGTERM)}
     try:
         while not until.done() and not received:
-            executor.spin_until_future_complete(until, timeout_sec=_SPIN_SLICE_S)
+            # not spin_until_future_complete: rclpy's EventsExecutor (Jazzy) adds a done-callback to the future at
+            # each call of it, held until the future completes (tracemalloc: ~25-150 bytes per call, 20 calls a
+            # second in every node, 2-13 MB a day); spin_once adds nothing
+            executor.spin_once(timeout_sec=_SPIN_SLICE_S)
     finally:
         for number, handler in previous.items():
             signal.signal(number, handler)

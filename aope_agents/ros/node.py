@@ -45,6 +45,7 @@ from aope_agents.policies.registry import resolve_agent
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId, agent_from_name
 from aope_interfaces_py.deployment import EXIT_CONFLICT, Membership
 from aope_interfaces_py.memtrace import EpisodeSnapshots
+from aope_interfaces_py.memtrace import EpisodeSnapshots
 from aope_interfaces_py.codec import (
     ActionMsg,
     CodecError,
@@ -61,11 +62,14 @@ from aope_interfaces_py.topics import AOPE_NAMESPACE, Topics, agent_node_name
 from aope_agents.policies.defaults import default_policy
 from aope_sim_node.ros.config import OrderParameters
 
-__all__ = ["EXIT_CONFIG", "EXIT_POLICY_FAILED", "AgentConfig", "AgentNode", "PolicyHolder", "main"]
+__all__ = ["EXIT_CONFIG", "EXIT_POLICY_FAILED", "AgentConfig", "AgentNode", "LatencyWindow", "PolicyHolder", "main"]
 
 EXIT_POLICY_FAILED = 3
 _ANSWER_CACHE_SIZE = 64
 """Answers kept for re-sent requests; the simulator only ever re-sends its one pending request."""
+_LATENCY_WINDOW = 1 << 16
+"""Decision latencies kept for the percentiles of the node's closing report: the most recent ones (a node serving
+for days must not keep one per decision: a list of them grew 37 bytes per decision)."""
 
 
 @dataclass(frozen=True)
@@ -87,6 +91,24 @@ class AgentConfig(OrderParameters):
     @property
     def agent(self) -> AgentId:
         return agent_from_name(self.role)
+
+
+class LatencyWindow:
+    """Samples in a ring of fixed size, allocated once, with the count and the maximum of all of them."""
+
+    def __init__(self, size: int) -> None:
+        self._ring = np.empty(size)
+        self.count = 0
+        self.max = -np.inf
+
+    def append(self, value: float) -> None:
+        self._ring[self.count % self._ring.size] = value
+        self.count += 1
+        self.max = max(self.max, value)
+
+    def recent(self) -> np.ndarray:
+        """The last min(count, size) samples (in no particular order)."""
+        return self._ring[: min(self.count, self._ring.size)]
 
 
 @dataclass(frozen=True)
@@ -143,7 +165,7 @@ class AgentNode(Node):
         self.add_post_set_parameters_callback(self._on_parameters_set)
         self._answers: OrderedDict[tuple[int, int, int, int], bytes] = OrderedDict()
         self._next_k = 0
-        self.latencies_ms: list[float] = []
+        self.latencies_ms = LatencyWindow(_LATENCY_WINDOW)
         """Time from receiving a request to publishing its answer, per answered (not re-sent) decision."""
         self.refused = 0
         self.finished: Future = Future()
@@ -151,6 +173,7 @@ class AgentNode(Node):
         self.members = Membership(self, self.topics, self.config.run_id, AGENT_NAMES[self.agent],
                                   lambda message: self._fail(EXIT_CONFLICT, message))
         self.parameter_server = ParameterServer(self)
+        self._snapshots = EpisodeSnapshots.from_env(agent_node_name(self.agent))
         self._snapshots = EpisodeSnapshots.from_env(agent_node_name(self.agent))
         # last: the announcement says the node is whole (a first request, or a stop, may follow at once)
         self._announce(self.holder.active)
@@ -185,6 +208,8 @@ class AgentNode(Node):
             self._refuse(f"{topic}: request for agent {AGENT_NAMES[request.agent]} ignored (this is "
                          f"{AGENT_NAMES[self.agent]})")
             return
+        if self._snapshots is not None:
+            self._snapshots.episodes_seen(request.episode)  # the episodes before this request's
         if self._snapshots is not None:
             self._snapshots.episodes_seen(request.episode)  # the episodes before this request's
         key = (request.run, request.episode, request.seed, request.k)
@@ -256,11 +281,14 @@ class AgentNode(Node):
         self.get_logger().info(f"policy {policy.policy_id!r} answers from k {active.k_from} (change {active.change})")
 
     def latency_report(self) -> str:
-        if not self.latencies_ms:
+        latencies = self.latencies_ms
+        if not latencies.count:
             return "no decisions answered"
-        values = np.asarray(self.latencies_ms)
-        return (f"{values.size} decisions answered, decision latency p50 {np.percentile(values, 50):.3f} ms p99 "
-                f"{np.percentile(values, 99):.3f} ms max {values.max():.3f} ms; {self.refused} requests refused")
+        recent = latencies.recent()
+        window = "" if recent.size == latencies.count else f" (of the last {recent.size})"
+        return (f"{latencies.count} decisions answered, decision latency p50 {np.percentile(recent, 50):.3f} ms p99 "
+                f"{np.percentile(recent, 99):.3f} ms{window} max {latencies.max:.3f} ms; {self.refused} requests "
+                "refused")
 
 
 def _node_name(args: list[str]) -> str:

@@ -29,6 +29,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -314,7 +315,12 @@ def _draw(path: str, config: SoakConfig, nodes: dict[str, Any], title: str) -> N
     plt.close(figure)
 
 
+def _stop(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt(signal.Signals(signum).name)  # the deployment is stopped on the way out
+
+
 def run(config: SoakConfig, argv: list[str]) -> int:
+    signal.signal(signal.SIGTERM, _stop)
     work = Path(config.run_dir or RUNS_DIR / time.strftime("%Y%m%d-%H%M%S"))
     work.mkdir(parents=True, exist_ok=True)
     counts = config.snapshot_counts()
