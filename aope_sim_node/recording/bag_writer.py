@@ -39,6 +39,7 @@ import os
 import re
 import struct
 import sys
+import tempfile
 import threading
 import zlib
 from collections import deque
@@ -449,6 +450,35 @@ def _compress(level: int, records: np.ndarray, size: int) -> bytes:
     return compressed + CHUNK_CRC_FRAME.pack(CHUNK_CRC_MAGIC, 4, zlib.crc32(compressed))
 
 
+class _SpilledRecords:
+    """Summary records of a file being written (its chunk indexes), serialised into an unlinked temporary file
+    beside it until the summary copies them: a recording of days writes ~14 chunks per LM episode, and their
+    indexes held as records grew the recorder by ~11 kB per episode. Nothing is left behind by a crash."""
+
+    def __init__(self, directory: Path) -> None:
+        self._file = tempfile.TemporaryFile(dir=directory)  # noqa: SIM115 - closed by close()
+        self._count = 0
+
+    def add(self, record: Any) -> None:
+        builder = RecordBuilder()
+        record.write(builder)
+        self._file.write(builder.end())
+        self._count += 1
+
+    def __len__(self) -> int:
+        return self._count
+
+    def read(self) -> bytes:
+        """Every record added, serialised, in order."""
+        self._file.seek(0)
+        data = self._file.read()
+        self._file.seek(0, os.SEEK_END)
+        return data
+
+    def close(self) -> None:
+        self._file.close()
+
+
 class BagFileWriter:
     """Writes one rosbag2-conformant .mcap file.
 
@@ -497,7 +527,8 @@ class BagFileWriter:
         (deferred records are built from the caller's data only when compressed, so they are free to queue)"""
         self._buffer = _ChunkBuffer()
         self._pool: ThreadPoolExecutor | None = None
-        self._chunk_indexes: list[ChunkIndex] = []
+        self._chunk_indexes: _SpilledRecords | None = None
+        """made by start(): beside the file"""
         self._attachment_indexes: list[AttachmentIndex] = []
         self._metadata_indexes: list[MetadataIndex] = []
         self._metadata_count = 0
@@ -509,6 +540,7 @@ class BagFileWriter:
             raise BagError(f"{self.path}: start() called twice")
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb", buffering=1 << 20)  # noqa: SIM115 - closed in finish()
+        self._chunk_indexes = _SpilledRecords(self.path.parent)
         self._pool = ThreadPoolExecutor(self.compression_threads, thread_name_prefix="mcap-zstd")
         self._emit(MCAP_MAGIC)
         self._emit_record(Header(profile=Profile.ROS2, library=self.library))
@@ -669,6 +701,8 @@ class BagFileWriter:
             self._finished = True
             if self._pool is not None:
                 self._pool.shutdown(wait=True, cancel_futures=True)
+            if self._chunk_indexes is not None:
+                self._chunk_indexes.close()
             self._file.close()
         if failure is not None:
             raise failure
@@ -831,7 +865,8 @@ class BagFileWriter:
             index_offsets[channel_id] = self._offset
             self._emit(struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 2 + 4 + entries.nbytes, channel_id, entries.nbytes))
             self._emit(entries.tobytes())
-        self._chunk_indexes.append(
+        assert self._chunk_indexes is not None
+        self._chunk_indexes.add(
             ChunkIndex(
                 message_start_time=start,
                 message_end_time=end,
@@ -850,14 +885,19 @@ class BagFileWriter:
         builder = RecordBuilder()
         offsets: list[SummaryOffset] = []
 
-        def group(opcode: Opcode, records: Sequence[Any]) -> None:
+        def group(opcode: Opcode, records: Sequence[Any] | _SpilledRecords) -> None:
             if not records:
                 return
             begin = builder.count
-            for record in records:
-                record.write(builder)
+            if isinstance(records, _SpilledRecords):
+                builder.write(records.read())
+            else:
+                for record in records:
+                    record.write(builder)
             offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + begin,
                                          group_length=builder.count - begin))
+
+        assert self._chunk_indexes is not None
 
         group(Opcode.SCHEMA, list(self._schemas.values()))
         group(Opcode.CHANNEL, list(self._channels.values()))

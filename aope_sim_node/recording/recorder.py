@@ -56,9 +56,10 @@ import signal
 import sys
 import threading
 import time
+from array import array
 from collections import deque
 from collections.abc import Callable, Collection
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -164,13 +165,23 @@ class LossCheck:
         self.totals: dict[str, int] = {}
         self.expected: dict[Uid, dict[str, int]] = {}
         self.seen: set[Uid] = set()
-        """the episodes of which a message was recorded"""
+        """the episodes of which a message was recorded (settled ones aside)"""
+        self.settled: dict[Uid, None] = {}
+        """the last SETTLED_KEPT episodes found whole and let go of (settle), oldest first: a late message of one
+        of them (a duplicate answer) is counted nowhere"""
+        self._settled_count = 0
+        self._settled_clocks = 0
+        """/clock messages the settled episodes' ends counted"""
+
+    SETTLED_KEPT = 1024
 
     def count(self, topic: str, messages: int, uid_runs: list[tuple[Uid, int]]) -> None:
         """Count recorded messages of a topic: `messages` in all, of which uid_runs give ((run, episode, seed),
         count) per run of one episode's messages (those without a uid are in no run)."""
         self.totals[topic] = self.totals.get(topic, 0) + messages
         for uid, count in uid_runs:
+            if uid in self.settled:
+                continue
             key = (uid, topic)
             self.recorded[key] = self.recorded.get(key, 0) + count
             self.seen.add(uid)
@@ -185,12 +196,26 @@ class LossCheck:
         return all(self.recorded.get((uid, topic), 0) >= count for topic, count in self.expected[uid].items()
                    if topic != self.clock_topic)
 
+    def settle(self, uid: Uid) -> None:
+        """Let go of the counts of the whole episode `uid` (nothing of it is lost but what the /clock total tells):
+        a recording of days holds per episode only its place among the SETTLED_KEPT last ones, not ~8 kB of counts
+        per (episode, topic) until the bag is finished."""
+        expected = self.expected.pop(uid)
+        self._settled_count += 1
+        self._settled_clocks += expected.get(self.clock_topic, 0)
+        for topic in expected:
+            self.recorded.pop((uid, topic), None)
+        self.seen.discard(uid)
+        self.settled[uid] = None
+        if len(self.settled) > self.SETTLED_KEPT:
+            del self.settled[next(iter(self.settled))]
+
     def report(self) -> dict[str, str]:
         """lost_messages, episodes_checked, episodes_unfinished (recorded in part, but no end recorded: stopped
         mid-episode, or the end was lost — which no counts can tell) and, per topic with losses,
         'expected/recorded'."""
         lost: dict[str, tuple[int, int]] = {}
-        clocks_expected = 0
+        clocks_expected = self._settled_clocks
         for uid, expected in self.expected.items():
             for topic, count in expected.items():
                 if topic == self.clock_topic:
@@ -205,11 +230,31 @@ class LossCheck:
             lost[self.clock_topic] = (clocks_expected, clocks_recorded)
         report = {
             "lost_messages": str(sum(expected - recorded for expected, recorded in lost.values())),
-            "episodes_checked": str(len(self.expected)),
+            "episodes_checked": str(len(self.expected) + self._settled_count),
             "episodes_unfinished": str(len(self.seen - set(self.expected))),
         }
         report.update({f"lost.{topic}": f"{expected}/{recorded}" for topic, (expected, recorded) in lost.items()})
         return report
+
+
+@dataclass
+class _StartsRecorded:
+    """What the bag's replay data says of the episode starts recorded (not the messages: a recording of days)."""
+
+    runs: set[int] = field(default_factory=set)
+    seeds: array = field(default_factory=lambda: array("q"))
+    """in the order recorded"""
+    sim_versions: set[str] = field(default_factory=set)
+    policies: set[str] = field(default_factory=set)
+    """each start's 'AGENT=policy,...'"""
+    orders_sha256: set[str] = field(default_factory=set)
+
+    def add(self, start: codec.EpisodeStartMsg) -> None:
+        self.runs.add(start.run)
+        self.seeds.append(start.seed)
+        self.sim_versions.add(start.sim_version)
+        self.policies.add(",".join(f"{k}={v}" for k, v in start.policies.items()))
+        self.orders_sha256.add(start.orders_sha256)
 
 
 def recording_incomplete(report: dict[str, str]) -> int:
@@ -287,12 +332,12 @@ class RecorderNode(Node):
         self._unreported: list[Uid] = []
         """the episodes whose end was recorded, not yet reported as in the file (_report_recorded)"""
         self.loss = LossCheck(self.topics.clock)
-        self._starts: list[codec.EpisodeStartMsg] = []
+        self._starts = _StartsRecorded()
         self._announced: dict[str, dict[str, dict[str, str]]] = {}
         """agent → policy id → its provenance ({"policy_id"} and, for a policy read from files, "spec", "path"),
         from the policy announcements recorded"""
         self._episode_starts: list[Uid] = []
-        """the uids of the episode starts recorded, in order"""
+        """the uids of the episode starts recorded, in order, from that of the episode the last /clock belonged to"""
         self._clock_position = -1
         """the index in _episode_starts of the episode the last /clock belonged to (−1: none known)"""
 
@@ -402,11 +447,14 @@ class RecorderNode(Node):
         self._unreported = [uid for uid in self._unreported if uid not in ready]
         for uid in ready:
             report = self._on_recorded.pop(uid, None)
+            whole = self.loss.whole(uid)
             if report is not None:
                 report()
             else:
-                whole = "" if self.loss.whole(uid) else " (without all its messages)"
-                self.get_logger().info(f"episode {uid[1]} seed {uid[2]} (run {uid[0]}): in the bag file{whole}")
+                self.get_logger().info(f"episode {uid[1]} seed {uid[2]} (run {uid[0]}): in the bag file"
+                                       + ("" if whole else " (without all its messages)"))
+            if whole and not finished:
+                self.loss.settle(uid)
 
     def _on_message(self, topic: str, data: bytes) -> None:
         """The executor's path, for a message that arrives between two bursts: kept for the next one (recorded
@@ -479,8 +527,11 @@ class RecorderNode(Node):
             self._clock_position = min(self._clock_position + 1, len(self._episode_starts) - 1)
             positions[drop:] = self._clock_position
         low = max(0, int(positions[0]))  # the positions never decrease
-        return clock_ticks, np.where(positions >= 0, positions - low + 1, 0), [
-            None, *self._episode_starts[low : self._clock_position + 1]]
+        uids = [None, *self._episode_starts[low : self._clock_position + 1]]
+        if self._clock_position > 0:  # the starts before the clocks' episode are never looked up again
+            del self._episode_starts[: self._clock_position]
+            self._clock_position = 0
+        return clock_ticks, np.where(positions >= 0, positions - low + 1, 0), uids
 
     def _clock_ticks(self, payloads: np.ndarray) -> np.ndarray | int:
         if payloads.shape[1] != CLOCK_MESSAGE_BYTES:
@@ -500,7 +551,7 @@ class RecorderNode(Node):
             kind = group.layout.text("msg")
             if kind == "episode_start":
                 start = codec.decode(group.layout.ros_message(group.values[0]), codec.EpisodeStartMsg)
-                self._starts.append(start)
+                self._starts.add(start)
                 uid = (start.run, start.episode, start.seed)
                 self._episode_starts.append(uid)
                 return uid, 0
@@ -553,16 +604,16 @@ class RecorderNode(Node):
         """The REPLAY_METADATA record again, with what the episodes told (the order data is attached at the start
         of the file)."""
         orders = self.orders
-        if orders is not None and any(start.orders_sha256 != orders.sha256 for start in self._starts):
+        starts = self._starts
+        if orders is not None and starts.orders_sha256 - {orders.sha256}:
             self.get_logger().error(f"parameter 'orders' {orders.name} ({orders.sha256}) is not the order set of "
                                     "the recorded episodes: its order data is not theirs")
             orders = None
         self.writer.add_metadata(REPLAY_METADATA, replay_metadata(orders, {
-            "run": ",".join(sorted({str(start.run) for start in self._starts})),
-            "seeds": ",".join(str(start.seed) for start in self._starts),
-            "sim_version": ",".join(sorted({start.sim_version for start in self._starts})),
-            "policies": ";".join(sorted({",".join(f"{k}={v}" for k, v in start.policies.items())
-                                         for start in self._starts})),
+            "run": ",".join(sorted(str(run) for run in starts.runs)),
+            "seeds": ",".join(map(str, starts.seeds)),
+            "sim_version": ",".join(sorted(starts.sim_versions)),
+            "policies": ";".join(sorted(starts.policies)),
             # as the headless collector's (agent → provenance); a list where an agent announced several
             "policy_provenance": json.dumps({agent: entries[0] if len(entries) == 1 else entries
                                              for agent, entries in ((agent, list(by_id.values()))
