@@ -9,6 +9,7 @@ import gc
 import tracemalloc
 from pathlib import Path
 
+import numpy as np
 import pytest
 import rclpy
 from rclpy.node import Node
@@ -20,9 +21,12 @@ from aope_interfaces_py import params
 from aope_agents.policies.policy import PolicyRequest
 from aope_agents.policies.registry import resolve
 from aope_agents.ros.node import AgentNode
-from aope_interfaces_py.agents import AgentId
+from aope_interfaces_py import codec
+from aope_interfaces_py.agents import AGENT_NAMES, OBS_DIMS, AgentId
 from aope_interfaces_py.codec import ActionMsg, DecisionRequestMsg, decode_serialized, encode_serialized, message_types
 from aope_interfaces_py.params import spin_until_done
+from aope_interfaces_py.topics import Topics
+from aope_sim_node.recording.recorder import RecorderNode
 from aope_sim_node.sim.contract import DecisionRequest
 from aope_sim_node.sim.orders import OrderSet
 from aope_sim_node.sim.simulator import Simulator
@@ -127,3 +131,73 @@ def test_spinning_a_node_holds_nothing_per_spin_call(tmp_path: Path, monkeypatch
         finally:
             tracemalloc.stop()
             rclpy.try_shutdown()
+
+
+def _episode_messages(topics: Topics, orders: OrderSet, episode: int, decisions: int) -> list[tuple[str, bytes]]:
+    """(topic, CDR bytes) of a small episode as the simulator node hands them to a composed recorder: its start,
+    per decision PR1's request, the /clock, the answer and the decision applied, then the last /clock and the end."""
+    agent, seed = AgentId.PR1, 1000 + episode
+    uid = {"run": RUN, "episode": episode, "seed": seed}
+    messages = [(topics.episode_start, encode_serialized(codec.EpisodeStartMsg(
+        **uid, t_ofs=orders.t_ofs, n_ship=orders.n_ship, n_type=orders.n_type, n_items=orders.n_items,
+        n_orders=orders.n_orders, orders=orders.name, orders_sha256=orders.sha256, sim_version="soak",
+        backend="cpp", policies=dict.fromkeys(AGENT_NAMES, "first-valid"))))]
+    for k in range(decisions):
+        decision = {**uid, "k": k, "agent": agent, "conveyor": codec.NO_CONVEYOR, "frame": 10 * (k + 1)}
+        messages += [
+            (topics.request(agent), encode_serialized(DecisionRequestMsg(
+                **decision, attempt=0, observation=np.zeros(OBS_DIMS[agent]), mask=np.ones(3, np.int8)))),
+            (topics.clock, codec.encode_clock(10 * (k + 1))),
+            (topics.action(agent), encode_serialized(ActionMsg(
+                **{key: decision[key] for key in ("run", "episode", "seed", "k", "agent")}, action=1,
+                log_prob=-1.0, policy="first-valid"))),
+            (topics.applied, encode_serialized(codec.DecisionAppliedMsg(
+                **decision, action=1, log_prob=-1.0, global_state=np.zeros(4), policy="first-valid")))]
+    t_end = 10 * (decisions + 1)
+    published = {topics.request(a): decisions if a == agent else 0 for a in AgentId}
+    published |= {topics.applied: decisions, topics.episode_start: 1, topics.episode_end: 1,
+                  topics.clock: decisions + 1}
+    messages += [(topics.clock, codec.encode_clock(t_end)), (topics.episode_end, encode_serialized(codec.EpisodeEndMsg(
+        **uid, t_end=t_end, makespan_s=t_end / 10, decisions={name: decisions if name == "PR1" else 0
+                                                            for name in AGENT_NAMES},
+        rejected=dict.fromkeys(codec.REJECT_REASONS, 0), duplicates=0, resent=0, published=published,
+        received={topics.action(a): decisions if a == agent else 0 for a in AgentId})))]
+    return messages
+
+
+def test_a_recording_holds_nothing_per_episode(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                               lm: OrderSet) -> None:
+    """The composed recorder records 300 small episodes into one bag (bursts of 10): its loss check, the
+    episode starts and the chunk indexes held per episode until the bag was finished (~6 kB an episode here)."""
+    topics = Topics("")
+    out = tmp_path / "bag"
+    with ros_environment(tmp_path) as env:
+        for name in ("ROS_DOMAIN_ID", "ROS_LOG_DIR", "ROS_AUTOMATIC_DISCOVERY_RANGE"):
+            monkeypatch.setenv(name, env[name])
+        message_types()
+        rclpy.init(args=["--ros-args", "-p", f"output:={out}"])
+        tracemalloc.start(1)
+        try:
+            recorder = RecorderNode(in_process_topics=list(topics.per_episode()))
+            reported = []
+            start = None
+            for burst in range(0, EPISODES * 2, 10):
+                if burst == WARMUP:
+                    gc.collect()
+                    start = tracemalloc.take_snapshot()
+                for episode in range(burst, burst + 10):
+                    recorder.when_recorded((RUN, episode, 1000 + episode), lambda e=episode: reported.append(e))
+                    for topic, payload in _episode_messages(topics, lm, episode, 5):
+                        recorder.deliver(topic, payload)
+                recorder.take_waiting()
+            assert start is not None
+            gc.collect()
+            held = _held_since(start)
+            report = recorder.finish()
+            recorder.destroy_node()
+        finally:
+            tracemalloc.stop()
+            rclpy.try_shutdown()
+    assert reported == list(range(EPISODES * 2))
+    assert report == {"lost_messages": "0", "episodes_checked": str(EPISODES * 2), "episodes_unfinished": "0"}
+    assert held < 2 * HELD_BYTES, f"the recorder holds {held} bytes more after {EPISODES * 2 - WARMUP} episodes"
