@@ -5,8 +5,8 @@
 With the variable set, each node (simulator, agents, standalone recorder) traces its Python allocations from its
 start (tracemalloc, TRACE_FRAMES frames) and, when the episodes it has seen reach each count, dumps a snapshot to
 DIR/<node>-<pid>-ep<count>.snapshot (tracemalloc.Snapshot.load reads it; the soak benchmark diffs the first and
-the last per node). Unset, nothing is traced. Tracing slows a node several times (an LM episode took 3-4 s instead of ~0.5 s on the loaded two
-cores): for diagnosis only.
+the last per node). Unset, nothing is traced. Tracing slows a node several times (an LM episode took 3-4 s
+instead of ~0.5 s on the loaded two cores): for diagnosis only.
 """
 
 from __future__ import annotations
