@@ -21,7 +21,8 @@ at those episode counts; the JSON then lists per node the allocation sites that 
 the last snapshot (tracemalloc's compare_to, by traceback). Tracing slows the nodes: its RSS figures are not the
 soak's.
 
-The run uses a ROS_DOMAIN_ID of its own (claimed with a lock file) and loopback discovery.
+Ctrl-C or SIGTERM stops the deployment and reports the samples taken so far (exit 130). The run uses a
+ROS_DOMAIN_ID of its own (claimed with a lock file) and loopback discovery.
 """
 
 from __future__ import annotations
@@ -59,6 +60,8 @@ _FIND_NODES_S = 120.0
 """the longest the nodes may take to appear (forked once the launcher imported the policy)"""
 _TOP_SITES = 8
 """allocation sites listed per node from a tracemalloc diff"""
+_INTERRUPTED = 130
+"""exit code after Ctrl-C or SIGTERM: the deployment is stopped and the samples so far are reported"""
 
 
 @dataclass(frozen=True)
@@ -229,12 +232,15 @@ def _soak_launch(config: SoakConfig, work: Path) -> tuple[_Samples, int]:
         samples = _Samples(_wait_for_nodes(launch, launch.pid, _node_names(config)))
         results = logs / "results.jsonl"
         sampled = -config.every
-        while launch.poll() is None:
-            ended = _ended_episodes(results)
-            if ended >= sampled + config.every and ended < config.episodes:
-                samples.take(ended)
-                sampled = ended
-            time.sleep(_POLL_S)
+        try:
+            while launch.poll() is None:
+                ended = _ended_episodes(results)
+                if ended >= sampled + config.every and ended < config.episodes:
+                    samples.take(ended)
+                    sampled = ended
+                time.sleep(_POLL_S)
+        except KeyboardInterrupt:
+            return samples, _INTERRUPTED
         return samples, launch.returncode
     finally:
         if launch.poll() is None:
@@ -251,14 +257,17 @@ def _soak_serve(config: SoakConfig, work: Path) -> tuple[_Samples, int]:
         samples = _Samples(_wait_for_nodes(None, deployment.launch_pid, _node_names(config)))
         seeds = episode_seeds(config.seed, config.episodes)
         previous_bag: str | None = None
-        for request_id, start in enumerate(range(0, config.episodes, config.every)):
-            samples.take(start)
-            if request_id:
-                deployment.use_policy(config.policy, policy)  # as each training iteration sets its checkpoint
-            done = deployment.run(request_id, seeds[start : start + config.every]).done
-            if previous_bag is not None:
-                shutil.rmtree(previous_bag)
-            previous_bag = done.bag if config.bag_per_request else None
+        try:
+            for request_id, start in enumerate(range(0, config.episodes, config.every)):
+                samples.take(start)
+                if request_id:
+                    deployment.use_policy(config.policy, policy)  # as each training iteration sets its checkpoint
+                done = deployment.run(request_id, seeds[start : start + config.every]).done
+                if previous_bag is not None:
+                    shutil.rmtree(previous_bag)
+                previous_bag = done.bag if config.bag_per_request else None
+        except KeyboardInterrupt:
+            return samples, _INTERRUPTED
         return samples, 0
 
 
