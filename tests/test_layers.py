@@ -127,3 +127,38 @@ def test_the_readme_map_matches_the_tree():
     named = set(re.findall(r"`((?:aope_\w+)(?:/\w+)*)/`", section))
     gone = sorted(name for name in named if not (ROOT / name).is_dir())
     assert not gone, f"README.md's map of the code names directories that do not exist: {', '.join(gone)}"
+
+
+CORE_WRAPPER = "aope_sim_node/sim/compiled.py"
+"""The compiled core's one public wrapper: no other module of any layer imports the private extension."""
+
+
+def core_imports(root: Path) -> list[str]:
+    """file:line of every import of the private `aope_sim_node.sim._core` outside CORE_WRAPPER, at any depth."""
+    found = []
+    for path in _modules(root).values():
+        relative = path.relative_to(root).as_posix()
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+            if isinstance(node, ast.Import):
+                names = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                names = [f"{node.module}.{alias.name}" for alias in node.names] + [node.module or ""]
+            else:
+                continue
+            if relative != CORE_WRAPPER and any(name == "_core" or name.endswith("._core") or "._core." in name
+                                                for name in names):
+                found.append(f"{relative}:{node.lineno}")
+    return found
+
+
+def test_only_the_wrapper_imports_the_compiled_core():
+    found = core_imports(ROOT)
+    assert not found, f"import the compiled core through {CORE_WRAPPER}, not directly: {', '.join(found)}"
+
+
+def test_the_core_check_names_the_file_and_line(tmp_path):
+    root = _tree(tmp_path, {CORE_WRAPPER: "from aope_sim_node.sim import _core\n",
+                            "aope_agents/m.py": "import os\n\ndef f():\n    from aope_sim_node.sim import _core\n",
+                            "aope_sim_node/n.py": "from aope_sim_node.sim._core import Sim\n",
+                            "aope_trainer/ok.py": "from aope_sim_node.sim.compiled import Sim\n"})
+    assert sorted(core_imports(root)) == ["aope_agents/m.py:4", "aope_sim_node/n.py:1"]

@@ -14,7 +14,7 @@ from ros_support import assert_same_trace, headless_trace, module_command, ros_e
 from aope_agents.learned.checkpoint import read_checkpoint
 from aope_agents.learned.onnx_file import export_onnx
 from aope_agents.policies.registry import resolve
-from aope_sim_node.ros.node import trace_file_name
+from aope_sim_node.episode.tracing import trace_file_name
 from aope_sim_node.sim.orders import load_orders
 from aope_sim_node.sim.traces import read_trace
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from aope_agents.rollout.headless import COMMITTED_RESULTS
+from aope_interfaces_py.provenance import COMMITTED_RESULTS
 from aope_trainer.evaluation.paper_table import PAPER, main, table_cells, table_markdown
 
 

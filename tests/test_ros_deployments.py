@@ -19,7 +19,8 @@ from ros_support import ROOT, VECTORS, launched_nodes, module_command, ros_envir
 from aope_agents.deploy.forkserver import ForkServerError
 from aope_agents.deploy.launch import Deployment, LaunchConfig
 from aope_agents.ros.node import EXIT_POLICY_FAILED
-from aope_agents.rollout.headless import EpisodeRunner, episode_json
+from aope_agents.rollout.headless import EpisodeRunner
+from aope_sim_node.sim.contract import episode_json
 from aope_interfaces_py.deployment import EXIT_CONFLICT
 from aope_sim_node.sim.orders import load_orders
 

@@ -35,11 +35,12 @@ from ros_support import (
 from aope_sim_node.sim.traces import read_trace
 from aope_sim_node.recording.bag_episodes import read_episodes
 from aope_sim_node.recording.bag_reader import read_bag
-from aope_sim_node.ros.node import trace_file_name
+from aope_sim_node.episode.tracing import trace_file_name
 from aope_sim_node.sim.orders import load_orders
 from aope_agents.deploy.launch import EXIT_NODE_KILLED
 from aope_agents.policies.defaults import default_policy
-from aope_agents.rollout.headless import EpisodeRunner, episode_json
+from aope_agents.rollout.headless import EpisodeRunner
+from aope_sim_node.sim.contract import episode_json
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 

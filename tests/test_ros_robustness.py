@@ -43,7 +43,8 @@ from aope_interfaces_py.codec import (
 from aope_interfaces_py.qos import DECISION_QOS, LATCHED_QOS
 from aope_interfaces_py.topics import Topics, agent_node_name
 from aope_agents.deploy.launch import Deployment, LaunchConfig
-from aope_sim_node.ros.node import EXIT_AGENT_LOST, EXIT_AGENTS_MISSING, trace_file_name
+from aope_sim_node.episode.tracing import trace_file_name
+from aope_sim_node.ros.node import EXIT_AGENT_LOST, EXIT_AGENTS_MISSING
 from aope_sim_node.sim.orders import load_orders
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]

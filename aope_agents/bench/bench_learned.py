@@ -28,7 +28,7 @@ from aope_agents.learned.policy import learned_policy
 from aope_agents.policies.policy import PolicyBatch, PolicyRequest, PolicySource
 from aope_agents.policies.registry import JointPolicy, resolve
 from aope_agents.rollout.episode import run_vec_episodes
-from aope_agents.rollout.headless import write_json_atomic
+from aope_interfaces_py.files import write_json_atomic
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 from aope_interfaces_py.cli import option, parse_config
 from aope_sim_node.sim.orders import OrderSet, load_orders

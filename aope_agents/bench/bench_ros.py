@@ -37,7 +37,8 @@ from aope_agents.deploy.launch import LaunchConfig, run
 from aope_sim_node.sim.orders import load_orders
 from aope_interfaces_py.domain import claim_domain_id
 from aope_interfaces_py.cli import command_main, option
-from aope_agents.rollout.headless import check_results_file, provenance, write_json_atomic
+from aope_interfaces_py.provenance import check_results_file, provenance
+from aope_interfaces_py.files import write_json_atomic
 
 __all__ = ["BenchRosConfig", "main"]
 

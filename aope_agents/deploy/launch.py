@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import compileall
 import dataclasses
-import json
 import os
 import re
 import secrets
@@ -62,11 +61,13 @@ from aope_agents.policies.defaults import DEFAULT_POLICY, default_policy
 from aope_agents.policies.registry import JointPolicy, resolve
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 from aope_interfaces_py.topics import AOPE_NAMESPACE, RECORDER_NODE, SIM_NODE, agent_node_name, normalize_instance
+from aope_sim_node.episode.side_channel import PROGRESS_FILE, RESULTS_FILE, ResultsFollower, read_progress
 from aope_sim_node.ros.config import ANNOUNCED_POLICY, SimConfig
-from aope_sim_node.sim.contract import EpisodeEnd, episode_line, episode_seeds
-from aope_sim_node.sim.orders import OrderDataError, OrderSet
+from aope_sim_node.sim.contract import EpisodeEnd, episode_json, episode_line, episode_seeds
+from aope_sim_node.sim.orders import OrderDataError, OrderSet, OrdersConfig
 from aope_interfaces_py.cli import check_output_directory, check_output_file, command_main, exit_now, option
-from aope_agents.rollout.headless import OrdersConfig, episode_json, provenance, write_json_atomic
+from aope_interfaces_py.provenance import provenance
+from aope_interfaces_py.files import write_json_atomic
 from aope_agents.deploy.forkserver import ForkServer, ForkServerError, NodeProcess, process_name
 
 __all__ = ["EXIT_NODE_KILLED", "LAUNCH_FRAMEWORK", "LaunchConfig", "Deployment", "failure_reason", "main"]
@@ -191,8 +192,8 @@ class Deployment:
         self.run_dir = run_dir
         self.run_id = run_id
         self.policy_label = policy_label
-        self.results_path = run_dir / "results.jsonl"
-        self.progress_path = run_dir / "progress.json"
+        self.results_path = run_dir / RESULTS_FILE
+        self.progress_path = run_dir / PROGRESS_FILE
         self.processes: list[_Process] = []
         self.env = dict(os.environ if env is None else env)
         self.env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -321,27 +322,6 @@ class _StartupWatch:
                   f" {self.sim_log.parent})", file=sys.stderr, flush=True)
 
 
-class _ResultReader:
-    """Follows the simulator's results file (one JSON line per finished episode)."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.offset = 0
-        self.results: list[dict[str, Any]] = []
-
-    def poll(self) -> list[dict[str, Any]]:
-        if not self.path.exists():
-            return []
-        with self.path.open("rb") as stream:
-            stream.seek(self.offset)
-            data = stream.read()
-        complete = data[: data.rfind(b"\n") + 1]
-        self.offset += len(complete)
-        new = [json.loads(line) for line in complete.decode().splitlines() if line.strip()]
-        self.results += new
-        return new
-
-
 class _Progress:
     """The running episode's progress lines, from the progress file the simulator rewrites every second."""
 
@@ -358,17 +338,16 @@ class _Progress:
         if now < self.next_look_s:
             return None
         self.next_look_s = now + 1.0  # the file changes once a second
-        try:
-            progress = json.loads(self.path.read_text(encoding="utf-8"))
-        except (OSError, ValueError):  # no episode has run for a second yet
+        progress = read_progress(self.path)
+        if progress is None:
             return None
-        episode = progress["episode"]
+        episode = progress.episode
         shown = self.shown[1] if self.shown[0] == episode else 0
-        if episode < ended or progress["wall_s"] < (shown + 1) * _PROGRESS_EVERY_S:
+        if episode < ended or progress.wall_s < (shown + 1) * _PROGRESS_EVERY_S:
             return None
         self.shown = (episode, shown + 1)
-        return (f"episode {episode + 1}{self.total} seed {progress['seed']}: running, sim {progress['sim_s']:.0f} s "
-                f"(wall {progress['wall_s']:.0f} s)")
+        return (f"episode {episode + 1}{self.total} seed {progress.seed}: running, sim {progress.sim_s:.0f} s "
+                f"(wall {progress.wall_s:.0f} s)")
 
 
 def _result_line(result: dict[str, Any], config: LaunchConfig) -> str:
@@ -477,7 +456,7 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
         if directory:
             Path(directory).mkdir(parents=True, exist_ok=True)
     deployment = Deployment(config, run_dir, run_id, policy, policy_label)
-    reader = _ResultReader(deployment.results_path)
+    reader = ResultsFollower(deployment.results_path)
     progress = _Progress(deployment.progress_path, config)
     previous = {s: signal.signal(s, _raise_stop) for s in (signal.SIGINT, signal.SIGTERM)}
     code = 0

@@ -35,10 +35,9 @@ from aope_agents.learned.mlp import as_float32
 from aope_agents.learned.onnx_file import export_onnx
 from aope_agents.learned.policy import AUTHORS_CRITIC_FILE, GREEDY_SUFFIX, authors_model_file, bundled_checkpoint
 from aope_agents.policies.errors import PolicyError, PolicySpecError
-from aope_agents.rollout.headless import OrdersConfig
 from aope_interfaces_py.agents import AGENT_NAMES
 from aope_interfaces_py.cli import command_main, option
-from aope_sim_node.sim.orders import OrderDataError, OrderSet
+from aope_sim_node.sim.orders import OrderDataError, OrderSet, OrdersConfig
 
 __all__ = ["FORMATS", "ExportConfig", "checkpoint_path", "export_authors", "export_checkpoint", "main"]
 

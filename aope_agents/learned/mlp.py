@@ -20,7 +20,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from aope_sim_node.sim import _core
+from aope_sim_node.sim.compiled import MlpActor
 
 __all__ = ["SAMPLING_STREAM", "MaskedActor", "as_float32"]
 
@@ -40,7 +40,7 @@ class MaskedActor:
         if missing:
             raise ValueError(f"actor state_dict lacks {missing} (has {sorted(arrays)})")
         self.layers = [(arrays[f"{prefix}.weight"], arrays[f"{prefix}.bias"]) for prefix in _LAYER_PREFIXES]
-        self._core = _core.MlpActor(self.layers)
+        self._core = MlpActor(self.layers)
 
     @property
     def input_dim(self) -> int:
@@ -66,7 +66,7 @@ class MaskedActor:
 
     def __setstate__(self, state: dict[str, object]) -> None:
         self.layers = state["layers"]  # type: ignore[assignment]
-        self._core = _core.MlpActor(self.layers)
+        self._core = MlpActor(self.layers)
 
 
 def as_float32(value: object) -> np.ndarray:

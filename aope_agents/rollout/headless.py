@@ -1,21 +1,17 @@
-"""What the headless commands (evaluate, rule_sweep, trace, bench_sim) share: the order options, episode runs in
-a process pool with a progress bar, and the provenance written into every result file.
+"""What the headless commands (evaluate, rule_sweep, swap_study) share: episode runs in a process pool with a progress
+bar, and the seed options. Their order options are aope_sim_node.sim.orders.OrdersConfig, the provenance of their
+results aope_interfaces_py.provenance.
 
 Seeds: `--seed S --episodes N` always means the episode seeds S, S+1, …, S+N−1.
 """
 
 from __future__ import annotations
 
-import json
 import os
-import shlex
-import subprocess
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from multiprocessing import get_context
-from pathlib import Path
-from typing import Any
 
 from tqdm import tqdm
 
@@ -23,41 +19,10 @@ from aope_agents.rollout.episode import run_episode
 from aope_agents.policies.registry import JointPolicy, resolve
 from aope_sim_node.sim.contract import EpisodeEnd, episode_seeds
 from aope_sim_node.sim.simulator import Simulator, run_builtin_episodes
-from aope_sim_node.sim.orders import OrderSet, load_orders
-from aope_interfaces_py.cli import check_output_file, option
+from aope_sim_node.sim.orders import OrderSet
+from aope_interfaces_py.cli import option
 
-__all__ = [
-    "EpisodeRunner",
-    "OrdersConfig",
-    "ParallelConfig",
-    "COMMITTED_RESULTS",
-    "Task",
-    "check_results_file",
-    "code_revision",
-    "command_line",
-    "episode_json",
-    "provenance",
-    "run_in_pool",
-    "seed_range",
-    "write_json_atomic",
-]
-
-REPO_ROOT = Path(__file__).resolve().parents[2]
-COMMITTED_RESULTS = REPO_ROOT / "aope_trainer" / "results"
-"""Where the measured results that the README quotes are committed."""
-_DIRTY = "+dirty"
-
-
-@dataclass(frozen=True, kw_only=True)
-class OrdersConfig:
-    """Which order set the episodes run on."""
-
-    orders: str = option("LM", help="LM | HM | PATH.csv | generated:low-mix:SEED | generated:high-mix:SEED")
-    locations: str | None = option(None, help="storage-location file (one integer 0..5 per type) for PATH.csv")
-    t_ofs: float | None = option(None, help="t_ofs in ksec of the terminal reward for user data (LM/HM: their own)")
-
-    def load_orders(self) -> OrderSet:
-        return load_orders(self.orders, locations=self.locations, t_ofs=self.t_ofs)
+__all__ = ["EpisodeRunner", "ParallelConfig", "Task", "run_in_pool", "seed_range"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -77,54 +42,6 @@ def seed_range(first: int, count: int, option_prefix: str = "") -> list[int]:
     if count < 1:
         raise ValueError(f"--{option_prefix}episodes must be >= 1, got {count}")
     return list(episode_seeds(first, count, f"--{option_prefix}seed", f"--{option_prefix}episodes"))
-
-
-def code_revision() -> str:
-    """`git rev-parse HEAD` of the repository, with '+dirty' when tracked files differ from it — the committed
-    results (aope_trainer/results/) aside: they are what the code makes (a training run beside keeps changing its
-    state there), not code."""
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True,
-                              check=True).stdout.strip()
-        changes = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".",
-                                  f":(exclude){COMMITTED_RESULTS.relative_to(REPO_ROOT)}"], cwd=REPO_ROOT,
-                                 capture_output=True, text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-    return head + (_DIRTY if changes else "")
-
-
-def command_line(module: str, argv: Sequence[str]) -> str:
-    return shlex.join(["python", "-m", module, *argv])
-
-
-def provenance(module: str, argv: Sequence[str]) -> dict[str, str]:
-    """What every results file carries: the command that made it and the code revision it ran."""
-    return {"command": command_line(module, argv), "code_revision": code_revision()}
-
-
-def check_results_file(flag: str, path: str | None) -> None:
-    """A results file to write (cli.check_output_file), and one in COMMITTED_RESULTS only from committed code:
-    a figure must name the revision that made it, so a tree with uncommitted changes is refused before any
-    work starts (ValueError naming the flag and the value)."""
-    check_output_file(flag, path)
-    if path is not None and Path(path).resolve().is_relative_to(COMMITTED_RESULTS.resolve()):
-        revision = code_revision()
-        if revision.endswith(_DIRTY) or revision == "unknown":
-            raise ValueError(f"{flag} {path}: results committed in {COMMITTED_RESULTS.relative_to(REPO_ROOT)}/ must "
-                             f"come from committed code, but the revision is {revision} (commit first)")
-
-
-def write_json_atomic(path: str | Path, data: Any) -> None:
-    """Write through a side file and rename, so a reader (or a resumed run) never sees half a file."""
-    path = Path(path)
-    partial = path.with_name(path.name + ".partial")
-    partial.write_text(json.dumps(data, indent=1) + "\n", encoding="utf-8")
-    os.replace(partial, path)
-
-
-def episode_json(end: EpisodeEnd) -> dict[str, Any]:
-    return {"seed": end.seed, "makespan_s": end.makespan_s, "t_end": end.t_end, "decisions": dict(end.decisions)}
 
 
 class EpisodeRunner:

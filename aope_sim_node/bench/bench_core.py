@@ -26,7 +26,7 @@ from collections.abc import Callable
 import numpy as np
 
 from aope_sim_node.sim.counter_rng import choose_valid, choose_valid_batch
-from aope_sim_node.sim import _core
+from aope_sim_node.sim.compiled import Sim, VecSim, run_episodes
 from aope_sim_node.sim.orders import load_orders
 
 __all__ = ["main"]
@@ -43,7 +43,7 @@ def _median_ms(run: Callable[[np.ndarray], None], seeds: np.ndarray, repeats: in
     return statistics.median(per_episode)
 
 
-def _python_random(sim: _core.Sim, seed: int, record: list[int] | None = None) -> None:
+def _python_random(sim: Sim, seed: int, record: list[int] | None = None) -> None:
     sim.reset(seed)
     done = False
     while not done:
@@ -53,7 +53,7 @@ def _python_random(sim: _core.Sim, seed: int, record: list[int] | None = None) -
         done = sim.step(action)
 
 
-def _vec_run(vec: _core.VecSim, seeds: np.ndarray, batched_random: bool) -> None:
+def _vec_run(vec: VecSim, seeds: np.ndarray, batched_random: bool) -> None:
     vec.reset(seeds)
     actions = np.zeros(seeds.size, np.int64)
     while not vec.all_done:
@@ -71,7 +71,7 @@ def _rows(spec: str, episodes: int, repeats: int) -> list[dict[str, object]]:
     orders = load_orders(spec)
     args = orders.backend_args()
     seeds = np.arange(1, episodes + 1, dtype=np.int64)
-    sim = _core.Sim(*args)
+    sim = Sim(*args)
     replays = {int(seed): [] for seed in seeds}
     for seed, actions in replays.items():
         _python_random(sim, seed, actions)
@@ -86,10 +86,10 @@ def _rows(spec: str, episodes: int, repeats: int) -> list[dict[str, object]]:
                     sim.step(action)
         return run
 
-    vec = _core.VecSim(*args, episodes)
+    vec = VecSim(*args, episodes)
     cases: dict[str, Callable[[np.ndarray], None]] = {
-        "built-in": lambda batch: _core.run_episodes(*args, batch, "random:0"),
-        "built-in-ticking": lambda batch: _core.run_episodes(*args, batch, "random:0", skip_idle_ticks=False),
+        "built-in": lambda batch: run_episodes(*args, batch, "random:0"),
+        "built-in-ticking": lambda batch: run_episodes(*args, batch, "random:0", skip_idle_ticks=False),
         "sim-step": replay(with_mask=False),
         "sim-step-mask": replay(with_mask=True),
         "python-random": lambda batch: [_python_random(sim, seed) for seed in batch.tolist()],

@@ -30,10 +30,7 @@ when a second simulator of its run appears. Exit codes: 0 done, 2 bad configurat
 from __future__ import annotations
 
 import functools
-import importlib.metadata
-import json
 import math
-import os
 import time
 from collections import deque
 from collections.abc import Callable
@@ -50,18 +47,13 @@ from rclpy.task import Future
 from rcl_interfaces.msg import SetParametersResult
 from rosgraph_msgs.msg import Clock as ClockMsg
 
-from aope_sim_node.sim.traces import TraceWriter
-from aope_interfaces_py.agents import AGENT_NAMES, CLOCK_PERIOD_TICKS, AgentId, tick_to_s
+from aope_interfaces_py.agents import AGENT_NAMES, AgentId, tick_to_s
 from aope_interfaces_py.deployment import EXIT_CONFLICT, Membership
 from aope_interfaces_py.codec import (
-    REJECT_REASONS,
     ActionMsg,
     CodecError,
     DecisionAppliedMsg,
     DecisionRequestMsg,
-    EpisodeEndMsg,
-    EpisodeStartMsg,
-    NonFiniteError,
     PolicyInfoMsg,
     ReadyMsg,
     RunEpisodesDoneMsg,
@@ -76,6 +68,12 @@ from aope_interfaces_py.param_fields import ConfigError
 from aope_interfaces_py.params import EXIT_CONFIG, declare_config, end_process, run_node, spin_until_done
 from aope_interfaces_py.qos import CLOCK_QOS, COMMAND_QOS, DECISION_QOS, EPISODE_QOS, LATCHED_READER_QOS
 from aope_interfaces_py.topics import AOPE_NAMESPACE, SIM_NODE, Topics
+from aope_sim_node.episode.answers import DUPLICATE, answer_refusal, undecodable
+from aope_sim_node.episode.handshake import StartupHandshake
+from aope_sim_node.episode.ledger import EpisodeLedger, start_facts
+from aope_sim_node.episode.pacing import next_clock_tick, pace_wait_s, paced_start_s
+from aope_sim_node.episode.side_channel import Progress, append_result, episode_result, write_progress
+from aope_sim_node.episode.tracing import EpisodeTrace
 from aope_sim_node.ros.config import ANNOUNCED_POLICY, SimConfig
 from aope_sim_node.sim.contract import SEED_LIMIT, DecisionRequest, EpisodeEnd, episode_seeds
 from aope_sim_node.sim.simulator import Simulator
@@ -86,7 +84,6 @@ __all__ = [
     "EXIT_CONFIG",
     "SimNode",
     "main",
-    "trace_file_name",
 ]
 
 EXIT_AGENTS_MISSING = 3
@@ -97,19 +94,6 @@ _WATCHDOG_PERIOD_S = 0.05
 _PROGRESS_PERIOD_S = 1.0
 """Wall seconds between two rewrites of the progress file (progress_path)."""
 _DELIVERY_TIMEOUT_S = 5.0
-
-
-def trace_file_name(orders: str, seed: int, policy: str) -> str:
-    """'<orders>_seed<S>_<policy>.jsonl.gz' as in ../shared/vectors (unsafe characters become '_')."""
-    safe = "".join(ch if ch.isalnum() or ch in "._-" else "_" for ch in f"{Path(orders).stem}_seed{seed}_{policy}")
-    return f"{safe}.jsonl.gz"
-
-
-def _percentiles(samples: list[float]) -> dict[str, float]:
-    if not samples:
-        return {}
-    values = np.asarray(samples)
-    return {f"p{q}": float(np.percentile(values, q)) for q in (50, 95, 99)} | {"max": float(values.max())}
 
 
 @dataclass
@@ -127,27 +111,29 @@ class _Pending:
 
 @dataclass
 class _Episode:
-    """Bookkeeping of the running episode."""
+    """The running episode: its ledger (counts and messages) and the node's own bookkeeping of it."""
 
-    index: int
-    seed: int
+    ledger: EpisodeLedger
     request_id: int | None
     """the run_episodes request it belongs to (None: a start episode)"""
     started_s: float
+    """Its wall start (monotonic), from which real_time_factor paces."""
     cpu_started_s: float
     """This process's CPU time at the start (the result reports the simulator node's CPU per episode)."""
-    published: dict[str, int]
-    received: dict[str, int]
-    """Answers received per answer topic that carried this episode's uid (the recorder checks both counts)."""
-    rejected: dict[str, int]
-    duplicates: int = 0
-    resent: int = 0
     clock_tick: int = -1
     """Last tick sent on /clock."""
     applied: int = 0
     """Decisions applied so far: answers for a smaller k are duplicates."""
     round_trips_ms: list[float] = field(default_factory=list)
-    trace: TraceWriter | None = None
+    trace: EpisodeTrace | None = None
+
+    @property
+    def index(self) -> int:
+        return self.ledger.episode
+
+    @property
+    def seed(self) -> int:
+        return self.ledger.seed
 
 
 class SimNode(Node):
@@ -175,7 +161,7 @@ class SimNode(Node):
         self.orders = self.config.load_orders()
         self.sim = Simulator(self.orders, self.config.backend or None)
         self.n_actions = self.sim.dims.n_actions
-        self.sim_version = importlib.metadata.version("aope")
+        self._start_facts = start_facts(self.orders, self.sim.backend)
         self.finished: Future = Future()
         """Completed with the exit code when the node is done."""
         # the t_ofs that counts: parameter 0 stands for the order set's own (LM 6.6, HM 6.4)
@@ -209,14 +195,9 @@ class SimNode(Node):
         self._pace_timer: Any = None
         self._real_time_factor = self.config.real_time_factor
 
-        self._policies: dict[AgentId, PolicyInfoMsg] = {}
-        self._refused: dict[AgentId, str] = {}
-        """Why an agent's latest announcement was not accepted (shown if the start-up wait fails)."""
-        self._ready_recorders: dict[int, str] = {}
-        """pid → node of the recorders whose ready announcement arrived."""
-        self._recorder_wait_s: float | None = None
-        """When the agents were there and a recorder known to be running was not ready yet."""
-        self._recorder_wait_over = False
+        self._handshake = StartupHandshake(self.topics, self.orders, self.n_actions, self.config.wait_for_recorder,
+                                           self.config.recorder_timeout_s, self.get_logger())
+        self._policies = self._handshake.policies
         self._seeds: deque[tuple[int, int | None]] = deque(
             (seed, None) for seed in episode_seeds(self.config.seed, self.config.episodes))
         """(seed, request id) of the episodes to run, in order"""
@@ -266,16 +247,13 @@ class SimNode(Node):
             info = decode_serialized(message, PolicyInfoMsg)
             if self.members.foreign(info.run, f"{AGENT_NAMES[agent]}'s announcement on {topic}"):
                 return
-            problem = self._announcement_problem(agent, info)
+            problem, previous = self._handshake.announced(agent, info)
         except CodecError as error:
             problem = str(error)
+            self._handshake.refuse(agent, problem)
         if problem:
-            self._refused[agent] = problem
             self.get_logger().error(f"{topic}: announcement refused: {problem}")
             return
-        self._refused.pop(agent, None)
-        previous = self._policies.get(agent)
-        self._policies[agent] = info
         self.get_logger().info(f"{topic}: {AGENT_NAMES[agent]} {ANNOUNCED_POLICY} {info.policy!r} (change "
                                f"{info.change}, from k {info.k_from}, rule features "
                                f"{'yes' if info.needs_rule_features else 'no'})")
@@ -284,16 +262,6 @@ class SimNode(Node):
             # the agent restarted or swapped its policy: ask again now instead of waiting for the timeout
             self._send_request(pending, resend=True)
         self._maybe_start()
-
-    def _announcement_problem(self, agent: AgentId, info: PolicyInfoMsg) -> str:
-        if info.agent != agent:
-            return f"it names agent {AGENT_NAMES[info.agent]} on the topic of {AGENT_NAMES[agent]}"
-        if info.orders_sha256 != self.orders.sha256:
-            return (f"the agent runs orders {info.orders!r} (sha256 {info.orders_sha256[:12]}…) but the simulator "
-                    f"runs {self.orders.name!r} (sha256 {self.orders.sha256[:12]}…)")
-        if info.n_actions != self.n_actions[agent]:
-            return f"n_actions {info.n_actions}, expected {self.n_actions[agent]}"
-        return ""
 
     def _decoded(self, message: bytes, kind: type[M], topic: str, refused: str = "") -> M | None:
         """The message decoded, or None with the codec's reason logged."""
@@ -308,7 +276,7 @@ class SimNode(Node):
         if ready is None:
             return
         self.get_logger().info(f"{self.topics.recorder_ready}: {ready.role} {ready.node} (pid {ready.pid}) ready")
-        self._ready_recorders[ready.pid] = ready.node
+        self._handshake.recorder_ready(ready)
         self._maybe_start()
 
     def _maybe_start(self) -> None:
@@ -316,32 +284,9 @@ class SimNode(Node):
             self._start_episode(*self._seeds.popleft())
 
     def _ready(self) -> bool:
-        return len(self._policies) == len(AgentId) and self._recorders_ready()
-
-    def _recorders_ready(self) -> bool:
-        """Every recorder known to be running (announced on this machine, or found as a publisher on recorder/ready)
-        has announced on that topic that it is ready, and one has with wait_for_recorder; a known one is waited
-        for only recorder_timeout_s after the agents are there."""
         topic = self.topics.recorder_ready
-        required = int(self.config.wait_for_recorder)
-        unready = announced_recorders(topic) - set(self._ready_recorders)
-        missing = max(len(unready), self.count_publishers(topic) - len(self._ready_recorders))
-        if (len(self._ready_recorders) >= required and missing <= 0) or self._recorder_wait_over:
-            return True
-        if len(self._ready_recorders) < required:
-            return False  # the announce timeout ends the wait
-        now = time.monotonic()
-        which = f"{missing} recorder(s)" + (f" (pid {', '.join(map(str, sorted(unready)))})" if unready else "")
-        if self._recorder_wait_s is None:
-            self._recorder_wait_s = now
-            self.get_logger().info(f"{topic}: waiting up to {self.config.recorder_timeout_s} s for {which} running "
-                                   "already to announce that they are ready")
-        if now - self._recorder_wait_s <= self.config.recorder_timeout_s:
-            return False
-        self.get_logger().warn(f"{topic}: {which} did not announce within {self.config.recorder_timeout_s} s: "
-                               "starting without them (their bags will lack the first messages)")
-        self._recorder_wait_over = True
-        return True
+        return self._handshake.ready(time.monotonic(),
+                                     lambda: (announced_recorders(topic), self.count_publishers(topic)))
 
     def _on_run_episodes(self, message: bytes) -> None:
         request = self._decoded(message, RunEpisodesMsg, self.topics.run_episodes, "request refused: ")
@@ -374,31 +319,23 @@ class SimNode(Node):
                                                                         f"{value!r}")
                 self._real_time_factor = float(value)
                 if self._episode is not None:  # pace from here on, not from the episode's start
-                    self._episode.started_s = time.monotonic() - self._sim_elapsed_s()
+                    self._episode.started_s = paced_start_s(self._episode.clock_tick, self._real_time_factor,
+                                                            time.monotonic())
         return SetParametersResult(successful=True)
 
     # ---- episodes ------------------------------------------------------------------------------------------
 
     def _start_episode(self, seed: int, request_id: int | None) -> None:
-        now = time.monotonic()
-        topics = self.topics
-        zero_counts = {topic: 0 for topic in (*(topics.request(a) for a in AgentId), topics.applied,
-                                              topics.episode_start, topics.episode_end, topics.clock)}
-        episode = _Episode(index=self._episode_count, seed=seed, request_id=request_id, started_s=now,
-                           cpu_started_s=time.process_time(), published=zero_counts,
-                           received={topics.action(a): 0 for a in AgentId}, rejected=dict.fromkeys(REJECT_REASONS, 0))
+        ledger = EpisodeLedger(self.topics, self.config.run_id, self._episode_count, seed)
+        episode = _Episode(ledger=ledger, request_id=request_id, started_s=time.monotonic(),
+                           cpu_started_s=time.process_time())
         self._episode_count += 1
         self._episode = episode
         policies = {AGENT_NAMES[a]: self._policies[a].policy for a in AgentId}
         if self.config.trace_dir:
-            label = self.config.policy_label or _policies_label(policies)
-            path = Path(self.config.trace_dir) / trace_file_name(self.orders.name, seed, label)
-            episode.trace = TraceWriter(path, dataset=self.orders.name, seed=seed, policy=label)
-        self._publish(self._start_pub, topics.episode_start, EpisodeStartMsg(
-            run=self.config.run_id, episode=episode.index, seed=seed, t_ofs=self.orders.t_ofs,
-            n_ship=self.orders.n_ship, n_type=self.orders.n_type, n_items=self.orders.n_items,
-            n_orders=self.orders.n_orders, orders=self.orders.name, orders_sha256=self.orders.sha256,
-            sim_version=self.sim_version, backend=self.sim.backend, policies=policies))
+            episode.trace = EpisodeTrace(self.config.trace_dir, self.orders.name, seed, self.config.policy_label,
+                                         policies)
+        self._publish(self._start_pub, self.topics.episode_start, ledger.start_message(self._start_facts, policies))
         self.get_logger().info(f"episode {episode.index}: seed {seed}, policies {policies}")
         self._advance(self.sim.reset(seed))
 
@@ -412,13 +349,10 @@ class SimNode(Node):
         target = self.sim.tick if isinstance(step, DecisionRequest) else step.t_end
         rtf = self._real_time_factor
         while True:
-            last = episode.clock_tick
-            next_clock = last + CLOCK_PERIOD_TICKS if last >= 0 and target - last > CLOCK_PERIOD_TICKS else target
-            if rtf > 0:
-                wait_s = episode.started_s + tick_to_s(next_clock) / rtf - time.monotonic()
-                if wait_s > 0.0005:
-                    self._pace_timer = self.create_timer(wait_s, lambda: self._on_pace(step), clock=self._steady)
-                    return
+            next_clock = next_clock_tick(episode.clock_tick, target)
+            if rtf > 0 and (wait_s := pace_wait_s(episode.started_s, next_clock, rtf, time.monotonic())):
+                self._pace_timer = self.create_timer(wait_s, lambda: self._on_pace(step), clock=self._steady)
+                return
             if next_clock == target:
                 break
             self._publish_clock(episode, next_clock)
@@ -436,23 +370,14 @@ class SimNode(Node):
             self._pace_timer = None
         self._advance(step)
 
-    def _sim_elapsed_s(self) -> float:
-        episode = self._episode
-        tick = episode.clock_tick if episode is not None and episode.clock_tick >= 0 else 0
-        return tick_to_s(tick) / self._real_time_factor if self._real_time_factor > 0 else 0.0
-
     def _write_progress(self) -> None:
         """The running episode's sim time so far into the progress file (replaced whole: a reader never sees a
         part)."""
         episode = self._episode
         if episode is None:
             return
-        path = Path(self.config.progress_path)
-        partial = path.with_name(path.name + ".partial")
-        partial.write_text(json.dumps({"episode": episode.index, "seed": episode.seed,
-                                       "sim_s": tick_to_s(max(episode.clock_tick, 0)),
-                                       "wall_s": time.monotonic() - episode.started_s}), encoding="utf-8")
-        os.replace(partial, path)
+        write_progress(Path(self.config.progress_path), Progress(
+            episode.index, episode.seed, tick_to_s(max(episode.clock_tick, 0)), time.monotonic() - episode.started_s))
 
     def _publish_clock(self, episode: _Episode, tick: int) -> None:
         self._send(self._clock_pub, self.topics.clock, encode_clock(tick))
@@ -479,7 +404,7 @@ class SimNode(Node):
         if resend:
             pending.attempt += 1
             pending.last_sent_s = time.monotonic()
-            episode.resent += 1
+            episode.ledger.resent += 1
             pending.rule_features = self._policies[request.agent].needs_rule_features
         message = DecisionRequestMsg.trusted(  # the core's own arrays; the agents' decoding validates them
             run=self.config.run_id, episode=episode.index, seed=episode.seed, k=request.k, agent=request.agent,
@@ -499,7 +424,7 @@ class SimNode(Node):
             self.tap(topic, payload)  # first: the tap never sees an answer before its request
         publisher.publish(payload)
         if self._episode is not None and not counted:
-            self._episode.published[topic] += 1
+            self._episode.ledger.published[topic] += 1
 
     # ---- answers -------------------------------------------------------------------------------------------
 
@@ -511,7 +436,7 @@ class SimNode(Node):
         except CodecError as error:
             if self.tap is not None:
                 self.tap(topic, message)
-            self._reject(topic, "nan" if isinstance(error, NonFiniteError) else "malformed", str(error))
+            self._reject(topic, *undecodable(error))
             return
         if self.members.foreign(answer.run, f"an answer on {topic}"):
             return  # another deployment's: neither recorded nor counted here
@@ -520,12 +445,15 @@ class SimNode(Node):
         episode, pending = self._episode, self._pending
         if episode is not None and (answer.run, answer.episode, answer.seed) == (self.config.run_id, episode.index,
                                                                                  episode.seed):
-            episode.received[topic] += 1
-        reason = self._refusal(agent, answer, episode, pending)
+            episode.ledger.received[topic] += 1
+        reason = answer_refusal(agent, answer, self.n_actions[agent], self._episode_count,
+                                None if episode is None else (episode.index, episode.seed),
+                                0 if episode is None else episode.applied,
+                                None if pending is None else pending.request)
         if reason is not None:
             self._reject(topic, *reason)
             return
-        assert episode is not None and pending is not None  # _refusal accepts only then
+        assert episode is not None and pending is not None  # answer_refusal accepts only then
         episode.round_trips_ms.append((received_s - pending.last_sent_s) * 1e3)
         request = pending.request
         global_state = self._next_global_state
@@ -547,43 +475,17 @@ class SimNode(Node):
     def _publish_applied(self, episode: _Episode, pending: _Pending, applied: DecisionAppliedMsg) -> None:
         payload = self._publish(self._applied_pub, self.topics.applied, applied)
         if episode.trace is not None:
-            # the trace is written from the very messages sent: what a recording of them would give
-            request = decode_serialized(pending.sent, DecisionRequestMsg)
-            done = decode_serialized(payload, DecisionAppliedMsg)
-            episode.trace.decision(done.agent, done.frame, done.action, request.mask, request.actor_input(),
-                                   done.global_state)
-
-    def _refusal(self, agent: AgentId, answer: ActionMsg, episode: _Episode | None,
-                 pending: _Pending | None) -> tuple[str, str] | None:
-        """(reason, explanation) when the answer cannot be applied to the pending decision, else None."""
-        uid = f"run {answer.run} episode {answer.episode} seed {answer.seed} k {answer.k}"
-        if answer.agent != agent:
-            return "unknown", f"answer names agent {AGENT_NAMES[answer.agent]} on the topic of {AGENT_NAMES[agent]}"
-        if (episode is not None and answer.episode < episode.index) or (
-                episode is None and answer.episode < self._episode_count):
-            return "stale", f"answer for {uid} belongs to an earlier episode"
-        if episode is None or answer.episode != episode.index or answer.seed != episode.seed:
-            return "unknown", f"answer for {uid} matches no running episode"
-        if answer.k < episode.applied:
-            return "duplicate", f"answer for {uid}: decision {answer.k} was already applied"
-        if pending is None or answer.k != pending.request.k or pending.request.agent != agent:
-            return "unknown", f"answer for {uid}: no such decision was requested from {AGENT_NAMES[agent]}"
-        n_actions = self.n_actions[agent]
-        if answer.action >= n_actions:
-            return "out_of_range", f"answer for {uid}: action {answer.action} is outside 0..{n_actions - 1}"
-        if not pending.request.mask[answer.action]:
-            return "masked", f"answer for {uid}: action {answer.action} is masked out (not legal now)"
-        return None
+            episode.trace.decision(pending.sent, payload)
 
     def _reject(self, topic: str, reason: str, explanation: str) -> None:
         episode = self._episode
-        if reason == "duplicate":
+        if reason == DUPLICATE:
             if episode is not None:
-                episode.duplicates += 1
+                episode.ledger.duplicates += 1
             self.get_logger().warn(f"{topic}: duplicate answer ignored: {explanation}")
             return
         if episode is not None:
-            episode.rejected[reason] += 1
+            episode.ledger.rejected[reason] += 1
         self.get_logger().error(f"{topic}: answer rejected ({reason}): {explanation}")
 
     def _on_watchdog(self) -> None:
@@ -591,8 +493,8 @@ class SimNode(Node):
         if self._episode is None and self._episode_count == 0:
             if self._ready():
                 self._maybe_start()  # the wait for a recorder ends with time, or when it leaves: no message tells
-            elif now > self._announce_deadline_s and self._recorder_wait_s is None:
-                self._fail(EXIT_AGENTS_MISSING, self._missing_message())
+            elif now > self._announce_deadline_s and self._handshake.recorder_wait_s is None:
+                self._fail(EXIT_AGENTS_MISSING, self._handshake.missing_message(self.config.announce_timeout_s))
             return
         pending = self._pending
         if pending is None:
@@ -606,56 +508,31 @@ class SimNode(Node):
                                    f"{pending.request.k} after {self.config.answer_timeout_s} s: sending it again")
             self._send_request(pending, resend=True)
 
-    def _missing_message(self) -> str:
-        missing = [AGENT_NAMES[a] for a in AgentId if a not in self._policies]
-        parts = []
-        if missing:
-            reasons = [f"{AGENT_NAMES[a]}: {why}" for a, why in self._refused.items()]
-            parts.append(f"no policy announcement from {', '.join(missing)} within "
-                         f"{self.config.announce_timeout_s} s (topics "
-                         f"{', '.join(self.topics.policy_info(AgentId[n]) for n in missing)})"
-                         + (f"; refused: {'; '.join(reasons)}" if reasons else "")
-                         + ": are the agent nodes running, with the same ROS_DOMAIN_ID, run_id and orders?")
-        if self.config.wait_for_recorder and not self._ready_recorders:
-            parts.append(f"no recorder announcement on {self.topics.recorder_ready}")
-        return "; ".join(parts)
-
     def _fail(self, code: int, message: str) -> None:
         self.get_logger().fatal(message)
         if self._episode is not None and self._episode.trace is not None:
-            self._episode.trace.close()  # an unfinished trace is discarded by TraceWriter
+            self._episode.trace.discard()
         if not self.finished.done():
             self.finished.set_result(code)
 
     def _end_episode(self, episode: _Episode, end: EpisodeEnd) -> None:
-        wall_s = time.monotonic() - episode.started_s
-        episode.published[self.topics.episode_end] += 1  # the message counts itself
-        message = EpisodeEndMsg(
-            run=self.config.run_id, episode=episode.index, seed=episode.seed, t_end=end.t_end,
-            makespan_s=end.makespan_s, decisions=dict(end.decisions), rejected=episode.rejected,
-            duplicates=episode.duplicates, resent=episode.resent, published=episode.published,
-            received=episode.received)
-        result = {
-            "seed": end.seed, "makespan_s": end.makespan_s, "t_end": end.t_end, "decisions": dict(end.decisions),
-            "run": self.config.run_id, "episode": episode.index, "wall_s": wall_s,
-            "sim_node_cpu_s": time.process_time() - episode.cpu_started_s,
-            "first_request_monotonic_s": self._first_request_s, "ended_monotonic_s": time.monotonic(),
-            "rejected": episode.rejected, "duplicates": episode.duplicates, "resent": episode.resent,
-            "round_trip_ms": _percentiles(episode.round_trips_ms),
-            "round_trip_samples_ms": [round(v, 4) for v in episode.round_trips_ms],
-        }
+        now = time.monotonic()
+        wall_s = now - episode.started_s
+        ledger = episode.ledger
+        message = ledger.end_message(end)
+        result = episode_result(end, ledger, wall_s, time.process_time() - episode.cpu_started_s,
+                                self._first_request_s, now, episode.round_trips_ms)
         latency = result["round_trip_ms"]
         report = functools.partial(self._report, result, (
             f"episode {episode.index} seed {end.seed}: makespan {end.makespan_s:.1f} s (t_end {end.t_end}), "
             f"{end.n_decisions} decisions, wall {wall_s:.3f} s, round trip p50 {latency.get('p50', math.nan):.3f} "
-            f"ms p99 {latency.get('p99', math.nan):.3f} ms, rejected {sum(episode.rejected.values())}, duplicates "
-            f"{episode.duplicates}, re-sent {episode.resent}"))
+            f"ms p99 {latency.get('p99', math.nan):.3f} ms, rejected {sum(ledger.rejected.values())}, duplicates "
+            f"{ledger.duplicates}, re-sent {ledger.resent}"))
         if self.when_recorded is not None:
             self.when_recorded((message.run, message.episode, message.seed), report)
         self._send(self._end_pub, self.topics.episode_end, encode_serialized(message), counted=True)
         if episode.trace is not None:
-            episode.trace.end(end.t_end, end.makespan_s, end.decisions)
-            episode.trace.close()
+            episode.trace.end(end)
         if self.when_recorded is None:
             report()
         self._episode = None
@@ -672,8 +549,7 @@ class SimNode(Node):
     def _report(self, result: dict[str, Any], line: str) -> None:
         """An ended episode's result: a line of the results file (what launch.sh prints) and of the log."""
         if self._results is not None:
-            with self._results.open("a", encoding="utf-8") as stream:
-                stream.write(json.dumps(result) + "\n")
+            append_result(self._results, result)
         self.get_logger().info(line)
 
     def _request_done(self, request_id: int) -> None:
@@ -683,14 +559,6 @@ class SimNode(Node):
         # not through the tap: a recorder takes it from DDS, in the bag after the request's own
         self._done_pub.publish(encode_serialized(RunEpisodesDoneMsg(
             run=self.config.run_id, request_id=request_id, episodes=episodes, bag=bag)))
-
-
-def _policies_label(policies: dict[str, str]) -> str:
-    """A trace header's policy when the launcher gave none: the common id, else 'fr=…,pc=…,pr1=…,pr2=…'."""
-    ids = set(policies.values())
-    if len(ids) == 1:
-        return ids.pop()
-    return ",".join(f"{name.lower()}={policy_id}" for name, policy_id in policies.items())
 
 
 def main(argv: list[str] | None = None) -> int:

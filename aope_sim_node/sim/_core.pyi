@@ -1,6 +1,7 @@
 """AOPE compiled core (C++17, pybind11): the tick-exact simulator of AOPE_SPEC.md §1–§14, §17, §20.
 
-Only aope_sim_node.sim.simulator imports this module; everything else uses Simulator / VecSimulator.
+Only aope_sim_node.sim.compiled imports this module (every other one takes its parts from there); the simulator
+is used through Simulator / VecSimulator.
 
 Order data, in the form OrderSet.backend_args() gives it: ship_types[s] / ship_counts[s] are the order lines of
 shipment s (uniq_ship order) as type indices (uniq_type order) and piece counts in file order; type_locations[j]

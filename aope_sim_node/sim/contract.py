@@ -23,7 +23,7 @@ Lazy payloads of the pending request (all float64 numpy arrays, fresh copies):
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -37,6 +37,7 @@ __all__ = [
     "SimError",
     "InvalidActionError",
     "StepOrderError",
+    "episode_json",
     "episode_line",
     "episode_seeds",
 ]
@@ -106,6 +107,11 @@ class EpisodeEnd:
     @property
     def n_decisions(self) -> int:
         return sum(self.decisions.values())
+
+
+def episode_json(end: EpisodeEnd) -> dict[str, Any]:
+    """An ended episode in result files: seed, makespan_s, t_end and decisions."""
+    return {"seed": end.seed, "makespan_s": end.makespan_s, "t_end": end.t_end, "decisions": dict(end.decisions)}
 
 
 def episode_line(number: int, total: int | None, end: EpisodeEnd) -> str:

@@ -22,12 +22,15 @@ from pathlib import Path
 
 import numpy as np
 
+from aope_interfaces_py.cli import option
+
 __all__ = [
     "DEFAULT_T_OFS",
     "KNOWN_T_OFS",
     "N_LOCATIONS",
     "OrderDataError",
     "OrderSet",
+    "OrdersConfig",
     "default_order_dir",
     "load_orders",
 ]
@@ -152,6 +155,18 @@ def load_orders(spec: str, locations: str | os.PathLike[str] | None = None, t_of
             raise OrderDataError(f"t_ofs must be a positive number of ksec, got {t_ofs!r}")
         order_set = _with_t_ofs(order_set, float(t_ofs))
     return order_set
+
+
+@dataclass(frozen=True, kw_only=True)
+class OrdersConfig:
+    """Which order set a command's episodes run on: load_orders' arguments as options."""
+
+    orders: str = option("LM", help="LM | HM | PATH.csv | generated:low-mix:SEED | generated:high-mix:SEED")
+    locations: str | None = option(None, help="storage-location file (one integer 0..5 per type) for PATH.csv")
+    t_ofs: float | None = option(None, help="t_ofs in ksec of the terminal reward for user data (LM/HM: their own)")
+
+    def load_orders(self) -> OrderSet:
+        return load_orders(self.orders, locations=self.locations, t_ofs=self.t_ofs)
 
 
 def _with_t_ofs(order_set: OrderSet, t_ofs: float) -> OrderSet:

@@ -1,6 +1,6 @@
 """The simulator's public API: one episode (`Simulator`) or many in lockstep (`VecSimulator`).
 
-Both wrap a backend — the compiled core `aope_sim_node.sim._core` by default, the pure-Python reference with
+Both wrap a backend — the compiled core (aope_sim_node.sim.compiled) by default, the pure-Python reference with
 AOPE_SIM_BACKEND=python — behind the agent-iteration shape documented in aope_sim_node.sim.contract. Snapshot layout
 (`Simulator.snapshot()`), for drawing an episode:
 
@@ -28,6 +28,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from aope_interfaces_py.agents import AGENT_NAMES, OBS_DIMS, RULE_FEATURE_DIMS, AgentId
+from aope_sim_node.sim import compiled
 from aope_sim_node.sim.contract import (
     Backend,
     DecisionRequest,
@@ -51,7 +52,7 @@ def backend_name(requested: str | None = None) -> str:
     name = requested or os.environ.get("AOPE_SIM_BACKEND") or "cpp"
     if name not in BACKENDS:
         raise ValueError(f"AOPE_SIM_BACKEND must be one of {', '.join(BACKENDS)}, got {name!r}")
-    if name == "cpp" and not _compiled_core_available():
+    if name == "cpp" and not compiled.AVAILABLE:
         if requested or os.environ.get("AOPE_SIM_BACKEND"):
             raise ImportError("the compiled core aope_sim_node.sim._core is not built: run scripts/setup.sh")
         warnings.warn("aope_sim_node.sim._core is not built; using the pure-Python reference", RuntimeWarning, 2)
@@ -59,19 +60,9 @@ def backend_name(requested: str | None = None) -> str:
     return name
 
 
-def _compiled_core_available() -> bool:
-    try:
-        from aope_sim_node.sim import _core
-    except ImportError:
-        return False
-    return hasattr(_core, "Sim")
-
-
 def make_backend(orders: OrderSet, name: str | None = None) -> Backend:
     if backend_name(name) == "cpp":
-        from aope_sim_node.sim import _core
-
-        return _core.Sim(*orders.backend_args())
+        return compiled.Sim(*orders.backend_args())
     return ReferenceSim(*orders.backend_args())
 
 
@@ -80,9 +71,7 @@ def run_builtin_episodes(
 ) -> list[EpisodeEnd]:
     """Whole episodes of built-in policies (first-valid, last-valid, random:N, the §17 rules; one id per agent in
     FR, PC, PR1, PR2 order) inside the compiled core, with the same results as calling them from Python."""
-    from aope_sim_node.sim import _core
-
-    t_end, decisions = _core.run_episodes(
+    t_end, decisions = compiled.run_episodes(
         *orders.backend_args(), np.asarray(seeds, dtype=np.int64), list(policy_ids), n_threads
     )
     return [
@@ -274,9 +263,7 @@ class VecSimulator:
         self.backend = backend_name(backend)
         self.dims = Dimensions(orders)
         if self.backend == "cpp":
-            from aope_sim_node.sim import _core
-
-            self._impl = _core.VecSim(*orders.backend_args(), n)
+            self._impl = compiled.VecSim(*orders.backend_args(), n)
         else:
             self._impl = _ReferenceVec(orders, n)
         impl = self._impl

@@ -52,7 +52,8 @@ from aope_sim_node.sim.simulator import VecSimulator
 from aope_agents.deploy.launch import LaunchConfig
 from aope_agents.deploy.launch import run as launch
 from aope_interfaces_py.cli import option, parse_config
-from aope_agents.rollout.headless import check_results_file, provenance, write_json_atomic
+from aope_interfaces_py.provenance import check_results_file, provenance
+from aope_interfaces_py.files import write_json_atomic
 from aope_trainer.data.collector import EpisodeBagWriter, simulate_batch
 
 __all__ = ["BenchConfig", "RosRun", "main", "run_ros_episodes"]

@@ -23,7 +23,8 @@ from typing import Any
 from aope_agents.policies.basic import RandomPolicy
 from aope_agents.policies.registry import JointPolicy
 from aope_agents.rollout.episode import run_episode
-from aope_agents.rollout.headless import check_results_file, provenance, write_json_atomic
+from aope_interfaces_py.provenance import check_results_file, provenance
+from aope_interfaces_py.files import write_json_atomic
 from aope_interfaces_py.agents import AGENT_NAMES
 from aope_interfaces_py.cli import command_main, option
 from aope_sim_node.sim.contract import EpisodeEnd

@@ -27,7 +27,8 @@ from aope_sim_node.sim.contract import EpisodeEnd
 from aope_sim_node.sim.simulator import Simulator, VecSimulator, run_builtin_episodes
 from aope_sim_node.sim.orders import OrderSet, load_orders
 from aope_interfaces_py.cli import command_main, option
-from aope_agents.rollout.headless import check_results_file, provenance, write_json_atomic
+from aope_interfaces_py.provenance import check_results_file, provenance
+from aope_interfaces_py.files import write_json_atomic
 
 __all__ = ["BenchConfig", "main", "measure"]
 

@@ -18,7 +18,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from aope_agents.rollout.headless import provenance, write_json_atomic
+from aope_interfaces_py.provenance import provenance
+from aope_interfaces_py.files import write_json_atomic
 from aope_interfaces_py.cli import command_main, option
 from aope_trainer.train.learning import FRAMEWORKS
 from aope_trainer.train.run import TrainConfig, Trainer

@@ -21,7 +21,8 @@ from pathlib import Path
 from typing import Any
 
 from aope_agents.policies.registry import resolve
-from aope_agents.rollout.headless import provenance, write_json_atomic
+from aope_interfaces_py.provenance import provenance
+from aope_interfaces_py.files import write_json_atomic
 from aope_interfaces_py.cli import command_main, option
 from aope_sim_node.sim.simulator import Dimensions
 from aope_trainer.data.collector import Collector, CollectorConfig

@@ -27,7 +27,6 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, fields
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +36,7 @@ from aope_agents.policies.announcement import OrderFacts, policy_info
 from aope_agents.policies.policy import PolicyBatch
 from aope_agents.policies.registry import JointPolicy, resolve
 from aope_agents.rollout.episode import run_vec_episodes
-from aope_agents.rollout.headless import OrdersConfig
+from aope_sim_node.sim.orders import OrderSet, OrdersConfig
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import AGENT_NAMES, OBS_DIMS, AgentId
 from aope_interfaces_py.topics import Topics
@@ -53,9 +52,9 @@ from aope_sim_node.recording.bag_writer import (
     write_bag_metadata,
 )
 from aope_sim_node.recording.bag_episodes import write_replay_data
+from aope_sim_node.episode.ledger import EpisodeLedger, simulator_version, start_facts
 from aope_sim_node.sim.contract import EpisodeEnd, episode_line, episode_seeds
 from aope_sim_node.sim.simulator import VecSimulator
-from aope_sim_node.sim.orders import OrderSet
 from aope_trainer.data.ray_workers import RayPool
 from aope_sim_node.recording.wire_blocks import (
     BlockEncoder,
@@ -78,18 +77,8 @@ __all__ = [
     "bag_topics",
     "main",
     "simulate_batch",
-    "simulator_version",
 ]
 
-
-
-@functools.lru_cache(maxsize=1)
-def simulator_version() -> str:
-    """The installed aope package version (pyproject.toml), as episode_start.sim_version."""
-    try:
-        return version("aope")
-    except PackageNotFoundError:
-        return "0+unknown"
 
 
 def bag_topics(topics: Topics) -> list[TopicSpec]:
@@ -145,7 +134,7 @@ class EpisodeBagWriter:
         self.backend = backend
         self.channels = {spec.name: writer.add_topic(spec) for spec in bag_topics(topics)}
         self._facts = OrderFacts(orders)
-        self._n_orders = orders.n_orders
+        self._start_facts = start_facts(orders, backend)
 
     def write_message(self, topic: str, tick: int, message: Any) -> None:
         self.write_messages(topic, [tick], [message])
@@ -176,26 +165,14 @@ class EpisodeBagWriter:
 
     def episode_start(self, episode: int, seed: int, policy: JointPolicy) -> codec.EpisodeStartMsg:
         """The episode_start message the simulator node publishes for this episode."""
-        return codec.EpisodeStartMsg(
-            run=self.run, episode=episode, seed=seed, t_ofs=self.orders.t_ofs, n_orders=self._n_orders,
-            **self._facts.fields, sim_version=simulator_version(),
-            backend=self.backend, policies={name: policy[agent].policy_id for name, agent in zip(AGENT_NAMES, AgentId)},
-        )
+        return EpisodeLedger(self.topics, self.run, episode, seed).start_message(
+            self._start_facts, {name: policy[agent].policy_id for name, agent in zip(AGENT_NAMES, AgentId)})
 
     def episode_end(self, episode: int, seed: int, t_end: int, decisions: dict[str, int],
                     n_clocks: int) -> codec.EpisodeEndMsg:
-        """The episode_end message the simulator node publishes, with its published and received counts in their key
-        order."""
-        published = {self.topics.request(agent): decisions[agent.name] for agent in AgentId}
-        published[self.topics.applied] = sum(decisions.values())
-        published[self.topics.episode_start] = 1
-        published[self.topics.episode_end] = 1
-        published[self.topics.clock] = n_clocks
-        return codec.EpisodeEndMsg(
-            run=self.run, episode=episode, seed=seed, t_end=t_end, makespan_s=t_end / 10, decisions=decisions,
-            rejected=dict.fromkeys(codec.REJECT_REASONS, 0), duplicates=0, resent=0, published=published,
-            received={self.topics.action(agent): decisions[agent.name] for agent in AgentId},
-        )
+        """The episode_end message the simulator node publishes for this episode, every request answered once."""
+        end = EpisodeEnd(seed, t_end, decisions)
+        return EpisodeLedger.lockstep(self.topics, self.run, episode, end, n_clocks).end_message(end)
 
     def write_batch(self, batch: EpisodeBatch) -> None:
         """Every message of the batch's episodes, laid out by bag_writer.EpisodeChunks as one group (they were

@@ -20,9 +20,8 @@ import numpy as np
 import torch
 
 from aope_agents.learned.checkpoint import CheckpointError, read_checkpoint, resolve_checkpoint
-from aope_agents.rollout.headless import OrdersConfig
 from aope_interfaces_py.cli import command_main, option
-from aope_sim_node.sim.orders import OrderDataError
+from aope_sim_node.sim.orders import OrderDataError, OrdersConfig
 from aope_sim_node.sim.simulator import Dimensions
 from aope_trainer.data.dataset import read_dataset
 from aope_trainer.ppo.config import PPOConfig

@@ -18,22 +18,13 @@ import numpy as np
 
 from aope_agents.policies.errors import PolicyError
 from aope_agents.policies.registry import JointPolicy, resolve
-from aope_sim_node.sim.contract import EpisodeEnd, SimError
-from aope_sim_node.sim.orders import OrderDataError, OrderSet
+from aope_sim_node.sim.contract import EpisodeEnd, SimError, episode_json
+from aope_sim_node.sim.orders import OrderDataError, OrderSet, OrdersConfig
 from aope_interfaces_py.cli import command_main, option
 from aope_trainer.data.ray_workers import check_address, connect
-from aope_agents.rollout.headless import (
-    EpisodeRunner,
-    OrdersConfig,
-    ParallelConfig,
-    Task,
-    check_results_file,
-    episode_json,
-    provenance,
-    run_in_pool,
-    seed_range,
-    write_json_atomic,
-)
+from aope_agents.rollout.headless import EpisodeRunner, ParallelConfig, Task, run_in_pool, seed_range
+from aope_interfaces_py.provenance import check_results_file, provenance
+from aope_interfaces_py.files import write_json_atomic
 
 __all__ = ["EvaluateConfig", "agent_policy_lines", "evaluate", "format_table", "main", "makespan_summary"]
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from aope_agents.rollout.headless import COMMITTED_RESULTS
+from aope_interfaces_py.provenance import COMMITTED_RESULTS
 from aope_interfaces_py.cli import check_output_file, command_main, option
 
 __all__ = ["ORDER_SETS", "PAPER", "Cell", "PaperTableConfig", "main", "table_cells", "table_markdown"]

@@ -22,20 +22,12 @@ from aope_agents.policies.errors import PolicyError
 from aope_agents.policies.rules import RULE_LETTERS, RULES_PER_AGENT, parse_rule
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 from aope_sim_node.sim.contract import EpisodeEnd, SimError
-from aope_sim_node.sim.orders import OrderDataError, OrderSet
+from aope_sim_node.sim.orders import OrderDataError, OrderSet, OrdersConfig
 from aope_interfaces_py.cli import command_main, option
 from aope_trainer.evaluation.evaluate import format_table, makespan_summary
-from aope_agents.rollout.headless import (
-    OrdersConfig,
-    ParallelConfig,
-    Task,
-    code_revision,
-    command_line,
-    run_in_pool,
-    check_results_file,
-    seed_range,
-    write_json_atomic,
-)
+from aope_agents.rollout.headless import ParallelConfig, Task, run_in_pool, seed_range
+from aope_interfaces_py.provenance import code_revision, command_line, check_results_file
+from aope_interfaces_py.files import write_json_atomic
 
 __all__ = ["SweepConfig", "SweepError", "combinations", "main", "parse_rule_sets", "sweep"]
 

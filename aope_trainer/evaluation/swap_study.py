@@ -32,18 +32,13 @@ import numpy as np
 from aope_agents.deploy.serving import DeploymentError, ServingDeployment
 from aope_agents.policies.errors import PolicyError
 from aope_agents.policies.registry import JointPolicy, resolve
-from aope_agents.rollout.headless import (
-    OrdersConfig,
-    ParallelConfig,
-    check_results_file,
-    provenance,
-    seed_range,
-    write_json_atomic,
-)
+from aope_agents.rollout.headless import ParallelConfig, seed_range
+from aope_interfaces_py.provenance import check_results_file, provenance
+from aope_interfaces_py.files import write_json_atomic
 from aope_interfaces_py.agents import AGENT_NAMES
 from aope_interfaces_py.cli import check_output_file, command_main, option
 from aope_sim_node.sim.contract import SimError
-from aope_sim_node.sim.orders import OrderDataError, OrderSet
+from aope_sim_node.sim.orders import OrderDataError, OrderSet, OrdersConfig
 from aope_trainer.evaluation.evaluate import evaluate
 
 __all__ = ["OVER", "SwapStudyConfig", "main", "plot_study", "swap_specs", "welch_comparison"]

@@ -15,9 +15,8 @@ from aope_agents.policies.registry import resolve
 from aope_sim_node.sim.traces import TraceWriter
 from aope_sim_node.sim.contract import DecisionRequest, SimError, episode_seeds
 from aope_sim_node.sim.simulator import Simulator
-from aope_sim_node.sim.orders import OrderDataError
+from aope_sim_node.sim.orders import OrderDataError, OrdersConfig
 from aope_interfaces_py.cli import check_output_file, command_main, option
-from aope_agents.rollout.headless import OrdersConfig
 
 __all__ = ["TraceConfig", "main"]
 

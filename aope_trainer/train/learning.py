@@ -21,7 +21,7 @@ from aope_agents.learned.policy import learned_policy
 from aope_agents.policies.errors import PolicyError
 from aope_agents.policies.policy import PolicySource
 from aope_agents.policies.registry import JointPolicy
-from aope_agents.rollout.headless import code_revision
+from aope_interfaces_py.provenance import code_revision
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 from aope_sim_node.sim.orders import OrderSet
 from aope_trainer.data.dataset import Dataset

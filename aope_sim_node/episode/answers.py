@@ -1,0 +1,49 @@
+"""The simulator's checks of an agent's answer, without ROS: which answers it applies and why it refuses the others.
+
+An answer is applied only when it is for the pending decision of the running episode, from the agent asked, with a
+legal action. Every other one is refused with a reason: the codec's (`malformed`, `nan`), `unknown`, `stale`,
+`out_of_range`, `masked` (codec.REJECT_REASONS, the keys of episode_end.rejected) or `duplicate` (a decision
+applied already, e.g. the answer to a re-sent request: counted in episode_end.duplicates, not refused as an error).
+"""
+
+from __future__ import annotations
+
+from aope_interfaces_py.agents import AGENT_NAMES, AgentId
+from aope_interfaces_py.codec import ActionMsg, CodecError, NonFiniteError
+from aope_sim_node.sim.contract import DecisionRequest
+
+__all__ = ["DUPLICATE", "Refusal", "answer_refusal", "undecodable"]
+
+DUPLICATE = "duplicate"
+
+Refusal = tuple[str, str]
+"""(reason, explanation)"""
+
+
+def undecodable(error: CodecError) -> Refusal:
+    """The refusal of an answer the codec could not decode."""
+    return "nan" if isinstance(error, NonFiniteError) else "malformed", str(error)
+
+
+def answer_refusal(agent: AgentId, answer: ActionMsg, n_actions: int, episodes_begun: int,
+                   running: tuple[int, int] | None, applied: int, pending: DecisionRequest | None) -> Refusal | None:
+    """Why `answer`, received on `agent`'s answer topic, cannot be applied; None when it can.
+
+    episodes_begun: episodes started so far; running: (episode, seed) of the running episode, None between
+    episodes; applied: its decisions applied so far; pending: the decision waited for (None: none is)."""
+    uid = f"run {answer.run} episode {answer.episode} seed {answer.seed} k {answer.k}"
+    if answer.agent != agent:
+        return "unknown", f"answer names agent {AGENT_NAMES[answer.agent]} on the topic of {AGENT_NAMES[agent]}"
+    if answer.episode < (running[0] if running is not None else episodes_begun):
+        return "stale", f"answer for {uid} belongs to an earlier episode"
+    if running is None or (answer.episode, answer.seed) != running:
+        return "unknown", f"answer for {uid} matches no running episode"
+    if answer.k < applied:
+        return DUPLICATE, f"answer for {uid}: decision {answer.k} was already applied"
+    if pending is None or answer.k != pending.k or pending.agent != agent:
+        return "unknown", f"answer for {uid}: no such decision was requested from {AGENT_NAMES[agent]}"
+    if answer.action >= n_actions:
+        return "out_of_range", f"answer for {uid}: action {answer.action} is outside 0..{n_actions - 1}"
+    if not pending.mask[answer.action]:
+        return "masked", f"answer for {uid}: action {answer.action} is masked out (not legal now)"
+    return None
