@@ -68,6 +68,11 @@ class EpisodeLedger:
         self.received = dict.fromkeys((self.topics.action(a) for a in AgentId), 0)
         self.rejected = dict.fromkeys(REJECT_REASONS, 0)
 
+    @property
+    def uid(self) -> tuple[int, int, int]:
+        """(run, episode, seed)"""
+        return self.run, self.episode, self.seed
+
     @classmethod
     def lockstep(cls, topics: Topics, run: int, episode: int, end: EpisodeEnd, n_clocks: int) -> EpisodeLedger:
         """The ledger of an ended episode whose every request was answered once, with nothing refused or re-sent,

@@ -70,7 +70,7 @@ from mcap.records import (
 )
 from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
 
-from aope_sim_node.sim.compiled import fill_message_headers
+from aope_sim_node.sim import compiled
 
 __all__ = [
     "BAG_METADATA_FILE",
@@ -401,7 +401,7 @@ def _fill_records(channel_id: int, first_sequence: int, log_times: np.ndarray, p
                   fill: Callable[[int, int, np.ndarray], None], begin: int, records: np.ndarray) -> None:
     """Write the Message records of rows begin … begin+len(records)−1 into `records` ([m, record bytes] uint8):
     their headers here, their payloads by `fill`."""
-    fill_message_headers(records, channel_id, first_sequence, log_times, publish_times)
+    compiled.fill_message_headers(records, channel_id, first_sequence, log_times, publish_times)
     fill(begin, begin + len(records), records[:, MESSAGE_HEADER_BYTES:])
 
 

@@ -27,7 +27,7 @@ import numpy as np
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import CLOCK_PERIOD_TICKS, N_RESET_DECISIONS, AgentId, tick_to_ns
 from aope_interfaces_py.codec import CDR_LE_HEADER
-from aope_sim_node.sim.compiled import DecisionStamper, fill_float64_payloads
+from aope_sim_node.sim import compiled
 
 __all__ = [
     "CLOCK_MESSAGE_BYTES",
@@ -215,7 +215,7 @@ class BlockEncoder:
         """Write the CDR bytes of the messages of column rows `rows` into out ([len(rows), message_bytes] uint8,
         e.g. a view of the bag writer's records). NonFiniteError names the column row and the field."""
         rows = np.asarray(rows, dtype=np.int64)
-        found = fill_float64_payloads(out, self._template, self._fields, rows)
+        found = compiled.fill_float64_payloads(out, self._template, self._fields, rows)
         if found is not None:
             message, offset = found
             value = out[message, offset : offset + 8].view("<f8")[0]
@@ -401,7 +401,7 @@ class DecisionStamper:
     """the message kinds stamped, and the core's code of each"""
 
     def __init__(self, layouts: LayoutCache) -> None:
-        self._core = DecisionStamper(int(AgentId.FR), N_RESET_DECISIONS, float(codec.WIRE_VERSION))
+        self._core = compiled.DecisionStamper(int(AgentId.FR), N_RESET_DECISIONS, float(codec.WIRE_VERSION))
         self._layouts = layouts
         self._registered: set[bytes] = set()
 

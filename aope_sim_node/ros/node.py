@@ -25,6 +25,10 @@ The node belongs to the deployment of its `run_id` (aope_interfaces_py.deploymen
 agents' announcements and answers, says once per run id when another deployment shares its topics, and ends
 when a second simulator of its run appears. Exit codes: 0 done, 2 bad configuration, 3 agents missing at start,
 4 agent lost mid-episode, 7 a second simulator in the deployment (EXIT_CONFLICT).
+
+This module is the ROS side; what the node does with an episode is in aope_sim_node.episode, without ROS: the
+ledger (episode start and end messages, counts), the answer checks, the start-up handshake, pacing, traces and
+the side channel to launch.sh (results_path, progress_path).
 """
 
 from __future__ import annotations
@@ -126,14 +130,6 @@ class _Episode:
     """Decisions applied so far: answers for a smaller k are duplicates."""
     round_trips_ms: list[float] = field(default_factory=list)
     trace: EpisodeTrace | None = None
-
-    @property
-    def index(self) -> int:
-        return self.ledger.episode
-
-    @property
-    def seed(self) -> int:
-        return self.ledger.seed
 
 
 class SimNode(Node):
@@ -336,7 +332,7 @@ class SimNode(Node):
             episode.trace = EpisodeTrace(self.config.trace_dir, self.orders.name, seed, self.config.policy_label,
                                          policies)
         self._publish(self._start_pub, self.topics.episode_start, ledger.start_message(self._start_facts, policies))
-        self.get_logger().info(f"episode {episode.index}: seed {seed}, policies {policies}")
+        self.get_logger().info(f"episode {episode.ledger.episode}: seed {seed}, policies {policies}")
         self._advance(self.sim.reset(seed))
 
     def _advance(self, step: DecisionRequest | EpisodeEnd) -> None:
@@ -376,8 +372,9 @@ class SimNode(Node):
         episode = self._episode
         if episode is None:
             return
-        write_progress(Path(self.config.progress_path), Progress(
-            episode.index, episode.seed, tick_to_s(max(episode.clock_tick, 0)), time.monotonic() - episode.started_s))
+        write_progress(Path(self.config.progress_path), Progress(episode.ledger.episode, episode.ledger.seed,
+                                                                 tick_to_s(max(episode.clock_tick, 0)),
+                                                                 time.monotonic() - episode.started_s))
 
     def _publish_clock(self, episode: _Episode, tick: int) -> None:
         self._send(self._clock_pub, self.topics.clock, encode_clock(tick))
@@ -407,8 +404,8 @@ class SimNode(Node):
             episode.ledger.resent += 1
             pending.rule_features = self._policies[request.agent].needs_rule_features
         message = DecisionRequestMsg.trusted(  # the core's own arrays; the agents' decoding validates them
-            run=self.config.run_id, episode=episode.index, seed=episode.seed, k=request.k, agent=request.agent,
-            conveyor=request.conveyor, frame=request.frame, attempt=pending.attempt,
+            run=self.config.run_id, episode=episode.ledger.episode, seed=episode.ledger.seed, k=request.k,
+            agent=request.agent, conveyor=request.conveyor, frame=request.frame, attempt=pending.attempt,
             observation=self.sim.observation(), mask=request.mask,
             rule_features=self.sim.rule_features() if pending.rule_features else None)
         return self._publish(self._request_pubs[request.agent], self.topics.request(request.agent), message)
@@ -443,11 +440,10 @@ class SimNode(Node):
         if self.tap is not None:
             self.tap(topic, message)
         episode, pending = self._episode, self._pending
-        if episode is not None and (answer.run, answer.episode, answer.seed) == (self.config.run_id, episode.index,
-                                                                                 episode.seed):
+        if episode is not None and (answer.run, answer.episode, answer.seed) == episode.ledger.uid:
             episode.ledger.received[topic] += 1
         reason = answer_refusal(agent, answer, self.n_actions[agent], self._episode_count,
-                                None if episode is None else (episode.index, episode.seed),
+                                None if episode is None else episode.ledger.uid[1:],
                                 0 if episode is None else episode.applied,
                                 None if pending is None else pending.request)
         if reason is not None:
@@ -461,9 +457,9 @@ class SimNode(Node):
         step = self.sim.step(answer.action)
         episode.applied += 1
         applied = DecisionAppliedMsg.trusted(  # values from the core and the validated answer
-            run=self.config.run_id, episode=episode.index, seed=episode.seed, k=request.k, agent=request.agent,
-            conveyor=request.conveyor, frame=request.frame, action=answer.action, log_prob=answer.log_prob,
-            global_state=global_state, policy=answer.policy)
+            run=self.config.run_id, episode=episode.ledger.episode, seed=episode.ledger.seed, k=request.k,
+            agent=request.agent, conveyor=request.conveyor, frame=request.frame, action=answer.action,
+            log_prob=answer.log_prob, global_state=global_state, policy=answer.policy)
         if isinstance(step, DecisionRequest) and self._real_time_factor == 0:
             # the next request first: the decision-applied message is not on the round trip's critical path
             self._advance(step)
@@ -524,7 +520,7 @@ class SimNode(Node):
                                 self._first_request_s, now, episode.round_trips_ms)
         latency = result["round_trip_ms"]
         report = functools.partial(self._report, result, (
-            f"episode {episode.index} seed {end.seed}: makespan {end.makespan_s:.1f} s (t_end {end.t_end}), "
+            f"episode {episode.ledger.episode} seed {end.seed}: makespan {end.makespan_s:.1f} s (t_end {end.t_end}), "
             f"{end.n_decisions} decisions, wall {wall_s:.3f} s, round trip p50 {latency.get('p50', math.nan):.3f} "
             f"ms p99 {latency.get('p99', math.nan):.3f} ms, rejected {sum(ledger.rejected.values())}, duplicates "
             f"{ledger.duplicates}, re-sent {ledger.resent}"))
