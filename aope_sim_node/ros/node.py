@@ -109,8 +109,8 @@ class _Pending:
     first_sent_s: float
     last_sent_s: float
     attempt: int = 0
-    sent: Any = None
-    """The first Float64MultiArray sent for it (a trace is written from the messages sent)."""
+    sent: bytes = b""
+    """The CDR bytes first sent for it (a trace is written from the messages sent)."""
 
 
 @dataclass
@@ -392,7 +392,7 @@ class SimNode(Node):
         # built while the agent thinks: the critic state before the action, for the decision-applied message
         self._next_global_state = self.sim.global_state()
 
-    def _send_request(self, pending: _Pending, resend: bool) -> Any:
+    def _send_request(self, pending: _Pending, resend: bool) -> bytes:
         """Publish the pending request (again, with the agent's current needs, when resend) and return it."""
         episode = self._episode
         if episode is None:

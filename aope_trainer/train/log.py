@@ -20,6 +20,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from aope_interfaces_py.files import write_text_atomic
+
 __all__ = ["BASE_COLUMNS", "TIMING_COLUMNS", "RunLog", "read_log", "reformat_log"]
 
 BASE_COLUMNS = ("iteration", "episodes", "transitions", "makespan_mean_s", "makespan_std_s", "return_mean",
@@ -48,9 +50,7 @@ def _write_rows(path: Path, columns: list[str], rows: list[dict[str, Any]]) -> N
     writer = csv.writer(buffer, lineterminator="\n")
     writer.writerow(columns)
     writer.writerows([_text(column, row.get(column)) for column in columns] for row in rows)
-    partial = path.with_name(path.name + ".partial")
-    partial.write_text(buffer.getvalue(), encoding="utf-8")
-    os.replace(partial, path)
+    write_text_atomic(path, buffer.getvalue())
 
 
 def _number(cell: str) -> int | float | None:
