@@ -44,13 +44,15 @@ import numpy as np
 from aope_agents.deploy.forkserver import process_name
 from aope_agents.deploy.serving import ServingDeployment
 from aope_agents.policies.registry import resolve
-from aope_agents.rollout.headless import OrdersConfig, check_results_file, provenance, write_json_atomic
 from aope_interfaces_py.agents import AgentId
 from aope_interfaces_py.cli import check_output_directory, check_output_file, command_main, exit_now, option
 from aope_interfaces_py.domain import claim_domain_id
+from aope_interfaces_py.files import write_json_atomic
 from aope_interfaces_py.memtrace import ENV as TRACEMALLOC_ENV
+from aope_interfaces_py.provenance import check_results_file, provenance
 from aope_interfaces_py.topics import RECORDER_NODE, SIM_NODE, agent_node_name
 from aope_sim_node.sim.contract import episode_seeds
+from aope_sim_node.sim.orders import OrdersConfig
 
 __all__ = ["SoakConfig", "linear_growth", "main", "node_pids", "rss_mb"]
 
