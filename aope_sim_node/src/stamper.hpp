@@ -45,8 +45,10 @@ public:
 
     size_t pending_requests() const { return request_ticks_.size(); }
 
-    // How many applied decisions a generation of the recently applied ones holds (two generations are kept).
-    static constexpr size_t kAppliedGeneration = size_t{1} << 16;
+    // How many applied decisions a generation of the recently applied ones holds (two generations are kept): an
+    // answer comes at most a reader queue (1000 messages) after its decision_applied. 2^16 held ~10 MB, filled
+    // over ~200 LM episodes of a recording; 2^13 (~13 LM episodes) hold ~1.3 MB.
+    static constexpr size_t kAppliedGeneration = size_t{1} << 13;
 
 private:
     using Key = std::array<int64_t, 4>;  // run, episode, seed, k
