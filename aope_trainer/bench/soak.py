@@ -332,6 +332,7 @@ def _stop(signum: int, frame: object) -> None:
 
 def run(config: SoakConfig, argv: list[str]) -> int:
     signal.signal(signal.SIGTERM, _stop)
+    made_by = provenance("aope_trainer.bench.soak", argv)  # the code that runs, even if the tree changes meanwhile
     work = Path(config.run_dir or RUNS_DIR / time.strftime("%Y%m%d-%H%M%S"))
     work.mkdir(parents=True, exist_ok=True)
     counts = config.snapshot_counts()
@@ -366,7 +367,7 @@ def run(config: SoakConfig, argv: list[str]) -> int:
         _draw(config.png, config, nodes, title)
     if config.json:
         write_json_atomic(config.json, {
-            **provenance("aope_trainer.bench.soak", argv), "config": asdict(config), "mode": mode,
+            **made_by, "config": asdict(config), "mode": mode,
             "wall_s": wall_s, "exit_code": code, "load_average_before": load_before,
             "load_average_after": os.getloadavg(), "work_dir": str(work), "nodes": nodes, "tracemalloc": diffs})
     return code
