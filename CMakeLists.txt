@@ -21,3 +21,13 @@ set_source_files_properties(${CMAKE_CURRENT_SOURCE_DIR}/aope_sim_node/src/mlp.cp
                             PROPERTIES COMPILE_OPTIONS "-O3;-ffp-contract=off;-Wno-psabi")
 
 install(TARGETS _core DESTINATION aope_sim_node/sim)
+
+# The compiled PPO update (aope_trainer/ppo/update.py): one AVX2+FMA build of the chain, picked at run time where the
+# CPU has them, and a portable one; -O3 vectorises the elementwise loops (tanh', Adam) for each
+set(AOPE_PPO_SOURCES ${CMAKE_CURRENT_SOURCE_DIR}/aope_trainer/ppo/src)
+python_add_library(_ppo MODULE ${AOPE_PPO_SOURCES}/bindings.cpp ${AOPE_PPO_SOURCES}/chain_avx2.cpp
+                   ${AOPE_PPO_SOURCES}/chain_portable.cpp WITH_SOABI)
+target_link_libraries(_ppo PRIVATE pybind11::headers)
+target_compile_options(_ppo PRIVATE -O3 -fno-math-errno -Wall -Wextra)
+set_source_files_properties(${AOPE_PPO_SOURCES}/chain_avx2.cpp PROPERTIES COMPILE_OPTIONS "-mavx2;-mfma;-Wno-psabi")
+install(TARGETS _ppo DESTINATION aope_trainer/ppo)

@@ -22,7 +22,7 @@ python_bin=${AOPE_PYTHON:-python3}
 
 hash_of() { cat "$@" 2>/dev/null | sha256sum | cut -d' ' -f1; }
 req_hash=$(hash_of "$root/requirements.txt")
-core_hash=$(cd "$root" && hash_of pyproject.toml CMakeLists.txt aope_sim_node/src/*)
+core_hash=$(cd "$root" && hash_of pyproject.toml CMakeLists.txt aope_sim_node/src/* aope_trainer/ppo/src/*)
 
 if [ -x "$venv/bin/python" ] && [ "$(cat "$venv/.aope-req" 2>/dev/null)" = "$req_hash" ] \
    && [ "$(cat "$venv/.aope-core" 2>/dev/null)" = "$core_hash" ]; then

@@ -32,10 +32,11 @@ variance (last minibatch): critic_loss and critic_explained_variance for CDSC, e
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
-from collections.abc import Iterator
-from contextlib import contextmanager, nullcontext
+from contextlib import contextmanager
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 import torch
@@ -45,6 +46,7 @@ from aope_agents.learned.frameworks import SHARED_CRITIC, Framework
 from aope_interfaces_py.agents import AgentId
 from aope_trainer.ppo.config import PPOConfig
 from aope_trainer.ppo.maths import explained_variance, minibatch_indices
+from aope_trainer.ppo import _ppo  # type: ignore[attr-defined]
 from aope_trainer.ppo.networks import Actor, Critic, masked_log_prob
 
 __all__ = [
@@ -55,15 +57,11 @@ __all__ = [
     "UpdateData",
     "draw_plan",
     "fast_update",
+    "network_flops",
+    "plan_flops",
     "reference_update",
     "single_threaded_torch",
 ]
-
-_MASKED_LOGIT = -1e30
-"""Added to the logits of invalid (and padded) actions: exp gives exactly 0, and 0 × it stays finite."""
-_EXP_FLOOR = -80.0
-"""e^−80 ≈ 1.8e-35: below it a probability is rounded to 0 in float32 sums"""
-
 
 @dataclass(frozen=True)
 class _NetworkData:
@@ -239,304 +237,79 @@ def _reference_update(nets: Networks, data: UpdateData, plan: Plan, config: PPOC
 # ----------------------------------------------------------------------------------------------------------- fast
 
 
-class _Stack:
-    """n networks of one kind (actors or critics) stacked for batched steps: parameters, gradients and Adam moments
-    in [n, P] buffers (each network's layers zero-padded to the largest input and output), the layers as [n, ...]
-    views, and the packed per-row training data with every step's gather indices."""
-
-    def __init__(self, modules: list[nn.Sequential], optimizers: list[torch.optim.Adam], widths: list[int],
-                 outputs: list[int], plans: list[np.ndarray], config: PPOConfig) -> None:
-        self.n = len(modules)
-        self.config = config
-        self.modules = modules
-        self.optimizers = optimizers
-        self.widths, self.outputs = widths, outputs
-        self.in_max, self.out_max = max(widths), max(outputs)
-        hidden = config.hidden
-        shapes = [(hidden, self.in_max), (hidden,), (hidden, hidden), (hidden,), (self.out_max, hidden),
-                  (self.out_max,)]
-        sizes = [int(np.prod(shape)) for shape in shapes]
-        offsets = np.concatenate([[0], np.cumsum(sizes)])
-        self.dtype = modules[0][0].weight.dtype
-        self.param, self.grad, self.exp_avg, self.exp_avg_sq = (
-            torch.zeros(self.n, int(offsets[-1]), dtype=self.dtype) for _ in range(4))
-
-        def views(buffer: torch.Tensor) -> list[torch.Tensor]:
-            return [buffer[:, a:b].view(self.n, *shape) for a, b, shape in zip(offsets[:-1], offsets[1:], shapes)]
-
-        self.w1, self.b1, self.w2, self.b2, self.w3, self.b3 = views(self.param)
-        self.gw1, self.gb1, self.gw2, self.gb2, self.gw3, self.gb3 = views(self.grad)
-        self._views = views
-        self.steps = np.zeros(self.n, np.int64)
-        self._load()
-        self.batch = max((plan.shape[1] for plan in plans), default=0)
-        self.n_steps = np.array([len(plan) for plan in plans])
-        self.max_steps = int(self.n_steps.max(initial=0))
-        # active networks at step s: those with more than s steps, a prefix because the caller sorts them
-        self.active = (self.n_steps[None, :] > np.arange(self.max_steps)[:, None]).sum(axis=1)
-        rates = {optimizer.param_groups[0]["lr"] for optimizer in optimizers}
-        if len(rates) != 1:
-            raise ValueError(f"stacked networks need one learning rate, got {sorted(rates)}")
-        self.lr = float(rates.pop())
-        # Adam step counts: one float32 tensor (one add per step), 0-d views for the fused kernel
-        self.step_count = torch.tensor(self.steps, dtype=torch.float32)
-        self.step_counts = list(self.step_count.unbind(0))
-        self.param_rows, self.grad_rows, self.exp_avg_rows, self.exp_avg_sq_rows = (
-            list(buffer.unbind(0)) for buffer in (self.param, self.grad, self.exp_avg, self.exp_avg_sq))
-        batch = max(self.batch, 1)
-        self.h1 = torch.empty(self.n, batch, hidden, dtype=self.dtype)
-        self.h2 = torch.empty(self.n, batch, hidden, dtype=self.dtype)
-        self.dh1 = torch.empty(self.n, batch, hidden, dtype=self.dtype)
-        self.dh2 = torch.empty(self.n, batch, hidden, dtype=self.dtype)
-        self.tmp1 = torch.empty(self.n, batch, hidden, dtype=self.dtype)
-        self.tmp2 = torch.empty(self.n, batch, hidden, dtype=self.dtype)
-        self.z3 = torch.empty(self.n, batch, self.out_max, dtype=self.dtype)
-        self.dz3 = torch.empty(self.n, batch, self.out_max, dtype=self.dtype)
-
-    def _linears(self, i: int) -> list[nn.Linear]:
-        return [layer for layer in self.modules[i] if isinstance(layer, nn.Linear)]
-
-    def _tensor_slots(self, i: int) -> list[tuple[torch.Tensor, tuple[slice, ...], int]]:
-        """(module tensor, its region in the padded layout, index of the layout view) of network i."""
-        regions = [(slice(None), slice(0, self.widths[i])), (slice(None),), (slice(None), slice(None)),
-                   (slice(None),), (slice(0, self.outputs[i]), slice(None)), (slice(0, self.outputs[i]),)]
-        tensors = [t for layer in self._linears(i) for t in (layer.weight, layer.bias)]
-        return list(zip(tensors, regions, range(len(regions))))
-
-    def _load(self) -> None:
-        """Parameters and Adam state of the modules into the buffers."""
-        buffers = (self.param, self.exp_avg, self.exp_avg_sq)
-        layouts = [self._views(buffer) for buffer in buffers]
-        for i in range(self.n):
-            state = self.optimizers[i].state
-            for tensor, region, index in self._tensor_slots(i):
-                layouts[0][index][i][region].copy_(tensor.detach())
-                if tensor in state:
-                    layouts[1][index][i][region].copy_(state[tensor]["exp_avg"])
-                    layouts[2][index][i][region].copy_(state[tensor]["exp_avg_sq"])
-                    self.steps[i] = int(state[tensor]["step"].item())
-
-    def store(self) -> None:
-        """Parameters and Adam state back into the modules and optimizers (state created as torch's Adam does)."""
-        layouts = [self._views(buffer) for buffer in (self.param, self.exp_avg, self.exp_avg_sq)]
-        for i in range(self.n):
-            state = self.optimizers[i].state
-            for tensor, region, index in self._tensor_slots(i):
-                with torch.no_grad():
-                    tensor.copy_(layouts[0][index][i][region])
-                steps = float(self.step_counts[i].item())
-                if steps == 0:
-                    continue
-                entry = state.setdefault(tensor, {})
-                entry["step"] = torch.tensor(steps)
-                entry["exp_avg"] = layouts[1][index][i][region].clone()
-                entry["exp_avg_sq"] = layouts[2][index][i][region].clone()
-
-    def pack(self, widths: list[int], columns: list[list[np.ndarray | float]], plans: list[np.ndarray]) -> None:
-        """Packed rows and the gather indices of every step: network i's columns side by side, part j in `widths[j]`
-        columns (an array narrower than that is zero-padded, a float fills its column), one zero row at the end
-        for padded batch slots."""
-        self.part_widths = widths
-        bounds = np.concatenate([[0], np.cumsum(widths)])
-        sizes = [len(parts[0]) for parts in columns]  # type: ignore[arg-type]
-        rows = np.zeros((sum(sizes) + 1, bounds[-1]), torch.empty(0, dtype=self.dtype).numpy().dtype)
-        starts = np.concatenate([[0], np.cumsum(sizes)])
-        for i, parts in enumerate(columns):
-            for j, part in enumerate(parts):
-                target = rows[starts[i] : starts[i + 1], bounds[j] : bounds[j + 1]]
-                if isinstance(part, np.ndarray):
-                    target[:, : part.shape[1] if part.ndim == 2 else 1] = part.reshape(len(target), -1)
-                else:
-                    target[:] = part
-        self.rows = torch.from_numpy(rows)
-        self.row_buffer = torch.empty(self.n * max(self.batch, 1), int(bounds[-1]), dtype=self.dtype)
-        pad = sum(sizes)
-        index = np.full((self.max_steps, self.n, max(self.batch, 1)), pad, np.int64)
-        for i, plan in enumerate(plans):
-            index[: len(plan), i, : plan.shape[1] if plan.size else 0] = plan + starts[i]
-        self.index = torch.from_numpy(index.reshape(self.max_steps, -1))
-        self._prefixes: dict[int, _Prefix] = {}
-
-    def prefix(self, s: int) -> _Prefix:
-        """Step s's gathered rows, in the views of its active networks (built once per prefix length)."""
-        m = int(self.active[s])
-        if m not in self._prefixes:
-            self._prefixes[m] = _Prefix(self, m)
-        view = self._prefixes[m]
-        torch.index_select(self.rows, 0, self.index[s, : view.size], out=view.rows)
-        return view
-
-    def hidden(self, v: _Prefix) -> None:
-        _tanh(torch.baddbmm(v.b1, v.x, v.w1t, beta=2, alpha=2, out=v.h1))
-        _tanh(torch.baddbmm(v.b2, v.h1, v.w2t, beta=2, alpha=2, out=v.h2))
-
-    def backward(self, v: _Prefix) -> None:
-        """Gradients of all layers into self.grad, from the output layer's gradient in v.dz3 [m, batch, out]."""
-        torch.bmm(v.dz3t, v.h2, out=v.gw3)
-        torch.sum(v.dz3, 1, out=v.gb3)
-        dz2 = torch.bmm(v.dz3, v.w3, out=v.dh2)
-        dz2.sub_(torch.mul(v.h2, v.h2, out=v.tmp2).mul_(dz2))  # tanh' = 1 − h²
-        torch.bmm(v.dh2t, v.h1, out=v.gw2)
-        torch.sum(dz2, 1, out=v.gb2)
-        dz1 = torch.bmm(dz2, v.w2, out=v.dh1)
-        dz1.sub_(torch.mul(v.h1, v.h1, out=v.tmp1).mul_(dz1))
-        torch.bmm(v.dh1t, v.x, out=v.gw1)
-        torch.sum(dz1, 1, out=v.gb1)
-
-    def adam(self, v: _Prefix) -> None:
-        """torch.optim.Adam's step on the active networks at once (its fused kernel; per-network step counts)."""
-        v.step_count.add_(1)
-        torch._fused_adam_(v.params, v.grads, v.exp_avgs, v.exp_avg_sqs, [], v.step_counts, lr=self.lr,
-                           beta1=self.config.adam_beta1, beta2=self.config.adam_beta2, weight_decay=0.0,
-                           eps=self.config.adam_eps, amsgrad=False, maximize=False)
+def network_flops(inputs: int, hidden: int, outputs: int, steps: int, batch: int) -> int:
+    """Multiply-add flops (2 per product term) of `steps` minibatch steps of one network: the forward pass, the
+    weight gradients and the input gradients of layers 2 and 3 (layer 1 needs none); biases, activations, losses
+    and Adam are not counted."""
+    layers = inputs * hidden + hidden * hidden + hidden * outputs
+    return 2 * steps * batch * (2 * layers + hidden * hidden + hidden * outputs)
 
 
-class _Prefix:
-    """The views of a stack's first m networks that a step uses: layers, gradients, activations and the packed
-    row columns (parts of width 1 keep a trailing dimension of 1)."""
-
-    def __init__(self, stack: _Stack, m: int) -> None:
-        batch = stack.batch
-        self.size = m * batch
-        self.rows = stack.row_buffer[: self.size]
-        rows = self.rows.view(m, batch, -1)
-        bounds = np.concatenate([[0], np.cumsum(stack.part_widths)])
-        self.parts = [rows[:, :, a:b] for a, b in zip(bounds[:-1], bounds[1:])]
-        self.x = self.parts[0]
-        self.b1, self.b2, self.b3 = (b[:m].unsqueeze(1) for b in (stack.b1, stack.b2, stack.b3))
-        self.w1t, self.w2t, self.w3t = (w[:m].transpose(1, 2) for w in (stack.w1, stack.w2, stack.w3))
-        self.w2, self.w3 = stack.w2[:m], stack.w3[:m]
-        self.gw1, self.gb1, self.gw2, self.gb2, self.gw3, self.gb3 = (
-            g[:m] for g in (stack.gw1, stack.gb1, stack.gw2, stack.gb2, stack.gw3, stack.gb3))
-        self.h1, self.h2, self.dh1, self.dh2, self.tmp1, self.tmp2 = (
-            t[:m] for t in (stack.h1, stack.h2, stack.dh1, stack.dh2, stack.tmp1, stack.tmp2))
-        self.dh1t, self.dh2t = self.dh1.transpose(1, 2), self.dh2.transpose(1, 2)
-        self.z3 = stack.z3[:m]
-        self.dz3 = stack.dz3[:m]
-        self.dz3t = self.dz3.transpose(1, 2)
-        self.params, self.grads = stack.param_rows[:m], stack.grad_rows[:m]
-        self.exp_avgs, self.exp_avg_sqs = stack.exp_avg_rows[:m], stack.exp_avg_sq_rows[:m]
-        self.step_count, self.step_counts = stack.step_count[:m], stack.step_counts[:m]
+def plan_flops(data: UpdateData, plan: Plan, hidden: int) -> int:
+    """The update's flops (network_flops summed over every network of the plan)."""
+    chains = [(d.inputs.shape[1], d.masks.shape[1], plan.actors[a]) for a, d in data.actors.items()]
+    chains += [(d.inputs.shape[1], 1, plan.critics[k]) for k, d in data.critics.items()]
+    return sum(network_flops(i, hidden, o, *p.shape) for i, o, p in chains if p.size)
 
 
-def _tanh(doubled: torch.Tensor) -> torch.Tensor:
-    """tanh(x) in place from 2x, as 2·sigmoid(2x) − 1 (torch's CPU sigmoid is ~3× faster than its tanh)."""
-    return doubled.sigmoid_().mul_(2).sub_(1)
+class _Chain:
+    """One network's steps for the compiled chain: its tensors and Adam moments as numpy views (the compiled code
+    updates them in place), with Adam's state created as torch.optim.Adam creates it on its first step."""
+
+    def __init__(self, module: nn.Module, optimizer: torch.optim.Adam, inputs: np.ndarray, outputs: int,
+                 batches: np.ndarray, hidden: int) -> None:
+        group = optimizer.param_groups[0]
+        if group["weight_decay"] or group["amsgrad"] or group["maximize"]:
+            raise ValueError("the compiled update implements Adam without weight decay, amsgrad or maximize")
+        parameters = list(module.parameters())
+        for parameter in parameters:
+            if parameter not in optimizer.state:
+                optimizer.state[parameter] = {"step": torch.tensor(0.0), "exp_avg": torch.zeros_like(parameter),
+                                              "exp_avg_sq": torch.zeros_like(parameter)}
+        self.states = [optimizer.state[parameter] for parameter in parameters]
+        beta1, beta2 = group["betas"]
+        self.args = ([p.detach().numpy() for p in parameters], [s["exp_avg"].numpy() for s in self.states],
+                     [s["exp_avg_sq"].numpy() for s in self.states], int(self.states[0]["step"].item()),
+                     float(group["lr"]), float(beta1), float(beta2), float(group["eps"]), inputs,
+                     np.ascontiguousarray(batches, np.int64))
+        self.steps = len(batches)
+        self.record = np.empty(batches.shape, inputs.dtype)
+        self.flops = network_flops(inputs.shape[1], hidden, outputs, *batches.shape)
+
+    def finish(self) -> None:
+        for state in self.states:
+            state["step"] += self.steps
 
 
-class _ActorStack(_Stack):
-    """Packed row: input (padded) | log-mask (0 or _MASKED_LOGIT) | valid (1 or 0) | one-hot action | advantage |
-    old log-prob | −1/batch (0 in the padding row)."""
-
-    def __init__(self, agents: list[AgentId], nets: Networks, data: UpdateData, plan: Plan, config: PPOConfig) -> None:
-        plans = [plan.actors[agent] for agent in agents]
-        super().__init__([nets.actors[a].actor for a in agents], [nets.actor_optimizers[a] for a in agents],
-                         [data.actors[a].inputs.shape[1] for a in agents],
-                         [data.actors[a].masks.shape[1] for a in agents], plans, config)
-        self.agents = agents
-        columns: list[list[np.ndarray | float]] = []
-        for agent, agent_plan in zip(agents, plans):
-            d = data.actors[agent]
-            n, actions = len(d), d.masks.shape[1]
-            log_mask = np.full((n, self.out_max), _MASKED_LOGIT, d.inputs.dtype)
-            log_mask[:, :actions][d.masks > 0] = 0.0
-            valid = (log_mask == 0.0).astype(d.inputs.dtype)
-            one_hot = np.zeros((n, self.out_max), d.inputs.dtype)
-            one_hot[np.arange(n), d.actions] = 1.0
-            columns.append([d.inputs, log_mask, valid, one_hot, d.advantages, d.old_log_probs,
-                            -1.0 / max(agent_plan.shape[1], 1)])
-        self.pack([self.in_max, self.out_max, self.out_max, self.out_max, 1, 1, 1], columns, plans)
-        self.ratios = torch.empty(self.max_steps, self.n, max(self.batch, 1), 1, dtype=self.dtype)
-
-    def step(self, s: int) -> None:
-        v = self.prefix(s)
-        _, log_mask, valid, one_hot, advantage, old_log_prob, scale = v.parts
-        self.hidden(v)
-        log_pi = torch.baddbmm(v.b3, v.h2, v.w3t, out=v.z3)
-        log_pi = torch.log_softmax(log_pi.add_(log_mask), -1)
-        # exp of the masked entries' ~−1e30 takes torch's slow path (measured: 190 µs instead of 16 µs a step):
-        # clamped, then the masked ones set to exactly 0 (a valid π below e^−80 counts as e^−80: nothing)
-        pi = torch.exp(torch.clamp(log_pi, min=_EXP_FLOOR, out=v.dz3), out=v.dz3).mul_(valid)
-        log_ratio = (log_pi * one_hot).sum(-1, keepdim=True).sub_(old_log_prob)
-        ratio = torch.exp(log_ratio, out=self.ratios[s, : len(v.params)])
-        surrogate = ratio * advantage
-        clipped = torch.clamp(ratio, 1 - self.config.clip, 1 + self.config.clip).mul_(advantage)
-        # d(−mean min(ρA, clip(ρ)A))/d log π̂(a) = −ρA/batch where the unclipped term is the minimum, else 0
-        coefficient = surrogate.mul_(surrogate <= clipped).mul_(scale)
-        if self.config.ent_coef:
-            # d(−c·mean H)/dz_j = (c/batch)·π_j·(log π_j + H), H = −Σ π log π
-            entropy = -(pi * log_pi).sum(-1, keepdim=True)
-            entropy_term = (pi * (log_pi + entropy)).mul_(scale * -self.config.ent_coef)
-        dz3 = pi.neg_().add_(one_hot).mul_(coefficient)  # (onehot − π)·coefficient
-        if self.config.ent_coef:
-            dz3.add_(entropy_term)
-        self.backward(v)
-        self.adam(v)
-
-
-class _CriticStack(_Stack):
-    """Packed row: input (padded) | return C | 2·vf_coef/batch (0 in the padding row)."""
-
-    def __init__(self, keys: list[str], nets: Networks, data: UpdateData, plan: Plan, config: PPOConfig) -> None:
-        plans = [plan.critics[key] for key in keys]
-        super().__init__([nets.critics[k].critic for k in keys], [nets.critic_optimizers[k] for k in keys],
-                         [data.critics[k].inputs.shape[1] for k in keys], [1] * len(keys), plans, config)
-        self.keys = keys
-        columns: list[list[np.ndarray | float]] = [
-            [data.critics[key].inputs, data.critics[key].returns, 2.0 * config.vf_coef / max(key_plan.shape[1], 1)]
-            for key, key_plan in zip(keys, plans)]
-        self.pack([self.in_max, 1, 1], columns, plans)
-        self.values = torch.empty(self.max_steps, self.n, max(self.batch, 1), 1, dtype=self.dtype)
-
-    def step(self, s: int) -> None:
-        v = self.prefix(s)
-        _, target, scale = v.parts
-        self.hidden(v)
-        value = torch.baddbmm(v.b3, v.h2, v.w3t, out=self.values[s, : len(v.params)])
-        torch.sub(value, target, out=v.dz3).mul_(scale)  # d(vf·mean (V − C)²)/dV
-        self.backward(v)
-        self.adam(v)
-
-
-def _by_steps(keys: list, plans: dict) -> list:
-    """Keys ordered by their number of steps, most first (stable), so that the active networks form a prefix."""
-    return sorted(keys, key=lambda key: -len(plans[key]))
-
-
-def _run_lane(stacks: list[_Stack]) -> None:
-    """The stacks' steps, interleaved: step s of every stack that has one, for s = 0, 1, …"""
-    with torch.no_grad():
-        for s in range(max(stack.max_steps for stack in stacks)):
-            for stack in stacks:
-                if s < stack.max_steps:
-                    stack.step(s)
-
-
-def fast_update(nets: Networks, data: UpdateData, plan: Plan, config: PPOConfig, threads: int = 2
-                ) -> dict[str, float]:
-    """The same update as reference_update (same numbers up to float rounding), stacked and without autograd; with
-    threads >= 2 the critics' and the actors' chains run on two threads."""
-    agents = _by_steps([a for a in data.actors if len(plan.actors[a])], plan.actors)
-    keys = _by_steps([k for k in data.critics if len(plan.critics[k])], plan.critics)
-    actors = _ActorStack(agents, nets, data, plan, config) if agents else None
-    critics = _CriticStack(keys, nets, data, plan, config) if keys else None
-    lanes = [[stack] for stack in (critics, actors) if stack is not None]
-    if threads < 2 and len(lanes) == 2:
-        lanes = [lanes[0] + lanes[1]]
-    # each lane computes on its own thread (torch ops release the GIL)
-    with single_threaded_torch(), ThreadPoolExecutor(len(lanes) - 1) if len(lanes) > 1 else nullcontext() as pool:
-        others = [pool.submit(_run_lane, lane) for lane in lanes[1:]] if pool is not None else []
-        _run_lane(lanes[0])
-        for other in others:
-            other.result()
-    ratios: dict[AgentId, np.ndarray] = {}
-    values: dict[str, np.ndarray] = {}
-    if actors is not None:
-        actors.store()
-        ratios = {a: actors.ratios[: len(plan.actors[a]), i, : plan.actors[a].shape[1], 0].numpy().copy()
-                  for i, a in enumerate(agents)}
-    if critics is not None:
-        critics.store()
-        values = {k: critics.values[: len(plan.critics[k]), i, : plan.critics[k].shape[1], 0].numpy().copy()
-                  for i, k in enumerate(keys)}
-    return _diagnostics(data, plan, config, ratios, values)
+def fast_update(nets: Networks, data: UpdateData, plan: Plan, config: PPOConfig, threads: int = 2,
+                kernels: str = "auto") -> dict[str, float]:
+    """The same update as reference_update (same numbers up to float rounding), each network's whole chain of
+    steps in one compiled call (_ppo); with threads >= 2 the chains run on two threads, the largest first.
+    `kernels`: "auto" (AVX2+FMA where the CPU has them), "avx2" or "portable"."""
+    calls: list[tuple[_Chain, Callable[[], None]]] = []
+    actors: dict[AgentId, _Chain] = {}
+    critics: dict[str, _Chain] = {}
+    for agent, d in data.actors.items():
+        if len(plan.actors[agent]):
+            chain = actors[agent] = _Chain(nets.actors[agent], nets.actor_optimizers[agent], d.inputs,
+                                           d.masks.shape[1], plan.actors[agent], config.hidden)
+            calls.append((chain, partial(_ppo.actor_chain, *chain.args, d.masks, d.actions, d.old_log_probs,
+                                         d.advantages, config.clip, config.ent_coef, chain.record, kernels)))
+    for key, c in data.critics.items():
+        if len(plan.critics[key]):
+            chain = critics[key] = _Chain(nets.critics[key], nets.critic_optimizers[key], c.inputs, 1,
+                                          plan.critics[key], config.hidden)
+            calls.append((chain, partial(_ppo.critic_chain, *chain.args, c.returns, config.vf_coef, chain.record,
+                                         kernels)))
+    # the chains are independent (the advantages are fixed at collection): longest first onto free threads
+    calls.sort(key=lambda call: -call[0].flops)
+    if threads >= 2 and len(calls) > 1:
+        with ThreadPoolExecutor(2) as pool:  # each call releases the GIL
+            list(pool.map(lambda call: call[1](), calls))
+    else:
+        for _, run in calls:
+            run()
+    for chain, _ in calls:
+        chain.finish()
+    return _diagnostics(data, plan, config, {a: c.record for a, c in actors.items()},
+                        {k: c.record for k, c in critics.items()})
