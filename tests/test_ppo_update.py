@@ -1,12 +1,13 @@
-"""The PPO update on real collected data: the fast stacked implementation gives the reference's numbers for every
-framework, a learner's critic loss falls on fixed data, a resumed learner continues bit for bit, and the config's
-presets and checks."""
+"""The PPO update on real collected data: the compiled update (both of its builds) gives the reference's numbers
+for every framework and refuses bad arrays by name, a learner's critic loss falls on fixed data, a resumed learner
+continues bit for bit, and the config's presets and checks."""
 
 from __future__ import annotations
 
 import copy
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -19,6 +20,7 @@ from aope_sim_node.sim.simulator import Dimensions
 from aope_trainer.data.collector import Collector, CollectorConfig
 from aope_trainer.data.dataset import Dataset, read_dataset
 from aope_trainer.ppo.config import FRAMEWORKS, PPOConfig, make_config, preset_differences
+from aope_trainer.ppo import _ppo
 from aope_trainer.ppo.learner import Learner
 from aope_trainer.ppo.update import (
     ActorData,
@@ -94,6 +96,10 @@ def _assert_same_diagnostics(a: dict[str, float], b: dict[str, float], rtol: flo
         np.testing.assert_allclose(a[key], b[key], rtol=rtol, atol=1e-9, err_msg=key)
 
 
+KERNELS = ["portable"] + (["avx2"] if _ppo.best_kernels() == "avx2" else [])
+"""the compiled update's builds that run here (the fallback always)"""
+
+
 @pytest.mark.parametrize(("framework", "ent_coef", "bag"), [(f, 0.0, "two") for f in FRAMEWORKS] + [
     ("cdsc", 0.01, "two"), ("illr", 0.01, "one"), ("cdsc", 0.0, "one"), ("cdic", 0.0, "one")])
 def test_fast_update_equals_the_reference(bags: dict[str, Dataset], dims: Dimensions, framework: str, ent_coef: float,
@@ -103,7 +109,8 @@ def test_fast_update_equals_the_reference(bags: dict[str, Dataset], dims: Dimens
     config = replace(make_config(framework, "tiny"), epochs=epochs, critic_epochs=epochs, ent_coef=ent_coef)
     learner = Learner(framework, dims, config, seed=5)
     data = _as_double(learner.prepare(bags[bag])[0])
-    fast, reference = _double(learner.nets, config), _double(learner.nets, config)
+    reference = _double(learner.nets, config)
+    fast = {kernels: _double(learner.nets, config) for kernels in KERNELS}
     for round_ in range(2):  # the second round starts from Adam state written by each implementation
         plan = draw_plan(data, config, np.random.default_rng(round_))
         if bag == "two":
@@ -111,10 +118,56 @@ def test_fast_update_equals_the_reference(bags: dict[str, Dataset], dims: Dimens
         else:
             n_fr = len(data.actors[AgentId.FR])
             assert n_fr < 64 and plan.actors[AgentId.FR].shape == (2, n_fr)
-        got = fast_update(fast, data, plan, config, threads=1 + round_)
         expected = reference_update(reference, data, plan, config)
-        _assert_same_state(fast, reference, atol=1e-5)
-        _assert_same_diagnostics(got, expected, rtol=1e-5)
+        for kernels, nets in fast.items():
+            got = fast_update(nets, data, plan, config, threads=1 + round_, kernels=kernels)
+            _assert_same_state(nets, reference, atol=1e-5)
+            _assert_same_diagnostics(got, expected, rtol=1e-5)
+
+
+def _chain_arrays(dtype: type = np.float32) -> dict[str, Any]:
+    """The arguments of a valid actor_chain call: in 5, hidden 8, 3 actions, 6 rows, 2 steps of 3."""
+    rng = np.random.default_rng(0)
+    shapes = [(8, 5), (8,), (8, 8), (8,), (3, 8), (3,)]
+    return dict(
+        params=[rng.standard_normal(shape).astype(dtype) for shape in shapes],
+        exp_avgs=[np.zeros(shape, dtype) for shape in shapes], exp_avg_sqs=[np.zeros(shape, dtype) for shape in shapes],
+        adam_steps=0, lr=1e-3, beta1=0.9, beta2=0.999, eps=1e-8, inputs=rng.standard_normal((6, 5)).astype(dtype),
+        plan=np.array([[0, 1, 2], [3, 4, 5]]), masks=np.ones((6, 3), dtype), actions=np.array([0, 1, 2, 0, 1, 2]),
+        old_log_probs=np.full(6, -1.1, dtype), advantages=rng.standard_normal(6).astype(dtype), clip=0.2,
+        ent_coef=0.0, record=np.zeros((2, 3), dtype))
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    ({"inputs": np.zeros((6, 5))}, "actor_chain: inputs has dtype float64, expected float32"),
+    ({"inputs": np.zeros((6, 4), np.float32)}, r"actor_chain: inputs has shape \(6, 4\), expected \(6, 5\)"),
+    ("exp_avgs", r"actor_chain: exp_avgs\[2\] \(layer 2 weight\) has shape \(8, 7\), expected \(8, 8\)"),
+    ({"masks": np.ones((6, 4), np.float32)}, r"actor_chain: masks has shape \(6, 4\), expected \(6, 3\)"),
+    ({"plan": np.array([[0, 1, 2], [3, 4, 6]])}, r"actor_chain: plan holds 6 at flat index 5, outside \[0, 6\)"),
+    ({"plan": np.zeros((2, 3), np.int32)}, "actor_chain: plan has dtype int32, expected int64"),
+    ({"actions": np.array([0, 1, 2, 3, 1, 2])}, r"actor_chain: actions holds 3 at flat index 3, outside \[0, 3\)"),
+    ({"record": np.zeros((2, 3), np.float32)[:, ::-1]}, "actor_chain: record is not C-contiguous"),
+    ({"kernels": "sse"}, "actor_chain: kernels is 'sse', expected 'auto', 'avx2' or 'portable'"),
+])
+def test_compiled_chain_refuses_bad_arrays(change: dict[str, Any] | str, message: str) -> None:
+    """A wrong array is named before any work starts: the network and its Adam moments stay untouched."""
+    arrays = _chain_arrays()
+    if change == "exp_avgs":
+        arrays["exp_avgs"][2] = np.zeros((8, 7), np.float32)
+    else:
+        arrays.update(change)
+    before = [p.copy() for p in arrays["params"]] + [m.copy() for m in arrays["exp_avgs"] if m.shape != (8, 7)]
+    with pytest.raises(ValueError, match=message):
+        _ppo.actor_chain(**arrays)
+    after = arrays["params"] + [m for m in arrays["exp_avgs"] if m.shape != (8, 7)]
+    assert all(np.array_equal(a, b) for a, b in zip(before, after))
+    critic = _chain_arrays(np.float64)
+    critic["params"][4], critic["params"][5] = critic["params"][4][:1], critic["params"][5][:1]
+    with pytest.raises(ValueError, match=r"critic_chain: exp_avgs\[4\] \(layer 3 weight\) has shape \(3, 8\), "
+                                         r"expected \(1, 8\)"):
+        _ppo.critic_chain(**{k: critic[k] for k in ("params", "exp_avgs", "exp_avg_sqs", "adam_steps", "lr", "beta1",
+                                                    "beta2", "eps", "inputs", "plan", "record")},
+                          returns=np.zeros(6), vf_coef=0.5)
 
 
 def test_float32_learner_stays_close_to_the_reference(bags: dict[str, Dataset], dims: Dimensions) -> None:
