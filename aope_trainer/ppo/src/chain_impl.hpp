@@ -32,6 +32,15 @@ void transpose(const T* a, int64_t rows, int64_t cols, T* out) {  // out[c][r] =
                 for (int64_t c = c0; c < std::min(cols, c0 + kBlock); ++c) out[c * rows + r] = a[r * cols + c];
 }
 
+// asks for the rows the next step gathers, one request per 64-byte line
+template <typename T>
+void prefetch_rows(const T* inputs, int64_t in, const int64_t* rows, int64_t n) {
+    for (int64_t b = 0; b < n; ++b) {
+        const char* row = reinterpret_cast<const char*>(inputs + rows[b] * in);
+        for (int64_t byte = 0; byte < in * int64_t(sizeof(T)); byte += 64) __builtin_prefetch(row + byte, 0, 2);
+    }
+}
+
 // torch.optim.Adam's single-tensor step (torch/optim/adam.py, _single_tensor_adam), no weight decay:
 //   m ← m + (1 − β1)(g − m)   (lerp)      v ← β2·v + (1 − β2)·g²
 //   p ← p − (lr / (1 − β1ᵗ)) · m / (√v / √(1 − β2ᵗ) + ε)      bias corrections in double, as torch's Python floats
@@ -91,11 +100,12 @@ void actor_head(const ChainData<T>& d, int64_t out, const int64_t* rows, const T
         const T* mask = d.masks + rows[b] * out;
         T* dz = dz3 + b * out;
         T top = -INFINITY;
-        for (int64_t j = 0; j < out; ++j)
-            if (mask[j] > 0) top = std::max(top, z[j]);
+        for (int64_t j = 0; j < out; ++j) top = std::max(top, mask[j] > 0 ? z[j] : T(-INFINITY));
         T sum = 0;
-        for (int64_t j = 0; j < out; ++j)
-            if (mask[j] > 0) sum += std::exp(z[j] - top);
+        for (int64_t j = 0; j < out; ++j) {
+            dz[j] = mask[j] > 0 ? std::exp(z[j] - top) : T(0);  // e^(z − top) for now, the gradient below
+            sum += dz[j];
+        }
         const T log_sum = std::log(sum);
         const int64_t action = d.actions[rows[b]];
         const T ratio = std::exp((z[action] - top - log_sum) - d.old_log_probs[rows[b]]);
@@ -106,22 +116,14 @@ void actor_head(const ChainData<T>& d, int64_t out, const int64_t* rows, const T
         const T coefficient = surrogate <= clipped ? -surrogate * inverse_batch : T(0);
         T entropy = 0;
         for (int64_t j = 0; j < out; ++j) {
-            if (mask[j] > 0) {
-                const T log_pi = z[j] - top - log_sum;
-                const T pi = std::exp(log_pi);
-                dz[j] = pi;  // π for now, the gradient below
-                entropy -= pi * log_pi;
-            } else {
-                dz[j] = 0;
-            }
+            dz[j] = dz[j] / sum;  // π
+            if (mask[j] > 0) entropy -= dz[j] * (z[j] - top - log_sum);
         }
         const T entropy_scale = ent_coef * inverse_batch;
         for (int64_t j = 0; j < out; ++j) {
-            if (!(mask[j] > 0)) continue;
             const T pi = dz[j];
-            const T log_pi = z[j] - top - log_sum;
             dz[j] = (T(j == action) - pi) * coefficient;
-            if (ent_coef != T(0)) dz[j] += entropy_scale * pi * (log_pi + entropy);
+            if (ent_coef != T(0) && mask[j] > 0) dz[j] += entropy_scale * pi * ((z[j] - top - log_sum) + entropy);
         }
     }
 }
@@ -146,6 +148,7 @@ void run_chain(Network<T>& net, const ChainData<T>& d, const AdamConfig& adam) {
     for (int64_t s = 0; s < d.steps; ++s) {
         const int64_t* rows = d.plan + s * batch;
         for (int64_t b = 0; b < batch; ++b) std::copy_n(d.inputs + rows[b] * in, in, x.data() + b * in);
+        if (s + 1 < d.steps) prefetch_rows(d.inputs, in, rows + batch, batch);  // random rows: hide their misses
         // forward
         gemm<T>(batch, h, in, x.data(), in, 1, w1t.data(), h, l1.bias, h1.data(), h);
         tanh_inplace<T>(h1.data(), batch * h);
