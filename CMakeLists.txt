@@ -23,7 +23,8 @@ set_source_files_properties(${CMAKE_CURRENT_SOURCE_DIR}/aope_sim_node/src/mlp.cp
 install(TARGETS _core DESTINATION aope_sim_node/sim)
 
 # The compiled PPO update (aope_trainer/ppo/update.py): one AVX2+FMA build of the chain, picked at run time where the
-# CPU has them, and a portable one; -O3 vectorises the elementwise loops (tanh', Adam) for each
+# CPU has them, and a portable one; -O3 vectorises the elementwise loops (tanh', Adam) for each, Adam's square root
+# only without errno (-fno-math-errno: the same IEEE results; with errno Adam alone took ~45 % of a chain's time)
 set(AOPE_PPO_SOURCES ${CMAKE_CURRENT_SOURCE_DIR}/aope_trainer/ppo/src)
 python_add_library(_ppo MODULE ${AOPE_PPO_SOURCES}/bindings.cpp ${AOPE_PPO_SOURCES}/chain_avx2.cpp
                    ${AOPE_PPO_SOURCES}/chain_portable.cpp WITH_SOABI)

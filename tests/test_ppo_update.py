@@ -4,7 +4,9 @@ continues bit for bit, and the config's presets and checks."""
 
 from __future__ import annotations
 
+import ast
 import copy
+import re
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -27,6 +29,7 @@ from aope_trainer.ppo.update import (
     CriticData,
     Networks,
     UpdateData,
+    critic_values,
     draw_plan,
     fast_update,
     reference_update,
@@ -125,6 +128,22 @@ def test_fast_update_equals_the_reference(bags: dict[str, Dataset], dims: Dimens
             _assert_same_diagnostics(got, expected, rtol=1e-5)
 
 
+@pytest.mark.parametrize("kernels", KERNELS)
+def test_compiled_critic_values_are_the_modules(dims: Dimensions, kernels: str) -> None:
+    """The learner's values at collection time: torch's forward pass (to rounding), the same bits on any split."""
+    critic = Learner("cdsc", dims, make_config("cdsc", "tiny"), seed=3).nets.critics["shared"]
+    inputs = np.random.default_rng(1).standard_normal((1001, dims.global_state)).astype(np.float32)
+    with torch.no_grad():
+        expected = critic(torch.from_numpy(inputs)).squeeze(-1).numpy()
+        expected64 = critic.double()(torch.from_numpy(inputs.astype(np.float64))).squeeze(-1).numpy()
+    got64 = critic_values(critic, inputs.astype(np.float64), kernels=kernels)
+    np.testing.assert_allclose(got64, expected64, rtol=1e-12, atol=1e-12)
+    critic.float()
+    got = critic_values(critic, inputs, kernels=kernels)
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
+    assert np.array_equal(got, critic_values(critic, inputs, threads=1, kernels=kernels))
+
+
 def _chain_arrays(dtype: type = np.float32) -> dict[str, Any]:
     """The arguments of a valid actor_chain call: in 5, hidden 8, 3 actions, 6 rows, 2 steps of 3."""
     rng = np.random.default_rng(0)
@@ -168,6 +187,17 @@ def test_compiled_chain_refuses_bad_arrays(change: dict[str, Any] | str, message
         _ppo.critic_chain(**{k: critic[k] for k in ("params", "exp_avgs", "exp_avg_sqs", "adam_steps", "lr", "beta1",
                                                     "beta2", "eps", "inputs", "plan", "record")},
                           returns=np.zeros(6), vf_coef=0.5)
+
+
+def test_compiled_stub_matches_the_module() -> None:
+    """_ppo.pyi declares exactly the module's functions, with the compiled signatures' parameter names."""
+    stub = Path(__file__).resolve().parents[1] / "aope_trainer" / "ppo" / "_ppo.pyi"
+    declared = {node.name: [a.arg for a in node.args.args] for node in ast.parse(stub.read_text()).body
+                if isinstance(node, ast.FunctionDef)}
+    assert set(declared) == {name for name in dir(_ppo) if not name.startswith("_")}
+    for name, parameters in declared.items():
+        signature = getattr(_ppo, name).__doc__.splitlines()[0]
+        assert re.findall(r"(\w+):", signature.partition("(")[2].rpartition(")")[0]) == parameters, name
 
 
 def test_float32_learner_stays_close_to_the_reference(bags: dict[str, Dataset], dims: Dimensions) -> None:

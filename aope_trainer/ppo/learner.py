@@ -40,6 +40,7 @@ from aope_trainer.ppo.update import (
     CriticData,
     Networks,
     UpdateData,
+    critic_values,
     draw_plan,
     fast_update,
     reference_update,
@@ -102,9 +103,8 @@ class Learner:
         return {**diagnostics, **extra, "transitions": float(data.n_transitions)}
 
     def _values(self, key: str, inputs: np.ndarray) -> np.ndarray:
-        # one large forward pass over the iteration: torch's intra-op threads pay here (bitwise the same values)
-        with torch.no_grad():
-            return self.nets.critics[key](torch.from_numpy(_f32(inputs))).squeeze(-1).double().numpy()
+        # one large forward pass over the iteration, compiled, on two threads (bitwise the same values)
+        return critic_values(self.nets.critics[key], _f32(inputs)).astype(np.float64)
 
     def _check_dims(self, data: Dataset) -> None:
         if data.joint is None or not data.n_transitions:

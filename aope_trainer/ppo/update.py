@@ -1,4 +1,4 @@
-"""The §16.5 PPO update, twice: a plain per-network reference and the fast stacked implementation the trainer uses.
+"""The §16.5 PPO update, twice: a plain per-network reference and the fast compiled implementation the trainer uses.
 
 Both take the same networks (torch modules with their torch.optim.Adam), the same prepared data and the same
 minibatch plan (drawn once from the learner's seeded generator by draw_plan), and give the same parameters, Adam
@@ -14,15 +14,16 @@ turn the rounding noise of near-zero gradients into differences of up to ~1e-4 o
 Minibatch plan (draw order of the shuffles): CDSC: the critic's epochs, then FR, PC, PR1, PR2, `epochs` each;
 otherwise FR, PC, PR1, PR2, `epochs` each, one shuffle shared by the agent's critic and actor.
 
-The fast implementation: the critics' and the actors' updates are independent chains (the advantages are fixed
-at collection), so every network of a kind is stacked into [n, P] parameter, gradient and Adam buffers (TorchRL
-MultiAgentMLP style: zero-padded inputs, masked-out padded logits, so the maths is exact) and the stacks take one
-batched step per loop step, with hand-written forward and backward passes (torch without autograd, preallocated
-buffers and views, one gather of packed rows per step, tanh as 2·sigmoid(2x) − 1) and torch's fused Adam kernel
-with per-network step counts. Networks that run out of minibatches leave the stack: each stack orders its networks
-by their number of steps, so the active ones are always a prefix. The critics' stack and the actors' stack run on
-two threads (torch ops release the GIL), each with one intra-op thread.
-
+The fast implementation: every network's updates form an independent chain (the advantages and returns are fixed
+at collection, and each network has its own Adam), so each chain runs whole in one compiled call (_ppo, built
+from aope_trainer/ppo/src): per step of the plan it gathers the minibatch's rows, runs the forward pass, the loss's
+gradient, the backward pass (no input gradient for layer 1) and torch.optim.Adam's step, in place on the numpy
+views of the module's tensors and of the optimizer's exp_avg/exp_avg_sq (state created as torch creates it;
+state["step"] advanced after the chain). Each network keeps its own shapes: no padding. The products run in
+register-blocked AVX2+FMA microkernels where the CPU has them (a portable build otherwise, or with
+kernels="portable"; the tests run both), float32 or float64 after the networks' dtype. The calls release the GIL:
+with threads=2 the chains, longest first (network_flops), go to two threads as each gets free (for CDSC the shared
+critic on one, the four actors on the other).
 Diagnostics (stable keys): <AGENT>_actor_loss (mean over minibatches of the clipped surrogate, entropy left out),
 <AGENT>_clip_frac (last minibatch: |ρ − 1| > ε), <AGENT>_approx_kl (mean((ρ − 1) − log ρ): mean over minibatches
 for CDSC and CDIC, last minibatch for ILLR and ILGR), and per critic its loss (mean over minibatches) and explained
@@ -55,6 +56,7 @@ __all__ = [
     "Networks",
     "Plan",
     "UpdateData",
+    "critic_values",
     "draw_plan",
     "fast_update",
     "network_flops",
@@ -279,6 +281,18 @@ class _Chain:
     def finish(self) -> None:
         for state in self.states:
             state["step"] += self.steps
+
+
+def critic_values(critic: Critic, inputs: np.ndarray, threads: int = 2, kernels: str = "auto") -> np.ndarray:
+    """V of every row of inputs (the critic's dtype) by the compiled forward pass, the rows split between `threads`
+    threads (each row's value depends on that row alone: the same bits for any split)."""
+    params = [p.detach().numpy() for p in critic.parameters()]
+    values = np.empty(len(inputs), inputs.dtype)
+    bounds = np.linspace(0, len(inputs), max(threads, 1) + 1).astype(int)
+    parts = [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+    with ThreadPoolExecutor(len(parts) or 1) as pool:  # each call releases the GIL
+        list(pool.map(lambda part: _ppo.critic_values(params, inputs[part], values[part], kernels), parts))
+    return values
 
 
 def fast_update(nets: Networks, data: UpdateData, plan: Plan, config: PPOConfig, threads: int = 2,

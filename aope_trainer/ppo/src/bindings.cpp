@@ -1,6 +1,6 @@
 // Python bindings of the compiled PPO update (_ppo, used by aope_trainer/ppo/update.py): critic_chain and
 // actor_chain run one network's whole chain of minibatch steps (chain.hpp) in place on numpy views of its torch
-// tensors, with the GIL released (two chains run on two threads). Every array is checked first (shape, dtype,
+// tensors, critic_values a critic's forward pass alone, all with the GIL released (two calls run on two threads). Every array is checked first (shape, dtype,
 // C order, writability, index ranges): a mismatch raises ValueError naming the array, before anything changes.
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
@@ -69,18 +69,19 @@ struct Checker {
 };
 
 template <typename T>
-T* data_of(py::array& a) {
-    return static_cast<T*>(a.mutable_data());
+T* data_of(py::array& a) {  // params of a forward pass alone may be read-only: nothing writes through them then
+    return static_cast<T*>(a.writeable() ? a.mutable_data() : const_cast<void*>(a.data()));
 }
 
-// The network's six tensors and their Adam moments (PyTorch order: weight, bias per layer), checked against the
-// shapes of params[0] (hidden × in) and params[4] (out × hidden).
+// The network's six tensors (PyTorch order: weight, bias per layer), checked against the shapes of params[0]
+// (hidden × in) and params[4] (out × hidden), and their Adam moments (none for a forward pass alone).
 template <typename T>
-Network<T> network(const Checker& c, std::vector<py::array>& params, std::vector<py::array>& exp_avgs,
-                   std::vector<py::array>& exp_avg_sqs, int64_t adam_steps) {
-    for (auto* list : {&params, &exp_avgs, &exp_avg_sqs})
-        if (list->size() != 6)
-            c.fail(list == &params ? "params" : list == &exp_avgs ? "exp_avgs" : "exp_avg_sqs",
+Network<T> network(const Checker& c, std::vector<py::array>& params, std::vector<py::array>* exp_avgs,
+                   std::vector<py::array>* exp_avg_sqs, int64_t adam_steps) {
+    const bool moments = exp_avgs != nullptr;
+    for (auto* list : {&params, exp_avgs, exp_avg_sqs})
+        if (list != nullptr && list->size() != 6)
+            c.fail(list == &params ? "params" : list == exp_avgs ? "exp_avgs" : "exp_avg_sqs",
                    "has " + std::to_string(list->size()) + " arrays, expected 6 (weight and bias of 3 layers)");
     if (params[0].ndim() != 2 || params[4].ndim() != 2)
         c.fail("params[0] and params[4]", "must be 2-d weights, got shapes " + shape_of(params[0]) + " and " +
@@ -90,16 +91,19 @@ Network<T> network(const Checker& c, std::vector<py::array>& params, std::vector
     const py::dtype dtype = py::dtype::of<T>();
     for (int k = 0; k < 6; ++k) {
         const std::string which = std::string("[") + std::to_string(k) + "] (" + kTensorNames[k] + ")";
-        c.check(params[size_t(k)], "params" + which, dtype, shapes[k], true);
-        c.check(exp_avgs[size_t(k)], "exp_avgs" + which, dtype, shapes[k], true);
-        c.check(exp_avg_sqs[size_t(k)], "exp_avg_sqs" + which, dtype, shapes[k], true);
+        c.check(params[size_t(k)], "params" + which, dtype, shapes[k], moments);
+        if (!moments) continue;
+        c.check((*exp_avgs)[size_t(k)], "exp_avgs" + which, dtype, shapes[k], true);
+        c.check((*exp_avg_sqs)[size_t(k)], "exp_avg_sqs" + which, dtype, shapes[k], true);
     }
     if (adam_steps < 0) c.fail("adam_steps", "is " + std::to_string(adam_steps) + ", expected >= 0");
     Network<T> net{in, hidden, out, {}, adam_steps};
     for (int layer = 0; layer < 3; ++layer) {
         const size_t w = size_t(2 * layer), b = w + 1;
-        net.layers[layer] = {data_of<T>(params[w]),   data_of<T>(params[b]),      data_of<T>(exp_avgs[w]),
-                             data_of<T>(exp_avgs[b]), data_of<T>(exp_avg_sqs[w]), data_of<T>(exp_avg_sqs[b])};
+        net.layers[layer] = {data_of<T>(params[w]), data_of<T>(params[b]), nullptr, nullptr, nullptr, nullptr};
+        if (moments)
+            net.layers[layer] = {data_of<T>(params[w]),      data_of<T>(params[b]),      data_of<T>((*exp_avgs)[w]),
+                                 data_of<T>((*exp_avgs)[b]), data_of<T>((*exp_avg_sqs)[w]), data_of<T>((*exp_avg_sqs)[b])};
     }
     return net;
 }
@@ -178,7 +182,7 @@ void critic_chain(std::vector<py::array> params, std::vector<py::array> exp_avgs
     if (params.empty()) c.fail("params", "is empty, expected 6 arrays");
     by_dtype(c, params[0], [&](auto zero) {
         using T = decltype(zero);
-        Network<T> net = network<T>(c, params, exp_avgs, exp_avg_sqs, adam_steps);
+        Network<T> net = network<T>(c, params, &exp_avgs, &exp_avg_sqs, adam_steps);
         if (net.out != 1) c.fail("params[4] (layer 3 weight)", "has " + std::to_string(net.out) +
                                                                    " rows, a critic has 1 output");
         ChainData<T> d = chain_data<T>(c, net, inputs, plan, record);
@@ -198,7 +202,7 @@ void actor_chain(std::vector<py::array> params, std::vector<py::array> exp_avgs,
     if (params.empty()) c.fail("params", "is empty, expected 6 arrays");
     by_dtype(c, params[0], [&](auto zero) {
         using T = decltype(zero);
-        Network<T> net = network<T>(c, params, exp_avgs, exp_avg_sqs, adam_steps);
+        Network<T> net = network<T>(c, params, &exp_avgs, &exp_avg_sqs, adam_steps);
         ChainData<T> d = chain_data<T>(c, net, inputs, plan, record);
         c.check(masks, "masks", py::dtype::of<T>(), {d.rows, net.out}, false);
         c.check(actions, "actions", py::dtype::of<int64_t>(), {d.rows}, false);
@@ -213,6 +217,30 @@ void actor_chain(std::vector<py::array> params, std::vector<py::array> exp_avgs,
         d.ent_coef = ent_coef;
         const bool avx2 = use_avx2(c, kernels);
         run<T>(net, d, adam_config(lr, beta1, beta2, eps), avx2);
+    });
+}
+
+void critic_values(std::vector<py::array> params, py::array inputs, py::array values, const std::string& kernels) {
+    const Checker c{"critic_values"};
+    if (params.empty()) c.fail("params", "is empty, expected 6 arrays");
+    by_dtype(c, params[0], [&](auto zero) {
+        using T = decltype(zero);
+        const Network<T> net = network<T>(c, params, nullptr, nullptr, 0);
+        if (net.out != 1) c.fail("params[4] (layer 3 weight)", "has " + std::to_string(net.out) +
+                                                                   " rows, a critic has 1 output");
+        if (inputs.ndim() != 2) c.fail("inputs", "has shape " + shape_of(inputs) + ", expected (rows, " +
+                                                     std::to_string(net.in) + ")");
+        const int64_t rows = inputs.shape(0);
+        c.check(inputs, "inputs", py::dtype::of<T>(), {rows, net.in}, false);
+        c.check(values, "values", py::dtype::of<T>(), {rows}, true);
+        const bool avx2 = use_avx2(c, kernels);
+        const auto* x = static_cast<const T*>(inputs.data());
+        T* out = data_of<T>(values);
+        py::gil_scoped_release release;
+        if (avx2)
+            aope::ppo::avx2::critic_values<T>(net, x, rows, out);
+        else
+            aope::ppo::portable::critic_values<T>(net, x, rows, out);
     });
 }
 
@@ -231,6 +259,10 @@ PYBIND11_MODULE(_ppo, m) {
           py::arg("clip"), py::arg("ent_coef"), py::arg("record"), py::arg("kernels") = "auto",
           "Every step of an actor's plan (forward, clipped surrogate − ent_coef·entropy of the masked policy, "
           "backward, Adam) in place on its tensors and Adam moments; record[s] gets the ratios ρ of step s.");
+    m.def("critic_values", &critic_values, py::arg("params"), py::arg("inputs"), py::arg("values"),
+          py::arg("kernels") = "auto",
+          "A critic's forward pass alone: values[r] = V(inputs[r]) (each row on its own: any split of the rows gives "
+          "the same bits).");
     m.def("best_kernels", [] { return std::string(has_avx2() ? "avx2" : "portable"); },
           "The kernels 'auto' picks on this CPU: 'avx2' (AVX2 and FMA) or 'portable'.");
 }

@@ -52,13 +52,19 @@ struct ChainData {
     T* record;  // [steps][batch]: the critic's V or the actor's ratio ρ of each step, before its update
 };
 
+// V of every row of inputs [rows][in] into values [rows] (a critic's forward pass alone): each row's value depends on
+// that row only, so any split of the rows gives the same bits
+#define AOPE_PPO_ENTRY_POINTS                                                              \
+    template <typename T>                                                                 \
+    void run_chain(Network<T>& net, const ChainData<T>& data, const AdamConfig& adam);    \
+    template <typename T>                                                                 \
+    void critic_values(const Network<T>& net, const T* inputs, int64_t rows, T* values);
+
 namespace avx2 {
-template <typename T>
-void run_chain(Network<T>& net, const ChainData<T>& data, const AdamConfig& adam);
+AOPE_PPO_ENTRY_POINTS
 }
 namespace portable {
-template <typename T>
-void run_chain(Network<T>& net, const ChainData<T>& data, const AdamConfig& adam);
+AOPE_PPO_ENTRY_POINTS
 }
 
 }  // namespace aope::ppo

@@ -190,4 +190,6 @@ void tanh_inplace<double>(double* x, int64_t n) {
 namespace aope::ppo::avx2 {
 template void run_chain<float>(Network<float>&, const ChainData<float>&, const AdamConfig&);
 template void run_chain<double>(Network<double>&, const ChainData<double>&, const AdamConfig&);
+template void critic_values<float>(const Network<float>&, const float*, int64_t, float*);
+template void critic_values<double>(const Network<double>&, const double*, int64_t, double*);
 }  // namespace aope::ppo::avx2

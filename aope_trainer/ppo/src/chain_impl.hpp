@@ -188,4 +188,23 @@ void run_chain(Network<T>& net, const ChainData<T>& d, const AdamConfig& adam) {
     transpose(v1t.data(), in, h, l1.weight_exp_avg_sq);
 }
 
+template <typename T>
+void critic_values(const Network<T>& net, const T* inputs, int64_t rows, T* values) {
+    const int64_t in = net.in, h = net.hidden;
+    const LayerTensors<T>* l = net.layers;
+    std::vector<T> w1t(in * h), w2t(h * h);
+    transpose(l[0].weight, h, in, w1t.data());
+    transpose(l[1].weight, h, h, w2t.data());
+    constexpr int64_t kBlock = 192;  // rows at a time: the activations stay in L2
+    std::vector<T> h1(kBlock * h), h2(kBlock * h);
+    for (int64_t r0 = 0; r0 < rows; r0 += kBlock) {
+        const int64_t n = std::min(kBlock, rows - r0);
+        gemm<T>(n, h, in, inputs + r0 * in, in, 1, w1t.data(), h, l[0].bias, h1.data(), h);
+        tanh_inplace<T>(h1.data(), n * h);
+        gemm<T>(n, h, h, h1.data(), h, 1, w2t.data(), h, l[1].bias, h2.data(), h);
+        tanh_inplace<T>(h2.data(), n * h);
+        gemm<T>(n, 1, h, h2.data(), h, 1, l[2].weight, 1, l[2].bias, values + r0, 1);
+    }
+}
+
 }  // namespace aope::ppo::AOPE_PPO_ISA
