@@ -128,6 +128,20 @@ void actor_head(const ChainData<T>& d, int64_t out, const int64_t* rows, const T
     }
 }
 
+// The backward pass and Adam step of layer 2 or 3 (W [out][h] on tanh outputs H [batch][h] below): the input
+// gradient dZ_below = (dZ·W) ⊙ (1 − H²) with W before its step, then gW = dZᵀ·H, gb = Σ dZ, Adam, and Wᵀ refreshed
+template <typename T>
+void upper_backward(LayerTensors<T>& l, int64_t out, int64_t h, int64_t batch, const T* dz, const T* below,
+                    T* dz_below, T* grad, T* grad_bias, T* wt, const AdamStep<T>& step) {
+    gemm<T>(batch, h, out, dz, out, 1, l.weight, h, nullptr, dz_below, h);
+    tanh_backward(dz_below, below, batch * h);
+    gemm<T>(out, h, batch, dz, 1, out, below, h, nullptr, grad, h);
+    column_sums(dz, batch, out, grad_bias);
+    step(l.weight, grad, l.weight_exp_avg, l.weight_exp_avg_sq, out * h);
+    step(l.bias, grad_bias, l.bias_exp_avg, l.bias_exp_avg_sq, out);
+    transpose(l.weight, out, h, wt);
+}
+
 }  // namespace
 
 template <typename T>
@@ -161,22 +175,10 @@ void run_chain(Network<T>& net, const ChainData<T>& d, const AdamConfig& adam) {
         else
             actor_head(d, out, rows, z3.data(), record, dz3.data());
         const AdamStep<T> step(adam, net.adam_steps + s + 1);
-        // layer 3
-        gemm<T>(batch, h, out, dz3.data(), out, 1, l3.weight, h, nullptr, dz2.data(), h);
-        tanh_backward(dz2.data(), h2.data(), batch * h);
-        gemm<T>(out, h, batch, dz3.data(), 1, out, h2.data(), h, nullptr, grad.data(), h);
-        column_sums(dz3.data(), batch, out, grad_bias.data());
-        step(l3.weight, grad.data(), l3.weight_exp_avg, l3.weight_exp_avg_sq, out * h);
-        step(l3.bias, grad_bias.data(), l3.bias_exp_avg, l3.bias_exp_avg_sq, out);
-        transpose(l3.weight, out, h, w3t.data());
-        // layer 2
-        gemm<T>(batch, h, h, dz2.data(), h, 1, l2.weight, h, nullptr, dz1.data(), h);
-        tanh_backward(dz1.data(), h1.data(), batch * h);
-        gemm<T>(h, h, batch, dz2.data(), 1, h, h1.data(), h, nullptr, grad.data(), h);
-        column_sums(dz2.data(), batch, h, grad_bias.data());
-        step(l2.weight, grad.data(), l2.weight_exp_avg, l2.weight_exp_avg_sq, h * h);
-        step(l2.bias, grad_bias.data(), l2.bias_exp_avg, l2.bias_exp_avg_sq, h);
-        transpose(l2.weight, h, h, w2t.data());
+        upper_backward(l3, out, h, batch, dz3.data(), h2.data(), dz2.data(), grad.data(), grad_bias.data(),
+                       w3t.data(), step);
+        upper_backward(l2, h, h, batch, dz2.data(), h1.data(), dz1.data(), grad.data(), grad_bias.data(), w2t.data(),
+                       step);
         // layer 1, in the transposed layout: gWᵀ = Xᵀ·dZ
         gemm<T>(in, h, batch, x.data(), 1, in, dz1.data(), h, nullptr, grad.data(), h);
         column_sums(dz1.data(), batch, h, grad_bias.data());
