@@ -283,6 +283,16 @@ class _Chain:
             state["step"] += self.steps
 
 
+# one function per kind, so that a profile's Python stacks (py-spy) tell the critics' chains from the actors'
+def _actor_chain(chain: _Chain, d: ActorData, config: PPOConfig, kernels: str) -> None:
+    _ppo.actor_chain(*chain.args, d.masks, d.actions, d.old_log_probs, d.advantages, config.clip, config.ent_coef,
+                     chain.record, kernels)
+
+
+def _critic_chain(chain: _Chain, c: CriticData, config: PPOConfig, kernels: str) -> None:
+    _ppo.critic_chain(*chain.args, c.returns, config.vf_coef, chain.record, kernels)
+
+
 def critic_values(critic: Critic, inputs: np.ndarray, threads: int = 2, kernels: str = "auto") -> np.ndarray:
     """V of every row of inputs (the critic's dtype) by the compiled forward pass, the rows split between `threads`
     threads (each row's value depends on that row alone: the same bits for any split)."""
@@ -307,14 +317,12 @@ def fast_update(nets: Networks, data: UpdateData, plan: Plan, config: PPOConfig,
         if len(plan.actors[agent]):
             chain = actors[agent] = _Chain(nets.actors[agent], nets.actor_optimizers[agent], d.inputs,
                                            d.masks.shape[1], plan.actors[agent], config.hidden)
-            calls.append((chain, partial(_ppo.actor_chain, *chain.args, d.masks, d.actions, d.old_log_probs,
-                                         d.advantages, config.clip, config.ent_coef, chain.record, kernels)))
+            calls.append((chain, partial(_actor_chain, chain, d, config, kernels)))
     for key, c in data.critics.items():
         if len(plan.critics[key]):
             chain = critics[key] = _Chain(nets.critics[key], nets.critic_optimizers[key], c.inputs, 1,
                                           plan.critics[key], config.hidden)
-            calls.append((chain, partial(_ppo.critic_chain, *chain.args, c.returns, config.vf_coef, chain.record,
-                                         kernels)))
+            calls.append((chain, partial(_critic_chain, chain, c, config, kernels)))
     # the chains are independent (the advantages are fixed at collection): longest first onto free threads
     calls.sort(key=lambda call: -call[0].flops)
     if threads >= 2 and len(calls) > 1:
