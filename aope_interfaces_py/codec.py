@@ -49,15 +49,17 @@ announcement of a deployment's member (aope_interfaces_py.deployment): the run i
 API: the message dataclasses validate on construction (CodecError). `encode(msg)` / `decode(ros_msg, Kind)` /
 `decode_any(ros_msg)` work on Python Float64MultiArray objects; `encode_serialized(msg)` /
 `decode_serialized(cdr, Kind | None)` on CDR bytes directly — what the nodes use (raw subscriptions and
-`publish(bytes)`), since rclpy's conversion of message objects costs more than the rest of a decision.
-`encode_clock(tick)` gives the CDR bytes of /clock. `layout_of(msg)` and `values_of(msg)` give the dims and the
-data vector for writers that serialise many messages at once.
+`publish(bytes)`), since rclpy's conversion of message objects costs more than the rest of a decision; their
+bytes are aope_interfaces_py.wire_layout's. `encode_clock(tick)` gives the CDR bytes of /clock. `layout_of(msg)` and
+`values_of(msg)` give the dims and the data vector for writers that serialise many messages at once, and
+`decode_layout(layout, values)` decodes one message of a block of them.
 """
 
 from __future__ import annotations
 
 import array
 import functools
+import operator
 import struct
 import sys
 from collections.abc import Callable
@@ -76,6 +78,16 @@ from aope_interfaces_py.agents import (
     AgentId,
     tick_to_ns,
 )
+from aope_interfaces_py.wire_layout import (
+    CDR_LE_HEADER,
+    MAX_LAYOUTS,
+    ArrayLayout,
+    CodecError,
+    Dims,
+    LayoutCache,
+    clock_bytes,
+)
+from aope_interfaces_py.wire_layout import layout_of as cdr_layout
 
 __all__ = [
     "MESSAGE_KINDS",
@@ -98,10 +110,12 @@ __all__ = [
     "WireMessage",
     "decode",
     "decode_any",
+    "decode_layout",
     "decode_serialized",
     "encode",
     "encode_clock",
     "encode_serialized",
+    "head_columns",
     "layout_of",
     "message_types",
     "values_of",
@@ -121,10 +135,6 @@ READABLE_WIRE_VERSIONS = (1, 2)
 run = 0, the run id every deployment had then; every other kind kept its layout."""
 _VERSION_LABEL = "wire_version"
 _KIND_KEY = "msg"
-
-
-class CodecError(ValueError):
-    """A message that is not a valid AOPE wire-format message; the text names the message kind and field."""
 
 
 class NonFiniteError(CodecError):
@@ -627,7 +637,7 @@ def _flat_fields(message: _Message) -> list[tuple[str, Any]]:
     return items
 
 
-def _wire_parts(message: _Message) -> tuple[tuple[tuple[str, int, int], ...], np.ndarray]:
+def _wire_parts(message: _Message) -> tuple[Dims, np.ndarray]:
     flat = _flat_fields(message)
     dims = []
     offset = 0
@@ -644,7 +654,7 @@ def _wire_parts(message: _Message) -> tuple[tuple[tuple[str, int, int], ...], np
     return tuple(dims), data
 
 
-def layout_of(message: _Message) -> tuple[tuple[str, int, int], ...]:
+def layout_of(message: _Message) -> Dims:
     """The (label, size, stride) of every dim, as encode() writes them (for writers that serialise directly)."""
     return _wire_parts(message)[0]
 
@@ -668,21 +678,18 @@ def message_types() -> tuple[type, type, type]:
 # deprecated) unless that import fails, which the package tolerates; nothing here generates code.
 sys.modules.setdefault("rosidl_generator_py.generate_py_impl", None)  # type: ignore[arg-type]
 
-_layout_cache: dict[tuple[tuple[str, int, int], ...], Any] = {}
-
-
-def _ros_layout(dims: tuple[tuple[str, int, int], ...]) -> Any:
-    """A MultiArrayLayout per distinct dim list, built once: messages share it (nobody mutates a layout)."""
-    layout = _layout_cache.get(dims)
+def _ros_layout(dims: Dims) -> Any:
+    """A MultiArrayLayout per distinct dim list, built once and kept in the layout's memo: messages share it
+    (nobody mutates a layout)."""
+    memo = cdr_layout(dims).memo
+    layout = memo.get("ros layout")
     if layout is None:
         _, MultiArrayLayout, MultiArrayDimension = message_types()
         layout = MultiArrayLayout(
             dim=[MultiArrayDimension(label=label, size=size, stride=stride) for label, size, stride in dims],
             data_offset=0,
         )
-        if len(_layout_cache) > 4096:  # bound the cache against ever-changing labels (e.g. many policy ids)
-            _layout_cache.clear()
-        _layout_cache[dims] = layout
+        memo["ros layout"] = layout
     return layout
 
 
@@ -702,7 +709,7 @@ def encode(message: _Message) -> Any:
 class _Array:
     """A Float64MultiArray taken apart: (label, size, stride) per dim, data_offset and the values."""
 
-    entries: tuple[tuple[str, int, int], ...]
+    entries: Dims
     data_offset: int
     data: np.ndarray
 
@@ -764,35 +771,9 @@ def decode_any(ros_message: Any) -> WireMessage:
     return _decode_array(_Array.of(ros_message), None)  # type: ignore[no-any-return]
 
 
-# CDR of a Float64MultiArray (little endian, as rmw_fastrtps writes it): 4-byte encapsulation header; uint32 dim
-# count; per dim a uint32 string length (with the NUL), the label, NUL, padding to 4, uint32 size, uint32 stride;
-# uint32 data_offset; uint32 value count; padding to 8; the float64 values. Alignment counts from after the
-# header. Writing and reading these bytes directly saves rclpy's conversion to and from Python message objects,
-# which costs more than the rest of a decision's handling (raw subscriptions and publish(bytes) take them).
-CDR_LE_HEADER = b"\x00\x01\x00\x00"
-"""CDR encapsulation: little-endian plain CDR, options 0 (the first 4 bytes of every message)"""
-_U32 = struct.Struct("<I")
-_U32_PAIR = struct.Struct("<II")
-_cdr_prefix_cache: dict[tuple[tuple[str, int, int], ...], bytes] = {}
-
-
-def _cdr_prefix(dims: tuple[tuple[str, int, int], ...], n_values: int) -> bytes:
-    prefix = _cdr_prefix_cache.get(dims)
-    if prefix is None:
-        out = bytearray(CDR_LE_HEADER)
-        out += _U32.pack(len(dims))
-        for label, size, stride in dims:
-            text = label.encode()
-            out += _U32.pack(len(text) + 1) + text + b"\x00"
-            out += bytes(-(len(out) - 4) % 4)
-            out += _U32_PAIR.pack(size, stride)
-        out += _U32_PAIR.pack(0, n_values)
-        out += bytes(-(len(out) - 4) % 8)
-        prefix = bytes(out)
-        if len(_cdr_prefix_cache) > 4096:
-            _cdr_prefix_cache.clear()
-        _cdr_prefix_cache[dims] = prefix
-    return prefix
+# Writing and reading the CDR bytes directly (aope_interfaces_py.wire_layout) saves rclpy's conversion to and from
+# Python message objects, which costs more than the rest of a decision's handling (raw subscriptions and
+# publish(bytes) take the bytes).
 
 
 def encode_serialized(message: _Message) -> bytes:
@@ -803,194 +784,130 @@ def encode_serialized(message: _Message) -> bytes:
         if payload is not None:
             return payload
     dims, values = _wire_parts(message)
-    return _cdr_prefix(dims, values.size) + values.tobytes()
+    return cdr_layout(dims).prefix + values.tobytes()
 
 
 # Fast encoders for the decision path's kinds: the same bytes as the general path above, written as the layout's
-# CDR prefix (cached by what decides the layout: array sizes and text fields) + the numbers packed in wire order +
-# the arrays' float64 bytes. They return None for anything unusual (the general path then writes it or fails).
-_fast_prefixes: dict[tuple[Any, ...], bytes] = {}
-_REQUEST_HEAD = struct.Struct("<9d")
-"""wire_version run episode seed k agent conveyor frame attempt"""
-_ACTION_VALUES = struct.Struct("<8d")
-"""wire_version run episode seed k agent action log_prob"""
-_APPLIED_HEAD = struct.Struct("<10d")
-"""wire_version run episode seed k agent conveyor frame action log_prob"""
+# prefix (looked up by what decides the layout: the arrays' sizes and the text fields) + the leading numbers packed in
+# wire order + the arrays' float64 bytes. They return None for anything unusual (the general path then writes it or
+# fails).
+_fast_layouts: dict[tuple[Any, ...], ArrayLayout] = {}
 _PACK_ERRORS = (struct.error, TypeError, OverflowError)
 
 
-def _prefix_for(message: _Message, key: tuple[Any, ...]) -> bytes:
-    prefix = _fast_prefixes.get(key)
-    if prefix is None:
-        dims, values = _wire_parts(message)
-        prefix = _cdr_prefix(dims, values.size)
-        if len(_fast_prefixes) > 4096:
-            _fast_prefixes.clear()
-        _fast_prefixes[key] = prefix
-    return prefix
+def _head_names(cls: type[_Message]) -> tuple[str, ...]:
+    """The numbers a kind's wire fields begin with (they sit at data[1], data[2], ... after the wire version)."""
+    names = []
+    for spec in cls.WIRE_FIELDS:
+        if spec.type not in (_Type.INT, _Type.FLOAT):
+            break
+        names.append(spec.name)
+    return tuple(names)
 
 
-def _encode_request(message: DecisionRequestMsg) -> bytes | None:
-    observation, mask, features = message.observation, message.mask, message.rule_features
-    if type(observation) is not np.ndarray or type(mask) is not np.ndarray or not (
-            features is None or type(features) is np.ndarray):
-        return None
-    try:
-        head = _REQUEST_HEAD.pack(WIRE_VERSION, message.run, message.episode, message.seed, message.k, message.agent,
-                                  message.conveyor, message.frame, message.attempt)
-    except _PACK_ERRORS:
-        return None
-    key = (DecisionRequestMsg, observation.size, mask.size, None if features is None else features.size)
-    parts = [_prefix_for(message, key), head, np.asarray(observation, dtype=np.float64).tobytes(),
-             np.asarray(mask, dtype=np.float64).tobytes()]
-    if features is not None:
-        parts.append(np.asarray(features, dtype=np.float64).tobytes())
-    return b"".join(parts)
+def head_columns(cls: type[_Message]) -> dict[str, int]:
+    """The columns of the numbers a kind's wire fields begin with: the same in every layout of the kind (data[0] is
+    the wire version, the `msg=` dim holds no value)."""
+    return {name: column for column, name in enumerate(_head_names(cls), start=1)}
 
 
-def _encode_action(message: ActionMsg) -> bytes | None:
-    if type(message.policy) is not str:
-        return None
-    try:
-        values = _ACTION_VALUES.pack(WIRE_VERSION, message.run, message.episode, message.seed, message.k,
-                                     message.agent, message.action, message.log_prob)
-    except _PACK_ERRORS:
-        return None
-    return _prefix_for(message, (ActionMsg, message.policy)) + values
+def _fast_encoder(cls: type[_Message]) -> Callable[[Any], bytes | None]:
+    """The fast encoder of a kind whose fields after the leading numbers are arrays and texts only."""
+    names = _head_names(cls)
+    rest = cls.WIRE_FIELDS[len(names) :]
+    if any(spec.type not in (_Type.ARRAY, _Type.TEXT) for spec in rest):
+        raise TypeError(f"{cls.__name__}: a map field has no fast encoder")
+    head = struct.Struct(f"<{1 + len(names)}d")
+    numbers = operator.attrgetter(*names)
+    arrays = tuple((spec.name, spec.optional) for spec in rest if spec.type is _Type.ARRAY)
+    texts = tuple(spec.name for spec in rest if spec.type is _Type.TEXT)
 
+    def encode(message: Any) -> bytes | None:
+        key: list[Any] = [cls]
+        parts = [b""]
+        for name, optional in arrays:
+            value = getattr(message, name)
+            if type(value) is np.ndarray:
+                key.append(value.size)
+                parts.append(value.astype(np.float64, copy=False).tobytes())
+            elif value is None and optional:
+                key.append(None)
+            else:
+                return None
+        for name in texts:
+            text = getattr(message, name)
+            if type(text) is not str:
+                return None
+            key.append(text)
+        try:
+            parts[0] = head.pack(WIRE_VERSION, *numbers(message))
+        except _PACK_ERRORS:
+            return None
+        layout = _fast_layouts.get(tuple(key))
+        if layout is None:
+            layout = cdr_layout(_wire_parts(message)[0])
+            if len(_fast_layouts) >= MAX_LAYOUTS:
+                _fast_layouts.clear()
+            _fast_layouts[tuple(key)] = layout
+        return layout.prefix + b"".join(parts)
 
-def _encode_applied(message: DecisionAppliedMsg) -> bytes | None:
-    global_state = message.global_state
-    if type(message.policy) is not str or type(global_state) is not np.ndarray:
-        return None
-    try:
-        head = _APPLIED_HEAD.pack(WIRE_VERSION, message.run, message.episode, message.seed, message.k, message.agent,
-                                  message.conveyor, message.frame, message.action, message.log_prob)
-    except _PACK_ERRORS:
-        return None
-    key = (DecisionAppliedMsg, global_state.size, message.policy)
-    return b"".join((_prefix_for(message, key), head, np.asarray(global_state, dtype=np.float64).tobytes()))
-
-
-_FAST_ENCODERS: dict[type[_Message], Callable[[Any], bytes | None]] = {
-    DecisionRequestMsg: _encode_request,
-    ActionMsg: _encode_action,
-    DecisionAppliedMsg: _encode_applied,
-}
-
-
-_CLOCK = struct.Struct("<4siI")
+    return encode
 
 
 def encode_clock(tick: int) -> bytes:
     """CDR bytes of the rosgraph_msgs/msg/Clock at a sim tick (stamp = tick_to_ns(tick)): header, sec, nanosec."""
-    seconds, nanoseconds = divmod(tick_to_ns(tick), 1_000_000_000)
-    return _CLOCK.pack(CDR_LE_HEADER, seconds, nanoseconds)
+    return clock_bytes(tick_to_ns(tick))
 
 
-def _parse_cdr_fully(payload: bytes) -> tuple[_Array, int]:
-    """The message and the length of its prefix (the bytes before the first value)."""
-    try:
-        if payload[:4] != CDR_LE_HEADER:
-            raise ValueError(f"encapsulation header {payload[:4].hex()} is not CDR little endian")
-        (n_dims,) = _U32.unpack_from(payload, 4)
-        position = 8
-        entries = []
-        for _ in range(n_dims):
-            (length,) = _U32.unpack_from(payload, position)
-            position += 4
-            label = payload[position : position + length - 1].decode()
-            position += length
-            position += -(position - 4) % 4
-            size, stride = _U32_PAIR.unpack_from(payload, position)
-            position += 8
-            entries.append((label, size, stride))
-        data_offset, n_values = _U32_PAIR.unpack_from(payload, position)
-        position += 8
-        position += -(position - 4) % 8
-        if len(payload) < position + 8 * n_values:
-            raise ValueError(f"{n_values} values announced, {len(payload) - position} bytes left")
-        data = np.frombuffer(payload, dtype="<f8", count=n_values, offset=position) if n_values else np.zeros(0)
-    except (struct.error, UnicodeDecodeError, ValueError) as error:
-        raise CodecError(f"not a serialized Float64MultiArray ({len(payload)} bytes): {error}") from None
-    return _Array(tuple(entries), data_offset, data), position
+def _fast_builder(layout: ArrayLayout, expected: type[_Message] | None) -> Callable[[np.ndarray], Any] | None:
+    """The fast builder when `layout` is a valid one of `expected` (any kind for None), else None; found once per
+    layout and kept in its memo."""
+    key = ("fast builder", expected)
+    if key in layout.memo:
+        return layout.memo[key]  # type: ignore[no-any-return]
+    build = None
+    entries = layout.dims
+    if len(entries) >= 2 and entries[0] == (_VERSION_LABEL, 1, 0) and layout.data_offset == 0:
+        label, sep, kind = entries[1][0].partition("=")
+        cls = _CLASSES.get(kind) if label == _KIND_KEY and sep and entries[1][1] == 0 else None
+        if cls is not None and expected in (None, cls):
+            try:
+                plan = _plan_of(cls, entries)
+            except CodecError:
+                plan = None
+            if plan is not None and plan.n_values == layout.n_values:
+                build = plan.build
+    layout.memo[key] = build
+    return build
 
 
-class _Known:
-    """A layout seen before, by its CDR prefix: its dims, and per expected kind the fast builder (or None)."""
-
-    __slots__ = ("entries", "data_offset", "n_values", "builders")
-
-    def __init__(self, entries: tuple[tuple[str, int, int], ...], data_offset: int, n_values: int) -> None:
-        self.entries = entries
-        self.data_offset = data_offset
-        self.n_values = n_values
-        self.builders: dict[type[_Message] | None, Callable[[np.ndarray], Any] | None] = {}
-
-    def builder(self, expected: type[_Message] | None) -> Callable[[np.ndarray], Any] | None:
-        """The fast builder when this layout is a valid one of `expected` (any kind for None), else None."""
-        if expected in self.builders:
-            return self.builders[expected]
-        build = None
-        entries = self.entries
-        if len(entries) >= 2 and entries[0] == (_VERSION_LABEL, 1, 0) and self.data_offset == 0:
-            key, sep, kind = entries[1][0].partition("=")
-            cls = _CLASSES.get(kind) if key == _KIND_KEY and sep and entries[1][1] == 0 else None
-            if cls is not None and expected in (None, cls):
-                try:
-                    plan = _plan_of(cls, entries)
-                except CodecError:
-                    plan = None
-                if plan is not None and plan.n_values == self.n_values:
-                    build = plan.build
-        self.builders[expected] = build
-        return build
-
-
-_known_prefixes: dict[int, dict[bytes, _Known]] = {}
-"""prefix length → prefix bytes → its layout: a message whose bytes start with a known prefix has that layout, so
-only its values are left to read (the topics of one node carry a few layouts)."""
-_MAX_KNOWN_PREFIXES = 256
-
-
-def _known_layout(payload: bytes) -> tuple[_Known, np.ndarray] | None:
-    """The layout and values of a message whose bytes start with a known prefix (None if none matches)."""
-    for length, table in _known_prefixes.items():
-        known = table.get(payload[:length])
-        if known is not None and len(payload) == length + 8 * known.n_values:
-            n_values = known.n_values
-            data = np.frombuffer(payload, dtype="<f8", count=n_values, offset=length) if n_values else np.zeros(0)
-            return known, data
-    return None
-
-
-def _parse_cdr(payload: bytes) -> _Array:
-    found = _known_layout(payload)
-    if found is not None:
-        known, data = found
-        return _Array(known.entries, known.data_offset, data)
-    array_message, length = _parse_cdr_fully(payload)
-    if sum(len(table) for table in _known_prefixes.values()) >= _MAX_KNOWN_PREFIXES:
-        _known_prefixes.clear()
-    _known_prefixes.setdefault(length, {})[payload[:length]] = _Known(
-        array_message.entries, array_message.data_offset, array_message.data.size)
-    return array_message
+_layouts = LayoutCache()
+"""The layouts of the messages decoded from bytes"""
 
 
 def decode_serialized(data: bytes, expected: type[M] | None = None) -> Any:
     """Decode the CDR bytes of a Float64MultiArray (a raw subscription or a recording), as `expected` if given."""
     payload = bytes(data)
-    found = _known_layout(payload)
-    if found is not None:
+    layout = _layouts.find(payload)
+    if layout is not None:
         # a known layout: when it is a valid one of the expected kind, left to check are the version, finiteness
         # and the values (the fast builder); anything else goes the full way, which names the problem
-        known, values = found
-        build = known.builder(expected)
+        build = _fast_builder(layout, expected)
+        values = layout.values(payload)
         if build is not None and values[0] == WIRE_VERSION and np.isfinite(values).all():
             message = build(values)
             if message is not None:
                 return message
-    return _decode_array(_parse_cdr(payload), expected)
+    else:
+        layout = _layouts.layout(payload, exact=False)
+    return decode_layout(layout, layout.values(payload), expected)
+
+
+def decode_layout(layout: ArrayLayout, values: np.ndarray, expected: type[M] | None = None) -> Any:
+    """Decode one message of `layout` from its float64 data (e.g. a row of a block of such messages), as `expected`
+    if given."""
+    return _decode_array(_Array(layout.dims, layout.data_offset, np.ascontiguousarray(values, dtype=np.float64)),
+                         expected)
 
 
 @dataclass(frozen=True)
@@ -1019,19 +936,16 @@ class _Plan:
     anything is off, and the validating construction then raises its exact error."""
 
 
-_plan_cache: dict[tuple[type[_Message], tuple[tuple[str, int, int], ...]], _Plan] = {}
-
-
-def _plan_of(cls: type[_Message], entries: tuple[tuple[str, int, int], ...]) -> _Plan:
-    plan = _plan_cache.get((cls, entries))
+def _plan_of(cls: type[_Message], entries: Dims) -> _Plan:
+    """The plan of a layout of `cls`, made once and kept in the layout's memo."""
+    memo = cdr_layout(entries).memo
+    plan = memo.get(cls)
     if plan is None:
         slots = _plan(cls, entries)
         builder = _FAST_BUILDERS.get(cls)
         plan = _Plan(slots, sum(size for _, size, _ in entries), None if builder is None else builder(slots))
-        if len(_plan_cache) > 4096:
-            _plan_cache.clear()
-        _plan_cache[(cls, entries)] = plan
-    return plan
+        memo[cls] = plan
+    return plan  # type: ignore[no-any-return]
 
 
 def _decode_kind(array_message: _Array, cls: type[_Message]) -> _Message:
@@ -1084,7 +998,7 @@ def _strides(slots: tuple[_Slot, ...], names: tuple[str, ...]) -> list[int]:
 
 
 def _request_builder(slots: tuple[_Slot, ...]) -> Callable[[np.ndarray], DecisionRequestMsg | None] | None:
-    names = ("run", "episode", "seed", "k", "agent", "conveyor", "frame", "attempt")
+    names = _head_names(DecisionRequestMsg)
     if _strides(slots, names) != list(range(1, 1 + len(names))):
         return None
     observation, mask, features = slots[len(names) :]
@@ -1125,7 +1039,7 @@ def _request_builder(slots: tuple[_Slot, ...]) -> Callable[[np.ndarray], Decisio
 
 
 def _action_builder(slots: tuple[_Slot, ...]) -> Callable[[np.ndarray], ActionMsg | None] | None:
-    names = ("run", "episode", "seed", "k", "agent", "action", "log_prob")
+    names = _head_names(ActionMsg)
     if _strides(slots, names) != list(range(1, 1 + len(names))):
         return None
     policy = slots[-1].text
@@ -1153,7 +1067,7 @@ _FAST_BUILDERS: dict[type[_Message], Callable[[tuple[_Slot, ...]], Callable[[np.
 }
 
 
-def _plan(cls: type[_Message], entries: tuple[tuple[str, int, int], ...]) -> tuple[_Slot, ...]:
+def _plan(cls: type[_Message], entries: Dims) -> tuple[_Slot, ...]:
     """Check a layout against the fields of `cls` once and say where each field's values are."""
     kind = cls.KIND
     offset = 0
@@ -1244,3 +1158,5 @@ def _wire_fields(cls: type[_Message]) -> tuple[_Field, ...]:
 
 for _cls in _CLASSES.values():
     _cls.WIRE_FIELDS = _wire_fields(_cls)
+_FAST_ENCODERS: dict[type[_Message], Callable[[Any], bytes | None]] = {
+    cls: _fast_encoder(cls) for cls in (DecisionRequestMsg, ActionMsg, DecisionAppliedMsg)}

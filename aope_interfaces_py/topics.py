@@ -28,6 +28,7 @@ __all__ = [
     "Topics",
     "agent_node_name",
     "is_answer_topic",
+    "is_clock_topic",
     "normalize_instance",
 ]
 
@@ -37,7 +38,8 @@ SIM_NODE = "sim"
 RECORDER_NODE = "recorder"
 
 FLOAT64_MULTI_ARRAY_TYPE = "std_msgs/msg/Float64MultiArray"
-"""The type of every AOPE message (aope_interfaces_py.codec gives the layouts)."""
+"""The type of every AOPE message (aope_interfaces_py.codec gives the layouts); topics of other types are of the
+kinds of aope_interfaces_py.topic_kinds, which says how each kind is stamped, checked and read."""
 CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
 
 # leaf names
@@ -78,6 +80,11 @@ def agent_node_name(agent: AgentId) -> str:
 def is_answer_topic(name: str) -> bool:
     """Whether `name` is an agent's answers topic (Topics.action) of any instance namespace."""
     return any(name.endswith(f"/{AOPE_NAMESPACE}/{agent_node_name(agent)}/{_ACTION}") for agent in AgentId)
+
+
+def is_clock_topic(name: str) -> bool:
+    """Whether `name` is the /clock topic (Topics.clock) of any instance namespace."""
+    return name.endswith(f"/{_CLOCK}")
 
 
 @dataclass(frozen=True)

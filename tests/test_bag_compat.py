@@ -17,7 +17,7 @@ import pytest
 from aope_agents.policies.registry import resolve
 from aope_interfaces_py.agents import AgentId
 from aope_sim_node.recording.bag_episodes import read_episodes
-from aope_sim_node.recording.bag_episodes import orders_from_bag
+from aope_sim_node.recording.replay_data import orders_from_bag
 from aope_sim_node.sim.orders import load_orders
 from aope_trainer.data.collector import Collector, CollectorConfig
 from aope_trainer.data.dataset import Dataset, read_dataset

@@ -17,14 +17,9 @@ from rosbags.typesys import Stores, get_typestore
 
 from aope_agents.policies.registry import resolve
 from aope_interfaces_py import codec
-from aope_sim_node.recording.bag_writer import (
-    BagFileWriter,
-    OfferedQos,
-    TopicSpec,
-    message_definition,
-    type_hash,
-    write_bag_metadata,
-)
+from aope_sim_node.recording.bag_writer import BagFileWriter
+from aope_sim_node.recording.ros_interfaces import message_definition, type_hash
+from aope_sim_node.recording.rosbag2_metadata import OfferedQos, TopicSpec, write_bag_metadata
 from aope_sim_node.recording.bag_reader import read_bag
 from aope_trainer.data.collector import Collector, CollectorConfig
 

@@ -13,7 +13,8 @@ from aope_agents.policies.registry import resolve
 from mcap.reader import make_reader
 
 from aope_interfaces_py.topics import Topics
-from aope_sim_node.recording.bag_episodes import orders_from_bag, read_episodes, write_replay_data
+from aope_sim_node.recording.bag_episodes import read_episodes
+from aope_sim_node.recording.replay_data import orders_from_bag, write_replay_data
 from aope_sim_node.recording.bag_writer import CHUNK_CRC_FRAME, BagFileWriter
 from aope_sim_node.recording.bag_reader import BagCorruptError, bag_files, read_mcap
 from aope_sim_node.sim.orders import load_orders

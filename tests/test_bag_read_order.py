@@ -12,7 +12,8 @@ import pytest
 
 from aope_agents.policies.registry import resolve
 from aope_interfaces_py.topics import Topics
-from aope_sim_node.recording.bag_writer import BagFileWriter, TopicSpec
+from aope_sim_node.recording.bag_writer import BagFileWriter
+from aope_sim_node.recording.rosbag2_metadata import TopicSpec
 from aope_sim_node.recording.bag_episodes import read_episodes
 from aope_sim_node.recording.bag_reader import BagCorruptError, McapFile, read_bag
 from aope_trainer.data.collector import Collector, CollectorConfig, bag_topics

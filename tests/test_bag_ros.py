@@ -112,7 +112,7 @@ def test_the_composed_and_the_standalone_recorder_write_the_same_bag(bags: dict[
 @pytest.mark.parametrize("recorder", RECORDERS)
 def test_the_recorders_stamps_equal_the_headless_ones(bags: dict[str, Path], recorder: str) -> None:
     """The recorder stamps what it receives (its DecisionStamper); the headless collector stamps what it
-    simulated (wire_blocks.stamps_ns of the decisions' ticks): every message of an episode gets the same stamps."""
+    simulated (stamps.stamps_ns of the decisions' ticks): every message of an episode gets the same stamps."""
     topics = Topics("")
     recorded, headless = (_stamped(bags[name], {t.name for t in topics.all()} - set(topics.per_episode()))
                           for name in (recorder, "headless"))

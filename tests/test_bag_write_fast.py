@@ -19,17 +19,13 @@ from aope_interfaces_py import codec
 from aope_interfaces_py.agents import CLOCK_PERIOD_TICKS, AgentId
 from aope_interfaces_py.topics import Topics
 from aope_sim_node.sim import _core
-from aope_sim_node.recording.bag_writer import BagFileWriter, OfferedQos, TopicSpec, write_bag_metadata
+from aope_sim_node.recording.bag_writer import BagFileWriter
+from aope_sim_node.recording.rosbag2_metadata import OfferedQos, TopicSpec, write_bag_metadata
 from aope_sim_node.recording.bag_episodes import read_episodes
 from aope_sim_node.sim.simulator import VecSimulator
 from aope_sim_node.sim.orders import OrderSet
-from aope_sim_node.recording.wire_blocks import (
-    BlockEncoder,
-    clock_ticks,
-    encode_block,
-    episode_clock_ticks,
-    layout_for,
-)
+from aope_sim_node.recording.stamps import clock_ticks, episode_clock_ticks
+from aope_sim_node.recording.wire_blocks import BlockEncoder, encode_block, layout_for
 from aope_trainer.data.collector import EpisodeBagWriter, EpisodeBatch, simulate_batch
 from tests.test_bag_conformance import independent_readings
 

@@ -14,8 +14,10 @@ from aope_agents.rollout.episode import run_episode
 from aope_agents.policies.registry import resolve
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 from aope_interfaces_py.topics import Topics
-from aope_sim_node.recording.bag_writer import BagError, BagFileWriter
-from aope_sim_node.recording.bag_episodes import orders_from_bag, read_episodes
+from aope_sim_node.recording.bag_writer import BagFileWriter
+from aope_sim_node.recording.errors import BagError
+from aope_sim_node.recording.bag_episodes import read_episodes
+from aope_sim_node.recording.replay_data import orders_from_bag
 from aope_sim_node.recording.bag_reader import read_bag
 from aope_sim_node.sim.simulator import Simulator
 from aope_sim_node.sim.orders import OrderSet

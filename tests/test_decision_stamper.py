@@ -1,4 +1,4 @@
-"""The recorder's DecisionStamper (compiled core) against the stamp rule of wire_blocks.decision_ticks, on real
+"""The recorder's DecisionStamper (compiled core) against the stamp rule of stamps.decision_ticks, on real
 codec messages: requests, answers and applied decisions of interleaved episodes, late answers, messages it must
 leave to the caller, and the per-size blocks it hands to the bag writer."""
 
@@ -9,7 +9,8 @@ import pytest
 
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import OBS_DIMS, AgentId
-from aope_sim_node.recording.wire_blocks import DecisionStamper, LayoutCache, decision_ticks
+from aope_interfaces_py.wire_layout import LayoutCache
+from aope_sim_node.recording.stamps import DecisionStamper, decision_ticks
 from aope_sim_node.sim import _core
 
 RUN = 3

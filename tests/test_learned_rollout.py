@@ -15,7 +15,8 @@ from aope_agents.deploy.launch import main as launch_main
 from aope_agents.policies.registry import resolve
 from aope_agents.rollout.episode import run_episode
 from aope_interfaces_py.agents import AGENT_NAMES
-from aope_sim_node.recording.bag_episodes import REPLAY_METADATA, read_episodes
+from aope_sim_node.recording.bag_episodes import read_episodes
+from aope_sim_node.recording.replay_data import REPLAY_METADATA
 from aope_sim_node.recording.bag_reader import read_bag
 from aope_sim_node.sim.orders import OrderSet, load_orders
 from aope_sim_node.sim.simulator import Simulator

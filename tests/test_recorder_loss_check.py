@@ -4,6 +4,7 @@ with the episode ends' counts of what the simulator sent and received (/clock ov
 from __future__ import annotations
 
 
+from aope_interfaces_py.topic_kinds import CLOCK
 from aope_sim_node.recording.recorder import LossCheck, recording_incomplete
 
 A, B = (7, 0, 1), (7, 1, 2)
@@ -11,7 +12,7 @@ NO_UID = (-1, -1, -1)
 
 
 def test_interleaved_episodes_are_counted_per_uid() -> None:
-    check = LossCheck("/clock")
+    check = LossCheck({"/clock": CLOCK})
     check.count("/aope/sim/applied", 6, [(A, 2), (B, 1), (A, 1), (B, 1)])  # one message without a uid
     check.count("/aope/sim/applied", 1, [(B, 1)])
     assert check.recorded == {(A, "/aope/sim/applied"): 3, (B, "/aope/sim/applied"): 3}
@@ -19,7 +20,7 @@ def test_interleaved_episodes_are_counted_per_uid() -> None:
 
 
 def test_the_report_names_each_topic_with_losses() -> None:
-    check = LossCheck("/clock")
+    check = LossCheck({"/clock": CLOCK})
     check.count("/aope/sim/applied", 2, [(A, 2)])
     check.count("/clock", 4, [])
     check.episode_end(A, {"/aope/sim/applied": 3, "/clock": 5})
@@ -29,7 +30,7 @@ def test_the_report_names_each_topic_with_losses() -> None:
 
 
 def test_a_complete_recording_reports_no_loss() -> None:
-    check = LossCheck("/clock")
+    check = LossCheck({"/clock": CLOCK})
     check.count("/aope/sim/episode_end", 2, [(A, 1), (B, 1)])
     check.episode_end(A, {"/aope/sim/episode_end": 1})
     check.episode_end(B, {"/aope/sim/episode_end": 1})
@@ -39,7 +40,7 @@ def test_a_complete_recording_reports_no_loss() -> None:
 def test_an_episode_whose_end_is_missing_is_reported_unfinished() -> None:
     """Its end message held its counts, so only its other messages tell of it: a start, or (a recording begun
     mid-episode) any decision."""
-    check = LossCheck("/clock")
+    check = LossCheck({"/clock": CLOCK})
     check.count("/aope/sim/episode_start", 1, [(A, 1)])
     check.count("/aope/pc/request", 3, [(B, 3)])
     check.count("/aope/sim/episode_end", 1, [(A, 1)])
@@ -57,7 +58,7 @@ def test_answers_the_simulator_received_are_checked_too() -> None:
     end = EpisodeEndMsg(run=7, episode=0, seed=1, t_end=9, makespan_s=0.9, decisions={"FR": 1, "PC": 2, "PR1": 0,
                         "PR2": 0}, rejected=dict.fromkeys(REJECT_REASONS, 0), duplicates=0, resent=0,
                         published={"/aope/pc/request": 2}, received={"/aope/pc/action": 2})
-    check = LossCheck("/clock")
+    check = LossCheck({"/clock": CLOCK})
     check.count("/aope/pc/request", 2, [(A, 2)])
     check.count("/aope/pc/action", 1, [(A, 1)])
     check.episode_end(A, end.message_counts())

@@ -15,16 +15,17 @@ from aope_agents.rollout.episode import run_episode
 from aope_interfaces_py.agents import AgentId
 from aope_interfaces_py.domain import claim_domain_id
 from aope_interfaces_py.topics import Topics
-from aope_sim_node.recording.bag_episodes import (
+from aope_sim_node.recording.bag_episodes import read_episodes
+from aope_sim_node.recording.replay_data import (
     LOCATIONS_ATTACHMENT,
     ORDERS_ATTACHMENT,
     REPLAY_METADATA,
-    read_episodes,
     replay_metadata,
 )
 from aope_sim_node.recording.bag_reader import read_bag
-from aope_sim_node.recording.bag_writer import BagError, BagFileWriter
-from aope_sim_node.recording.wire_blocks import parse_layout
+from aope_sim_node.recording.bag_writer import BagFileWriter
+from aope_sim_node.recording.errors import BagError
+from aope_interfaces_py.wire_layout import parse_layout
 from aope_sim_node.sim.orders import load_orders
 from aope_sim_node.sim.simulator import Simulator
 from aope_trainer.data.collector import Collector, CollectorConfig, bag_topics

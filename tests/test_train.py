@@ -20,7 +20,7 @@ import torch
 from mcap.reader import make_reader
 
 from aope_agents.learned.checkpoint import read_checkpoint
-from aope_sim_node.recording.bag_episodes import REPLAY_METADATA
+from aope_sim_node.recording.replay_data import REPLAY_METADATA
 from aope_sim_node.sim.orders import load_orders
 from aope_sim_node.sim.simulator import Dimensions
 from aope_trainer.data.dataset import read_dataset

@@ -23,45 +23,31 @@ from pathlib import Path
 from typing import TypeVar
 
 import functools
-import re
-import tempfile
 import threading
 
 import numpy as np
 
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import AGENT_NAMES, FRAME_SCALE, OBS_DIMS, AgentId
-from aope_interfaces_py.topics import CLOCK_TYPE, FLOAT64_MULTI_ARRAY_TYPE, is_answer_topic
-from aope_sim_node.recording.bag_writer import BagError, BagFileWriter
+from aope_interfaces_py.topic_kinds import Counted, TopicKind, topic_kind
+from aope_sim_node.recording.errors import BagError
 from aope_sim_node.recording.bag_reader import ChunkBlocks, McapFile, bag_files, stream_mcap
-from aope_sim_node.sim.orders import OrderSet, load_orders
-from aope_sim_node.recording.wire_blocks import DecodedGroup, LayoutCache, decode_block
+from aope_interfaces_py.wire_layout import LayoutCache
+from aope_sim_node.recording.wire_blocks import DecodedGroup, decode_block
 
 __all__ = [
-    "LOCATIONS_ATTACHMENT",
-    "ORDERS_ATTACHMENT",
     "RECORDER_METADATA",
-    "REPLAY_METADATA",
     "AppliedColumns",
     "BagEpisodes",
     "DecisionColumns",
     "EpisodeRecord",
     "RequestColumns",
-    "orders_from_bag",
     "read_episodes",
-    "replay_metadata",
     "select_rows",
-    "write_replay_data",
 ]
 
 RECORDER_METADATA = "aope.recorder"
 """MCAP Metadata record in which the recorder reports its no-loss check (lost_messages, per-topic counts)."""
-REPLAY_METADATA = "aope"
-"""MCAP Metadata record with what re-simulating the bag's episodes needs besides its messages. A recorder writes it
-before the first episode (with the order data) and again, with the run's seeds and policies, when the bag is
-finished: the last one counts."""
-ORDERS_ATTACHMENT = "orders.csv"
-LOCATIONS_ATTACHMENT = "locations.csv"
 
 Uid = tuple[int, int, int]
 """(run, episode, seed)"""
@@ -201,36 +187,40 @@ class BagEpisodes:
     def recorder_reports(self) -> list[dict[str, str]]:
         return [f.metadata[RECORDER_METADATA] for f in self.files if RECORDER_METADATA in f.metadata]
 
-    def clock_topics(self) -> set[str]:
-        return _clock_topics(self.files)
-
     def lost_messages(self) -> int:
         """Messages the simulator sent or received but the bag lacks. Per episode and topic for the topics that
         carry the episode uid (from each episode end's EpisodeEndMsg.message_counts); over the whole bag for /clock,
-        whose messages carry no uid. (A recorder also writes its own live check: recorder_reports().)"""
+        whose messages carry no uid (topic_kinds.Counted). (A recorder also writes its own live check:
+        recorder_reports().)"""
         lost = 0
-        clock_topics = self.clock_topics()
-        clocks_expected: dict[str, int] = {}
+        kinds = _topic_kinds(self.files)
+        per_bag: dict[str, int] = {}
         for episode in self.episodes:
             if episode.end is None:
                 continue
             for topic, expected in episode.end.message_counts().items():
-                if _is_clock(topic, clock_topics):
-                    clocks_expected[topic] = clocks_expected.get(topic, 0) + expected
-                else:
+                counted = kinds.get(topic, topic_kind(topic)).counted
+                if counted is Counted.PER_BAG:
+                    per_bag[topic] = per_bag.get(topic, 0) + expected
+                elif counted is Counted.PER_EPISODE:
                     lost += max(0, expected - episode.topic_counts.get(topic, 0))
-        for topic, expected in clocks_expected.items():
+        for topic, expected in per_bag.items():
             lost += max(0, expected - self.topic_counts.get(topic, 0))
         return lost
 
 
-def _clock_topics(files: list[McapFile]) -> set[str]:
-    return {c.topic for f in files for i, c in f.channels.items() if f.topic_type(i) == CLOCK_TYPE}
+def _channel_kind(file: McapFile, channel_id: int) -> TopicKind:
+    """The kind of a channel's topic (topic_kinds); BagError for a type of no kind."""
+    try:
+        return topic_kind(file.channels[channel_id].topic, file.topic_type(channel_id))
+    except ValueError as error:
+        raise BagError(f"{file.path}: {error}: not an AOPE bag") from None
 
 
-def _is_clock(topic: str, clock_topics: set[str]) -> bool:
-    """Whether an episode end's count is of /clock (whose messages carry no uid), also when the bag has no channel."""
-    return topic in clock_topics or topic.endswith("/clock")
+def _topic_kinds(files: list[McapFile]) -> dict[str, TopicKind]:
+    """The kind of every topic of the files' channels."""
+    return {channel.topic: _channel_kind(file, channel_id) for file in files
+            for channel_id, channel in file.channels.items()}
 
 
 EpisodeOf = Callable[[Uid], EpisodeRecord]
@@ -292,12 +282,9 @@ class _ChunkDecoder:
         pieces = []
         for channel_id, block in blocks:
             topic = file.channels[channel_id].topic
-            message_type = file.topic_type(channel_id)
-            if message_type == CLOCK_TYPE:
+            if not _channel_kind(file, channel_id).decoded:  # /clock, diagnostics, markers: counted only
                 pieces.append(_Piece(topic, "", len(block.log_times)))
                 continue
-            if message_type != FLOAT64_MULTI_ARRAY_TYPE:
-                raise BagError(f"{file.path}: topic {topic} has type {message_type!r}: not an AOPE bag")
             try:
                 groups = self._groups(block.payloads)
             except codec.CodecError as error:
@@ -319,7 +306,7 @@ class _ChunkDecoder:
         heads = payloads[:, : len(layout.prefix)].view("<u4")  # the prefix is whole words: 4× fewer comparisons
         values = payloads[:, len(layout.prefix) :].view("<f8")
         if np.all(heads == heads[0]) and np.all(values[:, 0] == values[0, 0]):  # one version (the codec checks it)
-            first = codec.decode_any(layout.ros_message(values[0]))
+            first = codec.decode_layout(layout, values[0])
             return [DecodedGroup(layout, np.arange(len(payloads)), values, first)]
         return decode_block(payloads)
 
@@ -354,7 +341,7 @@ def _piece(topic: str, group: DecodedGroup) -> _Piece:
     kind = group.first.KIND
     piece = _Piece(topic, kind, len(group.rows))
     if kind in _DECODED_KINDS:
-        piece.messages = [codec.decode_any(group.layout.ros_message(values)) for values in group.values]
+        piece.messages = [codec.decode_layout(group.layout, values) for values in group.values]
     for name in _SCALAR_FIELDS.get(kind, ()):
         column = group.values[:, group.layout.columns(name).start]
         piece.columns[name] = column.astype(np.float64 if name == "log_prob" else np.int64)
@@ -574,14 +561,14 @@ def read_episodes(path: str | Path, *, salvage: bool = False, threads: int = 2,
     pieces: list[_Piece] = []
     for file_path in bag_files(path):
         file, chunks = stream_mcap(file_path, _ChunkDecoder(), salvage=salvage, threads=threads,
-                                   skip=_is_answer_or_clock if skip_answers else None)
+                                   skip=_skipped_by_training if skip_answers else None)
         files.append(file)
         pieces.extend(piece for chunk in chunks for piece in chunk)
     topic_counts = {channel.topic: 0 for file in files for channel in file.channels.values()}
     if skip_answers:
         for file in files:
             for channel_id, count in file.indexed_counts.items():
-                if _is_answer_or_clock(file, channel_id):
+                if _skipped_by_training(file, channel_id):
                     topic_counts[file.channels[channel_id].topic] += count
     by_kind: dict[str, list[_Piece]] = {}
     for piece in pieces:
@@ -611,10 +598,11 @@ def read_episodes(path: str | Path, *, salvage: bool = False, threads: int = 2,
             for uid, count in _key_counts(_Pool(by_kind["action"]).uids()):
                 episode(uid).actions = count  # type: ignore[arg-type]
         requests = _attach_requests(by_kind.pop("decision_request", []), episode, threads)
-        clock_topics = _clock_topics(files)
+        kinds = _topic_kinds(files)
 
         def counted(topic: str) -> bool:
-            return not _is_clock(topic, clock_topics) and not (skip_answers and is_answer_topic(topic))
+            kind = kinds.get(topic, topic_kind(topic))
+            return kind.counted is Counted.PER_EPISODE and not (skip_answers and not kind.training)
 
         for record in episodes.values():
             _check(record, counted)
@@ -633,8 +621,9 @@ def read_episodes(path: str | Path, *, salvage: bool = False, threads: int = 2,
     )
 
 
-def _is_answer_or_clock(file: McapFile, channel_id: int) -> bool:
-    return file.topic_type(channel_id) == CLOCK_TYPE or is_answer_topic(file.channels[channel_id].topic)
+def _skipped_by_training(file: McapFile, channel_id: int) -> bool:
+    """The skip rule of read_episodes(skip_answers=True): the channels whose kind training does not read."""
+    return not _channel_kind(file, channel_id).training
 
 
 def _count_topics(pieces: list[_Piece], episode: EpisodeOf) -> None:
@@ -742,50 +731,3 @@ def _check(record: EpisodeRecord, counted: Callable[[str], bool]) -> None:
         requests = record.requests.get(agent)
         if rows.any() and (requests is None or not np.array_equal(requests.k, applied.k[rows])):
             problems.append(f"{agent.name}: requests missing for some applied decisions")
-
-
-# --- replay data: what a renderer needs to re-simulate the recorded episodes -------------------------------------
-
-
-def replay_metadata(orders: OrderSet | None, values: dict[str, str]) -> dict[str, str]:
-    """The REPLAY_METADATA record: wire_version, the orders id, sha256 and t_ofs (when the order data is attached)
-    and the caller's values (run, seeds, policies, sim_version, ...)."""
-    metadata = {"wire_version": str(codec.WIRE_VERSION)}
-    if orders is not None:
-        metadata.update({"orders": orders.name, "orders_sha256": orders.sha256, "t_ofs": repr(orders.t_ofs),
-                         "n_ship": str(orders.n_ship), "n_type": str(orders.n_type), "n_items": str(orders.n_items)})
-    return metadata | values
-
-
-def write_replay_data(writer: BagFileWriter, orders: OrderSet | None, values: dict[str, str]) -> None:
-    """Attach the order data (CSV in the authors' format, storage locations) and write the REPLAY_METADATA record
-    (replay_metadata). Written before the first episode, so that a bag cut short still has them; the applied
-    actions and each episode's seed are in its messages (its start message comes first)."""
-    if orders is not None:
-        writer.attach(ORDERS_ATTACHMENT, "text/csv", orders.csv_text().encode())
-        writer.attach(LOCATIONS_ATTACHMENT, "text/csv", orders.locations_text().encode())
-    writer.add_metadata(REPLAY_METADATA, replay_metadata(orders, values))
-
-
-def orders_from_bag(file: McapFile) -> OrderSet:
-    """The order set a bag file was recorded with, rebuilt from its attachments and checked against its sha256
-    (the last REPLAY_METADATA record's: a recorder writes one before the first episode and a fuller one at the
-    end, which names no order set when the episodes were of another one). A bag cut short has only the first:
-    re-simulate an episode with it when its start message's orders_sha256 is the same."""
-    metadata = file.metadata.get(REPLAY_METADATA)
-    if (metadata is None or "orders_sha256" not in metadata or ORDERS_ATTACHMENT not in file.attachments
-            or LOCATIONS_ATTACHMENT not in file.attachments):
-        raise BagError(f"{file.path}: no order data attached (record {REPLAY_METADATA!r} and "
-                       f"{ORDERS_ATTACHMENT}/{LOCATIONS_ATTACHMENT})")
-    name = re.sub(r"[^A-Za-z0-9_.-]", "_", metadata.get("orders", "orders"))
-    with tempfile.TemporaryDirectory() as directory:
-        orders_path = Path(directory) / f"{name}.csv"
-        locations_path = Path(directory) / "locations.csv"
-        orders_path.write_bytes(file.attachments[ORDERS_ATTACHMENT])
-        locations_path.write_bytes(file.attachments[LOCATIONS_ATTACHMENT])
-        orders = load_orders(str(orders_path), locations=locations_path, t_ofs=float(metadata["t_ofs"]))
-    if orders.sha256 != metadata.get("orders_sha256"):
-        raise BagError(f"{file.path}: attached order data has sha256 {orders.sha256}, the bag says "
-                       f"{metadata.get('orders_sha256')}")
-    return OrderSet(metadata.get("orders", orders.name), orders.ship_ids, orders.type_ids, orders.need,
-                    orders.locations, orders.t_ofs)

@@ -36,14 +36,14 @@ from mcap.opcode import Opcode
 from mcap.records import Attachment, Channel, ChunkIndex, Footer, Header, Metadata, Schema, Statistics
 
 from aope_sim_node.recording.bag_writer import (
-    BAG_METADATA_FILE,
     CHUNK_CRC_FRAME,
     CHUNK_CRC_MAGIC,
     CRC_FRAME_LIBRARIES,
     MCAP_MAGIC,
     MESSAGE_HEADER_BYTES,
-    BagError,
 )
+from aope_sim_node.recording.errors import BagError
+from aope_sim_node.recording.rosbag2_metadata import BAG_METADATA_FILE
 
 __all__ = ["BagCorruptError", "ChannelFilter", "ChunkBlocks", "McapFile", "MessageBlock", "bag_files", "read_bag",
            "read_mcap", "stream_mcap"]

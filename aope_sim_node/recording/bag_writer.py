@@ -1,18 +1,16 @@
-"""rosbag2-conformant MCAP bag directories, written fast for our fixed message layouts (no ROS import).
+"""The .mcap files of our bags: rosbag2-conformant, written fast for our fixed message layouts (no ROS import).
 
 What rosbag2's MCAP storage writes, and therefore what this writer writes (../shared/STACK.md):
-  * header profile `ros2`; one `ros2msg` schema per type whose data is the .msg text with its dependencies
-    appended after a line of 80 '=' (read from <prefix>/share/<pkg>/msg/<Type>.msg); `cdr` messages;
-  * channel metadata `offered_qos_profiles` (YAML, rosbag2 format 9) and `topic_type_hash` (RIHS01, from
-    <prefix>/share/<pkg>/msg/<Type>.json);
+  * header profile `ros2`; one `ros2msg` schema per type (recording.ros_interfaces.message_definition); `cdr`
+    messages;
+  * channel metadata `offered_qos_profiles` and `topic_type_hash` (recording.rosbag2_metadata, ros_interfaces);
   * a Metadata record `rosbag2` holding `serialized_metadata` (the file's rosbag2 metadata as YAML);
   * zstd-compressed chunks, each followed by its message indexes. A chunk's compressed data is one zstd frame
     followed by a zstd skippable frame (which zstd decoders pass over) holding the CRC-32 of that frame: damage
     is found by a pass over the compressed bytes (~7 % of the records) instead of an XXH64 content checksum over
     all records; the chunk's own CRC-32 field (of the records) is 0, "not computed";
   * a summary (with its CRC) of schemas, channels, statistics, chunk, attachment and metadata indexes and
-    summary offsets; and `metadata.yaml` (version 9) in the directory, which may list several .mcap files (one per
-    collector worker).
+    summary offsets. The directory's `metadata.yaml` is rosbag2_metadata.write_bag_metadata's.
 
 Speed: training writes a bag of ~40k decisions per iteration, so messages are taken as blocks of equal-size CDR
 payloads per channel. Inside a chunk, messages are grouped by channel (MCAP does not require log-time order within
@@ -21,24 +19,22 @@ write_records only notes how to build its records, and the pool thread that comp
 first, in a buffer of its own (cache-warm, and in parallel with the caller, which goes on to the next chunk without
 waiting: such chunks hold no memory until they are built, so they queue up freely).
 
-Salvage: EpisodeChunks lays the recorder's bursts and the collector's batches out so that every chunk ends with an
-episode's end (or holds only the one in flight): a file cut short keeps every episode that ended before the cut.
+Salvage: recording.chunking.EpisodeChunks lays the recorder's bursts and the collector's batches out so that every
+chunk ends with an episode's end (or holds only the one in flight): a file cut short keeps every episode that ended
+before the cut.
 The file is buffered (1 MiB) and chunks wait in the compression pool, so what a process killed with SIGKILL leaves
 is what flush() made it hand to the OS (with fsync=True, to the disk as well): the recorder flushes after each
 burst that holds an episode's end, before that end is reported.
 
 Time: this module never reads a clock. Callers pass log_time/publish_time in ns, computed from sim ticks by the
-one rule of aope_sim_node.recording.wire_blocks.stamps_ns (aope_interfaces_py.agents.tick_to_ns of the sim tick).
+one rule of aope_sim_node.recording.stamps.stamps_ns (aope_interfaces_py.agents.tick_to_ns of the sim tick).
 """
 
 from __future__ import annotations
 
 import functools
-import json
 import os
-import re
 import struct
-import sys
 import threading
 import zlib
 from collections import deque
@@ -50,7 +46,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 import zstandard
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
@@ -70,36 +65,29 @@ from mcap.records import (
 )
 from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
 
+from aope_sim_node.recording.chunking import CHUNK_BYTES
+from aope_sim_node.recording.errors import BagError
+from aope_sim_node.recording.ros_interfaces import message_definition, type_hash
+from aope_sim_node.recording.rosbag2_metadata import (
+    ROS_DISTRO,
+    ROSBAG2_METADATA_RECORD,
+    BagFileInfo,
+    TopicSpec,
+    bag_metadata_yaml,
+)
 from aope_sim_node.sim import _core
 
 __all__ = [
-    "BAG_METADATA_FILE",
-    "EPISODE_BODY",
-    "EPISODE_END",
-    "EPISODE_START",
+    "CHUNK_CRC_FRAME",
+    "CHUNK_CRC_MAGIC",
+    "CRC_FRAME_LIBRARIES",
+    "LIBRARY",
     "MCAP_MAGIC",
     "MESSAGE_HEADER_BYTES",
-    "ROSBAG2_VERSION",
-    "ROS_DISTRO",
-    "BagError",
-    "BagFileInfo",
     "BagFileWriter",
-    "EpisodeChunks",
-    "EpisodePart",
-    "EpisodeUid",
-    "OfferedQos",
-    "TopicSpec",
-    "bag_metadata",
-    "message_definition",
-    "type_hash",
-    "write_bag_metadata",
 ]
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
-ROSBAG2_VERSION = 9
-ROS_DISTRO = "jazzy"
-BAG_METADATA_FILE = "metadata.yaml"
-ROSBAG2_METADATA_RECORD = "rosbag2"
 LIBRARY = "aope-bag/2"
 """The Header's library of our files; from version 2 on, every zstd chunk ends with its CHUNK_CRC_FRAME."""
 CRC_FRAME_LIBRARIES = ("aope-bag/2",)
@@ -110,234 +98,6 @@ CHUNK_CRC_FRAME = struct.Struct("<III")
 """The zstd skippable frame that ends a chunk's compressed data: magic CHUNK_CRC_MAGIC, content size 4, and the
 CRC-32 of the compressed bytes before it."""
 CHUNK_CRC_MAGIC = 0x184D2A5A
-
-_DEFINITION_SEPARATOR = "=" * 80
-_PRIMITIVES = frozenset(
-    "bool byte char float32 float64 int8 uint8 int16 uint16 int32 uint32 int64 uint64 string wstring".split()
-)
-_INFINITE_DURATION = {"sec": 9223372036, "nsec": 854775807}
-"""How rosbag2 writes an infinite (unset) QoS duration."""
-
-
-class BagError(Exception):
-    """Base of every bag writing or reading error; the message names the file."""
-
-
-# --- message definitions and type hashes, from the installed interface packages --------------------------------
-
-
-def _share_dirs() -> list[Path]:
-    prefixes = [Path(sys.prefix)] + [Path(p) for p in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p]
-    return [prefix / "share" for prefix in prefixes]
-
-
-def _interface_file(type_name: str, suffix: str) -> Path:
-    package, kind, name = _split_type(type_name)
-    for share in _share_dirs():
-        candidate = share / package / kind / f"{name}{suffix}"
-        if candidate.is_file():
-            return candidate
-    searched = ", ".join(str(s) for s in _share_dirs())
-    raise BagError(f"interface {type_name}: no {package}/{kind}/{name}{suffix} under {searched}")
-
-
-def _split_type(type_name: str) -> tuple[str, str, str]:
-    parts = type_name.split("/")
-    if len(parts) == 2:
-        return parts[0], "msg", parts[1]
-    if len(parts) == 3:
-        return parts[0], parts[1], parts[2]
-    raise BagError(f"interface type {type_name!r}: expected 'pkg/msg/Type' or 'pkg/Type'")
-
-
-def _field_dependencies(text: str, package: str) -> set[str]:
-    """The non-primitive field types of a .msg text, as 'pkg/Type' (rosbag2's dependency naming)."""
-    dependencies = set()
-    for line in text.splitlines():
-        tokens = line.split("#", 1)[0].split()
-        if not tokens:
-            continue
-        base = re.sub(r"\[.*\]$", "", tokens[0]).split("<=")[0]
-        if base in _PRIMITIVES:
-            continue
-        dependencies.add(base if "/" in base else f"{package}/{base}")
-    return dependencies
-
-
-@functools.lru_cache(maxsize=None)
-def message_definition(type_name: str) -> str:
-    """The ros2msg schema text rosbag2 stores: the type's .msg text, then each dependency (depth first, sorted,
-    once) after a line of 80 '=' and 'MSG: pkg/Type'."""
-    seen: set[str] = set()
-
-    def full_text(name: str) -> str:
-        text = _interface_file(name, ".msg").read_text()
-        result = text
-        for dependency in sorted(_field_dependencies(text, _split_type(name)[0])):
-            if dependency not in seen:
-                seen.add(dependency)
-                result += f"\n{_DEFINITION_SEPARATOR}\nMSG: {dependency}\n" + full_text(dependency)
-        return result
-
-    return full_text(type_name)
-
-
-@functools.lru_cache(maxsize=None)
-def type_hash(type_name: str) -> str:
-    """The type's RIHS01 hash: the first entry of type_hashes in <pkg>/msg/<Type>.json."""
-    path = _interface_file(type_name, ".json")
-    try:
-        return str(json.loads(path.read_text())["type_hashes"][0]["hash_string"])
-    except (ValueError, KeyError, IndexError) as error:
-        raise BagError(f"{path}: no type_hashes[0].hash_string ({error})") from None
-
-
-# --- topics and QoS --------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class OfferedQos:
-    """A publisher's QoS as rosbag2 records it (durations are always written as infinite)."""
-
-    reliability: str = "reliable"
-    """'reliable' | 'best_effort'"""
-    durability: str = "volatile"
-    """'volatile' | 'transient_local'"""
-    history: str = "keep_last"
-    """'keep_last' | 'keep_all'"""
-    depth: int = 10
-
-    def __post_init__(self) -> None:
-        for name, allowed in (
-            ("reliability", ("reliable", "best_effort")),
-            ("durability", ("volatile", "transient_local")),
-            ("history", ("keep_last", "keep_all")),
-        ):
-            if getattr(self, name) not in allowed:
-                raise BagError(f"OfferedQos.{name}: expected one of {allowed}, got {getattr(self, name)!r}")
-        if self.depth < 0:
-            raise BagError(f"OfferedQos.depth: expected >= 0, got {self.depth}")
-
-    @classmethod
-    def from_profile(cls, profile: Any) -> OfferedQos:
-        """From an rclpy QoSProfile (read by attribute, so this module needs no rclpy import)."""
-        return cls(
-            reliability=profile.reliability.name.lower(),
-            durability=profile.durability.name.lower(),
-            history=profile.history.name.lower(),
-            depth=int(profile.depth),
-        )
-
-    @functools.lru_cache(maxsize=None)  # noqa: B019 - frozen, hashable and few
-    def yaml(self) -> str:
-        """The channel metadata value: a YAML list holding this profile."""
-        return _dump_yaml([self.as_rosbag2()])
-
-    def as_rosbag2(self) -> dict[str, object]:
-        return {
-            "history": self.history,
-            "depth": self.depth,
-            "reliability": self.reliability,
-            "durability": self.durability,
-            "deadline": dict(_INFINITE_DURATION),
-            "lifespan": dict(_INFINITE_DURATION),
-            "liveliness": "automatic",
-            "liveliness_lease_duration": dict(_INFINITE_DURATION),
-            "avoid_ros_namespace_conventions": False,
-        }
-
-
-@dataclass(frozen=True)
-class TopicSpec:
-    """One recorded topic: name, ROS type ('pkg/msg/Type') and the QoS its publisher offers."""
-
-    name: str
-    type: str
-    qos: OfferedQos = OfferedQos()
-
-
-@dataclass
-class BagFileInfo:
-    """What metadata.yaml says about one written .mcap file (picklable: collector workers return it)."""
-
-    path: str
-    """File name relative to the bag directory."""
-    topics: list[TopicSpec]
-    message_counts: dict[str, int]
-    start_ns: int = 0
-    end_ns: int = 0
-
-    @property
-    def message_count(self) -> int:
-        return sum(self.message_counts.values())
-
-
-def _topic_entry(topic: TopicSpec, count: int) -> dict[str, object]:
-    return {
-        "topic_metadata": {
-            "name": topic.name,
-            "type": topic.type,
-            "serialization_format": MessageEncoding.CDR,
-            "offered_qos_profiles": [topic.qos.as_rosbag2()],
-            "type_description_hash": type_hash(topic.type),
-        },
-        "message_count": count,
-    }
-
-
-def bag_metadata(files: Sequence[BagFileInfo], custom_data: Mapping[str, str] | None = None) -> dict[str, object]:
-    """The rosbag2 `rosbag2_bagfile_information` mapping (format 9) for a bag made of these files."""
-    topics: dict[str, TopicSpec] = {}
-    counts: dict[str, int] = {}
-    for info in files:
-        for topic in info.topics:
-            known = topics.setdefault(topic.name, topic)
-            if known.type != topic.type:
-                raise BagError(f"{info.path}: topic {topic.name} has type {topic.type}, other files {known.type}")
-            counts[topic.name] = counts.get(topic.name, 0) + info.message_counts.get(topic.name, 0)
-    nonempty = [info for info in files if info.message_count]
-    start = min((info.start_ns for info in nonempty), default=0)
-    end = max((info.end_ns for info in nonempty), default=0)
-    return {
-        "version": ROSBAG2_VERSION,
-        "storage_identifier": "mcap",
-        "duration": {"nanoseconds": end - start},
-        "starting_time": {"nanoseconds_since_epoch": start},
-        "message_count": sum(counts.values()),
-        "topics_with_message_count": [_topic_entry(topic, counts[name]) for name, topic in topics.items()],
-        "compression_format": "",
-        "compression_mode": "",
-        "relative_file_paths": [info.path for info in files],
-        "files": [
-            {
-                "path": info.path,
-                "starting_time": {"nanoseconds_since_epoch": info.start_ns},
-                "duration": {"nanoseconds": info.end_ns - info.start_ns},
-                "message_count": info.message_count,
-            }
-            for info in files
-        ],
-        "custom_data": dict(custom_data or {}),
-        "ros_distro": ROS_DISTRO,
-    }
-
-
-_YAML_DUMPER = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
-
-
-def _dump_yaml(value: object) -> str:
-    return yaml.dump(value, Dumper=_YAML_DUMPER, sort_keys=False, default_flow_style=False)
-
-
-def write_bag_metadata(
-    directory: str | os.PathLike[str], files: Sequence[BagFileInfo], custom_data: Mapping[str, str] | None = None
-) -> Path:
-    """Write <directory>/metadata.yaml (atomically: a reader never sees half a file)."""
-    path = Path(directory) / BAG_METADATA_FILE
-    temporary = path.with_suffix(".yaml.tmp")
-    temporary.write_text(_dump_yaml({"rosbag2_bagfile_information": bag_metadata(files, custom_data)}))
-    temporary.replace(path)
-    return path
 
 
 # --- the .mcap file writer ---------------------------------------------------------------------------------------
@@ -462,7 +222,7 @@ class BagFileWriter:
         path: str | os.PathLike[str],
         *,
         zstd_level: int = 1,
-        chunk_bytes: int = 4 << 20,
+        chunk_bytes: int = CHUNK_BYTES,
         compression_threads: int = 2,
         library: str = LIBRARY,
         fsync: bool = False,
@@ -656,11 +416,11 @@ class BagFileWriter:
             self._flush_chunk()
             # dumped while the last chunks compress, and again if one of them is left out
             expected = self._info_once_written()
-            serialized = _dump_yaml(bag_metadata([expected]))
+            serialized = bag_metadata_yaml([expected])
             self._drain_chunks()
             failure, self._failed_build = self._failed_build, None
             if self.info() != expected:
-                serialized = _dump_yaml(bag_metadata([self.info()]))
+                serialized = bag_metadata_yaml([self.info()])
             self.add_metadata(ROSBAG2_METADATA_RECORD, {"serialized_metadata": serialized, "ros_distro": ROS_DISTRO})
             self._emit_record(DataEnd(data_section_crc=0))
             self._write_summary()
@@ -885,62 +645,3 @@ class BagFileWriter:
         self._emit_record(Footer(summary_start=summary_start, summary_offset_start=summary_offset_start,
                                  summary_crc=crc))
         self._emit(MCAP_MAGIC)
-
-
-# --- chunks by episode -------------------------------------------------------------------------------------------
-
-EpisodeUid = tuple[int, int, int]
-"""(run, episode, seed): the uid every episode message carries."""
-EpisodePart = int
-EPISODE_START: EpisodePart = 0
-EPISODE_BODY: EpisodePart = 1
-EPISODE_END: EpisodePart = 2
-
-
-class EpisodeChunks:
-    """Lays a writer's messages out by episode, so that a file cut anywhere (a crash, a full disk) loses only the
-    episode in flight: the salvage reader keeps every chunk before the damage, and every episode whose end lies in
-    one of them has all its messages there.
-
-    Both bag writers (the recorder's bursts, the collector's batches) queue their writes here — closures that write
-    blocks of one episode's messages (or of none) — and write() does them: first those of no episode, then
-    episode by episode in uid order, each as its start (which carries its seed, orders and policies: what
-    re-simulating it needs, ahead of all its other messages), a chunk of the messages a reader may skip (answers
-    and /clock: read_episodes(skip_answers=True) then need not decompress it), its other messages and its end,
-    after which the chunk ends (so the next episode begins a chunk of its own). A caller that writes several
-    episodes at once (the collector's lockstep batch) may give them all one uid: they then share their chunks, and
-    a cut loses them together."""
-
-    def __init__(self, writer: BagFileWriter) -> None:
-        self.writer = writer
-        self._shared: list[Callable[[], None]] = []
-        self._episodes: dict[EpisodeUid, list[tuple[EpisodePart, bool, Callable[[], None]]]] = {}
-
-    def add(self, uid: EpisodeUid | None, write: Callable[[], None], *, part: EpisodePart = EPISODE_BODY,
-            skippable: bool = False) -> None:
-        """Queue a write of messages of episode `uid` (None: of no episode); part EPISODE_END is its end."""
-        if uid is None:
-            self._shared.append(write)
-        else:
-            self._episodes.setdefault(uid, []).append((part, skippable, write))
-
-    def write(self) -> None:
-        """Do the queued writes (see the class docstring)."""
-        shared, episodes, self._shared, self._episodes = self._shared, self._episodes, [], {}
-        for write in shared:
-            write()
-        for uid in sorted(episodes):
-            writes = episodes[uid]
-            for write in [write for part, skip, write in writes if part == EPISODE_START and not skip]:
-                write()
-            skippable = [write for _, skip, write in writes if skip]
-            if skippable:
-                self.writer.end_chunk()
-                for write in skippable:
-                    write()
-                self.writer.end_chunk()
-            for _, _, write in sorted((entry for entry in writes if not entry[1] and entry[0] != EPISODE_START),
-                                      key=lambda entry: entry[0]):
-                write()
-            if any(part == EPISODE_END for part, _, _ in writes):
-                self.writer.end_chunk()

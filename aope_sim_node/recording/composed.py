@@ -34,7 +34,7 @@ from rclpy.signals import SignalHandlerOptions
 
 from aope_interfaces_py.param_fields import ConfigError
 from aope_interfaces_py.params import end_process, init_ros
-from aope_sim_node.recording.bag_writer import BagError
+from aope_sim_node.recording.errors import BagError
 from aope_sim_node.ros.node import EXIT_CONFIG, SimNode
 from aope_sim_node.sim.orders import OrderDataError
 from aope_sim_node.recording.recorder import (

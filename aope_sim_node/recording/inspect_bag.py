@@ -24,7 +24,7 @@ from typing import Any
 
 from aope_interfaces_py import codec
 from aope_interfaces_py.cli import check_output_file, silence_closed_stdout
-from aope_sim_node.recording.bag_writer import BagError
+from aope_sim_node.recording.errors import BagError
 from aope_sim_node.recording.bag_episodes import BagEpisodes, read_episodes
 
 __all__ = ["bag_report", "main"]

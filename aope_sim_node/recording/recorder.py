@@ -13,11 +13,11 @@ taking them in bursts every poll_period_s (the reader queues are 1000 deep per t
 recorded round trips less). Composed with the simulator in one process (aope_sim_node.recording.composed, what
 launch.sh --record runs), it gets the per-decision topics through deliver() instead of subscriptions, and
 records them the same way, in bursts every 0.5 s (ComposedRecorderConfig). Stamps follow the bags' one rule
-(aope_sim_node.recording.wire_blocks.stamps_ns): the sim tick at which the simulator sent the message — the decision's
+(aope_sim_node.recording.stamps.stamps_ns): the sim tick at which the simulator sent the message — the decision's
 tick for requests, answers and applied decisions, 0 for an episode start, t_end for its end, the value of a
 /clock message, and the last /clock for the rest. The per-message work on the decisions (recognising the
 layout, reading the uid, stamping, pairing an answer with its request, grouping a burst by message size) runs in
-the compiled core, wire_blocks.DecisionStamper, without the GIL: the simulator's thread of the composed recorder
+the compiled core, stamps.DecisionStamper, without the GIL: the simulator's thread of the composed recorder
 goes on meanwhile. Each burst is written episode by episode (bag_writer.EpisodeChunks), so that a bag cut short
 keeps every episode that ended before the cut.
 
@@ -49,6 +49,7 @@ bag holds its episodes whole, and what else came since the bag before (announcem
 from __future__ import annotations
 
 import functools
+import importlib
 import json
 import os
 import resource
@@ -68,35 +69,27 @@ from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
-from rosgraph_msgs.msg import Clock as ClockMsg
 
 from aope_interfaces_py import codec
-from aope_interfaces_py.agents import AGENT_NAMES, tick_to_ns
+from aope_interfaces_py.agents import AGENT_NAMES
 from aope_interfaces_py.cli import check_output_directory
 from aope_interfaces_py.domain import announce_recorder
 from aope_interfaces_py.param_fields import ConfigError, config_field
 from aope_interfaces_py.params import declare_config, init_ros
 from aope_interfaces_py.qos import LATCHED_QOS, PROFILES
-from aope_interfaces_py.topics import AOPE_NAMESPACE, CLOCK_TYPE, RECORDER_NODE, Topics, is_answer_topic
-from aope_sim_node.recording.bag_writer import (
-    EPISODE_BODY,
-    EPISODE_END,
-    EPISODE_START,
-    BagError,
-    BagFileWriter,
-    EpisodeChunks,
-    OfferedQos,
-    TopicSpec,
-    write_bag_metadata,
-)
-from aope_sim_node.recording.bag_episodes import (
-    RECORDER_METADATA,
-    REPLAY_METADATA,
-    replay_metadata,
-    write_replay_data,
-)
+from aope_interfaces_py.topic_kinds import ANSWERS, Counted, Stamp, TopicKind, topic_kind
+from aope_interfaces_py.topics import FLOAT64_MULTI_ARRAY_TYPE, AOPE_NAMESPACE, RECORDER_NODE, Topics
+from aope_interfaces_py.topics import TopicSpec as NamedTopic
+from aope_sim_node.recording.bag_writer import BagFileWriter
+from aope_sim_node.recording.chunking import CHUNK_BYTES, EPISODE_BODY, EPISODE_END, EPISODE_START, EpisodeChunks
+from aope_sim_node.recording.errors import BagError
+from aope_sim_node.recording.rosbag2_metadata import OfferedQos, TopicSpec, write_bag_metadata
+from aope_sim_node.recording.bag_episodes import RECORDER_METADATA
+from aope_sim_node.recording.replay_data import REPLAY_METADATA, replay_metadata, write_replay_data
 from aope_sim_node.sim.orders import OrderDataError, OrderSet, load_orders
-from aope_sim_node.recording.wire_blocks import CLOCK_MESSAGE_BYTES, DecisionStamper, LayoutCache, decode_block
+from aope_interfaces_py.wire_layout import CLOCK_MESSAGE_BYTES, LayoutCache, stamp_ns_of
+from aope_sim_node.recording.stamps import DecisionStamper, stamps_ns, ticks_of
+from aope_sim_node.recording.wire_blocks import decode_block
 
 __all__ = ["EXIT_CONFIG", "EXIT_LOST", "ComposedRecorderConfig", "LossCheck", "RecorderConfig", "RecorderNode",
            "StopFlag", "main", "recording_incomplete", "spin_until_drained"]
@@ -122,15 +115,33 @@ class RecorderConfig:
     orders: str = config_field("", "order set of the run, attached to the bag for replay ('' = none): LM | HM | ...")
     locations: str = config_field("", "storage-location file, for orders:=PATH.csv")
     zstd_level: int = config_field(1, "zstd level of the chunks", minimum=-7, maximum=19)
-    chunk_bytes: int = config_field(1 << 20, "uncompressed bytes per chunk", minimum=4096)
+    chunk_bytes: int = config_field(CHUNK_BYTES, "uncompressed bytes per chunk", minimum=4096)
     poll_period_s: float = config_field(0.1, "sleep between bursts of taking the waiting messages (the reader "
                                         "queues hold 1000 per topic)", minimum=0.0, maximum=0.5)
     drain_s: float = config_field(0.3, "after SIGINT/SIGTERM, stop once no message came for this long", minimum=0.0)
     drain_max_s: float = config_field(5.0, "after SIGINT/SIGTERM, stop after this long in any case", minimum=0.0)
+    extra_topics: str = config_field("", "more topics to record, 'NAME=pkg/msg/Type' separated by ',': of the types "
+                                     "of aope_interfaces_py.topic_kinds (e.g. /diagnostics=diagnostic_msgs/msg/"
+                                     "DiagnosticArray), subscribed with the 'episode' QoS")
 
     def __post_init__(self) -> None:
         if not self.output:
             raise ConfigError("parameter 'output' is required: the bag directory to write")
+        self.extra_topic_specs()
+
+    def extra_topic_specs(self) -> tuple[NamedTopic, ...]:
+        """The extra_topics (ConfigError names a malformed entry or a type of no topic kind)."""
+        specs = []
+        for entry in filter(None, (part.strip() for part in self.extra_topics.split(","))):
+            name, equals, type_name = entry.partition("=")
+            if not equals or not name.startswith("/") or type_name.count("/") != 2:
+                raise ConfigError(f"parameter 'extra_topics': {entry!r} is not 'NAME=pkg/msg/Type'")
+            try:
+                topic_kind(name, type_name)
+            except ValueError as error:
+                raise ConfigError(f"parameter 'extra_topics': {error}") from None
+            specs.append(NamedTopic(name, type_name, "episode"))
+        return tuple(specs)
 
     def load_orders(self) -> OrderSet | None:
         if not self.orders:
@@ -155,10 +166,12 @@ class ComposedRecorderConfig(RecorderConfig):
 
 class LossCheck:
     """Recorded messages per (episode uid, topic) against what each episode end says the simulator sent and received
-    in the episode (codec.EpisodeEndMsg.message_counts; /clock over the whole recording)."""
+    in the episode (codec.EpisodeEndMsg.message_counts), for the topics whose kind is counted per episode; over the
+    whole recording for those counted per bag (/clock: topic_kinds.Counted)."""
 
-    def __init__(self, clock_topic: str) -> None:
-        self.clock_topic = clock_topic
+    def __init__(self, kinds: dict[str, TopicKind]) -> None:
+        self.kinds = kinds
+        """the kind of each recorded topic"""
         self.recorded: dict[tuple[Uid, str], int] = {}
         self.totals: dict[str, int] = {}
         self.expected: dict[Uid, dict[str, int]] = {}
@@ -179,29 +192,35 @@ class LossCheck:
         self.expected[uid] = expected
 
     def whole(self, uid: Uid) -> bool:
-        """Whether every message of the ended episode `uid` that its end counts is recorded (/clock aside: its
-        messages carry no uid)."""
+        """Whether every message of the ended episode `uid` that its end counts per episode is recorded (/clock
+        aside: its messages carry no uid)."""
         return all(self.recorded.get((uid, topic), 0) >= count for topic, count in self.expected[uid].items()
-                   if topic != self.clock_topic)
+                   if self._counted(topic) is Counted.PER_EPISODE)
+
+    def _counted(self, topic: str) -> Counted:
+        kind = self.kinds.get(topic)
+        return (topic_kind(topic) if kind is None else kind).counted
 
     def report(self) -> dict[str, str]:
         """lost_messages, episodes_checked, episodes_unfinished (recorded in part, but no end recorded: stopped
         mid-episode, or the end was lost — which no counts can tell) and, per topic with losses,
         'expected/recorded'."""
         lost: dict[str, tuple[int, int]] = {}
-        clocks_expected = 0
+        per_bag: dict[str, int] = {}
         for uid, expected in self.expected.items():
             for topic, count in expected.items():
-                if topic == self.clock_topic:
-                    clocks_expected += count
+                counted = self._counted(topic)
+                if counted is Counted.PER_BAG:
+                    per_bag[topic] = per_bag.get(topic, 0) + count
                     continue
                 recorded = self.recorded.get((uid, topic), 0)
-                if recorded < count:
+                if counted is Counted.PER_EPISODE and recorded < count:
                     before = lost.get(topic, (0, 0))
                     lost[topic] = (before[0] + count, before[1] + recorded)
-        clocks_recorded = self.totals.get(self.clock_topic, 0)
-        if clocks_recorded < clocks_expected:
-            lost[self.clock_topic] = (clocks_expected, clocks_recorded)
+        for topic, expected_total in per_bag.items():
+            recorded_total = self.totals.get(topic, 0)
+            if recorded_total < expected_total:
+                lost[topic] = (expected_total, recorded_total)
         report = {
             "lost_messages": str(sum(expected - recorded for expected, recorded in lost.values())),
             "episodes_checked": str(len(self.expected)),
@@ -209,6 +228,12 @@ class LossCheck:
         }
         report.update({f"lost.{topic}": f"{expected}/{recorded}" for topic, (expected, recorded) in lost.items()})
         return report
+
+
+def _message_class(type_name: str) -> Any:
+    """The Python message class of a ROS type 'pkg/msg/Type'."""
+    package, kind, name = type_name.split("/")
+    return getattr(importlib.import_module(f"{package}.{kind}"), name)
 
 
 def recording_incomplete(report: dict[str, str]) -> int:
@@ -249,7 +274,10 @@ class RecorderNode(Node):
         self._channels: dict[str, int] = {}
         self._topic_subscriptions: dict[str, Any] = {}
         self._in_process = frozenset(in_process_topics)
-        self._waiting: dict[str, deque[bytes]] = {spec.name: deque() for spec in self.topics.all()}
+        self._specs = (*self.topics.all(), *self.config.extra_topic_specs())
+        self._kinds = {spec.name: topic_kind(spec.name, spec.type_name) for spec in self._specs}
+        """the kind of each topic recorded (aope_interfaces_py.topic_kinds: how it is stamped and checked)"""
+        self._waiting: dict[str, deque[bytes]] = {spec.name: deque() for spec in self._specs}
         """Per topic, messages handed over in-process or taken by the executor, for the next burst (deques:
         appends and pops are atomic, so deliver() may run on any thread)."""
         self._held: dict[str, list[tuple[bytes, float]]] = {}
@@ -274,7 +302,7 @@ class RecorderNode(Node):
         self.directory = directory
         self.writer = BagFileWriter(directory / f"{directory.name}_0.mcap", zstd_level=self.config.zstd_level,
                                     chunk_bytes=self.config.chunk_bytes, fsync=True).start()
-        for spec in self.topics.all():
+        for spec in self._specs:
             self._channels[spec.name] = self.writer.add_topic(
                 TopicSpec(spec.name, spec.type_name, OfferedQos.from_profile(PROFILES[spec.qos])))
         # the order data first, on disk before any episode: a bag cut short can still be re-simulated
@@ -282,7 +310,7 @@ class RecorderNode(Node):
         self.writer.flush()
         self._unreported: list[Uid] = []
         """the episodes whose end was recorded, not yet reported as in the file (_report_recorded)"""
-        self.loss = LossCheck(self.topics.clock)
+        self.loss = LossCheck(self._kinds)
         self._starts: list[codec.EpisodeStartMsg] = []
         self._announced: dict[str, dict[str, dict[str, str]]] = {}
         """agent → policy id → its provenance ({"policy_id"} and, for a policy read from files, "spec", "path"),
@@ -310,8 +338,8 @@ class RecorderNode(Node):
 
     def _subscribe(self) -> None:
         float_array = codec.message_types()[0]
-        for spec in self.topics.all():
-            message_type = ClockMsg if spec.type_name == CLOCK_TYPE else float_array
+        for spec in self._specs:
+            message_type = float_array if spec.type_name == FLOAT64_MULTI_ARRAY_TYPE else _message_class(spec.type_name)
             profile = PROFILES[spec.qos]
             if spec.name in self._in_process:
                 continue
@@ -418,10 +446,11 @@ class RecorderNode(Node):
         block. `taken_s`: when each message was first taken, to hold back an answer whose request is not in yet
         (None: hold nothing)."""
         self.last_message_s = time.monotonic()
-        clock = topic == self.topics.clock
-        stamped = self._stamper.stamp(messages, learn=not clock)
+        kind = self._kinds[topic]
+        wire = kind.stamp is Stamp.WIRE
+        stamped = self._stamper.stamp(messages, learn=wire)
         ticks, uid_runs = stamped.ticks, stamped.uid_runs
-        if taken_s is not None and is_answer_topic(topic):
+        if taken_s is not None and kind is ANSWERS:
             hold = (ticks < 0) & (self.last_message_s - taken_s < _ANSWER_HOLD_S)
             hold[stamped.unstamped] = False
             if hold.any():
@@ -436,7 +465,7 @@ class RecorderNode(Node):
             rows[stamped.unstamped] = False
             codes[rows] = np.repeat(np.arange(1, len(uid_runs) + 1), [count for _, count in uid_runs])
             uids += [uid for uid, _ in uid_runs]
-        if not clock:
+        if wire:
             for row in stamped.unstamped:  # episode starts and ends, announcements, malformed messages
                 episode = self._episode_message(messages[row])
                 if episode is not None:
@@ -445,19 +474,20 @@ class RecorderNode(Node):
                     codes[row] = len(uids)
                     uids.append(uid)
         part = {self.topics.episode_start: EPISODE_START, self.topics.episode_end: EPISODE_END}.get(topic, EPISODE_BODY)
-        skippable = clock or is_answer_topic(topic)
         for payloads, rows in stamped.blocks:
-            if clock:
+            if kind.stamp is Stamp.CLOCK:
                 ticks[rows], codes[rows], uids = self._clock_episodes(payloads)
-            block_ticks = ticks[rows]
-            stamps = np.where(block_ticks >= 0, block_ticks * tick_to_ns(1), self._clock_ns).astype(np.uint64)
+            if kind.stamp is Stamp.HEADER and payloads.shape[1] >= CLOCK_MESSAGE_BYTES:
+                stamps = stamp_ns_of(payloads).astype(np.uint64)
+            else:
+                stamps = stamps_ns(ticks[rows], self._clock_ns)
             block_codes = codes[rows]
             present = np.unique(block_codes).tolist()
             for code in present:
                 members = slice(None) if len(present) == 1 else block_codes == code
                 chunks.add(uids[code], functools.partial(self.writer.write_block, self._channels[topic],
                                                          stamps[members], stamps[members], payloads[members],
-                                                         handed_over=True), part=part, skippable=skippable)
+                                                         handed_over=True), part=part, kind=kind)
         self.loss.count(topic, len(messages), uid_runs)
 
     def _clock_episodes(self, payloads: np.ndarray) -> tuple[np.ndarray | int, np.ndarray | int, list[Uid | None]]:
@@ -468,7 +498,7 @@ class RecorderNode(Node):
         clock_ticks = self._clock_ticks(payloads)
         if isinstance(clock_ticks, int):
             return clock_ticks, 0, [None]
-        values = clock_ticks * tick_to_ns(1)
+        values = stamps_ns(clock_ticks).astype(np.int64)
         positions = np.full(len(values), self._clock_position, np.int64)
         """per clock, its episode's index in _episode_starts (−1: none known)"""
         for drop in np.flatnonzero(values < np.concatenate([[previous_ns], values[:-1]])).tolist():
@@ -481,11 +511,9 @@ class RecorderNode(Node):
     def _clock_ticks(self, payloads: np.ndarray) -> np.ndarray | int:
         if payloads.shape[1] != CLOCK_MESSAGE_BYTES:
             return -1  # not a rosgraph_msgs/Clock: recorded as it came, stamped with the last clock
-        seconds = payloads[:, 4:8].copy().view("<i4")[:, 0].astype(np.int64)
-        nanoseconds = payloads[:, 8:12].copy().view("<u4")[:, 0].astype(np.int64)
-        clock_ns = seconds * 1_000_000_000 + nanoseconds
+        clock_ns = stamp_ns_of(payloads)
         self._clock_ns = int(clock_ns[-1])
-        return clock_ns // tick_to_ns(1)
+        return ticks_of(clock_ns)
 
     def _episode_message(self, data: bytes) -> tuple[Uid, int] | None:
         """The uid and tick of an episode start (0) or end (t_end), whose contents are kept; None for anything
@@ -495,18 +523,18 @@ class RecorderNode(Node):
             (group,) = decode_block(np.frombuffer(data, np.uint8)[None], self._layouts)
             kind = group.layout.text("msg")
             if kind == "episode_start":
-                start = codec.decode(group.layout.ros_message(group.values[0]), codec.EpisodeStartMsg)
+                start = codec.decode_layout(group.layout, group.values[0], codec.EpisodeStartMsg)
                 self._starts.append(start)
                 uid = (start.run, start.episode, start.seed)
                 self._episode_starts.append(uid)
                 return uid, 0
             if kind == "policy_info":
-                info = codec.decode(group.layout.ros_message(group.values[0]), codec.PolicyInfoMsg)
+                info = codec.decode_layout(group.layout, group.values[0], codec.PolicyInfoMsg)
                 self._announced.setdefault(AGENT_NAMES[info.agent], {})[info.policy] = {"policy_id": info.policy,
                                                                                         **info.source}
                 return None
             if kind == "episode_end":
-                end = codec.decode(group.layout.ros_message(group.values[0]), codec.EpisodeEndMsg)
+                end = codec.decode_layout(group.layout, group.values[0], codec.EpisodeEndMsg)
                 uid = (end.run, end.episode, end.seed)
                 self.loss.episode_end(uid, end.message_counts())
                 self._unreported.append(uid)

@@ -244,18 +244,21 @@ def fill_float64_payloads(out: npt.NDArray[np.uint8], payload_template: bytes,
 
 class DecisionStamper:
     """The recorder's per-message work on requests, answers and applied decisions
-    (aope_sim_node.recording.wire_blocks.DecisionStamper wraps it): match each message against the registered layouts, read
+    (aope_sim_node.recording.stamps.DecisionStamper wraps it): match each message against the registered layouts, read
     its episode uid and stamp it with its decision's sim tick — the frame, or 0 for reset_agent's decisions
     k < reset_decisions; an answer the tick of its request, pending or among the recently applied ones (two
     generations of APPLIED_GENERATION decisions), else −1. The GIL is released while it matches, stamps and copies."""
 
     APPLIED_GENERATION: ClassVar[int]
 
-    def __init__(self, reset_agent: int, reset_decisions: int, wire_version: float) -> None: ...
-    def add_layout(self, message_bytes: int, prefix: bytes, mask: bytes, kind: int, offsets: dict[str, int]) -> None:
+    def __init__(self, reset_agent: int, reset_decisions: int, wire_version: float,
+                 columns: dict[int, dict[str, int]]) -> None:
+        """columns: per kind (0 request, 1 action, 2 applied), the column in the float64 data of each field read:
+        wire_version, run, episode, seed, k, and agent and frame but for answers."""
+    def add_layout(self, message_bytes: int, prefix: bytes, mask: bytes, kind: int) -> None:
         """Register a validated Float64MultiArray layout of message_bytes: its CDR prefix compared under mask (0 on
-        padding), kind 0 request, 1 action, 2 applied, and the byte offset of each double read: wire_version,
-        run, episode, seed, k, and agent and frame but for answers. ValueError for an inconsistent layout."""
+        padding) and kind 0 request, 1 action, 2 applied; each field's offset is the prefix length + 8 × its
+        column. ValueError for an inconsistent layout."""
     def clear_layouts(self) -> None:
         """Forget every registered layout (pending requests are kept)."""
     def stamp(self, messages: list[bytes], unknown_ok: bool) -> tuple[Any, ...]:

@@ -364,36 +364,27 @@ void fill_message_headers(py::array out, int channel_id, int64_t first_sequence,
 }
 
 
-aope::DecisionLayout decision_layout(size_t message_bytes, const py::bytes& prefix, const py::bytes& mask, int kind,
-                                     const py::dict& offsets) {
-    aope::DecisionLayout layout;
-    layout.message_bytes = message_bytes;
-    const std::string prefix_bytes = prefix, mask_bytes = mask;
-    if (prefix_bytes.size() != mask_bytes.size() || prefix_bytes.size() > message_bytes)
-        throw std::invalid_argument("DecisionStamper.add_layout: prefix and mask must be equally long, within the "
-                                    "message");
-    if (kind < 0 || kind > 2)
-        throw std::invalid_argument("DecisionStamper.add_layout: kind must be 0 (request), 1 (action) or "
-                                    "2 (applied), got " + std::to_string(kind));
-    layout.kind = static_cast<aope::DecisionKind>(kind);
-    for (size_t i = 0; i < prefix_bytes.size(); ++i) {
-        layout.mask.push_back(uint8_t(mask_bytes[i]));
-        layout.prefix.push_back(uint8_t(prefix_bytes[i]) & layout.mask.back());
+// DecisionStamper(columns=...): {kind: {field: column}} for kinds 0 (request), 1 (action) and 2 (applied).
+std::array<aope::DecisionColumns, 3> decision_columns(const py::dict& columns) {
+    std::array<aope::DecisionColumns, 3> result;
+    for (int kind = 0; kind < 3; ++kind) {
+        if (!columns.contains(py::int_(kind)))
+            throw std::invalid_argument("DecisionStamper: no columns of kind " + std::to_string(kind));
+        const py::dict of_kind = columns[py::int_(kind)].cast<py::dict>();
+        aope::DecisionColumns& out = result[size_t(kind)];
+        std::vector<std::pair<const char*, size_t*>> fields = {
+            {"wire_version", &out.wire_version}, {"run", &out.run}, {"episode", &out.episode}, {"seed", &out.seed},
+            {"k", &out.k}};
+        if (kind != int(aope::DecisionKind::action))
+            fields.insert(fields.end(), {{"agent", &out.agent}, {"frame", &out.frame}});
+        for (auto [name, column] : fields) {
+            if (!of_kind.contains(name))
+                throw std::invalid_argument("DecisionStamper: kind " + std::to_string(kind) + " has no column of " +
+                                            name);
+            *column = of_kind[name].cast<size_t>();
+        }
     }
-    const bool decision = layout.kind != aope::DecisionKind::action;
-    std::vector<std::pair<const char*, size_t*>> fields = {
-        {"wire_version", &layout.wire_version}, {"run", &layout.run}, {"episode", &layout.episode},
-        {"seed", &layout.seed}, {"k", &layout.k}};
-    if (decision) fields.insert(fields.end(), {{"agent", &layout.agent}, {"frame", &layout.frame}});
-    for (auto [name, offset] : fields) {
-        if (!offsets.contains(name))
-            throw std::invalid_argument(std::string("DecisionStamper.add_layout: no offset of field ") + name);
-        *offset = offsets[name].cast<size_t>();
-        if (*offset < prefix_bytes.size() || *offset + 8 > message_bytes)
-            throw std::invalid_argument(std::string("DecisionStamper.add_layout: field ") + name +
-                                        " lies outside the message's values");
-    }
-    return layout;
+    return result;
 }
 
 // DecisionStamper.stamp: the messages' uids and ticks, and their payloads as one uint8 block per message size.
@@ -666,18 +657,29 @@ Errors: invalid actions and bad arguments raise ValueError, call-order errors an
         m, "DecisionStamper",
         "The recorder's per-message work on requests, answers and applied decisions (GIL released): match each "
         "message against the registered layouts, read its uid and stamp it with its decision's sim tick "
-        "(aope_sim_node.recording.wire_blocks.decision_ticks; an answer takes its pending request's tick).")
-        .def(py::init<int64_t, int64_t, double>(), py::arg("reset_agent"), py::arg("reset_decisions"),
-             py::arg("wire_version"))
+        "(aope_sim_node.recording.stamps.decision_ticks; an answer takes its pending request's tick).")
+        .def(py::init([](int64_t reset_agent, int64_t reset_decisions, double wire_version, const py::dict& columns) {
+                 return aope::DecisionStamper(reset_agent, reset_decisions, wire_version, decision_columns(columns));
+             }),
+             py::arg("reset_agent"), py::arg("reset_decisions"), py::arg("wire_version"), py::arg("columns"),
+             "columns: {kind: {field: column}}, where each field read lies in the float64 data of the messages of "
+             "kind 0 (request), 1 (action) and 2 (applied): wire_version, run, episode, seed, k, and agent and frame "
+             "but for answers.")
         .def(
             "add_layout",
             [](aope::DecisionStamper& stamper, size_t message_bytes, const py::bytes& prefix, const py::bytes& mask,
-               int kind, const py::dict& offsets) {
-                stamper.add_layout(decision_layout(message_bytes, prefix, mask, kind, offsets));
+               int kind) {
+                if (kind < 0 || kind > 2)
+                    throw std::invalid_argument("DecisionStamper.add_layout: kind must be 0 (request), 1 (action) "
+                                                "or 2 (applied), got " + std::to_string(kind));
+                const std::string prefix_bytes = prefix, mask_bytes = mask;
+                stamper.add_layout(message_bytes, std::vector<uint8_t>(prefix_bytes.begin(), prefix_bytes.end()),
+                                   std::vector<uint8_t>(mask_bytes.begin(), mask_bytes.end()),
+                                   static_cast<aope::DecisionKind>(kind));
             },
-            py::arg("message_bytes"), py::arg("prefix"), py::arg("mask"), py::arg("kind"), py::arg("offsets"),
-            "Register a validated layout: kind 0 request, 1 action, 2 applied; offsets: the byte offset of each of "
-            "wire_version, run, episode, seed, k (and agent, frame but for answers) in the message.")
+            py::arg("message_bytes"), py::arg("prefix"), py::arg("mask"), py::arg("kind"),
+            "Register a validated layout of kind 0 request, 1 action, 2 applied: its CDR prefix (the bytes before "
+            "the data) and the mask of its significant bytes; the fields' offsets follow from the columns.")
         .def("clear_layouts", &aope::DecisionStamper::clear_layouts, "Forget every registered layout.")
         .def("stamp", &stamp_messages, py::arg("messages"), py::arg("unknown_ok"),
              "Stamp a list of CDR messages (bytes). Returns (ticks int64 [n], python_rows, blocks, uid_runs): "

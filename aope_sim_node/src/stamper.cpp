@@ -3,6 +3,8 @@
 #include <cmath>
 #include <cstring>
 #include <initializer_list>
+#include <stdexcept>
+#include <string>
 #include <utility>
 
 namespace aope {
@@ -30,11 +32,33 @@ size_t DecisionStamper::KeyHash::operator()(const Key& key) const {
     return static_cast<size_t>(hash ^ (hash >> 29));
 }
 
-DecisionStamper::DecisionStamper(int64_t reset_agent, int64_t reset_decisions, double wire_version)
-    : reset_agent_(reset_agent), reset_decisions_(reset_decisions), wire_version_(wire_version) {}
+DecisionStamper::DecisionStamper(int64_t reset_agent, int64_t reset_decisions, double wire_version,
+                                 std::array<DecisionColumns, 3> columns)
+    : reset_agent_(reset_agent), reset_decisions_(reset_decisions), wire_version_(wire_version), columns_(columns) {}
 
-void DecisionStamper::add_layout(DecisionLayout layout) {
-    layouts_[layout.message_bytes].push_back(std::move(layout));
+void DecisionStamper::add_layout(size_t message_bytes, const std::vector<uint8_t>& prefix,
+                                 const std::vector<uint8_t>& mask, DecisionKind kind) {
+    if (prefix.size() != mask.size() || prefix.size() > message_bytes)
+        throw std::invalid_argument("DecisionStamper.add_layout: prefix and mask must be equally long, within the "
+                                    "message");
+    DecisionLayout layout;
+    layout.message_bytes = message_bytes;
+    layout.kind = kind;
+    layout.mask = mask;
+    for (size_t i = 0; i < prefix.size(); ++i) layout.prefix.push_back(prefix[i] & mask[i]);
+    const DecisionColumns& columns = columns_[static_cast<size_t>(kind)];
+    std::vector<std::pair<size_t, size_t*>> fields = {
+        {columns.wire_version, &layout.wire_version}, {columns.run, &layout.run}, {columns.episode, &layout.episode},
+        {columns.seed, &layout.seed}, {columns.k, &layout.k}};
+    if (kind != DecisionKind::action) fields.insert(fields.end(), {{columns.agent, &layout.agent},
+                                                                   {columns.frame, &layout.frame}});
+    for (auto [column, offset] : fields) {
+        *offset = prefix.size() + 8 * column;
+        if (*offset + 8 > message_bytes)
+            throw std::invalid_argument("DecisionStamper.add_layout: column " + std::to_string(column) +
+                                        " lies outside the message's " + std::to_string(message_bytes) + " bytes");
+    }
+    layouts_[message_bytes].push_back(std::move(layout));
 }
 
 const DecisionLayout* DecisionStamper::match(const uint8_t* data, size_t size) const {

@@ -1,7 +1,9 @@
 // The recorder's per-message work on the decision messages (requests, answers, applied decisions): recognise each
 // message's layout among those registered, read its episode uid and decision fields, and stamp it with the sim
-// tick of aope_sim_node.recording.wire_blocks.decision_ticks — for an answer, the tick of its pending request. Plain C++, no
+// tick of aope_sim_node.recording.stamps.decision_ticks — for an answer, the tick of its pending request. Plain C++, no
 // Python: the binding releases the GIL while it runs, so the simulator's thread of a composed recorder goes on.
+// What it knows of the byte layout comes from Python: the columns of the fields it reads at construction (from the
+// codec's WIRE_FIELDS), each layout's CDR prefix when it is registered (aope_interfaces_py.wire_layout).
 #pragma once
 
 #include <array>
@@ -13,6 +15,13 @@
 namespace aope {
 
 enum class DecisionKind : int { request = 0, action = 1, applied = 2 };
+
+// Where the fields read lie in a message's float64 data (column indices), for one kind: agent and frame are read of
+// requests and applied decisions only.
+struct DecisionColumns {
+    size_t wire_version = 0, run = 0, episode = 0, seed = 0, k = 0;
+    size_t agent = 0, frame = 0;
+};
 
 // A Float64MultiArray layout the Python side parsed and validated: the CDR prefix (header, dims, data length)
 // compared under a mask that is 0 on padding bytes, and the byte offsets of the doubles read.
@@ -27,10 +36,15 @@ struct DecisionLayout {
 
 class DecisionStamper {
 public:
-    // The tick rule's exception: `reset_agent`'s decisions k < reset_decisions happen at tick 0.
-    DecisionStamper(int64_t reset_agent, int64_t reset_decisions, double wire_version);
+    // The tick rule's exception: `reset_agent`'s decisions k < reset_decisions happen at tick 0. `columns`: per kind
+    // (request, action, applied), where its fields lie in the data.
+    DecisionStamper(int64_t reset_agent, int64_t reset_decisions, double wire_version,
+                    std::array<DecisionColumns, 3> columns);
 
-    void add_layout(DecisionLayout layout);
+    // Register a validated layout of `kind`: its CDR prefix (the bytes before the data) and the mask of its
+    // significant bytes; std::invalid_argument when they differ in length or a field lies outside the message.
+    void add_layout(size_t message_bytes, const std::vector<uint8_t>& prefix, const std::vector<uint8_t>& mask,
+                    DecisionKind kind);
     void clear_layouts() { layouts_.clear(); }
 
     // The registered layout of one message, or nullptr (unknown, or of another wire version).
@@ -55,6 +69,7 @@ private:
     };
     int64_t reset_agent_, reset_decisions_;
     double wire_version_;
+    std::array<DecisionColumns, 3> columns_;
     std::unordered_map<size_t, std::vector<DecisionLayout>> layouts_;  // by message size
     using Ticks = std::unordered_map<Key, int64_t, KeyHash>;
     Ticks request_ticks_;

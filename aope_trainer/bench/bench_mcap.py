@@ -45,7 +45,8 @@ import numpy as np
 from aope_agents.policies.registry import resolve
 from aope_interfaces_py.domain import claim_domain_id
 from aope_interfaces_py.topics import Topics
-from aope_sim_node.recording.bag_writer import BagFileWriter, write_bag_metadata
+from aope_sim_node.recording.bag_writer import BagFileWriter
+from aope_sim_node.recording.rosbag2_metadata import write_bag_metadata
 from aope_sim_node.recording.bag_episodes import read_episodes
 from aope_sim_node.sim.contract import episode_seeds
 from aope_sim_node.sim.simulator import VecSimulator

@@ -9,9 +9,9 @@ Policies (or learned weights inside a policy object) are handed over in memory w
 worker processes, each holding its simulators, live as long as the Collector. Episode seeds follow
 `--seed S --episodes N` → S … S+N−1, and each episode's uid is (config.run, its index in `seeds`, seed).
 
-Stamps follow aope_sim_node.recording.wire_blocks.stamps_ns: the physical sim tick of each message (its decision's tick, 0 for
+Stamps follow aope_sim_node.recording.stamps.stamps_ns: the physical sim tick of each message (its decision's tick, 0 for
 the episode start and the policy info, t_end for the episode end, the clock's own value). No clock is read. The
-/clock messages are those the simulator node publishes (wire_blocks.clock_ticks), so that a headless bag holds
+/clock messages are those the simulator node publishes (stamps.clock_ticks), so that a headless bag holds
 the messages of a ROS one.
 """
 
@@ -40,32 +40,19 @@ from aope_agents.rollout.episode import run_vec_episodes
 from aope_agents.rollout.headless import OrdersConfig
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import AGENT_NAMES, OBS_DIMS, AgentId
+from aope_interfaces_py.topic_kinds import topic_kind
 from aope_interfaces_py.topics import Topics
-from aope_sim_node.recording.bag_writer import (
-    EPISODE_END,
-    EPISODE_START,
-    BagError,
-    BagFileInfo,
-    BagFileWriter,
-    EpisodeChunks,
-    OfferedQos,
-    TopicSpec,
-    write_bag_metadata,
-)
-from aope_sim_node.recording.bag_episodes import write_replay_data
+from aope_sim_node.recording.bag_writer import BagFileWriter
+from aope_sim_node.recording.chunking import CHUNK_BYTES, EPISODE_END, EPISODE_START, EpisodeChunks
+from aope_sim_node.recording.errors import BagError
+from aope_sim_node.recording.rosbag2_metadata import BagFileInfo, OfferedQos, TopicSpec, write_bag_metadata
+from aope_sim_node.recording.replay_data import write_replay_data
 from aope_sim_node.sim.contract import EpisodeEnd, episode_line, episode_seeds
 from aope_sim_node.sim.simulator import VecSimulator
 from aope_sim_node.sim.orders import OrderSet
 from aope_trainer.data.ray_workers import RayPool
-from aope_sim_node.recording.wire_blocks import (
-    BlockEncoder,
-    decision_ticks,
-    encode_block,
-    encode_clocks,
-    episode_clock_ticks,
-    layout_for,
-    stamps_ns,
-)
+from aope_sim_node.recording.stamps import decision_ticks, encode_clocks, episode_clock_ticks, stamps_ns
+from aope_sim_node.recording.wire_blocks import encode_block, encoder_for, layout_for
 from aope_interfaces_py.cli import check_output_directory, option, parse_config, stop_signals_held
 
 __all__ = [
@@ -108,7 +95,7 @@ class CollectorConfig(OrdersConfig):
     workers: int = option(1, help="worker processes, one .mcap file each (1 = collect in this process)")
     lockstep: int = option(16, help="episodes each worker steps together in one VecSimulator")
     zstd_level: int = option(1, help="zstd level of the chunks")
-    chunk_bytes: int = option(4 << 20, help="uncompressed bytes per chunk")
+    chunk_bytes: int = option(CHUNK_BYTES, help="uncompressed bytes per chunk")
     backend: str | None = option(None, help="simulator backend cpp | python (default: $AOPE_SIM_BACKEND, else cpp)")
     ray: str | None = option(None, help="the workers as Ray actors: local (a private 127.0.0.1 instance) or ADDRESS")
 
@@ -143,7 +130,9 @@ class EpisodeBagWriter:
         self.topics = topics
         self.run = run
         self.backend = backend
-        self.channels = {spec.name: writer.add_topic(spec) for spec in bag_topics(topics)}
+        specs = bag_topics(topics)
+        self.channels = {spec.name: writer.add_topic(spec) for spec in specs}
+        self.kinds = {spec.name: topic_kind(spec.name, spec.type) for spec in specs}
         self._facts = OrderFacts(orders)
         self._n_orders = orders.n_orders
 
@@ -209,12 +198,13 @@ class EpisodeBagWriter:
         group = (self.run, summaries[0]["episode"], summaries[0]["seed"])
         chunks = EpisodeChunks(self.writer)
         for agent, columns in batch.decisions.items():
-            for name, write in self._decision_writes(agent, batch.policy[agent].policy_id, columns).items():
-                chunks.add(group, write, skippable=name == "action")
+            for topic, write in self._decision_writes(agent, batch.policy[agent].policy_id, columns).items():
+                chunks.add(group, write, kind=self.kinds[topic])
         clocks, n_clocks = self._clock_ticks(batch)
         stamps = stamps_ns(clocks)
-        chunks.add(group, functools.partial(self.writer.write_block, self.channels[self.topics.clock], stamps, stamps,
-                                            encode_clocks(clocks)), skippable=True)
+        clock = self.topics.clock
+        chunks.add(group, functools.partial(self.writer.write_block, self.channels[clock], stamps, stamps,
+                                            encode_clocks(clocks)), kind=self.kinds[clock])
         chunks.add(group, functools.partial(
             self.write_messages, self.topics.episode_start, [0] * len(summaries),
             [self.episode_start(s["episode"], s["seed"], batch.policy) for s in summaries]), part=EPISODE_START)
@@ -253,37 +243,19 @@ class EpisodeBagWriter:
 
     def _decision_writes(self, agent: AgentId, policy_id: str, steps: dict[str, np.ndarray]
                          ) -> dict[str, Callable[[], None]]:
-        """write_decisions' three blocks, "request", "action" and "applied", each written when called."""
+        """write_decisions' three blocks, by topic (request, action and applied), each written when called."""
         n = len(steps["k"])
         if n == 0:
             return {}
         order = np.lexsort((steps["k"], steps["episode"]))
         stamps = stamps_ns(decision_ticks(np.full(n, agent), steps["k"], steps["frame"]))[order]
         # float64 once: the three topics share these columns (BlockEncoder would convert them for each)
-        floats = {name: np.ascontiguousarray(column, dtype=np.float64) for name, column in steps.items()}
-        uid = {"run": self.run, "episode": floats["episode"], "seed": floats["seed"], "k": floats["k"],
-               "agent": int(agent)}
-        first = {name: value[0] for name, value in steps.items()}
-        request = codec.DecisionRequestMsg(
-            run=self.run, episode=first["episode"], seed=first["seed"], k=first["k"], agent=agent,
-            conveyor=first["conveyor"], frame=first["frame"], attempt=0, observation=first["observation"],
-            mask=first["mask"], rule_features=first.get("rule_features"),
-        )
-        request_columns = {**uid, "conveyor": floats["conveyor"], "frame": floats["frame"], "attempt": 0,
-                           "observation": floats["observation"], "mask": floats["mask"]}
-        if "rule_features" in floats:
-            request_columns["rule_features"] = floats["rule_features"]
-        action = codec.ActionMsg(run=self.run, episode=first["episode"], seed=first["seed"], k=first["k"],
-                                 agent=agent, action=first["action"], log_prob=first["log_prob"], policy=policy_id)
-        applied = codec.DecisionAppliedMsg(
-            run=self.run, episode=first["episode"], seed=first["seed"], k=first["k"], agent=agent,
-            conveyor=first["conveyor"], frame=first["frame"], action=first["action"], log_prob=first["log_prob"],
-            global_state=first["global_state"], policy=policy_id,
-        )
-        answer = {"action": floats["action"], "log_prob": floats["log_prob"]}
+        columns: dict[str, Any] = {name: np.ascontiguousarray(column, dtype=np.float64)
+                                   for name, column in steps.items()}
+        columns.update(run=self.run, agent=int(agent), attempt=0)
 
-        def write(topic: str, prototype: codec.WireMessage, columns: dict[str, Any]) -> Callable[[], None]:
-            encoder = BlockEncoder(layout_for(prototype), columns)
+        def write(topic: str, message_kind: type[codec.WireMessage], **texts: str) -> Callable[[], None]:
+            encoder = encoder_for(message_kind, columns, **texts)
 
             def fill(begin: int, end: int, out: np.ndarray) -> None:
                 encoder.fill(order[begin:end], out)
@@ -291,13 +263,10 @@ class EpisodeBagWriter:
             return functools.partial(self.writer.write_records, self.channels[topic], stamps, stamps,
                                      encoder.layout.message_bytes, fill, n=n)
 
-        return {
-            "request": write(self.topics.request(agent), request, request_columns),
-            "action": write(self.topics.action(agent), action, {**uid, **answer}),
-            "applied": write(self.topics.applied, applied, {**uid, "conveyor": floats["conveyor"],
-                                                            "frame": floats["frame"], **answer,
-                                                            "global_state": floats["global_state"]}),
-        }
+        kinds = {self.topics.request(agent): (codec.DecisionRequestMsg, {}),
+                 self.topics.action(agent): (codec.ActionMsg, {"policy": policy_id}),
+                 self.topics.applied: (codec.DecisionAppliedMsg, {"policy": policy_id})}
+        return {topic: write(topic, message_kind, **texts) for topic, (message_kind, texts) in kinds.items()}
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,6 @@ import numpy as np
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import AgentId
 from aope_sim_node.recording.bag_episodes import (
-    REPLAY_METADATA,
     AppliedColumns,
     BagEpisodes,
     DecisionColumns,
@@ -36,6 +35,7 @@ from aope_sim_node.recording.bag_episodes import (
     read_episodes,
     select_rows,
 )
+from aope_sim_node.recording.replay_data import REPLAY_METADATA
 from aope_trainer.data.rewards import episodes_illr_rewards, terminal_reward
 
 __all__ = [

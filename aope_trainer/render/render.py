@@ -30,7 +30,7 @@ from aope_agents.policies.registry import resolve
 from aope_agents.rollout.headless import OrdersConfig, check_results_file, provenance
 from aope_interfaces_py.agents import TICKS_PER_S, tick_to_s
 from aope_interfaces_py.cli import check_output_directory, command_main, option
-from aope_sim_node.recording.bag_writer import BagError
+from aope_sim_node.recording.errors import BagError
 from aope_sim_node.sim.contract import SimError, episode_seeds
 from aope_sim_node.sim.orders import OrderDataError, OrderSet
 from aope_trainer.render.gantt import plot_comparison, plot_gantt, status_intervals

@@ -17,8 +17,9 @@ import numpy as np
 from aope_agents.policies.registry import JointPolicy
 from aope_agents.rollout.episode import policy_request
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
-from aope_sim_node.recording.bag_episodes import orders_from_bag, read_episodes
-from aope_sim_node.recording.bag_writer import BagError
+from aope_sim_node.recording.bag_episodes import read_episodes
+from aope_sim_node.recording.replay_data import orders_from_bag
+from aope_sim_node.recording.errors import BagError
 from aope_sim_node.sim.contract import DecisionRequest, EpisodeEnd, InvalidActionError
 from aope_sim_node.sim.orders import OrderSet
 from aope_sim_node.sim.simulator import Simulator

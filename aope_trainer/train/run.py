@@ -42,7 +42,7 @@ from aope_agents.rollout.episode import run_vec_episodes
 from aope_agents.rollout.headless import OrdersConfig, code_revision, command_line, write_json_atomic
 from aope_interfaces_py.agents import AGENT_NAMES
 from aope_interfaces_py.cli import check_output_directory, flag_of, option, parse_config, stop_signals_held
-from aope_sim_node.recording.bag_writer import BagError
+from aope_sim_node.recording.errors import BagError
 from aope_sim_node.sim.contract import SEED_LIMIT, SimError
 from aope_sim_node.sim.orders import OrderDataError, OrderSet
 from aope_sim_node.sim.simulator import Dimensions, VecSimulator
