@@ -812,46 +812,48 @@ def head_columns(cls: type[_Message]) -> dict[str, int]:
 
 
 def _fast_encoder(cls: type[_Message]) -> Callable[[Any], bytes | None]:
-    """The fast encoder of a kind whose fields after the leading numbers are arrays and texts only."""
+    """The fast encoder of a kind whose fields after the leading numbers are arrays and texts (the decision path's
+    kinds): the numbers packed at once, then the arrays' float64 bytes in wire order (a text holds no value).
+    Written as the source of one plain function from the kind's WIRE_FIELDS (a loop over the fields cost as much as
+    the rest of the encoding)."""
     names = _head_names(cls)
     rest = cls.WIRE_FIELDS[len(names) :]
     if any(spec.type not in (_Type.ARRAY, _Type.TEXT) for spec in rest):
-        raise TypeError(f"{cls.__name__}: a map field has no fast encoder")
-    head = struct.Struct(f"<{1 + len(names)}d")
-    numbers = operator.attrgetter(*names)
-    arrays = tuple((spec.name, spec.optional) for spec in rest if spec.type is _Type.ARRAY)
-    texts = tuple(spec.name for spec in rest if spec.type is _Type.TEXT)
+        raise TypeError(f"{cls.__name__}: a {rest[0].type.value} after the leading numbers has no fast encoder")
+    lines = ["def encode(message):", "    try:",
+             f"        head = pack(WIRE_VERSION, {', '.join(f'message.{name}' for name in names)})",
+             "    except PACK_ERRORS:", "        return None"]
+    key, parts = ["cls"], ["head"]
+    for spec in rest:
+        lines.append(f"    {spec.name} = message.{spec.name}")
+        if spec.type is _Type.TEXT:
+            lines += [f"    if type({spec.name}) is not str:", "        return None"]
+            key.append(spec.name)
+            continue
+        allowed = f"type({spec.name}) is not ndarray" + (f" and {spec.name} is not None" if spec.optional else "")
+        lines += [f"    if {allowed}:", "        return None"]
+        if spec.optional:
+            key.append(f"None if {spec.name} is None else {spec.name}.size")
+            parts.append(f"b'' if {spec.name} is None else {spec.name}.astype(float64, copy=False).tobytes()")
+        else:
+            key.append(f"{spec.name}.size")
+            parts.append(f"{spec.name}.astype(float64, copy=False).tobytes()")
+    lines += [f"    key = ({', '.join(key)},)", "    layout = layouts.get(key)", "    if layout is None:",
+              "        layout = new_layout(message, key)", f"    return b''.join((layout.prefix, {', '.join(parts)}))"]
+    namespace = {"pack": struct.Struct(f"<{1 + len(names)}d").pack, "WIRE_VERSION": WIRE_VERSION,
+                 "PACK_ERRORS": _PACK_ERRORS, "cls": cls, "ndarray": np.ndarray, "float64": np.float64,
+                 "layouts": _fast_layouts, "new_layout": _new_fast_layout}
+    exec("\n".join(lines), namespace)  # noqa: S102 - our own source, from the field declarations
+    return namespace["encode"]  # type: ignore[no-any-return]
 
-    def encode(message: Any) -> bytes | None:
-        key: list[Any] = [cls]
-        parts = [b""]
-        for name, optional in arrays:
-            value = getattr(message, name)
-            if type(value) is np.ndarray:
-                key.append(value.size)
-                parts.append(value.astype(np.float64, copy=False).tobytes())
-            elif value is None and optional:
-                key.append(None)
-            else:
-                return None
-        for name in texts:
-            text = getattr(message, name)
-            if type(text) is not str:
-                return None
-            key.append(text)
-        try:
-            parts[0] = head.pack(WIRE_VERSION, *numbers(message))
-        except _PACK_ERRORS:
-            return None
-        layout = _fast_layouts.get(tuple(key))
-        if layout is None:
-            layout = cdr_layout(_wire_parts(message)[0])
-            if len(_fast_layouts) >= MAX_LAYOUTS:
-                _fast_layouts.clear()
-            _fast_layouts[tuple(key)] = layout
-        return layout.prefix + b"".join(parts)
 
-    return encode
+def _new_fast_layout(message: _Message, key: tuple[Any, ...]) -> ArrayLayout:
+    """The layout of a fast encoder's key not met before (the general path's dims)."""
+    layout = cdr_layout(_wire_parts(message)[0])
+    if len(_fast_layouts) >= MAX_LAYOUTS:
+        _fast_layouts.clear()
+    _fast_layouts[key] = layout
+    return layout
 
 
 def encode_clock(tick: int) -> bytes:
@@ -997,8 +999,14 @@ def _strides(slots: tuple[_Slot, ...], names: tuple[str, ...]) -> list[int]:
     return [by_name[name].stride for name in names]
 
 
+_REQUEST_CHECKED = ("run", "episode", "seed", "k", "agent", "conveyor", "frame", "attempt")
+"""The numbers _request_builder checks: the head of DecisionRequestMsg's wire fields (checked at import)."""
+_ACTION_CHECKED = ("run", "episode", "seed", "k", "agent", "action", "log_prob")
+"""The numbers _action_builder checks: ActionMsg's head (checked at import)."""
+
+
 def _request_builder(slots: tuple[_Slot, ...]) -> Callable[[np.ndarray], DecisionRequestMsg | None] | None:
-    names = _head_names(DecisionRequestMsg)
+    names = _REQUEST_CHECKED
     if _strides(slots, names) != list(range(1, 1 + len(names))):
         return None
     observation, mask, features = slots[len(names) :]
@@ -1039,7 +1047,7 @@ def _request_builder(slots: tuple[_Slot, ...]) -> Callable[[np.ndarray], Decisio
 
 
 def _action_builder(slots: tuple[_Slot, ...]) -> Callable[[np.ndarray], ActionMsg | None] | None:
-    names = _head_names(ActionMsg)
+    names = _ACTION_CHECKED
     if _strides(slots, names) != list(range(1, 1 + len(names))):
         return None
     policy = slots[-1].text
@@ -1160,3 +1168,7 @@ for _cls in _CLASSES.values():
     _cls.WIRE_FIELDS = _wire_fields(_cls)
 _FAST_ENCODERS: dict[type[_Message], Callable[[Any], bytes | None]] = {
     cls: _fast_encoder(cls) for cls in (DecisionRequestMsg, ActionMsg, DecisionAppliedMsg)}
+for _cls, _checked in ((DecisionRequestMsg, _REQUEST_CHECKED), (ActionMsg, _ACTION_CHECKED)):
+    if _head_names(_cls) != _checked:  # a new field: its fast builder must check it too
+        raise TypeError(f"{_cls.__name__} begins with the numbers {_head_names(_cls)}; its fast builder checks "
+                        f"{_checked}")

@@ -24,7 +24,6 @@ __all__ = [
     "DecisionStamper",
     "StampedMessages",
     "clock_ticks",
-    "decision_tick",
     "decision_ticks",
     "encode_clocks",
     "episode_clock_ticks",
@@ -45,11 +44,6 @@ def stamps_ns(ticks: np.ndarray, unstamped_ns: int = 0) -> np.ndarray:
 def ticks_of(stamps: np.ndarray) -> np.ndarray:
     """The sim ticks of stamps in ns (int64; the inverse of stamps_ns), e.g. of /clock messages (stamp_ns_of)."""
     return np.asarray(stamps, dtype=np.int64) // _NS_PER_TICK
-
-
-def decision_tick(agent: int, k: int, frame: int) -> int:
-    """decision_ticks for one decision."""
-    return 0 if agent == AgentId.FR and k < N_RESET_DECISIONS else frame
 
 
 def decision_ticks(agents: np.ndarray, ks: np.ndarray, frames: np.ndarray) -> np.ndarray:
