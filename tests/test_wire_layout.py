@@ -11,7 +11,7 @@ from aope_interfaces_py import codec
 from aope_interfaces_py.agents import OBS_DIMS, RULE_FEATURE_DIMS, AgentId
 from aope_interfaces_py.wire_layout import LayoutCache, layout_of, parse_layout
 from aope_sim_node.recording.wire_blocks import encode_block, encoder_for
-from aope_sim_node.sim import _core
+from aope_sim_node.sim import compiled
 
 N_ACTIONS = 3
 
@@ -74,11 +74,11 @@ def test_the_compiled_stamper_takes_its_columns_at_construction() -> None:
     columns = {kind: {"wire_version": 0, "run": 1, "episode": 2, "seed": 3, "k": 4, "agent": 5, "frame": 7}
                for kind in (0, 1, 2)}
     with pytest.raises(ValueError, match=r"no columns of kind 2"):
-        _core.DecisionStamper(0, 4, 2.0, {0: columns[0], 1: columns[1]})
+        compiled.DecisionStamper(0, 4, 2.0, {0: columns[0], 1: columns[1]})
     without_frame = {name: column for name, column in columns[0].items() if name != "frame"}
     with pytest.raises(ValueError, match=r"kind 0 has no column of frame"):
-        _core.DecisionStamper(0, 4, 2.0, {**columns, 0: without_frame})
-    stamper = _core.DecisionStamper(0, 4, 2.0, columns)
+        compiled.DecisionStamper(0, 4, 2.0, {**columns, 0: without_frame})
+    stamper = compiled.DecisionStamper(0, 4, 2.0, columns)
     layout = parse_layout(codec.encode_serialized(ALL[1]))  # an answer: 8 values
     with pytest.raises(ValueError, match=r"lies outside the message"):
         stamper.add_layout(len(layout.prefix) + 8 * 4, layout.prefix, layout.prefix_words[1].tobytes(), 1)

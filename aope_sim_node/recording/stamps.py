@@ -18,7 +18,7 @@ from aope_interfaces_py import codec
 from aope_interfaces_py.agents import CLOCK_PERIOD_TICKS, N_RESET_DECISIONS, AgentId, tick_to_ns
 from aope_interfaces_py.wire_layout import MAX_LAYOUTS, LayoutCache, clock_block
 from aope_sim_node.recording.wire_blocks import validated_first
-from aope_sim_node.sim import _core
+from aope_sim_node.sim import compiled
 
 __all__ = [
     "DecisionStamper",
@@ -89,7 +89,7 @@ class DecisionStamper:
     validated by the codec. One thread at a time (the recorder's): the core keeps the pending requests."""
 
     def __init__(self, layouts: LayoutCache) -> None:
-        self._core = _core.DecisionStamper(int(AgentId.FR), N_RESET_DECISIONS, float(codec.WIRE_VERSION),
+        self._core = compiled.DecisionStamper(int(AgentId.FR), N_RESET_DECISIONS, float(codec.WIRE_VERSION),
                                            {code: _columns(cls) for code, cls in enumerate(_STAMPED_KINDS)})
         self._layouts = layouts
         self._registered: set[bytes] = set()

@@ -18,7 +18,7 @@ import numpy as np
 
 from aope_interfaces_py import codec
 from aope_interfaces_py.wire_layout import ArrayLayout, LayoutCache, layout_of, parse_layout
-from aope_sim_node.sim import _core
+from aope_sim_node.sim import compiled
 
 __all__ = [
     "BlockEncoder",
@@ -104,7 +104,7 @@ class BlockEncoder:
         """Write the CDR bytes of the messages of column rows `rows` into out ([len(rows), message_bytes] uint8,
         e.g. a view of the bag writer's records). NonFiniteError names the column row and the field."""
         rows = np.asarray(rows, dtype=np.int64)
-        found = _core.fill_float64_payloads(out, self._template, self._fields, rows)
+        found = compiled.fill_float64_payloads(out, self._template, self._fields, rows)
         if found is not None:
             message, offset = found
             value = out[message, offset : offset + 8].view("<f8")[0]
