@@ -18,7 +18,7 @@ from aope_sim_node.episode.ledger import EpisodeLedger, start_facts
 from aope_sim_node.episode.pacing import next_clock_tick, pace_wait_s, paced_start_s
 from aope_sim_node.episode.side_channel import Progress, ResultsFollower, read_progress, write_progress
 from aope_sim_node.recording.bag_writer import BagFileWriter
-from aope_sim_node.recording.wire_blocks import clock_ticks, decision_ticks
+from aope_sim_node.recording.stamps import clock_ticks, decision_ticks
 from aope_sim_node.sim.contract import DecisionRequest, EpisodeEnd
 from aope_sim_node.sim.orders import OrderSet, load_orders
 from aope_sim_node.sim.simulator import Simulator

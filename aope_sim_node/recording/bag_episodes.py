@@ -553,10 +553,11 @@ def read_episodes(path: str | Path, *, salvage: bool = False, threads: int = 2,
     """Read a bag directory (or one .mcap file) into episodes. Each chunk is decoded as soon as it is decompressed
     (stream_mcap), so the McapFiles of BagEpisodes.files hold no message blocks (read_bag gives those).
 
-    skip_answers=True leaves out the agents' answers and /clock, which training does not need (~10 % of the bytes;
-    the headless collector writes them into chunks of their own, which are then not decompressed): the episodes'
-    `actions` and `topic_counts` lack them, BagEpisodes.topic_counts takes their numbers from the message indexes
-    (0 when salvaging), and lost_messages() is not meaningful."""
+    skip_answers=True leaves out the topics whose kind training does not read (aope_interfaces_py.topic_kinds: the
+    agents' answers and /clock, ~10 % of the bytes; the writers put them into chunks of their own, which are then not
+    decompressed): the episodes' `actions` and `topic_counts` lack them, BagEpisodes.topic_counts takes their numbers
+    from the message indexes (0 when salvaging), and lost_messages() is not meaningful. Topics of kinds that are not
+    AOPE messages (/clock, diagnostics, markers) are only ever counted."""
     files = []
     pieces: list[_Piece] = []
     for file_path in bag_files(path):

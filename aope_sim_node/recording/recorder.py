@@ -2,7 +2,8 @@
 
     python -m aope_sim_node.recording.recorder --ros-args -p output:=runs/x [-p orders:=LM] [-r __ns:=/cell2/aope]
 
-It subscribes (raw CDR, the publishers' QoS) to every topic of aope_interfaces_py.topics.Topics.all(), announces
+It subscribes (raw CDR, the publishers' QoS) to every topic of aope_interfaces_py.topics.Topics.all() and to the
+`extra_topics` (topics of the standard types aope_interfaces_py.topic_kinds knows, e.g. diagnostics), announces
 itself to the simulators started on this machine (aope_interfaces_py.domain.announce_recorder) and on the latched
 `recorder/ready` topic once every simulator and agent publisher is matched (a simulator that knows of a recorder,
 from that announcement or as a publisher on the topic, waits for it before its first episode, and with
@@ -15,7 +16,8 @@ launch.sh --record runs), it gets the per-decision topics through deliver() inst
 records them the same way, in bursts every 0.5 s (ComposedRecorderConfig). Stamps follow the bags' one rule
 (aope_sim_node.recording.stamps.stamps_ns): the sim tick at which the simulator sent the message — the decision's
 tick for requests, answers and applied decisions, 0 for an episode start, t_end for its end, the value of a
-/clock message, and the last /clock for the rest. The per-message work on the decisions (recognising the
+/clock message, and the last /clock for the rest; each topic as its kind says (topic_kinds.TopicKind.stamp:
+header.stamp for diagnostics). The per-message work on the decisions (recognising the
 layout, reading the uid, stamping, pairing an answer with its request, grouping a burst by message size) runs in
 the compiled core, stamps.DecisionStamper, without the GIL: the simulator's thread of the composed recorder
 goes on meanwhile. Each burst is written episode by episode (bag_writer.EpisodeChunks), so that a bag cut short
