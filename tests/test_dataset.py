@@ -18,7 +18,14 @@ from aope_sim_node.recording.bag_episodes import read_episodes
 from aope_sim_node.sim.simulator import VecSimulator
 from aope_sim_node.sim.orders import OrderSet
 from aope_sim_node.recording.wire_blocks import encode_block, layout_for
-from aope_trainer.data.collector import Collector, CollectorConfig, EpisodeBagWriter, bag_topics, simulate_batch
+from aope_trainer.data.collector import (
+    Collector,
+    CollectorConfig,
+    EpisodeBagWriter,
+    EpisodeBatch,
+    bag_topics,
+    simulate_batch,
+)
 from aope_trainer.data.dataset import IncompleteEpisodeWarning, read_dataset
 from aope_trainer.data.rewards import global_rewards, illr_rewards, terminal_reward
 from tests.conftest import VECTORS, read_trace
@@ -84,12 +91,11 @@ def test_incomplete_episode_is_skipped_with_a_warning(tmp_path: Path, lm: OrderS
     batch = simulate_batch(VecSimulator(lm, 2), resolve("first-valid"), [1, 2], 0)
     with BagFileWriter(tmp_path / "cut" / "cut_0.mcap") as writer:
         out = EpisodeBagWriter(writer, lm, Topics(""), 0, "cpp")
-        for summary in batch.summaries:
-            out.write_episode_start(summary["episode"], summary["seed"], batch.policy)
-        for agent, columns in batch.decisions.items():
-            out.write_decisions(agent, batch.policy[agent].policy_id, columns)
-        first = batch.summaries[0]
-        out.write_episode_end(first["episode"], first["seed"], first["t_end"], first["decisions"], 0)
+        # both episodes' decisions, the first's start and end, the second's start only
+        out.write_batch(EpisodeBatch(batch.policy, batch.summaries[:1], batch.decisions))
+        second = batch.summaries[1]
+        out.write_messages(out.topics.episode_start, [0], [out.episode_start(second["episode"], second["seed"],
+                                                                              batch.policy)])
     with pytest.warns(IncompleteEpisodeWarning, match="seed 2 skipped: no episode_end"):
         data = read_dataset(tmp_path / "cut" / "cut_0.mcap")
     assert [e.seed for e in data.episodes] == [1] and data.skipped[0][0] == (0, 1, 2)

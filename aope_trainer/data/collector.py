@@ -146,12 +146,6 @@ class EpisodeBagWriter:
             self.write_message(self.topics.policy_info(agent), 0,
                                policy_info(self.run, agent, policy[agent], self._facts, k_from=k_from))
 
-    def write_episode_start(self, episode: int, seed: int, policy: JointPolicy) -> None:
-        self.write_message(self.topics.episode_start, 0, self.episode_start(episode, seed, policy))
-
-    def write_episode_end(self, episode: int, seed: int, t_end: int, decisions: dict[str, int], n_clocks: int) -> None:
-        self.write_message(self.topics.episode_end, t_end, self.episode_end(episode, seed, t_end, decisions, n_clocks))
-
     def episode_start(self, episode: int, seed: int, policy: JointPolicy) -> codec.EpisodeStartMsg:
         """The episode_start message the simulator node publishes for this episode."""
         return EpisodeLedger(self.topics, self.run, episode, seed).start_message(
@@ -210,17 +204,13 @@ class EpisodeBagWriter:
         clocks, counts = episode_clock_ticks(np.concatenate(parts), starts)
         return clocks, counts.tolist()
 
-    def write_decisions(self, agent: AgentId, policy_id: str, steps: dict[str, np.ndarray]) -> None:
-        """Requests, actions and applied decisions of one agent: columns episode, seed, k, conveyor, frame,
-        observation, mask, [rule_features], action, log_prob, global_state (rows in any order). They are written
-        episode by episode, in k order: consecutive messages then differ little, which makes the chunks compress
-        faster and smaller (the message indexes carry the log times, so readers do not depend on this order)."""
-        for write in self._decision_writes(agent, policy_id, steps).values():
-            write()
-
     def _decision_writes(self, agent: AgentId, policy_id: str, steps: dict[str, np.ndarray]
                          ) -> dict[str, Callable[[], None]]:
-        """write_decisions' three blocks, by topic (request, action and applied), each written when called."""
+        """The writes of one agent's requests, actions and applied decisions, by topic, each written when called:
+        columns episode, seed, k, conveyor, frame, observation, mask, [rule_features], action, log_prob, global_state
+        (rows in any order; the encoders take the kinds' wire fields from them by name). They are written episode by
+        episode, in k order: consecutive messages then differ little, which makes the chunks compress faster and
+        smaller (the message indexes carry the log times, so readers do not depend on this order)."""
         n = len(steps["k"])
         if n == 0:
             return {}
@@ -254,7 +244,7 @@ class EpisodeBatch:
     summaries: list[dict[str, Any]]
     """per episode: episode, seed, t_end, makespan_s, decisions"""
     decisions: dict[AgentId, dict[str, np.ndarray]]
-    """per agent, the columns of EpisodeBagWriter.write_decisions"""
+    """per agent, the decision columns EpisodeBagWriter._decision_writes takes"""
 
     @property
     def n_decisions(self) -> int:
