@@ -1,6 +1,6 @@
 """Damaged bags: a truncated or corrupted file gives an error naming it and the CLI flag that salvages it; salvage
 keeps every episode that ended before the damage complete, and loses only the episode in flight (the chunks hold
-whole episodes, bag_writer.EpisodeChunks)."""
+whole episodes, chunking.EpisodeChunks)."""
 
 from __future__ import annotations
 

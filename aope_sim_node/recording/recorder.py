@@ -20,7 +20,7 @@ tick for requests, answers and applied decisions, 0 for an episode start, t_end 
 header.stamp for diagnostics). The per-message work on the decisions (recognising the
 layout, reading the uid, stamping, pairing an answer with its request, grouping a burst by message size) runs in
 the compiled core, stamps.DecisionStamper, without the GIL: the simulator's thread of the composed recorder
-goes on meanwhile. Each burst is written episode by episode (bag_writer.EpisodeChunks), so that a bag cut short
+goes on meanwhile. Each burst is written episode by episode (chunking.EpisodeChunks), so that a bag cut short
 keeps every episode that ended before the cut.
 
 Crash safety: the order data (parameter `orders`) is attached at the start of the file, and each episode's
@@ -388,7 +388,7 @@ class RecorderNode(Node):
         answers, which are stamped with their request's tick. The queues are emptied in the reverse order, so
         that every answer taken has its request taken too when the request was delivered first; an answer whose
         request is not in yet is held back for it (_ANSWER_HOLD_S at most; a bag's last burst holds nothing). The
-        burst is written episode by episode (bag_writer.EpisodeChunks)."""
+        burst is written episode by episode (chunking.EpisodeChunks)."""
         with self._lock:
             self._take_waiting()
 

@@ -158,7 +158,7 @@ class EpisodeBagWriter:
         return EpisodeLedger.lockstep(self.topics, self.run, episode, end, n_clocks).end_message(end)
 
     def write_batch(self, batch: EpisodeBatch) -> None:
-        """Every message of the batch's episodes, laid out by bag_writer.EpisodeChunks as one group (they were
+        """Every message of the batch's episodes, laid out by chunking.EpisodeChunks as one group (they were
         simulated together, and a cut of the file loses them together, never an episode of another batch): the
         answers and the /clock messages in a chunk of their own, which a training reader skips without
         decompressing it (read_episodes(skip_answers=True)); then the starts, the requests and applied decisions
