@@ -109,6 +109,16 @@ class ArrayLayout:
             return np.zeros(0)
         return np.frombuffer(data, dtype="<f8", count=self.n_values, offset=len(self.prefix))
 
+    def block_values(self, payloads: np.ndarray) -> np.ndarray:
+        """The float64 data of a block of messages of this layout, [n, message_bytes] uint8: a (strided, possibly
+        unaligned) [n, n_values] view."""
+        return payloads[:, len(self.prefix) :].view("<f8")
+
+    def block_prefixes(self, payloads: np.ndarray) -> np.ndarray:
+        """The prefix bytes of a block of messages of this length as [n, len(prefix) / 4] uint32 words (a view): n
+        prefixes compare as whole words (prefix_words gives this layout's own, and the padding mask)."""
+        return payloads[:, : len(self.prefix)].view("<u4")
+
     def columns(self, label: str) -> slice:
         """The data columns of the numeric field `label`."""
         for name, size, stride in self.dims:

@@ -303,8 +303,8 @@ class _ChunkDecoder:
         decode_block's general path, which splits it or names the error."""
         with self._lock:
             layout = self._layouts.layout(payloads[0].tobytes())
-        heads = payloads[:, : len(layout.prefix)].view("<u4")  # the prefix is whole words: 4× fewer comparisons
-        values = payloads[:, len(layout.prefix) :].view("<f8")
+        heads = layout.block_prefixes(payloads)  # the prefix is whole words: 4× fewer comparisons
+        values = layout.block_values(payloads)
         if np.all(heads == heads[0]) and np.all(values[:, 0] == values[0, 0]):  # one version (the codec checks it)
             first = codec.decode_layout(layout, values[0])
             return [DecodedGroup(layout, np.arange(len(payloads)), values, first)]

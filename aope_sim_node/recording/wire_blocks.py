@@ -56,7 +56,7 @@ def encode_into(layout: ArrayLayout, out: np.ndarray, columns: dict[str, Any], b
         raise codec.CodecError(f"encode_into: layout needs rows of {layout.message_bytes} bytes, got {out.shape}")
     prefix = len(layout.prefix)
     out[:, :prefix] = np.frombuffer(layout.prefix, dtype=np.uint8)
-    values = out[:, prefix:].view("<f8")
+    values = layout.block_values(out)
     values[:, layout.columns("wire_version")] = codec.WIRE_VERSION
     for name in _numeric_fields(layout, columns):
         source = columns[name]
@@ -170,12 +170,12 @@ def decode_block(payloads: np.ndarray, layouts: LayoutCache | None = None) -> li
     while len(candidates):
         layout = parse_layout(candidates[0]) if layouts is None else layouts.layout(candidates[0].tobytes())
         prefix, mask = layout.prefix_words
-        same = np.all((candidates[:, : len(layout.prefix)].view("<u4") & mask) == prefix, axis=1)
+        same = np.all((layout.block_prefixes(candidates) & mask) == prefix, axis=1)
         if same.all():
             rows, members = remaining, candidates
         else:
             rows, members = remaining[same], candidates[same]
-        values = members[:, len(layout.prefix) :].view("<f8")
+        values = layout.block_values(members)
         if layouts is None:
             first = codec.decode_layout(layout, values[0])
         else:
