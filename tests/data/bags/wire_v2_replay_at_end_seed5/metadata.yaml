@@ -2,10 +2,10 @@ rosbag2_bagfile_information:
   version: 9
   storage_identifier: mcap
   duration:
-    nanoseconds: 3339300000000
+    nanoseconds: 309000000000
   starting_time:
     nanoseconds_since_epoch: 0
-  message_count: 2570
+  message_count: 122
   topics_with_message_count:
   - topic_metadata:
       name: /aope/fr/request
@@ -28,7 +28,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_1025ddc6b9552d191f89ef1a8d2f60f3d373e28b283d8891ddcc974e8c55397f
-    message_count: 42
+    message_count: 4
   - topic_metadata:
       name: /aope/fr/action
       type: std_msgs/msg/Float64MultiArray
@@ -50,7 +50,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_1025ddc6b9552d191f89ef1a8d2f60f3d373e28b283d8891ddcc974e8c55397f
-    message_count: 42
+    message_count: 4
   - topic_metadata:
       name: /aope/fr/policy_info
       type: std_msgs/msg/Float64MultiArray
@@ -94,7 +94,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_1025ddc6b9552d191f89ef1a8d2f60f3d373e28b283d8891ddcc974e8c55397f
-    message_count: 166
+    message_count: 3
   - topic_metadata:
       name: /aope/pc/action
       type: std_msgs/msg/Float64MultiArray
@@ -116,7 +116,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_1025ddc6b9552d191f89ef1a8d2f60f3d373e28b283d8891ddcc974e8c55397f
-    message_count: 166
+    message_count: 3
   - topic_metadata:
       name: /aope/pc/policy_info
       type: std_msgs/msg/Float64MultiArray
@@ -160,7 +160,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_1025ddc6b9552d191f89ef1a8d2f60f3d373e28b283d8891ddcc974e8c55397f
-    message_count: 201
+    message_count: 8
   - topic_metadata:
       name: /aope/pr1/action
       type: std_msgs/msg/Float64MultiArray
@@ -182,7 +182,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_1025ddc6b9552d191f89ef1a8d2f60f3d373e28b283d8891ddcc974e8c55397f
-    message_count: 201
+    message_count: 8
   - topic_metadata:
       name: /aope/pr1/policy_info
       type: std_msgs/msg/Float64MultiArray
@@ -226,7 +226,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_1025ddc6b9552d191f89ef1a8d2f60f3d373e28b283d8891ddcc974e8c55397f
-    message_count: 201
+    message_count: 8
   - topic_metadata:
       name: /aope/pr2/action
       type: std_msgs/msg/Float64MultiArray
@@ -248,7 +248,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_1025ddc6b9552d191f89ef1a8d2f60f3d373e28b283d8891ddcc974e8c55397f
-    message_count: 201
+    message_count: 8
   - topic_metadata:
       name: /aope/pr2/policy_info
       type: std_msgs/msg/Float64MultiArray
@@ -292,7 +292,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_1025ddc6b9552d191f89ef1a8d2f60f3d373e28b283d8891ddcc974e8c55397f
-    message_count: 610
+    message_count: 23
   - topic_metadata:
       name: /aope/sim/episode_start
       type: std_msgs/msg/Float64MultiArray
@@ -424,7 +424,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_692f7a66e93a3c83e71765d033b60349ba68023a8c689a79e48078bcb5c58564
-    message_count: 733
+    message_count: 46
   compression_format: ''
   compression_mode: ''
   relative_file_paths:
@@ -434,7 +434,7 @@ rosbag2_bagfile_information:
     starting_time:
       nanoseconds_since_epoch: 0
     duration:
-      nanoseconds: 3339300000000
-    message_count: 2570
+      nanoseconds: 309000000000
+    message_count: 122
   custom_data: {}
   ros_distro: jazzy
