@@ -1,4 +1,4 @@
-"""The recorder's DecisionStamper (compiled core) against the stamp rule of wire_blocks.decision_ticks, on real
+"""The recorder's DecisionStamper (compiled core) against the stamp rule of stamps.decision_ticks, on real
 codec messages: requests, answers and applied decisions of interleaved episodes, late answers, messages it must
 leave to the caller, and the per-size blocks it hands to the bag writer."""
 
@@ -9,8 +9,9 @@ import pytest
 
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import OBS_DIMS, AgentId
-from aope_sim_node.recording.wire_blocks import DecisionStamper, LayoutCache, decision_ticks
-from aope_sim_node.sim import _core
+from aope_interfaces_py.wire_layout import LayoutCache
+from aope_sim_node.recording.stamps import DecisionStamper, decision_ticks
+from aope_sim_node.sim import compiled
 
 RUN = 3
 N_ACTIONS = 5
@@ -66,7 +67,7 @@ def test_requests_answers_and_applied_decisions_get_their_decisions_tick() -> No
 
 def test_the_recently_applied_decisions_are_bounded() -> None:
     stamper = DecisionStamper(LayoutCache())
-    generation = _core.DecisionStamper.APPLIED_GENERATION
+    generation = compiled.DecisionStamper.APPLIED_GENERATION
     first = [(0, k, AgentId.PR1, 10 + k) for k in range(4, 8)]
     stamper.stamp([_request(*d) for d in first] + [_applied(*d) for d in first])
     later = [(1, k, AgentId.PR2, k) for k in range(4, 4 + 2 * generation)]

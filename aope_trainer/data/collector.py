@@ -9,9 +9,9 @@ Policies (or learned weights inside a policy object) are handed over in memory w
 worker processes, each holding its simulators, live as long as the Collector. Episode seeds follow
 `--seed S --episodes N` → S … S+N−1, and each episode's uid is (config.run, its index in `seeds`, seed).
 
-Stamps follow aope_sim_node.recording.wire_blocks.stamps_ns: the physical sim tick of each message (its decision's tick, 0 for
+Stamps follow aope_sim_node.recording.stamps.stamps_ns: the physical sim tick of each message (its decision's tick, 0 for
 the episode start and the policy info, t_end for the episode end, the clock's own value). No clock is read. The
-/clock messages are those the simulator node publishes (wire_blocks.clock_ticks), so that a headless bag holds
+/clock messages are those the simulator node publishes (stamps.clock_ticks), so that a headless bag holds
 the messages of a ROS one.
 """
 
@@ -39,32 +39,19 @@ from aope_agents.rollout.episode import run_vec_episodes
 from aope_sim_node.sim.orders import OrderSet, OrdersConfig
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import AGENT_NAMES, OBS_DIMS, AgentId
+from aope_interfaces_py.topic_kinds import topic_kind
 from aope_interfaces_py.topics import Topics
-from aope_sim_node.recording.bag_writer import (
-    EPISODE_END,
-    EPISODE_START,
-    BagError,
-    BagFileInfo,
-    BagFileWriter,
-    EpisodeChunks,
-    OfferedQos,
-    TopicSpec,
-    write_bag_metadata,
-)
-from aope_sim_node.recording.bag_episodes import write_replay_data
+from aope_sim_node.recording.bag_writer import BagFileWriter
+from aope_sim_node.recording.chunking import CHUNK_BYTES, EPISODE_END, EPISODE_START, EpisodeChunks
+from aope_sim_node.recording.errors import BagError
+from aope_sim_node.recording.rosbag2_metadata import BagFileInfo, OfferedQos, TopicSpec, write_bag_metadata
+from aope_sim_node.recording.replay_data import write_replay_data
 from aope_sim_node.episode.ledger import EpisodeLedger, simulator_version, start_facts
 from aope_sim_node.sim.contract import EpisodeEnd, episode_line, episode_seeds
 from aope_sim_node.sim.simulator import VecSimulator
 from aope_trainer.data.ray_workers import RayPool
-from aope_sim_node.recording.wire_blocks import (
-    BlockEncoder,
-    decision_ticks,
-    encode_block,
-    encode_clocks,
-    episode_clock_ticks,
-    layout_for,
-    stamps_ns,
-)
+from aope_sim_node.recording.stamps import decision_ticks, encode_clocks, episode_clock_ticks, stamps_ns
+from aope_sim_node.recording.wire_blocks import encode_block, encoder_for, layout_for
 from aope_interfaces_py.cli import check_output_directory, option, parse_config, stop_signals_held
 
 __all__ = [
@@ -97,7 +84,7 @@ class CollectorConfig(OrdersConfig):
     workers: int = option(1, help="worker processes, one .mcap file each (1 = collect in this process)")
     lockstep: int = option(16, help="episodes each worker steps together in one VecSimulator")
     zstd_level: int = option(1, help="zstd level of the chunks")
-    chunk_bytes: int = option(4 << 20, help="uncompressed bytes per chunk")
+    chunk_bytes: int = option(CHUNK_BYTES, help="uncompressed bytes per chunk")
     backend: str | None = option(None, help="simulator backend cpp | python (default: $AOPE_SIM_BACKEND, else cpp)")
     ray: str | None = option(None, help="the workers as Ray actors: local (a private 127.0.0.1 instance) or ADDRESS")
 
@@ -132,7 +119,9 @@ class EpisodeBagWriter:
         self.topics = topics
         self.run = run
         self.backend = backend
-        self.channels = {spec.name: writer.add_topic(spec) for spec in bag_topics(topics)}
+        specs = bag_topics(topics)
+        self.channels = {spec.name: writer.add_topic(spec) for spec in specs}
+        self.kinds = {spec.name: topic_kind(spec.name, spec.type) for spec in specs}
         self._facts = OrderFacts(orders)
         self._start_facts = start_facts(orders, backend)
 
@@ -157,12 +146,6 @@ class EpisodeBagWriter:
             self.write_message(self.topics.policy_info(agent), 0,
                                policy_info(self.run, agent, policy[agent], self._facts, k_from=k_from))
 
-    def write_episode_start(self, episode: int, seed: int, policy: JointPolicy) -> None:
-        self.write_message(self.topics.episode_start, 0, self.episode_start(episode, seed, policy))
-
-    def write_episode_end(self, episode: int, seed: int, t_end: int, decisions: dict[str, int], n_clocks: int) -> None:
-        self.write_message(self.topics.episode_end, t_end, self.episode_end(episode, seed, t_end, decisions, n_clocks))
-
     def episode_start(self, episode: int, seed: int, policy: JointPolicy) -> codec.EpisodeStartMsg:
         """The episode_start message the simulator node publishes for this episode."""
         return EpisodeLedger(self.topics, self.run, episode, seed).start_message(
@@ -175,7 +158,7 @@ class EpisodeBagWriter:
         return EpisodeLedger.lockstep(self.topics, self.run, episode, end, n_clocks).end_message(end)
 
     def write_batch(self, batch: EpisodeBatch) -> None:
-        """Every message of the batch's episodes, laid out by bag_writer.EpisodeChunks as one group (they were
+        """Every message of the batch's episodes, laid out by chunking.EpisodeChunks as one group (they were
         simulated together, and a cut of the file loses them together, never an episode of another batch): the
         answers and the /clock messages in a chunk of their own, which a training reader skips without
         decompressing it (read_episodes(skip_answers=True)); then the starts, the requests and applied decisions
@@ -186,12 +169,13 @@ class EpisodeBagWriter:
         group = (self.run, summaries[0]["episode"], summaries[0]["seed"])
         chunks = EpisodeChunks(self.writer)
         for agent, columns in batch.decisions.items():
-            for name, write in self._decision_writes(agent, batch.policy[agent].policy_id, columns).items():
-                chunks.add(group, write, skippable=name == "action")
+            for topic, write in self._decision_writes(agent, batch.policy[agent].policy_id, columns).items():
+                chunks.add(group, write, kind=self.kinds[topic])
         clocks, n_clocks = self._clock_ticks(batch)
         stamps = stamps_ns(clocks)
-        chunks.add(group, functools.partial(self.writer.write_block, self.channels[self.topics.clock], stamps, stamps,
-                                            encode_clocks(clocks)), skippable=True)
+        clock = self.topics.clock
+        chunks.add(group, functools.partial(self.writer.write_block, self.channels[clock], stamps, stamps,
+                                            encode_clocks(clocks)), kind=self.kinds[clock])
         chunks.add(group, functools.partial(
             self.write_messages, self.topics.episode_start, [0] * len(summaries),
             [self.episode_start(s["episode"], s["seed"], batch.policy) for s in summaries]), part=EPISODE_START)
@@ -220,47 +204,25 @@ class EpisodeBagWriter:
         clocks, counts = episode_clock_ticks(np.concatenate(parts), starts)
         return clocks, counts.tolist()
 
-    def write_decisions(self, agent: AgentId, policy_id: str, steps: dict[str, np.ndarray]) -> None:
-        """Requests, actions and applied decisions of one agent: columns episode, seed, k, conveyor, frame,
-        observation, mask, [rule_features], action, log_prob, global_state (rows in any order). They are written
-        episode by episode, in k order: consecutive messages then differ little, which makes the chunks compress
-        faster and smaller (the message indexes carry the log times, so readers do not depend on this order)."""
-        for write in self._decision_writes(agent, policy_id, steps).values():
-            write()
-
     def _decision_writes(self, agent: AgentId, policy_id: str, steps: dict[str, np.ndarray]
                          ) -> dict[str, Callable[[], None]]:
-        """write_decisions' three blocks, "request", "action" and "applied", each written when called."""
+        """The writes of one agent's requests, actions and applied decisions, by topic, each written when called:
+        columns episode, seed, k, conveyor, frame, observation, mask, [rule_features], action, log_prob, global_state
+        (rows in any order; the encoders take the kinds' wire fields from them by name). They are written episode by
+        episode, in k order: consecutive messages then differ little, which makes the chunks compress faster and
+        smaller (the message indexes carry the log times, so readers do not depend on this order)."""
         n = len(steps["k"])
         if n == 0:
             return {}
         order = np.lexsort((steps["k"], steps["episode"]))
         stamps = stamps_ns(decision_ticks(np.full(n, agent), steps["k"], steps["frame"]))[order]
         # float64 once: the three topics share these columns (BlockEncoder would convert them for each)
-        floats = {name: np.ascontiguousarray(column, dtype=np.float64) for name, column in steps.items()}
-        uid = {"run": self.run, "episode": floats["episode"], "seed": floats["seed"], "k": floats["k"],
-               "agent": int(agent)}
-        first = {name: value[0] for name, value in steps.items()}
-        request = codec.DecisionRequestMsg(
-            run=self.run, episode=first["episode"], seed=first["seed"], k=first["k"], agent=agent,
-            conveyor=first["conveyor"], frame=first["frame"], attempt=0, observation=first["observation"],
-            mask=first["mask"], rule_features=first.get("rule_features"),
-        )
-        request_columns = {**uid, "conveyor": floats["conveyor"], "frame": floats["frame"], "attempt": 0,
-                           "observation": floats["observation"], "mask": floats["mask"]}
-        if "rule_features" in floats:
-            request_columns["rule_features"] = floats["rule_features"]
-        action = codec.ActionMsg(run=self.run, episode=first["episode"], seed=first["seed"], k=first["k"],
-                                 agent=agent, action=first["action"], log_prob=first["log_prob"], policy=policy_id)
-        applied = codec.DecisionAppliedMsg(
-            run=self.run, episode=first["episode"], seed=first["seed"], k=first["k"], agent=agent,
-            conveyor=first["conveyor"], frame=first["frame"], action=first["action"], log_prob=first["log_prob"],
-            global_state=first["global_state"], policy=policy_id,
-        )
-        answer = {"action": floats["action"], "log_prob": floats["log_prob"]}
+        columns: dict[str, Any] = {name: np.ascontiguousarray(column, dtype=np.float64)
+                                   for name, column in steps.items()}
+        columns.update(run=self.run, agent=int(agent), attempt=0)
 
-        def write(topic: str, prototype: codec.WireMessage, columns: dict[str, Any]) -> Callable[[], None]:
-            encoder = BlockEncoder(layout_for(prototype), columns)
+        def write(topic: str, message_kind: type[codec.WireMessage], **texts: str) -> Callable[[], None]:
+            encoder = encoder_for(message_kind, columns, **texts)
 
             def fill(begin: int, end: int, out: np.ndarray) -> None:
                 encoder.fill(order[begin:end], out)
@@ -268,13 +230,10 @@ class EpisodeBagWriter:
             return functools.partial(self.writer.write_records, self.channels[topic], stamps, stamps,
                                      encoder.layout.message_bytes, fill, n=n)
 
-        return {
-            "request": write(self.topics.request(agent), request, request_columns),
-            "action": write(self.topics.action(agent), action, {**uid, **answer}),
-            "applied": write(self.topics.applied, applied, {**uid, "conveyor": floats["conveyor"],
-                                                            "frame": floats["frame"], **answer,
-                                                            "global_state": floats["global_state"]}),
-        }
+        kinds = {self.topics.request(agent): (codec.DecisionRequestMsg, {}),
+                 self.topics.action(agent): (codec.ActionMsg, {"policy": policy_id}),
+                 self.topics.applied: (codec.DecisionAppliedMsg, {"policy": policy_id})}
+        return {topic: write(topic, message_kind, **texts) for topic, (message_kind, texts) in kinds.items()}
 
 
 @dataclass(frozen=True)
@@ -285,7 +244,7 @@ class EpisodeBatch:
     summaries: list[dict[str, Any]]
     """per episode: episode, seed, t_end, makespan_s, decisions"""
     decisions: dict[AgentId, dict[str, np.ndarray]]
-    """per agent, the columns of EpisodeBagWriter.write_decisions"""
+    """per agent, the decision columns EpisodeBagWriter._decision_writes takes"""
 
     @property
     def n_decisions(self) -> int:

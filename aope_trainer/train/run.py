@@ -43,7 +43,7 @@ from aope_interfaces_py.provenance import code_revision, command_line
 from aope_interfaces_py.files import write_json_atomic
 from aope_interfaces_py.agents import AGENT_NAMES
 from aope_interfaces_py.cli import check_output_directory, flag_of, option, parse_config, stop_signals_held
-from aope_sim_node.recording.bag_writer import BagError
+from aope_sim_node.recording.errors import BagError
 from aope_sim_node.sim.contract import SEED_LIMIT, SimError
 from aope_sim_node.sim.orders import OrderDataError, OrderSet, OrdersConfig
 from aope_sim_node.sim.simulator import Dimensions, VecSimulator
