@@ -493,16 +493,18 @@ class RunCheckpoints:
                       if (match := _ITERATION_DIR.fullmatch(entry.name)) and (entry / META_FILE).is_file())
 
     def save(self, meta: CheckpointMeta, actors: Mapping[str, StateDict], critics: Mapping[str, StateDict],
-             extra: Mapping[str, Any] | None = None, best: bool = False, periodic: bool = False) -> list[Path]:
-        """Write `iter_NNNNNN` when `periodic` (the trainer's schedule), `best` when asked and `latest`, in that
-        order: a stop between two writes leaves `latest` at the iteration before, whose resume writes them all
+             extra: Mapping[str, Any] | None = None, best: bool = False, periodic: bool = False,
+             latest: bool = True) -> list[Path]:
+        """Write `iter_NNNNNN` when `periodic` (the trainer's schedule), `best` and `latest` when asked, in that
+        order: a stop between two writes leaves `latest` at an iteration before, whose resume writes them all
         again, so `latest` is never ahead of a promised `iter_NNNNNN`; returns the directories written."""
         kinds: list[str | int] = []
         if periodic:
             kinds.append(meta.iteration)
         if best:
             kinds.append(_BEST)
-        kinds.append(_LATEST)
+        if latest:
+            kinds.append(_LATEST)
         written = []
         for kind in kinds:
             write_checkpoint(self.path(kind), meta, actors, critics, extra)

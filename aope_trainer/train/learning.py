@@ -3,6 +3,7 @@ the checkpoint files (aope_agents.learned), joined here so the loop reads as a l
 
 from __future__ import annotations
 
+import copy
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -34,6 +35,7 @@ __all__ = [
     "OffPolicyBagError",
     "Resumed",
     "RunCheckpointer",
+    "Snapshot",
     "acting_policy",
     "check_framework",
     "check_on_policy",
@@ -95,18 +97,35 @@ class Resumed:
     best: float | None
 
 
+@dataclass(frozen=True)
+class Snapshot:
+    """A run's state after `iteration` updates, copied (a later update leaves it as it is): what its checkpoints
+    hold — the weights and the resume state (the learner's optimisers, schedules and generators, the best score)."""
+
+    iteration: int
+    actors: dict[str, Any]
+    critics: dict[str, Any]
+    extra: dict[str, Any]
+
+
 class RunCheckpointer:
-    """Writes a run's checkpoints (latest every iteration, periodic, best) and reads them back to resume."""
+    """Writes a run's checkpoints (latest, periodic, best) and reads them back to resume."""
 
     def __init__(self, run_dir: Path, framework: str, orders: OrderSet, config: PPOConfig, seed: int) -> None:
         self.checkpoints = RunCheckpoints(run_dir)
         self.framework, self.orders, self.config, self.seed = framework, orders, config, seed
-        self._revision = code_revision()
+        self.revision = code_revision()
+        """the code revision this call trains with"""
 
-    def save(self, learner: Learner, iteration: int, best: float | None, periodic: bool, is_best: bool) -> None:
-        self.checkpoints.save(self._meta(iteration), self._actors(learner), learner.critic_state_dicts(),
-                              extra={TRAINER_STATE: {"learner": _without_weights(learner.state_dict()), "best": best}},
-                              periodic=periodic, best=is_best)
+    def snapshot(self, learner: Learner, iteration: int, best: float | None) -> Snapshot:
+        # the weights are copies already; the optimisers' state is the optimisers' own tensors until deep-copied
+        state = copy.deepcopy(_without_weights(learner.state_dict()))
+        return Snapshot(iteration, self._actors(learner), learner.critic_state_dicts(),
+                        {TRAINER_STATE: {"learner": state, "best": best}})
+
+    def save(self, snapshot: Snapshot, periodic: bool, is_best: bool, latest: bool) -> None:
+        self.checkpoints.save(self._meta(snapshot.iteration), snapshot.actors, snapshot.critics, extra=snapshot.extra,
+                              periodic=periodic, best=is_best, latest=latest)
 
     def save_acting(self, learner: Learner, iteration: int, directory: Path) -> None:
         """The weights after `iteration` updates as a plain checkpoint (no resume state): what agent nodes load."""
@@ -114,7 +133,7 @@ class RunCheckpointer:
 
     def _meta(self, iteration: int) -> CheckpointMeta:
         return CheckpointMeta.for_orders(self.framework, self.orders, hyper_parameters=asdict(self.config),
-                                         iteration=iteration, seed=self.seed, code_revision=self._revision,
+                                         iteration=iteration, seed=self.seed, code_revision=self.revision,
                                          hidden=self.config.hidden)
 
     @staticmethod

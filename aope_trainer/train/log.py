@@ -101,12 +101,19 @@ class RunLog:
         unknown = sorted(set(row) - set(self._columns))
         if unknown:
             raise ValueError(f"{self.path}: row has columns the log does not: {', '.join(unknown)}")
-        with open(self.path, "a", newline="", encoding="utf-8") as file:
+        with open(self.path, "a", newline="", encoding="utf-8") as file:  # closed: the row survives a kill
             cells = [_text(column, row.get(column)) for column in self._columns]
             csv.writer(file, lineterminator="\n").writerow(cells)
-            file.flush()
-            os.fsync(file.fileno())
         self._scalars(row)
+
+    def sync(self) -> None:
+        """The rows written so far onto the disk and TensorBoard's scalars into their file (the trainer calls it
+        before each checkpoints/latest: a machine that goes away keeps the rows its resume needs)."""
+        if self.path.exists():
+            with open(self.path, "rb") as file:
+                os.fsync(file.fileno())
+        if self._tensorboard is not None:
+            self._tensorboard.flush()
 
     def _scalars(self, row: dict[str, Any]) -> None:
         if self._tensorboard_dir is None:
@@ -119,7 +126,6 @@ class RunLog:
         for key, value in row.items():
             if key != "iteration" and isinstance(value, (int, float)) and not math.isnan(float(value)):
                 self._tensorboard.add_scalar(key, value, step)
-        self._tensorboard.flush()
 
     def close(self) -> None:
         if self._tensorboard is not None:

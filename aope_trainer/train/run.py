@@ -10,14 +10,16 @@ headless worker processes by default; with `--collect ros` a serving ROS deploym
 closes one bag per request); or the bag `--from BAG`, or the bags under `--from DIR` (one per iteration, in name
 order, recorded with the run's current policies) — write them as a bag, read the bag back
 (aope_trainer.data.dataset), update (aope_trainer.ppo), log a row of RUN/log.csv (and TensorBoard, RUN/tb/) and
-checkpoint into RUN/checkpoints/: `latest` every iteration (with the resume state: optimisers, schedules,
-generators), `iter_NNNNNN` every `checkpoint_every` iterations and `best` on a new best. "Best" is the lowest
-`eval_makespan_mean_s` with `--eval-every K` (held-out seeds, aope_trainer.train.seeds), else — as the paper's code
-— the highest mean return of the collected episodes. Episode seeds follow aope_trainer.train.seeds; RUN/run.json
-holds the config, the preset's differences from `paper`, the command and the code revision. `--resume` continues
-from RUN/checkpoints/latest with the same log as an uninterrupted run (timing columns aside); it refuses any setting
-that changes a logged number (all but `--workers`, `--ray`, `--collect`, `--keep-bags` and a higher `--iterations`),
-one line per difference. Ctrl-C (exit 130; the workers ignore the SIGINT a terminal sends to the whole process
+checkpoint into RUN/checkpoints/: `iter_NNNNNN` every `checkpoint_every` iterations, `best` on a new best and
+`latest` (with the resume state: optimisers, schedules, generators) every `--latest-every` iterations and when the
+call ends, stops or is refused (a kill -9 loses the iterations since, which a resume trains again). "Best" is the
+lowest `eval_makespan_mean_s` with `--eval-every K` (held-out seeds, aope_trainer.train.seeds), else — as the
+paper's code — the highest mean return of the collected episodes. Episode seeds follow aope_trainer.train.seeds;
+RUN/run.json (aope_trainer.train.record) holds the config, the preset's differences from `paper` and a segment per
+start or resume: its iterations, command and code revision. `--resume` continues from RUN/checkpoints/latest with
+the same log as an uninterrupted run (timing columns aside); it refuses any setting that changes a logged number
+(all but `--workers`, `--ray`, `--collect`, `--keep-bags`, `--latest-every` and a higher `--iterations`), one line
+per difference. Ctrl-C (exit 130; the workers ignore the SIGINT a terminal sends to the whole process
 group) or SIGTERM (exit 143; the way to stop a run started in the background with `nohup … &`, whose SIGINT the
 shell ignores) stops a run cleanly, its workers with it: one line with the resume hint. Bad input is refused with
 one line and exit 2: before anything is written when it can be seen up front; a new run refused at its first
@@ -26,7 +28,6 @@ iteration leaves nothing behind; a later one keeps its finished iterations and g
 
 from __future__ import annotations
 
-import json
 import shutil
 import sys
 import time
@@ -39,7 +40,7 @@ from tqdm import tqdm
 
 from aope_agents.policies.errors import PolicyError
 from aope_agents.rollout.episode import run_vec_episodes
-from aope_agents.rollout.headless import OrdersConfig, code_revision, command_line, write_json_atomic
+from aope_agents.rollout.headless import OrdersConfig, command_line
 from aope_interfaces_py.agents import AGENT_NAMES
 from aope_interfaces_py.cli import check_output_directory, flag_of, option, parse_config, stop_signals_held
 from aope_sim_node.recording.bag_writer import BagError
@@ -53,17 +54,18 @@ from aope_trainer.data.ros_collection import RosCollectionError, RosCollector, R
 from aope_trainer.ppo.config import PPOConfig
 from aope_trainer.train import learning
 from aope_trainer.train.log import RunLog
+from aope_trainer.train.record import RUN_JSON, RunRecord, read_record
 from aope_trainer.train.seeds import selection_seeds, training_seeds
 from aope_trainer.train.stop import exit_code, install_stop_signals
 
 __all__ = ["TrainConfig", "Trainer", "main"]
 
 _COLLECT_SOURCES = ("headless", "ros")
-_RESUME_MAY_CHANGE = ("workers", "ray", "collect", "keep_bags")
-"""settings a resumed run may change: how its episodes are collected and which bags are kept, not which episodes"""
+_RESUME_MAY_CHANGE = ("workers", "ray", "collect", "keep_bags", "latest_every")
+"""settings a resumed run may change: how its episodes are collected, which bags are kept and how often its resume
+state is written, not which episodes"""
 _PER_CALL = ("out", "from_dir", "resume", "no_progress")
 """options of one call, not settings of the run"""
-_RUN_JSON = "run.json"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -87,6 +89,8 @@ class TrainConfig(OrdersConfig):
                                                            " DIR in name order (recorded with the run's latest)")
     ray: str | None = option(None, help="collection workers as Ray actors: local (a private 127.0.0.1 instance) or ADDRESS")
     keep_bags: bool = option(False, help="keep every iteration's bag (default: only the last)")
+    latest_every: int = option(10, help="write checkpoints/latest, the resume state, every K iterations and when the"
+                                        " run ends or stops (a kill -9 loses at most the K-1 iterations since)")
     resume: bool = option(False, help="continue the run in --out from its latest checkpoint")
     no_progress: bool = option(False, help="no progress bar")
 
@@ -100,8 +104,9 @@ class TrainConfig(OrdersConfig):
             raise ValueError(f"--lam must be in [0, 1], got {self.lam}")
         if self.lam is not None and not learning.framework_spec(self.framework).takes_lam:
             raise ValueError(f"--lam applies to cdsc (GAE) only, not to {self.framework}")
-        if self.workers < 1 or self.lockstep < 1:
-            raise ValueError(f"--workers and --lockstep must be >= 1, got {self.workers} and {self.lockstep}")
+        if self.workers < 1 or self.lockstep < 1 or self.latest_every < 1:
+            raise ValueError(f"--workers, --lockstep and --latest-every must be >= 1, got {self.workers},"
+                             f" {self.lockstep} and {self.latest_every}")
         if self.eval_every < 0:
             raise ValueError(f"--eval-every must be >= 0, got {self.eval_every}")
         selection_seeds(self.eval_episodes)
@@ -139,9 +144,14 @@ class Trainer:
         self._ros: RosCollector | None = None
         self._new_directory: bool | None = None
         """a new run, once opened: whether it made its directory (else the directory was empty)"""
+        self.record: RunRecord | None = None
+        self._unsaved: learning.Snapshot | None = None
+        """the last finished iteration's state while checkpoints/latest is older"""
+        self._period_start: float | None = None
+        """where the current iteration's wall time (iter_s) began: the previous row, or this call's first iteration"""
         self._recorded: dict[str, Any] | None = None
         if config.resume:
-            self._recorded = _recorded_run(config.run_dir)
+            self._recorded = read_record(config.run_dir)
             differences = _resume_differences(self._recorded, config, self.ppo)
             if differences:
                 raise ValueError("\n".join(differences))
@@ -156,28 +166,26 @@ class Trainer:
 
     def open(self) -> None:
         """Write what the run starts with: a new run its directory, checkpoints/latest at iteration 0 and run.json
-        (so that it resumes from any stop); a resumed run its run.json, with this call added to its resumes."""
+        (so that it resumes from any stop); a resumed run its run.json, with this call added as a segment."""
         config = self.config
+        revision = self.checkpoints.revision
         with stop_signals_held():
             if self._recorded is None:
                 self._new_directory = not config.run_dir.exists()
                 config.run_dir.mkdir(parents=True, exist_ok=True)
-                self.checkpoints.save(self.learner, 0, best=None, periodic=False, is_best=False)
-                record = {
+                self.checkpoints.save(self.checkpoints.snapshot(self.learner, 0, best=None), periodic=False,
+                                      is_best=False, latest=True)
+                self.record = RunRecord.new(config.run_dir, {
                     "config": asdict(config), "ppo": asdict(self.ppo),
                     "preset_differences": learning.preset_differences(config.preset),
                     "orders": self.orders.name, "orders_id": self.orders.id(), "t_ofs": self.orders.t_ofs,
                     "seed_rule": "aope_trainer.train.seeds: 200001 + counter_hash(S, i, j, 0x7EA1) mod (2^32 - 200001)",
-                    "command": self.command, "code_revision": code_revision(), "resumes": [],
-                }
+                }, self.command, revision)
             else:
-                recorded = self._recorded
                 changed = {name: getattr(config, name) for name in (*_RESUME_MAY_CHANGE, "iterations")}
-                record = {**recorded, "config": {**recorded["config"], **changed},
-                          "resumes": [*recorded.get("resumes", []), {
-                              "iteration": self.first_iteration - 1, "command": self.command,
-                              "code_revision": code_revision()}]}
-            write_json_atomic(config.run_dir / _RUN_JSON, record)
+                self.record = RunRecord.resumed(config.run_dir, self._recorded, changed, self.first_iteration - 1,
+                                                self.command, revision)
+            self.record.write()
             self.log = RunLog(config.run_dir)
             self.log.keep_until(self.first_iteration - 1)
 
@@ -203,17 +211,25 @@ class Trainer:
         self.close()
 
     def close(self) -> None:
-        if self.log is not None:
-            self.log.close()
-        if self._collector is not None:
-            self._collector.close()
-            self._collector = None
-        if self._ros is not None:
-            self._ros.close()
-            self._ros = None
+        """Write checkpoints/latest if it is behind the last finished iteration (at the end, a stop or a refusal),
+        then close the log and the collection."""
+        try:
+            if self._unsaved is not None:
+                with stop_signals_held():
+                    self._save(self._unsaved, periodic=False, is_best=False, latest=True)
+        finally:
+            if self.log is not None:
+                self.log.close()
+            if self._collector is not None:
+                self._collector.close()
+                self._collector = None
+            if self._ros is not None:
+                self._ros.close()
+                self._ros = None
 
     def collect_and_update(self, iteration: int) -> tuple[Path, dict[str, Any]]:
         """One iteration from headless or ROS collection; returns the iteration's bag and its log row."""
+        self._begin_iteration()
         config = self.config
         bag = config.run_dir / "bags" / f"iter_{iteration:06d}"
         if bag.exists():  # left by an interrupted iteration: it is collected again, identically
@@ -248,7 +264,12 @@ class Trainer:
 
     def update_from(self, iteration: int, bag: Path) -> dict[str, Any]:
         """One iteration from a bag recorded elsewhere (--from): refused unless recorded with the current policies."""
+        self._begin_iteration()
         return self._update(iteration, bag, {}, check_policies=True)
+
+    def _begin_iteration(self) -> None:
+        if self._period_start is None:
+            self._period_start = time.perf_counter()
 
     def _update(self, iteration: int, bag: Path, timings: dict[str, float], check_policies: bool) -> dict[str, Any]:
         started = time.perf_counter()
@@ -302,14 +323,29 @@ class Trainer:
         row = self.iteration_row(iteration, data, diagnostics, timings)
         row["eval_makespan_mean_s"] = eval_makespan
         improved = self._improves(row)
-        row["iter_s"] = sum(timings.values())
-        assert self.log is not None, "a Trainer is opened (open() or `with`) before its first iteration"
+        snapshot = self.checkpoints.snapshot(self.learner, iteration, self.best)
+        assert self.log is not None and self._period_start is not None, \
+            "a Trainer is opened (open() or `with`) before its first iteration"
+        # the whole loop since the previous row: the previous iteration's log writes and checkpoints count here
+        now = time.perf_counter()
+        row["iter_s"], self._period_start = now - self._period_start, now
         with stop_signals_held():  # the row and the checkpoints of an iteration, or none of them
             self.log.write(row)
-            self.checkpoints.save(self.learner, iteration, best=self.best,
-                                  periodic=iteration % self.ppo.checkpoint_every == 0, is_best=improved)
+            self._save(snapshot, periodic=iteration % self.ppo.checkpoint_every == 0, is_best=improved,
+                       latest=iteration % self.config.latest_every == 0)
             self.finished += 1
         return row
+
+    def _save(self, snapshot: learning.Snapshot, periodic: bool, is_best: bool, latest: bool) -> None:
+        """An iteration's checkpoints; with `latest`, first the log's rows up to it to disk and after it run.json's
+        segment (a kill before latest's next write loses the iterations since: the resume trains them again)."""
+        assert self.log is not None and self.record is not None
+        if latest:
+            self.log.sync()
+        self.checkpoints.save(snapshot, periodic=periodic, is_best=is_best, latest=latest)
+        self._unsaved = None if latest else snapshot
+        if latest:
+            self.record.trained_until(snapshot.iteration)
 
     def _improves(self, row: dict[str, Any]) -> bool:
         """Lower held-out makespan with --eval-every (only at evaluations), else higher mean return."""
@@ -324,13 +360,6 @@ class Trainer:
         if better:
             self.best = score
         return better
-
-
-def _recorded_run(run_dir: Path) -> dict[str, Any]:
-    path = run_dir / _RUN_JSON
-    if not path.is_file():
-        raise ValueError(f"--resume: {path} does not exist (nothing to resume)")
-    return json.loads(path.read_text(encoding="utf-8"))
 
 
 def _shown(value: object) -> str:
@@ -352,7 +381,8 @@ def _resume_differences(recorded: dict[str, Any], config: TrainConfig, ppo: PPOC
                 lines.append(f"--resume: --iterations {now} is below the run's {before} (it may only go up)")
         elif before != now:
             lines.append(f"--resume: {flag_of(spec)} {_shown(now)} differs from the run's {_shown(before)} (a"
-                         f" resume may change only --workers, --ray, --collect, --keep-bags and --iterations, up)")
+                         f" resume may change only --workers, --ray, --collect, --keep-bags, --latest-every and"
+                         f" --iterations, up)")
     if not lines:  # the same flags: the code's preset may still have changed since
         ran_ppo = recorded["ppo"]
         lines += [f"--resume: --preset {config.preset} now sets {name} {value}, the run's was {ran_ppo[name]}"
@@ -362,7 +392,7 @@ def _resume_differences(recorded: dict[str, Any], config: TrainConfig, ppo: PPOC
 
 def _check_new_run_directory(run_dir: Path) -> None:
     """A new run goes into a new or empty directory (checked before anything is written)."""
-    if any((run_dir / name).exists() for name in (_RUN_JSON, "log.csv", "checkpoints")):
+    if any((run_dir / name).exists() for name in (RUN_JSON, "log.csv", "checkpoints")):
         raise ValueError(f"--out {run_dir}: holds a run already (continue it with --resume, or choose another"
                          f" directory)")
     try:
