@@ -1,6 +1,7 @@
 """train.sh end to end, as real processes on the `tiny` preset: every framework trains, logs and checkpoints; its
 checkpoints serve as policies; --resume after a real interruption equals an uninterrupted run and refuses changed
-settings; Ctrl-C to the process group and SIGTERM stop a run with one line; outputs are checked up front; --from
+settings; run.json records a segment per call, also for a run.json written before segments (the committed CDSC HM
+run); Ctrl-C to the process group and SIGTERM stop a run with one line; outputs are checked up front; --from
 takes only bags of the run's current policies, from a new run on; Ray workers give the process pool's log."""
 
 from __future__ import annotations
@@ -99,22 +100,74 @@ def test_each_framework_trains_logs_and_checkpoints(tmp_path: Path, framework: s
 
 
 def test_resume_after_an_interruption_equals_an_uninterrupted_run(tmp_path: Path) -> None:
+    """Killed (kill -9) with checkpoints/latest written every 2 iterations: the resume drops the rows after it and
+    trains them again, to the uninterrupted run's log; run.json holds a segment per call, each with its range."""
     whole, cut = tmp_path / "whole", tmp_path / "cut"
     train(whole, iterations=5)
     process = subprocess.Popen(script("train", "--framework", "cdsc", "--orders", "LM", "--preset", "tiny",
-                                      "--iterations", 5, "--seed", 3, "--out", cut, "--workers", 1, "--no-progress"),
+                                      "--iterations", 5, "--seed", 3, "--out", cut, "--workers", 1, "--no-progress",
+                                      "--latest-every", 2),
                                cwd=REPO_ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                start_new_session=True)
     deadline = time.monotonic() + 240
-    while not ((cut / "log.csv").exists() and len(read_log(cut / "log.csv")) >= 2):
+    while not ((cut / "log.csv").exists() and len(read_log(cut / "log.csv")) >= 3):
         assert process.poll() is None and time.monotonic() < deadline, "the run ended before it could be cut"
-        time.sleep(0.05)
+        time.sleep(0.02)
     os.killpg(process.pid, signal.SIGKILL)  # no clean-up of any kind: the machine "went away"
     process.wait()
-    assert len(read_log(cut / "log.csv")) < 5
+    # seen at 3 rows, killed well within the next iteration: the row after latest is lost
+    rows, latest = len(read_log(cut / "log.csv")), read_checkpoint(cut / "checkpoints" / "latest").meta.iteration
+    assert (rows, latest) in ((3, 2), (4, 2), (4, 4)), (rows, latest)
     train(cut, "--resume", iterations=5)
     assert without_timing(read_log(cut / "log.csv")) == without_timing(read_log(whole / "log.csv"))
     assert_log_format(read_log(whole / "log.csv"))
+    assert read_checkpoint(cut / "checkpoints" / "latest").meta.iteration == 5  # the call's end writes it
+    recorded = json.loads((cut / "run.json").read_text())
+    revision = read_checkpoint(cut / "checkpoints" / "latest").meta.code_revision
+    assert [(s["first_iteration"], s["last_iteration"], s["code_revision"]) for s in recorded["segments"]] == [
+        (1, 2, revision), (3, 5, revision)]
+    assert "--latest-every 2" in recorded["segments"][0]["command"] and "--resume" in recorded["segments"][1]["command"]
+    assert [entry["iteration"] for entry in recorded["resumes"]] == [2]
+
+
+def test_a_run_json_written_before_segments_resumes_with_them(tmp_path: Path) -> None:
+    """The committed CDSC HM run (its run.json has the first revision and a list of resumes, no segments) resumes
+    in a copy, stopped by SIGTERM after one more iteration: its segments are derived from its resumes, this call's
+    appended, ending at the iteration its stop wrote as latest."""
+    committed = REPO_ROOT / "aope_trainer" / "results" / "training" / "cdsc-hm-s1"
+    out = tmp_path / "cdsc-hm-s1"
+    shutil.copytree(committed, out)
+    before = json.loads((out / "run.json").read_text())
+    assert "segments" not in before
+    ran = before["config"]
+    start = read_checkpoint(out / "checkpoints" / "latest").meta.iteration
+    process = subprocess.Popen(script(
+        "train", "--framework", ran["framework"], "--orders", ran["orders"], "--preset", ran["preset"], "--lam",
+        ran["lam"], "--seed", ran["seed"], "--eval-every", ran["eval_every"], "--eval-episodes", ran["eval_episodes"],
+        "--iterations", ran["iterations"], "--out", out, "--workers", 2, "--no-progress", "--resume"),
+        cwd=REPO_ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 240
+    while int(read_log(out / "log.csv")[-1]["iteration"]) == start:
+        assert process.poll() is None and time.monotonic() < deadline, process.stderr.read()
+        time.sleep(0.05)
+    process.send_signal(signal.SIGTERM)
+    _, err = process.communicate(timeout=120)
+    assert process.returncode == 143, err
+    assert int(read_log(out / "log.csv")[-1]["iteration"]) == start + 1
+    assert read_checkpoint(out / "checkpoints" / "latest").meta.iteration == start + 1
+    after = json.loads((out / "run.json").read_text())
+    calls = [(0, before["code_revision"], before["command"]),
+             *((r["iteration"], r["code_revision"], r["command"]) for r in before["resumes"])]
+    ends = [iteration for iteration, _, _ in calls[1:]] + [start]
+    revision = read_checkpoint(out / "checkpoints" / "latest").meta.code_revision
+    assert after["segments"] == [
+        *({"first_iteration": first + 1, "last_iteration": end, "code_revision": rev, "command": command}
+          for (first, rev, command), end in zip(calls, ends)),
+        {"first_iteration": start + 1, "last_iteration": start + 1, "code_revision": revision,
+         "command": after["resumes"][-1]["command"]}]
+    assert after["resumes"][:-1] == before["resumes"] and after["resumes"][-1]["iteration"] == start
+    assert {key: after[key] for key in before if key not in ("config", "resumes")} == {
+        key: before[key] for key in before if key not in ("config", "resumes")}
 
 
 def assert_log_format(rows: list[dict[str, str]]) -> None:
@@ -150,7 +203,8 @@ def test_sigterm_stops_a_background_run_cleanly_with_its_workers(tmp_path: Path)
     """As `nohup train.sh … &` starts it: SIGINT ignored, so SIGTERM is how it is stopped."""
     out = tmp_path / "run"
     process = subprocess.Popen(script("train", "--framework", "illr", "--orders", "LM", "--preset", "tiny",
-                                      "--iterations", 50, "--seed", 3, "--out", out, "--workers", 2, "--no-progress"),
+                                      "--iterations", 50, "--seed", 3, "--out", out, "--workers", 2, "--no-progress",
+                                      "--latest-every", 50),
                                cwd=REPO_ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     deadline = time.monotonic() + 240
@@ -170,7 +224,8 @@ def test_sigterm_stops_a_background_run_cleanly_with_its_workers(tmp_path: Path)
         time.sleep(0.05)
     assert not any(Path(f"/proc/{pid}").exists() for pid in workers), "a worker outlived its run"
     rows = read_log(out / "log.csv")
-    assert read_checkpoint(out / "checkpoints" / "latest").meta.iteration >= int(rows[-1]["iteration"]) - 1
+    # latest is due only at iteration 50: the stop writes it at the last row
+    assert read_checkpoint(out / "checkpoints" / "latest").meta.iteration == int(rows[-1]["iteration"])
 
 
 def _files(directory: Path) -> dict[str, bytes]:
