@@ -27,7 +27,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from aope_agents.rollout.headless import provenance, write_json_atomic
+from aope_interfaces_py.files import write_json_atomic
+from aope_interfaces_py.provenance import provenance
 from aope_interfaces_py.cli import option, parse_config
 from aope_trainer.train.log import read_log
 

@@ -4,7 +4,7 @@ start or resume, each with the iterations it trained and the code revision that 
     "segments": [{"first_iteration": 1, "last_iteration": 311, "code_revision": "999f0c2…", "command": "…"},
                  {"first_iteration": 312, "last_iteration": 843, "code_revision": "cb4a81c…+dirty", …}]
 
-`code_revision` is aope_agents.rollout.headless.code_revision()'s (`+dirty`: tracked files differed from it). A
+`code_revision` is aope_interfaces_py.provenance.code_revision()'s (`+dirty`: tracked files differed from it). A
 segment's `last_iteration` is that of the run's latest checkpoint when it last wrote one (first_iteration − 1 for
 none): the iterations after it, lost to a kill, are trained again by the next segment, and the resume sets it to
 the checkpoint it resumes from. A run.json written before segments (`code_revision` and `resumes` only) gets them
@@ -18,7 +18,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from aope_agents.rollout.headless import write_json_atomic
+from aope_interfaces_py.files import write_json_atomic
 
 __all__ = ["RUN_JSON", "RunRecord", "read_record"]
 
