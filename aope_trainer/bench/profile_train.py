@@ -38,6 +38,8 @@ _UPDATE = "aope_trainer/ppo/update.py"
 _STEP_OPS = (("hidden", "forward"), ("_tanh", "forward"), ("backward", "backward"), ("adam", "Adam"),
              ("prefix", "gather"))
 """the innermost of these functions of a stacked step names its part (else: the output layer and the loss)"""
+_PACKING = ("__init__", "pack", "_load", "store")
+"""the stacks' set-up (parameters, Adam state and training rows into the stacked buffers) and the way back"""
 
 
 def _has(stack: list[str], function: str, file: str) -> bool:
@@ -58,10 +60,8 @@ def _update_part(stack: list[str]) -> str | None:
         # fast_update runs the critics' chain on the calling thread, the actors' on a pool thread
         chain = "actor" if _has(stack, "_worker", "concurrent/futures/thread.py") else "critic"
         return f"update: {chain} steps: {_step_part(stack)}"
-    for function, part in (("store", "update: packing (stacks in and out)"), ("pack", "update: packing (stacks in and out)"),
-                           ("__init__", "update: packing (stacks in and out)"), ("_load", "update: packing (stacks in and out)")):
-        if _has(stack, function, _UPDATE):
-            return part
+    if any(_has(stack, function, _UPDATE) for function in _PACKING):
+        return "update: packing (stacks in and out)"
     if _has(stack, "prepare", "aope_trainer/ppo/learner.py"):
         return "update: preparation (values, GAE, advantages)"
     if _has(stack, "update", "aope_trainer/ppo/learner.py"):
