@@ -101,9 +101,10 @@ def test_each_framework_trains_logs_and_checkpoints(tmp_path: Path, framework: s
 
 def test_resume_after_an_interruption_equals_an_uninterrupted_run(tmp_path: Path) -> None:
     """Killed (kill -9) with checkpoints/latest written every 2 iterations: the resume drops the rows after it and
-    trains them again, to the uninterrupted run's log; run.json holds a segment per call, each with its range."""
+    trains them again; that call's end writes latest at 5 (from the copy of its state), from which the next call
+    goes on to the uninterrupted run's log; run.json holds a segment per call, each with its range."""
     whole, cut = tmp_path / "whole", tmp_path / "cut"
-    train(whole, iterations=5)
+    train(whole, iterations=6)
     process = subprocess.Popen(script("train", "--framework", "cdsc", "--orders", "LM", "--preset", "tiny",
                                       "--iterations", 5, "--seed", 3, "--out", cut, "--workers", 1, "--no-progress",
                                       "--latest-every", 2),
@@ -119,15 +120,16 @@ def test_resume_after_an_interruption_equals_an_uninterrupted_run(tmp_path: Path
     rows, latest = len(read_log(cut / "log.csv")), read_checkpoint(cut / "checkpoints" / "latest").meta.iteration
     assert (rows, latest) in ((3, 2), (4, 2), (4, 4)), (rows, latest)
     train(cut, "--resume", iterations=5)
+    assert read_checkpoint(cut / "checkpoints" / "latest").meta.iteration == 5  # the call's end writes it
+    train(cut, "--resume", iterations=6)
     assert without_timing(read_log(cut / "log.csv")) == without_timing(read_log(whole / "log.csv"))
     assert_log_format(read_log(whole / "log.csv"))
-    assert read_checkpoint(cut / "checkpoints" / "latest").meta.iteration == 5  # the call's end writes it
     recorded = json.loads((cut / "run.json").read_text())
     revision = read_checkpoint(cut / "checkpoints" / "latest").meta.code_revision
     assert [(s["first_iteration"], s["last_iteration"], s["code_revision"]) for s in recorded["segments"]] == [
-        (1, 2, revision), (3, 5, revision)]
+        (1, 2, revision), (3, 5, revision), (6, 6, revision)]
     assert "--latest-every 2" in recorded["segments"][0]["command"] and "--resume" in recorded["segments"][1]["command"]
-    assert [entry["iteration"] for entry in recorded["resumes"]] == [2]
+    assert [entry["iteration"] for entry in recorded["resumes"]] == [2, 5]
 
 
 def test_a_run_json_written_before_segments_resumes_with_them(tmp_path: Path) -> None:

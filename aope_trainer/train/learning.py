@@ -3,12 +3,12 @@ the checkpoint files (aope_agents.learned), joined here so the loop reads as a l
 
 from __future__ import annotations
 
-import copy
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from aope_agents.learned.checkpoint import (
     CheckpointError,
@@ -47,6 +47,20 @@ __all__ = [
 
 TRAINER_STATE = "trainer_state.pt"
 """the extra file of a run's checkpoints: the learner's resume state and the loop's best score"""
+
+
+def _copied(value: Any) -> Any:
+    """A state with its tensors and arrays copied (its other values are immutable): what later in-place steps leave
+    as it is, at a fraction of copy.deepcopy's time (measured: 0.5 ms against 30–170 ms for a CDSC learner)."""
+    if isinstance(value, torch.Tensor):
+        return value.clone()
+    if isinstance(value, np.ndarray):
+        return value.copy()
+    if isinstance(value, dict):
+        return {key: _copied(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(_copied(item) for item in value)
+    return value
 
 
 def _without_weights(state: dict[str, Any]) -> dict[str, Any]:
@@ -118,8 +132,8 @@ class RunCheckpointer:
         """the code revision this call trains with"""
 
     def snapshot(self, learner: Learner, iteration: int, best: float | None) -> Snapshot:
-        # the weights are copies already; the optimisers' state is the optimisers' own tensors until deep-copied
-        state = copy.deepcopy(_without_weights(learner.state_dict()))
+        # the weights are copies already; the optimisers' state holds the optimisers' own tensors
+        state = _copied(_without_weights(learner.state_dict()))
         return Snapshot(iteration, self._actors(learner), learner.critic_state_dicts(),
                         {TRAINER_STATE: {"learner": state, "best": best}})
 
