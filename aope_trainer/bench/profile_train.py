@@ -4,7 +4,7 @@ sorted into the parts of an iteration, in CPU seconds per iteration and shares.
     python -m aope_trainer.bench.profile_train --out PREFIX [--rate 20] -- scripts/train.sh --framework cdsc ...
     python -m aope_trainer.bench.profile_train --raw PREFIX.txt --iterations 30 [--json OUT]
 
-The first form runs the command, attaches `py-spy record --subprocesses -f raw` to it (attached, not launched:
+The first form runs the command, attaches `py-spy record --subprocesses --nonblocking -f raw` to it (attached, not launched:
 the ROS wheels' interpreter start re-executes itself, which a launched py-spy loses) until it exits and writes
 PREFIX.txt (py-spy's raw stacks) and PREFIX.json (the summary); the iterations are the rows of the log.csv the
 command names (--out RUN), else --iterations. py-spy counts a thread only while it runs (not while it waits), its
@@ -157,8 +157,9 @@ def _record(config: ProfileConfig, command: list[str]) -> tuple[Path, float, flo
     process = subprocess.Popen(command)
     try:
         time.sleep(0.3)  # past the interpreter's re-execution
-        subprocess.run([spy, "record", "--subprocesses", "-r", str(config.rate), "-f", "raw", "-o", str(raw),
-                        "-p", str(process.pid)], check=False, stdout=subprocess.DEVNULL)
+        # --nonblocking: sampled without pausing it (paused at each sample, a run took five times as long)
+        subprocess.run([spy, "record", "--subprocesses", "--nonblocking", "-r", str(config.rate), "-f", "raw", "-o",
+                        str(raw), "-p", str(process.pid)], check=False, stdout=subprocess.DEVNULL)
     finally:
         process.wait()
     wall = time.perf_counter() - started
