@@ -80,6 +80,12 @@ class RunLog:
         self._columns: list[str] | None = None
         self._tensorboard_dir = run_dir / "tb" if tensorboard else None
         self._tensorboard: Any = None
+        if tensorboard:
+            # imported here (seconds on a loaded machine), not in the first iteration's time; the writer, and its
+            # directory, only with the first row
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._summary_writer = SummaryWriter
         if self.path.exists():
             with open(self.path, newline="", encoding="utf-8") as file:
                 header = next(csv.reader(file), None)
@@ -119,9 +125,7 @@ class RunLog:
         if self._tensorboard_dir is None:
             return
         if self._tensorboard is None:
-            from torch.utils.tensorboard import SummaryWriter  # only runs that log to TensorBoard need it
-
-            self._tensorboard = SummaryWriter(str(self._tensorboard_dir))
+            self._tensorboard = self._summary_writer(str(self._tensorboard_dir))
         step = int(row["iteration"])
         for key, value in row.items():
             if key != "iteration" and isinstance(value, (int, float)) and not math.isnan(float(value)):
