@@ -189,6 +189,7 @@ def summary(counts: Counter[str], rate: int, iterations: int, cpu_s: float | Non
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     own, command = (argv[: argv.index("--")], argv[argv.index("--") + 1:]) if "--" in argv else (argv, [])
+    made_by = provenance("aope_trainer.bench.profile_train", argv)  # the code that runs, before anything changes it
     try:
         config = parse_config(ProfileConfig, own, "profile_train", __doc__.split("\n\n")[0])
         if config.out is not None and not command:
@@ -204,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"profile_train: {error}", file=sys.stderr)
         return 2
     result = {**summary(split_samples(raw.read_text(encoding="utf-8")), config.rate, iterations, cpu_s),
-              "wall_s": wall, "profiled": command, **provenance("aope_trainer.bench.profile_train", argv)}
+              "wall_s": wall, "profiled": command, **made_by}
     print(f"{'part':<48} {'CPU s/iter':>10} {'share':>6}")
     for name, part in result["parts"].items():
         print(f"{name:<48} {part['cpu_s_per_iteration']:>10.3f} {part['share']:>6.1%}")
