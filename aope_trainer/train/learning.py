@@ -51,7 +51,7 @@ TRAINER_STATE = "trainer_state.pt"
 
 def _copied(value: Any) -> Any:
     """A state with its tensors and arrays copied (its other values are immutable): what later in-place steps leave
-    as it is, at a fraction of copy.deepcopy's time (measured: 0.5 ms against 30–170 ms for a CDSC learner)."""
+    as it is, at a fraction of copy.deepcopy's time (measured: 0.7–4 ms against 30–170 ms for a CDSC learner)."""
     if isinstance(value, torch.Tensor):
         return value.clone()
     if isinstance(value, np.ndarray):
