@@ -45,14 +45,16 @@ import numpy as np
 from aope_agents.policies.registry import resolve
 from aope_interfaces_py.domain import claim_domain_id
 from aope_interfaces_py.topics import Topics
-from aope_sim_node.recording.bag_writer import BagFileWriter, write_bag_metadata
+from aope_sim_node.recording.bag_writer import BagFileWriter
+from aope_sim_node.recording.rosbag2_metadata import write_bag_metadata
 from aope_sim_node.recording.bag_episodes import read_episodes
 from aope_sim_node.sim.contract import episode_seeds
 from aope_sim_node.sim.simulator import VecSimulator
 from aope_agents.deploy.launch import LaunchConfig
 from aope_agents.deploy.launch import run as launch
 from aope_interfaces_py.cli import option, parse_config
-from aope_agents.rollout.headless import check_results_file, provenance, write_json_atomic
+from aope_interfaces_py.provenance import check_results_file, provenance
+from aope_interfaces_py.files import write_json_atomic
 from aope_trainer.data.collector import EpisodeBagWriter, simulate_batch
 
 __all__ = ["BenchConfig", "RosRun", "main", "run_ros_episodes"]
