@@ -10,7 +10,8 @@
 //   backward dX = dZ·W      reads W  [out][in]   (layers 2 and 3: W is the torch tensor, Wᵀ a copy refreshed after
 //                                                 each Adam step; layer 1 needs no input gradient)
 //   gradient gW = dZᵀ·X     written in the master's layout (layer 1: gWᵀ = Xᵀ·dZ)
-// Adam runs on each layer as soon as its gradient is complete (the layer below reads W before it changes).
+// Adam runs on each layer as soon as its gradient is complete (the layer below reads W before it changes), as a
+// streaming pass of its own: applied in the gradient product's tiles instead it measured 3 % slower.
 #pragma once
 
 #include <algorithm>
