@@ -47,7 +47,7 @@ from aope_agents.learned.frameworks import SHARED_CRITIC, Framework
 from aope_interfaces_py.agents import AgentId
 from aope_trainer.ppo.config import PPOConfig
 from aope_trainer.ppo.maths import explained_variance, minibatch_indices
-from aope_trainer.ppo import _ppo  # type: ignore[attr-defined]
+from aope_trainer.ppo import _ppo
 from aope_trainer.ppo.networks import Actor, Critic, masked_log_prob
 
 __all__ = [
