@@ -9,9 +9,9 @@ the ROS wheels' interpreter start re-executes itself, which a launched py-spy lo
 PREFIX.txt (py-spy's raw stacks) and PREFIX.json (the summary); the iterations are the rows of the log.csv the
 command names (--out RUN), else --iterations. py-spy counts a thread only while it runs (not while it waits), its
 shares are of the time the threads ran or waited for a core. A part's CPU seconds are its share of the CPU time
-the command's process tree used (its rusage, the collection workers included), per iteration; the update's two
-chains (critics, actors) run on two threads at once, so the parts add up to more than the wall time. The parts
-are read from the function names of aope_trainer.ppo.update, .train and .data.collector as they are today.
+the command's process tree used (its rusage, the collection workers included), per iteration; the update's
+compiled chains (critics, actors) run on two threads at once, so the parts add up to more than the wall time. The
+parts are read from the function names of aope_trainer.ppo.update, .train and .data.collector as they are today.
 """
 
 from __future__ import annotations
@@ -35,33 +35,23 @@ from aope_trainer.train.log import read_log
 __all__ = ["PARTS", "ProfileConfig", "main", "split_samples"]
 
 _UPDATE = "aope_trainer/ppo/update.py"
-_STEP_OPS = (("hidden", "forward"), ("_tanh", "forward"), ("backward", "backward"), ("adam", "Adam"),
-             ("prefix", "gather"))
-"""the innermost of these functions of a stacked step names its part (else: the output layer and the loss)"""
-_PACKING = ("__init__", "pack", "_load", "store")
-"""the stacks' set-up (parameters, Adam state and training rows into the stacked buffers) and the way back"""
+_CHAINS = (("_critic_chain", "critic"), ("_actor_chain", "actor"))
+"""the Python callers of the compiled chains (py-spy sees no Python frame inside one: gather, forward, backward and
+Adam of all its steps)"""
+_SETUP = ("__init__", "finish")
+"""the chains' set-up (the tensors' numpy views, Adam state) and the step counts after"""
 
 
 def _has(stack: list[str], function: str, file: str) -> bool:
     return any(frame.startswith(f"{function} (") and file in frame for frame in stack)
 
 
-def _step_part(stack: list[str]) -> str:
-    for frame in reversed(stack):
-        if _UPDATE in frame:
-            for function, part in _STEP_OPS:
-                if frame.startswith(f"{function} ("):
-                    return part
-    return "output layer and loss"
-
-
 def _update_part(stack: list[str]) -> str | None:
-    if _has(stack, "_run_lane", _UPDATE):
-        # fast_update runs the critics' chain on the calling thread, the actors' on a pool thread
-        chain = "actor" if _has(stack, "_worker", "concurrent/futures/thread.py") else "critic"
-        return f"update: {chain} steps: {_step_part(stack)}"
-    if any(_has(stack, function, _UPDATE) for function in _PACKING):
-        return "update: packing (stacks in and out)"
+    for function, chain in _CHAINS:
+        if _has(stack, function, _UPDATE):
+            return f"update: {chain} chains (compiled)"
+    if any(_has(stack, function, _UPDATE) for function in _SETUP):
+        return "update: chain set-up"
     if _has(stack, "prepare", "aope_trainer/ppo/learner.py"):
         return "update: preparation (values, GAE, advantages)"
     if _has(stack, "update", "aope_trainer/ppo/learner.py"):
@@ -91,9 +81,8 @@ _MAIN_PARTS: tuple[tuple[str, Callable[[list[str]], bool]], ...] = (
 )
 
 PARTS = (
-    *(f"update: {chain} steps: {part}" for chain in ("critic", "actor")
-      for part in ("forward", "output layer and loss", "backward", "Adam", "gather")),
-    "update: packing (stacks in and out)", "update: preparation (values, GAE, advantages)",
+    "update: critic chains (compiled)", "update: actor chains (compiled)", "update: chain set-up",
+    "update: preparation (values, GAE, advantages)",
     "update: other (plan, diagnostics)", "collection: simulator (workers)", "collection: policies (workers)",
     "collection: worker start and tasks", "collection: trainer side", "bag write (workers)", "bag read",
     "checkpointing", "held-out evaluation", "TensorBoard", "log.csv", "startup and imports", "other",
