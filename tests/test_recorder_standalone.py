@@ -20,6 +20,7 @@ from aope_interfaces_py.domain import announce_recorder
 from aope_interfaces_py.topics import Topics
 from aope_sim_node.recording.bag_episodes import read_episodes
 from aope_sim_node.recording.inspect_bag import main as inspect_main
+from aope_sim_node.recording.replay_data import orders_from_bag
 from tests.test_bag_damage import assert_salvage_loses_only_the_episode_in_flight
 
 pytestmark = pytest.mark.ros
@@ -130,3 +131,17 @@ def test_the_simulator_waits_for_an_announced_recorder_only_so_long(tmp_path: Pa
     waiting = f"waiting up to 10.0 s for 1 recorder(s) (pid {os.getpid()}) running already"
     gave_up = f"1 recorder(s) (pid {os.getpid()}) did not announce within 10.0 s: starting without them"
     assert -1 < sim_log.find(waiting) < sim_log.find(gave_up) < sim_log.find("episode 0: seed 1"), sim_log
+
+
+@pytest.mark.parametrize("recorder", ["composed", "standalone"])
+def test_a_bag_embeds_the_t_ofs_the_simulator_ran_with(recorder: str, tmp_path: Path) -> None:
+    """Replay data carries the launch's --t-ofs, not the order set's own (the recorder took no t_ofs before)."""
+    out = tmp_path / "bag"
+    standalone = ["--recorder", "standalone"] if recorder == "standalone" else []
+    with ros_environment(tmp_path) as env:
+        finished = subprocess.run([str(SCRIPTS / "launch.sh"), "--episodes", "1", "--t-ofs", "7.25", "--record",
+                                   str(out), *standalone, "--run-dir", str(tmp_path / "run")], env=env,
+                                  capture_output=True, text=True, timeout=180)
+    assert finished.returncode == 0, finished.stdout + finished.stderr
+    [file] = read_episodes(out).files
+    assert orders_from_bag(file).t_ofs == 7.25

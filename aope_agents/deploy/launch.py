@@ -231,7 +231,7 @@ class Deployment:
         config = self.config
         orders = {"orders": config.orders, "locations": config.locations}
         if self.standalone_recorder:
-            self.start(RECORDER_NODE, RECORDER_MODULE, {"output": config.record, **orders})
+            self.start(RECORDER_NODE, RECORDER_MODULE, {"output": config.record, **orders, "t_ofs": config.t_ofs})
         for agent in AgentId:
             self.start(agent_node_name(agent), "aope_agents.ros.node",
                        {"role": AGENT_NAMES[agent], **orders, "policy": self.policy})

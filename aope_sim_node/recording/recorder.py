@@ -118,6 +118,8 @@ class RecorderConfig:
     output: str = config_field("", "bag directory to create (it must not exist yet, or be empty)")
     orders: str = config_field("", "order set of the run, attached to the bag for replay ('' = none): LM | HM | ...")
     locations: str = config_field("", "storage-location file, for orders:=PATH.csv")
+    t_ofs: float = config_field(0.0, "t_ofs in ksec of the terminal reward, attached with the orders (0 = the order "
+                                "set's own; the simulator's value)", minimum=0.0)
     zstd_level: int = config_field(1, "zstd level of the chunks", minimum=-7, maximum=19)
     chunk_bytes: int = config_field(CHUNK_BYTES, "uncompressed bytes per chunk", minimum=4096)
     poll_period_s: float = config_field(0.1, "sleep between bursts of taking the waiting messages (the reader "
@@ -150,7 +152,7 @@ class RecorderConfig:
     def load_orders(self) -> OrderSet | None:
         if not self.orders:
             return None
-        return load_orders(self.orders, locations=self.locations or None)
+        return load_orders(self.orders, locations=self.locations or None, t_ofs=self.t_ofs or None)
 
 
 @dataclass(frozen=True)
