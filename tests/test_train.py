@@ -201,6 +201,13 @@ def _children(pid: int) -> set[int]:
             for child in (task / "children").read_text().split()}
 
 
+def _cmdline(pid: int) -> bytes:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except FileNotFoundError:  # it ended meanwhile
+        return b""
+
+
 def test_sigterm_stops_a_background_run_cleanly_with_its_workers(tmp_path: Path) -> None:
     """As `nohup train.sh … &` starts it: SIGINT ignored, so SIGTERM is how it is stopped."""
     out = tmp_path / "run"
@@ -257,7 +264,8 @@ def test_ctrl_c_to_the_process_group_stops_cleanly_at_any_moment(tmp_path: Path)
         return log.stat().st_size if log.exists() else 0
 
     def workers_starting(process: subprocess.Popen[str], _: int) -> bool:
-        return len(_children(process.pid)) >= 2  # multiprocessing's resource tracker and a worker
+        """A collection worker exists (its interpreter importing): not just any child, such as a git call's fork"""
+        return any(b"spawn_main" in _cmdline(child) for child in _children(process.pid))
 
     def row_written(_: subprocess.Popen[str], before: int) -> bool:
         return size() > before
