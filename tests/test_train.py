@@ -133,14 +133,15 @@ def test_resume_after_an_interruption_equals_an_uninterrupted_run(tmp_path: Path
 
 
 def test_a_run_json_written_before_segments_resumes_with_them(tmp_path: Path) -> None:
-    """The committed CDSC HM run (its run.json has the first revision and a list of resumes, no segments) resumes
-    in a copy, stopped by SIGTERM after one more iteration: its segments are derived from its resumes, this call's
-    appended, ending at the iteration its stop wrote as latest."""
+    """The committed CDSC HM run, its run.json as written before segments (the first revision and a list of
+    resumes: today's fields but segments), resumes in a copy, stopped by SIGTERM after one more iteration: its
+    segments are derived from its resumes, this call's appended, ending at the iteration its stop wrote as latest."""
     committed = REPO_ROOT / "aope_trainer" / "results" / "training" / "cdsc-hm-s1"
     out = tmp_path / "cdsc-hm-s1"
     shutil.copytree(committed, out)
     before = json.loads((out / "run.json").read_text())
-    assert "segments" not in before
+    before.pop("segments", None)  # the run's later calls wrote them
+    (out / "run.json").write_text(json.dumps(before, indent=1))
     ran = before["config"]
     start = read_checkpoint(out / "checkpoints" / "latest").meta.iteration
     process = subprocess.Popen(script(
