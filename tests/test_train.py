@@ -202,6 +202,12 @@ def _children(pid: int) -> set[int]:
             for child in (task / "children").read_text().split()}
 
 
+def _terminal_signals() -> None:
+    """SIGINT as a terminal's foreground job has it, even when this suite runs where it is ignored (a job started
+    with `&` by a non-interactive shell), which train.sh keeps, as `nohup … &` wants"""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _cmdline(pid: int) -> bytes:
     try:
         return Path(f"/proc/{pid}/cmdline").read_bytes()
@@ -284,7 +290,7 @@ def test_ctrl_c_to_the_process_group_stops_cleanly_at_any_moment(tmp_path: Path)
                                           "--iterations", 50, "--seed", 3, "--out", out, "--workers", 2,
                                           "--no-progress", *resume),
                                    cwd=REPO_ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                                   start_new_session=True)
+                                   start_new_session=True, preexec_fn=_terminal_signals)
         before = size()
         deadline = time.monotonic() + 120
         while not moment(process, before):
