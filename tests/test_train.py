@@ -147,7 +147,8 @@ def test_a_run_json_written_before_segments_resumes_with_them(tmp_path: Path) ->
     process = subprocess.Popen(script(
         "train", "--framework", ran["framework"], "--orders", ran["orders"], "--preset", ran["preset"], "--lam",
         ran["lam"], "--seed", ran["seed"], "--eval-every", ran["eval_every"], "--eval-episodes", ran["eval_episodes"],
-        "--iterations", ran["iterations"], "--out", out, "--workers", 2, "--no-progress", "--resume"),
+        "--iterations", max(ran["iterations"], start + 2), "--out", out, "--workers", 2, "--no-progress",
+        "--resume"),
         cwd=REPO_ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 240
     while int(read_log(out / "log.csv")[-1]["iteration"]) == start:
