@@ -61,7 +61,6 @@ import array
 import functools
 import operator
 import struct
-import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from enum import Enum
@@ -78,6 +77,7 @@ from aope_interfaces_py.agents import (
     AgentId,
     tick_to_ns,
 )
+from aope_interfaces_py.ros_messages import with_type_support
 from aope_interfaces_py.wire_layout import (
     CDR_LE_HEADER,
     MAX_LAYOUTS,
@@ -669,14 +669,7 @@ def message_types() -> tuple[type, type, type]:
     """(Float64MultiArray, MultiArrayLayout, MultiArrayDimension) with their C type support loaded."""
     from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayout
 
-    Float64MultiArray.__class__.__import_type_support__()  # type: ignore[attr-defined]
-    return Float64MultiArray, MultiArrayLayout, MultiArrayDimension
-
-
-# ROS messages load their type support through rosidl_generator_py, whose package also imports its code generator
-# (lark, rosidl_parser, ...: ~0.1 s of CPU in every node's start-up, measured, and lark warns that sre_parse is
-# deprecated) unless that import fails, which the package tolerates; nothing here generates code.
-sys.modules.setdefault("rosidl_generator_py.generate_py_impl", None)  # type: ignore[arg-type]
+    return with_type_support(Float64MultiArray), MultiArrayLayout, MultiArrayDimension
 
 def _ros_layout(dims: Dims) -> Any:
     """A MultiArrayLayout per distinct dim list, built once and kept in the layout's memo: messages share it
