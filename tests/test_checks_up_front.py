@@ -148,6 +148,7 @@ def test_committed_results_come_from_committed_code(tmp_path: Path) -> None:
 
 
 def test_bench_ros_refuses_a_policy_that_does_not_fit_an_order_set_before_any_launch() -> None:
-    # cdsc is bundled for LM only: said before the LM runs, not as a traceback after them
-    done = _run("aope_agents.bench.bench_ros", "--policy", "cdsc")
-    _refused(done, "bench_ros", "no cdsc policy is bundled for the order set HM", "use ckpt:RUN")
+    # an LM checkpoint fits LM only: said before the LM runs, not as a traceback after them
+    done = _run("aope_agents.bench.bench_ros", "--policy", "ckpt:aope_trainer/results/training/cdsc-lm-s1@best")
+    _refused(done, "bench_ros", "checkpoint aope_trainer/results/training/cdsc-lm-s1/checkpoints/best was trained on "
+             "LM", "global state 320)")

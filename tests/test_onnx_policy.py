@@ -12,7 +12,6 @@ import numpy as np
 import onnx
 import onnxruntime
 import pytest
-from learned_support import make_checkpoint
 from scipy import stats
 
 from aope_agents.learned.checkpoint import read_checkpoint
@@ -56,14 +55,10 @@ def _core_probabilities(actor: MaskedActor, x: np.ndarray, masks: np.ndarray) ->
 def test_probabilities_match_the_core_on_every_input_of_a_bag(orders_name: str, tmp_path: Path,
                                                               lm_onnx: Path) -> None:
     orders = load_orders(orders_name)
-    if orders_name == "LM":
-        spec, checkpoint, files = "cdsc", bundled_checkpoint("cdsc", orders), lm_onnx
-    else:  # no policy is bundled for HM: an untrained actor, sharpened so that π̂ is far from uniform
-        checkpoint = tmp_path / "ckpt"
-        make_checkpoint(checkpoint, orders, output_gain=3.0)
-        spec, files = f"ckpt:{checkpoint}", _export(f"ckpt:{checkpoint}", orders_name, tmp_path / "onnx")
+    checkpoint = bundled_checkpoint("cdsc", orders)
+    files = lm_onnx if orders_name == "LM" else _export("cdsc", orders_name, tmp_path / "onnx")
     with Collector(CollectorConfig(orders=orders_name)) as collector:
-        collector.collect(resolve(spec, orders), [3], tmp_path / "bag")
+        collector.collect(resolve("cdsc", orders), [3], tmp_path / "bag")
     dataset, actors = read_dataset(tmp_path / "bag"), read_checkpoint(checkpoint).actors
     for agent in AgentId:
         recorded = dataset.agent(agent)
