@@ -5,12 +5,15 @@ from __future__ import annotations
 
 import shlex
 import subprocess
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 from aope_interfaces_py.cli import check_output_file
+from aope_interfaces_py.files import write_json_atomic
 
-__all__ = ["COMMITTED_RESULTS", "REPO_ROOT", "check_results_file", "code_revision", "command_line", "provenance"]
+__all__ = ["COMMITTED_RESULTS", "REPO_ROOT", "check_results_file", "code_revision", "command_line", "provenance",
+           "write_rows"]
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 COMMITTED_RESULTS = REPO_ROOT / "aope_trainer" / "results"
@@ -40,6 +43,12 @@ def command_line(module: str, argv: Sequence[str]) -> str:
 def provenance(module: str, argv: Sequence[str]) -> dict[str, str]:
     """What every results file carries: the command that made it and the code revision it ran."""
     return {"command": command_line(module, argv), "code_revision": code_revision()}
+
+
+def write_rows(path: str, rows: Sequence[Mapping[str, Any]], module: str, argv: Sequence[str], **common: Any) -> None:
+    """A benchmark's rows as one JSON list, each row with the `common` fields and the provenance of its command."""
+    made_by = provenance(module, argv)
+    write_json_atomic(path, [{**row, **common, **made_by} for row in rows])
 
 
 def check_results_file(flag: str, path: str | None) -> None:

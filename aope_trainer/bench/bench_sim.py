@@ -27,8 +27,7 @@ from aope_sim_node.sim.contract import EpisodeEnd
 from aope_sim_node.sim.simulator import Simulator, VecSimulator, run_builtin_episodes
 from aope_sim_node.sim.orders import OrderSet, load_orders
 from aope_interfaces_py.cli import command_main, option
-from aope_interfaces_py.provenance import check_results_file, provenance
-from aope_interfaces_py.files import write_json_atomic
+from aope_interfaces_py.provenance import check_results_file, write_rows
 
 __all__ = ["BenchConfig", "main", "measure"]
 
@@ -117,10 +116,7 @@ def _run(config: BenchConfig, argv: list[str]) -> int:
                   f" {row['decisions_per_s']:12.0f} decisions/s", flush=True)
             rows.append(row)
     if config.json:
-        for row in rows:
-            row["config"] = asdict(config)
-            row.update(provenance("aope_trainer.bench.bench_sim", argv))
-        write_json_atomic(config.json, rows)
+        write_rows(config.json, rows, "aope_trainer.bench.bench_sim", argv, config=asdict(config))
     return 0
 
 main = command_main(BenchConfig, "bench_sim", __doc__, _run)

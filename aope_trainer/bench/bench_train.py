@@ -24,8 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from aope_interfaces_py.provenance import provenance
-from aope_interfaces_py.files import write_json_atomic
+from aope_interfaces_py.provenance import write_rows
 from aope_interfaces_py.cli import command_main, option
 from aope_trainer.train.learning import FRAMEWORKS
 from aope_trainer.train.log import read_log
@@ -105,9 +104,7 @@ def _run(config: BenchTrainConfig, argv: list[str]) -> int:
                   + (f" {row['real_iter_s']:>11.3f} {row['real_ratio']:>10.2f}" if config.real_run else ""),
                   flush=True)
     if config.json:
-        write_json_atomic(config.json, [
-            {**row, **provenance("aope_trainer.bench.bench_train", argv)} for row in rows
-        ])
+        write_rows(config.json, rows, "aope_trainer.bench.bench_train", argv)
     return 0
 
 main = command_main(BenchTrainConfig, "bench_train.sh", __doc__, _run)

@@ -28,8 +28,7 @@ import numpy as np
 import torch
 
 from aope_agents.policies.registry import resolve
-from aope_interfaces_py.provenance import provenance
-from aope_interfaces_py.files import write_json_atomic
+from aope_interfaces_py.provenance import write_rows
 from aope_interfaces_py.cli import command_main, option
 from aope_sim_node.sim.simulator import Dimensions
 from aope_trainer.data.collector import Collector, CollectorConfig
@@ -119,12 +118,9 @@ def _run(config: BenchUpdateConfig, argv: list[str]) -> int:
         print(f"{framework:<9} {row['transitions']:>11} {row['update_s']:9.3f} {row['update_gflop']:7.1f} "
               f"{row['update_gflops_per_s']:8.1f} {row['share_of_two_thread_peak']:13.0%} {reference}", flush=True)
         rows.append(row)
-    if config.json:
-        for row in rows:
-            row["config"] = asdict(config)
-            row.update(provenance("aope_trainer.bench.bench_update", argv))
-            row["load_average"] = os.getloadavg()  # other processes share the two cores
-        write_json_atomic(config.json, rows)
+    if config.json:  # the load average: other processes share the two cores
+        write_rows(config.json, rows, "aope_trainer.bench.bench_update", argv, config=asdict(config),
+                   load_average=os.getloadavg())
     return 0
 
 main = command_main(BenchUpdateConfig, "bench_update", __doc__, _run)
