@@ -1,0 +1,34 @@
+"""bench_pairs' comparison: medians per figure, rates inverted so that a ratio above 1 is a slowdown either way,
+and a bad --old refused before any work starts."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from aope_trainer.bench.bench_pairs import compare
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_medians_are_compared_and_a_rate_counts_as_slower_when_it_falls():
+    def runs_of(pairs: list[tuple[float, float]]) -> list[dict[str, float]]:
+        return [{"update_s": seconds, "read_transitions_per_s": rate} for seconds, rate in pairs]
+
+    runs = {"old": runs_of([(1.0, 100.0), (9.0, 90.0), (1.2, 110.0)]),
+            "new": runs_of([(1.3, 80.0), (1.1, 95.0), (1.25, 99.0)])}
+    time_row, rate_row = compare(runs, tolerance_pct=5.0)
+    assert (time_row["old_median"], time_row["new_median"]) == (1.2, 1.25)  # the outlier 9.0 does not count
+    assert time_row["slowdown"] == pytest.approx(1.25 / 1.2) and time_row["within_tolerance"]
+    assert rate_row["slowdown"] == pytest.approx(100 / 95) and rate_row["within_tolerance"] is False
+
+
+def test_an_old_side_that_is_neither_a_checkout_nor_a_revision_is_refused():
+    done = subprocess.run([sys.executable, "-m", "aope_trainer.bench.bench_pairs", "--old", "no-such-revision"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and done.stdout == ""
+    assert done.stderr.strip() == ("bench_pairs: --old no-such-revision: neither a checkout directory (with "
+                                   "scripts/setup.sh) nor a git revision")
