@@ -9,7 +9,7 @@ from __future__ import annotations
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 __all__ = ["CLOCK_QOS", "COMMAND_QOS", "DECISION_QOS", "EPISODE_QOS", "LATCHED_QOS", "LATCHED_READER_QOS", "PROFILES",
-           "STREAM_DEPTH"]
+           "STREAM_DEPTH", "VIZ_QOS"]
 
 STREAM_DEPTH = 1000
 """Keep-last depth of the streaming topics: more than a slow subscriber can fall behind during one episode."""
@@ -34,6 +34,9 @@ COMMAND_QOS = _reliable(DurabilityPolicy.VOLATILE, 100)
 """Episode requests to a serving simulator (the sender waits for a match before publishing)."""
 CLOCK_QOS = _reliable(DurabilityPolicy.VOLATILE, STREAM_DEPTH)
 """/clock; rclpy's own best-effort /clock subscription matches a reliable publisher."""
+VIZ_QOS = _reliable(DurabilityPolicy.VOLATILE, 100)
+"""The scene and the unit statuses (viz_hz): a few messages per wall second; only what changed, so a viewer
+that joins late has the whole scene from the next episode on (each episode's first scene is whole)."""
 
 PROFILES: dict[str, QoSProfile] = {
     "decision": DECISION_QOS,
@@ -41,4 +44,5 @@ PROFILES: dict[str, QoSProfile] = {
     "latched": LATCHED_QOS,
     "command": COMMAND_QOS,
     "clock": CLOCK_QOS,
+    "viz": VIZ_QOS,
 }

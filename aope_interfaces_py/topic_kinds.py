@@ -7,7 +7,7 @@ rules from here (`topic_kind(name, type_name)`), so a topic of a new kind is one
     answers        std_msgs/msg/Float64MultiArray       its request's tick         per episode   no (skipped)
     clock          rosgraph_msgs/msg/Clock              its own value              per bag       no (skipped)
     diagnostics    diagnostic_msgs/msg/DiagnosticArray  its header.stamp           none          no (ignored)
-    markers        visualization_msgs/msg/MarkerArray   the last /clock recorded   none          no (ignored)
+    markers        visualization_msgs/msg/MarkerArray   its first marker's stamp   none          no (ignored)
 
 A wire message's tick (aope_sim_node.recording.stamps): a decision's tick for requests and applied decisions, 0 for an
 episode start, t_end for its end, the last /clock for the rest. The loss check compares what was recorded with each
@@ -21,7 +21,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 from enum import Enum
 
-from aope_interfaces_py.topics import CLOCK_TYPE, FLOAT64_MULTI_ARRAY_TYPE, is_answer_topic, is_clock_topic
+from aope_interfaces_py.topics import (
+    CLOCK_TYPE,
+    DIAGNOSTIC_ARRAY_TYPE,
+    FLOAT64_MULTI_ARRAY_TYPE,
+    MARKER_ARRAY_TYPE,
+    is_answer_topic,
+    is_clock_topic,
+)
 
 __all__ = [
     "ANSWERS",
@@ -38,9 +45,6 @@ __all__ = [
     "topic_kind",
 ]
 
-DIAGNOSTIC_ARRAY_TYPE = "diagnostic_msgs/msg/DiagnosticArray"
-MARKER_ARRAY_TYPE = "visualization_msgs/msg/MarkerArray"
-
 
 class Stamp(Enum):
     """Which sim time the recorder gives a topic's messages (log_time = publish_time)."""
@@ -51,8 +55,14 @@ class Stamp(Enum):
     """its own value (a /clock)"""
     HEADER = "header"
     """its header.stamp (a message whose first field is a std_msgs/Header)"""
-    RECORDED_AT = "recorded_at"
-    """the last /clock recorded before it"""
+    FIRST_MARKER = "first_marker"
+    """the header.stamp of its first marker (a MarkerArray; without markers, the last /clock recorded)"""
+
+    @property
+    def cdr_offset(self) -> int | None:
+        """Where the builtin_interfaces/Time a message is stamped with starts in its CDR bytes: after the
+        encapsulation header (HEADER), and after the marker count too (FIRST_MARKER); None: not in the message."""
+        return {Stamp.HEADER: 4, Stamp.FIRST_MARKER: 8}.get(self)
 
 
 class Counted(Enum):
@@ -87,7 +97,7 @@ ANSWERS = TopicKind("answers", FLOAT64_MULTI_ARRAY_TYPE, Stamp.WIRE, Counted.PER
 CLOCK = TopicKind("clock", CLOCK_TYPE, Stamp.CLOCK, Counted.PER_BAG, training=False, decoded=False)
 DIAGNOSTICS = TopicKind("diagnostics", DIAGNOSTIC_ARRAY_TYPE, Stamp.HEADER, Counted.NOT_COUNTED, training=False,
                         decoded=False)
-MARKERS = TopicKind("markers", MARKER_ARRAY_TYPE, Stamp.RECORDED_AT, Counted.NOT_COUNTED, training=False,
+MARKERS = TopicKind("markers", MARKER_ARRAY_TYPE, Stamp.FIRST_MARKER, Counted.NOT_COUNTED, training=False,
                     decoded=False)
 KINDS: tuple[TopicKind, ...] = (AOPE, ANSWERS, CLOCK, DIAGNOSTICS, MARKERS)
 

@@ -21,7 +21,9 @@ from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 __all__ = [
     "AOPE_NAMESPACE",
     "CLOCK_TYPE",
+    "DIAGNOSTIC_ARRAY_TYPE",
     "FLOAT64_MULTI_ARRAY_TYPE",
+    "MARKER_ARRAY_TYPE",
     "RECORDER_NODE",
     "SIM_NODE",
     "TopicSpec",
@@ -41,6 +43,8 @@ FLOAT64_MULTI_ARRAY_TYPE = "std_msgs/msg/Float64MultiArray"
 """The type of every AOPE message (aope_interfaces_py.codec gives the layouts); topics of other types are of the
 kinds of aope_interfaces_py.topic_kinds, which says how each kind is stamped, checked and read."""
 CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
+DIAGNOSTIC_ARRAY_TYPE = "diagnostic_msgs/msg/DiagnosticArray"
+MARKER_ARRAY_TYPE = "visualization_msgs/msg/MarkerArray"
 
 # leaf names
 _REQUEST = "request"
@@ -54,6 +58,8 @@ _RUN_EPISODES_DONE = "run_episodes_done"
 _READY = "ready"
 _NODES = "nodes"
 _CLOCK = "clock"
+_MARKERS = "markers"
+_STATUS = "status"
 
 _INSTANCE_PATTERN = re.compile(r"^(/[A-Za-z][A-Za-z0-9_]*)*$")
 
@@ -146,6 +152,10 @@ class Topics:
     run_episodes = _SimTopic(_RUN_EPISODES, "Episode requests (a list of seeds) to a serving simulator node.")
     run_episodes_done = _SimTopic(_RUN_EPISODES_DONE, "The serving simulator node's word that a request's episodes"
                                                       " all ended (and their bag is closed).")
+    markers = _SimTopic(_MARKERS, "The warehouse as visualization_msgs/MarkerArray, with viz_hz > 0: only the markers "
+                                  "that changed (aope_sim_node.viz.feed).")
+    status = _SimTopic(_STATUS, "Each unit's status as diagnostic_msgs/DiagnosticArray, with viz_hz > 0, whenever "
+                                "one changes (aope_sim_node.viz.units).")
 
     @property
     def recorder_ready(self) -> str:
@@ -181,4 +191,6 @@ class Topics:
         specs.append(TopicSpec(self.run_episodes_done, FLOAT64_MULTI_ARRAY_TYPE, "command"))
         specs.append(TopicSpec(self.recorder_ready, FLOAT64_MULTI_ARRAY_TYPE, "latched"))
         specs.append(TopicSpec(self.clock, CLOCK_TYPE, "clock"))
+        specs.append(TopicSpec(self.markers, MARKER_ARRAY_TYPE, "viz"))
+        specs.append(TopicSpec(self.status, DIAGNOSTIC_ARRAY_TYPE, "viz"))
         return tuple(specs)

@@ -272,9 +272,10 @@ def clock_block(stamps_ns: np.ndarray) -> np.ndarray:
     return out
 
 
-def stamp_ns_of(payloads: np.ndarray) -> np.ndarray:
-    """The time in ns of each message of [n, ≥ CLOCK_MESSAGE_BYTES] uint8 CDR payloads that begin with a
-    builtin_interfaces/Time: a /clock, or a message whose first field is a std_msgs/Header (its header.stamp)."""
-    seconds = payloads[:, 4:8].copy().view("<i4")[:, 0].astype(np.int64)
-    nanoseconds = payloads[:, 8:12].copy().view("<u4")[:, 0].astype(np.int64)
+def stamp_ns_of(payloads: np.ndarray, offset: int = 4) -> np.ndarray:
+    """The time in ns of each message of [n, ≥ offset + 8] uint8 CDR payloads that hold a builtin_interfaces/Time at
+    byte `offset`: 4 for a /clock or a message whose first field is a std_msgs/Header (its header.stamp); other
+    offsets: topic_kinds.Stamp.cdr_offset."""
+    seconds = payloads[:, offset : offset + 4].copy().view("<i4")[:, 0].astype(np.int64)
+    nanoseconds = payloads[:, offset + 4 : offset + 8].copy().view("<u4")[:, 0].astype(np.int64)
     return seconds * 1_000_000_000 + nanoseconds

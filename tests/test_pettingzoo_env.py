@@ -20,7 +20,8 @@ from aope_sim_node.sim.simulator import Simulator
 from aope_trainer.data.rewards import illr_rewards, terminal_reward
 from aope_trainer.envs.pettingzoo import env, turn_request
 from aope_trainer.evaluation.evaluate import evaluate
-from aope_trainer.render.scene import draw, frame_model
+from aope_sim_node.viz.frame import frame_model
+from aope_trainer.render.scene import draw
 
 ADVISORY_WARNINGS = (
     "We recommend agents to be named in the format",

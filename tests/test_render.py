@@ -29,7 +29,8 @@ from aope_interfaces_py.wire_layout import parse_layout
 from aope_sim_node.sim.orders import load_orders
 from aope_sim_node.sim.simulator import Simulator
 from aope_trainer.data.collector import Collector, CollectorConfig, bag_topics
-from aope_trainer.render.gantt import UNITS, WORKING, status_intervals
+from aope_sim_node.viz.units import UNITS, WORKING
+from aope_trainer.render.gantt import status_intervals
 from aope_trainer.render.render import frame_models, frame_ticks, main
 from aope_trainer.render.replay import ReplayMismatchError, replay_inputs, simulate_policy, simulate_recorded
 from aope_trainer.render.scene import HEIGHT, WIDTH, draw

@@ -1,7 +1,7 @@
 """Start a deployment — the simulator node and the four agent nodes as five processes — and stop it cleanly.
 
     scripts/launch.sh [--orders LM] [--seed 1] [--episodes 1] [--policy F3-P7-R4-S2] [--real-time-factor 0]
-                      [--summary out.json] [--trace DIR] [--record DIR [--recorder composed|standalone]]
+                      [--viz-hz HZ [--foxglove PORT]] [--summary out.json] [--trace DIR] [--record DIR [--recorder composed|standalone]]
                       [--serve [--bag-per-request]]
 
 There is no ROS launch system in the wheels (STACK.md), so this is a small process supervisor. The nodes are
@@ -119,6 +119,12 @@ class LaunchConfig(OrdersConfig):
                                            "policy bundled for the orders, else the rule sweep's best combination "
                                            "for them, else " + DEFAULT_POLICY)
     real_time_factor: float = sim_option("real_time_factor")
+    viz_hz: float = sim_option("viz_hz", help="publish the warehouse on <instance>/aope/sim/markers (visualization_msgs/"
+                                              "MarkerArray) and each unit's status on .../sim/status (diagnostic_msgs/"
+                                              "DiagnosticArray) HZ times per wall second (needs --real-time-factor)")
+    foxglove: int = sim_option("foxglove", help="serve the scene and statuses live to the Foxglove app on "
+                                                "ws://127.0.0.1:PORT (needs --viz-hz; layout: aope_sim_node/viz/"
+                                                "foxglove_layout.json)")
     summary: str | None = option(None, help="write the run's results as JSON to this file")
     trace: str | None = option(None, help="write each episode's decision trace (vectors format) into this directory")
     record: str | None = option(None, help="record every topic into this bag directory (aope_sim_node.recording.recorder)")
@@ -151,6 +157,11 @@ class LaunchConfig(OrdersConfig):
                 raise ValueError(f"{flag} must be >= {low}, got {value}")
             if high is not None and value > high:
                 raise ValueError(f"{flag} must be <= {high}, got {value}")
+        if self.viz_hz > 0 and self.real_time_factor == 0:
+            raise ValueError("--viz-hz needs --real-time-factor > 0: the scene is published in paced runs only "
+                             "(lockstep runs stay untouched)")
+        if self.foxglove and self.viz_hz == 0:
+            raise ValueError("--foxglove needs --viz-hz HZ: the live server serves the scene the simulator publishes")
         if self.recorder not in RECORDERS:
             raise ValueError(f"--recorder must be one of {', '.join(RECORDERS)}, got {self.recorder!r}")
         if self.grace_s <= 0:

@@ -17,7 +17,7 @@ records them the same way, in bursts every 0.5 s (ComposedRecorderConfig). Stamp
 (aope_sim_node.recording.stamps.stamps_ns): the sim tick at which the simulator sent the message — the decision's
 tick for requests, answers and applied decisions, 0 for an episode start, t_end for its end, the value of a
 /clock message, and the last /clock for the rest; each topic as its kind says (topic_kinds.TopicKind.stamp:
-header.stamp for diagnostics). The per-message work on the decisions (recognising the
+header.stamp for diagnostics, the first marker's for markers). The per-message work on the decisions (recognising the
 layout, reading the uid, stamping, pairing an answer with its request, grouping a burst by message size) runs in
 the compiled core, stamps.DecisionStamper, without the GIL: the simulator's thread of the composed recorder
 goes on meanwhile. Each burst is written episode by episode (chunking.EpisodeChunks), so that a bag cut short
@@ -534,8 +534,9 @@ class RecorderNode(Node):
         for payloads, rows in stamped.blocks:
             if kind.stamp is Stamp.CLOCK:
                 ticks[rows], codes[rows], uids = self._clock_episodes(payloads)
-            if kind.stamp is Stamp.HEADER and payloads.shape[1] >= CLOCK_MESSAGE_BYTES:
-                stamps = stamp_ns_of(payloads).astype(np.uint64)
+            offset = kind.stamp.cdr_offset
+            if offset is not None and payloads.shape[1] >= offset + 8:  # a MarkerArray without markers has none
+                stamps = stamp_ns_of(payloads, offset).astype(np.uint64)
             else:
                 stamps = stamps_ns(ticks[rows], self._clock_ns)
             block_codes = codes[rows]

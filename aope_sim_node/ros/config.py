@@ -59,6 +59,10 @@ class SimConfig(OrderParameters):
     progress_path: str = config_field("", "while an episode runs, rewrite this JSON file every second with its "
                                           "episode, seed and sim time so far (launch.sh shows slow episodes' progress)")
     policy_label: str = config_field("", "policy name for trace headers ('' = from the agents' policy ids)")
+    viz_hz: float = config_field(0.0, "wall-clock rate (Hz) of the scene (markers) and unit statuses, published as "
+                                      "sim time reaches them (0 = none; needs real_time_factor > 0)", minimum=0.0)
+    foxglove: int = config_field(0, "port of a Foxglove WebSocket server on 127.0.0.1 that serves the scene and "
+                                    "statuses live (0 = none; needs viz_hz > 0)", minimum=0, maximum=65535)
 
     def __post_init__(self) -> None:
         if self.backend not in ("", "cpp", "python"):
@@ -69,6 +73,11 @@ class SimConfig(OrderParameters):
             raise ConfigError(str(error)) from None
         if self.episodes == 0 and not self.serve:
             raise ConfigError("parameter 'episodes' is 0 and 'serve' is false: there is nothing to run")
+        if self.viz_hz > 0 and self.real_time_factor == 0:
+            raise ConfigError("parameter 'viz_hz' needs 'real_time_factor' > 0: the scene is published in paced "
+                              "runs only, so that lockstep runs stay untouched")
+        if self.foxglove and self.viz_hz == 0:
+            raise ConfigError("parameter 'foxglove' needs 'viz_hz' > 0: the live server serves what is published")
         if self.agent_lost_timeout_s < self.answer_timeout_s:
             raise ConfigError(f"parameter 'agent_lost_timeout_s' ({self.agent_lost_timeout_s}) must be at least "
                               f"'answer_timeout_s' ({self.answer_timeout_s})")

@@ -50,6 +50,8 @@ from rclpy.parameter import Parameter
 from rclpy.task import Future
 from rcl_interfaces.msg import SetParametersResult
 from rosgraph_msgs.msg import Clock as ClockMsg
+from diagnostic_msgs.msg import DiagnosticArray
+from visualization_msgs.msg import MarkerArray
 
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId, tick_to_s
 from aope_interfaces_py.deployment import EXIT_CONFLICT, Membership
@@ -71,7 +73,7 @@ from aope_interfaces_py.domain import announced_recorders
 from aope_interfaces_py.memtrace import EpisodeSnapshots
 from aope_interfaces_py.param_fields import ConfigError
 from aope_interfaces_py.params import EXIT_CONFIG, declare_config, end_process, run_node, spin_until_done
-from aope_interfaces_py.qos import CLOCK_QOS, COMMAND_QOS, DECISION_QOS, EPISODE_QOS, LATCHED_READER_QOS
+from aope_interfaces_py.qos import CLOCK_QOS, COMMAND_QOS, DECISION_QOS, EPISODE_QOS, LATCHED_READER_QOS, VIZ_QOS
 from aope_interfaces_py.topics import AOPE_NAMESPACE, SIM_NODE, Topics
 from aope_sim_node.episode.answers import DUPLICATE, answer_refusal, undecodable
 from aope_sim_node.episode.handshake import StartupHandshake
@@ -82,6 +84,7 @@ from aope_sim_node.episode.tracing import EpisodeTrace
 from aope_sim_node.ros.config import ANNOUNCED_POLICY, SimConfig
 from aope_sim_node.sim.contract import SEED_LIMIT, DecisionRequest, EpisodeEnd, episode_seeds
 from aope_sim_node.sim.simulator import Simulator
+from aope_sim_node.viz.feed import VizFeed
 
 __all__ = [
     "EXIT_AGENT_LOST",
@@ -212,6 +215,13 @@ class SimNode(Node):
             self.create_timer(_PROGRESS_PERIOD_S, self._write_progress, clock=self._steady)
         self.members = Membership(self, self.topics, self.config.run_id, SIM_NODE,
                                   lambda message: self._fail(EXIT_CONFLICT, message))
+        self._viz: VizFeed | None = None
+        if self.config.viz_hz > 0:  # the scene and unit statuses as sim time reaches them (paced runs only)
+            self._viz = VizFeed(self.topics, self.orders, self.config.foxglove)
+            self.sim.record_events(True)
+            self._viz_pubs = {self.topics.markers: self.create_publisher(MarkerArray, self.topics.markers, VIZ_QOS),
+                              self.topics.status: self.create_publisher(DiagnosticArray, self.topics.status, VIZ_QOS)}
+            self.create_timer(1 / self.config.viz_hz, self._publish_viz, clock=self._steady)
         self._snapshots = EpisodeSnapshots.from_env(SIM_NODE)
 
     def _publisher(self, topic: str, qos: Any) -> Any:
@@ -219,11 +229,14 @@ class SimNode(Node):
 
     def tapped_topics(self) -> list[str]:
         """The topics whose messages the tap sees: all this node publishes, and the agents' answers."""
-        return list(self.topics.per_episode())
+        return [*self.topics.per_episode(), *(self._viz_pubs if self._viz is not None else ())]
 
     def run(self) -> int:
         """Spin until the episodes are done and what was published is delivered; the exit code."""
         spin_until_done(self, self.finished)
+        if self._viz is not None:
+            self._publish_viz()
+            self._viz.close()
         if not self.wait_for_delivery(_DELIVERY_TIMEOUT_S):
             self.get_logger().warn(f"some messages were not acknowledged by every subscriber within "
                                    f"{_DELIVERY_TIMEOUT_S} s of the end")
@@ -233,7 +246,8 @@ class SimNode(Node):
         """Before exiting: wait until every subscriber (e.g. the recorder) acknowledged what was published, so
         that the last episode_end is not lost with the process. False if some were still unacknowledged."""
         deadline = time.monotonic() + timeout_s
-        publishers = [*self._request_pubs, self._applied_pub, self._start_pub, self._end_pub, self._clock_pub]
+        publishers = [*self._request_pubs, self._applied_pub, self._start_pub, self._end_pub, self._clock_pub,
+                      *(self._viz_pubs.values() if self._viz is not None else ())]
         return all(p.wait_for_all_acked(Duration(seconds=max(0.0, deadline - time.monotonic())))
                    for p in publishers)
 
@@ -315,6 +329,9 @@ class SimNode(Node):
                 if not isinstance(value, (int, float)) or isinstance(value, bool) or value < 0:
                     return SetParametersResult(successful=False, reason=f"real_time_factor must be >= 0, got "
                                                                         f"{value!r}")
+                if value == 0 and self._viz is not None:
+                    return SetParametersResult(successful=False, reason="real_time_factor must stay > 0 while "
+                                                                        "viz_hz publishes the scene")
                 self._real_time_factor = float(value)
                 if self._episode is not None:  # pace from here on, not from the episode's start
                     self._episode.started_s = paced_start_s(self._episode.clock_tick, self._real_time_factor,
@@ -335,7 +352,9 @@ class SimNode(Node):
                                          policies)
         self._publish(self._start_pub, self.topics.episode_start, ledger.start_message(self._start_facts, policies))
         self.get_logger().info(f"episode {episode.ledger.episode}: seed {seed}, policies {policies}")
-        self._advance(self.sim.reset(seed))
+        step = self.sim.reset(seed)
+        self._capture_viz(new_episode=True)
+        self._advance(step)
 
     def _advance(self, step: DecisionRequest | EpisodeEnd) -> None:
         """Move sim time to the next decision (or the end): /clock on the way, paced if real_time_factor > 0.
@@ -418,12 +437,29 @@ class SimNode(Node):
         return payload
 
     def _send(self, publisher: Any, topic: str, payload: bytes, counted: bool = False) -> None:
-        """Publish and count the message (`counted`: it is in the episode's counts already)."""
+        """Publish and count the message (`counted`: it is in the episode's counts already, or of a topic no
+        count covers)."""
         if self.tap is not None:
             self.tap(topic, payload)  # first: the tap never sees an answer before its request
         publisher.publish(payload)
         if self._episode is not None and not counted:
             self._episode.ledger.published[topic] += 1
+
+    def _capture_viz(self, new_episode: bool = False) -> None:
+        """Hand the simulator's state after a reset or step to the scene feed (viz_hz), which publishes it once the
+        clock gets there."""
+        if self._viz is not None:
+            self._viz.capture(self.sim.snapshot(), self.sim.drain_events(),
+                              tuple(self._policies[agent].policy for agent in AgentId), new_episode)
+
+    def _publish_viz(self) -> None:
+        """The viz_hz timer: the scene and statuses sim time has reached (all of them between episodes); not
+        counted (topic_kinds: not loss-checked)."""
+        if self._viz is None:
+            return
+        episode = self._episode
+        for topic, payload in self._viz.due(None if episode is None else episode.clock_tick):
+            self._send(self._viz_pubs[topic], topic, payload, counted=True)
 
     # ---- answers -------------------------------------------------------------------------------------------
 
@@ -457,6 +493,7 @@ class SimNode(Node):
         global_state = self._next_global_state
         self._pending = None
         step = self.sim.step(answer.action)
+        self._capture_viz()
         episode.applied += 1
         applied = DecisionAppliedMsg.trusted(  # values from the core and the validated answer
             run=self.config.run_id, episode=episode.ledger.episode, seed=episode.ledger.seed, k=request.k,

@@ -96,7 +96,8 @@ class Sim:
         """The whole state now (mid-tick while a decision is pending):
         {"t", "phase" (carousel φ of the tick; slot k is at position (k + φ) mod 28),
          "conveyors": [{"items": [[x, type], ...] head first, "loading_type" (-1 none), "put_countdown",
-                        "lock_x" (256 unlocked), "n_loading"}] × 3,
+                        "lock_x" (256 unlocked), "n_loading",
+                        "n_picked" (items that left at the head so far)}] × 3,
          "carousel": [type or -1 per slot 0..27],
          "boxes": [{"ship", "unsorted": [[type, pieces], ...] in order-line order, "completed", "swap_timer"}]
                   (the boxes allocated so far: fewer than 4 only during the reset decisions),

@@ -67,6 +67,8 @@ class _Conveyor:
     loading_type: int = -1
     put_countdown: int = 0
     lock_x: int = UNLOCKED
+    n_picked: int = 0
+    """Items that left at the head so far: item i (head first) is the conveyor's item n_picked + i."""
 
 
 @dataclass
@@ -418,6 +420,7 @@ class ReferenceSim:
             robot.w_rot = PR1_ROTATE
             robot.dir = 0
             del conveyor.items[0]  # the picked item leaves the conveyor at the end of the pick
+            conveyor.n_picked += 1
             self._n_conv -= 1
         elif "can_place" in flags and self._carousel[(PLACE_POSITION - self._phase) % N_CAROUSEL] < 0:
             robot.replace("can_place", "placing")
@@ -703,6 +706,7 @@ class ReferenceSim:
                     "put_countdown": c.put_countdown,
                     "lock_x": c.lock_x,
                     "n_loading": self._batch_remaining(c.loading_type) if c.loading_type >= 0 else 0,
+                    "n_picked": c.n_picked,
                 }
                 for c in self._conveyors
             ],

@@ -6,7 +6,8 @@ AOPE_SIM_BACKEND=python — behind the agent-iteration shape documented in aope_
 
     {"t", "phase" (carousel φ),
      "conveyors": [{"items": [[x, type], ...] head first, "loading_type" (-1 none), "put_countdown", "lock_x",
-                    "n_loading"}] × 3,
+                    "n_loading", "n_picked" (items that left at the head so far: item i is the conveyor's
+                    n_picked + i-th, which keeps an item's identity from snapshot to snapshot)}] × 3,
      "carousel": [type or -1 per slot 0..27]  (slot k is at position (k + phase) mod 28),
      "boxes": [{"ship", "unsorted": [[type, pieces], ...], "completed", "swap_timer"}] × 4,
      "pr1": {"started", "pos", "dir", "flags", "w_move", "w_rot", "w_pick", "w_place", "scheduled", "held": [types]},

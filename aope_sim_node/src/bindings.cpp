@@ -75,6 +75,7 @@ py::dict snapshot(const Sim& sim) {
         cd["put_countdown"] = c.put_countdown;
         cd["lock_x"] = c.lock_x;
         cd["n_loading"] = c.loading_type == aope::kNone ? 0 : sim.batch_remaining(c.loading_type);
+        cd["n_picked"] = c.picked;
         conveyors.append(cd);
     }
     d["conveyors"] = conveyors;

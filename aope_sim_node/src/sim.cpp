@@ -547,6 +547,7 @@ bool Sim::pr1_phase() {
         Conveyor& c = conveyors_[r.pos];
         c.xs.erase(c.xs.begin());
         c.types.erase(c.types.begin());
+        ++c.picked;
         --n_conv_;
     } else if (r.flags.has(kCanPlace) && carousel_[slot_at(kPR1PlacePosition)] == kNone) {
         r.flags.replace(kCanPlace, kPlacing);

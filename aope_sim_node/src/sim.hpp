@@ -81,6 +81,7 @@ struct Conveyor {
     int loading_type = kNone;
     int put_countdown = 0;
     int lock_x = kUnlocked;
+    int picked = 0;  // items that left at the head so far: item i (head first) is the conveyor's item picked + i
     int size() const { return int(xs.size()); }
 };
 

@@ -43,8 +43,9 @@ from aope_interfaces_py.agents import AGENT_NAMES, N_RESET_DECISIONS, AgentId
 from aope_sim_node.sim.contract import SEED_LIMIT, DecisionRequest, EpisodeEnd
 from aope_sim_node.sim.orders import OrderSet, load_orders
 from aope_sim_node.sim.simulator import Simulator
+from aope_sim_node.viz.frame import frame_model
 from aope_trainer.data.rewards import illr_rewards, terminal_reward
-from aope_trainer.render.scene import draw, frame_model
+from aope_trainer.render.scene import draw
 
 __all__ = ["REWARD_SETTINGS", "WarehouseEnv", "env", "turn_request"]
 

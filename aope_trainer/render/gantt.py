@@ -1,8 +1,8 @@
 """Gantt charts of an episode's status events: one lane per unit, coloured by status, with each unit's
 utilisation (working time / T_end); and the comparison of two policies on one time axis with their time per status.
 
-Units and statuses are those of the simulator's status events (aope_sim_node.sim.simulator's docstring): FR slots
-0..3, PC conveyors 0..2, PR1 and PR2; a status is (status, reason), e.g. ("waiting", "carousel").
+Units and statuses are those of the simulator's status events (aope_sim_node.viz.units): FR slots 0..3, PC conveyors
+0..2, PR1 and PR2; a status is (status, reason), e.g. ("waiting", "carousel").
 """
 
 from __future__ import annotations
@@ -19,32 +19,22 @@ from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 
 from aope_interfaces_py.agents import tick_to_s  # noqa: E402
+from aope_sim_node.viz.units import (  # noqa: E402
+    NOT_STARTED,
+    STATUSES,
+    UNITS,
+    WORKING,
+    Status,
+    check_event,
+    status_label,
+    unit_name,
+)
 
-__all__ = ["STATUSES", "UNITS", "StatusIntervals", "plot_comparison", "plot_gantt", "status_intervals"]
+__all__ = ["STATUS_COLOURS", "StatusIntervals", "plot_comparison", "plot_gantt", "status_intervals"]
 
-UNITS: tuple[tuple[str, int], ...] = (*((("FR", slot) for slot in range(4))), *((("PC", c) for c in range(3))),
-                                      ("PR1", 0), ("PR2", 0))
-"""(process, index) of every unit, in lane order (top to bottom)"""
-
-Status = tuple[str, str]
-STATUSES: dict[Status, str] = {
-    ("working", ""): "#2e8b57",
-    ("loading", ""): "#8fd19e",
-    ("swapping", "box swap"): "#9467bd",
-    ("blocked", "upstream item"): "#d62728",
-    ("waiting", "pick point"): "#ff7f0e",
-    ("waiting", "carousel"): "#f2c12e",
-    ("idle", ""): "#c7c7c7",
-    ("idle", "not started"): "#ececec",
-}
-"""every status the simulator reports, with its colour (legend order)"""
-WORKING: Status = ("working", "")
-NOT_STARTED: Status = ("idle", "not started")
-
-
-def unit_name(unit: tuple[str, int]) -> str:
-    process, index = unit
-    return {"FR": f"FR slot {index}", "PC": f"PC conveyor {index}"}.get(process, process)
+STATUS_COLOURS: dict[Status, str] = dict(zip(STATUSES, (
+    "#2e8b57", "#8fd19e", "#9467bd", "#d62728", "#ff7f0e", "#f2c12e", "#c7c7c7", "#ececec"), strict=True))
+"""the colour of each status (aope_sim_node.viz.units.STATUSES, legend order)"""
 
 
 @dataclass(frozen=True)
@@ -67,10 +57,9 @@ def status_intervals(events: Sequence[tuple[int, str, int, str, str]], t_end: in
     until T_end. Every unit reports at the first update (tick 4, after FR's four reset decisions); before it the
     units count as not started."""
     changes: dict[tuple[str, int], list[tuple[int, Status]]] = {unit: [] for unit in UNITS}
-    for tick, process, index, status, reason in events:
-        if (status, reason) not in STATUSES:
-            raise ValueError(f"status event at tick {tick}: unknown status {status!r} / {reason!r} of "
-                             f"{process} {index}")
+    for event in events:
+        check_event(event)
+        tick, process, index, status, reason = event
         changes[(process, index)].append((tick, (status, reason)))
     lanes = {}
     for unit, unit_changes in changes.items():
@@ -83,17 +72,13 @@ def status_intervals(events: Sequence[tuple[int, str, int, str, str]], t_end: in
     return StatusIntervals(t_end, lanes)
 
 
-def _status_label(status: Status) -> str:
-    return status[0] + (f" ({status[1]})" if status[1] else "")
-
-
 def _draw_lanes(ax: Axes, intervals: StatusIntervals, title: str) -> None:
     for row, unit in enumerate(UNITS):
         for status in STATUSES:
             spans = [(tick_to_s(start), tick_to_s(end - start))
                      for start, end, s in intervals.lanes[unit] if s == status]
             if spans:
-                ax.broken_barh(spans, (row - 0.4, 0.8), facecolors=STATUSES[status], linewidth=0)
+                ax.broken_barh(spans, (row - 0.4, 0.8), facecolors=STATUS_COLOURS[status], linewidth=0)
         ax.text(1.005, row, f"{intervals.utilisation(unit):.0%}", transform=ax.get_yaxis_transform(),
                 va="center", fontsize=8)
     ax.set_yticks(range(len(UNITS)), [unit_name(unit) for unit in UNITS], fontsize=8)
@@ -103,7 +88,7 @@ def _draw_lanes(ax: Axes, intervals: StatusIntervals, title: str) -> None:
 
 
 def _legend(fig: plt.Figure) -> None:
-    fig.legend(handles=[Patch(color=colour, label=_status_label(status)) for status, colour in STATUSES.items()],
+    fig.legend(handles=[Patch(color=colour, label=status_label(status)) for status, colour in STATUS_COLOURS.items()],
                loc="lower center", ncol=4, fontsize=7, frameon=False)
 
 
@@ -139,7 +124,7 @@ def plot_comparison(runs: Sequence[tuple[str, StatusIntervals]], title: str, pat
     for offset, (name, intervals) in enumerate(runs):
         x = [unit_position + (offset - (len(runs) - 1) / 2) * width for unit_position in range(len(UNITS))]
         bottom = [0.0] * len(UNITS)
-        for status, colour in STATUSES.items():
+        for status, colour in STATUS_COLOURS.items():
             heights = [tick_to_s(intervals.time_in(unit, status)) for unit in UNITS]
             bars.bar(x, heights, width * 0.92, bottom=bottom, color=colour, edgecolor="white", linewidth=0.3)
             bottom = [b + h for b, h in zip(bottom, heights)]

@@ -33,6 +33,7 @@ from aope_interfaces_py.cli import check_output_directory, command_main, option
 from aope_sim_node.recording.errors import BagError
 from aope_sim_node.sim.contract import SimError, episode_seeds
 from aope_sim_node.sim.orders import OrderDataError, OrderSet, OrdersConfig
+from aope_sim_node.viz.frame import FrameModel, frame_model
 from aope_trainer.render.gantt import plot_comparison, plot_gantt, status_intervals
 from aope_trainer.render.replay import (
     ReplayMismatchError,
@@ -41,7 +42,7 @@ from aope_trainer.render.replay import (
     simulate_policy,
     simulate_recorded,
 )
-from aope_trainer.render.scene import HEIGHT, WIDTH, FrameModel, draw, frame_model
+from aope_trainer.render.scene import HEIGHT, WIDTH, draw
 
 __all__ = ["MAX_ANIMATION_BYTES", "RenderConfig", "frame_models", "main", "write_animation"]
 

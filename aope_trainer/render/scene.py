@@ -1,7 +1,8 @@
 """One frame of the warehouse, drawn like the paper's Fig. 1 (AOPE_SPEC.md §3 and §9 for the geometry).
 
-`frame_model` turns a Simulator.snapshot() into what a frame shows — the `FrameModel`, which tests compare with
-the snapshot — and `draw` paints only that model with Pillow into a palette image (a few flat colours: small GIFs,
+aope_sim_node.viz.frame.frame_model turns a Simulator.snapshot() into what a frame shows — the `FrameModel`, which
+tests compare with the snapshot, and which the simulator node's markers show too — and `draw` paints only that
+model with Pillow into a palette image (a few flat colours: small GIFs,
 fast frames). Left to right: the three conveyors running to the pick point (the last 30 item places magnified,
 storage locations L1..L6 marked), PR1 at the conveyor it stands at, the carousel's 28 slots, PR2 at its box, and
 the four flow-rack boxes with their fill (sorted pieces / pieces of the shipment; grey while a box is swapped).
@@ -10,104 +11,34 @@ Item colours are the item types.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 from PIL import Image, ImageDraw, ImageFont
 
 from aope_interfaces_py.agents import AGENT_NAMES, tick_to_s
-from aope_sim_node.sim.orders import OrderSet
+from aope_sim_node.viz.frame import (
+    N_LOCATIONS,
+    N_SLOTS,
+    QUEUE_PLACES,
+    QUEUE_SHARE,
+    TYPE_COLOURS,
+    FrameModel,
+    carousel_point,
+    conveyor_share,
+    entry_x,
+)
 
-__all__ = ["HEIGHT", "WIDTH", "BoxFill", "FrameModel", "draw", "frame_model"]
+__all__ = ["HEIGHT", "WIDTH", "draw"]
 
 WIDTH, HEIGHT = 800, 296
 """frame size in pixels (multiples of 8, as the H.264 encoder's macro blocks want)"""
-X_END = 82
-"""the conveyors' pick point (§3)"""
-ENTRY_DISTANCE = 3600
-"""storage location L enters items at X_END − 3600·(L + 1) (§3)"""
-QUEUE_PLACES = 30
-"""the last item places before the pick point (6 px apart), drawn magnified"""
-N_SLOTS = 28
-
-
-@dataclass(frozen=True)
-class BoxFill:
-    ship: int
-    """the shipment in the box (-1 none)"""
-    sorted_pieces: int
-    pieces: int
-    swapping: bool
-
-
-@dataclass(frozen=True)
-class FrameModel:
-    """What one frame draws, all taken from the snapshot at `tick`."""
-
-    tick: int
-    conveyors: tuple[tuple[tuple[int, int], ...], ...]
-    """per conveyor, its items (x, type), head first"""
-    carousel: tuple[int, ...]
-    """type or -1 per slot 0..27"""
-    phase: int
-    """slot k is at position (k + phase) mod 28"""
-    boxes: tuple[BoxFill, ...]
-    pr1_pos: int
-    pr1_held: tuple[int, ...]
-    pr2_pos: int
-    pr2_held: int
-    orders_done: int
-    orders_left: int
-    items_sorted: int
-    policies: tuple[str, ...]
-    """policy id per agent (FR, PC, PR1, PR2)"""
-
-    @property
-    def items_per_conveyor(self) -> tuple[int, ...]:
-        return tuple(len(items) for items in self.conveyors)
-
-    @property
-    def carousel_occupancy(self) -> int:
-        return sum(slot >= 0 for slot in self.carousel)
-
-
-def frame_model(snapshot: dict, orders: OrderSet, policies: tuple[str, ...]) -> FrameModel:
-    boxes = []
-    for box in snapshot["boxes"]:
-        pieces = sum(count for _, count in orders.need[box["ship"]]) if box["ship"] >= 0 else 0
-        left = sum(count for _, count in box["unsorted"])
-        boxes.append(BoxFill(box["ship"], pieces - left, pieces, box["swap_timer"] > 0))
-    in_progress = sum(not box["completed"] and box["ship"] >= 0 for box in snapshot["boxes"])
-    done = snapshot["n_alloc"] - in_progress
-    return FrameModel(
-        tick=snapshot["t"],
-        conveyors=tuple(tuple((x, kind) for x, kind in conveyor["items"]) for conveyor in snapshot["conveyors"]),
-        carousel=tuple(snapshot["carousel"]),
-        phase=snapshot["phase"],
-        boxes=tuple(boxes),
-        pr1_pos=snapshot["pr1"]["pos"],
-        pr1_held=tuple(snapshot["pr1"]["held"]),
-        pr2_pos=snapshot["pr2"]["pos"],
-        pr2_held=snapshot["pr2"]["held"],
-        orders_done=done,
-        orders_left=orders.n_ship - done,
-        items_sorted=snapshot["n_sorted"],
-        policies=policies,
-    )
-
-
-# --- drawing -------------------------------------------------------------------------------------------------------
 
 _BASE = [(255, 255, 255), (30, 30, 30), (235, 235, 235), (150, 150, 150), (90, 90, 90), (250, 244, 220),
          (60, 110, 180), (210, 60, 50)]
 WHITE, BLACK, LIGHT, GREY, DARK, QUEUE, BLUE, RED = range(len(_BASE))
-_TYPES = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
-          (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207), (174, 199, 232), (255, 187, 120),
-          (152, 223, 138), (255, 152, 150), (197, 176, 213), (196, 156, 148), (247, 182, 210), (219, 219, 141),
-          (158, 218, 229), (57, 59, 121)]
-_PALETTE = [channel for colour in _BASE + _TYPES for channel in colour]
+_PALETTE = [channel for colour in [*_BASE, *TYPE_COLOURS] for channel in colour]
 
 CONVEYOR_Y = (130, 180, 230)
-CONVEYOR_LEFT, QUEUE_LEFT, PICK_X = 20, 270, 420
+CONVEYOR_LEFT, PICK_X = 20, 420
+QUEUE_LEFT = CONVEYOR_LEFT + (1 - QUEUE_SHARE) * (PICK_X - CONVEYOR_LEFT)
 PR1_X = 440
 CAROUSEL = (475, 95, 605, 255)
 """left, top, right, bottom of the carousel's slot positions"""
@@ -118,25 +49,19 @@ BOX_Y = tuple(CAROUSEL[1] + 10 + 40 * b for b in range(4))
 
 
 def _type_colour(kind: int) -> int:
-    return len(_BASE) + kind % len(_TYPES)
+    return len(_BASE) + kind % len(TYPE_COLOURS)
 
 
 def _conveyor_x(x: int) -> float:
-    """Screen x of conveyor position x: the queue zone (last QUEUE_PLACES places) magnified, the rest linear."""
-    queue_start = X_END - 6 * QUEUE_PLACES
-    if x >= queue_start:
-        return QUEUE_LEFT + (x - queue_start) * (PICK_X - QUEUE_LEFT) / (X_END - queue_start)
-    far = X_END - 6 * ENTRY_DISTANCE
-    return CONVEYOR_LEFT + (x - far) * (QUEUE_LEFT - CONVEYOR_LEFT) / (queue_start - far)
+    """Screen x of conveyor position x (the queue zone magnified: frame.conveyor_share)."""
+    return CONVEYOR_LEFT + conveyor_share(x) * (PICK_X - CONVEYOR_LEFT)
 
 
 def _slot_xy(position: int) -> tuple[float, float]:
-    """Screen centre of carousel position p (§9: clockwise from the top-left corner)."""
+    """Screen centre of carousel position p."""
     left, top, right, bottom = CAROUSEL
-    side, step = divmod(position, 7)
-    horizontal, vertical = (right - left) / 7, (bottom - top) / 7
-    return [(left + horizontal * step, top), (right, top + vertical * step),
-            (right - horizontal * step, bottom), (left, bottom - vertical * step)][side]
+    u, v = carousel_point(position)
+    return left + u * (right - left), top + v * (bottom - top)
 
 
 _FONT = ImageFont.load_default(size=13)
@@ -155,8 +80,8 @@ def _background() -> Image.Image:
         canvas.rectangle((QUEUE_LEFT, y - 6, PICK_X, y + 6), fill=QUEUE)
         canvas.line((CONVEYOR_LEFT, y, PICK_X, y), fill=GREY, width=1)
         canvas.text((CONVEYOR_LEFT - 2, y - 20), f"PC {c}", fill=DARK, font=_SMALL)
-    for location in range(6):
-        x = _conveyor_x(X_END - ENTRY_DISTANCE * (location + 1))
+    for location in range(N_LOCATIONS):
+        x = _conveyor_x(entry_x(location))
         canvas.line((x, CONVEYOR_Y[0] - 10, x, CONVEYOR_Y[-1] + 10), fill=LIGHT)
         canvas.text((x - 6, CONVEYOR_Y[-1] + 14), f"L{location + 1}", fill=GREY, font=_SMALL)
     canvas.text((QUEUE_LEFT, CONVEYOR_Y[-1] + 14), f"last {QUEUE_PLACES} places", fill=GREY, font=_SMALL)
