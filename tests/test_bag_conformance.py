@@ -75,7 +75,8 @@ def test_file_follows_rosbag2_conventions(bag: Path) -> None:
     assert header.profile == "ros2"
     assert summary is not None and summary.statistics is not None
     types = {schema.name: schema for schema in summary.schemas.values()}
-    assert set(types) == {"std_msgs/msg/Float64MultiArray", "rosgraph_msgs/msg/Clock"}
+    assert set(types) == {"std_msgs/msg/Float64MultiArray", "rosgraph_msgs/msg/Clock",  # and the scene's (empty)
+                          "visualization_msgs/msg/MarkerArray", "diagnostic_msgs/msg/DiagnosticArray"}
     for name, schema in types.items():
         assert schema.encoding == "ros2msg"
         assert schema.data.decode() == message_definition(name)
