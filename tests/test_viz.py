@@ -165,7 +165,8 @@ def _listening(port: int) -> list[str]:
 
 
 async def _watch(port: int) -> tuple[list[dict], list[tuple[str, bytes]]]:
-    """Connect as the Foxglove app does, subscribe to the advertised markers and status, take a few messages."""
+    """Connect as the Foxglove app does, subscribe to the advertised markers and status, take messages until the
+    whole scene and a status came."""
     async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"]) as client:
         channels: list[dict] = []
         while len(channels) < 2:
@@ -176,12 +177,20 @@ async def _watch(port: int) -> tuple[list[dict], list[tuple[str, bytes]]]:
         await client.send(json.dumps({"op": "subscribe", "subscriptions": [
             {"id": index, "channelId": channel["id"]} for index, channel in enumerate(channels)]}))
         received: list[tuple[str, bytes]] = []
-        while not {TOPICS.markers, TOPICS.status} <= {topic for topic, _ in received}:
+        whole = False
+        while not (whole and TOPICS.status in {topic for topic, _ in received}):
             frame = await asyncio.wait_for(client.recv(), 30)
             if isinstance(frame, bytes) and frame[0] == 1:  # message data: op, subscription id, log time, payload
                 subscription, _ = struct.unpack_from("<IQ", frame, 1)
                 received.append((by_id[subscription], frame[13:]))
+                whole = whole or (by_id[subscription] == TOPICS.markers and _is_whole_scene(frame[13:]))
         return channels, received
+
+
+def _is_whole_scene(payload: bytes) -> bool:
+    """A MarkerArray that starts with DELETEALL (what a new subscriber gets first)."""
+    markers = TYPESTORE.deserialize_cdr(payload, MARKER_ARRAY_TYPE).markers
+    return bool(markers) and markers[0].action == _DELETEALL
 
 
 def test_the_live_server_serves_the_scene_on_127_0_0_1_only(tmp_path: Path) -> None:

@@ -86,6 +86,8 @@ class VizFeed:
         self.live = LiveServer(foxglove_port, self.topics, self.markers_topic) if foxglove_port else None
         self._shown: dict[Key, MarkerSpec] = {}
         """the scene the published markers show"""
+        self._shown_ns = 0
+        """its sim time"""
         self._reached: tuple[dict, tuple[str, ...]] | None = None
         """the last captured state the clock has reached, not published yet: (snapshot, policies)"""
         self._ahead: tuple[dict, tuple[str, ...]] | None = None
@@ -120,10 +122,9 @@ class VizFeed:
             for topic, payload, stamp_ns in messages:
                 self.live.log(topic, payload, stamp_ns)
             if self.live.take_new_subscriber() and self._shown:
-                stamp_ns = max((stamp for topic, _, stamp in messages if topic == self.markers_topic), default=0)
                 whole = MarkerDiff(tuple(self._shown.values()), ())
-                self.live.log(self.markers_topic, serialize_message(marker_array(whole, stamp_ns, reset=True)),
-                              stamp_ns)
+                self.live.log(self.markers_topic, serialize_message(marker_array(whole, self._shown_ns, reset=True)),
+                              self._shown_ns)
             if clock_tick is not None:
                 self.live.broadcast_time(tick_to_ns(clock_tick))
         return [(topic, payload) for topic, payload, _ in messages]
@@ -142,10 +143,10 @@ class VizFeed:
             scene = scene_markers(frame_model(snapshot, self.orders, policies))
             reset, self._new_episode = self._new_episode, False
             diff = scene_diff({} if reset else self._shown, scene)
-            self._shown = scene
+            self._shown, self._shown_ns = scene, tick_to_ns(snapshot["t"])
             if diff or reset:
-                stamp_ns = tick_to_ns(snapshot["t"])
-                out.append((self.markers_topic, serialize_message(marker_array(diff, stamp_ns, reset)), stamp_ns))
+                out.append((self.markers_topic, serialize_message(marker_array(diff, self._shown_ns, reset)),
+                            self._shown_ns))
         return out
 
     def close(self) -> None:
