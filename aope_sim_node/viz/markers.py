@@ -99,7 +99,8 @@ _PR2_X = 11.5
 _BOX_LEFT, _BOX_WIDTH, _BOX_HEIGHT = 12.0, 1.6, 0.4
 _BOX_Y = tuple(0.15 - 0.55 * box for box in range(4))
 _TOP_Y, _BOTTOM_Y = 0.3, -1.5
-_ITEM, _SLOT_ITEM, _HELD, _ROBOT = 0.12, 0.18, 0.2, 0.36
+_ITEM, _SLOT_ITEM, _HELD, _ROBOT = 0.09, 0.18, 0.2, 0.36
+"""cube sizes (m): the queue's item places are 0.1 m apart"""
 _TEXT = 0.22
 
 _GREY: Colour = (0.6, 0.6, 0.6, 1.0)
