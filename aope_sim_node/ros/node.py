@@ -26,6 +26,9 @@ agents' announcements and answers, says once per run id when another deployment 
 when a second simulator of its run appears. Exit codes: 0 done, 2 bad configuration, 3 agents missing at start,
 4 agent lost mid-episode, 7 a second simulator in the deployment (EXIT_CONFLICT).
 
+With viz_hz > 0 (paced runs only) it also publishes the scene on sim/markers and the units' statuses on sim/status,
+as sim time reaches them, and with foxglove > 0 serves them live (aope_sim_node.viz.feed).
+
 This module is the ROS side; what the node does with an episode is in aope_sim_node.episode, without ROS: the
 ledger (episode start and end messages, counts), the answer checks, the start-up handshake, pacing, traces and
 the side channel to launch.sh (results_path, progress_path).
