@@ -1,4 +1,4 @@
-"""The one AOPE wire format: our messages as labelled std_msgs/msg/Float64MultiArray (wire version 2).
+"""The one AOPE wire format: our messages as labelled std_msgs/msg/Float64MultiArray (wire version 3).
 
 No new message types can be generated here (no rosidl generator), so every AOPE message is a
 `std_msgs/msg/Float64MultiArray` whose layout describes it; only `/clock` is a rosgraph_msgs/msg/Clock.
@@ -25,13 +25,14 @@ carry k, agent, conveyor (PC: 0..2, else NO_CONVEYOR) and frame. Fields per kind
 
   decision_request  run episode seed k agent conveyor frame attempt observation mask [rule_features]
   action            run episode seed k agent action log_prob policy=
-  decision_applied  run episode seed k agent conveyor frame action log_prob global_state policy=
+  decision_applied  run episode seed k agent conveyor frame action log_prob global_state policy= fallback=
   episode_start     run episode seed t_ofs n_ship n_type n_items n_orders orders= orders_sha256=
                     sim_version= backend= policies.FR= policies.PC= policies.PR1= policies.PR2=
   episode_end       run episode seed t_end makespan_s decisions.{FR,PC,PR1,PR2}
                     rejected.{malformed,unknown,stale,out_of_range,masked,nan} duplicates resent
                     published.<topic> (one per topic the simulator published on, this episode included)
                     received.<topic> (one per answer topic; absent in recordings made before it existed)
+                    fallbacks.<AGENT>.<reason> (decisions the simulator answered itself, where there were any)
   policy_info       run agent change k_from obs_dim n_actions rule_feature_dim needs_actor_input
                     needs_rule_features n_ship n_type n_items policy= orders= orders_sha256=
                     [source.spec= source.path=] (a policy read from files; absent in recordings before it)
@@ -40,6 +41,9 @@ carry k, agent, conveyor (PC: 0..2, else NO_CONVEYOR) and frame. Fields per kind
   ready             pid role= node=
   node_info         run pid role= node= host=
 
+`decision_applied.fallback` is `none` for an agent's answer, else why the simulator answered the decision itself
+with its fallback policy (FALLBACK_REASONS: the answer missed the deadline, the agent is lost, or its answer was
+rejected); such a decision's log_prob is 0 (no learner's). Versions 1 and 2 decode with `fallback=none`.
 `run_episodes_done` is the simulator's word that the last of a request's episodes ended (`bag` = the closed bag
 of the request with the composed recorder's split_requests, else `-`). `attempt` counts re-sends of one request (0 = first send); `change` counts an agent's policy announcements
 (0 = the first), `k_from` is the first k the announced policy answers. `ready` is a latched announcement of
@@ -100,6 +104,8 @@ __all__ = [
     "DecisionAppliedMsg",
     "DecisionRequestMsg",
     "EpisodeEndMsg",
+    "FALLBACK_NONE",
+    "FALLBACK_REASONS",
     "EpisodeStartMsg",
     "NodeInfoMsg",
     "NonFiniteError",
@@ -121,18 +127,25 @@ __all__ = [
     "values_of",
 ]
 
-WIRE_VERSION = 2
-"""Bumped on any change of fields or their meaning (2: the run id in policy_info, node_info); decoders read the
-READABLE_WIRE_VERSIONS and refuse every other one. A count map added as a message's last field
+WIRE_VERSION = 3
+"""Bumped on any change of fields or their meaning (2: the run id in policy_info, node_info; 3: the fallback of
+decision_applied); decoders read the READABLE_WIRE_VERSIONS and refuse every other one. A count map added as a message's last field
 (episode_end.received) keeps the version: where it is absent, it decodes as empty."""
 
 REJECT_REASONS: tuple[str, ...] = ("malformed", "unknown", "stale", "out_of_range", "masked", "nan")
-"""Why the simulator refused an answer (counted per episode in episode_end.rejected)."""
+"""Why the simulator refused an answer (counted per episode in episode_end.rejected; `stale`: for an earlier episode,
+or for a decision the simulator's fallback policy answered already)."""
+FALLBACK_NONE = "none"
+"""decision_applied.fallback of an answer of the agent's own."""
+FALLBACK_REASONS: tuple[str, ...] = ("deadline", "lost", "rejected")
+"""Why the simulator answered a decision itself with its fallback policy: no valid answer by the decision deadline,
+the agent lost (no answer for agent_lost_timeout_s), or the agent's answer was rejected."""
 
 _MAX_EXACT_INT = 2**53
-READABLE_WIRE_VERSIONS = (1, 2)
-"""What decoders read: version 1 (recordings made before the run id joined policy_info) as version 2 with
-run = 0, the run id every deployment had then; every other kind kept its layout."""
+READABLE_WIRE_VERSIONS = (1, 2, 3)
+"""What decoders read: version 1 (recordings made before the run id joined policy_info) with run = 0, the run id
+every deployment had then, and versions 1 and 2 of decision_applied with fallback = FALLBACK_NONE; every other kind
+kept its layout."""
 _VERSION_LABEL = "wire_version"
 _KIND_KEY = "msg"
 
@@ -395,6 +408,9 @@ class DecisionAppliedMsg(_DecisionMessage):
     log_prob: float
     global_state: np.ndarray = field(repr=False)
     policy: str
+    fallback: str = FALLBACK_NONE
+    """FALLBACK_NONE: the agent's answer; else why the simulator's fallback policy (`policy`) answered
+    (FALLBACK_REASONS)."""
 
     def __post_init__(self) -> None:
         kind = self.KIND
@@ -403,6 +419,9 @@ class DecisionAppliedMsg(_DecisionMessage):
         self._set("log_prob", _float_field(self.log_prob, kind, "log_prob"))
         self._set("global_state", _array_field(self.global_state, kind, "global_state"))
         self._set("policy", _text_field(self.policy, kind, "policy"))
+        if self.fallback not in (FALLBACK_NONE, *FALLBACK_REASONS):
+            raise _fail(kind, f"field 'fallback' must be one of {[FALLBACK_NONE, *FALLBACK_REASONS]}, got "
+                              f"{self.fallback!r}")
 
 
 def _agent_text_map(value: Any, kind: str, name: str) -> dict[str, str]:
@@ -462,6 +481,9 @@ class EpisodeEndMsg(_EpisodeMessage):
     received: dict[str, int] = field(default_factory=dict)
     """Answers the simulator received per answer topic that carried this episode's uid (accepted or not); empty in
     the recordings made before it was added (an absent map decodes as empty, so adding it kept the wire version)."""
+    fallbacks: dict[str, int] = field(default_factory=dict)
+    """Decisions the simulator answered with its fallback policy, per '<AGENT>.<reason>' (FALLBACK_REASONS), only
+    those that occurred: empty without fallbacks (and in recordings before wire version 3)."""
 
     def __post_init__(self) -> None:
         kind = self.KIND
@@ -474,6 +496,12 @@ class EpisodeEndMsg(_EpisodeMessage):
         self._set("resent", _int_field(self.resent, kind, "resent", 0))
         self._set("published", _count_map(self.published, kind, "published", None))
         self._set("received", _count_map(self.received, kind, "received", None))
+        self._set("fallbacks", _count_map(self.fallbacks, kind, "fallbacks", None))
+        for key in self.fallbacks:
+            agent, _, reason = key.partition(".")
+            if agent not in AGENT_NAMES or reason not in FALLBACK_REASONS:
+                raise _fail(kind, f"field 'fallbacks' has the key {key!r}: keys are <agent>.<reason> with an agent "
+                                  f"of {list(AGENT_NAMES)} and a reason of {list(FALLBACK_REASONS)}")
 
     def message_counts(self) -> dict[str, int]:
         """The episode's messages per topic that the simulator sent or received: what a complete recording of the
@@ -738,17 +766,20 @@ def _decode_array(array_message: _Array, expected: type[M] | None) -> Any:
     if expected is not None and kind != expected.KIND:
         raise CodecError(f"expected a {expected.KIND} message, got {kind}")
     if array_message.data[0] != WIRE_VERSION:
-        array_message = _from_version_1(array_message, kind)
+        array_message = _from_older_version(array_message, kind)
     return _decode_kind(array_message, _CLASSES[kind])
 
 
-def _from_version_1(array_message: _Array, kind: str) -> _Array:
-    """A version-1 message in the current layout (READABLE_WIRE_VERSIONS)."""
+def _from_older_version(array_message: _Array, kind: str) -> _Array:
+    """A version-1 or -2 message in the current layout (READABLE_WIRE_VERSIONS)."""
     data = array_message.data.copy()
     data[0] = WIRE_VERSION
-    if kind != PolicyInfoMsg.KIND:
-        return _Array(array_message.entries, array_message.data_offset, data)
-    head, rest = array_message.entries[:2], array_message.entries[2:]  # wire_version, msg=policy_info
+    entries = array_message.entries
+    if kind == DecisionAppliedMsg.KIND:  # no fallback before version 3: every applied answer was the agent's
+        return _Array((*entries, (f"fallback={FALLBACK_NONE}", 0, data.size)), array_message.data_offset, data)
+    if kind != PolicyInfoMsg.KIND or array_message.data[0] != 1:
+        return _Array(entries, array_message.data_offset, data)
+    head, rest = entries[:2], entries[2:]  # wire_version, msg=policy_info
     run_stride = head[1][2]
     entries = (*head, ("run", 1, run_stride), *((label, size, stride + 1) for label, size, stride in rest))
     return _Array(entries, array_message.data_offset, np.insert(data, run_stride, 0.0))

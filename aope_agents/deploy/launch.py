@@ -2,7 +2,8 @@
 
     scripts/launch.sh [--orders LM] [--seed 1] [--episodes 1] [--policy F3-P7-R4-S2] [--real-time-factor 0]
                       [--summary out.json] [--trace DIR] [--record DIR [--recorder composed|standalone]]
-                      [--serve [--bag-per-request]]
+                      [--serve [--bag-per-request]] [--fallback best|SPEC [--decision-deadline-ms 200]]
+                      [--swap-at "TIME:AGENT=SPEC;..."]
 
 There is no ROS launch system in the wheels (STACK.md), so this is a small process supervisor. The nodes are
 forked from one process that imported their modules once (aope_agents.deploy.forkserver): start-up CPU on two
@@ -20,6 +21,12 @@ for on its run_episodes topic (`scripts/aope_ctl.sh run-episodes SEED…`), prin
 until Ctrl-C/SIGTERM, which is then the normal end (exit 0). With --record DIR --bag-per-request each request's
 episodes go into a bag of their own, DIR/request_<id>, closed when the request's last episode has ended; the
 simulator then says so on run_episodes_done, naming the bag (what `train.sh --collect ros` waits for).
+
+With --fallback the simulator answers a decision itself with the agent's fallback policy (best: the order set's best
+rules, or a SPEC of policies the compiled core plays) when the agent's answer is not in by --decision-deadline-ms
+(wall time), the agent is lost (no answer for --agent-lost-timeout-s) or its answer is rejected; each such decision
+is flagged in decision_applied.fallback, counted in the result lines and the summary (aope_sim_node.episode.fallback).
+--swap-at switches agents' policies at given sim times in every episode (aope_agents.policies.schedule).
 
 On success, on Ctrl-C/SIGTERM and as soon as any node exits before the end (its reason, the last error line of
 its log, is printed), every process gets SIGINT, then SIGTERM after --grace-s, so that rclpy shuts down cleanly
@@ -59,9 +66,12 @@ from aope_agents.learned.policy import bundled_checkpoint
 from aope_agents.policies.errors import PolicyError, PolicySpecError
 from aope_agents.policies.defaults import DEFAULT_POLICY, default_policy
 from aope_agents.policies.registry import JointPolicy, resolve
+from aope_agents.policies.schedule import parse_swaps, with_swaps
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 from aope_interfaces_py.topics import AOPE_NAMESPACE, RECORDER_NODE, SIM_NODE, agent_node_name, normalize_instance
+from aope_sim_node.episode.fallback import Fallback, fallback_parameter
 from aope_sim_node.episode.side_channel import PROGRESS_FILE, RESULTS_FILE, ResultsFollower, read_progress
+from aope_interfaces_py.param_fields import ConfigError
 from aope_sim_node.ros.config import ANNOUNCED_POLICY, SimConfig
 from aope_sim_node.sim.contract import EpisodeEnd, episode_json, episode_line, episode_seeds
 from aope_sim_node.sim.orders import OrderDataError, OrderSet, OrdersConfig
@@ -139,6 +149,16 @@ class LaunchConfig(OrdersConfig):
                                           "run-episodes SEED...) until Ctrl-C")
     bag_per_request: bool = option(False, help="with --serve --record DIR: one bag per run_episodes request, "
                                                "DIR/request_<id>, closed when its last episode has ended")
+    fallback: str | None = option(None, help="best | SPEC: the simulator answers a decision itself with this policy "
+                                             "when the agent's answer misses --decision-deadline-ms, the agent is "
+                                             "lost or its answer is rejected; best = the order set's best rules (the "
+                                             "rule sweep's), SPEC a joint spec of policies the compiled core plays "
+                                             "(rules, first-valid, last-valid, random:N)")
+    decision_deadline_ms: float = sim_option("decision_deadline_ms")
+    agent_lost_timeout_s: float = sim_option("agent_lost_timeout_s")
+    swap_at: str | None = option(None, help="TIME:AGENT=SPEC;...: switch AGENT (fr, pc, pr1, pr2) to SPEC at its "
+                                            "first request with frame >= 10*TIME (TIME in sim seconds), in every "
+                                            "episode; each episode starts with --policy again")
 
     def __post_init__(self) -> None:
         if self.episodes < (0 if self.serve else 1):
@@ -186,9 +206,11 @@ class Deployment:
     """The supervised processes of one run."""
 
     def __init__(self, config: LaunchConfig, run_dir: Path, run_id: int, policy: str, policy_label: str,
-                 env: dict[str, str] | None = None) -> None:
+                 env: dict[str, str] | None = None, fallback: str | None = None) -> None:
         self.config = config
         self.policy = policy
+        self.fallback = fallback
+        """the simulator's `fallback` parameter (aope_sim_node.episode.fallback), None: none"""
         self.run_dir = run_dir
         self.run_id = run_id
         self.policy_label = policy_label
@@ -234,14 +256,14 @@ class Deployment:
             self.start(RECORDER_NODE, RECORDER_MODULE, {"output": config.record, **orders, "t_ofs": config.t_ofs})
         for agent in AgentId:
             self.start(agent_node_name(agent), "aope_agents.ros.node",
-                       {"role": AGENT_NAMES[agent], **orders, "policy": self.policy})
+                       {"role": AGENT_NAMES[agent], **orders, "policy": self.policy, "swap_at": config.swap_at})
         composed = bool(config.record) and not self.standalone_recorder
         self.start(SIM_NODE, "aope_sim_node.recording.composed" if composed else "aope_sim_node.ros.node", {
             **({"output": config.record, "split_requests": config.bag_per_request} if composed else {}),
             **orders, "t_ofs": config.t_ofs, **config.sim_parameters(),
             "wait_for_recorder": bool(config.record), "trace_dir": config.trace,
             "results_path": str(self.results_path), "progress_path": str(self.progress_path),
-            "policy_label": self.policy_label})
+            "policy_label": self.policy_label, "fallback": self.fallback})
 
     def process(self, name: str) -> _Process:
         return next(p for p in self.processes if p.name == name)
@@ -354,17 +376,19 @@ def _result_line(result: dict[str, Any], config: LaunchConfig) -> str:
     decisions = result["decisions"]
     latency = result.get("round_trip_ms", {})
     trouble = sum(result["rejected"].values()) + result["duplicates"] + result["resent"]
+    fallbacks = result.get("fallbacks", {})
     end = EpisodeEnd(result["seed"], result["t_end"], decisions)
     return (episode_line(result["episode"] + 1, None if config.serve else config.episodes, end) +
             f", wall {result['wall_s']:.3f} s, round trip "
             f"p50 {latency.get('p50', float('nan')):.3f} ms p99 {latency.get('p99', float('nan')):.3f} ms"
             + (f", rejected {sum(result['rejected'].values())} duplicates {result['duplicates']} re-sent "
-               f"{result['resent']}" if trouble else ""))
+               f"{result['resent']}" if trouble else "")
+            + (f", fallbacks {' '.join(f'{key} {n}' for key, n in fallbacks.items())}" if fallbacks else ""))
 
 
 def _summary(config: LaunchConfig, argv: list[str], run_dir: Path, run_id: int, policy: JointPolicy,
              orders_id: dict[str, object], launched_s: float, stopped_s: float,
-             results: list[dict[str, Any]]) -> dict[str, Any]:
+             results: list[dict[str, Any]], fallback: dict[str, Any] | None) -> dict[str, Any]:
     samples = np.asarray([v for r in results for v in r["round_trip_samples_ms"]])
     latency = ({f"p{q}_ms": float(np.percentile(samples, q)) for q in (50, 95, 99)} if samples.size else {})
     return {
@@ -385,8 +409,20 @@ def _summary(config: LaunchConfig, argv: list[str], run_dir: Path, run_id: int, 
                          (results[0]["rejected"] if results else {})},
             "duplicates": sum(r["duplicates"] for r in results),
             "resent": sum(r["resent"] for r in results),
+            "fallbacks": _summed(r.get("fallbacks", {}) for r in results),
         },
+        **({"fallback": fallback} if fallback else {}),
+        **({"swap_at": config.swap_at} if config.swap_at else {}),
     }
+
+
+def _summed(counts: Any) -> dict[str, int]:
+    """Count maps added key by key, in the order the keys first occur."""
+    total: dict[str, int] = {}
+    for count in counts:
+        for key, n in count.items():
+            total[key] = total.get(key, 0) + n
+    return total
 
 
 def _signal_name(number: int) -> str:
@@ -439,6 +475,15 @@ def _launch_default(orders: OrderSet) -> str:
         return rules
 
 
+def _fallback_policies(spec: str, orders: OrderSet) -> tuple[str, ...]:
+    """The built-in policy id per agent of --fallback best|SPEC (PolicySpecError for a policy the core cannot play)."""
+    joint = resolve(default_policy(orders) if spec == "best" else spec, orders)
+    if joint.builtin_ids is None:
+        raise PolicySpecError(f"--fallback {spec!r}: the simulator plays its fallback in the compiled core, which "
+                              f"plays rules, first-valid, last-valid and random:N only, not {joint.name!r}")
+    return joint.builtin_ids
+
+
 def run(config: LaunchConfig, argv: list[str]) -> int:
     launched_s = time.monotonic()
     try:
@@ -446,7 +491,12 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
         policy = config.policy or _launch_default(orders)
         joint = resolve(policy, orders)
         policy_label = joint.name
-    except (OrderDataError, PolicyError) as error:
+        with_swaps(joint, parse_swaps(config.swap_at), orders)  # every swap's spec resolves, before anything starts
+        fallback = None
+        if config.fallback is not None:
+            fallback = fallback_parameter(_fallback_policies(config.fallback, orders))
+            Fallback.from_parameters(fallback, config.decision_deadline_ms, config.agent_lost_timeout_s)
+    except (OrderDataError, PolicyError, ConfigError) as error:
         print(f"launch: {error}", file=sys.stderr)
         return 2
     run_id = config.run_id if config.run_id is not None else secrets.randbelow(2**53)
@@ -455,7 +505,7 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
     for directory in (config.trace, config.record and Path(config.record).parent):
         if directory:
             Path(directory).mkdir(parents=True, exist_ok=True)
-    deployment = Deployment(config, run_dir, run_id, policy, policy_label)
+    deployment = Deployment(config, run_dir, run_id, policy, policy_label, fallback=fallback)
     reader = ResultsFollower(deployment.results_path)
     progress = _Progress(deployment.progress_path, config)
     previous = {s: signal.signal(s, _raise_stop) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -511,8 +561,11 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
               f"{deployment.process(SIM_NODE).log_path})", file=sys.stderr)
         code = 1
     if config.summary:
+        fallback_summary = None if fallback is None else {
+            "policies": dict(zip(AGENT_NAMES, fallback.split(","), strict=True)),
+            "decision_deadline_ms": config.decision_deadline_ms}
         write_json_atomic(config.summary, _summary(config, argv, run_dir, run_id, joint, orders.id(),
-                                                   launched_s, stopped_s, reader.results))
+                                                   launched_s, stopped_s, reader.results, fallback_summary))
     print(f"launch: logs in {run_dir}" + (f", summary {config.summary}" if config.summary else ""), file=sys.stderr)
     return code
 

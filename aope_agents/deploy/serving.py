@@ -162,7 +162,8 @@ class ServingDeployment:
         (self.home / "logs").mkdir(parents=True, exist_ok=True)
         command = [sys.executable, "-m", "aope_agents.deploy.launch", "--serve", "--episodes", "0",
                    "--orders", self.orders, "--policy", spec, "--run-dir", str(self.home / "logs"),
-                   "--run-id", str(self.run_id), "--instance", self.instance, "--quiet"]
+                   "--run-id", str(self.run_id), "--instance", self.instance, "--quiet"]  # never --fallback: training
+        # reads every decision's log_prob (read_dataset refuses fallback decisions)
         if self.record:
             command += ["--record", str(self.home / "bags"), "--bag-per-request"]
         if self.locations is not None:

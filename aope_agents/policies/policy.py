@@ -60,6 +60,8 @@ class PolicyBatch:
     """float64 [N, input_dim]"""
     rule_features: np.ndarray | None = None
     """float64 [N, n_actions, columns]"""
+    frames: np.ndarray | None = None
+    """int64 [N]: the requests' frames (a policy with scheduled swaps reads them, aope_agents.policies.schedule)"""
 
 
 @runtime_checkable

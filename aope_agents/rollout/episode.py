@@ -98,6 +98,7 @@ def run_vec_episodes(vec: VecSimulator, policy: JointPolicy, seeds: Sequence[int
                               else None),
                 rule_features=(rule_features[rows, :n_actions, : RULE_FEATURE_DIMS[agent]]
                                if agent_policy.needs_rule_features else None),
+                frames=vec.frame[rows],
             )
             chosen, log_probs = agent_policy.act_batch(batch)
             actions[rows] = chosen

@@ -17,6 +17,7 @@ from tqdm import tqdm
 
 from aope_agents.rollout.episode import run_episode
 from aope_agents.policies.registry import JointPolicy, resolve
+from aope_agents.policies.schedule import parse_swaps, with_swaps
 from aope_sim_node.sim.contract import EpisodeEnd, episode_seeds
 from aope_sim_node.sim.simulator import Simulator, run_builtin_episodes
 from aope_sim_node.sim.orders import OrderSet
@@ -55,13 +56,16 @@ class EpisodeRunner:
         self.orders = orders
         self.sim = Simulator(orders)
         self.fast_path = fast_path and self.sim.backend == "cpp"
-        self._policies: dict[str, JointPolicy] = {}
-        """Resolved once per spec: a learned spec reads its checkpoint once per worker, not once per task."""
+        self._policies: dict[tuple[str, str], JointPolicy] = {}
+        """Resolved once per spec and swap schedule: a learned spec reads its checkpoint once per worker, not once
+        per task."""
 
-    def run(self, policy_spec: str, seeds: Sequence[int]) -> list[EpisodeEnd]:
-        if policy_spec not in self._policies:
-            self._policies[policy_spec] = resolve(policy_spec, self.orders)
-        return self.run_policy(self._policies[policy_spec], seeds)
+    def run(self, policy_spec: str, seeds: Sequence[int], swap_at: str = "") -> list[EpisodeEnd]:
+        """The episodes of the spec, with the scheduled swaps of `swap_at` (aope_agents.policies.schedule)."""
+        key = (policy_spec, swap_at)
+        if key not in self._policies:
+            self._policies[key] = with_swaps(resolve(policy_spec, self.orders), parse_swaps(swap_at), self.orders)
+        return self.run_policy(self._policies[key], seeds)
 
     def run_policy(self, policy: JointPolicy, seeds: Sequence[int]) -> list[EpisodeEnd]:
         if self.fast_path and policy.builtin_ids is not None:
@@ -78,10 +82,10 @@ def _init_worker(orders: OrderSet) -> None:
     _WORKER_RUNNER = EpisodeRunner(orders)
 
 
-def _run_task(policy_spec: str, seeds: Sequence[int]) -> list[EpisodeEnd]:
+def _run_task(task: Task) -> list[EpisodeEnd]:
     if _WORKER_RUNNER is None:
         raise RuntimeError("worker used before its initializer ran")
-    return _WORKER_RUNNER.run(policy_spec, seeds)
+    return _WORKER_RUNNER.run(task.policy_spec, task.seeds, task.swap_at)
 
 
 @dataclass(frozen=True)
@@ -90,6 +94,8 @@ class Task:
 
     policy_spec: str
     seeds: tuple[int, ...]
+    swap_at: str = ""
+    """scheduled swaps (aope_agents.policies.schedule), '' = none"""
 
 
 def run_in_pool(orders: OrderSet, tasks: Sequence[Task], jobs: int, description: str,
@@ -108,14 +114,14 @@ def run_in_pool(orders: OrderSet, tasks: Sequence[Task], jobs: int, description:
         if jobs == 1:
             runner = EpisodeRunner(orders)
             for index, task in enumerate(tasks):
-                ends = runner.run(task.policy_spec, task.seeds)
+                ends = runner.run(task.policy_spec, task.seeds, task.swap_at)
                 bar.update(len(ends))
                 yield index, ends
             return
         # spawn, not fork: workers start clean whatever threads the parent runs (rclpy, torch)
         with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn"), initializer=_init_worker,
                                  initargs=(orders,)) as pool:
-            futures = {pool.submit(_run_task, task.policy_spec, task.seeds): index for index, task in enumerate(tasks)}
+            futures = {pool.submit(_run_task, task): index for index, task in enumerate(tasks)}
             try:
                 for future in as_completed(futures):
                     ends = future.result()

@@ -17,6 +17,10 @@ policy holder is swapped in one assignment between two decisions and the change 
 1, k_from = the next decision), so `policy` always names the policy that answers. The start-up policy gets the
 same checks. Exit codes: 0 after SIGINT/SIGTERM, 2 bad configuration.
 
+Scheduled swaps (`swap_at`, launch.sh --swap-at; aope_agents.policies.schedule): this agent's parts of the schedule
+wrap its policy (the start-up one and every live one), so that each request is answered by the policy of its frame
+and each answer carries that policy's id; the node announces the policy that starts every episode, once.
+
 The node belongs to the deployment of its `run_id` (aope_interfaces_py.deployment): it answers only that run's
 requests, says once per run id when another deployment shares its topics, and ends when a second agent of its
 role appears in its run. A policy that fails on a decision (a replay trace that does not fit, an action the
@@ -42,6 +46,7 @@ from aope_agents.policies.errors import PolicyError
 from aope_agents.policies.policy import Policy, PolicyRequest
 from aope_agents.policies.announcement import OrderFacts, policy_info
 from aope_agents.policies.registry import resolve_agent
+from aope_agents.policies.schedule import agent_with_swaps, answering, parse_swaps
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId, agent_from_name
 from aope_interfaces_py.deployment import EXIT_CONFLICT, Membership
 from aope_interfaces_py.memtrace import EpisodeSnapshots
@@ -81,6 +86,9 @@ class AgentConfig(OrderParameters):
                                    "orders); may be changed at run time", dynamic=True)
     run_id: int = config_field(0, "run id of the deployment: only this run's requests are answered", minimum=0,
                                maximum=2**53)
+    swap_at: str = config_field("", "scheduled swaps TIME:AGENT=SPEC;... (aope_agents.policies.schedule): this "
+                                    "agent's switch it to SPEC at its first request with frame >= 10*TIME of every "
+                                    "episode")
 
     def __post_init__(self) -> None:
         try:
@@ -149,6 +157,10 @@ class AgentNode(Node):
         self.orders = self.config.load_orders()
         self._facts = OrderFacts(self.orders)
         self.n_actions = self._facts.n_actions[self.agent]
+        try:
+            self._swaps = parse_swaps(self.config.swap_at, "parameter 'swap_at'")
+        except PolicyError as error:
+            raise ConfigError(str(error)) from None
         self.holder = PolicyHolder(self._resolve(self.config.policy or default_policy(self.orders)))
         self.get_logger().info(f"config {self.config}; orders {self.orders.id()}; policy "
                                f"{self.holder.active.policy.policy_id!r}")
@@ -186,7 +198,7 @@ class AgentNode(Node):
 
     def _checked_policy(self, spec: str) -> Policy:
         """This agent's policy of `spec`, checked against the node's orders and action count (PolicyError)."""
-        policy = resolve_agent(spec, self.agent, self.orders)
+        policy = agent_with_swaps(resolve_agent(spec, self.agent, self.orders), self.agent, self._swaps, self.orders)
         policy.check_fits(self.agent, self.n_actions, self.orders.name)
         return policy
 
@@ -217,7 +229,7 @@ class AgentNode(Node):
         if cached is not None:
             self._action_pub.publish(cached)
             return
-        policy = self.holder.active.policy  # one read: this decision uses exactly this policy
+        policy = answering(self.holder.active.policy, request.frame)  # one read: this decision uses exactly this one
         if policy.needs_rule_features and request.rule_features is None:
             # the simulator has not seen this policy's announcement yet; its re-send will carry them
             self._refuse(f"{topic}: request k {request.k} carries no rule features, which {policy.policy_id!r} "

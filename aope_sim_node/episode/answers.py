@@ -4,9 +4,13 @@ An answer is applied only when it is for the pending decision of the running epi
 legal action. Every other one is refused with a reason: the codec's (`malformed`, `nan`), `unknown`, `stale`,
 `out_of_range`, `masked` (codec.REJECT_REASONS, the keys of episode_end.rejected) or `duplicate` (a decision
 applied already, e.g. the answer to a re-sent request: counted in episode_end.duplicates, not refused as an error).
+An answer to a decision that the simulator's fallback policy answered (aope_sim_node.episode.fallback) came too late:
+it is `stale`, refused and counted.
 """
 
 from __future__ import annotations
+
+from collections.abc import Container
 
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 from aope_interfaces_py.codec import ActionMsg, CodecError, NonFiniteError
@@ -26,11 +30,13 @@ def undecodable(error: CodecError) -> Refusal:
 
 
 def answer_refusal(agent: AgentId, answer: ActionMsg, n_actions: int, episodes_begun: int,
-                   running: tuple[int, int] | None, applied: int, pending: DecisionRequest | None) -> Refusal | None:
+                   running: tuple[int, int] | None, applied: int, pending: DecisionRequest | None,
+                   answered_by_fallback: Container[int] = ()) -> Refusal | None:
     """Why `answer`, received on `agent`'s answer topic, cannot be applied; None when it can.
 
     episodes_begun: episodes started so far; running: (episode, seed) of the running episode, None between
-    episodes; applied: its decisions applied so far; pending: the decision waited for (None: none is)."""
+    episodes; applied: its decisions applied so far; pending: the decision waited for (None: none is);
+    answered_by_fallback: the running episode's decisions (k) that the fallback policy answered."""
     uid = f"run {answer.run} episode {answer.episode} seed {answer.seed} k {answer.k}"
     if answer.agent != agent:
         return "unknown", f"answer names agent {AGENT_NAMES[answer.agent]} on the topic of {AGENT_NAMES[agent]}"
@@ -39,6 +45,8 @@ def answer_refusal(agent: AgentId, answer: ActionMsg, n_actions: int, episodes_b
     if running is None or (answer.episode, answer.seed) != running:
         return "unknown", f"answer for {uid} matches no running episode"
     if answer.k < applied:
+        if answer.k in answered_by_fallback:
+            return "stale", f"answer for {uid} came too late: the fallback policy answered decision {answer.k}"
         return DUPLICATE, f"answer for {uid}: decision {answer.k} was already applied"
     if pending is None or answer.k != pending.k or pending.agent != agent:
         return "unknown", f"answer for {uid}: no such decision was requested from {AGENT_NAMES[agent]}"

@@ -62,11 +62,27 @@ class EpisodeLedger:
     """Refused answers per reason (codec.REJECT_REASONS)."""
     duplicates: int = 0
     resent: int = 0
+    fallbacks: dict[str, int] = field(default_factory=dict)
+    """Decisions the simulator answered with its fallback policy, per '<AGENT>.<reason>' (codec.FALLBACK_REASONS),
+    in the order they first occurred."""
 
     def __post_init__(self) -> None:
         self.published = _published_counts(self.topics)
         self.received = dict.fromkeys((self.topics.action(a) for a in AgentId), 0)
         self.rejected = dict.fromkeys(REJECT_REASONS, 0)
+
+    def fallback(self, agent: AgentId, reason: str) -> None:
+        """Count a decision of `agent` that the simulator's fallback policy answered, and why."""
+        key = f"{AGENT_NAMES[agent]}.{reason}"
+        self.fallbacks[key] = self.fallbacks.get(key, 0) + 1
+
+    @property
+    def fallback_counts(self) -> dict[str, int]:
+        """Fallback decisions per agent name in this episode, whatever the reason."""
+        counts = dict.fromkeys(AGENT_NAMES, 0)
+        for key, count in self.fallbacks.items():
+            counts[key.partition(".")[0]] += count
+        return counts
 
     @property
     def uid(self) -> tuple[int, int, int]:
@@ -98,4 +114,4 @@ class EpisodeLedger:
         return EpisodeEndMsg(
             run=self.run, episode=self.episode, seed=self.seed, t_end=end.t_end, makespan_s=end.makespan_s,
             decisions=dict(end.decisions), rejected=dict(self.rejected), duplicates=self.duplicates,
-            resent=self.resent, published=published, received=dict(self.received))
+            resent=self.resent, published=published, received=dict(self.received), fallbacks=dict(self.fallbacks))

@@ -3,7 +3,7 @@ reads while the node runs (aope_agents.deploy.launch), written and read only her
 
 - results.jsonl (`results_path`): one JSON line per ended episode, appended once the episode is reported —
   episode_result's fields (the EpisodeEnd's, the episode uid, wall and CPU seconds, the refused, duplicate and
-  re-sent answers, round-trip latencies). A reader follows it line by line (ResultsFollower).
+  re-sent answers, the fallback decisions per '<AGENT>.<reason>', round-trip latencies). A reader follows it line by line (ResultsFollower).
 - progress.json (`progress_path`): the running episode's episode, seed, sim_s and wall_s so far, rewritten whole
   every second (a reader never sees a part).
 """
@@ -43,6 +43,7 @@ def episode_result(end: EpisodeEnd, ledger: EpisodeLedger, wall_s: float, cpu_s:
         "run": ledger.run, "episode": ledger.episode, "wall_s": wall_s, "sim_node_cpu_s": cpu_s,
         "first_request_monotonic_s": first_request_monotonic_s, "ended_monotonic_s": ended_monotonic_s,
         "rejected": ledger.rejected, "duplicates": ledger.duplicates, "resent": ledger.resent,
+        "fallbacks": ledger.fallbacks,
         "round_trip_ms": _percentiles(round_trips_ms),
         "round_trip_samples_ms": [round(v, 4) for v in round_trips_ms],
     }

@@ -96,6 +96,8 @@ class AppliedColumns(DecisionColumns):
     """float64 [n, G]"""
     policy: np.ndarray
     """object [n]: policy id per decision"""
+    fallback: np.ndarray
+    """object [n]: codec.FALLBACK_NONE for an agent's answer, else why the simulator's fallback policy answered"""
 
 
 @dataclass(frozen=True)
@@ -153,6 +155,25 @@ class EpisodeRecord:
             for agent, policy in zip(self.applied.agent.tolist(), self.applied.policy.tolist()):
                 if policy not in result[AGENT_NAMES[agent]]:
                     result[AGENT_NAMES[agent]].append(policy)
+        return result
+
+    def policy_ranges(self) -> dict[str, list[dict[str, object]]]:
+        """Per agent, the runs of consecutive decisions answered by one policy in one way (the agent's own answer or
+        the simulator's fallback, with its reason), in decision order: policy, fallback, first and last tick (the
+        decisions' frames) and the decisions in the run."""
+        result: dict[str, list[dict[str, object]]] = {name: [] for name in AGENT_NAMES}
+        if self.applied is None:
+            return result
+        applied = self.applied
+        for agent, policy, fallback, frame in zip(applied.agent.tolist(), applied.policy.tolist(),
+                                                  applied.fallback.tolist(), applied.frame.tolist()):
+            runs = result[AGENT_NAMES[agent]]
+            if runs and (runs[-1]["policy"], runs[-1]["fallback"]) == (policy, fallback):
+                runs[-1]["last_tick"] = frame
+                runs[-1]["decisions"] += 1  # type: ignore[operator]
+            else:
+                runs.append({"policy": policy, "fallback": fallback, "first_tick": frame, "last_tick": frame,
+                             "decisions": 1})
         return result
 
 
@@ -261,6 +282,7 @@ class _Piece:
     arena_row: int = 0
     """the arena row of vectors[0]"""
     policy: str = ""
+    fallback: str = codec.FALLBACK_NONE
     messages: list[codec.WireMessage] = field(default_factory=list)
 
 
@@ -347,6 +369,7 @@ def _piece(topic: str, group: DecodedGroup) -> _Piece:
         piece.columns[name] = column.astype(np.float64 if name == "log_prob" else np.int64)
     if kind == "decision_applied":
         piece.policy = group.layout.text("policy")
+        piece.fallback = group.first.fallback  # decoded: FALLBACK_NONE where an older version has no such field
     return piece
 
 
@@ -651,6 +674,8 @@ def _attach_applied(pool: _Pool, episode: EpisodeOf, copier: _RowCopier
     # one small code per row, not an object array per piece: the object array is made once, for the picks
     names, codes = np.unique([piece.policy for piece in pool.pieces], return_inverse=True)
     policy_codes = np.repeat(codes, [piece.n for piece in pool.pieces])
+    fallbacks, codes = np.unique([piece.fallback for piece in pool.pieces], return_inverse=True)
+    fallback_codes = np.repeat(codes, [piece.n for piece in pool.pieces])
     pooled = AppliedColumns(
         k=k[picks],
         agent=pool.column("agent")[picks],
@@ -660,6 +685,7 @@ def _attach_applied(pool: _Pool, episode: EpisodeOf, copier: _RowCopier
         log_prob=pool.column("log_prob")[picks],
         global_state=global_state,
         policy=np.asarray(names.tolist(), dtype=object)[policy_codes[picks]],
+        fallback=np.asarray(fallbacks.tolist(), dtype=object)[fallback_codes[picks]],
     )
     duplicates = np.concatenate([[0], np.cumsum(repeats)])
     for uid, rows in _uid_slices([column[picks] for column in uids]):

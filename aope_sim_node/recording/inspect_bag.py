@@ -4,10 +4,15 @@
 
 JSON: {"path", "files", "topics": {topic: count}, "lost_messages": n,
        "episodes": [{"run", "episode", "seed", "makespan_s", "decisions": {"FR": n, ...}, "complete",
-                     "problems", "policies": {"FR": [...], ...}, "duplicate_answers"}], "damage": [...]}
+                     "problems", "policies": {"FR": [...], ...}, "policy_ranges": {"FR": [{"policy", "fallback",
+                     "first_tick", "last_tick", "decisions"}, ...], ...}, "duplicate_answers", "fallbacks"}],
+ "damage": [...]}
 `lost_messages` counts what the simulator sent or received (its episode end messages say so) but the bag lacks;
 an episode is complete when every one of its messages is in the bag (bag_episodes); `decisions` are the applied
-decisions recorded per agent; `policies` the policy ids whose answers were applied; `complete`: no message lost
+decisions recorded per agent; `policies` the policy ids whose answers were applied; `policy_ranges` per agent the
+runs of consecutive decisions answered by one policy, the agent's own (`fallback` none) or the simulator's fallback
+(with its reason), with the ticks of their first and last decision (a scheduled or live swap, a fallback);
+`fallbacks` the episode end's count of fallback decisions per agent and reason; `complete`: no message lost
 and every episode complete, as the recorder's own check (recorder.recording_incomplete) counts it.
 
 Exit codes: 0 the bag is complete, 1 it lacks messages or holds an incomplete episode (or a damaged file read with
@@ -42,7 +47,9 @@ def bag_report(bag: BagEpisodes) -> dict[str, Any]:
             "complete": record.complete,
             "problems": list(record.problems),
             "policies": record.policies(),
+            "policy_ranges": record.policy_ranges(),
             "duplicate_answers": record.end.duplicates if record.end is not None else None,
+            "fallbacks": record.end.fallbacks if record.end is not None else None,
         })
     lost = bag.lost_messages()
     return {
@@ -70,8 +77,17 @@ def _print(report: dict[str, Any]) -> None:
         print(f"  run {episode['run']} episode {episode['episode']} seed {episode['seed']}: makespan {makespan}, "
               f"{sum(episode['decisions'].values())} decisions ({policies}), duplicates "
               f"{episode['duplicate_answers']}, {state}")
+        for agent, runs in episode["policy_ranges"].items():
+            if runs:
+                print(f"    {agent}: " + ", ".join(_policy_run(run) for run in runs))
     for damage in report["damage"]:
         print(f"  damaged: {damage}")
+
+
+def _policy_run(run: dict[str, Any]) -> str:
+    """'P7 ticks 4-1093 (60)', or for the simulator's fallback 'fallback F3 (deadline) ticks ...'."""
+    who = run["policy"] if run["fallback"] == codec.FALLBACK_NONE else f"fallback {run['policy']} ({run['fallback']})"
+    return f"{who} ticks {run['first_tick']}-{run['last_tick']} ({run['decisions']})"
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -181,7 +181,7 @@ def decode_block(payloads: np.ndarray, layouts: LayoutCache | None = None) -> li
         else:
             first = validated_first(layouts, layout, values[0])
         readable = np.isin(values[:, 0], codec.READABLE_WIRE_VERSIONS)
-        if not readable.all():  # request, action and applied kept their layout through every readable version
+        if not readable.all():  # request and action kept their layout through every readable version
             bad = values[~readable, 0][0]
             raise codec.CodecError(f"wire-format version {bad:g} is not supported: this build reads versions "
                                    f"{', '.join(map(str, codec.READABLE_WIRE_VERSIONS))}")

@@ -47,8 +47,15 @@ class SimConfig(OrderParameters):
     announce_timeout_s: float = config_field(30.0, "wall seconds to wait for the four agents' announcements",
                                              minimum=0.1)
     answer_timeout_s: float = config_field(1.0, "wall seconds before a pending request is sent again", minimum=0.01)
-    agent_lost_timeout_s: float = config_field(60.0, "wall seconds without a valid answer before giving up",
-                                               minimum=0.1)
+    agent_lost_timeout_s: float = config_field(60.0, "wall seconds without a valid answer before giving up (with "
+                                               "fallback: before the agent counts as lost and its fallback answers "
+                                               "its requests at once)", minimum=0.1)
+    fallback: str = config_field("", "fallback policy per agent, FR,PC,PR1,PR2 (built-in policies the compiled core "
+                                     "plays, e.g. F3,P7,R4,S2): answers a decision whose answer misses the deadline, "
+                                     "of a lost agent, or whose answer was rejected ('' = none: wait for every answer; "
+                                     "aope_sim_node.episode.fallback)")
+    decision_deadline_ms: float = config_field(200.0, "with fallback: wall milliseconds from a request to its "
+                                                      "answer before the fallback policy answers it", minimum=1.0)
     wait_for_recorder: bool = config_field(False, "also wait for the recorder's ready announcement before starting")
     recorder_timeout_s: float = config_field(10.0, "wall seconds to wait, once the agents are there, for the ready "
                                              "announcement of a recorder running already (announced on this machine "

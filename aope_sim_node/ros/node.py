@@ -14,7 +14,9 @@ Answers are checked (aope_interfaces_py.codec, then episode, k, range and mask);
 with its reason and counted in the episode_end message, and the request stays pending. A pending request is
 sent again every `answer_timeout_s` (and at once when its agent re-announces itself, e.g. after a restart),
 so an agent killed and restarted mid-episode loses no decision and none is applied twice; after
-`agent_lost_timeout_s` without an answer the node gives up with exit code 4.
+`agent_lost_timeout_s` without an answer the node gives up with exit code 4. With a `fallback` policy the node
+answers a late, lost or rejected agent's decision itself instead (aope_sim_node.episode.fallback), flagged in
+decision_applied.fallback and counted per agent (`SimNode.fallback_counts`).
 
 It runs `episodes` episodes (seeds seed, seed+1, ...) and exits 0, or with `serve:=true` stays up and runs
 the episodes asked for on the run_episodes topic (a list of seeds per message, in the order they come); when a
@@ -54,6 +56,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId, tick_to_s
 from aope_interfaces_py.deployment import EXIT_CONFLICT, Membership
 from aope_interfaces_py.codec import (
+    FALLBACK_NONE,
     ActionMsg,
     CodecError,
     DecisionAppliedMsg,
@@ -74,6 +77,7 @@ from aope_interfaces_py.params import EXIT_CONFIG, declare_config, end_process, 
 from aope_interfaces_py.qos import CLOCK_QOS, COMMAND_QOS, DECISION_QOS, EPISODE_QOS, LATCHED_READER_QOS
 from aope_interfaces_py.topics import AOPE_NAMESPACE, SIM_NODE, Topics
 from aope_sim_node.episode.answers import DUPLICATE, answer_refusal, undecodable
+from aope_sim_node.episode.fallback import REJECTED, Fallback, FallbackGuard
 from aope_sim_node.episode.handshake import StartupHandshake
 from aope_sim_node.episode.ledger import EpisodeLedger, start_facts
 from aope_sim_node.episode.pacing import next_clock_tick, pace_wait_s, paced_start_s
@@ -112,6 +116,8 @@ class _Pending:
     attempt: int = 0
     sent: bytes = b""
     """The CDR bytes first sent for it (a trace is written from the messages sent)."""
+    due_timer: Any = None
+    """With a fallback: the timer that fires at its deadline."""
 
 
 @dataclass
@@ -131,6 +137,8 @@ class _Episode:
     """Decisions applied so far: answers for a smaller k are duplicates."""
     round_trips_ms: list[float] = field(default_factory=list)
     trace: EpisodeTrace | None = None
+    by_fallback: set[int] = field(default_factory=set)
+    """The decisions (k) the fallback policy answered: an answer to one of them came too late."""
 
 
 class SimNode(Node):
@@ -157,6 +165,12 @@ class SimNode(Node):
         self.topics = Topics(namespace[: -len(AOPE_NAMESPACE) - 1])
         self.orders = self.config.load_orders()
         self.sim = Simulator(self.orders, self.config.backend or None)
+        fallback = Fallback.from_parameters(self.config.fallback, self.config.decision_deadline_ms,
+                                            self.config.agent_lost_timeout_s)
+        if fallback is not None and self.sim.backend != "cpp":
+            raise ConfigError("parameter 'fallback': the fallback policies are played by the compiled core, not by "
+                              f"the {self.sim.backend} backend")
+        self._fallback = None if fallback is None else FallbackGuard(fallback)
         self.n_actions = self.sim.dims.n_actions
         self._start_facts = start_facts(self.orders, self.sim.backend)
         self.finished: Future = Future()
@@ -217,6 +231,11 @@ class SimNode(Node):
     def _publisher(self, topic: str, qos: Any) -> Any:
         return self.create_publisher(message_types()[0], topic, qos)
 
+    @property
+    def fallback_counts(self) -> dict[str, int]:
+        """Decisions the fallback policy answered per agent name since the node started (0 without a fallback)."""
+        return self._fallback.fallback_counts if self._fallback is not None else dict.fromkeys(AGENT_NAMES, 0)
+
     def tapped_topics(self) -> list[str]:
         """The topics whose messages the tap sees: all this node publishes, and the agents' answers."""
         return list(self.topics.per_episode())
@@ -252,6 +271,8 @@ class SimNode(Node):
         if problem:
             self.get_logger().error(f"{topic}: announcement refused: {problem}")
             return
+        if self._fallback is not None:
+            self._fallback.heard_from(agent)
         self.get_logger().info(f"{topic}: {AGENT_NAMES[agent]} {ANNOUNCED_POLICY} {info.policy!r} (change "
                                f"{info.change}, from k {info.k_from}, rule features "
                                f"{'yes' if info.needs_rule_features else 'no'})")
@@ -393,6 +414,11 @@ class SimNode(Node):
         self._pending.sent = self._send_request(self._pending, resend=False)
         # built while the agent thinks: the critic state before the action, for the decision-applied message
         self._next_global_state = self.sim.global_state()
+        if self._fallback is not None:  # a timer, also for a lost agent: the caller publishes this decision's clock
+            pending = self._pending
+            delay_s = 0.0 if self._fallback.lost(request.agent, now) else self._fallback.fallback.deadline_s
+            pending.due_timer = self.create_timer(max(delay_s, 1e-4), lambda: self._on_due(pending),
+                                                  clock=self._steady)
 
     def _send_request(self, pending: _Pending, resend: bool) -> bytes:
         """Publish the pending request (again, with the agent's current needs, when resend) and return it."""
@@ -441,27 +467,36 @@ class SimNode(Node):
             return  # another deployment's: neither recorded nor counted here
         if self.tap is not None:
             self.tap(topic, message)
+        if self._fallback is not None:
+            self._fallback.heard_from(agent)
         episode, pending = self._episode, self._pending
         if episode is not None and (answer.run, answer.episode, answer.seed) == episode.ledger.uid:
             episode.ledger.received[topic] += 1
         reason = answer_refusal(agent, answer, self.n_actions[agent], self._episode_count,
                                 None if episode is None else episode.ledger.uid[1:],
                                 0 if episode is None else episode.applied,
-                                None if pending is None else pending.request)
+                                None if pending is None else pending.request,
+                                () if episode is None else episode.by_fallback)
         if reason is not None:
             self._reject(topic, *reason)
             return
         assert episode is not None and pending is not None  # answer_refusal accepts only then
         episode.round_trips_ms.append((received_s - pending.last_sent_s) * 1e3)
+        self._apply(episode, pending, answer.action, answer.log_prob, answer.policy, FALLBACK_NONE)
+
+    def _apply(self, episode: _Episode, pending: _Pending, action: int, log_prob: float, policy: str,
+               fallback: str) -> None:
+        """Apply the pending decision's action, publish it and move on."""
         request = pending.request
         global_state = self._next_global_state
         self._pending = None
-        step = self.sim.step(answer.action)
+        self._cancel_due(pending)
+        step = self.sim.step(action)
         episode.applied += 1
         applied = DecisionAppliedMsg.trusted(  # values from the core and the validated answer
             run=self.config.run_id, episode=episode.ledger.episode, seed=episode.ledger.seed, k=request.k,
-            agent=request.agent, conveyor=request.conveyor, frame=request.frame, action=answer.action,
-            log_prob=answer.log_prob, global_state=global_state, policy=answer.policy)
+            agent=request.agent, conveyor=request.conveyor, frame=request.frame, action=action,
+            log_prob=log_prob, global_state=global_state, policy=policy, fallback=fallback)
         if isinstance(step, DecisionRequest) and self._real_time_factor == 0:
             # the next request first: the decision-applied message is not on the round trip's critical path
             self._advance(step)
@@ -485,6 +520,37 @@ class SimNode(Node):
         if episode is not None:
             episode.ledger.rejected[reason] += 1
         self.get_logger().error(f"{topic}: answer rejected ({reason}): {explanation}")
+        pending = self._pending
+        if (self._fallback is not None and pending is not None and topic == self.topics.action(pending.request.agent)
+                and reason not in ("stale", "unknown")):  # an answer meant for the pending decision
+            self._answer_by_fallback(pending, REJECTED)
+
+    # ---- fallback ------------------------------------------------------------------------------------------
+
+    def _on_due(self, pending: _Pending) -> None:
+        """The deadline of `pending` (or, for a lost agent, at once): the fallback answers it if it still waits."""
+        self._cancel_due(pending)
+        if self._pending is pending and self._fallback is not None:
+            self._answer_by_fallback(pending, self._fallback.missed(pending.request.agent, time.monotonic()))
+
+    def _cancel_due(self, pending: _Pending) -> None:
+        if pending.due_timer is not None:
+            pending.due_timer.cancel()
+            self.destroy_timer(pending.due_timer)
+            pending.due_timer = None
+
+    def _answer_by_fallback(self, pending: _Pending, reason: str) -> None:
+        """The simulator answers the pending decision itself with the agent's fallback policy (compiled core)."""
+        episode, guard = self._episode, self._fallback
+        assert episode is not None and guard is not None
+        request = pending.request
+        policy = guard.policy(request.agent)
+        guard.answered(request.agent, reason)
+        episode.ledger.fallback(request.agent, reason)
+        episode.by_fallback.add(request.k)
+        self.get_logger().warn(f"{self.topics.request(request.agent)}: decision {request.k} (tick {request.frame}) "
+                               f"answered by the fallback {policy} ({reason})")
+        self._apply(episode, pending, self.sim.builtin_action(policy), 0.0, policy, reason)
 
     def _on_watchdog(self) -> None:
         now = time.monotonic()
@@ -497,7 +563,7 @@ class SimNode(Node):
         pending = self._pending
         if pending is None:
             return
-        if now - pending.first_sent_s > self.config.agent_lost_timeout_s:
+        if self._fallback is None and now - pending.first_sent_s > self.config.agent_lost_timeout_s:
             name = AGENT_NAMES[pending.request.agent]
             self._fail(EXIT_AGENT_LOST, f"no valid answer from {name} for decision {pending.request.k} within "
                                         f"{self.config.agent_lost_timeout_s} s ({pending.attempt} re-sends): giving up")
@@ -525,7 +591,7 @@ class SimNode(Node):
             f"episode {episode.ledger.episode} seed {end.seed}: makespan {end.makespan_s:.1f} s (t_end {end.t_end}), "
             f"{end.n_decisions} decisions, wall {wall_s:.3f} s, round trip p50 {latency.get('p50', math.nan):.3f} "
             f"ms p99 {latency.get('p99', math.nan):.3f} ms, rejected {sum(ledger.rejected.values())}, duplicates "
-            f"{ledger.duplicates}, re-sent {ledger.resent}"))
+            f"{ledger.duplicates}, re-sent {ledger.resent}, fallbacks {sum(ledger.fallbacks.values())}"))
         if self.when_recorded is not None:
             self.when_recorded((message.run, message.episode, message.seed), report)
         self._send(self._end_pub, self.topics.episode_end, encode_serialized(message), counted=True)

@@ -90,6 +90,10 @@ class Sim:
     def rule_features(self) -> npt.NDArray[np.float64]:
         """§17 true-state features [n_actions, RULE_FEATURE_DIMS[agent]], rows of invalid actions 0
         (layout in aope_sim_node/sim/contract.py; PR1 distance = 82 − x_head)."""
+    def builtin_action(self, spec: str) -> int:
+        """The action the built-in policy `spec` of the deciding agent (first-valid, last-valid, random:N or its §17
+        rule, e.g. "P7" for PC) takes for the pending request, as run_episodes plays it (ValueError for a spec that
+        is not one)."""
     def step(self, action: int) -> bool:
         """Apply the action to the pending request and run to the next one; True at the episode's end."""
     def snapshot(self) -> dict:
@@ -203,6 +207,10 @@ def run_episodes(ship_types: list[list[int]], ship_counts: list[list[int]], type
     "P0".."P7", "R0".."R7" (head-item reading: count = head run, distance = 82 − x_head), "S0".."S7"; ties go to
     the lowest action index. Episode i goes to thread i mod n_threads; results do not depend on n_threads.
     skip_idle_ticks=False ticks one by one (same results; for checks and benchmarks)."""
+
+def check_builtin_policy(spec: str, agent: int) -> None:
+    """Raise ValueError unless `spec` is a built-in policy of the agent (first-valid, last-valid, random:N, its §17
+    rule), as run_episodes and Sim.builtin_action take it."""
 
 def counter_hash(seed: int, agent: int, k: int, stream: int = 0) -> int:
     """aope_sim_node.sim.counter_rng.counter_hash as the built-in random policy computes it."""

@@ -15,8 +15,8 @@ try:
 except ImportError:
     _core = None
 
-__all__ = ["AVAILABLE", "DecisionStamper", "MlpActor", "Sim", "VecSim", "fill_float64_payloads",
-           "fill_message_headers", "run_episodes"]
+__all__ = ["AVAILABLE", "DecisionStamper", "MlpActor", "Sim", "VecSim", "check_builtin_policy",
+           "fill_float64_payloads", "fill_message_headers", "run_episodes"]
 
 AVAILABLE = _core is not None and hasattr(_core, "Sim")
 """The compiled core is built (and not a stale one without the simulator)."""
@@ -25,6 +25,7 @@ if AVAILABLE:
     Sim = _core.Sim
     VecSim = _core.VecSim
     run_episodes = _core.run_episodes
+    check_builtin_policy = _core.check_builtin_policy
     MlpActor = _core.MlpActor
     DecisionStamper = _core.DecisionStamper
     fill_float64_payloads = _core.fill_float64_payloads

@@ -150,6 +150,15 @@ class Simulator:
     def rule_features(self) -> np.ndarray:
         return self._require_pending().rule_features()
 
+    def builtin_action(self, spec: str) -> int:
+        """The action the built-in policy `spec` of the deciding agent (first-valid, last-valid, random:N, its §17
+        rule) takes for the pending decision, played by the compiled core (ValueError with the Python reference,
+        which plays no policies, or for a spec that is no such policy)."""
+        backend = self._require_pending()
+        if self.backend != "cpp":
+            raise ValueError(f"built-in policies are played by the compiled core, not by the {self.backend} backend")
+        return int(backend.builtin_action(spec))
+
     @property
     def tick(self) -> int:
         return self._sim.tick

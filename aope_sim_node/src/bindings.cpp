@@ -570,6 +570,16 @@ Errors: invalid actions and bad arguments raise ValueError, call-order errors an
                 return out;
             },
             "§17 true-state features, one row per action, rows of invalid actions 0 (layout in api.py).")
+        .def(
+            "builtin_action",
+            [](const Sim& s, const std::string& spec) {
+                require_pending(s, "builtin_action");
+                std::vector<double> scratch;
+                return aope::choose_action(aope::parse_agent_policy(spec, s.agent()), s, scratch);
+            },
+            py::arg("spec"),
+            "The action the built-in policy `spec` (the deciding agent's: first-valid, last-valid, random:N or its "
+            "rule) takes for the pending request, as run_episodes plays it. ValueError for an unknown spec.")
         .def("step", &Sim::step, py::arg("action"),
              "Apply the action to the pending request; True at the episode's end. ValueError for an invalid "
              "action (state unchanged), RuntimeError before reset / after the end / at the t_max cap.")
@@ -701,6 +711,15 @@ Errors: invalid actions and bad arguments raise ValueError, call-order errors an
           py::arg("first_sequence"), py::arg("log_times"), py::arg("publish_times"),
           "Write the 31-byte MCAP Message header at the start of each row of out [m, record_bytes] (GIL released): "
           "opcode 5, record length, channel id, sequence first_sequence + i, log and publish time i.");
+    m.def(
+        "check_builtin_policy",
+        [](const std::string& spec, int agent) {
+            if (agent < 0 || agent > 3) throw std::invalid_argument("agent must be 0..3, got " + std::to_string(agent));
+            aope::parse_agent_policy(spec, agent);
+        },
+        py::arg("spec"), py::arg("agent"),
+        "Raise ValueError unless `spec` is a built-in policy of the agent (first-valid, last-valid, random:N, its "
+        "rule), as run_episodes and Sim.builtin_action take it.");
     m.def(
         "counter_hash",
         [](int64_t seed, int64_t agent, int64_t k, int64_t stream) {

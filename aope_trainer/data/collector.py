@@ -232,7 +232,8 @@ class EpisodeBagWriter:
 
         kinds = {self.topics.request(agent): (codec.DecisionRequestMsg, {}),
                  self.topics.action(agent): (codec.ActionMsg, {"policy": policy_id}),
-                 self.topics.applied: (codec.DecisionAppliedMsg, {"policy": policy_id})}
+                 self.topics.applied: (codec.DecisionAppliedMsg,
+                                       {"policy": policy_id, "fallback": codec.FALLBACK_NONE})}
         return {topic: write(topic, message_kind, **texts) for topic, (message_kind, texts) in kinds.items()}
 
 

@@ -14,7 +14,10 @@ and /clock are not read (read_episodes(skip_answers=True)): the applied decision
 
 Episodes that are not complete in the bag (no end, missing decisions, …) are skipped with an
 IncompleteEpisodeWarning. A damaged file raises BagCorruptError naming it; salvage=True reads the complete episodes
-before the damage instead. A bag of another wire-format version raises codec.CodecError naming its version.
+before the damage instead. A bag of another wire-format version raises codec.CodecError naming its version. A bag
+with decisions that the simulator's fallback policy answered (decision_applied.fallback, launch.sh --fallback) is
+refused with FallbackDecisionError naming them: no learner chose those actions, so they carry no log_prob to learn
+from.
 """
 
 from __future__ import annotations
@@ -42,6 +45,7 @@ __all__ = [
     "AgentTransitions",
     "Dataset",
     "Episode",
+    "FallbackDecisionError",
     "IncompleteEpisodeWarning",
     "JointTransitions",
     "read_dataset",
@@ -50,6 +54,14 @@ __all__ = [
 
 class IncompleteEpisodeWarning(UserWarning):
     """An episode of the bag was skipped because the bag does not hold all of it."""
+
+
+class FallbackDecisionError(ValueError):
+    """The bag holds decisions the simulator's fallback policy answered: not training data."""
+
+
+_NAMED_FALLBACKS = 5
+"""Fallback decisions named in a FallbackDecisionError (then how many more)."""
 
 
 @dataclass(frozen=True)
@@ -156,10 +168,31 @@ def read_dataset(path: str | Path, *, salvage: bool = False, threads: int = 2) -
         skipped.append((record.uid, list(record.problems)))
         warnings.warn(f"{bag.path}: episode run {record.uid[0]} #{record.uid[1]} seed {record.uid[2]} skipped: "
                       f"{'; '.join(record.problems)}", IncompleteEpisodeWarning, stacklevel=2)
+    _refuse_fallbacks(bag.path, complete)
     if not complete or bag.applied is None:
         return Dataset(Path(path), [], None, {}, skipped, bag.damage)
     joint, agents, counts = _pooled(bag, complete, threads)
     return Dataset(Path(path), _episodes(complete, joint, agents, counts), joint, agents, skipped, bag.damage)
+
+
+def _refuse_fallbacks(path: Path, records: list[EpisodeRecord]) -> None:
+    """FallbackDecisionError naming (episode, agent, tick) of the first fallback decisions, if there are any."""
+    found = []
+    for record in records:
+        applied = record.applied
+        if applied is None:
+            continue
+        for row in np.flatnonzero(applied.fallback != codec.FALLBACK_NONE).tolist():
+            found.append(f"run {record.uid[0]} episode {record.uid[1]} seed {record.seed} "
+                         f"{AgentId(int(applied.agent[row])).name} k {int(applied.k[row])} tick "
+                         f"{int(applied.frame[row])} "
+                         f"({applied.fallback[row]})")
+    if found:
+        more = f" and {len(found) - _NAMED_FALLBACKS} more" if len(found) > _NAMED_FALLBACKS else ""
+        raise FallbackDecisionError(
+            f"{path}: {len(found)} decisions were answered by the simulator's fallback policy, not by the agents' "
+            f"policies, and carry no log_prob to learn from: {'; '.join(found[:_NAMED_FALLBACKS])}{more}; record "
+            "training data without --fallback")
 
 
 def _check_wire_version(bag: BagEpisodes) -> None:

@@ -2,7 +2,8 @@
 
     python -m aope_trainer.evaluation.evaluate --orders LM --policy F3-P7-R4-S2 --episodes 192 --seed 1 --json out.json
 
-Seeds S..S+N−1; episodes run over --jobs processes. The JSON holds orders, orders_id, t_ofs, policy, policies
+Seeds S..S+N−1; episodes run over --jobs processes. --swap-at "TIME:AGENT=SPEC;…" switches agents' policies at
+sim times in every episode, as launch.sh --swap-at does (aope_agents.policies.schedule): the same episodes. The JSON holds orders, orders_id, t_ofs, policy, policies
 (per agent: policy_id, and spec and path for learned policies), mean_s,
 std_s (numpy std, ddof 0), min_s, max_s, seeds, config, command, code_revision and every episode's seed,
 makespan_s, t_end and decision counts.
@@ -18,6 +19,7 @@ import numpy as np
 
 from aope_agents.policies.errors import PolicyError
 from aope_agents.policies.registry import JointPolicy, resolve
+from aope_agents.policies.schedule import parse_swaps, with_swaps
 from aope_sim_node.sim.contract import EpisodeEnd, SimError, episode_json
 from aope_sim_node.sim.orders import OrderDataError, OrderSet, OrdersConfig
 from aope_interfaces_py.cli import command_main, option
@@ -39,12 +41,14 @@ def makespan_summary(ends: Sequence[EpisodeEnd]) -> dict[str, float]:
 
 
 def evaluate(orders: OrderSet, policy_spec: str, seeds: Sequence[int], jobs: int,
-             progress: bool = True, ray: str | None = None) -> list[EpisodeEnd]:
-    """Episode ends in seed order; with `ray` (local or ADDRESS, see data.ray_workers), as Ray tasks."""
+             progress: bool = True, ray: str | None = None, swap_at: str = "") -> list[EpisodeEnd]:
+    """Episode ends in seed order, with the scheduled swaps of `swap_at`; with `ray` (local or ADDRESS, see
+    data.ray_workers), as Ray tasks."""
     chunk = max(1, -(-len(seeds) // (jobs * _TASKS_PER_JOB)))
-    tasks = [Task(policy_spec, tuple(seeds[i:i + chunk])) for i in range(0, len(seeds), chunk)]
+    tasks = [Task(policy_spec, tuple(seeds[i:i + chunk]), swap_at) for i in range(0, len(seeds), chunk)]
     if ray is not None:
-        return _evaluate_on_ray(ray, orders, resolve(policy_spec, orders), tasks, jobs)
+        policy = with_swaps(resolve(policy_spec, orders), parse_swaps(swap_at), orders)
+        return _evaluate_on_ray(ray, orders, policy, tasks, jobs)
     by_task: dict[int, list[EpisodeEnd]] = {}
     for index, ends in run_in_pool(orders, tasks, jobs, f"evaluate {policy_spec}", progress):
         by_task[index] = ends
@@ -100,10 +104,13 @@ class EvaluateConfig(ParallelConfig, OrdersConfig):
     episodes: int = option(192, help="number of episodes N: seeds S..S+N-1")
     json: str | None = option(None, help="write the results to this JSON file")
     ray: str | None = option(None, help="the episodes as Ray tasks: local (a private 127.0.0.1 instance) or ADDRESS")
+    swap_at: str = option("", help="TIME:AGENT=SPEC;...: switch AGENT (fr, pc, pr1, pr2) to SPEC at its first request "
+                                   "with frame >= 10*TIME (TIME in sim seconds), in every episode (as launch.sh)")
 
     def __post_init__(self) -> None:
         super().__post_init__()
         seed_range(self.seed, self.episodes)
+        parse_swaps(self.swap_at)
         check_results_file("--json", self.json)
         if self.ray is not None:
             check_address(self.ray)
@@ -116,12 +123,16 @@ class EvaluateConfig(ParallelConfig, OrdersConfig):
 def _run(config: EvaluateConfig, argv: list[str]) -> int:
     orders = config.load_orders()
     policy = resolve(config.policy, orders)
+    with_swaps(policy, parse_swaps(config.swap_at), orders)  # every swap's spec resolves, before any episode runs
     seeds = config.seeds
-    ends = evaluate(orders, config.policy, seeds, config.jobs, progress=not config.no_progress, ray=config.ray)
+    ends = evaluate(orders, config.policy, seeds, config.jobs, progress=not config.no_progress, ray=config.ray,
+                    swap_at=config.swap_at)
     summary = makespan_summary(ends)
     print(f"orders {orders.name} (sha256 {orders.sha256[:12]}), seeds {seeds[0]}..{seeds[-1]}")
     for line in agent_policy_lines(config.policy, policy):
         print(line)
+    if config.swap_at:
+        print(f"swaps in every episode: {config.swap_at}")
     print(format_table([(config.policy, len(ends), summary)]))
     if config.json:
         result: dict[str, Any] = {
