@@ -51,6 +51,8 @@ def test_an_old_bag_gives_the_transitions_of_a_new_one(name: str, tmp_path: Path
         for field in ("k", "frame", "actor_input", "mask", "action", "global_state", "reward_illr", "reward_cdic"):
             np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=f"{agent.name} {field}")
         assert a.policy.tolist() == b.policy.tolist()
+    # every applied decision of wire versions 1 and 2 was the agent's own answer; the collector writes version 3's
+    assert set(old.joint.fallback.tolist()) == set(new.joint.fallback.tolist()) == {"none"}
 
 
 @pytest.mark.parametrize("name", OLD_BAGS)

@@ -2,9 +2,9 @@
 
 A PC agent stopped (SIGSTOP, by its PID) for 1.5 s and continued: its decisions meanwhile are the simulator's
 fallback's, first for the deadline and then, once it is lost, at once; its late answers are refused as stale and
-counted; then it answers again, and the recorded bag holds every decision once, the fallbacks flagged. A launch
-with scheduled swaps gives the episodes of evaluate.sh with the same swaps, and inspect_bag.sh shows who answered
-which ticks."""
+counted; then it answers again, and the recorded bag holds every decision once, the fallbacks flagged. A PC whose
+answer is rejected has that decision answered by the fallback. A launch with scheduled swaps gives the episodes of
+evaluate.sh with the same swaps, and inspect_bag.sh shows who answered which ticks."""
 
 from __future__ import annotations
 
@@ -16,7 +16,13 @@ import time
 from pathlib import Path
 
 import pytest
+import rclpy
+from rclpy.context import Context
+from rclpy.experimental import EventsExecutor
 from ros_support import ROOT, launched_nodes, module_command, ros_environment, run_launch
+from test_ros_robustness import _deployment, _HandMadePc, _result, _start_agents, _start_sim
+
+from aope_interfaces_py.agents import AgentId
 
 from aope_interfaces_py import codec
 from aope_sim_node.recording.bag_episodes import read_episodes
@@ -95,6 +101,41 @@ def test_a_stalled_agent_is_answered_by_the_fallback_and_takes_over_again(tmp_pa
     with pytest.raises(FallbackDecisionError, match=r"decisions were answered by the simulator's fallback policy.*"
                                                     r"episode 0 seed 1 PC k \d+ tick \d+ \(deadline\)"):
         read_dataset(bag)
+
+
+def test_a_rejected_answer_is_answered_by_the_fallback(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    with ros_environment(tmp_path) as env:
+        for name in ("ROS_DOMAIN_ID", "ROS_LOG_DIR", "ROS_AUTOMATIC_DISCOVERY_RANGE"):
+            monkeypatch.setenv(name, env[name])
+        deployment = _deployment(tmp_path, env)
+        context = Context()
+        rclpy.init(context=context)
+        try:
+            pc = _HandMadePc(context)  # bad answers for its first decision with a masked action, then none
+            executor = EventsExecutor(context=context)
+            executor.add_node(pc.node)
+            _start_agents(deployment, [AgentId.FR, AgentId.PR1, AgentId.PR2])
+            _start_sim(deployment, tmp_path, fallback="F3,P7,R4,S2", decision_deadline_ms=5000.0,
+                       answer_timeout_s=10.0, agent_lost_timeout_s=10.0)
+            sim = deployment.process("sim").handle
+            deadline = time.monotonic() + 90
+            while sim.poll() is None and time.monotonic() < deadline:
+                executor.spin_once(timeout_sec=0.05)
+            executor.shutdown()
+            pc.node.destroy_node()
+        finally:
+            rclpy.try_shutdown(context=context)
+            deployment.stop(order=["sim"])
+    sim_log = (deployment.run_dir / "sim.log").read_text()
+    assert sim.returncode == 0, sim_log
+    result = _result(deployment)
+    # the out-of-range answer is refused and the fallback answers at once (no deadline, no re-send: both 5-10 s
+    # away); the masked one that follows is then too late; undecodable answers name no decision
+    assert result["fallbacks"] == {"PC.rejected": 1}, sim_log
+    assert result["rejected"] == {"malformed": 1, "unknown": 1, "stale": 1, "out_of_range": 1, "masked": 0,
+                                  "nan": 1}, sim_log
+    assert result["resent"] == 0 and pc.attempts_seen == []
+    assert f"decision {pc.target_k} (tick" in sim_log and "answered by the fallback P7 (rejected)" in sim_log
 
 
 def test_scheduled_swaps_give_the_headless_episodes(tmp_path: Path) -> None:

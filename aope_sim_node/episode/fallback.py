@@ -6,7 +6,8 @@ episode goes on, when
 - no valid answer is in by the decision deadline (`deadline`, wall time from the request's first send);
 - the agent is lost (`lost`): it has answered nothing since it first missed a deadline, for lost_after_s or more.
   Its requests still go out, so that it can come back, but the fallback answers them at once;
-- the agent's answer to the pending decision was rejected (`rejected`: masked, out of range, undecodable, NaN).
+- the agent's answer to the pending decision was rejected (`rejected`: its action is out of range or masked; an
+  answer that cannot be decoded names no decision and changes nothing).
 
 Any answer from the agent (one that comes too late too) or a new announcement (a restart, a live swap) makes it the
 one that answers again from its next decision. A late answer to a decision the fallback answered is refused as

@@ -103,6 +103,9 @@ _WATCHDOG_PERIOD_S = 0.05
 _PROGRESS_PERIOD_S = 1.0
 """Wall seconds between two rewrites of the progress file (progress_path)."""
 _DELIVERY_TIMEOUT_S = 5.0
+_PENDING_DECISION_REFUSALS = ("out_of_range", "masked")
+"""The refusals of an answer to the pending decision itself (answer_refusal gives them only then): with a fallback,
+the fallback answers that decision."""
 
 
 @dataclass
@@ -521,8 +524,7 @@ class SimNode(Node):
             episode.ledger.rejected[reason] += 1
         self.get_logger().error(f"{topic}: answer rejected ({reason}): {explanation}")
         pending = self._pending
-        if (self._fallback is not None and pending is not None and topic == self.topics.action(pending.request.agent)
-                and reason not in ("stale", "unknown")):  # an answer meant for the pending decision
+        if self._fallback is not None and pending is not None and reason in _PENDING_DECISION_REFUSALS:
             self._answer_by_fallback(pending, REJECTED)
 
     # ---- fallback ------------------------------------------------------------------------------------------
