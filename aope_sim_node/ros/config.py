@@ -48,8 +48,9 @@ class SimConfig(OrderParameters):
                                              minimum=0.1)
     answer_timeout_s: float = config_field(1.0, "wall seconds before a pending request is sent again", minimum=0.01)
     agent_lost_timeout_s: float = config_field(60.0, "wall seconds without a valid answer before giving up (with "
-                                               "fallback: before the agent counts as lost and its fallback answers "
-                                               "its requests at once)", minimum=0.1)
+                                               "fallback: from the agent's first missed deadline, without any answer "
+                                               "since, until it counts as lost and the fallback answers its requests "
+                                               "at once)", minimum=0.1)
     fallback: str = config_field("", "fallback policy per agent, FR,PC,PR1,PR2 (built-in policies the compiled core "
                                      "plays, e.g. F3,P7,R4,S2): answers a decision whose answer misses the deadline, "
                                      "of a lost agent, or whose answer was rejected ('' = none: wait for every answer; "
