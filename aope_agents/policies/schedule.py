@@ -75,19 +75,21 @@ class ScheduledPolicy:
     def __init__(self, first: Policy, swaps: list[tuple[int, Policy]]) -> None:
         self.first = first
         self.swaps = sorted(swaps, key=lambda swap: swap[0])  # stable: of two swaps at one frame the later counts
+        self._all = (first, *(policy for _, policy in self.swaps))
+        """every policy of the schedule: index 0 `first`, i + 1 swap i's"""
 
     def at(self, frame: int) -> Policy:
         """The policy that answers a request of this frame."""
-        policy = self.first
-        for first_frame, swapped in self.swaps:
+        return self._all[self._index_at(frame)]
+
+    def _index_at(self, frame: int) -> int:
+        """0 for `first`, i + 1 for swap i."""
+        index = 0
+        for i, (first_frame, _) in enumerate(self.swaps):
             if frame < first_frame:
                 break
-            policy = swapped
-        return policy
-
-    @property
-    def _all(self) -> list[Policy]:
-        return [self.first, *(policy for _, policy in self.swaps)]
+            index = i + 1
+        return index
 
     @property
     def policy_id(self) -> str:
@@ -117,13 +119,10 @@ class ScheduledPolicy:
             raise PolicySpecError("a policy with scheduled swaps needs the frames of a batch's requests")
         actions = np.zeros(len(batch.ks), np.int64)
         log_probs = np.zeros(len(batch.ks))
-        answering_rows: dict[int, list[int]] = {}
-        for row, frame in enumerate(batch.frames.tolist()):
-            answering_rows.setdefault(id(self.at(frame)), []).append(row)
-        by_id = {id(policy): policy for policy in self._all}
-        for key, rows in answering_rows.items():
-            chosen, logs = by_id[key].act_batch(_rows_of(batch, np.asarray(rows)))
-            actions[rows], log_probs[rows] = chosen, logs
+        answering_index = np.array([self._index_at(frame) for frame in batch.frames.tolist()], np.int64)
+        for index in np.unique(answering_index).tolist():
+            rows = np.flatnonzero(answering_index == index)
+            actions[rows], log_probs[rows] = self._all[index].act_batch(_rows_of(batch, rows))
         return actions, log_probs
 
 
