@@ -16,13 +16,8 @@ import time
 from pathlib import Path
 
 import pytest
-import rclpy
-from rclpy.context import Context
-from rclpy.experimental import EventsExecutor
 from ros_support import ROOT, launched_nodes, module_command, ros_environment, run_launch
-from test_ros_robustness import _deployment, _HandMadePc, _result, _start_agents, _start_sim
-
-from aope_interfaces_py.agents import AgentId
+from test_ros_robustness import _result, run_with_hand_made_pc
 
 from aope_interfaces_py import codec
 from aope_sim_node.recording.bag_episodes import read_episodes
@@ -104,28 +99,10 @@ def test_a_stalled_agent_is_answered_by_the_fallback_and_takes_over_again(tmp_pa
 
 
 def test_a_rejected_answer_is_answered_by_the_fallback(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    with ros_environment(tmp_path) as env:
-        for name in ("ROS_DOMAIN_ID", "ROS_LOG_DIR", "ROS_AUTOMATIC_DISCOVERY_RANGE"):
-            monkeypatch.setenv(name, env[name])
-        deployment = _deployment(tmp_path, env)
-        context = Context()
-        rclpy.init(context=context)
-        try:
-            pc = _HandMadePc(context)  # bad answers for its first decision with a masked action, then none
-            executor = EventsExecutor(context=context)
-            executor.add_node(pc.node)
-            _start_agents(deployment, [AgentId.FR, AgentId.PR1, AgentId.PR2])
-            _start_sim(deployment, tmp_path, fallback="F3,P7,R4,S2", decision_deadline_ms=5000.0,
-                       answer_timeout_s=10.0, agent_lost_timeout_s=10.0)
-            sim = deployment.process("sim").handle
-            deadline = time.monotonic() + 90
-            while sim.poll() is None and time.monotonic() < deadline:
-                executor.spin_once(timeout_sec=0.05)
-            executor.shutdown()
-            pc.node.destroy_node()
-        finally:
-            rclpy.try_shutdown(context=context)
-            deployment.stop(order=["sim"])
+    # the hand-made PC sends bad answers for its first decision with a masked action, then none
+    deployment, sim, pc = run_with_hand_made_pc(tmp_path, monkeypatch, fallback="F3,P7,R4,S2",
+                                                decision_deadline_ms=5000.0, answer_timeout_s=10.0,
+                                                agent_lost_timeout_s=10.0)
     sim_log = (deployment.run_dir / "sim.log").read_text()
     assert sim.returncode == 0, sim_log
     result = _result(deployment)

@@ -137,7 +137,10 @@ class _HandMadePc:
             self.actions.publish(bad)
 
 
-def test_bad_answers_are_rejected_counted_and_resent(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def run_with_hand_made_pc(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                          **sim_parameters: Any) -> tuple[Deployment, Any, _HandMadePc]:
+    """One episode with _HandMadePc in this process, the other agents and the simulator (with `sim_parameters`) as
+    processes: the deployment, the simulator's process handle (ended) and the PC."""
     with ros_environment(tmp_path) as env:
         for name in ("ROS_DOMAIN_ID", "ROS_LOG_DIR", "ROS_AUTOMATIC_DISCOVERY_RANGE"):
             monkeypatch.setenv(name, env[name])
@@ -149,7 +152,7 @@ def test_bad_answers_are_rejected_counted_and_resent(tmp_path: Path, monkeypatch
             executor = EventsExecutor(context=context)
             executor.add_node(pc.node)
             _start_agents(deployment, [AgentId.FR, AgentId.PR1, AgentId.PR2])
-            _start_sim(deployment, tmp_path, answer_timeout_s=0.3)
+            _start_sim(deployment, tmp_path, **sim_parameters)
             sim = deployment.process("sim").handle
             deadline = time.monotonic() + 90
             while sim.poll() is None and time.monotonic() < deadline:
@@ -159,6 +162,11 @@ def test_bad_answers_are_rejected_counted_and_resent(tmp_path: Path, monkeypatch
         finally:
             rclpy.try_shutdown(context=context)
             deployment.stop(order=["sim"])
+    return deployment, sim, pc
+
+
+def test_bad_answers_are_rejected_counted_and_resent(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    deployment, sim, pc = run_with_hand_made_pc(tmp_path, monkeypatch, answer_timeout_s=0.3)
     sim_log = (deployment.run_dir / "sim.log").read_text()
     assert sim.returncode == 0, sim_log
     result = _result(deployment)
