@@ -11,7 +11,10 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-__all__ = ["ConfigError", "config_field"]
+__all__ = ["EXIT_CONFIG", "ConfigError", "config_field"]
+
+EXIT_CONFIG = 2
+"""Every node's exit code for a bad parameter, order set or command line."""
 
 
 class ConfigError(ValueError):

@@ -34,7 +34,7 @@ from rclpy.task import Future
 from rclpy.utilities import remove_ros_args
 
 from aope_interfaces_py.cli import exit_now
-from aope_interfaces_py.param_fields import ConfigError
+from aope_interfaces_py.param_fields import EXIT_CONFIG, ConfigError
 
 __all__ = [
     "FASTDDS_PROFILES",
@@ -132,9 +132,6 @@ def init_ros(program: str, argv: list[str] | None, **init_options: Any) -> list[
 
 
 N = TypeVar("N", bound=Node)
-
-EXIT_CONFIG = 2
-"""Every node's exit code for a bad parameter, order set or command line."""
 
 
 def run_node(program: str, argv: list[str] | None, build: Callable[[list[str]], N], run: Callable[[N], int],

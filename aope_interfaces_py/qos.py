@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-__all__ = ["CLOCK_QOS", "COMMAND_QOS", "DECISION_QOS", "EPISODE_QOS", "LATCHED_QOS", "LATCHED_READER_QOS", "PROFILES",
+__all__ = ["CLOCK_QOS", "COMMAND_QOS", "DECISION_QOS", "DIAGNOSTICS_QOS", "EPISODE_QOS", "LATCHED_QOS", "LATCHED_READER_QOS", "PROFILES",
            "STREAM_DEPTH"]
 
 STREAM_DEPTH = 1000
@@ -34,6 +34,8 @@ COMMAND_QOS = _reliable(DurabilityPolicy.VOLATILE, 100)
 """Episode requests to a serving simulator (the sender waits for a match before publishing)."""
 CLOCK_QOS = _reliable(DurabilityPolicy.VOLATILE, STREAM_DEPTH)
 """/clock; rclpy's own best-effort /clock subscription matches a reliable publisher."""
+DIAGNOSTICS_QOS = _reliable(DurabilityPolicy.VOLATILE, 10)
+"""Every node's health, once a second (ROS's diagnostics default: reliable, volatile, keep-last 10)."""
 
 PROFILES: dict[str, QoSProfile] = {
     "decision": DECISION_QOS,
@@ -41,4 +43,5 @@ PROFILES: dict[str, QoSProfile] = {
     "latched": LATCHED_QOS,
     "command": COMMAND_QOS,
     "clock": CLOCK_QOS,
+    "diagnostics": DIAGNOSTICS_QOS,
 }

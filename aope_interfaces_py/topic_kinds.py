@@ -21,7 +21,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 from enum import Enum
 
-from aope_interfaces_py.topics import CLOCK_TYPE, FLOAT64_MULTI_ARRAY_TYPE, is_answer_topic, is_clock_topic
+from aope_interfaces_py.topics import (
+    CLOCK_TYPE,
+    DIAGNOSTIC_ARRAY_TYPE,
+    FLOAT64_MULTI_ARRAY_TYPE,
+    is_answer_topic,
+    is_clock_topic,
+)
 
 __all__ = [
     "ANSWERS",
@@ -38,7 +44,6 @@ __all__ = [
     "topic_kind",
 ]
 
-DIAGNOSTIC_ARRAY_TYPE = "diagnostic_msgs/msg/DiagnosticArray"
 MARKER_ARRAY_TYPE = "visualization_msgs/msg/MarkerArray"
 
 

@@ -21,6 +21,7 @@ from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 __all__ = [
     "AOPE_NAMESPACE",
     "CLOCK_TYPE",
+    "DIAGNOSTIC_ARRAY_TYPE",
     "FLOAT64_MULTI_ARRAY_TYPE",
     "RECORDER_NODE",
     "SIM_NODE",
@@ -41,6 +42,7 @@ FLOAT64_MULTI_ARRAY_TYPE = "std_msgs/msg/Float64MultiArray"
 """The type of every AOPE message (aope_interfaces_py.codec gives the layouts); topics of other types are of the
 kinds of aope_interfaces_py.topic_kinds, which says how each kind is stamped, checked and read."""
 CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
+DIAGNOSTIC_ARRAY_TYPE = "diagnostic_msgs/msg/DiagnosticArray"
 
 # leaf names
 _REQUEST = "request"
@@ -54,6 +56,7 @@ _RUN_EPISODES_DONE = "run_episodes_done"
 _READY = "ready"
 _NODES = "nodes"
 _CLOCK = "clock"
+_DIAGNOSTICS = "diagnostics"
 
 _INSTANCE_PATTERN = re.compile(r"^(/[A-Za-z][A-Za-z0-9_]*)*$")
 
@@ -161,6 +164,12 @@ class Topics:
     def clock(self) -> str:
         return f"{self.instance}/{_CLOCK}"
 
+    @property
+    def diagnostics(self) -> str:
+        """Every node's health (diagnostic_msgs/DiagnosticArray, aope_interfaces_py.health), once a second:
+        <instance>/diagnostics, as /clock."""
+        return f"{self.instance}/{_DIAGNOSTICS}"
+
     def per_episode(self) -> tuple[str, ...]:
         """The topics of an episode's messages, which the simulator publishes or receives: requests, answers,
         applied decisions, episode starts and ends, and /clock."""
@@ -181,4 +190,5 @@ class Topics:
         specs.append(TopicSpec(self.run_episodes_done, FLOAT64_MULTI_ARRAY_TYPE, "command"))
         specs.append(TopicSpec(self.recorder_ready, FLOAT64_MULTI_ARRAY_TYPE, "latched"))
         specs.append(TopicSpec(self.clock, CLOCK_TYPE, "clock"))
+        specs.append(TopicSpec(self.diagnostics, DIAGNOSTIC_ARRAY_TYPE, "diagnostics"))
         return tuple(specs)

@@ -2,7 +2,7 @@
 
     scripts/launch.sh [--orders LM] [--seed 1] [--episodes 1] [--policy F3-P7-R4-S2] [--real-time-factor 0]
                       [--summary out.json] [--trace DIR] [--record DIR [--recorder composed|standalone]]
-                      [--serve [--bag-per-request]]
+                      [--serve [--bag-per-request]] [--respawn N]
 
 There is no ROS launch system in the wheels (STACK.md), so this is a small process supervisor. The nodes are
 forked from one process that imported their modules once (aope_agents.deploy.forkserver): start-up CPU on two
@@ -21,8 +21,15 @@ until Ctrl-C/SIGTERM, which is then the normal end (exit 0). With --record DIR -
 episodes go into a bag of their own, DIR/request_<id>, closed when the request's last episode has ended; the
 simulator then says so on run_episodes_done, naming the bag (what `train.sh --collect ros` waits for).
 
+With --respawn N an agent node or the standalone recorder that ends before the end is restarted instead, up to N
+times each, after a backoff, with one line each time (`launch: aope-pc killed by SIGKILL (log …): restarting it in
+0.5 s (restart 1 of 3)`) and an entry of the summary's `restarts` (aope_agents.deploy.respawn): an agent answers
+with the policy it had (a live swap included), the simulator sends it its pending request again once it announces
+itself; a recorder continues the bag with a file of its own (what no recorder ran for is reported lost). The
+simulator is never restarted.
+
 On success, on Ctrl-C/SIGTERM and as soon as any node exits before the end (its reason, the last error line of
-its log, is printed), every process gets SIGINT, then SIGTERM after --grace-s, so that rclpy shuts down cleanly
+its log, is printed; with --respawn, once it has no restart left), every process gets SIGINT, then SIGTERM after --grace-s, so that rclpy shuts down cleanly
 and leaves no Fast DDS file in /dev/shm; the children also get SIGTERM if this supervisor dies. Each node's
 output goes to <run dir>/<node>.log; one result line per episode is printed (`episode i/N ...`, i from 1), and,
 on stderr, the running episode's sim time after every 5 wall seconds of it (paced or slow episodes). The summary
@@ -69,6 +76,7 @@ from aope_interfaces_py.cli import check_output_directory, check_output_file, co
 from aope_interfaces_py.provenance import provenance
 from aope_interfaces_py.files import write_json_atomic
 from aope_agents.deploy.forkserver import ForkServer, ForkServerError, NodeProcess, process_name
+from aope_agents.deploy.respawn import Respawns, policy_file
 
 __all__ = ["EXIT_NODE_KILLED", "LAUNCH_FRAMEWORK", "LaunchConfig", "Deployment", "failure_reason", "main"]
 
@@ -139,6 +147,10 @@ class LaunchConfig(OrdersConfig):
                                           "run-episodes SEED...) until Ctrl-C")
     bag_per_request: bool = option(False, help="with --serve --record DIR: one bag per run_episodes request, "
                                                "DIR/request_<id>, closed when its last episode has ended")
+    respawn: int = option(0, help="restart an agent node, or the standalone recorder, that ends before the end, up "
+                                  "to N times each, after a backoff (0.5 s, doubling up to 4 s): an agent with the "
+                                  "policy it had (a live swap included), a recorder with a new file in the same bag "
+                                  "(aope_agents.deploy.respawn); 0: any node's end stops the deployment")
 
     def __post_init__(self) -> None:
         if self.episodes < (0 if self.serve else 1):
@@ -153,6 +165,8 @@ class LaunchConfig(OrdersConfig):
                 raise ValueError(f"{flag} must be <= {high}, got {value}")
         if self.recorder not in RECORDERS:
             raise ValueError(f"--recorder must be one of {', '.join(RECORDERS)}, got {self.recorder!r}")
+        if self.respawn < 0:
+            raise ValueError(f"--respawn must be >= 0, got {self.respawn}")
         if self.grace_s <= 0:
             raise ValueError(f"--grace-s must be > 0, got {self.grace_s}")
         if self.run_id is not None and not 0 <= self.run_id <= 2**53:
@@ -180,6 +194,9 @@ class _Process:
     name: str
     log_path: Path
     handle: NodeProcess
+    module: str
+    parameters: dict[str, Any]
+    restarts: int = 0
 
 
 class Deployment:
@@ -214,8 +231,9 @@ class Deployment:
             args += ["-p", f"{name}:={text}"]
         return args
 
-    def start(self, name: str, module: str, parameters: dict[str, Any]) -> None:
-        """Start one node of the deployment, bound to it by the run id."""
+    def start(self, name: str, module: str, parameters: dict[str, Any], restarts: int = 0) -> None:
+        """Start one node of the deployment, bound to it by the run id (`restarts`: the times it was restarted,
+        each start with a log of its own, <name>.<restarts>.log)."""
         if self._server is None:
             if sys.flags.dont_write_bytecode:
                 # the server would not write the nodes' bytecode either, and compile every module at every start
@@ -223,9 +241,20 @@ class Deployment:
                 for package in _NODE_PACKAGES:
                     compileall.compile_dir(root / package, quiet=1)
             self._server = ForkServer(self.env, self.run_dir / "forkserver.log")
-        log_path = self.run_dir / f"{name}.log"
-        argv = self._ros_args({"run_id": self.run_id, **parameters})
-        self.processes.append(_Process(name, log_path, self._server.start(name, module, argv, log_path)))
+        log_path = self.run_dir / (f"{name}.{restarts}.log" if restarts else f"{name}.log")
+        argv = self._ros_args({"run_id": self.run_id, **parameters, **({"restarts": restarts} if restarts else {})})
+        process = _Process(name, log_path, self._server.start(name, module, argv, log_path), module, parameters,
+                           restarts)
+        self.processes = [p for p in self.processes if p.name != name] + [process]
+
+    def restart(self, name: str) -> None:
+        """Start node `name` again, once more restarted, with its parameters; an agent with the policy it had."""
+        ended = self.process(name)
+        parameters = dict(ended.parameters)
+        kept = policy_file(self.run_dir, name)
+        if "policy_path" in parameters and kept.is_file():
+            parameters["policy"] = kept.read_text(encoding="utf-8")
+        self.start(name, ended.module, parameters, ended.restarts + 1)
 
     def start_all(self) -> None:
         config = self.config
@@ -233,8 +262,9 @@ class Deployment:
         if self.standalone_recorder:
             self.start(RECORDER_NODE, RECORDER_MODULE, {"output": config.record, **orders, "t_ofs": config.t_ofs})
         for agent in AgentId:
-            self.start(agent_node_name(agent), "aope_agents.ros.node",
-                       {"role": AGENT_NAMES[agent], **orders, "policy": self.policy})
+            name = agent_node_name(agent)
+            self.start(name, "aope_agents.ros.node", {"role": AGENT_NAMES[agent], **orders, "policy": self.policy,
+                                                      "policy_path": str(policy_file(self.run_dir, name))})
         composed = bool(config.record) and not self.standalone_recorder
         self.start(SIM_NODE, "aope_sim_node.recording.composed" if composed else "aope_sim_node.ros.node", {
             **({"output": config.record, "split_requests": config.bag_per_request} if composed else {}),
@@ -251,9 +281,11 @@ class Deployment:
         if self._server is not None and timeout_s > 0 and any(p.handle.poll() is None for p in processes):
             self._server.wait_for_reports(timeout_s)  # each report is a node's end
 
-    def first_failure(self) -> _Process | None:
-        """A node other than the simulator that exited on its own (the simulator's exit is handled apart)."""
-        return next((p for p in self.processes if p.name != SIM_NODE and p.handle.poll() is not None), None)
+    def first_failure(self, respawns: Respawns) -> _Process | None:
+        """A node other than the simulator that exited on its own, and does not wait for its restart (the
+        simulator's exit is handled apart)."""
+        return next((p for p in self.processes if p.name != SIM_NODE and p.handle.poll() is not None
+                     and not respawns.waiting(p.name)), None)
 
     def stop(self, order: list[str] | None = None) -> list[str]:
         """SIGINT, then SIGTERM, then SIGKILL, each after the grace period; returns the names that needed more
@@ -364,7 +396,7 @@ def _result_line(result: dict[str, Any], config: LaunchConfig) -> str:
 
 def _summary(config: LaunchConfig, argv: list[str], run_dir: Path, run_id: int, policy: JointPolicy,
              orders_id: dict[str, object], launched_s: float, stopped_s: float,
-             results: list[dict[str, Any]]) -> dict[str, Any]:
+             results: list[dict[str, Any]], respawns: Respawns) -> dict[str, Any]:
     samples = np.asarray([v for r in results for v in r["round_trip_samples_ms"]])
     latency = ({f"p{q}_ms": float(np.percentile(samples, q)) for q in (50, 95, 99)} if samples.size else {})
     return {
@@ -376,6 +408,7 @@ def _summary(config: LaunchConfig, argv: list[str], run_dir: Path, run_id: int, 
         "run_id": run_id,
         "run_dir": str(run_dir),
         "episodes": [episode_json(EpisodeEnd(r["seed"], r["t_end"], r["decisions"])) for r in results],
+        "restarts": respawns.summary(),
         "ros": {
             "startup_s": results[0]["first_request_monotonic_s"] - launched_s if results else None,
             "shutdown_s": stopped_s - results[-1]["ended_monotonic_s"] if results else None,
@@ -396,25 +429,28 @@ def _signal_name(number: int) -> str:
         return f"signal {number}"
 
 
-def _early_end(process: _Process) -> int:
-    """Say in one line why `process`, which has ended, did so before the deployment's end (a failure, or a signal
-    from outside); the launch's exit code."""
+def _end_reason(process: _Process) -> tuple[str, int]:
+    """Why `process`, which has ended, did so before the deployment's end (a failure, or a signal from outside),
+    in one line; and the launch's exit code for it."""
     code = process.handle.wait()
     if process.handle.lost:
-        print(f"launch: the fork server ended, and with it {process_name(process.name)} (see "
-              f"{process.handle.server.log_path})", file=sys.stderr)
-        return 1
+        return (f"launch: the fork server ended, and with it {process_name(process.name)} (see "
+                f"{process.handle.server.log_path})", 1)
     if code < 0:
-        print(f"launch: {process_name(process.name)} killed by {_signal_name(-code)} (log {process.log_path})",
-              file=sys.stderr)
-        return EXIT_NODE_KILLED
+        return (f"launch: {process_name(process.name)} killed by {_signal_name(-code)} (log {process.log_path})",
+                EXIT_NODE_KILLED)
     if process.name == SIM_NODE:
-        print(f"launch: the simulator exited with code {code}: {failure_reason(process.log_path)} (log "
-              f"{process.log_path})", file=sys.stderr)
-        return code
-    print(f"launch: node {process.name} exited with code {code} before the end: {failure_reason(process.log_path)}"
-          f" (log {process.log_path})", file=sys.stderr)
-    return 1
+        return (f"launch: the simulator exited with code {code}: {failure_reason(process.log_path)} (log "
+                f"{process.log_path})", code)
+    return (f"launch: node {process.name} exited with code {code} before the end: {failure_reason(process.log_path)}"
+            f" (log {process.log_path})", 1)
+
+
+def _early_end(process: _Process) -> int:
+    """Say why `process` ended before the deployment's end (_end_reason); the launch's exit code."""
+    line, code = _end_reason(process)
+    print(line, file=sys.stderr)
+    return code
 
 
 class _Stop(Exception):
@@ -458,6 +494,7 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
     deployment = Deployment(config, run_dir, run_id, policy, policy_label)
     reader = ResultsFollower(deployment.results_path)
     progress = _Progress(deployment.progress_path, config)
+    respawns = Respawns(config.respawn, launched_s)
     previous = {s: signal.signal(s, _raise_stop) for s in (signal.SIGINT, signal.SIGTERM)}
     code = 0
     try:
@@ -471,10 +508,17 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
             if not config.quiet and (line := progress.line(len(reader.results))):
                 print(line, file=sys.stderr, flush=True)
             startup.check()
-            failed = deployment.first_failure()
+            failed = deployment.first_failure(respawns)
             if failed is not None:
-                code = _early_end(failed)
-                break
+                reason, code = _end_reason(failed)
+                restarting = respawns.schedule(failed.name, failed.handle.returncode, failed.handle.lost, reason,
+                                               time.monotonic())
+                print(restarting or reason, file=sys.stderr, flush=True)
+                if restarting is None:
+                    break
+                code = 0
+            for name in respawns.due(time.monotonic()):
+                deployment.restart(name)
             if sim.handle.poll() is not None:
                 reader.poll()
                 code = _early_end(sim) if sim.handle.returncode != 0 else 0
@@ -512,7 +556,7 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
         code = 1
     if config.summary:
         write_json_atomic(config.summary, _summary(config, argv, run_dir, run_id, joint, orders.id(),
-                                                   launched_s, stopped_s, reader.results))
+                                                   launched_s, stopped_s, reader.results, respawns))
     print(f"launch: logs in {run_dir}" + (f", summary {config.summary}" if config.summary else ""), file=sys.stderr)
     return code
 

@@ -31,6 +31,7 @@ import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from rclpy.node import Node
@@ -44,6 +45,8 @@ from aope_agents.policies.announcement import OrderFacts, policy_info
 from aope_agents.policies.registry import resolve_agent
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId, agent_from_name
 from aope_interfaces_py.deployment import EXIT_CONFLICT, Membership
+from aope_interfaces_py.files import write_text_atomic
+from aope_interfaces_py.health import NodeHealth, start_health_reports
 from aope_interfaces_py.memtrace import EpisodeSnapshots
 from aope_interfaces_py.memtrace import EpisodeSnapshots
 from aope_interfaces_py.codec import (
@@ -62,14 +65,11 @@ from aope_interfaces_py.topics import AOPE_NAMESPACE, Topics, agent_node_name
 from aope_agents.policies.defaults import default_policy
 from aope_sim_node.ros.config import OrderParameters
 
-__all__ = ["EXIT_CONFIG", "EXIT_POLICY_FAILED", "AgentConfig", "AgentNode", "LatencyWindow", "PolicyHolder", "main"]
+__all__ = ["EXIT_CONFIG", "EXIT_POLICY_FAILED", "AgentConfig", "AgentNode", "PolicyHolder", "main"]
 
 EXIT_POLICY_FAILED = 3
 _ANSWER_CACHE_SIZE = 64
 """Answers kept for re-sent requests; the simulator only ever re-sends its one pending request."""
-_LATENCY_WINDOW = 1 << 16
-"""Decision latencies kept for the percentiles of the node's closing report: the most recent ones (a node serving
-for days must not keep one per decision: a list of them grew 37 bytes per decision)."""
 
 
 @dataclass(frozen=True)
@@ -81,6 +81,10 @@ class AgentConfig(OrderParameters):
                                    "orders); may be changed at run time", dynamic=True)
     run_id: int = config_field(0, "run id of the deployment: only this run's requests are answered", minimum=0,
                                maximum=2**53)
+    restarts: int = config_field(0, "times the supervisor restarted this node (launch.sh --respawn; reported in its "
+                                    "health)", minimum=0)
+    policy_path: str = config_field("", "file the node keeps the spec of its current policy in, rewritten at every "
+                                        "change ('' = none): launch.sh --respawn restarts it with that policy")
 
     def __post_init__(self) -> None:
         try:
@@ -91,24 +95,6 @@ class AgentConfig(OrderParameters):
     @property
     def agent(self) -> AgentId:
         return agent_from_name(self.role)
-
-
-class LatencyWindow:
-    """Samples in a ring of fixed size, allocated once, with the count and the maximum of all of them."""
-
-    def __init__(self, size: int) -> None:
-        self._ring = np.empty(size)
-        self.count = 0
-        self.max = -np.inf
-
-    def append(self, value: float) -> None:
-        self._ring[self.count % self._ring.size] = value
-        self.count += 1
-        self.max = max(self.max, value)
-
-    def recent(self) -> np.ndarray:
-        """The last min(count, size) samples (in no particular order)."""
-        return self._ring[: min(self.count, self._ring.size)]
 
 
 @dataclass(frozen=True)
@@ -149,7 +135,9 @@ class AgentNode(Node):
         self.orders = self.config.load_orders()
         self._facts = OrderFacts(self.orders)
         self.n_actions = self._facts.n_actions[self.agent]
-        self.holder = PolicyHolder(self._resolve(self.config.policy or default_policy(self.orders)))
+        spec = self.config.policy or default_policy(self.orders)
+        self.holder = PolicyHolder(self._resolve(spec))
+        self._keep_policy(spec)
         self.get_logger().info(f"config {self.config}; orders {self.orders.id()}; policy "
                                f"{self.holder.active.policy.policy_id!r}")
 
@@ -165,9 +153,12 @@ class AgentNode(Node):
         self.add_post_set_parameters_callback(self._on_parameters_set)
         self._answers: OrderedDict[tuple[int, int, int, int], bytes] = OrderedDict()
         self._next_k = 0
-        self.latencies_ms = LatencyWindow(_LATENCY_WINDOW)
-        """Time from receiving a request to publishing its answer, per answered (not re-sent) decision."""
-        self.refused = 0
+        self.health = NodeHealth(self.get_fully_qualified_name(), run=self.config.run_id,
+                                 restarts=self.config.restarts)
+        """Its counts, and (latencies_ms) the time from receiving a request to publishing its answer, per answered
+        (not re-sent) decision."""
+        start_health_reports(self, self.topics.diagnostics,
+                             lambda: self.health.status(time.monotonic(), self.holder.active.policy.policy_id))
         self.finished: Future = Future()
         """Completed with the exit code when the node has to end on its own."""
         self.members = Membership(self, self.topics, self.config.run_id, AGENT_NAMES[self.agent],
@@ -216,6 +207,7 @@ class AgentNode(Node):
         cached = self._answers.get(key)
         if cached is not None:
             self._action_pub.publish(cached)
+            self.health.resent += 1
             return
         policy = self.holder.active.policy  # one read: this decision uses exactly this policy
         if policy.needs_rule_features and request.rule_features is None:
@@ -241,14 +233,24 @@ class AgentNode(Node):
                                              k=request.k, agent=self.agent, action=action, log_prob=log_prob,
                                              policy=policy.policy_id))
         self._action_pub.publish(answer)
-        self.latencies_ms.append((time.perf_counter() - received) * 1e3)
+        self.health.latencies_ms.append((time.perf_counter() - received) * 1e3, time.monotonic())
+        self.health.decisions += 1
         self._answers[key] = answer
         if len(self._answers) > _ANSWER_CACHE_SIZE:
             self._answers.popitem(last=False)
         self._next_k = request.k + 1
 
+    @property
+    def refused(self) -> int:
+        """Requests refused (undecodable, for another agent, lacking the rule features the policy needs)."""
+        return self.health.rejected
+
+    def _keep_policy(self, spec: str) -> None:
+        if self.config.policy_path:
+            write_text_atomic(Path(self.config.policy_path), spec)
+
     def _refuse(self, message: str) -> None:
-        self.refused += 1
+        self.health.rejected += 1
         self.get_logger().error(message)
 
     def _fail(self, code: int, message: str) -> None:
@@ -276,12 +278,13 @@ class AgentNode(Node):
         policy, self._accepted = self._accepted, None
         if policy is None or not any(parameter.name == "policy" for parameter in parameters):
             return
+        self._keep_policy(next(p.value for p in parameters if p.name == "policy"))  # before the set is answered
         active = self.holder.swap(policy, k_from=self._next_k)
         self._announce(active)
         self.get_logger().info(f"policy {policy.policy_id!r} answers from k {active.k_from} (change {active.change})")
 
     def latency_report(self) -> str:
-        latencies = self.latencies_ms
+        latencies = self.health.latencies_ms
         if not latencies.count:
             return "no decisions answered"
         recent = latencies.recent()

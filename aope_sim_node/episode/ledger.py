@@ -73,6 +73,12 @@ class EpisodeLedger:
         """(run, episode, seed)"""
         return self.run, self.episode, self.seed
 
+    @property
+    def fallback_counts(self) -> dict[str, int]:
+        """Decisions of this episode the simulator answered itself, per agent name: zeros until the fallback of
+        issue 20 item 1 counts them here (the simulator's health report reads them from this accessor)."""
+        return dict.fromkeys(AGENT_NAMES, 0)
+
     @classmethod
     def lockstep(cls, topics: Topics, run: int, episode: int, end: EpisodeEnd, n_clocks: int) -> EpisodeLedger:
         """The ledger of an ended episode whose every request was answered once, with nothing refused or re-sent,

@@ -2,8 +2,8 @@
 
     python -m aope_sim_node.recording.recorder --ros-args -p output:=runs/x [-p orders:=LM] [-r __ns:=/cell2/aope]
 
-It subscribes (raw CDR, the publishers' QoS) to every topic of aope_interfaces_py.topics.Topics.all() and to the
-`extra_topics` (topics of the standard types aope_interfaces_py.topic_kinds knows, e.g. diagnostics), announces
+It subscribes (raw CDR, the publishers' QoS) to every topic of aope_interfaces_py.topics.Topics.all() (the nodes'
+health on diagnostics among them) and to the `extra_topics` (topics of the standard types aope_interfaces_py.topic_kinds knows, e.g. diagnostics), announces
 itself to the simulators started on this machine (aope_interfaces_py.domain.announce_recorder) and on the latched
 `recorder/ready` topic once every simulator and agent publisher is matched (a simulator that knows of a recorder,
 from that announcement or as a publisher on the topic, waits for it before its first episode, and with
@@ -76,7 +76,9 @@ from rclpy.signals import SignalHandlerOptions
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import AGENT_NAMES
 from aope_interfaces_py.cli import check_output_directory
+from aope_interfaces_py.diagnostics import UnitStatus
 from aope_interfaces_py.domain import announce_recorder
+from aope_interfaces_py.health import NodeHealth, start_health_reports
 from aope_interfaces_py.memtrace import EpisodeSnapshots
 from aope_interfaces_py.param_fields import ConfigError, config_field
 from aope_interfaces_py.params import declare_config, init_ros
@@ -88,7 +90,8 @@ from aope_sim_node.recording.bag_writer import BagFileWriter
 from aope_sim_node.recording.chunking import CHUNK_BYTES, EPISODE_BODY, EPISODE_END, EPISODE_START, EpisodeChunks
 from aope_sim_node.recording.errors import BagError
 from aope_sim_node.recording.rosbag2_metadata import OfferedQos, TopicSpec, write_bag_metadata
-from aope_sim_node.recording.bag_episodes import RECORDER_METADATA
+from aope_sim_node.recording.bag_episodes import RECORDER_METADATA, BagEpisodes, read_episodes
+from aope_sim_node.recording.recovery import bag_file_name, recover_bag
 from aope_sim_node.recording.replay_data import REPLAY_METADATA, replay_metadata, write_replay_data
 from aope_sim_node.sim.orders import OrderDataError, OrderSet, load_orders
 from aope_interfaces_py.wire_layout import CLOCK_MESSAGE_BYTES, LayoutCache, stamp_ns_of
@@ -129,6 +132,10 @@ class RecorderConfig:
     extra_topics: str = config_field("", "more topics to record, 'NAME=pkg/msg/Type' separated by ',': of the types "
                                      "of aope_interfaces_py.topic_kinds (e.g. /diagnostics=diagnostic_msgs/msg/"
                                      "DiagnosticArray), subscribed with the 'episode' QoS")
+    restarts: int = config_field(0, "times the supervisor restarted this recorder (launch.sh --respawn; in its "
+                                    "health): > 0 continues the bag in `output` with a file of its own, after "
+                                    "recovering the files its predecessor's death cut short (recording.recovery)",
+                                 minimum=0)
 
     def __post_init__(self) -> None:
         if not self.output:
@@ -216,6 +223,16 @@ class LossCheck:
     def _counted(self, topic: str) -> Counted:
         kind = self.kinds.get(topic)
         return (topic_kind(topic) if kind is None else kind).counted
+
+    def count_earlier(self, bag: BagEpisodes) -> None:
+        """Count the messages of a file the recorder this one replaces wrote into the bag (read with
+        read_episodes), so that the report covers the whole bag: an episode it began is checked whole."""
+        for topic, total in bag.topic_counts.items():
+            self.count(topic, total, [(record.uid, record.topic_counts[topic]) for record in bag.episodes
+                                      if topic in record.topic_counts])
+        for record in bag.episodes:
+            if record.end is not None:
+                self.episode_end(record.uid, record.end.message_counts())
 
     def settle(self, uid: Uid) -> None:
         """Let go of the counts of the whole episode `uid` (nothing of it is lost but what the per-bag totals tell):
@@ -308,7 +325,7 @@ class RecorderNode(Node):
         self.orders = self.config.load_orders()
         self.output = Path(self.config.output)
         try:
-            check_output_directory("parameter 'output'", str(self.output), new=True)
+            check_output_directory("parameter 'output'", str(self.output), new=not self.config.restarts)
         except ValueError as error:
             raise ConfigError(str(error)) from None
         self.split_requests = isinstance(self.config, ComposedRecorderConfig) and self.config.split_requests
@@ -325,7 +342,9 @@ class RecorderNode(Node):
         self._channels: dict[str, int] = {}
         self._topic_subscriptions: dict[str, Any] = {}
         self._in_process = frozenset(in_process_topics)
-        self._specs = (*self.topics.all(), *self.config.extra_topic_specs())
+        known = self.topics.all()
+        self._specs = (*known, *(spec for spec in self.config.extra_topic_specs()
+                                 if spec.name not in {topic.name for topic in known}))  # e.g. /diagnostics
         self._kinds = {spec.name: topic_kind(spec.name, spec.type_name) for spec in self._specs}
         """the kind of each topic recorded (aope_interfaces_py.topic_kinds: how it is stamped and checked)"""
         self._waiting: dict[str, deque[bytes]] = {spec.name: deque() for spec in self._specs}
@@ -349,22 +368,33 @@ class RecorderNode(Node):
         except BaseException:
             self.writer.finish()  # never leave a file without its summary
             raise
+        if not self._in_process:  # the composed recorder's process reports as the simulator
+            self.health = NodeHealth(self.get_fully_qualified_name(), restarts=self.config.restarts)
+            start_health_reports(self, self.topics.diagnostics, self._health_status)
         self.get_logger().info(f"config {self.config}; recording {len(self._channels)} topics to {self.directory}")
 
     def _start_bag(self, directory: Path) -> None:
-        """Begin a bag: its file, its channels (one per topic) and its episodes' bookkeeping."""
+        """Begin a bag (restarts > 0: continue it): its file, its channels (one per topic) and its episodes'
+        bookkeeping."""
         self.directory = directory
-        self.writer = BagFileWriter(directory / f"{directory.name}_0.mcap", zstd_level=self.config.zstd_level,
-                                    chunk_bytes=self.config.chunk_bytes, fsync=True).start()
+        specs = {spec.name: TopicSpec(spec.name, spec.type_name, OfferedQos.from_profile(PROFILES[spec.qos]))
+                 for spec in self._specs}
+        self._earlier_files = (recover_bag(directory, specs, self.orders, self.config.zstd_level)
+                               if self.config.restarts else [])
+        """the files of the bag written before this recorder's (restarts > 0), recovered"""
+        self.writer = BagFileWriter(bag_file_name(directory, len(self._earlier_files)),
+                                    zstd_level=self.config.zstd_level, chunk_bytes=self.config.chunk_bytes,
+                                    fsync=True).start()
         for spec in self._specs:
-            self._channels[spec.name] = self.writer.add_topic(
-                TopicSpec(spec.name, spec.type_name, OfferedQos.from_profile(PROFILES[spec.qos])))
+            self._channels[spec.name] = self.writer.add_topic(specs[spec.name])
         # the order data first, on disk before any episode: a bag cut short can still be re-simulated
         write_replay_data(self.writer, self.orders, {})
         self.writer.flush()
         self._unreported: list[Uid] = []
         """the episodes whose end was recorded, not yet reported as in the file (_report_recorded)"""
         self.loss = LossCheck(self._kinds)
+        for earlier in self._earlier_files:
+            self.loss.count_earlier(read_episodes(directory / earlier.path))
         self._starts = _StartsRecorded()
         self._announced: dict[str, dict[str, dict[str, str]]] = {}
         """agent → policy id → its provenance ({"policy_id"} and, for a policy read from files, "spec", "path"),
@@ -422,6 +452,11 @@ class RecorderNode(Node):
         self.destroy_publisher(self._ready_pub)
         self._ready_pub = self.create_publisher(float_array, self.topics.recorder_ready, LATCHED_QOS)
         self.get_logger().info("a simulator or agent publisher is gone: not ready until it is matched again")
+
+    def _health_status(self) -> UnitStatus:
+        self.health.decisions = sum(self.loss.totals.values())
+        return self.health.status(time.monotonic(), with_latency=False,
+                                  extra={"episodes": self._episodes_ended, "bag": str(self.directory)})
 
     def when_recorded(self, uid: Uid, report: Callable[[], None]) -> None:
         """Call report() once episode `uid` is in the bag file — its end and every message the end counts recorded,
@@ -620,7 +655,7 @@ class RecorderNode(Node):
             self._write_replay_data()
         finally:
             info = self.writer.finish()
-            write_bag_metadata(self.directory, [info])
+            write_bag_metadata(self.directory, [*self._earlier_files, info])
         self._report_recorded(finished=True)
         lost = int(report["lost_messages"])
         log = self.get_logger().error if recording_incomplete(report) else self.get_logger().info

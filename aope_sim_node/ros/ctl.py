@@ -8,12 +8,17 @@ and ask a serving simulator node for episodes.
     scripts/aope_ctl.sh param set /aope/pc policy random:3
     scripts/aope_ctl.sh run-episodes 1 2 3             (launch.sh --serve) one episode per seed; a line per end
     scripts/aope_ctl.sh run-episodes 1 2 3 --json      ... each end as a JSON line (its episode_end message)
+    scripts/aope_ctl.sh status [--watch]               the deployment's nodes as one table, from their health
     scripts/aope_ctl.sh --instance /cell2 param get pc policy
 
 Names: a full name is used as given, except that with --instance one under /aope (or /clock) is taken inside
 the instance; a short name is relative to <instance>/aope ('pc', 'sim/episode_end'; 'clock' is <instance>/clock).
 With --instance, `topics` lists the instance's topics only. Values given to `param set` are parsed like
 `-p name:=value` (YAML: 3 is an integer, 0.5 a float, true a bool).
+`status` listens to the instance's diagnostics topic (every node reports its health once a second,
+aope_interfaces_py.health) and prints one row per node and deployment (run id): level (STALE once a node has not
+reported for 3 s: it ended), policy, decisions, latency p50/p99 over the last 10 s, rejected, re-sent, fallback (an
+agent's: the simulator's count of the decisions it answered for it), restarts, the report's age and message.
 Exit codes: 0 done, 1 nothing received / refused / not found in time, 2 bad arguments.
 """
 
@@ -37,9 +42,14 @@ from rclpy.parameter import Parameter, get_parameter_value, parameter_value_to_p
 from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import QoSProfile
 from rclpy.task import Future
+from diagnostic_msgs.msg import DiagnosticArray
 from rosgraph_msgs.msg import Clock as ClockMsg
 
+from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 from aope_interfaces_py.cli import silence_closed_stdout
+from aope_interfaces_py.diagnostics import UnitStatus, read_statuses
+from aope_interfaces_py.health import (DECISIONS, FALLBACK, HEALTH_PERIOD_S, LATENCY_P50, LATENCY_P99, POLICY,
+                                       REJECTED, RESENT, RESTARTS, RUN, fallback_key)
 from aope_interfaces_py.codec import (
     CodecError,
     EpisodeEndMsg,
@@ -50,8 +60,9 @@ from aope_interfaces_py.codec import (
     message_types,
 )
 from aope_interfaces_py.params import default_discovery_to_localhost
-from aope_interfaces_py.qos import COMMAND_QOS, EPISODE_QOS, PROFILES
-from aope_interfaces_py.topics import CLOCK_TYPE, Topics
+from aope_interfaces_py.qos import COMMAND_QOS, DIAGNOSTICS_QOS, EPISODE_QOS, PROFILES
+from aope_interfaces_py.ros_messages import with_type_support
+from aope_interfaces_py.topics import CLOCK_TYPE, RECORDER_NODE, SIM_NODE, Topics, agent_node_name
 from aope_sim_node.sim.contract import EpisodeEnd, episode_line, episode_seeds
 
 __all__ = ["main"]
@@ -84,6 +95,10 @@ def _parser() -> argparse.ArgumentParser:
                      help="give up when the episodes have not ended after this long (default 600)")
     run.add_argument("--json", action="store_true",
                      help="print each end as its episode_end message in JSON (default: a line like launch.sh's)")
+    status = commands.add_parser("status", help="the deployment's nodes as one table, from their health reports")
+    status.add_argument("--watch", action="store_true", help="refresh the table every second until Ctrl-C")
+    status.add_argument("--timeout-s", type=float, default=10.0,
+                        help="give up when no node reported within this long (default 10)")
     return parser
 
 
@@ -215,6 +230,69 @@ def _run_episodes(node: Node, executor: EventsExecutor, seeds: list[int], timeou
     return 0
 
 
+_STALE_S = 3 * HEALTH_PERIOD_S
+"""A node whose last report is older than this has ended (or hangs): its row says STALE."""
+_COLUMNS = (("NODE", None), ("RUN", RUN), ("LEVEL", None), ("POLICY", POLICY), ("DECISIONS", DECISIONS),
+            ("P50 MS", LATENCY_P50), ("P99 MS", LATENCY_P99), ("REJECTED", REJECTED), ("RESENT", RESENT),
+            ("FALLBACK", FALLBACK), ("RESTARTS", RESTARTS), ("AGE S", None), ("MESSAGE", None))
+_ROW_ORDER = [SIM_NODE, *(agent_node_name(agent) for agent in AgentId), RECORDER_NODE]
+_ROLES = {agent_node_name(agent): AGENT_NAMES[agent] for agent in AgentId}
+
+
+def _status_table(reports: dict[tuple[str, str], tuple[float, UnitStatus]], now_s: float) -> list[str]:
+    """The table of the latest report of each (run, node), received at a monotonic time: the nodes of a run in
+    their order (simulator, agents, recorder; a recorder, which has no run, after them)."""
+    fallback = {run: status.values for (run, name), (_, status) in reports.items()
+                if name.rsplit("/", 1)[-1] == SIM_NODE}
+
+    def order(key: tuple[str, str]) -> tuple[bool, str, int, str]:
+        run, name = key
+        short = name.rsplit("/", 1)[-1]
+        return (not run, run, _ROW_ORDER.index(short) if short in _ROW_ORDER else len(_ROW_ORDER), name)
+
+    rows = []
+    for run, name in sorted(reports, key=order):
+        received_s, status = reports[run, name]
+        age_s = now_s - received_s
+        values = dict(status.values)
+        role = _ROLES.get(name.rsplit("/", 1)[-1])
+        if role is not None and run in fallback:
+            values.setdefault(FALLBACK, fallback[run].get(fallback_key(role), "-"))
+        cells = {"NODE": name, "LEVEL": "STALE" if age_s > _STALE_S else status.level.name, "AGE S": f"{age_s:.1f}",
+                 "MESSAGE": status.message}
+        rows.append([cells.get(title, values.get(key or "", "-")) for title, key in _COLUMNS])
+    titles = [title for title, _ in _COLUMNS]
+    widths = [max(len(title), *(len(row[i]) for row in rows)) for i, title in enumerate(titles)]
+    return ["  ".join(cell.ljust(width) for cell, width in zip(row, widths)).rstrip() for row in [titles, *rows]]
+
+
+def _status(node: Node, executor: EventsExecutor, topics: Topics, watch: bool, timeout_s: float) -> int:
+    reports: dict[tuple[str, str], tuple[float, UnitStatus]] = {}
+    first: Future = Future()
+
+    def on_health(message: Any) -> None:
+        received_s = time.monotonic()
+        for status in read_statuses(message)[1]:
+            reports[status.values.get(RUN, ""), status.name] = (received_s, status)
+        if not first.done():
+            first.set_result(True)
+
+    node.create_subscription(with_type_support(DiagnosticArray), topics.diagnostics, on_health, DIAGNOSTICS_QOS)
+    if not _spin_until(executor, first, timeout_s):
+        print(f"aope_ctl: no health report on {topics.diagnostics} within {timeout_s} s (is a deployment running, "
+              "with the same ROS_DOMAIN_ID and --instance?)", file=sys.stderr)
+        return 1
+    clear = watch and sys.stdout.isatty()
+    while True:
+        _spin_until(executor, Future(), HEALTH_PERIOD_S + 0.2)  # every node reports once a second
+        table = _status_table(reports, time.monotonic())
+        if clear:
+            print("\x1b[H\x1b[2J", end="")
+        print(("\n" if watch and not clear else "") + "\n".join(table), flush=True)
+        if not watch:
+            return 0
+
+
 def _answered(executor: EventsExecutor, future: Future, args: argparse.Namespace) -> bool:
     """Whether the node answered the parameter request within --timeout-s (if not, says so)."""
     if _spin_until(executor, future, args.timeout_s):
@@ -297,6 +375,8 @@ def main(argv: list[str] | None = None) -> int:
             code = _echo(node, executor, args.topic, args.count, args.timeout_s, args.full, topics)
         elif args.command == "run-episodes":
             code = _run_episodes(node, executor, args.seeds, args.timeout_s, topics, args.json)
+        elif args.command == "status":
+            code = _status(node, executor, topics, args.watch, args.timeout_s)
         else:
             code = _param(node, executor, args)
         sys.stdout.flush()  # here, where a closed pipe is caught, not at the interpreter's exit

@@ -67,7 +67,9 @@ from aope_interfaces_py.codec import (
     encode_serialized,
     message_types,
 )
+from aope_interfaces_py.diagnostics import UnitStatus
 from aope_interfaces_py.domain import announced_recorders
+from aope_interfaces_py.health import start_health_reports
 from aope_interfaces_py.memtrace import EpisodeSnapshots
 from aope_interfaces_py.param_fields import ConfigError
 from aope_interfaces_py.params import EXIT_CONFIG, declare_config, end_process, run_node, spin_until_done
@@ -75,6 +77,7 @@ from aope_interfaces_py.qos import CLOCK_QOS, COMMAND_QOS, DECISION_QOS, EPISODE
 from aope_interfaces_py.topics import AOPE_NAMESPACE, SIM_NODE, Topics
 from aope_sim_node.episode.answers import DUPLICATE, answer_refusal, undecodable
 from aope_sim_node.episode.handshake import StartupHandshake
+from aope_sim_node.episode.health import SimHealth
 from aope_sim_node.episode.ledger import EpisodeLedger, start_facts
 from aope_sim_node.episode.pacing import next_clock_tick, pace_wait_s, paced_start_s
 from aope_sim_node.episode.side_channel import Progress, append_result, episode_result, write_progress
@@ -213,6 +216,8 @@ class SimNode(Node):
         self.members = Membership(self, self.topics, self.config.run_id, SIM_NODE,
                                   lambda message: self._fail(EXIT_CONFLICT, message))
         self._snapshots = EpisodeSnapshots.from_env(SIM_NODE)
+        self.health = SimHealth(self.get_fully_qualified_name(), self.config.run_id, self.config.answer_timeout_s)
+        start_health_reports(self, self.topics.diagnostics, self._health_status)
 
     def _publisher(self, topic: str, qos: Any) -> Any:
         return self.create_publisher(message_types()[0], topic, qos)
@@ -453,6 +458,7 @@ class SimNode(Node):
             return
         assert episode is not None and pending is not None  # answer_refusal accepts only then
         episode.round_trips_ms.append((received_s - pending.last_sent_s) * 1e3)
+        self.health.round_trip(episode.round_trips_ms[-1], received_s)
         request = pending.request
         global_state = self._next_global_state
         self._pending = None
@@ -506,6 +512,13 @@ class SimNode(Node):
                                    f"{pending.request.k} after {self.config.answer_timeout_s} s: sending it again")
             self._send_request(pending, resend=True)
 
+    def _health_status(self) -> UnitStatus:
+        now, episode, pending = time.monotonic(), self._episode, self._pending
+        return self.health.status(now, None if episode is None else (episode.ledger, episode.applied),
+                                  {AGENT_NAMES[a]: self._policies[a].policy for a in AgentId if a in self._policies},
+                                  None if pending is None else (pending.request.agent, pending.request.k,
+                                                                now - pending.first_sent_s))
+
     def _fail(self, code: int, message: str) -> None:
         self.get_logger().fatal(message)
         if self._episode is not None and self._episode.trace is not None:
@@ -517,6 +530,7 @@ class SimNode(Node):
         now = time.monotonic()
         wall_s = now - episode.started_s
         ledger = episode.ledger
+        self.health.episode_ended(ledger, episode.applied)
         message = ledger.end_message(end)
         result = episode_result(end, ledger, wall_s, time.process_time() - episode.cpu_started_s,
                                 self._first_request_s, now, episode.round_trips_ms)

@@ -1,0 +1,75 @@
+"""launch.sh --respawn N: which ended nodes the supervisor restarts, when, and what it tells (no ROS import).
+
+An agent node or the standalone recorder that ends before the deployment's end, whatever its exit code but a bad
+configuration's (the same start would fail again) or the fork server's loss (nothing left to start it), is
+restarted up to N times per node, after a backoff of RESPAWN_BACKOFF_S doubling with each restart of that node up
+to RESPAWN_BACKOFF_MAX_S; each restart is one line on stderr and an entry of the summary's `restarts`. The
+restarted node gets `restarts:=<its count>` (its health reports it; a recorder with restarts > 0 continues the bag,
+recording.recovery) and, for an agent, the policy it had when it ended: the spec it keeps in its policy file
+(parameter policy_path, rewritten at every change), so that a live swap survives. The simulator is never
+restarted: its end ends the launch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from aope_interfaces_py.param_fields import EXIT_CONFIG
+
+__all__ = ["RESPAWN_BACKOFF_MAX_S", "RESPAWN_BACKOFF_S", "Respawns", "policy_file"]
+
+RESPAWN_BACKOFF_S = 0.5
+RESPAWN_BACKOFF_MAX_S = 4.0
+
+
+def policy_file(run_dir: Path, name: str) -> Path:
+    """Where agent node `name` keeps the spec of its current policy (its parameter policy_path)."""
+    return run_dir / f"{name}.policy"
+
+
+@dataclass
+class _Restart:
+    node: str
+    restart: int
+    reason: str
+    at_s: float
+    """wall seconds after the launch"""
+
+
+class Respawns:
+    """The restarts of one launch: those due, and those done (for the summary)."""
+
+    def __init__(self, limit: int, launched_s: float) -> None:
+        self.limit = limit
+        self.launched_s = launched_s
+        self.counts: dict[str, int] = {}
+        self._due: dict[str, float] = {}
+        self._done: list[_Restart] = []
+
+    def waiting(self, name: str) -> bool:
+        """Whether node `name` ended and waits for its restart."""
+        return name in self._due
+
+    def schedule(self, name: str, code: int, lost: bool, reason: str, now_s: float) -> str | None:
+        """Node `name` ended with `code` (`lost`: its end was not seen, the fork server ended): the line that says
+        when it restarts, or None when it does not (no restart left, or one would fail again)."""
+        count = self.counts.get(name, 0)
+        if count >= self.limit or lost or code == EXIT_CONFIG:
+            return None
+        delay_s = min(RESPAWN_BACKOFF_S * 2**count, RESPAWN_BACKOFF_MAX_S)
+        self.counts[name] = count + 1
+        self._due[name] = now_s + delay_s
+        self._done.append(_Restart(name, count + 1, reason, now_s - self.launched_s))
+        return f"{reason}: restarting it in {delay_s:g} s (restart {count + 1} of {self.limit})"
+
+    def due(self, now_s: float) -> list[str]:
+        """The nodes whose restart is due now (taken off the list)."""
+        names = [name for name, due_s in self._due.items() if due_s <= now_s]
+        for name in names:
+            del self._due[name]
+        return names
+
+    def summary(self) -> list[dict[str, object]]:
+        """The summary's `restarts`: node, restart (its number for the node), reason, at_s (after the launch)."""
+        return [{"node": r.node, "restart": r.restart, "reason": r.reason, "at_s": round(r.at_s, 3)} for r in self._done]

@@ -1,0 +1,196 @@
+"""launch.sh --respawn and the nodes' health, over real processes (issue 20 items 2 and 3): an agent SIGKILLed
+mid-run is restarted with the policy swapped in before the kill and no decision is answered twice, while
+`aope_ctl.sh status` shows every node with its restarts; a killed standalone recorder is restarted and its bag,
+a file more, reads as one whose loss check reports what no recorder was there for; a dead simulator ends the launch
+with 8 and the agents within 1 s."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import pytest
+from ros_support import (
+    ROOT,
+    ctl,
+    launched_nodes,
+    mapped_ports,
+    own_segments,
+    remove_unused_ports,
+    ros_environment,
+    wait_for,
+)
+
+from aope_agents.policies.registry import resolve_agent
+from aope_interfaces_py.agents import AgentId
+from aope_interfaces_py.topics import Topics
+from aope_sim_node.recording.bag_episodes import read_episodes
+from aope_sim_node.recording.bag_reader import bag_files, read_mcap
+from aope_sim_node.recording.recovery import RECOVERED_METADATA
+from aope_sim_node.sim.orders import load_orders
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+SWAPPED = "random:2"
+
+
+class _Launch:
+    """A launcher whose output goes to a file the test reads while it runs, and the nodes the test kills (their
+    shared-memory files removed afterwards: a SIGKILLed process cannot)."""
+
+    def __init__(self, tmp_path: Path, env: dict[str, str], *options: str) -> None:
+        self.run_dir = tmp_path / "run"
+        self.output_path = tmp_path / "launch.out"
+        with self.output_path.open("wb") as output:
+            self.process = subprocess.Popen(
+                [str(ROOT / "scripts" / "launch.sh"), "--orders", "LM", "--seed", "1", "--policy", "first-valid",
+                 "--run-dir", str(self.run_dir), *options], env=env, stdout=output, stderr=subprocess.STDOUT,
+                cwd=ROOT)
+        self.killed: set[str] = set()
+        self.ports: set[str] = set()
+
+    def output(self) -> str:
+        return self.output_path.read_text(errors="replace")
+
+    def wait_for_first_request(self) -> None:
+        sim_log = self.run_dir / "sim.log"
+        wait_for(lambda: self.process.poll() is not None or (sim_log.exists() and "first request" in
+                                                              sim_log.read_text()), 60, "the first request")
+        assert self.process.poll() is None, self.output()
+
+    def node(self, comm: str) -> int:
+        return next(pid for pid in launched_nodes(self.process.pid) if _comm(pid) == comm)
+
+    def kill(self, comm: str) -> int:
+        pid = self.node(comm)
+        self.killed |= own_segments(pid)
+        for node in launched_nodes(self.process.pid):
+            self.ports |= mapped_ports(node)
+        os.kill(pid, signal.SIGKILL)
+        return pid
+
+    def wait(self, timeout_s: float = 90) -> int:
+        return self.process.wait(timeout_s)
+
+    def close(self) -> None:
+        if self.process.poll() is None:
+            self.process.kill()
+            self.process.wait()
+        for path in self.killed:
+            Path(path).unlink(missing_ok=True)
+        remove_unused_ports(self.ports)
+
+
+@contextmanager
+def _launch(tmp_path: Path, *options: str) -> Iterator[tuple[_Launch, dict[str, str]]]:
+    with ros_environment(tmp_path) as env:
+        launch = _Launch(tmp_path, env, *options)
+        try:
+            yield launch, env
+        finally:
+            launch.close()
+
+
+def _comm(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/comm").read_text().strip()
+    except OSError:
+        return ""
+
+
+def _table(text: str) -> dict[str, dict[str, str]]:
+    """aope_ctl.sh status's rows by node, each cell by its column title (the message, last, may hold spaces)."""
+    header, *rows = text.strip().splitlines()
+    titles = header.replace("P50 MS", "P50_MS").replace("P99 MS", "P99_MS").replace("AGE S", "AGE_S").split()
+    table = {}
+    for row in rows:
+        cells = row.split(None, len(titles) - 1)
+        table[cells[0]] = dict(zip(titles, cells))
+    return table
+
+
+def test_a_killed_agent_is_respawned_with_its_swapped_policy_and_status_shows_it(tmp_path: Path) -> None:
+    bag, summary = tmp_path / "bag", tmp_path / "summary.json"
+    swapped_id = resolve_agent(SWAPPED, AgentId.PC, load_orders("LM")).policy_id
+    with _launch(tmp_path, "--serve", "--episodes", "2", "--real-time-factor", "1000", "--respawn", "2",
+                 "--record", str(bag), "--summary", str(summary)) as (launch, env):
+        launch.wait_for_first_request()
+        swap = ctl(env, "param", "set", "pc", "policy", SWAPPED)
+        assert swap.returncode == 0, swap.stderr
+        assert (launch.run_dir / "pc.policy").read_text() == SWAPPED
+        launch.kill("aope-pc")
+        wait_for(lambda: "restart 1 of 2" in launch.output(), 30, "the restart line")
+        wait_for(lambda: "episode 2 seed 2:" in launch.output() or launch.process.poll() is not None, 60,
+                 "the second episode's end")
+        status = ctl(env, "status")
+        launch.process.send_signal(signal.SIGINT)
+        code = launch.wait()
+        output = launch.output()
+    assert code == 0, output
+    assert [line for line in output.splitlines() if "restart" in line] == [
+        f"launch: aope-pc killed by SIGKILL (log {launch.run_dir}/pc.log): restarting it in 0.5 s (restart 1 of 2)"]
+    assert status.returncode == 0, status.stderr
+    table = _table(status.stdout)
+    assert list(table) == ["/aope/sim", "/aope/fr", "/aope/pc", "/aope/pr1", "/aope/pr2"], status.stdout
+    assert {node: row["RESTARTS"] for node, row in table.items()} == {
+        "/aope/sim": "0", "/aope/fr": "0", "/aope/pc": "1", "/aope/pr1": "0", "/aope/pr2": "0"}, status.stdout
+    assert table["/aope/pc"]["POLICY"] == swapped_id and table["/aope/pc"]["FALLBACK"] == "0", status.stdout
+    assert {row["LEVEL"] for row in table.values()} <= {"OK", "WARN"}, status.stdout
+    assert int(table["/aope/sim"]["DECISIONS"]) > 0 and table["/aope/pc"]["P99_MS"] != "-", status.stdout
+    restarts = json.loads(summary.read_text())["restarts"]
+    assert [(r["node"], r["restart"]) for r in restarts] == [("pc", 1)]
+    # the respawned agent answered with the policy swapped in before the kill: it announced it (as change 0)
+    assert f"PC announced policy {swapped_id!r} (change 0" in (launch.run_dir / "sim.log").read_text()
+    recorded = read_episodes(bag)
+    assert [episode.seed for episode in recorded.episodes] == [1, 2]
+    assert all(episode.complete for episode in recorded.episodes), [e.problems for e in recorded.episodes]
+    assert recorded.lost_messages() == 0  # every decision applied once, none answered twice
+    last = recorded.episodes[-1].applied
+    assert last is not None and last.policy[last.agent == AgentId.PC][-1] == swapped_id
+    assert sum(end.resent for end in (e.end for e in recorded.episodes) if end is not None) >= 1
+    assert recorded.topic_counts[Topics("").diagnostics] > 0  # the recorder records the nodes' health
+
+
+def test_a_killed_standalone_recorder_is_respawned_and_the_bag_reads_as_one(tmp_path: Path) -> None:
+    bag = tmp_path / "bag"
+    with _launch(tmp_path, "--episodes", "3", "--real-time-factor", "1500", "--respawn", "1", "--record", str(bag),
+                 "--recorder", "standalone") as (launch, _):
+        launch.wait_for_first_request()
+        time.sleep(0.5)
+        launch.kill("aope-recorder")
+        code = launch.wait()
+        output = launch.output()
+    assert f"launch: aope-recorder killed by SIGKILL (log {launch.run_dir}/recorder.log): restarting it in 0.5 s " \
+           "(restart 1 of 1)" in output, output
+    # what was published while no recorder ran is lost, and said so: the recording is incomplete
+    assert code == 1 and "the recorder exited with code 1" in output, output
+    assert [path.name for path in bag_files(bag)] == ["bag_0.mcap", "bag_1.mcap"]
+    recovered = read_mcap(bag / "bag_0.mcap")  # an indexed read: the cut file was recovered
+    assert RECOVERED_METADATA in recovered.metadata
+    recorded = read_episodes(bag)  # one bag, no salvaging
+    assert [episode.seed for episode in recorded.episodes] == [1, 2, 3]
+    assert not recorded.episodes[0].complete and recorded.episodes[-1].complete
+    [report] = recorded.recorder_reports()
+    lost = recorded.lost_messages()
+    assert lost > 0 and report["lost_messages"] == str(lost), report
+    assert report["episodes_checked"] == "3"
+
+
+def test_a_dead_simulator_ends_the_launch_with_8_and_the_agents_within_1_s(tmp_path: Path) -> None:
+    with _launch(tmp_path, "--episodes", "1", "--real-time-factor", "500", "--respawn", "2") as (launch, _):
+        launch.wait_for_first_request()
+        agents = [launch.node(f"aope-{name}") for name in ("fr", "pc", "pr1", "pr2")]
+        launch.kill("aope-sim")
+        killed_s = time.monotonic()
+        wait_for(lambda: not any(Path(f"/proc/{pid}").exists() for pid in agents), 30, "the agents' end")
+        agents_gone_s = time.monotonic() - killed_s
+        code = launch.wait()
+        output = launch.output()
+    assert code == 8 and "launch: aope-sim killed by SIGKILL" in output and "restarting" not in output, output
+    assert agents_gone_s < 1.0, agents_gone_s
