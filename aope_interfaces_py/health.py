@@ -25,6 +25,7 @@ its rejected, re-sent or fallback counts grew in the last 10 s, else OK. No ROS 
 
 from __future__ import annotations
 
+import math
 import os
 import time
 from collections import deque
@@ -101,8 +102,9 @@ class NodeHealth:
     resent: int = 0
     fallback: int | None = None
     """None: not a count of this node's (only the simulator answers decisions itself)"""
-    _troubles: deque[tuple[float, int]] = field(default_factory=deque, repr=False)
-    """(time, rejected + resent + fallback) of the reports of the last LATENCY_WINDOW_S"""
+    _troubles: deque[tuple[float, int]] = field(default_factory=lambda: deque([(-math.inf, 0)]), repr=False)
+    """(time, rejected + resent + fallback) of the reports of the last LATENCY_WINDOW_S, after the count before
+    them (none at the start)"""
 
     def status(self, now_s: float, policy: str | None = None, stuck: str = "",
                extra: Mapping[str, Any] | None = None, with_latency: bool = True) -> UnitStatus:
@@ -112,7 +114,7 @@ class NodeHealth:
         history = self._troubles
         history.append((now_s, troubles))
         while len(history) > 1 and history[1][0] <= now_s - LATENCY_WINDOW_S:
-            history.popleft()  # the oldest one kept is the count LATENCY_WINDOW_S ago (or the first report)
+            history.popleft()  # the oldest one kept is the count LATENCY_WINDOW_S ago
         grown = troubles - history[0][1]
         values: dict[str, Any] = {RUN: self.run, POLICY: policy, DECISIONS: self.decisions}
         if with_latency:

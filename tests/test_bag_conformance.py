@@ -43,9 +43,13 @@ def _our_messages(path: Path) -> dict[str, list[tuple[int, bytes]]]:
 
 
 def _content(message: object) -> tuple:
-    """A comparable view of a decoded Float64MultiArray or Clock, whichever reader decoded it."""
+    """A comparable view of a decoded Float64MultiArray, Clock or DiagnosticArray, whichever reader decoded it."""
     if hasattr(message, "clock"):
         return ("clock", message.clock.sec, message.clock.nanosec)  # type: ignore[attr-defined]
+    if hasattr(message, "status"):
+        return ("diagnostics", message.header.stamp.sec, message.header.stamp.nanosec,  # type: ignore[attr-defined]
+                tuple((status.name, status.message, tuple((pair.key, pair.value) for pair in status.values))
+                      for status in message.status))  # type: ignore[attr-defined]
     layout = message.layout  # type: ignore[attr-defined]
     dims = tuple((d.label, d.size, d.stride) for d in layout.dim)
     return (dims, layout.data_offset, tuple(np.asarray(message.data).tolist()))  # type: ignore[attr-defined]
@@ -53,13 +57,14 @@ def _content(message: object) -> tuple:
 
 def _decoded_ours(path: Path) -> dict[str, list[tuple[int, tuple]]]:
     """Our bytes decoded by rclpy (a third decoder) for the comparison."""
+    from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.serialization import deserialize_message
     from rosgraph_msgs.msg import Clock
 
     float_array = codec.message_types()[0]
     decoded = {}
     for topic, items in _our_messages(path).items():
-        kind = Clock if topic.endswith("/clock") else float_array
+        kind = Clock if topic.endswith("/clock") else DiagnosticArray if topic.endswith("/diagnostics") else float_array
         decoded[topic] = sorted((t, _content(deserialize_message(data, kind))) for t, data in items)
     return decoded
 

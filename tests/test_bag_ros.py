@@ -82,7 +82,8 @@ def test_recording_is_complete_and_equals_the_headless_bag(bags: dict[str, Path]
     if any(end.resent or end.duplicates for end in ends):
         pytest.fail(f"requests were re-sent during the test run (machine overloaded?): {ends}")
     topics = Topics("")
-    assert _contents(ros, {topics.recorder_ready}) == _contents(headless, {topics.recorder_ready})
+    skip = {topics.recorder_ready, topics.diagnostics}  # the nodes' health is the ROS run's own
+    assert _contents(ros, skip) == _contents(headless, skip)
     # and the training view of both is the same
     from_ros, from_headless = read_dataset(ros), read_dataset(headless)
     for a, b in zip(from_ros.episodes, from_headless.episodes):
@@ -104,7 +105,8 @@ def _stamped(path: Path, skip: set[str]) -> Counter:
 
 def test_the_composed_and_the_standalone_recorder_write_the_same_bag(bags: dict[str, Path]) -> None:
     """Same messages, same stamps: the in-process hand-over and the subscriptions give one recording."""
-    skip = {Topics("").recorder_ready}  # the ready announcements name the recorder's pid
+    # the ready announcements name the recorder's pid; the nodes' health is wall-clock stamped
+    skip = {Topics("").recorder_ready, Topics("").diagnostics}
     composed, standalone = (_stamped(bags[name], skip) for name in RECORDERS)
     assert sum(composed.values()) > 0 and composed == standalone
 
@@ -125,9 +127,11 @@ def test_independent_readers_agree_on_the_ros_bag(bags: dict[str, Path], recorde
     ours, by_rosbags, by_mcap_ros2, rosbags_counts = independent_readings(ros)
     assert by_rosbags == ours and by_mcap_ros2 == ours
     assert rosbags_counts == {topic: n for topic, n in read_episodes(ros).topic_counts.items() if n}
-    # stamps follow sim time (at most the last episode end), never the wall clock
+    # stamps follow sim time (at most the last episode end), never the wall clock (but the nodes' health's)
     file = read_mcap(next(ros.glob("*.mcap")))
-    stamps = np.concatenate([block.log_times for blocks in file.blocks.values() for block in blocks])
+    health = file.channel_ids(Topics("").diagnostics)
+    stamps = np.concatenate([block.log_times for channel_id, blocks in file.blocks.items() if channel_id not in health
+                             for block in blocks])
     assert stamps.max() <= max(r.end.t_end for r in read_episodes(ros).episodes) * 100_000_000
 
 

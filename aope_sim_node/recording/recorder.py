@@ -37,9 +37,9 @@ logs it, with the episodes recorded in part but without their end (a recording s
 a lost end: the counts were in it). Exit codes: 0 after SIGINT/SIGTERM with every recorded episode complete, 1
 when messages were lost or an episode lacks its end (recording_incomplete), 2 bad configuration.
 
-On SIGINT/SIGTERM it keeps recording until no message has arrived for `drain_s` (at most `drain_max_s`), with at
-least one burst begun after the stop, then finishes the file in a `finally`, so messages still in flight when the
-deployment stops are kept.
+On SIGINT/SIGTERM it keeps recording until no message (the nodes' health aside) has arrived for `drain_s` (at
+most `drain_max_s`), with at least one burst begun after the stop, then finishes the file in a `finally`, so
+messages still in flight when the deployment stops are kept.
 
 Composed with split_requests:=true (launch.sh --serve --record DIR --bag-per-request), `output` is a directory of
 bags: the recording goes into output/recording, and when the simulator's last episode of a run_episodes request
@@ -537,13 +537,15 @@ class RecorderNode(Node):
         """Stamp and count one topic's messages and queue their writes, per episode those of one size as one numpy
         block. `taken_s`: when each message was first taken, to hold back an answer whose request is not in yet
         (None: hold nothing)."""
-        self.last_message_s = time.monotonic()
+        now = time.monotonic()
         kind = self._kinds[topic]
+        if kind.counted is not Counted.NOT_COUNTED:  # the nodes' health, once a second, never ends a drain
+            self.last_message_s = now
         wire = kind.stamp is Stamp.WIRE
         stamped = self._stamper.stamp(messages, learn=wire)
         ticks, uid_runs = stamped.ticks, stamped.uid_runs
         if taken_s is not None and kind is ANSWERS:
-            hold = (ticks < 0) & (self.last_message_s - taken_s < _ANSWER_HOLD_S)
+            hold = (ticks < 0) & (now - taken_s < _ANSWER_HOLD_S)
             hold[stamped.unstamped] = False
             if hold.any():
                 self._held[topic] = [(messages[row], float(taken_s[row])) for row in np.flatnonzero(hold).tolist()]

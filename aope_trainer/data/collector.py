@@ -69,10 +69,12 @@ __all__ = [
 
 
 def bag_topics(topics: Topics) -> list[TopicSpec]:
-    """Every AOPE topic with its type and offered QoS, from aope_interfaces_py."""
+    """Every AOPE topic with its type and offered QoS, from aope_interfaces_py, but the nodes' health (a headless
+    run has no nodes)."""
     from aope_interfaces_py.qos import PROFILES  # rclpy.qos: only its enums, no ROS process
 
-    return [TopicSpec(spec.name, spec.type_name, OfferedQos.from_profile(PROFILES[spec.qos])) for spec in topics.all()]
+    return [TopicSpec(spec.name, spec.type_name, OfferedQos.from_profile(PROFILES[spec.qos])) for spec in topics.all()
+            if spec.name != topics.diagnostics]
 
 
 @dataclass(frozen=True, kw_only=True)
