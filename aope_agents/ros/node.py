@@ -23,6 +23,11 @@ role appears in its run. A policy that fails on a decision (a replay trace that 
 mask forbids) ends the node with the reason: the same request would fail again. Exit codes: 0 after
 SIGINT/SIGTERM, 2 bad configuration, 3 the policy failed on a decision, 7 a second agent of this role in the
 deployment (EXIT_CONFLICT).
+
+Once a second the node reports its health on diagnostics (aope_interfaces_py.health: its policy, decisions answered,
+latency percentiles, refused and re-sent requests, `restarts`). With `policy_path` it keeps the spec of its current
+policy in that file, rewritten before a change is answered, so that launch.sh --respawn restarts it with that policy
+(aope_agents.deploy.respawn).
 """
 
 from __future__ import annotations

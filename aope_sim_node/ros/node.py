@@ -27,8 +27,9 @@ when a second simulator of its run appears. Exit codes: 0 done, 2 bad configurat
 4 agent lost mid-episode, 7 a second simulator in the deployment (EXIT_CONFLICT).
 
 This module is the ROS side; what the node does with an episode is in aope_sim_node.episode, without ROS: the
-ledger (episode start and end messages, counts), the answer checks, the start-up handshake, pacing, traces and
-the side channel to launch.sh (results_path, progress_path).
+ledger (episode start and end messages, counts), the answer checks, the start-up handshake, pacing, traces, the
+side channel to launch.sh (results_path, progress_path) and the health it reports once a second on diagnostics
+(aope_sim_node.episode.health, aope_interfaces_py.health).
 """
 
 from __future__ import annotations
