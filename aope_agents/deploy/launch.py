@@ -243,13 +243,13 @@ class Deployment:
             self._server = ForkServer(self.env, self.run_dir / "forkserver.log")
         log_path = self.run_dir / (f"{name}.{restarts}.log" if restarts else f"{name}.log")
         argv = self._ros_args({"run_id": self.run_id, **parameters, **({"restarts": restarts} if restarts else {})})
-        process = _Process(name, log_path, self._server.start(name, module, argv, log_path), module, parameters,
-                           restarts)
-        self.processes = [p for p in self.processes if p.name != name] + [process]
+        self.processes.append(_Process(name, log_path, self._server.start(name, module, argv, log_path), module,
+                                       parameters, restarts))
 
     def restart(self, name: str) -> None:
         """Start node `name` again, once more restarted, with its parameters; an agent with the policy it had."""
         ended = self.process(name)
+        self.processes.remove(ended)
         parameters = dict(ended.parameters)
         kept = policy_file(self.run_dir, name)
         if "policy_path" in parameters and kept.is_file():
