@@ -11,6 +11,7 @@ import os
 import signal
 import subprocess
 import time
+from collections import Counter
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -26,6 +27,8 @@ from ros_support import (
     ros_environment,
     wait_for,
 )
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import Stores, get_typestore
 
 from aope_agents.policies.registry import resolve_agent
 from aope_interfaces_py.agents import AgentId
@@ -174,6 +177,9 @@ def test_a_killed_standalone_recorder_is_respawned_and_the_bag_reads_as_one(tmp_
     recovered = read_mcap(bag / "bag_0.mcap")  # an indexed read: the cut file was recovered
     assert RECOVERED_METADATA in recovered.metadata
     recorded = read_episodes(bag)  # one bag, no salvaging
+    with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:  # an independent reader
+        assert Counter(connection.topic for connection, _, _ in reader.messages()) == {
+            topic: n for topic, n in recorded.topic_counts.items() if n}
     assert [episode.seed for episode in recorded.episodes] == [1, 2, 3]
     assert not recorded.episodes[0].complete and recorded.episodes[-1].complete
     [report] = recorded.recorder_reports()
