@@ -19,7 +19,8 @@ what it is, and the values of HEALTH_KEYS (a value a node has no part in is left
     restarts         0 (never respawned)                respawns by launch.sh --respawn       respawns
 
 Level: ERROR while the node is stuck (the simulator waits longer than answer_timeout_s for an answer), WARN while
-its rejected, re-sent or fallback counts grew in the last 10 s, else OK. No ROS here but in start_health_reports
+its rejected, re-sent or fallback counts grew in the last 10 s or the recorder's loss check found messages lost in
+the episodes ended so far (a recorder respawned mid-episode), else OK. No ROS here but in start_health_reports
 (imported when called), so the rules are tested without a node.
 """
 
@@ -106,10 +107,11 @@ class NodeHealth:
     """(time, rejected + resent + fallback) of the reports of the last LATENCY_WINDOW_S, after the count before
     them (none at the start)"""
 
-    def status(self, now_s: float, policy: str | None = None, stuck: str = "",
+    def status(self, now_s: float, policy: str | None = None, stuck: str = "", trouble: str = "",
                extra: Mapping[str, Any] | None = None, with_latency: bool = True) -> UnitStatus:
-        """The status now (time.monotonic()): `stuck` says why the node cannot go on (ERROR), `extra` adds values
-        after HEALTH_KEYS'; a node without a latency (the recorder) leaves it out."""
+        """The status now (time.monotonic()): `stuck` says why the node cannot go on (ERROR), `trouble` what else
+        is wrong (WARN), `extra` adds values after HEALTH_KEYS'; a node without a latency (the recorder) leaves it
+        out."""
         troubles = self.rejected + self.resent + (self.fallback or 0)
         history = self._troubles
         history.append((now_s, troubles))
@@ -126,6 +128,8 @@ class NodeHealth:
         values |= dict(extra or {})
         if stuck:
             level, message = Level.ERROR, stuck
+        elif trouble:
+            level, message = Level.WARN, trouble
         elif grown > 0:
             level, message = Level.WARN, f"{grown} rejected, re-sent or fallback in the last {LATENCY_WINDOW_S:g} s"
         else:

@@ -54,8 +54,10 @@ def test_the_level_warns_while_troubles_grow_and_errs_while_stuck() -> None:
     assert warned.level is Level.WARN and warned.message.startswith("2 rejected, re-sent or fallback")
     assert health.status(10.5).level is Level.WARN  # 2 more than 10 s before
     assert health.status(11.5).level is Level.OK  # none in the last 10 s
-    stuck = health.status(12.0, stuck="waiting 3.0 s for PC's answer")
+    stuck = health.status(12.0, stuck="waiting 3.0 s for PC's answer", trouble="3 messages lost")
     assert stuck.level is Level.ERROR and stuck.message == "waiting 3.0 s for PC's answer"
+    troubled = health.status(12.5, trouble="3 messages lost")
+    assert troubled.level is Level.WARN and troubled.message == "3 messages lost"
 
 
 def test_the_simulator_counts_the_run_and_names_the_decision_it_waits_for() -> None:

@@ -162,17 +162,23 @@ def test_a_killed_agent_is_respawned_with_its_swapped_policy_and_status_shows_it
 
 def test_a_killed_standalone_recorder_is_respawned_and_the_bag_reads_as_one(tmp_path: Path) -> None:
     bag = tmp_path / "bag"
-    with _launch(tmp_path, "--episodes", "3", "--real-time-factor", "1500", "--respawn", "1", "--record", str(bag),
-                 "--recorder", "standalone") as (launch, _):
+    with _launch(tmp_path, "--episodes", "3", "--real-time-factor", "1000", "--respawn", "1", "--record", str(bag),
+                 "--recorder", "standalone") as (launch, env):
         launch.wait_for_first_request()
         time.sleep(0.5)
         launch.kill("aope-recorder")
+        wait_for(lambda: "episode 1/3 seed 1:" in launch.output() or launch.process.poll() is not None, 60,
+                 "the first episode's end")
+        status = ctl(env, "status")  # while the second episode runs
         code = launch.wait()
         output = launch.output()
     assert f"launch: aope-recorder killed by SIGKILL (log {launch.run_dir}/recorder.log): restarting it in 0.5 s " \
            "(restart 1 of 1)" in output, output
     # what was published while no recorder ran is lost, and said so: the recording is incomplete
     assert code == 1 and "the recorder exited with code 1" in output, output
+    row = _table(status.stdout)["/aope/recorder"]
+    assert (row["LEVEL"], row["RESTARTS"]) == ("WARN", "1") and "messages lost in the episodes ended so far" in \
+        row["MESSAGE"], status.stdout  # said at once, not only at the end
     assert [path.name for path in bag_files(bag)] == ["bag_0.mcap", "bag_1.mcap"]
     recovered = read_mcap(bag / "bag_0.mcap")  # an indexed read: the cut file was recovered
     assert RECOVERED_METADATA in recovered.metadata

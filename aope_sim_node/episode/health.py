@@ -52,8 +52,8 @@ class SimHealth:
         if waiting is not None and waiting[2] > self.answer_timeout_s:
             agent, k, waited_s = waiting
             stuck = f"waiting {waited_s:.1f} s for {AGENT_NAMES[agent]}'s answer to decision {k}"
-        return counts.status(now_s, ",".join(f"{name}={policy}" for name, policy in policies.items()), stuck,
-                             {fallback_key(name): count for name, count in fallback.items()})
+        return counts.status(now_s, ",".join(f"{name}={policy}" for name, policy in policies.items()), stuck=stuck,
+                             extra={fallback_key(name): count for name, count in fallback.items()})
 
 
 def _ledger_counts(ledger: EpisodeLedger, applied: int) -> dict[str, int]:

@@ -455,8 +455,10 @@ class RecorderNode(Node):
 
     def _health_status(self) -> UnitStatus:
         self.health.decisions = sum(self.loss.totals.values())
+        lost = int(self.loss.report()["lost_messages"])
         return self.health.status(time.monotonic(), with_latency=False,
-                                  extra={"episodes": self._episodes_ended, "bag": str(self.directory)})
+                                  trouble=f"{lost} messages lost in the episodes ended so far" if lost else "",
+                                  extra={"episodes": self._episodes_ended, "lost": lost, "bag": str(self.directory)})
 
     def when_recorded(self, uid: Uid, report: Callable[[], None]) -> None:
         """Call report() once episode `uid` is in the bag file — its end and every message the end counts recorded,
