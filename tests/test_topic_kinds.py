@@ -32,7 +32,8 @@ from aope_sim_node.recording.bag_episodes import read_episodes
 
 pytestmark = pytest.mark.ros
 
-DIAGNOSTICS_TOPIC = "/diagnostics"
+DIAGNOSTICS_TOPIC = "/units/diagnostics"
+"""Not the nodes' own /diagnostics, which the recorder records anyway (its own health reports among them)."""
 STAMPS_NS = [1_500_000_000, 2_000_000_007, 3_250_000_000]
 
 
