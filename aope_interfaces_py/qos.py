@@ -8,8 +8,8 @@ from __future__ import annotations
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-__all__ = ["CLOCK_QOS", "COMMAND_QOS", "DECISION_QOS", "DIAGNOSTICS_QOS", "EPISODE_QOS", "LATCHED_QOS", "LATCHED_READER_QOS", "PROFILES",
-           "STREAM_DEPTH"]
+__all__ = ["CLOCK_QOS", "COMMAND_QOS", "DECISION_QOS", "DIAGNOSTICS_QOS", "EPISODE_QOS", "LATCHED_QOS",
+           "LATCHED_READER_QOS", "PROFILES", "STREAM_DEPTH"]
 
 STREAM_DEPTH = 1000
 """Keep-last depth of the streaming topics: more than a slow subscriber can fall behind during one episode."""

@@ -26,10 +26,10 @@ times each, after a backoff, with one line each time (`launch: aope-pc killed by
 0.5 s (restart 1 of 3)`) and an entry of the summary's `restarts` (aope_agents.deploy.respawn): an agent answers
 with the policy it had (a live swap included), the simulator sends it its pending request again once it announces
 itself; a recorder continues the bag with a file of its own (what no recorder ran for is reported lost). The
-simulator is never restarted.
+simulator is never restarted; another node's end stops the deployment (below) once it has no restart left.
 
 On success, on Ctrl-C/SIGTERM and as soon as any node exits before the end (its reason, the last error line of
-its log, is printed; with --respawn, once it has no restart left), every process gets SIGINT, then SIGTERM after --grace-s, so that rclpy shuts down cleanly
+its log, is printed), every process gets SIGINT, then SIGTERM after --grace-s, so that rclpy shuts down cleanly
 and leaves no Fast DDS file in /dev/shm; the children also get SIGTERM if this supervisor dies. Each node's
 output goes to <run dir>/<node>.log; one result line per episode is printed (`episode i/N ...`, i from 1), and,
 on stderr, the running episode's sim time after every 5 wall seconds of it (paced or slow episodes). The summary
@@ -442,8 +442,8 @@ def _end_reason(process: _Process) -> tuple[str, int]:
     if process.name == SIM_NODE:
         return (f"launch: the simulator exited with code {code}: {failure_reason(process.log_path)} (log "
                 f"{process.log_path})", code)
-    return (f"launch: node {process.name} exited with code {code} before the end: {failure_reason(process.log_path)}"
-            f" (log {process.log_path})", 1)
+    return (f"launch: node {process.name} exited with code {code} before the end: "
+            f"{failure_reason(process.log_path)} (log {process.log_path})", 1)
 
 
 def _early_end(process: _Process) -> int:

@@ -72,4 +72,5 @@ class Respawns:
 
     def summary(self) -> list[dict[str, object]]:
         """The summary's `restarts`: node, restart (its number for the node), reason, at_s (after the launch)."""
-        return [{"node": r.node, "restart": r.restart, "reason": r.reason, "at_s": round(r.at_s, 3)} for r in self._done]
+        return [{"node": r.node, "restart": r.restart, "reason": r.reason, "at_s": round(r.at_s, 3)}
+                for r in self._done]

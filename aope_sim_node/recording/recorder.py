@@ -3,7 +3,8 @@
     python -m aope_sim_node.recording.recorder --ros-args -p output:=runs/x [-p orders:=LM] [-r __ns:=/cell2/aope]
 
 It subscribes (raw CDR, the publishers' QoS) to every topic of aope_interfaces_py.topics.Topics.all() (the nodes'
-health on diagnostics among them) and to the `extra_topics` (topics of the standard types aope_interfaces_py.topic_kinds knows, e.g. diagnostics), announces
+health on diagnostics among them) and to the `extra_topics` (topics of the standard types
+aope_interfaces_py.topic_kinds knows, e.g. diagnostics), announces
 itself to the simulators started on this machine (aope_interfaces_py.domain.announce_recorder) and on the latched
 `recorder/ready` topic once every simulator and agent publisher is matched (a simulator that knows of a recorder,
 from that announcement or as a publisher on the topic, waits for it before its first episode, and with
