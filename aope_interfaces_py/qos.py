@@ -8,8 +8,8 @@ from __future__ import annotations
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-__all__ = ["CLOCK_QOS", "COMMAND_QOS", "DECISION_QOS", "EPISODE_QOS", "LATCHED_QOS", "LATCHED_READER_QOS", "PROFILES",
-           "STREAM_DEPTH", "VIZ_QOS"]
+__all__ = ["CLOCK_QOS", "COMMAND_QOS", "DECISION_QOS", "DIAGNOSTICS_QOS", "EPISODE_QOS", "LATCHED_QOS",
+           "LATCHED_READER_QOS", "PROFILES", "STREAM_DEPTH", "VIZ_QOS"]
 
 STREAM_DEPTH = 1000
 """Keep-last depth of the streaming topics: more than a slow subscriber can fall behind during one episode."""
@@ -37,6 +37,8 @@ CLOCK_QOS = _reliable(DurabilityPolicy.VOLATILE, STREAM_DEPTH)
 VIZ_QOS = _reliable(DurabilityPolicy.VOLATILE, 100)
 """The scene and the unit statuses (viz_hz): a few messages per wall second; only what changed, so a viewer
 that joins late has the whole scene from the next episode on (each episode's first scene is whole)."""
+DIAGNOSTICS_QOS = _reliable(DurabilityPolicy.VOLATILE, 10)
+"""Every node's health, once a second (ROS's diagnostics default: reliable, volatile, keep-last 10)."""
 
 PROFILES: dict[str, QoSProfile] = {
     "decision": DECISION_QOS,
@@ -45,4 +47,5 @@ PROFILES: dict[str, QoSProfile] = {
     "command": COMMAND_QOS,
     "clock": CLOCK_QOS,
     "viz": VIZ_QOS,
+    "diagnostics": DIAGNOSTICS_QOS,
 }

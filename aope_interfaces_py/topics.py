@@ -60,6 +60,7 @@ _NODES = "nodes"
 _CLOCK = "clock"
 _MARKERS = "markers"
 _STATUS = "status"
+_DIAGNOSTICS = "diagnostics"
 
 _INSTANCE_PATTERN = re.compile(r"^(/[A-Za-z][A-Za-z0-9_]*)*$")
 
@@ -171,6 +172,12 @@ class Topics:
     def clock(self) -> str:
         return f"{self.instance}/{_CLOCK}"
 
+    @property
+    def diagnostics(self) -> str:
+        """Every node's health (diagnostic_msgs/DiagnosticArray, aope_interfaces_py.health), once a second:
+        <instance>/diagnostics, as /clock."""
+        return f"{self.instance}/{_DIAGNOSTICS}"
+
     def per_episode(self) -> tuple[str, ...]:
         """The topics of an episode's messages, which the simulator publishes or receives: requests, answers,
         applied decisions, episode starts and ends, and /clock."""
@@ -193,4 +200,5 @@ class Topics:
         specs.append(TopicSpec(self.clock, CLOCK_TYPE, "clock"))
         specs.append(TopicSpec(self.markers, MARKER_ARRAY_TYPE, "viz"))
         specs.append(TopicSpec(self.status, DIAGNOSTIC_ARRAY_TYPE, "viz"))
+        specs.append(TopicSpec(self.diagnostics, DIAGNOSTIC_ARRAY_TYPE, "diagnostics"))
         return tuple(specs)

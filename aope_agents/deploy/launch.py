@@ -4,6 +4,7 @@
                       [--viz-hz HZ [--foxglove PORT]] [--summary out.json] [--trace DIR]
                       [--record DIR [--recorder composed|standalone]] [--serve [--bag-per-request]]
                       [--fallback best|SPEC [--decision-deadline-ms 200]] [--swap-at "TIME:AGENT=SPEC;..."]
+                      [--respawn N]
 
 There is no ROS launch system in the wheels (STACK.md), so this is a small process supervisor. The nodes are
 forked from one process that imported their modules once (aope_agents.deploy.forkserver): start-up CPU on two
@@ -27,6 +28,13 @@ rules, or a SPEC of policies the compiled core plays) when the agent's answer is
 (wall time), the agent is lost (no answer for --agent-lost-timeout-s) or its answer is rejected; each such decision
 is flagged in decision_applied.fallback, counted in the result lines and the summary (aope_sim_node.episode.fallback).
 --swap-at switches agents' policies at given sim times in every episode (aope_agents.policies.schedule).
+
+With --respawn N an agent node or the standalone recorder that ends before the end is restarted instead, up to N
+times each, after a backoff, with one line each time (`launch: aope-pc killed by SIGKILL (log …): restarting it in
+0.5 s (restart 1 of 3)`) and an entry of the summary's `restarts` (aope_agents.deploy.respawn): an agent answers
+with the policy it had (a live swap included), the simulator sends it its pending request again once it announces
+itself; a recorder continues the bag with a file of its own (what no recorder ran for is reported lost). The
+simulator is never restarted; another node's end stops the deployment (below) once it has no restart left.
 
 On success, on Ctrl-C/SIGTERM and as soon as any node exits before the end (its reason, the last error line of
 its log, is printed), every process gets SIGINT, then SIGTERM after --grace-s, so that rclpy shuts down cleanly
@@ -79,6 +87,7 @@ from aope_interfaces_py.cli import check_output_directory, check_output_file, co
 from aope_interfaces_py.provenance import provenance
 from aope_interfaces_py.files import write_json_atomic
 from aope_agents.deploy.forkserver import ForkServer, ForkServerError, NodeProcess, process_name
+from aope_agents.deploy.respawn import Respawns, policy_file
 
 __all__ = ["EXIT_NODE_KILLED", "LAUNCH_FRAMEWORK", "LaunchConfig", "Deployment", "failure_reason", "main"]
 
@@ -165,6 +174,10 @@ class LaunchConfig(OrdersConfig):
     swap_at: str | None = option(None, help="TIME:AGENT=SPEC;...: switch AGENT (fr, pc, pr1, pr2) to SPEC at its "
                                             "first request with frame >= 10*TIME (TIME in sim seconds), in every "
                                             "episode; each episode starts with --policy again")
+    respawn: int = option(0, help="restart an agent node, or the standalone recorder, that ends before the end, up "
+                                  "to N times each, after a backoff (0.5 s, doubling up to 4 s): an agent with the "
+                                  "policy it had (a live swap included), a recorder with a new file in the same bag "
+                                  "(aope_agents.deploy.respawn); 0: any node's end stops the deployment")
 
     def __post_init__(self) -> None:
         if self.episodes < (0 if self.serve else 1):
@@ -184,6 +197,8 @@ class LaunchConfig(OrdersConfig):
             raise ValueError("--foxglove needs --viz-hz HZ: the live server serves the scene the simulator publishes")
         if self.recorder not in RECORDERS:
             raise ValueError(f"--recorder must be one of {', '.join(RECORDERS)}, got {self.recorder!r}")
+        if self.respawn < 0:
+            raise ValueError(f"--respawn must be >= 0, got {self.respawn}")
         if self.grace_s <= 0:
             raise ValueError(f"--grace-s must be > 0, got {self.grace_s}")
         if self.run_id is not None and not 0 <= self.run_id <= 2**53:
@@ -211,6 +226,9 @@ class _Process:
     name: str
     log_path: Path
     handle: NodeProcess
+    module: str
+    parameters: dict[str, Any]
+    restarts: int = 0
 
 
 class Deployment:
@@ -247,8 +265,9 @@ class Deployment:
             args += ["-p", f"{name}:={text}"]
         return args
 
-    def start(self, name: str, module: str, parameters: dict[str, Any]) -> None:
-        """Start one node of the deployment, bound to it by the run id."""
+    def start(self, name: str, module: str, parameters: dict[str, Any], restarts: int = 0) -> None:
+        """Start one node of the deployment, bound to it by the run id (`restarts`: the times it was restarted,
+        each start with a log of its own, <name>.<restarts>.log)."""
         if self._server is None:
             if sys.flags.dont_write_bytecode:
                 # the server would not write the nodes' bytecode either, and compile every module at every start
@@ -256,9 +275,20 @@ class Deployment:
                 for package in _NODE_PACKAGES:
                     compileall.compile_dir(root / package, quiet=1)
             self._server = ForkServer(self.env, self.run_dir / "forkserver.log")
-        log_path = self.run_dir / f"{name}.log"
-        argv = self._ros_args({"run_id": self.run_id, **parameters})
-        self.processes.append(_Process(name, log_path, self._server.start(name, module, argv, log_path)))
+        log_path = self.run_dir / (f"{name}.{restarts}.log" if restarts else f"{name}.log")
+        argv = self._ros_args({"run_id": self.run_id, **parameters, **({"restarts": restarts} if restarts else {})})
+        self.processes.append(_Process(name, log_path, self._server.start(name, module, argv, log_path), module,
+                                       parameters, restarts))
+
+    def restart(self, name: str) -> None:
+        """Start node `name` again, once more restarted, with its parameters; an agent with the policy it had."""
+        ended = self.process(name)
+        self.processes.remove(ended)
+        parameters = dict(ended.parameters)
+        kept = policy_file(self.run_dir, name)
+        if "policy_path" in parameters and kept.is_file():
+            parameters["policy"] = kept.read_text(encoding="utf-8")
+        self.start(name, ended.module, parameters, ended.restarts + 1)
 
     def start_all(self) -> None:
         config = self.config
@@ -266,8 +296,10 @@ class Deployment:
         if self.standalone_recorder:
             self.start(RECORDER_NODE, RECORDER_MODULE, {"output": config.record, **orders, "t_ofs": config.t_ofs})
         for agent in AgentId:
-            self.start(agent_node_name(agent), "aope_agents.ros.node",
-                       {"role": AGENT_NAMES[agent], **orders, "policy": self.policy, "swap_at": config.swap_at})
+            name = agent_node_name(agent)
+            self.start(name, "aope_agents.ros.node", {"role": AGENT_NAMES[agent], **orders, "policy": self.policy,
+                                                      "swap_at": config.swap_at,
+                                                      "policy_path": str(policy_file(self.run_dir, name))})
         composed = bool(config.record) and not self.standalone_recorder
         self.start(SIM_NODE, "aope_sim_node.recording.composed" if composed else "aope_sim_node.ros.node", {
             **({"output": config.record, "split_requests": config.bag_per_request} if composed else {}),
@@ -284,9 +316,11 @@ class Deployment:
         if self._server is not None and timeout_s > 0 and any(p.handle.poll() is None for p in processes):
             self._server.wait_for_reports(timeout_s)  # each report is a node's end
 
-    def first_failure(self) -> _Process | None:
-        """A node other than the simulator that exited on its own (the simulator's exit is handled apart)."""
-        return next((p for p in self.processes if p.name != SIM_NODE and p.handle.poll() is not None), None)
+    def first_failure(self, respawns: Respawns) -> _Process | None:
+        """A node other than the simulator that exited on its own, and does not wait for its restart (the
+        simulator's exit is handled apart)."""
+        return next((p for p in self.processes if p.name != SIM_NODE and p.handle.poll() is not None
+                     and not respawns.waiting(p.name)), None)
 
     def stop(self, order: list[str] | None = None) -> list[str]:
         """SIGINT, then SIGTERM, then SIGKILL, each after the grace period; returns the names that needed more
@@ -399,7 +433,7 @@ def _result_line(result: dict[str, Any], config: LaunchConfig) -> str:
 
 def _summary(config: LaunchConfig, argv: list[str], run_dir: Path, run_id: int, policy: JointPolicy,
              orders_id: dict[str, object], launched_s: float, stopped_s: float,
-             results: list[dict[str, Any]], fallback: dict[str, Any] | None) -> dict[str, Any]:
+             results: list[dict[str, Any]], fallback: dict[str, Any] | None, respawns: Respawns) -> dict[str, Any]:
     samples = np.asarray([v for r in results for v in r["round_trip_samples_ms"]])
     latency = ({f"p{q}_ms": float(np.percentile(samples, q)) for q in (50, 95, 99)} if samples.size else {})
     return {
@@ -411,6 +445,7 @@ def _summary(config: LaunchConfig, argv: list[str], run_dir: Path, run_id: int, 
         "run_id": run_id,
         "run_dir": str(run_dir),
         "episodes": [episode_json(EpisodeEnd(r["seed"], r["t_end"], r["decisions"])) for r in results],
+        "restarts": respawns.summary(),
         "ros": {
             "startup_s": results[0]["first_request_monotonic_s"] - launched_s if results else None,
             "shutdown_s": stopped_s - results[-1]["ended_monotonic_s"] if results else None,
@@ -443,25 +478,28 @@ def _signal_name(number: int) -> str:
         return f"signal {number}"
 
 
-def _early_end(process: _Process) -> int:
-    """Say in one line why `process`, which has ended, did so before the deployment's end (a failure, or a signal
-    from outside); the launch's exit code."""
+def _end_reason(process: _Process) -> tuple[str, int]:
+    """Why `process`, which has ended, did so before the deployment's end (a failure, or a signal from outside),
+    in one line; and the launch's exit code for it."""
     code = process.handle.wait()
     if process.handle.lost:
-        print(f"launch: the fork server ended, and with it {process_name(process.name)} (see "
-              f"{process.handle.server.log_path})", file=sys.stderr)
-        return 1
+        return (f"launch: the fork server ended, and with it {process_name(process.name)} (see "
+                f"{process.handle.server.log_path})", 1)
     if code < 0:
-        print(f"launch: {process_name(process.name)} killed by {_signal_name(-code)} (log {process.log_path})",
-              file=sys.stderr)
-        return EXIT_NODE_KILLED
+        return (f"launch: {process_name(process.name)} killed by {_signal_name(-code)} (log {process.log_path})",
+                EXIT_NODE_KILLED)
     if process.name == SIM_NODE:
-        print(f"launch: the simulator exited with code {code}: {failure_reason(process.log_path)} (log "
-              f"{process.log_path})", file=sys.stderr)
-        return code
-    print(f"launch: node {process.name} exited with code {code} before the end: {failure_reason(process.log_path)}"
-          f" (log {process.log_path})", file=sys.stderr)
-    return 1
+        return (f"launch: the simulator exited with code {code}: {failure_reason(process.log_path)} (log "
+                f"{process.log_path})", code)
+    return (f"launch: node {process.name} exited with code {code} before the end: "
+            f"{failure_reason(process.log_path)} (log {process.log_path})", 1)
+
+
+def _early_end(process: _Process) -> int:
+    """Say why `process` ended before the deployment's end (_end_reason); the launch's exit code."""
+    line, code = _end_reason(process)
+    print(line, file=sys.stderr)
+    return code
 
 
 class _Stop(Exception):
@@ -519,6 +557,7 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
     deployment = Deployment(config, run_dir, run_id, policy, policy_label, fallback=fallback)
     reader = ResultsFollower(deployment.results_path)
     progress = _Progress(deployment.progress_path, config)
+    respawns = Respawns(config.respawn, launched_s)
     previous = {s: signal.signal(s, _raise_stop) for s in (signal.SIGINT, signal.SIGTERM)}
     code = 0
     try:
@@ -532,10 +571,17 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
             if not config.quiet and (line := progress.line(len(reader.results))):
                 print(line, file=sys.stderr, flush=True)
             startup.check()
-            failed = deployment.first_failure()
+            failed = deployment.first_failure(respawns)
             if failed is not None:
-                code = _early_end(failed)
-                break
+                reason, code = _end_reason(failed)
+                restarting = respawns.schedule(failed.name, failed.handle.returncode, failed.handle.lost, reason,
+                                               time.monotonic())
+                print(restarting or reason, file=sys.stderr, flush=True)
+                if restarting is None:
+                    break
+                code = 0
+            for name in respawns.due(time.monotonic()):
+                deployment.restart(name)
             if sim.handle.poll() is not None:
                 reader.poll()
                 code = _early_end(sim) if sim.handle.returncode != 0 else 0
@@ -576,7 +622,8 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
             "policies": dict(zip(AGENT_NAMES, fallback.split(","), strict=True)),
             "decision_deadline_ms": config.decision_deadline_ms}
         write_json_atomic(config.summary, _summary(config, argv, run_dir, run_id, joint, orders.id(),
-                                                   launched_s, stopped_s, reader.results, fallback_summary))
+                                                   launched_s, stopped_s, reader.results, fallback_summary,
+                                                   respawns))
     print(f"launch: logs in {run_dir}" + (f", summary {config.summary}" if config.summary else ""), file=sys.stderr)
     return code
 

@@ -32,8 +32,9 @@ With viz_hz > 0 (paced runs only) it also publishes the scene on sim/markers and
 as sim time reaches them, and with foxglove > 0 serves them live (aope_sim_node.viz.feed).
 
 This module is the ROS side; what the node does with an episode is in aope_sim_node.episode, without ROS: the
-ledger (episode start and end messages, counts), the answer checks, the start-up handshake, pacing, traces and
-the side channel to launch.sh (results_path, progress_path).
+ledger (episode start and end messages, counts), the answer checks, the start-up handshake, pacing, traces, the
+side channel to launch.sh (results_path, progress_path) and the health it reports once a second on diagnostics
+(aope_sim_node.episode.health, aope_interfaces_py.health).
 """
 
 from __future__ import annotations
@@ -75,7 +76,9 @@ from aope_interfaces_py.codec import (
     encode_serialized,
     message_types,
 )
+from aope_interfaces_py.diagnostics import UnitStatus
 from aope_interfaces_py.domain import announced_recorders
+from aope_interfaces_py.health import start_health_reports
 from aope_interfaces_py.memtrace import EpisodeSnapshots
 from aope_interfaces_py.param_fields import ConfigError
 from aope_interfaces_py.params import EXIT_CONFIG, declare_config, end_process, run_node, spin_until_done
@@ -84,6 +87,7 @@ from aope_interfaces_py.topics import AOPE_NAMESPACE, SIM_NODE, Topics
 from aope_sim_node.episode.answers import DUPLICATE, answer_refusal, undecodable
 from aope_sim_node.episode.fallback import REJECTED, Fallback, FallbackGuard
 from aope_sim_node.episode.handshake import StartupHandshake
+from aope_sim_node.episode.health import SimHealth
 from aope_sim_node.episode.ledger import EpisodeLedger, start_facts
 from aope_sim_node.episode.pacing import next_clock_tick, pace_wait_s, paced_start_s
 from aope_sim_node.episode.side_channel import Progress, append_result, episode_result, write_progress
@@ -243,6 +247,8 @@ class SimNode(Node):
                               self.topics.status: self.create_publisher(DiagnosticArray, self.topics.status, VIZ_QOS)}
             self.create_timer(1 / self.config.viz_hz, self._publish_viz, clock=self._steady)
         self._snapshots = EpisodeSnapshots.from_env(SIM_NODE)
+        self.health = SimHealth(self.get_fully_qualified_name(), self.config.run_id, self.config.answer_timeout_s)
+        start_health_reports(self, self.topics.diagnostics, self._health_status)
 
     def _publisher(self, topic: str, qos: Any) -> Any:
         return self.create_publisher(message_types()[0], topic, qos)
@@ -524,6 +530,7 @@ class SimNode(Node):
             return
         assert episode is not None and pending is not None  # answer_refusal accepts only then
         episode.round_trips_ms.append((received_s - pending.last_sent_s) * 1e3)
+        self.health.round_trip(episode.round_trips_ms[-1], received_s)
         self._apply(episode, pending, answer.action, answer.log_prob, answer.policy, FALLBACK_NONE)
 
     def _apply(self, episode: _Episode, pending: _Pending, action: int, log_prob: float, policy: str,
@@ -614,6 +621,13 @@ class SimNode(Node):
                                    f"{pending.request.k} after {self.config.answer_timeout_s} s: sending it again")
             self._send_request(pending, resend=True)
 
+    def _health_status(self) -> UnitStatus:
+        now, episode, pending = time.monotonic(), self._episode, self._pending
+        return self.health.status(now, None if episode is None else (episode.ledger, episode.applied),
+                                  {AGENT_NAMES[a]: self._policies[a].policy for a in AgentId if a in self._policies},
+                                  None if pending is None else (pending.request.agent, pending.request.k,
+                                                                now - pending.first_sent_s))
+
     def _fail(self, code: int, message: str) -> None:
         self.get_logger().fatal(message)
         if self._episode is not None and self._episode.trace is not None:
@@ -625,6 +639,7 @@ class SimNode(Node):
         now = time.monotonic()
         wall_s = now - episode.started_s
         ledger = episode.ledger
+        self.health.episode_ended(ledger, episode.applied)
         message = ledger.end_message(end)
         result = episode_result(end, ledger, wall_s, time.process_time() - episode.cpu_started_s,
                                 self._first_request_s, now, episode.round_trips_ms)

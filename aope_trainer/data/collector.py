@@ -40,7 +40,7 @@ from aope_sim_node.sim.orders import OrderSet, OrdersConfig
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import AGENT_NAMES, OBS_DIMS, AgentId
 from aope_interfaces_py.topic_kinds import topic_kind
-from aope_interfaces_py.topics import Topics
+from aope_interfaces_py.topics import CLOCK_TYPE, FLOAT64_MULTI_ARRAY_TYPE, Topics
 from aope_sim_node.recording.bag_writer import BagFileWriter
 from aope_sim_node.recording.chunking import CHUNK_BYTES, EPISODE_END, EPISODE_START, EpisodeChunks
 from aope_sim_node.recording.errors import BagError
@@ -69,10 +69,12 @@ __all__ = [
 
 
 def bag_topics(topics: Topics) -> list[TopicSpec]:
-    """Every AOPE topic with its type and offered QoS, from aope_interfaces_py."""
+    """Every AOPE topic and /clock with its type and offered QoS, from aope_interfaces_py: not the topics of other
+    types, which only a running deployment has (its nodes' health, the scene of a paced run)."""
     from aope_interfaces_py.qos import PROFILES  # rclpy.qos: only its enums, no ROS process
 
-    return [TopicSpec(spec.name, spec.type_name, OfferedQos.from_profile(PROFILES[spec.qos])) for spec in topics.all()]
+    return [TopicSpec(spec.name, spec.type_name, OfferedQos.from_profile(PROFILES[spec.qos])) for spec in topics.all()
+            if spec.type_name in (FLOAT64_MULTI_ARRAY_TYPE, CLOCK_TYPE)]
 
 
 @dataclass(frozen=True, kw_only=True)
