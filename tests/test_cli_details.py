@@ -77,6 +77,12 @@ def test_short_names_inside_an_instance(tmp_path: Path) -> None:
                 assert got.returncode == 0 and json.loads(got.stdout) == "first-valid", (node, got.stderr)
             echoed = ctl(env, "--instance", "/a", "echo", "pc/policy_info", "--timeout-s", "20")
             assert echoed.returncode == 0 and json.loads(echoed.stdout)["policy"] == "first-valid", echoed.stderr
+            # a topic of another type than ours (the node's health) echoes every field
+            health = ctl(env, "--instance", "/a", "echo", "/a/diagnostics", "--timeout-s", "20")
+            assert health.returncode == 0, health.stderr
+            [status] = json.loads(health.stdout)["status"]
+            assert status["name"] == "/a/aope/pc" and status["level"] == 0, status
+            assert {"key": "policy", "value": "first-valid"} in status["values"], status
             listed = ctl(env, "--instance", "/a", "topics")
             assert Topics("/a").policy_info(AgentId.PC) in listed.stdout
             assert all(line.startswith("/a/") for line in listed.stdout.splitlines()), listed.stdout

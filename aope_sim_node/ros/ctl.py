@@ -25,7 +25,9 @@ Exit codes: 0 done, 1 nothing received / refused / not found in time, 2 bad argu
 from __future__ import annotations
 
 import argparse
+import array
 import dataclasses
+import importlib
 import json
 import os
 import secrets
@@ -43,7 +45,6 @@ from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import QoSProfile
 from rclpy.task import Future
 from diagnostic_msgs.msg import DiagnosticArray
-from rosgraph_msgs.msg import Clock as ClockMsg
 
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 from aope_interfaces_py.cli import silence_closed_stdout
@@ -62,7 +63,7 @@ from aope_interfaces_py.codec import (
 from aope_interfaces_py.params import default_discovery_to_localhost
 from aope_interfaces_py.qos import COMMAND_QOS, DIAGNOSTICS_QOS, EPISODE_QOS, PROFILES
 from aope_interfaces_py.ros_messages import with_type_support
-from aope_interfaces_py.topics import CLOCK_TYPE, RECORDER_NODE, SIM_NODE, Topics, agent_node_name
+from aope_interfaces_py.topics import CLOCK_TYPE, FLOAT64_MULTI_ARRAY_TYPE, RECORDER_NODE, SIM_NODE, Topics, agent_node_name
 from aope_sim_node.sim.contract import EpisodeEnd, episode_line, episode_seeds
 
 __all__ = ["main"]
@@ -164,26 +165,46 @@ def _list_topics(node: Node, executor: EventsExecutor, wait_s: float, instance: 
     return 0
 
 
+def _fields(value: Any) -> Any:
+    """A ROS message of any type as plain JSON values, field by field (a byte as its number)."""
+    if hasattr(value, "get_fields_and_field_types"):
+        return {name: _fields(getattr(value, name)) for name in value.get_fields_and_field_types()}
+    if isinstance(value, (bytes, bytearray)):
+        return value[0] if len(value) == 1 else list(value)
+    if isinstance(value, (list, tuple, np.ndarray, array.array)):
+        return [_fields(item) for item in value]
+    return value
+
+
+def _message_class(type_name: str) -> Any:
+    """The rclpy class of a ROS type name such as 'visualization_msgs/msg/MarkerArray'."""
+    package, _, name = type_name.split("/")
+    return with_type_support(getattr(importlib.import_module(f"{package}.msg"), name))
+
+
 def _echo(node: Node, executor: EventsExecutor, topic: str, count: int, timeout_s: float, full: bool,
           topics: Topics) -> int:
     spec = next((t for t in topics.all() if t.name == topic), None)
     qos: QoSProfile = PROFILES[spec.qos] if spec is not None else EPISODE_QOS
-    is_clock = spec is not None and spec.type_name == CLOCK_TYPE
+    type_name = spec.type_name if spec is not None else FLOAT64_MULTI_ARRAY_TYPE
     done: Future = Future()
     received = 0
 
     def on_message(message: Any) -> None:
         nonlocal received
-        if is_clock:
+        if type_name == CLOCK_TYPE:
             text = json.dumps({"clock_ns": message.clock.sec * 1_000_000_000 + message.clock.nanosec})
-        else:
+        elif type_name == FLOAT64_MULTI_ARRAY_TYPE:
             text = _decoded_json(message, full)
+        else:  # the scene, the unit statuses, the nodes' health: every field
+            text = json.dumps(_fields(message))
         print(text, flush=True)
         received += 1
         if received >= count:
             done.set_result(True)
 
-    node.create_subscription(ClockMsg if is_clock else message_types()[0], topic, on_message, qos)
+    node.create_subscription(message_types()[0] if type_name == FLOAT64_MULTI_ARRAY_TYPE else
+                             _message_class(type_name), topic, on_message, qos)
     if not _spin_until(executor, done, timeout_s):
         print(f"aope_ctl: {received} of {count} messages on {topic} within {timeout_s} s", file=sys.stderr)
         return 1
