@@ -1,5 +1,6 @@
-"""bench_pairs' comparison: medians per figure, rates inverted so that a ratio above 1 is a slowdown either way,
-and a bad --old refused before any work starts."""
+"""The benchmarks that compare: bench_pairs' medians per figure (rates inverted so that a ratio above 1 is a
+slowdown either way) and a bad --old refused before any work starts; bench_parallel_runs' bad --runs refused before
+any training."""
 
 from __future__ import annotations
 
@@ -32,3 +33,14 @@ def test_an_old_side_that_is_neither_a_checkout_nor_a_revision_is_refused():
     assert done.returncode == 2 and done.stdout == ""
     assert done.stderr.strip() == ("bench_pairs: --old no-such-revision: neither a checkout directory (with "
                                    "scripts/setup.sh) nor a git revision")
+
+
+@pytest.mark.parametrize(("runs", "message"), [
+    ("illr:HM", "--runs must name two runs FRAMEWORK:ORDERS,FRAMEWORK:ORDERS, got 'illr:HM'"),
+    ("illr:HM,ppo:LM", "--runs: unknown framework in ppo:LM (known: "),
+])
+def test_bench_parallel_runs_refuses_bad_runs_before_training(runs: str, message: str):
+    done = subprocess.run([sys.executable, "-m", "aope_trainer.bench.bench_parallel_runs", "--runs", runs],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and done.stdout == ""
+    assert done.stderr.startswith(f"bench_parallel_runs: {message}"), done.stderr
