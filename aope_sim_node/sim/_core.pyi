@@ -96,6 +96,19 @@ class Sim:
         is not one)."""
     def step(self, action: int) -> bool:
         """Apply the action to the pending request and run to the next one; True at the episode's end."""
+    def run_until(self, last_tick: int) -> bool:
+        """Defer the pending decision (its unit waits with no change of its own state, status waiting
+        "controller") and run ticks, tick by tick, until tick last_tick has run or another agent reaches a decision
+        point (then pending, as after step()); True at the episode's end. RuntimeError for a reset decision."""
+    def decide(self, agent: int, action: int) -> None:
+        """Apply the agent's pending or deferred decision where the world is now, without running on (ValueError
+        for an invalid action, state unchanged; RuntimeError when the agent owes no decision). With nothing
+        deferred, decide() then run_until(a large tick) is step()."""
+    @property
+    def has_pending(self) -> bool:
+        """A decision is pending: False after decide() took it or run_until() stopped between ticks."""
+    def deferred(self) -> dict[int, tuple[int, int]]:
+        """The deferred decisions: agent -> (k, frame) of its request."""
     def snapshot(self) -> dict:
         """The whole state now (mid-tick while a decision is pending):
         {"t", "phase" (carousel φ of the tick; slot k is at position (k + φ) mod 28),
@@ -119,7 +132,7 @@ class Sim:
         process "FR" (index = slot) / "PC" (conveyor) / "PR1" / "PR2" (index 0); statuses: FR swapping "box swap",
         working, idle; PC blocked "upstream item", loading, working, idle; PR1 idle "not started", waiting
         "pick point", waiting "carousel", idle, working; PR2 idle "not started", waiting "carousel", idle,
-        working (reason "" unless given)."""
+        working (reason "" unless given); a unit whose decision is deferred (run_until) waiting "controller"."""
 
 class VecSim:
     """N episodes in lockstep. The request fields of all episodes live in numpy arrays owned by the VecSim

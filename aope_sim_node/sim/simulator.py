@@ -45,6 +45,8 @@ from aope_sim_node.sim.reference import CRITIC_BASE, ReferenceSim
 __all__ = ["BACKENDS", "Dimensions", "Simulator", "VecSimulator", "backend_name", "make_backend", "run_builtin_episodes"]
 
 BACKENDS = ("cpp", "python")
+_NO_TICK_LIMIT = 2**31 - 2
+"""A tick no episode reaches (the core's t_max cap ends it long before)."""
 _AGENT_IDS = tuple(AgentId)  # indexing a tuple is several times cheaper than calling the enum (hot path)
 
 
@@ -122,6 +124,51 @@ class Simulator:
         except ValueError as error:
             raise InvalidActionError(str(error)) from None
         return self._next()
+
+    def run_until(self, last_tick: int) -> DecisionRequest | EpisodeEnd | None:
+        """Defer the pending decision and run the world on with its unit idle (compiled core: Sim.run_until), until
+        tick last_tick has run (None) or another agent's decision is pending (that request), or the end."""
+        sim = self._deferring("run_until")
+        try:
+            sim.run_until(int(last_tick))
+        except RuntimeError as error:
+            raise StepOrderError(str(error)) from None
+        return self._next() if sim.done or sim.has_pending else self._stopped()
+
+    def decide(self, agent: AgentId, action: int) -> None:
+        """Apply `agent`'s pending or deferred decision where the world is now, without running on."""
+        sim = self._deferring("decide")
+        try:
+            sim.decide(int(agent), int(action))
+        except ValueError as error:
+            raise InvalidActionError(str(error)) from None
+        except RuntimeError as error:
+            raise StepOrderError(str(error)) from None
+        if self._pending is not None and self._pending.agent == agent:
+            self._stopped()
+
+    def resume(self) -> DecisionRequest | EpisodeEnd:
+        """After decide(), with nothing deferred: run to the next decision, as step() does."""
+        sim = self._deferring("resume")
+        if sim.deferred():
+            raise StepOrderError("resume() with deferred decisions: run_until() moves the world on tick by tick")
+        sim.run_until(_NO_TICK_LIMIT)
+        return self._next()
+
+    def deferred(self) -> dict[AgentId, tuple[int, int]]:
+        """The decisions put aside by run_until(): agent -> (k, frame) of its request."""
+        return {_AGENT_IDS[agent]: value for agent, value in self._deferring("deferred").deferred().items()}
+
+    def _deferring(self, what: str) -> Backend:
+        if self.backend != "cpp":
+            raise ValueError(f"{what}(): deferred decisions are run by the compiled core, not by the {self.backend} "
+                             "backend")
+        if self._seed is None:
+            raise StepOrderError(f"{what}() needs an episode: call reset(seed) first")
+        return self._sim
+
+    def _stopped(self) -> None:
+        self._pending = None
 
     def _next(self) -> DecisionRequest | EpisodeEnd:
         sim = self._sim

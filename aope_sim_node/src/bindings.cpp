@@ -36,6 +36,9 @@ using Int8Array = py::array_t<int8_t, py::array::c_style | py::array::forcecast>
 void require_pending(const Sim& sim, const char* what) {
     if (!sim.is_reset()) throw std::runtime_error(std::string("Sim.") + what + "() called before reset()");
     if (sim.done()) throw std::runtime_error(std::string("Sim.") + what + "() called after the episode's end");
+    if (!sim.has_pending())
+        throw std::runtime_error(std::string("Sim.") + what + "(): no decision is pending (decide() took it, or "
+                                 "run_until() stopped between ticks)");
 }
 
 template <typename Fill>
@@ -584,6 +587,26 @@ Errors: invalid actions and bad arguments raise ValueError, call-order errors an
         .def("step", &Sim::step, py::arg("action"),
              "Apply the action to the pending request; True at the episode's end. ValueError for an invalid "
              "action (state unchanged), RuntimeError before reset / after the end / at the t_max cap.")
+        .def("run_until", &Sim::run_until, py::arg("last_tick"),
+             "Defer the pending decision (its unit waits, status waiting/'controller') and run ticks until tick "
+             "last_tick has run or another agent's decision is pending; True at the episode's end. RuntimeError "
+             "for a reset decision.")
+        .def("decide", &Sim::decide, py::arg("agent"), py::arg("action"),
+             "Apply the agent's pending or deferred decision now, without running on. ValueError for an invalid "
+             "action (state unchanged), RuntimeError when the agent owes no decision.")
+        .def_property_readonly("has_pending", &Sim::has_pending,
+                               "A decision is pending (False after decide() or a run_until() that stopped at a tick).")
+        .def(
+            "deferred",
+            [](const Sim& s) {
+                py::dict out;
+                for (int a = 0; a < 4; ++a) {
+                    const aope::DeferredDecision& d = s.deferred(a);
+                    if (d.waiting) out[py::int_(a)] = py::make_tuple(d.k, d.frame);
+                }
+                return out;
+            },
+            "The deferred decisions: agent -> (k, frame).")
         .def_property("skip_idle_ticks", &Sim::skip_idle_ticks, &Sim::set_skip_idle_ticks,
                       "Skip idle stretches in closed form (default True; never while events are recorded).")
         .def("snapshot", &snapshot, "The whole state as a dict (see _core.pyi).")

@@ -44,7 +44,7 @@ const char* const kFlagNames[kFlagCount] = {"free",      "moving",    "can_pick"
 const char* const kProcessNames[4] = {"FR", "PC", "PR1", "PR2"};
 const char* const kStatusNames[kStatusCount] = {"idle", "working", "swapping", "loading", "blocked", "waiting"};
 const char* const kReasonNames[kReasonCount] = {"", "box swap", "upstream item", "not started", "pick point",
-                                                "carousel"};
+                                                "carousel", "controller"};
 
 // ---------------------------------------------------------------------------------------------------- orders
 
@@ -194,6 +194,9 @@ void Sim::reset(int64_t seed) {
 
     events_.clear();
     have_last_status_ = false;
+    for (DeferredDecision& d : deferred_) d.waiting = false;
+    n_deferred_ = 0;
+    last_tick_ = INT_MAX;
     pend(kFR, Kind::kFRReset, 0);
 }
 
@@ -201,6 +204,7 @@ void Sim::pend(Agent agent, Kind kind, int index) {
     pending_agent_ = agent;
     pending_kind_ = kind;
     pending_index_ = index;
+    pending_now_ = true;
     frame_ = kind == Kind::kFRReset ? index : t_;
 }
 
@@ -237,19 +241,30 @@ bool Sim::step(int64_t action) {
 void Sim::apply(int action) {
     ++decisions_[pending_agent_];
     ++k_;
-    switch (pending_kind_) {
+    pending_now_ = false;
+    if (pending_kind_ == Kind::kFRReset) {
+        allocate(action, pending_index_);
+        n_boxes_ = pending_index_ + 1;
+        if (pending_index_ + 1 < kSlots) {
+            pend(kFR, Kind::kFRReset, pending_index_ + 1);
+            return;
+        }
+        t_ = kFrameAtStart;
+    } else {
+        carry_out(pending_kind_, pending_index_, action);
+        if (pending_kind_ == Kind::kFRSlot) ++fr_slot_;
+        if (pending_kind_ == Kind::kPC) ++pc_conv_;
+    }
+    advance();
+}
+
+// A decision's effect on its unit (FR's slot, PC's conveyor `index`), where the tick is now.
+void Sim::carry_out(Kind kind, int index, int action) {
+    switch (kind) {
         case Kind::kFRReset:
-            allocate(action, pending_index_);
-            n_boxes_ = pending_index_ + 1;
-            if (pending_index_ + 1 < kSlots) {
-                pend(kFR, Kind::kFRReset, pending_index_ + 1);
-                return;
-            }
-            t_ = kFrameAtStart;
             break;
         case Kind::kFRSlot:
-            allocate(action, fr_slot_);
-            ++fr_slot_;
+            allocate(action, index);
             break;
         case Kind::kPR2Free:
             pr2_.flags.remove(kFree);
@@ -276,7 +291,7 @@ void Sim::apply(int action) {
             if (pr1_.pos != action) move_robot(pr1_, action, kPR1MovePerStep);
             break;
         case Kind::kPC: {
-            Conveyor& c = conveyors_[pc_conv_];
+            Conveyor& c = conveyors_[index];
             c.loading_type = action;
             int pieces = backlog_[action];
             loading_list_.push_back({action, pieces});
@@ -284,11 +299,76 @@ void Sim::apply(int action) {
             backlog_total_ -= pieces;
             --backlog_distinct_;
             backlog_[action] = 0;
-            ++pc_conv_;
             break;
         }
     }
+}
+
+bool Sim::run_until(int last_tick) {
+    if (!is_reset_) throw std::runtime_error("Sim.run_until() called before reset()");
+    if (done_) throw std::runtime_error("Sim.run_until() called after the episode's end");
+    if (pending_now_) {
+        if (pending_kind_ == Kind::kFRReset)
+            throw std::runtime_error("Sim.run_until(): the four reset decisions come before sim time starts (§1): "
+                                     "answer them with step()");
+        DeferredDecision& d = deferred_[pending_agent_];
+        d.waiting = true;
+        d.kind = uint8_t(pending_kind_);
+        d.index = pending_index_;
+        d.k = k_;
+        d.frame = frame_;
+        d.mask = masks_[pending_agent_];
+        ++k_;  // the deferred decision keeps its k; the next request gets the next one
+        ++n_deferred_;
+        pending_now_ = false;
+    }
+    last_tick_ = last_tick;
     advance();
+    last_tick_ = INT_MAX;
+    return done_;
+}
+
+void Sim::decide(int agent, int64_t action) {
+    if (!is_reset_) throw std::runtime_error("Sim.decide() called before reset()");
+    if (done_) throw std::runtime_error("Sim.decide() called after the episode's end");
+    if (agent < 0 || agent >= 4) throw std::invalid_argument("Sim.decide(): agent must be 0..3");
+    if (pending_now_ && pending_agent_ == agent) {
+        if (pending_kind_ == Kind::kFRReset)
+            throw std::runtime_error("Sim.decide(): the four reset decisions are answered with step()");
+        if (!is_valid(action)) {
+            std::ostringstream msg;
+            msg << "invalid action " << action << " for " << kProcessNames[agent] << " at k=" << k_ << ", tick "
+                << t_ << " (frame " << frame_ << "): " << invalid_reason(action);
+            throw std::invalid_argument(msg.str());
+        }
+        ++decisions_[agent];
+        ++k_;
+        pending_now_ = false;
+        carry_out(pending_kind_, pending_index_, int(action));
+        if (pending_kind_ == Kind::kFRSlot) ++fr_slot_;
+        if (pending_kind_ == Kind::kPC) ++pc_conv_;
+        return;
+    }
+    DeferredDecision& d = deferred_[size_t(agent)];
+    if (!d.waiting) {
+        std::ostringstream msg;
+        msg << "Sim.decide(): no decision of " << kProcessNames[agent] << " is pending or deferred";
+        throw std::runtime_error(msg.str());
+    }
+    // masks only grow while their unit waits (only a unit's own decisions take its options away), so the
+    // request's mask is the check
+    if (action < 0 || action >= int64_t(d.mask.size()) || !d.mask[size_t(action)]) {
+        std::ostringstream msg;
+        msg << "invalid action " << action << " for " << kProcessNames[agent] << " at k=" << d.k << " (frame "
+            << d.frame << ", deferred): valid actions:";
+        for (size_t a = 0; a < d.mask.size(); ++a)
+            if (d.mask[a]) msg << ' ' << a;
+        throw std::invalid_argument(msg.str());
+    }
+    ++decisions_[agent];
+    d.waiting = false;
+    --n_deferred_;
+    carry_out(Kind(d.kind), d.index, int(action));
 }
 
 void Sim::move_robot(Robot& robot, int to, int ticks_per_step) {
@@ -328,8 +408,9 @@ void Sim::advance() {
                         << " updates (tick " << t_ << ", " << n_sorted_ << "/" << orders_.n_items << " items sorted)";
                     throw std::runtime_error(msg.str());
                 }
-                if (skip_idle_ticks_ && !recording_) {
-                    int quiet = quiet_ticks();
+                if (t_ > last_tick_) return;  // run_until() stops here, between ticks
+                if (skip_idle_ticks_ && !recording_ && n_deferred_ == 0) {
+                    int quiet = std::min(quiet_ticks(), last_tick_ - t_ + 1);
                     if (quiet > 0) {
                         skip_ticks(quiet);
                         continue;
@@ -387,7 +468,7 @@ bool Sim::fr_phase() {
         if (!box.completed) continue;
         if (n_alloc_ == orders_.n_ship) {
             ++fr_finished_;
-        } else {
+        } else if (!waits(kFR)) {  // while FR's controller owes a decision, a free slot waits for it
             pend(kFR, Kind::kFRSlot, fr_slot_);
             return true;
         }
@@ -453,6 +534,7 @@ void Sim::set_pr1_mask() {
 
 bool Sim::pr2_phase() {
     Robot& r = pr2_;
+    if (waits(kPR2)) return false;  // stopped where it asked for its decision
     if (!r.started) {
         if (r.start_countdown > 0)
             --r.start_countdown;
@@ -520,6 +602,7 @@ bool Sim::pr2_phase() {
 
 bool Sim::pr1_phase() {
     Robot& r = pr1_;
+    if (waits(kPR1)) return false;  // stopped where it asked for its decision
     if (!r.started) {
         if (--r.start_countdown == 0) r.started = true;
         return false;
@@ -642,6 +725,7 @@ void Sim::pc_load() {
 }
 
 bool Sim::pc_select() {
+    if (waits(kPC)) return false;  // PC's controller owes a decision: no conveyor gets a new type meanwhile
     for (; pc_conv_ < kConveyors; ++pc_conv_) {
         const Conveyor& c = conveyors_[pc_conv_];
         if (c.loading_type != kNone || c.put_countdown != 0 || backlog_total_ == 0) continue;
@@ -1106,6 +1190,12 @@ void Sim::status_of_units(std::array<std::pair<uint8_t, uint8_t>, 9>& out) const
         s2 = {kIdle, kNoReason};
     }
     out[8] = s2;
+    // a unit whose decision is deferred waits for its controller, whatever it was doing
+    const std::pair<uint8_t, uint8_t> waiting{kWaiting, kController};
+    if (waits(kFR)) out[deferred_[kFR].index] = waiting;
+    if (waits(kPC)) out[kSlots + deferred_[kPC].index] = waiting;
+    if (waits(kPR1)) out[7] = waiting;
+    if (waits(kPR2)) out[8] = waiting;
 }
 
 void Sim::end_tick_events() {

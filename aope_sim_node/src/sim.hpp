@@ -4,6 +4,7 @@
 #pragma once
 
 #include <array>
+#include <climits>
 #include <cstdint>
 #include <string>
 #include <utility>
@@ -92,7 +93,9 @@ struct LoadingBatch {
 // One status-change event of a process unit (the "state for pictures").
 enum Process : uint8_t { kProcFR, kProcPC, kProcPR1, kProcPR2 };
 enum Status : uint8_t { kIdle, kWorking, kSwapping, kLoading, kBlocked, kWaiting, kStatusCount };
-enum Reason : uint8_t { kNoReason, kBoxSwap, kUpstreamItem, kNotStarted, kPickPoint, kCarouselTaken, kReasonCount };
+enum Reason : uint8_t {
+    kNoReason, kBoxSwap, kUpstreamItem, kNotStarted, kPickPoint, kCarouselTaken, kController, kReasonCount
+};
 extern const char* const kProcessNames[4];
 extern const char* const kStatusNames[kStatusCount];
 extern const char* const kReasonNames[kReasonCount];
@@ -100,6 +103,15 @@ extern const char* const kReasonNames[kReasonCount];
 struct Event {
     int tick;
     uint8_t process, index, status, reason;
+};
+
+// A decision put aside by run_until(): its request (k, frame, mask) is out, its unit waits for it.
+struct DeferredDecision {
+    bool waiting = false;
+    uint8_t kind = 0;  // Sim::Kind
+    int index = 0;     // box slot for FR, conveyor for PC
+    int k = 0, frame = 0;
+    std::vector<int8_t> mask;
 };
 
 class Sim {
@@ -114,6 +126,18 @@ public:
     }
     // Why `action` is not legal for the pending request (call when !is_valid(action)).
     std::string invalid_reason(int64_t action) const;
+
+    // Deferred decisions (a paced run whose controller answers late; README, "--fallback"). run_until() puts the
+    // pending decision aside and runs the world on, tick by tick, with each deferred decision's unit idle (no change
+    // of its own state; status waiting/"controller"): until tick `last_tick` has run, or until another agent reaches
+    // a decision point, which is then pending as after step(). decide() applies an agent's pending or deferred
+    // decision where the world is now, without running on. While nothing is deferred, decide() then run_until(any)
+    // is step(). True when the episode has ended. The four reset decisions (before sim time starts) are not deferred.
+    bool run_until(int last_tick);
+    void decide(int agent, int64_t action);
+    bool has_pending() const { return pending_now_ && !done_; }
+    const DeferredDecision& deferred(int agent) const { return deferred_[size_t(agent)]; }
+    int n_deferred() const { return n_deferred_; }
 
     bool is_reset() const { return is_reset_; }
     bool done() const { return done_; }
@@ -165,6 +189,8 @@ private:
 
     void advance();
     void apply(int action);
+    void carry_out(Kind kind, int index, int action);
+    bool waits(Agent agent) const { return n_deferred_ > 0 && deferred_[agent].waiting; }
     void pend(Agent agent, Kind kind, int index);
 
     bool fr_phase();
@@ -212,6 +238,10 @@ private:
     Agent pending_agent_ = kFR;
     Kind pending_kind_ = Kind::kFRReset;
     int pending_index_ = 0;  // reset decision / box slot for FR, conveyor for PC
+    bool pending_now_ = false;  // a decision is pending (false when decide() took it or run_until() stopped at a tick)
+    std::array<DeferredDecision, 4> deferred_;
+    int n_deferred_ = 0;
+    int last_tick_ = INT_MAX;  // run_until(): advance() stops before a later tick
 
     std::array<std::vector<int8_t>, 4> masks_;
     std::vector<uint8_t> allocated_;
