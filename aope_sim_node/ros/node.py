@@ -89,7 +89,7 @@ from aope_sim_node.episode.fallback import REJECTED, Fallback, FallbackGuard
 from aope_sim_node.episode.handshake import StartupHandshake
 from aope_sim_node.episode.health import SimHealth
 from aope_sim_node.episode.ledger import EpisodeLedger, start_facts
-from aope_sim_node.episode.pacing import next_clock_tick, pace_wait_s, paced_start_s
+from aope_sim_node.episode.pacing import next_clock_tick, pace_wait_s, paced_start_s, paced_tick
 from aope_sim_node.episode.side_channel import Progress, append_result, episode_result, write_progress
 from aope_sim_node.episode.tracing import EpisodeTrace
 from aope_sim_node.ros.config import ANNOUNCED_POLICY, SimConfig
@@ -113,6 +113,9 @@ _WATCHDOG_PERIOD_S = 0.05
 _PROGRESS_PERIOD_S = 1.0
 """Wall seconds between two rewrites of the progress file (progress_path)."""
 _DELIVERY_TIMEOUT_S = 5.0
+_RUN_ON_PERIOD_S = 0.002
+"""With sim time running on while an answer is late (_Episode.keeps_pace): how often the world catches up with the
+wall clock."""
 _PENDING_DECISION_REFUSALS = ("out_of_range", "masked")
 """The refusals of an answer to the pending decision itself (answer_refusal gives them only then): with a fallback,
 the fallback answers that decision."""
@@ -131,6 +134,15 @@ class _Pending:
     """The CDR bytes first sent for it (a trace is written from the messages sent)."""
     due_timer: Any = None
     """With a fallback: the timer that fires at its deadline."""
+    observation: np.ndarray | None = None
+    features: np.ndarray | None = None
+    """The request's observation and rule features as first sent (a re-send of a deferred decision cannot ask the
+    core, which has run on)."""
+    global_state: np.ndarray | None = None
+    """The critic state before the action, for the decision-applied message (built while the agent thinks)."""
+    fallback_action: int = -1
+    """With sim time running on: the fallback policy's answer, chosen as the request went out (the core plays its
+    policies only for its pending decision)."""
 
 
 @dataclass
@@ -152,6 +164,9 @@ class _Episode:
     trace: EpisodeTrace | None = None
     by_fallback: set[int] = field(default_factory=set)
     """The decisions (k) the fallback policy answered: an answer to one of them came too late."""
+    keeps_pace: bool = False
+    """With a fallback in a paced run: sim time runs on while an answer is late, the deciding unit waiting
+    (Simulator.run_until, README "--fallback"); without, the simulator waits for every answer."""
 
 
 class SimNode(Node):
@@ -229,8 +244,9 @@ class SimNode(Node):
         """request id → [episodes of it not ended yet, episodes in it]"""
         self._episode_count = 0
         self._episode: _Episode | None = None
-        self._pending: _Pending | None = None
-        self._next_global_state: np.ndarray | None = None
+        self._waiting: dict[AgentId, _Pending] = {}
+        """The decisions asked for and not applied yet, by agent: one, or several while sim time runs on."""
+        self._run_on_timer: Any = None
         self._started_s = time.monotonic()
         self._announce_deadline_s = self._started_s + self.config.announce_timeout_s
         self._first_request_s: float | None = None
@@ -302,8 +318,8 @@ class SimNode(Node):
         self.get_logger().info(f"{topic}: {AGENT_NAMES[agent]} {ANNOUNCED_POLICY} {info.policy!r} (change "
                                f"{info.change}, from k {info.k_from}, rule features "
                                f"{'yes' if info.needs_rule_features else 'no'})")
-        pending = self._pending
-        if pending is not None and pending.request.agent == agent and previous is not None:
+        pending = self._waiting.get(agent)
+        if pending is not None and previous is not None:
             # the agent restarted or swapped its policy: ask again now instead of waiting for the timeout
             self._send_request(pending, resend=True)
         self._maybe_start()
@@ -376,7 +392,8 @@ class SimNode(Node):
     def _start_episode(self, seed: int, request_id: int | None) -> None:
         ledger = EpisodeLedger(self.topics, self.config.run_id, self._episode_count, seed)
         episode = _Episode(ledger=ledger, request_id=request_id, started_s=time.monotonic(),
-                           cpu_started_s=time.process_time())
+                           cpu_started_s=time.process_time(),
+                           keeps_pace=self._fallback is not None and self._real_time_factor > 0)
         self._episode_count += 1
         self._episode = episode
         policies = {AGENT_NAMES[a]: self._policies[a].policy for a in AgentId}
@@ -440,13 +457,17 @@ class SimNode(Node):
             self._first_request_s = now
             self.get_logger().info(f"first request {now - self._started_s:.3f} s after start")
         info = self._policies[request.agent]
-        self._pending = _Pending(request=request, rule_features=info.needs_rule_features, first_sent_s=now,
-                                 last_sent_s=now)
-        self._pending.sent = self._send_request(self._pending, resend=False)
+        pending = _Pending(request=request, rule_features=info.needs_rule_features, first_sent_s=now,
+                           last_sent_s=now)
+        self._waiting[request.agent] = pending
+        pending.sent = self._send_request(pending, resend=False)
         # built while the agent thinks: the critic state before the action, for the decision-applied message
-        self._next_global_state = self.sim.global_state()
+        pending.global_state = self.sim.global_state()
         if self._fallback is not None:  # a timer, also for a lost agent: the caller publishes this decision's clock
-            pending = self._pending
+            episode = self._episode
+            if episode is not None and episode.keeps_pace:
+                pending.fallback_action = self.sim.builtin_action(self._fallback.policy(request.agent))
+                self._start_run_on()
             delay_s = 0.0 if self._fallback.lost(request.agent, now) else self._fallback.fallback.deadline_s
             pending.due_timer = self.create_timer(max(delay_s, 1e-4), lambda: self._on_due(pending),
                                                   clock=self._steady)
@@ -462,11 +483,15 @@ class SimNode(Node):
             pending.last_sent_s = time.monotonic()
             episode.ledger.resent += 1
             pending.rule_features = self._policies[request.agent].needs_rule_features
+        else:
+            pending.observation = self.sim.observation()
+        if pending.features is None and (pending.rule_features or episode.keeps_pace):
+            pending.features = self.sim.rule_features()  # the decision is the core's pending one (see _Pending)
         message = DecisionRequestMsg.trusted(  # the core's own arrays; the agents' decoding validates them
             run=self.config.run_id, episode=episode.ledger.episode, seed=episode.ledger.seed, k=request.k,
             agent=request.agent, conveyor=request.conveyor, frame=request.frame, attempt=pending.attempt,
-            observation=self.sim.observation(), mask=request.mask,
-            rule_features=self.sim.rule_features() if pending.rule_features else None)
+            observation=pending.observation, mask=request.mask,
+            rule_features=pending.features if pending.rule_features else None)
         return self._publish(self._request_pubs[request.agent], self.topics.request(request.agent), message)
 
     def _publish(self, publisher: Any, topic: str, message: Any) -> bytes:
@@ -509,7 +534,7 @@ class SimNode(Node):
         except CodecError as error:
             if self.tap is not None:
                 self.tap(topic, message)
-            self._reject(topic, *undecodable(error))
+            self._reject(topic, None, *undecodable(error))
             return
         if self.members.foreign(answer.run, f"an answer on {topic}"):
             return  # another deployment's: neither recorded nor counted here
@@ -517,16 +542,17 @@ class SimNode(Node):
             self.tap(topic, message)
         if self._fallback is not None:
             self._fallback.heard_from(agent)
-        episode, pending = self._episode, self._pending
+        episode, pending = self._episode, self._waiting.get(agent)
         if episode is not None and (answer.run, answer.episode, answer.seed) == episode.ledger.uid:
             episode.ledger.received[topic] += 1
         reason = answer_refusal(agent, answer, self.n_actions[agent], self._episode_count,
                                 None if episode is None else episode.ledger.uid[1:],
-                                0 if episode is None else episode.applied,
+                                0 if episode is None else episode.applied + len(self._waiting),
                                 None if pending is None else pending.request,
-                                () if episode is None else episode.by_fallback)
+                                () if episode is None else episode.by_fallback,
+                                {waiting.request.k for waiting in self._waiting.values()})
         if reason is not None:
-            self._reject(topic, *reason)
+            self._reject(topic, agent, *reason)
             return
         assert episode is not None and pending is not None  # answer_refusal accepts only then
         episode.round_trips_ms.append((received_s - pending.last_sent_s) * 1e3)
@@ -537,16 +563,24 @@ class SimNode(Node):
                fallback: str) -> None:
         """Apply the pending decision's action, publish it and move on."""
         request = pending.request
-        global_state = self._next_global_state
-        self._pending = None
+        del self._waiting[request.agent]
         self._cancel_due(pending)
-        step = self.sim.step(action)
-        self._capture_viz()
-        episode.applied += 1
         applied = DecisionAppliedMsg.trusted(  # values from the core and the validated answer
             run=self.config.run_id, episode=episode.ledger.episode, seed=episode.ledger.seed, k=request.k,
             agent=request.agent, conveyor=request.conveyor, frame=request.frame, action=action,
-            log_prob=log_prob, global_state=global_state, policy=policy, fallback=fallback)
+            log_prob=log_prob, global_state=pending.global_state, policy=policy, fallback=fallback)
+        episode.applied += 1
+        if episode.keeps_pace and self.sim.tick > 0:  # (the four reset decisions come before sim time starts)
+            self._run_on(episode)  # to the tick the answer came at, asking for the decisions reached meanwhile
+            self.sim.decide(request.agent, action)
+            self._capture_viz()
+            self._publish_applied(episode, pending, applied)
+            if not self._waiting:  # nothing owed any more: on to the next decision as any paced run goes
+                self._run_on_timer.cancel()
+                self._advance(self.sim.resume())
+            return
+        step = self.sim.step(action)
+        self._capture_viz()
         if isinstance(step, DecisionRequest) and self._real_time_factor == 0:
             # the next request first: the decision-applied message is not on the round trip's critical path
             self._advance(step)
@@ -560,7 +594,7 @@ class SimNode(Node):
         if episode.trace is not None:
             episode.trace.decision(pending.sent, payload)
 
-    def _reject(self, topic: str, reason: str, explanation: str) -> None:
+    def _reject(self, topic: str, agent: AgentId | None, reason: str, explanation: str) -> None:
         episode = self._episode
         if reason == DUPLICATE:
             if episode is not None:
@@ -570,7 +604,7 @@ class SimNode(Node):
         if episode is not None:
             episode.ledger.rejected[reason] += 1
         self.get_logger().error(f"{topic}: answer rejected ({reason}): {explanation}")
-        pending = self._pending
+        pending = None if agent is None else self._waiting.get(agent)
         if self._fallback is not None and pending is not None and reason in _PENDING_DECISION_REFUSALS:
             self._answer_by_fallback(pending, REJECTED)
 
@@ -579,7 +613,7 @@ class SimNode(Node):
     def _on_due(self, pending: _Pending) -> None:
         """The deadline of `pending` (or, for a lost agent, at once): the fallback answers it if it still waits."""
         self._cancel_due(pending)
-        if self._pending is pending and self._fallback is not None:
+        if self._waiting.get(pending.request.agent) is pending and self._fallback is not None:
             self._answer_by_fallback(pending, self._fallback.missed(pending.request.agent, time.monotonic()))
 
     def _cancel_due(self, pending: _Pending) -> None:
@@ -599,7 +633,41 @@ class SimNode(Node):
         episode.by_fallback.add(request.k)
         self.get_logger().warn(f"{self.topics.request(request.agent)}: decision {request.k} (tick {request.frame}) "
                                f"answered by the fallback {policy} ({reason})")
-        self._apply(episode, pending, self.sim.builtin_action(policy), 0.0, policy, reason)
+        action = pending.fallback_action if episode.keeps_pace else self.sim.builtin_action(policy)
+        self._apply(episode, pending, action, 0.0, policy, reason)
+
+    def _start_run_on(self) -> None:
+        if self._run_on_timer is None:
+            self._run_on_timer = self.create_timer(_RUN_ON_PERIOD_S, self._on_run_on, clock=self._steady)
+        elif self._run_on_timer.is_canceled():
+            self._run_on_timer.reset()
+
+    def _on_run_on(self) -> None:
+        episode = self._episode
+        if episode is None or not self._waiting:
+            self._run_on_timer.cancel()
+        elif self._real_time_factor > 0 and self.sim.tick > 0:
+            self._run_on(episode)
+
+    def _run_on(self, episode: _Episode) -> None:
+        """While decisions are owed (keeps_pace), move the world on to the tick the wall clock has reached, each
+        owing unit waiting (Simulator.run_until); a decision reached on the way is asked for at its tick."""
+        while self._real_time_factor > 0:
+            last_tick = paced_tick(episode.started_s, self._real_time_factor, time.monotonic())
+            if last_tick <= self.sim.tick:
+                return
+            step = self.sim.run_until(last_tick)
+            self._capture_viz()
+            if isinstance(step, EpisodeEnd):  # never while a decision is owed: its unit's work remains
+                raise RuntimeError(f"episode ended at tick {step.t_end} with decisions owed: {self.sim.deferred()}")
+            self._clock_to(episode, self.sim.tick if step is not None else last_tick)
+            if step is None:
+                return
+            self._ask(step)
+
+    def _clock_to(self, episode: _Episode, tick: int) -> None:
+        while episode.clock_tick < tick:
+            self._publish_clock(episode, next_clock_tick(episode.clock_tick, tick))
 
     def _on_watchdog(self) -> None:
         now = time.monotonic()
@@ -609,20 +677,21 @@ class SimNode(Node):
             elif now > self._announce_deadline_s and self._handshake.recorder_wait_s is None:
                 self._fail(EXIT_AGENTS_MISSING, self._handshake.missing_message(self.config.announce_timeout_s))
             return
-        pending = self._pending
-        if pending is None:
-            return
-        if self._fallback is None and now - pending.first_sent_s > self.config.agent_lost_timeout_s:
-            name = AGENT_NAMES[pending.request.agent]
-            self._fail(EXIT_AGENT_LOST, f"no valid answer from {name} for decision {pending.request.k} within "
-                                        f"{self.config.agent_lost_timeout_s} s ({pending.attempt} re-sends): giving up")
-        elif now - pending.last_sent_s > self.config.answer_timeout_s:
-            self.get_logger().warn(f"{self.topics.request(pending.request.agent)}: no answer for decision "
-                                   f"{pending.request.k} after {self.config.answer_timeout_s} s: sending it again")
-            self._send_request(pending, resend=True)
+        for pending in list(self._waiting.values()):
+            if self._fallback is None and now - pending.first_sent_s > self.config.agent_lost_timeout_s:
+                name = AGENT_NAMES[pending.request.agent]
+                self._fail(EXIT_AGENT_LOST, f"no valid answer from {name} for decision {pending.request.k} within "
+                                            f"{self.config.agent_lost_timeout_s} s ({pending.attempt} re-sends): "
+                                            "giving up")
+            elif now - pending.last_sent_s > self.config.answer_timeout_s:
+                self.get_logger().warn(f"{self.topics.request(pending.request.agent)}: no answer for decision "
+                                       f"{pending.request.k} after {self.config.answer_timeout_s} s: sending it "
+                                       "again")
+                self._send_request(pending, resend=True)
 
     def _health_status(self) -> UnitStatus:
-        now, episode, pending = time.monotonic(), self._episode, self._pending
+        now, episode = time.monotonic(), self._episode
+        pending = min(self._waiting.values(), key=lambda waiting: waiting.first_sent_s, default=None)
         return self.health.status(now, None if episode is None else (episode.ledger, episode.applied),
                                   {AGENT_NAMES[a]: self._policies[a].policy for a in AgentId if a in self._policies},
                                   None if pending is None else (pending.request.agent, pending.request.k,

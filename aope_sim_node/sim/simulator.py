@@ -17,7 +17,8 @@ AOPE_SIM_BACKEND=python — behind the agent-iteration shape documented in aope_
 Status events (`record_events(True)`, then `drain_events()`): tuples (tick, process, index, status, reason),
 one whenever a unit's derived status changes, evaluated at the end of every tick. FR slot: swapping/"box swap",
 working, idle; PC conveyor: blocked/"upstream item", loading, working, idle; PR1: idle/"not started",
-waiting/"pick point", waiting/"carousel", idle, working; PR2: idle/"not started", waiting/"carousel", idle, working.
+waiting/"pick point", waiting/"carousel", idle, working; PR2: idle/"not started", waiting/"carousel", idle, working;
+any unit whose decision run_until() deferred: waiting/"controller".
 """
 
 from __future__ import annotations

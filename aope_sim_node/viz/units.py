@@ -7,6 +7,7 @@ unit, and the simulator node publishes each unit's status on /aope/sim/status (`
     PC conveyor 0..2     blocked/"upstream item", loading, working, idle
     PR1                  idle/"not started", waiting/"pick point", waiting/"carousel", idle, working
     PR2                  idle/"not started", waiting/"carousel", idle, working
+    any unit             waiting/"controller": its decision is owed while sim time runs on (--fallback, paced)
 
 A unit that waits or is blocked is reported at level WARN, any other status at OK.
 """
@@ -31,7 +32,7 @@ Status = tuple[str, str]
 """(status, reason) of a status event, e.g. ("waiting", "carousel")"""
 STATUSES: tuple[Status, ...] = (("working", ""), ("loading", ""), ("swapping", "box swap"),
                                 ("blocked", "upstream item"), ("waiting", "pick point"), ("waiting", "carousel"),
-                                ("idle", ""), ("idle", "not started"))
+                                ("idle", ""), ("idle", "not started"), ("waiting", "controller"))
 """every status the simulator reports (legend order)"""
 WORKING: Status = ("working", "")
 NOT_STARTED: Status = ("idle", "not started")

@@ -33,7 +33,7 @@ from aope_sim_node.viz.units import (  # noqa: E402
 __all__ = ["STATUS_COLOURS", "StatusIntervals", "plot_comparison", "plot_gantt", "status_intervals"]
 
 STATUS_COLOURS: dict[Status, str] = dict(zip(STATUSES, (
-    "#2e8b57", "#8fd19e", "#9467bd", "#d62728", "#ff7f0e", "#f2c12e", "#c7c7c7", "#ececec"), strict=True))
+    "#2e8b57", "#8fd19e", "#9467bd", "#d62728", "#ff7f0e", "#f2c12e", "#c7c7c7", "#ececec", "#1f77b4"), strict=True))
 """the colour of each status (aope_sim_node.viz.units.STATUSES, legend order)"""
 
 
