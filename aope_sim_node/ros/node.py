@@ -16,7 +16,10 @@ sent again every `answer_timeout_s` (and at once when its agent re-announces its
 so an agent killed and restarted mid-episode loses no decision and none is applied twice; after
 `agent_lost_timeout_s` without an answer the node gives up with exit code 4. With a `fallback` policy the node
 answers a late, lost or rejected agent's decision itself instead (aope_sim_node.episode.fallback), flagged in
-decision_applied.fallback and counted per agent (`SimNode.fallback_counts`).
+decision_applied.fallback and counted per agent (`SimNode.fallback_counts`). With a fallback in a paced run, sim time
+keeps its pace while an answer is late: the world runs on (Simulator.run_until) with the deciding unit waiting for
+its controller, other agents' decisions reached meanwhile are asked for as usual (so several agents, one decision
+each, can be owed at once), and each answer is applied at the tick it came (Simulator.decide; README, "--fallback").
 
 It runs `episodes` episodes (seeds seed, seed+1, ...) and exits 0, or with `serve:=true` stays up and runs
 the episodes asked for on the run_episodes topic (a list of seeds per message, in the order they come); when a
@@ -199,6 +202,9 @@ class SimNode(Node):
             raise ConfigError("parameter 'fallback': the fallback policies are played by the compiled core, not by "
                               f"the {self.sim.backend} backend")
         self._fallback = None if fallback is None else FallbackGuard(fallback)
+        if fallback is not None and self.config.trace_dir and self.config.real_time_factor > 0:
+            raise ConfigError("parameter 'trace_dir': with a fallback in a paced run sim time runs on while an answer "
+                              "is late, so its episodes are no lockstep episodes a trace could replay")
         self.n_actions = self.sim.dims.n_actions
         self._start_facts = start_facts(self.orders, self.sim.backend)
         self.finished: Future = Future()
@@ -397,7 +403,7 @@ class SimNode(Node):
         self._episode_count += 1
         self._episode = episode
         policies = {AGENT_NAMES[a]: self._policies[a].policy for a in AgentId}
-        if self.config.trace_dir:
+        if self.config.trace_dir and not episode.keeps_pace:
             episode.trace = EpisodeTrace(self.config.trace_dir, self.orders.name, seed, self.config.policy_label,
                                          policies)
         self._publish(self._start_pub, self.topics.episode_start, ledger.start_message(self._start_facts, policies))
