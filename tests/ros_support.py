@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -196,3 +197,35 @@ def wait_for(predicate: object, timeout_s: float, what: str, poll_s: float = 0.0
             return
         time.sleep(poll_s)
     raise TimeoutError(f"{what} not within {timeout_s} s")
+
+
+def launched_node(launcher: subprocess.Popen[bytes], name: str, run_dir: Path) -> int:
+    """The PID of the launcher's node `name` (aope-pc, ...) once the simulator has sent its first request."""
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and launcher.poll() is None:
+        sim_log = run_dir / "sim.log"
+        if sim_log.exists() and "first request" in sim_log.read_text():
+            for pid in launched_nodes(launcher.pid):
+                if Path(f"/proc/{pid}/comm").read_text().strip() == name:
+                    return pid
+        time.sleep(0.05)
+    raise TimeoutError(f"no first request and {name}")
+
+
+def launch_with_a_stopped_node(args: list[str], env: dict[str, str], run_dir: Path, node: str, after_s: float,
+                               stop_s: float) -> tuple[int, str]:
+    """Run launch.py with `args` (and --run-dir run_dir); after_s after the first request stop its node `node`
+    (SIGSTOP, by its PID: a process of this launch) for stop_s, then continue it; (exit code, output)."""
+    launcher = subprocess.Popen(module_command("aope_agents.deploy.launch", *args, "--run-dir", str(run_dir)),
+                                env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=ROOT)
+    try:
+        pid = launched_node(launcher, node, run_dir)
+        time.sleep(after_s)
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(stop_s)
+        os.kill(pid, signal.SIGCONT)
+        output = launcher.communicate(timeout=90)[0].decode()
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+    return launcher.returncode, output

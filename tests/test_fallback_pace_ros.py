@@ -7,17 +7,12 @@ test_bag_ros.py, test_viz.py compare them with headless runs)."""
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
-import time
 from pathlib import Path
 
 import pytest
-from ros_support import ROOT, module_command, ros_environment
+from ros_support import launch_with_a_stopped_node, ros_environment
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
-from test_fallback_ros import _node
 
 from aope_interfaces_py.agents import AgentId
 from aope_interfaces_py.diagnostics import read_statuses
@@ -48,23 +43,12 @@ def test_a_stopped_agent_costs_sim_time_and_its_unit_waits(tmp_path: Path) -> No
     run_dir, bag, summary = tmp_path / "run", tmp_path / "bag", tmp_path / "summary.json"
     with ros_environment(tmp_path) as env:
         # a deadline longer than the stop: PR1's own answer, late, is applied (no fallback decision)
-        launcher = subprocess.Popen(
-            module_command("aope_agents.deploy.launch", "--orders", "LM", "--seed", "1", "--policy", "first-valid",
-                           "--fallback", "best", "--decision-deadline-ms", "20000", "--agent-lost-timeout-s", "60",
-                           "--answer-timeout-s", "30", "--real-time-factor", str(RTF), "--viz-hz", "20",
-                           "--record", str(bag), "--summary", str(summary), "--run-dir", str(run_dir)),
-            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=ROOT)
-        try:
-            pr1 = _node(launcher, "aope-pr1", run_dir)  # a process of this test's own launch, stopped by its PID
-            time.sleep(1.0)
-            os.kill(pr1, signal.SIGSTOP)
-            time.sleep(STOP_S)
-            os.kill(pr1, signal.SIGCONT)
-            output = launcher.communicate(timeout=120)[0].decode()
-        finally:
-            if launcher.poll() is None:
-                launcher.kill()
-    assert launcher.returncode == 0, output
+        code, output = launch_with_a_stopped_node(
+            ["--orders", "LM", "--seed", "1", "--policy", "first-valid", "--fallback", "best",
+             "--decision-deadline-ms", "20000", "--agent-lost-timeout-s", "60", "--answer-timeout-s", "30",
+             "--real-time-factor", str(RTF), "--viz-hz", "20", "--record", str(bag), "--summary", str(summary)],
+            env, run_dir, "aope-pr1", after_s=1.0, stop_s=STOP_S)
+    assert code == 0, output
     assert json.loads(summary.read_text())["ros"]["fallbacks"] == {}
     [record] = read_episodes(bag).episodes
     assert record.complete and record.end is not None, record.problems

@@ -9,14 +9,11 @@ evaluate.sh with the same swaps, and inspect_bag.sh shows who answered which tic
 from __future__ import annotations
 
 import json
-import os
-import signal
 import subprocess
-import time
 from pathlib import Path
 
 import pytest
-from ros_support import ROOT, launched_nodes, module_command, ros_environment, run_launch
+from ros_support import ROOT, launch_with_a_stopped_node, module_command, ros_environment, run_launch
 from test_ros_robustness import _result, run_with_hand_made_pc
 
 from aope_interfaces_py import codec
@@ -37,40 +34,15 @@ def _inspect(bag: Path, tmp_path: Path) -> tuple[str, dict[str, object]]:
     return done.stdout, json.loads(report.read_text())
 
 
-def _node(launcher: subprocess.Popen[bytes], name: str, run_dir: Path) -> int:
-    """The PID of the launcher's node `name` (aope-pc, ...) once the simulator has sent its first request."""
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and launcher.poll() is None:
-        sim_log = run_dir / "sim.log"
-        if sim_log.exists() and "first request" in sim_log.read_text():
-            for pid in launched_nodes(launcher.pid):
-                if Path(f"/proc/{pid}/comm").read_text().strip() == name:
-                    return pid
-        time.sleep(0.05)
-    raise TimeoutError(f"no first request and {name}")
-
-
 def test_a_stalled_agent_is_answered_by_the_fallback_and_takes_over_again(tmp_path: Path) -> None:
     run_dir, bag, summary = tmp_path / "run", tmp_path / "bag", tmp_path / "summary.json"
     with ros_environment(tmp_path) as env:
         # paced: the LM episode takes ~3.4 s of wall time, so that PC stops in its middle
-        launcher = subprocess.Popen(
-            module_command("aope_agents.deploy.launch", "--orders", "LM", "--seed", "1", "--policy", "first-valid",
-                           "--fallback", "best", "--agent-lost-timeout-s", "0.6", "--answer-timeout-s", "0.5",
-                           "--real-time-factor", "1500",
-                           "--record", str(bag), "--summary", str(summary), "--run-dir", str(run_dir)),
-            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=ROOT)
-        try:
-            pc = _node(launcher, "aope-pc", run_dir)  # a process of this test's own launch, stopped by its PID
-            time.sleep(0.8)
-            os.kill(pc, signal.SIGSTOP)
-            time.sleep(1.5)
-            os.kill(pc, signal.SIGCONT)
-            output = launcher.communicate(timeout=90)[0].decode()
-        finally:
-            if launcher.poll() is None:
-                launcher.kill()
-    assert launcher.returncode == 0, output
+        code, output = launch_with_a_stopped_node(
+            ["--orders", "LM", "--seed", "1", "--policy", "first-valid", "--fallback", "best",
+             "--agent-lost-timeout-s", "0.6", "--answer-timeout-s", "0.5", "--real-time-factor", "1500",
+             "--record", str(bag), "--summary", str(summary)], env, run_dir, "aope-pc", after_s=0.8, stop_s=1.5)
+    assert code == 0, output
     data = json.loads(summary.read_text())
     fallbacks = data["ros"]["fallbacks"]
     assert set(fallbacks) == {"PC.deadline", "PC.lost"} and fallbacks["PC.deadline"] >= 1, fallbacks
