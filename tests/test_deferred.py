@@ -93,3 +93,54 @@ def test_deferred_decisions_are_checked() -> None:
         sim.decide(AgentId.FR, 0)
     with pytest.raises(StepOrderError, match="deferred"):
         sim.resume()
+
+
+def run_with_every_answer_late(lag_ticks: int, seed: int = 2) -> tuple[EpisodeEnd, list[tuple[int, int, int]]]:
+    """LM, lowest valid action: every decision after the reset ones is answered lag_ticks after its request's tick,
+    several agents owing one at once. (end, (k, agent, frame) of the requests in the order they came)."""
+    sim = Simulator(load_orders("LM"), "cpp")
+    request = sim.reset(seed)
+    owed: dict[AgentId, tuple[DecisionRequest, int]] = {}
+    asked = []
+    while not isinstance(request, EpisodeEnd):
+        if isinstance(request, DecisionRequest):
+            asked.append((request.k, int(request.agent), request.frame))
+            if sim.tick == 0:
+                request = sim.step(lowest(request))
+                continue
+            owed[request.agent] = (request, request.frame + lag_ticks)
+        due = min(tick for _, tick in owed.values())
+        for agent, (late, tick) in list(owed.items()):
+            if tick <= sim.tick:
+                sim.decide(agent, lowest(late))
+                del owed[agent]
+        if not owed:
+            request = sim.resume()
+        elif due > sim.tick:
+            request = sim.run_until(due - 1)
+        else:
+            request = None
+    assert not owed
+    return request, asked
+
+
+def test_every_answer_on_time_is_the_lockstep_episode() -> None:
+    end, asked = run_with_every_answer_late(0)
+    sim = Simulator(load_orders("LM"), "cpp")
+    request, lockstep = sim.reset(2), []
+    while isinstance(request, DecisionRequest):
+        lockstep.append((request.k, int(request.agent), request.frame))
+        request = sim.step(lowest(request))
+    assert asked == lockstep and end == request
+
+
+@pytest.mark.parametrize("lag", [1, 9, 120])
+def test_every_answer_late_still_gives_a_whole_episode(lag: int) -> None:
+    """Each agent's decisions stay one per shipment / item however late the answers (AOPE_SPEC.md §6.2, §10.3), and
+    every request gets its own k."""
+    end, asked = run_with_every_answer_late(lag)
+    assert (end.decisions["FR"], end.decisions["PR1"], end.decisions["PR2"]) == (42, 201, 201)
+    assert sorted(k for k, _, _ in asked) == list(range(len(asked))) == list(range(sum(end.decisions.values())))
+    for agent in AgentId:
+        frames = [frame for _, a, frame in asked if a == agent]
+        assert frames == sorted(frames)  # each agent's own requests in order, one at a time
