@@ -1,6 +1,7 @@
 // The AOPE simulator, tick-exact with the authors' code (AOPE_SPEC.md §1–§14), as a resumable state machine:
 // advance() runs ticks until the next decision point and stops there, apply() carries out the pending
-// decision and resumes the tick exactly where it stopped. No Python in here; bindings.cpp wraps it.
+// decision and resumes the tick exactly where it stopped; run_until() and decide() let the world run on with
+// decisions outstanding, their units waiting (deferred decisions). No Python in here; bindings.cpp wraps it.
 #pragma once
 
 #include <array>
