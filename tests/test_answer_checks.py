@@ -64,6 +64,16 @@ def test_an_answer_is_applied_only_to_the_pending_decision(orders, pending, answ
         assert refusal is not None and refusal[0] == reason and says in refusal[1], refusal
 
 
+def test_with_several_decisions_waiting_a_late_k_is_applied_and_an_applied_one_is_a_duplicate(orders, pending):
+    """Sim time running on while an answer is late: FR's k 0 waits while k 1 (another agent's) was applied."""
+    n_actions = Simulator(orders).dims.n_actions[AgentId.FR]
+    assert answer_refusal(AgentId.FR, _answer(k=0), n_actions, EPISODE + 1, (EPISODE, SEED), 3, pending,
+                          waiting={0, 2}) is None
+    duplicate = answer_refusal(AgentId.FR, _answer(k=1), n_actions, EPISODE + 1, (EPISODE, SEED), 3, pending,
+                               waiting={0, 2})
+    assert duplicate is not None and duplicate[0] == "duplicate", duplicate
+
+
 def test_no_pending_decision_refuses_every_answer(pending):
     assert answer_refusal(AgentId.FR, _answer(), 50, EPISODE + 1, (EPISODE, SEED), 0, None)[0] == "unknown"
 

@@ -30,15 +30,15 @@ def undecodable(error: CodecError) -> Refusal:
 
 
 def answer_refusal(agent: AgentId, answer: ActionMsg, n_actions: int, episodes_begun: int,
-                   running: tuple[int, int] | None, applied: int, pending: DecisionRequest | None,
+                   running: tuple[int, int] | None, requested: int, pending: DecisionRequest | None,
                    answered_by_fallback: Container[int] = (), waiting: Container[int] = ()) -> Refusal | None:
     """Why `answer`, received on `agent`'s answer topic, cannot be applied; None when it can.
 
     episodes_begun: episodes started so far; running: (episode, seed) of the running episode, None between
-    episodes; applied: its decisions requested so far, the ks below it; pending: the agent's decision waited for
-    (None: none is); answered_by_fallback: the running episode's decisions (k) that the fallback policy answered;
-    waiting: the ks below `applied` requested and not applied yet (with sim time running on while an answer is late,
-    several agents' decisions can wait at once, and they are not applied in the order of their ks)."""
+    episodes; requested: its ks requested so far are those below it (the decisions applied, and `waiting`);
+    pending: the agent's decision waited for (None: none is); answered_by_fallback: the running episode's decisions
+    (k) that the fallback policy answered; waiting: the ks requested and not applied yet (one; several when sim time
+    runs on while an answer is late, applied then not in the order of their ks)."""
     uid = f"run {answer.run} episode {answer.episode} seed {answer.seed} k {answer.k}"
     if answer.agent != agent:
         return "unknown", f"answer names agent {AGENT_NAMES[answer.agent]} on the topic of {AGENT_NAMES[agent]}"
@@ -46,7 +46,7 @@ def answer_refusal(agent: AgentId, answer: ActionMsg, n_actions: int, episodes_b
         return "stale", f"answer for {uid} belongs to an earlier episode"
     if running is None or (answer.episode, answer.seed) != running:
         return "unknown", f"answer for {uid} matches no running episode"
-    if answer.k < applied and answer.k not in waiting:
+    if answer.k < requested and answer.k not in waiting:
         if answer.k in answered_by_fallback:
             return "stale", f"answer for {uid} came too late: the fallback policy answered decision {answer.k}"
         return DUPLICATE, f"answer for {uid}: decision {answer.k} was already applied"
