@@ -163,11 +163,14 @@ def test_a_swap_answers_from_its_frame_on_in_every_episode(lm) -> None:  # type:
     (["--fallback", "cdsc"], "--fallback 'cdsc': the simulator plays its fallback in the compiled core"),
     (["--swap-at", "100:pc=P7;later:pc=P2"], "part 'later:pc=P2': TIME 'later' is not a number"),
     (["--swap-at", "100:pc=F3"], "rule 'F3' is a rule of FR, not of PC"),
+    (["--fallback", "best", "--real-time-factor", "100", "--trace", "{tmp}/traces"],
+     "--trace with --fallback needs --real-time-factor 0"),
 ])
 def test_launch_refuses_a_bad_fallback_or_swap_before_anything_starts(tmp_path: Path, flags: list[str],
                                                                       message: str) -> None:
     done = subprocess.run(["bash", str(ROOT / "scripts" / "launch.sh"), "--policy", "first-valid",
-                           "--run-dir", str(tmp_path / "run"), *flags], capture_output=True, text=True, timeout=120)
+                           "--run-dir", str(tmp_path / "run"), *(flag.format(tmp=tmp_path) for flag in flags)],
+                          capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and message in done.stderr, done.stderr
     assert not (tmp_path / "run").exists()  # no node was started
 

@@ -193,6 +193,9 @@ class LaunchConfig(OrdersConfig):
         if self.viz_hz > 0 and self.real_time_factor == 0:
             raise ValueError("--viz-hz needs --real-time-factor > 0: the scene is published in paced runs only "
                              "(lockstep runs stay untouched)")
+        if self.fallback and self.trace and self.real_time_factor > 0:
+            raise ValueError("--trace with --fallback needs --real-time-factor 0: in a paced run sim time runs on while "
+                             "an answer is late, so the episodes are no lockstep episodes a trace could replay")
         if self.foxglove and self.viz_hz == 0:
             raise ValueError("--foxglove needs --viz-hz HZ: the live server serves the scene the simulator publishes")
         if self.recorder not in RECORDERS:
