@@ -1,5 +1,6 @@
 """What the ROS tests share: an isolated domain, the deployment's processes, headless reference traces, trace
-comparison and the Fast DDS shared-memory files a process owns."""
+comparison and the Fast DDS shared-memory files a process owns (aope_agents.deploy.shm's, which the supervisor
+uses too)."""
 
 from __future__ import annotations
 
@@ -17,14 +18,15 @@ import pytest
 import rclpy
 from rclpy.context import Context
 
+from aope_agents.deploy.forkserver import children, launched_nodes
 from aope_agents.deploy.launch import Deployment, LaunchConfig
+from aope_agents.deploy.shm import mapped_ports, own_segments, remove_unused_ports
 from aope_sim_node.sim.traces import Trace, read_trace
 from aope_interfaces_py.domain import claim_domain_id
 from aope_trainer.evaluation.trace import main as write_headless_trace
 
 ROOT = Path(__file__).resolve().parents[1]
 VECTORS = ROOT.parent / "shared" / "vectors"
-_SHM = "/dev/shm/"
 
 
 @contextmanager
@@ -67,42 +69,6 @@ def ctl(env: dict[str, str], *args: str, timeout_s: float = 60) -> subprocess.Co
                           timeout=timeout_s)
 
 
-def children(pid: int) -> list[int]:
-    try:
-        return [int(p) for p in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
-    except OSError:
-        return []
-
-
-def launched_nodes(launcher_pid: int) -> list[int]:
-    """The node processes of a launcher: the children of its fork server (aope_agents.deploy.forkserver)."""
-    return [node for server in children(launcher_pid) for node in children(server)]
-
-
-def owned_shm_files(pid: int) -> set[str]:
-    """The /dev/shm files a process holds a lock on: Fast DDS locks its own segments' '_el' files (and port
-    files), while it only maps the segments of the participants it talks to."""
-    try:
-        lines = [line.split() for line in Path("/proc/locks").read_text().splitlines() if "->" not in line]
-        inodes = {int(fields[5].split(":")[2]) for fields in lines if fields[4] == str(pid)}
-    except OSError:
-        return set()
-    owned = set()
-    for name in os.listdir(_SHM):
-        try:
-            if os.stat(_SHM + name).st_ino in inodes:
-                owned.add(_SHM + name)
-        except OSError:
-            continue
-    return owned
-
-
-def own_segments(pid: int) -> set[str]:
-    """A process's own participant segments: the lock files it holds and the segments they guard."""
-    locks = {path for path in owned_shm_files(pid) if re.fullmatch(r"/dev/shm/fastrtps_[0-9a-f]+_el", path)}
-    return locks | {path[: -len("_el")] for path in locks}
-
-
 def watch_shm(pids: list[int], seen: set[str]) -> None:
     """Add the participant segments of these processes to `seen` (polled while they run)."""
     for pid in pids:
@@ -127,48 +93,6 @@ def run_launch(command: list[str], env: dict[str, str], timeout_s: float = 120.0
             process.terminate()  # the launcher stops its nodes on SIGTERM
     output = process.communicate(timeout=60)[0].decode()
     return process.returncode, output, segments
-
-
-def mapped_ports(pid: int) -> set[str]:
-    """The Fast DDS port segments a process maps: its own and those of every participant it sends to. A
-    SIGKILLed process never detaches from them, so they outlive everyone else (each with its mutex)."""
-    try:
-        lines = Path(f"/proc/{pid}/maps").read_text().splitlines()
-    except OSError:
-        return set()
-    return {line.split()[-1] for line in lines if re.search(r" /dev/shm/fastrtps_port\d+$", line)}
-
-
-def unused(files: set[str]) -> set[str]:
-    """Those of the existing `files` that no live process maps (by device and inode: a process in another mount
-    namespace maps another file of the same name)."""
-    identities = {}
-    for path in files:
-        try:
-            status = os.stat(path)
-        except OSError:
-            continue
-        identities[(status.st_dev, status.st_ino)] = path
-    in_use: set[str] = set()
-    for maps in Path("/proc").glob("[0-9]*/maps"):
-        try:
-            lines = maps.read_text().splitlines()
-        except OSError:
-            continue
-        for fields in (line.split() for line in lines if _SHM in line):
-            major, minor = fields[3].split(":")
-            path = identities.get((os.makedev(int(major, 16), int(minor, 16)), int(fields[4])))
-            if path is not None:
-                in_use.add(path)
-    return set(identities.values()) - in_use
-
-
-def remove_unused_ports(ports: set[str]) -> None:
-    """Remove the port segments (with their lock files and mutexes) that a SIGKILLed process left and no one maps
-    any more."""
-    for port in unused(ports):
-        for path in (port, f"{port}_el", f"{_SHM}sem.{Path(port).name}_mutex"):
-            Path(path).unlink(missing_ok=True)
 
 
 def headless_trace(tmp_path: Path, orders: str, seed: int, policy: str) -> Trace:

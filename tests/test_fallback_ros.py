@@ -1,6 +1,6 @@
 """launch.sh --fallback and --swap-at end to end (issue 20 items 1 and 4): real processes on an isolated domain.
 
-A PC agent stopped (SIGSTOP, by its PID) for 1.5 s and continued: its decisions meanwhile are the simulator's
+A PC agent stopped (SIGSTOP, by its PID) for 3 s and continued: its decisions meanwhile are the simulator's
 fallback's, first for the deadline and then, once it is lost, at once; its late answers are refused as stale and
 counted; then it answers again, and the recorded bag holds every decision once, the fallbacks flagged. A PC whose
 answer is rejected has that decision answered by the fallback. A launch with scheduled swaps gives the episodes of
@@ -53,18 +53,18 @@ def _node(launcher: subprocess.Popen[bytes], name: str, run_dir: Path) -> int:
 def test_a_stalled_agent_is_answered_by_the_fallback_and_takes_over_again(tmp_path: Path) -> None:
     run_dir, bag, summary = tmp_path / "run", tmp_path / "bag", tmp_path / "summary.json"
     with ros_environment(tmp_path) as env:
-        # paced: the LM episode takes ~3.4 s of wall time, so that PC stops in its middle
+        # paced: the LM episode takes ~8.5 s of wall time, so that PC stops in its middle and answers after
         launcher = subprocess.Popen(
             module_command("aope_agents.deploy.launch", "--orders", "LM", "--seed", "1", "--policy", "first-valid",
                            "--fallback", "best", "--agent-lost-timeout-s", "0.6", "--answer-timeout-s", "0.5",
-                           "--real-time-factor", "1500",
+                           "--real-time-factor", "600",
                            "--record", str(bag), "--summary", str(summary), "--run-dir", str(run_dir)),
             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=ROOT)
         try:
             pc = _node(launcher, "aope-pc", run_dir)  # a process of this test's own launch, stopped by its PID
             time.sleep(0.8)
             os.kill(pc, signal.SIGSTOP)
-            time.sleep(1.5)
+            time.sleep(3.0)
             os.kill(pc, signal.SIGCONT)
             output = launcher.communicate(timeout=90)[0].decode()
         finally:

@@ -16,11 +16,13 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+import numpy as np
 import pytest
 from ros_support import (
     ROOT,
     ctl,
     launched_nodes,
+    leftover,
     mapped_ports,
     own_segments,
     remove_unused_ports,
@@ -31,6 +33,7 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
 from aope_agents.policies.registry import resolve_agent
+from aope_interfaces_py import codec
 from aope_interfaces_py.agents import AgentId
 from aope_interfaces_py.topics import Topics
 from aope_sim_node.recording.bag_episodes import read_episodes
@@ -69,6 +72,9 @@ class _Launch:
 
     def node(self, comm: str) -> int:
         return next(pid for pid in launched_nodes(self.process.pid) if _comm(pid) == comm)
+
+    def running(self, comm: str) -> bool:
+        return any(_comm(pid) == comm for pid in launched_nodes(self.process.pid))
 
     def kill(self, comm: str) -> int:
         pid = self.node(comm)
@@ -158,6 +164,72 @@ def test_a_killed_agent_is_respawned_with_its_swapped_policy_and_status_shows_it
     assert last is not None and last.policy[last.agent == AgentId.PC][-1] == swapped_id
     assert sum(end.resent for end in (e.end for e in recorded.episodes) if end is not None) >= 1
     assert recorded.topic_counts[Topics("").diagnostics] > 0  # the recorder records the nodes' health
+
+
+def test_under_fallback_a_killed_agent_is_respawned_and_answers_with_its_swapped_policy(tmp_path: Path) -> None:
+    """The issue's Done-when: PC SIGKILLed mid-episode under --respawn 3 --fallback best, a live swap before."""
+    bag, summary = tmp_path / "bag", tmp_path / "summary.json"
+    swapped_id = resolve_agent(SWAPPED, AgentId.PC, load_orders("LM")).policy_id
+    # paced: the LM episode takes ~10 s of wall time, for the swap, the kill and the status to land in it
+    with _launch(tmp_path, "--episodes", "1", "--real-time-factor", "500", "--respawn", "3", "--fallback", "best",
+                 "--record", str(bag), "--summary", str(summary)) as (launch, env):
+        launch.wait_for_first_request()
+        swap = ctl(env, "param", "set", "pc", "policy", SWAPPED)
+        assert swap.returncode == 0, swap.stderr
+        launch.kill("aope-pc")
+        wait_for(lambda: "restart 1 of 3" in launch.output(), 30, "the restart line")
+        wait_for(lambda: launch.running("aope-pc"), 30, "the respawned PC")
+        status = ctl(env, "status")  # while the episode runs on
+        code = launch.wait()
+        output = launch.output()
+    assert code == 0, output
+    assert "episode 1/1 seed 1:" in output, output
+    assert launch.killed and not leftover(launch.killed), sorted(leftover(launch.killed))  # the supervisor's work
+    table = _table(status.stdout)
+    assert table["/aope/pc"]["RESTARTS"] == "1" and int(table["/aope/pc"]["FALLBACK"]) >= 1, status.stdout
+    assert table["/aope/pc"]["POLICY"] == swapped_id, status.stdout
+    data = json.loads(summary.read_text())
+    assert [(r["node"], r["restart"]) for r in data["restarts"]] == [("pc", 1)] and data["left_to_fallback"] == []
+    [record] = read_episodes(bag).episodes
+    assert record.complete, record.problems  # every decision once, none answered twice
+    applied = record.applied
+    # (an answer that came twice, to the re-sent request, is refused as a duplicate: applied once all the same)
+    assert applied is not None and len(np.unique(applied.k)) == len(applied.k) == sum(record.decisions.values())
+    pc_runs = record.policy_ranges()["PC"]
+    flagged = [run for run in pc_runs if run["fallback"] != codec.FALLBACK_NONE]
+    assert flagged and {run["policy"] for run in flagged} == {"P7"}, pc_runs  # LM's best rule for PC
+    assert sum(run["decisions"] for run in flagged) == sum(data["ros"]["fallbacks"].values())
+    after = pc_runs[pc_runs.index(flagged[-1]) + 1:]
+    # the swapped policy before the kill, and the respawned PC's answers after the fallbacks: the same id
+    assert swapped_id in [run["policy"] for run in pc_runs[:pc_runs.index(flagged[0])]], pc_runs
+    assert after and {(run["policy"], run["fallback"]) for run in after} == {(swapped_id, "none")}, pc_runs
+
+
+@pytest.mark.parametrize(("respawn", "kills"), [(0, 1), (1, 2)])
+def test_under_fallback_an_agent_with_no_restart_left_leaves_the_warehouse_running(
+        tmp_path: Path, respawn: int, kills: int) -> None:
+    summary = tmp_path / "summary.json"
+    with _launch(tmp_path, "--episodes", "1", "--real-time-factor", "500", "--respawn", str(respawn),
+                 "--fallback", "best", "--agent-lost-timeout-s", "0.6", "--answer-timeout-s", "0.5",
+                 "--summary", str(summary)) as (launch, _):
+        launch.wait_for_first_request()
+        for kill in range(kills):
+            if kill:
+                wait_for(lambda: f"restart {kill} of {respawn}" in launch.output(), 30, "the restart line")
+                wait_for(lambda: launch.running("aope-pc"), 30, "the respawned PC")
+            launch.kill("aope-pc")
+        code = launch.wait()
+        output = launch.output()
+    assert code == 0, output
+    assert "episode 1/1 seed 1:" in output, output
+    last = "pc.log" if kills == 1 else f"pc.{kills - 1}.log"
+    assert f"launch: aope-pc killed by SIGKILL (log {launch.run_dir}/{last}): the simulator's fallback answers its " \
+           "decisions from now on" in output, output
+    assert not leftover(launch.killed), sorted(leftover(launch.killed))
+    data = json.loads(summary.read_text())
+    [left] = data["left_to_fallback"]
+    assert (left["node"], left["restarts"]) == ("pc", respawn) and "SIGKILL" in left["reason"]
+    assert data["ros"]["fallbacks"].get("PC.lost", 0) >= 1, data["ros"]  # its decisions after its end
 
 
 def test_a_killed_standalone_recorder_is_respawned_and_the_bag_reads_as_one(tmp_path: Path) -> None:

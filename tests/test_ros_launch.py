@@ -236,6 +236,9 @@ def test_a_node_killed_by_a_signal_makes_launch_exit_8(tmp_path: Path, victim: s
             ports = {port for node in nodes for port in mapped_ports(node)}
             os.kill(pid, signal.SIGKILL)
             output = launcher.communicate(timeout=60)[0].decode()
+            # a SIGKILLed node cannot remove its shared-memory files: the supervisor removed those it owned, and
+            # the ports it had mapped once no one mapped them (aope_agents.deploy.shm)
+            left_by_launch = leftover(killed | ports)
             if victim == "fork server":
                 # its nodes end on its death signal, unwatched, and do not all remove their shared-memory files
                 wait_for(lambda: _gone(nodes), 10, "the nodes' end")
@@ -243,14 +246,15 @@ def test_a_node_killed_by_a_signal_makes_launch_exit_8(tmp_path: Path, victim: s
         finally:
             if launcher.poll() is None:
                 launcher.kill()
-            # a SIGKILLed process cannot remove its shared-memory files: remove exactly the ones it owned
-            for path in killed:
+            for path in killed:  # what the supervisor could not see
                 Path(path).unlink(missing_ok=True)
             remove_unused_ports(ports)
     assert launcher.returncode == code, output
     said = [text for text in output.splitlines() if "killed by" in text or "fork server ended" in text]
     assert said == [line.format(run=tmp_path / "run", first="fr")], output
     assert _gone(nodes) and not leftover(segments)
+    if victim != "fork server":
+        assert killed and not left_by_launch, sorted(left_by_launch)
 
 
 def test_a_slow_start_says_what_it_waits_for(tmp_path: Path) -> None:

@@ -32,7 +32,7 @@ from typing import Any, NoReturn
 
 from aope_interfaces_py.cli import exit_now
 
-__all__ = ["ForkServer", "ForkServerError", "NodeProcess", "process_name"]
+__all__ = ["ForkServer", "ForkServerError", "NodeProcess", "children", "launched_nodes", "process_name"]
 
 _PR_SET_NAME = 15
 _PR_SET_PDEATHSIG = 1
@@ -40,6 +40,19 @@ _LOST = -int(signal.SIGKILL)
 """The returncode given to a node whose end the server could not report (NodeProcess.lost says so)."""
 _PROCESS_NAME_BYTES = 15
 """The kernel keeps 15 bytes of a process name (comm)."""
+
+
+def children(pid: int) -> list[int]:
+    """The PIDs of a process's children (none once it has ended)."""
+    try:
+        return [int(p) for p in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    except OSError:
+        return []
+
+
+def launched_nodes(supervisor_pid: int) -> list[int]:
+    """The node processes of a supervisor (launch.sh): the children of its fork server."""
+    return [node for server in children(supervisor_pid) for node in children(server)]
 
 
 def process_name(name: str) -> str:

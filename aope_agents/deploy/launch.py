@@ -34,7 +34,13 @@ times each, after a backoff, with one line each time (`launch: aope-pc killed by
 0.5 s (restart 1 of 3)`) and an entry of the summary's `restarts` (aope_agents.deploy.respawn): an agent answers
 with the policy it had (a live swap included), the simulator sends it its pending request again once it announces
 itself; a recorder continues the bag with a file of its own (what no recorder ran for is reported lost). The
-simulator is never restarted; another node's end stops the deployment (below) once it has no restart left.
+simulator is never restarted; another node's end stops the deployment (below) once it has no restart left, but
+with --fallback an agent's does not: the simulator's fallback answers that agent's decisions from then on, said in
+one line (`launch: aope-pc killed by SIGKILL (log …): the simulator's fallback answers its decisions from now on`)
+and listed in the summary's `left_to_fallback`.
+
+A node ended by a signal (SIGKILL) cannot remove its Fast DDS shared-memory files: the supervisor, which notes
+each node's files by its PID while it runs, removes them (aope_agents.deploy.shm).
 
 On success, on Ctrl-C/SIGTERM and as soon as any node exits before the end (its reason, the last error line of
 its log, is printed), every process gets SIGINT, then SIGTERM after --grace-s, so that rclpy shuts down cleanly
@@ -44,8 +50,8 @@ on stderr, the running episode's sim time after every 5 wall seconds of it (pace
 has the `episodes` list of evaluate.sh --json plus the ROS figures (start-up: launch to first request; shut-down:
 last episode end to every process stopped; episode wall times, round-trip latencies).
 
-Exit codes: 0 success; 1 an agent node (or the standalone recorder) exited before the end, a node could not
-be started, or episodes are missing; a failed simulator's own code passes through: 2 bad configuration, 3 agents
+Exit codes: 0 success; 1 an agent node (without --fallback) or the standalone recorder exited before the end with
+no restart left, a node could not be started, or episodes are missing; a failed simulator's own code passes through: 2 bad configuration, 3 agents
 missing at start, 4 agent lost mid-episode, 5 the composed recorder failed, 6 the composed recording lost a
 message or an episode end, 7 a second simulator in the deployment (aope_sim_node.ros.node,
 aope_sim_node.recording.composed); 2 also for bad arguments; 8 a node (the simulator too) was ended by a signal
@@ -88,6 +94,7 @@ from aope_interfaces_py.provenance import provenance
 from aope_interfaces_py.files import write_json_atomic
 from aope_agents.deploy.forkserver import ForkServer, ForkServerError, NodeProcess, process_name
 from aope_agents.deploy.respawn import Respawns, policy_file
+from aope_agents.deploy.shm import NodeShm
 
 __all__ = ["EXIT_NODE_KILLED", "LAUNCH_FRAMEWORK", "LaunchConfig", "Deployment", "failure_reason", "main"]
 
@@ -107,6 +114,9 @@ _PROGRESS_EVERY_S = 5.0
 """A running episode's sim time is shown (stderr) after every so many wall seconds of it: paced and slow episodes
 only, a fast lockstep one has ended long before."""
 _SLOW_START_S = 2.0
+_SHM_NOTE_EVERY_S = 1.0
+"""How often the nodes' shared-memory files are noted (a node makes them at its start, and maps a port more for
+each participant it sends to)."""
 """Without a first request this long after the launch, launch says once what the simulator still waits for."""
 _LOG_STAMP = re.compile(r"^\[(\w+)\] \[[0-9.]+\] ")
 """The level and wall-clock stamp that start each line of a node's ROS log."""
@@ -177,7 +187,8 @@ class LaunchConfig(OrdersConfig):
     respawn: int = option(0, help="restart an agent node, or the standalone recorder, that ends before the end, up "
                                   "to N times each, after a backoff (0.5 s, doubling up to 4 s): an agent with the "
                                   "policy it had (a live swap included), a recorder with a new file in the same bag "
-                                  "(aope_agents.deploy.respawn); 0: any node's end stops the deployment")
+                                  "(aope_agents.deploy.respawn); 0: any node's end stops the deployment (with "
+                                  "--fallback an agent's does not: the fallback answers for it)")
 
     def __post_init__(self) -> None:
         if self.episodes < (0 if self.serve else 1):
@@ -253,6 +264,8 @@ class Deployment:
             self.env.setdefault(name, "1")
         self.namespace = f"{normalize_instance(config.instance)}/{AOPE_NAMESPACE}"
         self.standalone_recorder = bool(config.record) and config.recorder == "standalone"
+        self.shm = NodeShm()
+        """the nodes' Fast DDS files, removed where a killed node left them (aope_agents.deploy.shm)"""
         self._server: ForkServer | None = None
 
     def _ros_args(self, parameters: dict[str, Any]) -> list[str]:
@@ -284,6 +297,7 @@ class Deployment:
         """Start node `name` again, once more restarted, with its parameters; an agent with the policy it had."""
         ended = self.process(name)
         self.processes.remove(ended)
+        self.cleaned_up(ended)
         parameters = dict(ended.parameters)
         kept = policy_file(self.run_dir, name)
         if "policy_path" in parameters and kept.is_file():
@@ -310,6 +324,17 @@ class Deployment:
 
     def process(self, name: str) -> _Process:
         return next(p for p in self.processes if p.name == name)
+
+    def note_shm(self) -> None:
+        """Note the shared-memory files of the running nodes (NodeShm.note: a killed node's are known only so)."""
+        self.shm.note([p.handle.pid for p in self.processes if p.handle.poll() is None])
+
+    def cleaned_up(self, process: _Process) -> None:
+        """`process` has ended: a signal's end (SIGKILL) left its participant segments behind, which go now."""
+        if process.handle.wait() < 0:
+            self.shm.remove_owned(process.handle.pid)
+        else:
+            self.shm.forget(process.handle.pid)
 
     def wait_for_exit(self, processes: list[_Process], timeout_s: float) -> None:
         """Until one of `processes` exits or `timeout_s` passes."""
@@ -342,9 +367,10 @@ class Deployment:
                 while time.monotonic() < deadline and any(p.handle.poll() is None for p in running):
                     self.wait_for_exit(running, deadline - time.monotonic())
         for p in self.processes:
-            p.handle.wait()
+            self.cleaned_up(p)
         if self._server is not None:
             self._server.close()
+        self.shm.remove_unused_ports()  # those a killed node had mapped, once no one maps them
         return needed_more
 
 
@@ -446,6 +472,7 @@ def _summary(config: LaunchConfig, argv: list[str], run_dir: Path, run_id: int, 
         "run_dir": str(run_dir),
         "episodes": [episode_json(EpisodeEnd(r["seed"], r["t_end"], r["decisions"])) for r in results],
         "restarts": respawns.summary(),
+        "left_to_fallback": respawns.left_summary(),
         "ros": {
             "startup_s": results[0]["first_request_monotonic_s"] - launched_s if results else None,
             "shutdown_s": stopped_s - results[-1]["ended_monotonic_s"] if results else None,
@@ -558,6 +585,7 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
     reader = ResultsFollower(deployment.results_path)
     progress = _Progress(deployment.progress_path, config)
     respawns = Respawns(config.respawn, launched_s)
+    shm_noted_s = 0.0
     previous = {s: signal.signal(s, _raise_stop) for s in (signal.SIGINT, signal.SIGTERM)}
     code = 0
     try:
@@ -571,13 +599,18 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
             if not config.quiet and (line := progress.line(len(reader.results))):
                 print(line, file=sys.stderr, flush=True)
             startup.check()
+            if time.monotonic() >= shm_noted_s + _SHM_NOTE_EVERY_S:
+                deployment.note_shm()
+                shm_noted_s = time.monotonic()
             failed = deployment.first_failure(respawns)
             if failed is not None:
                 reason, code = _end_reason(failed)
-                restarting = respawns.schedule(failed.name, failed.handle.returncode, failed.handle.lost, reason,
-                                               time.monotonic())
-                print(restarting or reason, file=sys.stderr, flush=True)
-                if restarting is None:
+                now_s = time.monotonic()
+                line = respawns.schedule(failed.name, failed.handle.returncode, failed.handle.lost, reason, now_s)
+                if line is None and fallback is not None and failed.name != RECORDER_NODE:
+                    line = respawns.leave_to_fallback(failed.name, reason, now_s)
+                print(line or reason, file=sys.stderr, flush=True)
+                if line is None:
                     break
                 code = 0
             for name in respawns.due(time.monotonic()):

@@ -8,6 +8,11 @@ restarted node gets `restarts:=<its count>` (its health reports it; a recorder w
 recording.recovery) and, for an agent, the policy it had when it ended: the spec it keeps in its policy file
 (parameter policy_path, rewritten at every change), so that a live swap survives. The simulator is never
 restarted: its end ends the launch.
+
+With --fallback an agent node that ended and is not restarted (no restart left, or none asked for) leaves the
+launch running: the simulator's fallback answers its decisions from then on (aope_sim_node.episode.fallback: for
+the deadline, then, once the agent counts as lost, at once); one line says so, and the summary's
+`left_to_fallback` lists it.
 """
 
 from __future__ import annotations
@@ -46,10 +51,17 @@ class Respawns:
         self.counts: dict[str, int] = {}
         self._due: dict[str, float] = {}
         self._done: list[_Restart] = []
+        self._left: dict[str, _Restart] = {}
+        """the agents left to the fallback, by node name (restart: the restarts they had)"""
 
     def waiting(self, name: str) -> bool:
-        """Whether node `name` ended and waits for its restart."""
-        return name in self._due
+        """Whether node `name` ended and waits for its restart, or is left to the fallback (not a failure now)."""
+        return name in self._due or name in self._left
+
+    def leave_to_fallback(self, name: str, reason: str, now_s: float) -> str:
+        """Agent node `name` ended for good (no restart): the fallback answers for it; the line that says so."""
+        self._left[name] = _Restart(name, self.counts.get(name, 0), reason, now_s - self.launched_s)
+        return f"{reason}: the simulator's fallback answers its decisions from now on"
 
     def schedule(self, name: str, code: int, lost: bool, reason: str, now_s: float) -> str | None:
         """Node `name` ended with `code` (`lost`: its end was not seen, the fork server ended): the line that says
@@ -69,6 +81,11 @@ class Respawns:
         for name in names:
             del self._due[name]
         return names
+
+    def left_summary(self) -> list[dict[str, object]]:
+        """The summary's `left_to_fallback`: node, restarts (it had), reason, at_s (after the launch)."""
+        return [{"node": r.node, "restarts": r.restart, "reason": r.reason, "at_s": round(r.at_s, 3)}
+                for r in self._left.values()]
 
     def summary(self) -> list[dict[str, object]]:
         """The summary's `restarts`: node, restart (its number for the node), reason, at_s (after the launch)."""
