@@ -18,9 +18,9 @@ import pytest
 import rclpy
 from rclpy.context import Context
 
-from aope_agents.deploy.forkserver import children, launched_nodes
+from aope_agents.deploy.forkserver import children, launched_nodes  # noqa: F401 (the tests take them from here)
 from aope_agents.deploy.launch import Deployment, LaunchConfig
-from aope_agents.deploy.shm import mapped_ports, own_segments, remove_unused_ports
+from aope_agents.deploy.shm import mapped_ports, own_segments, remove_unused_ports  # noqa: F401 (as children)
 from aope_sim_node.sim.traces import Trace, read_trace
 from aope_interfaces_py.domain import claim_domain_id
 from aope_trainer.evaluation.trace import main as write_headless_trace

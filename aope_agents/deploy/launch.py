@@ -51,10 +51,10 @@ has the `episodes` list of evaluate.sh --json plus the ROS figures (start-up: la
 last episode end to every process stopped; episode wall times, round-trip latencies).
 
 Exit codes: 0 success; 1 an agent node (without --fallback) or the standalone recorder exited before the end with
-no restart left, a node could not be started, or episodes are missing; a failed simulator's own code passes through: 2 bad configuration, 3 agents
-missing at start, 4 agent lost mid-episode, 5 the composed recorder failed, 6 the composed recording lost a
-message or an episode end, 7 a second simulator in the deployment (aope_sim_node.ros.node,
-aope_sim_node.recording.composed); 2 also for bad arguments; 8 a node (the simulator too) was ended by a signal
+no restart left, a node could not be started, or episodes are missing; a failed simulator's own code passes
+through: 2 bad configuration, 3 agents missing at start, 4 agent lost mid-episode, 5 the composed recorder
+failed, 6 the composed recording lost a message or an episode end, 7 a second simulator in the deployment
+(aope_sim_node.ros.node, aope_sim_node.recording.composed); 2 also for bad arguments; 8 a node (the simulator too) was ended by a signal
 that launch did not send, said in one line (`launch: aope-sim killed by SIGKILL`); 130/143 stopped by
 SIGINT/SIGTERM (without --serve).
 """

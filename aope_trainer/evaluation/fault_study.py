@@ -26,12 +26,13 @@ agent answered itself again. The wall time a frozen sim clock hides is given as 
 deadlines those fallbacks waited (a `deadline` fallback waits --decision-deadline-ms, a `lost` one none), not a
 clock reading.
 
-The JSON holds orders, orders_id, policy, faults, real_time_factor, seeds, `headless` (makespans_s), `control` and
+The JSON holds orders, orders_id, policy, faults_spec, real_time_factor, seeds, `headless` (makespans_s), `control` and
 `faulted` (each: episodes_completed, makespans_s, mean_s, the comparison with headless — change_pct,
-change_pct_ci95, welch_t, welch_df, p_value —, fallbacks per agent, restarts, lost_messages, wall_s, bag, summary),
-`faults` (one row per fault: episode, seed, kind, agent, planned_sim_s, stall_ms, pid, injected, sim_s, then the bag's reading:
-request_tick, applied_tick, sim_wait_s, fallback_decisions, reasons, returned_after_s, wall_wait_s), config,
-command and code_revision. The PNG shows each run's makespan change with its interval and the per-fault waits.
+change_pct_ci95, welch_t, welch_df, p_value —, fallbacks per agent, restarts, left_to_fallback, lost_messages, wall_s,
+bag, summary), `faults` (one row per injected fault: episode, seed, kind, agent, planned_sim_s, stall_ms, pid,
+injected, sim_s, then the bag's reading: request_tick, applied_tick, sim_wait_s, fallback_decisions, reasons,
+returned_after_s, wall_wait_s), config, command and code_revision. The PNG shows each run's makespan change with its
+interval and the per-fault waits.
 """
 
 from __future__ import annotations
@@ -362,8 +363,9 @@ def _plot(result: dict[str, Any], out: str) -> None:
     waits.set_xlabel("fault's sim time in its episode (s)")
     waits.set_ylabel("sim s until the agent answered again")
     waits.legend()
-    figure.suptitle(f"{result['orders']}: {result['policy']}, faults {result['faults_spec']}, "
-                    f"{len(result['headless']['makespans_s'])} episodes, real-time factor {result['real_time_factor']:g}")
+    episodes = len(result["headless"]["makespans_s"])
+    figure.suptitle(f"{result['orders']}: {result['policy']}, faults {result['faults_spec']}, {episodes} episodes, "
+                    f"real-time factor {result['real_time_factor']:g}")
     figure.tight_layout()
     figure.savefig(out, dpi=120)
     plt.close(figure)
