@@ -210,8 +210,7 @@ def test_under_fallback_an_agent_with_no_restart_left_leaves_the_warehouse_runni
         tmp_path: Path, respawn: int, kills: int) -> None:
     summary = tmp_path / "summary.json"
     with _launch(tmp_path, "--episodes", "1", "--real-time-factor", "500", "--respawn", str(respawn),
-                 "--fallback", "best", "--agent-lost-timeout-s", "0.6", "--answer-timeout-s", "0.5",
-                 "--summary", str(summary)) as (launch, _):
+                 "--fallback", "best", "--summary", str(summary)) as (launch, _):
         launch.wait_for_first_request()
         for kill in range(kills):
             if kill:
@@ -229,7 +228,11 @@ def test_under_fallback_an_agent_with_no_restart_left_leaves_the_warehouse_runni
     data = json.loads(summary.read_text())
     [left] = data["left_to_fallback"]
     assert (left["node"], left["restarts"]) == ("pc", respawn) and "SIGKILL" in left["reason"]
-    assert data["ros"]["fallbacks"].get("PC.lost", 0) >= 1, data["ros"]  # its decisions after its end
+    # its decisions after its end: lost at once (launch told the simulator), not after --agent-lost-timeout-s (60 s)
+    fallbacks = data["ros"]["fallbacks"]
+    assert fallbacks.get("PC.lost", 0) >= 1, fallbacks
+    if respawn == 0:
+        assert fallbacks.get("PC.deadline", 0) <= 1, fallbacks  # at most the one pending at the kill
 
 
 def test_a_killed_standalone_recorder_is_respawned_and_the_bag_reads_as_one(tmp_path: Path) -> None:

@@ -35,8 +35,8 @@ times each, after a backoff, with one line each time (`launch: aope-pc killed by
 with the policy it had (a live swap included), the simulator sends it its pending request again once it announces
 itself; a recorder continues the bag with a file of its own (what no recorder ran for is reported lost). The
 simulator is never restarted; another node's end stops the deployment (below) once it has no restart left, but
-with --fallback an agent's does not: the simulator's fallback answers that agent's decisions from then on, said in
-one line (`launch: aope-pc killed by SIGKILL (log …): the simulator's fallback answers its decisions from now on`)
+with --fallback an agent's does not: the simulator's fallback answers that agent's decisions from then on, at once
+as a lost agent's (launch tells it in the run directory's ended_agents.json), said in one line (`launch: aope-pc killed by SIGKILL (log …): the simulator's fallback answers its decisions from now on`)
 and listed in the summary's `left_to_fallback`.
 
 A node ended by a signal (SIGKILL) cannot remove its Fast DDS shared-memory files: the supervisor, which notes
@@ -84,7 +84,8 @@ from aope_agents.policies.schedule import parse_swaps, with_swaps
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 from aope_interfaces_py.topics import AOPE_NAMESPACE, RECORDER_NODE, SIM_NODE, agent_node_name, normalize_instance
 from aope_sim_node.episode.fallback import Fallback, fallback_parameter
-from aope_sim_node.episode.side_channel import PROGRESS_FILE, RESULTS_FILE, ResultsFollower, read_progress
+from aope_sim_node.episode.side_channel import (ENDED_AGENTS_FILE, PROGRESS_FILE, RESULTS_FILE, ResultsFollower,
+                                                read_progress, write_ended_agents)
 from aope_interfaces_py.param_fields import ConfigError
 from aope_sim_node.ros.config import ANNOUNCED_POLICY, SimConfig
 from aope_sim_node.sim.contract import EpisodeEnd, episode_json, episode_line, episode_seeds
@@ -256,6 +257,7 @@ class Deployment:
         self.policy_label = policy_label
         self.results_path = run_dir / RESULTS_FILE
         self.progress_path = run_dir / PROGRESS_FILE
+        self.ended_agents_path = run_dir / ENDED_AGENTS_FILE
         self.processes: list[_Process] = []
         self.env = dict(os.environ if env is None else env)
         self.env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -320,7 +322,16 @@ class Deployment:
             **orders, "t_ofs": config.t_ofs, **config.sim_parameters(),
             "wait_for_recorder": bool(config.record), "trace_dir": config.trace,
             "results_path": str(self.results_path), "progress_path": str(self.progress_path),
-            "policy_label": self.policy_label, "fallback": self.fallback})
+            "policy_label": self.policy_label, "fallback": self.fallback,
+            "ended_agents_path": str(self.ended_agents_path) if self.fallback else None})
+
+    def leave_to_fallback(self, respawns: Respawns, process: _Process, reason: str, now_s: float) -> str:
+        """Agent node `process` ended for good: the simulator is told (its fallback answers that agent's decisions at
+        once, as a lost agent's); the line that says so."""
+        line = respawns.leave_to_fallback(process.name, reason, now_s)
+        roles = {agent_node_name(agent): AGENT_NAMES[agent] for agent in AgentId}
+        write_ended_agents(self.ended_agents_path, [roles[name] for name in respawns.left])
+        return line
 
     def process(self, name: str) -> _Process:
         return next(p for p in self.processes if p.name == name)
@@ -608,7 +619,7 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
                 now_s = time.monotonic()
                 line = respawns.schedule(failed.name, failed.handle.returncode, failed.handle.lost, reason, now_s)
                 if line is None and fallback is not None and failed.name != RECORDER_NODE:
-                    line = respawns.leave_to_fallback(failed.name, reason, now_s)
+                    line = deployment.leave_to_fallback(respawns, failed, reason, now_s)
                 print(line or reason, file=sys.stderr, flush=True)
                 if line is None:
                     break

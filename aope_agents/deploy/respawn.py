@@ -10,9 +10,9 @@ recording.recovery) and, for an agent, the policy it had when it ended: the spec
 restarted: its end ends the launch.
 
 With --fallback an agent node that ended and is not restarted (no restart left, or none asked for) leaves the
-launch running: the simulator's fallback answers its decisions from then on (aope_sim_node.episode.fallback: for
-the deadline, then, once the agent counts as lost, at once); one line says so, and the summary's
-`left_to_fallback` lists it.
+launch running: the simulator's fallback answers its decisions from then on, at once, as a lost agent's (launch
+lists it in the run directory's ended_agents.json, aope_sim_node.episode.side_channel); one line says so, and the
+summary's `left_to_fallback` lists it.
 """
 
 from __future__ import annotations
@@ -53,6 +53,11 @@ class Respawns:
         self._done: list[_Restart] = []
         self._left: dict[str, _Restart] = {}
         """the agents left to the fallback, by node name (restart: the restarts they had)"""
+
+    @property
+    def left(self) -> list[str]:
+        """The agent nodes left to the fallback."""
+        return list(self._left)
 
     def waiting(self, name: str) -> bool:
         """Whether node `name` ended and waits for its restart, or is left to the fallback (not a failure now)."""

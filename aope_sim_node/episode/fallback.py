@@ -4,8 +4,9 @@ With a fallback policy per agent (built-in policies that the compiled core plays
 last-valid, random:N), a decision is answered by the simulator with the deciding agent's fallback policy, and the
 episode goes on, when
 - no valid answer is in by the decision deadline (`deadline`, wall time from the request's first send);
-- the agent is lost (`lost`): it has answered nothing since it first missed a deadline, for lost_after_s or more.
-  Its requests still go out, so that it can come back, but the fallback answers them at once;
+- the agent is lost (`lost`): it has answered nothing since it first missed a deadline, for lost_after_s or more,
+  or its node ended for good (launch.sh says so: `ended`). Its requests still go out, so that it can come back, but
+  the fallback answers them at once;
 - the agent's answer to the pending decision was rejected (`rejected`: its action is out of range or masked; an
   answer that cannot be decoded names no decision and changes nothing).
 
@@ -77,6 +78,8 @@ class FallbackGuard:
     counts: dict[str, dict[str, int]] = field(default_factory=lambda: {name: dict.fromkeys(FALLBACK_REASONS, 0)
                                                                        for name in AGENT_NAMES})
     """fallback decisions per agent name and reason, since the node started"""
+    ended: set[AgentId] = field(default_factory=set)
+    """the agents whose node ended for good (no restart): lost at once"""
 
     def policy(self, agent: AgentId) -> str:
         return self.fallback.policies[agent]
@@ -88,7 +91,7 @@ class FallbackGuard:
     def lost(self, agent: AgentId, now_s: float) -> bool:
         """Whether the agent's requests are answered by the fallback at once: missing for lost_after_s or more."""
         since = self._missing_since_s.get(agent)
-        return since is not None and now_s - since >= self.fallback.lost_after_s
+        return agent in self.ended or (since is not None and now_s - since >= self.fallback.lost_after_s)
 
     def missed(self, agent: AgentId, now_s: float) -> str:
         """The agent's pending decision is past its deadline without a valid answer: why the fallback answers it

@@ -6,6 +6,8 @@ reads while the node runs (aope_agents.deploy.launch), written and read only her
   re-sent answers, the fallback decisions per '<AGENT>.<reason>', round-trip latencies). A reader follows it line by line (ResultsFollower).
 - progress.json (`progress_path`): the running episode's episode, seed, sim_s and wall_s so far, rewritten whole
   every second (a reader never sees a part).
+- ended_agents.json (`ended_agents_path`, the other way: launch.sh writes it, the simulator reads it): the agents
+  (FR, PC, PR1, PR2) whose node ended for good under --fallback, a JSON list rewritten whole.
 """
 
 from __future__ import annotations
@@ -21,11 +23,12 @@ from aope_interfaces_py.files import write_text_atomic
 from aope_sim_node.episode.ledger import EpisodeLedger
 from aope_sim_node.sim.contract import EpisodeEnd, episode_json
 
-__all__ = ["PROGRESS_FILE", "RESULTS_FILE", "Progress", "ResultsFollower", "append_result", "episode_result",
-           "read_progress", "write_progress"]
+__all__ = ["ENDED_AGENTS_FILE", "PROGRESS_FILE", "RESULTS_FILE", "Progress", "ResultsFollower", "append_result",
+           "episode_result", "read_ended_agents", "read_progress", "write_ended_agents", "write_progress"]
 
 RESULTS_FILE = "results.jsonl"
 PROGRESS_FILE = "progress.json"
+ENDED_AGENTS_FILE = "ended_agents.json"
 
 
 def _percentiles(samples: list[float]) -> dict[str, float]:
@@ -88,6 +91,18 @@ class Progress:
 def write_progress(path: Path, progress: Progress) -> None:
     write_text_atomic(path, json.dumps({"episode": progress.episode, "seed": progress.seed, "sim_s": progress.sim_s,
                                         "wall_s": progress.wall_s}))
+
+
+def write_ended_agents(path: Path, agents: list[str]) -> None:
+    write_text_atomic(path, json.dumps(sorted(agents)))
+
+
+def read_ended_agents(path: Path) -> set[str]:
+    """The agents the ended-agents file names (none while there is no file)."""
+    try:
+        return set(json.loads(path.read_text(encoding="utf-8")))
+    except (OSError, ValueError):
+        return set()
 
 
 def read_progress(path: Path) -> Progress | None:

@@ -66,6 +66,9 @@ class SimConfig(OrderParameters):
     results_path: str = config_field("", "append one JSON line per episode (results and round-trip latencies)")
     progress_path: str = config_field("", "while an episode runs, rewrite this JSON file every second with its "
                                           "episode, seed and sim time so far (launch.sh shows slow episodes' progress)")
+    ended_agents_path: str = config_field("", "with fallback: the file where launch.sh lists the agents whose node "
+                                              "ended for good (read when a deadline passes): the fallback answers "
+                                              "their decisions at once, as a lost agent's")
     policy_label: str = config_field("", "policy name for trace headers ('' = from the agents' policy ids)")
     viz_hz: float = config_field(0.0, "wall-clock rate (Hz) of the scene (markers) and unit statuses, published as "
                                       "sim time reaches them (0 = none; needs real_time_factor > 0)", minimum=0.0)

@@ -90,7 +90,8 @@ from aope_sim_node.episode.handshake import StartupHandshake
 from aope_sim_node.episode.health import SimHealth
 from aope_sim_node.episode.ledger import EpisodeLedger, start_facts
 from aope_sim_node.episode.pacing import next_clock_tick, pace_wait_s, paced_start_s
-from aope_sim_node.episode.side_channel import Progress, append_result, episode_result, write_progress
+from aope_sim_node.episode.side_channel import (Progress, append_result, episode_result, read_ended_agents,
+                                                write_progress)
 from aope_sim_node.episode.tracing import EpisodeTrace
 from aope_sim_node.ros.config import ANNOUNCED_POLICY, SimConfig
 from aope_sim_node.sim.contract import SEED_LIMIT, DecisionRequest, EpisodeEnd, episode_seeds
@@ -580,6 +581,9 @@ class SimNode(Node):
         """The deadline of `pending` (or, for a lost agent, at once): the fallback answers it if it still waits."""
         self._cancel_due(pending)
         if self._pending is pending and self._fallback is not None:
+            if self.config.ended_agents_path:  # an agent's node that ended for good is lost at once
+                self._fallback.ended |= {AgentId(AGENT_NAMES.index(name)) for name in
+                                         read_ended_agents(Path(self.config.ended_agents_path)) if name in AGENT_NAMES}
             self._answer_by_fallback(pending, self._fallback.missed(pending.request.agent, time.monotonic()))
 
     def _cancel_due(self, pending: _Pending) -> None:

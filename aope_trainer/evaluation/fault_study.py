@@ -17,22 +17,27 @@ it lands at is the fault's `sim_s` (freezes for pending decisions make it later 
 
 It reports, per run: the episodes completed; the fallback decisions per agent; the restarts; the messages lost in
 the bag (goal 0); and the makespan change of the faulted run against headless evaluate.sh on the same seeds, with
-Welch's t-test (the control's too). Per fault, from the bag: the decision of the faulted agent that the fault
-first held up (its first with a request tick after the fault's), its request tick and the tick at which its
-answer was applied (the decision_applied message's stamp), the sim seconds between them (`sim_wait_s`: 0 while the
-simulator freezes sim time for a pending decision; the unit's real wait once sim time keeps its pace under
---fallback), how many of the agent's decisions the fallback answered from then on and the sim seconds until the
-agent answered itself again. The wall time a frozen sim clock hides is given as `wall_wait_s`: the decision
-deadlines those fallbacks waited (a `deadline` fallback waits --decision-deadline-ms, a `lost` one none), not a
-clock reading.
+Welch's t-test (the control's too). Per fault, the decision of the faulted agent that the fault first held up (its
+first with a request tick after the fault's) and:
+- from the bag: its request tick, the tick its applied decision is stamped with (`applied_tick`; the stamp rule
+  gives an applied decision its decision's tick, so `sim_wait_s`, their difference, is 0 unless that rule
+  changes), the fallback decisions of the agent from then on until it answered itself again (`fallback_decisions`,
+  `reasons`) and the sim seconds from the fault to that answer (`returned_after_s`);
+- from what the study saw go by (its node subscribes to the requests, the applied decisions and /clock; the bag
+  holds no wall time): the wall seconds between the decision's first request and its applied decision
+  (`wall_wait_s`: what the unit waited while the simulator froze sim time for the pending decision, today's
+  behaviour), the sim seconds /clock moved meanwhile (`clock_wait_s`: the unit's wait in sim time once sim time
+  keeps its pace under --fallback; 0 while it freezes), and the wall seconds from the fault to the agent's own
+  answer (`returned_after_wall_s`).
+So the wait is measured either way: in wall time while sim time freezes, in sim time once it keeps its pace.
 
-The JSON holds orders, orders_id, policy, faults_spec, real_time_factor, seeds, `headless` (makespans_s), `control` and
-`faulted` (each: episodes_completed, makespans_s, mean_s, the comparison with headless — change_pct,
+The JSON holds orders, orders_id, policy, faults_spec, real_time_factor, seeds, `headless` (makespans_s), `control`
+and `faulted` (each: episodes_completed, makespans_s, mean_s, the comparison with headless — change_pct,
 change_pct_ci95, welch_t, welch_df, p_value —, fallbacks per agent, restarts, left_to_fallback, lost_messages, wall_s,
 bag, summary), `faults` (one row per injected fault: episode, seed, kind, agent, planned_sim_s, stall_ms, pid,
-injected, sim_s, then the bag's reading: request_tick, applied_tick, sim_wait_s, fallback_decisions, reasons,
-returned_after_s, wall_wait_s), config, command and code_revision. The PNG shows each run's makespan change with its
-interval and the per-fault waits.
+injected, sim_s, request_tick, applied_tick, sim_wait_s, clock_wait_s, wall_wait_s, fallback_decisions, reasons,
+returned_after_s, returned_after_wall_s), config, command and code_revision. The PNG shows each run's makespan change
+with its interval and the per-fault waits.
 """
 
 from __future__ import annotations
@@ -74,6 +79,8 @@ _FAULT_WINDOW = (0.1, 0.9)
 """A fault's sim time, as a share of the seed's headless makespan."""
 _TICKS_PER_S = 10
 _POLL_S = 0.01
+_HEAD = codec.head_columns(codec.DecisionRequestMsg)
+"""episode, agent and k sit in the same columns of a request and of an applied decision"""
 
 
 def parse_faults(spec: str) -> list[tuple[str, int]]:
@@ -138,6 +145,8 @@ class _Fault:
     injected: bool = False
     sim_s: float | None = None
     """the sim time it was injected at (its episode's /clock)"""
+    injected_s: float | None = field(default=None, repr=False)
+    """the wall (monotonic) time it was injected at"""
 
 
 @dataclass
@@ -180,9 +189,15 @@ def _agent_pid(launcher_pid: int, agent: str) -> int | None:
     return None
 
 
-class _SimClock:
-    """The deployment's sim time as it runs: a subscriber to its /clock (the study's own rclpy context, spun on a
-    thread), with the episode it belongs to (a new episode's clock starts again below the last tick)."""
+_Key = tuple[int, int, int]
+"""(episode, agent, k) of a decision"""
+
+
+class _Observer:
+    """The deployment as it runs, seen by the study's own rclpy node (spun on a thread): its sim time (/clock), with
+    the episode it belongs to (a new episode's clock starts again below the last tick), and, per decision, the wall
+    time and /clock tick at which its first request and its applied decision went by. Only the faults' decisions
+    are looked at, but the wall times are not in the bag: they are taken here."""
 
     def __init__(self) -> None:
         import threading
@@ -192,13 +207,22 @@ class _SimClock:
         from rclpy.executors import SingleThreadedExecutor
         from rosgraph_msgs.msg import Clock
 
-        from aope_interfaces_py.qos import CLOCK_QOS
+        from aope_interfaces_py.qos import CLOCK_QOS, DECISION_QOS, EPISODE_QOS
 
         self.tick, self.episode = -1, 0
+        self.requested: dict[_Key, tuple[float, int]] = {}
+        self.applied: dict[_Key, tuple[float, int]] = {}
         self._context = Context()
         rclpy.init(context=self._context)
-        self._node = rclpy.create_node("fault_study_clock", context=self._context)
-        self._node.create_subscription(Clock, Topics("").clock, self._on_clock, CLOCK_QOS)
+        self._node = rclpy.create_node("fault_study_observer", context=self._context)
+        array_type = codec.message_types()[0]
+        topics = Topics("")
+        self._node.create_subscription(Clock, topics.clock, self._on_clock, CLOCK_QOS)
+        for agent in AgentId:
+            self._node.create_subscription(array_type, topics.request(agent),
+                                           lambda message: self._on_decision(message, self.requested), DECISION_QOS)
+        self._node.create_subscription(array_type, topics.applied,
+                                       lambda message: self._on_decision(message, self.applied), EPISODE_QOS)
         self._executor = SingleThreadedExecutor(context=self._context)
         self._executor.add_node(self._node)
         self._thread = threading.Thread(target=self._executor.spin, daemon=True)
@@ -210,6 +234,11 @@ class _SimClock:
             self.episode += 1
         self.tick = tick
 
+    def _on_decision(self, message: Any, seen: dict[_Key, tuple[float, int]]) -> None:
+        data = message.data
+        key = (int(data[_HEAD["episode"]]), int(data[_HEAD["agent"]]), int(data[_HEAD["k"]]))
+        seen.setdefault(key, (time.monotonic(), self.tick))  # a re-sent request counts from its first send
+
     def close(self) -> None:
         import rclpy
 
@@ -219,8 +248,17 @@ class _SimClock:
         self._thread.join(5)
 
 
-def _run_launch(config: FaultStudyConfig, run: _Launch) -> float:
-    """Run one launch with its faults injected; its wall seconds."""
+@dataclass
+class _Observed:
+    """What the study saw go by in a run, per decision (episode, agent, k): (wall monotonic s, /clock tick) of its
+    first request and of its applied decision."""
+
+    requested: dict[_Key, tuple[float, int]]
+    applied: dict[_Key, tuple[float, int]]
+
+
+def _run_launch(config: FaultStudyConfig, run: _Launch) -> tuple[float, _Observed]:
+    """Run one launch with its faults injected: its wall seconds and what the study saw go by."""
     run.directory.mkdir(parents=True, exist_ok=True)
     kills = sum(fault.kind == KILL for fault in run.faults)
     command = [sys.executable, "-m", "aope_agents.deploy.launch", "--orders", config.orders, "--policy",
@@ -235,7 +273,7 @@ def _run_launch(config: FaultStudyConfig, run: _Launch) -> float:
     with (run.directory / "launch.out").open("wb") as output:
         launcher = subprocess.Popen(command, stdout=output, stderr=subprocess.STDOUT)
         try:
-            _inject(run, launcher)
+            observed = _inject(run, launcher)
             code = launcher.wait()
         finally:
             if launcher.poll() is None:
@@ -244,13 +282,13 @@ def _run_launch(config: FaultStudyConfig, run: _Launch) -> float:
     if code != 0:
         raise RuntimeError(f"fault study: the {run.name} launch exited with code {code} (see "
                            f"{run.directory / 'launch.out'})")
-    return time.monotonic() - started_s
+    return time.monotonic() - started_s, observed
 
 
-def _inject(run: _Launch, launcher: subprocess.Popen[bytes]) -> None:
+def _inject(run: _Launch, launcher: subprocess.Popen[bytes]) -> _Observed:
     """Follow the launch's sim time (its /clock) and inject each fault once its episode reaches the fault's sim
     time; the sim time it was injected at is the fault's."""
-    clock = _SimClock()
+    clock = _Observer()
     pending = list(run.faults)
     stalled: list[tuple[float, int]] = []  # (when to continue, pid)
     try:
@@ -269,7 +307,7 @@ def _inject(run: _Launch, launcher: subprocess.Popen[bytes]) -> None:
                 if fault.pid is None or any(pid == fault.pid for _, pid in stalled):
                     continue  # the agent waits for its restart, or is stopped already
                 fault.injected = _signal(fault.pid, signal.SIGKILL if fault.kind == KILL else signal.SIGSTOP)
-                fault.sim_s = tick / _TICKS_PER_S
+                fault.sim_s, fault.injected_s = tick / _TICKS_PER_S, now
                 if fault.injected and fault.kind == STALL:
                     stalled.append((now + fault.stall_ms / 1e3, fault.pid))
             time.sleep(_POLL_S)
@@ -277,6 +315,7 @@ def _inject(run: _Launch, launcher: subprocess.Popen[bytes]) -> None:
         for _, pid in stalled:
             _signal(pid, signal.SIGCONT)
         clock.close()
+    return _Observed(clock.requested, clock.applied)
 
 
 def _signal(pid: int, signum: signal.Signals) -> bool:
@@ -301,25 +340,34 @@ def _applied_rows(bag: Path) -> dict[tuple[int, int], list[tuple[int, int, int, 
     return {key: sorted(value) for key, value in rows.items()}
 
 
-def _fault_reading(fault: _Fault, rows: list[tuple[int, int, int, str]], deadline_s: float) -> dict[str, Any]:
-    """What the bag says of one fault: the first of the agent's decisions after the fault's sim time, the
-    fallbacks from then on until the agent answered itself again."""
+def _fault_reading(fault: _Fault, rows: list[tuple[int, int, int, str]], observed: _Observed) -> dict[str, Any]:
+    """One fault's cost: from the bag, the first of the agent's decisions after the fault's sim time and the
+    fallbacks from then on until the agent answered itself again; from what the study saw go by, the wall and /clock
+    time that decision waited and the wall time until the agent's own answer."""
     fault_tick = round((fault.sim_s or 0.0) * _TICKS_PER_S)
     after = [row for row in rows if row[1] > fault_tick]  # one at the fault's tick may have been answered before it
     if not after:
         return {"request_tick": None}
     first = after[0]
     fallbacks = []
-    returned_tick = None
-    for _, request_tick, applied_tick, reason in after:
-        if reason == codec.FALLBACK_NONE:
-            returned_tick = applied_tick
+    returned = None
+    for row in after:
+        if row[3] == codec.FALLBACK_NONE:
+            returned = row
             break
-        fallbacks.append(reason)
+        fallbacks.append(row[3])
+    agent = int(AgentId[fault.agent])
+    requested = observed.requested.get((fault.episode, agent, first[0]))
+    applied = observed.applied.get((fault.episode, agent, first[0]))
+    seen = requested is not None and applied is not None
+    own = None if returned is None else observed.applied.get((fault.episode, agent, returned[0]))
     return {"request_tick": first[1], "applied_tick": first[2], "sim_wait_s": (first[2] - first[1]) / _TICKS_PER_S,
+            "clock_wait_s": (applied[1] - first[1]) / _TICKS_PER_S if seen else None,  # type: ignore[index]
+            "wall_wait_s": round(applied[0] - requested[0], 4) if seen else None,  # type: ignore[index]
             "fallback_decisions": len(fallbacks), "reasons": {r: fallbacks.count(r) for r in sorted(set(fallbacks))},
-            "returned_after_s": None if returned_tick is None else (returned_tick - fault_tick) / _TICKS_PER_S,
-            "wall_wait_s": fallbacks.count("deadline") * deadline_s}
+            "returned_after_s": None if returned is None else (returned[2] - fault_tick) / _TICKS_PER_S,
+            "returned_after_wall_s": None if own is None or fault.injected_s is None else round(
+                own[0] - fault.injected_s, 4)}
 
 
 def _report(run: _Launch, headless: np.ndarray, wall_s: float) -> dict[str, Any]:
@@ -358,10 +406,11 @@ def _plot(result: dict[str, Any], out: str) -> None:
     measured = [row for row in result["faults"] if row.get("request_tick") is not None]
     for kind, colour in ((KILL, "tab:red"), (STALL, "tab:orange")):
         rows = [row for row in measured if row["kind"] == kind]
-        waits.scatter([row["sim_s"] for row in rows], [row["returned_after_s"] or 0.0 for row in rows],
-                      label=kind, color=colour, s=14)
+        rows = [row for row in rows if row["returned_after_wall_s"] is not None]
+        waits.scatter([row["sim_s"] for row in rows], [row["returned_after_wall_s"] for row in rows], label=kind,
+                      color=colour, s=14)
     waits.set_xlabel("fault's sim time in its episode (s)")
-    waits.set_ylabel("sim s until the agent answered again")
+    waits.set_ylabel("wall s until the agent answered itself again")
     waits.legend()
     episodes = len(result["headless"]["makespans_s"])
     figure.suptitle(f"{result['orders']}: {result['policy']}, faults {result['faults_spec']}, {episodes} episodes, "
@@ -381,17 +430,18 @@ def _run(config: FaultStudyConfig, argv: list[str]) -> int:
     control = _Launch("control", directory / "control")
     faulted = _Launch("faulted", directory / "faulted", _draw_faults(config, headless.tolist()))
     reports = {}
+    observed = _Observed({}, {})
     for run in (control, faulted):
-        wall_s = _run_launch(config, run)
+        wall_s, observed = _run_launch(config, run)  # what the faulted run showed is kept
         reports[run.name] = _report(run, headless, wall_s)
         print(f"{run.name}: {reports[run.name]['episodes_completed']}/{len(seeds)} episodes completed, change "
               f"{reports[run.name].get('change_pct', float('nan')):+.2f} %, fallbacks {reports[run.name]['fallbacks']}"
               f", restarts {reports[run.name]['restarts']}, lost {reports[run.name]['lost_messages']}, wall "
               f"{wall_s:.1f} s", flush=True)
     applied = _applied_rows(faulted.bag)
-    deadline_s = config.decision_deadline_ms / 1e3
-    rows = [asdict(fault) | _fault_reading(fault, applied.get((fault.episode, int(AgentId[fault.agent])), []),
-                                           deadline_s) for fault in faulted.faults if fault.injected]
+    rows = [{key: value for key, value in asdict(fault).items() if key != "injected_s"} | _fault_reading(
+        fault, applied.get((fault.episode, int(AgentId[fault.agent])), []), observed)
+        for fault in faulted.faults if fault.injected]
     result = {"orders": orders.name, "orders_id": orders.id(), "policy": config.policy, "faults_spec": config.faults,
               "real_time_factor": config.real_time_factor, "seeds": {"first": seeds[0], "count": len(seeds)},
               "headless": {"makespans_s": headless.tolist(), "mean_s": float(headless.mean())},
