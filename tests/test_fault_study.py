@@ -79,5 +79,7 @@ def test_a_tiny_fault_study_reports_what_its_bags_hold(tmp_path: Path) -> None:
         assert fault["request_tick"] == later[0][1], fault
         held = next((i for i, (_, _, reason) in enumerate(later) if reason == codec.FALLBACK_NONE), len(later))
         assert fault["fallback_decisions"] == held, (fault, later[:held + 1])
+        if later[0][2] == "deadline":  # the study's wall time of that decision: at least the deadline it missed
+            assert fault["wall_wait_s"] >= 0.2 * 0.95, fault
     faulted = result["faulted"]
     assert np.isclose(faulted["mean_s"], np.mean(faulted["makespans_s"])) and "p_value" in faulted

@@ -23,19 +23,17 @@ first with a request tick after the fault's) and:
   gives an applied decision its decision's tick, so `sim_wait_s`, their difference, is 0 unless that rule
   changes), the fallback decisions of the agent from then on until it answered itself again (`fallback_decisions`,
   `reasons`) and the sim seconds from the fault to that answer (`returned_after_s`);
-- from what the study saw go by (its node subscribes to the requests, the applied decisions and /clock; the bag
+- from what the study saw go by (its nodes subscribe to the requests, the applied decisions and /clock; the bag
   holds no wall time): the wall seconds between the decision's first request and its applied decision
-  (`wall_wait_s`: what the unit waited while the simulator froze sim time for the pending decision, today's
-  behaviour), the sim seconds /clock moved meanwhile (`clock_wait_s`: the unit's wait in sim time once sim time
-  keeps its pace under --fallback; 0 while it freezes), and the wall seconds from the fault to the agent's own
-  answer (`returned_after_wall_s`).
-So the wait is measured either way: in wall time while sim time freezes, in sim time once it keeps its pace.
+  (`wall_wait_s`: what the unit waited while the simulator freezes sim time for the pending decision, today's
+  behaviour; once sim time keeps its pace under --fallback, that wait is wall_wait_s × the real-time factor of sim
+  time) and the wall seconds from the fault to the agent's own answer (`returned_after_wall_s`).
 
 The JSON holds orders, orders_id, policy, faults_spec, real_time_factor, seeds, `headless` (makespans_s), `control`
 and `faulted` (each: episodes_completed, makespans_s, mean_s, the comparison with headless — change_pct,
 change_pct_ci95, welch_t, welch_df, p_value —, fallbacks per agent, restarts, left_to_fallback, lost_messages, wall_s,
 bag, summary), `faults` (one row per injected fault: episode, seed, kind, agent, planned_sim_s, stall_ms, pid,
-injected, sim_s, request_tick, applied_tick, sim_wait_s, clock_wait_s, wall_wait_s, fallback_decisions, reasons,
+injected, sim_s, request_tick, applied_tick, sim_wait_s, wall_wait_s, fallback_decisions, reasons,
 returned_after_s, returned_after_wall_s), config, command and code_revision. The PNG shows each run's makespan change
 with its interval and the per-fault waits.
 """
@@ -194,10 +192,10 @@ _Key = tuple[int, int, int]
 
 
 class _Observer:
-    """The deployment as it runs, seen by the study's own rclpy node (spun on a thread): its sim time (/clock), with
-    the episode it belongs to (a new episode's clock starts again below the last tick), and, per decision, the wall
-    time and /clock tick at which its first request and its applied decision went by. Only the faults' decisions
-    are looked at, but the wall times are not in the bag: they are taken here."""
+    """The deployment as it runs, seen by the study's own rclpy nodes: its sim time (/clock), with the episode it
+    belongs to (a new episode's clock starts again below the last tick), and, per decision, the wall time at which
+    its first request and its applied decision went by (the bag holds no wall time). The clock has a node and a
+    thread of its own, so that the decisions' traffic does not hold it back."""
 
     def __init__(self) -> None:
         import threading
@@ -210,23 +208,27 @@ class _Observer:
         from aope_interfaces_py.qos import CLOCK_QOS, DECISION_QOS, EPISODE_QOS
 
         self.tick, self.episode = -1, 0
-        self.requested: dict[_Key, tuple[float, int]] = {}
-        self.applied: dict[_Key, tuple[float, int]] = {}
+        self.requested: dict[_Key, float] = {}
+        self.applied: dict[_Key, float] = {}
         self._context = Context()
         rclpy.init(context=self._context)
-        self._node = rclpy.create_node("fault_study_observer", context=self._context)
         array_type = codec.message_types()[0]
         topics = Topics("")
-        self._node.create_subscription(Clock, topics.clock, self._on_clock, CLOCK_QOS)
+        clock = rclpy.create_node("fault_study_clock", context=self._context)
+        clock.create_subscription(Clock, topics.clock, self._on_clock, CLOCK_QOS)
+        decisions = rclpy.create_node("fault_study_decisions", context=self._context)
         for agent in AgentId:
-            self._node.create_subscription(array_type, topics.request(agent),
-                                           lambda message: self._on_decision(message, self.requested), DECISION_QOS)
-        self._node.create_subscription(array_type, topics.applied,
-                                       lambda message: self._on_decision(message, self.applied), EPISODE_QOS)
-        self._executor = SingleThreadedExecutor(context=self._context)
-        self._executor.add_node(self._node)
-        self._thread = threading.Thread(target=self._executor.spin, daemon=True)
-        self._thread.start()
+            decisions.create_subscription(array_type, topics.request(agent),
+                                          lambda message: self._on_decision(message, self.requested), DECISION_QOS)
+        decisions.create_subscription(array_type, topics.applied,
+                                      lambda message: self._on_decision(message, self.applied), EPISODE_QOS)
+        self._spinning = []
+        for node in (clock, decisions):
+            executor = SingleThreadedExecutor(context=self._context)
+            executor.add_node(node)
+            thread = threading.Thread(target=executor.spin, daemon=True)
+            thread.start()
+            self._spinning.append((node, executor, thread))
 
     def _on_clock(self, message: Any) -> None:
         tick = message.clock.sec * _TICKS_PER_S + message.clock.nanosec // (1_000_000_000 // _TICKS_PER_S)
@@ -234,27 +236,29 @@ class _Observer:
             self.episode += 1
         self.tick = tick
 
-    def _on_decision(self, message: Any, seen: dict[_Key, tuple[float, int]]) -> None:
+    @staticmethod
+    def _on_decision(message: Any, seen: dict[_Key, float]) -> None:
         data = message.data
         key = (int(data[_HEAD["episode"]]), int(data[_HEAD["agent"]]), int(data[_HEAD["k"]]))
-        seen.setdefault(key, (time.monotonic(), self.tick))  # a re-sent request counts from its first send
+        seen.setdefault(key, time.monotonic())  # a re-sent request counts from its first send
 
     def close(self) -> None:
         import rclpy
 
-        self._executor.shutdown()
-        self._node.destroy_node()
+        for node, executor, thread in self._spinning:
+            executor.shutdown()
+            node.destroy_node()
+            thread.join(5)
         rclpy.try_shutdown(context=self._context)
-        self._thread.join(5)
 
 
 @dataclass
 class _Observed:
-    """What the study saw go by in a run, per decision (episode, agent, k): (wall monotonic s, /clock tick) of its
-    first request and of its applied decision."""
+    """What the study saw go by in a run, per decision (episode, agent, k): the wall (monotonic) time of its first
+    request and of its applied decision."""
 
-    requested: dict[_Key, tuple[float, int]]
-    applied: dict[_Key, tuple[float, int]]
+    requested: dict[_Key, float]
+    applied: dict[_Key, float]
 
 
 def _run_launch(config: FaultStudyConfig, run: _Launch) -> tuple[float, _Observed]:
@@ -269,26 +273,27 @@ def _run_launch(config: FaultStudyConfig, run: _Launch) -> tuple[float, _Observe
                "--quiet"]
     if config.locations:
         command += ["--locations", config.locations]
+    observer = _Observer()  # discovered while the launch starts
     started_s = time.monotonic()
     with (run.directory / "launch.out").open("wb") as output:
         launcher = subprocess.Popen(command, stdout=output, stderr=subprocess.STDOUT)
         try:
-            observed = _inject(run, launcher)
+            _inject(run, launcher, observer)
             code = launcher.wait()
         finally:
+            observer.close()
             if launcher.poll() is None:
                 launcher.send_signal(signal.SIGINT)  # launch stops its nodes
                 launcher.wait(60)
     if code != 0:
         raise RuntimeError(f"fault study: the {run.name} launch exited with code {code} (see "
                            f"{run.directory / 'launch.out'})")
-    return time.monotonic() - started_s, observed
+    return time.monotonic() - started_s, _Observed(observer.requested, observer.applied)
 
 
-def _inject(run: _Launch, launcher: subprocess.Popen[bytes]) -> _Observed:
+def _inject(run: _Launch, launcher: subprocess.Popen[bytes], observer: _Observer) -> None:
     """Follow the launch's sim time (its /clock) and inject each fault once its episode reaches the fault's sim
     time; the sim time it was injected at is the fault's."""
-    clock = _Observer()
     pending = list(run.faults)
     stalled: list[tuple[float, int]] = []  # (when to continue, pid)
     try:
@@ -297,7 +302,7 @@ def _inject(run: _Launch, launcher: subprocess.Popen[bytes]) -> _Observed:
             for due_s, pid in [item for item in stalled if item[0] <= now]:
                 stalled.remove((due_s, pid))
                 _signal(pid, signal.SIGCONT)
-            episode, tick = clock.episode, clock.tick
+            episode, tick = observer.episode, observer.tick
             while pending and (pending[0].episode < episode or (pending[0].episode == episode and tick >= round(
                     pending[0].planned_sim_s * _TICKS_PER_S))):
                 fault = pending.pop(0)
@@ -314,8 +319,6 @@ def _inject(run: _Launch, launcher: subprocess.Popen[bytes]) -> _Observed:
     finally:
         for _, pid in stalled:
             _signal(pid, signal.SIGCONT)
-        clock.close()
-    return _Observed(clock.requested, clock.applied)
 
 
 def _signal(pid: int, signum: signal.Signals) -> bool:
@@ -342,8 +345,8 @@ def _applied_rows(bag: Path) -> dict[tuple[int, int], list[tuple[int, int, int, 
 
 def _fault_reading(fault: _Fault, rows: list[tuple[int, int, int, str]], observed: _Observed) -> dict[str, Any]:
     """One fault's cost: from the bag, the first of the agent's decisions after the fault's sim time and the
-    fallbacks from then on until the agent answered itself again; from what the study saw go by, the wall and /clock
-    time that decision waited and the wall time until the agent's own answer."""
+    fallbacks from then on until the agent answered itself again; from what the study saw go by, the wall time that
+    decision waited and the wall time until the agent's own answer."""
     fault_tick = round((fault.sim_s or 0.0) * _TICKS_PER_S)
     after = [row for row in rows if row[1] > fault_tick]  # one at the fault's tick may have been answered before it
     if not after:
@@ -362,12 +365,11 @@ def _fault_reading(fault: _Fault, rows: list[tuple[int, int, int, str]], observe
     seen = requested is not None and applied is not None
     own = None if returned is None else observed.applied.get((fault.episode, agent, returned[0]))
     return {"request_tick": first[1], "applied_tick": first[2], "sim_wait_s": (first[2] - first[1]) / _TICKS_PER_S,
-            "clock_wait_s": (applied[1] - first[1]) / _TICKS_PER_S if seen else None,  # type: ignore[index]
-            "wall_wait_s": round(applied[0] - requested[0], 4) if seen else None,  # type: ignore[index]
+            "wall_wait_s": round(applied - requested, 4) if seen else None,  # type: ignore[operator]
             "fallback_decisions": len(fallbacks), "reasons": {r: fallbacks.count(r) for r in sorted(set(fallbacks))},
             "returned_after_s": None if returned is None else (returned[2] - fault_tick) / _TICKS_PER_S,
             "returned_after_wall_s": None if own is None or fault.injected_s is None else round(
-                own[0] - fault.injected_s, 4)}
+                own - fault.injected_s, 4)}
 
 
 def _report(run: _Launch, headless: np.ndarray, wall_s: float) -> dict[str, Any]:
