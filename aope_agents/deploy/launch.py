@@ -36,8 +36,9 @@ with the policy it had (a live swap included), the simulator sends it its pendin
 itself; a recorder continues the bag with a file of its own (what no recorder ran for is reported lost). The
 simulator is never restarted; another node's end stops the deployment (below) once it has no restart left, but
 with --fallback an agent's does not: the simulator's fallback answers that agent's decisions from then on, at once
-as a lost agent's (launch tells it in the run directory's ended_agents.json), said in one line (`launch: aope-pc killed by SIGKILL (log …): the simulator's fallback answers its decisions from now on`)
-and listed in the summary's `left_to_fallback`.
+as a lost agent's (launch tells it in the run directory's ended_agents.json), said in one line (`launch: aope-pc
+killed by SIGKILL (log …): the simulator's fallback answers its decisions from now on`) and listed in the summary's
+`left_to_fallback`.
 
 A node ended by a signal (SIGKILL) cannot remove its Fast DDS shared-memory files: the supervisor, which notes
 each node's files by its PID while it runs, removes them (aope_agents.deploy.shm).
@@ -54,9 +55,9 @@ Exit codes: 0 success; 1 an agent node (without --fallback) or the standalone re
 no restart left, a node could not be started, or episodes are missing; a failed simulator's own code passes
 through: 2 bad configuration, 3 agents missing at start, 4 agent lost mid-episode, 5 the composed recorder
 failed, 6 the composed recording lost a message or an episode end, 7 a second simulator in the deployment
-(aope_sim_node.ros.node, aope_sim_node.recording.composed); 2 also for bad arguments; 8 a node (the simulator too) was ended by a signal
-that launch did not send, said in one line (`launch: aope-sim killed by SIGKILL`); 130/143 stopped by
-SIGINT/SIGTERM (without --serve).
+(aope_sim_node.ros.node, aope_sim_node.recording.composed); 2 also for bad arguments; 8 a node (the simulator
+too) was ended by a signal that launch did not send, said in one line (`launch: aope-sim killed by SIGKILL`);
+130/143 stopped by SIGINT/SIGTERM (without --serve).
 """
 
 from __future__ import annotations
@@ -115,10 +116,10 @@ _PROGRESS_EVERY_S = 5.0
 """A running episode's sim time is shown (stderr) after every so many wall seconds of it: paced and slow episodes
 only, a fast lockstep one has ended long before."""
 _SLOW_START_S = 2.0
+"""Without a first request this long after the launch, launch says once what the simulator still waits for."""
 _SHM_NOTE_EVERY_S = 1.0
 """How often the nodes' shared-memory files are noted (a node makes them at its start, and maps a port more for
 each participant it sends to)."""
-"""Without a first request this long after the launch, launch says once what the simulator still waits for."""
 _LOG_STAMP = re.compile(r"^\[(\w+)\] \[[0-9.]+\] ")
 """The level and wall-clock stamp that start each line of a node's ROS log."""
 _NODE_PACKAGES = ("aope_interfaces_py", "aope_sim_node", "aope_agents")
@@ -381,7 +382,7 @@ class Deployment:
             self.cleaned_up(p)
         if self._server is not None:
             self._server.close()
-        self.shm.remove_unused_ports()  # those a killed node had mapped, once no one maps them
+        self.shm.remove_unused_ports()  # after a kill: the ports no one maps now
         return needed_more
 
 

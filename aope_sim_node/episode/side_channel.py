@@ -1,5 +1,5 @@
-"""The simulator node's side channel to the launcher, without ROS: two files in the run directory that launch.sh
-reads while the node runs (aope_agents.deploy.launch), written and read only here.
+"""The simulator node's side channel to the launcher, without ROS: files in the run directory that launch.sh reads
+while the node runs (aope_agents.deploy.launch), and one it writes, written and read only here.
 
 - results.jsonl (`results_path`): one JSON line per ended episode, appended once the episode is reported —
   episode_result's fields (the EpisodeEnd's, the episode uid, wall and CPU seconds, the refused, duplicate and
