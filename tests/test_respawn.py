@@ -48,7 +48,7 @@ SWAPPED = "random:2"
 
 class _Launch:
     """A launcher whose output goes to a file the test reads while it runs, and the nodes the test kills (their
-    shared-memory files removed afterwards: a SIGKILLed process cannot)."""
+    shared-memory files, which the supervisor removes, are removed at the close too, should a test fail first)."""
 
     def __init__(self, tmp_path: Path, env: dict[str, str], *options: str) -> None:
         self.run_dir = tmp_path / "run"
