@@ -55,6 +55,7 @@ import numpy as np
 from aope_agents.deploy.forkserver import launched_nodes, process_name
 from aope_agents.deploy.launch import RUNS_DIR
 from aope_agents.policies.errors import PolicyError
+from aope_agents.policies.registry import resolve
 from aope_agents.rollout.headless import seed_range
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
@@ -409,6 +410,8 @@ def _plot(result: dict[str, Any], out: str) -> None:
     for kind, colour in ((KILL, "tab:red"), (STALL, "tab:orange")):
         rows = [row for row in measured if row["kind"] == kind]
         rows = [row for row in rows if row["returned_after_wall_s"] is not None]
+        if not rows:
+            continue
         waits.scatter([row["sim_s"] for row in rows], [row["returned_after_wall_s"] for row in rows], label=kind,
                       color=colour, s=14)
     waits.set_xlabel("fault's sim time in its episode (s)")
@@ -424,6 +427,7 @@ def _plot(result: dict[str, Any], out: str) -> None:
 
 def _run(config: FaultStudyConfig, argv: list[str]) -> int:
     orders = config.load_orders()
+    resolve(config.policy, orders)  # the policy exists and fits before anything runs
     seeds = config.seeds
     print(f"orders {orders.name} (sha256 {orders.sha256[:12]}), seeds {seeds[0]}..{seeds[-1]}, policy {config.policy},"
           f" faults {config.faults}, real-time factor {config.real_time_factor:g}", flush=True)
