@@ -54,6 +54,7 @@ import numpy as np
 
 from aope_agents.deploy.forkserver import launched_nodes, process_name
 from aope_agents.deploy.launch import RUNS_DIR
+from aope_agents.deploy.shm import mapped_ports, remove_unused_ports
 from aope_agents.policies.errors import PolicyError
 from aope_agents.policies.registry import resolve
 from aope_agents.rollout.headless import seed_range
@@ -282,10 +283,13 @@ def _run_launch(config: FaultStudyConfig, run: _Launch) -> tuple[float, _Observe
             _inject(run, launcher, observer)
             code = launcher.wait()
         finally:
-            observer.close()
             if launcher.poll() is None:
                 launcher.send_signal(signal.SIGINT)  # launch stops its nodes
                 launcher.wait(60)
+            # the ports of the deployment's killed nodes, which launch left as this observer still mapped them
+            ports = mapped_ports(os.getpid())
+            observer.close()
+            remove_unused_ports(ports)
     if code != 0:
         raise RuntimeError(f"fault study: the {run.name} launch exited with code {code} (see "
                            f"{run.directory / 'launch.out'})")
