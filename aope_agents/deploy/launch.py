@@ -34,7 +34,14 @@ times each, after a backoff, with one line each time (`launch: aope-pc killed by
 0.5 s (restart 1 of 3)`) and an entry of the summary's `restarts` (aope_agents.deploy.respawn): an agent answers
 with the policy it had (a live swap included), the simulator sends it its pending request again once it announces
 itself; a recorder continues the bag with a file of its own (what no recorder ran for is reported lost). The
-simulator is never restarted; another node's end stops the deployment (below) once it has no restart left.
+simulator is never restarted; another node's end stops the deployment (below) once it has no restart left, but
+with --fallback an agent's does not: the simulator's fallback answers that agent's decisions from then on, at once
+as a lost agent's (launch tells it in the run directory's ended_agents.json), said in one line (`launch: aope-pc
+killed by SIGKILL (log …): the simulator's fallback answers its decisions from now on`) and listed in the summary's
+`left_to_fallback`.
+
+A node ended by a signal (SIGKILL) cannot remove its Fast DDS shared-memory files: the supervisor, which notes
+each node's files by its PID while it runs, removes them (aope_agents.deploy.shm).
 
 On success, on Ctrl-C/SIGTERM and as soon as any node exits before the end (its reason, the last error line of
 its log, is printed), every process gets SIGINT, then SIGTERM after --grace-s, so that rclpy shuts down cleanly
@@ -44,13 +51,13 @@ on stderr, the running episode's sim time after every 5 wall seconds of it (pace
 has the `episodes` list of evaluate.sh --json plus the ROS figures (start-up: launch to first request; shut-down:
 last episode end to every process stopped; episode wall times, round-trip latencies).
 
-Exit codes: 0 success; 1 an agent node (or the standalone recorder) exited before the end, a node could not
-be started, or episodes are missing; a failed simulator's own code passes through: 2 bad configuration, 3 agents
-missing at start, 4 agent lost mid-episode, 5 the composed recorder failed, 6 the composed recording lost a
-message or an episode end, 7 a second simulator in the deployment (aope_sim_node.ros.node,
-aope_sim_node.recording.composed); 2 also for bad arguments; 8 a node (the simulator too) was ended by a signal
-that launch did not send, said in one line (`launch: aope-sim killed by SIGKILL`); 130/143 stopped by
-SIGINT/SIGTERM (without --serve).
+Exit codes: 0 success; 1 an agent node (without --fallback) or the standalone recorder exited before the end with
+no restart left, a node could not be started, or episodes are missing; a failed simulator's own code passes
+through: 2 bad configuration, 3 agents missing at start, 4 agent lost mid-episode, 5 the composed recorder
+failed, 6 the composed recording lost a message or an episode end, 7 a second simulator in the deployment
+(aope_sim_node.ros.node, aope_sim_node.recording.composed); 2 also for bad arguments; 8 a node (the simulator
+too) was ended by a signal that launch did not send, said in one line (`launch: aope-sim killed by SIGKILL`);
+130/143 stopped by SIGINT/SIGTERM (without --serve).
 """
 
 from __future__ import annotations
@@ -78,7 +85,8 @@ from aope_agents.policies.schedule import parse_swaps, with_swaps
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
 from aope_interfaces_py.topics import AOPE_NAMESPACE, RECORDER_NODE, SIM_NODE, agent_node_name, normalize_instance
 from aope_sim_node.episode.fallback import Fallback, fallback_parameter
-from aope_sim_node.episode.side_channel import PROGRESS_FILE, RESULTS_FILE, ResultsFollower, read_progress
+from aope_sim_node.episode.side_channel import (ENDED_AGENTS_FILE, PROGRESS_FILE, RESULTS_FILE, ResultsFollower,
+                                                read_progress, write_ended_agents)
 from aope_interfaces_py.param_fields import ConfigError
 from aope_sim_node.ros.config import ANNOUNCED_POLICY, SimConfig
 from aope_sim_node.sim.contract import EpisodeEnd, episode_json, episode_line, episode_seeds
@@ -88,6 +96,7 @@ from aope_interfaces_py.provenance import provenance
 from aope_interfaces_py.files import write_json_atomic
 from aope_agents.deploy.forkserver import ForkServer, ForkServerError, NodeProcess, process_name
 from aope_agents.deploy.respawn import Respawns, policy_file
+from aope_agents.deploy.shm import NodeShm
 
 __all__ = ["EXIT_NODE_KILLED", "LAUNCH_FRAMEWORK", "LaunchConfig", "Deployment", "failure_reason", "main"]
 
@@ -108,6 +117,9 @@ _PROGRESS_EVERY_S = 5.0
 only, a fast lockstep one has ended long before."""
 _SLOW_START_S = 2.0
 """Without a first request this long after the launch, launch says once what the simulator still waits for."""
+_SHM_NOTE_EVERY_S = 1.0
+"""How often the nodes' shared-memory files are noted (a node makes them at its start, and maps a port more for
+each participant it sends to)."""
 _LOG_STAMP = re.compile(r"^\[(\w+)\] \[[0-9.]+\] ")
 """The level and wall-clock stamp that start each line of a node's ROS log."""
 _NODE_PACKAGES = ("aope_interfaces_py", "aope_sim_node", "aope_agents")
@@ -177,7 +189,8 @@ class LaunchConfig(OrdersConfig):
     respawn: int = option(0, help="restart an agent node, or the standalone recorder, that ends before the end, up "
                                   "to N times each, after a backoff (0.5 s, doubling up to 4 s): an agent with the "
                                   "policy it had (a live swap included), a recorder with a new file in the same bag "
-                                  "(aope_agents.deploy.respawn); 0: any node's end stops the deployment")
+                                  "(aope_agents.deploy.respawn); 0: any node's end stops the deployment (with "
+                                  "--fallback an agent's does not: the fallback answers for it)")
 
     def __post_init__(self) -> None:
         if self.episodes < (0 if self.serve else 1):
@@ -248,6 +261,7 @@ class Deployment:
         self.policy_label = policy_label
         self.results_path = run_dir / RESULTS_FILE
         self.progress_path = run_dir / PROGRESS_FILE
+        self.ended_agents_path = run_dir / ENDED_AGENTS_FILE
         self.processes: list[_Process] = []
         self.env = dict(os.environ if env is None else env)
         self.env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -256,6 +270,8 @@ class Deployment:
             self.env.setdefault(name, "1")
         self.namespace = f"{normalize_instance(config.instance)}/{AOPE_NAMESPACE}"
         self.standalone_recorder = bool(config.record) and config.recorder == "standalone"
+        self.shm = NodeShm()
+        """the nodes' Fast DDS files, removed where a killed node left them (aope_agents.deploy.shm)"""
         self._server: ForkServer | None = None
 
     def _ros_args(self, parameters: dict[str, Any]) -> list[str]:
@@ -287,6 +303,7 @@ class Deployment:
         """Start node `name` again, once more restarted, with its parameters; an agent with the policy it had."""
         ended = self.process(name)
         self.processes.remove(ended)
+        self.cleaned_up(ended)
         parameters = dict(ended.parameters)
         kept = policy_file(self.run_dir, name)
         if "policy_path" in parameters and kept.is_file():
@@ -309,10 +326,30 @@ class Deployment:
             **orders, "t_ofs": config.t_ofs, **config.sim_parameters(),
             "wait_for_recorder": bool(config.record), "trace_dir": config.trace,
             "results_path": str(self.results_path), "progress_path": str(self.progress_path),
-            "policy_label": self.policy_label, "fallback": self.fallback})
+            "policy_label": self.policy_label, "fallback": self.fallback,
+            "ended_agents_path": str(self.ended_agents_path) if self.fallback else None})
+
+    def leave_to_fallback(self, respawns: Respawns, process: _Process, reason: str, now_s: float) -> str:
+        """Agent node `process` ended for good: the simulator is told (its fallback answers that agent's decisions at
+        once, as a lost agent's); the line that says so."""
+        line = respawns.leave_to_fallback(process.name, reason, now_s)
+        roles = {agent_node_name(agent): AGENT_NAMES[agent] for agent in AgentId}
+        write_ended_agents(self.ended_agents_path, [roles[name] for name in respawns.left])
+        return line
 
     def process(self, name: str) -> _Process:
         return next(p for p in self.processes if p.name == name)
+
+    def note_shm(self) -> None:
+        """Note the shared-memory files of the running nodes (NodeShm.note: a killed node's are known only so)."""
+        self.shm.note([p.handle.pid for p in self.processes if p.handle.poll() is None])
+
+    def cleaned_up(self, process: _Process) -> None:
+        """`process` has ended: a signal's end (SIGKILL) left its participant segments behind, which go now."""
+        if process.handle.wait() < 0:
+            self.shm.remove_owned(process.handle.pid)
+        else:
+            self.shm.forget(process.handle.pid)
 
     def wait_for_exit(self, processes: list[_Process], timeout_s: float) -> None:
         """Until one of `processes` exits or `timeout_s` passes."""
@@ -345,9 +382,10 @@ class Deployment:
                 while time.monotonic() < deadline and any(p.handle.poll() is None for p in running):
                     self.wait_for_exit(running, deadline - time.monotonic())
         for p in self.processes:
-            p.handle.wait()
+            self.cleaned_up(p)
         if self._server is not None:
             self._server.close()
+        self.shm.remove_unused_ports()  # after a kill: the ports no one maps now
         return needed_more
 
 
@@ -449,6 +487,7 @@ def _summary(config: LaunchConfig, argv: list[str], run_dir: Path, run_id: int, 
         "run_dir": str(run_dir),
         "episodes": [episode_json(EpisodeEnd(r["seed"], r["t_end"], r["decisions"])) for r in results],
         "restarts": respawns.summary(),
+        "left_to_fallback": respawns.left_summary(),
         "ros": {
             "startup_s": results[0]["first_request_monotonic_s"] - launched_s if results else None,
             "shutdown_s": stopped_s - results[-1]["ended_monotonic_s"] if results else None,
@@ -561,6 +600,7 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
     reader = ResultsFollower(deployment.results_path)
     progress = _Progress(deployment.progress_path, config)
     respawns = Respawns(config.respawn, launched_s)
+    shm_noted_s = 0.0
     previous = {s: signal.signal(s, _raise_stop) for s in (signal.SIGINT, signal.SIGTERM)}
     code = 0
     try:
@@ -574,13 +614,18 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
             if not config.quiet and (line := progress.line(len(reader.results))):
                 print(line, file=sys.stderr, flush=True)
             startup.check()
+            if time.monotonic() >= shm_noted_s + _SHM_NOTE_EVERY_S:
+                deployment.note_shm()
+                shm_noted_s = time.monotonic()
             failed = deployment.first_failure(respawns)
             if failed is not None:
                 reason, code = _end_reason(failed)
-                restarting = respawns.schedule(failed.name, failed.handle.returncode, failed.handle.lost, reason,
-                                               time.monotonic())
-                print(restarting or reason, file=sys.stderr, flush=True)
-                if restarting is None:
+                now_s = time.monotonic()
+                line = respawns.schedule(failed.name, failed.handle.returncode, failed.handle.lost, reason, now_s)
+                if line is None and fallback is not None and failed.name != RECORDER_NODE:
+                    line = deployment.leave_to_fallback(respawns, failed, reason, now_s)
+                print(line or reason, file=sys.stderr, flush=True)
+                if line is None:
                     break
                 code = 0
             for name in respawns.due(time.monotonic()):
