@@ -55,8 +55,11 @@ def test_a_tiny_fault_study_reports_what_its_bags_hold(tmp_path: Path) -> None:
     assert png.stat().st_size > 0
     headless = [end.makespan_s for end in evaluate(load_orders("LM"), "first-valid", [1, 2], jobs=1, progress=False)]
     assert result["headless"]["makespans_s"] == headless
-    assert result["control"]["makespans_s"] == headless  # no fault, no fallback: the headless episodes
-    assert sum(result["control"]["fallbacks"].values()) == 0 and result["control"]["change_pct"] == 0.0
+    # no fault, no fallback; under --fallback a paced episode's sim time runs on during every round trip, so the
+    # control shows what pacing alone costs against the lockstep (headless) episodes
+    assert sum(result["control"]["fallbacks"].values()) == 0 and len(result["control"]["makespans_s"]) == 2
+    assert result["control"]["change_pct"] == pytest.approx(
+        100 * (np.mean(result["control"]["makespans_s"]) / np.mean(headless) - 1))
     faults = result["faults"]
     assert len(faults) <= 2 * len(parse_faults("kill:1,stall:600"))
     kills = [fault for fault in faults if fault["kind"] == "kill"]
