@@ -35,6 +35,7 @@ from rosbags.typesys import Stores, get_typestore
 from aope_agents.policies.registry import resolve_agent
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import AgentId
+from aope_interfaces_py.health import HEALTH_PERIOD_S
 from aope_interfaces_py.topics import Topics
 from aope_sim_node.recording.bag_episodes import read_episodes
 from aope_sim_node.recording.bag_reader import bag_files, read_mcap
@@ -124,6 +125,11 @@ def _table(text: str) -> dict[str, dict[str, str]]:
     return table
 
 
+def _pc_decisions(env: dict[str, str]) -> int:
+    """The decisions PC has answered, by its last health report."""
+    return int(_table(ctl(env, "status").stdout)["/aope/pc"]["DECISIONS"])
+
+
 def test_a_killed_agent_is_respawned_with_its_swapped_policy_and_status_shows_it(tmp_path: Path) -> None:
     bag, summary = tmp_path / "bag", tmp_path / "summary.json"
     swapped_id = resolve_agent(SWAPPED, AgentId.PC, load_orders("LM")).policy_id
@@ -170,12 +176,18 @@ def test_under_fallback_a_killed_agent_is_respawned_and_answers_with_its_swapped
     """The issue's Done-when: PC SIGKILLed mid-episode under --respawn 3 --fallback best, a live swap before."""
     bag, summary = tmp_path / "bag", tmp_path / "summary.json"
     swapped_id = resolve_agent(SWAPPED, AgentId.PC, load_orders("LM")).policy_id
-    # paced: the LM episode takes ~10 s of wall time, for the swap, the kill and the status to land in it
-    with _launch(tmp_path, "--episodes", "1", "--real-time-factor", "500", "--respawn", "3", "--fallback", "best",
+    # paced: the LM episode takes ~15 s of wall time, for the swap, its first answers, the kill and the status to
+    # land in it
+    with _launch(tmp_path, "--episodes", "1", "--real-time-factor", "200", "--respawn", "3", "--fallback", "best",
                  "--record", str(bag), "--summary", str(summary)) as (launch, env):
         launch.wait_for_first_request()
         swap = ctl(env, "param", "set", "pc", "policy", SWAPPED)
         assert swap.returncode == 0, swap.stderr
+        # kill only once PC has answered under the swap: a report taken a health period after it, then a later
+        # one with more decisions (killed at once, PC could lose the swap's first answer to the kill)
+        time.sleep(HEALTH_PERIOD_S + 0.2)
+        swapped_at = _pc_decisions(env)
+        wait_for(lambda: _pc_decisions(env) > swapped_at, 30, "a PC answer under the swapped policy")
         launch.kill("aope-pc")
         wait_for(lambda: "restart 1 of 3" in launch.output(), 30, "the restart line")
         wait_for(lambda: launch.running("aope-pc"), 30, "the respawned PC")
