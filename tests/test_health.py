@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from aope_agents.deploy.respawn import Respawns
+from aope_agents.deploy.respawn import RESPAWN_STABLE_S, Respawns
 from aope_interfaces_py.agents import AgentId
 from aope_interfaces_py.diagnostics import Level, diagnostic_array, read_statuses
 from aope_interfaces_py.health import HEALTH_KEYS, LatencyWindow, NodeHealth
@@ -100,6 +100,19 @@ def test_restarts_back_off_and_stop_at_their_limit() -> None:
     assert respawns.schedule("fr", EXIT_CONFIG, False, "bad parameter", 0.0) is None  # it would fail again
     assert respawns.schedule("fr", 1, True, "the fork server ended", 0.0) is None  # nothing left to start it
     assert [(r["node"], r["restart"], r["at_s"]) for r in respawns.summary()][:2] == [("pc", 1, 10.0), ("pc", 2, 11.0)]
+
+
+def test_the_backoff_starts_again_once_a_node_ran_for_a_while() -> None:
+    respawns = Respawns(limit=5, launched_s=0.0)
+
+    def restart_in(now_s: float) -> str:
+        line = respawns.schedule("pr1", -9, False, "killed", now_s)
+        assert line is not None and respawns.due(now_s + 10.0) == ["pr1"]
+        return line.split("restarting it in ")[1].split(" s ")[0]
+
+    assert [restart_in(t) for t in (0.0, 11.0, 22.0)] == ["0.5", "1", "2"]  # each soon after its restart
+    assert restart_in(32.0 + RESPAWN_STABLE_S) == "0.5"  # up RESPAWN_STABLE_S since its last restart
+    assert restart_in(43.0 + RESPAWN_STABLE_S) == "1" and respawns.counts["pr1"] == 5  # the limit counts them all
 
 
 @pytest.mark.parametrize("cut", [0.5, 0.0])

@@ -1,13 +1,14 @@
 """launch.sh --respawn N: which ended nodes the supervisor restarts, when, and what it tells (no ROS import).
 
 An agent node or the standalone recorder that ends before the deployment's end, whatever its exit code but a bad
-configuration's (the same start would fail again) or the fork server's loss (nothing left to start it), is
-restarted up to N times per node, after a backoff of RESPAWN_BACKOFF_S doubling with each restart of that node up
-to RESPAWN_BACKOFF_MAX_S; each restart is one line on stderr and an entry of the summary's `restarts`. The
-restarted node gets `restarts:=<its count>` (its health reports it; a recorder with restarts > 0 continues the bag,
-recording.recovery) and, for an agent, the policy it had when it ended: the spec it keeps in its policy file
-(parameter policy_path, rewritten at every change), so that a live swap survives. The simulator is never
-restarted: its end ends the launch.
+configuration's (the same start would fail again) or the fork server's loss (nothing left to start it), is restarted
+up to N times per node, after a backoff of RESPAWN_BACKOFF_S doubling with each restart of that node up to
+RESPAWN_BACKOFF_MAX_S, back to RESPAWN_BACKOFF_S once the node ran RESPAWN_STABLE_S since its last restart (a node
+that fails now and then is not made to wait like one that fails again at once); each restart is one line on stderr
+and an entry of the summary's `restarts`. The restarted node gets `restarts:=<its count>` (its health reports it; a
+recorder with restarts > 0 continues the bag, recording.recovery) and, for an agent, the policy it had when it
+ended: the spec it keeps in its policy file (parameter policy_path, rewritten at every change), so that a live swap
+survives. The simulator is never restarted: its end ends the launch.
 
 With --fallback an agent node that ended and is not restarted (no restart left, or none asked for) leaves the
 launch running: the simulator's fallback answers its decisions from then on, at once, as a lost agent's (launch
@@ -22,10 +23,11 @@ from pathlib import Path
 
 from aope_interfaces_py.param_fields import EXIT_CONFIG
 
-__all__ = ["RESPAWN_BACKOFF_MAX_S", "RESPAWN_BACKOFF_S", "Respawns", "policy_file"]
+__all__ = ["RESPAWN_BACKOFF_MAX_S", "RESPAWN_BACKOFF_S", "RESPAWN_STABLE_S", "Respawns", "policy_file"]
 
 RESPAWN_BACKOFF_S = 0.5
 RESPAWN_BACKOFF_MAX_S = 4.0
+RESPAWN_STABLE_S = 30.0
 
 
 def policy_file(run_dir: Path, name: str) -> Path:
@@ -49,6 +51,10 @@ class Respawns:
         self.limit = limit
         self.launched_s = launched_s
         self.counts: dict[str, int] = {}
+        self._backoffs: dict[str, int] = {}
+        """the doublings of each node's next backoff: its restarts since it last ran RESPAWN_STABLE_S"""
+        self._restarted_s: dict[str, float] = {}
+        """when each node's last restart was due"""
         self._due: dict[str, float] = {}
         self._done: list[_Restart] = []
         self._left: dict[str, _Restart] = {}
@@ -74,9 +80,12 @@ class Respawns:
         count = self.counts.get(name, 0)
         if count >= self.limit or lost or code == EXIT_CONFIG:
             return None
-        delay_s = min(RESPAWN_BACKOFF_S * 2**count, RESPAWN_BACKOFF_MAX_S)
+        if now_s - self._restarted_s.get(name, -float("inf")) >= RESPAWN_STABLE_S:
+            self._backoffs[name] = 0
+        delay_s = min(RESPAWN_BACKOFF_S * 2 ** self._backoffs[name], RESPAWN_BACKOFF_MAX_S)
+        self._backoffs[name] += 1
         self.counts[name] = count + 1
-        self._due[name] = now_s + delay_s
+        self._due[name] = self._restarted_s[name] = now_s + delay_s
         self._done.append(_Restart(name, count + 1, reason, now_s - self.launched_s))
         return f"{reason}: restarting it in {delay_s:g} s (restart {count + 1} of {self.limit})"
 
