@@ -6,6 +6,7 @@ are there."""
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Protocol
 
 from aope_interfaces_py.agents import AGENT_NAMES, AgentId
@@ -24,26 +25,25 @@ class Log(Protocol):
     def warn(self, message: str) -> object: ...
 
 
+@dataclass(eq=False)
 class StartupHandshake:
     """The announcements the simulator has, and whether it may start."""
 
-    def __init__(self, topics: Topics, orders: OrderSet, n_actions: tuple[int, ...], wait_for_recorder: bool,
-                 recorder_timeout_s: float, log: Log) -> None:
-        self.topics = topics
-        self.orders = orders
-        self.n_actions = n_actions
-        self.wait_for_recorder = wait_for_recorder
-        self.recorder_timeout_s = recorder_timeout_s
-        self.log = log
-        self.policies: dict[AgentId, PolicyInfoMsg] = {}
-        """The accepted announcement of each agent."""
-        self.refused: dict[AgentId, str] = {}
-        """Why an agent's latest announcement was not accepted (shown if the start-up wait fails)."""
-        self.ready_recorders: dict[int, str] = {}
-        """pid → node of the recorders whose ready announcement arrived."""
-        self.recorder_wait_s: float | None = None
-        """When the agents were there and a recorder known to be running was not ready yet."""
-        self._recorder_wait_over = False
+    topics: Topics
+    orders: OrderSet
+    n_actions: tuple[int, ...]
+    wait_for_recorder: bool
+    recorder_timeout_s: float
+    log: Log
+    policies: dict[AgentId, PolicyInfoMsg] = field(default_factory=dict, init=False)
+    """The accepted announcement of each agent."""
+    refused: dict[AgentId, str] = field(default_factory=dict, init=False)
+    """Why an agent's latest announcement was not accepted (shown if the start-up wait fails)."""
+    ready_recorders: dict[int, str] = field(default_factory=dict, init=False)
+    """pid → node of the recorders whose ready announcement arrived."""
+    recorder_wait_s: float | None = field(default=None, init=False)
+    """When the agents were there and a recorder known to be running was not ready yet."""
+    _recorder_wait_over: bool = field(default=False, init=False)
 
     def announcement_problem(self, agent: AgentId, info: PolicyInfoMsg) -> str:
         """Why `info`, received on `agent`'s topic, does not fit this simulator ('' when it does)."""
