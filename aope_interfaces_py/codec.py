@@ -1,4 +1,4 @@
-"""The one AOPE wire format: our messages as labelled std_msgs/msg/Float64MultiArray (wire version 3).
+"""The one AOPE wire format: our messages as labelled std_msgs/msg/Float64MultiArray (wire version 4).
 
 No new message types can be generated here (no rosidl generator), so every AOPE message is a
 `std_msgs/msg/Float64MultiArray` whose layout describes it; only `/clock` is a rosgraph_msgs/msg/Clock.
@@ -25,7 +25,8 @@ carry k, agent, conveyor (PC: 0..2, else NO_CONVEYOR) and frame. Fields per kind
 
   decision_request  run episode seed k agent conveyor frame attempt observation mask [rule_features]
   action            run episode seed k agent action log_prob policy=
-  decision_applied  run episode seed k agent conveyor frame action log_prob global_state policy= fallback=
+  decision_applied  run episode seed k agent conveyor frame applied_frame action log_prob global_state policy=
+                    fallback=
   episode_start     run episode seed t_ofs n_ship n_type n_items n_orders orders= orders_sha256=
                     sim_version= backend= policies.FR= policies.PC= policies.PR1= policies.PR2=
   episode_end       run episode seed t_end makespan_s decisions.{FR,PC,PR1,PR2}
@@ -44,6 +45,8 @@ carry k, agent, conveyor (PC: 0..2, else NO_CONVEYOR) and frame. Fields per kind
 `decision_applied.fallback` is `none` for an agent's answer, else why the simulator answered the decision itself
 with its fallback policy (FALLBACK_REASONS: the answer missed the deadline, the agent is lost, or its answer was
 rejected); such a decision's log_prob is 0 (no learner's). Versions 1 and 2 decode with `fallback=none`.
+`decision_applied.applied_frame` is the tick the simulator applied the action at: `frame` in lockstep, later when sim
+time ran on while the answer was late (--fallback in a paced run). Versions 1 to 3 decode with `applied_frame=frame`.
 `run_episodes_done` is the simulator's word that the last of a request's episodes ended (`bag` = the closed bag
 of the request with the composed recorder's split_requests, else `-`). `attempt` counts re-sends of one request (0 = first send); `change` counts an agent's policy announcements
 (0 = the first), `k_from` is the first k the announced policy answers. `ready` is a latched announcement of
@@ -127,9 +130,9 @@ __all__ = [
     "values_of",
 ]
 
-WIRE_VERSION = 3
+WIRE_VERSION = 4
 """Bumped on any change of fields or their meaning (2: the run id in policy_info, node_info; 3: the fallback of
-decision_applied); decoders read the READABLE_WIRE_VERSIONS and refuse every other one. A count map added as a message's last field
+decision_applied; 4: its applied_frame); decoders read the READABLE_WIRE_VERSIONS and refuse every other one. A count map added as a message's last field
 (episode_end.received) keeps the version: where it is absent, it decodes as empty."""
 
 REJECT_REASONS: tuple[str, ...] = ("malformed", "unknown", "stale", "out_of_range", "masked", "nan")
@@ -142,10 +145,11 @@ FALLBACK_REASONS: tuple[str, ...] = ("deadline", "lost", "rejected")
 the agent lost (no answer for agent_lost_timeout_s), or the agent's answer was rejected."""
 
 _MAX_EXACT_INT = 2**53
-READABLE_WIRE_VERSIONS = (1, 2, 3)
+READABLE_WIRE_VERSIONS = (1, 2, 3, 4)
 """What decoders read: version 1 (recordings made before the run id joined policy_info) with run = 0, the run id
-every deployment had then, and versions 1 and 2 of decision_applied with fallback = FALLBACK_NONE; every other kind
-kept its layout."""
+every deployment had then; versions 1 and 2 of decision_applied with fallback = FALLBACK_NONE, and versions 1 to 3
+with applied_frame = frame (every decision was applied at its request's tick then); every other kind kept its
+layout."""
 _VERSION_LABEL = "wire_version"
 _KIND_KEY = "msg"
 
@@ -404,6 +408,9 @@ class DecisionAppliedMsg(_DecisionMessage):
 
     KIND: ClassVar[str] = "decision_applied"
 
+    applied_frame: int
+    """The tick the simulator applied the action at (>= frame): frame in lockstep; later when sim time ran on while
+    the answer was late (--fallback in a paced run), by the time the unit waited for it."""
     action: int
     log_prob: float
     global_state: np.ndarray = field(repr=False)
@@ -415,6 +422,7 @@ class DecisionAppliedMsg(_DecisionMessage):
     def __post_init__(self) -> None:
         kind = self.KIND
         self._check_decision()
+        self._set("applied_frame", _int_field(self.applied_frame, kind, "applied_frame", self.frame))
         self._set("action", _int_field(self.action, kind, "action", 0))
         self._set("log_prob", _float_field(self.log_prob, kind, "log_prob"))
         self._set("global_state", _array_field(self.global_state, kind, "global_state"))
@@ -771,18 +779,34 @@ def _decode_array(array_message: _Array, expected: type[M] | None) -> Any:
 
 
 def _from_older_version(array_message: _Array, kind: str) -> _Array:
-    """A version-1 or -2 message in the current layout (READABLE_WIRE_VERSIONS)."""
-    data = array_message.data.copy()
-    data[0] = WIRE_VERSION
+    """A version-1, -2 or -3 message in the current layout (READABLE_WIRE_VERSIONS)."""
+    version = array_message.data[0]
+    upgraded = _Array(array_message.entries, array_message.data_offset, array_message.data.copy())
+    upgraded.data[0] = WIRE_VERSION
+    if kind == DecisionAppliedMsg.KIND:
+        if version < 3:  # no fallback before version 3: every applied answer was the agent's
+            upgraded = _Array((*upgraded.entries, (f"fallback={FALLBACK_NONE}", 0, upgraded.data.size)),
+                              upgraded.data_offset, upgraded.data)
+        # no sim time ran on for a late answer before version 4: each decision was applied at its request's tick
+        return _with_number(upgraded, kind, "applied_frame", after="frame")
+    if kind == PolicyInfoMsg.KIND and version == 1:  # run 0: the run id every deployment had then
+        return _with_number(upgraded, kind, "run", after=f"{_KIND_KEY}={kind}", value=0.0)
+    return upgraded
+
+
+def _with_number(array_message: _Array, kind: str, label: str, after: str, value: float | None = None) -> _Array:
+    """The message with the one-value field `label` inserted right after the dim `after` (the fields behind it move
+    on by one value), holding `value`, or for None the value of `after`."""
     entries = array_message.entries
-    if kind == DecisionAppliedMsg.KIND:  # no fallback before version 3: every applied answer was the agent's
-        return _Array((*entries, (f"fallback={FALLBACK_NONE}", 0, data.size)), array_message.data_offset, data)
-    if kind != PolicyInfoMsg.KIND or array_message.data[0] != 1:
-        return _Array(entries, array_message.data_offset, data)
-    head, rest = entries[:2], entries[2:]  # wire_version, msg=policy_info
-    run_stride = head[1][2]
-    entries = (*head, ("run", 1, run_stride), *((label, size, stride + 1) for label, size, stride in rest))
-    return _Array(entries, array_message.data_offset, np.insert(data, run_stride, 0.0))
+    position = next((i for i, entry in enumerate(entries) if entry[0] == after), None)
+    if position is None:
+        raise _fail(kind, f"a message of an older wire version has no field {after!r}: fields are "
+                          f"{[entry[0] for entry in entries]}")
+    _, size, stride = entries[position]
+    moved = tuple((name, n, offset + 1) for name, n, offset in entries[position + 1 :])
+    inserted = array_message.data[stride] if value is None else value
+    return _Array((*entries[: position + 1], (label, 1, stride + size), *moved), array_message.data_offset,
+                  np.insert(array_message.data, stride + size, inserted))
 
 
 def decode(ros_message: Any, expected: type[M]) -> M:

@@ -5,9 +5,11 @@ transitions equal those of a headless collection on the order data the fixture c
 - wire_v2_replay_at_end_seed5: launch.sh --record at 207ee21, before the crash-safe bags (tracker 16): the order
   data and the replay record at the end of the file, an episode's messages in arrival order;
 - wire_v2_replay_at_start_seed5: launch.sh --record at cb4a81c, after them: the order data and a first replay record
-  at the file's start, each episode's start before its other messages, a fuller replay record at the end.
+  at the file's start, each episode's start before its other messages, a fuller replay record at the end;
+- wire_v3_seed5: launch.sh --record at cb39ebf (wire version 3: decision_applied with its fallback, without the tick
+  it was applied at).
 
-The two version-2 fixtures run on a tiny user order set (4 shipments of 3 types, t_ofs 1 ksec; its files are the
+The version-2 and -3 fixtures run on a tiny user order set (4 shipments of 3 types, t_ofs 1 ksec; its files are the
 bags' attachments), which keeps them small."""
 
 from __future__ import annotations
@@ -27,7 +29,8 @@ from aope_trainer.data.dataset import read_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 BAGS = ROOT / "tests" / "data" / "bags"
-OLD_BAGS = {"wire_v1_lm_seed5": 33393, "wire_v2_replay_at_end_seed5": 3090, "wire_v2_replay_at_start_seed5": 3090}
+OLD_BAGS = {"wire_v1_lm_seed5": 33393, "wire_v2_replay_at_end_seed5": 3090, "wire_v2_replay_at_start_seed5": 3090,
+            "wire_v3_seed5": 3090}
 """fixture → its episode's t_end"""
 
 
@@ -51,8 +54,12 @@ def test_an_old_bag_gives_the_transitions_of_a_new_one(name: str, tmp_path: Path
         for field in ("k", "frame", "actor_input", "mask", "action", "global_state", "reward_illr", "reward_cdic"):
             np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=f"{agent.name} {field}")
         assert a.policy.tolist() == b.policy.tolist()
-    # every applied decision of wire versions 1 and 2 was the agent's own answer; the collector writes version 3's
+    # every applied decision of these lockstep recordings was the agent's own answer, applied at its request's tick
+    # (what versions 1 to 3 read as: applied_frame = frame); the collector writes version 4's
     assert set(old.joint.fallback.tolist()) == set(new.joint.fallback.tolist()) == {"none"}
+    for bag in (episodes, read_episodes(tmp_path / "new")):
+        assert bag.applied is not None and len(bag.applied) > 0
+        np.testing.assert_array_equal(bag.applied.applied_frame, bag.applied.frame)
 
 
 @pytest.mark.parametrize("name", OLD_BAGS)

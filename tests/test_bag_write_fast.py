@@ -36,10 +36,12 @@ STATE = 17
 def _applied(rng: np.random.Generator) -> tuple[object, dict[str, object]]:
     """A decision_applied layout and columns for N messages: arrays, int columns and one constant."""
     prototype = codec.DecisionAppliedMsg(run=2, episode=0, seed=0, k=0, agent=AgentId.PC, conveyor=1, frame=0,
-                                         action=0, log_prob=0.0, global_state=np.zeros(STATE), policy="random:0")
+                                         applied_frame=0, action=0, log_prob=0.0, global_state=np.zeros(STATE),
+                                         policy="random:0")
+    frame = rng.integers(0, 10**6, N)
     columns = {"run": 2, "episode": rng.integers(0, 9, N), "seed": rng.integers(0, 1000, N), "k": np.arange(N),
                "agent": int(AgentId.PC), "conveyor": rng.integers(0, 2, N).astype(np.int8),
-               "frame": rng.integers(0, 10**6, N), "action": rng.integers(0, 3, N), "log_prob": rng.normal(size=N),
+               "frame": frame, "applied_frame": frame + rng.integers(0, 3, N), "action": rng.integers(0, 3, N), "log_prob": rng.normal(size=N),
                "global_state": rng.normal(size=(N, STATE))}
     return layout_for(prototype), columns
 

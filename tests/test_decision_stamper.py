@@ -32,7 +32,8 @@ def _answer(episode: int, k: int, agent: AgentId, policy: str = "random:0") -> b
 def _applied(episode: int, k: int, agent: AgentId, frame: int) -> bytes:
     return codec.encode_serialized(codec.DecisionAppliedMsg(
         run=RUN, episode=episode, seed=100 + episode, k=k, agent=agent,
-        conveyor=1 if agent == AgentId.PC else codec.NO_CONVEYOR, frame=frame, action=2, log_prob=-1.5,
+        conveyor=1 if agent == AgentId.PC else codec.NO_CONVEYOR, frame=frame, applied_frame=frame, action=2,
+        log_prob=-1.5,
         global_state=np.arange(9.0), policy="random:0"))
 
 

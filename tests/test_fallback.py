@@ -78,26 +78,50 @@ def test_the_core_plays_a_fallback_decision_as_it_plays_whole_episodes(lm) -> No
 
 
 def _applied(**changes: object) -> codec.DecisionAppliedMsg:
-    fields = dict(run=3, episode=1, seed=5, k=7, agent=AgentId.PC, conveyor=2, frame=120, action=4, log_prob=0.0,
-                  global_state=np.arange(5.0), policy="P7") | changes
+    fields = dict(run=3, episode=1, seed=5, k=7, agent=AgentId.PC, conveyor=2, frame=120, applied_frame=120, action=4,
+                  log_prob=0.0, global_state=np.arange(5.0), policy="P7") | changes
     return codec.DecisionAppliedMsg(**fields)  # type: ignore[arg-type]
 
 
+def _as_older_version(message: codec.DecisionAppliedMsg, version: int) -> bytes:
+    """The CDR bytes of `message` as wire version 1, 2 or 3 wrote it: no applied_frame, before 3 no fallback."""
+    dims, values = codec.layout_of(message), codec.values_of(message)
+    column = next(stride for label, _, stride in dims if label == "applied_frame")
+    dims = tuple((label, size, stride - (stride > column)) for label, size, stride in dims if label != "applied_frame")
+    values = np.delete(values, column)
+    values[0] = version
+    return cdr_layout(dims if version == 3 else dims[:-1]).prefix + values.tobytes()
+
+
 def test_wire_version_3_carries_the_fallback_and_versions_1_and_2_read_as_none() -> None:
-    assert codec.WIRE_VERSION == 3
     for fallback in ("none", "deadline", "lost", "rejected"):
         message = _applied(fallback=fallback)
         assert codec.decode_serialized(codec.encode_serialized(message), codec.DecisionAppliedMsg).fallback == fallback
-        assert codec.layout_of(message)[-1] == (f"fallback={fallback}", 0, 15)  # after 15 values
+        assert codec.layout_of(message)[-1] == (f"fallback={fallback}", 0, 16)  # after 16 values
     with pytest.raises(codec.CodecError, match="field 'fallback' must be one of"):
         _applied(fallback="late")
-    # an applied decision as versions 1 and 2 wrote it: no fallback field
-    dims = codec.layout_of(_applied())[:-1]
-    values = codec.values_of(_applied())
-    for version in (1, 2):
-        values[0] = version
-        old = codec.decode_serialized(cdr_layout(dims).prefix + values.tobytes(), codec.DecisionAppliedMsg)
+    for version in (1, 2):  # an applied decision as versions 1 and 2 wrote it: no fallback field
+        old = codec.decode_serialized(_as_older_version(_applied(), version), codec.DecisionAppliedMsg)
         assert old.fallback == codec.FALLBACK_NONE and old.policy == "P7" and old.k == 7
+
+
+def test_wire_version_4_carries_the_applied_tick_and_older_versions_read_it_as_the_request_tick() -> None:
+    assert codec.WIRE_VERSION == 4
+    message = _applied(applied_frame=1320, fallback="deadline")  # sim time ran on for 120 s while PC was late
+    decoded = codec.decode_serialized(codec.encode_serialized(message), codec.DecisionAppliedMsg)
+    assert (decoded.frame, decoded.applied_frame, decoded.fallback) == (120, 1320, "deadline")
+    assert codec.decode(codec.encode(message), codec.DecisionAppliedMsg).applied_frame == 1320
+    assert [label for label, _, _ in codec.layout_of(message)][8:11] == ["frame", "applied_frame", "action"]
+    with pytest.raises(codec.CodecError, match=r"decision_applied message: field 'applied_frame' = 119 is outside "
+                                               r"120\.\.inf"):
+        _applied(applied_frame=119)  # applied before it was asked for
+    with pytest.raises(codec.CodecError, match=r"decision_applied message: field 'applied_frame' must be an integer"):
+        _applied(applied_frame=120.5)
+    for version in (1, 2, 3):
+        old = codec.decode_serialized(_as_older_version(message, version), codec.DecisionAppliedMsg)
+        assert (old.frame, old.applied_frame, old.action, old.k) == (120, 120, 4, 7)
+        assert old.fallback == ("deadline" if version == 3 else codec.FALLBACK_NONE)
+        np.testing.assert_array_equal(old.global_state, message.global_state)
 
 
 def test_the_episode_end_counts_fallbacks_per_agent_and_reason(lm) -> None:  # type: ignore[no-untyped-def]

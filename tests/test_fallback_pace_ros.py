@@ -1,7 +1,7 @@
 """Under launch.sh --fallback in a paced run, sim time keeps its pace while an answer is late (issue 20 item 1): a PR1
 agent stopped (SIGSTOP, by its PID) for a known wall time costs sim time, PR1 waits for its controller meanwhile
 (status waiting/"controller" in the recorded sim/status, decoded with rosbags) while the other units work on, and
-its decision is applied that much later. Without --fallback the episodes stay exact (test_fallback_ros.py,
+its decision is applied that much later (decision_applied.applied_frame says when). Without --fallback the episodes stay exact (test_fallback_ros.py,
 test_bag_ros.py, test_viz.py compare them with headless runs)."""
 
 from __future__ import annotations
@@ -78,5 +78,11 @@ def test_a_stopped_agent_costs_sim_time_and_its_unit_waits(tmp_path: Path) -> No
     asked = max(f for f in pr1_frames if f <= waited_from)
     following = min(f for f in pr1_frames if f > asked)
     assert following >= applied_at > asked + 0.6 * stopped_ticks
+    # the tick it was applied at is on the wire: later than its request tick by the sim time PR1 waited, where the
+    # statuses show the wait end
+    [held] = [int(t) for f, t, a in zip(applied.frame, applied.applied_frame, applied.agent)
+              if a == AgentId.PR1 and f == asked]
+    assert statuses[end - 1][0] <= held <= applied_at, (statuses[end - 1][0], held, applied_at)
+    assert held - asked > 0.6 * stopped_ticks
     between = [int(f) for f, a in zip(applied.frame, applied.agent) if a != AgentId.PR1 and asked < f < applied_at]
     assert between, "no other decision while PR1 waited"

@@ -62,6 +62,9 @@ def test_a_stalled_agent_is_answered_by_the_fallback_and_takes_over_again(tmp_pa
     assert sum(run["decisions"] for run in flagged) == sum(fallbacks.values())
     applied = record.applied
     assert applied is not None and (applied.log_prob[applied.fallback != "none"] == 0).all()
+    # paced: sim time ran on while each deadline fallback waited for its deadline (0.2 s wall, 120 s sim at 600x)
+    waited = (applied.applied_frame - applied.frame)[applied.fallback == "deadline"]
+    assert (waited >= 0.95 * 0.2 * 600 * 10).all(), waited
     text, report = _inspect(bag, tmp_path)
     assert "fallback P7 (deadline) ticks" in text and "fallback P7 (lost) ticks" in text, text
     assert report["episodes"][0]["fallbacks"] == fallbacks  # type: ignore[index]
@@ -101,6 +104,8 @@ def test_scheduled_swaps_give_the_headless_episodes(tmp_path: Path) -> None:
     data = json.loads(summary.read_text())
     assert data["episodes"] == [episode_json(end) for end in headless] != [episode_json(end) for end in unswapped]
     assert data["swap_at"] == swaps
+    for record in read_episodes(bag).episodes:  # lockstep: every decision applied at its request's tick
+        assert record.applied is not None and (record.applied.applied_frame == record.applied.frame).all()
     text, report = _inspect(bag, tmp_path)
     for episode in report["episodes"]:  # type: ignore[attr-defined]
         ranges = episode["policy_ranges"]

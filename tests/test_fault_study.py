@@ -27,8 +27,8 @@ pytestmark = [pytest.mark.ros, pytest.mark.slow]
 _APPLIED_HEAD = codec.head_columns(codec.DecisionAppliedMsg)
 
 
-def _applied(bag: Path) -> list[tuple[int, int, int, int, str]]:
-    """(episode, agent, k, frame, fallback) of every decision_applied message, read by rosbags."""
+def _applied(bag: Path) -> list[tuple[int, int, int, int, str, int]]:
+    """(episode, agent, k, frame, fallback, applied_frame) of every decision_applied message, read by rosbags."""
     rows = []
     with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
         connections = [c for c in reader.connections if c.topic == Topics("").applied]
@@ -38,7 +38,8 @@ def _applied(bag: Path) -> list[tuple[int, int, int, int, str]]:
             layout = {dim.label: dim.size for dim in message.layout.dim}
             fallback = next(label.split("=", 1)[1] for label in layout if label.startswith("fallback="))
             rows.append((int(data[_APPLIED_HEAD["episode"]]), int(data[_APPLIED_HEAD["agent"]]),
-                         int(data[_APPLIED_HEAD["k"]]), int(data[_APPLIED_HEAD["frame"]]), fallback))
+                         int(data[_APPLIED_HEAD["k"]]), int(data[_APPLIED_HEAD["frame"]]), fallback,
+                         int(data[_APPLIED_HEAD["applied_frame"]])))
     return rows
 
 
@@ -69,20 +70,22 @@ def test_a_tiny_fault_study_reports_what_its_bags_hold(tmp_path: Path) -> None:
         assert report["episodes_completed"] == 2 and report["lost_messages"] == 0, report
         rows = _applied(Path(report["bag"]))
         # the fallbacks per agent, counted in the bag by another reader
-        counted = Counter(AGENT_NAMES[agent] for _, agent, _, _, reason in rows if reason != codec.FALLBACK_NONE)
+        counted = Counter(AGENT_NAMES[agent] for _, agent, _, _, reason, _ in rows if reason != codec.FALLBACK_NONE)
         assert report["fallbacks"] == {name: counted.get(name, 0) for name in AGENT_NAMES}, (report, counted)
-        assert len(rows) == len({(episode, k) for episode, _, k, _, _ in rows})  # each decision applied once
+        assert len(rows) == len({(episode, k) for episode, _, k, _, _, _ in rows})  # each decision applied once
     rows = _applied(Path(result["faulted"]["bag"]))
     for fault in faults:
         agent = AGENT_NAMES.index(fault["agent"])
-        later = sorted((k, frame, reason) for episode, a, k, frame, reason in rows
+        later = sorted((k, frame, reason, applied) for episode, a, k, frame, reason, applied in rows
                        if episode == fault["episode"] and a == agent and frame > round(fault["sim_s"] * 10))
         if not later:
             continue
-        assert fault["request_tick"] == later[0][1], fault
-        held = next((i for i, (_, _, reason) in enumerate(later) if reason == codec.FALLBACK_NONE), len(later))
+        assert (fault["request_tick"], fault["applied_tick"]) == later[0][1:4:2], fault
+        assert fault["sim_wait_s"] == pytest.approx((later[0][3] - later[0][1]) / 10), fault
+        held = next((i for i, (_, _, reason, _) in enumerate(later) if reason == codec.FALLBACK_NONE), len(later))
         assert fault["fallback_decisions"] == held, (fault, later[:held + 1])
-        if later[0][2] == "deadline":  # the study's wall time of that decision: at least the deadline it missed
+        if later[0][2] == "deadline":  # the study's wall time of that decision: at least the deadline it missed,
             assert fault["wall_wait_s"] >= 0.2 * 0.95, fault
+            assert fault["sim_wait_s"] >= 0.2 * 0.95 * 1000, fault  # and sim time ran on meanwhile at its pace
     faulted = result["faulted"]
     assert np.isclose(faulted["mean_s"], np.mean(faulted["makespans_s"])) and "p_value" in faulted

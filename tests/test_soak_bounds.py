@@ -152,7 +152,8 @@ def _episode_messages(topics: Topics, orders: OrderSet, episode: int, decisions:
                 **{key: decision[key] for key in ("run", "episode", "seed", "k", "agent")}, action=1,
                 log_prob=-1.0, policy="first-valid"))),
             (topics.applied, encode_serialized(codec.DecisionAppliedMsg(
-                **decision, action=1, log_prob=-1.0, global_state=np.zeros(4), policy="first-valid")))]
+                **decision, applied_frame=decision["frame"], action=1, log_prob=-1.0, global_state=np.zeros(4),
+                policy="first-valid")))]
     t_end = 10 * (decisions + 1)
     published = {topics.request(a): decisions if a == agent else 0 for a in AgentId}
     published |= {topics.applied: decisions, topics.episode_start: 1, topics.episode_end: 1,

@@ -25,7 +25,7 @@ def _messages(agent: AgentId, with_features: bool) -> list[codec.WireMessage]:
                                  observation=np.linspace(0, 1, OBS_DIMS[agent]), mask=np.array([1, 0, 1], np.int8),
                                  rule_features=features if with_features else None),
         codec.ActionMsg(**uid, action=2, log_prob=-0.25, policy=f"random:{int(agent)}"),
-        codec.DecisionAppliedMsg(**uid, conveyor=conveyor, frame=77, action=2, log_prob=-0.25,
+        codec.DecisionAppliedMsg(**uid, conveyor=conveyor, frame=77, applied_frame=80, action=2, log_prob=-0.25,
                                  global_state=np.arange(11.0), policy="rules:F3"),
     ]
 

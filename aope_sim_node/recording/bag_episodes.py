@@ -89,6 +89,8 @@ class DecisionColumns:
 class AppliedColumns(DecisionColumns):
     """The decisions that counted (decision_applied messages), sorted by (episode uid, k)."""
 
+    applied_frame: np.ndarray
+    """int64 [n]: the tick the simulator applied the action at (frame in lockstep and in bags before wire version 4)"""
     agent: np.ndarray
     action: np.ndarray
     log_prob: np.ndarray
@@ -160,20 +162,23 @@ class EpisodeRecord:
     def policy_ranges(self) -> dict[str, list[dict[str, object]]]:
         """Per agent, the runs of consecutive decisions answered by one policy in one way (the agent's own answer or
         the simulator's fallback, with its reason), in decision order: policy, fallback, first and last tick (the
-        decisions' frames) and the decisions in the run."""
+        decisions' frames), the decisions in the run and the ticks they waited for their answers in all
+        (applied_frame − frame: 0 in lockstep)."""
         result: dict[str, list[dict[str, object]]] = {name: [] for name in AGENT_NAMES}
         if self.applied is None:
             return result
         applied = self.applied
-        for agent, policy, fallback, frame in zip(applied.agent.tolist(), applied.policy.tolist(),
-                                                  applied.fallback.tolist(), applied.frame.tolist()):
+        for agent, policy, fallback, frame, applied_frame in zip(
+                applied.agent.tolist(), applied.policy.tolist(), applied.fallback.tolist(), applied.frame.tolist(),
+                applied.applied_frame.tolist()):
             runs = result[AGENT_NAMES[agent]]
             if runs and (runs[-1]["policy"], runs[-1]["fallback"]) == (policy, fallback):
                 runs[-1]["last_tick"] = frame
                 runs[-1]["decisions"] += 1  # type: ignore[operator]
+                runs[-1]["waited_ticks"] += applied_frame - frame  # type: ignore[operator]
             else:
                 runs.append({"policy": policy, "fallback": fallback, "first_tick": frame, "last_tick": frame,
-                             "decisions": 1})
+                             "decisions": 1, "waited_ticks": applied_frame - frame})
         return result
 
 
@@ -249,12 +254,15 @@ EpisodeOf = Callable[[Uid], EpisodeRecord]
 
 _UID_FIELDS = ("run", "episode", "seed")
 _SCALAR_FIELDS: dict[str, tuple[str, ...]] = {
-    "decision_applied": (*_UID_FIELDS, "k", "agent", "conveyor", "frame", "action", "log_prob"),
+    "decision_applied": (*_UID_FIELDS, "k", "agent", "conveyor", "frame", "applied_frame", "action", "log_prob"),
     "decision_request": (*_UID_FIELDS, "k", "agent", "conveyor", "frame"),
     "action": _UID_FIELDS,
 }
 """The one-value fields the reader keeps of each decision kind, copied out of the chunks as int64 columns (log_prob:
 float64)."""
+_OLDER_COLUMNS = {"applied_frame": "frame"}
+"""The scalar fields older wire versions lack, read from the field they equal there (aope_interfaces_py.codec: every
+decision was applied at its request's tick before wire version 4)."""
 _VECTOR_FIELDS: dict[str, tuple[str, ...]] = {"decision_applied": ("global_state",),
                                               "decision_request": ("observation", "mask")}
 """Each kind's vector fields, copied side by side into one float64 row per message."""
@@ -364,8 +372,10 @@ def _piece(topic: str, group: DecodedGroup) -> _Piece:
     piece = _Piece(topic, kind, len(group.rows))
     if kind in _DECODED_KINDS:
         piece.messages = [codec.decode_layout(group.layout, values) for values in group.values]
+    labels = {label for label, _, _ in group.layout.dims}
     for name in _SCALAR_FIELDS.get(kind, ()):
-        column = group.values[:, group.layout.columns(name).start]
+        label = name if name in labels else _OLDER_COLUMNS.get(name, name)
+        column = group.values[:, group.layout.columns(label).start]
         piece.columns[name] = column.astype(np.float64 if name == "log_prob" else np.int64)
     if kind == "decision_applied":
         piece.policy = group.layout.text("policy")
@@ -681,6 +691,7 @@ def _attach_applied(pool: _Pool, episode: EpisodeOf, copier: _RowCopier
         agent=pool.column("agent")[picks],
         conveyor=pool.column("conveyor")[picks],
         frame=pool.column("frame")[picks],
+        applied_frame=pool.column("applied_frame")[picks],
         action=pool.column("action")[picks],
         log_prob=pool.column("log_prob")[picks],
         global_state=global_state,

@@ -5,13 +5,16 @@
 JSON: {"path", "files", "topics": {topic: count}, "lost_messages": n,
        "episodes": [{"run", "episode", "seed", "makespan_s", "decisions": {"FR": n, ...}, "complete",
                      "problems", "policies": {"FR": [...], ...}, "policy_ranges": {"FR": [{"policy", "fallback",
-                     "first_tick", "last_tick", "decisions"}, ...], ...}, "duplicate_answers", "fallbacks"}],
+                     "first_tick", "last_tick", "decisions", "waited_ticks"}, ...], ...}, "duplicate_answers",
+                     "fallbacks"}],
  "damage": [...]}
 `lost_messages` counts what the simulator sent or received (its episode end messages say so) but the bag lacks;
 an episode is complete when every one of its messages is in the bag (bag_episodes); `decisions` are the applied
 decisions recorded per agent; `policies` the policy ids whose answers were applied; `policy_ranges` per agent the
 runs of consecutive decisions answered by one policy, the agent's own (`fallback` none) or the simulator's fallback
-(with its reason), with the ticks of their first and last decision (a scheduled or live swap, a fallback);
+(with its reason), with the ticks of their first and last decision (a scheduled or live swap, a fallback) and the
+ticks those decisions waited for their answers while sim time ran on (decision_applied.applied_frame − frame; 0 in
+lockstep; printed as ", waited S s" where not 0);
 `fallbacks` the episode end's count of fallback decisions per agent and reason; `complete`: no message lost
 and every episode complete, as the recorder's own check (recorder.recording_incomplete) counts it.
 
@@ -28,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from aope_interfaces_py import codec
+from aope_interfaces_py.agents import tick_to_s
 from aope_interfaces_py.cli import check_output_file, silence_closed_stdout
 from aope_sim_node.recording.errors import BagError
 from aope_sim_node.recording.bag_episodes import BagEpisodes, read_episodes
@@ -87,7 +91,8 @@ def _print(report: dict[str, Any]) -> None:
 def _policy_run(run: dict[str, Any]) -> str:
     """'P7 ticks 4-1093 (60)', or for the simulator's fallback 'fallback F3 (deadline) ticks ...'."""
     who = run["policy"] if run["fallback"] == codec.FALLBACK_NONE else f"fallback {run['policy']} ({run['fallback']})"
-    return f"{who} ticks {run['first_tick']}-{run['last_tick']} ({run['decisions']})"
+    waited = f", waited {tick_to_s(run['waited_ticks']):g} s" if run["waited_ticks"] else ""  # sim time ran on
+    return f"{who} ticks {run['first_tick']}-{run['last_tick']} ({run['decisions']}{waited})"
 
 
 def main(argv: list[str] | None = None) -> int:

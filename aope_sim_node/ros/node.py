@@ -19,7 +19,8 @@ answers a late, lost or rejected agent's decision itself instead (aope_sim_node.
 decision_applied.fallback and counted per agent (`SimNode.fallback_counts`). With a fallback in a paced run, sim time
 keeps its pace while an answer is late: the world runs on (Simulator.run_until) with the deciding unit waiting for
 its controller, other agents' decisions reached meanwhile are asked for as usual (so several agents, one decision
-each, can be owed at once), and each answer is applied at the tick it came (Simulator.decide; README, "--fallback").
+each, can be owed at once), and each answer is applied at the tick it came (Simulator.decide; README, "--fallback"),
+which its decision_applied.applied_frame says (in lockstep: its request's frame).
 
 It runs `episodes` episodes (seeds seed, seed+1, ...) and exits 0, or with `serve:=true` stays up and runs
 the episodes asked for on the run_episodes topic (a list of seeds per message, in the order they come); when a
@@ -572,13 +573,16 @@ class SimNode(Node):
         request = pending.request
         del self._waiting[request.agent]
         self._cancel_due(pending)
+        episode.applied += 1
+        paced = episode.keeps_pace and self.sim.tick > 0  # (the four reset decisions come before sim time starts)
+        if paced:
+            self._run_on(episode)  # to the tick the answer came at, asking for the decisions reached meanwhile
         applied = DecisionAppliedMsg.trusted(  # values from the core and the validated answer
             run=self.config.run_id, episode=episode.ledger.episode, seed=episode.ledger.seed, k=request.k,
-            agent=request.agent, conveyor=request.conveyor, frame=request.frame, action=action,
-            log_prob=log_prob, global_state=pending.global_state, policy=policy, fallback=fallback)
-        episode.applied += 1
-        if episode.keeps_pace and self.sim.tick > 0:  # (the four reset decisions come before sim time starts)
-            self._run_on(episode)  # to the tick the answer came at, asking for the decisions reached meanwhile
+            agent=request.agent, conveyor=request.conveyor, frame=request.frame,
+            applied_frame=self.sim.tick if paced else request.frame, action=action, log_prob=log_prob,
+            global_state=pending.global_state, policy=policy, fallback=fallback)
+        if paced:
             self.sim.decide(request.agent, action)
             self._capture_viz()
             self._publish_applied(episode, pending, applied)

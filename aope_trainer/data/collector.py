@@ -221,7 +221,7 @@ class EpisodeBagWriter:
         # float64 once: the three topics share these columns (BlockEncoder would convert them for each)
         columns: dict[str, Any] = {name: np.ascontiguousarray(column, dtype=np.float64)
                                    for name, column in steps.items()}
-        columns.update(run=self.run, agent=int(agent), attempt=0)
+        columns.update(run=self.run, agent=int(agent), attempt=0, applied_frame=columns["frame"])  # lockstep
 
         def write(topic: str, message_kind: type[codec.WireMessage], **texts: str) -> Callable[[], None]:
             encoder = encoder_for(message_kind, columns, **texts)

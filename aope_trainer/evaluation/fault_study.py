@@ -19,15 +19,15 @@ It reports, per run: the episodes completed; the fallback decisions per agent; t
 the bag (goal 0); and the makespan change of the faulted run against headless evaluate.sh on the same seeds, with
 Welch's t-test (the control's too). Per fault, the decision of the faulted agent that the fault first held up (its
 first with a request tick after the fault's) and:
-- from the bag: its request tick, the tick its applied decision is stamped with (`applied_tick`; the stamp rule
-  gives an applied decision its decision's tick, so `sim_wait_s`, their difference, is 0 unless that rule
-  changes), the fallback decisions of the agent from then on until it answered itself again (`fallback_decisions`,
-  `reasons`) and the sim seconds from the fault to that answer (`returned_after_s`);
+- from the bag: its request tick, the tick the simulator applied its answer at (`applied_tick`:
+  decision_applied.applied_frame; sim time runs on while an answer is late under --fallback in a paced run), the
+  sim seconds the unit waited between them (`sim_wait_s`) before the fallback or the returning agent answered, the
+  fallback decisions of the agent from then on until it answered itself again (`fallback_decisions`, `reasons`) and
+  the sim seconds from the fault to the tick that answer was applied at (`returned_after_s`);
 - from what the study saw go by (its nodes subscribe to the requests, the applied decisions and /clock; the bag
   holds no wall time): the wall seconds between the decision's first request and its applied decision
-  (`wall_wait_s`: what the unit waited while the simulator freezes sim time for the pending decision, today's
-  behaviour; once sim time keeps its pace under --fallback, that wait is wall_wait_s × the real-time factor of sim
-  time) and the wall seconds from the fault to the agent's own answer (`returned_after_wall_s`).
+  (`wall_wait_s`, about sim_wait_s / the real-time factor) and the wall seconds from the fault to the agent's own
+  answer (`returned_after_wall_s`).
 
 The JSON holds orders, orders_id, policy, faults_spec, real_time_factor, seeds, `headless` (makespans_s), `control`
 and `faulted` (each: episodes_completed, makespans_s, mean_s, the comparison with headless — change_pct,
@@ -66,7 +66,6 @@ from aope_interfaces_py.provenance import check_results_file, provenance
 from aope_interfaces_py.topics import Topics, agent_node_name
 from aope_sim_node.recording.bag_episodes import read_episodes
 from aope_sim_node.recording.bag_reader import read_bag
-from aope_sim_node.recording.stamps import ticks_of
 from aope_sim_node.sim.contract import SimError
 from aope_sim_node.sim.orders import OrderDataError, OrdersConfig
 from aope_trainer.evaluation.evaluate import evaluate
@@ -335,16 +334,17 @@ def _signal(pid: int, signum: signal.Signals) -> bool:
 
 
 def _applied_rows(bag: Path) -> dict[tuple[int, int], list[tuple[int, int, int, str]]]:
-    """Per (episode, agent): (k, request tick, applied tick, fallback reason) of each applied decision, by k."""
+    """Per (episode, agent): (k, request tick, the tick it was applied at, fallback reason) of each applied decision,
+    by k."""
     from rclpy.serialization import deserialize_message
 
     array_type = codec.message_types()[0]
     rows: dict[tuple[int, int], list[tuple[int, int, int, str]]] = {}
     for file in read_bag(bag):
-        for log_time, payload in file.messages(Topics("").applied):
+        for _, payload in file.messages(Topics("").applied):
             message = codec.decode(deserialize_message(payload, array_type), codec.DecisionAppliedMsg)
             rows.setdefault((message.episode, int(message.agent)), []).append(
-                (message.k, message.frame, int(ticks_of(np.array([log_time]))[0]), message.fallback))
+                (message.k, message.frame, message.applied_frame, message.fallback))
     return {key: sorted(value) for key, value in rows.items()}
 
 
