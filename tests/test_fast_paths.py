@@ -101,8 +101,9 @@ def test_fast_encoding_is_byte_identical() -> None:
         DecisionRequestMsg.trusted(**{**request.__dict__, "observation": request.observation.astype(np.float32)}),
         ActionMsg.trusted(run=1, episode=2, seed=3, k=4, agent=AgentId.FR, action=np.int64(5),
                           log_prob=np.float32(-0.7), policy="random:2"),
-        DecisionAppliedMsg.trusted(run=1, episode=2, seed=3, k=4, agent=AgentId.PC, conveyor=2, frame=9, action=1,
-                                   log_prob=0.0, global_state=np.linspace(0, 1, 242), policy="P7"),
+        DecisionAppliedMsg.trusted(run=1, episode=2, seed=3, k=4, agent=AgentId.PC, conveyor=2, frame=9,
+                                   applied_frame=12, action=1, log_prob=0.0, global_state=np.linspace(0, 1, 242),
+                                   policy="P7"),
     ]
     for message in variants:
         general = layout_of(message), values_of(message)
