@@ -132,8 +132,9 @@ __all__ = [
 
 WIRE_VERSION = 4
 """Bumped on any change of fields or their meaning (2: the run id in policy_info, node_info; 3: the fallback of
-decision_applied; 4: its applied_frame); decoders read the READABLE_WIRE_VERSIONS and refuse every other one. A count map added as a message's last field
-(episode_end.received) keeps the version: where it is absent, it decodes as empty."""
+decision_applied; 4: its applied_frame); decoders read the READABLE_WIRE_VERSIONS and refuse every other one. A count
+map added as a message's last field (episode_end.received) keeps the version: where it is absent, it decodes as
+empty."""
 
 REJECT_REASONS: tuple[str, ...] = ("malformed", "unknown", "stale", "out_of_range", "masked", "nan")
 """Why the simulator refused an answer (counted per episode in episode_end.rejected; `stale`: for an earlier episode,
