@@ -41,7 +41,8 @@ def _applied(rng: np.random.Generator) -> tuple[object, dict[str, object]]:
     frame = rng.integers(0, 10**6, N)
     columns = {"run": 2, "episode": rng.integers(0, 9, N), "seed": rng.integers(0, 1000, N), "k": np.arange(N),
                "agent": int(AgentId.PC), "conveyor": rng.integers(0, 2, N).astype(np.int8),
-               "frame": frame, "applied_frame": frame + rng.integers(0, 3, N), "action": rng.integers(0, 3, N), "log_prob": rng.normal(size=N),
+               "frame": frame, "applied_frame": frame + rng.integers(0, 3, N), "action": rng.integers(0, 3, N),
+               "log_prob": rng.normal(size=N),
                "global_state": rng.normal(size=(N, STATE))}
     return layout_for(prototype), columns
 

@@ -1,8 +1,8 @@
 """Under launch.sh --fallback in a paced run, sim time keeps its pace while an answer is late (issue 20 item 1): a PR1
 agent stopped (SIGSTOP, by its PID) for a known wall time costs sim time, PR1 waits for its controller meanwhile
 (status waiting/"controller" in the recorded sim/status, decoded with rosbags) while the other units work on, and
-its decision is applied that much later (decision_applied.applied_frame says when). Without --fallback the episodes stay exact (test_fallback_ros.py,
-test_bag_ros.py, test_viz.py compare them with headless runs)."""
+its decision is applied that much later (decision_applied.applied_frame says when). Without --fallback the episodes
+stay exact (test_fallback_ros.py, test_bag_ros.py, test_viz.py compare them with headless runs)."""
 
 from __future__ import annotations
 

@@ -72,8 +72,8 @@ class _ScriptedBursts(RecorderNode):
                 mask=np.ones(3, np.int8))),
             "answer": encode_serialized(ActionMsg(**uid, action=1, log_prob=-1.0, policy="first-valid")),
             "applied": encode_serialized(DecisionAppliedMsg(
-                **uid, conveyor=NO_CONVEYOR, frame=self.FRAME, applied_frame=self.FRAME, action=1, log_prob=-1.0, global_state=np.zeros(4),
-                policy="first-valid"))}
+                **uid, conveyor=NO_CONVEYOR, frame=self.FRAME, applied_frame=self.FRAME, action=1, log_prob=-1.0,
+                global_state=np.zeros(4), policy="first-valid"))}
 
     def take_waiting(self) -> None:
         for name in self.script.pop(0) if self.script else ():
