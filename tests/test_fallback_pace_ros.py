@@ -85,4 +85,5 @@ def test_a_stopped_agent_costs_sim_time_and_its_unit_waits(tmp_path: Path) -> No
     assert statuses[end - 1][0] <= held <= applied_at, (statuses[end - 1][0], held, applied_at)
     assert held - asked > 0.6 * stopped_ticks
     between = [int(f) for f, a in zip(applied.frame, applied.agent) if a != AgentId.PR1 and asked < f < applied_at]
-    assert between, "no other decision while PR1 waited"
+    assert between, ("no other decision while PR1 waited", asked, held, applied_at,
+                     sorted(int(f) for f, a in zip(applied.frame, applied.agent) if a != AgentId.PR1))

@@ -25,7 +25,9 @@ first with a request tick after the fault's) and:
   fallback decisions of the agent from then on until it answered itself again (`fallback_decisions`, `reasons`) and
   the sim seconds from the fault to the tick that answer was applied at (`returned_after_s`);
 - from what the study saw go by (its nodes subscribe to the requests, the applied decisions and /clock; the bag
-  holds no wall time): the wall seconds between the decision's first request and its applied decision
+  holds no wall time), by the times the simulator sent them (their DDS source timestamps, so that the study's own
+  lag in taking them does not shorten a wait): the wall seconds between the decision's first request and its
+  applied decision
   (`wall_wait_s`, about sim_wait_s / the real-time factor) and the wall seconds from the fault to the agent's own
   answer (`returned_after_wall_s`).
 
@@ -46,6 +48,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -145,7 +148,7 @@ class _Fault:
     sim_s: float | None = None
     """the sim time it was injected at (its episode's /clock)"""
     injected_s: float | None = field(default=None, repr=False)
-    """the wall (monotonic) time it was injected at"""
+    """the wall (system clock) time it was injected at, as the decisions' source timestamps"""
 
 
 @dataclass
@@ -194,8 +197,8 @@ _Key = tuple[int, int, int]
 
 class _Observer:
     """The deployment as it runs, seen by the study's own rclpy nodes: its sim time (/clock), with the episode it
-    belongs to (a new episode's clock starts again below the last tick), and, per decision, the wall time at which
-    its first request and its applied decision went by (the bag holds no wall time). The clock has a node and a
+    belongs to (a new episode's clock starts again below the last tick), and, per decision, the wall time (system
+    clock) at which the simulator sent its first request and its applied decision (the bag holds no wall time). The clock has a node and a
     thread of its own, so that the decisions' traffic does not hold it back."""
 
     def __init__(self) -> None:
@@ -220,9 +223,11 @@ class _Observer:
         decisions = rclpy.create_node("fault_study_decisions", context=self._context)
         for agent in AgentId:
             decisions.create_subscription(array_type, topics.request(agent),
-                                          lambda message: self._on_decision(message, self.requested), DECISION_QOS)
+                                          lambda message, info: self._on_decision(message, info, self.requested),
+                                          DECISION_QOS)
         decisions.create_subscription(array_type, topics.applied,
-                                      lambda message: self._on_decision(message, self.applied), EPISODE_QOS)
+                                      lambda message, info: self._on_decision(message, info, self.applied),
+                                      EPISODE_QOS)
         self._spinning = []
         for node in (clock, decisions):
             executor = SingleThreadedExecutor(context=self._context)
@@ -238,10 +243,10 @@ class _Observer:
         self.tick = tick
 
     @staticmethod
-    def _on_decision(message: Any, seen: dict[_Key, float]) -> None:
+    def _on_decision(message: Any, info: Mapping[str, Any], seen: dict[_Key, float]) -> None:
         data = message.data
         key = (int(data[_HEAD["episode"]]), int(data[_HEAD["agent"]]), int(data[_HEAD["k"]]))
-        seen.setdefault(key, time.monotonic())  # a re-sent request counts from its first send
+        seen.setdefault(key, info["source_timestamp"] / 1e9)  # a re-sent request counts from its first send
 
     def close(self) -> None:
         import rclpy
@@ -255,8 +260,8 @@ class _Observer:
 
 @dataclass
 class _Observed:
-    """What the study saw go by in a run, per decision (episode, agent, k): the wall (monotonic) time of its first
-    request and of its applied decision."""
+    """What the study saw go by in a run, per decision (episode, agent, k): the wall (system clock) time the
+    simulator sent its first request and its applied decision at."""
 
     requested: dict[_Key, float]
     applied: dict[_Key, float]
@@ -316,7 +321,7 @@ def _inject(run: _Launch, launcher: subprocess.Popen[bytes], observer: _Observer
                 if fault.pid is None or any(pid == fault.pid for _, pid in stalled):
                     continue  # the agent waits for its restart, or is stopped already
                 fault.injected = _signal(fault.pid, signal.SIGKILL if fault.kind == KILL else signal.SIGSTOP)
-                fault.sim_s, fault.injected_s = tick / _TICKS_PER_S, now
+                fault.sim_s, fault.injected_s = tick / _TICKS_PER_S, time.time()
                 if fault.injected and fault.kind == STALL:
                     stalled.append((now + fault.stall_ms / 1e3, fault.pid))
             time.sleep(_POLL_S)
