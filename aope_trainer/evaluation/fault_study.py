@@ -27,9 +27,8 @@ first with a request tick after the fault's) and:
 - from what the study saw go by (its nodes subscribe to the requests, the applied decisions and /clock; the bag
   holds no wall time), by the times the simulator sent them (their DDS source timestamps, so that the study's own
   lag in taking them does not shorten a wait): the wall seconds between the decision's first request and its
-  applied decision
-  (`wall_wait_s`, about sim_wait_s / the real-time factor) and the wall seconds from the fault to the agent's own
-  answer (`returned_after_wall_s`).
+  applied decision (`wall_wait_s`, about sim_wait_s / the real-time factor) and the wall seconds from the fault to
+  the agent's own answer (`returned_after_wall_s`).
 
 The JSON holds orders, orders_id, policy, faults_spec, real_time_factor, seeds, `headless` (makespans_s), `control`
 and `faulted` (each: episodes_completed, makespans_s, mean_s, the comparison with headless — change_pct,
@@ -197,9 +196,9 @@ _Key = tuple[int, int, int]
 
 class _Observer:
     """The deployment as it runs, seen by the study's own rclpy nodes: its sim time (/clock), with the episode it
-    belongs to (a new episode's clock starts again below the last tick), and, per decision, the wall time (system
-    clock) at which the simulator sent its first request and its applied decision (the bag holds no wall time). The clock has a node and a
-    thread of its own, so that the decisions' traffic does not hold it back."""
+    belongs to (a new episode's clock starts again below the last tick), and, per decision, the wall time
+    (system clock) at which the simulator sent its first request and its applied decision (the bag holds no wall
+    time). The clock has a node and a thread of its own, so that the decisions' traffic does not hold it back."""
 
     def __init__(self) -> None:
         import threading
