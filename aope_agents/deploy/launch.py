@@ -367,6 +367,8 @@ class Deployment:
         than SIGINT. `order` stops those names first, one after the other (e.g. the simulator before the
         recorder, so that the recorder drains the last messages)."""
         needed_more = []
+        # the nodes still running map every port a killed one had mapped, those first mapped since the last note too
+        self.note_shm()
         groups = [[p for p in self.processes if p.name == name] for name in order or []]
         groups.append([p for p in self.processes if p.name not in (order or [])])
         for group in groups:
