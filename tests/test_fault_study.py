@@ -43,12 +43,19 @@ def _applied(bag: Path) -> list[tuple[int, int, int, int, str, int]]:
     return rows
 
 
+# a deadline well above a loaded machine's round trip (a control episode's PC answer once took over 200 ms in a CI
+# run beside a training), and a stall well above the deadline
+DEADLINE_S = 0.5
+FAULTS = "kill:1,stall:1500"
+
+
 def test_a_tiny_fault_study_reports_what_its_bags_hold(tmp_path: Path) -> None:
     out, png = tmp_path / "faults.json", tmp_path / "faults.png"
     with ros_environment(tmp_path) as env:
         done = subprocess.run(
             ["bash", str(ROOT / "scripts" / "fault_study.sh"), "--orders", "LM", "--policy", "first-valid",
-             "--episodes", "2", "--seed", "1", "--faults", "kill:1,stall:600", "--real-time-factor", "1000",
+             "--episodes", "2", "--seed", "1", "--faults", FAULTS, "--real-time-factor", "1000",
+             "--decision-deadline-ms", str(DEADLINE_S * 1000),
              "--run-dir", str(tmp_path / "runs"), "--json", str(out), "--png", str(png)],
             env=env, capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert done.returncode == 0, done.stdout + done.stderr
@@ -62,7 +69,7 @@ def test_a_tiny_fault_study_reports_what_its_bags_hold(tmp_path: Path) -> None:
     assert result["control"]["change_pct"] == pytest.approx(
         100 * (np.mean(result["control"]["makespans_s"]) / np.mean(headless) - 1))
     faults = result["faults"]
-    assert len(faults) <= 2 * len(parse_faults("kill:1,stall:600"))
+    assert len(faults) <= 2 * len(parse_faults(FAULTS))
     kills = [fault for fault in faults if fault["kind"] == "kill"]
     assert kills and result["faulted"]["restarts"] == len(kills)
     for name in ("control", "faulted"):
@@ -85,7 +92,7 @@ def test_a_tiny_fault_study_reports_what_its_bags_hold(tmp_path: Path) -> None:
         held = next((i for i, (_, _, reason, _) in enumerate(later) if reason == codec.FALLBACK_NONE), len(later))
         assert fault["fallback_decisions"] == held, (fault, later[:held + 1])
         if later[0][2] == "deadline":  # the study's wall time of that decision: at least the deadline it missed,
-            assert fault["wall_wait_s"] >= 0.2 * 0.95, fault
-            assert fault["sim_wait_s"] >= 0.2 * 0.95 * 1000, fault  # and sim time ran on meanwhile at its pace
+            assert fault["wall_wait_s"] >= DEADLINE_S * 0.95, fault
+            assert fault["sim_wait_s"] >= DEADLINE_S * 0.95 * 1000, fault  # and sim time ran on meanwhile at its pace
     faulted = result["faulted"]
     assert np.isclose(faulted["mean_s"], np.mean(faulted["makespans_s"])) and "p_value" in faulted
