@@ -33,6 +33,7 @@ from rclpy.qos import qos_profile_parameters
 from rclpy.task import Future
 from rclpy.utilities import remove_ros_args
 
+from aope_interfaces_py.allocator import hand_large_blocks_back
 from aope_interfaces_py.cli import exit_now
 from aope_interfaces_py.param_fields import EXIT_CONFIG, ConfigError
 
@@ -116,11 +117,13 @@ def default_discovery_to_localhost() -> None:
 
 
 def init_ros(program: str, argv: list[str] | None, **init_options: Any) -> list[str] | None:
-    """The start of every node's main(): loopback discovery by default, then rclpy.init with the command line.
+    """The start of every node's main(): loopback discovery by default, large blocks handed back to the system when
+    freed (allocator), then rclpy.init with the command line.
 
     Returns the arguments (program name first), or None after a message on stderr when the command line holds
     anything but ROS arguments (parameters go after --ros-args)."""
     default_discovery_to_localhost()
+    hand_large_blocks_back()  # a node runs for days: what it frees of its large blocks goes back to the system
     args = [program, *(sys.argv[1:] if argv is None else argv)]
     extra = remove_ros_args(args)[1:]
     if extra:

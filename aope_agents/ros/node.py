@@ -58,7 +58,6 @@ from aope_interfaces_py.deployment import EXIT_CONFLICT, Membership
 from aope_interfaces_py.files import write_text_atomic
 from aope_interfaces_py.health import NodeHealth, start_health_reports
 from aope_interfaces_py.memtrace import EpisodeSnapshots
-from aope_interfaces_py.memtrace import EpisodeSnapshots
 from aope_interfaces_py.codec import (
     ActionMsg,
     CodecError,
