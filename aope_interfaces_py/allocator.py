@@ -5,8 +5,8 @@ its output at the bound of the input (~4 MiB) and shrinks it to the compressed s
 an mmap of its own at first, but each free of one raises its mmap threshold to that block's size (up to 32 MiB),
 so from then on these blocks come from the compression threads' own arenas, which keep what they have freed until
 more than twice the threshold lies free at their top. The recording simulator's RSS alternated between two levels
-~9 MB apart over a 10,000-episode soak, and its fitted growth was +8 MB (issue 22); with the threshold fixed it is
-flat (a 1,000-episode soak: 92-94 MB from episode 50 on).
+~9 MB apart over a 10,000-episode soak, and its fitted growth was +8 MB (issue 22); with the threshold fixed a
+1,000-episode soak held it at 88-93 MB without a dip, against 102-105 MB.
 """
 
 from __future__ import annotations
