@@ -45,6 +45,7 @@ def _applied(bag: Path) -> list[tuple[int, int, int, int, str, int]]:
 
 # a deadline well above a loaded machine's round trip (a control episode's PC answer once took over 200 ms in a CI
 # run beside a training), and a stall well above the deadline
+REAL_TIME_FACTOR = 1000
 DEADLINE_S = 0.5
 FAULTS = "kill:1,stall:1500"
 
@@ -54,7 +55,7 @@ def test_a_tiny_fault_study_reports_what_its_bags_hold(tmp_path: Path) -> None:
     with ros_environment(tmp_path) as env:
         done = subprocess.run(
             ["bash", str(ROOT / "scripts" / "fault_study.sh"), "--orders", "LM", "--policy", "first-valid",
-             "--episodes", "2", "--seed", "1", "--faults", FAULTS, "--real-time-factor", "1000",
+             "--episodes", "2", "--seed", "1", "--faults", FAULTS, "--real-time-factor", str(REAL_TIME_FACTOR),
              "--decision-deadline-ms", str(DEADLINE_S * 1000),
              "--run-dir", str(tmp_path / "runs"), "--json", str(out), "--png", str(png)],
             env=env, capture_output=True, text=True, timeout=300, cwd=ROOT)
@@ -93,6 +94,6 @@ def test_a_tiny_fault_study_reports_what_its_bags_hold(tmp_path: Path) -> None:
         assert fault["fallback_decisions"] == held, (fault, later[:held + 1])
         if later[0][2] == "deadline":  # the study's wall time of that decision: at least the deadline it missed,
             assert fault["wall_wait_s"] >= DEADLINE_S * 0.95, fault
-            assert fault["sim_wait_s"] >= DEADLINE_S * 0.95 * 1000, fault  # and sim time ran on meanwhile at its pace
+            assert fault["sim_wait_s"] >= DEADLINE_S * 0.95 * REAL_TIME_FACTOR, fault  # and sim time ran on meanwhile at its pace
     faulted = result["faulted"]
     assert np.isclose(faulted["mean_s"], np.mean(faulted["makespans_s"])) and "p_value" in faulted
