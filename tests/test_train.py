@@ -199,8 +199,13 @@ def test_log_reformat_rewrites_an_older_log_in_the_format(tmp_path: Path) -> Non
 
 
 def _children(pid: int) -> set[int]:
-    return {int(child) for task in Path(f"/proc/{pid}/task").iterdir()
-            for child in (task / "children").read_text().split()}
+    children: set[int] = set()
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            children.update(int(child) for child in (task / "children").read_text().split())
+        except (FileNotFoundError, ProcessLookupError):  # a thread ended meanwhile
+            pass
+    return children
 
 
 def _terminal_signals() -> None:
@@ -212,7 +217,7 @@ def _terminal_signals() -> None:
 def _cmdline(pid: int) -> bytes:
     try:
         return Path(f"/proc/{pid}/cmdline").read_bytes()
-    except FileNotFoundError:  # it ended meanwhile
+    except (FileNotFoundError, ProcessLookupError):  # it ended meanwhile (gone, or exiting as it is read)
         return b""
 
 
@@ -292,13 +297,18 @@ def test_ctrl_c_to_the_process_group_stops_cleanly_at_any_moment(tmp_path: Path)
                                           "--no-progress", *resume),
                                    cwd=REPO_ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                                    start_new_session=True, preexec_fn=_terminal_signals)
-        before = size()
-        deadline = time.monotonic() + 120
-        while not moment(process, before):
-            assert process.poll() is None and time.monotonic() < deadline, (moment.__name__, process.stderr.read())
-            time.sleep(0.002)
-        os.killpg(process.pid, signal.SIGINT)
-        _, err = process.communicate(timeout=60)
+        try:
+            before = size()
+            deadline = time.monotonic() + 120
+            while not moment(process, before):
+                assert process.poll() is None and time.monotonic() < deadline, (moment.__name__, process.stderr.read())
+                time.sleep(0.002)
+            os.killpg(process.pid, signal.SIGINT)
+            _, err = process.communicate(timeout=60)
+        finally:  # a failed wait must not leave the run behind for later tests to trip over
+            if process.poll() is None:
+                os.killpg(process.pid, signal.SIGKILL)
+                process.communicate()
         assert process.returncode == 130, (moment.__name__, process.returncode, err)
         assert err.splitlines() == [f"train: interrupted; continue with --resume --out {out}"], (moment.__name__, err)
         _checkpoints_as_promised(out)
