@@ -63,7 +63,8 @@ def _train_figures(rows: list[dict[str, Any]]) -> Figures:
 
 
 BENCHES: dict[str, Bench] = {
-    "bench_sim": Bench("bench_sim.sh", ("--repeats", "3"), _sim_figures),
+    # 40 episodes a timed run: at bench_sim's 10 a run lasts ~0.1 CPU s and the VM's noise moved medians ±30–55 %
+    "bench_sim": Bench("bench_sim.sh", ("--episodes", "40", "--repeats", "5"), _sim_figures),
     "bench_ros": Bench("bench_ros.sh", ("--episodes", "6", "--launches", "2"), _ros_figures),
     "bench_mcap": Bench("bench_mcap.sh", ("--overhead-episodes", "10", "--overhead-rounds", "3", "--loss-episodes",
                                           "10"), _mcap_figures),
