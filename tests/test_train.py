@@ -203,7 +203,7 @@ def _children(pid: int) -> set[int]:
     for task in Path(f"/proc/{pid}/task").iterdir():
         try:
             children.update(int(child) for child in (task / "children").read_text().split())
-        except (FileNotFoundError, ProcessLookupError):  # a thread ended meanwhile
+        except OSError:  # a thread ended meanwhile
             pass
     return children
 
@@ -217,7 +217,7 @@ def _terminal_signals() -> None:
 def _cmdline(pid: int) -> bytes:
     try:
         return Path(f"/proc/{pid}/cmdline").read_bytes()
-    except (FileNotFoundError, ProcessLookupError):  # it ended meanwhile (gone, or exiting as it is read)
+    except OSError:  # it ended meanwhile (gone, or exiting as it is read: ProcessLookupError)
         return b""
 
 
