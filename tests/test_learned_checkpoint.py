@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -101,12 +102,13 @@ def test_reading_while_the_directory_is_rewritten(tmp_path: Path, lm) -> None:
 
     writer = threading.Thread(target=rewrite)
     writer.start()
-    try:
-        seen = set()
-        for _ in range(12):
+    try:  # at least 12 reads, and on until both versions were read (a loaded machine can slow the writer a lot)
+        seen, reads, deadline = set(), 0, time.monotonic() + 60
+        while (reads < 12 or seen != {0, 1}) and time.monotonic() < deadline:
             checkpoint = read_checkpoint(tmp_path / "c")
             assert checkpoint.meta.weights_sha256 == written[checkpoint.meta.iteration].weights_sha256
             seen.add(checkpoint.meta.iteration)
+            reads += 1
     finally:
         stop.set()
         writer.join()
