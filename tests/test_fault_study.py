@@ -94,6 +94,7 @@ def test_a_tiny_fault_study_reports_what_its_bags_hold(tmp_path: Path) -> None:
         assert fault["fallback_decisions"] == held, (fault, later[:held + 1])
         if later[0][2] == "deadline":  # the study's wall time of that decision: at least the deadline it missed,
             assert fault["wall_wait_s"] >= DEADLINE_S * 0.95, fault
-            assert fault["sim_wait_s"] >= DEADLINE_S * 0.95 * REAL_TIME_FACTOR, fault  # and sim time ran on meanwhile at its pace
+            # and sim time ran on meanwhile at its pace
+            assert fault["sim_wait_s"] >= DEADLINE_S * 0.95 * REAL_TIME_FACTOR, fault
     faulted = result["faulted"]
     assert np.isclose(faulted["mean_s"], np.mean(faulted["makespans_s"])) and "p_value" in faulted

@@ -199,6 +199,8 @@ def test_log_reformat_rewrites_an_older_log_in_the_format(tmp_path: Path) -> Non
 
 
 def _children(pid: int) -> set[int]:
+    """The children of every thread of `pid` (any thread may start one; forkserver.children reads only the main
+    thread's, which its fork server's nodes are)."""
     children: set[int] = set()
     for task in Path(f"/proc/{pid}/task").iterdir():
         try:
