@@ -121,8 +121,10 @@ class NodeHealth:
         values: dict[str, Any] = {RUN: self.run, POLICY: policy, DECISIONS: self.decisions}
         if with_latency:
             recent = self.latencies_ms.recent(now_s - LATENCY_WINDOW_S)
-            for key, q in ((LATENCY_P50, 50), (LATENCY_P99, 99)):
-                values[key] = f"{np.percentile(recent, q):.3f}" if recent.size else None
+            # both in one partition of the window (the node's executor waits for this report once a second)
+            quantiles = np.percentile(recent, (50, 99)) if recent.size else (None, None)
+            for key, quantile in zip((LATENCY_P50, LATENCY_P99), quantiles):
+                values[key] = None if quantile is None else f"{quantile:.3f}"
             values |= {REJECTED: self.rejected, RESENT: self.resent, FALLBACK: self.fallback}
         values[RESTARTS] = self.restarts
         values |= dict(extra or {})

@@ -1,5 +1,6 @@
 """The benchmarks that compare: bench_pairs' medians per figure (rates inverted so that a ratio above 1 is a
-slowdown either way) and a bad --old refused before any work starts; bench_parallel_runs' bad --runs refused before
+slowdown either way), a failed run run once more (noted) and a second failure ending the sitting, and a bad --old
+refused before any work starts; bench_parallel_runs' bad --runs refused before
 any training."""
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from aope_trainer.bench.bench_pairs import compare
+from aope_trainer.bench.bench_pairs import Bench, run_once, compare
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -25,6 +26,32 @@ def test_medians_are_compared_and_a_rate_counts_as_slower_when_it_falls():
     assert (time_row["old_median"], time_row["new_median"]) == (1.2, 1.25)  # the outlier 9.0 does not count
     assert time_row["slowdown"] == pytest.approx(1.25 / 1.2) and time_row["within_tolerance"]
     assert rate_row["slowdown"] == pytest.approx(100 / 95) and rate_row["within_tolerance"] is False
+
+
+def _flaky_checkout(tmp_path: Path, failures: int) -> tuple[Path, Bench]:
+    """A checkout whose benchmark script fails its first `failures` runs, then writes its figure."""
+    scripts = tmp_path / "checkout" / "scripts"
+    scripts.mkdir(parents=True)
+    (scripts / "setup.sh").write_text("")
+    (scripts / "bench_flaky.sh").write_text(f"""
+count=$(cat runs 2>/dev/null || echo 0); echo $((count + 1)) > runs
+if [ "$count" -lt {failures} ]; then echo "run $count: no policy announcement" >&2; exit 1; fi
+echo '{{"p50_ms": 0.5}}' > "$2"
+""")
+    return scripts.parent, Bench("bench_flaky.sh", (), lambda figures: {"p50_ms": figures["p50_ms"]})
+
+
+def test_a_failed_run_runs_once_more_and_is_noted(tmp_path: Path):
+    checkout, bench = _flaky_checkout(tmp_path, failures=1)
+    retries: list = []
+    assert run_once(checkout, bench, tmp_path / "out.json", retries) == {"p50_ms": 0.5}
+    assert len(retries) == 1 and "no policy announcement" in retries[0]["failure"]
+
+
+def test_a_second_failure_ends_the_sitting(tmp_path: Path):
+    checkout, bench = _flaky_checkout(tmp_path, failures=2)
+    with pytest.raises(RuntimeError, match="run 1: no policy announcement"):
+        run_once(checkout, bench, tmp_path / "out.json", [])
 
 
 def test_an_old_side_that_is_neither_a_checkout_nor_a_revision_is_refused():

@@ -132,6 +132,42 @@ def test_resume_after_an_interruption_equals_an_uninterrupted_run(tmp_path: Path
     assert [entry["iteration"] for entry in recorded["resumes"]] == [2, 5]
 
 
+def _first_plateau(rows: list[dict[str, str]], window: int) -> int | None:
+    """The issue's rule, recomputed from a log: the first evaluation i >= 2W whose best held-out makespan so far is
+    above 0.995 times the best by i - W."""
+    evaluations = {int(row["iteration"]): float(row["eval_makespan_mean_s"]) for row in rows}
+    for i in sorted(at for at in evaluations if at >= 2 * window):
+        best, before = (min(v for at, v in evaluations.items() if at <= j) for j in (i, i - window))
+        if best > 0.995 * before:
+            return i
+    return None
+
+
+def test_early_stop_ends_a_run_at_its_plateau_and_a_resume_keeps_it(tmp_path: Path) -> None:
+    """--early-stop 2 with an evaluation every iteration: the run ends at the first iteration the rule holds (seed 4
+    plateaus at once, its first evaluation staying the best), run.json says why; a resume with the same W stops at
+    once, one with another W trains on under its rule, one without --early-stop trains on and drops the entry."""
+    out, evaluated = tmp_path / "run", ("--seed", 4, "--eval-every", 1, "--eval-episodes", 8)  # (the later --seed)
+    first = train(out, *evaluated, "--early-stop", 2, iterations=8)
+    rows = read_log(out / "log.csv")
+    stop = _first_plateau(rows, 2)
+    assert stop is not None and int(rows[-1]["iteration"]) == stop < 8, [r["eval_makespan_mean_s"] for r in rows]
+    assert f"train: early stop at iteration {stop}: best held-out makespan" in first.stdout, first.stdout
+    assert read_checkpoint(out / "checkpoints" / "latest").meta.iteration == stop
+    recorded = json.loads((out / "run.json").read_text())["early_stop"]
+    assert (recorded["iteration"], recorded["window"]) == (stop, 2)
+    assert recorded["best_s"] == min(float(row["eval_makespan_mean_s"]) for row in rows)
+
+    again = train(out, "--resume", *evaluated, "--early-stop", 2, iterations=8)
+    assert f"stopped early at iteration {stop} already" in again.stdout and len(read_log(out / "log.csv")) == stop
+    train(out, "--resume", *evaluated, "--early-stop", 3, iterations=8)
+    rows = read_log(out / "log.csv")
+    assert stop < int(rows[-1]["iteration"]) == _first_plateau(rows, 3) < 8
+    train(out, "--resume", *evaluated, iterations=8)
+    assert len(read_log(out / "log.csv")) == 8
+    assert "early_stop" not in json.loads((out / "run.json").read_text())
+
+
 def test_a_run_json_written_before_segments_resumes_with_them(tmp_path: Path) -> None:
     """The committed CDSC HM run, its run.json as written before segments (the first revision and a list of
     resumes: today's fields but segments), resumes in a copy, stopped by SIGTERM after one more iteration: its

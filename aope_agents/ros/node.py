@@ -181,7 +181,6 @@ class AgentNode(Node):
                                   lambda message: self._fail(EXIT_CONFLICT, message))
         self.parameter_server = ParameterServer(self)
         self._snapshots = EpisodeSnapshots.from_env(agent_node_name(self.agent))
-        self._snapshots = EpisodeSnapshots.from_env(agent_node_name(self.agent))
         # last: the announcement says the node is whole (a first request, or a stop, may follow at once)
         self._announce(self.holder.active)
 
@@ -215,8 +214,6 @@ class AgentNode(Node):
             self._refuse(f"{topic}: request for agent {AGENT_NAMES[request.agent]} ignored (this is "
                          f"{AGENT_NAMES[self.agent]})")
             return
-        if self._snapshots is not None:
-            self._snapshots.episodes_seen(request.episode)  # the episodes before this request's
         if self._snapshots is not None:
             self._snapshots.episodes_seen(request.episode)  # the episodes before this request's
         key = (request.run, request.episode, request.seed, request.k)

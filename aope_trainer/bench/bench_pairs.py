@@ -65,7 +65,8 @@ def _train_figures(rows: list[dict[str, Any]]) -> Figures:
 BENCHES: dict[str, Bench] = {
     # 40 episodes a timed run: at bench_sim's 10 a run lasts ~0.1 CPU s and the VM's noise moved medians ±30–55 %
     "bench_sim": Bench("bench_sim.sh", ("--episodes", "40", "--repeats", "5"), _sim_figures),
-    "bench_ros": Bench("bench_ros.sh", ("--episodes", "6", "--launches", "2"), _ros_figures),
+    # 20 episodes an order set: at 6 the per-episode medians moved ±10 % from one run to the next
+    "bench_ros": Bench("bench_ros.sh", ("--episodes", "20", "--launches", "2"), _ros_figures),
     "bench_mcap": Bench("bench_mcap.sh", ("--overhead-episodes", "10", "--overhead-rounds", "3", "--loss-episodes",
                                           "10"), _mcap_figures),
     "bench_train": Bench("bench_train.sh", ("--frameworks", "cdsc", "--orders", "LM", "--iterations", "3"),
@@ -108,15 +109,21 @@ def _checkout(spec: str, flag: str, scratch: Path) -> Path:
     return worktree
 
 
-def _run_once(checkout: Path, bench: Bench, out: Path) -> Figures:
+def run_once(checkout: Path, bench: Bench, out: Path, retries: list[dict[str, Any]]) -> Figures:
+    """One run's figures; a failed run is run once more (a deployment that failed to start, say), and noted in
+    `retries`: a second failure ends the sitting."""
     environment = {**os.environ, "AOPE_ORDER_DIR": str(default_order_dir().resolve())}
-    done = subprocess.run(["bash", str(checkout / "scripts" / bench.script), *bench.args, "--json", str(out)],
-                          cwd=checkout, env=environment, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                          text=True)
-    if done.returncode != 0:
-        raise RuntimeError(f"{checkout}/scripts/{bench.script} failed (exit {done.returncode}): "
-                           f"{done.stderr.strip()[-2000:]}")
-    return bench.figures(json.loads(out.read_text()))
+    for attempt in range(2):
+        done = subprocess.run(["bash", str(checkout / "scripts" / bench.script), *bench.args, "--json", str(out)],
+                              cwd=checkout, env=environment, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                              text=True)
+        if done.returncode == 0:
+            return bench.figures(json.loads(out.read_text()))
+        failure = f"{checkout}/scripts/{bench.script} failed (exit {done.returncode}): {done.stderr.strip()[-2000:]}"
+        if attempt == 0:
+            retries.append({"checkout": str(checkout), "bench": bench.script, "failure": failure})
+            print(f"bench_pairs: {failure.splitlines()[0]}; running it once more", flush=True)
+    raise RuntimeError(failure)
 
 
 def _slowdown(name: str, old: float, new: float) -> float:
@@ -139,16 +146,19 @@ def compare(runs: dict[str, list[Figures]], tolerance_pct: float) -> list[dict[s
 
 def _run(config: BenchPairsConfig, argv: list[str]) -> int:
     made_by = provenance("aope_trainer.bench.bench_pairs", argv)
-    report: dict[str, Any] = {"config": asdict(config), "load_average_start": os.getloadavg(), "benches": {}}
+    report: dict[str, Any] = {"config": asdict(config), "load_average_start": os.getloadavg(), "benches": {},
+                              "retries": []}
     with tempfile.TemporaryDirectory(prefix="bench_pairs_") as scratch_dir:
         scratch = Path(scratch_dir)
         checkouts = {"old": _checkout(config.old, "--old", scratch), "new": _checkout(config.new, "--new", scratch)}
+        report["checkouts"] = {side: str(path) for side, path in checkouts.items()}
         try:
             for name in config.benches.split(","):
                 bench, runs = BENCHES[name], {"old": [], "new": []}
                 for pair in range(config.pairs):
                     for side in ("old", "new") if pair % 2 == 0 else ("new", "old"):
-                        runs[side].append(_run_once(checkouts[side], bench, scratch / f"{name}_{side}_{pair}.json"))
+                        runs[side].append(run_once(checkouts[side], bench, scratch / f"{name}_{side}_{pair}.json",
+                                                    report["retries"]))
                         print(f"bench_pairs: {name} pair {pair + 1}/{config.pairs} {side} done", flush=True)
                 rows = compare(runs, config.tolerance_pct)
                 report["benches"][name] = {"runs": runs, "comparison": rows}
@@ -156,13 +166,14 @@ def _run(config: BenchPairsConfig, argv: list[str]) -> int:
                     print(f"{name:<11} {row['figure']:<52} old {row['old_median']:12.4f} new {row['new_median']:12.4f}"
                           f" {100 * (row['slowdown'] - 1):+6.1f} %{'' if row['within_tolerance'] else '  SLOWER'}",
                           flush=True)
+                if config.json:  # after each benchmark: a later one's failure keeps the finished ones
+                    write_json_atomic(config.json, {**report, **made_by})
         finally:
             for checkout in checkouts.values():
                 if checkout.is_relative_to(scratch):
                     subprocess.run(["git", "worktree", "remove", "--force", str(checkout)], cwd=REPO_ROOT,
                                    check=False, capture_output=True)
     report["load_average_end"] = os.getloadavg()
-    report["checkouts"] = {side: str(path) for side, path in checkouts.items()}
     if config.json:
         write_json_atomic(config.json, {**report, **made_by})
     slower = [row for bench in report["benches"].values() for row in bench["comparison"]

@@ -22,7 +22,10 @@ from typing import Any
 
 from aope_interfaces_py.files import write_text_atomic
 
-__all__ = ["BASE_COLUMNS", "TIMING_COLUMNS", "RunLog", "read_log", "reformat_log"]
+__all__ = ["BASE_COLUMNS", "LOG_CSV", "TIMING_COLUMNS", "RunLog", "read_log", "reformat_log"]
+
+LOG_CSV = "log.csv"
+"""the log's file name in the run directory"""
 
 BASE_COLUMNS = ("iteration", "episodes", "transitions", "makespan_mean_s", "makespan_std_s", "return_mean",
                 "eval_makespan_mean_s", "lr_actor", "lr_critic")
@@ -76,7 +79,7 @@ class RunLog:
     """Appends iteration rows to RUN/log.csv and TensorBoard; `keep_until(i)` first when resuming."""
 
     def __init__(self, run_dir: Path, tensorboard: bool = True) -> None:
-        self.path = run_dir / "log.csv"
+        self.path = run_dir / LOG_CSV
         self._columns: list[str] | None = None
         self._tensorboard_dir = run_dir / "tb" if tensorboard else None
         self._tensorboard: Any = None

@@ -9,7 +9,8 @@ segment's `last_iteration` is that of the run's latest checkpoint when it last w
 none): the iterations after it, lost to a kill, are trained again by the next segment, and the resume sets it to
 the checkpoint it resumes from. A run.json written before segments (`code_revision` and `resumes` only) gets them
 from those at its next resume; `code_revision` (the first segment's) and `resumes` (each resume's iteration,
-command and revision) are still written for the readers of that form.
+command and revision) are still written for the readers of that form. `early_stop` (the fields of
+aope_trainer.train.early_stop.Plateau) says where --early-stop ended the run; a resume that trains on drops it.
 """
 
 from __future__ import annotations
@@ -69,6 +70,7 @@ class RunRecord:
                 command: str, revision: str) -> RunRecord:
         """A resumed run's record: the settings a resume may change updated, this call added as a resume and as a
         segment from the iteration after its checkpoint."""
+        recorded = {key: value for key, value in recorded.items() if key != "early_stop"}  # it trains on
         return cls(run_dir, {
             **recorded, "config": {**recorded["config"], **changed},
             "resumes": [*recorded.get("resumes", []),
@@ -78,6 +80,11 @@ class RunRecord:
 
     def write(self) -> None:
         write_json_atomic(self.path, self.record)
+
+    def stopped_early(self, plateau: dict[str, Any]) -> None:
+        """--early-stop ended the run: where and why (aope_trainer.train.early_stop.Plateau's fields)."""
+        self.record["early_stop"] = plateau
+        self.write()
 
     def trained_until(self, iteration: int) -> None:
         """The run's latest checkpoint is now at `iteration`: this call's segment ends there."""

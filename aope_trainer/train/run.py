@@ -18,8 +18,10 @@ paper's code — the highest mean return of the collected episodes. Episode seed
 RUN/run.json (aope_trainer.train.record) holds the config, the preset's differences from `paper` and a segment per
 start or resume: its iterations, command and code revision. `--resume` continues from RUN/checkpoints/latest with
 the same log as an uninterrupted run (timing columns aside); it refuses any setting that changes a logged number
-(all but `--workers`, `--ray`, `--collect`, `--keep-bags`, `--latest-every` and a higher `--iterations`), one line
-per difference. Ctrl-C (exit 130; the workers ignore the SIGINT a terminal sends to the whole process
+(all but `--workers`, `--ray`, `--collect`, `--keep-bags`, `--latest-every`, `--early-stop` and a higher
+`--iterations`), one line per difference. `--early-stop W` ends a run whose best held-out makespan has stopped
+improving (aope_trainer.train.early_stop); run.json then says where and why, and a resume with the same W stops at
+once. Ctrl-C (exit 130; the workers ignore the SIGINT a terminal sends to the whole process
 group) or SIGTERM (exit 143; the way to stop a run started in the background with `nohup … &`, whose SIGINT the
 shell ignores) stops a run cleanly, its workers with it: one line with the resume hint. Bad input is refused with
 one line and exit 2: before anything is written when it can be seen up front; a new run refused at its first
@@ -53,7 +55,8 @@ from aope_trainer.data.ray_workers import check_address
 from aope_trainer.data.ros_collection import RosCollectionError, RosCollector, RosDeploymentConfig
 from aope_trainer.ppo.config import PPOConfig
 from aope_trainer.train import learning
-from aope_trainer.train.log import RunLog
+from aope_trainer.train.early_stop import Plateau, plateau
+from aope_trainer.train.log import LOG_CSV, RunLog, read_log
 from aope_trainer.train.record import RUN_JSON, RunRecord, read_record
 from aope_trainer.train.seeds import selection_seeds, training_seeds
 from aope_trainer.train.stop import exit_code, install_stop_signals
@@ -61,9 +64,9 @@ from aope_trainer.train.stop import exit_code, install_stop_signals
 __all__ = ["TrainConfig", "Trainer", "main"]
 
 _COLLECT_SOURCES = ("headless", "ros")
-_RESUME_MAY_CHANGE = ("workers", "ray", "collect", "keep_bags", "latest_every")
-"""settings a resumed run may change: how its episodes are collected, which bags are kept and how often its resume
-state is written, not which episodes"""
+_RESUME_MAY_CHANGE = ("workers", "ray", "collect", "keep_bags", "latest_every", "early_stop")
+"""settings a resumed run may change: how its episodes are collected, which bags are kept, how often its resume
+state is written and where it may stop early, not which episodes"""
 _PER_CALL = ("out", "from_dir", "resume", "no_progress")
 """options of one call, not settings of the run"""
 
@@ -91,6 +94,9 @@ class TrainConfig(OrdersConfig):
     keep_bags: bool = option(False, help="keep every iteration's bag (default: only the last)")
     latest_every: int = option(10, help="write checkpoints/latest, the resume state, every K iterations and when the"
                                         " run ends or stops (a kill -9 loses at most the K-1 iterations since)")
+    early_stop: int = option(0, help="W: with --eval-every, stop at an evaluation at iteration i >= 2W once the best"
+                                     " held-out makespan is less than 0.5 percent below the best by i - W"
+                                     " (aope_trainer.train.early_stop; 0: never)")
     resume: bool = option(False, help="continue the run in --out from its latest checkpoint")
     no_progress: bool = option(False, help="no progress bar")
 
@@ -109,6 +115,9 @@ class TrainConfig(OrdersConfig):
                              f" {self.lockstep} and {self.latest_every}")
         if self.eval_every < 0:
             raise ValueError(f"--eval-every must be >= 0, got {self.eval_every}")
+        if self.early_stop < 0 or (self.early_stop and not self.eval_every):
+            raise ValueError(f"--early-stop must be >= 0 and needs --eval-every, got --early-stop {self.early_stop}"
+                             f" with --eval-every {self.eval_every}")
         selection_seeds(self.eval_episodes)
         if self.collect not in _COLLECT_SOURCES:
             raise ValueError(f"--collect must be one of {', '.join(_COLLECT_SOURCES)}, got {self.collect!r}")
@@ -147,6 +156,10 @@ class Trainer:
         self.record: RunRecord | None = None
         self._unsaved: learning.Snapshot | None = None
         """the last finished iteration's state while checkpoints/latest is older"""
+        self.evaluations: dict[int, float] = {}
+        """iteration → held-out makespan of every evaluation of the run so far"""
+        self.plateau: Plateau | None = None
+        """set when --early-stop ends the run at its last finished iteration"""
         self._period_start: float | None = None
         """where the current iteration's wall time (iter_s) began: the previous row, or this call's first iteration"""
         self._recorded: dict[str, Any] | None = None
@@ -157,8 +170,18 @@ class Trainer:
                 raise ValueError("\n".join(differences))
             resumed = self.checkpoints.resume(self.learner)
             self.first_iteration, self.best = resumed.iteration + 1, resumed.best
+            log = config.run_dir / LOG_CSV  # none yet after `--iterations 0`
+            self.evaluations = {int(row["iteration"]): float(row["eval_makespan_mean_s"])
+                                for row in (read_log(log) if log.is_file() else [])
+                                if row["eval_makespan_mean_s"] and int(row["iteration"]) <= resumed.iteration}
         else:
             _check_new_run_directory(config.run_dir)
+
+    @property
+    def stopped_early_at(self) -> int | None:
+        """The iteration an earlier --early-stop with this call's W ended this (resumed) run at, if one did."""
+        stop = (self._recorded or {}).get("early_stop", {})
+        return stop["iteration"] if stop.get("window") == self.config.early_stop else None
 
     @property
     def opened(self) -> bool:
@@ -323,6 +346,10 @@ class Trainer:
         row = self.iteration_row(iteration, data, diagnostics, timings)
         row["eval_makespan_mean_s"] = eval_makespan
         improved = self._improves(row)
+        if eval_makespan is not None:
+            self.evaluations[iteration] = eval_makespan
+            if self.config.early_stop:
+                self.plateau = plateau(self.evaluations, iteration, self.config.early_stop)
         snapshot = self.checkpoints.snapshot(self.learner, iteration, self.best)
         assert self.log is not None and self._period_start is not None, \
             "a Trainer is opened (open() or `with`) before its first iteration"
@@ -331,9 +358,13 @@ class Trainer:
         row["iter_s"], self._period_start = now - self._period_start, now
         with stop_signals_held():  # the row and the checkpoints of an iteration, or none of them
             self.log.write(row)
+            # an early stop's latest is the stop's iteration before run.json says so: a resume never finds the
+            # stop recorded with an older latest
             self._save(snapshot, periodic=iteration % self.ppo.checkpoint_every == 0, is_best=improved,
-                       latest=iteration % self.config.latest_every == 0)
+                       latest=iteration % self.config.latest_every == 0 or self.plateau is not None)
             self.finished += 1
+            if self.plateau is not None:
+                self.record.stopped_early(asdict(self.plateau))
         return row
 
     def _save(self, snapshot: learning.Snapshot, periodic: bool, is_best: bool, latest: bool) -> None:
@@ -381,8 +412,8 @@ def _resume_differences(recorded: dict[str, Any], config: TrainConfig, ppo: PPOC
                 lines.append(f"--resume: --iterations {now} is below the run's {before} (it may only go up)")
         elif before != now:
             lines.append(f"--resume: {flag_of(spec)} {_shown(now)} differs from the run's {_shown(before)} (a"
-                         f" resume may change only --workers, --ray, --collect, --keep-bags, --latest-every and"
-                         f" --iterations, up)")
+                         f" resume may change only --workers, --ray, --collect, --keep-bags, --latest-every,"
+                         f" --early-stop and --iterations, up)")
     if not lines:  # the same flags: the code's preset may still have changed since
         ran_ppo = recorded["ppo"]
         lines += [f"--resume: --preset {config.preset} now sets {name} {value}, the run's was {ran_ppo[name]}"
@@ -438,6 +469,10 @@ def _train(config: TrainConfig, trainer: Trainer, sources: list[Path] | None) ->
             bar.set_postfix_str(f"makespan {row['makespan_mean_s']:.0f} s"
                                 + (f", eval {evaluated:.0f} s" if evaluated is not None else ""))
             bar.update(1)
+            if trainer.plateau is not None:
+                break
+    if trainer.plateau is not None:
+        print(f"train: {trainer.plateau.describe()}")
 
 
 def _resume_hint(config: TrainConfig) -> str:
@@ -456,6 +491,10 @@ def main(argv: list[str] | None = None) -> int:
         if config.resume and trainer.first_iteration > config.iterations:
             print(f"train: {config.run_dir} is at iteration {trainer.first_iteration - 1} already"
                   f" (--iterations {config.iterations})")
+            return 0
+        if config.resume and trainer.stopped_early_at is not None:
+            print(f"train: {config.run_dir} stopped early at iteration {trainer.stopped_early_at} already (resume"
+                  f" without --early-stop, or with another W, to train on)")
             return 0
         _train(config, trainer, sources)
     except (BagError, OrderDataError, PolicyError, SimError, ValueError) as error:
