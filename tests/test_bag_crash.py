@@ -17,7 +17,8 @@ import time
 from pathlib import Path
 
 import pytest
-from ros_support import ROOT, launched_nodes, module_command, ros_environment, wait_for
+from ros_support import (ROOT, launched_nodes, mapped_ports, module_command, own_segments, remove_unused_ports,
+                         ros_environment, wait_for)
 
 from aope_sim_node.recording.bag_episodes import BagEpisodes, read_episodes
 from aope_sim_node.recording.inspect_bag import main as inspect_main
@@ -124,6 +125,8 @@ def test_a_killed_simulator_leaves_every_printed_episode_in_its_bag(tmp_path: Pa
 def test_a_killed_standalone_recorder_keeps_every_episode_it_logged(tmp_path: Path) -> None:
     out = tmp_path / "bag"
     log_path = tmp_path / "recorder.log"
+    segments: set[str] = set()
+    ports: set[str] = set()
     with ros_environment(tmp_path) as env, log_path.open("wb") as log:
         recorder = subprocess.Popen([str(ROOT / "scripts" / "record.sh"), str(out), "--orders", "LM"], env=env,
                                     stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
@@ -134,6 +137,9 @@ def test_a_killed_standalone_recorder_keeps_every_episode_it_logged(tmp_path: Pa
             try:
                 wait_for(lambda: len(_LOGGED.findall(log_path.read_text())) >= 2, 60,
                          "the recorder's log of a second episode in its bag file", poll_s=0.01)
+                # no supervisor of ours watched this recorder (record.sh execs it): its shared-memory files, and
+                # the ports it had mapped once the launch is over, are this test's to remove
+                segments, ports = own_segments(recorder.pid), mapped_ports(recorder.pid)
                 os.killpg(recorder.pid, signal.SIGKILL)
                 recorder.wait()
                 output = launcher.communicate(timeout=120)[0]
@@ -146,6 +152,9 @@ def test_a_killed_standalone_recorder_keeps_every_episode_it_logged(tmp_path: Pa
             if recorder.poll() is None:
                 os.killpg(recorder.pid, signal.SIGKILL)
                 recorder.wait()
+            for path in segments:
+                Path(path).unlink(missing_ok=True)
+            remove_unused_ports(ports)
     logged = [(int(run), int(episode), int(seed)) for episode, seed, run in _LOGGED.findall(log_path.read_text())]
     assert len(logged) >= 2, logged
     assert_salvage_keeps(out, logged, tmp_path)

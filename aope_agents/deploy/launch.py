@@ -117,9 +117,10 @@ _PROGRESS_EVERY_S = 5.0
 only, a fast lockstep one has ended long before."""
 _SLOW_START_S = 2.0
 """Without a first request this long after the launch, launch says once what the simulator still waits for."""
-_SHM_NOTE_EVERY_S = 1.0
-"""How often the nodes' shared-memory files are noted (a node makes them at its start, and maps a port more for
-each participant it sends to)."""
+_SHM_MAPS_EVERY_S = 5.0
+"""The nodes' own shared-memory files are noted at every turn of the loop (a node makes them at its start, and may
+be killed right after), the ports they map only this often (a port more for each participant a node sends to; the
+nodes' own are noted as they are made, and the survivors' maps are read once more before the end)."""
 _LOG_STAMP = re.compile(r"^\[(\w+)\] \[[0-9.]+\] ")
 """The level and wall-clock stamp that start each line of a node's ROS log."""
 _NODE_PACKAGES = ("aope_interfaces_py", "aope_sim_node", "aope_agents")
@@ -340,9 +341,9 @@ class Deployment:
     def process(self, name: str) -> _Process:
         return next(p for p in self.processes if p.name == name)
 
-    def note_shm(self) -> None:
+    def note_shm(self, read_maps: bool) -> None:
         """Note the shared-memory files of the running nodes (NodeShm.note: a killed node's are known only so)."""
-        self.shm.note([p.handle.pid for p in self.processes if p.handle.poll() is None])
+        self.shm.note([p.handle.pid for p in self.processes if p.handle.poll() is None], read_maps)
 
     def cleaned_up(self, process: _Process) -> None:
         """`process` has ended: a signal's end (SIGKILL) left its participant segments behind, which go now."""
@@ -368,7 +369,7 @@ class Deployment:
         recorder, so that the recorder drains the last messages)."""
         needed_more = []
         # the nodes still running map every port a killed one had mapped, those first mapped since the last note too
-        self.note_shm()
+        self.note_shm(read_maps=True)
         groups = [[p for p in self.processes if p.name == name] for name in order or []]
         groups.append([p for p in self.processes if p.name not in (order or [])])
         for group in groups:
@@ -602,7 +603,7 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
     reader = ResultsFollower(deployment.results_path)
     progress = _Progress(deployment.progress_path, config)
     respawns = Respawns(config.respawn, launched_s)
-    shm_noted_s = 0.0
+    maps_read_s = 0.0
     previous = {s: signal.signal(s, _raise_stop) for s in (signal.SIGINT, signal.SIGTERM)}
     code = 0
     try:
@@ -616,9 +617,10 @@ def run(config: LaunchConfig, argv: list[str]) -> int:
             if not config.quiet and (line := progress.line(len(reader.results))):
                 print(line, file=sys.stderr, flush=True)
             startup.check()
-            if time.monotonic() >= shm_noted_s + _SHM_NOTE_EVERY_S:
-                deployment.note_shm()
-                shm_noted_s = time.monotonic()
+            read_maps = time.monotonic() >= maps_read_s + _SHM_MAPS_EVERY_S
+            deployment.note_shm(read_maps)
+            if read_maps:
+                maps_read_s = time.monotonic()
             failed = deployment.first_failure(respawns)
             if failed is not None:
                 reason, code = _end_reason(failed)

@@ -9,8 +9,9 @@ references. A process that ends normally unlinks its segment and drops its refer
 its segment stays for good, and every port it had mapped keeps a reference that no one drops, so that port
 outlives all of its users.
 
-So, while a node runs, the supervisor notes by its PID the files it owns (locks in /proc/locks) and the ports it
-maps (/proc/PID/maps) (NodeShm.note); when the node was killed it removes at once the participant segments that
+So, while a node runs, the supervisor notes by its PID the files it owns (locks in /proc/locks: its segment and
+the ports it listens on) and, less often, the ports it maps (/proc/PID/maps: those of the participants it sends to,
+ours and any other) (NodeShm.note); when the node was killed it removes at once the participant segments that
 node owned (their names are never used again) and, at the deployment's end, the deployment's ports that no
 running process maps any more (a respawned node may listen on its port again meanwhile). A file is
 compared by device and inode, so that one made anew under the same name is never taken for the dead node's.
@@ -28,6 +29,7 @@ __all__ = ["SHM_DIR", "NodeShm", "mapped_ports", "owned_shm_files", "own_segment
 SHM_DIR = "/dev/shm/"
 _SEGMENT_LOCK = re.compile(r"/dev/shm/fastrtps_[0-9a-f]+_el")
 _PORT = re.compile(r"/dev/shm/fastrtps_port\d+")
+_PORT_LOCK = re.compile(r"/dev/shm/fastrtps_port\d+_el")
 _Identity = tuple[int, int]
 """(device, inode) of a file"""
 
@@ -40,27 +42,42 @@ def _identity(path: str) -> _Identity | None:
     return status.st_dev, status.st_ino
 
 
-def _locked_inodes(pid: int | None = None) -> set[int]:
-    """The inodes of the files locked by `pid` (None: by anyone) (/proc/locks, blocked waiters left out)."""
+def _locks_by_pid() -> dict[int, set[int]]:
+    """Per PID, the inodes of the files it holds locked (/proc/locks, blocked waiters left out)."""
     try:
         lines = [line.split() for line in Path("/proc/locks").read_text().splitlines() if "->" not in line]
     except OSError:
-        return set()
-    return {int(fields[5].split(":")[2]) for fields in lines if pid is None or fields[4] == str(pid)}
+        return {}
+    locks: dict[int, set[int]] = {}
+    for fields in lines:
+        locks.setdefault(int(fields[4]), set()).add(int(fields[5].split(":")[2]))
+    return locks
+
+
+def _locked_inodes() -> set[int]:
+    """The inodes of the files anyone holds locked."""
+    return set().union(*_locks_by_pid().values())
+
+
+def _shm_files() -> dict[int, tuple[str, _Identity]]:
+    """The files in /dev/shm by inode: their path and identity (one directory read, no stat a file)."""
+    try:
+        device = os.stat(SHM_DIR).st_dev
+        with os.scandir(SHM_DIR) as entries:
+            return {entry.inode(): (SHM_DIR + entry.name, (device, entry.inode())) for entry in entries}
+    except OSError:
+        return {}
+
+
+def _owned(inodes: set[int], files: dict[int, tuple[str, _Identity]]) -> dict[str, _Identity]:
+    return dict(files[inode] for inode in inodes if inode in files)
 
 
 def owned_shm_files(pid: int) -> set[str]:
     """The /dev/shm files a process holds a lock on: Fast DDS locks its own segments' '_el' files (and its ports'),
     while it only maps the segments of the participants it talks to."""
-    inodes = _locked_inodes(pid)
-    if not inodes:
-        return set()
-    owned = set()
-    for name in os.listdir(SHM_DIR):
-        identity = _identity(SHM_DIR + name)
-        if identity is not None and identity[1] in inodes:
-            owned.add(SHM_DIR + name)
-    return owned
+    inodes = _locks_by_pid().get(pid, set())
+    return set(_owned(inodes, _shm_files())) if inodes else set()
 
 
 def own_segments(pid: int) -> set[str]:
@@ -123,18 +140,21 @@ class NodeShm:
         self._owned: dict[int, dict[str, _Identity]] = {}
         """per PID: the files it held locked when last noted, with their identity"""
         self._ports: set[str] = set()
-        """the ports any node of the deployment mapped"""
+        """the ports any node of the deployment listened on or mapped"""
         self._killed = False
 
-    def note(self, pids: list[int]) -> None:
-        """Note the files these running processes own and the ports they map (adds to what was noted)."""
+    def note(self, pids: list[int], read_maps: bool) -> None:
+        """Note the files these running processes own and the ports they listen on (from one read of /proc/locks
+        and of /dev/shm: cheap enough for every turn of the supervisor's loop), and if `read_maps` the ports they
+        map (each /proc/PID/maps costs a few ms of kernel time, under the node's memory-map lock) (adds to what
+        was noted)."""
+        locks, files = _locks_by_pid(), _shm_files()
         for pid in pids:
-            owned = self._owned.setdefault(pid, {})
-            for path in owned_shm_files(pid):
-                identity = _identity(path)
-                if identity is not None:
-                    owned[path] = identity
-            self._ports |= mapped_ports(pid)
+            owned = _owned(locks.get(pid, set()), files)
+            self._owned.setdefault(pid, {}).update(owned)
+            self._ports |= {path.removesuffix("_el") for path in owned if _PORT_LOCK.fullmatch(path)}
+            if read_maps:
+                self._ports |= mapped_ports(pid)
 
     def remove_owned(self, pid: int) -> set[str]:
         """Process `pid` was killed: remove its participant segments (each with its lock file) that are still the
