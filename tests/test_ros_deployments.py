@@ -14,7 +14,8 @@ import time
 from pathlib import Path
 
 import pytest
-from ros_support import ROOT, VECTORS, launched_nodes, module_command, ros_environment
+from ros_support import (ROOT, VECTORS, launched_nodes, mapped_ports, module_command, own_segments,
+                         remove_unused_ports, ros_environment)
 
 from aope_agents.deploy.forkserver import ForkServerError
 from aope_agents.deploy.launch import Deployment, LaunchConfig
@@ -155,12 +156,18 @@ def test_the_nodes_are_processes_of_their_own_that_end_with_a_killed_launcher(tm
             nodes = {Path(f"/proc/{pid}/comm").read_text().strip(): pid for pid in launched_nodes(launch.pid)}
             assert sorted(nodes) == ["aope-fr", "aope-pc", "aope-pr1", "aope-pr2", "aope-sim"]
             assert all(os.getsid(pid) == pid for pid in nodes.values())  # Ctrl-C in a terminal reaches only the launcher
+            segments = {path for pid in nodes.values() for path in own_segments(pid)}
+            ports = {port for pid in nodes.values() for port in mapped_ports(pid)}
         finally:
             launch.kill()
             launch.communicate()
         deadline = time.monotonic() + 20
         while any(map(_alive, nodes.values())) and time.monotonic() < deadline:
             time.sleep(0.1)
+        # the nodes end on their death signal with no supervisor left to remove what they could not: that is ours
+        for path in segments:
+            Path(path).unlink(missing_ok=True)
+        remove_unused_ports(ports)
         assert not [name for name, pid in nodes.items() if _alive(pid)]
 
 
