@@ -21,7 +21,7 @@ import statistics
 import subprocess
 import tempfile
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -65,8 +65,8 @@ def _train_figures(rows: list[dict[str, Any]]) -> Figures:
 BENCHES: dict[str, Bench] = {
     # 40 episodes a timed run: at bench_sim's 10 a run lasts ~0.1 CPU s and the VM's noise moved medians ±30–55 %
     "bench_sim": Bench("bench_sim.sh", ("--episodes", "40", "--repeats", "5"), _sim_figures),
-    # 20 episodes an order set: at 6 the per-episode medians moved ±10 % from one run to the next
-    "bench_ros": Bench("bench_ros.sh", ("--episodes", "20", "--launches", "2"), _ros_figures),
+    # its episodes an order set come from --ros-episodes
+    "bench_ros": Bench("bench_ros.sh", ("--launches", "2"), _ros_figures),
     "bench_mcap": Bench("bench_mcap.sh", ("--overhead-episodes", "10", "--overhead-rounds", "3", "--loss-episodes",
                                           "10"), _mcap_figures),
     "bench_train": Bench("bench_train.sh", ("--frameworks", "cdsc", "--orders", "LM", "--iterations", "3"),
@@ -80,6 +80,9 @@ class BenchPairsConfig:
     new: str = option(str(REPO_ROOT), help="the code after it: a checkout directory or a git revision")
     benches: str = option(",".join(BENCHES), help="comma-separated benchmarks")
     pairs: int = option(5, help="old/new pairs per benchmark (the medians are compared)")
+    ros_episodes: int = option(20, help="bench_ros's episodes an order set (at 6 the per-episode medians moved ±10 %% "
+                                        "from one run to the next, at 20 the runs of one revision still spread over "
+                                        "±15 %%)")
     tolerance_pct: float = option(5.0, help="the slowdown of a figure that fails the comparison, in percent")
     json: str | None = option(None, help="write every run's figures and the comparison to this JSON file")
 
@@ -89,6 +92,15 @@ class BenchPairsConfig:
             raise ValueError(f"--benches: unknown {', '.join(unknown)} (known: {', '.join(BENCHES)})")
         if self.pairs < 1:
             raise ValueError(f"--pairs must be >= 1, got {self.pairs}")
+        if self.ros_episodes < 1:
+            raise ValueError(f"--ros-episodes must be >= 1, got {self.ros_episodes}")
+
+    def bench(self, name: str) -> Bench:
+        """A benchmark with the arguments of this sitting."""
+        bench = BENCHES[name]
+        if name == "bench_ros":
+            return replace(bench, args=(*bench.args, "--episodes", str(self.ros_episodes)))
+        return bench
         check_results_file("--json", self.json)
 
 
@@ -154,7 +166,7 @@ def _run(config: BenchPairsConfig, argv: list[str]) -> int:
         report["checkouts"] = {side: str(path) for side, path in checkouts.items()}
         try:
             for name in config.benches.split(","):
-                bench, runs = BENCHES[name], {"old": [], "new": []}
+                bench, runs = config.bench(name), {"old": [], "new": []}
                 for pair in range(config.pairs):
                     for side in ("old", "new") if pair % 2 == 0 else ("new", "old"):
                         runs[side].append(run_once(checkouts[side], bench, scratch / f"{name}_{side}_{pair}.json",
