@@ -47,7 +47,9 @@ def test_welch_statistics_are_the_textbook_ones() -> None:
     (["--swap", "pc=illr"], "--swap must be one policy spec for every agent"),
     (["--episodes", "1"], "--episodes must be >= 2"),
     (["--over", "dds"], "--over must be one of headless, ros"),
-    (["--swap", "cdic"], "no cdic policy is bundled for the order set LM"),
+    # an order set with no bundled policy (the last --orders counts): LM's bundles grow as training goes on
+    (["--orders", "generated:low-mix:3", "--base", "random", "--swap", "illr"],
+     "no illr policy is bundled for the order set generated:low-mix:3"),
 ])
 def test_bad_input_is_refused_before_anything_runs(tmp_path: Path, capsys: pytest.CaptureFixture[str],
                                                    args: list[str], message: str) -> None:
