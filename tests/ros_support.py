@@ -76,6 +76,14 @@ def watch_shm(pids: list[int], seen: set[str]) -> None:
         seen |= own_segments(pid)
 
 
+def remove_shm_left_by(segments: set[str], ports: set[str]) -> None:
+    """Remove what killed processes no supervisor of ours watched could not: their participant `segments`, and
+    those of the `ports` they had mapped that no one maps now (what the launcher does for its own nodes)."""
+    for path in segments:
+        Path(path).unlink(missing_ok=True)
+    remove_unused_ports(ports)
+
+
 def leftover(files: set[str]) -> set[str]:
     return {path for path in files if os.path.exists(path)}
 

@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 import pytest
-from ros_support import (ROOT, launched_nodes, mapped_ports, module_command, own_segments, remove_unused_ports,
+from ros_support import (ROOT, launched_nodes, mapped_ports, module_command, own_segments, remove_shm_left_by,
                          ros_environment, wait_for)
 
 from aope_sim_node.recording.bag_episodes import BagEpisodes, read_episodes
@@ -152,9 +152,7 @@ def test_a_killed_standalone_recorder_keeps_every_episode_it_logged(tmp_path: Pa
             if recorder.poll() is None:
                 os.killpg(recorder.pid, signal.SIGKILL)
                 recorder.wait()
-            for path in segments:
-                Path(path).unlink(missing_ok=True)
-            remove_unused_ports(ports)
+            remove_shm_left_by(segments, ports)
     logged = [(int(run), int(episode), int(seed)) for episode, seed, run in _LOGGED.findall(log_path.read_text())]
     assert len(logged) >= 2, logged
     assert_salvage_keeps(out, logged, tmp_path)

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 from ros_support import (ROOT, VECTORS, launched_nodes, mapped_ports, module_command, own_segments,
-                         remove_unused_ports, ros_environment)
+                         remove_shm_left_by, ros_environment)
 
 from aope_agents.deploy.forkserver import ForkServerError
 from aope_agents.deploy.launch import Deployment, LaunchConfig
@@ -165,9 +165,7 @@ def test_the_nodes_are_processes_of_their_own_that_end_with_a_killed_launcher(tm
         while any(map(_alive, nodes.values())) and time.monotonic() < deadline:
             time.sleep(0.1)
         # the nodes end on their death signal with no supervisor left to remove what they could not: that is ours
-        for path in segments:
-            Path(path).unlink(missing_ok=True)
-        remove_unused_ports(ports)
+        remove_shm_left_by(segments, ports)
         assert not [name for name, pid in nodes.items() if _alive(pid)]
 
 

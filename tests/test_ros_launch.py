@@ -25,7 +25,7 @@ from ros_support import (
     mapped_ports,
     module_command,
     own_segments,
-    remove_unused_ports,
+    remove_shm_left_by,
     run_launch,
     ros_environment,
     wait_for,
@@ -246,9 +246,7 @@ def test_a_node_killed_by_a_signal_makes_launch_exit_8(tmp_path: Path, victim: s
         finally:
             if launcher.poll() is None:
                 launcher.kill()
-            for path in killed:  # what the supervisor could not see
-                Path(path).unlink(missing_ok=True)
-            remove_unused_ports(ports)
+            remove_shm_left_by(killed, ports)  # what the supervisor could not see
     assert launcher.returncode == code, output
     said = [text for text in output.splitlines() if "killed by" in text or "fork server ended" in text]
     assert said == [line.format(run=tmp_path / "run", first="fr")], output
