@@ -47,7 +47,8 @@ with its fallback policy (FALLBACK_REASONS: the answer missed the deadline, the 
 rejected); such a decision's log_prob is 0 (no learner's). Versions 1 and 2 decode with `fallback=none`.
 `decision_applied.applied_frame` is the tick the simulator applied the action at: `frame` in lockstep, later when sim
 time ran on while the answer was late (--fallback in a paced run). Versions 1 to 3 decode with `applied_frame=frame`.
-`run_episodes_done` is the simulator's word that the last of a request's episodes ended (`bag` = the closed bag
+A `run_episodes` sender repeats its request until it is done (RunEpisodesMsg.REPEAT_S); the simulator runs each
+request id once. `run_episodes_done` is the simulator's word that the last of a request's episodes ended (`bag` = the closed bag
 of the request with the composed recorder's split_requests, else `-`). `attempt` counts re-sends of one request (0 = first send); `change` counts an agent's policy announcements
 (0 = the first), `k_from` is the first k the announced policy answers. `ready` is a latched announcement of
 an auxiliary node (the recorder) that the simulator can be asked to wait for. `node_info` is the latched
@@ -570,6 +571,12 @@ class RunEpisodesMsg(_Message):
     """Ask a serving simulator node to run one episode per seed, in this order."""
 
     KIND: ClassVar[str] = "run_episodes"
+    REPEAT_S: ClassVar[float] = 1.0
+    """A sender publishes its request again this often until it is done: the first copy can be lost to discovery
+    (a writer can match the simulator's reader before that reader has matched the writer, and Fast DDS drops what a
+    volatile reader gets from a writer it has not matched yet). The simulator runs a request id once."""
+    DONE_IDS_KEPT: ClassVar[int] = 1024
+    """The done request ids the simulator remembers, to know a repeat that was on the way as the request ended."""
 
     request_id: int
     seeds: tuple[int, ...]

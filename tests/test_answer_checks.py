@@ -108,6 +108,10 @@ def _handshake(orders: OrderSet, wait_for_recorder: bool = False) -> tuple[Start
     return StartupHandshake(Topics(""), orders, Simulator(orders).dims.n_actions, wait_for_recorder, 10.0, log), log
 
 
+def all_matched(recorders: dict[int, str]) -> list[str]:
+    return []
+
+
 def _announcement(orders: OrderSet, agent: AgentId) -> codec.PolicyInfoMsg:
     return policy_info(RUN, agent, resolve("first-valid")[agent], OrderFacts(orders))
 
@@ -122,13 +126,13 @@ def test_the_first_episode_waits_for_four_fitting_announcements(orders):
         "it names agent PR2 on the topic of PR1")
     for agent in (AgentId.FR, AgentId.PR1, AgentId.PR2):
         assert handshake.announced(agent, _announcement(orders, agent)) == ("", None)
-    assert not handshake.ready(0.0, no_recorders)
+    assert not handshake.ready(0.0, no_recorders, all_matched)
     message = handshake.missing_message(30.0)
     assert message.startswith("no policy announcement from PC within 30.0 s (topics /aope/pc/policy_info); refused: "
                               "PC: the agent runs orders") and "PR1" not in message.split("refused")[1]
     first = _announcement(orders, AgentId.PC)
     assert handshake.announced(AgentId.PC, first) == ("", None)
-    assert handshake.ready(0.0, no_recorders)
+    assert handshake.ready(0.0, no_recorders, all_matched)
     assert handshake.announced(AgentId.PC, first) == ("", first)  # a re-announcement: the previous one comes back
 
 
@@ -137,23 +141,51 @@ def test_a_running_recorder_is_waited_for_until_its_timeout(orders):
     for agent in AgentId:
         handshake.announced(agent, _announcement(orders, agent))
     one_running = lambda: ({4321}, 1)  # noqa: E731
-    assert not handshake.ready(100.0, one_running)
+    assert not handshake.ready(100.0, one_running, all_matched)
     assert log.lines == ["info: /aope/recorder/ready: waiting up to 10.0 s for 1 recorder(s) (pid 4321) running "
                          "already to announce that they are ready"]
-    assert not handshake.ready(110.0, one_running)
-    assert handshake.ready(110.5, one_running) and log.lines[-1].startswith("warn: /aope/recorder/ready: 1 "
+    assert not handshake.ready(110.0, one_running, all_matched)
+    assert handshake.ready(110.5, one_running, all_matched) and log.lines[-1].startswith("warn: /aope/recorder/ready: 1 "
                                                                            "recorder(s) (pid 4321) did not announce")
     waiting, _ = _handshake(orders)
     for agent in AgentId:
         waiting.announced(agent, _announcement(orders, agent))
-    assert not waiting.ready(100.0, one_running)
+    assert not waiting.ready(100.0, one_running, all_matched)
     waiting.recorder_ready(codec.ReadyMsg(pid=4321, role="recorder", node="aope_recorder"))
-    assert waiting.ready(100.1, one_running)
+    assert waiting.ready(100.1, one_running, all_matched)
+
+
+def test_a_ready_recorder_is_waited_for_until_our_publishers_matched_it(orders):
+    handshake, log = _handshake(orders)
+    for agent in AgentId:
+        handshake.announced(agent, _announcement(orders, agent))
+    handshake.recorder_ready(codec.ReadyMsg(pid=4321, role="recorder", node="/aope_recorder"))
+    one_ready = lambda: ({4321}, 1)  # noqa: E731
+    asked: list[dict[int, str]] = []
+
+    def unmatched(recorders: dict[int, str]) -> list[str]:
+        asked.append(recorders)
+        return ["/aope/sim/episode_start"] if len(asked) == 1 else []
+
+    assert not handshake.ready(0.0, one_ready, unmatched)
+    assert log.lines == ["info: /aope/recorder/ready: waiting up to 10.0 s for the publishers of "
+                         "/aope/sim/episode_start to match the subscriptions of recorder(s) /aope_recorder"]
+    assert handshake.ready(0.5, one_ready, unmatched) and handshake.ready(1.0, one_ready, unmatched)
+    assert asked == [{4321: "/aope_recorder"}] * 2  # a recorder once matched is not asked about again
+    never, log = _handshake(orders)
+    for agent in AgentId:
+        never.announced(agent, _announcement(orders, agent))
+    never.recorder_ready(codec.ReadyMsg(pid=4321, role="recorder", node="/aope_recorder"))
+    assert not never.ready(0.0, one_ready, lambda recorders: ["/aope/sim/clock"])
+    assert never.ready(10.5, one_ready, lambda recorders: ["/aope/sim/clock"])
+    assert log.lines[-1] == ("warn: /aope/recorder/ready: the publishers of /aope/sim/clock did not match the ready "
+                             "recorder(s) within 10.0 s: starting without them (their bags will lack the first "
+                             "messages)")
 
 
 def test_wait_for_recorder_needs_a_ready_announcement(orders):
     handshake, _ = _handshake(orders, wait_for_recorder=True)
     for agent in AgentId:
         handshake.announced(agent, _announcement(orders, agent))
-    assert not handshake.ready(0.0, lambda: (set(), 0))
+    assert not handshake.ready(0.0, lambda: (set(), 0), all_matched)
     assert handshake.missing_message(5.0) == "no recorder announcement on /aope/recorder/ready"

@@ -68,7 +68,9 @@ class _Client:
         before = len(self.ends)
         # the client is no recorder: a matched subscription is the readiness it needs
         self.spin_until(lambda: self.requests.get_subscription_count() > 0, 30, "the simulator's subscription")
-        self.requests.publish(encode_serialized(RunEpisodesMsg(request_id=request_id, seeds=seeds)))
+        request = encode_serialized(RunEpisodesMsg(request_id=request_id, seeds=seeds))
+        for _ in range(2):  # as a sender repeats it (RunEpisodesMsg.REPEAT_S): the simulator runs it once
+            self.requests.publish(request)
         self.spin_until(lambda: len(self.ends) >= before + len(seeds), 60, f"episodes {seeds}")
         return self.ends[before:]
 

@@ -125,9 +125,15 @@ class ServingDeployment:
                    lambda: f"the simulator on {self.topics.run_episodes}")
         for seed in seeds:
             self._ends.pop(seed, None)
-        self._request_pub.publish(encode_serialized(RunEpisodesMsg(request_id=request_id, seeds=tuple(seeds))))
-        self._wait(lambda: request_id in self._done, _REQUEST_TIMEOUT_S + _EPISODE_TIMEOUT_S * len(seeds),
-                   lambda: f"request {request_id} ({len(seeds)} episodes) to be done")
+        request = encode_serialized(RunEpisodesMsg(request_id=request_id, seeds=tuple(seeds)))
+        self._request_pub.publish(request)
+        assert self._node is not None
+        repeats = self._node.create_timer(RunEpisodesMsg.REPEAT_S, lambda: self._request_pub.publish(request))
+        try:
+            self._wait(lambda: request_id in self._done, _REQUEST_TIMEOUT_S + _EPISODE_TIMEOUT_S * len(seeds),
+                       lambda: f"request {request_id} ({len(seeds)} episodes) to be done")
+        finally:
+            self._node.destroy_timer(repeats)
         done = self._done.pop(request_id)
         # the ends come on their own (reliable) topic before the done word; wait for any still on the way
         self._wait(lambda: all(seed in self._ends for seed in seeds), _SWAP_TIMEOUT_S,

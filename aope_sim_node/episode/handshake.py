@@ -1,7 +1,7 @@
 """The simulator node's start-up handshake, without ROS: the first episode starts once all four agents have
-announced a policy that fits the simulator's orders, and every recorder known to be running has announced that it
-is ready (one at least with wait_for_recorder) — a known one is waited for only recorder_timeout_s once the agents
-are there."""
+announced a policy that fits the simulator's orders, every recorder known to be running has announced that it is
+ready (one at least with wait_for_recorder) and the simulator's own publishers have matched the ready recorders'
+subscriptions — a known recorder is waited for only recorder_timeout_s once the agents are there."""
 
 from __future__ import annotations
 
@@ -41,6 +41,8 @@ class StartupHandshake:
     """Why an agent's latest announcement was not accepted (shown if the start-up wait fails)."""
     ready_recorders: dict[int, str] = field(default_factory=dict, init=False)
     """pid → node of the recorders whose ready announcement arrived."""
+    _matched_recorders: set[int] = field(default_factory=set, init=False)
+    """pids of the ready recorders every publisher of the simulator was seen matched with (asked no more)."""
     recorder_wait_s: float | None = field(default=None, init=False)
     """When the agents were there and a recorder known to be running was not ready yet."""
     _recorder_wait_over: bool = field(default=False, init=False)
@@ -74,29 +76,44 @@ class StartupHandshake:
     def recorder_ready(self, ready: ReadyMsg) -> None:
         self.ready_recorders[ready.pid] = ready.node
 
-    def ready(self, now_s: float, known_recorders: Callable[[], tuple[set[int], int]]) -> bool:
+    def ready(self, now_s: float, known_recorders: Callable[[], tuple[set[int], int]],
+              unmatched_topics: Callable[[dict[int, str]], list[str]]) -> bool:
         """Whether the first episode may start. known_recorders (asked only once the agents are there): the pids of
         the recorders announced on this machine (aope_interfaces_py.domain) and the number of publishers found on
-        recorder/ready."""
-        return len(self.policies) == len(AgentId) and self._recorders_ready(now_s, *known_recorders())
+        recorder/ready; unmatched_topics (asked once those are ready): the simulator's topics whose publisher has not
+        matched the given ready recorders (pid → node) yet."""
+        return len(self.policies) == len(AgentId) and self._recorders_ready(now_s, *known_recorders(),
+                                                                            unmatched_topics)
 
-    def _recorders_ready(self, now_s: float, announced_recorders: set[int], recorder_publishers: int) -> bool:
-        topic = self.topics.recorder_ready
-        required = int(self.wait_for_recorder)
+    def _recorders_ready(self, now_s: float, announced_recorders: set[int], recorder_publishers: int,
+                         unmatched_topics: Callable[[dict[int, str]], list[str]]) -> bool:
+        if self._recorder_wait_over:
+            return True
+        if len(self.ready_recorders) < int(self.wait_for_recorder):
+            return False  # the announce timeout ends the wait
         unready = announced_recorders - set(self.ready_recorders)
         missing = max(len(unready), recorder_publishers - len(self.ready_recorders))
-        if (len(self.ready_recorders) >= required and missing <= 0) or self._recorder_wait_over:
-            return True
-        if len(self.ready_recorders) < required:
-            return False  # the announce timeout ends the wait
-        which = f"{missing} recorder(s)" + (f" (pid {', '.join(map(str, sorted(unready)))})" if unready else "")
+        if missing > 0:
+            which = f"{missing} recorder(s)" + (f" (pid {', '.join(map(str, sorted(unready)))})" if unready else "")
+            awaited, failed = f"{which} running already to announce that they are ready", f"{which} did not announce"
+        else:
+            # a recorder is ready once its subscriptions matched our publishers; what we publish before our side
+            # matched them reaches only the subscriptions matched already, and its bag would lack it
+            to_match = {pid: node for pid, node in self.ready_recorders.items() if pid not in self._matched_recorders}
+            unmatched = unmatched_topics(to_match) if to_match else []
+            if not unmatched:
+                self._matched_recorders.update(to_match)
+                return True
+            which = f"the publishers of {', '.join(unmatched)}"
+            awaited = f"{which} to match the subscriptions of recorder(s) {', '.join(sorted(to_match.values()))}"
+            failed = f"{which} did not match the ready recorder(s)"
+        topic = self.topics.recorder_ready
         if self.recorder_wait_s is None:
             self.recorder_wait_s = now_s
-            self.log.info(f"{topic}: waiting up to {self.recorder_timeout_s} s for {which} running already to "
-                          "announce that they are ready")
+            self.log.info(f"{topic}: waiting up to {self.recorder_timeout_s} s for {awaited}")
         if now_s - self.recorder_wait_s <= self.recorder_timeout_s:
             return False
-        self.log.warn(f"{topic}: {which} did not announce within {self.recorder_timeout_s} s: starting without them "
+        self.log.warn(f"{topic}: {failed} within {self.recorder_timeout_s} s: starting without them "
                       "(their bags will lack the first messages)")
         self._recorder_wait_over = True
         return True

@@ -243,7 +243,9 @@ def _run_episodes(node: Node, executor: EventsExecutor, seeds: list[int], timeou
         print(f"aope_ctl: no simulator node on {topics.run_episodes} within {timeout_s} s (is launch.sh --serve "
               "running, with the same ROS_DOMAIN_ID and --instance?)", file=sys.stderr)
         return 1
-    publisher.publish(encode_serialized(RunEpisodesMsg(request_id=secrets.randbelow(2**31), seeds=tuple(seeds))))
+    request = encode_serialized(RunEpisodesMsg(request_id=secrets.randbelow(2**31), seeds=tuple(seeds)))
+    publisher.publish(request)
+    node.create_timer(RunEpisodesMsg.REPEAT_S, lambda: publisher.publish(request))
     if not _spin_until(executor, done, max(0.0, deadline - time.monotonic())):
         print(f"aope_ctl: {len(ended)} of {len(expected)} episodes ended within {timeout_s} s (seeds {expected}; "
               "the simulator's log says why)", file=sys.stderr)

@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import functools
 import math
+import os
 import time
 from collections import deque
 from collections.abc import Callable
@@ -250,6 +251,7 @@ class SimNode(Node):
         """(seed, request id) of the episodes to run, in order"""
         self._requests: dict[int, list[int]] = {}
         """request id → [episodes of it not ended yet, episodes in it]"""
+        self._done_requests: deque[int] = deque(maxlen=RunEpisodesMsg.DONE_IDS_KEPT)
         self._episode_count = 0
         self._episode: _Episode | None = None
         self._waiting: dict[AgentId, _Pending] = {}
@@ -355,7 +357,22 @@ class SimNode(Node):
     def _ready(self) -> bool:
         topic = self.topics.recorder_ready
         return self._handshake.ready(time.monotonic(),
-                                     lambda: (announced_recorders(topic), self.count_publishers(topic)))
+                                     lambda: (announced_recorders(topic), self.count_publishers(topic)),
+                                     self._topics_unmatched_by)
+
+    def _topics_unmatched_by(self, recorders: dict[int, str]) -> list[str]:
+        """Our recorded topics whose publisher has not yet matched every subscription the graph shows of
+        `recorders` (pid → node): the graph can list a subscription before the publisher has matched it."""
+        nodes = {node for pid, node in recorders.items() if pid != os.getpid()}  # the composed one taps in-process
+        if not nodes:
+            return []
+        unmatched = []
+        for publisher in (*self._request_pubs, self._applied_pub, self._start_pub, self._end_pub, self._clock_pub):
+            endpoints = self.get_subscriptions_info_by_topic(publisher.topic_name)
+            subscribers = {f"{endpoint.node_namespace.rstrip('/')}/{endpoint.node_name}" for endpoint in endpoints}
+            if not nodes <= subscribers or publisher.get_subscription_count() < len(endpoints):
+                unmatched.append(publisher.topic_name)
+        return unmatched
 
     def _on_run_episodes(self, message: bytes) -> None:
         request = self._decoded(message, RunEpisodesMsg, self.topics.run_episodes, "request refused: ")
@@ -370,10 +387,8 @@ class SimNode(Node):
             self.get_logger().error(f"{self.topics.run_episodes}: request {request.request_id} refused: seeds must "
                                     f"be in 0..{SEED_LIMIT - 1}, got {bad}")
             return
-        if request.request_id in self._requests:
-            self.get_logger().error(f"{self.topics.run_episodes}: request {request.request_id} refused: a request "
-                                    "with this id is still running")
-            return
+        if request.request_id in self._requests or request.request_id in self._done_requests:
+            return  # its sender's repeat (RunEpisodesMsg.REPEAT_S)
         self.get_logger().info(f"{self.topics.run_episodes}: request {request.request_id}: seeds {request.seeds}")
         self._requests[request.request_id] = [len(request.seeds)] * 2
         self._seeds.extend((seed, request.request_id) for seed in request.seeds)
@@ -760,6 +775,7 @@ class SimNode(Node):
 
     def _request_done(self, request_id: int) -> None:
         _, episodes = self._requests.pop(request_id)
+        self._done_requests.append(request_id)
         bag = self.on_request_done(request_id) if self.on_request_done is not None else RunEpisodesDoneMsg.NO_BAG
         self.get_logger().info(f"{self.topics.run_episodes}: request {request_id} done (bag {bag})")
         # not through the tap: a recorder takes it from DDS, in the bag after the request's own
