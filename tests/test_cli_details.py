@@ -98,16 +98,20 @@ def test_serve_mode_from_the_command_line(tmp_path: Path) -> None:
                                    "--policy", "first-valid", "--run-dir", str(tmp_path / "run"), "--summary",
                                    str(tmp_path / "summary.json")], env=env, stdout=subprocess.PIPE,
                                   stderr=subprocess.PIPE, text=True)
+        def sim_log_tail() -> str:  # what the ctl's error points to, in the failure's message
+            log = tmp_path / "run" / "sim.log"
+            return "\nsim.log ends:\n" + (log.read_text(errors="replace")[-3000:] if log.exists() else "(none)")
+
         try:
             asked = ctl(env, "run-episodes", "1", "2", "--timeout-s", "90", timeout_s=120)
-            assert asked.returncode == 0, asked.stderr
+            assert asked.returncode == 0, asked.stderr + sim_log_tail()
             # a line per end as launch prints it, counted within the request
             first, second = asked.stdout.splitlines()
             assert first == (f"episode 1/2 seed 1: makespan {FIRST_VALID_LM_SEED1_S} s (t_end 51189), 613 decisions"
                              " (FR 42 PC 169 PR1 201 PR2 201)")
             assert second.startswith("episode 2/2 seed 2: makespan "), second
             as_json = ctl(env, "run-episodes", "3", "--json", "--timeout-s", "90", timeout_s=120)
-            assert as_json.returncode == 0, as_json.stderr
+            assert as_json.returncode == 0, as_json.stderr + sim_log_tail()
             [end] = [json.loads(line) for line in as_json.stdout.splitlines()]
             assert (end["msg"], end["seed"], end["episode"]) == ("episode_end", 3, 2)  # the deployment's index
             assert launch.poll() is None  # still serving
