@@ -48,7 +48,7 @@ rejected); such a decision's log_prob is 0 (no learner's). Versions 1 and 2 deco
 `decision_applied.applied_frame` is the tick the simulator applied the action at: `frame` in lockstep, later when sim
 time ran on while the answer was late (--fallback in a paced run). Versions 1 to 3 decode with `applied_frame=frame`.
 A `run_episodes` sender repeats its request until it is done (RunEpisodesMsg.REPEAT_S); the simulator runs each
-request id once. `run_episodes_done` is the simulator's word that the last of a request's episodes ended (`bag` = the closed bag
+request id once (a new request needs a new id). `run_episodes_done` is the simulator's word that the last of a request's episodes ended (`bag` = the closed bag
 of the request with the composed recorder's split_requests, else `-`). `attempt` counts re-sends of one request (0 = first send); `change` counts an agent's policy announcements
 (0 = the first), `k_from` is the first k the announced policy answers. `ready` is a latched announcement of
 an auxiliary node (the recorder) that the simulator can be asked to wait for. `node_info` is the latched

@@ -387,8 +387,12 @@ class SimNode(Node):
             self.get_logger().error(f"{self.topics.run_episodes}: request {request.request_id} refused: seeds must "
                                     f"be in 0..{SEED_LIMIT - 1}, got {bad}")
             return
-        if request.request_id in self._requests or request.request_id in self._done_requests:
+        if request.request_id in self._requests:
             return  # its sender's repeat (RunEpisodesMsg.REPEAT_S)
+        if request.request_id in self._done_requests:  # a late repeat, or a sender that reuses its ids
+            self.get_logger().info(f"{self.topics.run_episodes}: request {request.request_id} ignored: that request "
+                                   "is done (a new request needs a new id)")
+            return
         self.get_logger().info(f"{self.topics.run_episodes}: request {request.request_id}: seeds {request.seeds}")
         self._requests[request.request_id] = [len(request.seeds)] * 2
         self._seeds.extend((seed, request.request_id) for seed in request.seeds)
