@@ -1,6 +1,6 @@
 """A node's large freed blocks go back to the system (aope_interfaces_py.allocator, issue 22): two threads compress
 4 MiB chunks as the bag writer's pool does, in a process started as every node starts (init_ros), and in one that
-is not."""
+is not. A trainer's stay in the process for the next iteration (issue 18: the bag read's fresh pages)."""
 
 from __future__ import annotations
 
@@ -41,9 +41,26 @@ if rclpy.ok():
 """
 
 
-def _kept_mb(tmp_path: Path, start: str) -> float:
+_TRAINER_PROBE = """
+import sys
+import numpy as np
+from aope_interfaces_py.allocator import keep_freed_blocks
+
+def rss_mb():
+    return next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmRSS")) / 1024
+
+if sys.argv[1] == "trainer":
+    assert keep_freed_blocks()
+before = rss_mb()
+block = np.ones(64 << 17)  # 64 MiB, over glibc's largest mmap threshold (32 MiB): an mmap of its own by default
+del block
+print(rss_mb() - before)
+"""
+
+
+def _kept_mb(tmp_path: Path, start: str, probe: str = _PROBE) -> float:
     with ros_environment(tmp_path) as env:
-        done = subprocess.run([sys.executable, "-c", _PROBE, start], env=env, capture_output=True, text=True,
+        done = subprocess.run([sys.executable, "-c", probe, start], env=env, capture_output=True, text=True,
                               timeout=120, cwd=ROOT)
     assert done.returncode == 0, done.stderr
     return float(done.stdout.split()[-1])
@@ -56,3 +73,11 @@ def test_a_node_hands_its_freed_chunk_buffers_back(tmp_path: Path) -> None:
 def test_without_it_the_compression_threads_keep_them(tmp_path: Path) -> None:
     """What the probe above would see in a node that did not fix the threshold (glibc's default)."""
     assert _kept_mb(tmp_path, "plain") > 3.0
+
+
+def test_a_trainer_keeps_its_freed_large_blocks_for_the_next_iteration(tmp_path: Path) -> None:
+    assert _kept_mb(tmp_path, "trainer", _TRAINER_PROBE) > 60
+
+
+def test_by_default_a_freed_large_block_goes_back_at_once(tmp_path: Path) -> None:
+    assert _kept_mb(tmp_path, "plain", _TRAINER_PROBE) < 4

@@ -44,6 +44,7 @@ from aope_agents.policies.errors import PolicyError
 from aope_agents.rollout.episode import run_vec_episodes
 from aope_interfaces_py.provenance import command_line
 from aope_interfaces_py.agents import AGENT_NAMES
+from aope_interfaces_py.allocator import keep_freed_blocks
 from aope_interfaces_py.cli import check_output_directory, flag_of, option, parse_config, stop_signals_held
 from aope_sim_node.recording.errors import BagError
 from aope_sim_node.sim.contract import SEED_LIMIT, SimError
@@ -192,6 +193,7 @@ class Trainer:
         (so that it resumes from any stop); a resumed run its run.json, with this call added as a segment."""
         config = self.config
         revision = self.checkpoints.revision
+        keep_freed_blocks()  # process-wide: every iteration reallocates the last one's arrays (allocator.py)
         with stop_signals_held():
             if self._recorded is None:
                 self._new_directory = not config.run_dir.exists()
