@@ -37,6 +37,7 @@ from aope_agents.policies.policy import PolicyBatch
 from aope_agents.policies.registry import JointPolicy, resolve
 from aope_agents.rollout.episode import run_vec_episodes
 from aope_sim_node.sim.orders import OrderSet, OrdersConfig
+from aope_interfaces_py.allocator import keep_freed_blocks
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import AGENT_NAMES, OBS_DIMS, AgentId
 from aope_interfaces_py.topic_kinds import topic_kind
@@ -362,6 +363,7 @@ def _init_worker(config: CollectorConfig, orders: OrderSet) -> None:
     # came blocked with the process, see _workers_starting, and is dropped here)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+    keep_freed_blocks()  # each task reallocates the last one's batches and chunk buffers (allocator.py)
     _WORKER = _Worker(config, orders)
 
 
