@@ -10,18 +10,17 @@ more than twice the threshold lies free at their top. The recording simulator's 
 ~9 MB apart over a 10,000-episode soak, and its fitted growth was +8 MB (issue 22); with the threshold fixed a
 1,000-episode soak held it at 88-93 MB without a dip, against 102-105 MB.
 
-A trainer and its collection workers (keep_freed_blocks): each iteration reads a bag whose arrays of the same
-sizes come again the next iteration (CDSC LM: ~145 MB in blocks over glibc's largest mmap threshold, 32 MiB, so
-each an mmap of its own), and each worker writes one. Fresh pages are zeroed by the kernel when first touched (numpy
-asks for huge pages: perf shows init_pages_in_batches under do_huge_pmd_anonymous_page); pages freed a moment ago,
-by any process, come cheaper (reads just after 200 MB had been touched and freed showed no such cost, 16 of 16).
-On this machine that cost 0.1-0.4 s of system time in about a quarter of the trainer's
-reads (bench_train's read_s, issue 18), while the user CPU of a read was the same in every one. With every block
-from the heap and freed memory kept, an iteration reuses the pages the last one faulted in (0.00-0.03 s of system
-time per CDSC HM iteration after the first few, the trainer's resident size flat at 1.06 GB). It must hold in
-every process of the loop: kept in the trainer alone, the workers got the cold pages instead (bench_train, five
-pairs: read_s -38 %, collect_s +35 %, iteration_s +11 %); kept in both, read_s -32 %, collect_s -15 %,
-iteration_s +0.3 %.
+A trainer and its collection workers (keep_freed_blocks): each iteration reads a bag whose arrays of the same sizes
+come again the next iteration (CDSC LM: ~145 MB in blocks over glibc's largest mmap threshold, 32 MiB, so each an
+mmap of its own), and each worker writes one. Fresh pages are zeroed by the kernel when first touched (numpy asks
+for huge pages: perf shows init_pages_in_batches under do_huge_pmd_anonymous_page); pages freed a moment ago, by any
+process, come cheaper (reads just after 200 MB had been touched and freed showed no such cost, 16 of 16). On this
+machine that cost 0.1-0.4 s of system time in about a quarter of the trainer's reads (bench_train's read_s, issue
+18), while the user CPU of a read was the same in every one. With every block from the heap and freed memory kept,
+an iteration reuses the pages the last one faulted in (0.00-0.03 s of system time per CDSC HM iteration after the
+first few, the trainer's resident size flat at 1.06 GB). It must hold in every process of the loop: kept in the
+trainer alone, the workers got the cold pages instead (bench_train, five pairs: read_s -38 %, collect_s +35 %,
+iteration_s +11 %); kept in both, read_s -32 %, collect_s -15 %, iteration_s +0.3 %.
 """
 
 from __future__ import annotations

@@ -37,9 +37,9 @@ from aope_agents.policies.policy import PolicyBatch
 from aope_agents.policies.registry import JointPolicy, resolve
 from aope_agents.rollout.episode import run_vec_episodes
 from aope_sim_node.sim.orders import OrderSet, OrdersConfig
-from aope_interfaces_py.allocator import keep_freed_blocks
 from aope_interfaces_py import codec
 from aope_interfaces_py.agents import AGENT_NAMES, OBS_DIMS, AgentId
+from aope_interfaces_py.allocator import keep_freed_blocks
 from aope_interfaces_py.topic_kinds import topic_kind
 from aope_interfaces_py.topics import CLOCK_TYPE, FLOAT64_MULTI_ARRAY_TYPE, Topics
 from aope_sim_node.recording.bag_writer import BagFileWriter
