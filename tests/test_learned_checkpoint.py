@@ -207,7 +207,8 @@ def test_policy_specs(tmp_path: Path, lm) -> None:
     assert "spec" not in mixed.provenance["FR"]
     with pytest.raises(PolicySpecError, match="needs the order set in use"):
         resolve(f"ckpt:{tmp_path / 'run'}")
-    with pytest.raises(PolicySpecError, match=r"no illr policy is bundled for the order set generated:low-mix:3 .*bundled: .*cdic_HM"):
+    with pytest.raises(PolicySpecError,
+                       match=r"no illr policy is bundled for the order set generated:low-mix:3 .*bundled: .*cdic_HM"):
         resolve("illr:greedy", load_orders("generated:low-mix:3"))
     with pytest.raises(PolicySpecError, match="takes only the suffix :greedy"):
         resolve("cdic:fast", lm)
