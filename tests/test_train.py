@@ -1,8 +1,8 @@
 """train.sh end to end, as real processes on the `tiny` preset: every framework trains, logs and checkpoints; its
 checkpoints serve as policies; --resume after a real interruption equals an uninterrupted run and refuses changed
-settings; run.json records a segment per call, also for a run.json written before segments (the committed CDSC HM
-run); Ctrl-C to the process group and SIGTERM stop a run with one line; outputs are checked up front; --from
-takes only bags of the run's current policies, from a new run on; Ray workers give the process pool's log."""
+settings; run.json records a segment per call, also for a run.json written before segments; Ctrl-C to the process
+group and SIGTERM stop a run with one line; outputs are checked up front; --from takes only bags of the run's current
+policies, from a new run on; Ray workers give the process pool's log."""
 
 from __future__ import annotations
 
@@ -169,35 +169,23 @@ def test_early_stop_ends_a_run_at_its_plateau_and_a_resume_keeps_it(tmp_path: Pa
 
 
 def test_a_run_json_written_before_segments_resumes_with_them(tmp_path: Path) -> None:
-    """The committed CDSC HM run, its run.json as written before segments (the first revision and a list of
-    resumes: today's fields but segments), resumes in a copy, stopped by SIGTERM after one more iteration: its
-    segments are derived from its resumes, this call's appended, ending at the iteration its stop wrote as latest."""
-    committed = REPO_ROOT / "aope_trainer" / "results" / "training" / "cdsc-hm-s1"
-    out = tmp_path / "cdsc-hm-s1"
-    shutil.copytree(committed, out)
+    """A run trained in three calls, its run.json as written before segments (the first revision and a list of
+    resumes: today's fields but segments), resumes for one more iteration: its segments are derived from its
+    resumes, this call's appended, ending at the iteration its latest checkpoint holds."""
+    out = tmp_path / "run"
+    for call, iterations in enumerate((2, 3, 4)):
+        train(out, *(("--resume",) if call else ()), iterations=iterations)
     before = json.loads((out / "run.json").read_text())
-    before.pop("segments", None)  # the run's later calls wrote them
+    before.pop("segments")  # what a run.json written before segments lacks
     (out / "run.json").write_text(json.dumps(before, indent=1))
-    ran = before["config"]
     start = read_checkpoint(out / "checkpoints" / "latest").meta.iteration
-    process = subprocess.Popen(script(
-        "train", "--framework", ran["framework"], "--orders", ran["orders"], "--preset", ran["preset"], "--lam",
-        ran["lam"], "--seed", ran["seed"], "--eval-every", ran["eval_every"], "--eval-episodes", ran["eval_episodes"],
-        "--iterations", max(ran["iterations"], start + 2), "--out", out, "--workers", 2, "--no-progress",
-        "--resume"),
-        cwd=REPO_ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 240
-    while int(read_log(out / "log.csv")[-1]["iteration"]) == start:
-        assert process.poll() is None and time.monotonic() < deadline, process.stderr.read()
-        time.sleep(0.05)
-    process.send_signal(signal.SIGTERM)
-    _, err = process.communicate(timeout=120)
-    assert process.returncode == 143, err
+    train(out, "--resume", iterations=start + 1)
     assert int(read_log(out / "log.csv")[-1]["iteration"]) == start + 1
     assert read_checkpoint(out / "checkpoints" / "latest").meta.iteration == start + 1
     after = json.loads((out / "run.json").read_text())
     calls = [(0, before["code_revision"], before["command"]),
              *((r["iteration"], r["code_revision"], r["command"]) for r in before["resumes"])]
+    assert [iteration for iteration, _, _ in calls] == [0, 2, 3]
     ends = [iteration for iteration, _, _ in calls[1:]] + [start]
     revision = read_checkpoint(out / "checkpoints" / "latest").meta.code_revision
     assert after["segments"] == [
