@@ -29,7 +29,8 @@ RECORDER_DIR = Path(tempfile.gettempdir()) / "aope-recorders"
 
 @contextmanager
 def claim_domain_id() -> Iterator[int]:
-    """A ROS_DOMAIN_ID in 1..100 that no other holder of the same lock files uses, for the block's duration."""
+    """A ROS_DOMAIN_ID in 1..100 that no other holder of the same lock files uses, for the block's duration, and on
+    which no process of this machine runs (an earlier holder's may outlive its claim for a moment)."""
     DOMAIN_LOCK_DIR.mkdir(exist_ok=True)
     for domain_id in range(1, 101):
         handle: IO[str] = open(DOMAIN_LOCK_DIR / f"{domain_id}.lock", "w")  # noqa: SIM115 - held while in use
@@ -38,13 +39,29 @@ def claim_domain_id() -> Iterator[int]:
         except BlockingIOError:
             handle.close()
             continue
+        if _started_on(domain_id):  # a released claim's processes, still ending, would join this one's graph
+            fcntl.flock(handle, fcntl.LOCK_UN)
+            handle.close()
+            continue
         try:
             yield domain_id
         finally:
             fcntl.flock(handle, fcntl.LOCK_UN)
             handle.close()
         return
-    raise RuntimeError(f"no free ROS domain id in 1..100 (locks in {DOMAIN_LOCK_DIR})")
+    raise RuntimeError(f"no free ROS domain id in 1..100 (each locked in {DOMAIN_LOCK_DIR} or in use by a process)")
+
+
+def _started_on(domain_id: int) -> bool:
+    """Whether a process of this machine was started with this ROS_DOMAIN_ID in its environment."""
+    entry = f"ROS_DOMAIN_ID={domain_id}".encode()
+    for environ in Path("/proc").glob("[0-9]*/environ"):
+        try:
+            if entry in environ.read_bytes().split(b"\0"):
+                return True
+        except OSError:  # ended meanwhile, or another user's
+            continue
+    return False
 
 
 def _domain_id() -> str:
