@@ -74,7 +74,7 @@ def announce_recorder(ready_topic: str) -> Iterator[None]:
     `ready_topic` (the file is removed at the end; one left by a killed process counts for nothing)."""
     RECORDER_DIR.mkdir(exist_ok=True)
     path = RECORDER_DIR / f"{_domain_id()}-{os.getpid()}"
-    path.write_text(ready_topic)
+    path.write_text(f"{ready_topic}\n{_start_time(os.getpid())}")
     try:
         yield
     finally:
@@ -82,24 +82,27 @@ def announce_recorder(ready_topic: str) -> Iterator[None]:
 
 
 def announced_recorders(ready_topic: str) -> set[int]:
-    """The pids of the running processes of this machine and ROS_DOMAIN_ID announced as recorders on this topic."""
+    """The pids of the running processes of this machine and ROS_DOMAIN_ID announced as recorders on this topic.
+    A file whose process has gone is removed: its pid may be another process's by now (pids are reused)."""
     pids = set()
     for path in RECORDER_DIR.glob(f"{_domain_id()}-*"):
         try:
             pid = int(path.name.rpartition("-")[2])
-            announced = path.read_text() == ready_topic
+            topic, _, started = path.read_text().partition("\n")
         except (OSError, ValueError):
             continue
-        if announced and _running(pid):
+        if not started or started != _start_time(pid):  # gone, or a file of the format without start times
+            path.unlink(missing_ok=True)
+        elif topic == ready_topic:
             pids.add(pid)
     return pids
 
 
-def _running(pid: int) -> bool:
+def _start_time(pid: int) -> str:
+    """When the process started, in clock ticks since boot ('' if there is none): with the pid, a process's
+    identity."""
     try:
-        os.kill(pid, 0)
-    except PermissionError:
-        return True  # another user's
+        stat = Path(f"/proc/{pid}/stat").read_text()
     except OSError:
-        return False
-    return True
+        return ""
+    return stat.rpartition(")")[2].split()[19]  # field 22; the name before ")" may hold spaces

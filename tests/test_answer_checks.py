@@ -153,6 +153,9 @@ def test_a_running_recorder_is_waited_for_until_its_timeout(orders):
     assert not waiting.ready(100.0, one_running, all_matched)
     waiting.recorder_ready(codec.ReadyMsg(pid=4321, role="recorder", node="aope_recorder"))
     assert waiting.ready(100.1, one_running, all_matched)
+    two_running = lambda: ({4321, 5432}, 2)  # noqa: E731 - a serving simulator's next episode, a recorder later
+    assert not waiting.ready(500.0, two_running, all_matched) and not waiting.ready(510.0, two_running, all_matched)
+    assert waiting.ready(510.5, two_running, all_matched)  # its own whole timeout, not the first wait's
 
 
 def test_a_ready_recorder_is_waited_for_until_our_publishers_matched_it(orders):

@@ -1,5 +1,7 @@
-"""claim_domain_id: a domain whose earlier holder's processes still run is not handed out again until they end
-(the test_recorder_standalone flake: a recorder of the test before, still ending, joined the next test's graph)."""
+"""claim_domain_id and the recorder announcements, without ROS: a domain whose earlier holder's processes still
+run is not handed out again until they end, and an announcement counts only while the process that wrote it runs,
+not once its pid is another process's (both were CI flakes: an earlier test's recorder joined the next test's
+graph; a killed recorder's file made a serving simulator wait for a pid reused by an unrelated process)."""
 
 from __future__ import annotations
 
@@ -7,13 +9,20 @@ import os
 import subprocess
 import sys
 
-from aope_interfaces_py.domain import claim_domain_id
+import pytest
+
+from aope_interfaces_py.domain import RECORDER_DIR, announce_recorder, announced_recorders, claim_domain_id
+
+TOPIC = "/aope/recorder/ready"
+
+
+def _sleeper(**env: str) -> subprocess.Popen[bytes]:
+    return subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"], env={**os.environ, **env})
 
 
 def test_a_released_domain_waits_for_its_processes_to_end() -> None:
     with claim_domain_id() as first:
-        process = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"],
-                                   env={**os.environ, "ROS_DOMAIN_ID": str(first)})
+        process = _sleeper(ROS_DOMAIN_ID=str(first))
     try:
         with claim_domain_id() as while_running:
             assert while_running != first
@@ -22,3 +31,23 @@ def test_a_released_domain_waits_for_its_processes_to_end() -> None:
         process.wait()
     with claim_domain_id() as after:
         assert after == first
+
+
+def test_an_announcement_counts_only_while_its_own_process_runs(monkeypatch: pytest.MonkeyPatch) -> None:
+    with claim_domain_id() as domain_id:
+        monkeypatch.setenv("ROS_DOMAIN_ID", str(domain_id))
+        other = _sleeper()
+        try:
+            RECORDER_DIR.mkdir(exist_ok=True)
+            reused = RECORDER_DIR / f"{domain_id}-{other.pid}"  # a killed recorder's file, its pid now other's
+            reused.write_text(f"{TOPIC}\n1")
+            with announce_recorder(TOPIC):
+                assert announced_recorders(TOPIC) == {os.getpid()}
+                assert announced_recorders("/other/ready") == set()
+            assert not reused.exists()
+            reused.write_text(TOPIC)  # the format before start times: it cannot show whose it was
+            assert announced_recorders(TOPIC) == set() and not reused.exists()
+        finally:
+            other.kill()
+            other.wait()
+        assert announced_recorders(TOPIC) == set()

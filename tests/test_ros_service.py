@@ -1,10 +1,12 @@
 """A serving simulator node runs the episodes asked for on run_episodes; aope_ctl.sh lists, echoes and sets a
 parameter, and an agent's policy changed at run time — to a rule, then to a learned checkpoint — answers the next
-episode (real processes, own domain)."""
+episode (real processes, own domain); a recorder announced before a later episode is waited for, at most its
+timeout."""
 
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -29,6 +31,7 @@ from aope_interfaces_py.codec import (
     encode_serialized,
     message_types,
 )
+from aope_interfaces_py.domain import announce_recorder
 from aope_interfaces_py.qos import COMMAND_QOS, EPISODE_QOS, LATCHED_QOS
 from aope_interfaces_py.topics import FLOAT64_MULTI_ARRAY_TYPE, Topics, agent_node_name
 from aope_sim_node.sim.simulator import Simulator
@@ -96,7 +99,7 @@ def test_serving_node_runs_requested_seeds_and_follows_a_live_policy_change(tmp_
                     deployment.start(AGENT_NAMES[agent].lower(), "aope_agents.ros.node",
                                      {"role": AGENT_NAMES[agent], "orders": "LM", "policy": "first-valid"})
                 deployment.start("sim", "aope_sim_node.ros.node", {
-                    "orders": "LM", "episodes": 0, "serve": True, "run_id": 9,
+                    "orders": "LM", "episodes": 0, "serve": True, "run_id": 9, "recorder_timeout_s": 1.0,
                     "results_path": str(deployment.results_path)})
                 client = _Client(context)
                 first = client.run(1, (1, 2))
@@ -135,7 +138,8 @@ def test_serving_node_runs_requested_seeds_and_follows_a_live_policy_change(tmp_
                 _ctl(env, "param", "set", pc_node, "policy", f"onnx:{tmp_path / 'onnx'}:greedy")
                 client.spin_until(lambda: client.pc_info[-1].change == 3, 60, "the ONNX policy's announcement")
                 assert client.pc_info[-1].policy.startswith("onnx:cdsc:LM@")
-                [exported] = client.run(4, (1,))
+                with announce_recorder(TOPICS.recorder_ready):  # a recorder that never gets ready: waited for 1 s
+                    [exported] = client.run(4, (1,))
                 greedy = mixed.replace("random:3", f"ckpt:{tmp_path / 'ckpt'}:greedy")  # the checkpoint, greedy
                 assert exported.makespan_s == _headless_makespan(greedy, 1)
                 client.node.destroy_node()
@@ -145,5 +149,7 @@ def test_serving_node_runs_requested_seeds_and_follows_a_live_policy_change(tmp_
     assert deployment.process("sim").handle.returncode == 0
     results = [json.loads(line) for line in deployment.results_path.read_text().splitlines()]
     assert [r["seed"] for r in results] == [1, 2, 1, 1, 1]
+    assert (f"1 recorder(s) (pid {os.getpid()}) did not announce within 1.0 s: starting without them"
+            in (deployment.run_dir / "sim.log").read_text())
     pc_log = (deployment.run_dir / "pc.log").read_text()
     assert "policy 'random:3' answers from k" in pc_log

@@ -44,7 +44,7 @@ class StartupHandshake:
     _matched_recorders: set[int] = field(default_factory=set, init=False)
     """pids of the ready recorders every publisher of the simulator was seen matched with (asked no more)."""
     recorder_wait_s: float | None = field(default=None, init=False)
-    """When the agents were there and a recorder known to be running was not ready yet."""
+    """Since when the simulator waits for a recorder known to be running (None while it waits for none)."""
     _recorder_wait_over: bool = field(default=False, init=False)
 
     def announcement_problem(self, agent: AgentId, info: PolicyInfoMsg) -> str:
@@ -103,6 +103,7 @@ class StartupHandshake:
             unmatched = unmatched_topics(to_match) if to_match else []
             if not unmatched:
                 self._matched_recorders.update(to_match)
+                self.recorder_wait_s = None  # a recorder that comes later (a serving simulator) gets a wait of its own
                 return True
             which = f"the publishers of {', '.join(unmatched)}"
             awaited = f"{which} to match the subscriptions of recorder(s) {', '.join(sorted(to_match.values()))}"

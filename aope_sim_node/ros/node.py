@@ -704,10 +704,11 @@ class SimNode(Node):
 
     def _on_watchdog(self) -> None:
         now = time.monotonic()
-        if self._episode is None and self._episode_count == 0:
+        if self._episode is None and (self._episode_count == 0 or self._seeds):
             if self._ready():
                 self._maybe_start()  # the wait for a recorder ends with time, or when it leaves: no message tells
-            elif now > self._announce_deadline_s and self._handshake.recorder_wait_s is None:
+            elif (self._episode_count == 0 and now > self._announce_deadline_s
+                  and self._handshake.recorder_wait_s is None):
                 self._fail(EXIT_AGENTS_MISSING, self._handshake.missing_message(self.config.announce_timeout_s))
             return
         for pending in list(self._waiting.values()):
