@@ -58,6 +58,7 @@ def ros_context(env: dict[str, str], monkeypatch: pytest.MonkeyPatch) -> Iterato
         yield context
     finally:
         rclpy.try_shutdown(context=context)
+        context.destroy()  # the participant (and its shared-memory port) now, not at exit
 
 
 def module_command(module: str, *args: str) -> list[str]:

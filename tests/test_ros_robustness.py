@@ -13,7 +13,6 @@ from typing import Any
 
 import numpy as np
 import pytest
-import rclpy
 from rclpy.context import Context
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
@@ -24,6 +23,7 @@ from ros_support import (
     mapped_ports,
     own_segments,
     remove_unused_ports,
+    ros_context,
     ros_environment,
     wait_for,
 )
@@ -142,25 +142,21 @@ def run_with_hand_made_pc(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
     """One episode with _HandMadePc in this process, the other agents and the simulator (with `sim_parameters`) as
     processes: the deployment, the simulator's process handle (ended) and the PC."""
     with ros_environment(tmp_path) as env:
-        for name in ("ROS_DOMAIN_ID", "ROS_LOG_DIR", "ROS_AUTOMATIC_DISCOVERY_RANGE"):
-            monkeypatch.setenv(name, env[name])
         deployment = _deployment(tmp_path, env)
-        context = Context()
-        rclpy.init(context=context)
         try:
-            pc = _HandMadePc(context)
-            executor = EventsExecutor(context=context)
-            executor.add_node(pc.node)
-            _start_agents(deployment, [AgentId.FR, AgentId.PR1, AgentId.PR2])
-            _start_sim(deployment, tmp_path, **sim_parameters)
-            sim = deployment.process("sim").handle
-            deadline = time.monotonic() + 90
-            while sim.poll() is None and time.monotonic() < deadline:
-                executor.spin_once(timeout_sec=0.05)
-            executor.shutdown()
-            pc.node.destroy_node()
+            with ros_context(env, monkeypatch) as context:
+                pc = _HandMadePc(context)
+                executor = EventsExecutor(context=context)
+                executor.add_node(pc.node)
+                _start_agents(deployment, [AgentId.FR, AgentId.PR1, AgentId.PR2])
+                _start_sim(deployment, tmp_path, **sim_parameters)
+                sim = deployment.process("sim").handle
+                deadline = time.monotonic() + 90
+                while sim.poll() is None and time.monotonic() < deadline:
+                    executor.spin_once(timeout_sec=0.05)
+                executor.shutdown()
+                pc.node.destroy_node()
         finally:
-            rclpy.try_shutdown(context=context)
             deployment.stop(order=["sim"])
     return deployment, sim, pc
 

@@ -255,6 +255,7 @@ class _Observer:
             node.destroy_node()
             thread.join(5)
         rclpy.try_shutdown(context=self._context)
+        self._context.destroy()  # the participant (and its shared-memory port) now, not at exit
 
 
 @dataclass
