@@ -24,7 +24,7 @@ __all__ = ["DOMAIN_LOCK_DIR", "RECORDER_DIR", "announce_recorder", "announced_re
 
 DOMAIN_LOCK_DIR = Path(tempfile.gettempdir()) / "aope-ros-domains"
 RECORDER_DIR = Path(tempfile.gettempdir()) / "aope-recorders"
-"""One file per running recorder: '<ROS_DOMAIN_ID>-<pid>', holding its ready topic."""
+"""One file per running recorder: '<ROS_DOMAIN_ID>-<pid>', holding its ready topic and its start time."""
 
 
 @contextmanager
