@@ -8,6 +8,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from contextlib import ExitStack
 
 import pytest
 
@@ -20,17 +21,25 @@ def _sleeper(**env: str) -> subprocess.Popen[bytes]:
     return subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"], env={**os.environ, **env})
 
 
+def _claims_up_to(domain_id: int) -> list[int]:
+    """The ids that claims, each held while the next is made, hand out until one passes `domain_id` (an earlier
+    test's lingering process may free a lower id meanwhile, so the first claim alone proves nothing)."""
+    with ExitStack() as held:
+        claimed = [held.enter_context(claim_domain_id())]
+        while claimed[-1] <= domain_id:
+            claimed.append(held.enter_context(claim_domain_id()))
+    return claimed
+
+
 def test_a_released_domain_waits_for_its_processes_to_end() -> None:
     with claim_domain_id() as first:
         process = _sleeper(ROS_DOMAIN_ID=str(first))
     try:
-        with claim_domain_id() as while_running:
-            assert while_running != first
+        assert first not in _claims_up_to(first)
     finally:
         process.kill()
         process.wait()
-    with claim_domain_id() as after:
-        assert after == first
+    assert first in _claims_up_to(first)
 
 
 def test_an_announcement_counts_only_while_its_own_process_runs(monkeypatch: pytest.MonkeyPatch) -> None:
