@@ -13,7 +13,7 @@ import subprocess
 import time
 from collections import Counter
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 
 import numpy as np
@@ -61,6 +61,7 @@ class _Launch:
                 cwd=ROOT)
         self.killed: set[str] = set()
         self.ports: set[str] = set()
+        self.stopped: set[int] = set()
 
     def output(self) -> str:
         return self.output_path.read_text(errors="replace")
@@ -77,12 +78,20 @@ class _Launch:
     def running(self, comm: str) -> bool:
         return any(_comm(pid) == comm for pid in launched_nodes(self.process.pid))
 
+    def stop(self, comm: str) -> None:
+        """SIGSTOP: the node hangs (it answers nothing) until it is killed (at the close, should a test fail first:
+        a stopped process would outlive the launch, holding its Fast DDS ports)."""
+        pid = self.node(comm)
+        self.stopped.add(pid)
+        os.kill(pid, signal.SIGSTOP)
+
     def kill(self, comm: str) -> int:
         pid = self.node(comm)
         self.killed |= own_segments(pid)
         for node in launched_nodes(self.process.pid):
             self.ports |= mapped_ports(node)
         os.kill(pid, signal.SIGKILL)
+        self.stopped.discard(pid)
         return pid
 
     def wait(self, timeout_s: float = 90) -> int:
@@ -92,6 +101,9 @@ class _Launch:
         if self.process.poll() is None:
             self.process.kill()
             self.process.wait()
+        for pid in self.stopped:
+            with suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
         for path in self.killed:
             Path(path).unlink(missing_ok=True)
         remove_unused_ports(self.ports)
@@ -115,8 +127,10 @@ def _comm(pid: int) -> str:
 
 
 def _table(text: str) -> dict[str, dict[str, str]]:
-    """aope_ctl.sh status's rows by node, each cell by its column title (the message, last, may hold spaces)."""
-    header, *rows = text.strip().splitlines()
+    """aope_ctl.sh status's rows by node, each cell by its column title (the message, last, may hold spaces); lines
+    before the header are Fast DDS's (it logs to stdout, e.g. a port still locked by a process that hangs)."""
+    lines = text.strip().splitlines()
+    header, *rows = lines[next((i for i, line in enumerate(lines) if line.startswith("NODE ")), 0):]
     titles = header.replace("P50 MS", "P50_MS").replace("P99 MS", "P99_MS").replace("AGE S", "AGE_S").split()
     table = {}
     for row in rows:
@@ -125,9 +139,17 @@ def _table(text: str) -> dict[str, dict[str, str]]:
     return table
 
 
+def _cell(env: dict[str, str], node: str, column: str) -> str:
+    """A cell of a node's row in aope_ctl.sh status."""
+    status = ctl(env, "status")
+    row = _table(status.stdout).get(node, {})
+    assert column in row, f"no {column} for {node} in:\n{status.stdout}\n{status.stderr}"
+    return row[column]
+
+
 def _pc_decisions(env: dict[str, str]) -> int:
     """The decisions PC has answered, by its last health report."""
-    return int(_table(ctl(env, "status").stdout)["/aope/pc"]["DECISIONS"])
+    return int(_cell(env, "/aope/pc", "DECISIONS"))
 
 
 def test_a_killed_agent_is_respawned_with_its_swapped_policy_and_status_shows_it(tmp_path: Path) -> None:
@@ -173,7 +195,8 @@ def test_a_killed_agent_is_respawned_with_its_swapped_policy_and_status_shows_it
 
 
 def test_under_fallback_a_killed_agent_is_respawned_and_answers_with_its_swapped_policy(tmp_path: Path) -> None:
-    """The issue's Done-when: PC SIGKILLed mid-episode under --respawn 3 --fallback best, a live swap before."""
+    """The issue's Done-when: PC hung (SIGSTOP) and SIGKILLed mid-episode under --respawn 3 --fallback best, a live
+    swap before."""
     bag, summary = tmp_path / "bag", tmp_path / "summary.json"
     swapped_id = resolve_agent(SWAPPED, AgentId.PC, load_orders("LM")).policy_id
     # paced: the LM episode takes ~15 s of wall time, for the swap, its first answers, the kill and the status to
@@ -188,6 +211,10 @@ def test_under_fallback_a_killed_agent_is_respawned_and_answers_with_its_swapped
         time.sleep(HEALTH_PERIOD_S + 0.2)
         swapped_at = _pc_decisions(env)
         wait_for(lambda: _pc_decisions(env) > swapped_at, 30, "a PC answer under the swapped policy")
+        # hung, then killed: a kill alone can fall between two of PC's decisions (up to ~430 s of sim time apart,
+        # longer than the respawn takes here), and then no decision needs the fallback
+        launch.stop("aope-pc")
+        wait_for(lambda: int(_cell(env, "/aope/sim", "FALLBACK")) >= 1, 30, "a fallback answer for the hung PC")
         launch.kill("aope-pc")
         wait_for(lambda: "restart 1 of 3" in launch.output(), 30, "the restart line")
         wait_for(lambda: launch.running("aope-pc"), 30, "the respawned PC")
