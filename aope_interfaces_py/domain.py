@@ -32,6 +32,7 @@ def claim_domain_id() -> Iterator[int]:
     """A ROS_DOMAIN_ID in 1..100 that no other holder of the same lock files uses, for the block's duration, and on
     which no process of this machine runs (an earlier holder's may outlive its claim for a moment)."""
     DOMAIN_LOCK_DIR.mkdir(exist_ok=True)
+    in_use = _domains_in_use()  # once: an earlier holder's processes only end, none starts on a free id
     for domain_id in range(1, 101):
         handle: IO[str] = open(DOMAIN_LOCK_DIR / f"{domain_id}.lock", "w")  # noqa: SIM115 - held while in use
         try:
@@ -39,7 +40,7 @@ def claim_domain_id() -> Iterator[int]:
         except BlockingIOError:
             handle.close()
             continue
-        if _started_on(domain_id):  # a released claim's processes, still ending, would join this one's graph
+        if domain_id in in_use:  # a released claim's processes, still ending, would join this one's graph
             fcntl.flock(handle, fcntl.LOCK_UN)
             handle.close()
             continue
@@ -52,16 +53,18 @@ def claim_domain_id() -> Iterator[int]:
     raise RuntimeError(f"no free ROS domain id in 1..100 (each locked in {DOMAIN_LOCK_DIR} or in use by a process)")
 
 
-def _started_on(domain_id: int) -> bool:
-    """Whether a process of this machine was started with this ROS_DOMAIN_ID in its environment."""
-    entry = f"ROS_DOMAIN_ID={domain_id}".encode()
+def _domains_in_use() -> set[int]:
+    """The ROS_DOMAIN_IDs that processes of this machine were started with (in their environment)."""
+    in_use = set()
     for environ in Path("/proc").glob("[0-9]*/environ"):
         try:
-            if entry in environ.read_bytes().split(b"\0"):
-                return True
+            entries = environ.read_bytes().split(b"\0")
         except OSError:  # ended meanwhile, or another user's
             continue
-    return False
+        for entry in entries:
+            if entry.startswith(b"ROS_DOMAIN_ID=") and entry[14:].isdigit():
+                in_use.add(int(entry[14:]))
+    return in_use
 
 
 def _domain_id() -> str:
