@@ -59,11 +59,15 @@ class Cell:
         return None if self.mean_s is None else 100.0 * (self.mean_s / self.paper_mean_s - 1.0)
 
 
+def _not_results(path: Path, row: str, error: Exception) -> ValueError:
+    return ValueError(f"{path}: not a results file of {row} ({type(error).__name__}: {error})")
+
+
 def _read(path: Path, row: str) -> dict[str, Any]:
     try:
         return json.loads(path.read_text(encoding="utf-8"))
     except json.JSONDecodeError as error:
-        raise ValueError(f"{path}: not a results file of {row} ({type(error).__name__}: {error})") from None
+        raise _not_results(path, row, error) from None
 
 
 def _ours(results: Path, row: str, orders: str) -> tuple[float, float, str, str] | None:
@@ -78,7 +82,7 @@ def _ours(results: Path, row: str, orders: str) -> tuple[float, float, str, str]
             return float(data["best_mean_s"]), float(data["best_std_s"]), name, data["best"]["name"]
         return float(data["mean_s"]), float(data["std_s"]), name, ""
     except (KeyError, TypeError, ValueError) as error:
-        raise ValueError(f"{path}: not a results file of {row} ({type(error).__name__}: {error})") from None
+        raise _not_results(path, row, error) from None
 
 
 def table_cells(results: Path) -> list[Cell]:
@@ -153,8 +157,7 @@ def seed_spreads(results: Path, cells: list[Cell]) -> list[SeedSpread]:
             try:
                 makespans.append((int(seed[1]), float(data["mean_s"])))
             except (KeyError, TypeError, ValueError) as error:
-                raise ValueError(f"{path}: not a results file of {cell.row} ({type(error).__name__}: {error})"
-                                 ) from None
+                raise _not_results(path, cell.row, error) from None
         if len(makespans) > 1:
             spreads.append(SeedSpread(cell.row, cell.orders, cell.paper_mean_s,
                                       tuple(sorted(makespans))))
